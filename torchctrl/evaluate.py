@@ -1,0 +1,107 @@
+"""Evaluate a policy in the batched kinematic simulator, on one or more scenarios.
+
+The front door of every closed-loop summary: ``evaluate_policy`` runs a policy on the same
+seeds (common random numbers) in each scenario and returns :func:`torchctrl.metrics.summarize`
+records, plus a single-state latency measurement (what one robot pays per control step).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from torchctrl.export import load_policy
+from torchctrl.metrics import format_table, summarize
+from torchctrl.policies import ProportionalPolicy
+from torchctrl.scenario import Scenario, load_scenario
+from torchctrl.sim import Policy, Rollout, simulate
+
+__all__ = [
+    "BUILTIN_POLICIES",
+    "resolve_policy",
+    "measure_latency",
+    "evaluate_policy",
+    "scenarios_from_arg",
+]
+
+BUILTIN_POLICIES = ("baseline",)
+"""Policy names that need no file (built from the scenario being evaluated)."""
+
+
+def scenarios_from_arg(spec: str) -> list[Scenario]:
+    """``"both"`` → [seed, course2025]; else a comma list of presets or scenario files."""
+    if spec == "both":
+        return [load_scenario("seed"), load_scenario("course2025")]
+    return [load_scenario(part.strip()) for part in spec.split(",") if part.strip()]
+
+
+def resolve_policy(spec: str, scenario: Scenario) -> tuple[str, Policy]:
+    """A (display name, policy) from ``"baseline"`` or a path to an exported policy file."""
+    if spec == "baseline":
+        return "baseline", torch.jit.script(ProportionalPolicy(scenario))
+    path = Path(spec)
+    if path.suffix == ".pt" or path.exists():
+        loaded = load_policy(path)
+        return f"{loaded.kind}:{path.stem}", loaded.module
+    raise ValueError(
+        f"policy: {spec!r} is neither a built-in policy {list(BUILTIN_POLICIES)} nor a file"
+    )
+
+
+def measure_latency(
+    policy: Policy, rollout: Rollout, calls: int = 300, warmup: int = 30
+) -> dict[str, float]:
+    """Single-state call latency in µs (median, p95, max) on states visited in ``rollout``."""
+    states = rollout.states[0, :-1].to(torch.float32)
+    steps = states.shape[0]
+    samples = np.empty(calls)
+    with torch.no_grad():
+        for i in range(warmup + calls):
+            k = i % steps
+            s, kk = states[k : k + 1], torch.tensor([k], dtype=torch.int64)
+            start = time.perf_counter()
+            policy(s, kk)
+            if i >= warmup:
+                samples[i - warmup] = time.perf_counter() - start
+    us = samples * 1e6
+    return {
+        "median": float(np.median(us)),
+        "p95": float(np.percentile(us, 95)),
+        "max": float(us.max()),
+    }
+
+
+def evaluate_policy(
+    spec: str | tuple[str, Policy],
+    scenarios: Sequence[Scenario],
+    seeds: Sequence[int],
+    latency_calls: int = 300,
+) -> tuple[list[dict[str, Any]], list[Rollout]]:
+    """Run a policy on each scenario with the same seeds; records and rollouts.
+
+    ``spec`` is ``"baseline"``, a policy file path, or an already-built (name, policy) pair.
+    Each record gets ``latency_us`` (single-state calls) unless ``latency_calls`` is 0.
+    """
+    records, rollouts = [], []
+    for scenario in scenarios:
+        name, policy = resolve_policy(spec, scenario) if isinstance(spec, str) else spec
+        rollout = simulate(scenario, policy, seeds)
+        record = summarize(rollout, name)
+        if latency_calls > 0:
+            record["latency_us"] = measure_latency(policy, rollout, calls=latency_calls)
+        records.append(record)
+        rollouts.append(rollout)
+    return records, rollouts
+
+
+def print_records(records: Sequence[dict[str, Any]], as_json: bool = False) -> None:
+    """Print records as the results table (or as JSON)."""
+    if as_json:
+        print(json.dumps(list(records), indent=2))
+    else:
+        print(format_table(records))

@@ -1,0 +1,131 @@
+"""The exported-policy contract of ``shared/POLICY.md``: write and read policy files.
+
+A policy file is a TorchScript module ``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``
+with a ``meta.json`` extra file holding ``format``, ``kind``, ``scenario`` (the full
+:meth:`Scenario.to_dict`), ``training`` (configuration, torchctrl version, git commit, date)
+and ``metrics``. Files are written atomically.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+
+from torchctrl.io import atomic_write, provenance
+from torchctrl.scenario import Scenario
+
+__all__ = [
+    "POLICY_FORMAT",
+    "PolicyFileError",
+    "LoadedPolicy",
+    "policy_meta",
+    "save_policy",
+    "load_policy",
+    "update_policy_metrics",
+]
+
+POLICY_FORMAT = "torchctrl-policy/1"
+"""The contract version written to and required from ``meta.json``."""
+
+_REQUIRED_META = ("format", "kind", "scenario", "training", "metrics")
+
+
+class PolicyFileError(ValueError):
+    """A file does not follow the exported-policy contract."""
+
+
+@dataclass(frozen=True)
+class LoadedPolicy:
+    """A policy file loaded through the contract alone."""
+
+    module: torch.jit.ScriptModule
+    """The TorchScript policy."""
+    meta: dict[str, Any]
+    """The parsed ``meta.json``."""
+    path: Path
+    """Where it was loaded from."""
+
+    @property
+    def kind(self) -> str:
+        return str(self.meta["kind"])
+
+    @property
+    def scenario(self) -> Scenario:
+        """The scenario the policy was trained for, rebuilt from its metadata."""
+        return Scenario.from_dict(self.meta["scenario"])
+
+    def __call__(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        return self.module(state, k)  # type: ignore[no-any-return]
+
+
+def policy_meta(
+    kind: str,
+    scenario: Scenario,
+    training: Mapping[str, Any],
+    metrics: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The ``meta.json`` content; ``training`` gets the provenance (version, commit, date)."""
+    return {
+        "format": POLICY_FORMAT,
+        "kind": kind,
+        "scenario": scenario.to_dict(),
+        "training": {**dict(training), **provenance()},
+        "metrics": dict(metrics or {}),
+    }
+
+
+def save_policy(
+    module: torch.nn.Module | torch.jit.ScriptModule,
+    path: str | Path,
+    meta: Mapping[str, Any],
+    freeze: bool = True,
+) -> torch.jit.ScriptModule:
+    """Script (and by default freeze) ``module`` and write it with ``meta.json``, atomically.
+
+    Returns the scripted module that was saved.
+    """
+    missing = [key for key in _REQUIRED_META if key not in meta]
+    if missing:
+        raise PolicyFileError(f"meta: missing key(s) {missing}")
+    scripted = module if isinstance(module, torch.jit.ScriptModule) else torch.jit.script(module)
+    scripted = scripted.eval()
+    if freeze:
+        scripted = torch.jit.freeze(scripted)
+    extra = {"meta.json": json.dumps(meta, indent=2, default=str)}
+    atomic_write(path, lambda tmp: torch.jit.save(scripted, str(tmp), _extra_files=extra))
+    return scripted
+
+
+def load_policy(path: str | Path) -> LoadedPolicy:
+    """Load a policy file on the CPU and check its ``meta.json`` against the contract."""
+    path = Path(path)
+    if not path.is_file():
+        raise PolicyFileError(f"{path}: no such policy file")
+    extra = {"meta.json": ""}
+    try:
+        module = torch.jit.load(str(path), map_location="cpu", _extra_files=extra)
+    except RuntimeError as exc:
+        raise PolicyFileError(f"{path}: not a TorchScript file ({exc})") from exc
+    if not extra["meta.json"]:
+        raise PolicyFileError(f"{path}: no meta.json inside; not a torchctrl policy file")
+    meta = json.loads(extra["meta.json"])
+    if meta.get("format") != POLICY_FORMAT:
+        raise PolicyFileError(
+            f"{path}: format {meta.get('format')!r}, this torchctrl reads {POLICY_FORMAT!r}"
+        )
+    missing = [key for key in _REQUIRED_META if key not in meta]
+    if missing:
+        raise PolicyFileError(f"{path}: meta.json lacks {missing}")
+    return LoadedPolicy(module=module, meta=meta, path=path)
+
+
+def update_policy_metrics(path: str | Path, metrics: Mapping[str, Any]) -> None:
+    """Rewrite a policy file's ``metrics`` (merged), keeping the module as it is, atomically."""
+    loaded = load_policy(path)
+    meta = {**loaded.meta, "metrics": {**loaded.meta["metrics"], **dict(metrics)}}
+    extra = {"meta.json": json.dumps(meta, indent=2, default=str)}
+    atomic_write(path, lambda tmp: torch.jit.save(loaded.module, str(tmp), _extra_files=extra))

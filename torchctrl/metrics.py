@@ -1,0 +1,143 @@
+"""Honest metrics: both tracking metrics, collisions, clearance, effort and controller time.
+
+The two tracking metrics of ``shared/PROBLEM.md`` are sums over the steps k = 0 … T−1 of a
+rollout, with heading differences wrapped to [−π, π):
+
+* ``course`` (the report's Table I): ‖p_{k+1} − r_k‖ and |θ_{k+1} − α_k|. A robot sitting
+  exactly on the reference scores about 63.0 / 39.0 on the default reference.
+* ``aligned``: ‖p_k − r_k‖ and |θ_k − α_k|, the state against the reference of the same step.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Literal, Sequence
+
+import numpy as np
+import torch
+
+from torchctrl.model import reference_state, wrap_angle
+from torchctrl.scenario import Scenario
+from torchctrl.sim import Rollout
+
+__all__ = ["METRICS", "tracking_errors", "summarize", "format_table", "stats"]
+
+Metric = Literal["course", "aligned"]
+METRICS: tuple[Metric, ...] = ("course", "aligned")
+
+
+def tracking_errors(
+    states: torch.Tensor, scenario: Scenario, metric: Metric = "course"
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(err_trans[B], err_rot[B]) of states ``[B, T + 1, 3]`` (float64) under ``metric``."""
+    if states.dim() != 3 or states.shape[-1] != 3 or states.shape[1] < 2:
+        raise ValueError(f"states: expected [B, T+1, 3] with T ≥ 1, got {tuple(states.shape)}")
+    steps = states.shape[1] - 1
+    ref = reference_state(scenario, torch.arange(steps)).to(states.dtype)  # [T, 3]
+    if metric == "course":
+        compared = states[:, 1:]
+    elif metric == "aligned":
+        compared = states[:, :-1]
+    else:
+        raise ValueError(f"metric: must be one of {METRICS}, got {metric!r}")
+    err_trans = torch.linalg.vector_norm(compared[..., :2] - ref[:, :2], dim=-1).sum(dim=1)
+    err_rot = wrap_angle(compared[..., 2] - ref[:, 2]).abs().sum(dim=1)
+    return err_trans, err_rot
+
+
+def stats(values: Sequence[float] | np.ndarray | torch.Tensor) -> dict[str, float]:
+    """mean, std (sample, ddof = 1; 0 for one value), min, max, median of a 1-D sample."""
+    arr = np.asarray(values, dtype=float).ravel()
+    return {
+        "mean": float(arr.mean()),
+        "std": float(arr.std(ddof=1)) if arr.size > 1 else 0.0,
+        "min": float(arr.min()),
+        "max": float(arr.max()),
+        "median": float(np.median(arr)),
+    }
+
+
+def _time_stats_ms(seconds: np.ndarray) -> dict[str, float]:
+    ms = np.asarray(seconds, dtype=float) * 1e3
+    return {
+        "median": float(np.median(ms)),
+        "p95": float(np.percentile(ms, 95)),
+        "max": float(ms.max()),
+    }
+
+
+def summarize(rollout: Rollout, policy_name: str) -> dict[str, Any]:
+    """A JSON-ready record of a rollout: per-seed values and their statistics.
+
+    Keys: ``policy``, ``scenario``, ``plant``, ``seeds``, ``steps``, ``course`` and
+    ``aligned`` (each ``err_trans``/``err_rot`` stats plus per-seed lists), ``collisions``
+    (``steps``: colliding states in all seeds, ``seeds``: seeds with ≥ 1, ``seed_rate``,
+    ``step_rate``), ``min_clearance_m``, ``effort`` (Σ_k u_kᵀRu_k per seed),
+    ``controller_ms`` (per call for the whole batch: median, p95, max, ``batch``),
+    ``clamped_controls``.
+    """
+    scenario = rollout.scenario
+    record: dict[str, Any] = {
+        "policy": policy_name,
+        "scenario": scenario.name,
+        "plant": scenario.plant,
+        "seeds": list(rollout.seeds),
+        "steps": int(rollout.controls.shape[1]),
+    }
+    for metric in METRICS:
+        trans, rot = tracking_errors(rollout.states, scenario, metric)
+        record[metric] = {
+            "err_trans": stats(trans),
+            "err_rot": stats(rot),
+            "per_seed": {"err_trans": trans.tolist(), "err_rot": rot.tolist()},
+        }
+    hits = rollout.collisions[:, 1:]
+    per_seed_hits = hits.sum(dim=1)
+    record["collisions"] = {
+        "steps": int(hits.sum()),
+        "seeds": int((per_seed_hits > 0).sum()),
+        "seed_rate": float((per_seed_hits > 0).double().mean()),
+        "step_rate": float(hits.double().mean()),
+        "per_seed": per_seed_hits.tolist(),
+    }
+    clearance = rollout.clearance.min(dim=1).values
+    record["min_clearance_m"] = stats(clearance) if math.isfinite(float(clearance.min())) else None
+    r = torch.tensor(scenario.cost.R, dtype=torch.float64)
+    record["effort"] = stats((rollout.controls.square() * r).sum(dim=(1, 2)))
+    record["controller_ms"] = {
+        **_time_stats_ms(rollout.step_time_s.numpy()),
+        "batch": rollout.batch_size,
+    }
+    record["clamped_controls"] = rollout.clamped
+    return record
+
+
+def _pm(s: dict[str, float]) -> str:
+    return f"{s['mean']:8.2f} ± {s['std']:6.2f}"
+
+
+def format_table(records: Sequence[dict[str, Any]]) -> str:
+    """A plain-text table of :func:`summarize` records, one row per (policy, scenario)."""
+    header = (
+        f"{'policy':<12} {'scenario':<11} {'course err_trans':>18} {'course err_rot':>18} "
+        f"{'aligned err_trans':>18} {'aligned err_rot':>18} {'collide':>9} "
+        f"{'min clr m':>9} {'ms/call':>8} {'p95':>7}"
+    )
+    lines = [header, "-" * len(header)]
+    for rec in records:
+        col = rec["collisions"]
+        clr = rec["min_clearance_m"]
+        lines.append(
+            f"{rec['policy']:<12} {rec['scenario']:<11} {_pm(rec['course']['err_trans']):>18} "
+            f"{_pm(rec['course']['err_rot']):>18} {_pm(rec['aligned']['err_trans']):>18} "
+            f"{_pm(rec['aligned']['err_rot']):>18} "
+            f"{str(col['seeds']) + '/' + str(len(rec['seeds'])):>9} "
+            f"{(clr['min'] if clr else float('inf')):>9.3f} "
+            f"{rec['controller_ms']['median']:>8.3f} {rec['controller_ms']['p95']:>7.3f}"
+        )
+    lines.append(
+        "err: sums over the episode (course: x_{k+1} vs r_k as in the report's Table I; "
+        "aligned: x_k vs r_k), mean ± std over seeds; collide: seeds with ≥ 1 collision of "
+        "the robot disc; ms/call: controller time per call for the whole batch."
+    )
+    return "\n".join(lines)

@@ -1,0 +1,177 @@
+"""The model, written once: dynamics, error dynamics, angle wrapping, sinc and stage cost.
+
+Every function here takes torch tensors, NumPy arrays or CasADi symbols and dispatches on the
+type of its first array argument (:func:`torchctrl._ops.ops_for`). Conventions:
+
+* torch / NumPy: components on the last axis, any leading batch shape, e.g. ``state`` is
+  ``[B, 3]`` = (x, y, θ), ``control`` is ``[B, 2]`` = (v, ω), ``error`` is ``[B, 3]`` =
+  (p̃x, p̃y, θ̃). Scalars broadcast.
+* CasADi: column vectors, ``state`` is 3×1, ``control`` 2×1.
+
+Units: metres, radians, seconds.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from torchctrl._ops import Ops, ops_for
+from torchctrl.scenario import CostWeights, Scenario
+
+__all__ = [
+    "SINC_TAYLOR_BELOW",
+    "sinc",
+    "wrap_angle",
+    "dynamics",
+    "reference_state",
+    "error_state",
+    "error_dynamics",
+    "stage_cost",
+    "obstacle_clearance",
+]
+
+SINC_TAYLOR_BELOW = 1e-4
+"""|x| below which sinc uses its Taylor series 1 − x²/6 + x⁴/120 (exact to float64 there)."""
+
+
+def _sinc(ops: Ops, x: Any) -> Any:
+    small = ops.abs(x) < SINC_TAYLOR_BELOW
+    # Divide by a safe value on the small branch so neither branch ever produces NaN
+    # (CasADi's if_else and torch.where evaluate both branches, also for gradients).
+    safe_x = ops.where(small, 1.0 + 0.0 * x, x)
+    x2 = x * x
+    return ops.where(small, 1.0 - x2 / 6.0 + x2 * x2 / 120.0, ops.sin(safe_x) / safe_x)
+
+
+def sinc(x: Any) -> Any:
+    """The unnormalised sinc, sin(x)/x with sinc(0) = 1, smooth (Taylor branch) near 0.
+
+    Not ``numpy.sinc`` (that is sin(πx)/(πx)).
+    """
+    return _sinc(ops_for(x), x)
+
+
+def _wrap(ops: Ops, a: Any) -> Any:
+    return a - 2.0 * math.pi * ops.floor((a + math.pi) / (2.0 * math.pi))
+
+
+def wrap_angle(a: Any) -> Any:
+    """Wrap angles to [−π, π): a − 2π·⌊(a + π) / 2π⌋."""
+    return _wrap(ops_for(a), a)
+
+
+def dynamics(
+    state: Any, control: Any, dt: float, plant: str, noise: Any | None = None
+) -> Any:
+    """One plant step x⁺ = f(x, u) + w. θ is not wrapped (the plant integrates it).
+
+    ``plant="exact"``: the exact unicycle discretisation (report eq. 1),
+    p⁺ = p + Δ·v·sinc(ωΔ/2)·[cos(θ + ωΔ/2), sin(θ + ωΔ/2)], θ⁺ = θ + Δω.
+    ``plant="euler"``: p⁺ = p + Δ·v·[cos θ, sin θ], θ⁺ = θ + Δω (the course simulator).
+
+    Args:
+        state: (x, y, θ), torch/NumPy ``[..., 3]`` or CasADi 3×1.
+        control: (v, ω), ``[..., 2]`` or 2×1.
+        dt: control period Δ in seconds.
+        plant: ``"exact"`` or ``"euler"``.
+        noise: optional additive w, same shape as ``state``.
+
+    Returns:
+        The next state, same shape and back-end as ``state``.
+    """
+    ops = ops_for(state)
+    x, y, th = ops.unstack(state, 3)
+    v, w = ops.unstack(control, 2)
+    if plant == "exact":
+        half = 0.5 * w * dt
+        gain = dt * v * _sinc(ops, half)
+        heading = th + half
+    elif plant == "euler":
+        gain = dt * v
+        heading = th
+    else:
+        raise ValueError(f"plant: must be 'exact' or 'euler', got {plant!r}")
+    nxt = [x + gain * ops.cos(heading), y + gain * ops.sin(heading), th + dt * w]
+    if noise is not None:
+        nx, ny, nth = ops.unstack(noise, 3)
+        nxt = [nxt[0] + nx, nxt[1] + ny, nxt[2] + nth]
+    return ops.stack(nxt)
+
+
+def reference_state(scenario: Scenario, k: Any) -> Any:
+    """The reference (rx, ry, α) at step ``k`` (k mod period), components on the last axis.
+
+    ``k`` is a scalar, a NumPy array or a torch tensor (any integer or float dtype; torch
+    results are float64). Returns shape ``[*k.shape, 3]`` (a 3×1 column for a CasADi ``k``).
+    """
+    import casadi
+    import numpy as np
+    import torch
+
+    if isinstance(k, torch.Tensor):
+        k = k.to(torch.float64)
+    elif not isinstance(k, (casadi.SX, casadi.MX, casadi.DM)):
+        k = np.asarray(k, dtype=float)
+    ops = ops_for(k)
+    return ops.stack(list(scenario.reference.evaluate(k, scenario.dt)))
+
+
+def error_state(state: Any, reference: Any) -> Any:
+    """e = (x − rx, y − ry, wrap(θ − α)) for matching ``[..., 3]`` state and reference."""
+    ops = ops_for(state)
+    x, y, th = ops.unstack(state, 3)
+    rx, ry, ra = ops.unstack(reference, 3)
+    return ops.stack([x - rx, y - ry, _wrap(ops, th - ra)])
+
+
+def error_dynamics(
+    error: Any,
+    control: Any,
+    reference: Any,
+    next_reference: Any,
+    dt: float,
+    plant: str,
+    noise: Any | None = None,
+) -> Any:
+    """e⁺ = g(e, u, w) of the report's eq. (3)–(4), with θ̃⁺ wrapped to [−π, π).
+
+    Computed as e⁺ = error_state(f(e + r_k, u) + w, r_{k+1}), which equals
+    p̃⁺ = p̃ + Δ·v·sinc(ωΔ/2)·[cos, sin](θ̃ + α_k + ωΔ/2) + (r_k − r_{k+1}) + w_p and
+    θ̃⁺ = θ̃ + Δω + (α_k − α_{k+1}) + w_θ for the exact plant.
+
+    Args:
+        error: (p̃x, p̃y, θ̃) ``[..., 3]``.
+        control: (v, ω) ``[..., 2]``.
+        reference, next_reference: r_k and r_{k+1} as (rx, ry, α) ``[..., 3]``.
+    """
+    ops = ops_for(error)
+    ex, ey, eth = ops.unstack(error, 3)
+    rx, ry, ra = ops.unstack(reference, 3)
+    state = ops.stack([ex + rx, ey + ry, eth + ra])
+    return error_state(dynamics(state, control, dt, plant, noise), next_reference)
+
+
+def stage_cost(error: Any, control: Any, weights: CostWeights) -> Any:
+    """L(e, u) = p̃ᵀQp̃ + q(1 − cos θ̃)² + uᵀRu (diagonal Q, R). Shape: the batch shape."""
+    ops = ops_for(error)
+    ex, ey, eth = ops.unstack(error, 3)
+    v, w = ops.unstack(control, 2)
+    heading = 1.0 - ops.cos(eth)
+    return (
+        weights.Q[0] * ex * ex
+        + weights.Q[1] * ey * ey
+        + weights.q * heading * heading
+        + weights.R[0] * v * v
+        + weights.R[1] * w * w
+    )
+
+
+def obstacle_clearance(position_x: Any, position_y: Any, scenario: Scenario) -> list[Any]:
+    """Per obstacle: centre distance − obstacle radius − robot radius (< 0 is a collision)."""
+    ops = ops_for(position_x)
+    out = []
+    for obs in scenario.obstacles:
+        dx, dy = position_x - obs.x, position_y - obs.y
+        out.append(ops.sqrt(dx * dx + dy * dy) - obs.radius - scenario.robot_radius)
+    return out

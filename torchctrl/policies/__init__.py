@@ -1,0 +1,6 @@
+"""Deployable policies: TorchScript-compatible modules per ``shared/POLICY.md``."""
+
+from torchctrl.policies.base import TrackingPolicy
+from torchctrl.policies.baseline import ProportionalPolicy
+
+__all__ = ["TrackingPolicy", "ProportionalPolicy"]

@@ -1,0 +1,78 @@
+"""The base of every exported policy: the reference, the bounds and the input contract.
+
+A :class:`TrackingPolicy` is "the controller for this scenario": it stores one period of the
+reference (rx, ry, α) and the control bounds as buffers, validates its inputs, and clamps
+its output into the bounds. Subclasses implement :meth:`act`. Everything here compiles with
+``torch.jit.script``.
+"""
+
+
+import math
+
+import torch
+from torch import nn
+
+from torchctrl.scenario import Scenario
+
+__all__ = ["TrackingPolicy"]
+
+
+class TrackingPolicy(nn.Module):
+    """``u[B, 2] = policy(state[B, 3] float32, k[B] int64)`` per ``shared/POLICY.md``.
+
+    Buffers: ``reference`` [N, 3] float32 (rx, ry, α for k = 0 … N − 1), ``u_low`` and
+    ``u_high`` [2] float32 (v, ω bounds).
+    """
+
+    period: int
+
+    def __init__(self, scenario: Scenario) -> None:
+        super().__init__()
+        self.period = scenario.period_steps
+        self.register_buffer(
+            "reference", torch.tensor(scenario.reference_table(), dtype=torch.float32)
+        )
+        self.register_buffer("u_low", torch.tensor(scenario.control_low, dtype=torch.float32))
+        self.register_buffer("u_high", torch.tensor(scenario.control_high, dtype=torch.float32))
+
+    def check_inputs(self, state: torch.Tensor, k: torch.Tensor) -> None:
+        """Raise a clear error for a wrong shape, dtype or a non-finite state."""
+        if state.dim() != 2 or state.size(1) != 3:
+            raise ValueError(
+                "state must have shape [B, 3] (x, y, theta), got " + str(list(state.shape))
+            )
+        if state.dtype != torch.float32:
+            raise TypeError("state must be float32, got " + str(state.dtype))
+        if k.dim() != 1 or k.size(0) != state.size(0):
+            raise ValueError(
+                "k must have shape [B] matching state, got "
+                + str(list(k.shape))
+                + " for state "
+                + str(list(state.shape))
+            )
+        if k.dtype != torch.int64:
+            raise TypeError("k must be int64, got " + str(k.dtype))
+        if not bool(torch.isfinite(state).all()):
+            raise ValueError("state contains NaN or infinite values")
+
+    def reference_at(self, k: torch.Tensor) -> torch.Tensor:
+        """(rx, ry, α) at step k mod N: [B, 3]."""
+        return self.reference[torch.remainder(k, self.period)]
+
+    def error_state(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        """e = (x − rx, y − ry, wrap(θ − α)), [B, 3]; matches :func:`torchctrl.model.error_state`."""
+        ref = self.reference_at(k)
+        diff = state - ref
+        two_pi = 2.0 * math.pi
+        heading = diff[:, 2] - two_pi * torch.floor((diff[:, 2] + math.pi) / two_pi)
+        return torch.stack([diff[:, 0], diff[:, 1], heading], dim=1)
+
+    def act(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        """The control law, [B, 2]; subclasses override it."""
+        raise NotImplementedError("TrackingPolicy.act must be overridden")
+
+    def forward(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        self.check_inputs(state, k)
+        u = self.act(state, k)
+        u = torch.nan_to_num(u, nan=0.0)
+        return torch.maximum(torch.minimum(u, self.u_high), self.u_low)

@@ -1,0 +1,416 @@
+"""The task, defined once: a frozen, validated scenario configuration.
+
+A :class:`Scenario` holds every constant of the tracking problem in ``shared/PROBLEM.md``:
+the control period, the episode, the initial state, the control bounds, the motion noise,
+the periodic reference, the obstacles, the robot radius, the cost weights and the plant model.
+Two presets ship (:data:`PRESETS`): ``"seed"`` (the default, exact sinc plant) and
+``"course2025"`` (the course simulator's Euler plant, to compare with the report's Table I).
+
+Scenarios load from and save to TOML or JSON (:meth:`Scenario.from_file`,
+:meth:`Scenario.to_file`). A file may start from a preset with ``base = "seed"`` and override
+only what differs. Invalid values fail at construction with a message naming the field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Mapping
+
+import numpy as np
+
+from torchctrl._ops import ops_for
+
+__all__ = [
+    "ConfigError",
+    "LissajousReference",
+    "Obstacle",
+    "CostWeights",
+    "Scenario",
+    "PRESETS",
+    "preset",
+    "REFERENCE_KINDS",
+]
+
+PlantModel = Literal["exact", "euler"]
+
+
+class ConfigError(ValueError):
+    """A configuration value is invalid; the message names the field."""
+
+
+def _require(ok: bool, field_name: str, message: str) -> None:
+    if not ok:
+        raise ConfigError(f"{field_name}: {message}")
+
+
+def _finite(values: Any) -> bool:
+    return bool(np.all(np.isfinite(np.asarray(values, dtype=float))))
+
+
+@dataclass(frozen=True)
+class LissajousReference:
+    """The periodic reference r(t) = c + (A sin(a t + φx), B sin(b t + φy)), t = kΔ.
+
+    The heading α(t) = atan2(ṙy, ṙx) is the direction of the analytic velocity. The reference
+    repeats every :attr:`period_steps` control steps; a scenario checks that both sinusoids
+    complete a whole number of cycles in that many steps of its Δ.
+    """
+
+    kind: Literal["lissajous"] = "lissajous"
+    """Discriminator for the reference type in files."""
+    amplitude: tuple[float, float] = (2.0, 2.0)
+    """(A, B) in metres."""
+    frequency: tuple[float, float] = (2 * math.pi / 50, 3 * 2 * math.pi / 50)
+    """(a, b) in rad/s."""
+    phase: tuple[float, float] = (math.pi / 2, 0.0)
+    """(φx, φy) in rad."""
+    center: tuple[float, float] = (0.0, 0.0)
+    """c = (cx, cy) in metres."""
+    period_steps: int = 100
+    """Reference period in control steps; the step index is taken modulo this."""
+
+    def __post_init__(self) -> None:
+        for name in ("amplitude", "frequency", "phase", "center"):
+            value = getattr(self, name)
+            _require(len(value) == 2, f"reference.{name}", f"needs 2 values, got {value!r}")
+            _require(_finite(value), f"reference.{name}", f"must be finite, got {value!r}")
+            object.__setattr__(self, name, tuple(float(v) for v in value))
+        _require(
+            isinstance(self.period_steps, int) and self.period_steps >= 1,
+            "reference.period_steps",
+            f"must be a positive integer, got {self.period_steps!r}",
+        )
+
+    def check_period(self, dt: float) -> None:
+        """Fail unless both sinusoids close exactly after ``period_steps`` steps of ``dt``."""
+        for axis, freq in zip("xy", self.frequency):
+            cycles = freq * dt * self.period_steps / (2 * math.pi)
+            _require(
+                abs(cycles - round(cycles)) < 1e-9,
+                "reference.period_steps",
+                f"{self.period_steps} steps of {dt} s hold {cycles:.6g} cycles of the {axis} "
+                f"sinusoid (frequency {freq:.6g} rad/s), not a whole number: the reference "
+                "would not repeat",
+            )
+
+    def evaluate(self, k: Any, dt: float) -> tuple[Any, Any, Any]:
+        """Reference (rx, ry, α) at step ``k`` (scalar or array, any back-end), k mod period.
+
+        Shapes follow ``k``; for torch, pass a float64 tensor for float64 results.
+        """
+        ops = ops_for(k)
+        n = float(self.period_steps)
+        k_mod = k - n * ops.floor(k / n)
+        t = k_mod * dt
+        (ax, ay), (fx, fy), (px, py) = self.amplitude, self.frequency, self.phase
+        rx = self.center[0] + ax * ops.sin(fx * t + px)
+        ry = self.center[1] + ay * ops.sin(fy * t + py)
+        vx = ax * fx * ops.cos(fx * t + px)
+        vy = ay * fy * ops.cos(fy * t + py)
+        return rx, ry, ops.atan2(vy, vx)
+
+
+REFERENCE_KINDS: dict[str, type[LissajousReference]] = {"lissajous": LissajousReference}
+"""Registered reference types by their ``kind`` string (add new periodic references here)."""
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A static disc obstacle."""
+
+    x: float
+    """Centre x in metres."""
+    y: float
+    """Centre y in metres."""
+    radius: float
+    """Radius in metres (> 0)."""
+
+    def __post_init__(self) -> None:
+        _require(_finite([self.x, self.y, self.radius]), "obstacles", f"must be finite: {self}")
+        _require(self.radius > 0, "obstacles.radius", f"must be > 0, got {self.radius!r}")
+
+
+@dataclass(frozen=True)
+class CostWeights:
+    """Stage cost L(e, u) = p̃ᵀQp̃ + q(1 − cos θ̃)² + uᵀRu with diagonal Q and R."""
+
+    Q: tuple[float, float] = (8.0, 8.0)
+    """Diagonal of the position-error weight Q."""
+    q: float = 5.0
+    """Heading-error weight q."""
+    R: tuple[float, float] = (1.0, 1.0)
+    """Diagonal of the control weight R (on v and ω)."""
+
+    def __post_init__(self) -> None:
+        for name in ("Q", "R"):
+            value = getattr(self, name)
+            _require(len(value) == 2, f"cost.{name}", f"needs 2 values, got {value!r}")
+            _require(
+                _finite(value) and min(value) >= 0, f"cost.{name}", f"must be ≥ 0, got {value!r}"
+            )
+            object.__setattr__(self, name, tuple(float(v) for v in value))
+        _require(
+            math.isfinite(self.q) and self.q >= 0, "cost.q", f"must be ≥ 0, got {self.q!r}"
+        )
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One tracking task. Defaults are the ``seed`` preset of ``shared/PROBLEM.md``."""
+
+    name: str = "seed"
+    """A label for tables and file names."""
+    dt: float = 0.5
+    """Control period Δ in seconds."""
+    episode_steps: int = 240
+    """Number of control steps per episode."""
+    initial_state: tuple[float, float, float] = (1.3, 0.0, math.pi / 2)
+    """(x, y, θ) at step 0, metres and radians."""
+    v_bounds: tuple[float, float] = (0.1, 1.0)
+    """[v_min, v_max] in m/s."""
+    w_bounds: tuple[float, float] = (-1.0, 1.0)
+    """[ω_min, ω_max] in rad/s."""
+    noise_std: tuple[float, float, float] = (0.04, 0.04, 0.004)
+    """Standard deviations of the additive Gaussian motion noise on (x, y, θ)."""
+    reference: LissajousReference = field(default_factory=LissajousReference)
+    """The periodic reference trajectory."""
+    obstacles: tuple[Obstacle, ...] = (Obstacle(-2.0, -2.0, 0.5), Obstacle(1.0, 2.0, 0.5))
+    """Static disc obstacles."""
+    robot_radius: float = 0.3
+    """Radius of the robot disc; a collision is centre distance < obstacle + robot radius."""
+    cost: CostWeights = field(default_factory=CostWeights)
+    """Stage-cost weights."""
+    plant: PlantModel = "exact"
+    """Plant discretisation: ``"exact"`` (sinc arc) or ``"euler"`` (the course simulator)."""
+
+    def __post_init__(self) -> None:
+        _require(isinstance(self.name, str) and self.name != "", "name", "must be non-empty")
+        _require(
+            math.isfinite(self.dt) and self.dt > 0, "dt", f"must be > 0, got {self.dt!r}"
+        )
+        _require(
+            isinstance(self.episode_steps, int) and self.episode_steps >= 1,
+            "episode_steps",
+            f"must be a positive integer, got {self.episode_steps!r}",
+        )
+        _require(
+            len(self.initial_state) == 3 and _finite(self.initial_state),
+            "initial_state",
+            f"needs 3 finite values (x, y, θ), got {self.initial_state!r}",
+        )
+        object.__setattr__(self, "initial_state", tuple(float(v) for v in self.initial_state))
+        for name in ("v_bounds", "w_bounds"):
+            lo_hi = getattr(self, name)
+            _require(len(lo_hi) == 2 and _finite(lo_hi), name, f"needs 2 finite values, got {lo_hi!r}")
+            _require(
+                lo_hi[0] < lo_hi[1], name, f"lower bound must be below the upper, got {lo_hi!r}"
+            )
+            object.__setattr__(self, name, (float(lo_hi[0]), float(lo_hi[1])))
+        _require(
+            len(self.noise_std) == 3 and _finite(self.noise_std) and min(self.noise_std) >= 0,
+            "noise_std",
+            f"needs 3 finite values ≥ 0, got {self.noise_std!r}",
+        )
+        object.__setattr__(self, "noise_std", tuple(float(v) for v in self.noise_std))
+        _require(
+            isinstance(self.reference, tuple(REFERENCE_KINDS.values())),
+            "reference",
+            f"must be one of {sorted(REFERENCE_KINDS)}, got {type(self.reference).__name__}",
+        )
+        self.reference.check_period(self.dt)
+        object.__setattr__(self, "obstacles", tuple(self.obstacles))
+        _require(
+            all(isinstance(o, Obstacle) for o in self.obstacles),
+            "obstacles",
+            "must be Obstacle instances",
+        )
+        _require(
+            math.isfinite(self.robot_radius) and self.robot_radius >= 0,
+            "robot_radius",
+            f"must be ≥ 0, got {self.robot_radius!r}",
+        )
+        _require(
+            self.plant in ("exact", "euler"),
+            "plant",
+            f"must be 'exact' or 'euler', got {self.plant!r}",
+        )
+
+    # ----------------------------------------------------------------- derived quantities
+    @property
+    def period_steps(self) -> int:
+        """Reference period in control steps."""
+        return self.reference.period_steps
+
+    @property
+    def control_low(self) -> tuple[float, float]:
+        """(v_min, ω_min)."""
+        return (self.v_bounds[0], self.w_bounds[0])
+
+    @property
+    def control_high(self) -> tuple[float, float]:
+        """(v_max, ω_max)."""
+        return (self.v_bounds[1], self.w_bounds[1])
+
+    def obstacle_array(self) -> np.ndarray:
+        """Obstacles as a float64 array of shape [n_obstacles, 3]: (x, y, radius)."""
+        return np.array([[o.x, o.y, o.radius] for o in self.obstacles], dtype=float).reshape(-1, 3)
+
+    def reference_table(self) -> np.ndarray:
+        """(rx, ry, α) for one period, float64 array of shape [period_steps, 3]."""
+        k = np.arange(self.period_steps, dtype=float)
+        return np.stack(self.reference.evaluate(k, self.dt), axis=-1)
+
+    def replace(self, **changes: Any) -> "Scenario":
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    # ----------------------------------------------------------------- (de)serialisation
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-compatible dict (lists for tuples); :meth:`from_dict` inverts it."""
+
+        def plain(value: Any) -> Any:
+            if dataclasses.is_dataclass(value) and not isinstance(value, type):
+                return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+            if isinstance(value, (tuple, list)):
+                return [plain(v) for v in value]
+            return value
+
+        return plain(self)  # type: ignore[no-any-return]
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "Scenario":
+        """Build from a dict like :meth:`to_dict`'s; ``base`` names a preset to start from.
+
+        Unknown keys are an error (they are usually typos).
+        """
+        data = dict(data)
+        base_name = data.pop("base", None)
+        merged: dict[str, Any] = preset(base_name).to_dict() if base_name is not None else {}
+        for key, value in data.items():
+            if isinstance(value, Mapping) and isinstance(merged.get(key), Mapping):
+                merged[key] = {**merged[key], **value}
+            else:
+                merged[key] = value
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(merged) - known)
+        _require(not unknown, "scenario", f"unknown field(s) {unknown}; known: {sorted(known)}")
+        kwargs: dict[str, Any] = dict(merged)
+        if "reference" in kwargs:
+            ref = dict(kwargs["reference"])
+            kind = ref.get("kind", "lissajous")
+            _require(
+                kind in REFERENCE_KINDS,
+                "reference.kind",
+                f"unknown reference kind {kind!r}; known: {sorted(REFERENCE_KINDS)}",
+            )
+            kwargs["reference"] = _build(REFERENCE_KINDS[kind], ref, "reference")
+        if "obstacles" in kwargs:
+            kwargs["obstacles"] = tuple(
+                _build(Obstacle, o, "obstacles") for o in kwargs["obstacles"]
+            )
+        if "cost" in kwargs:
+            kwargs["cost"] = _build(CostWeights, kwargs["cost"], "cost")
+        for name in ("initial_state", "v_bounds", "w_bounds", "noise_std"):
+            if name in kwargs:
+                kwargs[name] = tuple(kwargs[name])
+        return cls(**kwargs)
+
+    def to_json(self) -> str:
+        """The scenario as indented JSON text."""
+        return json.dumps(self.to_dict(), indent=2)
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> "Scenario":
+        """Load a ``.toml`` or ``.json`` scenario file."""
+        path = Path(path)
+        text = path.read_text()
+        if path.suffix == ".toml":
+            import tomllib
+
+            data = tomllib.loads(text)
+        elif path.suffix == ".json":
+            data = json.loads(text)
+        else:
+            raise ConfigError(f"scenario file: expected a .toml or .json file, got {path.name!r}")
+        return cls.from_dict(data)
+
+    def to_file(self, path: str | Path) -> None:
+        """Write the scenario as ``.toml`` or ``.json`` (by the suffix), atomically."""
+        from torchctrl.io import atomic_write_text
+
+        path = Path(path)
+        if path.suffix == ".toml":
+            text = _to_toml(self.to_dict())
+        elif path.suffix == ".json":
+            text = self.to_json() + "\n"
+        else:
+            raise ConfigError(f"scenario file: expected a .toml or .json file, got {path.name!r}")
+        atomic_write_text(path, text)
+
+
+def _build(cls: type, data: Any, field_name: str) -> Any:
+    _require(isinstance(data, Mapping), field_name, f"must be a table/object, got {data!r}")
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - known)
+    _require(not unknown, field_name, f"unknown key(s) {unknown}; known: {sorted(known)}")
+    kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {value!r} to TOML")
+
+
+def _to_toml(data: Mapping[str, Any]) -> str:
+    """Minimal TOML writer for the scenario's shape: scalars, arrays, tables, arrays of tables."""
+    lines: list[str] = []
+    tables: list[str] = []
+    for key, value in data.items():
+        if isinstance(value, Mapping):
+            tables.append(f"\n[{key}]")
+            tables.extend(f"{k} = {_toml_value(v)}" for k, v in value.items())
+        elif isinstance(value, list) and value and isinstance(value[0], Mapping):
+            for item in value:
+                tables.append(f"\n[[{key}]]")
+                tables.extend(f"{k} = {_toml_value(v)}" for k, v in item.items())
+        else:
+            lines.append(f"{key} = {_toml_value(value)}")
+    return "\n".join(lines + tables) + "\n"
+
+
+PRESETS: dict[str, Scenario] = {
+    "seed": Scenario(),
+    "course2025": Scenario(name="course2025", plant="euler"),
+}
+"""The shipped scenarios: ``seed`` (default) and ``course2025`` (Euler plant, Table I)."""
+
+
+def preset(name: str) -> Scenario:
+    """A shipped scenario by name; an unknown name lists the known ones."""
+    if name not in PRESETS:
+        raise ConfigError(f"preset: unknown scenario preset {name!r}; known: {sorted(PRESETS)}")
+    return PRESETS[name]
+
+
+def load_scenario(spec: str | Path) -> Scenario:
+    """A preset name or a path to a ``.toml``/``.json`` scenario file."""
+    spec_str = str(spec)
+    if spec_str in PRESETS:
+        return PRESETS[spec_str]
+    if spec_str.endswith((".toml", ".json")):
+        return Scenario.from_file(spec_str)
+    return preset(spec_str)
