@@ -8,7 +8,8 @@ interface below and receives the back-end chosen from the type of its first arra
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import casadi
 import numpy as np

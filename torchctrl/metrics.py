@@ -11,7 +11,8 @@ rollout, with heading differences wrapped to [−π, π):
 from __future__ import annotations
 
 import math
-from typing import Any, Literal, Sequence
+from collections.abc import Sequence
+from typing import Any, Literal
 
 import numpy as np
 import torch

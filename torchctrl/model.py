@@ -61,9 +61,7 @@ def wrap_angle(a: Any) -> Any:
     return _wrap(ops_for(a), a)
 
 
-def dynamics(
-    state: Any, control: Any, dt: float, plant: str, noise: Any | None = None
-) -> Any:
+def dynamics(state: Any, control: Any, dt: float, plant: str, noise: Any | None = None) -> Any:
     """One plant step x⁺ = f(x, u) + w. θ is not wrapped (the plant integrates it).
 
     ``plant="exact"``: the exact unicycle discretisation (report eq. 1),

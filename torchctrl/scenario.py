@@ -16,9 +16,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Mapping
+from typing import Any, Literal
 
 import numpy as np
 
@@ -87,7 +88,7 @@ class LissajousReference:
 
     def check_period(self, dt: float) -> None:
         """Fail unless both sinusoids close exactly after ``period_steps`` steps of ``dt``."""
-        for axis, freq in zip("xy", self.frequency):
+        for axis, freq in zip("xy", self.frequency, strict=True):
             cycles = freq * dt * self.period_steps / (2 * math.pi)
             _require(
                 abs(cycles - round(cycles)) < 1e-9,
@@ -153,9 +154,7 @@ class CostWeights:
                 _finite(value) and min(value) >= 0, f"cost.{name}", f"must be ≥ 0, got {value!r}"
             )
             object.__setattr__(self, name, tuple(float(v) for v in value))
-        _require(
-            math.isfinite(self.q) and self.q >= 0, "cost.q", f"must be ≥ 0, got {self.q!r}"
-        )
+        _require(math.isfinite(self.q) and self.q >= 0, "cost.q", f"must be ≥ 0, got {self.q!r}")
 
 
 @dataclass(frozen=True)
@@ -189,9 +188,7 @@ class Scenario:
 
     def __post_init__(self) -> None:
         _require(isinstance(self.name, str) and self.name != "", "name", "must be non-empty")
-        _require(
-            math.isfinite(self.dt) and self.dt > 0, "dt", f"must be > 0, got {self.dt!r}"
-        )
+        _require(math.isfinite(self.dt) and self.dt > 0, "dt", f"must be > 0, got {self.dt!r}")
         _require(
             isinstance(self.episode_steps, int) and self.episode_steps >= 1,
             "episode_steps",
@@ -205,7 +202,9 @@ class Scenario:
         object.__setattr__(self, "initial_state", tuple(float(v) for v in self.initial_state))
         for name in ("v_bounds", "w_bounds"):
             lo_hi = getattr(self, name)
-            _require(len(lo_hi) == 2 and _finite(lo_hi), name, f"needs 2 finite values, got {lo_hi!r}")
+            _require(
+                len(lo_hi) == 2 and _finite(lo_hi), name, f"needs 2 finite values, got {lo_hi!r}"
+            )
             _require(
                 lo_hi[0] < lo_hi[1], name, f"lower bound must be below the upper, got {lo_hi!r}"
             )
@@ -264,7 +263,7 @@ class Scenario:
         k = np.arange(self.period_steps, dtype=float)
         return np.stack(self.reference.evaluate(k, self.dt), axis=-1)
 
-    def replace(self, **changes: Any) -> "Scenario":
+    def replace(self, **changes: Any) -> Scenario:
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
 
@@ -282,7 +281,7 @@ class Scenario:
         return plain(self)  # type: ignore[no-any-return]
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "Scenario":
+    def from_dict(cls, data: Mapping[str, Any]) -> Scenario:
         """Build from a dict like :meth:`to_dict`'s; ``base`` names a preset to start from.
 
         Unknown keys are an error (they are usually typos).
@@ -324,18 +323,25 @@ class Scenario:
         return json.dumps(self.to_dict(), indent=2)
 
     @classmethod
-    def from_file(cls, path: str | Path) -> "Scenario":
+    def from_file(cls, path: str | Path) -> Scenario:
         """Load a ``.toml`` or ``.json`` scenario file."""
         path = Path(path)
-        text = path.read_text()
-        if path.suffix == ".toml":
-            import tomllib
-
-            data = tomllib.loads(text)
-        elif path.suffix == ".json":
-            data = json.loads(text)
-        else:
+        if path.suffix not in (".toml", ".json"):
             raise ConfigError(f"scenario file: expected a .toml or .json file, got {path.name!r}")
+        if not path.is_file():
+            raise ConfigError(f"scenario file: {path} does not exist")
+        text = path.read_text()
+        try:
+            if path.suffix == ".toml":
+                import tomllib
+
+                data = tomllib.loads(text)
+            else:
+                data = json.loads(text)
+        except ValueError as exc:  # tomllib.TOMLDecodeError and JSONDecodeError
+            raise ConfigError(
+                f"scenario file: {path} is not valid {path.suffix[1:]}: {exc}"
+            ) from exc
         return cls.from_dict(data)
 
     def to_file(self, path: str | Path) -> None:

@@ -6,7 +6,6 @@ its output into the bounds. Subclasses implement :meth:`act`. Everything here co
 ``torch.jit.script``.
 """
 
-
 import math
 
 import torch
@@ -25,6 +24,9 @@ class TrackingPolicy(nn.Module):
     """
 
     period: int
+    reference: torch.Tensor
+    u_low: torch.Tensor
+    u_high: torch.Tensor
 
     def __init__(self, scenario: Scenario) -> None:
         super().__init__()

@@ -1,6 +1,5 @@
 """The course's proportional controller, the first policy of the pipeline."""
 
-
 import math
 
 import torch

@@ -1,0 +1,1 @@
+"""Subcommands of the ``torchctrl`` CLI (one module each, see :mod:`torchctrl.cli`)."""

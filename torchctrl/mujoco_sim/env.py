@@ -1,0 +1,250 @@
+"""The MuJoCo robot as a controllable plant: (v, ω) held for Δ, pose disturbances, contacts.
+
+:class:`MujocoRobot` compiles the MJCF of :func:`torchctrl.mujoco_sim.mjcf.build_mjcf` once
+and resolves every name it uses (the base free joint, the two wheel actuators, the chassis,
+obstacle and floor geoms, the reference marker) to ids and addresses at construction; no
+qpos/qvel index is hard-coded. One :class:`MujocoRobot` holds one ``MjData``; several may share
+a compiled model (:meth:`MujocoRobot.clone`).
+
+One control step (:meth:`MujocoRobot.step`):
+
+1. the command (v, ω) is clamped to the scenario bounds and converted to wheel speeds
+   ω_L,R = (v ∓ ω·b/2)/r, which the wheel velocity servos track;
+2. MuJoCo integrates Δ / timestep substeps (Δ = 0.5 s, timestep 2 ms: 250 substeps);
+   after every substep the contacts are scanned and a contact between the chassis and any
+   obstacle geom latches the step's collision flag;
+3. the disturbance w_k = (wx, wy, wθ) is applied to the base pose: the position moves by
+   (wx, wy) and the base rotates by wθ about the world z axis (its world-frame linear
+   velocity is rotated with it, so the robot keeps rolling along its wheels). This is the
+   kinematic simulator's additive motion noise x_{k+1} = f(x_k, u_k) + w_k applied once per
+   control period, and with w_k from :func:`torchctrl.sim.draw_noise` two policies run on the
+   same seed see the same disturbances.
+
+The state is (x, y, θ) of the base origin (the axle midpoint); θ is the yaw, unwrapped over
+time (continuous, like the kinematic plant's θ).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import mujoco
+import numpy as np
+
+from torchctrl.mujoco_sim.mjcf import RobotConfig, build_mjcf, wheel_speeds
+from torchctrl.scenario import Scenario
+
+__all__ = ["MujocoRobot", "StepInfo", "yaw_of_quat"]
+
+
+def yaw_of_quat(q: np.ndarray) -> float:
+    """Yaw (rotation about world z) of a unit quaternion (w, x, y, z), in (−π, π]."""
+    w, x, y, z = (float(v) for v in q)
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+@dataclass(frozen=True)
+class StepInfo:
+    """What happened during one control step."""
+
+    contact: bool
+    """A chassis–obstacle contact existed after at least one substep (latched)."""
+    max_penetration: float
+    """Deepest chassis–obstacle penetration seen in the step, metres (0 without contact)."""
+    wheel_command: tuple[float, float]
+    """(ω_L, ω_R) commanded, rad/s."""
+
+
+class MujocoRobot:
+    """One differential-drive robot in MuJoCo for a scenario.
+
+    Args:
+        scenario: the task (robot radius, obstacles, Δ, bounds, initial state).
+        robot: physical parameters (default :class:`RobotConfig`).
+        model: an already compiled model of the same scenario and robot (to share it).
+        markers: include the visual reference markers in the model (only when compiling).
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        robot: RobotConfig | None = None,
+        model: mujoco.MjModel | None = None,
+        markers: bool = True,
+    ) -> None:
+        self.scenario = scenario
+        self.robot = robot or RobotConfig()
+        self.substeps = self.robot.substeps(scenario)
+        if model is None:
+            model = mujoco.MjModel.from_xml_string(build_mjcf(scenario, self.robot, markers))
+        self.model = model
+        self.data = mujoco.MjData(model)
+        m = model
+        # ---- names → ids / addresses, once
+        base = m.joint("base")
+        if int(base.type[0]) != int(mujoco.mjtJoint.mjJNT_FREE):
+            raise ValueError("model: joint 'base' must be a free joint")
+        self._qpos_base = int(m.jnt_qposadr[base.id])
+        self._qvel_base = int(m.jnt_dofadr[base.id])
+        self._act_left = m.actuator("wheel_left").id
+        self._act_right = m.actuator("wheel_right").id
+        self._wheel_dof = [int(m.jnt_dofadr[m.joint(n).id]) for n in ("wheel_left", "wheel_right")]
+        self._chassis = m.geom("chassis").id
+        self._floor = m.geom("floor").id
+        self._obstacles = np.array(
+            [m.geom(f"obstacle_{i}").id for i in range(len(scenario.obstacles))], dtype=np.int64
+        )
+        self._is_obstacle = np.zeros(m.ngeom, dtype=bool)
+        self._is_obstacle[self._obstacles] = True
+        try:
+            marker = m.body("reference_marker")
+            self._mocap = int(m.body_mocapid[marker.id])
+        except KeyError:
+            self._mocap = -1
+        self._low = np.array(scenario.control_low, dtype=float)
+        self._high = np.array(scenario.control_high, dtype=float)
+        self._theta = 0.0
+        self._k = 0
+        self.rolling_radius = self.robot.wheel_radius
+        """Axle height of the settled robot, m: the radius the wheels roll on."""
+        self.reset()
+
+    def clone(self) -> "MujocoRobot":
+        """Another robot with its own MjData sharing this compiled model."""
+        return MujocoRobot(self.scenario, self.robot, model=self.model)
+
+    # ------------------------------------------------------------------ state access
+    @property
+    def state(self) -> np.ndarray:
+        """(x, y, θ) of the base origin, float64 [3]; θ unwrapped (continuous)."""
+        q = self.data.qpos
+        a = self._qpos_base
+        return np.array([q[a], q[a + 1], self._theta])
+
+    def chassis_obstacle_contacts(self) -> float | None:
+        """Deepest current chassis–obstacle penetration (m ≥ 0), or None without contact."""
+        d = self.data
+        n = d.ncon
+        if n == 0:
+            return None
+        geom = d.contact.geom[:n]
+        hit = ((geom[:, 0] == self._chassis) & self._is_obstacle[geom[:, 1]]) | (
+            (geom[:, 1] == self._chassis) & self._is_obstacle[geom[:, 0]]
+        )
+        if not hit.any():
+            return None
+        dist = d.contact.dist[:n][hit]
+        inside = dist[dist < 0]
+        return float(-inside.min()) if inside.size else None
+
+    # ------------------------------------------------------------------ control
+    def reset(self, state: Sequence[float] | None = None, settle_s: float = 0.3) -> np.ndarray:
+        """Put the robot at rest at (x, y, θ) (default the scenario's initial state).
+
+        The base first settles on its wheels and caster for ``settle_s`` seconds with the
+        wheels held, then its horizontal pose is set exactly and all velocities zeroed.
+        Returns the state.
+        """
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        x, y, th = (float(v) for v in (self.scenario.initial_state if state is None else state))
+        a = self._qpos_base
+        r = self.robot.wheel_radius
+        d.qpos[a : a + 3] = (x, y, r)
+        d.qpos[a + 3 : a + 7] = (math.cos(th / 2), 0.0, 0.0, math.sin(th / 2))
+        d.ctrl[:] = 0.0
+        mujoco.mj_forward(m, d)
+        for _ in range(int(round(settle_s / m.opt.timestep))):
+            mujoco.mj_step(m, d)
+        z = float(d.qpos[a + 2])
+        # The soft contacts let the wheels sink a little: the axle height is the radius the
+        # wheels actually roll on, so it converts (v, ω) into wheel speeds.
+        self.rolling_radius = z
+        d.qpos[a : a + 3] = (x, y, z)
+        d.qpos[a + 3 : a + 7] = (math.cos(th / 2), 0.0, 0.0, math.sin(th / 2))
+        d.qvel[:] = 0.0
+        d.time = 0.0
+        self._theta = th
+        self._k = 0
+        self._set_marker(0)
+        mujoco.mj_forward(m, d)
+        return self.state
+
+    def set_velocity(self, v: float, w: float) -> None:
+        """Give the robot the steady rolling motion of (v, ω) at once (for tests)."""
+        d, a = self.data, self._qvel_base
+        th = yaw_of_quat(d.qpos[self._qpos_base + 3 : self._qpos_base + 7])
+        d.qvel[a : a + 3] = (v * math.cos(th), v * math.sin(th), 0.0)
+        d.qvel[a + 3 : a + 6] = (0.0, 0.0, w)  # free joint angular velocity: body frame
+        left, right = wheel_speeds(v, w, self.robot, self.rolling_radius)
+        d.qvel[self._wheel_dof[0]] = left
+        d.qvel[self._wheel_dof[1]] = right
+        mujoco.mj_forward(self.model, d)
+
+    def _set_marker(self, k: int) -> None:
+        if self._mocap >= 0:
+            ref = self.scenario.reference.evaluate(float(k), self.scenario.dt)
+            self.data.mocap_pos[self._mocap] = (float(ref[0]), float(ref[1]), 0.05)
+
+    def _yaw_update(self) -> None:
+        yaw = yaw_of_quat(self.data.qpos[self._qpos_base + 3 : self._qpos_base + 7])
+        delta = yaw - self._theta
+        self._theta += delta - 2.0 * math.pi * math.floor((delta + math.pi) / (2.0 * math.pi))
+
+    def step(
+        self, control: Sequence[float], noise: Sequence[float] | None = None
+    ) -> tuple[np.ndarray, StepInfo]:
+        """Hold (v, ω) for one control period Δ, then apply the pose disturbance w.
+
+        Args:
+            control: (v, ω), clamped to the scenario's bounds.
+            noise: (wx, wy, wθ) added to the base pose after the period, or None.
+
+        Returns:
+            The new state (x, y, θ) and a :class:`StepInfo`.
+        """
+        m, d = self.model, self.data
+        u = np.clip(np.asarray(control, dtype=float), self._low, self._high)
+        left, right = wheel_speeds(float(u[0]), float(u[1]), self.robot, self.rolling_radius)
+        d.ctrl[self._act_left] = left
+        d.ctrl[self._act_right] = right
+        contact = False
+        depth = 0.0
+        check = self.chassis_obstacle_contacts
+        step = mujoco.mj_step
+        for _ in range(self.substeps):
+            step(m, d)
+            pen = check()
+            if pen is not None:
+                contact = True
+                depth = max(depth, pen)
+        self._yaw_update()
+        if noise is not None:
+            self.perturb(noise)
+        self._k += 1
+        self._set_marker(self._k)
+        return self.state, StepInfo(contact, depth, (left, right))
+
+    def perturb(self, noise: Sequence[float]) -> None:
+        """Shift the base by (wx, wy) and rotate it by wθ about world z (velocities rotate too)."""
+        wx, wy, wth = (float(v) for v in noise)
+        d = self.data
+        a, b = self._qpos_base, self._qvel_base
+        d.qpos[a] += wx
+        d.qpos[a + 1] += wy
+        if wth != 0.0:
+            c, s = math.cos(wth / 2), math.sin(wth / 2)
+            quat = np.array(d.qpos[a + 3 : a + 7])
+            rot = np.array([c, 0.0, 0.0, s])
+            out = np.empty(4)
+            mujoco.mju_mulQuat(out, rot, quat)
+            mujoco.mju_normalize4(out)
+            d.qpos[a + 3 : a + 7] = out
+            vx, vy = float(d.qvel[b]), float(d.qvel[b + 1])
+            cw, sw = math.cos(wth), math.sin(wth)
+            d.qvel[b] = cw * vx - sw * vy
+            d.qvel[b + 1] = sw * vx + cw * vy
+            self._theta += wth
+        mujoco.mj_forward(self.model, d)

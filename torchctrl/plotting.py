@@ -1,0 +1,144 @@
+"""Figures a person would rather look at than read: trajectories with obstacles.
+
+Matplotlib is imported lazily with the Agg back-end, only inside the plotting functions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from torchctrl.scenario import Scenario
+
+__all__ = ["plot_trajectories", "plot_curves"]
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_trajectories(
+    scenario: Scenario,
+    states: Any,
+    path: str | Path,
+    title: str | None = None,
+    max_paths: int = 5,
+    labels: Sequence[str] | None = None,
+) -> Path:
+    """Reference, realised paths, obstacles with the robot-radius margin, collisions marked.
+
+    Args:
+        scenario: the task (reference, obstacles, robot radius).
+        states: a :class:`torchctrl.sim.Rollout`, or states ``[B, T + 1, 3]`` / ``[T + 1, 3]``
+            (tensor or array), world (x, y, θ).
+        path: the PNG to write.
+        title: figure title.
+        max_paths: draw at most this many batch rows.
+        labels: one legend label per drawn row (default "seed <row>").
+
+    Returns the path written.
+    """
+    plt = _pyplot()
+    seeds: Sequence[Any] | None = None
+    if hasattr(states, "states"):
+        seeds = states.seeds
+        states = states.states
+    arr = states.detach().cpu().numpy() if isinstance(states, torch.Tensor) else np.asarray(states)
+    if arr.ndim == 2:
+        arr = arr[None]
+    if arr.ndim != 3 or arr.shape[-1] != 3:
+        raise ValueError(f"states: expected [B, T+1, 3] or [T+1, 3], got {arr.shape}")
+    fig, ax = plt.subplots(figsize=(7, 7))
+    ref = scenario.reference_table()
+    closed = np.vstack([ref, ref[:1]])
+    ax.plot(closed[:, 0], closed[:, 1], "k-", lw=1.5, label="reference")
+    for obs in scenario.obstacles:
+        ax.add_patch(plt.Circle((obs.x, obs.y), obs.radius, color="0.35", alpha=0.8))
+        ax.add_patch(
+            plt.Circle(
+                (obs.x, obs.y),
+                obs.radius + scenario.robot_radius,
+                fill=False,
+                ls="--",
+                color="0.35",
+            )
+        )
+    margin = scenario.robot_radius
+    collided_label = False
+    for row in range(min(max_paths, arr.shape[0])):
+        xy = arr[row, :, :2]
+        if labels is not None:
+            label = labels[row]
+        else:
+            label = f"seed {seeds[row]}" if seeds is not None else f"run {row}"
+        ax.plot(xy[:, 0], xy[:, 1], "-", lw=1.0, alpha=0.85, label=label)
+        hit = np.zeros(len(xy), dtype=bool)
+        for obs in scenario.obstacles:
+            hit |= np.hypot(xy[:, 0] - obs.x, xy[:, 1] - obs.y) < obs.radius + margin
+        if hit.any():
+            ax.plot(
+                xy[hit, 0],
+                xy[hit, 1],
+                "rx",
+                ms=7,
+                mew=2,
+                label=None if collided_label else "collision",
+            )
+            collided_label = True
+    ax.plot(*scenario.initial_state[:2], "g^", ms=9, label="start")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.3)
+    ax.set_title(title or f"{scenario.name}: closed-loop trajectories")
+    ax.legend(loc="upper right", fontsize=8, framealpha=0.85)
+    ax.text(
+        0.01,
+        0.01,
+        f"obstacles (grey) with the {scenario.robot_radius} m robot-radius margin (dashed)",
+        transform=ax.transAxes,
+        fontsize=7,
+    )
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_curves(
+    curves: dict[str, Sequence[float]],
+    path: str | Path,
+    xlabel: str,
+    ylabel: str,
+    title: str,
+    logy: bool = False,
+) -> Path:
+    """Line plot of named curves (e.g. convergence or loss curves) to a PNG."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, values in curves.items():
+        ax.plot(np.arange(len(values)), np.asarray(values, dtype=float), label=name)
+    if logy:
+        ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
