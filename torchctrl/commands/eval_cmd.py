@@ -48,7 +48,12 @@ def run(args: argparse.Namespace) -> int:
     records, rollouts = evaluate_policy(args.policy, scenarios, seeds)
     print_records(records, as_json=args.json)
     if args.out:
-        atomic_write_json(args.out, {"records": records, "provenance": provenance()})
+        config = {
+            k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items() if k != "func"
+        }
+        atomic_write_json(
+            args.out, {"config": config, "records": records, "provenance": provenance()}
+        )
     if args.plot:
         for scenario, rollout, record in zip(scenarios, rollouts, records, strict=True):
             target = args.plot.with_name(f"{args.plot.stem}_{scenario.name}{args.plot.suffix}")
