@@ -1,0 +1,268 @@
+"""Tests of the CEC: NLP model, tracking, robustness, fallbacks and the policy interface."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torchctrl.cec import CECNLP, STATUSES, CECConfig, CECController, CECPolicy
+from torchctrl.model import dynamics, error_state
+from torchctrl.scenario import ConfigError, Obstacle, Scenario, preset
+from torchctrl.sim import simulate
+
+
+def straight_window(x0: float, y0: float, heading: float, speed: float, dt: float, n: int):
+    """n reference points on a straight line, moving at ``speed`` along ``heading``."""
+    s = speed * dt * np.arange(n)
+    return np.stack(
+        [x0 + s * math.cos(heading), y0 + s * math.sin(heading), np.full(n, heading)], axis=1
+    )
+
+
+@pytest.mark.parametrize("plant", ["exact", "euler"])
+def test_nlp_dynamics_match_the_simulator(plant: str) -> None:
+    scenario = preset("seed").replace(plant=plant)
+    nlp = CECNLP(scenario, CECConfig(model="plant"))
+    rng = np.random.default_rng(0)
+    T = nlp.horizon
+    x0 = np.array([0.3, -0.7, 2.0])
+    controls = np.column_stack([rng.uniform(0.1, 1.0, T), rng.uniform(-1.0, 1.0, T)])
+    controls[3, 1] = 0.0  # the sinc branch at ω = 0
+    controls[4, 1] = 1e-6  # and just beside it
+    # roll out with the simulator's plant (torch, float64): x_{k+1} = dynamics(x_k, u_k)
+    states = [torch.tensor(x0, dtype=torch.float64)]
+    for u in controls:
+        states.append(dynamics(states[-1], torch.tensor(u), scenario.dt, scenario.plant))
+    sim_states = torch.stack(states[1:]).numpy()
+    # the NLP's own model function and its rollout
+    np.testing.assert_allclose(nlp.rollout(x0, controls), sim_states, rtol=0, atol=1e-12)
+    # and the multiple-shooting gap constraints vanish on the simulator's trajectory
+    w = nlp.assemble(x0, controls, sim_states)
+    p = nlp.parameters(x0, straight_window(0, 0, 0, 0.5, scenario.dt, T + 1))
+    g = np.asarray(nlp.constraints(w, p)).ravel()
+    assert np.abs(g[nlp.idx_gap.ravel()]).max() < 1e-12
+    # a wrong model would not: perturb one control and the gap opens
+    w_bad = w.copy()
+    w_bad[nlp.idx_u[2, 1]] += 0.1
+    g_bad = np.asarray(nlp.constraints(w_bad, p)).ravel()
+    assert np.abs(g_bad[nlp.idx_gap.ravel()]).max() > 1e-3
+
+
+def test_default_prediction_model_is_the_exact_arc_even_on_the_euler_plant() -> None:
+    nlp = CECNLP(preset("course2025"), CECConfig())
+    x, u = np.array([0.0, 0.0, 0.3]), np.array([1.0, 1.0])
+    expected = dynamics(x, u, 0.5, "exact")
+    np.testing.assert_allclose(np.asarray(nlp.f(x, u)).ravel(), expected, atol=1e-12)
+
+
+@pytest.mark.parametrize("solver", ["fatrop", "ipopt"])
+def test_straight_reference_without_obstacles_tracks_with_near_zero_error(solver: str) -> None:
+    scenario = preset("seed").replace(obstacles=())
+    cfg = CECConfig(solver=solver, fallback_solver="none", tol=1e-8, max_iter=200)
+    nlp = CECNLP(scenario, cfg)
+    T, dt, speed, heading = nlp.horizon, scenario.dt, 0.6, 0.4
+    ctrl = CECController(scenario, cfg)  # only for its warm-start-free cold guess layout
+    steps = 40
+    ref = straight_window(-1.0, 0.5, heading, speed, dt, steps + T + 1)
+    # start 0.3 m to the side of the line, heading 0.3 rad off
+    x = ref[0] + np.array([-0.3 * math.sin(heading), 0.3 * math.cos(heading), 0.3])
+    errors = []
+    w0 = nlp.assemble(
+        x, np.tile([speed, 0.0], (T, 1)), nlp.rollout(x, np.tile([speed, 0.0], (T, 1)))
+    )
+    for t in range(steps):
+        p = nlp.parameters(x, ref[t : t + T + 1])
+        raw = nlp.solve(solver, p, w0)
+        assert raw.success, raw.return_status
+        u = raw.w[nlp.idx_u[0]]
+        x = np.asarray(dynamics(x, u, dt, "exact"))
+        errors.append(np.asarray(error_state(x, ref[t + 1])))
+        w0 = raw.w
+    errors = np.array(errors)
+    errors[:, 2] = np.abs(errors[:, 2])
+    assert np.abs(errors[0, :2]).max() > 0.05  # it did start off the line
+    # and converged onto it: near-zero error. What remains is the optimal lag of the defined
+    # cost (uᵀRu makes slowing down by δ cost first-order, falling behind only second-order),
+    # about 3 mm along the line here, nothing across it and no heading error.
+    along = np.array([math.cos(heading), math.sin(heading)])
+    across = np.array([-math.sin(heading), math.cos(heading)])
+    assert np.abs(errors[-10:, :2] @ along).max() < 5e-3
+    assert np.abs(errors[-10:, :2] @ across).max() < 1e-4
+    assert errors[-10:, 2].max() < 1e-4
+    assert ctrl.horizon == T
+
+
+def test_fatrop_and_ipopt_find_the_same_solution() -> None:
+    scenario = preset("seed")
+    state, k = np.array([1.2, 0.3, 1.4]), 3
+    sols = {}
+    for solver in ("fatrop", "ipopt"):
+        ctrl = CECController(
+            scenario, CECConfig(solver=solver, fallback_solver="none", tol=1e-8, max_iter=300)
+        )
+        sols[solver] = ctrl.solve(state, k)
+        assert sols[solver].status == "ok"
+    np.testing.assert_allclose(sols["fatrop"].u, sols["ipopt"].u, atol=1e-4)
+    np.testing.assert_allclose(sols["fatrop"].plan_x, sols["ipopt"].plan_x, atol=1e-3)
+
+
+@pytest.mark.parametrize("distance", [0.0, 0.3, 0.6, 0.79])
+def test_state_inside_the_inflated_obstacle_gives_a_bounded_control_and_a_reported_violation(
+    distance: float,
+) -> None:
+    scenario = preset("seed")
+    obstacle = scenario.obstacles[1]  # (1, 2), radius 0.5: keep-out 0.8 + margin
+    ctrl = CECController(scenario)
+    state = np.array([obstacle.x + distance, obstacle.y, 0.0])
+    sol = ctrl.solve(state, k=10)
+    assert np.all(np.isfinite(sol.u)) and np.all(np.isfinite(sol.plan_x))
+    assert scenario.v_bounds[0] <= sol.u[0] <= scenario.v_bounds[1]
+    assert scenario.w_bounds[0] <= sol.u[1] <= scenario.w_bounds[1]
+    assert sol.status in STATUSES
+    keep_out = obstacle.radius + scenario.robot_radius + ctrl.config.obstacle_margin
+    assert sol.initial_clearance == pytest.approx(distance - keep_out)
+    assert sol.constraint_violation >= keep_out - distance - 1e-9 > 0
+    if keep_out - distance > scenario.dt * scenario.v_bounds[1]:  # one step cannot leave
+        assert sol.max_slack > 0  # the plan cannot leave the zone in one step: slack reported
+    # the next step (warm) keeps working
+    nxt = ctrl.solve(np.asarray(dynamics(state, sol.u, scenario.dt, "exact")), k=11)
+    assert np.all(np.isfinite(nxt.u))
+
+
+def test_failures_fall_back_are_counted_and_bounded() -> None:
+    scenario = preset("seed")
+    ctrl = CECController(scenario, CECConfig(max_iter=1, fallback_solver="none"))
+    x = np.array(scenario.initial_state)
+    statuses = []
+    for k in range(4):
+        sol = ctrl.solve(x, k)
+        statuses.append(sol.status)
+        assert not sol.success and math.isnan(sol.cost)
+        assert np.all(sol.u >= np.array(scenario.control_low))
+        assert np.all(sol.u <= np.array(scenario.control_high))
+        x = np.asarray(dynamics(x, sol.u, scenario.dt, "exact"))
+    assert statuses[0] == "safe_control"  # nothing to shift yet
+    assert statuses[1:] == ["shifted_plan"] * 3
+    assert ctrl.counts["safe_control"] == 1 and ctrl.counts["shifted_plan"] == 3
+    # with the fallback solver the same failing primary is rescued
+    rescued = CECController(scenario, CECConfig(max_iter=1, fallback_solver="ipopt"))
+    sol = rescued.solve(np.array(scenario.initial_state), 0)
+    assert sol.status == "ok_fallback_solver" and sol.success
+
+
+def test_heading_branch_does_not_change_the_control() -> None:
+    scenario = preset("seed")
+    ctrl = CECController(scenario, CECConfig(tol=1e-8, max_iter=200))
+    state = np.array([1.5, 0.2, 1.3])
+    a = ctrl.solve(state, 1, warm_start="cold")
+    b = ctrl.solve(state + np.array([0, 0, 6 * math.pi]), 1, warm_start="cold")
+    np.testing.assert_allclose(a.u, b.u, atol=1e-5)
+    assert b.plan_x[1, 2] == pytest.approx(a.plan_x[1, 2] + 6 * math.pi, abs=1e-4)
+    # a warm start from a plan on another branch is moved onto the state's branch
+    c = ctrl.solve(np.asarray(dynamics(state, a.u, 0.5, "exact")) + [0, 0, -4 * math.pi], 2, a)
+    assert c.warm and c.success
+    assert abs(c.plan_x[1, 2] - (a.plan_x[2, 2] - 4 * math.pi)) < 0.5
+
+
+def test_warm_start_uses_fewer_iterations_than_cold() -> None:
+    scenario = preset("seed")
+    warm = CECController(scenario)
+    cold = CECController(scenario, CECConfig(warm_start=False))
+    x = np.array(scenario.initial_state)
+    it_warm, it_cold = [], []
+    for k in range(30):
+        sw = warm.solve(x, k)
+        sc = cold.solve(x, k)
+        assert sw.success and sc.success
+        assert sw.warm == (k > 0) and not sc.warm
+        if k > 0:
+            it_warm.append(sw.iterations)
+            it_cold.append(sc.iterations)
+        x = np.asarray(dynamics(x, sw.u, scenario.dt, "exact"))
+    assert np.mean(it_warm) < np.mean(it_cold)
+
+
+def test_policy_runs_in_the_batched_simulator_row_by_row_identically() -> None:
+    scenario = preset("course2025")
+    policy = CECPolicy(scenario)
+    batch = simulate(scenario, policy, seeds=[3, 4], steps=25)
+    assert batch.controls.shape == (2, 25, 2)
+    assert dict(policy.counts) == {"ok": 50}
+    assert len(policy.solutions[0]) == 25 and policy.solutions[0][-1].k == 24
+    single = simulate(scenario, CECPolicy(scenario), seeds=[4], steps=25)
+    torch.testing.assert_close(single.states[0], batch.states[1], atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="state"):
+        policy(torch.zeros(2, 2), torch.zeros(2, dtype=torch.int64))
+
+
+def test_obstacle_free_and_many_obstacle_scenarios_build_without_code_change() -> None:
+    free = preset("seed").replace(obstacles=())
+    sol = CECController(free).solve(np.array(free.initial_state), 0)
+    assert sol.success and sol.max_slack == 0.0
+    many = preset("seed").replace(
+        obstacles=(Obstacle(-2, -2, 0.5), Obstacle(1, 2, 0.5), Obstacle(2.5, -1.0, 0.3))
+    )
+    ctrl = CECController(many, CECConfig(horizon=8))
+    assert ctrl.nlp.idx_s.shape == (8, 3)
+    assert ctrl.solve(np.array(many.initial_state), 0).success
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        ({"horizon": 1}, "horizon"),
+        ({"discount": 0.0}, "discount"),
+        ({"solver": "snopt"}, "solver"),
+        ({"obstacle_margin": -0.1}, "obstacle_margin"),
+        ({"slack_l1": 0.0, "slack_l2": 0.0}, "slack_l1"),
+        ({"model": "rk4"}, "model"),
+    ],
+)
+def test_config_validation_names_the_field(kwargs: dict, field: str) -> None:
+    with pytest.raises(ConfigError, match=f"^{field}:"):
+        CECConfig(**kwargs)
+
+
+def test_bad_state_is_a_clear_error() -> None:
+    ctrl = CECController(preset("seed"))
+    with pytest.raises(ValueError, match="state"):
+        ctrl.solve(np.array([0.0, np.nan, 0.0]), 0)
+    with pytest.raises(ValueError, match="state"):
+        ctrl.solve(np.zeros(2), 0)
+
+
+def test_margins_tighten_along_the_horizon() -> None:
+    cfg = CECConfig(obstacle_margin=0.1, obstacle_margin_growth=0.05, obstacle_margin_max=0.3)
+    margins = cfg.margins()
+    assert margins[0] == pytest.approx(0.1) and margins[2] == pytest.approx(0.2)
+    assert max(margins) == pytest.approx(0.3) and len(margins) == cfg.horizon
+    nlp = CECNLP(Scenario(), cfg)
+    assert nlp.keep_out_stages.shape == (cfg.horizon, 2)
+    assert nlp.keep_out_stages[-1, 0] == pytest.approx(0.5 + 0.3 + 0.3)
+
+
+def test_closed_loop_on_course2025_is_collision_free_and_beats_the_report() -> None:
+    scenario = preset("course2025")
+    policy = CECPolicy(scenario)
+    rollout = simulate(scenario, policy, seeds=[0, 1, 2])
+    from torchctrl.metrics import summarize
+
+    rec = summarize(rollout, "cec")
+    assert rec["collisions"]["seeds"] == 0
+    assert set(policy.counts) <= set(STATUSES)
+    assert rec["course"]["err_trans"]["mean"] < 109.32  # the report's Table I CEC
+    assert rec["course"]["err_rot"]["mean"] < 103.34
+    assert rec["aligned"]["err_trans"]["mean"] < 70
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["course2025", "seed"])
+def test_hundred_seeds_without_collision_or_unhandled_failure(name: str) -> None:
+    scenario = preset(name)
+    policy = CECPolicy(scenario, record=False)
+    rollout = simulate(scenario, policy, seeds=range(100))
+    assert int(rollout.collisions.sum()) == 0
+    assert sum(policy.counts.values()) == 100 * scenario.episode_steps

@@ -1,0 +1,432 @@
+"""The receding-horizon CEC: one warm-started NLP solve per step, with checked fallbacks.
+
+:class:`CECController` is the per-robot controller (one warm-start chain); its
+:meth:`~CECController.solve` is the plain per-state API (also used to label states for
+distillation). :class:`CECPolicy` wraps one controller per batch row into the simulator's
+policy interface ``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``.
+
+Each step: build the parameters (state, reference window r_k … r_{k+T}); take the warm start
+(the previous solution shifted by one stage, θ moved onto the branch of the current state,
+duals shifted for IPOPT) or, cold, a rollout of the reference feed-forward; solve. Every
+solve's status is checked. On failure the fallback chain is
+
+1. the fallback solver (IPOPT by default) from the same warm start,
+2. the previous plan shifted by one step (``status="shifted_plan"``) while it has steps left,
+3. a safe control (``status="safe_control"``): v_min, turning towards the reference heading,
+
+and every use of a fallback is counted in :attr:`CECController.counts`. When a converged plan
+still reaches the second (contact) keep-out tier, or nothing converged, the step is also solved
+from a few other guesses (cold feed-forward, hard left/right turns at v_min) and the cheapest
+converged plan is kept (:attr:`CECController.restarts`): the warm start can sit in the wrong
+homotopy class (passing an obstacle on the wrong side), which a single local solve cannot leave.
+
+Per-state API (also used to label states for distillation / DAgger)::
+
+    ctrl = CECController(scenario, CECConfig())   # builds the NLP once
+    sol = ctrl.solve(state, k)                      # state [3] (x, y, θ), k: step index
+    sol.u, sol.plan_u, sol.plan_x, sol.status, sol.solve_ms, sol.cpu_ms, sol.iterations
+    ctrl.reset()                                    # next solve starts cold
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+
+from torchctrl.cec.config import CECConfig
+from torchctrl.cec.nlp import CECNLP, RawSolve
+from torchctrl.model import wrap_angle
+from torchctrl.scenario import Scenario
+
+__all__ = ["CECSolution", "CECController", "CECPolicy", "STATUSES", "SLACK_RESTART"]
+
+SLACK_RESTART = 1e-3
+"""A plan whose largest contact-tier slack exceeds this (metres) triggers the multi-start."""
+
+STATUSES = ("ok", "ok_fallback_solver", "shifted_plan", "safe_control")
+"""Solve outcomes, best first: primary solver converged; fallback solver converged; previous
+plan reused; safe control. Only the first two are optimal solutions of the NLP."""
+
+Status = Literal["ok", "ok_fallback_solver", "shifted_plan", "safe_control"]
+
+
+@dataclass(frozen=True)
+class CECSolution:
+    """The outcome of one CEC step (NumPy float64 arrays)."""
+
+    u: np.ndarray
+    """[2] the control to apply (v, ω), inside the bounds."""
+    plan_u: np.ndarray
+    """[T, 2] planned controls u_0 … u_{T−1} (u_0 = ``u``)."""
+    plan_x: np.ndarray
+    """[T + 1, 3] planned states x_0 … x_T (x_0 = the given state; θ on its branch)."""
+    k: int
+    """Step index the solve was for (the reference window starts at r_k, k mod period)."""
+    status: Status
+    """One of :data:`STATUSES`."""
+    solver: str
+    """Solver that produced the plan (``"fatrop"``, ``"ipopt"``, or ``"none"``)."""
+    return_status: str
+    """The last solver's own status string."""
+    iterations: int
+    """Solver iterations (summed over the primary and fallback attempts)."""
+    solve_ms: float
+    """Wall time of the whole step (warm start, solve(s), checks) in milliseconds."""
+    cpu_ms: float
+    """CPU time of this thread for the step (ms): the wall time minus time the OS gave to
+    other processes (what the step costs on an idle core)."""
+    cost: float
+    """NLP objective at the plan (NaN when no solver succeeded)."""
+    max_slack: float
+    """Largest obstacle slack in the plan, metres of keep-out violation (0: plan is clear)."""
+    initial_clearance: float
+    """Clearance of the given state to the keep-out radius r_j + r_robot + δ (< 0: inside)."""
+    warm: bool
+    """The solve started from a shifted previous solution."""
+    restarted: bool = False
+    """The multi-start rescue ran (the first plan broke the keep-out zone)."""
+
+    @property
+    def success(self) -> bool:
+        """An NLP solver converged (primary or fallback)."""
+        return self.status in ("ok", "ok_fallback_solver")
+
+    @property
+    def constraint_violation(self) -> float:
+        """max(0, max slack, −initial clearance): how far the plan or the state breaks the
+        keep-out zone (metres)."""
+        return max(0.0, self.max_slack, -self.initial_clearance)
+
+
+class CECController:
+    """One robot's CEC. Build once (the NLP is compiled here), then call :meth:`solve`.
+
+    Args:
+        scenario: the task (reference, bounds, obstacles, cost weights, Δ).
+        config: NLP and solver settings.
+    """
+
+    def __init__(self, scenario: Scenario, config: CECConfig | None = None) -> None:
+        self.scenario = scenario
+        self.config = config or CECConfig()
+        self.nlp = CECNLP(scenario, self.config)
+        self.horizon = self.config.horizon
+        self._ref = scenario.reference_table()
+        self._low = np.array(scenario.control_low)
+        self._high = np.array(scenario.control_high)
+        self.counts: Counter[str] = Counter()
+        """Number of solves per status since construction (see :data:`STATUSES`)."""
+        self.restarts: Counter[str] = Counter()
+        """Multi-start rescues: ``triggered`` (plan broke the keep-out zone) and ``improved``
+        (another guess gave a cheaper converged plan)."""
+        self._last: CECSolution | None = None
+        self._last_raw: RawSolve | None = None
+        self._shift_age = 0
+
+    # ----------------------------------------------------------------- public API
+    def reset(self) -> None:
+        """Forget the warm start (the next solve starts cold). Counters are kept."""
+        self._last = None
+        self._last_raw = None
+        self._shift_age = 0
+
+    @property
+    def last_solution(self) -> CECSolution | None:
+        """The most recent solution (the warm start of the next consecutive step)."""
+        return self._last
+
+    def reference_window(self, k: int) -> np.ndarray:
+        """r_k … r_{k+T}: [T + 1, 3] (rx, ry, α), indices mod the period."""
+        idx = (int(k) + np.arange(self.horizon + 1)) % self.scenario.period_steps
+        return self._ref[idx]
+
+    def solve(
+        self,
+        state: np.ndarray,
+        k: int,
+        warm_start: Literal["previous", "cold"] | CECSolution = "previous",
+    ) -> CECSolution:
+        """Solve the NLP for one state and return the control and the plan.
+
+        Args:
+            state: [3] world (x, y, θ); θ need not be wrapped.
+            k: step index (the reference window starts at r_{k mod period}).
+            warm_start: ``"previous"`` shifts this controller's last solution when it was
+                for step k − 1 (else starts cold); ``"cold"`` ignores it; a
+                :class:`CECSolution` (for step k − 1, or k) is used as the warm start
+                (primal only).
+
+        The result becomes the warm start of the next call. Never raises for a feasible-
+        looking input: solver failures fall back as described in the module docstring.
+        """
+        start = time.perf_counter()
+        cpu_start = time.thread_time()
+        state = np.asarray(state, dtype=float).reshape(-1)
+        if state.shape != (3,) or not np.all(np.isfinite(state)):
+            raise ValueError(f"state: expected 3 finite values (x, y, θ), got {state!r}")
+        k = int(k)
+        p = self.nlp.parameters(state, self.reference_window(k))
+        w0, lam_g0, lam_x0, warm = self._guess(state, k, warm_start)
+
+        iterations = 0
+        raw: RawSolve | None = None
+        status: Status = "safe_control"
+        attempts: list[str] = [self.config.solver]
+        if self.config.fallback_solver not in ("none", self.config.solver):
+            attempts.append(self.config.fallback_solver)
+        for i, name in enumerate(attempts):
+            use_duals = name == "ipopt" and self.config.warm_start
+            result = self.nlp.solve(
+                name,
+                p,
+                w0,
+                lam_g0 if use_duals else None,
+                lam_x0 if use_duals else None,
+            )
+            iterations += max(result.iterations, 0)
+            raw = result
+            if result.success:
+                status = "ok" if i == 0 else "ok_fallback_solver"
+                break
+
+        nlp = self.nlp
+        restarted = False
+        if (
+            self.config.restart_on_slack
+            and nlp.n_obstacles
+            and (raw is None or not raw.success or nlp.max_contact_slack(raw.w) > SLACK_RESTART)
+        ):
+            # The plan reaches the contact tier (or no solve converged): the warm start may sit
+            # in the wrong homotopy class (passing the obstacle on the wrong side, turning
+            # towards it). Try a few other guesses and keep the cheapest converged plan.
+            restarted = True
+            self.restarts["triggered"] += 1
+            for guess in self._restart_guesses(state, k):
+                result = nlp.solve(self.config.solver, p, guess)
+                iterations += max(result.iterations, 0)
+                if result.success and (raw is None or not raw.success or result.cost < raw.cost):
+                    if raw is not None and raw.success:
+                        self.restarts["improved"] += 1
+                    else:
+                        status = "ok"
+                    raw = result
+        if raw is not None and raw.success:
+            w = raw.w
+            plan_u = np.clip(nlp.plan_controls(w), self._low, self._high)
+            plan_x = nlp.plan_states(w, state)
+            max_slack = nlp.max_slack(w)
+            cost = raw.cost
+            solver = raw.solver
+            self._last_raw = raw
+            self._shift_age = 0
+        else:
+            cost = math.nan
+            solver = "none"
+            self._last_raw = None
+            prev = self._last
+            if prev is not None and prev.k == k - 1 and self._shift_age + 1 < self.horizon:
+                status = "shifted_plan"
+                self._shift_age += 1
+                plan_u = np.vstack([prev.plan_u[1:], prev.plan_u[-1:]])
+            else:
+                status = "safe_control"
+                self._shift_age = 0
+                plan_u = np.tile(self._safe_control(state, k), (self.horizon, 1))
+            plan_x = np.vstack([state[None], nlp.rollout(state, plan_u)])
+            clear = (
+                nlp.clearance(plan_x[1:, :2], stages=True) if nlp.n_obstacles else np.zeros((1, 1))
+            )
+            max_slack = float(max(0.0, -clear.min()))
+        init_clear = float(nlp.clearance(state[None, :2]).min()) if nlp.n_obstacles else math.inf
+        solution = CECSolution(
+            u=plan_u[0].copy(),
+            plan_u=plan_u,
+            plan_x=plan_x,
+            k=k,
+            status=status,
+            solver=solver,
+            return_status=raw.return_status if raw is not None else "none",
+            iterations=iterations,
+            solve_ms=(time.perf_counter() - start) * 1e3,
+            cpu_ms=(time.thread_time() - cpu_start) * 1e3,
+            cost=cost,
+            max_slack=max_slack,
+            restarted=restarted,
+            initial_clearance=init_clear,
+            warm=warm,
+        )
+        self.counts[status] += 1
+        self._last = solution
+        return solution
+
+    def __call__(self, state: np.ndarray, k: int) -> np.ndarray:
+        """The control only: ``solve(state, k).u``."""
+        return self.solve(state, k).u
+
+    # ----------------------------------------------------------------- internals
+    def _restart_guesses(self, state: np.ndarray, k: int) -> list[np.ndarray]:
+        """Other initial guesses: the cold feed-forward one, and hard left/right turns at the
+        lowest speed, each rolled out from the state."""
+        T = self.horizon
+        guesses = [self._cold_guess(state, k)]
+        for v in (self._low[0],):
+            for w in (self._low[1], self._high[1]):
+                controls = np.tile([v, w], (T, 1))
+                guesses.append(
+                    self.nlp.assemble(state, controls, self.nlp.rollout(state, controls))
+                )
+        return guesses
+
+    def _safe_control(self, state: np.ndarray, k: int) -> np.ndarray:
+        """v_min and ω turning towards the reference heading (bounded, never NaN)."""
+        alpha = self._ref[k % self.scenario.period_steps, 2]
+        w = -float(wrap_angle(np.array(state[2] - alpha)))
+        return np.clip(np.array([self._low[0], w]), self._low, self._high)
+
+    def _guess(
+        self,
+        state: np.ndarray,
+        k: int,
+        warm_start: Literal["previous", "cold"] | CECSolution,
+    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None, bool]:
+        """(w0, lam_g0, lam_x0, warm?) for the solve at (state, k)."""
+        nlp = self.nlp
+        prev_u: np.ndarray | None = None
+        prev_x: np.ndarray | None = None
+        shift = 1
+        raw = None
+        if not self.config.warm_start or warm_start == "cold":
+            pass
+        elif isinstance(warm_start, CECSolution):
+            if warm_start.k in (k - 1, k):
+                prev_u, prev_x = warm_start.plan_u, warm_start.plan_x
+                shift = k - warm_start.k
+        elif warm_start == "previous":
+            if self._last is not None and self._last.k == k - 1:
+                prev_u, prev_x = self._last.plan_u, self._last.plan_x
+                raw = self._last_raw
+        else:
+            raise ValueError(
+                f"warm_start: expected 'previous', 'cold' or a CECSolution, got {warm_start!r}"
+            )
+
+        if prev_u is None or prev_x is None:
+            return self._cold_guess(state, k), None, None, False
+
+        if shift == 1:
+            controls = np.vstack([prev_u[1:], prev_u[-1:]])
+            states = prev_x[2:]  # x_2 … x_T of the old plan = x_1 … x_{T−1} of the new
+            last = nlp.rollout(states[-1], controls[-1:])  # extend by one step
+            states = np.vstack([states, last])
+            anchor = prev_x[1, 2]
+        else:
+            controls, states, anchor = prev_u.copy(), prev_x[1:].copy(), prev_x[0, 2]
+        # keep θ on the branch of the current state
+        turns = 2 * math.pi * round((state[2] - anchor) / (2 * math.pi))
+        states = states.copy()
+        states[:, 2] += turns
+        w0 = nlp.assemble(state, controls, states)
+        if raw is not None and raw.success and shift == 1:
+            # keep the solver's own slacks, shift the duals (used by IPOPT)
+            if nlp.n_obstacles:
+                s = nlp.slacks(raw.w)
+                w0[nlp.idx_s] = np.vstack([s[1:], s[-1:]])
+            lam_g = raw.lam_g.copy()
+            lam_g[nlp.idx_gap[:-1].ravel()] = raw.lam_g[nlp.idx_gap[1:].ravel()]
+            if nlp.n_obstacles:
+                lam_g[nlp.idx_obs[:-1].ravel()] = raw.lam_g[nlp.idx_obs[1:].ravel()]
+            lam_x = raw.lam_x.copy()
+            lam_x[nlp.idx_u[:-1].ravel()] = raw.lam_x[nlp.idx_u[1:].ravel()]
+            if nlp.n_obstacles:
+                lam_x[nlp.idx_s[:-1].ravel()] = raw.lam_x[nlp.idx_s[1:].ravel()]
+            return w0, lam_g, lam_x, True
+        return w0, None, None, True
+
+    def _cold_guess(self, state: np.ndarray, k: int) -> np.ndarray:
+        """Reference feed-forward controls (clipped) rolled out from the state."""
+        ref = self.reference_window(k)
+        dt = self.scenario.dt
+        v = np.linalg.norm(np.diff(ref[:, :2], axis=0), axis=1) / dt
+        w = np.asarray(wrap_angle(np.diff(ref[:, 2]))) / dt
+        controls = np.clip(np.stack([v, w], axis=1), self._low, self._high)
+        states = self.nlp.rollout(state, controls)
+        return self.nlp.assemble(state, controls, states)
+
+
+class CECPolicy:
+    """The CEC as a batched policy ``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``.
+
+    Each batch row gets its own :class:`CECController` (its own warm-start chain; the rows are
+    independent seeds). All rows share one compiled NLP. A row whose k is not the previous
+    k + 1 starts cold. ``solutions`` keeps every step's :class:`CECSolution` per row when
+    ``record=True``.
+    """
+
+    def __init__(
+        self, scenario: Scenario, config: CECConfig | None = None, record: bool = True
+    ) -> None:
+        self.scenario = scenario
+        self.config = config or CECConfig()
+        self._template = CECController(scenario, self.config)
+        self.controllers: list[CECController] = []
+        self.record = record
+        self.solutions: list[list[CECSolution]] = []
+
+    def _controller(self) -> CECController:
+        ctrl = CECController.__new__(CECController)
+        ctrl.__dict__.update(self._template.__dict__)
+        ctrl.counts = Counter()
+        ctrl.restarts = Counter()
+        ctrl.reset()
+        return ctrl
+
+    def reset(self) -> None:
+        """Drop all per-row controllers and records."""
+        self.controllers = []
+        self.solutions = []
+
+    @property
+    def counts(self) -> Counter[str]:
+        """Statuses summed over the rows."""
+        total: Counter[str] = Counter()
+        for ctrl in self.controllers:
+            total.update(ctrl.counts)
+        return total
+
+    @property
+    def restarts(self) -> Counter[str]:
+        """Multi-start rescues summed over the rows."""
+        total: Counter[str] = Counter()
+        for ctrl in self.controllers:
+            total.update(ctrl.restarts)
+        return total
+
+    def solve_times_ms(self, cpu: bool = False) -> np.ndarray:
+        """All recorded per-row solve times (ms; wall, or thread CPU time), flattened."""
+        key = "cpu_ms" if cpu else "solve_ms"
+        return np.array([getattr(s, key) for row in self.solutions for s in row], dtype=float)
+
+    def __call__(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        if state.dim() != 2 or state.shape[1] != 3:
+            raise ValueError(f"state: expected [B, 3], got {tuple(state.shape)}")
+        if k.dim() != 1 or k.shape[0] != state.shape[0]:
+            raise ValueError(f"k: expected [B] matching state, got {tuple(k.shape)}")
+        batch = state.shape[0]
+        if len(self.controllers) != batch:
+            self.controllers = [self._controller() for _ in range(batch)]
+            self.solutions = [[] for _ in range(batch)]
+        states = state.detach().cpu().to(torch.float64).numpy()
+        ks = k.detach().cpu().numpy()
+        out = np.empty((batch, 2))
+        for i in range(batch):
+            sol = self.controllers[i].solve(states[i], int(ks[i]))
+            out[i] = sol.u
+            if self.record:
+                self.solutions[i].append(sol)
+        return torch.from_numpy(out).to(torch.float32)

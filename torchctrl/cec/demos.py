@@ -1,0 +1,360 @@
+"""Demonstrations from the CEC: closed-loop rollouts labelled with the CEC's controls.
+
+:func:`generate_demos` runs closed-loop CEC episodes from perturbed initial states and phases
+(episode e starts at a random step k₀ ∈ [0, period) near the reference point r_{k₀}, with
+position and heading perturbations), in the scenario's plant with its motion noise.
+Optionally (DART-style) Gaussian noise is added to the *executed* control of a fraction of the
+episodes, so the data covers recoveries from off-nominal states; the label is always the
+CEC's own (noise-free) control. Episodes run in worker processes (one CasADi solver per
+worker; ``workers=2`` uses both cores).
+
+File format (``torchctrl-cec-demos/1``), one ``torch.save`` file written atomically, a dict:
+
+* ``"format"``: ``"torchctrl-cec-demos/1"``
+* ``"tensors"``: per labelled state (S samples, T = horizon):
+
+  ============== ============ ===========================================================
+  key            shape, dtype meaning
+  ============== ============ ===========================================================
+  ``state``      [S, 3] f64   world (x, y, θ) the CEC saw (θ unwrapped, as integrated)
+  ``k``          [S] int64    step index of the reference (absolute; use k mod period)
+  ``error``      [S, 3] f64   e = error_state(state, r_k) = (x − rx, y − ry, wrap(θ − α))
+  ``u``          [S, 2] f64   the CEC control (the label), inside the bounds
+  ``u_applied``  [S, 2] f64   the executed control (u plus DART noise, clipped)
+  ``plan_u``     [S, T, 2]    the CEC's planned controls u_0 … u_{T−1} (float32)
+  ``plan_x``     [S, T+1, 3]  the CEC's planned states x_0 … x_T (float32)
+  ``status``     [S] int8     index into ``"statuses"`` (0 = "ok": primary solver converged)
+  ``solve_ms``   [S] f32      wall time of the CEC step
+  ``max_slack``  [S] f32      largest obstacle slack of the plan (m; 0 = plan clear)
+  ``episode``    [S] int32    episode id
+  ``t``          [S] int32    step within the episode
+  ``dart``       [S] bool     the episode had DART noise on the executed controls
+  ============== ============ ===========================================================
+
+* ``"statuses"``: the status names (:data:`torchctrl.cec.controller.STATUSES`)
+* ``"config"``: the :class:`DemoConfig` as a dict (with the nested CEC configuration)
+* ``"scenario"``: :meth:`Scenario.to_dict` of the scenario
+* ``"summary"``: counts, timing and throughput of the run (``states_per_s``: measured wall
+  rate; ``projected_states_per_s``: workers × states per CPU-second of the workers, the rate
+  on dedicated cores)
+* ``"provenance"``: torchctrl version, git commit, date
+
+Read it with :func:`load_demos` (returns a :class:`CECDemos`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import multiprocessing as mp
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from torchctrl.cec.config import CECConfig
+from torchctrl.cec.controller import STATUSES, CECController
+from torchctrl.io import atomic_write, provenance
+from torchctrl.model import dynamics, error_state, obstacle_clearance
+from torchctrl.scenario import ConfigError, Scenario, load_scenario
+
+__all__ = ["DEMOS_FORMAT", "DemoConfig", "CECDemos", "generate_demos", "load_demos"]
+
+DEMOS_FORMAT = "torchctrl-cec-demos/1"
+"""The format string written to and required from demonstration files."""
+
+
+def _check(ok: bool, field_name: str, message: str) -> None:
+    if not ok:
+        raise ConfigError(f"{field_name}: {message}")
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """What demonstrations to generate."""
+
+    scenario: str = "seed"
+    """Preset name or scenario file."""
+    episodes: int = 64
+    """Number of closed-loop episodes."""
+    steps: int = 100
+    """Control steps per episode (each is one labelled state)."""
+    seed: int = 0
+    """Seed of the initial states, phases, motion noise and DART noise (episode e uses the
+    NumPy generator seeded with (seed, e), independent of the worker count)."""
+    random_phase: bool = True
+    """Start each episode at a uniformly random k₀ ∈ [0, period) (else k₀ = 0)."""
+    init_pos_std: float = 0.3
+    """Std (m) of the initial position around the reference point r_{k₀}."""
+    init_heading_std: float = 0.5
+    """Std (rad) of the initial heading around the reference heading α_{k₀}."""
+    dart_std: tuple[float, float] = (0.1, 0.2)
+    """Std of the Gaussian noise added to the executed (v, ω) in DART episodes."""
+    dart_fraction: float = 0.5
+    """Fraction of the episodes with DART noise (0 disables it)."""
+    workers: int = 2
+    """Worker processes (1 runs in this process)."""
+    cec: CECConfig = field(default_factory=CECConfig)
+    """The controller that labels the states."""
+
+    def __post_init__(self) -> None:
+        for name in ("episodes", "steps", "workers"):
+            value = getattr(self, name)
+            _check(
+                isinstance(value, int) and value >= 1,
+                name,
+                f"must be an integer ≥ 1, got {value!r}",
+            )
+        _check(
+            isinstance(self.seed, int) and self.seed >= 0,
+            "seed",
+            f"must be an integer ≥ 0, got {self.seed!r}",
+        )
+        for name in ("init_pos_std", "init_heading_std"):
+            value = getattr(self, name)
+            _check(math.isfinite(value) and value >= 0, name, f"must be ≥ 0, got {value!r}")
+        _check(
+            len(self.dart_std) == 2 and all(math.isfinite(v) and v >= 0 for v in self.dart_std),
+            "dart_std",
+            f"needs 2 values ≥ 0 (v, ω), got {self.dart_std!r}",
+        )
+        object.__setattr__(self, "dart_std", tuple(float(v) for v in self.dart_std))
+        _check(
+            0.0 <= self.dart_fraction <= 1.0,
+            "dart_fraction",
+            f"must be in [0, 1], got {self.dart_fraction!r}",
+        )
+        _check(isinstance(self.cec, CECConfig), "cec", "must be a CECConfig")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-compatible dict."""
+        out = dataclasses.asdict(self)
+        out["dart_std"] = list(self.dart_std)
+        return out
+
+
+@dataclass(frozen=True)
+class CECDemos:
+    """A loaded demonstration file (see the module docstring for the tensors)."""
+
+    tensors: dict[str, torch.Tensor]
+    """Per-sample tensors: state, k, error, u, u_applied, plan_u, plan_x, status, ..."""
+    statuses: tuple[str, ...]
+    """Status names, indexed by ``tensors["status"]``."""
+    config: dict[str, Any]
+    """The generating :class:`DemoConfig` as a dict."""
+    scenario: Scenario
+    """The scenario the demonstrations were generated in."""
+    summary: dict[str, Any]
+    """Counts, timing and throughput of the generating run."""
+    provenance: dict[str, Any]
+    """Version, commit, date."""
+
+    def __len__(self) -> int:
+        return int(self.tensors["u"].shape[0])
+
+    def __getattr__(self, name: str) -> torch.Tensor:
+        tensors = self.__dict__.get("tensors", {})
+        if name in tensors:
+            return tensors[name]
+        raise AttributeError(name)
+
+    def optimal_mask(self) -> torch.Tensor:
+        """[S] bool: samples whose label comes from a converged NLP solve."""
+        good = [i for i, s in enumerate(self.statuses) if s in ("ok", "ok_fallback_solver")]
+        return torch.isin(self.tensors["status"].to(torch.int64), torch.tensor(good))
+
+
+# --------------------------------------------------------------------------- generation
+def _initial_state(
+    scenario: Scenario, ref: np.ndarray, rng: np.random.Generator, cfg: DemoConfig
+) -> tuple[int, np.ndarray]:
+    """(k₀, x₀): a perturbed state near r_{k₀} whose robot disc is clear of the obstacles."""
+    period = scenario.period_steps
+    for _ in range(1000):
+        k0 = int(rng.integers(period)) if cfg.random_phase else 0
+        r = ref[k0]
+        x0 = np.array(
+            [
+                r[0] + cfg.init_pos_std * rng.standard_normal(),
+                r[1] + cfg.init_pos_std * rng.standard_normal(),
+                r[2] + cfg.init_heading_std * rng.standard_normal(),
+            ]
+        )
+        clear = obstacle_clearance(np.array(x0[0]), np.array(x0[1]), scenario)
+        if not clear or min(float(c) for c in clear) > 0:
+            return k0, x0
+    raise RuntimeError("could not sample a collision-free initial state in 1000 tries")
+
+
+def _run_episode(
+    ctrl: CECController, scenario: Scenario, ref: np.ndarray, cfg: DemoConfig, episode: int
+) -> dict[str, np.ndarray]:
+    cpu_start = time.process_time()
+    rng = np.random.default_rng([cfg.seed, episode])
+    k0, x = _initial_state(scenario, ref, rng, cfg)
+    dart = bool(rng.random() < cfg.dart_fraction) and max(cfg.dart_std) > 0
+    steps, T = cfg.steps, ctrl.horizon
+    low, high = np.array(scenario.control_low), np.array(scenario.control_high)
+    noise_std = np.array(scenario.noise_std)
+    dart_std = np.array(cfg.dart_std)
+    out: dict[str, np.ndarray] = {
+        "state": np.empty((steps, 3)),
+        "k": np.empty(steps, dtype=np.int64),
+        "u": np.empty((steps, 2)),
+        "u_applied": np.empty((steps, 2)),
+        "plan_u": np.empty((steps, T, 2), dtype=np.float32),
+        "plan_x": np.empty((steps, T + 1, 3), dtype=np.float32),
+        "status": np.empty(steps, dtype=np.int8),
+        "solve_ms": np.empty(steps, dtype=np.float32),
+        "max_slack": np.empty(steps, dtype=np.float32),
+    }
+    ctrl.reset()
+    for t in range(steps):
+        k = k0 + t
+        sol = ctrl.solve(x, k)
+        u_exec = sol.u + dart_std * rng.standard_normal(2) if dart else sol.u.copy()
+        u_exec = np.clip(u_exec, low, high)
+        out["state"][t] = x
+        out["k"][t] = k
+        out["u"][t] = sol.u
+        out["u_applied"][t] = u_exec
+        out["plan_u"][t] = sol.plan_u
+        out["plan_x"][t] = sol.plan_x
+        out["status"][t] = STATUSES.index(sol.status)
+        out["solve_ms"][t] = sol.solve_ms
+        out["max_slack"][t] = sol.max_slack
+        w = noise_std * rng.standard_normal(3)
+        x = np.asarray(dynamics(x, u_exec, scenario.dt, scenario.plant, w), dtype=float)
+    out["error"] = np.asarray(error_state(out["state"], ref[out["k"] % scenario.period_steps]))
+    out["episode"] = np.full(steps, episode, dtype=np.int32)
+    out["t"] = np.arange(steps, dtype=np.int32)
+    out["dart"] = np.full(steps, dart, dtype=bool)
+    out["_cpu_s"] = np.array([time.process_time() - cpu_start])
+    return out
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(scenario_dict: dict[str, Any], cfg: DemoConfig) -> None:
+    scenario = Scenario.from_dict(scenario_dict)
+    _WORKER["scenario"] = scenario
+    _WORKER["cfg"] = cfg
+    _WORKER["ctrl"] = CECController(scenario, cfg.cec)
+    _WORKER["ref"] = scenario.reference_table()
+
+
+def _worker_episode(episode: int) -> dict[str, np.ndarray]:
+    return _run_episode(
+        _WORKER["ctrl"], _WORKER["scenario"], _WORKER["ref"], _WORKER["cfg"], episode
+    )
+
+
+def generate_demos(
+    cfg: DemoConfig,
+    out: str | Path | None = None,
+    scenario: Scenario | None = None,
+    progress: bool = True,
+) -> CECDemos:
+    """Generate the demonstrations; write them to ``out`` (atomically) if given.
+
+    Args:
+        cfg: what to generate.
+        out: file path (``.pt``), or None to only return the data.
+        scenario: overrides ``cfg.scenario`` (e.g. a scenario built in code).
+        progress: show a tqdm bar (labelled states).
+    """
+    from tqdm import tqdm
+
+    scenario = scenario or load_scenario(cfg.scenario)
+    start = time.perf_counter()
+    results: list[dict[str, np.ndarray]] = []
+    bar = tqdm(total=cfg.episodes * cfg.steps, unit="state", desc="cec demos", disable=not progress)
+    if cfg.workers == 1:
+        _worker_init(scenario.to_dict(), cfg)
+        try:
+            for e in range(cfg.episodes):
+                results.append(_worker_episode(e))
+                bar.update(cfg.steps)
+        finally:
+            _WORKER.clear()
+    else:
+        method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+        ctx = mp.get_context(method)
+        with ctx.Pool(
+            cfg.workers, initializer=_worker_init, initargs=(scenario.to_dict(), cfg)
+        ) as pool:
+            for res in pool.imap_unordered(_worker_episode, range(cfg.episodes)):
+                results.append(res)
+                bar.update(cfg.steps)
+    bar.close()
+    wall = time.perf_counter() - start
+    results.sort(key=lambda r: int(r["episode"][0]))
+    cpu_s = float(sum(float(r.pop("_cpu_s")[0]) for r in results))
+    tensors = {
+        key: torch.from_numpy(np.concatenate([r[key] for r in results])) for key in results[0]
+    }
+    status = tensors["status"].to(torch.int64)
+    solve_ms = tensors["solve_ms"].to(torch.float64)
+    n = int(status.numel())
+    summary = {
+        "samples": n,
+        "episodes": cfg.episodes,
+        "wall_s": wall,
+        "states_per_s": n / wall,
+        "workers": cfg.workers,
+        "worker_cpu_s": cpu_s,
+        "states_per_cpu_s": n / cpu_s,
+        "projected_states_per_s": cfg.workers * n / cpu_s,
+        "status_counts": {s: int((status == i).sum()) for i, s in enumerate(STATUSES)},
+        "solve_ms": {
+            "median": float(solve_ms.median()),
+            "p95": float(torch.quantile(solve_ms, 0.95)),
+            "max": float(solve_ms.max()),
+        },
+        "max_slack": float(tensors["max_slack"].max()),
+        "dart_samples": int(tensors["dart"].sum()),
+    }
+    payload = {
+        "format": DEMOS_FORMAT,
+        "tensors": tensors,
+        "statuses": list(STATUSES),
+        "config": cfg.to_dict(),
+        "scenario": scenario.to_dict(),
+        "summary": summary,
+        "provenance": json.loads(json.dumps(provenance(), default=str)),
+    }
+    if out is not None:
+        atomic_write(out, lambda tmp: torch.save(payload, tmp))
+    return _from_payload(payload, Path(out) if out is not None else None)
+
+
+def _from_payload(payload: Mapping[str, Any], path: Path | None) -> CECDemos:
+    where = f"{path}: " if path is not None else ""
+    if payload.get("format") != DEMOS_FORMAT:
+        raise ValueError(f"{where}format {payload.get('format')!r}, expected {DEMOS_FORMAT!r}")
+    return CECDemos(
+        tensors=dict(payload["tensors"]),
+        statuses=tuple(payload["statuses"]),
+        config=json.loads(json.dumps(payload["config"])),
+        scenario=Scenario.from_dict(payload["scenario"]),
+        summary=dict(payload["summary"]),
+        provenance=dict(payload["provenance"]),
+    )
+
+
+def load_demos(path: str | Path) -> CECDemos:
+    """Load a demonstration file written by :func:`generate_demos` (checks the format)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such demonstration file")
+    payload = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(payload, Mapping):
+        raise ValueError(f"{path}: not a torchctrl demonstration file")
+    return _from_payload(payload, path)
