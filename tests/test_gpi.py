@@ -1,0 +1,366 @@
+"""GPI: grid, transition model, solvers against a dense NumPy value iteration, checkpoints."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torchctrl.gpi import (
+    CheckpointMismatch,
+    Grid,
+    GridConfig,
+    MDPConfig,
+    SolverConfig,
+    axis_weights,
+    bellman_residual,
+    build_transitions,
+    check_compatible,
+    graded_nodes,
+    load_checkpoint,
+    save_checkpoint,
+    solve,
+)
+from torchctrl.gpi.transitions import separable_means
+from torchctrl.model import error_dynamics, reference_state, stage_cost
+from torchctrl.scenario import ConfigError, LissajousReference, preset
+
+PERIOD = 4
+
+
+def tiny_scenario(noise=(0.04, 0.04, 0.004), plant="exact"):
+    """The seed task with a 4-step reference period (so dense matrices stay small)."""
+    dt = 0.5
+    a = 2 * math.pi / (PERIOD * dt)
+    ref = LissajousReference(frequency=(a, 3 * a), period_steps=PERIOD, amplitude=(1.0, 1.0))
+    return preset("seed").replace(reference=ref, noise_std=tuple(noise), plant=plant, name="tiny")
+
+
+TINY_GRID = GridConfig(
+    x_points=5,
+    y_points=5,
+    theta_bins=4,
+    x_range=(-2.0, 2.0),
+    y_range=(-2.0, 2.0),
+    v_actions=2,
+    w_actions=2,
+)
+
+
+def tiny_model(noise=(0.04, 0.04, 0.004), grid=TINY_GRID, mdp=None, plant="exact"):
+    sc = tiny_scenario(noise, plant)
+    return build_transitions(sc, Grid(grid, sc), mdp or MDPConfig())
+
+
+# --------------------------------------------------------------------------- axis weights
+def test_axis_weights_sum_to_one_and_reduce_to_interpolation():
+    nodes = torch.linspace(-3, 3, 29, dtype=torch.float64)
+    mu = torch.linspace(-3.5, 3.5, 1001, dtype=torch.float64)
+    for sigma in (0.0, 1e-6, 0.04, 0.5, 5.0):
+        idx, w, lost = axis_weights(mu, nodes, sigma, 2, periodic=False)
+        assert torch.all(w >= 0) and torch.all(lost >= 0)
+        assert torch.allclose(w.sum(1) + lost, torch.ones_like(mu), atol=1e-12)
+    # σ = 0: exactly linear interpolation inside, all mass lost outside
+    idx, w, lost = axis_weights(mu, nodes, 0.0, 2, periodic=False)
+    recon = (nodes[idx] * w).sum(1)
+    inside = (mu >= -3) & (mu <= 3)
+    assert torch.allclose(recon[inside], mu[inside], atol=1e-12)
+    assert torch.all(lost[~inside] == 1.0) and torch.all(lost[inside] == 0.0)
+
+
+def test_axis_weights_small_noise_never_degrades_to_nearest_point():
+    # heading: σ = 0.004 on 0.31 rad bins; the report's Gaussian weights underflowed here
+    nodes = -math.pi + 2 * math.pi * torch.arange(20, dtype=torch.float64) / 20
+    mu = torch.tensor([0.1, 1.0, -2.0, 3.1], dtype=torch.float64)
+    idx, w, _ = axis_weights(mu, nodes, 0.004, 2, periodic=True)
+    assert torch.all(w.min(dim=1).values > 0.05)  # two real neighbours, as interpolation says
+    # the mean is preserved (interpolation of the mean, unwrapped around μ)
+    pos = nodes[idx]
+    pos = torch.where(pos - mu.unsqueeze(1) > math.pi, pos - 2 * math.pi, pos)
+    pos = torch.where(pos - mu.unsqueeze(1) < -math.pi, pos + 2 * math.pi, pos)
+    assert torch.allclose((pos * w).sum(1), mu, atol=1e-6)
+
+
+def test_axis_weights_noise_spreads_mass_and_wraps():
+    nodes = -math.pi + 2 * math.pi * torch.arange(8, dtype=torch.float64) / 8
+    at_node = nodes[3:4].clone()
+    _, w0, _ = axis_weights(at_node, nodes, 0.0, 2, periodic=True)
+    _, w1, _ = axis_weights(at_node, nodes, 0.3, 2, periodic=True)
+    assert w0.max() == pytest.approx(1.0)
+    assert w1.max() < 0.9  # noise moves mass to the neighbour
+    idx, w, lost = axis_weights(torch.tensor([math.pi - 1e-3]), nodes, 0.01, 2, periodic=True)
+    assert set(idx.flatten().tolist()) == {7, 0} and float(lost) == 0.0  # ±π wraps, no duplicate
+
+
+def test_graded_and_explicit_axes():
+    nodes = graded_nodes(-3, 3, 29, 2.0)
+    steps = np.diff(nodes)
+    assert nodes[0] == -3 and nodes[-1] == 3 and steps[14] < steps[0] / 2
+    sc = preset("seed")
+    g = Grid(GridConfig(x_nodes=(-3, -1, -0.3, 0, 0.3, 1, 3), y_points=5, theta_bins=6), sc)
+    assert g.shape == (7, 5, 6)
+    with pytest.raises(ConfigError, match="grid.x_nodes"):
+        GridConfig(x_nodes=(0.0, -1.0, 2.0))
+    with pytest.raises(ConfigError, match="grid.theta_nodes"):
+        GridConfig(theta_nodes=(-math.pi, 0.0, math.pi))
+
+
+# --------------------------------------------------------------------------- the MDP
+def test_separable_means_equal_full_error_dynamics():
+    sc = tiny_scenario()
+    grid = Grid(TINY_GRID, sc)
+    for plant in ("exact", "euler"):
+        sc_p = sc.replace(plant=plant)
+        for k in (0, PERIOD - 1):
+            mx, my, mt = separable_means(sc_p, grid, k, torch.device("cpu"))
+            e = grid.states()
+            s, a = e.shape[0], grid.n_actions
+            ee = e.repeat_interleave(a, 0)
+            uu = grid.actions.repeat(s, 1)
+            ref = reference_state(sc_p, torch.tensor([k, k + 1]))
+            full = error_dynamics(
+                ee, uu, ref[0].expand_as(ee), ref[1].expand_as(ee), sc_p.dt, plant
+            )
+            nx, ny, nt = grid.shape
+            full = full.view(nx, ny, nt, a, 3)
+            assert torch.allclose(
+                full[..., 0], mx.view(nx, 1, nt, a).expand(nx, ny, nt, a), atol=1e-12
+            )
+            assert torch.allclose(
+                full[..., 1], my.view(1, ny, nt, a).expand(nx, ny, nt, a), atol=1e-12
+            )
+            assert torch.allclose(
+                full[..., 2], mt.view(1, 1, nt, a).expand(nx, ny, nt, a), atol=1e-12
+            )
+
+
+def test_rows_sum_to_one_and_lost_column():
+    model = tiny_model()
+    s = model.grid.n_states
+    for k in range(PERIOD):
+        dense = model.dense_layer(k)
+        assert dense.shape == (s * model.grid.n_actions, s + 1)
+        assert torch.all(dense >= 0)
+        assert torch.allclose(
+            dense.sum(1), torch.ones(dense.shape[0], dtype=torch.float64), atol=1e-6
+        )
+    # some mass is lost from the edge of this small grid, none from its centre
+    lost = torch.cat([model.dense_layer(k)[:, s] for k in range(PERIOD)])
+    assert float(lost.max()) > 0.5 and float(lost.min()) == 0.0
+    # the global matrix has rows (k, e, u) and columns (k + 1, e') + lost
+    g = model.global_csr().to_dense()
+    assert g.shape == (PERIOD * s * model.grid.n_actions, PERIOD * s + 1)
+    assert torch.allclose(g.sum(1).double(), torch.ones(g.shape[0], dtype=torch.float64), atol=1e-6)
+    block = g[: s * model.grid.n_actions, s : 2 * s]  # layer 0 → layer 1
+    assert torch.allclose(block, model.dense_layer(0)[:, :s].float())
+
+
+def _deterministic_interp(model, k):
+    """Independent NumPy construction of the σ = 0 model: trilinear weights of the mean."""
+    sc, grid = model.scenario, model.grid
+    e = grid.states().numpy()
+    a = grid.n_actions
+    ee = np.repeat(e, a, axis=0)
+    uu = np.tile(grid.actions.numpy(), (e.shape[0], 1))
+    ref = reference_state(sc, np.array([k, k + 1]))
+    mu = error_dynamics(ee, uu, ref[0], ref[1], sc.dt, sc.plant)
+    xs, ys, ts = (t.numpy() for t in (grid.x_nodes, grid.y_nodes, grid.theta_nodes))
+    nx, ny, nt = grid.shape
+    out = np.zeros((ee.shape[0], grid.n_states + 1))
+
+    def lin(v, nodes):
+        if v < nodes[0] or v > nodes[-1]:
+            return None
+        i = min(np.searchsorted(nodes, v, side="right") - 1, len(nodes) - 2)
+        t = (v - nodes[i]) / (nodes[i + 1] - nodes[i])
+        return [(i, 1 - t), (i + 1, t)]
+
+    for r in range(ee.shape[0]):
+        wx, wy = lin(mu[r, 0], xs), lin(mu[r, 1], ys)
+        th = (mu[r, 2] - ts[0]) % (2 * np.pi)
+        j = int(th // (2 * np.pi / nt))
+        t = (th - j * 2 * np.pi / nt) / (2 * np.pi / nt)
+        wt = [(j % nt, 1 - t), ((j + 1) % nt, t)]
+        if wx is None or wy is None:
+            out[r, -1] = 1.0
+            continue
+        for ix, px in wx:
+            for iy, py in wy:
+                for it, pt in wt:
+                    out[r, (ix * ny + iy) * nt + it] += px * py * pt
+    return out
+
+
+def test_zero_noise_is_the_deterministic_model():
+    model = tiny_model(noise=(0.0, 0.0, 0.0))
+    near = tiny_model(noise=(1e-9, 1e-9, 1e-9))
+    for k in range(PERIOD):
+        expected = _deterministic_interp(model, k)
+        assert np.allclose(model.dense_layer(k).numpy(), expected, atol=1e-6)
+        assert torch.allclose(near.dense_layer(k), model.dense_layer(k), atol=1e-6)
+
+
+def test_noise_changes_the_values():
+    cfg = SolverConfig(tol=1e-6, precision="float64", gamma=0.9)
+    v0 = solve(tiny_model(noise=(0.0, 0.0, 0.0)), cfg).values
+    v1 = solve(tiny_model(), cfg).values
+    v2 = solve(tiny_model(noise=(0.3, 0.3, 0.2)), cfg).values
+    assert float((v1 - v0).abs().max()) > 1e-3
+    assert float((v2 - v1).abs().max()) > 1.0
+
+
+def test_stage_cost_and_collision_penalty():
+    mdp = MDPConfig(collision_mode="node", collision_cost=1000.0, collision_margin=0.1)
+    model = tiny_model(mdp=mdp)
+    sc, grid = model.scenario, model.grid
+    e = grid.states()
+    a = grid.n_actions
+    for k in range(PERIOD):
+        ref = reference_state(sc, torch.tensor(float(k)))
+        base = stage_cost(e.repeat_interleave(a, 0), grid.actions.repeat(e.shape[0], 1), sc.cost)
+        px = (e[:, 0] + ref[0]).repeat_interleave(a)
+        py = (e[:, 1] + ref[1]).repeat_interleave(a)
+        clear = (
+            torch.stack(
+                [torch.hypot(px - o.x, py - o.y) - o.radius - sc.robot_radius for o in sc.obstacles]
+            )
+            .min(0)
+            .values
+        )
+        expected = base + torch.where(clear < 0.1, 1000.0, 0.0)
+        assert torch.allclose(model.cost[k].double(), expected, rtol=1e-6, atol=1e-4)
+    assert float(model.cost.max()) > 1000.0  # the tiny grid does reach an obstacle
+
+
+def test_expected_next_step_collision_penalty():
+    mdp = MDPConfig(collision_mode="next", collision_cost=1000.0, collision_margin=0.05)
+    model = tiny_model(mdp=mdp)
+    sc, grid = model.scenario, model.grid
+    e = grid.states()
+    a = grid.n_actions
+    ee, uu = e.repeat_interleave(a, 0), grid.actions.repeat(e.shape[0], 1)
+    for k in range(PERIOD):
+        ref = reference_state(sc, torch.tensor([k, (k + 1) % PERIOD]))
+        mu = error_dynamics(ee, uu, ref[0].expand_as(ee), ref[1].expand_as(ee), sc.dt, sc.plant)
+        px, py = mu[:, 0] + ref[1, 0], mu[:, 1] + ref[1, 1]
+        prob = torch.zeros_like(px)
+        for o in sc.obstacles:
+            d = torch.hypot(px - o.x, py - o.y) - o.radius - sc.robot_radius
+            prob += 0.5 * torch.erfc(-(0.05 - d) / 0.04 / math.sqrt(2))
+        expected = stage_cost(ee, uu, sc.cost) + 1000.0 * prob.clamp(max=1.0)
+        assert torch.allclose(model.cost[k].double(), expected, rtol=1e-6, atol=1e-3)
+
+
+# --------------------------------------------------------------------------- solvers
+def dense_value_iteration(model, gamma, tol=1e-12, max_iter=100000):
+    """Independent dense NumPy value iteration on the same P (float32 widened) and L."""
+    n, s, a = model.grid.period, model.grid.n_states, model.grid.n_actions
+    P = [model.dense_layer(k).numpy() for k in range(n)]
+    L = model.cost.double().numpy().reshape(n, s, a)
+    v_lost = model.lost_value(gamma)
+    V = np.zeros((n, s))
+    for _ in range(max_iter):
+        ext = np.concatenate([V, np.full((n, 1), v_lost)], axis=1)
+        Q = np.stack([L[k] + gamma * (P[k] @ ext[(k + 1) % n]).reshape(s, a) for k in range(n)])
+        new = Q.min(axis=2)
+        if np.abs(new - V).max() < tol:
+            return new, Q
+        V = new
+    raise AssertionError("dense value iteration did not converge")
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        SolverConfig(method="vi", gamma=0.9, tol=1e-9, precision="float64"),
+        SolverConfig(method="gpi", gamma=0.9, tol=1e-9, precision="float64", eval_sweeps=3),
+        SolverConfig(method="pi", gamma=0.9, tol=1e-9, precision="float64", pi_eval_tol=1e-10),
+        SolverConfig(method="gpi", gamma=0.9, tol=1e-9, precision="float64", gauss_seidel=False),
+        SolverConfig(method="gpi", gamma=0.9, tol=1e-7, precision="mixed"),
+    ],
+    ids=["vi", "gpi", "pi", "gpi-jacobi", "gpi-mixed"],
+)
+def test_solvers_match_dense_numpy_value_iteration(cfg):
+    model = tiny_model()
+    v_ref, q_ref = dense_value_iteration(model, cfg.gamma)
+    res = solve(model, cfg)
+    assert res.converged
+    s = model.grid.n_states
+    assert np.abs(res.values[:, :s].numpy() - v_ref).max() < 1e-6
+    # greedy policies agree (up to actions tied within 1e-6 in the reference Q)
+    pol = res.policy.numpy()
+    chosen = np.take_along_axis(q_ref, pol[..., None], axis=2)[..., 0]
+    assert np.abs(chosen - q_ref.min(axis=2)).max() < 1e-6
+    srt = np.sort(q_ref, axis=2)
+    clear = (srt[..., 1] - srt[..., 0]) > 1e-6
+    assert np.array_equal(pol[clear], q_ref.argmin(axis=2)[clear])
+    assert bellman_residual(model, res.values, cfg.gamma) <= max(cfg.tol, 1e-6)
+
+
+def test_default_precision_meets_tolerance_in_float64():
+    model = tiny_model()
+    res = solve(model, SolverConfig(tol=1e-3))
+    assert res.converged and res.residual <= 1e-3
+    assert bellman_residual(model, res.values, 0.95) <= 1e-3
+    kinds = [h.kind for h in res.history]
+    assert kinds[-1] == "improve64" and "eval" in kinds
+
+
+def test_iteration_cap_is_a_guard_not_the_stop_rule():
+    model = tiny_model()
+    res = solve(model, SolverConfig(method="vi", max_sweeps=1))
+    assert not res.converged and res.improvements == 1
+
+
+def test_solver_config_validation():
+    with pytest.raises(ConfigError, match="solver.gamma"):
+        SolverConfig(gamma=1.0)
+    with pytest.raises(ConfigError, match="solver.method"):
+        SolverConfig(method="dp")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="solver.tol"):
+        SolverConfig(tol=0.0, rel_tol=0.0)
+    with pytest.raises(ConfigError, match="mdp.window"):
+        MDPConfig(window=(1, 2, 2))
+
+
+def test_wider_window_stays_a_distribution():
+    model = tiny_model(noise=(0.5, 0.5, 0.3), mdp=MDPConfig(window=(3, 3, 3)))
+    assert model.stats["row_width"] == 28
+    dense = model.dense_layer(1)
+    assert torch.allclose(dense.sum(1), torch.ones(dense.shape[0], dtype=torch.float64), atol=1e-6)
+
+
+# --------------------------------------------------------------------------- checkpoints
+def test_checkpoint_round_trip_and_refusals(tmp_path):
+    model = tiny_model()
+    res = solve(model, SolverConfig())
+    path = tmp_path / "gpi.state.pt"
+    save_checkpoint(
+        path,
+        values=res.values,
+        policy=res.policy,
+        grid=model.grid,
+        scenario=model.scenario,
+        config={"a": 1},
+        solve={"residual": res.residual},
+    )
+    ckpt = load_checkpoint(path)
+    assert torch.equal(ckpt["values"], res.values) and torch.equal(
+        ckpt["policy"].long(), res.policy
+    )
+    check_compatible(ckpt, model.grid, model.scenario)
+    # resuming from the solution converges at once
+    again = solve(model, SolverConfig(), values=ckpt["values"], policy=ckpt["policy"].long())
+    assert again.converged and again.improvements <= 2
+    other_grid = Grid(
+        GridConfig(x_points=7, y_points=5, theta_bins=4, v_actions=2, w_actions=2), model.scenario
+    )
+    with pytest.raises(CheckpointMismatch, match="different grid"):
+        check_compatible(ckpt, other_grid, model.scenario)
+    with pytest.raises(CheckpointMismatch, match="differ in"):
+        check_compatible(ckpt, model.grid, model.scenario.replace(noise_std=(0.1, 0.1, 0.01)))
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointMismatch, match="not a readable GPI checkpoint"):
+        load_checkpoint(tmp_path / "junk.pt")

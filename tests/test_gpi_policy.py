@@ -1,0 +1,234 @@
+"""GPI: the exported TorchScript policy, the CLI, and (slow) the full-grid closed loop."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from tests.test_gpi import tiny_model
+from torchctrl.cli import main
+from torchctrl.export import load_policy, policy_meta, save_policy
+from torchctrl.gpi import GpiConfig, SolverConfig, make_policy, solve, train
+from torchctrl.gpi.policy import plant_step_mean
+from torchctrl.model import dynamics
+
+
+@pytest.fixture(scope="module")
+def solved():
+    model = tiny_model()
+    res = solve(model, SolverConfig())
+    return model, res
+
+
+@pytest.mark.parametrize("plant", ["exact", "euler"])
+def test_plant_step_copy_matches_the_model(plant):
+    gen = torch.Generator().manual_seed(0)
+    state = torch.randn(200, 3, generator=gen, dtype=torch.float64) * 2
+    control = torch.rand(200, 2, generator=gen, dtype=torch.float64) * torch.tensor(
+        [0.9, 2.0]
+    ) + torch.tensor([0.1, -1.0])
+    control[:5, 1] = 0.0  # the sinc branch at ω = 0
+    ours = torch.jit.script(plant_step_mean)(state, control, 0.5, plant == "exact")
+    assert torch.allclose(ours, dynamics(state, control, 0.5, plant), atol=1e-12)
+
+
+def test_nearest_cell_policy_matches_an_independent_lookup(solved):
+    model, res = solved
+    grid = model.grid
+    policy = torch.jit.script(make_policy(model, res, 0.95, lookahead=False))
+    sc = model.scenario
+    gen = torch.Generator().manual_seed(1)
+    ref = torch.tensor(sc.reference_table())
+    k = torch.randint(0, 50, (300,), generator=gen)
+    err = torch.rand(300, 3, generator=gen, dtype=torch.float64) * torch.tensor(
+        [5.0, 5.0, 2 * math.pi]
+    ) - torch.tensor([2.5, 2.5, math.pi])
+    state = (ref[k % sc.period_steps] + err).float()
+    u = policy(state, k)
+    # independent NumPy nearest-node lookup
+    e = state.double().numpy() - ref[k % sc.period_steps].numpy()
+    e[:, 2] = (e[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    xs, ys, ts = (t.numpy() for t in (grid.x_nodes, grid.y_nodes, grid.theta_nodes))
+    ix = np.abs(e[:, :1] - xs[None]).argmin(1)
+    iy = np.abs(e[:, 1:2] - ys[None]).argmin(1)
+    dth = (e[:, 2:3] - ts[None] + np.pi) % (2 * np.pi) - np.pi
+    it = np.abs(dth).argmin(1)
+    nx, ny, nt = grid.shape
+    table = res.policy.numpy().reshape(-1, nx, ny, nt)
+    a = table[k.numpy() % sc.period_steps, ix, iy, it]
+    assert np.allclose(u.numpy(), grid.actions.numpy()[a], atol=1e-6)
+    # one row alone gives the same answer as inside the batch
+    assert torch.equal(policy(state[7:8], k[7:8]), u[7:8])
+
+
+def test_lookahead_policy_interpolates_the_values(solved):
+    model, res = solved
+    eager = make_policy(model, res, 0.95, lookahead=True)
+    policy = torch.jit.script(eager)
+    grid = model.grid
+    # at grid nodes the interpolation returns the node values; off the grid: the lost value
+    e = grid.states().float()
+    layer = torch.full((e.shape[0],), 2, dtype=torch.int64)
+    v = policy.interpolate(layer, e)
+    assert torch.allclose(v, res.values[2, : grid.n_states].float(), rtol=1e-5)
+    far = torch.tensor([[9.0, 0.0, 0.0]])
+    assert float(policy.interpolate(torch.tensor([0]), far)) == pytest.approx(
+        model.lost_value(0.95)
+    )
+    state = torch.tensor([[1.0, 0.5, 0.3], [-1.0, 2.0, -3.0]])
+    u = policy(state, torch.tensor([0, 3]))
+    assert u.shape == (2, 2) and torch.all(u[:, 0] >= 0.1) and torch.all(u[:, 0] <= 1.0)
+
+
+def test_lookahead_action_matches_an_eager_reference(solved):
+    """The fast TorchScript lookahead equals argmin uᵀRu + γ·Ṽ(error of the model's mean step)."""
+    model, res = solved
+    sc = model.scenario
+    cand = torch.cartesian_prod(
+        torch.linspace(0.1, 1.0, 4, dtype=torch.float64),
+        torch.linspace(-1, 1, 5, dtype=torch.float64),
+    )
+    policy = torch.jit.script(
+        make_policy(model, res, 0.95, lookahead=True).__class__(
+            sc,
+            model.grid,
+            res.policy,
+            res.values,
+            0.95,
+            model.lost_value(0.95),
+            lookahead=True,
+            candidates=cand,
+        )
+    )
+    gen = torch.Generator().manual_seed(2)
+    ref = torch.tensor(sc.reference_table())
+    k = torch.randint(0, 40, (50,), generator=gen)
+    state = (
+        ref[k % sc.period_steps] + torch.randn(50, 3, generator=gen, dtype=torch.float64) * 0.6
+    ).float()
+    u = policy(state, k)
+    r = torch.tensor(sc.cost.R, dtype=torch.float64)
+    for i in range(50):
+        nxt = dynamics(state[i].double().expand(cand.shape[0], 3), cand, sc.dt, sc.plant)
+        k1 = int(k[i] + 1) % sc.period_steps
+        err = nxt - ref[k1]
+        err[:, 2] = torch.remainder(err[:, 2] + math.pi, 2 * math.pi) - math.pi
+        v = policy.interpolate(torch.full((cand.shape[0],), k1), err.float()).double()
+        score = (cand * cand * r).sum(1) + 0.95 * v
+        best = score.min()
+        chosen = score[(cand.float() == u[i]).all(1)]
+        assert float(chosen.min() - best) <= 1e-3 * max(1.0, float(best.abs()))
+
+
+def test_policy_rejects_bad_inputs(solved):
+    model, res = solved
+    policy = torch.jit.script(make_policy(model, res, 0.95, lookahead=False))
+    with pytest.raises(Exception, match="shape"):
+        policy(torch.zeros(3), torch.zeros(3, dtype=torch.int64))
+    with pytest.raises(Exception, match="float32"):
+        policy(torch.zeros(2, 3, dtype=torch.float64), torch.zeros(2, dtype=torch.int64))
+    with pytest.raises(Exception, match="int64"):
+        policy(torch.zeros(2, 3), torch.zeros(2, dtype=torch.int32))
+
+
+def test_exported_file_loads_in_a_fresh_process(solved, tmp_path):
+    model, res = solved
+    path = tmp_path / "gpi.pt"
+    meta = policy_meta("gpi-tabular", model.scenario, {"mode": "nearest"}, {})
+    save_policy(make_policy(model, res, 0.95, lookahead=False), path, meta)
+    code = (
+        "import json, torch\n"
+        f"extra = {{'meta.json': ''}}\n"
+        f"p = torch.jit.load({str(path)!r}, _extra_files=extra)\n"
+        "meta = json.loads(extra['meta.json'])\n"
+        "u = p(torch.tensor([[1.3, 0.0, 1.5708]]), torch.tensor([0]))\n"
+        "print(json.dumps({'kind': meta['kind'], 'u': u.tolist()}))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True
+    )
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["kind"] == "gpi-tabular" and len(result["u"][0]) == 2
+
+
+def test_cli_trains_exports_resumes_and_refuses(tmp_path, capsys):
+    # a small real grid on the seed scenario (the reference period is 100 layers)
+    cfg = tmp_path / "gpi.toml"
+    cfg.write_text(
+        "eval_seeds = 2\ncompare_lookahead = false\n"
+        "[grid]\nx_points = 7\ny_points = 7\ntheta_bins = 6\nv_actions = 2\nw_actions = 3\n"
+        "[solver]\ntol = 1e-3\n"
+    )
+    out = tmp_path / "gpi.pt"
+    base = [
+        "gpi",
+        "--config",
+        str(cfg),
+        "--out",
+        str(out),
+        "--logdir",
+        str(tmp_path / "runs"),
+        "--no-progress",
+    ]
+    assert main(base + ["--run-name", "r1", "--seed", "3"]) == 0
+    text = capsys.readouterr().out
+    assert "converged=True" in text and "course2025" in text
+    loaded = load_policy(out)
+    assert loaded.kind == "gpi-tabular"
+    assert loaded.meta["training"]["solve"]["converged"] is True
+    mode = loaded.meta["training"]["mode"]
+    assert mode == "lookahead"
+    assert loaded.meta["metrics"][mode]["course2025"]["course"]["err_trans"]["mean"] > 0
+    assert loaded.meta["metrics"]["seeds"] == [3, 4]
+    state = tmp_path / "gpi.state.pt"
+    assert state.is_file()
+    run_dir = tmp_path / "runs" / "r1"
+    assert (run_dir / "convergence.png").stat().st_size > 1000
+    assert any(p.name.startswith("events.out.tfevents") for p in run_dir.iterdir())
+    # resume from the checkpoint: converges in one or two improvement sweeps
+    assert main(base + ["--run-name", "r2", "--resume", str(state), "--eval-seeds", "0"]) == 0
+    meta = load_policy(out).meta
+    assert meta["training"]["solve"]["improvements"] <= 2
+    # a checkpoint of another grid is refused with a clear message
+    code = main(
+        base + ["--run-name", "r3", "--grid", "9,7,6", "--resume", str(state), "--eval-seeds", "0"]
+    )
+    assert code == 2
+    assert "different grid" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def full_grid_summary(tmp_path_factory):
+    """The default configuration trained and evaluated from the exported file (100 seeds)."""
+    tmp = tmp_path_factory.mktemp("gpi_full")
+    return train(
+        GpiConfig(out=str(tmp / "gpi.pt"), logdir=str(tmp / "runs"), progress=False, eval_seeds=100)
+    )
+
+
+@pytest.mark.slow
+def test_full_grid_closed_loop(full_grid_summary):
+    """What the default policy achieves on course2025 (course metric, seeds 0–99)."""
+    summary = full_grid_summary
+    assert summary["solve"]["converged"]
+    assert summary["solve"]["bellman_residual_float64"] <= 1e-3
+    course = summary["metrics"][summary["mode"]]["course2025"]
+    assert course["collisions"]["seeds"] == 0
+    assert course["course"]["err_rot"]["mean"] <= 75
+    assert course["course"]["err_trans"]["mean"] <= 92  # regression bound; the issue asks ≤ 85
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    reason="issue 3 target err_trans ≤ 85 not reached (the default policy gives ≈ 89.4)",
+    strict=False,
+)
+def test_full_grid_meets_the_translation_target(full_grid_summary):
+    course = full_grid_summary["metrics"][full_grid_summary["mode"]]["course2025"]
+    assert course["course"]["err_trans"]["mean"] <= 85

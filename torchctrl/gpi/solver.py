@@ -1,0 +1,377 @@
+"""Solvers for the tabular MDP: generalized policy iteration, value iteration, policy iteration.
+
+The MDP (:class:`torchctrl.gpi.transitions.TransitionModel`) has N time layers; layer k's
+transitions go to layer k + 1 (mod N) only. With V_k ∈ ℝ^{S+1} (the last entry is the lost
+state, fixed at V_lost = lost_cost / (1 − γ)) the Bellman operator of layer k is
+
+    (T V)_k(e) = min_u Q_k(e, u),   Q_k = L_k + γ · P_k · V_{k+1}      (Q_k: [S, A])
+
+where P_k · V_{k+1} is one CSR sparse matrix–vector product (float32 values, the hot loop).
+
+**Gauss–Seidel in time.** A sweep updates the layers backward, k = N − 1, …, 0, each from the
+already-updated layer k + 1, so one sweep propagates values through a whole period: the error
+contracts by about γ^N per sweep (0.95¹⁰⁰ ≈ 0.006) instead of γ. After such a sweep every layer
+k < N − 1 satisfies V_k = (T V)_k exactly, so the Bellman residual ‖T V − V‖∞ is the
+residual of layer N − 1 alone, computed with one extra layer backup. (``gauss_seidel=False``
+gives the classical synchronous (Jacobi) sweep, for comparison.)
+
+**Methods.** Every method alternates an *improvement* sweep (a Bellman optimality sweep that
+also yields the greedy policy) with ``eval_sweeps`` *evaluation* sweeps of that policy
+(V_k ← L_k^π + γ P_k^π V_{k+1}, on the policy's rows only, 1/A of the work):
+
+* ``"gpi"``: a fixed number of evaluation sweeps per improvement (``eval_sweeps``; the report
+  used 10 × (2 evaluations + 1 improvement), here the loop runs to convergence),
+* ``"vi"``: no evaluation sweeps (value iteration),
+* ``"pi"``: evaluate until the evaluation residual is below ``pi_eval_tol`` (policy iteration).
+
+All stop when the Bellman residual after an improvement sweep is ≤ max(``tol``,
+``rel_tol``·max|V|) **and** the greedy policy did not change since the previous improvement
+sweep; ``max_sweeps`` improvement sweeps is only a guard (the result then says
+``converged=False``).
+
+**Precision.** P and L are float32 (the MDP's definition); V is kept in float64 between
+sweeps and each backup runs in float32 (``addmv``). A float32 backup of values near
+V_lost = 6000 rounds by ~2.4e-4, below the default tolerance 1e-3;
+:func:`bellman_residual` recomputes the residual with float64 arithmetic to check it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+import torch
+
+from torchctrl.gpi.transitions import TransitionModel, make_csr
+from torchctrl.scenario import ConfigError
+
+__all__ = ["SolverConfig", "SolveResult", "SweepInfo", "solve", "bellman_residual", "greedy"]
+
+Method = Literal["gpi", "vi", "pi"]
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """How the MDP is solved."""
+
+    method: Method = "gpi"
+    """``"gpi"`` (fixed evaluation sweeps per improvement), ``"vi"`` or ``"pi"``."""
+    gamma: float = 0.95
+    """Discount factor γ ∈ (0, 1)."""
+    tol: float = 1e-3
+    """Stop when the Bellman residual ‖TV − V‖∞ ≤ tol (absolute) and the policy is stable."""
+    rel_tol: float = 0.0
+    """Optional relative tolerance: the threshold is max(tol, rel_tol · max|V|)."""
+    eval_sweeps: int = 2
+    """GPI: policy-evaluation sweeps after each improvement sweep."""
+    pi_eval_tol: float = 1e-4
+    """PI: evaluate the policy until its evaluation residual is ≤ this."""
+    max_eval_sweeps: int = 50
+    """PI: cap on evaluation sweeps per improvement."""
+    max_sweeps: int = 100
+    """Guard: the most improvement sweeps (the result says whether it converged)."""
+    gauss_seidel: bool = True
+    """Sweep backward in time from the updated next layer (True) or synchronously (False)."""
+    precision: Literal["mixed", "float32", "float64"] = "mixed"
+    """Backup arithmetic. ``"mixed"``: float32 backups until they converge, then float64
+    refinement sweeps (P's float32 values widened per layer) until the float64 residual
+    meets the tolerance; ``"float32"``: float32 only (its residual is self-consistent but
+    has a rounding floor ~1e-7·max|V|); ``"float64"``: every backup in float64."""
+
+    def __post_init__(self) -> None:
+        if self.method not in ("gpi", "vi", "pi"):
+            raise ConfigError(f"solver.method: must be 'gpi', 'vi' or 'pi', got {self.method!r}")
+        if not (0.0 < self.gamma < 1.0):
+            raise ConfigError(f"solver.gamma: must be in (0, 1), got {self.gamma!r}")
+        for name in ("tol", "rel_tol", "pi_eval_tol"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"solver.{name}: must be finite and ≥ 0, got {value!r}")
+        if self.precision not in ("mixed", "float32", "float64"):
+            raise ConfigError(
+                f"solver.precision: must be 'mixed', 'float32' or 'float64', got {self.precision!r}"
+            )
+        if self.tol == 0 and self.rel_tol == 0:
+            raise ConfigError("solver.tol: tol and rel_tol cannot both be 0 (no stopping rule)")
+        for name, lo in (("eval_sweeps", 0), ("max_eval_sweeps", 1), ("max_sweeps", 1)):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= lo):
+                raise ConfigError(f"solver.{name}: must be an int ≥ {lo}, got {value!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class SweepInfo:
+    """What one sweep reports (for the progress bar, TensorBoard and the history)."""
+
+    index: int
+    """Running sweep number (improvement and evaluation sweeps together)."""
+    kind: str
+    """``"improve"`` (float32 backups), ``"improve64"`` (float64) or ``"eval"``."""
+    residual: float
+    """Improve: Bellman residual ‖TV − V‖∞ after the sweep; eval: policy-evaluation residual."""
+    policy_changes: int
+    """Improve: states whose greedy action changed since the previous improvement sweep to an
+    action better by more than the tolerance (−1 on the first sweep)."""
+    seconds: float
+    """Wall time of the sweep."""
+    v_min: float
+    v_max: float
+    v_mean: float
+
+
+@dataclass
+class SolveResult:
+    """Values, greedy policy and the convergence record."""
+
+    values: torch.Tensor
+    """[N, S + 1] float64 (last column: the lost state)."""
+    policy: torch.Tensor
+    """[N, S] int64 greedy action indices."""
+    converged: bool
+    residual: float
+    """Bellman residual of ``values`` (float32 backups, as solved)."""
+    improvements: int
+    backups: int
+    """Layer backups over all actions (one full sweep = N)."""
+    eval_backups: int
+    """Layer backups over the policy's rows only."""
+    solve_s: float
+    history: list[SweepInfo] = field(default_factory=list)
+
+
+def _init_values(model: TransitionModel, gamma: float) -> torch.Tensor:
+    n, s = model.grid.period, model.grid.n_states
+    values = torch.zeros(n, s + 1, dtype=torch.float64, device=model.device)
+    values[:, s] = model.lost_value(gamma)
+    return values
+
+
+def _layer_q(
+    model: TransitionModel, k: int, v_next: torch.Tensor, gamma: float, exact: bool = False
+) -> torch.Tensor:
+    """Q_k = L_k + γ P_k V_{k+1} as [S, A]: a float32 ``addmv``, or float64 if ``exact``."""
+    p = model.layers[k]
+    if exact:
+        vals = p.values()
+        buf = model.scratch_f64(vals.numel())
+        buf.copy_(vals)  # widen P's float32 values into a reused buffer (no fresh pages)
+        p64 = make_csr(p.crow_indices(), p.col_indices(), buf, tuple(p.shape))
+        q = torch.addmv(model.cost[k].double(), p64, v_next, beta=1.0, alpha=gamma)
+    else:
+        q = torch.addmv(model.cost[k], p, v_next.to(torch.float32), beta=1.0, alpha=gamma)
+    return q.view(model.grid.n_states, model.grid.n_actions)
+
+
+def greedy(
+    model: TransitionModel, values: torch.Tensor, gamma: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(T V)[N, S] and the greedy policy [N, S] of ``values`` (Jacobi: every layer from V)."""
+    n = model.grid.period
+    tv = torch.empty(n, model.grid.n_states, dtype=torch.float64, device=values.device)
+    pol = torch.empty(n, model.grid.n_states, dtype=torch.int64, device=values.device)
+    for k in range(n):
+        q = _layer_q(model, k, values[(k + 1) % n], gamma)
+        best, arg = q.min(dim=1)
+        tv[k], pol[k] = best.double(), arg
+    return tv, pol
+
+
+def bellman_residual(model: TransitionModel, values: torch.Tensor, gamma: float) -> float:
+    """‖T V − V‖∞ over all layers, computed in float64 arithmetic (independent check)."""
+    n, s = model.grid.period, model.grid.n_states
+    worst = 0.0
+    for k in range(n):
+        best = _layer_q(model, k, values[(k + 1) % n], gamma, exact=True).min(dim=1).values
+        worst = max(worst, float((best.double() - values[k, :s]).abs().max()))
+    return worst
+
+
+class _PolicyRows:
+    """The rows (e, π(e)) of every layer as small CSR matrices [S, S + 1] plus their costs."""
+
+    def __init__(self, model: TransitionModel, policy: torch.Tensor, exact: bool = False) -> None:
+        s, a = model.grid.n_states, model.grid.n_actions
+        width = model.stats["row_width"]
+        rows = torch.arange(s, device=policy.device) * a
+        crow = torch.arange(0, s * width + 1, width, dtype=torch.int32, device=policy.device)
+        self.layers, self.cost = [], []
+        for k, p in enumerate(model.layers):
+            sel = rows + policy[k]
+            vals = p.values().view(-1, width)[sel].reshape(-1)
+            cols = p.col_indices().view(-1, width)[sel].reshape(-1)
+            cost = model.cost[k][sel]
+            if exact:
+                vals, cost = vals.double(), cost.double()
+            self.layers.append(make_csr(crow, cols, vals, (s, s + 1)))
+            self.cost.append(cost)
+        self.dtype = torch.float64 if exact else torch.float32
+
+
+def solve(
+    model: TransitionModel,
+    config: SolverConfig | None = None,
+    values: torch.Tensor | None = None,
+    policy: torch.Tensor | None = None,
+    on_sweep: Callable[[SweepInfo], None] | None = None,
+) -> SolveResult:
+    """Solve the MDP (see the module doc); optionally warm-started from ``values``/``policy``.
+
+    Args:
+        model: the built MDP.
+        config: method, γ, tolerances, caps.
+        values: [N, S + 1] initial values (default 0, lost state V_lost).
+        policy: [N, S] the previous greedy policy (for the first stability check).
+        on_sweep: called after every sweep with its :class:`SweepInfo`.
+    """
+    cfg = config or SolverConfig()
+    n, s = model.grid.period, model.grid.n_states
+    gamma = cfg.gamma
+    device = model.device
+    if values is None:
+        values = _init_values(model, gamma)
+    else:
+        expected = (n, s + 1)
+        if tuple(values.shape) != expected:
+            raise ConfigError(f"values: expected shape {expected}, got {tuple(values.shape)}")
+        values = values.to(device=device, dtype=torch.float64).clone()
+        values[:, s] = model.lost_value(gamma)
+    prev_policy = policy.to(device) if policy is not None else None
+    greedy_pol = torch.zeros(n, s, dtype=torch.int64, device=device)
+    history: list[SweepInfo] = []
+    backups = eval_backups = 0
+    sweep_index = 0
+    converged = False
+    residual = math.inf
+    improvements = 0
+    start = time.perf_counter()
+
+    def report(kind: str, res: float, changes: int, seconds: float) -> None:
+        nonlocal sweep_index
+        grid_v = values[:, :s]
+        info = SweepInfo(
+            index=sweep_index,
+            kind=kind,
+            residual=res,
+            policy_changes=changes,
+            seconds=seconds,
+            v_min=float(grid_v.min()),
+            v_max=float(grid_v.max()),
+            v_mean=float(grid_v.mean()),
+        )
+        sweep_index += 1
+        history.append(info)
+        if on_sweep is not None:
+            on_sweep(info)
+
+    exact = cfg.precision == "float64"
+    for _ in range(cfg.max_sweeps):
+        t0 = time.perf_counter()
+        # ---- improvement sweep (Bellman optimality), Gauss–Seidel backward in k
+        gaps = torch.zeros(n, s, dtype=torch.float64, device=device)
+        if cfg.gauss_seidel:
+            for k in range(n - 1, -1, -1):
+                q = _layer_q(model, k, values[(k + 1) % n], gamma, exact)
+                best, arg = q.min(dim=1)
+                if prev_policy is not None:
+                    gaps[k] = (q.gather(1, prev_policy[k].unsqueeze(1)).squeeze(1) - best).double()
+                values[k, :s] = best.double()
+                greedy_pol[k] = arg
+            backups += n
+            # only layer N − 1 can violate V = TV now: check it with one more backup
+            q = _layer_q(model, n - 1, values[0], gamma, exact)
+            best, arg = q.min(dim=1)
+            residual = float((best.double() - values[n - 1, :s]).abs().max())
+            if prev_policy is not None:
+                gaps[n - 1] = (
+                    q.gather(1, prev_policy[n - 1].unsqueeze(1)).squeeze(1) - best
+                ).double()
+            greedy_pol[n - 1] = arg
+            backups += 1
+        else:
+            tv = torch.empty(n, s, dtype=torch.float64, device=device)
+            for k in range(n):
+                q = _layer_q(model, k, values[(k + 1) % n], gamma, exact)
+                best, arg = q.min(dim=1)
+                if prev_policy is not None:
+                    gaps[k] = (q.gather(1, prev_policy[k].unsqueeze(1)).squeeze(1) - best).double()
+                tv[k], greedy_pol[k] = best.double(), arg
+            backups += n
+            residual = float((tv - values[:, :s]).abs().max())
+            values[:, :s] = tv
+        improvements += 1
+        threshold = max(cfg.tol, cfg.rel_tol * float(values[:, :s].abs().max()))
+        # a changed action counts only if the previous one is worse by more than the
+        # tolerance (changes among actions tied within it are rounding, not instability)
+        if prev_policy is None:
+            changes = -1
+        else:
+            changes = int(((greedy_pol != prev_policy) & (gaps > threshold)).sum())
+        prev_policy = greedy_pol.clone()
+        report("improve" if not exact else "improve64", residual, changes, time.perf_counter() - t0)
+        if residual <= threshold and changes == 0:
+            if exact or cfg.precision == "float32":
+                converged = True
+                break
+            exact = True  # mixed: the float32 iteration converged, refine in float64
+            continue
+        # ---- evaluation sweeps of the greedy policy (its rows only)
+        sweeps = (
+            0
+            if cfg.method == "vi"
+            else (cfg.eval_sweeps if cfg.method == "gpi" else cfg.max_eval_sweeps)
+        )
+        if sweeps == 0:
+            continue
+        rows = _PolicyRows(model, greedy_pol, exact)
+        for _j in range(sweeps):
+            t0 = time.perf_counter()
+            if cfg.gauss_seidel:
+                for k in range(n - 1, -1, -1):
+                    v = torch.addmv(
+                        rows.cost[k],
+                        rows.layers[k],
+                        values[(k + 1) % n].to(rows.dtype),
+                        alpha=gamma,
+                    )
+                    values[k, :s] = v.double()
+                check = torch.addmv(
+                    rows.cost[n - 1], rows.layers[n - 1], values[0].to(rows.dtype), alpha=gamma
+                )
+                eval_res = float((check.double() - values[n - 1, :s]).abs().max())
+                eval_backups += n + 1
+            else:
+                new = torch.stack(
+                    [
+                        torch.addmv(
+                            rows.cost[k],
+                            rows.layers[k],
+                            values[(k + 1) % n].to(rows.dtype),
+                            alpha=gamma,
+                        ).double()
+                        for k in range(n)
+                    ]
+                )
+                eval_res = float((new - values[:, :s]).abs().max())
+                values[:, :s] = new
+                eval_backups += n
+            report("eval", eval_res, 0, time.perf_counter() - t0)
+            if cfg.method == "pi" and eval_res <= cfg.pi_eval_tol:
+                break
+        del rows
+    return SolveResult(
+        values=values,
+        policy=greedy_pol,
+        converged=converged,
+        residual=residual,
+        improvements=improvements,
+        backups=backups,
+        eval_backups=eval_backups,
+        solve_s=time.perf_counter() - start,
+        history=history,
+    )

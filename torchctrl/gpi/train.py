@@ -1,0 +1,444 @@
+"""The GPI pipeline: build the MDP, solve it, checkpoint, export the policy, evaluate it.
+
+:func:`train` is what ``torchctrl gpi`` runs. Monitoring: tqdm bars for the build and the
+sweeps, and TensorBoard under ``logdir/run_name`` (``gpi/bellman_residual``,
+``gpi/eval_residual``, ``gpi/policy_changes``, ``gpi/value_min|max|mean``,
+``gpi/seconds_per_sweep``, ``gpi/build_s``, ``gpi/solve_s``, the configuration as text at
+step 0). The convergence curve is written as ``convergence.png`` in the run directory.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from torchctrl.gpi.checkpoint import check_compatible, load_checkpoint, save_checkpoint
+from torchctrl.gpi.grid import Grid, GridConfig
+from torchctrl.gpi.policy import GpiTabularPolicy
+from torchctrl.gpi.solver import SolverConfig, SolveResult, SweepInfo, bellman_residual, solve
+from torchctrl.gpi.transitions import MDPConfig, TransitionModel, build_transitions
+from torchctrl.scenario import ConfigError, Scenario, load_scenario
+
+__all__ = ["GpiConfig", "train", "make_policy", "plot_convergence", "config_from_file"]
+
+
+@dataclass(frozen=True)
+class GpiConfig:
+    """Everything a ``torchctrl gpi`` run needs (file sections: [grid], [mdp], [solver])."""
+
+    scenario: str = "seed"
+    """Scenario the MDP is built on: a preset name or a .toml/.json scenario file."""
+    grid: GridConfig = field(default_factory=GridConfig)
+    """The state grid and the action set."""
+    mdp: MDPConfig = field(default_factory=MDPConfig)
+    """Transition model and penalties."""
+    solver: SolverConfig = field(default_factory=SolverConfig)
+    """Method, discount, tolerances."""
+    seed: int = 0
+    """Seed of the run: the evaluation uses noise seeds seed … seed + eval_seeds − 1."""
+    device: str = "cpu"
+    """Where the MDP is built and solved ("cpu" or "cuda")."""
+    out: str = "checkpoints/gpi.pt"
+    """The exported TorchScript policy."""
+    checkpoint: str | None = None
+    """Solver checkpoint path (default: ``out`` with the suffix ``.state.pt``)."""
+    resume: str | None = None
+    """Resume from this solver checkpoint (same grid and scenario only)."""
+    logdir: str = "runs"
+    """TensorBoard root; each run writes to logdir/run_name."""
+    run_name: str | None = None
+    """Run directory name (default: gpi-<UTC time>)."""
+    lookahead: bool = True
+    """Exported policy mode: one-step lookahead over interpolated V (True) or nearest cell."""
+    lookahead_margin: float | None = 0.15
+    """Lookahead's collision back-off (m): candidates are charged collision_cost · P(next
+    clearance < this). It is larger than the MDP's margin because the lookahead predicts with
+    the MDP's plant model, which may differ from the deployed plant (exact vs Euler steps
+    differ by up to Δ·v·sin(ωΔ/2) ≈ 0.12 m). None: the MDP's margin if its
+    collision_mode is "next", else no collision term."""
+    lookahead_grid: tuple[int, int] = (9, 9)
+    """Lookahead candidate controls: n_v × n_ω values on linspace over the control bounds."""
+    compare_lookahead: bool = True
+    """Also evaluate the other mode and record both in the metrics."""
+    eval_seeds: int = 100
+    """Noise seeds of the closed-loop evaluation (0 = skip the evaluation)."""
+    eval_scenarios: str = "both"
+    """Scenarios of the closed-loop evaluation ("both" = seed and course2025)."""
+    verify: bool = True
+    """Recompute the final Bellman residual in float64 over all layers."""
+    progress: bool = True
+    """Show tqdm progress bars."""
+
+    def __post_init__(self) -> None:
+        if self.device not in ("cpu", "cuda") and not str(self.device).startswith("cuda:"):
+            raise ConfigError(f"device: must be 'cpu' or 'cuda[:N]', got {self.device!r}")
+        if str(self.device).startswith("cuda") and not torch.cuda.is_available():
+            raise ConfigError(f"device: {self.device!r} requested but CUDA is not available")
+        if not (isinstance(self.eval_seeds, int) and self.eval_seeds >= 0):
+            raise ConfigError(f"eval_seeds: must be an int ≥ 0, got {self.eval_seeds!r}")
+        if not isinstance(self.seed, int):
+            raise ConfigError(f"seed: must be an int, got {self.seed!r}")
+        if not self.out:
+            raise ConfigError("out: must be a path")
+        if self.lookahead_margin is not None and not (
+            math.isfinite(self.lookahead_margin) and self.lookahead_margin >= 0
+        ):
+            raise ConfigError(
+                f"lookahead_margin: must be ≥ 0 or None, got {self.lookahead_margin!r}"
+            )
+        lg = tuple(int(v) for v in self.lookahead_grid)
+        if len(lg) != 2 or min(lg) < 1:
+            raise ConfigError(
+                f"lookahead_grid: needs two integers ≥ 1, got {self.lookahead_grid!r}"
+            )
+        object.__setattr__(self, "lookahead_grid", lg)
+
+    @property
+    def checkpoint_path(self) -> Path:
+        if self.checkpoint:
+            return Path(self.checkpoint)
+        out = Path(self.out)
+        return out.with_name(out.stem + ".state.pt")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            **{
+                f.name: getattr(self, f.name)
+                for f in dataclasses.fields(self)
+                if f.name not in ("grid", "mdp", "solver")
+            },
+            "grid": self.grid.to_dict(),
+            "mdp": self.mdp.to_dict(),
+            "solver": self.solver.to_dict(),
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> GpiConfig:
+        """From a dict like :meth:`to_dict` (e.g. a parsed TOML file); unknown keys fail."""
+        data = dict(data)
+        sections = {"grid": GridConfig, "mdp": MDPConfig, "solver": SolverConfig}
+        kwargs: dict[str, Any] = {}
+        for name, klass in sections.items():
+            if name in data:
+                section = data.pop(name)
+                if not isinstance(section, Mapping):
+                    raise ConfigError(f"{name}: must be a table, got {section!r}")
+                known = {f.name for f in dataclasses.fields(klass)}
+                unknown = sorted(set(section) - known)
+                if unknown:
+                    raise ConfigError(f"{name}: unknown key(s) {unknown}; known: {sorted(known)}")
+                kwargs[name] = klass(
+                    **{k: tuple(v) if isinstance(v, list) else v for k, v in section.items()}
+                )
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(f"config: unknown key(s) {unknown}; known: {sorted(known)}")
+        return cls(**data, **kwargs)
+
+    def replace(self, **changes: Any) -> GpiConfig:
+        return dataclasses.replace(self, **changes)
+
+
+def config_from_file(path: str | Path) -> GpiConfig:
+    """Load a ``.toml`` or ``.json`` GPI configuration file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config: no such file {path}")
+    if path.suffix == ".toml":
+        import tomllib
+
+        data = tomllib.loads(path.read_text())
+    elif path.suffix == ".json":
+        data = json.loads(path.read_text())
+    else:
+        raise ConfigError(f"config: expected a .toml or .json file, got {path.name!r}")
+    return GpiConfig.from_dict(data)
+
+
+def lookahead_candidates(scenario: Scenario, grid: tuple[int, int]) -> torch.Tensor:
+    """[n_v·n_ω, 2] candidate controls on a linspace grid over the control bounds."""
+    v = torch.linspace(*scenario.v_bounds, grid[0], dtype=torch.float64)
+    w = torch.linspace(*scenario.w_bounds, grid[1], dtype=torch.float64)
+    return torch.cartesian_prod(v, w)
+
+
+def make_policy(
+    model: TransitionModel,
+    result: SolveResult,
+    gamma: float,
+    lookahead: bool,
+    lookahead_grid: tuple[int, int] | None = None,
+    lookahead_margin: float | None = None,
+) -> GpiTabularPolicy:
+    """The exportable module for a solved MDP (lookahead candidates: the MDP's actions by default)."""
+    candidates = (
+        None if lookahead_grid is None else lookahead_candidates(model.scenario, lookahead_grid)
+    )
+    cfg = model.config
+    if lookahead_margin is not None:
+        next_collision: tuple[float, float] | None = (cfg.collision_cost, lookahead_margin)
+    elif cfg.collision_mode == "next":
+        next_collision = (cfg.collision_cost, cfg.collision_margin)
+    else:
+        next_collision = None
+    return GpiTabularPolicy(
+        model.scenario,
+        model.grid,
+        result.policy.cpu(),
+        result.values.cpu(),
+        gamma=gamma,
+        lost_value=model.lost_value(gamma),
+        lookahead=lookahead,
+        candidates=candidates,
+        next_collision=next_collision,
+    )
+
+
+def plot_convergence(
+    history: Sequence[SweepInfo | Mapping[str, Any]],
+    path: str | Path,
+    title: str = "GPI convergence",
+) -> Path:
+    """Bellman residual (log scale) against the sweep number, as a PNG at ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [h if isinstance(h, Mapping) else dataclasses.asdict(h) for h in history]
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    styles = {
+        "improve": ("o-", "Bellman residual (improvement, float32)"),
+        "improve64": ("s-", "Bellman residual (improvement, float64)"),
+        "eval": ("x", "policy-evaluation residual"),
+    }
+    floor = 1e-12
+    for kind, (style, label) in styles.items():
+        pts = [(r["index"], max(r["residual"], floor)) for r in rows if r["kind"] == kind]
+        if pts:
+            xs, ys = zip(*pts, strict=True)
+            ax.semilogy(xs, ys, style, label=label)
+    ax.set_xlabel("sweep (backward over all time layers)")
+    ax.set_ylabel("‖TV − V‖∞  (exact 0 drawn at 1e-12)")
+    ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def _markdown_config(config: GpiConfig) -> str:
+    lines = ["| key | value |", "| --- | --- |"]
+
+    def walk(prefix: str, obj: Any) -> None:
+        if isinstance(obj, Mapping):
+            for k, v in obj.items():
+                walk(f"{prefix}.{k}" if prefix else str(k), v)
+        else:
+            lines.append(f"| {prefix} | {obj} |")
+
+    walk("", config.to_dict())
+    return "\n".join(lines)
+
+
+def _closed_loop(policy_module: Any, name: str, config: GpiConfig) -> list[dict[str, Any]]:
+    from torchctrl.evaluate import evaluate_policy, scenarios_from_arg
+
+    seeds = list(range(config.seed, config.seed + config.eval_seeds))
+    records, _ = evaluate_policy(
+        (name, policy_module), scenarios_from_arg(config.eval_scenarios), seeds
+    )
+    return records
+
+
+def _metrics_entry(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for rec in records:
+        out[rec["scenario"]] = {
+            "course": {k: rec["course"][k] for k in ("err_trans", "err_rot")},
+            "aligned": {k: rec["aligned"][k] for k in ("err_trans", "err_rot")},
+            "collisions": {k: rec["collisions"][k] for k in ("steps", "seeds", "seed_rate")},
+            "min_clearance_m": rec["min_clearance_m"],
+            "latency_us": rec.get("latency_us"),
+            "controller_ms_batch": rec["controller_ms"],
+        }
+    return out
+
+
+def train(config: GpiConfig) -> dict[str, Any]:
+    """Build, solve, checkpoint, export and evaluate; returns a JSON-ready summary."""
+    from torch.utils.tensorboard import SummaryWriter
+    from tqdm import tqdm
+
+    from torchctrl.export import load_policy, policy_meta, save_policy, update_policy_metrics
+    from torchctrl.metrics import format_table
+
+    torch.manual_seed(config.seed)
+    scenario: Scenario = load_scenario(config.scenario)
+    grid = Grid(config.grid, scenario)
+    run_name = config.run_name or time.strftime("gpi-%Y%m%d-%H%M%S", time.gmtime())
+    run_dir = Path(config.logdir) / run_name
+    writer = SummaryWriter(str(run_dir))
+    writer.add_text("gpi/config", _markdown_config(config), 0)
+    writer.add_text("gpi/grid", grid.describe(), 0)
+
+    values0 = policy0 = None
+    if config.resume:
+        ckpt = load_checkpoint(config.resume)
+        check_compatible(ckpt, grid, scenario, config.resume)
+        values0, policy0 = ckpt["values"], ckpt["policy"].long()
+
+    bar = tqdm(
+        total=grid.period, desc="build MDP (layers)", disable=not config.progress, leave=False
+    )
+    model = build_transitions(scenario, grid, config.mdp, device=config.device, progress=bar.update)
+    bar.close()
+    writer.add_scalar("gpi/build_s", model.build_s, 0)
+    writer.add_scalar("gpi/nnz", model.nnz, 0)
+
+    sweeps = tqdm(desc="solve (sweeps)", disable=not config.progress, unit="sweep")
+
+    def on_sweep(info: SweepInfo) -> None:
+        step = info.index
+        tag = "gpi/eval_residual" if info.kind == "eval" else "gpi/bellman_residual"
+        writer.add_scalar(tag, info.residual, step)
+        if info.kind != "eval" and info.policy_changes >= 0:
+            writer.add_scalar("gpi/policy_changes", info.policy_changes, step)
+        writer.add_scalar("gpi/value_min", info.v_min, step)
+        writer.add_scalar("gpi/value_max", info.v_max, step)
+        writer.add_scalar("gpi/value_mean", info.v_mean, step)
+        writer.add_scalar("gpi/seconds_per_sweep", info.seconds, step)
+        sweeps.update(1)
+        sweeps.set_postfix(
+            kind=info.kind, residual=f"{info.residual:.2e}", changes=info.policy_changes
+        )
+
+    result = solve(model, config.solver, values=values0, policy=policy0, on_sweep=on_sweep)
+    sweeps.close()
+    writer.add_scalar("gpi/solve_s", result.solve_s, 0)
+    solve_summary: dict[str, Any] = {
+        "converged": result.converged,
+        "bellman_residual": result.residual,
+        "improvements": result.improvements,
+        "backups": result.backups,
+        "eval_backups": result.eval_backups,
+        "build_s": model.build_s,
+        "solve_s": result.solve_s,
+        "nnz": model.nnz,
+        "mdp_bytes": model.nbytes,
+        "resumed_from": config.resume,
+        "history": [dataclasses.asdict(h) for h in result.history],
+    }
+    if config.verify:
+        t0 = time.perf_counter()
+        solve_summary["bellman_residual_float64"] = bellman_residual(
+            model, result.values, config.solver.gamma
+        )
+        solve_summary["verify_s"] = time.perf_counter() - t0
+    save_checkpoint(
+        config.checkpoint_path,
+        values=result.values,
+        policy=result.policy,
+        grid=grid,
+        scenario=scenario,
+        config=config.to_dict(),
+        solve=solve_summary,
+    )
+    png = plot_convergence(
+        result.history, run_dir / "convergence.png", title=f"GPI convergence, {grid.describe()}"
+    )
+
+    gamma = config.solver.gamma
+    training = {
+        "config": config.to_dict(),
+        "grid": {
+            "shape": list(grid.shape),
+            "period": grid.period,
+            "actions": grid.n_actions,
+            "fingerprint": grid.fingerprint(),
+        },
+        "mode": "lookahead" if config.lookahead else "nearest",
+        "lookahead_candidates": list(config.lookahead_grid) if config.lookahead else None,
+        "lookahead_margin": config.lookahead_margin if config.lookahead else None,
+        "solve": {k: v for k, v in solve_summary.items() if k != "history"},
+    }
+    module = make_policy(
+        model, result, gamma, config.lookahead, config.lookahead_grid, config.lookahead_margin
+    )
+    other_module = (
+        make_policy(
+            model,
+            result,
+            gamma,
+            not config.lookahead,
+            config.lookahead_grid,
+            config.lookahead_margin,
+        )
+        if config.compare_lookahead
+        else None
+    )
+    meta = policy_meta("gpi-tabular", scenario, training, {})
+    save_policy(module, config.out, meta)
+    summary: dict[str, Any] = {
+        "out": config.out,
+        "checkpoint": str(config.checkpoint_path),
+        "run_dir": str(run_dir),
+        "convergence_png": str(png),
+        "solve": training["solve"],
+        "grid": training["grid"],
+        "mode": training["mode"],
+    }
+    del model  # free the MDP before the closed-loop evaluation
+    if config.eval_seeds > 0:
+        loaded = load_policy(config.out)
+        mode = training["mode"]
+        records = _closed_loop(loaded.module, f"gpi-{mode}", config)
+        metrics: dict[str, Any] = {
+            "evaluated_with": "torchctrl.evaluate.evaluate_policy (batched kinematic simulator)",
+            "seeds": [config.seed, config.seed + config.eval_seeds - 1],
+            "metrics_note": "course: x_{k+1} vs r_k (report Table I); aligned: x_k vs r_k",
+            mode: _metrics_entry(records),
+        }
+        all_records = list(records)
+        if other_module is not None:
+            other = not config.lookahead
+            other_name = "lookahead" if other else "nearest"
+            scripted = torch.jit.freeze(torch.jit.script(other_module).eval())
+            other_records = _closed_loop(scripted, f"gpi-{other_name}", config)
+            metrics[other_name] = _metrics_entry(other_records)
+            all_records += other_records
+        update_policy_metrics(config.out, metrics)
+        for rec in all_records:
+            writer.add_scalar(
+                f"eval/{rec['policy']}/{rec['scenario']}/course_err_trans",
+                rec["course"]["err_trans"]["mean"],
+                0,
+            )
+            writer.add_scalar(
+                f"eval/{rec['policy']}/{rec['scenario']}/course_err_rot",
+                rec["course"]["err_rot"]["mean"],
+                0,
+            )
+            writer.add_scalar(
+                f"eval/{rec['policy']}/{rec['scenario']}/collision_rate",
+                rec["collisions"]["seed_rate"],
+                0,
+            )
+        summary["metrics"] = metrics
+        summary["table"] = format_table(all_records)
+    writer.flush()
+    writer.close()
+    return summary
