@@ -11,14 +11,15 @@ One control step (:meth:`MujocoRobot.step`):
 1. the command (v, ω) is clamped to the scenario bounds and converted to wheel speeds
    ω_L,R = (v ∓ ω·b/2)/r, which the wheel velocity servos track;
 2. MuJoCo integrates Δ / timestep substeps (Δ = 0.5 s, timestep 2 ms: 250 substeps);
-   after every substep the contacts are scanned and a contact between the chassis and any
-   obstacle geom latches the step's collision flag;
+   after every substep the contact sensor ``chassis_obstacles`` is read, and a penetrating
+   contact between the chassis and any obstacle geom latches the step's collision flag;
 3. the disturbance w_k = (wx, wy, wθ) is applied to the base pose: the position moves by
    (wx, wy) and the base rotates by wθ about the world z axis (its world-frame linear
    velocity is rotated with it, so the robot keeps rolling along its wheels). This is the
    kinematic simulator's additive motion noise x_{k+1} = f(x_k, u_k) + w_k applied once per
    control period, and with w_k from :func:`torchctrl.sim.draw_noise` two policies run on the
-   same seed see the same disturbances.
+   same seed see the same disturbances. A disturbance that moves the chassis into an
+   obstacle is left to MuJoCo's contact forces, which push it back out.
 
 The state is (x, y, θ) of the base origin (the axle midpoint); θ is the yaw, unwrapped over
 time (continuous, like the kinematic plant's θ).
@@ -27,8 +28,8 @@ time (continuous, like the kinematic plant's θ).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import mujoco
 import numpy as np
@@ -98,6 +99,10 @@ class MujocoRobot:
         )
         self._is_obstacle = np.zeros(m.ngeom, dtype=bool)
         self._is_obstacle[self._obstacles] = True
+        # Contact sensor (found, deepest dist) of chassis–obstacle contacts; -1: no obstacles.
+        self._hit_adr = (
+            int(m.sensor_adr[m.sensor("chassis_obstacles").id]) if len(self._obstacles) else -1
+        )
         try:
             marker = m.body("reference_marker")
             self._mocap = int(m.body_mocapid[marker.id])
@@ -111,7 +116,7 @@ class MujocoRobot:
         """Axle height of the settled robot, m: the radius the wheels roll on."""
         self.reset()
 
-    def clone(self) -> "MujocoRobot":
+    def clone(self) -> MujocoRobot:
         """Another robot with its own MjData sharing this compiled model."""
         return MujocoRobot(self.scenario, self.robot, model=self.model)
 
@@ -123,8 +128,18 @@ class MujocoRobot:
         a = self._qpos_base
         return np.array([q[a], q[a + 1], self._theta])
 
+    @property
+    def tilt(self) -> float:
+        """Angle between the base's z axis and the world's z axis, radians (0: upright)."""
+        w, x, y, _ = (float(v) for v in self.data.qpos[self._qpos_base + 3 : self._qpos_base + 7])
+        return math.acos(max(-1.0, min(1.0, 1.0 - 2.0 * (x * x + y * y))))
+
     def chassis_obstacle_contacts(self) -> float | None:
-        """Deepest current chassis–obstacle penetration (m ≥ 0), or None without contact."""
+        """Deepest current chassis–obstacle penetration (m ≥ 0), or None without contact.
+
+        Scans ``data.contact``; :meth:`step` reads the same from the contact sensor
+        ``chassis_obstacles`` (cheaper), and a test checks that the two agree.
+        """
         d = self.data
         n = d.ncon
         if n == 0:
@@ -194,13 +209,17 @@ class MujocoRobot:
         self._theta += delta - 2.0 * math.pi * math.floor((delta + math.pi) / (2.0 * math.pi))
 
     def step(
-        self, control: Sequence[float], noise: Sequence[float] | None = None
+        self,
+        control: Sequence[float],
+        noise: Sequence[float] | None = None,
+        on_substep: Callable[[int], None] | None = None,
     ) -> tuple[np.ndarray, StepInfo]:
         """Hold (v, ω) for one control period Δ, then apply the pose disturbance w.
 
         Args:
             control: (v, ω), clamped to the scenario's bounds.
             noise: (wx, wy, wθ) added to the base pose after the period, or None.
+            on_substep: called with the substep index after each MuJoCo step (rendering).
 
         Returns:
             The new state (x, y, θ) and a :class:`StepInfo`.
@@ -212,14 +231,17 @@ class MujocoRobot:
         d.ctrl[self._act_right] = right
         contact = False
         depth = 0.0
-        check = self.chassis_obstacle_contacts
         step = mujoco.mj_step
-        for _ in range(self.substeps):
+        hit = self._hit_adr
+        sensordata = d.sensordata
+        for i in range(self.substeps):
             step(m, d)
-            pen = check()
-            if pen is not None:
+            # Latch: any substep with a penetrating chassis–obstacle contact marks the step.
+            if hit >= 0 and sensordata[hit] > 0 and sensordata[hit + 1] < 0:
                 contact = True
-                depth = max(depth, pen)
+                depth = max(depth, -float(sensordata[hit + 1]))
+            if on_substep is not None:
+                on_substep(i)
         self._yaw_update()
         if noise is not None:
             self.perturb(noise)

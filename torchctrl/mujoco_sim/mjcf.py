@@ -7,15 +7,18 @@ The model (:func:`build_mjcf`) holds, in world coordinates (metres, z up):
   wheel-centre height. Its pose (x, y, yaw) is the unicycle state (x, y, θ). It carries
   - ``chassis``: a vertical cylinder of radius ``scenario.robot_radius`` (the robot disc of
     the geometric collision check), raised ``chassis_clearance`` above the floor, colliding
-    only with the obstacles (collision bit 2);
+    with the obstacles (collision bit 2) and with the floor (bit 1: its rim stops the body
+    from pitching about the axle more than a few degrees, e.g. when it pushes an obstacle);
   - ``wheel_left`` / ``wheel_right``: two driven wheels of radius ``wheel_radius`` on hinge
     joints about the body y axis, at y = ±``wheel_separation``/2, each with a velocity
     actuator (force = kv·(ω_cmd − ω_wheel), torque limited to give at most
     ``max_acceleration``); they touch only the floor (bit 1) with friction ``wheel_friction``;
   - ``caster``: a frictionless sphere (condim 1) at x = −``caster_offset`` that carries the
     rest of the weight; the ballast puts the centre of mass between it and the axle;
-* one vertical cylinder per obstacle (geom ``obstacle_<i>``) of the obstacle's radius at its
-  position (bit 2).
+* one vertical cylinder per obstacle (geom ``obstacle_<i>``, all in the static body
+  ``obstacles``) of the obstacle's radius at its position (bit 2);
+* a contact sensor ``chassis_obstacles`` (data ``found dist``, reduced to the deepest
+  contact) between the chassis and the obstacles, read after every substep.
 
 Wheel speeds follow from (v, ω) by the differential-drive kinematics
 ω_R = (v + ω·b/2)/r, ω_L = (v − ω·b/2)/r (b: wheel separation, r: wheel radius), see
@@ -130,7 +133,9 @@ class RobotConfig:
         """Fail unless the wheels and the caster fit inside the robot disc and Δ divides."""
         radius = scenario.robot_radius
         _require(radius > 0, "robot_radius", "the MuJoCo robot needs a robot_radius > 0")
-        wheel_reach = math.hypot(self.wheel_separation / 2 + self.wheel_width / 2, self.wheel_radius)
+        wheel_reach = math.hypot(
+            self.wheel_separation / 2 + self.wheel_width / 2, self.wheel_radius
+        )
         _require(
             self.wheel_separation / 2 + self.wheel_width / 2 < radius,
             "robot.wheel_separation",
@@ -231,7 +236,7 @@ def build_mjcf(scenario: Scenario, robot: RobotConfig | None = None, markers: bo
         f'<mujoco model="torchctrl_diffdrive_{scenario.name}">',
         '  <compiler angle="radian" autolimits="true"/>',
         f'  <option timestep="{_f(robot.timestep)}" integrator="implicitfast" gravity="0 0 -9.81"/>',
-        '  <visual><global offwidth="1280" offheight="1280"/><quality shadowsize="2048"/></visual>',
+        '  <visual><global offwidth="1280" offheight="1280"/><quality shadowsize="2048" numslices="24" numstacks="8"/></visual>',
         "  <asset>",
         '    <texture name="grid" type="2d" builtin="checker" width="512" height="512" '
         'rgb1="0.82 0.82 0.80" rgb2="0.74 0.74 0.72"/>',
@@ -245,16 +250,19 @@ def build_mjcf(scenario: Scenario, robot: RobotConfig | None = None, markers: bo
         f'    <geom name="floor" type="plane" size="{_f(extent)} {_f(extent)} 0.1" '
         'material="grid" contype="1" conaffinity="1" condim="1"/>',
     ]
+    # The obstacles live in one static body, so that one contact sensor sees all of them.
+    lines.append('    <body name="obstacles">')
     for i, obs in enumerate(scenario.obstacles):
         lines.append(
-            f'    <geom name="obstacle_{i}" type="cylinder" size="{_f(obs.radius)} '
+            f'      <geom name="obstacle_{i}" type="cylinder" size="{_f(obs.radius)} '
             f'{_f(robot.obstacle_height / 2)}" pos="{_vec(obs.x, obs.y, robot.obstacle_height / 2)}" '
-            'rgba="0.45 0.45 0.5 1" contype="2" conaffinity="2"/>'
+            'rgba="0.45 0.45 0.5 1" contype="2" conaffinity="2" solref="0.01 1"/>'
         )
+    lines.append("    </body>")
     if markers:
         for k, (rx, ry, _) in enumerate(scenario.reference_table()):
             lines.append(
-                f'    <site name="ref_{k}" type="sphere" size="0.025" pos="{_vec(rx, ry, 0.005)}" '
+                f'    <site name="ref_{k}" type="box" size="0.022 0.022 0.002" pos="{_vec(rx, ry, 0.005)}" '
                 'rgba="0.1 0.1 0.1 0.6"/>'
             )
     lines += [
@@ -263,7 +271,7 @@ def build_mjcf(scenario: Scenario, robot: RobotConfig | None = None, markers: bo
         f'      <inertial pos="{_vec(-robot.com_offset, 0.0, com_z)}" mass="{_f(m)}" '
         f'diaginertia="{_vec(ixx, ixx, izz)}"/>',
         f'      <geom name="chassis" type="cylinder" size="{_f(radius)} {_f(robot.chassis_height / 2)}" '
-        f'pos="{_vec(0.0, 0.0, chassis_z)}" rgba="0.15 0.35 0.75 0.9" contype="2" conaffinity="2" '
+        f'pos="{_vec(0.0, 0.0, chassis_z)}" rgba="0.15 0.35 0.75 0.9" contype="3" conaffinity="3" '
         'mass="0"/>',
         f'      <site name="heading" type="box" size="{_vec(radius * 0.45, 0.02, 0.01)}" '
         f'pos="{_vec(radius * 0.45, 0.0, chassis_z + robot.chassis_height / 2)}" rgba="1 0.85 0.1 1"/>',
@@ -290,7 +298,16 @@ def build_mjcf(scenario: Scenario, robot: RobotConfig | None = None, markers: bo
             '      <geom name="reference_marker" type="sphere" size="0.06" rgba="0.9 0.2 0.2 0.8"/>',
             "    </body>",
         ]
-    lines += ["  </worldbody>", "  <actuator>"]
+    lines += ["  </worldbody>"]
+    if scenario.obstacles:
+        # Chassis–obstacle contacts: how many, and the deepest (most negative distance).
+        lines += [
+            "  <sensor>",
+            '    <contact name="chassis_obstacles" geom1="chassis" body2="obstacles" '
+            'data="found dist" reduce="mindist" num="1"/>',
+            "  </sensor>",
+        ]
+    lines += ["  <actuator>"]
     for side in ("left", "right"):
         lines.append(
             f'    <velocity name="wheel_{side}" joint="wheel_{side}" kv="{_f(robot.actuator_kv)}" '

@@ -1,0 +1,243 @@
+"""Offscreen rendering of a MuJoCo episode to a GIF (Pillow) or an MP4 (imageio-ffmpeg).
+
+Headless machines need an offscreen OpenGL back-end, chosen by the environment variable
+``MUJOCO_GL`` **before** ``mujoco`` is first imported in the process: ``egl`` (Debian packages
+``libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0``; Mesa's software rasteriser works without a
+GPU) or ``osmesa`` (``libosmesa6``). ``torchctrl mujoco --video`` sets ``MUJOCO_GL=egl`` when
+it is unset. :func:`gl_backend` names what the current process uses.
+
+GIFs are written with Pillow (a dependency of matplotlib); MP4 needs the ``imageio-ffmpeg``
+package (it ships an ffmpeg binary) and fails with a clear message without it.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from torchctrl.mujoco_sim.env import MujocoRobot
+from torchctrl.mujoco_sim.mjcf import RobotConfig
+from torchctrl.scenario import ConfigError, Scenario
+from torchctrl.sim import Policy, draw_noise
+
+__all__ = [
+    "RenderError",
+    "VideoConfig",
+    "gl_backend",
+    "FrameRenderer",
+    "render_episode",
+    "write_video",
+]
+
+
+class RenderError(RuntimeError):
+    """Offscreen rendering is not available, or a video cannot be written."""
+
+
+def gl_backend() -> str:
+    """The OpenGL back-end MuJoCo uses in this process (``MUJOCO_GL`` at import time)."""
+    return os.environ.get("MUJOCO_GL", "") or "glfw (default; needs a display)"
+
+
+@dataclass(frozen=True)
+class VideoConfig:
+    """How to film an episode."""
+
+    width: int = 400
+    """Frame width in pixels."""
+    height: int = 400
+    """Frame height in pixels."""
+    frames_per_step: int = 2
+    """Frames per control period Δ (spread evenly over its substeps)."""
+    fps: float = 16.0
+    """Playback frames per second (with Δ = 0.5 s and 2 frames per step: 4× real time)."""
+    max_steps: int | None = None
+    """Film only the first this many control steps (None: the whole episode)."""
+
+    def __post_init__(self) -> None:
+        for name in ("width", "height", "frames_per_step"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ConfigError(f"video.{name}: must be a positive integer, got {value!r}")
+        if not (self.width <= 1280 and self.height <= 1280):
+            raise ConfigError(
+                f"video.width/height: at most 1280 (the model's offscreen buffer), got "
+                f"{self.width}×{self.height}"
+            )
+        if not (math.isfinite(self.fps) and self.fps > 0):
+            raise ConfigError(f"video.fps: must be > 0, got {self.fps!r}")
+        if self.max_steps is not None and not (
+            isinstance(self.max_steps, int) and self.max_steps >= 1
+        ):
+            raise ConfigError(
+                f"video.max_steps: must be a positive integer, got {self.max_steps!r}"
+            )
+
+
+class FrameRenderer:
+    """Renders RGB frames [H, W, 3] uint8 of a robot's model from a fixed overview camera."""
+
+    def __init__(self, robot: MujocoRobot, width: int = 480, height: int = 480) -> None:
+        try:
+            self._renderer = mujoco.Renderer(robot.model, height=height, width=width)
+        except Exception as exc:  # the GL back-ends raise various types
+            raise RenderError(
+                f"offscreen rendering is not available with MUJOCO_GL={gl_backend()!r}: {exc}. "
+                "Install Debian's libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 (EGL) or "
+                "libosmesa6 (OSMesa) and set MUJOCO_GL=egl or osmesa before Python starts."
+            ) from exc
+        self._camera = mujoco.MjvCamera()
+        self._camera.type = mujoco.mjtCamera.mjCAMERA_FREE
+        scenario = robot.scenario
+        pts = np.vstack(
+            [scenario.reference_table()[:, :2], np.array(scenario.initial_state[:2])[None]]
+            + [np.array([[o.x, o.y]]) for o in scenario.obstacles]
+        )
+        center = (pts.min(axis=0) + pts.max(axis=0)) / 2
+        span = float(np.max(pts.max(axis=0) - pts.min(axis=0))) + 1.5
+        self._camera.lookat[:] = (center[0], center[1], 0.0)
+        self._camera.distance = span * 1.55
+        self._camera.elevation = -72.0
+        self._camera.azimuth = 90.0
+        self.robot = robot
+        # Shadows and reflections cost most of a software-rendered frame and show little here.
+        flags = self._renderer.scene.flags
+        flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+
+    def render(self, label: str | None = None) -> np.ndarray:
+        """One frame of the robot's current state; ``label`` is drawn in the top-left corner."""
+        self._renderer.update_scene(self.robot.data, camera=self._camera)
+        frame = np.array(self._renderer.render(), copy=True)
+        if label:
+            from PIL import Image, ImageDraw
+
+            img = Image.fromarray(frame)
+            ImageDraw.Draw(img).text((8, 6), label, fill=(0, 0, 0))
+            frame = np.asarray(img)
+        return frame
+
+    def close(self) -> None:
+        self._renderer.close()
+
+    def __enter__(self) -> FrameRenderer:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def render_episode(
+    scenario: Scenario,
+    policy: Policy,
+    seed: int,
+    robot: RobotConfig | None = None,
+    video: VideoConfig | None = None,
+    name: str = "",
+) -> list[np.ndarray]:
+    """Run one seed's episode in MuJoCo (as :func:`simulate_mujoco` does) and film it.
+
+    The closed loop is the same as the evaluator's for that seed (same reset, same held
+    controls, same disturbances), so the film shows the run that was scored.
+
+    Returns the frames, each [H, W, 3] uint8.
+    """
+    import torch
+
+    video = video or VideoConfig()
+    bot = MujocoRobot(scenario, robot)
+    bot.reset()
+    steps = scenario.episode_steps
+    if video.max_steps is not None:
+        steps = min(steps, video.max_steps)
+    noise = draw_noise(scenario, seed, scenario.episode_steps).numpy()
+    every = max(1, bot.substeps // video.frames_per_step)
+    frames: list[np.ndarray] = []
+    contact_so_far = 0
+    with FrameRenderer(bot, video.width, video.height) as cam:
+        frames.append(cam.render(f"{name} seed {seed}  k=0  t=0.0 s"))
+        with torch.no_grad():
+            for k in range(steps):
+                state = torch.tensor(bot.state[None], dtype=torch.float32)
+                u = torch.as_tensor(policy(state, torch.tensor([k], dtype=torch.int64)))
+                u_np = u.to(torch.float64).numpy()[0]
+                label = (
+                    f"{name} seed {seed}  k={k}  t={k * scenario.dt:.1f} s  "
+                    f"v={u_np[0]:.2f} w={u_np[1]:+.2f}  contact steps {contact_so_far}"
+                )
+
+                def shoot(i: int, label: str = label) -> None:
+                    if (i + 1) % every == 0 and (i + 1) < bot.substeps:
+                        frames.append(cam.render(label))
+
+                _, info = bot.step(u_np, noise[k], on_substep=shoot)
+                contact_so_far += int(info.contact)
+                frames.append(cam.render(label))
+    return frames
+
+
+def write_video(frames: Sequence[np.ndarray], path: str | Path, fps: float = 16.0) -> Path:
+    """Write frames to ``.gif`` (Pillow) or ``.mp4`` (imageio-ffmpeg), atomically.
+
+    Raises:
+        RenderError: unknown suffix, no frames, or ``.mp4`` without imageio-ffmpeg.
+    """
+    from torchctrl.io import atomic_write
+
+    path = Path(path)
+    if not frames:
+        raise RenderError("video: no frames to write")
+    suffix = path.suffix.lower()
+    if suffix == ".gif":
+        from PIL import Image
+
+        images = [Image.fromarray(np.asarray(f)) for f in frames]
+        duration = int(round(1000.0 / fps))
+
+        def write_gif(tmp: Path) -> None:
+            images[0].save(
+                tmp,
+                format="GIF",
+                save_all=True,
+                append_images=images[1:],
+                duration=duration,
+                loop=0,
+            )
+
+        atomic_write(path, write_gif)
+    elif suffix == ".mp4":
+        try:
+            import imageio_ffmpeg
+        except ImportError as exc:
+            raise RenderError(
+                "video: writing .mp4 needs the imageio-ffmpeg package (pip install "
+                "imageio-ffmpeg); or ask for a .gif, which needs only Pillow"
+            ) from exc
+        height, width = np.asarray(frames[0]).shape[:2]
+
+        def write_mp4(tmp: Path) -> None:
+            writer = imageio_ffmpeg.write_frames(
+                str(tmp),
+                (width, height),
+                fps=fps,
+                codec="libx264",
+                pix_fmt_out="yuv420p",
+                macro_block_size=16,
+                output_params=["-f", "mp4"],
+            )
+            writer.send(None)
+            for f in frames:
+                writer.send(np.ascontiguousarray(f))
+            writer.close()
+
+        atomic_write(path, write_mp4)
+    else:
+        raise RenderError(f"video: {path.name!r} must end in .gif or .mp4")
+    return path
