@@ -1,0 +1,285 @@
+"""Labelled states for distillation: CEC demonstrations and DAgger rollouts.
+
+A :class:`LabelledStates` holds n samples (world state x, step k, the CEC's control u) and the
+episode each came from (so that the validation split is by episode, not by sample: samples of
+one episode are strongly correlated). Two sources:
+
+* CEC demonstration files of :mod:`torchctrl.cec.demos` (``torchctrl demos``; random phase,
+  perturbed initial states, DART noise on the executed controls; the label is the CEC's own
+  control): :func:`load_demonstrations`, or :func:`collect_demonstrations` to generate them.
+* :func:`collect_dagger`: the MLP (or, per step with probability β, the CEC) drives the
+  simulator; a CEC running alongside (one warm-started controller per rollout, solving at every
+  state the MLP visits) labels each state.
+
+Only labels from converged NLP solves (status ``ok``/``ok_fallback_solver``) are kept; the
+counts of dropped ones are returned.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from torchctrl.cec import CECConfig, CECPolicy
+from torchctrl.cec.demos import CECDemos, DemoConfig, generate_demos, load_demos
+from torchctrl.io import atomic_write
+from torchctrl.scenario import Scenario
+from torchctrl.sim import Policy, Rollout, simulate
+
+__all__ = [
+    "LabelledStates",
+    "from_cec_demos",
+    "load_demonstrations",
+    "collect_demonstrations",
+    "collect_dagger",
+    "DATASET_FORMAT",
+]
+
+DATASET_FORMAT = "torchctrl-distill-states/1"
+"""Format tag of :meth:`LabelledStates.save` files."""
+
+_GOOD = ("ok", "ok_fallback_solver")
+
+
+@dataclass
+class LabelledStates:
+    """n labelled samples. Tensors: ``states`` [n, 3] float32 world (x, y, θ), ``k`` [n] int64,
+    ``controls`` [n, 2] float32 CEC (v, ω), ``episode`` [n] int64 (a unique id per rollout)."""
+
+    states: torch.Tensor
+    k: torch.Tensor
+    controls: torch.Tensor
+    episode: torch.Tensor
+    info: dict[str, Any] = field(default_factory=dict)
+    """Where the samples came from (sources, seeds, dropped labels)."""
+
+    def __post_init__(self) -> None:
+        n = self.states.shape[0]
+        if self.states.shape != (n, 3) or self.controls.shape != (n, 2):
+            raise ValueError(
+                f"states/controls: expected [n, 3]/[n, 2], got {tuple(self.states.shape)}/"
+                f"{tuple(self.controls.shape)}"
+            )
+        if self.k.shape != (n,) or self.episode.shape != (n,):
+            raise ValueError("k/episode: expected [n] matching states")
+        self.states = self.states.to(torch.float32)
+        self.controls = self.controls.to(torch.float32)
+        self.k = self.k.to(torch.int64)
+        self.episode = self.episode.to(torch.int64)
+        if not (torch.isfinite(self.states).all() and torch.isfinite(self.controls).all()):
+            raise ValueError("states/controls: contain NaN or infinite values")
+
+    def __len__(self) -> int:
+        return int(self.states.shape[0])
+
+    @property
+    def n_episodes(self) -> int:
+        return int(torch.unique(self.episode).numel())
+
+    @staticmethod
+    def empty() -> LabelledStates:
+        return LabelledStates(
+            torch.empty(0, 3),
+            torch.empty(0, dtype=torch.int64),
+            torch.empty(0, 2),
+            torch.empty(0, dtype=torch.int64),
+        )
+
+    def concat(self, other: LabelledStates) -> LabelledStates:
+        """Aggregate (DAgger's D ← D ∪ D_i); episode ids of ``other`` are offset to stay
+        unique."""
+        offset = int(self.episode.max()) + 1 if len(self) else 0
+        info = {"parts": _parts(self.info) + _parts(other.info)}
+        return LabelledStates(
+            torch.cat([self.states, other.states]),
+            torch.cat([self.k, other.k]),
+            torch.cat([self.controls, other.controls]),
+            torch.cat([self.episode, other.episode - _min_or_zero(other.episode) + offset]),
+            info,
+        )
+
+    def save(self, path: str | Path) -> None:
+        """Write a ``.pt`` file (``torch.save`` of plain tensors + info), atomically."""
+        payload = {
+            "format": DATASET_FORMAT,
+            "states": self.states,
+            "k": self.k,
+            "controls": self.controls,
+            "episode": self.episode,
+            "info": self.info,
+        }
+        atomic_write(path, lambda tmp: torch.save(payload, str(tmp)))
+
+    @staticmethod
+    def load(path: str | Path) -> LabelledStates:
+        """Read a file written by :meth:`save`."""
+        payload = torch.load(str(path), map_location="cpu", weights_only=True)
+        if not isinstance(payload, dict) or payload.get("format") != DATASET_FORMAT:
+            raise ValueError(f"{path}: not a {DATASET_FORMAT} file")
+        return LabelledStates(
+            payload["states"],
+            payload["k"],
+            payload["controls"],
+            payload["episode"],
+            payload.get("info", {}),
+        )
+
+
+def _min_or_zero(values: torch.Tensor) -> int:
+    return int(values.min()) if values.numel() else 0
+
+
+def _parts(info: dict[str, Any]) -> list[dict[str, Any]]:
+    if "parts" in info:
+        return list(info["parts"])
+    return [info] if info else []
+
+
+def _from_rollout(
+    rollout: Rollout,
+    labels: torch.Tensor,
+    statuses: Sequence[Sequence[str]],
+    first_episode: int,
+) -> tuple[LabelledStates, Counter[str]]:
+    """Samples (x_k, k, label_k) of every row; drops labels whose status is not converged."""
+    batch, steps = labels.shape[:2]
+    status = np.array([list(row) for row in statuses])  # [B, T]
+    keep = torch.from_numpy(np.isin(status, _GOOD))
+    counts: Counter[str] = Counter(status.ravel().tolist())
+    k = torch.arange(steps).expand(batch, steps)
+    episode = (first_episode + torch.arange(batch))[:, None].expand(batch, steps)
+    data = LabelledStates(
+        rollout.states[:, :-1][keep].to(torch.float32),
+        k[keep],
+        labels[keep].to(torch.float32),
+        episode[keep],
+    )
+    return data, counts
+
+
+def from_cec_demos(demos: CECDemos, first_episode: int = 0) -> LabelledStates:
+    """Samples of a :class:`torchctrl.cec.demos.CECDemos` (converged labels only; the label
+    is the CEC's own control ``u``, not the DART-perturbed executed one)."""
+    keep = demos.optimal_mask()
+    episode = demos.tensors["episode"].to(torch.int64)[keep]
+    return LabelledStates(
+        demos.tensors["state"][keep].to(torch.float32),
+        demos.tensors["k"][keep].to(torch.int64),
+        demos.tensors["u"][keep].to(torch.float32),
+        episode - _min_or_zero(episode) + first_episode,
+        {
+            "source": "cec_demos",
+            "scenario": demos.scenario.name,
+            "samples": len(demos),
+            "dropped_not_converged": int((~keep).sum()),
+            "config": demos.config,
+        },
+    )
+
+
+def load_demonstrations(paths: Sequence[str | Path]) -> tuple[LabelledStates, list[Scenario]]:
+    """Read CEC demonstration files (``torchctrl demos``); returns the aggregated samples and
+    the scenario of each file."""
+    out = LabelledStates.empty()
+    scenarios = []
+    for path in paths:
+        demos = load_demos(path)
+        scenarios.append(demos.scenario)
+        part = from_cec_demos(demos)
+        part.info["path"] = str(path)
+        out = out.concat(part) if len(out) else part
+    return out, scenarios
+
+
+def collect_demonstrations(
+    scenarios: Sequence[Scenario],
+    episodes: int,
+    steps: int,
+    seed: int,
+    workers: int = 2,
+    cec_config: CECConfig | None = None,
+    progress: bool = True,
+) -> LabelledStates:
+    """CEC demonstrations in every scenario's plant via
+    :func:`torchctrl.cec.demos.generate_demos` (scenario i with seed ``seed + i``)."""
+    out = LabelledStates.empty()
+    for i, scenario in enumerate(scenarios):
+        cfg = DemoConfig(
+            scenario=scenario.name,
+            episodes=episodes,
+            steps=steps,
+            seed=seed + i,
+            workers=workers,
+            cec=cec_config or CECConfig(),
+        )
+        part = from_cec_demos(generate_demos(cfg, scenario=scenario, progress=progress))
+        out = out.concat(part) if len(out) else part
+    return out
+
+
+class _DAggerDriver:
+    """Simulator policy: applies the learner's control (the CEC's with probability β) and
+    records the CEC's label at every visited state."""
+
+    def __init__(self, learner: Policy, cec: CECPolicy, beta: float, seed: int) -> None:
+        self.learner = learner
+        self.cec = cec
+        self.beta = beta
+        self.gen = torch.Generator().manual_seed(seed)
+        self.labels: list[torch.Tensor] = []
+
+    def __call__(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        label = self.cec(state, k)
+        self.labels.append(label)
+        if self.beta >= 1.0:
+            return label
+        u = self.learner(state, k)
+        if self.beta > 0.0:
+            use_cec = torch.rand(state.shape[0], generator=self.gen) < self.beta
+            u = torch.where(use_cec[:, None], label, u)
+        return u
+
+
+def collect_dagger(
+    scenarios: Sequence[Scenario],
+    learner: Policy,
+    seeds: Sequence[int],
+    beta: float = 0.0,
+    cec_config: CECConfig | None = None,
+    first_episode: int = 0,
+    progress: bool = True,
+) -> tuple[LabelledStates, list[Rollout]]:
+    """One DAgger round: the learner drives each scenario for ``seeds``; the CEC labels.
+
+    ``learner`` is ``u[B, 2] = learner(state[B, 3], k[B])``. Returns (samples, rollouts).
+    """
+    out = LabelledStates.empty()
+    counts: Counter[str] = Counter()
+    rollouts = []
+    episode = first_episode
+    for i, scenario in enumerate(tqdm(scenarios, desc="DAgger rollouts", disable=not progress)):
+        cec = CECPolicy(scenario, cec_config, record=True)
+        driver = _DAggerDriver(learner, cec, beta, seed=int(seeds[0]) * 31 + i)
+        rollout = simulate(scenario, driver, seeds)
+        labels = torch.stack(driver.labels, dim=1)  # [B, T, 2]
+        statuses = [[s.status for s in row] for row in cec.solutions]
+        part, c = _from_rollout(rollout, labels, statuses, episode)
+        episode += len(seeds)
+        counts.update(c)
+        out = out.concat(part) if len(out) else part
+        rollouts.append(rollout)
+    out.info = {
+        "source": "dagger",
+        "scenarios": [s.name for s in scenarios],
+        "seeds": list(seeds),
+        "beta": beta,
+        "status_counts": dict(counts),
+    }
+    return out, rollouts

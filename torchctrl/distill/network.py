@@ -1,0 +1,321 @@
+"""The distilled policy: a small MLP on robot-frame scene features, squashed into the bounds.
+
+    z = (φ(x, k) − μ) / σ, clamped to ±c         (φ: :class:`SceneFeatures`, μ, σ buffers)
+    y = MLP(z)                                    (Linear–act–…–Linear, 2 outputs)
+    u = u_mid + u_half · tanh(y)                  (u_mid, u_half buffers: the bounds' centre
+                                                   and half-width, so u is always legal)
+
+:class:`MLPPolicy` is a :class:`~torchctrl.policies.base.TrackingPolicy` (``kind: "mlp"``):
+``forward(state[B, 3] float32, k[B] int64)`` validates its inputs (NaN rejected with a clear
+error), computes ``act`` and clamps. :class:`UncheckedMLP` is the same computation without the
+validation, for ``torch.export`` (data-dependent checks do not export). Files:
+:func:`export_mlp` writes the TorchScript policy (``mlp.pt``, via
+:func:`torchctrl.export.save_policy`, frozen) and the ``torch.export`` program (``mlp.pt2``).
+No ``from __future__ import annotations`` here: the module is compiled with TorchScript.
+"""
+
+import copy
+import io
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from torchctrl.distill.config import NetworkConfig
+from torchctrl.distill.features import SceneFeatures
+from torchctrl.export import policy_meta, save_policy
+from torchctrl.io import atomic_write_bytes
+from torchctrl.policies.base import TrackingPolicy
+from torchctrl.scenario import Scenario
+
+__all__ = [
+    "MLPPolicy",
+    "FusedMLPPolicy",
+    "UncheckedMLP",
+    "deployable",
+    "export_pt2",
+    "export_mlp",
+    "load_pt2",
+    "PT2_SIGNATURE",
+]
+
+KIND = "mlp"
+
+PT2_SIGNATURE = (
+    "u[B, 2] float32 = program(state[B, 3] float32, k[B] int64), B ≥ 1 dynamic; the "
+    "inputs are NOT validated (the caller must pass finite float32 states and int64 k: use "
+    "the TorchScript mlp.pt for checked calls); output inside the control bounds"
+)
+"""The calling convention of the ``torch.export`` file (also stored in its meta.json)."""
+
+
+def _activation(name: str) -> nn.Module:
+    if name == "tanh":
+        return nn.Tanh()
+    if name == "silu":
+        return nn.SiLU()
+    if name == "relu":
+        return nn.ReLU()
+    if name == "elu":
+        return nn.ELU()
+    raise ValueError(f"activation: unknown {name!r}")
+
+
+class MLPPolicy(TrackingPolicy):
+    """``u[B, 2] = MLPPolicy(state[B, 3] float32, k[B] int64)`` (see the module docstring).
+
+    Args:
+        scenario: the task (reference, obstacles, robot radius, bounds).
+        config: feature offsets, layer sizes, activation, input clip.
+        reference_table: optional [N, 3] override of the scenario's reference (e.g. a
+            rigidly moved scene); ``obstacles``: optional [M, 3] override likewise.
+
+    Buffers: ``reference`` [N, 3], ``u_low``/``u_high`` [2] (base class), the features'
+    tables (``features.points``, ``features.obstacles``, ...), ``feature_mean``/
+    ``feature_std`` [F], ``u_mid``/``u_half`` [2].
+    """
+
+    __jit_unused_properties__ = ["n_parameters"]
+
+    clip: float
+    feature_mean: torch.Tensor
+    feature_std: torch.Tensor
+    u_mid: torch.Tensor
+    u_half: torch.Tensor
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        config: NetworkConfig | None = None,
+        reference_table: np.ndarray | None = None,
+        obstacles: np.ndarray | None = None,
+    ) -> None:
+        super().__init__(scenario)
+        self.scenario = scenario
+        self.config = config or NetworkConfig()
+        ref = scenario.reference_table() if reference_table is None else reference_table
+        obs = scenario.obstacle_array() if obstacles is None else obstacles
+        ref = np.asarray(ref, dtype=np.float64)
+        if ref.shape != (scenario.period_steps, 3):
+            raise ValueError(
+                f"reference_table: expected ({scenario.period_steps}, 3), got {ref.shape}"
+            )
+        self.reference = torch.tensor(ref, dtype=torch.float32)
+        self.features = SceneFeatures(ref, obs, scenario.robot_radius, self.config.ref_offsets)
+        n_in = self.features.n_features
+        self.clip = float(self.config.feature_clip)
+        self.register_buffer("feature_mean", torch.zeros(n_in))
+        self.register_buffer("feature_std", torch.ones(n_in))
+        low = torch.tensor(scenario.control_low, dtype=torch.float32)
+        high = torch.tensor(scenario.control_high, dtype=torch.float32)
+        self.register_buffer("u_mid", (high + low) / 2)
+        self.register_buffer("u_half", (high - low) / 2)
+        layers: list = []
+        width = n_in
+        for hidden in self.config.hidden:
+            layers += [nn.Linear(width, hidden), _activation(self.config.activation)]
+            width = hidden
+        layers.append(nn.Linear(width, 2))
+        self.net = nn.Sequential(*layers)
+
+    # ------------------------------------------------------------------ training helpers
+    def set_normalisation(self, features: torch.Tensor, min_std: float = 1e-3) -> None:
+        """μ, σ from training features [n, F] (σ floored at ``min_std``)."""
+        with torch.no_grad():
+            self.feature_mean.copy_(features.mean(dim=0))
+            self.feature_std.copy_(features.std(dim=0).clamp_min(min_std))
+
+    def normalised(self, features: torch.Tensor) -> torch.Tensor:
+        """z = clamp((φ − μ)/σ, ±clip): [B, F]."""
+        z = (features - self.feature_mean) / self.feature_std
+        return torch.clamp(z, -self.clip, self.clip)
+
+    def head(self, z: torch.Tensor) -> torch.Tensor:
+        """tanh(MLP(z)) ∈ [−1, 1]: the control in half-range units, [B, 2]."""
+        return torch.tanh(self.net(z))
+
+    def to_control(self, squashed: torch.Tensor) -> torch.Tensor:
+        """u = u_mid + u_half · squashed: [B, 2]."""
+        return self.u_mid + self.u_half * squashed
+
+    def from_control(self, u: torch.Tensor) -> torch.Tensor:
+        """The inverse of :meth:`to_control` (controls → half-range units)."""
+        return (u - self.u_mid) / self.u_half
+
+    # ------------------------------------------------------------------ the policy
+    def act(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        return self.to_control(self.head(self.normalised(self.features(state, k))))
+
+    @property
+    def n_parameters(self) -> int:
+        """Trainable parameter count."""
+        return sum(p.numel() for p in self.parameters())
+
+
+class FusedMLPPolicy(TrackingPolicy):
+    """The same function as an :class:`MLPPolicy`, with the features, the input
+    normalisation and the first layer folded into per-k tables (fewer, larger ops: faster).
+
+    With c = cos θ, s = sin θ, p = (x, y), W' = W₁ diag(1/σ), b' = b₁ − W'μ, and W'_f,j, W'_l,j
+    the columns of the forward/left robot-frame coordinates of table row j (mask m_j = 1 for
+    positions, 0 for heading vectors), the first pre-activation is exactly
+
+        a₁ = c·(G_c[k] + p·M_c) + s·(G_s[k] + p·M_s) + W'_d·d + b'',
+        G_c[k] = Σ_j W'_f,j T_x,j[k] + W'_l,j T_y,j[k],   G_s[k] = Σ_j W'_f,j T_y,j[k] − W'_l,j T_x,j[k],
+        M_c = −(a, b), M_s = (b, −a),  a = Σ_j m_j W'_f,j,  b = Σ_j m_j W'_l,j,
+
+    d_m = ‖c_m − p‖ the obstacle distances and b'' = b' − W'_d·(ρ + r_robot). The only
+    difference to :class:`MLPPolicy`: the clamp of the normalised inputs to ±clip is not
+    applied (it only acts far outside the training data; the output is squashed into the
+    bounds either way). Buffers: ``table`` [N, 2h] (G_c | G_s), ``pos_weight`` [2, 2h]
+    (M_c | M_s), ``obstacle_xy`` [M, 2], ``dist_weight`` [M, h], ``bias1`` [h], ``u_mid``,
+    ``u_half`` [2], and the base class's ``reference``, ``u_low``, ``u_high``.
+    """
+
+    period: int
+    hidden: int
+    table: torch.Tensor
+    pos_weight: torch.Tensor
+    obstacle_xy: torch.Tensor
+    dist_weight: torch.Tensor
+    bias1: torch.Tensor
+    phase: torch.Tensor
+    u_mid: torch.Tensor
+    u_half: torch.Tensor
+
+    def __init__(self, policy: MLPPolicy) -> None:
+        super().__init__(policy.scenario)
+        feats = policy.features
+        first = policy.net[0]
+        if not isinstance(first, nn.Linear):
+            raise TypeError("the first layer of the MLP must be nn.Linear")
+        with torch.no_grad():
+            self.reference = policy.reference.clone()
+            self.u_low = policy.u_low.clone()
+            self.u_high = policy.u_high.clone()
+            n_pts = feats.points.shape[1]
+            w = first.weight.double() / policy.feature_std.double()  # W' [h, F]
+            b = first.bias.double() - w @ policy.feature_mean.double()  # b'
+            wf = w[:, 0 : 2 * n_pts : 2]  # [h, P]
+            wl = w[:, 1 : 2 * n_pts : 2]
+            wd = w[:, 2 * n_pts :]  # [h, M]
+            tx = feats.points[:, :, 0].double()  # [N, P]
+            ty = feats.points[:, :, 1].double()
+            mask = feats.position_mask[:, 0].double()  # [P]
+            g_c = tx @ wf.T + ty @ wl.T  # [N, h]
+            g_s = ty @ wf.T - tx @ wl.T
+            a = wf @ mask
+            bb = wl @ mask
+            m_c = torch.stack([-a, -bb])  # rows: x, y
+            m_s = torch.stack([bb, -a])
+            self.register_buffer("table", torch.cat([g_c, g_s], dim=1).float())
+            self.register_buffer("pos_weight", torch.cat([m_c, m_s], dim=1).float())
+            self.register_buffer("obstacle_xy", feats.obstacles[:, :2].clone())
+            self.register_buffer("dist_weight", wd.T.float().contiguous())
+            self.register_buffer("bias1", (b - wd @ feats.keep_out.double()).float())
+            self.register_buffer("phase", torch.tensor([0.0, 0.5 * 3.141592653589793]))
+            self.register_buffer("u_mid", policy.u_mid.clone())
+            self.register_buffer("u_half", policy.u_half.clone())
+        self.period = int(feats.period)
+        self.hidden = int(first.out_features)
+        self.tail = copy.deepcopy(nn.Sequential(*list(policy.net)[1:]))
+
+    def act(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        batch = state.size(0)
+        pos = state[:, :2]
+        g = torch.addmm(self.table[torch.remainder(k, self.period)], pos, self.pos_weight)
+        cs = torch.cos(state[:, 2:3] - self.phase)  # (cos θ, sin θ)
+        rotated = (g.view(batch, 2, self.hidden) * cs.unsqueeze(2)).sum(dim=1)
+        dist = torch.cdist(pos, self.obstacle_xy, compute_mode="donot_use_mm_for_euclid_dist")
+        pre = torch.addmm(self.bias1, dist, self.dist_weight) + rotated
+        return torch.addcmul(self.u_mid, self.u_half, torch.tanh(self.tail(pre)))
+
+
+class UncheckedMLP(nn.Module):
+    """A policy's computation without input validation (for ``torch.export``).
+
+    ``u[B, 2] = UncheckedMLP(state[B, 3] float32, k[B] int64)``: ``act`` then a clamp into
+    the bounds; the caller guarantees shapes, dtypes and finiteness.
+    """
+
+    def __init__(self, policy: TrackingPolicy) -> None:
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        u = self.policy.act(state, k)
+        return torch.maximum(torch.minimum(u, self.policy.u_high), self.policy.u_low)
+
+
+def deployable(policy: MLPPolicy, fused: bool = True) -> TrackingPolicy:
+    """The module that is exported: the :class:`FusedMLPPolicy` of ``policy`` (default) or the
+    policy itself, in eval mode."""
+    return (FusedMLPPolicy(policy) if fused else policy).eval()
+
+
+def export_pt2(
+    policy: MLPPolicy, path: str | Path, meta: dict[str, Any], fused: bool = True
+) -> None:
+    """Write ``torch.export`` of :class:`UncheckedMLP` (dynamic batch) with meta.json."""
+    module = UncheckedMLP(deployable(policy, fused)).eval()
+    example = (
+        torch.tensor([[1.3, 0.0, 1.57], [0.0, 1.0, 0.0]], dtype=torch.float32),
+        torch.tensor([0, 1], dtype=torch.int64),
+    )
+    batch = torch.export.Dim("batch", min=1, max=1 << 20)
+    with torch.no_grad():
+        program = torch.export.export(
+            module, example, dynamic_shapes=({0: batch}, {0: batch}), strict=False
+        )
+    extra = {"meta.json": json.dumps({**meta, "signature": PT2_SIGNATURE}, indent=2, default=str)}
+    buffer = io.BytesIO()  # (torch.export.save warns about a temporary name not ending in .pt2)
+    torch.export.save(program, buffer, extra_files=extra)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def load_pt2(path: str | Path) -> tuple[Any, dict[str, Any]]:
+    """Load an ``mlp.pt2``: (callable module, meta dict)."""
+    extra = {"meta.json": ""}
+    program = torch.export.load(str(path), extra_files=extra)
+    return program.module(), json.loads(extra["meta.json"])
+
+
+def export_mlp(
+    policy: MLPPolicy,
+    path: str | Path,
+    scenario: Scenario,
+    training: dict[str, Any],
+    metrics: dict[str, Any] | None = None,
+    fused: bool = True,
+) -> tuple[Path, Path]:
+    """Write ``path`` (TorchScript, frozen, kind "mlp") and ``path`` with suffix ``.pt2``.
+
+    Both hold :func:`deployable` (``policy``, ``fused``). Returns (pt_path, pt2_path).
+    """
+    path = Path(path)
+    policy = policy.eval()
+    meta = policy_meta(
+        KIND,
+        scenario,
+        {**training, "network": {**_network_meta(policy), "fused_export": fused}},
+        metrics,
+    )
+    save_policy(deployable(policy, fused), path, meta, freeze=True)
+    pt2 = path.with_suffix(".pt2")
+    export_pt2(policy, pt2, meta, fused)
+    return path, pt2
+
+
+def _network_meta(policy: MLPPolicy) -> dict[str, Any]:
+    cfg = policy.config
+    return {
+        "ref_offsets": list(cfg.ref_offsets),
+        "hidden": list(cfg.hidden),
+        "activation": cfg.activation,
+        "feature_clip": cfg.feature_clip,
+        "n_features": policy.features.n_features,
+        "n_parameters": policy.n_parameters,
+    }
