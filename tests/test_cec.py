@@ -235,13 +235,33 @@ def test_bad_state_is_a_clear_error() -> None:
 
 
 def test_margins_tighten_along_the_horizon() -> None:
-    cfg = CECConfig(obstacle_margin=0.1, obstacle_margin_growth=0.05, obstacle_margin_max=0.3)
+    cfg = CECConfig(
+        obstacle_margin=0.1,
+        obstacle_margin_growth=0.05,
+        obstacle_margin_max=0.3,
+        obstacle_margin_profile="linear",
+    )
     margins = cfg.margins()
     assert margins[0] == pytest.approx(0.1) and margins[2] == pytest.approx(0.2)
     assert max(margins) == pytest.approx(0.3) and len(margins) == cfg.horizon
     nlp = CECNLP(Scenario(), cfg)
     assert nlp.keep_out_stages.shape == (cfg.horizon, 2)
     assert nlp.keep_out_stages[-1, 0] == pytest.approx(0.5 + 0.3 + 0.3)
+
+
+def test_sqrt_margin_profile_grows_like_accumulated_noise() -> None:
+    cfg = CECConfig(obstacle_margin=0.15, obstacle_margin_profile="sqrt", obstacle_margin_max=0.35)
+    margins = np.array(cfg.margins())
+    k = np.arange(1, cfg.horizon + 1)
+    np.testing.assert_allclose(margins, np.minimum(0.15 * np.sqrt(k), 0.35), atol=1e-12)
+    assert margins[0] == pytest.approx(0.15)  # the executed step: one step of noise
+    assert np.all(np.diff(margins) >= 0)
+    nlp = CECNLP(Scenario(), cfg)
+    np.testing.assert_allclose(nlp.keep_out_stages[:, 1], 0.5 + 0.3 + margins, atol=1e-12)
+    with pytest.raises(ConfigError, match="^obstacle_margin_profile"):
+        CECConfig(obstacle_margin_profile="cubic")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="^multi_start"):
+        CECConfig(multi_start="sometimes")  # type: ignore[arg-type]
 
 
 def test_closed_loop_on_course2025_is_collision_free_and_beats_the_report() -> None:

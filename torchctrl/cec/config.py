@@ -49,16 +49,24 @@ class CECConfig:
     """Initial barrier parameter (small because the warm start is close to the optimum)."""
     warm_start: bool = True
     """Start each solve from the shifted previous solution (primal; duals for IPOPT)."""
-    obstacle_margin: float = 0.3
+    obstacle_margin: float = 0.17
     """Back-off δ_1 in metres added to obstacle + robot radius for the first planned state
-    x_1, so that the real disc stays clear under the motion noise (σ = 0.04 m per step).
-    0.3 is the smallest tried that gave no collision over 100 seeds on course2025 (0.25: 1–3
-    seeds collide, all in the turn-in-place next to the obstacle at (1, 2))."""
+    x_1 (one step of motion noise, σ = 0.04 m per axis, acts before it is re-planned); the
+    later states get the tightened δ_k of ``obstacle_margin_profile``. Default (set 00:24
+    UTC): δ_k = 0.17·√k capped at 0.35 m, no collision over 100 seeds on both scenarios and
+    100 held-out seeds, min clearance ≥ 2.3 cm (0.15·√k: also 0/100 but 0 mm clearance;
+    0.14·√k: 3/100 seeds collide; a uniform 0.3 m tracks worse: 86.8 / 72.3 course metric)."""
     obstacle_margin_growth: float = 0.0
-    """Constraint tightening along the horizon: δ_k = min(δ_1 + (k − 1)·growth, δ_max) for
-    x_k. A plan then keeps its later states further out, leaving room to absorb noise."""
-    obstacle_margin_max: float = 0.5
+    """Linear part of the tightening along the horizon, metres per step (see
+    ``obstacle_margin_profile``). A plan then keeps its later states further out, leaving
+    room to absorb the noise that accumulates before they are re-planned."""
+    obstacle_margin_max: float = 0.35
     """δ_max: cap of the tightened margin (metres)."""
+    obstacle_margin_profile: Literal["linear", "sqrt"] = "sqrt"
+    """Shape of the tightening along the horizon: ``"linear"``, δ_k = δ_1 + (k − 1)·growth,
+    or ``"sqrt"``, δ_k = δ_1·√k + (k − 1)·growth (the spread σ√k of k steps of accumulated
+    noise, which the robot cannot cancel while it turns in place at v_min next to an
+    obstacle); both capped at δ_max and never below δ_1."""
     contact_margin: float = 0.05
     """Second-tier keep-out: r_j + r_robot + this (metres), with its own, much heavier slack
     penalty, so that a plan which must break the back-off margin still keeps off contact."""
@@ -79,6 +87,10 @@ class CECConfig:
     """When a plan reaches the contact tier (contact slack > 1 mm) or no solver converged,
     also solve from other guesses (cold feed-forward, hard turns at v_min) and keep the
     cheapest converged plan."""
+    multi_start: Literal["contact", "always"] = "contact"
+    """When to run the multi-start: ``"contact"`` (the plan reaches the contact tier or no
+    solver converged, see ``restart_on_slack``) or ``"always"`` (every step: ~15× the solve
+    time, and measured no better tracking on course2025 than the warm chain alone)."""
     print_level: int = 0
     """Solver verbosity (0: silent)."""
 
@@ -134,6 +146,16 @@ class CECConfig:
             "slack_l1 and slack_l2 cannot both be 0 (the slacks would be free)",
         )
         _check(
+            self.obstacle_margin_profile in ("linear", "sqrt"),
+            "obstacle_margin_profile",
+            f"must be 'linear' or 'sqrt', got {self.obstacle_margin_profile!r}",
+        )
+        _check(
+            self.multi_start in ("contact", "always"),
+            "multi_start",
+            f"must be 'contact' or 'always', got {self.multi_start!r}",
+        )
+        _check(
             isinstance(self.print_level, int) and self.print_level >= 0,
             "print_level",
             f"must be a non-negative integer, got {self.print_level!r}",
@@ -141,11 +163,16 @@ class CECConfig:
 
     def margins(self) -> list[float]:
         """δ_1 … δ_T, the back-off of each planned state x_1 … x_T (metres)."""
+        scale = [
+            math.sqrt(k + 1) if self.obstacle_margin_profile == "sqrt" else 1.0
+            for k in range(self.horizon)
+        ]
         return [
             max(
                 self.obstacle_margin,
                 min(
-                    self.obstacle_margin + k * self.obstacle_margin_growth, self.obstacle_margin_max
+                    self.obstacle_margin * scale[k] + k * self.obstacle_margin_growth,
+                    self.obstacle_margin_max,
                 ),
             )
             for k in range(self.horizon)

@@ -200,7 +200,12 @@ class CECController:
         if (
             self.config.restart_on_slack
             and nlp.n_obstacles
-            and (raw is None or not raw.success or nlp.max_contact_slack(raw.w) > SLACK_RESTART)
+            and (
+                self.config.multi_start == "always"
+                or raw is None
+                or not raw.success
+                or nlp.max_contact_slack(raw.w) > SLACK_RESTART
+            )
         ):
             # The plan reaches the contact tier (or no solve converged): the warm start may sit
             # in the wrong homotopy class (passing the obstacle on the wrong side, turning
