@@ -41,6 +41,18 @@ def add_cec_arguments(parser: argparse.ArgumentParser) -> None:
         default=defaults.obstacle_margin_growth,
         help="tightening of δ per horizon stage (metres)",
     )
+    group.add_argument(
+        "--margin-profile",
+        choices=("sqrt", "linear"),
+        default=defaults.obstacle_margin_profile,
+        help="how δ grows along the horizon: δ₁·√k or δ₁ + (k−1)·growth (capped)",
+    )
+    group.add_argument(
+        "--margin-max",
+        type=float,
+        default=defaults.obstacle_margin_max,
+        help="cap of the back-off δ in metres",
+    )
     group.add_argument("--tol", type=float, default=defaults.tol)
     group.add_argument("--max-iter", type=int, default=defaults.max_iter)
     group.add_argument("--cold", action="store_true", help="disable the warm start")
@@ -58,6 +70,8 @@ def cec_config_from_args(args: argparse.Namespace) -> CECConfig:
         warm_start=not args.cold,
         obstacle_margin=args.margin,
         obstacle_margin_growth=args.margin_growth,
+        obstacle_margin_profile=args.margin_profile,
+        obstacle_margin_max=args.margin_max,
         print_level=5 if args.verbose_solver else 0,
     )
 
