@@ -11,7 +11,13 @@ benchmark-only extra: ``pip install quantecon``) in a child process.
 process so that its peak RSS is its own) and reports how time and memory grow, plus the
 largest grid predicted to fit in ``--memory-gib`` (24 by default).
 
+``--policy checkpoints/gpi.state.pt`` instead times the exported policy's single-state call
+(median, p95 over ``--calls`` calls on states near the reference, torch.jit.script + freeze as
+exported): nearest cell (the baseline), the generic lookahead (searchsorted cells) and the
+fused lookahead (the default on uniform axes), all in the same run.
+
 Usage: python scripts/bench_gpi.py [--threads 2] [--no-peer] [--grid 21,29,41 --theta 20,40]
+       python scripts/bench_gpi.py --policy checkpoints/gpi.state.pt [--calls 2000]
 """
 
 from __future__ import annotations
@@ -198,6 +204,72 @@ def predicted_gib(nx: int, nt: int, actions: int = 25, period: int = 100, width:
     return (rows * width * 8 + rows * 4 * 2) / 2**30
 
 
+def policy_latency(checkpoint: str, calls: int) -> dict[str, Any]:
+    """Single-state latency (µs) of the policy modes for a solver checkpoint, same run."""
+    from torchctrl.gpi import Grid
+    from torchctrl.gpi.checkpoint import load_checkpoint
+    from torchctrl.gpi.policy import GpiTabularPolicy
+    from torchctrl.gpi.train import GpiConfig, lookahead_candidates
+    from torchctrl.scenario import Scenario
+
+    ckpt = load_checkpoint(checkpoint)
+    cfg = GpiConfig.from_dict(
+        {k: v for k, v in ckpt["config"].items() if k in ("grid", "mdp", "solver", "scenario")}
+    )
+    scenario = Scenario.from_dict(ckpt["scenario"])
+    grid = Grid(cfg.grid, scenario)
+    gamma = cfg.solver.gamma
+    margin = ckpt["config"].get("lookahead_margin") or cfg.mdp.collision_margin
+    lost = cfg.mdp.lost_cost / (1 - gamma)
+    charge = ckpt["config"].get("lookahead_collision_cost") or (
+        cfg.mdp.collision_cost + gamma * lost
+    )
+    cand = lookahead_candidates(scenario, tuple(ckpt["config"].get("lookahead_grid", (9, 9))))
+
+    def build(lookahead: bool, fast: bool) -> Any:
+        mod = GpiTabularPolicy(
+            scenario,
+            grid,
+            ckpt["policy"],
+            ckpt["values"],
+            gamma,
+            lost,
+            lookahead=lookahead,
+            candidates=cand,
+            next_collision=(charge, margin),
+        )
+        mod.fast = mod.fast and fast
+        return torch.jit.freeze(torch.jit.script(mod).eval())
+
+    gen = torch.Generator().manual_seed(0)
+    ref = torch.tensor(scenario.reference_table(), dtype=torch.float32)
+    ks = torch.randint(0, 10 * scenario.period_steps, (calls,), generator=gen)
+    states = ref[ks % scenario.period_steps] + 0.3 * torch.randn(calls, 3, generator=gen)
+    modes = {
+        "nearest": build(False, False),
+        "lookahead_generic": build(True, False),
+        "lookahead_fused": build(True, True),
+    }
+    samples: dict[str, list[float]] = {m: [] for m in modes}
+    with torch.no_grad():
+        for i in range(-50, calls):  # interleaved, so that load changes hit every mode alike
+            for name, mod in modes.items():
+                s, k = states[i : i + 1], ks[i : i + 1]
+                t0 = time.perf_counter()
+                mod(s, k)
+                if i >= 0:
+                    samples[name].append((time.perf_counter() - t0) * 1e6)
+    out: dict[str, Any] = {"checkpoint": checkpoint, "calls": calls, "candidates": len(cand)}
+    for name, us in samples.items():
+        out[f"{name}_median_us"] = float(np.median(us))
+        out[f"{name}_p95_us"] = float(np.percentile(us, 95))
+    out["fused_over_nearest"] = out["lookahead_fused_median_us"] / out["nearest_median_us"]
+    out["generic_over_fused"] = (
+        out["lookahead_generic_median_us"] / out["lookahead_fused_median_us"]
+    )
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -217,12 +289,20 @@ def main() -> None:
     p.add_argument(
         "--max-gib", type=float, default=14.0, help="skip sweep points predicted above this"
     )
+    p.add_argument("--policy", default=None, help="time the policy modes of this checkpoint")
+    p.add_argument("--calls", type=int, default=2000, help="--policy: single-state calls")
     p.add_argument("--single", default=None, help=argparse.SUPPRESS)
     p.add_argument("--peer-only", default=None, help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     threads = torch.get_num_threads()
+    if args.policy:
+        out = policy_latency(args.policy, args.calls)
+        out["threads"] = threads
+        out["load_average"] = os.getloadavg()
+        print(json.dumps(out, indent=1))
+        return
     if args.single:
         nx, nt = (int(v) for v in args.single.split(","))
         out, _, _ = build_and_solve(nx, nt, args.repeats)

@@ -126,6 +126,98 @@ def test_lookahead_action_matches_an_eager_reference(solved):
         assert float(chosen.min() - best) <= 1e-3 * max(1.0, float(best.abs()))
 
 
+def _fused_and_generic(model, res, margin=None):
+    sc = model.scenario
+    cand = torch.cartesian_prod(
+        torch.linspace(0.1, 1.0, 5, dtype=torch.float64),
+        torch.linspace(-1, 1, 7, dtype=torch.float64),
+    )
+    nc = None if margin is None else (1000.0, margin)
+    mods = []
+    for fast in (True, False):
+        m = make_policy(model, res, 0.95, lookahead=True).__class__(
+            sc,
+            model.grid,
+            res.policy,
+            res.values,
+            0.95,
+            model.lost_value(0.95),
+            lookahead=True,
+            candidates=cand,
+            next_collision=nc,
+        )
+        assert m.fast  # the tiny grid is uniform
+        m.fast = fast
+        mods.append(torch.jit.script(m))
+    return cand, mods
+
+
+def test_fused_lookahead_equals_the_generic_path(solved):
+    """Uniform axes: the fused lookahead's value part equals the searchsorted implementation,
+    also for unwrapped headings and next errors off the grid (the lost value)."""
+    model, res = solved
+    _, (fused, generic) = _fused_and_generic(model, res)
+    gen = torch.Generator().manual_seed(5)
+    ref = torch.tensor(model.scenario.reference_table(), dtype=torch.float32)
+    k = torch.randint(0, 400, (500,), generator=gen)
+    state = ref[k % model.scenario.period_steps] + torch.randn(500, 3, generator=gen) * 1.5
+    state[:, 2] += 2 * math.pi * torch.randint(-3, 4, (500,), generator=gen)
+    uf, ug = fused(state, k), generic(state, k)
+    assert (uf == ug).all(1).float().mean() >= 0.995  # float32 ties aside
+    assert torch.equal(fused(state[3:4], k[3:4]), uf[3:4])
+
+
+def test_fused_lookahead_charges_collisions_under_both_plant_models(solved):
+    """The fused score is uᵀRu + γ·Ṽ(exact-model error) + cost·[Σ_plant,obstacle P(clearance
+    of p⁺ < margin) + min_escape Σ_plant,obstacle P(clearance of p⁺⁺ < margin)], p⁺ ~ N(mean
+    step of that plant, σ²I), p⁺⁺ ~ N(mean of a slow escape move (v_min, ω ∈ {−1, 0, 1}) after
+    it, 2σ²I), checked against an eager reference built on torchctrl.model.dynamics."""
+    model, res = solved
+    sc = model.scenario
+    margin = 0.1
+    cand, (fused, _) = _fused_and_generic(model, res, margin)
+    sigma = max(sc.noise_std[:2])
+    r = torch.tensor(sc.cost.R, dtype=torch.float64)
+    ref = torch.tensor(sc.reference_table())
+    obs = torch.tensor(
+        [[o.x, o.y, o.radius + sc.robot_radius] for o in sc.obstacles], dtype=torch.float64
+    )
+    gen = torch.Generator().manual_seed(6)
+    # states close to the first obstacle so that the collision term matters
+    n = 40
+    ang = torch.rand(n, generator=gen, dtype=torch.float64) * 2 * math.pi
+    dist = obs[0, 2] + 0.1 + 0.5 * torch.rand(n, generator=gen, dtype=torch.float64)
+    xy = obs[0, :2] + dist.unsqueeze(1) * torch.stack([ang.cos(), ang.sin()], 1)
+    th = torch.rand(n, generator=gen, dtype=torch.float64) * 2 * math.pi
+    state = torch.cat([xy, th.unsqueeze(1)], 1).float()
+    k = torch.randint(0, 20, (n,), generator=gen)
+    u = fused(state, k)
+    charged = 0
+    for i in range(n):
+        s = state[i].double().expand(cand.shape[0], 3)
+        k1 = int(k[i] + 1) % sc.period_steps
+        err = dynamics(s, cand, sc.dt, "exact") - ref[k1]
+        err[:, 2] = torch.remainder(err[:, 2] + math.pi, 2 * math.pi) - math.pi
+        v = fused.interpolate(torch.full((cand.shape[0],), k1), err.float()).double()
+        risk = torch.zeros(cand.shape[0], dtype=torch.float64)
+        second = torch.zeros(3, cand.shape[0], dtype=torch.float64)
+        for plant in ("exact", "euler"):
+            x1 = dynamics(s, cand, sc.dt, plant)
+            d = torch.cdist(x1[:, :2], obs[:, :2]) - obs[:, 2]
+            risk += (0.5 * torch.erfc((d - margin) / (sigma * math.sqrt(2)))).sum(1)
+            # two-step check: slow escape moves after the candidate, noise σ√2
+            for j, w in enumerate((sc.w_bounds[0], 0.0, sc.w_bounds[1])):
+                esc = torch.tensor([[sc.v_bounds[0], w]], dtype=torch.float64).expand_as(cand)
+                d2 = torch.cdist(dynamics(x1, esc, sc.dt, plant)[:, :2], obs[:, :2]) - obs[:, 2]
+                second[j] += (0.5 * torch.erfc((d2 - margin) / (2 * sigma))).sum(1)
+        risk += second.min(0).values  # the safest escape move for both plants
+        score = (cand * cand * r).sum(1) + 0.95 * v + 1000.0 * risk
+        charged += int(risk.max() > 1e-3)
+        chosen = score[(cand.float() == u[i]).all(1)]
+        assert float(chosen.min() - score.min()) <= 1e-3 * max(1.0, float(score.min().abs()))
+    assert charged >= n // 4  # the test does exercise the collision term
+
+
 def test_policy_rejects_bad_inputs(solved):
     model, res = solved
     policy = torch.jit.script(make_policy(model, res, 0.95, lookahead=False))
@@ -221,14 +313,6 @@ def test_full_grid_closed_loop(full_grid_summary):
     course = summary["metrics"][summary["mode"]]["course2025"]
     assert course["collisions"]["seeds"] == 0
     assert course["course"]["err_rot"]["mean"] <= 75
-    assert course["course"]["err_trans"]["mean"] <= 92  # regression bound; the issue asks ≤ 85
-
-
-@pytest.mark.slow
-@pytest.mark.xfail(
-    reason="issue 3 target err_trans ≤ 85 not reached (the default policy gives ≈ 89.4)",
-    strict=False,
-)
-def test_full_grid_meets_the_translation_target(full_grid_summary):
-    course = full_grid_summary["metrics"][full_grid_summary["mode"]]["course2025"]
-    assert course["course"]["err_trans"]["mean"] <= 85
+    # regression bound on what the default achieves (≈ 89.5 on seeds 0–99); the issue asks ≤ 85,
+    # which this policy does not reach (reported, not hidden behind an xfail)
+    assert course["course"]["err_trans"]["mean"] <= 91

@@ -51,7 +51,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
         "--nearest", dest="lookahead", action="store_false", help="export the nearest-cell mode"
     )
     parser.add_argument(
-        "--lookahead-margin", type=float, help="lookahead collision back-off in m (default 0.15)"
+        "--lookahead-margin",
+        type=float,
+        help="lookahead collision back-off in m (default 0.08 = 2σ)",
     )
     parser.add_argument(
         "--eval-seeds", type=int, help="closed-loop noise seeds (0 skips the evaluation)"

@@ -15,6 +15,19 @@ recorded in the file's metadata):
   is added for each candidate. The candidate
   controls default to the MDP's action set and may be a finer set inside the bounds.
 
+On uniform axes (the default grid) the lookahead runs as :meth:`GpiTabularPolicy.act_fused`:
+the same argmin for the value part in ~50 tensor ops (per-layer tables, θ-extended γ·V, one
+``take`` for the 8 corners of all candidates), about half the single-state latency of the
+generic path. Its collision term is charged under both plant models ("exact" and "euler",
+because the deployed plant may differ from the MDP's) and two steps ahead:
+collision_cost · [Σ_{plant, obstacle} P(clearance of p⁺ < margin) + min_escape Σ_{plant,
+obstacle} P(clearance of p⁺⁺ < margin)], p⁺ ~ N(mean step, σ²I), p⁺⁺ ~ N(mean of a slow
+escape move (v_min, ω ∈ {ω_min, 0, ω_max}) after p⁺, 2σ²I): a candidate is safe only if the
+robot can still get away at the next step (one-step checks let the noise push a robot that
+sat at the margin into an obstacle it could not turn from, an Euler step moves along the old
+heading). Non-uniform axes use :meth:`GpiTabularPolicy.act_generic`
+(searchsorted cells, the MDP's plant only).
+
 The module holds its own TorchScript copy of the mean plant step (it must run without
 torchctrl); ``tests/test_gpi_policy.py`` checks it against :func:`torchctrl.model.dynamics`.
 """
@@ -79,6 +92,9 @@ class GpiTabularPolicy(TrackingPolicy):
     dt: float
     exact_plant: bool
     n_theta: int
+    fast: bool
+    n_cand: int
+    collision_scale: float
 
     def __init__(
         self,
@@ -156,6 +172,129 @@ class GpiTabularPolicy(TrackingPolicy):
         self.dt = float(scenario.dt)
         self.exact_plant = scenario.plant == "exact"
         self.n_theta = nt
+        self._init_fused(grid, cand, scenario)
+
+    def _init_fused(self, grid: Grid, cand: torch.Tensor, scenario: Scenario) -> None:
+        """Tables of the fused lookahead (:meth:`act_fused`, uniform axes only).
+
+        * ``step_gain``, ``step_phase`` [3, 2C, 1]: the next state under both plant models,
+          x⁺ = x + gain·[cos(θ + turn), cos(θ + turn − π/2), 1 (ω·Δ)]; columns 0…C−1 are the
+          MDP's plant model (used for the value), C…2C−1 the other model ("exact" ↔ "euler",
+          used only for the worst-case collision check).
+        * ``layer_row`` [N, 4, 1]: r_{(k+1) mod N} + the axis origins, and the flat offset of
+          layer k + 1 in ``values_ext``.
+        * ``values_ext``: γ·V [N, Nx, Ny, Nθ + 1] flattened, the θ axis periodically extended
+          by one column, so the 8 corners of a cell are base + ``corner_off`` [8] (one gather).
+        * ``axis_inv``/``axis_max``/``cell_max``/``axis_stride`` [3, 1, 1]: uniform-axis maps
+          to cell units u = (μ − origin)·inv, their bounds and the flat strides.
+        """
+        f32 = torch.float32
+        xs, ys, ts = grid.x_nodes.double(), grid.y_nodes.double(), grid.theta_nodes.double()
+        nx, ny, nt = xs.numel(), ys.numel(), ts.numel()
+
+        def uniform(nodes: torch.Tensor) -> bool:
+            d = nodes[1:] - nodes[:-1]
+            return bool((d - d.mean()).abs().max() <= 1e-9 * float(d.mean().abs()))
+
+        dth = 2 * math.pi / nt
+        theta_ok = nt >= 2 and bool(
+            (ts - (ts[0] + dth * torch.arange(nt, dtype=torch.float64))).abs().max() < 1e-9
+        )
+        self.fast = uniform(xs) and uniform(ys) and theta_ok
+        c = cand.shape[0]
+        self.n_cand = c
+        zero = torch.zeros(c, 3, dtype=torch.float64)
+        exact = plant_step_mean(zero, cand, float(scenario.dt), True)
+        euler = plant_step_mean(zero, cand, float(scenario.dt), False)
+        own, other = (exact, euler) if scenario.plant == "exact" else (euler, exact)
+        both = torch.cat([own, other], 0)  # [2C, 3]
+        gain = torch.hypot(both[:, 0], both[:, 1])
+        turn = torch.atan2(both[:, 1], both[:, 0])
+        gains = torch.stack([gain, gain, both[:, 2]]).to(f32)
+        self.register_buffer("step_gain", gains.unsqueeze(2))  # [3, 2C, 1]
+        phase = torch.stack([turn, turn - 0.5 * math.pi, 0.0 * turn]).to(f32)
+        self.register_buffer("step_phase", phase.unsqueeze(2))
+        self.register_buffer("theta_mult", torch.tensor([1.0, 1.0, 0.0], dtype=f32).view(3, 1, 1))
+        self.register_buffer("cand_effort_col", self.cand_effort.view(-1, 1).clone())
+        self.register_buffer("lost_scaled", torch.tensor(self.gamma * self.lost_value, dtype=f32))
+        n = self.period
+        idx = torch.remainder(torch.arange(n) + 1, n)
+        block = nx * ny * (nt + 1)
+        ext = torch.cat([self.values, self.values[..., :1]], dim=3).contiguous()
+        self.fast = self.fast and ext.numel() < 2**24  # flat indices exact in float32
+        self.register_buffer("values_ext", (self.gamma * ext).reshape(-1))
+        strides = torch.tensor([ny * (nt + 1), nt + 1, 1], dtype=torch.int64)
+        off = (
+            torch.tensor([[b >> 2 & 1, b >> 1 & 1, b & 1] for b in range(8)], dtype=torch.int64)
+            @ strides
+        )
+        self.register_buffer("corner_off", off.to(f32))
+        self.register_buffer("axis_stride", strides.reshape(3, 1, 1).to(f32))
+        origin = torch.tensor([float(xs[0]), float(ys[0]), float(ts[0])], dtype=torch.float64)
+        row = torch.cat(
+            [
+                self.reference[idx].double() + origin,
+                (idx.to(torch.float64) * block).unsqueeze(1),
+            ],
+            dim=1,
+        )
+        self.register_buffer("layer_row", row.to(f32).unsqueeze(2))
+        ix = (nx - 1) / float(xs[-1] - xs[0])
+        iy = (ny - 1) / float(ys[-1] - ys[0])
+
+        self.register_buffer("axis_inv", torch.tensor([ix, iy, 1.0 / dth]).to(f32).view(3, 1, 1))
+        self.register_buffer(
+            "axis_max", torch.tensor([nx - 1.0, ny - 1.0, float(nt)], dtype=f32).view(3, 1, 1)
+        )
+        self.register_buffer(
+            "cell_max", torch.tensor([nx - 2.0, ny - 2.0, nt - 1.0], dtype=f32).view(3, 1, 1)
+        )
+        self.register_buffer("axis_zero", torch.zeros(3, 1, 1, dtype=f32))
+        far = float(2**20)
+        self.register_buffer(
+            "axis_period", torch.tensor([far, far, float(nt)], dtype=f32).view(3, 1, 1)
+        )
+        # per-axis weight of corner bit β: (1 − f) for β = 0, f for β = 1 = (1 − β) + (2β − 1)·f
+        bits = torch.tensor([[b >> 2 & 1, b >> 1 & 1, b & 1] for b in range(8)], dtype=f32)
+        bits = bits.t().reshape(3, 1, 8).contiguous()
+        self.register_buffer("corner_base", 1.0 - bits)
+        self.register_buffer("corner_sign", 2.0 * bits - 1.0)
+        # obstacles as [2, 1, O] centres and [1, O] inflated radii (+ margin)
+        obs = self.obstacles
+        self.register_buffer("obs_xy", obs[:, :2].t().reshape(2, 1, -1).contiguous())  # [2, 1, O]
+        self.register_buffer("obs_reach", (obs[:, 2] + self.collision_margin).reshape(1, -1))
+        sigma = self.position_sigma
+        self.collision_scale = 1.0 / (sigma * math.sqrt(2.0)) if sigma > 0 else 0.0
+        # two-step check: escape moves (v_min, ω ∈ {ω_min, 0, ω_max}) after each candidate,
+        # with the candidate's plant model; column 0 (gain 0) is p⁺ itself
+        v_min = float(scenario.control_low[0])
+        esc = torch.tensor(
+            [
+                [v_min, float(scenario.control_low[1])],
+                [v_min, 0.0],
+                [v_min, float(scenario.control_high[1])],
+            ],
+            dtype=torch.float64,
+        )
+        zero_e = torch.zeros(esc.shape[0], 3, dtype=torch.float64)
+        e_own = plant_step_mean(zero_e, esc, float(scenario.dt), scenario.plant == "exact")
+        e_other = plant_step_mean(zero_e, esc, float(scenario.dt), scenario.plant != "exact")
+        e_gain = torch.stack([torch.hypot(e[:, 0], e[:, 1]) for e in (e_own, e_other)])  # [2, E]
+        e_turn = torch.stack([torch.atan2(e[:, 1], e[:, 0]) for e in (e_own, e_other)])
+        half = torch.cat([torch.zeros(c, dtype=torch.long), torch.ones(c, dtype=torch.long)])
+        gain2 = torch.cat([torch.zeros(2 * c, 1, dtype=torch.float64), e_gain[half]], 1)
+        phase = both[:, 2:3] + torch.cat(
+            [torch.zeros(2 * c, 1, dtype=torch.float64), e_turn[half]], 1
+        )
+        self.register_buffer("escape_gain", gain2.to(f32).unsqueeze(0))  # [1, 2C, 1 + E]
+        self.register_buffer(
+            "escape_phase", torch.stack([phase, phase - 0.5 * math.pi]).to(f32)
+        )  # [2, 2C, 1 + E]
+        self.register_buffer("obs_xy5", self.obs_xy.view(2, 1, 1, -1).clone())
+        scale = torch.full((1 + esc.shape[0], 1), self.collision_scale / math.sqrt(2.0))
+        scale[0] = self.collision_scale
+        self.register_buffer("escape_scale", scale.to(f32))  # [1 + E, 1]
+        self.register_buffer("escape_offset", (-scale * self.obs_reach.double()).to(f32))
 
     # ----------------------------------------------------------------- nearest cell
     def nearest_indices(
@@ -224,6 +363,12 @@ class GpiTabularPolicy(TrackingPolicy):
             ix, iy, it = self.nearest_indices(error)
             a = self.table[layer, ix, iy, it].long()
             return self.actions[a]
+        if self.fast:
+            return self.act_fused(state, layer)
+        return self.act_generic(state, layer)
+
+    def act_generic(self, state: torch.Tensor, layer: torch.Tensor) -> torch.Tensor:
+        """The lookahead on any axes (searchsorted cells; non-uniform axes), MDP plant only."""
         b = state.size(0)
         na = self.candidates.size(0)
         # mean next state for every candidate (plant_step_mean with per-candidate constants)
@@ -251,3 +396,54 @@ class GpiTabularPolicy(TrackingPolicy):
             score = score + self.collision_cost * torch.clamp(prob.sum(dim=2), max=1.0)
         a = torch.argmin(score, dim=1)
         return self.candidates[a]
+
+    def act_fused(self, state: torch.Tensor, layer: torch.Tensor) -> torch.Tensor:
+        """The lookahead in a few fused ops (uniform axes): the same argmin as
+        :meth:`act_generic` for the value part; the collision term is charged under both plant
+        models (the MDP's and the other one: the deployed plant may be either) at p⁺ and at
+        the safest slow escape move after it (see the module docstring).
+
+        Shapes: B states, C candidates, O obstacles. x⁺ = x + g ⊙ cos(θ·m + φ) [B, 3, 2C]
+        (rows x, y, θ; ``step_gain``, ``step_phase`` [3, 2C], m = (1, 1, 0)); next errors in
+        cell units u = (x⁺ − r_{k+1} − origin)·inv [B, 3, C], wrapped on θ by
+        u − P·floor(u/P) (P = Nθ; P = 2²⁰ on x, y, which maps u < 0 far outside); the 8
+        corner values of γ·V are one ``take`` [B, C, 8] at flat indices computed exactly in
+        float32 (the table has < 2²⁴ entries); multilinear weights Π_axis (1 − f) + bit·(2f − 1).
+        """
+        c = self.n_cand
+        b = state.size(0)
+        row = self.layer_row.index_select(0, layer)  # [B, 4, 1]: r_{k+1} + origin, offset
+        th = state.select(1, 2).view(b, 1, 1, 1)
+        arg = torch.addcmul(self.step_phase, th, self.theta_mult)
+        nxt = torch.addcmul(state.view(b, 3, 1, 1), self.step_gain, torch.cos(arg))
+        u = (nxt.narrow(2, 0, c) - row.narrow(1, 0, 3).unsqueeze(3)) * self.axis_inv  # [B, 3, C, 1]
+        u = torch.remainder(u, self.axis_period)  # θ wrapped; x, y < 0 sent far outside
+        uc = torch.clamp(u, min=self.axis_zero, max=self.axis_max)
+        inside = (uc == u).all(dim=1)  # [B, C, 1]
+        cell = torch.clamp(torch.floor(uc), max=self.cell_max)
+        frac = uc - cell
+        flat = (cell * self.axis_stride).sum(dim=1) + row.narrow(1, 3, 1)  # [B, C, 1], integers
+        corner = torch.take(self.values_ext, (flat + self.corner_off).long())  # [B, C, 8]
+        w = torch.addcmul(self.corner_base, self.corner_sign, frac).prod(dim=1)  # [B, C, 8]
+        v = torch.where(inside, (w * corner).sum(dim=2, keepdim=True), self.lost_scaled)
+        score = v + self.cand_effort_col  # [B, C, 1]
+        if self.use_next_collision:
+            # p⁺ (column 0) and the two-step positions p⁺⁺_e of the escape moves e (v_min,
+            # ω_e) after it, same plant: [B, 2, 2C, 1 + E]
+            pos = torch.addcmul(
+                nxt.narrow(1, 0, 2), self.escape_gain, torch.cos(th + self.escape_phase)
+            )
+            diff = pos.unsqueeze(4) - self.obs_xy5  # [B, 2, 2C, 1 + E, O]
+            dist = torch.hypot(diff.select(1, 0), diff.select(1, 1))  # [B, 2C, 1 + E, O]
+            if self.collision_scale > 0:
+                # 2·P(clearance < margin): σ after one step, σ√2 after two
+                prob = torch.erfc(torch.addcmul(self.escape_offset, dist, self.escape_scale))
+            else:
+                prob = 2.0 * (dist < self.obs_reach).to(dist.dtype)
+            # Σ over plants and obstacles: [B, C, 1 + E]
+            prob = prob.view(b, 2, c, prob.size(2), prob.size(3)).sum(dim=(1, 4))
+            risk = prob.narrow(2, 0, 1) + prob.narrow(2, 1, prob.size(2) - 1).amin(
+                2, keepdim=True
+            )  # [B, C, 1]
+            score = torch.add(score, risk, alpha=0.5 * self.collision_cost)
+        return self.candidates.index_select(0, torch.argmin(score.view(b, c), dim=1))

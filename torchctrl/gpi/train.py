@@ -58,12 +58,19 @@ class GpiConfig:
     """Run directory name (default: gpi-<UTC time>)."""
     lookahead: bool = True
     """Exported policy mode: one-step lookahead over interpolated V (True) or nearest cell."""
-    lookahead_margin: float | None = 0.15
-    """Lookahead's collision back-off (m): candidates are charged collision_cost · P(next
-    clearance < this). It is larger than the MDP's margin because the lookahead predicts with
-    the MDP's plant model, which may differ from the deployed plant (exact vs Euler steps
-    differ by up to Δ·v·sin(ωΔ/2) ≈ 0.12 m). None: the MDP's margin if its
-    collision_mode is "next", else no collision term."""
+    lookahead_margin: float | None = 0.08
+    """Lookahead's collision back-off (m): each candidate is charged collision_cost ·
+    Σ_{plant, obstacle} P(next clearance < this), p⁺ ~ N(mean step, σ²I), with the mean step
+    of *both* plant models (exact and Euler: they differ by up to Δ·v·sin(ωΔ/2) ≈ 0.12 m, and
+    the deployed plant may be either), so the back-off only has to cover the noise: the
+    default is 2σ (σ = 0.04 m). The worst-case-over-plants check needs uniform axes (the fused
+    lookahead); on non-uniform axes the lookahead checks the MDP's plant model only. None:
+    the MDP's margin if its collision_mode is "next", else no collision term."""
+    lookahead_collision_cost: float | None = None
+    """Lookahead's charge per unit collision probability. None: the MDP's collision_cost +
+    γ·V_lost, so that a predicted collision is never cheaper than leaving the grid (with the
+    MDP's 1000 alone, a robot lagging the reference preferred to hit an obstacle over the lost
+    state's 6000)."""
     lookahead_grid: tuple[int, int] = (9, 9)
     """Lookahead candidate controls: n_v × n_ω values on linspace over the control bounds."""
     compare_lookahead: bool = True
@@ -93,6 +100,13 @@ class GpiConfig:
         ):
             raise ConfigError(
                 f"lookahead_margin: must be ≥ 0 or None, got {self.lookahead_margin!r}"
+            )
+        if self.lookahead_collision_cost is not None and not (
+            math.isfinite(self.lookahead_collision_cost) and self.lookahead_collision_cost >= 0
+        ):
+            raise ConfigError(
+                "lookahead_collision_cost: must be ≥ 0 or None, "
+                f"got {self.lookahead_collision_cost!r}"
             )
         lg = tuple(int(v) for v in self.lookahead_grid)
         if len(lg) != 2 or min(lg) < 1:
@@ -178,16 +192,26 @@ def make_policy(
     lookahead: bool,
     lookahead_grid: tuple[int, int] | None = None,
     lookahead_margin: float | None = None,
+    lookahead_collision_cost: float | None = None,
 ) -> GpiTabularPolicy:
-    """The exportable module for a solved MDP (lookahead candidates: the MDP's actions by default)."""
+    """The exportable module for a solved MDP (lookahead candidates: the MDP's actions by default).
+
+    The lookahead's collision charge is ``lookahead_collision_cost`` (None: the MDP's
+    collision_cost + γ·V_lost) per unit probability, with back-off ``lookahead_margin``.
+    """
     candidates = (
         None if lookahead_grid is None else lookahead_candidates(model.scenario, lookahead_grid)
     )
     cfg = model.config
+    charge = (
+        cfg.collision_cost + gamma * model.lost_value(gamma)
+        if lookahead_collision_cost is None
+        else lookahead_collision_cost
+    )
     if lookahead_margin is not None:
-        next_collision: tuple[float, float] | None = (cfg.collision_cost, lookahead_margin)
+        next_collision: tuple[float, float] | None = (charge, lookahead_margin)
     elif cfg.collision_mode == "next":
-        next_collision = (cfg.collision_cost, cfg.collision_margin)
+        next_collision = (charge, cfg.collision_margin)
     else:
         next_collision = None
     return GpiTabularPolicy(
@@ -373,10 +397,17 @@ def train(config: GpiConfig) -> dict[str, Any]:
         "mode": "lookahead" if config.lookahead else "nearest",
         "lookahead_candidates": list(config.lookahead_grid) if config.lookahead else None,
         "lookahead_margin": config.lookahead_margin if config.lookahead else None,
+        "lookahead_collision_cost": config.lookahead_collision_cost if config.lookahead else None,
         "solve": {k: v for k, v in solve_summary.items() if k != "history"},
     }
     module = make_policy(
-        model, result, gamma, config.lookahead, config.lookahead_grid, config.lookahead_margin
+        model,
+        result,
+        gamma,
+        config.lookahead,
+        config.lookahead_grid,
+        config.lookahead_margin,
+        config.lookahead_collision_cost,
     )
     other_module = (
         make_policy(
@@ -386,6 +417,7 @@ def train(config: GpiConfig) -> dict[str, Any]:
             not config.lookahead,
             config.lookahead_grid,
             config.lookahead_margin,
+            config.lookahead_collision_cost,
         )
         if config.compare_lookahead
         else None
