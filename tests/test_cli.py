@@ -28,7 +28,7 @@ def _cli(*args: str, cwd: Path = REPO_ROOT) -> subprocess.CompletedProcess[str]:
 def test_help_lists_every_command() -> None:
     proc = _cli("--help")
     assert proc.returncode == 0
-    for command in ("eval", "scenario"):
+    for command in ("pipeline", "eval", "gpi", "cec", "demos", "distill", "mujoco", "scenario"):
         assert command in proc.stdout
 
 

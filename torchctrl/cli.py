@@ -15,7 +15,13 @@ from collections.abc import Sequence
 __all__ = ["main", "build_parser", "COMMAND_MODULES"]
 
 COMMAND_MODULES: tuple[str, ...] = (
+    "torchctrl.commands.pipeline_cmd",
     "torchctrl.commands.eval_cmd",
+    "torchctrl.commands.gpi_cmd",
+    "torchctrl.commands.cec_cmd",
+    "torchctrl.commands.demos_cmd",
+    "torchctrl.commands.distill_cmd",
+    "torchctrl.commands.mujoco_cmd",
     "torchctrl.commands.scenario_cmd",
 )
 """Modules that each contribute one subcommand."""

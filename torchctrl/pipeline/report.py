@@ -72,14 +72,13 @@ def _mujoco_table(records: Sequence[Mapping[str, Any]], scenario: str) -> list[s
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
-        gap = r.get("gap", {})
-        kin = gap.get("kinematic_err_trans_mean")
-        rel = gap.get("err_trans_rel")
+        gap = (r.get("gap") or {}).get("course", {}).get("err_trans", {})
+        kin, rel = gap.get("kinematic"), gap.get("rel")
+        contacts = r.get("mujoco", {}).get("contact_collisions", {}).get("seeds", "–")
         lines.append(
             f"| {_method(r['policy'])} | {len(r['seeds'])} | {_pm(r['course']['err_trans'])} | "
             f"{_pm(r['course']['err_rot'])} | {'–' if kin is None else f'{kin:.1f}'} | "
-            f"{'–' if rel is None else f'{100 * rel:+.1f} %'} | "
-            f"{r.get('contacts', {}).get('seeds', '–')}/{len(r['seeds'])} |"
+            f"{'–' if rel is None else f'{100 * rel:+.1f} %'} | {contacts}/{len(r['seeds'])} |"
         )
     return lines
 

@@ -50,7 +50,9 @@ class StageResult:
 
 def stage_key(config: Mapping[str, Any], upstream_keys: Sequence[str]) -> str:
     """sha256 of the canonical JSON of the configuration and the upstream keys."""
-    blob = json.dumps({"config": config, "upstream": list(upstream_keys)}, sort_keys=True, default=str)
+    blob = json.dumps(
+        {"config": config, "upstream": list(upstream_keys)}, sort_keys=True, default=str
+    )
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
@@ -99,7 +101,13 @@ def run_stages(
             raise RuntimeError(f"stage {stage.name} did not write {missing}")
         atomic_write_json(
             stamp_path,
-            {"key": key, "config": stage.config, "seconds": seconds, "summary": summary, **provenance()},
+            {
+                "key": key,
+                "config": stage.config,
+                "seconds": seconds,
+                "summary": summary,
+                **provenance(),
+            },
         )
         announce(f"{prefix}: done in {seconds:.1f} s")
         redone.add(stage.name)
