@@ -97,7 +97,7 @@ class DistillConfig:
     """Seed of the demonstration episodes (scenario i uses demo_seed + i)."""
     workers: int = 2
     """Worker processes for collecting the demonstrations (one CasADi solver each)."""
-    teacher_extra_margin: float = 0.05
+    teacher_extra_margin: float = 0.10
     """The labelling CEC is ``CECConfig()`` with its obstacle back-off δ increased by this
     many metres: a slightly more cautious teacher, so that the network's own imitation error
     (a few cm near the obstacles) does not eat the CEC's safety margin. 0: the CEC's
