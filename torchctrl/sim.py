@@ -19,7 +19,15 @@ import torch
 from torchctrl.model import dynamics, obstacle_clearance
 from torchctrl.scenario import Scenario
 
-__all__ = ["Policy", "Rollout", "SimulationError", "draw_noise", "simulate"]
+__all__ = [
+    "Policy",
+    "Rollout",
+    "SimulationError",
+    "call_policy",
+    "check_run",
+    "draw_noise",
+    "simulate",
+]
 
 Policy = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 """``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``."""
@@ -70,6 +78,59 @@ def draw_noise(scenario: Scenario, seed: int, steps: int) -> torch.Tensor:
     return torch.randn(steps, 3, generator=gen, dtype=torch.float64) * std
 
 
+def check_run(
+    scenario: Scenario, seeds: Sequence[int], steps: int | None
+) -> tuple[tuple[int, ...], int]:
+    """Validated (seeds, steps) of a closed-loop run; ``steps=None`` is the episode length."""
+    seeds = tuple(int(s) for s in seeds)
+    if not seeds:
+        raise ValueError("seeds: need at least one seed")
+    steps = scenario.episode_steps if steps is None else int(steps)
+    if steps < 1:
+        raise ValueError(f"steps: must be ≥ 1, got {steps}")
+    return seeds, steps
+
+
+def call_policy(
+    policy: Policy,
+    state: torch.Tensor,
+    k: int,
+    seeds: Sequence[int],
+    low: torch.Tensor,
+    high: torch.Tensor,
+) -> tuple[torch.Tensor, float, int]:
+    """One controller call as every simulator makes it.
+
+    Passes ``state`` [B, 3] as float32 and k as int64 [B], times the call, checks the shape
+    and finiteness of the result, and clamps it into [low, high] ([2] each).
+
+    Returns:
+        (u [B, 2] float64 clamped, seconds of the call, number of clamped components).
+
+    Raises:
+        SimulationError: a wrong shape or a non-finite control (naming the seeds).
+    """
+    batch = state.shape[0]
+    k_vec = torch.full((batch,), k, dtype=torch.int64)
+    state32 = state.to(torch.float32)
+    start = time.perf_counter()
+    u = policy(state32, k_vec)
+    seconds = time.perf_counter() - start
+    u = torch.as_tensor(u)
+    if u.shape != (batch, 2):
+        raise SimulationError(
+            f"policy returned shape {tuple(u.shape)} at step {k}, expected ({batch}, 2)"
+        )
+    u = u.to(torch.float64)
+    if not torch.isfinite(u).all():
+        bad = (~torch.isfinite(u)).any(dim=1).nonzero().flatten().tolist()
+        raise SimulationError(
+            f"policy returned a non-finite control at step {k} for seeds {[seeds[i] for i in bad]}"
+        )
+    clamped = int(((u < low) | (u > high)).sum())
+    return torch.clamp(u, low, high), seconds, clamped
+
+
 def simulate(
     scenario: Scenario,
     policy: Policy,
@@ -89,12 +150,7 @@ def simulate(
     Raises:
         SimulationError: the policy returned a wrong shape or a non-finite control.
     """
-    seeds = tuple(int(s) for s in seeds)
-    if not seeds:
-        raise ValueError("seeds: need at least one seed")
-    steps = scenario.episode_steps if steps is None else int(steps)
-    if steps < 1:
-        raise ValueError(f"steps: must be ≥ 1, got {steps}")
+    seeds, steps = check_run(scenario, seeds, steps)
     batch = len(seeds)
     noise = torch.stack([draw_noise(scenario, s, steps) for s in seeds])
     x0 = torch.as_tensor(
@@ -109,26 +165,8 @@ def simulate(
     clamped = 0
     with torch.no_grad():
         for k in range(steps):
-            state32 = states[:, k].to(torch.float32)
-            k_vec = torch.full((batch,), k, dtype=torch.int64)
-            start = time.perf_counter()
-            u = policy(state32, k_vec)
-            step_time[k] = time.perf_counter() - start
-            u = torch.as_tensor(u)
-            if u.shape != (batch, 2):
-                raise SimulationError(
-                    f"policy returned shape {tuple(u.shape)} at step {k}, expected ({batch}, 2)"
-                )
-            u = u.to(torch.float64)
-            if not torch.isfinite(u).all():
-                bad = (~torch.isfinite(u)).any(dim=1).nonzero().flatten().tolist()
-                raise SimulationError(
-                    f"policy returned a non-finite control at step {k} for seeds "
-                    f"{[seeds[i] for i in bad]}"
-                )
-            outside = (u < low) | (u > high)
-            clamped += int(outside.sum())
-            u = torch.clamp(u, low, high)
+            u, step_time[k], n_clamped = call_policy(policy, states[:, k], k, seeds, low, high)
+            clamped += n_clamped
             controls[:, k] = u
             states[:, k + 1] = dynamics(states[:, k], u, scenario.dt, scenario.plant, noise[:, k])
     per_obstacle = obstacle_clearance(states[..., 0], states[..., 1], scenario)

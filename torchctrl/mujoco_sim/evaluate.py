@@ -34,7 +34,7 @@ from torchctrl.model import obstacle_clearance
 from torchctrl.mujoco_sim.env import MujocoRobot
 from torchctrl.mujoco_sim.mjcf import RobotConfig
 from torchctrl.scenario import ConfigError, Scenario, load_scenario
-from torchctrl.sim import Policy, Rollout, SimulationError, draw_noise
+from torchctrl.sim import Policy, Rollout, call_policy, check_run, draw_noise
 
 __all__ = [
     "TIPPED_DEG",
@@ -102,12 +102,7 @@ def simulate_mujoco(
     Raises:
         SimulationError: the policy returned a wrong shape or a non-finite control.
     """
-    seeds = tuple(int(s) for s in seeds)
-    if not seeds:
-        raise ValueError("seeds: need at least one seed")
-    steps = scenario.episode_steps if steps is None else int(steps)
-    if steps < 1:
-        raise ValueError(f"steps: must be ≥ 1, got {steps}")
+    seeds, steps = check_run(scenario, seeds, steps)
     robot = robot or RobotConfig()
     first = MujocoRobot(scenario, robot)
     robots = [first] + [first.clone() for _ in seeds[1:]]
@@ -135,25 +130,8 @@ def simulate_mujoco(
         iterator = tqdm(iterator, desc="mujoco", unit="step", leave=False)
     with torch.no_grad():
         for k in iterator:
-            state32 = states[:, k].to(torch.float32)
-            k_vec = torch.full((batch,), k, dtype=torch.int64)
-            start = time.perf_counter()
-            u = policy(state32, k_vec)
-            step_time[k] = time.perf_counter() - start
-            u = torch.as_tensor(u)
-            if u.shape != (batch, 2):
-                raise SimulationError(
-                    f"policy returned shape {tuple(u.shape)} at step {k}, expected ({batch}, 2)"
-                )
-            u = u.to(torch.float64)
-            if not torch.isfinite(u).all():
-                bad = (~torch.isfinite(u)).any(dim=1).nonzero().flatten().tolist()
-                raise SimulationError(
-                    f"policy returned a non-finite control at step {k} for seeds "
-                    f"{[seeds[i] for i in bad]}"
-                )
-            clamped += int(((u < low) | (u > high)).sum())
-            u = torch.clamp(u, low, high)
+            u, step_time[k], n_clamped = call_policy(policy, states[:, k], k, seeds, low, high)
+            clamped += n_clamped
             controls[:, k] = u
             u_np = u.numpy()
             start = time.perf_counter()
