@@ -214,14 +214,24 @@ def test_demonstrations_are_cec_solves(short_demos: tuple[Scenario, LabelledStat
     scenario, demos = short_demos
     assert len(demos) > 150 and demos.n_episodes == 4  # 4 × 40, minus unconverged labels
     assert demos.info["source"] == "cec_demos" and demos.info["scenario"] == "seed"
-    # the first state of an episode is labelled by a cold CEC solve ...
+    # the first state of an episode is labelled by a cold CEC solve ... (of the float64 state
+    # the CEC saw: a cold solve near a bifurcation may fall back to IPOPT and land elsewhere
+    # from the float32 copy stored for training)
+    from torchctrl.cec.demos import DemoConfig, generate_demos
+
+    raw = generate_demos(
+        DemoConfig(scenario="seed", episodes=4, steps=40, seed=1, workers=1),
+        scenario=scenario,
+        progress=False,
+    )
+    torch.testing.assert_close(demos.states[0], raw.state[0].float())
     cec = CECController(scenario)
     k0 = int(demos.k[0])
-    sol = cec.solve(demos.states[0].double().numpy(), k0)
+    sol = cec.solve(raw.state[0].numpy(), k0)
     np.testing.assert_allclose(demos.controls[0].numpy(), sol.u, atol=1e-4)
     # ... the next by the warm-started solve that follows it
     assert int(demos.k[1]) == k0 + 1
-    sol = cec.solve(demos.states[1].double().numpy(), k0 + 1)
+    sol = cec.solve(raw.state[1].numpy(), k0 + 1)
     np.testing.assert_allclose(demos.controls[1].numpy(), sol.u, atol=1e-3)
 
 
