@@ -25,6 +25,7 @@ __all__ = [
     "SimulationError",
     "call_policy",
     "check_run",
+    "min_clearance",
     "draw_noise",
     "simulate",
 ]
@@ -76,6 +77,15 @@ def draw_noise(scenario: Scenario, seed: int, steps: int) -> torch.Tensor:
     gen = torch.Generator().manual_seed(int(seed))
     std = torch.tensor(scenario.noise_std, dtype=torch.float64)
     return torch.randn(steps, 3, generator=gen, dtype=torch.float64) * std
+
+
+def min_clearance(states: torch.Tensor, scenario: Scenario) -> torch.Tensor:
+    """[B, T + 1] smallest obstacle clearance of the robot disc at each state [B, T + 1, 3]
+    (centre distance − obstacle radius − robot radius; +inf without obstacles)."""
+    per_obstacle = obstacle_clearance(states[..., 0], states[..., 1], scenario)
+    if not per_obstacle:
+        return torch.full(states.shape[:2], float("inf"), dtype=states.dtype)
+    return torch.stack(per_obstacle, dim=-1).min(dim=-1).values
 
 
 def check_run(
@@ -169,11 +179,6 @@ def simulate(
             clamped += n_clamped
             controls[:, k] = u
             states[:, k + 1] = dynamics(states[:, k], u, scenario.dt, scenario.plant, noise[:, k])
-    per_obstacle = obstacle_clearance(states[..., 0], states[..., 1], scenario)
-    if per_obstacle:
-        clearance = torch.stack(per_obstacle, dim=-1).min(dim=-1).values
-    else:
-        clearance = torch.full(states.shape[:2], float("inf"), dtype=torch.float64)
     return Rollout(
         scenario=scenario,
         seeds=seeds,
@@ -181,6 +186,6 @@ def simulate(
         controls=controls,
         noise=noise,
         step_time_s=step_time,
-        clearance=clearance,
+        clearance=min_clearance(states, scenario),
         clamped=clamped,
     )

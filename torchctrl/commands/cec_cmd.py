@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from torchctrl.cec import CECConfig, CECPolicy
+from torchctrl.commands._evaluation import (
+    add_evaluation_arguments,
+    evaluation_seeds,
+    write_outputs,
+)
 from torchctrl.evaluate import evaluate_policy, print_records, scenarios_from_arg
-from torchctrl.io import atomic_write_json, provenance
 
 
 def add_cec_arguments(parser: argparse.ArgumentParser) -> None:
@@ -87,18 +90,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
             "failures fall back (fallback solver, shifted plan, safe control) and are counted."
         ),
     )
-    parser.add_argument("--seeds", type=int, default=20, help="number of noise seeds")
-    parser.add_argument("--first-seed", type=int, default=0, help="seeds are first..first+N-1")
-    parser.add_argument(
-        "--scenario",
-        default="both",
-        help="'both' (seed and course2025), a preset, a scenario file, or a comma list",
-    )
-    parser.add_argument("--json", action="store_true", help="print JSON instead of the table")
-    parser.add_argument("--out", type=Path, help="also write the JSON records to this file")
-    parser.add_argument(
-        "--plot", type=Path, help="write trajectory PNGs (PATH with the scenario name added)"
-    )
+    add_evaluation_arguments(parser, default_seeds=20)
     add_cec_arguments(parser)
     parser.set_defaults(func=run)
 
@@ -123,9 +115,7 @@ def solve_stats(policy: CECPolicy) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.seeds < 1:
-        raise SystemExit("torchctrl cec: --seeds must be ≥ 1")
-    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    seeds = evaluation_seeds(args, "cec")
     config = cec_config_from_args(args)
     records, rollouts, scenarios = [], [], scenarios_from_arg(args.scenario)
     for scenario in scenarios:
@@ -144,20 +134,5 @@ def run(args: argparse.Namespace) -> int:
                 f"{c['solve_ms']['median']:.3f} ms, p95 {c['solve_ms']['p95']:.3f} ms, max "
                 f"{c['solve_ms']['max']:.1f} ms; statuses {c['status_counts']}"
             )
-    if args.out:
-        cfg = {
-            k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items() if k != "func"
-        }
-        atomic_write_json(
-            args.out,
-            {"config": cfg, "cec": config.__dict__, "records": records, "provenance": provenance()},
-        )
-    if args.plot:
-        from torchctrl.plotting import plot_trajectories
-
-        for scenario, rollout in zip(scenarios, rollouts, strict=True):
-            target = args.plot.with_name(f"{args.plot.stem}_{scenario.name}{args.plot.suffix}")
-            plot_trajectories(scenario, rollout, target, title=f"CEC on {scenario.name}")
-            if not args.json:
-                print(f"wrote {target}")
+    write_outputs(args, scenarios, records, rollouts, extra={"cec": config.__dict__})
     return 0

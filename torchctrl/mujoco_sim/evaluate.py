@@ -30,11 +30,10 @@ import torch
 from torchctrl.evaluate import evaluate_policy
 from torchctrl.export import LoadedPolicy, load_policy
 from torchctrl.metrics import METRICS, format_table, stats, summarize
-from torchctrl.model import obstacle_clearance
 from torchctrl.mujoco_sim.env import MujocoRobot
 from torchctrl.mujoco_sim.mjcf import RobotConfig
 from torchctrl.scenario import ConfigError, Scenario, load_scenario
-from torchctrl.sim import Policy, Rollout, call_policy, check_run, draw_noise
+from torchctrl.sim import Policy, Rollout, call_policy, check_run, draw_noise, min_clearance
 
 __all__ = [
     "TIPPED_DEG",
@@ -144,11 +143,6 @@ def simulate_mujoco(
             physics += time.perf_counter() - start
             if on_step is not None:
                 on_step(k, robots)
-    per_obstacle = obstacle_clearance(states[..., 0], states[..., 1], scenario)
-    if per_obstacle:
-        clearance = torch.stack(per_obstacle, dim=-1).min(dim=-1).values
-    else:
-        clearance = torch.full(states.shape[:2], float("inf"), dtype=torch.float64)
     rollout = Rollout(
         scenario=scenario,
         seeds=seeds,
@@ -156,7 +150,7 @@ def simulate_mujoco(
         controls=controls,
         noise=noise,
         step_time_s=step_time,
-        clearance=clearance,
+        clearance=min_clearance(states, scenario),
         clamped=clamped,
     )
     return MujocoRollout(
