@@ -155,6 +155,18 @@ class MLPPolicy(TrackingPolicy):
         return sum(p.numel() for p in self.parameters())
 
 
+class _ActLinear(nn.Module):
+    """y = W·act(x) + b as one addmm (a frozen nn.Linear runs as mm + add)."""
+
+    def __init__(self, act: nn.Module, linear: nn.Linear) -> None:
+        super().__init__()
+        self.act = act
+        self.linear = linear
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.addmm(self.linear.bias, self.act(x), self.linear.weight.t())
+
+
 class FusedMLPPolicy(TrackingPolicy):
     """The same function as an :class:`MLPPolicy`, with the features, the input
     normalisation and the first layer folded into per-k tables (fewer, larger ops: faster).
@@ -221,16 +233,25 @@ class FusedMLPPolicy(TrackingPolicy):
             self.register_buffer("u_half", policy.u_half.clone())
         self.period = int(feats.period)
         self.hidden = int(first.out_features)
-        self.tail = copy.deepcopy(nn.Sequential(*list(policy.net)[1:]))
+        rest = list(policy.net)[1:]
+        if len(rest) % 2 or not all(isinstance(m, nn.Linear) for m in rest[1::2]):
+            raise TypeError("the MLP must alternate activation and nn.Linear layers")
+        self.tail = nn.Sequential(
+            *[
+                _ActLinear(copy.deepcopy(a), copy.deepcopy(lin))
+                for a, lin in zip(rest[::2], rest[1::2], strict=True)
+            ]
+        )
 
     def act(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-        batch = state.size(0)
         pos = state[:, :2]
         g = torch.addmm(self.table[torch.remainder(k, self.period)], pos, self.pos_weight)
         cs = torch.cos(state[:, 2:3] - self.phase)  # (cos θ, sin θ)
-        rotated = (g.view(batch, 2, self.hidden) * cs.unsqueeze(2)).sum(dim=1)
         dist = torch.cdist(pos, self.obstacle_xy, compute_mode="donot_use_mm_for_euclid_dist")
-        pre = torch.addmm(self.bias1, dist, self.dist_weight) + rotated
+        pre = torch.addmm(self.bias1, dist, self.dist_weight)
+        # a₁ += c·(G_c + p·M_c) + s·(G_s + p·M_s), as two fused multiply-adds
+        pre = torch.addcmul(pre, g[:, : self.hidden], cs[:, 0:1])
+        pre = torch.addcmul(pre, g[:, self.hidden :], cs[:, 1:2])
         return torch.addcmul(self.u_mid, self.u_half, torch.tanh(self.tail(pre)))
 
 
