@@ -27,6 +27,7 @@ from torchctrl._ops import ops_for
 
 __all__ = [
     "ConfigError",
+    "require",
     "LissajousReference",
     "Obstacle",
     "CostWeights",
@@ -43,7 +44,8 @@ class ConfigError(ValueError):
     """A configuration value is invalid; the message names the field."""
 
 
-def _require(ok: bool, field_name: str, message: str) -> None:
+def require(ok: bool, field_name: str, message: str) -> None:
+    """Raise ``ConfigError("field_name: message")`` unless ``ok`` (every config validates so)."""
     if not ok:
         raise ConfigError(f"{field_name}: {message}")
 
@@ -77,10 +79,10 @@ class LissajousReference:
     def __post_init__(self) -> None:
         for name in ("amplitude", "frequency", "phase", "center"):
             value = getattr(self, name)
-            _require(len(value) == 2, f"reference.{name}", f"needs 2 values, got {value!r}")
-            _require(_finite(value), f"reference.{name}", f"must be finite, got {value!r}")
+            require(len(value) == 2, f"reference.{name}", f"needs 2 values, got {value!r}")
+            require(_finite(value), f"reference.{name}", f"must be finite, got {value!r}")
             object.__setattr__(self, name, tuple(float(v) for v in value))
-        _require(
+        require(
             isinstance(self.period_steps, int) and self.period_steps >= 1,
             "reference.period_steps",
             f"must be a positive integer, got {self.period_steps!r}",
@@ -90,7 +92,7 @@ class LissajousReference:
         """Fail unless both sinusoids close exactly after ``period_steps`` steps of ``dt``."""
         for axis, freq in zip("xy", self.frequency, strict=True):
             cycles = freq * dt * self.period_steps / (2 * math.pi)
-            _require(
+            require(
                 abs(cycles - round(cycles)) < 1e-9,
                 "reference.period_steps",
                 f"{self.period_steps} steps of {dt} s hold {cycles:.6g} cycles of the {axis} "
@@ -131,8 +133,8 @@ class Obstacle:
     """Radius in metres (> 0)."""
 
     def __post_init__(self) -> None:
-        _require(_finite([self.x, self.y, self.radius]), "obstacles", f"must be finite: {self}")
-        _require(self.radius > 0, "obstacles.radius", f"must be > 0, got {self.radius!r}")
+        require(_finite([self.x, self.y, self.radius]), "obstacles", f"must be finite: {self}")
+        require(self.radius > 0, "obstacles.radius", f"must be > 0, got {self.radius!r}")
 
 
 @dataclass(frozen=True)
@@ -149,12 +151,12 @@ class CostWeights:
     def __post_init__(self) -> None:
         for name in ("Q", "R"):
             value = getattr(self, name)
-            _require(len(value) == 2, f"cost.{name}", f"needs 2 values, got {value!r}")
-            _require(
+            require(len(value) == 2, f"cost.{name}", f"needs 2 values, got {value!r}")
+            require(
                 _finite(value) and min(value) >= 0, f"cost.{name}", f"must be ≥ 0, got {value!r}"
             )
             object.__setattr__(self, name, tuple(float(v) for v in value))
-        _require(math.isfinite(self.q) and self.q >= 0, "cost.q", f"must be ≥ 0, got {self.q!r}")
+        require(math.isfinite(self.q) and self.q >= 0, "cost.q", f"must be ≥ 0, got {self.q!r}")
 
 
 @dataclass(frozen=True)
@@ -187,14 +189,14 @@ class Scenario:
     """Plant discretisation: ``"exact"`` (sinc arc) or ``"euler"`` (the course simulator)."""
 
     def __post_init__(self) -> None:
-        _require(isinstance(self.name, str) and self.name != "", "name", "must be non-empty")
-        _require(math.isfinite(self.dt) and self.dt > 0, "dt", f"must be > 0, got {self.dt!r}")
-        _require(
+        require(isinstance(self.name, str) and self.name != "", "name", "must be non-empty")
+        require(math.isfinite(self.dt) and self.dt > 0, "dt", f"must be > 0, got {self.dt!r}")
+        require(
             isinstance(self.episode_steps, int) and self.episode_steps >= 1,
             "episode_steps",
             f"must be a positive integer, got {self.episode_steps!r}",
         )
-        _require(
+        require(
             len(self.initial_state) == 3 and _finite(self.initial_state),
             "initial_state",
             f"needs 3 finite values (x, y, θ), got {self.initial_state!r}",
@@ -202,37 +204,37 @@ class Scenario:
         object.__setattr__(self, "initial_state", tuple(float(v) for v in self.initial_state))
         for name in ("v_bounds", "w_bounds"):
             lo_hi = getattr(self, name)
-            _require(
+            require(
                 len(lo_hi) == 2 and _finite(lo_hi), name, f"needs 2 finite values, got {lo_hi!r}"
             )
-            _require(
+            require(
                 lo_hi[0] < lo_hi[1], name, f"lower bound must be below the upper, got {lo_hi!r}"
             )
             object.__setattr__(self, name, (float(lo_hi[0]), float(lo_hi[1])))
-        _require(
+        require(
             len(self.noise_std) == 3 and _finite(self.noise_std) and min(self.noise_std) >= 0,
             "noise_std",
             f"needs 3 finite values ≥ 0, got {self.noise_std!r}",
         )
         object.__setattr__(self, "noise_std", tuple(float(v) for v in self.noise_std))
-        _require(
+        require(
             isinstance(self.reference, tuple(REFERENCE_KINDS.values())),
             "reference",
             f"must be one of {sorted(REFERENCE_KINDS)}, got {type(self.reference).__name__}",
         )
         self.reference.check_period(self.dt)
         object.__setattr__(self, "obstacles", tuple(self.obstacles))
-        _require(
+        require(
             all(isinstance(o, Obstacle) for o in self.obstacles),
             "obstacles",
             "must be Obstacle instances",
         )
-        _require(
+        require(
             math.isfinite(self.robot_radius) and self.robot_radius >= 0,
             "robot_radius",
             f"must be ≥ 0, got {self.robot_radius!r}",
         )
-        _require(
+        require(
             self.plant in ("exact", "euler"),
             "plant",
             f"must be 'exact' or 'euler', got {self.plant!r}",
@@ -296,12 +298,12 @@ class Scenario:
                 merged[key] = value
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(merged) - known)
-        _require(not unknown, "scenario", f"unknown field(s) {unknown}; known: {sorted(known)}")
+        require(not unknown, "scenario", f"unknown field(s) {unknown}; known: {sorted(known)}")
         kwargs: dict[str, Any] = dict(merged)
         if "reference" in kwargs:
             ref = dict(kwargs["reference"])
             kind = ref.get("kind", "lissajous")
-            _require(
+            require(
                 kind in REFERENCE_KINDS,
                 "reference.kind",
                 f"unknown reference kind {kind!r}; known: {sorted(REFERENCE_KINDS)}",
@@ -359,10 +361,10 @@ class Scenario:
 
 
 def _build(cls: type, data: Any, field_name: str) -> Any:
-    _require(isinstance(data, Mapping), field_name, f"must be a table/object, got {data!r}")
+    require(isinstance(data, Mapping), field_name, f"must be a table/object, got {data!r}")
     known = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - known)
-    _require(not unknown, field_name, f"unknown key(s) {unknown}; known: {sorted(known)}")
+    require(not unknown, field_name, f"unknown key(s) {unknown}; known: {sorted(known)}")
     kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
     return cls(**kwargs)
 

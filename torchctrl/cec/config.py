@@ -6,7 +6,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from torchctrl.scenario import ConfigError
+from torchctrl.scenario import require
 
 __all__ = ["CECConfig", "SOLVERS", "PREDICTION_MODELS"]
 
@@ -15,11 +15,6 @@ SOLVERS = ("fatrop", "ipopt")
 
 PREDICTION_MODELS = ("exact", "euler", "plant")
 """Prediction models: the exact sinc arc, the Euler step, or whatever the scenario's plant is."""
-
-
-def _check(ok: bool, field_name: str, message: str) -> None:
-    if not ok:
-        raise ConfigError(f"{field_name}: {message}")
 
 
 @dataclass(frozen=True)
@@ -95,34 +90,34 @@ class CECConfig:
     """Solver verbosity (0: silent)."""
 
     def __post_init__(self) -> None:
-        _check(
+        require(
             isinstance(self.horizon, int) and self.horizon >= 2,
             "horizon",
             f"must be an integer ≥ 2, got {self.horizon!r}",
         )
-        _check(
+        require(
             math.isfinite(self.discount) and 0 < self.discount <= 1,
             "discount",
             f"must be in (0, 1], got {self.discount!r}",
         )
-        _check(self.model in PREDICTION_MODELS, "model", f"must be one of {PREDICTION_MODELS}")
-        _check(self.solver in SOLVERS, "solver", f"must be one of {SOLVERS}, got {self.solver!r}")
-        _check(
+        require(self.model in PREDICTION_MODELS, "model", f"must be one of {PREDICTION_MODELS}")
+        require(self.solver in SOLVERS, "solver", f"must be one of {SOLVERS}, got {self.solver!r}")
+        require(
             self.fallback_solver in SOLVERS + ("none",),
             "fallback_solver",
             f"must be one of {SOLVERS + ('none',)}, got {self.fallback_solver!r}",
         )
         for name in ("tol", "mu_init"):
             value = getattr(self, name)
-            _check(math.isfinite(value) and value > 0, name, f"must be > 0, got {value!r}")
+            require(math.isfinite(value) and value > 0, name, f"must be > 0, got {value!r}")
         for name in ("max_iter", "fallback_max_iter"):
             value = getattr(self, name)
-            _check(
+            require(
                 isinstance(value, int) and value >= 1,
                 name,
                 f"must be a positive integer, got {value!r}",
             )
-        _check(
+        require(
             math.isfinite(self.obstacle_margin) and self.obstacle_margin >= 0,
             "obstacle_margin",
             f"must be ≥ 0, got {self.obstacle_margin!r}",
@@ -136,26 +131,26 @@ class CECConfig:
             "contact_slack_l2",
         ):
             value = getattr(self, name)
-            _check(math.isfinite(value) and value >= 0, name, f"must be ≥ 0, got {value!r}")
+            require(math.isfinite(value) and value >= 0, name, f"must be ≥ 0, got {value!r}")
         for name in ("slack_l1", "slack_l2"):
             value = getattr(self, name)
-            _check(math.isfinite(value) and value >= 0, name, f"must be ≥ 0, got {value!r}")
-        _check(
+            require(math.isfinite(value) and value >= 0, name, f"must be ≥ 0, got {value!r}")
+        require(
             self.slack_l1 + self.slack_l2 > 0,
             "slack_l1",
             "slack_l1 and slack_l2 cannot both be 0 (the slacks would be free)",
         )
-        _check(
+        require(
             self.obstacle_margin_profile in ("linear", "sqrt"),
             "obstacle_margin_profile",
             f"must be 'linear' or 'sqrt', got {self.obstacle_margin_profile!r}",
         )
-        _check(
+        require(
             self.multi_start in ("contact", "always"),
             "multi_start",
             f"must be 'contact' or 'always', got {self.multi_start!r}",
         )
-        _check(
+        require(
             isinstance(self.print_level, int) and self.print_level >= 0,
             "print_level",
             f"must be a non-negative integer, got {self.print_level!r}",

@@ -61,17 +61,12 @@ from torchctrl.cec.config import CECConfig
 from torchctrl.cec.controller import STATUSES, CECController
 from torchctrl.io import atomic_write, provenance
 from torchctrl.model import dynamics, error_state, obstacle_clearance
-from torchctrl.scenario import ConfigError, Scenario, load_scenario
+from torchctrl.scenario import Scenario, load_scenario, require
 
 __all__ = ["DEMOS_FORMAT", "DemoConfig", "CECDemos", "generate_demos", "load_demos"]
 
 DEMOS_FORMAT = "torchctrl-cec-demos/1"
 """The format string written to and required from demonstration files."""
-
-
-def _check(ok: bool, field_name: str, message: str) -> None:
-    if not ok:
-        raise ConfigError(f"{field_name}: {message}")
 
 
 @dataclass(frozen=True)
@@ -105,31 +100,31 @@ class DemoConfig:
     def __post_init__(self) -> None:
         for name in ("episodes", "steps", "workers"):
             value = getattr(self, name)
-            _check(
+            require(
                 isinstance(value, int) and value >= 1,
                 name,
                 f"must be an integer ≥ 1, got {value!r}",
             )
-        _check(
+        require(
             isinstance(self.seed, int) and self.seed >= 0,
             "seed",
             f"must be an integer ≥ 0, got {self.seed!r}",
         )
         for name in ("init_pos_std", "init_heading_std"):
             value = getattr(self, name)
-            _check(math.isfinite(value) and value >= 0, name, f"must be ≥ 0, got {value!r}")
-        _check(
+            require(math.isfinite(value) and value >= 0, name, f"must be ≥ 0, got {value!r}")
+        require(
             len(self.dart_std) == 2 and all(math.isfinite(v) and v >= 0 for v in self.dart_std),
             "dart_std",
             f"needs 2 values ≥ 0 (v, ω), got {self.dart_std!r}",
         )
         object.__setattr__(self, "dart_std", tuple(float(v) for v in self.dart_std))
-        _check(
+        require(
             0.0 <= self.dart_fraction <= 1.0,
             "dart_fraction",
             f"must be in [0, 1], got {self.dart_fraction!r}",
         )
-        _check(isinstance(self.cec, CECConfig), "cec", "must be a CECConfig")
+        require(isinstance(self.cec, CECConfig), "cec", "must be a CECConfig")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-compatible dict."""

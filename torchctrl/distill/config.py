@@ -12,17 +12,12 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
-from torchctrl.scenario import ConfigError
+from torchctrl.scenario import require
 
 __all__ = ["ACTIVATIONS", "NetworkConfig", "DistillConfig"]
 
 ACTIVATIONS = ("tanh", "silu", "relu", "elu")
 """Hidden-layer activations the network supports."""
-
-
-def _check(ok: bool, field_name: str, message: str) -> None:
-    if not ok:
-        raise ConfigError(f"{field_name}: {message}")
 
 
 def _is_int(value: Any) -> bool:
@@ -46,31 +41,31 @@ class NetworkConfig:
 
     def __post_init__(self) -> None:
         offsets = tuple(self.ref_offsets)
-        _check(
+        require(
             len(offsets) >= 1 and all(_is_int(o) for o in offsets),
             "ref_offsets",
             f"needs ≥ 1 integer, got {self.ref_offsets!r}",
         )
-        _check(offsets[0] == 0, "ref_offsets", f"must start with 0, got {offsets!r}")
-        _check(
+        require(offsets[0] == 0, "ref_offsets", f"must start with 0, got {offsets!r}")
+        require(
             all(b > a for a, b in zip(offsets, offsets[1:], strict=False)),
             "ref_offsets",
             f"must be strictly increasing, got {offsets!r}",
         )
         object.__setattr__(self, "ref_offsets", offsets)
         hidden = tuple(self.hidden)
-        _check(
+        require(
             len(hidden) >= 1 and all(_is_int(h) and h >= 1 for h in hidden),
             "hidden",
             f"needs ≥ 1 positive integer width, got {self.hidden!r}",
         )
         object.__setattr__(self, "hidden", hidden)
-        _check(
+        require(
             self.activation in ACTIVATIONS,
             "activation",
             f"must be one of {ACTIVATIONS}, got {self.activation!r}",
         )
-        _check(
+        require(
             math.isfinite(self.feature_clip) and self.feature_clip > 0,
             "feature_clip",
             f"must be > 0, got {self.feature_clip!r}",
@@ -153,9 +148,9 @@ class DistillConfig:
     waits on a shared 2-core machine)."""
 
     def __post_init__(self) -> None:
-        _check(isinstance(self.network, NetworkConfig), "network", "must be a NetworkConfig")
+        require(isinstance(self.network, NetworkConfig), "network", "must be a NetworkConfig")
         scenarios = tuple(self.scenarios)
-        _check(
+        require(
             len(scenarios) >= 1 and all(isinstance(s, str) and s for s in scenarios),
             "scenarios",
             f"needs ≥ 1 scenario name, got {self.scenarios!r}",
@@ -170,7 +165,7 @@ class DistillConfig:
             "safety_first_seed",
         ):
             value = getattr(self, name)
-            _check(_is_int(value) and value >= 0, name, f"must be an integer ≥ 0, got {value!r}")
+            require(_is_int(value) and value >= 0, name, f"must be an integer ≥ 0, got {value!r}")
         for name in (
             "demo_episodes",
             "demo_steps",
@@ -181,39 +176,39 @@ class DistillConfig:
             "threads",
         ):
             value = getattr(self, name)
-            _check(_is_int(value) and value >= 1, name, f"must be an integer ≥ 1, got {value!r}")
+            require(_is_int(value) and value >= 1, name, f"must be an integer ≥ 1, got {value!r}")
         for name in ("dagger_rounds", "dagger_seeds", "patience"):
             value = getattr(self, name)
-            _check(_is_int(value) and value >= 0, name, f"must be an integer ≥ 0, got {value!r}")
-        _check(
+            require(_is_int(value) and value >= 0, name, f"must be an integer ≥ 0, got {value!r}")
+        require(
             self.dagger_rounds == 0 or self.dagger_seeds >= 1,
             "dagger_seeds",
             "must be ≥ 1 when dagger_rounds > 0",
         )
-        _check(
+        require(
             math.isfinite(self.teacher_extra_margin) and self.teacher_extra_margin >= 0,
             "teacher_extra_margin",
             f"must be ≥ 0, got {self.teacher_extra_margin!r}",
         )
-        _check(
+        require(
             math.isfinite(self.dagger_beta) and 0.0 <= self.dagger_beta <= 1.0,
             "dagger_beta",
             f"must be in [0, 1], got {self.dagger_beta!r}",
         )
-        _check(
+        require(
             math.isfinite(self.val_fraction) and 0.0 < self.val_fraction < 0.5,
             "val_fraction",
             f"must be in (0, 0.5), got {self.val_fraction!r}",
         )
         for name in ("lr", "omega_weight", "obstacle_scale", "finetune_lr_factor"):
             value = getattr(self, name)
-            _check(math.isfinite(value) and value > 0, name, f"must be > 0, got {value!r}")
-        _check(
+            require(math.isfinite(value) and value > 0, name, f"must be > 0, got {value!r}")
+        require(
             math.isfinite(self.obstacle_weight) and self.obstacle_weight >= 0,
             "obstacle_weight",
             f"must be ≥ 0, got {self.obstacle_weight!r}",
         )
-        _check(
+        require(
             math.isfinite(self.weight_decay) and self.weight_decay >= 0,
             "weight_decay",
             f"must be ≥ 0, got {self.weight_decay!r}",

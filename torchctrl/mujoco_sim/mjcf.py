@@ -31,7 +31,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from torchctrl.scenario import ConfigError, Scenario
+from torchctrl.scenario import Scenario, require
 
 __all__ = ["RobotConfig", "build_mjcf", "wheel_speeds", "GEOM_NAMES"]
 
@@ -43,11 +43,6 @@ GEOM_NAMES = {
     "caster": "caster",
 }
 """Names of the robot's geoms in the generated model (obstacles are ``obstacle_<i>``)."""
-
-
-def _require(ok: bool, field_name: str, message: str) -> None:
-    if not ok:
-        raise ConfigError(f"{field_name}: {message}")
 
 
 @dataclass(frozen=True)
@@ -105,25 +100,25 @@ class RobotConfig:
             "obstacle_height",
         ):
             value = getattr(self, name)
-            _require(
+            require(
                 isinstance(value, (int, float)) and math.isfinite(value) and value > 0,
                 f"robot.{name}",
                 f"must be a finite number > 0, got {value!r}",
             )
         for name in ("chassis_clearance", "com_offset"):
             value = getattr(self, name)
-            _require(
+            require(
                 isinstance(value, (int, float)) and math.isfinite(value) and value >= 0,
                 f"robot.{name}",
                 f"must be a finite number ≥ 0, got {value!r}",
             )
-        _require(
+        require(
             self.com_offset < self.caster_offset,
             "robot.com_offset",
             f"the centre of mass ({self.com_offset} m behind the axle) must lie between the "
             f"axle and the caster ({self.caster_offset} m), or the robot tips over",
         )
-        _require(
+        require(
             self.caster_radius < self.wheel_radius,
             "robot.caster_radius",
             f"must be below the wheel radius {self.wheel_radius}, got {self.caster_radius}",
@@ -132,23 +127,23 @@ class RobotConfig:
     def check_fits(self, scenario: Scenario) -> None:
         """Fail unless the wheels and the caster fit inside the robot disc and Δ divides."""
         radius = scenario.robot_radius
-        _require(radius > 0, "robot_radius", "the MuJoCo robot needs a robot_radius > 0")
+        require(radius > 0, "robot_radius", "the MuJoCo robot needs a robot_radius > 0")
         wheel_reach = math.hypot(
             self.wheel_separation / 2 + self.wheel_width / 2, self.wheel_radius
         )
-        _require(
+        require(
             self.wheel_separation / 2 + self.wheel_width / 2 < radius,
             "robot.wheel_separation",
             f"wheels reach {wheel_reach:.3f} m sideways, outside the robot disc of radius {radius}",
         )
-        _require(
+        require(
             self.caster_offset + self.caster_radius < radius,
             "robot.caster_offset",
             f"the caster reaches {self.caster_offset + self.caster_radius:.3f} m, outside the "
             f"robot disc of radius {radius}",
         )
         ratio = scenario.dt / self.timestep
-        _require(
+        require(
             abs(ratio - round(ratio)) < 1e-6 and round(ratio) >= 1,
             "robot.timestep",
             f"the control period {scenario.dt} s is not a whole number of {self.timestep} s steps",
