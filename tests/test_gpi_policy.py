@@ -78,8 +78,17 @@ def test_lookahead_policy_interpolates_the_values(solved):
     v = policy.interpolate(layer, e)
     assert torch.allclose(v, res.values[2, : grid.n_states].float(), rtol=1e-5)
     far = torch.tensor([[9.0, 0.0, 0.0]])
-    assert float(policy.interpolate(torch.tensor([0]), far)) == pytest.approx(
-        model.lost_value(0.95)
+    lost = model.lost_value(0.95)
+    assert float(policy.interpolate(torch.tensor([0]), far)) == pytest.approx(lost)
+    # half a cell past the last x node: halfway between that node's value and V_lost
+    xs = grid.x_nodes
+    half = float(xs[-1] + 0.5 * (xs[-1] - xs[-2]))
+    node = torch.tensor([[float(xs[-1]), float(grid.y_nodes[1]), float(grid.theta_nodes[2])]])
+    edge = float(policy.interpolate(torch.tensor([0]), node))
+    beyond = node.clone()
+    beyond[0, 0] = half
+    assert float(policy.interpolate(torch.tensor([0]), beyond)) == pytest.approx(
+        0.5 * (edge + lost), rel=1e-5
     )
     state = torch.tensor([[1.0, 0.5, 0.3], [-1.0, 2.0, -3.0]])
     u = policy(state, torch.tensor([0, 3]))
@@ -167,11 +176,13 @@ def test_fused_lookahead_equals_the_generic_path(solved):
     assert torch.equal(fused(state[3:4], k[3:4]), uf[3:4])
 
 
-def test_fused_lookahead_charges_collisions_under_both_plant_models(solved):
+@pytest.mark.parametrize("where", ["near", "anywhere"])
+def test_fused_lookahead_charges_collisions_under_both_plant_models(solved, where):
     """The fused score is uᵀRu + γ·Ṽ(exact-model error) + cost·[Σ_plant,obstacle P(clearance
     of p⁺ < margin) + min_escape Σ_plant,obstacle P(clearance of p⁺⁺ < margin)], p⁺ ~ N(mean
     step of that plant, σ²I), p⁺⁺ ~ N(mean of a slow escape move (v_min, ω ∈ {−1, 0, 1}) after
-    it, 2σ²I), checked against an eager reference built on torchctrl.model.dynamics."""
+    it, 2σ²I), checked against an eager reference built on torchctrl.model.dynamics that always
+    computes the collision term (the fused path skips it far from every obstacle)."""
     model, res = solved
     sc = model.scenario
     margin = 0.1
@@ -183,15 +194,19 @@ def test_fused_lookahead_charges_collisions_under_both_plant_models(solved):
         [[o.x, o.y, o.radius + sc.robot_radius] for o in sc.obstacles], dtype=torch.float64
     )
     gen = torch.Generator().manual_seed(6)
-    # states close to the first obstacle so that the collision term matters
     n = 40
     ang = torch.rand(n, generator=gen, dtype=torch.float64) * 2 * math.pi
-    dist = obs[0, 2] + 0.1 + 0.5 * torch.rand(n, generator=gen, dtype=torch.float64)
+    if where == "near":  # close to the first obstacle so that the collision term matters
+        dist = obs[0, 2] + 0.1 + 0.5 * torch.rand(n, generator=gen, dtype=torch.float64)
+    else:  # 0 … 3 m outside it: both sides of the distance where the term is skipped
+        dist = obs[0, 2] + 3.0 * torch.rand(n, generator=gen, dtype=torch.float64)
     xy = obs[0, :2] + dist.unsqueeze(1) * torch.stack([ang.cos(), ang.sin()], 1)
     th = torch.rand(n, generator=gen, dtype=torch.float64) * 2 * math.pi
     state = torch.cat([xy, th.unsqueeze(1)], 1).float()
     k = torch.randint(0, 20, (n,), generator=gen)
     u = fused(state, k)
+    for i in range(n):  # one state alone: the skip decision is per call
+        assert torch.equal(fused(state[i : i + 1], k[i : i + 1]), u[i : i + 1])
     charged = 0
     for i in range(n):
         s = state[i].double().expand(cand.shape[0], 3)
@@ -215,7 +230,24 @@ def test_fused_lookahead_charges_collisions_under_both_plant_models(solved):
         charged += int(risk.max() > 1e-3)
         chosen = score[(cand.float() == u[i]).all(1)]
         assert float(chosen.min() - score.min()) <= 1e-3 * max(1.0, float(score.min().abs()))
-    assert charged >= n // 4  # the test does exercise the collision term
+    assert charged >= (n // 4 if where == "near" else 1)  # the collision term is exercised
+
+
+def test_candidates_outside_the_bounds_are_refused(solved):
+    """forward() returns candidate rows unclamped, so they must be feasible."""
+    model, res = solved
+    bad = torch.tensor([[0.5, 0.0], [1.5, 0.0]], dtype=torch.float64)
+    with pytest.raises(ValueError, match="control bounds"):
+        make_policy(model, res, 0.95, lookahead=True).__class__(
+            model.scenario,
+            model.grid,
+            res.policy,
+            res.values,
+            0.95,
+            model.lost_value(0.95),
+            lookahead=True,
+            candidates=bad,
+        )
 
 
 def test_policy_rejects_bad_inputs(solved):

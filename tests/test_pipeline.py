@@ -29,11 +29,19 @@ def test_quick_pipeline_end_to_end(tmp_path: Path) -> None:
     results = tmp_path / "results"
     record = json.loads((results / "results.json").read_text())
     methods = {(r["method"], r["scenario"]) for r in record["kinematic"]}
-    assert methods == {(m, s) for m in ("baseline", "cec", "gpi", "mlp") for s in ("seed", "course2025")}
+    assert methods == {
+        (m, s) for m in ("baseline", "cec", "gpi", "mlp") for s in ("seed", "course2025")
+    }
     assert {r["method"] for r in record["mujoco"]} == {"baseline", "cec", "gpi", "mlp"}
     assert record["provenance"]["torchctrl_version"] and record["config"]["quick"] is True
     report = (results / "report.md").read_text()
-    for needle in ("## Scenario `course2025` (kinematic)", "| gpi |", "| mlp |", "MuJoCo", "109.32"):
+    for needle in (
+        "## Scenario `course2025` (kinematic)",
+        "| gpi |",
+        "| mlp |",
+        "MuJoCo",
+        "109.32",
+    ):
         assert needle in report
     from matplotlib.image import imread
 

@@ -55,25 +55,37 @@ def resolve_policy(spec: str, scenario: Scenario) -> tuple[str, Policy]:
 
 
 def measure_latency(
-    policy: Policy, rollout: Rollout, calls: int = 300, warmup: int = 30
+    policy: Policy, rollout: Rollout, calls: int = 1000, warmup: int = 100, threads: int = 1
 ) -> dict[str, float]:
-    """Single-state call latency in µs (median, p95, max) on states visited in ``rollout``."""
+    """Single-state call latency in µs (median, p95, max) on states visited in ``rollout``.
+
+    Measured with ``threads`` torch threads (default 1, the setting for a single-state
+    control loop: intra-op threads only add wake-up costs to a call this small, and on a
+    2-core machine their spinning competes with the caller); the previous setting is
+    restored afterwards. The record includes ``threads``.
+    """
     states = rollout.states[0, :-1].to(torch.float32)
     steps = states.shape[0]
     samples = np.empty(calls)
-    with torch.no_grad():
-        for i in range(warmup + calls):
-            k = i % steps
-            s, kk = states[k : k + 1], torch.tensor([k], dtype=torch.int64)
-            start = time.perf_counter()
-            policy(s, kk)
-            if i >= warmup:
-                samples[i - warmup] = time.perf_counter() - start
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        with torch.no_grad():
+            for i in range(warmup + calls):
+                k = i % steps
+                s, kk = states[k : k + 1], torch.tensor([k], dtype=torch.int64)
+                start = time.perf_counter()
+                policy(s, kk)
+                if i >= warmup:
+                    samples[i - warmup] = time.perf_counter() - start
+    finally:
+        torch.set_num_threads(previous)
     us = samples * 1e6
     return {
         "median": float(np.median(us)),
         "p95": float(np.percentile(us, 95)),
         "max": float(us.max()),
+        "threads": float(threads),
     }
 
 
@@ -81,7 +93,7 @@ def evaluate_policy(
     spec: str | tuple[str, Policy],
     scenarios: Sequence[Scenario],
     seeds: Sequence[int],
-    latency_calls: int = 300,
+    latency_calls: int = 1000,
 ) -> tuple[list[dict[str, Any]], list[Rollout]]:
     """Run a policy on each scenario with the same seeds; records and rollouts.
 

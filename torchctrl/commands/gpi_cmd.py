@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+from typing import Any
 
 from torchctrl.gpi.train import GpiConfig, config_from_file, train
 
@@ -33,6 +34,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     )
     parser.add_argument(
         "--grading", type=float, help="non-uniform position axes: > 0 is denser near 0"
+    )
+    parser.add_argument(
+        "--xy-range",
+        type=float,
+        metavar="R",
+        help="position-error axes over [−R, R] m (default 3, the report's grid)",
     )
     parser.add_argument("--method", choices=("gpi", "vi", "pi"), help="solver (default gpi)")
     parser.add_argument("--gamma", type=float, help="discount factor (default 0.95)")
@@ -95,7 +102,7 @@ def config_from_args(args: argparse.Namespace) -> GpiConfig:
             top[name] = value
     if args.no_progress:
         top["progress"] = False
-    grid_changes: dict[str, object] = {}
+    grid_changes: dict[str, Any] = {}
     if args.grid:
         from torchctrl.scenario import ConfigError
 
@@ -108,6 +115,9 @@ def config_from_args(args: argparse.Namespace) -> GpiConfig:
         grid_changes.update(x_points=nx, y_points=ny, theta_bins=nt)
     if args.grading is not None:
         grid_changes["grading"] = args.grading
+    if args.xy_range is not None:
+        grid_changes["x_range"] = (-args.xy_range, args.xy_range)
+        grid_changes["y_range"] = (-args.xy_range, args.xy_range)
     solver_changes = {
         name: getattr(args, name)
         for name in ("method", "gamma", "tol", "eval_sweeps", "max_sweeps", "precision")

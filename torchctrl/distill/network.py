@@ -156,7 +156,7 @@ class MLPPolicy(TrackingPolicy):
 
 
 class _ActLinear(nn.Module):
-    """y = W·act(x) + b as one addmm (a frozen nn.Linear runs as mm + add)."""
+    """y = W·act(x) + b (F.linear: one GEMM with the bias, not the mm + add of a scripted addmm)."""
 
     def __init__(self, act: nn.Module, linear: nn.Linear) -> None:
         super().__init__()
@@ -164,37 +164,43 @@ class _ActLinear(nn.Module):
         self.linear = linear
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.addmm(self.linear.bias, self.act(x), self.linear.weight.t())
+        # F.linear, not addmm: TorchScript's executor splits a scripted addmm into mm + add,
+        # one more pass over the [B, h] activations
+        return torch.nn.functional.linear(self.act(x), self.linear.weight, self.linear.bias)
 
 
 class FusedMLPPolicy(TrackingPolicy):
     """The same function as an :class:`MLPPolicy`, with the features, the input
-    normalisation and the first layer folded into per-k tables (fewer, larger ops: faster).
+    normalisation and the first layer folded into one weighted sum of table rows.
 
     With c = cos θ, s = sin θ, p = (x, y), W' = W₁ diag(1/σ), b' = b₁ − W'μ, and W'_f,j, W'_l,j
     the columns of the forward/left robot-frame coordinates of table row j (mask m_j = 1 for
     positions, 0 for heading vectors), the first pre-activation is exactly
 
-        a₁ = c·(G_c[k] + p·M_c) + s·(G_s[k] + p·M_s) + W'_d·d + b'',
+        a₁ = c·G_c[k] + s·G_s[k] + c·x·M_c,x + c·y·M_c,y + s·x·M_s,x + s·y·M_s,y + Σ_m d_m·W'_d,m + b'',
         G_c[k] = Σ_j W'_f,j T_x,j[k] + W'_l,j T_y,j[k],   G_s[k] = Σ_j W'_f,j T_y,j[k] − W'_l,j T_x,j[k],
         M_c = −(a, b), M_s = (b, −a),  a = Σ_j m_j W'_f,j,  b = Σ_j m_j W'_l,j,
 
-    d_m = ‖c_m − p‖ the obstacle distances and b'' = b' − W'_d·(ρ + r_robot). The only
+    d_m = ‖c_m − p‖ the obstacle distances and b'' = b' − W'_d·(ρ + r_robot): a sum of
+    6 + M + 1 rows of one table ``rows`` [2N + 4 + M + 1, h] (G_c, G_s, M, W'_d, b''), weighted
+    per state by (c, s, c·x, c·y, s·x, s·y, d, 1). It runs as one ``embedding_bag`` (mode sum,
+    per-sample weights), which writes a₁ [B, h] and nothing else: at B = 4096 the call is
+    bound by memory traffic, so fewer [B, h] intermediates is what makes it fast. The only
     difference to :class:`MLPPolicy`: the clamp of the normalised inputs to ±clip is not
     applied (it only acts far outside the training data; the output is squashed into the
-    bounds either way). Buffers: ``table`` [N, 2h] (G_c | G_s), ``pos_weight`` [2, 2h]
-    (M_c | M_s), ``obstacle_xy`` [M, 2], ``dist_weight`` [M, h], ``bias1`` [h], ``u_mid``,
-    ``u_half`` [2], and the base class's ``reference``, ``u_low``, ``u_high``.
+    bounds either way). Buffers: ``rows`` [R, h], ``row_base`` [R_b] and ``row_k_mask`` [R_b]
+    int64 (row index = base + k·mask, R_b = 7 + M), ``obstacle_xy`` [M, 2], ``phase`` [2], ``one``,
+    ``u_mid``, ``u_half`` [2], and the base class's ``reference``, ``u_low``, ``u_high``.
     """
 
     period: int
     hidden: int
-    table: torch.Tensor
-    pos_weight: torch.Tensor
+    rows: torch.Tensor
+    row_base: torch.Tensor
+    row_k_mask: torch.Tensor
     obstacle_xy: torch.Tensor
-    dist_weight: torch.Tensor
-    bias1: torch.Tensor
     phase: torch.Tensor
+    one: torch.Tensor
     u_mid: torch.Tensor
     u_half: torch.Tensor
 
@@ -209,6 +215,7 @@ class FusedMLPPolicy(TrackingPolicy):
             self.u_low = policy.u_low.clone()
             self.u_high = policy.u_high.clone()
             n_pts = feats.points.shape[1]
+            n = int(feats.period)
             w = first.weight.double() / policy.feature_std.double()  # W' [h, F]
             b = first.bias.double() - w @ policy.feature_mean.double()  # b'
             wf = w[:, 0 : 2 * n_pts : 2]  # [h, P]
@@ -221,14 +228,18 @@ class FusedMLPPolicy(TrackingPolicy):
             g_s = ty @ wf.T - tx @ wl.T
             a = wf @ mask
             bb = wl @ mask
-            m_c = torch.stack([-a, -bb])  # rows: x, y
-            m_s = torch.stack([bb, -a])
-            self.register_buffer("table", torch.cat([g_c, g_s], dim=1).float())
-            self.register_buffer("pos_weight", torch.cat([m_c, m_s], dim=1).float())
+            # rows in the order of the weights (c, s, c·x, c·y, s·x, s·y, d_1 … d_M, 1)
+            fixed = torch.stack([-a, -bb, bb, -a, *wd.T, b - wd @ feats.keep_out.double()])
+            self.register_buffer("rows", torch.cat([g_c, g_s, fixed]).float().contiguous())
+            n_obs = wd.shape[1]
+            base = torch.cat([torch.tensor([0, n]), 2 * n + torch.arange(4 + n_obs + 1)])
+            k_mask = torch.zeros_like(base)
+            k_mask[:2] = 1
+            self.register_buffer("row_base", base)
+            self.register_buffer("row_k_mask", k_mask)
             self.register_buffer("obstacle_xy", feats.obstacles[:, :2].clone())
-            self.register_buffer("dist_weight", wd.T.float().contiguous())
-            self.register_buffer("bias1", (b - wd @ feats.keep_out.double()).float())
             self.register_buffer("phase", torch.tensor([0.0, 0.5 * 3.141592653589793]))
+            self.register_buffer("one", torch.ones(1, 1))
             self.register_buffer("u_mid", policy.u_mid.clone())
             self.register_buffer("u_half", policy.u_half.clone())
         self.period = int(feats.period)
@@ -238,20 +249,23 @@ class FusedMLPPolicy(TrackingPolicy):
             raise TypeError("the MLP must alternate activation and nn.Linear layers")
         self.tail = nn.Sequential(
             *[
-                _ActLinear(copy.deepcopy(a), copy.deepcopy(lin))
+                _ActLinear(copy.deepcopy(a), copy.deepcopy(lin))  # type: ignore[arg-type]
                 for a, lin in zip(rest[::2], rest[1::2], strict=True)
             ]
         )
 
     def act(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         pos = state[:, :2]
-        g = torch.addmm(self.table[torch.remainder(k, self.period)], pos, self.pos_weight)
-        cs = torch.cos(state[:, 2:3] - self.phase)  # (cos θ, sin θ)
+        cs = torch.cos(state[:, 2:3] - self.phase)  # [B, 2]: (cos θ, sin θ)
         dist = torch.cdist(pos, self.obstacle_xy, compute_mode="donot_use_mm_for_euclid_dist")
-        pre = torch.addmm(self.bias1, dist, self.dist_weight)
-        # a₁ += c·(G_c + p·M_c) + s·(G_s + p·M_s), as two fused multiply-adds
-        pre = torch.addcmul(pre, g[:, : self.hidden], cs[:, 0:1])
-        pre = torch.addcmul(pre, g[:, self.hidden :], cs[:, 1:2])
+        cross = (cs.unsqueeze(2) * pos.unsqueeze(1)).view(-1, 4)  # (c·x, c·y, s·x, s·y)
+        weights = torch.cat([cs, cross, dist, self.one.expand(cs.size(0), 1)], dim=1)
+        index = torch.addcmul(
+            self.row_base, torch.remainder(k, self.period).unsqueeze(1), self.row_k_mask
+        )
+        pre = torch.nn.functional.embedding_bag(
+            index, self.rows, mode="sum", per_sample_weights=weights
+        )
         return torch.addcmul(self.u_mid, self.u_half, torch.tanh(self.tail(pre)))
 
 

@@ -9,16 +9,17 @@ recorded in the file's metadata):
   grid uses the nearest boundary node);
 * **one-step lookahead** (``lookahead=True``): u = argmin_u uᵀRu + γ·Ṽ_{k+1}(μ(x, u)) over the
   action set, with μ the mean next error of the plant model the MDP was built on and Ṽ the
-  multilinear interpolation of the solved values (the lost value outside the grid). The state
+  multilinear interpolation of the solved values (blending into the lost value over one
+  edge cell outside the grid, the lost value beyond). The state
   part of the stage cost does not depend on u, so it drops out of the argmin; with the MDP's
   ``collision_mode="next"`` the expected next-step collision penalty (which does depend on u)
   is added for each candidate. The candidate
   controls default to the MDP's action set and may be a finer set inside the bounds.
 
 On uniform axes (the default grid) the lookahead runs as :meth:`GpiTabularPolicy.act_fused`:
-the same argmin for the value part in ~50 tensor ops (per-layer tables, θ-extended γ·V, one
-``take`` for the 8 corners of all candidates), about half the single-state latency of the
-generic path. Its collision term is charged under both plant models ("exact" and "euler",
+the same argmin for the value part in ~40 tensor ops (one cos for every one- and two-step
+position of every candidate under both plants, per-layer tables, padded θ-extended γ·V, one
+``take`` for the 8 corners of all candidates, one matmul that mixes the collision terms). Its collision term is charged under both plant models ("exact" and "euler",
 because the deployed plant may differ from the MDP's) and two steps ahead:
 collision_cost · [Σ_{plant, obstacle} P(clearance of p⁺ < margin) + min_escape Σ_{plant,
 obstacle} P(clearance of p⁺⁺ < margin)], p⁺ ~ N(mean step, σ²I), p⁺⁺ ~ N(mean of a slow
@@ -41,6 +42,13 @@ from torchctrl.policies.base import TrackingPolicy
 from torchctrl.scenario import Scenario
 
 __all__ = ["GpiTabularPolicy", "plant_step_mean"]
+
+
+def _pad_nodes(nodes: torch.Tensor) -> torch.Tensor:
+    """[n] axis nodes → [n + 2]: one more node on each side at the edge cells' spacing."""
+    lo = nodes[:1] - (nodes[1:2] - nodes[:1])
+    hi = nodes[-1:] + (nodes[-1:] - nodes[-2:-1])
+    return torch.cat([lo, nodes, hi])
 
 
 def plant_step_mean(
@@ -79,7 +87,9 @@ class GpiTabularPolicy(TrackingPolicy):
     Buffers (float32 unless noted): ``x_nodes`` [Nx], ``y_nodes`` [Ny], ``theta_nodes`` [Nθ],
     ``x_mid``/``y_mid`` (midpoints, for the nearest node), ``theta_mid`` [Nθ + 1] (midpoints
     of the periodically extended heading nodes), ``actions`` [A, 2], ``table`` [N, Nx, Ny, Nθ]
-    int16 greedy action indices, ``values`` [N, Nx, Ny, Nθ] (lookahead), ``r_diag`` [2].
+    int16 greedy action indices, ``values_pad`` [N, Nx + 2, Ny + 2, Nθ] (lookahead: V with
+    one V_lost node on each side of x and y; ``x_pad``/``y_pad`` their nodes), ``r_diag`` [2].
+    The fused lookahead's tables are described in :meth:`_init_fused`.
     """
 
     lookahead: bool
@@ -95,6 +105,48 @@ class GpiTabularPolicy(TrackingPolicy):
     fast: bool
     n_cand: int
     collision_scale: float
+    actions: torch.Tensor
+    cand_dtheta: torch.Tensor
+    cand_effort: torch.Tensor
+    cand_effort_row: torch.Tensor
+    cand_gain: torch.Tensor
+    cand_turn: torch.Tensor
+    candidates: torch.Tensor
+    cell_inv: torch.Tensor
+    cell_period: torch.Tensor
+    cell_stride: torch.Tensor
+    cell_top: torch.Tensor
+    corner_base: torch.Tensor
+    corner_bits: torch.Tensor
+    corner_off: torch.Tensor
+    corner_sign: torch.Tensor
+    layer_row: torch.Tensor
+    move_xy: torch.Tensor
+    near_dist2: torch.Tensor
+    obs_centres: torch.Tensor
+    obstacles: torch.Tensor
+    quarter_turn: torch.Tensor
+    r_diag: torch.Tensor
+    risk_mix: torch.Tensor
+    risk_offset: torch.Tensor
+    risk_reach: torch.Tensor
+    risk_scale: torch.Tensor
+    step_const: torch.Tensor
+    step_cos: torch.Tensor
+    step_sin: torch.Tensor
+    swap_sign: torch.Tensor
+    table: torch.Tensor
+    theta_ext: torch.Tensor
+    theta_mid: torch.Tensor
+    theta_nodes: torch.Tensor
+    values_ext: torch.Tensor
+    values_pad: torch.Tensor
+    x_mid: torch.Tensor
+    x_nodes: torch.Tensor
+    x_pad: torch.Tensor
+    y_mid: torch.Tensor
+    y_nodes: torch.Tensor
+    y_pad: torch.Tensor
 
     def __init__(
         self,
@@ -132,13 +184,23 @@ class GpiTabularPolicy(TrackingPolicy):
         ext = torch.cat([ts[-1:] - 2 * math.pi, ts, ts[:1] + 2 * math.pi])
         self.register_buffer("theta_mid", (0.5 * (ext[1:] + ext[:-1])).to(f32))
         self.register_buffer("theta_ext", ext.to(f32))
-        self.register_buffer("actions", grid.actions.to(f32))
         cand = (
             grid.actions if candidates is None else torch.as_tensor(candidates, dtype=torch.float64)
         )
         if cand.dim() != 2 or cand.shape[1] != 2:
             raise ValueError(f"candidates: expected [C, 2] controls, got {tuple(cand.shape)}")
+        low = torch.tensor(scenario.control_low, dtype=torch.float64)
+        high = torch.tensor(scenario.control_high, dtype=torch.float64)
+        for name, controls in (("candidates", cand), ("actions", grid.actions)):
+            if not bool(((controls >= low - 1e-9) & (controls <= high + 1e-9)).all()):
+                raise ValueError(f"{name}: every control must lie inside the control bounds")
+        # forward() returns these rows unclamped: make them exactly feasible in float32
+        low32, high32 = low.to(f32), high.to(f32)
+        cand = torch.maximum(torch.minimum(cand.to(f32), high32), low32).double()
         self.register_buffer("candidates", cand.to(f32))
+        self.register_buffer(
+            "actions", torch.maximum(torch.minimum(grid.actions.to(f32), high32), low32)
+        )
         # per-candidate constants of the mean plant step: p⁺ = p + gain·[cos, sin](θ + turn)
         zero = torch.zeros(cand.shape[0], 3, dtype=torch.float64)
         unit = plant_step_mean(zero, cand, float(scenario.dt), scenario.plant == "exact")
@@ -162,9 +224,15 @@ class GpiTabularPolicy(TrackingPolicy):
         self.collision_margin = float(next_collision[1]) if next_collision is not None else 0.0
         self.position_sigma = float(max(scenario.noise_std[0], scenario.noise_std[1]))
         self.register_buffer("table", policy.to(torch.int16).reshape(n, nx, ny, nt).cpu())
+        table_values = values[:, : grid.n_states].to(f32).reshape(n, nx, ny, nt).cpu()
+        # the lookahead's table: one extra node on each side of x and y holding V_lost, so that
+        # Ṽ blends into V_lost over one cell outside the grid and is V_lost beyond
         self.register_buffer(
-            "values", values[:, : grid.n_states].to(f32).reshape(n, nx, ny, nt).cpu()
+            "values_pad",
+            torch.nn.functional.pad(table_values, (0, 0, 1, 1, 1, 1), value=float(lost_value)),
         )
+        self.register_buffer("x_pad", _pad_nodes(xs).to(f32))
+        self.register_buffer("y_pad", _pad_nodes(ys).to(f32))
         self.register_buffer("r_diag", torch.tensor(scenario.cost.R, dtype=f32))
         self.lookahead = bool(lookahead)
         self.gamma = float(gamma)
@@ -177,18 +245,41 @@ class GpiTabularPolicy(TrackingPolicy):
     def _init_fused(self, grid: Grid, cand: torch.Tensor, scenario: Scenario) -> None:
         """Tables of the fused lookahead (:meth:`act_fused`, uniform axes only).
 
-        * ``step_gain``, ``step_phase`` [3, 2C, 1]: the next state under both plant models,
-          x⁺ = x + gain·[cos(θ + turn), cos(θ + turn − π/2), 1 (ω·Δ)]; columns 0…C−1 are the
-          MDP's plant model (used for the value), C…2C−1 the other model ("exact" ↔ "euler",
-          used only for the worst-case collision check).
-        * ``layer_row`` [N, 4, 1]: r_{(k+1) mod N} + the axis origins, and the flat offset of
+        Every plant step is rotation-equivariant: a move from the pose (p, θ) lands at
+        p + R(θ)·d, with d the same move's displacement from the origin pose. So the tables
+        hold displacements d, and at run time only cos θ and sin θ are computed.
+
+        Value part (C candidates, the MDP's plant model, one step; cell units):
+
+        * ``layer_row`` [N, 4, 1]: per time layer k, the bias of the map to cell units
+          u = x·inv + bias, bias = −(r_{(k+1) mod N} + origin)·inv + pad (pad = 1 on x, y: the
+          value table has one extra node on each side holding V_lost), and the flat offset of
           layer k + 1 in ``values_ext``.
-        * ``values_ext``: γ·V [N, Nx, Ny, Nθ + 1] flattened, the θ axis periodically extended
-          by one column, so the 8 corners of a cell are base + ``corner_off`` [8] (one gather).
-        * ``axis_inv``/``axis_max``/``cell_max``/``axis_stride`` [3, 1, 1]: uniform-axis maps
-          to cell units u = (μ − origin)·inv, their bounds and the flat strides.
+        * ``step_const``, ``step_cos``, ``step_sin`` [3, C]: u⁺ = u + const + cos θ·A + sin θ·B
+          with A = inv ⊙ (d_x, d_y, 0), B = inv ⊙ (−d_y, d_x, 0), const = inv ⊙ (0, 0, Δθ).
+        * ``values_ext``: γ·V [N, Nx + 2, Ny + 2, Nθ + 1] flattened: x, y padded with V_lost,
+          the θ axis periodically extended by one column, so the 8 corners of a cell are
+          base + ``corner_off`` [8] (one ``take``).
+        * ``cell_period``/``cell_top`` [3, 1]: u is wrapped by u − P·floor(u/P) (P = Nθ on θ,
+          2²⁰ on x, y, which sends u < 0 far past the top) and clamped to the last cell
+          (the pad on x, y: V_lost).
+
+        Collision part (D = C·P·J moves: P = 2 plant models, 0 the MDP's and 1 the other of
+        "exact"/"euler"; J = 1 + E columns, 0 the candidate's step and j ≥ 1 the candidate
+        followed by the slow escape move (v_min, ω_j), ω_j ∈ {ω_min, 0, ω_max}; O obstacles):
+
+        * ``move_xy`` [1, 2, D, 1]: the displacements d in the robot frame; the obstacles'
+          offsets q = R(θ)ᵀ(o − p) are rotated into that frame instead, dist = |d − q|.
+        * ``risk_scale`` [D, 1], ``risk_offset`` [D, O]: erfc(dist·s_j − reach·s_j)
+          = 2·P(clearance < margin), s_j = 1/(σ_j√2) (σ after one step, σ√2 after two).
+        * ``risk_mix`` [P·J·O, E]: Σ over plants and obstacles of the column-0 and column-j
+          terms, times ½·collision_cost; the score takes the safest escape move (min over E).
+        * ``near_dist2`` [1, O]: beyond this squared distance from every obstacle centre all
+          scaled clearances exceed the clamp (6, erfc < 3e-17 per term), so every candidate
+          carries the same collision term and it is skipped.
         """
         f32 = torch.float32
+        f64 = torch.float64
         xs, ys, ts = grid.x_nodes.double(), grid.y_nodes.double(), grid.theta_nodes.double()
         nx, ny, nt = xs.numel(), ys.numel(), ts.numel()
 
@@ -198,103 +289,104 @@ class GpiTabularPolicy(TrackingPolicy):
 
         dth = 2 * math.pi / nt
         theta_ok = nt >= 2 and bool(
-            (ts - (ts[0] + dth * torch.arange(nt, dtype=torch.float64))).abs().max() < 1e-9
+            (ts - (ts[0] + dth * torch.arange(nt, dtype=f64))).abs().max() < 1e-9
         )
-        self.fast = uniform(xs) and uniform(ys) and theta_ok
         c = cand.shape[0]
         self.n_cand = c
-        zero = torch.zeros(c, 3, dtype=torch.float64)
-        exact = plant_step_mean(zero, cand, float(scenario.dt), True)
-        euler = plant_step_mean(zero, cand, float(scenario.dt), False)
-        own, other = (exact, euler) if scenario.plant == "exact" else (euler, exact)
-        both = torch.cat([own, other], 0)  # [2C, 3]
-        gain = torch.hypot(both[:, 0], both[:, 1])
-        turn = torch.atan2(both[:, 1], both[:, 0])
-        gains = torch.stack([gain, gain, both[:, 2]]).to(f32)
-        self.register_buffer("step_gain", gains.unsqueeze(2))  # [3, 2C, 1]
-        phase = torch.stack([turn, turn - 0.5 * math.pi, 0.0 * turn]).to(f32)
-        self.register_buffer("step_phase", phase.unsqueeze(2))
-        self.register_buffer("theta_mult", torch.tensor([1.0, 1.0, 0.0], dtype=f32).view(3, 1, 1))
-        self.register_buffer("cand_effort_col", self.cand_effort.view(-1, 1).clone())
-        self.register_buffer("lost_scaled", torch.tensor(self.gamma * self.lost_value, dtype=f32))
-        n = self.period
-        idx = torch.remainder(torch.arange(n) + 1, n)
-        block = nx * ny * (nt + 1)
-        ext = torch.cat([self.values, self.values[..., :1]], dim=3).contiguous()
-        self.fast = self.fast and ext.numel() < 2**24  # flat indices exact in float32
-        self.register_buffer("values_ext", (self.gamma * ext).reshape(-1))
-        strides = torch.tensor([ny * (nt + 1), nt + 1, 1], dtype=torch.int64)
-        off = (
-            torch.tensor([[b >> 2 & 1, b >> 1 & 1, b & 1] for b in range(8)], dtype=torch.int64)
-            @ strides
-        )
-        self.register_buffer("corner_off", off.to(f32))
-        self.register_buffer("axis_stride", strides.reshape(3, 1, 1).to(f32))
-        origin = torch.tensor([float(xs[0]), float(ys[0]), float(ts[0])], dtype=torch.float64)
-        row = torch.cat(
-            [
-                self.reference[idx].double() + origin,
-                (idx.to(torch.float64) * block).unsqueeze(1),
-            ],
-            dim=1,
-        )
-        self.register_buffer("layer_row", row.to(f32).unsqueeze(2))
-        ix = (nx - 1) / float(xs[-1] - xs[0])
-        iy = (ny - 1) / float(ys[-1] - ys[0])
-
-        self.register_buffer("axis_inv", torch.tensor([ix, iy, 1.0 / dth]).to(f32).view(3, 1, 1))
-        self.register_buffer(
-            "axis_max", torch.tensor([nx - 1.0, ny - 1.0, float(nt)], dtype=f32).view(3, 1, 1)
-        )
-        self.register_buffer(
-            "cell_max", torch.tensor([nx - 2.0, ny - 2.0, nt - 1.0], dtype=f32).view(3, 1, 1)
-        )
-        self.register_buffer("axis_zero", torch.zeros(3, 1, 1, dtype=f32))
-        far = float(2**20)
-        self.register_buffer(
-            "axis_period", torch.tensor([far, far, float(nt)], dtype=f32).view(3, 1, 1)
-        )
-        # per-axis weight of corner bit β: (1 − f) for β = 0, f for β = 1 = (1 − β) + (2β − 1)·f
-        bits = torch.tensor([[b >> 2 & 1, b >> 1 & 1, b & 1] for b in range(8)], dtype=f32)
-        bits = bits.t().reshape(3, 1, 8).contiguous()
-        self.register_buffer("corner_base", 1.0 - bits)
-        self.register_buffer("corner_sign", 2.0 * bits - 1.0)
-        # obstacles as [2, 1, O] centres and [1, O] inflated radii (+ margin)
-        obs = self.obstacles
-        self.register_buffer("obs_xy", obs[:, :2].t().reshape(2, 1, -1).contiguous())  # [2, 1, O]
-        self.register_buffer("obs_reach", (obs[:, 2] + self.collision_margin).reshape(1, -1))
-        sigma = self.position_sigma
-        self.collision_scale = 1.0 / (sigma * math.sqrt(2.0)) if sigma > 0 else 0.0
-        # two-step check: escape moves (v_min, ω ∈ {ω_min, 0, ω_max}) after each candidate,
-        # with the candidate's plant model; column 0 (gain 0) is p⁺ itself
+        dt = float(scenario.dt)
+        own_exact = scenario.plant == "exact"
         v_min = float(scenario.control_low[0])
-        esc = torch.tensor(
+        escapes = torch.tensor(
             [
                 [v_min, float(scenario.control_low[1])],
                 [v_min, 0.0],
                 [v_min, float(scenario.control_high[1])],
             ],
-            dtype=torch.float64,
+            dtype=f64,
         )
-        zero_e = torch.zeros(esc.shape[0], 3, dtype=torch.float64)
-        e_own = plant_step_mean(zero_e, esc, float(scenario.dt), scenario.plant == "exact")
-        e_other = plant_step_mean(zero_e, esc, float(scenario.dt), scenario.plant != "exact")
-        e_gain = torch.stack([torch.hypot(e[:, 0], e[:, 1]) for e in (e_own, e_other)])  # [2, E]
-        e_turn = torch.stack([torch.atan2(e[:, 1], e[:, 0]) for e in (e_own, e_other)])
-        half = torch.cat([torch.zeros(c, dtype=torch.long), torch.ones(c, dtype=torch.long)])
-        gain2 = torch.cat([torch.zeros(2 * c, 1, dtype=torch.float64), e_gain[half]], 1)
-        phase = both[:, 2:3] + torch.cat(
-            [torch.zeros(2 * c, 1, dtype=torch.float64), e_turn[half]], 1
+        e = escapes.shape[0]
+        zero = torch.zeros(c, 3, dtype=f64)
+        moves = torch.zeros(c, 2, 1 + e, 2, dtype=f64)  # [C, P, J, xy]
+        for p, exact in enumerate((own_exact, not own_exact)):
+            first = plant_step_mean(zero, cand, dt, exact)  # [C, 3]
+            moves[:, p, 0] = first[:, :2]
+            for j in range(e):
+                moves[:, p, 1 + j] = plant_step_mean(first, escapes[j].expand(c, 2), dt, exact)[
+                    :, :2
+                ]
+        own = plant_step_mean(zero, cand, dt, own_exact)  # [C, 3]
+        inv = torch.tensor(
+            [(nx - 1) / float(xs[-1] - xs[0]), (ny - 1) / float(ys[-1] - ys[0]), 1.0 / dth],
+            dtype=f64,
         )
-        self.register_buffer("escape_gain", gain2.to(f32).unsqueeze(0))  # [1, 2C, 1 + E]
+        zeros_c = torch.zeros(c, dtype=f64)
+        a_rows = torch.stack([own[:, 0], own[:, 1], zeros_c]) * inv.view(3, 1)
+        b_rows = torch.stack([-own[:, 1], own[:, 0], zeros_c]) * inv.view(3, 1)
+        const = torch.stack([zeros_c, zeros_c, own[:, 2]]) * inv.view(3, 1)
+        self.register_buffer("step_cos", a_rows.to(f32))
+        self.register_buffer("step_sin", b_rows.to(f32))
+        self.register_buffer("step_const", const.to(f32))
+        self.register_buffer("quarter_turn", torch.tensor([0.0, -0.5 * math.pi], dtype=f32))
+        n = self.period
+        idx = torch.remainder(torch.arange(n) + 1, n)
+        padded = self.values_pad  # [N, Nx + 2, Ny + 2, Nθ]
+        ext = torch.cat([padded, padded[..., :1]], dim=3).contiguous()
+        self.fast = uniform(xs) and uniform(ys) and theta_ok and ext.numel() < 2**24
+        self.register_buffer("values_ext", (self.gamma * ext).reshape(-1))
+        block = (nx + 2) * (ny + 2) * (nt + 1)
+        strides = torch.tensor([(ny + 2) * (nt + 1), nt + 1, 1], dtype=f64)
+        bits = torch.tensor([[b >> 2 & 1, b >> 1 & 1, b & 1] for b in range(8)], dtype=f64)
+        self.register_buffer("corner_off", (bits @ strides).to(f32))
+        self.register_buffer("cell_stride", strides.to(f32).view(3, 1))
+        origin = torch.tensor([float(xs[0]), float(ys[0]), float(ts[0])], dtype=f64)
+        pad = torch.tensor([1.0, 1.0, 0.0], dtype=f64)
+        bias = -(self.reference[idx].double() + origin) * inv + pad
+        row = torch.cat([bias, (idx.to(f64) * block).unsqueeze(1)], dim=1)
+        self.register_buffer("layer_row", row.to(f32).unsqueeze(2))  # [N, 4, 1]
+        self.register_buffer("cell_inv", inv.to(f32).view(3, 1))
+        far = float(2**20)
         self.register_buffer(
-            "escape_phase", torch.stack([phase, phase - 0.5 * math.pi]).to(f32)
-        )  # [2, 2C, 1 + E]
-        self.register_buffer("obs_xy5", self.obs_xy.view(2, 1, 1, -1).clone())
-        scale = torch.full((1 + esc.shape[0], 1), self.collision_scale / math.sqrt(2.0))
-        scale[0] = self.collision_scale
-        self.register_buffer("escape_scale", scale.to(f32))  # [1 + E, 1]
-        self.register_buffer("escape_offset", (-scale * self.obs_reach.double()).to(f32))
+            "cell_period", torch.tensor([far, far, float(nt)], dtype=f32).view(3, 1)
+        )
+        top = 1e-4  # below the last node of the padded axis, so floor() stays inside the table
+        self.register_buffer(
+            "cell_top",
+            torch.tensor([nx + 1.0 - top, ny + 1.0 - top, nt - top], dtype=f32).view(3, 1),
+        )
+        # per-axis weight of corner bit β: (1 − f) for β = 0, f for β = 1 = (1 − β) + (2β − 1)·f
+        bits32 = bits.t().reshape(3, 1, 8).to(f32).contiguous()
+        self.register_buffer("corner_base", 1.0 - bits32)
+        self.register_buffer("corner_sign", 2.0 * bits32 - 1.0)
+        # collision term
+        obs = self.obstacles.double()  # [O, 3]: centre, radius + robot radius
+        o = obs.shape[0]
+        self.register_buffer("obs_centres", obs[:, :2].t().reshape(1, 2, o).to(f32))
+        d_xy = moves.reshape(-1, 2)  # [D, 2], D ordered (c, p, j)
+        self.register_buffer("move_xy", d_xy.t().reshape(1, 2, -1, 1).to(f32).contiguous())
+        sigma = self.position_sigma
+        self.collision_scale = 1.0 / (sigma * math.sqrt(2.0)) if sigma > 0 else 0.0
+        col_scale = torch.full((1 + e,), self.collision_scale / math.sqrt(2.0), dtype=f64)
+        col_scale[0] = self.collision_scale
+        scale = col_scale.repeat(c * 2).view(-1, 1)  # [D, 1]
+        reach = (obs[:, 2] + self.collision_margin).reshape(1, o)
+        self.register_buffer("risk_scale", scale.to(f32))
+        self.register_buffer("risk_offset", (-scale * reach).to(f32))  # [D, O]
+        self.register_buffer("risk_reach", reach.to(f32))
+        mix = torch.zeros(2, 1 + e, max(o, 1), e, dtype=f64)
+        for j in range(e):
+            mix[:, 0, :, j] = 1.0
+            mix[:, 1 + j, :, j] = 1.0
+        self.register_buffer(
+            "risk_mix", (0.5 * self.collision_cost * mix[:, :, :o]).reshape(-1, e).to(f32)
+        )
+        clamp_z = 6.0
+        min_scale = float(col_scale.min()) if sigma > 0 else float("inf")
+        slack = clamp_z / min_scale if sigma > 0 else 0.0
+        longest = float(d_xy.norm(dim=1).max())
+        near = reach + longest + slack + 1e-3
+        self.register_buffer("near_dist2", (near * near).to(f32))
+        self.register_buffer("swap_sign", torch.tensor([1.0, -1.0], dtype=f32).view(1, 2, 1))
+        self.register_buffer("cand_effort_row", self.cand_effort.view(1, -1).clone())
 
     # ----------------------------------------------------------------- nearest cell
     def nearest_indices(
@@ -323,11 +415,13 @@ class GpiTabularPolicy(TrackingPolicy):
     def interpolate(self, layer: torch.Tensor, mu: torch.Tensor) -> torch.Tensor:
         """Multilinear interpolation of V at errors mu [M, 3] on time layers ``layer`` [M].
 
-        The 8 corners are gathered at once: flat index of corner (bx, by, bθ) =
-        ((layer·Nx + ix + bx)·Ny + iy + by)·Nθ + iθ_{bθ}; outside the position grid: V_lost.
+        On the padded table (x, y extended by one node on each side holding V_lost): inside
+        the grid the plain interpolation of V, within one edge cell outside it a blend into
+        V_lost, beyond that V_lost. The 8 corners are gathered at once: flat index of corner
+        (bx, by, bθ) = ((layer·(Nx + 2) + ix + bx)·(Ny + 2) + iy + by)·Nθ + iθ_{bθ}.
         """
-        ix, tx, inx = self._axis(self.x_nodes, mu[:, 0])
-        iy, ty, iny = self._axis(self.y_nodes, mu[:, 1])
+        ix, tx, inx = self._axis(self.x_pad, mu[:, 0])
+        iy, ty, iny = self._axis(self.y_pad, mu[:, 1])
         two_pi = 2.0 * math.pi
         th = mu[:, 2] - two_pi * torch.floor((mu[:, 2] + math.pi) / two_pi)
         # periodic cell: ext nodes [θ_{n−1} − 2π, θ_0 … θ_{n−1}, θ_0 + 2π]
@@ -336,15 +430,15 @@ class GpiTabularPolicy(TrackingPolicy):
         )
         t0 = self.theta_ext[e]
         tt = torch.clamp((th - t0) / (self.theta_ext[e + 1] - t0), 0.0, 1.0)
-        nx = self.values.size(1)
-        ny = self.values.size(2)
+        nx = self.values_pad.size(1)
+        ny = self.values_pad.size(2)
         bx = self.corner_bits[:, 0]
         by = self.corner_bits[:, 1]
         bt = self.corner_bits[:, 2]
         it = torch.remainder(e.unsqueeze(1) - 1 + bt, self.n_theta)
         flat = ((layer * nx + ix).unsqueeze(1) + bx) * ny + iy.unsqueeze(1) + by
         flat = flat * self.n_theta + it
-        corner = self.values.view(-1)[flat]  # [M, 8]
+        corner = self.values_pad.reshape(-1)[flat]  # [M, 8]
         fx = tx.unsqueeze(1)
         fy = ty.unsqueeze(1)
         ft = tt.unsqueeze(1)
@@ -366,6 +460,12 @@ class GpiTabularPolicy(TrackingPolicy):
         if self.fast:
             return self.act_fused(state, layer)
         return self.act_generic(state, layer)
+
+    def forward(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        """Checked inputs → :meth:`act`. The result is a row of ``candidates`` or ``actions``,
+        both checked to lie inside the control bounds at construction: no clamp needed."""
+        self.check_inputs(state, k)
+        return self.act(state, k)
 
     def act_generic(self, state: torch.Tensor, layer: torch.Tensor) -> torch.Tensor:
         """The lookahead on any axes (searchsorted cells; non-uniform axes), MDP plant only."""
@@ -403,47 +503,41 @@ class GpiTabularPolicy(TrackingPolicy):
         models (the MDP's and the other one: the deployed plant may be either) at p⁺ and at
         the safest slow escape move after it (see the module docstring).
 
-        Shapes: B states, C candidates, O obstacles. x⁺ = x + g ⊙ cos(θ·m + φ) [B, 3, 2C]
-        (rows x, y, θ; ``step_gain``, ``step_phase`` [3, 2C], m = (1, 1, 0)); next errors in
-        cell units u = (x⁺ − r_{k+1} − origin)·inv [B, 3, C], wrapped on θ by
-        u − P·floor(u/P) (P = Nθ; P = 2²⁰ on x, y, which maps u < 0 far outside); the 8
-        corner values of γ·V are one ``take`` [B, C, 8] at flat indices computed exactly in
-        float32 (the table has < 2²⁴ entries); multilinear weights Π_axis (1 − f) + bit·(2f − 1).
+        Shapes (tables in :meth:`_init_fused`): the next errors of the C candidates in cell
+        units u⁺ [B, 3, C] (wrapped on θ, clamped to the padded table); the 8 corner values
+        of γ·V by one ``take`` [B, C, 8] at flat indices computed exactly in float32 (the
+        table has < 2²⁴ entries); multilinear weights Π_axis (1 − β) + (2β − 1)·f. Collision:
+        dist [B, D, O] between the D moves and the obstacles in the robot frame, erfc of the
+        scaled clearances mixed by ``risk_mix`` into [B, C, E], minimised over E.
         """
-        c = self.n_cand
         b = state.size(0)
-        row = self.layer_row.index_select(0, layer)  # [B, 4, 1]: r_{k+1} + origin, offset
-        th = state.select(1, 2).view(b, 1, 1, 1)
-        arg = torch.addcmul(self.step_phase, th, self.theta_mult)
-        nxt = torch.addcmul(state.view(b, 3, 1, 1), self.step_gain, torch.cos(arg))
-        u = (nxt.narrow(2, 0, c) - row.narrow(1, 0, 3).unsqueeze(3)) * self.axis_inv  # [B, 3, C, 1]
-        u = torch.remainder(u, self.axis_period)  # θ wrapped; x, y < 0 sent far outside
-        uc = torch.clamp(u, min=self.axis_zero, max=self.axis_max)
-        inside = (uc == u).all(dim=1)  # [B, C, 1]
-        cell = torch.clamp(torch.floor(uc), max=self.cell_max)
-        frac = uc - cell
-        flat = (cell * self.axis_stride).sum(dim=1) + row.narrow(1, 3, 1)  # [B, C, 1], integers
-        corner = torch.take(self.values_ext, (flat + self.corner_off).long())  # [B, C, 8]
-        w = torch.addcmul(self.corner_base, self.corner_sign, frac).prod(dim=1)  # [B, C, 8]
-        v = torch.where(inside, (w * corner).sum(dim=2, keepdim=True), self.lost_scaled)
-        score = v + self.cand_effort_col  # [B, C, 1]
+        row = self.layer_row.index_select(0, layer)  # [B, 4, 1]
+        rot = torch.cos(state.narrow(1, 2, 1) + self.quarter_turn).unsqueeze(2)  # [B, 2, 1]
+        cos_t = rot.narrow(1, 0, 1)  # [B, 1, 1]
+        sin_t = rot.narrow(1, 1, 1)
+        u = torch.addcmul(row.narrow(1, 0, 3), state.unsqueeze(2), self.cell_inv) + self.step_const
+        u = torch.addcmul(torch.addcmul(u, cos_t, self.step_cos), sin_t, self.step_sin)
+        u = torch.clamp(torch.remainder(u, self.cell_period), max=self.cell_top)  # [B, 3, C]
+        cell = torch.floor(u)
+        frac = u - cell
+        flat = (cell * self.cell_stride).sum(dim=1) + row.select(1, 3)  # [B, C]: integers
+        corner = torch.take(self.values_ext, (flat.unsqueeze(2) + self.corner_off).long())
+        w = torch.addcmul(self.corner_base, self.corner_sign, frac.unsqueeze(3)).prod(dim=1)
+        score = (w * corner).sum(dim=2) + self.cand_effort_row  # [B, C]
         if self.use_next_collision:
-            # p⁺ (column 0) and the two-step positions p⁺⁺_e of the escape moves e (v_min,
-            # ω_e) after it, same plant: [B, 2, 2C, 1 + E]
-            pos = torch.addcmul(
-                nxt.narrow(1, 0, 2), self.escape_gain, torch.cos(th + self.escape_phase)
-            )
-            diff = pos.unsqueeze(4) - self.obs_xy5  # [B, 2, 2C, 1 + E, O]
-            dist = torch.hypot(diff.select(1, 0), diff.select(1, 1))  # [B, 2C, 1 + E, O]
-            if self.collision_scale > 0:
-                # 2·P(clearance < margin): σ after one step, σ√2 after two
-                prob = torch.erfc(torch.addcmul(self.escape_offset, dist, self.escape_scale))
-            else:
-                prob = 2.0 * (dist < self.obs_reach).to(dist.dtype)
-            # Σ over plants and obstacles: [B, C, 1 + E]
-            prob = prob.view(b, 2, c, prob.size(2), prob.size(3)).sum(dim=(1, 4))
-            risk = prob.narrow(2, 0, 1) + prob.narrow(2, 1, prob.size(2) - 1).amin(
-                2, keepdim=True
-            )  # [B, C, 1]
-            score = torch.add(score, risk, alpha=0.5 * self.collision_cost)
-        return self.candidates.index_select(0, torch.argmin(score.view(b, c), dim=1))
+            offset = self.obs_centres - state.narrow(1, 0, 2).unsqueeze(2)  # [B, 2, O]: o − p
+            if bool(((offset * offset).sum(dim=1) < self.near_dist2).any()):
+                # q = R(θ)ᵀ(o − p): (c·w_x + s·w_y, c·w_y − s·w_x)
+                swap = offset.flip(1) * self.swap_sign  # (w_y, −w_x)
+                q = torch.addcmul(offset * cos_t, swap, sin_t)  # [B, 2, O]
+                diff = self.move_xy - q.unsqueeze(2)  # [B, 2, D, O]
+                dist = torch.hypot(diff.select(1, 0), diff.select(1, 1))  # [B, D, O]
+                if self.collision_scale > 0:
+                    # clamped: erfc of large arguments is ~0 and slow (denormals)
+                    z = torch.addcmul(self.risk_offset, dist, self.risk_scale)
+                    prob = torch.erfc(torch.clamp(z, max=6.0))
+                else:
+                    prob = 2.0 * (dist < self.risk_reach).to(dist.dtype)
+                risk = torch.mm(prob.view(b * self.n_cand, -1), self.risk_mix)  # [B·C, E]
+                score = score + risk.amin(dim=1).view(b, self.n_cand)
+        return self.candidates.index_select(0, torch.argmin(score, dim=1))

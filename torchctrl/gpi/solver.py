@@ -161,7 +161,7 @@ def _layer_q(
         vals = p.values()
         buf = model.scratch_f64(vals.numel())
         buf.copy_(vals)  # widen P's float32 values into a reused buffer (no fresh pages)
-        p64 = make_csr(p.crow_indices(), p.col_indices(), buf, tuple(p.shape))
+        p64 = make_csr(p.crow_indices(), p.col_indices(), buf, (p.shape[0], p.shape[1]))
         q = torch.addmv(model.cost[k].double(), p64, v_next, beta=1.0, alpha=gamma)
     else:
         q = torch.addmv(model.cost[k], p, v_next.to(torch.float32), beta=1.0, alpha=gamma)

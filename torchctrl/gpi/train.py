@@ -436,7 +436,7 @@ def train(config: GpiConfig) -> dict[str, Any]:
     del model  # free the MDP before the closed-loop evaluation
     if config.eval_seeds > 0:
         loaded = load_policy(config.out)
-        mode = training["mode"]
+        mode = str(training["mode"])
         records = _closed_loop(loaded.module, f"gpi-{mode}", config)
         metrics: dict[str, Any] = {
             "evaluated_with": "torchctrl.evaluate.evaluate_policy (batched kinematic simulator)",

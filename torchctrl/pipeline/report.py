@@ -36,7 +36,7 @@ def _latency(record: Mapping[str, Any]) -> str:
 def _kinematic_table(records: Sequence[Mapping[str, Any]], scenario: str) -> list[str]:
     rows = [r for r in records if r["scenario"] == scenario]
     lines = [
-        "| method | per-step time (1 state) | course err_trans | course err_rot | "
+        "| method | per-step time (1 state, 1 thread) | course err_trans | course err_rot | "
         "aligned err_trans | aligned err_rot | seeds with a collision | min clearance [m] | "
         "report's Table I (trans / rot, per step) |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",

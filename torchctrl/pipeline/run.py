@@ -2,7 +2,8 @@
 
 Stages (each skipped when its outputs are up to date, see :mod:`torchctrl.pipeline.stages`):
 
-1. ``gpi``: solve the MDP and export ``checkpoints/gpi.pt`` (``torchctrl gpi``).
+1. ``gpi``: solve the MDP and export ``checkpoints/gpi.pt`` (``torchctrl gpi`` with
+   :data:`GPI_SETTINGS`).
 2. ``demos``: CEC demonstrations for each training scenario, as ``torchctrl distill --collect``
    collects them (``torchctrl.cec.demos.generate_demos``).
 3. ``distill``: behaviour cloning + DAgger, export ``checkpoints/mlp.pt`` and ``mlp.pt2``
@@ -40,6 +41,13 @@ __all__ = ["PipelineConfig", "run_pipeline", "EVAL_SCENARIOS"]
 
 EVAL_SCENARIOS = ("seed", "course2025")
 """Every method is evaluated on both scenarios."""
+
+GPI_SETTINGS = ("--xy-range", "1.25", "--gamma", "0.9")
+"""The shipped GPI policy's deviations from ``torchctrl gpi``'s defaults (the report's grid):
+the same 29 × 29 × 20 × 100 nodes and 25 actions over position errors of ±1.25 m instead of
+±3 m (cells of 0.089 m instead of 0.21 m; the closed loop stays within ±1.3 m), and γ = 0.9.
+Measured on seeds 0–99, course2025, course metric: 84.3 / 67.2 vs 89.7 / 71.8 with the
+defaults; the aligned metric improves too (54.7 vs 57.6 m)."""
 
 
 @dataclass(frozen=True)
@@ -93,6 +101,7 @@ def _training_argv(config: PipelineConfig, paths: dict[str, Path]) -> dict[str, 
     gpi = [
         "gpi", "--scenario", config.scenario, "--out", paths["gpi"], "--logdir", logdir,
         "--run-name", "gpi", "--seed", config.seed, "--eval-seeds", config.seeds,
+        *GPI_SETTINGS,
     ]  # fmt: skip
     distill = [
         "distill", *[paths[f"demos_{name}"] for name in EVAL_SCENARIOS],

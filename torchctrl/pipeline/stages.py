@@ -90,7 +90,8 @@ def run_stages(
         prefix = f"[{index}/{len(stages)}] {stage.name}"
         if up_to_date:
             announce(f"{prefix}: up to date, skipped ({stage.description})")
-            results.append(StageResult(stage.name, True, 0.0, stamp.get("summary", {})))
+            summary = stamp.get("summary", {}) if stamp is not None else {}
+            results.append(StageResult(stage.name, True, 0.0, summary))
             continue
         announce(f"{prefix}: {stage.description} …")
         start = time.perf_counter()

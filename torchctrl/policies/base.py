@@ -54,7 +54,8 @@ class TrackingPolicy(nn.Module):
             )
         if k.dtype != torch.int64:
             raise TypeError("k must be int64, got " + str(k.dtype))
-        if not bool(torch.isfinite(state).all()):
+        # x − x is NaN exactly where x is NaN or ±inf (cheaper than isfinite(x).all())
+        if bool(torch.isnan(state - state).any()):
             raise ValueError("state contains NaN or infinite values")
 
     def reference_at(self, k: torch.Tensor) -> torch.Tensor:
