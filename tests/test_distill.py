@@ -172,10 +172,14 @@ def test_fused_module_equals_the_plain_one(seed_scenario: Scenario) -> None:
         cfg = NetworkConfig(ref_offsets=(0, 1, 2, 5, 9), hidden=(24, 12), activation=activation)
         policy = _random_policy(seed_scenario, cfg, scale=2.0)
         states, k = _states(500, seed=3)
+        fused = FusedMLPPolicy(policy)
         with torch.no_grad():
-            torch.testing.assert_close(
-                FusedMLPPolicy(policy)(states, k), policy(states, k), atol=2e-5, rtol=0
-            )
+            expected = policy(states, k)
+            # a large batch (one embedding_bag) and small ones (the few-ops path)
+            torch.testing.assert_close(fused(states, k), expected, atol=2e-5, rtol=0)
+            small = torch.cat([fused(states[i : i + 20], k[i : i + 20]) for i in range(0, 500, 20)])
+            torch.testing.assert_close(small, expected, atol=2e-5, rtol=0)
+            assert fused.small_batch >= 20 and states.shape[0] > fused.small_batch
 
 
 def test_labelled_states_roundtrip_and_aggregation(tmp_path) -> None:  # type: ignore[no-untyped-def]

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +26,7 @@ __all__ = [
     "BUILTIN_POLICIES",
     "resolve_policy",
     "measure_latency",
+    "measure_latencies",
     "evaluate_policy",
     "scenarios_from_arg",
 ]
@@ -54,39 +55,74 @@ def resolve_policy(spec: str, scenario: Scenario) -> tuple[str, Policy]:
     )
 
 
-def measure_latency(
-    policy: Policy, rollout: Rollout, calls: int = 1000, warmup: int = 100, threads: int = 1
-) -> dict[str, float]:
-    """Single-state call latency in µs (median, p95, max) on states visited in ``rollout``.
-
-    Measured with ``threads`` torch threads (default 1, the setting for a single-state
-    control loop: intra-op threads only add wake-up costs to a call this small, and on a
-    2-core machine their spinning competes with the caller); the previous setting is
-    restored afterwards. The record includes ``threads``.
-    """
+def _latency_inputs(rollout: Rollout) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Single-state inputs (state [1, 3] float32, k [1]) along the first seed's closed loop."""
     states = rollout.states[0, :-1].to(torch.float32)
-    steps = states.shape[0]
-    samples = np.empty(calls)
-    previous = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        with torch.no_grad():
-            for i in range(warmup + calls):
-                k = i % steps
-                s, kk = states[k : k + 1], torch.tensor([k], dtype=torch.int64)
-                start = time.perf_counter()
-                policy(s, kk)
-                if i >= warmup:
-                    samples[i - warmup] = time.perf_counter() - start
-    finally:
-        torch.set_num_threads(previous)
-    us = samples * 1e6
+    return [
+        (states[k : k + 1], torch.tensor([k], dtype=torch.int64)) for k in range(states.shape[0])
+    ]
+
+
+def _summary(seconds: list[float], threads: int) -> dict[str, float]:
+    us = np.asarray(seconds) * 1e6
     return {
         "median": float(np.median(us)),
         "p95": float(np.percentile(us, 95)),
         "max": float(us.max()),
         "threads": float(threads),
     }
+
+
+def measure_latencies(
+    items: Mapping[str, tuple[Policy, Rollout]],
+    calls: int = 1000,
+    rounds: int = 10,
+    warmup: int = 100,
+    threads: int = 1,
+) -> dict[str, dict[str, float]]:
+    """Single-state call latency in µs (median, p95, max) of several policies, interleaved.
+
+    ``items``: name → (policy, a rollout whose first seed's states are replayed in step
+    order). Each policy is called ``calls`` times in ``rounds`` interleaved blocks, so a load
+    burst on a shared machine hits every policy alike and moves the medians less than one
+    contiguous block would. Measured with ``threads`` torch threads (default 1, the setting
+    for a single-state control loop: intra-op threads only add wake-up costs to a call this
+    small, and on a 2-core machine their spinning competes with the caller); the previous
+    setting is restored afterwards. Each record includes ``threads``.
+    """
+    inputs = {name: _latency_inputs(rollout) for name, (_, rollout) in items.items()}
+    samples: dict[str, list[float]] = {name: [] for name in items}
+    position = dict.fromkeys(items, 0)
+    per_round = max(1, calls // rounds)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        with torch.no_grad():
+            for name, (policy, _) in items.items():  # TorchScript profiling runs, warm caches
+                for i in range(warmup):
+                    policy(*inputs[name][i % len(inputs[name])])
+            for _ in range(rounds):
+                for name, (policy, _) in items.items():
+                    seq = inputs[name]
+                    for _ in range(per_round):
+                        s, k = seq[position[name] % len(seq)]
+                        position[name] += 1
+                        start = time.perf_counter()
+                        policy(s, k)
+                        samples[name].append(time.perf_counter() - start)
+    finally:
+        torch.set_num_threads(previous)
+    return {name: _summary(v, threads) for name, v in samples.items()}
+
+
+def measure_latency(
+    policy: Policy, rollout: Rollout, calls: int = 1000, warmup: int = 100, threads: int = 1
+) -> dict[str, float]:
+    """Single-state call latency in µs (median, p95, max) on states visited in ``rollout``
+    (:func:`measure_latencies` for one policy, in one block)."""
+    return measure_latencies(
+        {"policy": (policy, rollout)}, calls=calls, rounds=1, warmup=warmup, threads=threads
+    )["policy"]
 
 
 def evaluate_policy(

@@ -183,9 +183,12 @@ class FusedMLPPolicy(TrackingPolicy):
 
     d_m = ‖c_m − p‖ the obstacle distances and b'' = b' − W'_d·(ρ + r_robot): a sum of
     6 + M + 1 rows of one table ``rows`` [2N + 4 + M + 1, h] (G_c, G_s, M, W'_d, b''), weighted
-    per state by (c, s, c·x, c·y, s·x, s·y, d, 1). It runs as one ``embedding_bag`` (mode sum,
-    per-sample weights), which writes a₁ [B, h] and nothing else: at B = 4096 the call is
-    bound by memory traffic, so fewer [B, h] intermediates is what makes it fast. The only
+    per state by (c, s, c·x, c·y, s·x, s·y, d, 1). Batches above ``small_batch`` (128) run it
+    as one ``embedding_bag`` (mode sum, per-sample weights), which writes a₁ [B, h] and nothing
+    else: at B = 4096 the call is bound by memory traffic, so fewer [B, h] intermediates is what
+    makes it fast. Smaller batches (a control loop's single state) use fewer ops instead: the
+    per-k table ``table`` [N, 2h] = G_c | G_s, ``pos_weight`` [2, 2h] = M_c | M_s,
+    ``dist_weight`` [M, h] and ``bias1`` [h], in two addmm and two addcmul. The only
     difference to :class:`MLPPolicy`: the clamp of the normalised inputs to ±clip is not
     applied (it only acts far outside the training data; the output is squashed into the
     bounds either way). Buffers: ``rows`` [R, h], ``row_base`` [R_b] and ``row_k_mask`` [R_b]
@@ -195,7 +198,12 @@ class FusedMLPPolicy(TrackingPolicy):
 
     period: int
     hidden: int
+    small_batch: int
     rows: torch.Tensor
+    table: torch.Tensor
+    pos_weight: torch.Tensor
+    dist_weight: torch.Tensor
+    bias1: torch.Tensor
     row_base: torch.Tensor
     row_k_mask: torch.Tensor
     obstacle_xy: torch.Tensor
@@ -237,6 +245,15 @@ class FusedMLPPolicy(TrackingPolicy):
             k_mask[:2] = 1
             self.register_buffer("row_base", base)
             self.register_buffer("row_k_mask", k_mask)
+            # the same first layer for small batches (fewer ops): per-k table G_c | G_s
+            # [N, 2h], position weights M_c | M_s [2, 2h], distance weights [M, h], bias b''
+            self.register_buffer("table", torch.cat([g_c, g_s], dim=1).float())
+            self.register_buffer(
+                "pos_weight",
+                torch.cat([-torch.stack([a, bb]), torch.stack([bb, -a])], dim=1).float(),
+            )
+            self.register_buffer("dist_weight", wd.T.float().contiguous())
+            self.register_buffer("bias1", (b - wd @ feats.keep_out.double()).float())
             self.register_buffer("obstacle_xy", feats.obstacles[:, :2].clone())
             self.register_buffer("phase", torch.tensor([0.0, 0.5 * 3.141592653589793]))
             self.register_buffer("one", torch.ones(1, 1))
@@ -244,6 +261,7 @@ class FusedMLPPolicy(TrackingPolicy):
             self.register_buffer("u_half", policy.u_half.clone())
         self.period = int(feats.period)
         self.hidden = int(first.out_features)
+        self.small_batch = 128
         rest = list(policy.net)[1:]
         if len(rest) % 2 or not all(isinstance(m, nn.Linear) for m in rest[1::2]):
             raise TypeError("the MLP must alternate activation and nn.Linear layers")
@@ -258,14 +276,21 @@ class FusedMLPPolicy(TrackingPolicy):
         pos = state[:, :2]
         cs = torch.cos(state[:, 2:3] - self.phase)  # [B, 2]: (cos θ, sin θ)
         dist = torch.cdist(pos, self.obstacle_xy, compute_mode="donot_use_mm_for_euclid_dist")
-        cross = (cs.unsqueeze(2) * pos.unsqueeze(1)).view(-1, 4)  # (c·x, c·y, s·x, s·y)
-        weights = torch.cat([cs, cross, dist, self.one.expand(cs.size(0), 1)], dim=1)
-        index = torch.addcmul(
-            self.row_base, torch.remainder(k, self.period).unsqueeze(1), self.row_k_mask
-        )
-        pre = torch.nn.functional.embedding_bag(
-            index, self.rows, mode="sum", per_sample_weights=weights
-        )
+        layer = torch.remainder(k, self.period)
+        if state.size(0) <= self.small_batch:
+            # fewer, smaller ops: a₁ = c·(G_c[k] + p·M_c) + s·(G_s[k] + p·M_s) + W'_d·d + b''
+            g = torch.addmm(self.table.index_select(0, layer), pos, self.pos_weight)
+            pre = torch.addmm(self.bias1, dist, self.dist_weight)
+            pre = torch.addcmul(pre, g[:, : self.hidden], cs[:, 0:1])
+            pre = torch.addcmul(pre, g[:, self.hidden :], cs[:, 1:2])
+        else:
+            # one pass that writes a₁ [B, h] and nothing else (large batches: memory-bound)
+            cross = (cs.unsqueeze(2) * pos.unsqueeze(1)).view(-1, 4)  # (c·x, c·y, s·x, s·y)
+            weights = torch.cat([cs, cross, dist, self.one.expand(cs.size(0), 1)], dim=1)
+            index = torch.addcmul(self.row_base, layer.unsqueeze(1), self.row_k_mask)
+            pre = torch.nn.functional.embedding_bag(
+                index, self.rows, mode="sum", per_sample_weights=weights
+            )
         return torch.addcmul(self.u_mid, self.u_half, torch.tanh(self.tail(pre)))
 
 
@@ -294,8 +319,15 @@ def deployable(policy: MLPPolicy, fused: bool = True) -> TrackingPolicy:
 def export_pt2(
     policy: MLPPolicy, path: str | Path, meta: dict[str, Any], fused: bool = True
 ) -> None:
-    """Write ``torch.export`` of :class:`UncheckedMLP` (dynamic batch) with meta.json."""
-    module = UncheckedMLP(deployable(policy, fused)).eval()
+    """Write ``torch.export`` of :class:`UncheckedMLP` (dynamic batch) with meta.json.
+
+    The fused network is exported with its large-batch path only (``small_batch`` = 0, a
+    branch that the batch range B ≥ 1 decides statically), so the program has one graph.
+    """
+    inner = deployable(policy, fused)
+    if isinstance(inner, FusedMLPPolicy):
+        inner.small_batch = 0
+    module = UncheckedMLP(inner).eval()
     example = (
         torch.tensor([[1.3, 0.0, 1.57], [0.0, 1.0, 0.0]], dtype=torch.float32),
         torch.tensor([0, 1], dtype=torch.int64),

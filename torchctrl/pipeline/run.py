@@ -168,7 +168,7 @@ def run_pipeline(config: PipelineConfig) -> list[StageResult]:
     from torch.utils.tensorboard import SummaryWriter
 
     from torchctrl.cec import CECPolicy
-    from torchctrl.evaluate import evaluate_policy
+    from torchctrl.evaluate import evaluate_policy, measure_latencies, resolve_policy
     from torchctrl.export import load_policy, policy_meta, save_policy, update_policy_metrics
     from torchctrl.plotting import plot_trajectories
     from torchctrl.policies import ProportionalPolicy
@@ -230,15 +230,21 @@ def run_pipeline(config: PipelineConfig) -> list[StageResult]:
         )
         writer = SummaryWriter(str(Path(config.logdir) / "evaluate"))
         records: list[dict[str, Any]] = []
+        files: dict[str, list[dict[str, Any]]] = {}  # policy file → its records
+        timed: dict[str, tuple[Any, Any]] = {}  # "method/scenario" → (policy, rollout)
+        timed_records: dict[str, dict[str, Any]] = {}
         for method, spec in _policies(paths):
-            if spec == "cec":
-                recs, rollouts = [], []
-                for sc in scenarios:
+            recs, rollouts = [], []
+            for sc in scenarios:
+                if spec == "cec":  # ~1 ms a call: timed on its own, on 60 calls
                     r, ro = evaluate_policy(("cec", cec_policy(sc)), [sc], seeds, latency_calls=60)
-                    recs += r
-                    rollouts += ro
-            else:
-                recs, rollouts = evaluate_policy(spec, scenarios, seeds)
+                else:
+                    name, policy = resolve_policy(spec, sc)
+                    r, ro = evaluate_policy((name, policy), [sc], seeds, latency_calls=0)
+                    timed[f"{method}/{sc.name}"] = (policy, ro[0])
+                    timed_records[f"{method}/{sc.name}"] = r[0]
+                recs += r
+                rollouts += ro
             for rec, rollout, sc in zip(recs, rollouts, scenarios, strict=True):
                 rec["method"] = method
                 path = figures / f"trajectories_{method}_{sc.name}.png"
@@ -252,8 +258,13 @@ def run_pipeline(config: PipelineConfig) -> list[StageResult]:
                     f"eval/{sc.name}/collision_rate/{method}", rec["collisions"]["seed_rate"], 0
                 )
             if spec.endswith(".pt"):
-                update_policy_metrics(spec, {"pipeline": _metrics_entry(recs, seeds)})
+                files[spec] = recs
             records += recs
+        # single-state latency of the file policies, interleaved (a load burst hits all alike)
+        for key, latency in measure_latencies(timed).items():
+            timed_records[key]["latency_us"] = latency
+        for spec, recs in files.items():
+            update_policy_metrics(spec, {"pipeline": _metrics_entry(recs, seeds)})
         writer.close()
         atomic_write_json(paths["kinematic"], records)
         return {}
