@@ -203,9 +203,10 @@ class _PolicyRows:
         self.layers, self.cost = [], []
         for k, p in enumerate(model.layers):
             sel = rows + policy[k]
-            vals = p.values().view(-1, width)[sel].reshape(-1)
-            cols = p.col_indices().view(-1, width)[sel].reshape(-1)
-            cost = model.cost[k][sel]
+            # index_select, not [sel]: several times faster for these row gathers
+            vals = p.values().view(-1, width).index_select(0, sel).reshape(-1)
+            cols = p.col_indices().view(-1, width).index_select(0, sel).reshape(-1)
+            cost = model.cost[k].index_select(0, sel)
             if exact:
                 vals, cost = vals.double(), cost.double()
             self.layers.append(make_csr(crow, cols, vals, (s, s + 1)))
