@@ -15,7 +15,7 @@ from tests.test_gpi import tiny_model
 from torchctrl.cli import main
 from torchctrl.export import load_policy, policy_meta, save_policy
 from torchctrl.gpi import GpiConfig, SolverConfig, make_policy, solve, train
-from torchctrl.gpi.policy import plant_step_mean
+from torchctrl.gpi.policy import GpiTabularPolicy, plant_step_mean
 from torchctrl.model import dynamics
 
 
@@ -24,6 +24,21 @@ def solved():
     model = tiny_model()
     res = solve(model, SolverConfig())
     return model, res
+
+
+def _lookahead(model, res, candidates, next_collision=None):
+    """A GpiTabularPolicy in lookahead mode (γ = 0.95) with the given candidate controls."""
+    return GpiTabularPolicy(
+        model.scenario,
+        model.grid,
+        res.policy,
+        res.values,
+        0.95,
+        model.lost_value(0.95),
+        lookahead=True,
+        candidates=candidates,
+        next_collision=next_collision,
+    )
 
 
 @pytest.mark.parametrize("plant", ["exact", "euler"])
@@ -103,18 +118,7 @@ def test_lookahead_action_matches_an_eager_reference(solved):
         torch.linspace(0.1, 1.0, 4, dtype=torch.float64),
         torch.linspace(-1, 1, 5, dtype=torch.float64),
     )
-    policy = torch.jit.script(
-        make_policy(model, res, 0.95, lookahead=True).__class__(
-            sc,
-            model.grid,
-            res.policy,
-            res.values,
-            0.95,
-            model.lost_value(0.95),
-            lookahead=True,
-            candidates=cand,
-        )
-    )
+    policy = torch.jit.script(_lookahead(model, res, cand))
     gen = torch.Generator().manual_seed(2)
     ref = torch.tensor(sc.reference_table())
     k = torch.randint(0, 40, (50,), generator=gen)
@@ -136,7 +140,6 @@ def test_lookahead_action_matches_an_eager_reference(solved):
 
 
 def _fused_and_generic(model, res, margin=None):
-    sc = model.scenario
     cand = torch.cartesian_prod(
         torch.linspace(0.1, 1.0, 5, dtype=torch.float64),
         torch.linspace(-1, 1, 7, dtype=torch.float64),
@@ -144,17 +147,7 @@ def _fused_and_generic(model, res, margin=None):
     nc = None if margin is None else (1000.0, margin)
     mods = []
     for fast in (True, False):
-        m = make_policy(model, res, 0.95, lookahead=True).__class__(
-            sc,
-            model.grid,
-            res.policy,
-            res.values,
-            0.95,
-            model.lost_value(0.95),
-            lookahead=True,
-            candidates=cand,
-            next_collision=nc,
-        )
+        m = _lookahead(model, res, cand, nc)
         assert m.fast  # the tiny grid is uniform
         m.fast = fast
         mods.append(torch.jit.script(m))
@@ -238,16 +231,7 @@ def test_candidates_outside_the_bounds_are_refused(solved):
     model, res = solved
     bad = torch.tensor([[0.5, 0.0], [1.5, 0.0]], dtype=torch.float64)
     with pytest.raises(ValueError, match="control bounds"):
-        make_policy(model, res, 0.95, lookahead=True).__class__(
-            model.scenario,
-            model.grid,
-            res.policy,
-            res.values,
-            0.95,
-            model.lost_value(0.95),
-            lookahead=True,
-            candidates=bad,
-        )
+        _lookahead(model, res, bad)
 
 
 def test_policy_rejects_bad_inputs(solved):
