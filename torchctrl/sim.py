@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -54,10 +54,14 @@ class Rollout:
     """[B, T, 3] the motion noise w_0 … w_{T−1} that was added."""
     step_time_s: torch.Tensor
     """[T] wall time of each controller call (one call serves the whole batch)."""
-    clearance: torch.Tensor
-    """[B, T + 1] smallest obstacle clearance of the robot disc at each state (< 0: collision)."""
     clamped: int
     """Number of control components the controller returned outside the bounds (clamped)."""
+    clearance: torch.Tensor = field(init=False)
+    """[B, T + 1] smallest obstacle clearance of the robot disc at each state (< 0: collision),
+    derived from ``states`` and the scenario's obstacles (:func:`min_clearance`)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "clearance", min_clearance(self.states, self.scenario))
 
     @property
     def collisions(self) -> torch.Tensor:
@@ -186,6 +190,5 @@ def simulate(
         controls=controls,
         noise=noise,
         step_time_s=step_time,
-        clearance=min_clearance(states, scenario),
         clamped=clamped,
     )

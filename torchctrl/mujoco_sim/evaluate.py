@@ -33,7 +33,7 @@ from torchctrl.metrics import METRICS, format_table, stats, summarize
 from torchctrl.mujoco_sim.env import MujocoRobot
 from torchctrl.mujoco_sim.mjcf import RobotConfig
 from torchctrl.scenario import ConfigError, Scenario, load_scenario
-from torchctrl.sim import Policy, Rollout, call_policy, check_run, draw_noise, min_clearance
+from torchctrl.sim import Policy, Rollout, call_policy, check_run, draw_noise
 
 __all__ = [
     "TIPPED_DEG",
@@ -150,7 +150,6 @@ def simulate_mujoco(
         controls=controls,
         noise=noise,
         step_time_s=step_time,
-        clearance=min_clearance(states, scenario),
         clamped=clamped,
     )
     return MujocoRollout(
