@@ -14,16 +14,27 @@ import torch
 
 from torchctrl.scenario import Scenario
 
-__all__ = ["plot_trajectories", "plot_curves"]
+__all__ = ["plot_trajectories", "plot_curves", "pyplot", "save_figure"]
 
 
-def _pyplot() -> Any:
+def pyplot() -> Any:
+    """``matplotlib.pyplot`` on the Agg back-end (imported on first use)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def save_figure(fig: Any, path: str | Path) -> Path:
+    """Lay out ``fig``, write it as a PNG at ``path`` (parents created) and close it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    pyplot().close(fig)
+    return path
 
 
 def plot_trajectories(
@@ -47,7 +58,7 @@ def plot_trajectories(
 
     Returns the path written.
     """
-    plt = _pyplot()
+    plt = pyplot()
     seeds: Sequence[Any] | None = None
     if hasattr(states, "states"):
         seeds = states.seeds
@@ -108,12 +119,7 @@ def plot_trajectories(
         transform=ax.transAxes,
         fontsize=7,
     )
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_curves(
@@ -125,7 +131,7 @@ def plot_curves(
     logy: bool = False,
 ) -> Path:
     """Line plot of named curves (e.g. convergence or loss curves) to a PNG."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4))
     for name, values in curves.items():
         ax.plot(np.arange(len(values)), np.asarray(values, dtype=float), label=name)
@@ -136,9 +142,4 @@ def plot_curves(
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

@@ -233,11 +233,9 @@ def plot_convergence(
     title: str = "GPI convergence",
 ) -> Path:
     """Bellman residual (log scale) against the sweep number, as a PNG at ``path``."""
-    import matplotlib
+    from torchctrl.plotting import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     rows = [h if isinstance(h, Mapping) else dataclasses.asdict(h) for h in history]
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     styles = {
@@ -256,12 +254,7 @@ def plot_convergence(
     ax.set_title(title)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def _markdown_config(config: GpiConfig) -> str:
