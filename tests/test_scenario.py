@@ -129,3 +129,12 @@ def test_reference_is_periodic_and_heading_follows_velocity(seed_scenario: Scena
     # 50 steps would not close the y sinusoid: a shorter period is refused
     with pytest.raises(ConfigError, match="reference.period_steps"):
         ref.__class__(period_steps=50).check_period(seed_scenario.dt)
+
+
+def test_require_int_names_the_field_and_rejects_bools_and_small_values() -> None:
+    from torchctrl.scenario import ConfigError, require_int
+
+    require_int(3, "grid.x_points", 3)
+    for bad in (2, 3.0, True, "4"):
+        with pytest.raises(ConfigError, match=r"^grid\.x_points: must be an integer ≥ 3, got "):
+            require_int(bad, "grid.x_points", 3)

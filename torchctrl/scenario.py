@@ -28,6 +28,7 @@ from torchctrl._ops import ops_for
 __all__ = [
     "ConfigError",
     "require",
+    "require_int",
     "LissajousReference",
     "Obstacle",
     "CostWeights",
@@ -48,6 +49,12 @@ def require(ok: bool, field_name: str, message: str) -> None:
     """Raise ``ConfigError("field_name: message")`` unless ``ok`` (every config validates so)."""
     if not ok:
         raise ConfigError(f"{field_name}: {message}")
+
+
+def require_int(value: Any, field_name: str, minimum: int) -> None:
+    """Raise ``ConfigError`` unless ``value`` is an int (not a bool) ≥ ``minimum``."""
+    ok = isinstance(value, int) and not isinstance(value, bool) and value >= minimum
+    require(ok, field_name, f"must be an integer ≥ {minimum}, got {value!r}")
 
 
 def _finite(values: Any) -> bool:
@@ -82,11 +89,7 @@ class LissajousReference:
             require(len(value) == 2, f"reference.{name}", f"needs 2 values, got {value!r}")
             require(_finite(value), f"reference.{name}", f"must be finite, got {value!r}")
             object.__setattr__(self, name, tuple(float(v) for v in value))
-        require(
-            isinstance(self.period_steps, int) and self.period_steps >= 1,
-            "reference.period_steps",
-            f"must be a positive integer, got {self.period_steps!r}",
-        )
+        require_int(self.period_steps, "reference.period_steps", 1)
 
     def check_period(self, dt: float) -> None:
         """Fail unless both sinusoids close exactly after ``period_steps`` steps of ``dt``."""
@@ -191,11 +194,7 @@ class Scenario:
     def __post_init__(self) -> None:
         require(isinstance(self.name, str) and self.name != "", "name", "must be non-empty")
         require(math.isfinite(self.dt) and self.dt > 0, "dt", f"must be > 0, got {self.dt!r}")
-        require(
-            isinstance(self.episode_steps, int) and self.episode_steps >= 1,
-            "episode_steps",
-            f"must be a positive integer, got {self.episode_steps!r}",
-        )
+        require_int(self.episode_steps, "episode_steps", 1)
         require(
             len(self.initial_state) == 3 and _finite(self.initial_state),
             "initial_state",

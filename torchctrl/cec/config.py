@@ -6,7 +6,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from torchctrl.scenario import require
+from torchctrl.scenario import require, require_int
 
 __all__ = ["CECConfig", "SOLVERS", "PREDICTION_MODELS"]
 
@@ -90,11 +90,7 @@ class CECConfig:
     """Solver verbosity (0: silent)."""
 
     def __post_init__(self) -> None:
-        require(
-            isinstance(self.horizon, int) and self.horizon >= 2,
-            "horizon",
-            f"must be an integer ≥ 2, got {self.horizon!r}",
-        )
+        require_int(self.horizon, "horizon", 2)
         require(
             math.isfinite(self.discount) and 0 < self.discount <= 1,
             "discount",
@@ -111,12 +107,7 @@ class CECConfig:
             value = getattr(self, name)
             require(math.isfinite(value) and value > 0, name, f"must be > 0, got {value!r}")
         for name in ("max_iter", "fallback_max_iter"):
-            value = getattr(self, name)
-            require(
-                isinstance(value, int) and value >= 1,
-                name,
-                f"must be a positive integer, got {value!r}",
-            )
+            require_int(getattr(self, name), name, 1)
         require(
             math.isfinite(self.obstacle_margin) and self.obstacle_margin >= 0,
             "obstacle_margin",
@@ -150,11 +141,7 @@ class CECConfig:
             "multi_start",
             f"must be 'contact' or 'always', got {self.multi_start!r}",
         )
-        require(
-            isinstance(self.print_level, int) and self.print_level >= 0,
-            "print_level",
-            f"must be a non-negative integer, got {self.print_level!r}",
-        )
+        require_int(self.print_level, "print_level", 0)
 
     def margins(self) -> list[float]:
         """δ_1 … δ_T, the back-off of each planned state x_1 … x_T (metres)."""

@@ -61,7 +61,7 @@ from torchctrl.cec.config import CECConfig
 from torchctrl.cec.controller import STATUSES, CECController
 from torchctrl.io import atomic_write, provenance
 from torchctrl.model import dynamics, error_state, obstacle_clearance
-from torchctrl.scenario import Scenario, load_scenario, require
+from torchctrl.scenario import Scenario, load_scenario, require, require_int
 
 __all__ = ["DEMOS_FORMAT", "DemoConfig", "CECDemos", "generate_demos", "load_demos"]
 
@@ -99,17 +99,8 @@ class DemoConfig:
 
     def __post_init__(self) -> None:
         for name in ("episodes", "steps", "workers"):
-            value = getattr(self, name)
-            require(
-                isinstance(value, int) and value >= 1,
-                name,
-                f"must be an integer ≥ 1, got {value!r}",
-            )
-        require(
-            isinstance(self.seed, int) and self.seed >= 0,
-            "seed",
-            f"must be an integer ≥ 0, got {self.seed!r}",
-        )
+            require_int(getattr(self, name), name, 1)
+        require_int(self.seed, "seed", 0)
         for name in ("init_pos_std", "init_heading_std"):
             value = getattr(self, name)
             require(math.isfinite(value) and value >= 0, name, f"must be ≥ 0, got {value!r}")

@@ -10,7 +10,7 @@ import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from torchctrl.scenario import ConfigError
+from torchctrl.scenario import ConfigError, require_int
 
 
 @dataclass(frozen=True)
@@ -45,10 +45,8 @@ class MujocoCommandConfig:
     """Show a tqdm bar (on stderr)."""
 
     def __post_init__(self) -> None:
-        if not isinstance(self.seeds, int) or self.seeds < 1:
-            raise ConfigError(f"seeds: must be a positive integer, got {self.seeds!r}")
-        if not isinstance(self.first_seed, int) or self.first_seed < 0:
-            raise ConfigError(f"first_seed: must be an integer ≥ 0, got {self.first_seed!r}")
+        require_int(self.seeds, "seeds", 1)
+        require_int(self.first_seed, "first_seed", 0)
         if self.video is not None and self.video.suffix.lower() not in (".gif", ".mp4"):
             raise ConfigError(f"video: {self.video.name!r} must end in .gif or .mp4")
         if self.plot is not None and self.plot.suffix.lower() != ".png":

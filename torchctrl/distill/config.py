@@ -12,7 +12,7 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
-from torchctrl.scenario import require
+from torchctrl.scenario import require, require_int
 
 __all__ = ["ACTIVATIONS", "NetworkConfig", "DistillConfig"]
 
@@ -164,8 +164,7 @@ class DistillConfig:
             "safety_seeds",
             "safety_first_seed",
         ):
-            value = getattr(self, name)
-            require(_is_int(value) and value >= 0, name, f"must be an integer ≥ 0, got {value!r}")
+            require_int(getattr(self, name), name, 0)
         for name in (
             "demo_episodes",
             "demo_steps",
@@ -175,11 +174,9 @@ class DistillConfig:
             "batch_size",
             "threads",
         ):
-            value = getattr(self, name)
-            require(_is_int(value) and value >= 1, name, f"must be an integer ≥ 1, got {value!r}")
+            require_int(getattr(self, name), name, 1)
         for name in ("dagger_rounds", "dagger_seeds", "patience"):
-            value = getattr(self, name)
-            require(_is_int(value) and value >= 0, name, f"must be an integer ≥ 0, got {value!r}")
+            require_int(getattr(self, name), name, 0)
         require(
             self.dagger_rounds == 0 or self.dagger_seeds >= 1,
             "dagger_seeds",

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from torchctrl.scenario import ConfigError, Scenario
+from torchctrl.scenario import ConfigError, Scenario, require_int
 
 __all__ = ["GridConfig", "Grid", "graded_nodes"]
 
@@ -93,14 +93,8 @@ class GridConfig:
     """Explicit angular-velocity values (override ``w_actions``); must lie in the bounds."""
 
     def __post_init__(self) -> None:
-        for name in ("x_points", "y_points"):
-            value = getattr(self, name)
-            _req(isinstance(value, int) and value >= 3, name, f"must be an int ≥ 3, got {value!r}")
-        _req(
-            isinstance(self.theta_bins, int) and self.theta_bins >= 3,
-            "theta_bins",
-            f"must be an int ≥ 3, got {self.theta_bins!r}",
-        )
+        for name in ("x_points", "y_points", "theta_bins"):
+            require_int(getattr(self, name), f"grid.{name}", 3)
         for name in ("x_range", "y_range"):
             lo_hi = tuple(float(v) for v in getattr(self, name))
             _req(len(lo_hi) == 2 and lo_hi[0] < lo_hi[1], name, f"needs lo < hi, got {lo_hi!r}")
@@ -124,8 +118,7 @@ class GridConfig:
                 "must lie in [−π, π) (the periodic axis has no duplicated ±π node)",
             )
         for name in ("v_actions", "w_actions"):
-            value = getattr(self, name)
-            _req(isinstance(value, int) and value >= 1, name, f"must be an int ≥ 1, got {value!r}")
+            require_int(getattr(self, name), f"grid.{name}", 1)
         for name in ("v_values", "w_values"):
             values = getattr(self, name)
             if values is not None:

@@ -46,7 +46,7 @@ from typing import Any, Literal
 import torch
 
 from torchctrl.gpi.transitions import TransitionModel, make_csr
-from torchctrl.scenario import ConfigError
+from torchctrl.scenario import ConfigError, require_int
 
 __all__ = ["SolverConfig", "SolveResult", "SweepInfo", "solve", "bellman_residual", "greedy"]
 
@@ -97,9 +97,7 @@ class SolverConfig:
         if self.tol == 0 and self.rel_tol == 0:
             raise ConfigError("solver.tol: tol and rel_tol cannot both be 0 (no stopping rule)")
         for name, lo in (("eval_sweeps", 0), ("max_eval_sweeps", 1), ("max_sweeps", 1)):
-            value = getattr(self, name)
-            if not (isinstance(value, int) and value >= lo):
-                raise ConfigError(f"solver.{name}: must be an int ≥ {lo}, got {value!r}")
+            require_int(getattr(self, name), f"solver.{name}", lo)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

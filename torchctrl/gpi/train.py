@@ -25,7 +25,7 @@ from torchctrl.gpi.grid import Grid, GridConfig
 from torchctrl.gpi.policy import GpiTabularPolicy
 from torchctrl.gpi.solver import SolverConfig, SolveResult, SweepInfo, bellman_residual, solve
 from torchctrl.gpi.transitions import MDPConfig, TransitionModel, build_transitions
-from torchctrl.scenario import ConfigError, Scenario, load_scenario
+from torchctrl.scenario import ConfigError, Scenario, load_scenario, require_int
 
 __all__ = ["GpiConfig", "train", "make_policy", "plot_convergence", "config_from_file"]
 
@@ -89,8 +89,7 @@ class GpiConfig:
             raise ConfigError(f"device: must be 'cpu' or 'cuda[:N]', got {self.device!r}")
         if str(self.device).startswith("cuda") and not torch.cuda.is_available():
             raise ConfigError(f"device: {self.device!r} requested but CUDA is not available")
-        if not (isinstance(self.eval_seeds, int) and self.eval_seeds >= 0):
-            raise ConfigError(f"eval_seeds: must be an int ≥ 0, got {self.eval_seeds!r}")
+        require_int(self.eval_seeds, "eval_seeds", 0)
         if not isinstance(self.seed, int):
             raise ConfigError(f"seed: must be an int, got {self.seed!r}")
         if not self.out:

@@ -61,7 +61,7 @@ import torch
 
 from torchctrl.gpi.grid import Grid
 from torchctrl.model import error_dynamics, obstacle_clearance, reference_state, stage_cost
-from torchctrl.scenario import ConfigError, Scenario
+from torchctrl.scenario import ConfigError, Scenario, require_int
 
 __all__ = [
     "separable_means",
@@ -113,8 +113,7 @@ class MDPConfig:
             raise ConfigError(
                 f"mdp.collision_mode: must be 'node' or 'next', got {self.collision_mode!r}"
             )
-        if not (isinstance(self.chunk_rows, int) and self.chunk_rows >= 1):
-            raise ConfigError(f"mdp.chunk_rows: must be a positive int, got {self.chunk_rows!r}")
+        require_int(self.chunk_rows, "mdp.chunk_rows", 1)
 
     def to_dict(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}

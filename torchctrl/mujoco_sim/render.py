@@ -24,7 +24,7 @@ import numpy as np
 
 from torchctrl.mujoco_sim.env import MujocoRobot
 from torchctrl.mujoco_sim.mjcf import RobotConfig
-from torchctrl.scenario import ConfigError, Scenario
+from torchctrl.scenario import ConfigError, Scenario, require_int
 from torchctrl.sim import Policy, draw_noise
 
 __all__ = [
@@ -63,9 +63,7 @@ class VideoConfig:
 
     def __post_init__(self) -> None:
         for name in ("width", "height", "frames_per_step"):
-            value = getattr(self, name)
-            if not (isinstance(value, int) and value >= 1):
-                raise ConfigError(f"video.{name}: must be a positive integer, got {value!r}")
+            require_int(getattr(self, name), f"video.{name}", 1)
         if not (self.width <= 1280 and self.height <= 1280):
             raise ConfigError(
                 f"video.width/height: at most 1280 (the model's offscreen buffer), got "
@@ -73,12 +71,8 @@ class VideoConfig:
             )
         if not (math.isfinite(self.fps) and self.fps > 0):
             raise ConfigError(f"video.fps: must be > 0, got {self.fps!r}")
-        if self.max_steps is not None and not (
-            isinstance(self.max_steps, int) and self.max_steps >= 1
-        ):
-            raise ConfigError(
-                f"video.max_steps: must be a positive integer, got {self.max_steps!r}"
-            )
+        if self.max_steps is not None:
+            require_int(self.max_steps, "video.max_steps", 1)
 
 
 class FrameRenderer:
