@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from tests.conftest import run_python
+from tests.test_distill import _random_policy
 from torchctrl.distill.config import NetworkConfig
 from torchctrl.distill.network import MLPPolicy, export_mlp, load_pt2
 from torchctrl.export import POLICY_FORMAT, load_policy
@@ -19,14 +20,7 @@ CFG = NetworkConfig(ref_offsets=(0, 1, 2, 4, 8), hidden=(32, 32))
 
 
 def _trained_like_policy(scenario: Scenario) -> MLPPolicy:
-    torch.manual_seed(1)
-    policy = MLPPolicy(scenario, CFG).eval()
-    with torch.no_grad():
-        states = torch.randn(400, 3) * torch.tensor([2.0, 2.0, 3.0])
-        policy.set_normalisation(policy.features(states, torch.randint(0, 100, (400,))))
-        for p in policy.net.parameters():
-            p.mul_(3.0)
-    return policy
+    return _random_policy(scenario, CFG, scale=3.0)
 
 
 @pytest.mark.parametrize("fused", [True, False])
