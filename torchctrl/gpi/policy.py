@@ -84,11 +84,11 @@ def plant_step_mean(
 class GpiTabularPolicy(TrackingPolicy):
     """Tabular GPI policy ``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``.
 
-    Buffers (float32 unless noted): ``x_nodes`` [Nx], ``y_nodes`` [Ny], ``theta_nodes`` [Nθ],
-    ``x_mid``/``y_mid`` (midpoints, for the nearest node), ``theta_mid`` [Nθ + 1] (midpoints
-    of the periodically extended heading nodes), ``actions`` [A, 2], ``table`` [N, Nx, Ny, Nθ]
-    int16 greedy action indices, ``values_pad`` [N, Nx + 2, Ny + 2, Nθ] (lookahead: V with
-    one V_lost node on each side of x and y; ``x_pad``/``y_pad`` their nodes), ``r_diag`` [2].
+    Buffers (float32 unless noted): ``x_mid``/``y_mid`` (axis-node midpoints, for the nearest
+    node), ``theta_mid`` [Nθ + 1] (midpoints of the periodically extended heading nodes
+    ``theta_ext`` [Nθ + 2]), ``actions`` [A, 2], ``table`` [N, Nx, Ny, Nθ] int16 greedy action
+    indices, ``values_pad`` [N, Nx + 2, Ny + 2, Nθ] (lookahead: V with one V_lost node on each
+    side of x and y; ``x_pad``/``y_pad`` their nodes).
     The fused lookahead's tables are described in :meth:`_init_fused`.
     """
 
@@ -126,7 +126,6 @@ class GpiTabularPolicy(TrackingPolicy):
     obs_centres: torch.Tensor
     obstacles: torch.Tensor
     quarter_turn: torch.Tensor
-    r_diag: torch.Tensor
     risk_mix: torch.Tensor
     risk_offset: torch.Tensor
     risk_reach: torch.Tensor
@@ -138,14 +137,11 @@ class GpiTabularPolicy(TrackingPolicy):
     table: torch.Tensor
     theta_ext: torch.Tensor
     theta_mid: torch.Tensor
-    theta_nodes: torch.Tensor
     values_ext: torch.Tensor
     values_pad: torch.Tensor
     x_mid: torch.Tensor
-    x_nodes: torch.Tensor
     x_pad: torch.Tensor
     y_mid: torch.Tensor
-    y_nodes: torch.Tensor
     y_pad: torch.Tensor
 
     def __init__(
@@ -176,9 +172,6 @@ class GpiTabularPolicy(TrackingPolicy):
             )
         f32 = torch.float32
         xs, ys, ts = grid.x_nodes, grid.y_nodes, grid.theta_nodes
-        self.register_buffer("x_nodes", xs.to(f32))
-        self.register_buffer("y_nodes", ys.to(f32))
-        self.register_buffer("theta_nodes", ts.to(f32))
         self.register_buffer("x_mid", (0.5 * (xs[1:] + xs[:-1])).to(f32))
         self.register_buffer("y_mid", (0.5 * (ys[1:] + ys[:-1])).to(f32))
         ext = torch.cat([ts[-1:] - 2 * math.pi, ts, ts[:1] + 2 * math.pi])
@@ -233,7 +226,6 @@ class GpiTabularPolicy(TrackingPolicy):
         )
         self.register_buffer("x_pad", _pad_nodes(xs).to(f32))
         self.register_buffer("y_pad", _pad_nodes(ys).to(f32))
-        self.register_buffer("r_diag", torch.tensor(scenario.cost.R, dtype=f32))
         self.lookahead = bool(lookahead)
         self.gamma = float(gamma)
         self.lost_value = float(lost_value)
@@ -307,14 +299,15 @@ class GpiTabularPolicy(TrackingPolicy):
         e = escapes.shape[0]
         zero = torch.zeros(c, 3, dtype=f64)
         moves = torch.zeros(c, 2, 1 + e, 2, dtype=f64)  # [C, P, J, xy]
+        steps = [plant_step_mean(zero, cand, dt, exact) for exact in (own_exact, not own_exact)]
         for p, exact in enumerate((own_exact, not own_exact)):
-            first = plant_step_mean(zero, cand, dt, exact)  # [C, 3]
+            first = steps[p]  # [C, 3]
             moves[:, p, 0] = first[:, :2]
             for j in range(e):
                 moves[:, p, 1 + j] = plant_step_mean(first, escapes[j].expand(c, 2), dt, exact)[
                     :, :2
                 ]
-        own = plant_step_mean(zero, cand, dt, own_exact)  # [C, 3]
+        own = steps[0]  # [C, 3]: the MDP's plant model
         inv = torch.tensor(
             [(nx - 1) / float(xs[-1] - xs[0]), (ny - 1) / float(ys[-1] - ys[0]), 1.0 / dth],
             dtype=f64,
