@@ -247,13 +247,12 @@ class FusedMLPPolicy(TrackingPolicy):
             self.register_buffer("row_k_mask", k_mask)
             # the same first layer for small batches (fewer ops): per-k table G_c | G_s
             # [N, 2h], position weights M_c | M_s [2, 2h], distance weights [M, h], bias b''
+            # (the same numbers as ``rows``, laid out for matmuls)
             self.register_buffer("table", torch.cat([g_c, g_s], dim=1).float())
-            self.register_buffer(
-                "pos_weight",
-                torch.cat([-torch.stack([a, bb]), torch.stack([bb, -a])], dim=1).float(),
-            )
-            self.register_buffer("dist_weight", wd.T.float().contiguous())
-            self.register_buffer("bias1", (b - wd @ feats.keep_out.double()).float())
+            m_c, m_s = fixed[0:2], fixed[2:4]  # rows x, y of M_c and of M_s
+            self.register_buffer("pos_weight", torch.cat([m_c, m_s], dim=1).float())
+            self.register_buffer("dist_weight", fixed[4 : 4 + n_obs].float().contiguous())
+            self.register_buffer("bias1", fixed[-1].float())
             self.register_buffer("obstacle_xy", feats.obstacles[:, :2].clone())
             self.register_buffer("phase", torch.tensor([0.0, 0.5 * 3.141592653589793]))
             self.register_buffer("one", torch.ones(1, 1))
