@@ -31,6 +31,7 @@ import torch
 from torchctrl.cec import CECController
 from torchctrl.distill.config import NetworkConfig
 from torchctrl.distill.network import FusedMLPPolicy, MLPPolicy, load_pt2
+from torchctrl.evaluate import time_interleaved
 from torchctrl.export import load_policy
 from torchctrl.model import dynamics
 from torchctrl.policies.base import TrackingPolicy
@@ -55,36 +56,11 @@ def _stats(seconds: list[float], scale: float) -> dict[str, float]:
     return {"median": float(np.median(arr)), "p95": float(np.percentile(arr, 95)), "n": len(arr)}
 
 
-def _time_calls(
-    fn: Any, inputs: list[tuple[torch.Tensor, torch.Tensor]], calls: int, warmup: bool = True
-) -> list[float]:
-    out = []
-    with torch.no_grad():
-        for i in range(min(200, calls) if warmup else 0):  # TorchScript profiling runs
-            fn(*inputs[i % len(inputs)])
-        for i in range(calls):
-            s, k = inputs[i % len(inputs)]
-            start = time.perf_counter()
-            fn(s, k)
-            out.append(time.perf_counter() - start)
-    return out
-
-
 def _interleaved(
-    candidates: dict[str, tuple[Any, list[tuple[torch.Tensor, torch.Tensor]]]],
-    calls: int,
-    rounds: int = 10,
+    candidates: dict[str, tuple[Any, list[tuple[torch.Tensor, torch.Tensor]]]], calls: int
 ) -> dict[str, list[float]]:
-    """Time every candidate in ``rounds`` interleaved blocks of calls/rounds calls each, so a
-    load spike on the shared machine hits all candidates alike."""
-    samples: dict[str, list[float]] = {name: [] for name in candidates}
-    per_block = max(1, calls // rounds)
-    for fn, inputs in candidates.values():  # warm-up
-        _time_calls(fn, inputs, min(200, calls))
-    for _ in range(rounds):
-        for name, (fn, inputs) in candidates.items():
-            samples[name] += _time_calls(fn, inputs, per_block, warmup=False)
-    return samples
+    """:func:`torchctrl.evaluate.time_interleaved` in 10 rounds, after up to 400 warm-up calls."""
+    return time_interleaved(candidates, calls, rounds=10, warmup=2 * min(200, calls))
 
 
 def main() -> None:

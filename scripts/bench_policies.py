@@ -19,39 +19,28 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import time
 from typing import Any
 
 import numpy as np
 import torch
 
-from torchctrl.evaluate import measure_latencies
+from torchctrl.evaluate import measure_latencies, time_interleaved
 from torchctrl.export import load_policy
 from torchctrl.io import provenance
 from torchctrl.sim import simulate
 
 
 def _batch_ms(
-    modules: dict[str, Any], state: torch.Tensor, k: torch.Tensor, calls: int, rounds: int = 10
+    modules: dict[str, Any], state: torch.Tensor, k: torch.Tensor, calls: int
 ) -> dict[str, dict[str, float]]:
-    samples: dict[str, list[float]] = {name: [] for name in modules}
-    with torch.no_grad():
-        for module in modules.values():
-            for _ in range(5):
-                module(state, k)
-        for _ in range(rounds):
-            for name, module in modules.items():
-                for _ in range(max(1, calls // rounds)):
-                    start = time.perf_counter()
-                    module(state, k)
-                    samples[name].append(time.perf_counter() - start)
+    timed = time_interleaved({n: (m, [(state, k)]) for n, m in modules.items()}, calls, warmup=5)
     return {
         name: {
             "median": float(np.median(v) * 1e3),
             "p95": float(np.percentile(v, 95) * 1e3),
             "n": len(v),
         }
-        for name, v in samples.items()
+        for name, v in timed.items()
     }
 
 

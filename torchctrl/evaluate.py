@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +27,7 @@ __all__ = [
     "resolve_policy",
     "measure_latency",
     "measure_latencies",
+    "time_interleaved",
     "evaluate_policy",
     "scenarios_from_arg",
 ]
@@ -73,6 +74,34 @@ def _summary(seconds: list[float], threads: int) -> dict[str, float]:
     }
 
 
+def time_interleaved(
+    candidates: Mapping[str, tuple[Callable[..., Any], Sequence[tuple[torch.Tensor, ...]]]],
+    calls: int,
+    rounds: int = 10,
+    warmup: int = 100,
+) -> dict[str, list[float]]:
+    """Wall time in seconds of each call: name → (function, its argument tuples), each
+    function called ``calls`` times on its arguments in turn, in ``rounds`` interleaved
+    blocks (so a load burst on a shared machine hits every candidate alike), after ``warmup``
+    untimed calls each (TorchScript profiling runs, warm caches). Runs under ``no_grad``."""
+    samples: dict[str, list[float]] = {name: [] for name in candidates}
+    position = dict.fromkeys(candidates, 0)
+    per_round = max(1, calls // rounds)
+    with torch.no_grad():
+        for fn, inputs in candidates.values():
+            for i in range(warmup):
+                fn(*inputs[i % len(inputs)])
+        for _ in range(rounds):
+            for name, (fn, inputs) in candidates.items():
+                for _ in range(per_round):
+                    args = inputs[position[name] % len(inputs)]
+                    position[name] += 1
+                    start = time.perf_counter()
+                    fn(*args)
+                    samples[name].append(time.perf_counter() - start)
+    return samples
+
+
 def measure_latencies(
     items: Mapping[str, tuple[Policy, Rollout]],
     calls: int = 1000,
@@ -83,33 +112,18 @@ def measure_latencies(
     """Single-state call latency in µs (median, p95, max) of several policies, interleaved.
 
     ``items``: name → (policy, a rollout whose first seed's states are replayed in step
-    order). Each policy is called ``calls`` times in ``rounds`` interleaved blocks, so a load
-    burst on a shared machine hits every policy alike and moves the medians less than one
-    contiguous block would. Measured with ``threads`` torch threads (default 1, the setting
-    for a single-state control loop: intra-op threads only add wake-up costs to a call this
-    small, and on a 2-core machine their spinning competes with the caller); the previous
-    setting is restored afterwards. Each record includes ``threads``.
+    order), timed by :func:`time_interleaved`. Measured with ``threads`` torch threads
+    (default 1, the setting for a single-state control loop: intra-op threads only add
+    wake-up costs to a call this small, and on a 2-core machine their spinning competes with
+    the caller); the previous setting is restored afterwards. Each record includes ``threads``.
     """
-    inputs = {name: _latency_inputs(rollout) for name, (_, rollout) in items.items()}
-    samples: dict[str, list[float]] = {name: [] for name in items}
-    position = dict.fromkeys(items, 0)
-    per_round = max(1, calls // rounds)
+    candidates = {
+        name: (policy, _latency_inputs(rollout)) for name, (policy, rollout) in items.items()
+    }
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        with torch.no_grad():
-            for name, (policy, _) in items.items():  # TorchScript profiling runs, warm caches
-                for i in range(warmup):
-                    policy(*inputs[name][i % len(inputs[name])])
-            for _ in range(rounds):
-                for name, (policy, _) in items.items():
-                    seq = inputs[name]
-                    for _ in range(per_round):
-                        s, k = seq[position[name] % len(seq)]
-                        position[name] += 1
-                        start = time.perf_counter()
-                        policy(s, k)
-                        samples[name].append(time.perf_counter() - start)
+        samples = time_interleaved(candidates, calls, rounds=rounds, warmup=warmup)
     finally:
         torch.set_num_threads(previous)
     return {name: _summary(v, threads) for name, v in samples.items()}
