@@ -93,12 +93,15 @@ def time_interleaved(
                 fn(*inputs[i % len(inputs)])
         for _ in range(rounds):
             for name, (fn, inputs) in candidates.items():
-                for _ in range(per_round):
-                    args = inputs[position[name] % len(inputs)]
-                    position[name] += 1
-                    start = time.perf_counter()
+                # a tight loop on locals: the bookkeeping between calls stays small
+                out, first, count = samples[name], position[name], len(inputs)
+                clock = time.perf_counter
+                for j in range(per_round):
+                    args = inputs[(first + j) % count]
+                    start = clock()
                     fn(*args)
-                    samples[name].append(time.perf_counter() - start)
+                    out.append(clock() - start)
+                position[name] = first + per_round
     return samples
 
 
