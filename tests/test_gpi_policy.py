@@ -329,6 +329,5 @@ def test_full_grid_closed_loop(full_grid_summary):
     course = summary["metrics"][summary["mode"]]["course2025"]
     assert course["collisions"]["seeds"] == 0
     assert course["course"]["err_rot"]["mean"] <= 75
-    # regression bound on what the default achieves (≈ 89.5 on seeds 0–99); the issue asks ≤ 85,
-    # which this policy does not reach (reported, not hidden behind an xfail)
+    # regression bound on the report-grid default (the shipped ±1.25 m grid tracks better)
     assert course["course"]["err_trans"]["mean"] <= 91

@@ -1,4 +1,4 @@
-"""The exported-policy contract (shared/POLICY.md), on the baseline policy."""
+"""The exported-policy contract (docs/policy.md), on the baseline policy."""
 
 from __future__ import annotations
 

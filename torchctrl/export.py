@@ -1,4 +1,4 @@
-"""The exported-policy contract of ``shared/POLICY.md``: write and read policy files.
+"""The exported-policy contract of ``docs/policy.md``: write and read policy files.
 
 A policy file is a TorchScript module ``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``
 with a ``meta.json`` extra file holding ``format``, ``kind``, ``scenario`` (the full

@@ -1,6 +1,6 @@
 """Honest metrics: both tracking metrics, collisions, clearance, effort and controller time.
 
-The two tracking metrics of ``shared/PROBLEM.md`` are sums over the steps k = 0 … T−1 of a
+The two tracking metrics of ``docs/problem.md`` are sums over the steps k = 0 … T−1 of a
 rollout, with heading differences wrapped to [−π, π):
 
 * ``course`` (the report's Table I): ‖p_{k+1} − r_k‖ and |θ_{k+1} − α_k|. A robot sitting

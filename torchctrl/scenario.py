@@ -1,6 +1,6 @@
 """The task, defined once: a frozen, validated scenario configuration.
 
-A :class:`Scenario` holds every constant of the tracking problem in ``shared/PROBLEM.md``:
+A :class:`Scenario` holds every constant of the tracking problem in ``docs/problem.md``:
 the control period, the episode, the initial state, the control bounds, the motion noise,
 the periodic reference, the obstacles, the robot radius, the cost weights and the plant model.
 Two presets ship (:data:`PRESETS`): ``"seed"`` (the default, exact sinc plant) and
@@ -164,7 +164,7 @@ class CostWeights:
 
 @dataclass(frozen=True)
 class Scenario:
-    """One tracking task. Defaults are the ``seed`` preset of ``shared/PROBLEM.md``."""
+    """One tracking task. Defaults are the ``seed`` preset of ``docs/problem.md``."""
 
     name: str = "seed"
     """A label for tables and file names."""

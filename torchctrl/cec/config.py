@@ -19,7 +19,7 @@ PREDICTION_MODELS = ("exact", "euler", "plant")
 
 @dataclass(frozen=True)
 class CECConfig:
-    """The receding-horizon NLP and how it is solved (defaults: ``shared/PROBLEM.md``)."""
+    """The receding-horizon NLP and how it is solved (defaults: ``docs/problem.md``)."""
 
     horizon: int = 15
     """T: number of controls u_0 … u_{T−1} planned per solve (states x_1 … x_T)."""
@@ -46,11 +46,8 @@ class CECConfig:
     """Start each solve from the shifted previous solution (primal; duals for IPOPT)."""
     obstacle_margin: float = 0.17
     """Back-off δ_1 in metres added to obstacle + robot radius for the first planned state
-    x_1 (one step of motion noise, σ = 0.04 m per axis, acts before it is re-planned); the
-    later states get the tightened δ_k of ``obstacle_margin_profile``. Default (set 00:24
-    UTC): δ_k = 0.17·√k capped at 0.35 m, no collision over 100 seeds on both scenarios and
-    100 held-out seeds, min clearance ≥ 2.3 cm (0.15·√k: also 0/100 but 0 mm clearance;
-    0.14·√k: 3/100 seeds collide; a uniform 0.3 m tracks worse: 86.8 / 72.3 course metric)."""
+    x_1 (one step of motion noise acts before it is re-planned); the later states get the
+    tightened δ_k of ``obstacle_margin_profile``."""
     obstacle_margin_growth: float = 0.0
     """Linear part of the tightening along the horizon, metres per step (see
     ``obstacle_margin_profile``). A plan then keeps its later states further out, leaving

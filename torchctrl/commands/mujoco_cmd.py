@@ -18,7 +18,7 @@ class MujocoCommandConfig:
     """What ``torchctrl mujoco`` runs."""
 
     policy: Path
-    """The exported TorchScript policy file (``shared/POLICY.md``)."""
+    """The exported TorchScript policy file (``docs/policy.md``)."""
     scenario: str = "policy"
     """``policy`` (the scenario in the file's meta.json), a preset name or a scenario file."""
     seeds: int = 20

@@ -10,7 +10,7 @@ unchanged; collisions are reported twice: the geometric check of the kinematic e
 (centre distance < obstacle + robot radius, from the MuJoCo states) and MuJoCo's own contacts
 between the chassis and the obstacle geoms, latched per control step.
 
-:func:`evaluate_mujoco` loads a policy file through the contract (``shared/POLICY.md``) alone,
+:func:`evaluate_mujoco` loads a policy file through the contract (``docs/policy.md``) alone,
 runs it in MuJoCo and in the kinematic simulator on the same seeds, and returns both records
 and the gap between them (:func:`kinematic_gap`).
 """
@@ -304,7 +304,7 @@ def evaluate_mujoco(
     """Load a policy file through the contract, run it in MuJoCo and (by default) kinematically.
 
     Args:
-        policy_path: a TorchScript policy file with ``meta.json`` (``shared/POLICY.md``).
+        policy_path: a TorchScript policy file with ``meta.json`` (``docs/policy.md``).
         seeds: noise seeds (common random numbers for both simulators).
         scenario: a Scenario, a preset name or file, or None/"policy" for the policy's own.
         robot: MuJoCo robot parameters.

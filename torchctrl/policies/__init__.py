@@ -1,4 +1,4 @@
-"""Deployable policies: TorchScript-compatible modules per ``shared/POLICY.md``."""
+"""Deployable policies: TorchScript-compatible modules per ``docs/policy.md``."""
 
 from torchctrl.policies.base import TrackingPolicy
 from torchctrl.policies.baseline import ProportionalPolicy

@@ -17,7 +17,7 @@ __all__ = ["TrackingPolicy"]
 
 
 class TrackingPolicy(nn.Module):
-    """``u[B, 2] = policy(state[B, 3] float32, k[B] int64)`` per ``shared/POLICY.md``.
+    """``u[B, 2] = policy(state[B, 3] float32, k[B] int64)`` per ``docs/policy.md``.
 
     Buffers: ``reference`` [N, 3] float32 (rx, ry, α for k = 0 … N − 1), ``u_low`` and
     ``u_high`` [2] float32 (v, ω bounds).
