@@ -4,9 +4,7 @@ it (TorchScript ``mlp.pt`` + ``torch.export`` ``mlp.pt2``) and compare it with t
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
-from typing import Any
 
 from torchctrl.distill.config import DistillConfig, NetworkConfig
 
@@ -112,154 +110,33 @@ def _config(args: argparse.Namespace) -> DistillConfig:
     )
 
 
-def _ratio_line(mine: dict[str, Any], cec: dict[str, Any]) -> str:
-    parts = []
-    for metric in ("err_trans", "err_rot"):
-        a, b = mine["course"][metric]["mean"], cec["course"][metric]["mean"]
-        parts.append(f"{metric} {a:.2f} vs {b:.2f} ({100 * (a / b - 1):+.1f} %)")
-    hits = mine["collisions"]["seeds"]
-    return (
-        f"  {mine['scenario']:<11} MLP vs CEC, course metric: {', '.join(parts)}; "
-        f"MLP seeds with a collision: {hits}/{len(mine['seeds'])}"
-    )
-
-
-def summary_metrics(mlp: dict[str, Any], cec: dict[str, Any]) -> dict[str, Any]:
-    """What goes into meta.json ``metrics`` for one scenario."""
-
-    def brief(rec: dict[str, Any]) -> dict[str, Any]:
-        out: dict[str, Any] = {}
-        for metric in ("course", "aligned"):
-            out[metric] = {
-                key: {s: rec[metric][key][s] for s in ("mean", "std", "min", "max")}
-                for key in ("err_trans", "err_rot")
-            }
-        out["collision_seeds"] = rec["collisions"]["seeds"]
-        clr = rec["min_clearance_m"]
-        out["min_clearance_m"] = clr["min"] if clr else None
-        if "latency_us" in rec:
-            out["latency_us"] = rec["latency_us"]
-        return out
-
-    ratio = {
-        key: mlp["course"][key]["mean"] / cec["course"][key]["mean"]
-        for key in ("err_trans", "err_rot")
-    }
-    return {
-        "seeds": f"{mlp['seeds'][0]}..{mlp['seeds'][-1]}",
-        "n_seeds": len(mlp["seeds"]),
-        "simulator": "torchctrl.sim (kinematic, common random numbers)",
-        "mlp": brief(mlp),
-        "cec": brief(cec),
-        "course_ratio_mlp_over_cec": ratio,
-    }
-
-
-def _state_payload(policy: Any, config: DistillConfig) -> dict[str, Any]:
-    """The unfused network (``MLPPolicy.state_dict()``) and its configuration, so the policy
-    can be re-exported or fine-tuned without retraining: ``MLPPolicy(scenario,
-    NetworkConfig(**payload["network"])).load_state_dict(payload["state_dict"])``."""
-    net = config.network
-    return {
-        "format": "torchctrl-mlp-state/1",
-        "network": {
-            "ref_offsets": list(net.ref_offsets),
-            "hidden": list(net.hidden),
-            "activation": net.activation,
-            "feature_clip": net.feature_clip,
-        },
-        "state_dict": policy.state_dict(),
-    }
-
-
 def run(args: argparse.Namespace) -> int:
-    import torch
-
-    from torchctrl.cec import CECPolicy
-    from torchctrl.distill.data import load_demonstrations
-    from torchctrl.distill.network import export_mlp, export_pt2
-    from torchctrl.distill.train import check_compatible, distill
-    from torchctrl.evaluate import evaluate_policy, print_records
-    from torchctrl.export import load_policy, update_policy_metrics
-    from torchctrl.io import atomic_write
-    from torchctrl.scenario import load_scenario
+    from torchctrl.distill.run import ratio_line, train_and_export
+    from torchctrl.evaluate import print_records
 
     if bool(args.demos) == bool(args.collect):
         raise SystemExit(
             "torchctrl distill: give demonstration file(s) (from 'torchctrl demos') or "
             "--collect, not both and not neither"
         )
-    if args.summary_seeds < 0:
-        raise SystemExit("torchctrl distill: --summary-seeds must be ≥ 0")
-    config = _config(args)
-    scenarios = [load_scenario(s) for s in config.scenarios]
-    start = time.perf_counter()
-    demos = None
-    if args.demos:
-        missing = [str(p) for p in args.demos if not Path(p).is_file()]
-        if missing:
-            raise SystemExit(
-                f"torchctrl distill: no such demonstration file(s) {missing}; generate them "
-                "with 'torchctrl demos' or use --collect"
-            )
-        demos, demo_scenarios = load_demonstrations(args.demos)
-        check_compatible(scenarios + demo_scenarios)
-    result = distill(config, demos, args.logdir, progress=not args.no_progress)
-    policy = result.policy
-    phase = result.phases[result.selected]
-    training = {
-        "config": config.to_dict(),
-        "data": {"samples": len(result.data), "episodes": result.data.n_episodes},
-        "phases": [p.__dict__ for p in result.phases],
-        "selected_phase": phase.name,
-        "held_out_eval": [
-            {"phase": p.name, **e["per_scenario"]}
-            for p, e in zip(result.phases, result.evals, strict=True)
-        ],
-        "cec_held_out_eval": result.cec_eval["per_scenario"],
-        "timings_s": result.timings_s,
-        "run_dir": str(result.run_dir),
-    }
-    pt, pt2 = export_mlp(policy, args.out, scenarios[0], training)
-    state = pt.with_suffix(".state.pt")
-    atomic_write(state, lambda tmp: torch.save(_state_payload(policy, config), str(tmp)))
-    train_s = time.perf_counter() - start
-    print(
-        f"distilled in {train_s:.1f} s: {len(result.data)} labelled states, "
-        f"{policy.n_parameters} parameters, selected phase {phase.name!r}; "
-        f"wrote {pt}, {pt2} and {state} (TensorBoard: {result.run_dir})"
+    outcome = train_and_export(
+        _config(args),
+        args.demos or None,
+        args.out,
+        args.logdir,
+        summary_seeds=args.summary_seeds,
+        progress=not args.no_progress,
+        save_data=args.save_data,
     )
-    if args.save_data:
-        result.data.save(args.save_data)
-        print(f"wrote {args.save_data}")
-    if args.summary_seeds == 0:
+    print(
+        f"distilled in {outcome.train_s:.1f} s: {outcome.description}; wrote {outcome.pt}, "
+        f"{outcome.pt2} and {outcome.state}" + (f" and {args.save_data}" if args.save_data else "")
+    )
+    if not outcome.records:
         return 0
-
-    seeds = list(range(args.summary_seeds))
-    mlp_records, _ = evaluate_policy(str(pt), scenarios, seeds)
-    cec_records = []
-    for sc in scenarios:
-        recs, _ = evaluate_policy(
-            ("cec", CECPolicy(sc, record=False)), [sc], seeds, latency_calls=100
-        )
-        cec_records += recs
-    print(f"closed loop on noise seeds 0..{len(seeds) - 1} (same noise for both):")
-    print_records([r for pair in zip(mlp_records, cec_records, strict=True) for r in pair])
-    metrics: dict[str, Any] = {}
-    for sc, mine, cec in zip(scenarios, mlp_records, cec_records, strict=True):
-        print(_ratio_line(mine, cec))
-        metrics[sc.name] = summary_metrics(mine, cec)
-    update_policy_metrics(pt, metrics)
-    meta = load_policy(pt).meta
-    export_pt2(policy, pt2, meta)  # same metadata (with the metrics) in the .pt2
-    total = time.perf_counter() - start
-    print(f"total {total:.1f} s (distillation {train_s:.1f} s, summary {total - train_s:.1f} s)")
-    ok = all(
-        m["mlp"]["collision_seeds"] == 0 and max(m["course_ratio_mlp_over_cec"].values()) <= 1.10
-        for m in metrics.values()
-    )
-    print(
-        "targets (course err within 10 % of the CEC's, no collision): "
-        + ("met" if ok else "NOT met")
-    )
+    print(f"closed loop on noise seeds 0..{args.summary_seeds - 1} (same noise for both):")
+    print_records([r for pair in outcome.records for r in pair])
+    for mine, cec in outcome.records:
+        print(ratio_line(mine, cec))
+    print(f"total {outcome.total_s:.1f} s (distillation {outcome.train_s:.1f} s)")
     return 0

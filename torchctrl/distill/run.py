@@ -1,0 +1,181 @@
+"""Distil the CEC into an MLP, export it, and compare it with the CEC: the library call behind
+``torchctrl distill`` and the pipeline's distillation stage."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from torchctrl.distill.config import DistillConfig
+from torchctrl.scenario import ConfigError
+
+__all__ = ["DistillOutcome", "train_and_export", "summary_metrics"]
+
+
+@dataclass
+class DistillOutcome:
+    """What :func:`train_and_export` wrote and measured."""
+
+    pt: Path
+    """The TorchScript policy file."""
+    pt2: Path
+    """The ``torch.export`` program beside it."""
+    state: Path
+    """The unfused network and its configuration (re-export / fine-tuning)."""
+    train_s: float
+    """Seconds spent on data collection, training and export."""
+    description: str
+    """One line: samples, parameters, selected phase, run directory."""
+    records: list[tuple[dict[str, Any], dict[str, Any]]] = field(default_factory=list)
+    """(MLP record, CEC record) per training scenario of the closed-loop summary."""
+    metrics: dict[str, Any] = field(default_factory=dict)
+    """What went into ``meta.json`` ``metrics`` (per scenario)."""
+    total_s: float = 0.0
+    """Seconds including the summary evaluation."""
+
+
+def ratio_line(mine: dict[str, Any], cec: dict[str, Any]) -> str:
+    parts = []
+    for metric in ("err_trans", "err_rot"):
+        a, b = mine["course"][metric]["mean"], cec["course"][metric]["mean"]
+        parts.append(f"{metric} {a:.2f} vs {b:.2f} ({100 * (a / b - 1):+.1f} %)")
+    hits = mine["collisions"]["seeds"]
+    return (
+        f"  {mine['scenario']:<11} MLP vs CEC, course metric: {', '.join(parts)}; "
+        f"MLP seeds with a collision: {hits}/{len(mine['seeds'])}"
+    )
+
+
+def summary_metrics(mlp: dict[str, Any], cec: dict[str, Any]) -> dict[str, Any]:
+    """What goes into meta.json ``metrics`` for one scenario."""
+
+    def brief(rec: dict[str, Any]) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for metric in ("course", "aligned"):
+            out[metric] = {
+                key: {s: rec[metric][key][s] for s in ("mean", "std", "min", "max")}
+                for key in ("err_trans", "err_rot")
+            }
+        out["collision_seeds"] = rec["collisions"]["seeds"]
+        clr = rec["min_clearance_m"]
+        out["min_clearance_m"] = clr["min"] if clr else None
+        if "latency_us" in rec:
+            out["latency_us"] = rec["latency_us"]
+        return out
+
+    ratio = {
+        key: mlp["course"][key]["mean"] / cec["course"][key]["mean"]
+        for key in ("err_trans", "err_rot")
+    }
+    return {
+        "seeds": f"{mlp['seeds'][0]}..{mlp['seeds'][-1]}",
+        "n_seeds": len(mlp["seeds"]),
+        "simulator": "torchctrl.sim (kinematic, common random numbers)",
+        "mlp": brief(mlp),
+        "cec": brief(cec),
+        "course_ratio_mlp_over_cec": ratio,
+    }
+
+
+def _state_payload(policy: Any, config: DistillConfig) -> dict[str, Any]:
+    """The unfused network (``MLPPolicy.state_dict()``) and its configuration, so the policy
+    can be re-exported or fine-tuned without retraining: ``MLPPolicy(scenario,
+    NetworkConfig(**payload["network"])).load_state_dict(payload["state_dict"])``."""
+    net = config.network
+    return {
+        "format": "torchctrl-mlp-state/1",
+        "network": {
+            "ref_offsets": list(net.ref_offsets),
+            "hidden": list(net.hidden),
+            "activation": net.activation,
+            "feature_clip": net.feature_clip,
+        },
+        "state_dict": policy.state_dict(),
+    }
+
+
+def train_and_export(
+    config: DistillConfig,
+    demo_paths: Sequence[str | Path] | None,
+    out: str | Path,
+    logdir: str | Path,
+    summary_seeds: int = 100,
+    progress: bool = True,
+    save_data: str | Path | None = None,
+) -> DistillOutcome:
+    """Train (BC on ``demo_paths`` or freshly collected demonstrations, then DAgger), export
+    ``out`` (``.pt``), its ``.pt2`` and ``.state.pt``, then, unless ``summary_seeds`` is 0,
+    evaluate MLP and CEC on noise seeds ``0 … summary_seeds − 1`` of every training scenario
+    and record that in the files' ``meta.json``."""
+    import torch
+
+    from torchctrl.cec import CECPolicy
+    from torchctrl.distill.data import load_demonstrations
+    from torchctrl.distill.network import export_mlp, export_pt2
+    from torchctrl.distill.train import check_compatible, distill
+    from torchctrl.evaluate import evaluate_policy
+    from torchctrl.export import load_policy, update_policy_metrics
+    from torchctrl.io import atomic_write
+    from torchctrl.scenario import load_scenario
+
+    if summary_seeds < 0:
+        raise ConfigError(f"summary_seeds: must be ≥ 0, got {summary_seeds}")
+    scenarios = [load_scenario(s) for s in config.scenarios]
+    start = time.perf_counter()
+    demos = None
+    if demo_paths:
+        missing = [str(p) for p in demo_paths if not Path(p).is_file()]
+        if missing:
+            raise ConfigError(
+                f"demos: no such demonstration file(s) {missing}; generate them with "
+                "'torchctrl demos' or collect them"
+            )
+        demos, demo_scenarios = load_demonstrations(list(demo_paths))
+        check_compatible(scenarios + demo_scenarios)
+    result = distill(config, demos, logdir, progress=progress)
+    policy = result.policy
+    phase = result.phases[result.selected]
+    training = {
+        "config": config.to_dict(),
+        "data": {"samples": len(result.data), "episodes": result.data.n_episodes},
+        "phases": [p.__dict__ for p in result.phases],
+        "selected_phase": phase.name,
+        "held_out_eval": [
+            {"phase": p.name, **e["per_scenario"]}
+            for p, e in zip(result.phases, result.evals, strict=True)
+        ],
+        "cec_held_out_eval": result.cec_eval["per_scenario"],
+        "timings_s": result.timings_s,
+        "run_dir": str(result.run_dir),
+    }
+    pt, pt2 = export_mlp(policy, out, scenarios[0], training)
+    state = pt.with_suffix(".state.pt")
+    atomic_write(state, lambda tmp: torch.save(_state_payload(policy, config), str(tmp)))
+    if save_data:
+        result.data.save(save_data)
+    outcome = DistillOutcome(
+        pt=pt,
+        pt2=pt2,
+        state=state,
+        train_s=time.perf_counter() - start,
+        description=(
+            f"{len(result.data)} labelled states, {policy.n_parameters} parameters, "
+            f"selected phase {phase.name!r} (TensorBoard: {result.run_dir})"
+        ),
+    )
+    if summary_seeds:
+        seeds = list(range(summary_seeds))
+        mlp_records, _ = evaluate_policy(str(pt), scenarios, seeds)
+        for sc, mine in zip(scenarios, mlp_records, strict=True):
+            (cec,), _ = evaluate_policy(
+                ("cec", CECPolicy(sc, record=False)), [sc], seeds, latency_calls=100
+            )
+            outcome.records.append((mine, cec))
+            outcome.metrics[sc.name] = summary_metrics(mine, cec)
+        update_policy_metrics(pt, outcome.metrics)
+        export_pt2(policy, pt2, load_policy(pt).meta)  # same metadata (with the metrics)
+    outcome.total_s = time.perf_counter() - start
+    return outcome
