@@ -14,8 +14,10 @@ only what differs. Invalid values fail at construction with a message naming the
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
+import numbers
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,6 +38,8 @@ __all__ = [
     "PRESETS",
     "preset",
     "REFERENCE_KINDS",
+    "load_scenario",
+    "scenario_digest",
 ]
 
 PlantModel = Literal["exact", "euler"]
@@ -57,8 +61,33 @@ def require_int(value: Any, field_name: str, minimum: int) -> None:
     require(ok, field_name, f"must be an integer ≥ {minimum}, got {value!r}")
 
 
-def _finite(values: Any) -> bool:
-    return bool(np.all(np.isfinite(np.asarray(values, dtype=float))))
+def _is_real(value: Any) -> bool:
+    """A real number that is not a bool (``True`` is an int to Python, not a number here)."""
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+
+
+def require_real(value: Any, field_name: str, minimum: float | None = None) -> float:
+    """``value`` as a float; ``ConfigError`` unless it is a finite real (not a bool or string).
+
+    With ``minimum``, the value must also be ≥ ``minimum``.
+    """
+    ok = _is_real(value) and math.isfinite(value)
+    require(ok, field_name, f"must be a finite number, got {value!r}")
+    if minimum is not None:
+        require(value >= minimum, field_name, f"must be ≥ {minimum:g}, got {value!r}")
+    return float(value)
+
+
+def require_reals(value: Any, field_name: str, count: int) -> tuple[float, ...]:
+    """``value`` as a tuple of ``count`` floats; ``ConfigError`` unless it is a sequence of
+    exactly ``count`` finite reals (a list, tuple or 1-D array; not a string or a number)."""
+    is_sequence = isinstance(value, (list, tuple)) or (
+        isinstance(value, np.ndarray) and value.ndim == 1
+    )
+    ok = is_sequence and len(value) == count and all(_is_real(v) for v in value)
+    ok = ok and all(math.isfinite(v) for v in value)
+    require(ok, field_name, f"needs {count} finite numbers, got {value!r}")
+    return tuple(float(v) for v in value)
 
 
 @dataclass(frozen=True)
@@ -84,11 +113,12 @@ class LissajousReference:
     """Reference period in control steps; the step index is taken modulo this."""
 
     def __post_init__(self) -> None:
+        require(
+            self.kind == "lissajous", "reference.kind", f"must be 'lissajous', got {self.kind!r}"
+        )
         for name in ("amplitude", "frequency", "phase", "center"):
-            value = getattr(self, name)
-            require(len(value) == 2, f"reference.{name}", f"needs 2 values, got {value!r}")
-            require(_finite(value), f"reference.{name}", f"must be finite, got {value!r}")
-            object.__setattr__(self, name, tuple(float(v) for v in value))
+            value = require_reals(getattr(self, name), f"reference.{name}", 2)
+            object.__setattr__(self, name, value)
         require_int(self.period_steps, "reference.period_steps", 1)
 
     def check_period(self, dt: float) -> None:
@@ -136,7 +166,8 @@ class Obstacle:
     """Radius in metres (> 0)."""
 
     def __post_init__(self) -> None:
-        require(_finite([self.x, self.y, self.radius]), "obstacles", f"must be finite: {self}")
+        for name in ("x", "y", "radius"):
+            object.__setattr__(self, name, require_real(getattr(self, name), f"obstacles.{name}"))
         require(self.radius > 0, "obstacles.radius", f"must be > 0, got {self.radius!r}")
 
 
@@ -153,13 +184,10 @@ class CostWeights:
 
     def __post_init__(self) -> None:
         for name in ("Q", "R"):
-            value = getattr(self, name)
-            require(len(value) == 2, f"cost.{name}", f"needs 2 values, got {value!r}")
-            require(
-                _finite(value) and min(value) >= 0, f"cost.{name}", f"must be ≥ 0, got {value!r}"
-            )
-            object.__setattr__(self, name, tuple(float(v) for v in value))
-        require(math.isfinite(self.q) and self.q >= 0, "cost.q", f"must be ≥ 0, got {self.q!r}")
+            value = require_reals(getattr(self, name), f"cost.{name}", 2)
+            require(min(value) >= 0, f"cost.{name}", f"must be ≥ 0, got {value!r}")
+            object.__setattr__(self, name, value)
+        object.__setattr__(self, "q", require_real(self.q, "cost.q", minimum=0.0))
 
 
 @dataclass(frozen=True)
@@ -192,52 +220,64 @@ class Scenario:
     """Plant discretisation: ``"exact"`` (sinc arc) or ``"euler"`` (the course simulator)."""
 
     def __post_init__(self) -> None:
-        require(isinstance(self.name, str) and self.name != "", "name", "must be non-empty")
-        require(math.isfinite(self.dt) and self.dt > 0, "dt", f"must be > 0, got {self.dt!r}")
-        require_int(self.episode_steps, "episode_steps", 1)
         require(
-            len(self.initial_state) == 3 and _finite(self.initial_state),
-            "initial_state",
-            f"needs 3 finite values (x, y, θ), got {self.initial_state!r}",
+            isinstance(self.name, str) and self.name != "",
+            "name",
+            f"must be a non-empty string, got {self.name!r}",
         )
-        object.__setattr__(self, "initial_state", tuple(float(v) for v in self.initial_state))
+        object.__setattr__(self, "dt", require_real(self.dt, "dt"))
+        require(self.dt > 0, "dt", f"must be > 0, got {self.dt!r}")
+        require_int(self.episode_steps, "episode_steps", 1)
+        initial = require_reals(self.initial_state, "initial_state", 3)
+        object.__setattr__(self, "initial_state", initial)
         for name in ("v_bounds", "w_bounds"):
-            lo_hi = getattr(self, name)
-            require(
-                len(lo_hi) == 2 and _finite(lo_hi), name, f"needs 2 finite values, got {lo_hi!r}"
-            )
+            lo_hi = require_reals(getattr(self, name), name, 2)
             require(
                 lo_hi[0] < lo_hi[1], name, f"lower bound must be below the upper, got {lo_hi!r}"
             )
-            object.__setattr__(self, name, (float(lo_hi[0]), float(lo_hi[1])))
-        require(
-            len(self.noise_std) == 3 and _finite(self.noise_std) and min(self.noise_std) >= 0,
-            "noise_std",
-            f"needs 3 finite values ≥ 0, got {self.noise_std!r}",
-        )
-        object.__setattr__(self, "noise_std", tuple(float(v) for v in self.noise_std))
+            object.__setattr__(self, name, lo_hi)
+        noise = require_reals(self.noise_std, "noise_std", 3)
+        require(min(noise) >= 0, "noise_std", f"needs 3 finite values ≥ 0, got {noise!r}")
+        object.__setattr__(self, "noise_std", noise)
         require(
             isinstance(self.reference, tuple(REFERENCE_KINDS.values())),
             "reference",
             f"must be one of {sorted(REFERENCE_KINDS)}, got {type(self.reference).__name__}",
         )
         self.reference.check_period(self.dt)
-        object.__setattr__(self, "obstacles", tuple(self.obstacles))
         require(
-            all(isinstance(o, Obstacle) for o in self.obstacles),
+            isinstance(self.obstacles, (list, tuple))
+            and all(isinstance(o, Obstacle) for o in self.obstacles),
             "obstacles",
-            "must be Obstacle instances",
+            f"must be a list of Obstacle, got {self.obstacles!r}",
         )
+        object.__setattr__(self, "obstacles", tuple(self.obstacles))
+        radius = require_real(self.robot_radius, "robot_radius", minimum=0.0)
+        object.__setattr__(self, "robot_radius", radius)
         require(
-            math.isfinite(self.robot_radius) and self.robot_radius >= 0,
-            "robot_radius",
-            f"must be ≥ 0, got {self.robot_radius!r}",
+            isinstance(self.cost, CostWeights),
+            "cost",
+            f"must be CostWeights, got {type(self.cost).__name__}",
         )
         require(
             self.plant in ("exact", "euler"),
             "plant",
             f"must be 'exact' or 'euler', got {self.plant!r}",
         )
+        self._check_start_clear()
+
+    def _check_start_clear(self) -> None:
+        """Refuse a start inside a keep-out disc: ‖(x₀, y₀) − c‖ < obstacle + robot radius."""
+        x0, y0, _ = self.initial_state
+        for i, o in enumerate(self.obstacles):
+            distance = math.hypot(x0 - o.x, y0 - o.y)
+            require(
+                distance >= o.radius + self.robot_radius,
+                "initial_state",
+                f"the start ({x0:g}, {y0:g}) is {distance:.3g} m from the centre of obstacle {i} "
+                f"at ({o.x:g}, {o.y:g}), inside its keep-out disc of radius "
+                f"{o.radius:g} + {self.robot_radius:g} (obstacle + robot radius)",
+            )
 
     # ----------------------------------------------------------------- derived quantities
     @property
@@ -285,38 +325,47 @@ class Scenario:
     def from_dict(cls, data: Mapping[str, Any]) -> Scenario:
         """Build from a dict like :meth:`to_dict`'s; ``base`` names a preset to start from.
 
-        Unknown keys are an error (they are usually typos).
+        Keys given replace the base's values; a table (``reference``, ``cost``) replaces only
+        the keys it gives, while a list (``obstacles``, ``noise_std``, …) replaces the whole
+        list. Unknown keys are an error (they are usually typos), and so is a value of the
+        wrong type: every check names its field.
         """
+        require(
+            isinstance(data, Mapping),
+            "scenario",
+            f"the top level must be a table/object of fields, got {type(data).__name__}",
+        )
         data = dict(data)
         base_name = data.pop("base", None)
-        merged: dict[str, Any] = preset(base_name).to_dict() if base_name is not None else {}
+        merged: dict[str, Any] = {}
+        if base_name is not None:
+            require(
+                isinstance(base_name, str),
+                "base",
+                f"must be a preset name (one of {sorted(PRESETS)}), got {base_name!r}",
+            )
+            merged = preset(base_name).to_dict()
         for key, value in data.items():
             if isinstance(value, Mapping) and isinstance(merged.get(key), Mapping):
                 merged[key] = {**merged[key], **value}
             else:
                 merged[key] = value
         known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(merged) - known)
+        unknown = sorted(set(merged) - known, key=str)
         require(not unknown, "scenario", f"unknown field(s) {unknown}; known: {sorted(known)}")
         kwargs: dict[str, Any] = dict(merged)
         if "reference" in kwargs:
-            ref = dict(kwargs["reference"])
-            kind = ref.get("kind", "lissajous")
-            require(
-                kind in REFERENCE_KINDS,
-                "reference.kind",
-                f"unknown reference kind {kind!r}; known: {sorted(REFERENCE_KINDS)}",
-            )
-            kwargs["reference"] = _build(REFERENCE_KINDS[kind], ref, "reference")
+            kwargs["reference"] = _build_reference(kwargs["reference"])
         if "obstacles" in kwargs:
-            kwargs["obstacles"] = tuple(
-                _build(Obstacle, o, "obstacles") for o in kwargs["obstacles"]
+            obstacles = kwargs["obstacles"]
+            require(
+                isinstance(obstacles, (list, tuple)),
+                "obstacles",
+                f"must be a list of tables with x, y and radius, got {obstacles!r}",
             )
+            kwargs["obstacles"] = tuple(_build(Obstacle, o, "obstacles") for o in obstacles)
         if "cost" in kwargs:
             kwargs["cost"] = _build(CostWeights, kwargs["cost"], "cost")
-        for name in ("initial_state", "v_bounds", "w_bounds", "noise_std"):
-            if name in kwargs:
-                kwargs[name] = tuple(kwargs[name])
         return cls(**kwargs)
 
     def to_json(self) -> str:
@@ -325,25 +374,42 @@ class Scenario:
 
     @classmethod
     def from_file(cls, path: str | Path) -> Scenario:
-        """Load a ``.toml`` or ``.json`` scenario file."""
+        """Load a ``.toml`` or ``.json`` scenario file.
+
+        The file holds the fields of :meth:`to_dict`. With ``base = "<preset>"`` it starts
+        from that preset and overrides only the fields it gives; without ``base`` the fields
+        it leaves out take the :class:`Scenario` defaults. A list in the file replaces the
+        base's list whole: ``[[obstacles]]`` tables are *all* the obstacles of the scenario
+        (list the preset's own to keep them), and ``obstacles = []`` removes them. An empty
+        file, or one that is not a table/object at the top, is refused. Every error names
+        the field and the file.
+        """
         path = Path(path)
         if path.suffix not in (".toml", ".json"):
             raise ConfigError(f"scenario file: expected a .toml or .json file, got {path.name!r}")
         if not path.is_file():
-            raise ConfigError(f"scenario file: {path} does not exist")
-        text = path.read_text()
+            raise ConfigError(f"scenario file: {path} does not exist or is not a file")
         try:
+            text = path.read_text(encoding="utf-8")
             if path.suffix == ".toml":
                 import tomllib
 
                 data = tomllib.loads(text)
             else:
-                data = json.loads(text)
-        except ValueError as exc:  # tomllib.TOMLDecodeError and JSONDecodeError
+                data = json.loads(text) if text.strip() else {}
+        except (OSError, ValueError) as exc:  # unreadable, not UTF-8, TOML or JSON syntax
             raise ConfigError(
                 f"scenario file: {path} is not valid {path.suffix[1:]}: {exc}"
             ) from exc
-        return cls.from_dict(data)
+        if isinstance(data, Mapping) and not data:
+            raise ConfigError(
+                f'scenario file: {path} is empty; give its fields, or base = "seed" to start '
+                "from a preset"
+            )
+        try:
+            return cls.from_dict(data)
+        except ConfigError as exc:
+            raise ConfigError(f"{exc} (in scenario file {path})") from None
 
     def to_file(self, path: str | Path) -> None:
         """Write the scenario as ``.toml`` or ``.json`` (by the suffix), atomically."""
@@ -360,12 +426,33 @@ class Scenario:
 
 
 def _build(cls: type, data: Any, field_name: str) -> Any:
+    """``cls(**data)`` for a file's table, lists made tuples; unknown keys are refused."""
     require(isinstance(data, Mapping), field_name, f"must be a table/object, got {data!r}")
     known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - known)
+    unknown = sorted(set(data) - known, key=str)
     require(not unknown, field_name, f"unknown key(s) {unknown}; known: {sorted(known)}")
+    missing = [
+        f.name
+        for f in dataclasses.fields(cls)
+        if f.name not in data
+        and f.default is dataclasses.MISSING
+        and f.default_factory is dataclasses.MISSING
+    ]
+    require(not missing, field_name, f"missing key(s) {missing} in {dict(data)!r}")
     kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
     return cls(**kwargs)
+
+
+def _build_reference(data: Any) -> LissajousReference:
+    """The reference type named by the table's ``kind`` (default ``"lissajous"``), built."""
+    require(isinstance(data, Mapping), "reference", f"must be a table/object, got {data!r}")
+    kind = data.get("kind", "lissajous")
+    require(
+        isinstance(kind, str) and kind in REFERENCE_KINDS,
+        "reference.kind",
+        f"unknown reference kind {kind!r}; known: {sorted(REFERENCE_KINDS)}",
+    )
+    return _build(REFERENCE_KINDS[kind], data, "reference")  # type: ignore[no-any-return]
 
 
 def _toml_value(value: Any) -> str:
@@ -414,10 +501,24 @@ def preset(name: str) -> Scenario:
 
 
 def load_scenario(spec: str | Path) -> Scenario:
-    """A preset name or a path to a ``.toml``/``.json`` scenario file."""
+    """A preset name or a path to a ``.toml``/``.json`` scenario file, fully validated.
+
+    Any problem (a missing, empty or malformed file, a wrong type, a start inside an
+    obstacle's keep-out disc) raises :class:`ConfigError` here, before any work starts.
+    """
     spec_str = str(spec)
     if spec_str in PRESETS:
         return PRESETS[spec_str]
     if spec_str.endswith((".toml", ".json")):
         return Scenario.from_file(spec_str)
     return preset(spec_str)
+
+
+def scenario_digest(scenario: Scenario) -> str:
+    """SHA-256 (hex, 64 characters) of the scenario's canonical JSON.
+
+    The JSON is :meth:`Scenario.to_dict` with sorted keys and no whitespace, so two equal
+    scenarios give the same digest and any changed value (the name included) changes it.
+    """
+    canonical = json.dumps(scenario.to_dict(), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(canonical.encode()).hexdigest()
