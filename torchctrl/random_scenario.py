@@ -20,7 +20,8 @@ per part, spawned from ``SeedSequence(seed)``):
   the keep-out discs (obstacle radius + robot radius) do not overlap, the start clears every
   keep-out disc by ``start_clearance``, and at most :data:`MAX_BLOCKED_FRACTION` of the path
   lies inside keep-out discs. Since the keep-out discs are disjoint, the free plane is
-  connected: every obstacle can be passed on either side.
+  connected: no group of obstacles walls off part of the path. When K obstacles cannot be
+  placed by a reference, a new reference is drawn.
 - **Start.** The reference's first point and heading (x, y, θ) = (r(0), α(0)).
 - **Noise.** σ = s · σ_base for the three components together, s log-uniform in
   :data:`NOISE_SCALE_RANGE` unless given.
@@ -161,7 +162,8 @@ def random_scenario(
     """A random, valid scenario drawn from ``seed`` (see the module docstring for the law).
 
     The obstacle count, the noise scale and the shape (reference and obstacles) use separate
-    generators, so giving ``obstacles`` or ``noise_scale`` leaves the other draws as they are.
+    generators, so giving ``obstacles`` or ``noise_scale`` leaves the other draws as they are
+    (except where the given count cannot be placed by the first reference drawn).
     The name is ``random-<seed>``, with ``-k<K>`` / ``-s<scale>`` when those are given.
     """
     _check_draw(seed, obstacles, noise_scale, start_clearance)
