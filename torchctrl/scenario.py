@@ -31,6 +31,8 @@ __all__ = [
     "ConfigError",
     "require",
     "require_int",
+    "require_real",
+    "require_reals",
     "LissajousReference",
     "Obstacle",
     "CostWeights",
