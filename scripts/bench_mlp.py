@@ -33,6 +33,7 @@ from torchctrl.distill.config import NetworkConfig
 from torchctrl.distill.network import FusedMLPPolicy, MLPPolicy, load_pt2
 from torchctrl.evaluate import time_interleaved
 from torchctrl.export import load_policy
+from torchctrl.metrics import timing_stats
 from torchctrl.model import dynamics
 from torchctrl.policies.base import TrackingPolicy
 from torchctrl.scenario import Scenario
@@ -49,11 +50,6 @@ class _BaseOnly(TrackingPolicy):
 class _Nothing(torch.nn.Module):
     def forward(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         return state
-
-
-def _stats(seconds: list[float], scale: float) -> dict[str, float]:
-    arr = np.asarray(seconds) * scale
-    return {"median": float(np.median(arr)), "p95": float(np.percentile(arr, 95)), "n": len(arr)}
 
 
 def _interleaved(
@@ -110,12 +106,12 @@ def main() -> None:
     for name, module in components.items():
         singles_candidates[name] = (torch.jit.freeze(torch.jit.script(module.eval())), singles)
     single = _interleaved(singles_candidates, args.calls)
-    result["single_state_us"] = {name: _stats(v, 1e6) for name, v in single.items()}
+    result["single_state_us"] = {name: timing_stats(v, 1e6) for name, v in single.items()}
     for threads in (1, 2):
         torch.set_num_threads(threads)
         timed = _interleaved({"mlp.pt": (policy, batch), "mlp.pt2": (pt2, batch)}, args.batch_calls)
         result[f"batch4096_ms_{threads}thread"] = {
-            name: _stats(v, 1e3) for name, v in timed.items()
+            name: timing_stats(v, 1e3) for name, v in timed.items()
         }
     torch.set_num_threads(1)
 
@@ -127,7 +123,7 @@ def main() -> None:
         sol = cec.solve(x, k)
         solve_s.append(time.perf_counter() - start)
         x = np.asarray(dynamics(x, sol.u, scenario.dt, scenario.plant), dtype=float)
-    result["cec_step_ms"] = _stats(solve_s, 1e3)
+    result["cec_step_ms"] = timing_stats(solve_s, 1e3)
     mlp_single = result["single_state_us"]["mlp.pt"]["median"]
     result["speedup_single_median"] = result["cec_step_ms"]["median"] * 1e3 / mlp_single
     best_batch = min(result[f"batch4096_ms_{t}thread"]["mlp.pt"]["median"] for t in (1, 2))

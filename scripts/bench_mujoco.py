@@ -22,20 +22,11 @@ import torch
 
 from torchctrl.export import load_policy, policy_meta, save_policy
 from torchctrl.io import provenance
+from torchctrl.metrics import timing_stats
 from torchctrl.mujoco_sim.evaluate import simulate_mujoco
 from torchctrl.policies import ProportionalPolicy
 from torchctrl.scenario import load_scenario
 from torchctrl.sim import simulate
-
-
-def _stats(samples: list[float]) -> dict[str, float]:
-    arr = np.asarray(samples)
-    return {
-        "median": float(np.median(arr)),
-        "p95": float(np.percentile(arr, 95)),
-        "max": float(arr.max()),
-        "n": int(arr.size),
-    }
 
 
 def main() -> None:
@@ -72,10 +63,10 @@ def main() -> None:
         "timestep_s": result.robot.timestep,
         "threads": torch.get_num_threads(),
         "cpu_count": os.cpu_count(),
-        "mujoco_episode_s": _stats(mj_s),
-        "mujoco_physics_s": _stats(physics_s),
+        "mujoco_episode_s": timing_stats(mj_s, 1.0),
+        "mujoco_physics_s": timing_stats(physics_s, 1.0),
         "mujoco_steps_per_s": float(substeps / np.median(physics_s)),
-        "baseline_kinematic_episode_s": _stats(kin_s),
+        "baseline_kinematic_episode_s": timing_stats(kin_s, 1.0),
         "target_s": 5.0,
         "meets_target": bool(np.percentile(mj_s, 95) <= 5.0),
         "provenance": provenance(),

@@ -21,12 +21,12 @@ import json
 import os
 from typing import Any
 
-import numpy as np
 import torch
 
 from torchctrl.evaluate import measure_latencies, time_interleaved
 from torchctrl.export import load_policy
 from torchctrl.io import provenance
+from torchctrl.metrics import timing_stats
 from torchctrl.sim import simulate
 
 
@@ -34,14 +34,7 @@ def _batch_ms(
     modules: dict[str, Any], state: torch.Tensor, k: torch.Tensor, calls: int
 ) -> dict[str, dict[str, float]]:
     timed = time_interleaved({n: (m, [(state, k)]) for n, m in modules.items()}, calls, warmup=5)
-    return {
-        name: {
-            "median": float(np.median(v) * 1e3),
-            "p95": float(np.percentile(v, 95) * 1e3),
-            "n": len(v),
-        }
-        for name, v in timed.items()
-    }
+    return {name: timing_stats(v, 1e3) for name, v in timed.items()}
 
 
 def main() -> None:

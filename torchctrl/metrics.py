@@ -6,6 +6,10 @@ rollout, with heading differences wrapped to [−π, π):
 * ``course`` (the report's Table I): ‖p_{k+1} − r_k‖ and |θ_{k+1} − α_k|. A robot sitting
   exactly on the reference scores about 63.0 / 39.0 on the default reference.
 * ``aligned``: ‖p_k − r_k‖ and |θ_k − α_k|, the state against the reference of the same step.
+
+The mean stage cost is (1/T) Σ_{k=0}^{T−1} L(e_k, u_k) with the scenario's stage cost L and the
+aligned error e_k = (p_k − r_k, wrap(θ_k − α_k)), undiscounted: the quantity the controllers
+optimise, and the one a lower bound (:mod:`torchctrl.bound`) is stated in.
 """
 
 from __future__ import annotations
@@ -17,11 +21,20 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from torchctrl.model import reference_state, wrap_angle
+from torchctrl.model import error_state, reference_state, stage_cost, wrap_angle
 from torchctrl.scenario import Scenario
 from torchctrl.sim import Rollout
 
-__all__ = ["METRICS", "tracking_errors", "summarize", "format_table", "stats"]
+__all__ = [
+    "METRICS",
+    "tracking_errors",
+    "mean_stage_cost",
+    "mean_stage_cost_of",
+    "summarize",
+    "format_table",
+    "stats",
+    "timing_stats",
+]
 
 Metric = Literal["course", "aligned"]
 METRICS: tuple[Metric, ...] = ("course", "aligned")
@@ -46,6 +59,34 @@ def tracking_errors(
     return err_trans, err_rot
 
 
+def mean_stage_cost_of(
+    states: torch.Tensor, controls: torch.Tensor, scenario: Scenario
+) -> torch.Tensor:
+    """Per seed (1/T) Σ_{k=0}^{T−1} L(e_k, u_k): [B] from states ``[B, T + 1, 3]`` and
+    controls ``[B, T, 2]``.
+
+    L is :func:`torchctrl.model.stage_cost` with the scenario's weights, e_k =
+    :func:`torchctrl.model.error_state` of x_k against r_k (the aligned error; x_T is not
+    charged), undiscounted.
+    """
+    if states.dim() != 3 or states.shape[-1] != 3 or states.shape[1] < 2:
+        raise ValueError(f"states: expected [B, T+1, 3] with T ≥ 1, got {tuple(states.shape)}")
+    batch, steps = states.shape[0], states.shape[1] - 1
+    if tuple(controls.shape) != (batch, steps, 2):
+        raise ValueError(
+            f"controls: expected {(batch, steps, 2)} for states {tuple(states.shape)}, "
+            f"got {tuple(controls.shape)}"
+        )
+    ref = reference_state(scenario, torch.arange(steps)).to(states.dtype)  # [T, 3]
+    error = error_state(states[:, :-1], ref)
+    return stage_cost(error, controls.to(states.dtype), scenario.cost).mean(dim=1)
+
+
+def mean_stage_cost(rollout: Rollout) -> torch.Tensor:
+    """[B] mean stage cost of each seed of a rollout (:func:`mean_stage_cost_of`)."""
+    return mean_stage_cost_of(rollout.states, rollout.controls, rollout.scenario)
+
+
 def stats(values: Sequence[float] | np.ndarray | torch.Tensor) -> dict[str, float]:
     """mean, std (sample, ddof = 1; 0 for one value), min, max, median of a 1-D sample."""
     arr = np.asarray(values, dtype=float).ravel()
@@ -58,12 +99,16 @@ def stats(values: Sequence[float] | np.ndarray | torch.Tensor) -> dict[str, floa
     }
 
 
-def _time_stats_ms(seconds: np.ndarray) -> dict[str, float]:
-    ms = np.asarray(seconds, dtype=float) * 1e3
+def timing_stats(seconds: Sequence[float] | np.ndarray, scale: float) -> dict[str, float]:
+    """median, p95, max of timings (in seconds, multiplied by ``scale``: 1e3 for ms) and n."""
+    arr = np.asarray(seconds, dtype=float).ravel() * scale
+    if arr.size == 0:
+        raise ValueError("seconds: need at least one timing")
     return {
-        "median": float(np.median(ms)),
-        "p95": float(np.percentile(ms, 95)),
-        "max": float(ms.max()),
+        "median": float(np.median(arr)),
+        "p95": float(np.percentile(arr, 95)),
+        "max": float(arr.max()),
+        "n": int(arr.size),
     }
 
 
@@ -71,10 +116,11 @@ def summarize(rollout: Rollout, policy_name: str) -> dict[str, Any]:
     """A JSON-ready record of a rollout: per-seed values and their statistics.
 
     Keys: ``policy``, ``scenario``, ``plant``, ``seeds``, ``steps``, ``course`` and
-    ``aligned`` (each ``err_trans``/``err_rot`` stats plus per-seed lists), ``collisions``
+    ``aligned`` (each ``err_trans``/``err_rot`` stats plus per-seed lists),
+    ``mean_stage_cost`` (stats plus ``per_seed``, :func:`mean_stage_cost`), ``collisions``
     (``steps``: colliding states in all seeds, ``seeds``: seeds with ≥ 1, ``seed_rate``,
     ``step_rate``), ``min_clearance_m``, ``effort`` (Σ_k u_kᵀRu_k per seed),
-    ``controller_ms`` (per call for the whole batch: median, p95, max, ``batch``),
+    ``controller_ms`` (per call for the whole batch: median, p95, max, n, ``batch``),
     ``clamped_controls``.
     """
     scenario = rollout.scenario
@@ -92,6 +138,8 @@ def summarize(rollout: Rollout, policy_name: str) -> dict[str, Any]:
             "err_rot": stats(rot),
             "per_seed": {"err_trans": trans.tolist(), "err_rot": rot.tolist()},
         }
+    cost = mean_stage_cost(rollout)
+    record["mean_stage_cost"] = {**stats(cost), "per_seed": cost.tolist()}
     hits = rollout.collisions[:, 1:]
     per_seed_hits = hits.sum(dim=1)
     record["collisions"] = {
@@ -106,21 +154,22 @@ def summarize(rollout: Rollout, policy_name: str) -> dict[str, Any]:
     r = torch.tensor(scenario.cost.R, dtype=torch.float64)
     record["effort"] = stats((rollout.controls.square() * r).sum(dim=(1, 2)))
     record["controller_ms"] = {
-        **_time_stats_ms(rollout.step_time_s.numpy()),
+        **timing_stats(rollout.step_time_s.numpy(), 1e3),
         "batch": rollout.batch_size,
     }
     record["clamped_controls"] = rollout.clamped
     return record
 
 
-def _pm(s: dict[str, float]) -> str:
-    return f"{s['mean']:8.2f} ± {s['std']:6.2f}"
+def _pm(s: dict[str, float], digits: int = 2) -> str:
+    return f"{s['mean']:8.{digits}f} ± {s['std']:6.{digits}f}"
 
 
 def format_table(records: Sequence[dict[str, Any]]) -> str:
     """A plain-text table of :func:`summarize` records, one row per (policy, scenario)."""
     header = (
-        f"{'policy':<12} {'scenario':<11} {'course err_trans':>18} {'course err_rot':>18} "
+        f"{'policy':<12} {'scenario':<11} {'stage cost':>18} {'course err_trans':>18} "
+        f"{'course err_rot':>18} "
         f"{'aligned err_trans':>18} {'aligned err_rot':>18} {'collide':>9} "
         f"{'min clr m':>9} {'ms/call':>8} {'p95':>7}"
     )
@@ -129,7 +178,8 @@ def format_table(records: Sequence[dict[str, Any]]) -> str:
         col = rec["collisions"]
         clr = rec["min_clearance_m"]
         lines.append(
-            f"{rec['policy']:<12} {rec['scenario']:<11} {_pm(rec['course']['err_trans']):>18} "
+            f"{rec['policy']:<12} {rec['scenario']:<11} {_pm(rec['mean_stage_cost'], 3):>18} "
+            f"{_pm(rec['course']['err_trans']):>18} "
             f"{_pm(rec['course']['err_rot']):>18} {_pm(rec['aligned']['err_trans']):>18} "
             f"{_pm(rec['aligned']['err_rot']):>18} "
             f"{str(col['seeds']) + '/' + str(len(rec['seeds'])):>9} "
@@ -137,6 +187,7 @@ def format_table(records: Sequence[dict[str, Any]]) -> str:
             f"{rec['controller_ms']['median']:>8.3f} {rec['controller_ms']['p95']:>7.3f}"
         )
     lines.append(
+        "stage cost: mean over the steps of the stage cost on the aligned error; "
         "err: sums over the episode (course: x_{k+1} vs r_k as in the report's Table I; "
         "aligned: x_k vs r_k), mean ± std over seeds; collide: seeds with ≥ 1 collision of "
         "the robot disc; ms/call: controller time per call for the whole batch."
