@@ -1,0 +1,557 @@
+"""How good it can get: the noise-free optimum and the perfect-information lower bound.
+
+Both are one nonlinear program over the whole episode (``docs/problem.md``, "How good it can
+get"), solved by IPOPT (MUMPS) with multiple shooting::
+
+    J(w) = min  (1/T) Σ_{k=0}^{T−1} L(e_k, u_k)
+           over u_0 … u_{T−1} ∈ [v_min, v_max] × [ω_min, ω_max],  x_1 … x_T
+           s.t. x_{k+1} = f(x_k, u_k) + w_k                         (k = 0 … T−1)
+                ‖p_k − c_j‖² ≥ (r_j + r_robot + δ)²                  (k = 1 … T, obstacle j)
+
+with x_0 the scenario's initial state, f = :func:`torchctrl.model.dynamics` of the scenario's
+plant on CasADi symbols, L = :func:`torchctrl.model.stage_cost` on the aligned error
+e_k = :func:`torchctrl.model.error_state` (x_k, r_k) (the metric
+:func:`torchctrl.metrics.mean_stage_cost`) and δ = :attr:`BoundConfig.keep_out_margin`, a
+hair that keeps the solver's constraint tolerance from leaving a state inside the disc.
+
+* **noise-free optimum**: w = 0.
+* **perfect-information (clairvoyant) bound**: w = the noise sequence of seed s exactly as the
+  simulator draws it (:func:`torchctrl.sim.draw_noise`), for N seeds; the estimate is the mean
+  of J(w_s). Because a clairvoyant controller may use the future noise,
+  E_w[min_u J(u; w)] ≤ min_π E_w[J(π)] over every non-anticipative policy π that keeps the
+  disc clear (Brown, Smith & Sun, "Information relaxations and duality in stochastic dynamic
+  programs", Operations Research 58(4), 2010).
+
+The NLP has local minima (which way round a lobe or an obstacle). Each problem is solved from
+several starts (the reference, the noise-free optimum, perturbed copies of the best so far);
+the best successful solve is kept, and a problem none of whose starts succeeds is reported as
+failed, never averaged in. A local minimum overestimates J, so the bound is only as tight as
+the solver. Every reported cost is recomputed by replaying the optimal controls open loop
+through :func:`torchctrl.sim.simulate` on the same seed, i.e. as the evaluator measures it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import multiprocessing
+import time
+from collections.abc import Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+import torch
+
+from torchctrl.metrics import mean_stage_cost, stats, timing_stats, tracking_errors
+from torchctrl.model import dynamics, error_state, reference_state, stage_cost
+from torchctrl.scenario import ConfigError, Scenario, load_scenario, require, require_int
+from torchctrl.sim import Rollout, draw_noise, simulate
+
+__all__ = [
+    "BoundConfig",
+    "BoundNLP",
+    "BoundResult",
+    "ProblemResult",
+    "StartSolve",
+    "compute_bound",
+    "format_bound_table",
+    "gap_to_bound",
+    "reference_guess",
+]
+
+
+@dataclass(frozen=True)
+class BoundConfig:
+    """What ``torchctrl bound`` computes and how the NLPs are solved."""
+
+    scenario: str = "seed"
+    """Scenario: a preset name (``seed``, ``course2025``) or a ``.toml``/``.json`` file."""
+    draws: int = 10
+    """N: noise draws of the perfect-information bound (one full-episode NLP each)."""
+    seed: int = 0
+    """Noise seed of the first draw; draw i uses seed + i, the noise the simulator and the
+    evaluator give that seed (common random numbers with every policy evaluated on it)."""
+    restarts: int = 2
+    """Perturbed starts per NLP after the deterministic ones (the reference and, for a draw,
+    the noise-free optimum); each perturbs the best solution so far."""
+    restart_std: float = 0.3
+    """Standard deviation of the Gaussian perturbation of a restart's states x_1 … x_T
+    (x, y in metres, θ in radians); the controls are kept."""
+    workers: int = 2
+    """Processes that solve the draws in parallel (one IPOPT solver each); 1 solves them in
+    this process."""
+    steps: int | None = None
+    """Episode length T in control steps; ``None`` is the scenario's ``episode_steps``."""
+    tol: float = 1e-8
+    """IPOPT's convergence tolerance ``tol``."""
+    max_iter: int = 3000
+    """IPOPT's iteration limit per solve; a solve that hits it counts as failed."""
+    keep_out_margin: float = 1e-6
+    """δ in metres added to r_j + r_robot in the obstacle constraints, so the solver's
+    constraint tolerance cannot leave an optimal state nanometres inside a keep-out disc."""
+
+    def __post_init__(self) -> None:
+        require(
+            isinstance(self.scenario, str) and self.scenario != "",
+            "scenario",
+            "must be a preset name or a scenario file",
+        )
+        require_int(self.draws, "draws", 1)
+        require_int(self.seed, "seed", 0)
+        require_int(self.restarts, "restarts", 0)
+        require(
+            math.isfinite(self.restart_std) and self.restart_std >= 0,
+            "restart_std",
+            f"must be ≥ 0, got {self.restart_std!r}",
+        )
+        require_int(self.workers, "workers", 1)
+        if self.steps is not None:
+            require_int(self.steps, "steps", 1)
+        require(math.isfinite(self.tol) and self.tol > 0, "tol", f"must be > 0, got {self.tol!r}")
+        require_int(self.max_iter, "max_iter", 1)
+        require(
+            math.isfinite(self.keep_out_margin) and self.keep_out_margin >= 0,
+            "keep_out_margin",
+            f"must be ≥ 0, got {self.keep_out_margin!r}",
+        )
+
+    def load_scenario(self) -> Scenario:
+        """The scenario named by :attr:`scenario` (``ConfigError`` naming the field if not)."""
+        try:
+            return load_scenario(self.scenario)
+        except ConfigError as exc:
+            raise ConfigError(f"scenario: {exc}") from exc
+
+    @property
+    def seeds(self) -> tuple[int, ...]:
+        """The noise seeds of the draws: seed, seed + 1, …, seed + draws − 1."""
+        return tuple(range(self.seed, self.seed + self.draws))
+
+
+@dataclass(frozen=True)
+class StartSolve:
+    """One IPOPT call from one start."""
+
+    start: str
+    """Which start: ``reference``, ``noise_free`` or ``perturbed<i>``."""
+    success: bool
+    """IPOPT's ``stats()["success"]`` (and a finite result)."""
+    status: str
+    """IPOPT's return status."""
+    iterations: int
+    """IPOPT iterations."""
+    nlp_cost: float
+    """The objective J at the returned point (meaningless unless ``success``)."""
+    seconds: float
+    """Wall time of the call."""
+    states: np.ndarray = field(repr=False)
+    """[T + 1, 3] x_0 … x_T of the returned point."""
+    controls: np.ndarray = field(repr=False)
+    """[T, 2] u_0 … u_{T−1} of the returned point."""
+
+    def record(self) -> dict[str, Any]:
+        """JSON-ready summary (no trajectory)."""
+        return {
+            "start": self.start,
+            "success": self.success,
+            "status": self.status,
+            "iterations": self.iterations,
+            "nlp_cost": self.nlp_cost if self.success else None,
+            "seconds": self.seconds,
+        }
+
+
+def reference_guess(scenario: Scenario, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """The reference start: states [T + 1, 3] on the reference, controls [T, 2].
+
+    The reference heading is unwrapped (continuous, on the 2π branch nearest θ_0), because the
+    plant's θ is not wrapped and a 2π jump in the guess would make the solver unwind it. The
+    controls are the reference's speed ‖r_{k+1} − r_k‖/Δ and turn rate (α_{k+1} − α_k)/Δ,
+    clipped to the bounds; x_0 is the initial state.
+    """
+    ref = np.asarray(reference_state(scenario, np.arange(steps + 1)), dtype=float)
+    states = ref.copy()
+    states[:, 2] = np.unwrap(ref[:, 2])
+    theta0 = scenario.initial_state[2]
+    states[:, 2] += 2 * math.pi * round((theta0 - states[0, 2]) / (2 * math.pi))
+    states[0] = scenario.initial_state
+    speed = np.linalg.norm(np.diff(ref[:, :2], axis=0), axis=1) / scenario.dt
+    turn = np.diff(np.unwrap(ref[:, 2])) / scenario.dt
+    controls = np.clip(np.stack([speed, turn], axis=1), scenario.control_low, scenario.control_high)
+    return states, controls
+
+
+class BoundNLP:
+    """The full-episode NLP of the module docstring and its IPOPT solver, built once.
+
+    Decision vector w = [u_0, x_1, u_1, x_2, …, u_{T−1}, x_T] (5 per step); parameters
+    p = [x_0 (3), w_0 … w_{T−1} (3 each)]; constraints per step k: the 3 shooting gaps
+    x_{k+1} − f(x_k, u_k) − w_k = 0, then one row ‖p_{k+1} − c_j‖² − (r_j + r_robot + δ)² ≥ 0
+    per obstacle.
+    """
+
+    def __init__(self, scenario: Scenario, steps: int, config: BoundConfig) -> None:
+        self.scenario, self.steps, T = scenario, steps, steps
+        obstacles = scenario.obstacle_array()
+        m = obstacles.shape[0]
+        ref = np.asarray(reference_state(scenario, np.arange(T)), dtype=float)
+        x0, noise = ca.SX.sym("x0", 3), ca.SX.sym("w", 3 * T)
+        X = [x0] + [ca.SX.sym(f"x{k}", 3) for k in range(1, T + 1)]
+        U = [ca.SX.sym(f"u{k}", 2) for k in range(T)]
+        parts: list[ca.SX] = []
+        rows: list[ca.SX] = []
+        objective: ca.SX = ca.SX(0)
+        for k in range(T):
+            parts += [U[k], X[k + 1]]
+            step = dynamics(X[k], U[k], scenario.dt, scenario.plant, noise[3 * k : 3 * k + 3])
+            rows.append(X[k + 1] - step)
+            for ox, oy, radius in obstacles:
+                dx, dy = X[k + 1][0] - ox, X[k + 1][1] - oy
+                keep_out = radius + scenario.robot_radius + config.keep_out_margin
+                rows.append(dx * dx + dy * dy - keep_out**2)
+            objective += stage_cost(error_state(X[k], ca.DM(ref[k])), U[k], scenario.cost)
+        nlp = {
+            "x": ca.vertcat(*parts),
+            "p": ca.vertcat(x0, noise),
+            "f": objective / T,
+            "g": ca.vertcat(*rows),
+        }
+        ipopt = {
+            "print_level": 0,
+            "sb": "yes",
+            "tol": config.tol,
+            "max_iter": config.max_iter,
+            "linear_solver": "mumps",
+        }
+        self._solver = ca.nlpsol("bound", "ipopt", nlp, {"print_time": False, "ipopt": ipopt})
+        lo, hi = list(scenario.control_low), list(scenario.control_high)
+        self._lbx = np.array((lo + [-math.inf] * 3) * T)
+        self._ubx = np.array((hi + [math.inf] * 3) * T)
+        self._lbg = np.zeros(T * (3 + m))
+        self._ubg = np.array(([0.0] * 3 + [math.inf] * m) * T)
+
+    def solve(
+        self, start: str, states: np.ndarray, controls: np.ndarray, noise: np.ndarray
+    ) -> StartSolve:
+        """One IPOPT call from the guess (states [T + 1, 3], controls [T, 2]) for the noise
+        sequence ``noise`` [T, 3] (zeros: the noise-free problem)."""
+        T = self.steps
+        guess = np.concatenate([controls.reshape(T, 2), states[1:].reshape(T, 3)], axis=1)
+        p = np.concatenate([np.asarray(self.scenario.initial_state), noise.reshape(-1)])
+        begin = time.perf_counter()
+        res = self._solver(
+            x0=guess.ravel(), p=p, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg
+        )
+        seconds = time.perf_counter() - begin
+        info = self._solver.stats()
+        w = np.asarray(res["x"], dtype=float).reshape(T, 5)
+        cost = float(res["f"])
+        finite = bool(np.all(np.isfinite(w))) and math.isfinite(cost)
+        return StartSolve(
+            start=start,
+            success=bool(info.get("success", False)) and finite,
+            status=str(info.get("return_status", "?")),
+            iterations=int(info.get("iter_count", -1)),
+            nlp_cost=cost,
+            seconds=seconds,
+            states=np.vstack([np.asarray(self.scenario.initial_state)[None], w[:, 2:]]),
+            controls=w[:, :2],
+        )
+
+
+@dataclass(frozen=True)
+class ProblemResult:
+    """The best of the starts for one noise sequence, checked by an open-loop replay."""
+
+    seed: int | None
+    """The draw's noise seed; ``None`` for the noise-free problem."""
+    starts: tuple[StartSolve, ...]
+    """Every solver call, in order."""
+    best: StartSolve | None
+    """The successful start with the smallest J; ``None``: every start failed."""
+    replay: dict[str, Any] | None
+    """Metrics of the best controls replayed through the simulator on the same noise:
+    ``mean_stage_cost``, ``course``/``aligned`` (err_trans, err_rot), ``collision_steps``,
+    ``min_clearance_m``, ``replay_gap_m`` (largest |x_replay − x_nlp|)."""
+
+    @property
+    def success(self) -> bool:
+        return self.best is not None
+
+    @property
+    def mean_stage_cost(self) -> float | None:
+        return None if self.replay is None else float(self.replay["mean_stage_cost"])
+
+
+class _OpenLoop:
+    """A policy that plays the planned controls [T, 2] whatever the state."""
+
+    def __init__(self, controls: np.ndarray) -> None:
+        self.controls = torch.as_tensor(controls, dtype=torch.float64)
+
+    def __call__(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        return self.controls[k]
+
+
+def _replay(scenario: Scenario, best: StartSolve, seed: int | None) -> dict[str, Any]:
+    """The evaluator's view of the open-loop controls: simulate() on the same noise."""
+    lo, hi = scenario.control_low, scenario.control_high
+    controls = np.clip(best.controls, lo, hi)  # IPOPT may relax a bound by ~1e-8
+    if seed is None:
+        scenario, seed = scenario.replace(noise_std=(0.0, 0.0, 0.0)), 0
+    rollout: Rollout = simulate(scenario, _OpenLoop(controls), [seed], steps=len(controls))
+    out: dict[str, Any] = {"mean_stage_cost": float(mean_stage_cost(rollout)[0])}
+    for metric in ("course", "aligned"):
+        trans, rot = tracking_errors(rollout.states, scenario, metric)
+        out[metric] = {"err_trans": float(trans[0]), "err_rot": float(rot[0])}
+    clearance = rollout.clearance[0, 1:]
+    out["collision_steps"] = int((clearance < 0).sum())
+    lowest = float(clearance.min())
+    out["min_clearance_m"] = lowest if math.isfinite(lowest) else None
+    out["replay_gap_m"] = float(np.abs(rollout.states[0].numpy() - best.states).max())
+    return out
+
+
+def _solve_problem(
+    nlp: BoundNLP,
+    config: BoundConfig,
+    seed: int | None,
+    warm: tuple[np.ndarray, np.ndarray] | None,
+) -> ProblemResult:
+    """Every start for one noise sequence (seed ``None``: noise-free); keep the best."""
+    scenario, T = nlp.scenario, nlp.steps
+    noise = np.zeros((T, 3)) if seed is None else draw_noise(scenario, seed, T).numpy()
+    guesses = [("reference", *reference_guess(scenario, T))]
+    if warm is not None:
+        guesses.append(("noise_free", *warm))
+    starts = [nlp.solve(name, s, u, noise) for name, s, u in guesses]
+    # the perturbations depend only on (problem, restart index): the same in any process
+    rng = np.random.default_rng([0 if seed is None else 1, 0 if seed is None else seed])
+    for i in range(config.restarts):
+        ok = [s for s in starts if s.success]
+        base = min(ok, key=lambda s: s.nlp_cost) if ok else starts[0]
+        states = base.states.copy()
+        states[1:] += config.restart_std * rng.standard_normal((T, 3))
+        starts.append(nlp.solve(f"perturbed{i}", states, base.controls, noise))
+    ok = [s for s in starts if s.success]
+    best = min(ok, key=lambda s: s.nlp_cost) if ok else None
+    replay = _replay(scenario, best, seed) if best is not None else None
+    return ProblemResult(seed=seed, starts=tuple(starts), best=best, replay=replay)
+
+
+def _solve_draws(
+    scenario: Scenario,
+    config: BoundConfig,
+    steps: int,
+    seeds: Sequence[int],
+    warm: tuple[np.ndarray, np.ndarray] | None,
+) -> list[ProblemResult]:
+    """One worker's share: build the NLP once, solve each seed's problem."""
+    nlp = BoundNLP(scenario, steps, config)
+    return [_solve_problem(nlp, config, seed, warm) for seed in seeds]
+
+
+@dataclass(frozen=True)
+class BoundResult:
+    """The noise-free optimum and the clairvoyant draws of one scenario."""
+
+    scenario: Scenario
+    """The scenario solved."""
+    config: BoundConfig
+    """How it was solved."""
+    steps: int
+    """Episode length T."""
+    noise_free: ProblemResult
+    """The w = 0 problem."""
+    draws: tuple[ProblemResult, ...]
+    """One problem per seed of :attr:`BoundConfig.seeds`, in that order."""
+    seconds: dict[str, float]
+    """Wall time: ``noise_free``, ``clairvoyant`` (all draws, in parallel), ``total``."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready record: ``scenario``, ``plant``, ``steps``, ``config``, ``noise_free``,
+        ``clairvoyant``, ``solver``, ``seconds`` (see ``docs/bound.md``)."""
+        return {
+            "scenario": self.scenario.name,
+            "plant": self.scenario.plant,
+            "steps": self.steps,
+            "config": dataclasses.asdict(self.config),
+            "noise_free": _noise_free_record(self.noise_free),
+            "clairvoyant": _clairvoyant_record(self.draws),
+            "solver": _solver_record((self.noise_free, *self.draws)),
+            "seconds": dict(self.seconds),
+        }
+
+    def to_json(self) -> str:
+        """:meth:`to_dict` as indented JSON."""
+        return json.dumps(self.to_dict(), indent=2)
+
+    def save(self, path: str | Path) -> None:
+        """Write :meth:`to_dict` as JSON, atomically."""
+        from torchctrl.io import atomic_write_json
+
+        atomic_write_json(path, self.to_dict())
+
+
+def _noise_free_record(problem: ProblemResult) -> dict[str, Any]:
+    replay = problem.replay or {}
+    return {
+        "success": problem.success,
+        "mean_stage_cost": problem.mean_stage_cost,
+        "nlp_cost": problem.best.nlp_cost if problem.best else None,
+        "course": replay.get("course"),
+        "aligned": replay.get("aligned"),
+        "collision_steps": replay.get("collision_steps"),
+        "min_clearance_m": replay.get("min_clearance_m"),
+        "replay_gap_m": replay.get("replay_gap_m"),
+        "starts": len(problem.starts),
+        "starts_succeeded": sum(s.success for s in problem.starts),
+        "best_start": problem.best.start if problem.best else None,
+        "solves": [s.record() for s in problem.starts],
+    }
+
+
+def _clairvoyant_record(draws: Sequence[ProblemResult]) -> dict[str, Any]:
+    solved = [d for d in draws if d.replay is not None]
+    cost: dict[str, Any] = {"draws": len(solved), "per_draw": [d.mean_stage_cost for d in draws]}
+    metrics: dict[str, Any] = {}
+    if solved:
+        cost.update(stats([d.mean_stage_cost for d in solved]))
+        for metric in ("course", "aligned"):
+            metrics[metric] = {
+                name: stats([d.replay[metric][name] for d in solved])  # type: ignore[index]
+                for name in ("err_trans", "err_rot")
+            }
+    else:
+        cost.update(mean=None, std=None)
+    return {
+        "mean_stage_cost": cost,
+        **metrics,
+        "seeds": [d.seed for d in draws],
+        "failed_seeds": [d.seed for d in draws if not d.success],
+        "collision_steps": sum(d.replay["collision_steps"] for d in solved),  # type: ignore[index]
+        "starts": [len(d.starts) for d in draws],
+        "starts_succeeded": [sum(s.success for s in d.starts) for d in draws],
+        "best_start": [d.best.start if d.best else None for d in draws],
+    }
+
+
+def _solver_record(problems: Sequence[ProblemResult]) -> dict[str, Any]:
+    solves = [s for p in problems for s in p.starts]
+    counts: dict[str, int] = {}
+    for s in solves:
+        counts[s.status] = counts.get(s.status, 0) + 1
+    return {
+        "name": "ipopt",
+        "linear_solver": "mumps",
+        "solves": len(solves),
+        "failed_solves": sum(not s.success for s in solves),
+        "failed_problems": sum(not p.success for p in problems),
+        "iterations": stats([s.iterations for s in solves]),
+        "solve_s": timing_stats([s.seconds for s in solves], 1.0),
+        "status_counts": counts,
+    }
+
+
+def compute_bound(config: BoundConfig, scenario: Scenario | None = None) -> BoundResult:
+    """Solve the noise-free problem, then the N draws (``config.workers`` processes).
+
+    Args:
+        config: what to compute; its ``scenario`` is loaded unless ``scenario`` is given.
+        scenario: the scenario object to use instead of ``config.scenario``.
+    """
+    scenario = config.load_scenario() if scenario is None else scenario
+    steps = scenario.episode_steps if config.steps is None else config.steps
+    begin = time.perf_counter()
+    nlp = BoundNLP(scenario, steps, config)
+    noise_free = _solve_problem(nlp, config, None, None)
+    warm = None
+    if noise_free.best is not None:
+        warm = (noise_free.best.states, noise_free.best.controls)
+    middle = time.perf_counter()
+    seeds = config.seeds
+    workers = min(config.workers, len(seeds))
+    if workers == 1:
+        draws = _solve_draws(scenario, config, steps, seeds, warm)
+    else:
+        # spawn: a fresh interpreter per worker (fork is unsafe after torch/OpenMP started)
+        context = multiprocessing.get_context("spawn")
+        chunks = [seeds[i::workers] for i in range(workers)]
+        with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+            futures = [
+                pool.submit(_solve_draws, scenario, config, steps, chunk, warm) for chunk in chunks
+            ]
+            by_seed = {d.seed: d for f in futures for d in f.result()}
+        draws = [by_seed[s] for s in seeds]
+    end = time.perf_counter()
+    return BoundResult(
+        scenario=scenario,
+        config=config,
+        steps=steps,
+        noise_free=noise_free,
+        draws=tuple(draws),
+        seconds={"noise_free": middle - begin, "clairvoyant": end - middle, "total": end - begin},
+    )
+
+
+def _as_record(bound: BoundResult | Mapping[str, Any]) -> Mapping[str, Any]:
+    return bound.to_dict() if isinstance(bound, BoundResult) else bound
+
+
+def gap_to_bound(mean_stage_cost: float, bound: BoundResult | Mapping[str, Any]) -> float:
+    """Optimality gap as a ratio: a policy's mean stage cost / the clairvoyant bound's mean.
+
+    ``bound`` is a :class:`BoundResult` or its :meth:`~BoundResult.to_dict` record (e.g. read
+    back from JSON). Raises ``ValueError`` when no draw of the bound was solved.
+    """
+    mean = _as_record(bound)["clairvoyant"]["mean_stage_cost"]["mean"]
+    if mean is None or not mean > 0:
+        raise ValueError("bound: no successfully solved draw, so there is no bound to compare")
+    return float(mean_stage_cost) / float(mean)
+
+
+def _row(label: str, cost: str, rec: Mapping[str, Any], starts: str) -> str:
+    def pair(metric: str) -> str:
+        m = rec.get(metric)
+        if m is None:
+            return "—"
+        t, r = m["err_trans"], m["err_rot"]
+        if isinstance(t, Mapping):
+            t, r = t["mean"], r["mean"]
+        return f"{t:.1f} / {r:.1f}"
+
+    return f"{label:<26} {cost:>15} {pair('course'):>17} {pair('aligned'):>17} {starts:>10}"
+
+
+def format_bound_table(bound: BoundResult | Mapping[str, Any]) -> str:
+    """A plain-text table of the noise-free optimum and the clairvoyant bound."""
+    rec = _as_record(bound)
+    nf, cv, solver = rec["noise_free"], rec["clairvoyant"], rec["solver"]
+    cost = cv["mean_stage_cost"]
+    lines = [
+        f"bound on scenario {rec['scenario']} ({rec['plant']} plant, {rec['steps']} steps)",
+        f"{'':<26} {'stage cost':>15} {'course tr / rot':>17} {'aligned tr / rot':>17} "
+        f"{'starts ok':>10}",
+    ]
+    nf_cost = "FAILED" if nf["mean_stage_cost"] is None else f"{nf['mean_stage_cost']:.4f}"
+    lines.append(
+        _row("noise-free optimum", nf_cost, nf, f"{nf['starts_succeeded']}/{nf['starts']}")
+    )
+    cv_cost = "FAILED" if cost["mean"] is None else f"{cost['mean']:.4f} ± {cost['std']:.4f}"
+    label = f"clairvoyant ({cost['draws']}/{len(cv['seeds'])} draws)"
+    starts = f"{sum(cv['starts_succeeded'])}/{sum(cv['starts'])}"
+    lines.append(_row(label, cv_cost, cv, starts))
+    if cv["failed_seeds"]:
+        lines.append(f"FAILED draws (no start converged, left out): seeds {cv['failed_seeds']}")
+    lines.append(
+        f"IPOPT (MUMPS): {solver['solves']} solves, {solver['failed_solves']} failed; "
+        f"{rec['seconds']['total']:.1f} s. Stage cost: mean over the steps on the aligned "
+        "error (mean ± std over draws); err: sums over the episode; a local minimum "
+        "overestimates the bound."
+    )
+    return "\n".join(lines)
