@@ -145,10 +145,9 @@ def test_failed_solves_are_reported_not_used(seed_scenario: Scenario) -> None:
     json.dumps(rec)
 
 
-@pytest.mark.slow
 def test_parallel_draws_are_deterministic(seed_scenario: Scenario) -> None:
     """Two worker processes give exactly the numbers of one process, in seed order."""
-    config = BoundConfig(steps=30, draws=3, workers=1, restarts=1)
+    config = BoundConfig(steps=20, draws=3, workers=1, restarts=1)
     one = compute_bound(config, seed_scenario).to_dict()
     two = compute_bound(BoundConfig(**{**config.__dict__, "workers": 2}), seed_scenario).to_dict()
     assert one["clairvoyant"]["mean_stage_cost"] == two["clairvoyant"]["mean_stage_cost"]
@@ -203,5 +202,10 @@ def test_full_episode_reference_figures(name: str) -> None:
         assert cv["mean"] == pytest.approx(0.776, rel=0.05)
         assert nf["aligned"]["err_trans"] == pytest.approx(24.4, rel=0.05)
         assert seconds <= 180
+        # the whole-episode CEC on the same ten seeds: above the bound on every draw
+        rollout = simulate(preset(name), CECPolicy(preset(name)), list(range(10)))
+        assert not bool(rollout.collisions.any())
+        for bound, cec in zip(cv["per_draw"], mean_stage_cost(rollout).tolist(), strict=True):
+            assert bound < cec
     else:
         assert 0.7 < nf["mean_stage_cost"] < cv["mean"] + 0.05

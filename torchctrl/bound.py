@@ -317,6 +317,22 @@ def _replay(scenario: Scenario, best: StartSolve, seed: int | None) -> dict[str,
     return out
 
 
+IMPROVEMENT = 1e-9
+"""A later start replaces the best one only if it lowers J by more than this (relative), so
+solves that converge to the same minimum keep the earliest start's name."""
+
+
+def _best(starts: Sequence[StartSolve]) -> StartSolve | None:
+    """The successful start with the smallest J (the earliest among equals), or None."""
+    best: StartSolve | None = None
+    for s in starts:
+        if s.success and (
+            best is None or s.nlp_cost < best.nlp_cost - IMPROVEMENT * (1 + abs(best.nlp_cost))
+        ):
+            best = s
+    return best
+
+
 def _solve_problem(
     nlp: BoundNLP,
     config: BoundConfig,
@@ -333,13 +349,11 @@ def _solve_problem(
     # the perturbations depend only on (problem, restart index): the same in any process
     rng = np.random.default_rng([0 if seed is None else 1, 0 if seed is None else seed])
     for i in range(config.restarts):
-        ok = [s for s in starts if s.success]
-        base = min(ok, key=lambda s: s.nlp_cost) if ok else starts[0]
+        base = _best(starts) or starts[0]
         states = base.states.copy()
         states[1:] += config.restart_std * rng.standard_normal((T, 3))
         starts.append(nlp.solve(f"perturbed{i}", states, base.controls, noise))
-    ok = [s for s in starts if s.success]
-    best = min(ok, key=lambda s: s.nlp_cost) if ok else None
+    best = _best(starts)
     replay = _replay(scenario, best, seed) if best is not None else None
     return ProblemResult(seed=seed, starts=tuple(starts), best=best, replay=replay)
 
@@ -417,24 +431,25 @@ def _noise_free_record(problem: ProblemResult) -> dict[str, Any]:
 
 
 def _clairvoyant_record(draws: Sequence[ProblemResult]) -> dict[str, Any]:
-    solved = [d for d in draws if d.replay is not None]
-    cost: dict[str, Any] = {"draws": len(solved), "per_draw": [d.mean_stage_cost for d in draws]}
+    replays = [d.replay for d in draws if d.replay is not None]
+    cost: dict[str, Any] = {"draws": len(replays), "per_draw": [d.mean_stage_cost for d in draws]}
     metrics: dict[str, Any] = {}
-    if solved:
-        cost.update(stats([d.mean_stage_cost for d in solved]))
+    if replays:
+        cost.update(stats([r["mean_stage_cost"] for r in replays]))
         for metric in ("course", "aligned"):
             metrics[metric] = {
-                name: stats([d.replay[metric][name] for d in solved])  # type: ignore[index]
-                for name in ("err_trans", "err_rot")
+                name: stats([r[metric][name] for r in replays]) for name in ("err_trans", "err_rot")
             }
     else:
         cost.update(mean=None, std=None)
+    clearances = [r["min_clearance_m"] for r in replays if r["min_clearance_m"] is not None]
     return {
         "mean_stage_cost": cost,
         **metrics,
         "seeds": [d.seed for d in draws],
         "failed_seeds": [d.seed for d in draws if not d.success],
-        "collision_steps": sum(d.replay["collision_steps"] for d in solved),  # type: ignore[index]
+        "collision_steps": sum(r["collision_steps"] for r in replays),
+        "min_clearance_m": min(clearances, default=None),
         "starts": [len(d.starts) for d in draws],
         "starts_succeeded": [sum(s.success for s in d.starts) for d in draws],
         "best_start": [d.best.start if d.best else None for d in draws],
@@ -460,6 +475,10 @@ def _solver_record(problems: Sequence[ProblemResult]) -> dict[str, Any]:
 
 def compute_bound(config: BoundConfig, scenario: Scenario | None = None) -> BoundResult:
     """Solve the noise-free problem, then the N draws (``config.workers`` processes).
+
+    The worker processes are started with "spawn" (a fresh interpreter each: fork is unsafe
+    once torch and OpenMP have started threads), so a script that calls this with
+    ``workers > 1`` needs the usual ``if __name__ == "__main__":`` guard.
 
     Args:
         config: what to compute; its ``scenario`` is loaded unless ``scenario`` is given.
