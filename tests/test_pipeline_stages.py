@@ -1,49 +1,88 @@
+"""The pipeline's make (stamps, output hashes, staleness), its configuration and where its
+outputs go; all fast, no training."""
+
 from __future__ import annotations
 
+import dataclasses
+import json
 from pathlib import Path
 
 import pytest
 
-from torchctrl.pipeline.stages import Stage, run_stages
+from torchctrl.pipeline.config import (
+    PipelineConfig,
+    other_plant_twin,
+    output_dirs,
+    run_directory,
+)
+from torchctrl.pipeline.report import QUICK_BANNER, markdown_report
+from torchctrl.pipeline.run import build_plan, build_stages, scenario_pair
+from torchctrl.pipeline.stages import Stage, file_sha256, run_stages
+from torchctrl.scenario import ConfigError, Obstacle, load_scenario, preset
+
+QUIET = lambda _msg: None  # noqa: E731
 
 
 def _stages(tmp_path: Path, calls: list[str], a_value: int = 1) -> list[Stage]:
-    def make(name: str, text: str):  # noqa: ANN202
+    """a → b → d (d also amends a's output), and c on its own."""
+
+    def make(name: str, text: str, amend: Path | None = None):  # noqa: ANN202
         def run() -> dict[str, str]:
             calls.append(name)
             (tmp_path / f"{name}.txt").write_text(text)
+            if amend is not None:
+                amend.write_text(amend.read_text() + f" (amended by {name})")
             return {"wrote": name}
 
         return run
 
+    a = tmp_path / "a.txt"
     return [
-        Stage("a", "first", {"value": a_value}, [tmp_path / "a.txt"], make("a", str(a_value))),
+        Stage("a", "first", {"value": a_value}, [a], make("a", str(a_value))),
         Stage("b", "second", {}, [tmp_path / "b.txt"], make("b", "b"), depends_on=("a",)),
         Stage("c", "independent", {}, [tmp_path / "c.txt"], make("c", "c")),
+        Stage("d", "amends a", {}, [tmp_path / "d.txt"], make("d", "d", a), ("b",), amends=[a]),
     ]
 
 
 def test_skips_up_to_date_and_reruns_what_changed(tmp_path: Path) -> None:
     calls: list[str] = []
     stamps = tmp_path / "stamps"
-    quiet = lambda _msg: None  # noqa: E731
-    run_stages(_stages(tmp_path, calls), stamps, announce=quiet)
-    assert calls == ["a", "b", "c"]
-    results = run_stages(_stages(tmp_path, calls), stamps, announce=quiet)
-    assert calls == ["a", "b", "c"] and all(r.skipped for r in results)
+    run_stages(_stages(tmp_path, calls), stamps, announce=QUIET)
+    assert calls == ["a", "b", "c", "d"]
+    # d rewrote a's output: a's stamp records the new hash, so nothing is stale
+    results = run_stages(_stages(tmp_path, calls), stamps, announce=QUIET)
+    assert calls == ["a", "b", "c", "d"] and all(r.skipped for r in results)
     assert results[0].summary == {"wrote": "a"}
-    # a new configuration of a re-runs a and its dependent b, not c
-    run_stages(_stages(tmp_path, calls, a_value=2), stamps, announce=quiet)
-    assert calls[3:] == ["a", "b"]
+    # a new configuration of a re-runs a and everything downstream of it, not c
+    run_stages(_stages(tmp_path, calls, a_value=2), stamps, announce=QUIET)
+    assert calls[4:] == ["a", "b", "d"]
     # a missing output re-runs that stage
     (tmp_path / "c.txt").unlink()
-    run_stages(_stages(tmp_path, calls, a_value=2), stamps, announce=quiet)
-    assert calls[5:] == ["c"]
-    # --force a re-runs a and b
-    run_stages(_stages(tmp_path, calls, a_value=2), stamps, force=["a"], announce=quiet)
-    assert calls[6:] == ["a", "b"]
+    run_stages(_stages(tmp_path, calls, a_value=2), stamps, announce=QUIET)
+    assert calls[7:] == ["c"]
+    # force a re-runs a and its downstream stages
+    run_stages(_stages(tmp_path, calls, a_value=2), stamps, force=["a"], announce=QUIET)
+    assert calls[8:] == ["a", "b", "d"]
     with pytest.raises(ValueError, match="unknown stage"):
-        run_stages(_stages(tmp_path, calls), stamps, force=["z"], announce=quiet)
+        run_stages(_stages(tmp_path, calls), stamps, force=["z"], announce=QUIET)
+
+
+def test_a_replaced_output_makes_its_stage_and_the_downstream_ones_stale(tmp_path: Path) -> None:
+    calls: list[str] = []
+    stamps = tmp_path / "stamps"
+    run_stages(_stages(tmp_path, calls), stamps, announce=QUIET)
+    stamp = json.loads((stamps / "b.json").read_text())
+    assert stamp["outputs"] == {str(tmp_path / "b.txt"): file_sha256(tmp_path / "b.txt")}
+    # same size, same name, other bytes: only the hash can tell
+    (tmp_path / "b.txt").write_text("B")
+    results = run_stages(_stages(tmp_path, calls), stamps, announce=QUIET)
+    assert calls[4:] == ["b", "d"]
+    assert "changed since the stage wrote it" in results[1].reason
+    assert results[3].reason.startswith("upstream") and results[2].skipped
+    # an untouched run skips everything
+    assert all(r.skipped for r in run_stages(_stages(tmp_path, calls), stamps, announce=QUIET))
+    assert calls[6:] == []
 
 
 def test_a_failed_stage_leaves_no_stamp(tmp_path: Path) -> None:
@@ -52,8 +91,120 @@ def test_a_failed_stage_leaves_no_stamp(tmp_path: Path) -> None:
 
     stage = Stage("x", "fails", {}, [tmp_path / "x.txt"], boom)
     with pytest.raises(RuntimeError, match="boom"):
-        run_stages([stage], tmp_path / "stamps", announce=lambda _m: None)
+        run_stages([stage], tmp_path / "stamps", announce=QUIET)
     assert not (tmp_path / "stamps" / "x.json").exists()
     lazy = Stage("y", "writes nothing", {}, [tmp_path / "y.txt"], lambda: {})
     with pytest.raises(RuntimeError, match="did not write"):
-        run_stages([lazy], tmp_path / "stamps", announce=lambda _m: None)
+        run_stages([lazy], tmp_path / "stamps", announce=QUIET)
+
+
+def test_the_twin_of_seed_is_course2025() -> None:
+    seed, course = preset("seed"), preset("course2025")
+    assert dataclasses.replace(seed, plant="euler", name="course2025") == course
+    assert other_plant_twin(seed) is course and other_plant_twin(course) is preset("seed")
+    custom = seed.replace(name="three", obstacles=(Obstacle(0.0, 1.0, 0.3),) * 3)
+    twin = other_plant_twin(custom)
+    assert (twin.name, twin.plant, twin.obstacles) == ("three-euler", "euler", custom.obstacles)
+    assert other_plant_twin(twin.replace(name="x")).name == "x-exact"
+
+
+def test_output_directories(tmp_path: Path) -> None:
+    full = output_dirs(PipelineConfig())
+    assert (full.checkpoints, full.results, full.logdir) == (
+        Path("checkpoints"),
+        Path("results"),
+        Path("runs/pipeline"),
+    )
+    quick = output_dirs(PipelineConfig(quick=True))
+    assert quick.checkpoints.parent == run_directory(preset("seed"), True)
+    assert quick.checkpoints.parent.name.startswith("seed-") and quick.logdir.name == "tb"
+    assert "checkpoints" not in quick.results.parts[:1]
+    other = output_dirs(PipelineConfig(scenario="course2025"))
+    assert other.checkpoints == run_directory(preset("course2025"), False) / "checkpoints"
+    # a file with the seed scenario's content is the default scenario
+    path = tmp_path / "same.json"
+    preset("seed").to_file(path)
+    assert output_dirs(PipelineConfig(scenario=str(path))).checkpoints == Path("checkpoints")
+    # the same name with other content gets another directory
+    moved = tmp_path / "moved.toml"
+    preset("seed").replace(initial_state=(1.3, 0.1, 1.5)).to_file(moved)
+    assert output_dirs(PipelineConfig(scenario=str(moved))).checkpoints != quick.checkpoints
+    assert run_directory(load_scenario(moved), False) != run_directory(preset("seed"), False)
+    given = output_dirs(PipelineConfig(quick=True, checkpoints="c", results="r"))
+    assert (given.checkpoints, given.results, given.logdir) == (Path("c"), Path("r"), quick.logdir)
+
+
+def test_config_round_trips_and_refuses_bad_values() -> None:
+    config = PipelineConfig(quick=True, seeds=7, force=("gpi",))
+    config = dataclasses.replace(
+        config, gpi=config.gpi.replace(lookahead_grid=(5, 7)), distill=config.distill
+    )
+    data = json.loads(json.dumps(config.to_dict()))  # through plain JSON: lists, no tuples
+    assert PipelineConfig.from_dict(data) == config
+    assert PipelineConfig().gpi.grid.x_range == (-1.25, 1.25)
+    assert PipelineConfig().gpi.solver.gamma == 0.9
+    assert PipelineConfig.from_dict({"gpi": {"solver": {"gamma": 0.8}}}).gpi.solver.gamma == 0.8
+    with pytest.raises(ConfigError, match=r"^gpi\.solver: unknown key"):
+        PipelineConfig.from_dict({"gpi": {"solver": {"gama": 0.8}}})
+    with pytest.raises(ConfigError, match="^mujoco_seeds"):
+        PipelineConfig(seeds=3, mujoco_seeds=4)
+    with pytest.raises(ConfigError, match="^seeds"):
+        PipelineConfig(seeds=0)
+    with pytest.raises(ConfigError, match="scenario"):
+        PipelineConfig(scenario="nope")
+
+
+def test_every_stage_trains_and_evaluates_on_the_given_scenario(tmp_path: Path) -> None:
+    scenario = preset("seed").replace(
+        name="mine", obstacles=(Obstacle(0.0, 1.5, 0.3), Obstacle(-1.0, 0.0, 0.2))
+    )
+    path = tmp_path / "mine.toml"
+    scenario.to_file(path)
+    plan = build_plan(PipelineConfig(scenario=str(path), results=str(tmp_path / "r")))
+    pair = scenario_pair(str(path), plan.dirs.data)
+    assert (
+        [sc.name for sc in plan.pair.scenarios]
+        == ["mine", "mine-euler"]
+        == [sc.name for sc in pair.scenarios]
+    )
+    assert plan.gpi.scenario == str(path)
+    assert plan.gpi.eval_scenarios == f"{path},{pair.twin_spec}"
+    assert plan.distill.scenarios == (str(path), pair.twin_spec)
+    assert [d.scenario for _, d, _ in plan.demos] == [str(path), pair.twin_spec]
+    assert [sc.name for sc in plan.kinematic.scenarios] == ["mine", "mine-euler"]
+    assert [sc.name for sc in plan.mujoco.scenarios] == ["mine"]
+    assert plan.report.table_i_scenario is None
+    stages = build_stages(plan)
+    assert [s.name for s in stages] == ["gpi", "demos", "distill", "evaluate", "mujoco", "report"]
+    # each stage's key holds the scenarios in full, so an edited file makes it stale
+    for stage in stages[:3]:
+        assert stage.config["scenarios"]["mine"]["obstacles"][1]["radius"] == 0.2
+    assert stages[3].config["scenarios"]["mine-euler"]["plant"] == "euler"
+
+
+def _record(method: str, scenario: str, cost: float) -> dict:
+    stats = {"mean": 80.0, "std": 1.0, "min": 78.0, "max": 82.0}
+    return {
+        "method": method,
+        "policy": method,
+        "scenario": scenario,
+        "seeds": [0, 1, 2],
+        "course": {"err_trans": stats, "err_rot": stats},
+        "aligned": {"err_trans": stats, "err_rot": stats},
+        "collisions": {"seeds": 0},
+        "min_clearance_m": {"min": 0.05},
+        "mean_stage_cost": {"mean": cost, "std": 0.01},
+    }
+
+
+def test_report_names_the_scenario_and_gives_the_cost_and_its_ratio_to_the_bound() -> None:
+    records = [_record("cec", "mine", 1.2), _record("gpi", "mine", 1.5), _record("gpi", "b", 2)]
+    bounds = {"mine": {"clairvoyant": {"mean_stage_cost": {"mean": 0.8, "std": 0.01}}}}
+    text = markdown_report(records, [], {}, [], quick=True, bounds=bounds)
+    assert text.splitlines()[2] == QUICK_BANNER
+    captions = [line for line in text.splitlines() if line.startswith("**Table")]
+    assert len(captions) == 2 and "`mine`" in captions[0] and "`b`" in captions[1]
+    assert "| cec | – | 1.200 ± 0.010 | 1.50× |" in text
+    assert "| gpi | – | 1.875 | " not in text and "| gpi | – | 1.500 ± 0.010 | 1.88× |" in text
+    assert "| gpi | – | 2.000 ± 0.010 | 80.0 ± 1.0 |" in text  # no bound for b
+    assert "Quick" not in markdown_report(records, [], {}, [])

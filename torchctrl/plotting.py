@@ -14,7 +14,7 @@ import torch
 
 from torchctrl.scenario import Scenario
 
-__all__ = ["plot_trajectories", "plot_curves", "pyplot", "save_figure"]
+__all__ = ["plot_trajectories", "pyplot", "save_figure"]
 
 
 def pyplot() -> Any:
@@ -37,6 +37,48 @@ def save_figure(fig: Any, path: str | Path) -> Path:
     return path
 
 
+def _states_array(states: Any) -> tuple[np.ndarray, Sequence[Any] | None]:
+    """States as a float array [B, T + 1, 3] and the rollout's seeds (None for raw states)."""
+    seeds: Sequence[Any] | None = None
+    if hasattr(states, "states"):
+        seeds = states.seeds
+        states = states.states
+    arr = states.detach().cpu().numpy() if isinstance(states, torch.Tensor) else np.asarray(states)
+    if arr.ndim == 2:
+        arr = arr[None]
+    if arr.ndim != 3 or arr.shape[-1] != 3:
+        raise ValueError(f"states: expected [B, T+1, 3] or [T+1, 3], got {arr.shape}")
+    return arr, seeds
+
+
+def _draw_scene(ax: Any, plt: Any, scenario: Scenario) -> None:
+    """The closed reference, the obstacles and their robot-radius keep-out circles."""
+    ref = scenario.reference_table()
+    closed = np.vstack([ref, ref[:1]])
+    ax.plot(closed[:, 0], closed[:, 1], "k-", lw=1.5, label="reference")
+    keep_out = dict(fill=False, ls="--", color="0.35")
+    for obs in scenario.obstacles:
+        ax.add_patch(plt.Circle((obs.x, obs.y), obs.radius, color="0.35", alpha=0.8))
+        ax.add_patch(plt.Circle((obs.x, obs.y), obs.radius + scenario.robot_radius, **keep_out))
+
+
+def _draw_paths(
+    ax: Any, scenario: Scenario, arr: np.ndarray, labels: Sequence[str], max_paths: int
+) -> None:
+    """The first ``max_paths`` rows as lines; states inside a keep-out circle as red crosses."""
+    collided_label = False
+    for row in range(min(max_paths, arr.shape[0])):
+        xy = arr[row, :, :2]
+        ax.plot(xy[:, 0], xy[:, 1], "-", lw=1.0, alpha=0.85, label=labels[row])
+        hit = np.zeros(len(xy), dtype=bool)
+        for obs in scenario.obstacles:
+            hit |= np.hypot(xy[:, 0] - obs.x, xy[:, 1] - obs.y) < obs.radius + scenario.robot_radius
+        if hit.any():
+            label = None if collided_label else "collision"
+            ax.plot(xy[hit, 0], xy[hit, 1], "rx", ms=7, mew=2, label=label)
+            collided_label = True
+
+
 def plot_trajectories(
     scenario: Scenario,
     states: Any,
@@ -52,59 +94,20 @@ def plot_trajectories(
         states: a :class:`torchctrl.sim.Rollout`, or states ``[B, T + 1, 3]`` / ``[T + 1, 3]``
             (tensor or array), world (x, y, θ).
         path: the PNG to write.
-        title: figure title.
+        title: figure title (default: the scenario's name).
         max_paths: draw at most this many batch rows.
-        labels: one legend label per drawn row (default "seed <row>").
+        labels: one legend label per drawn row (default "seed <seed>", or "run <row>").
 
     Returns the path written.
     """
     plt = pyplot()
-    seeds: Sequence[Any] | None = None
-    if hasattr(states, "states"):
-        seeds = states.seeds
-        states = states.states
-    arr = states.detach().cpu().numpy() if isinstance(states, torch.Tensor) else np.asarray(states)
-    if arr.ndim == 2:
-        arr = arr[None]
-    if arr.ndim != 3 or arr.shape[-1] != 3:
-        raise ValueError(f"states: expected [B, T+1, 3] or [T+1, 3], got {arr.shape}")
+    arr, seeds = _states_array(states)
+    if labels is None:
+        labels = [f"seed {s}" for s in seeds] if seeds is not None else None
+        labels = labels or [f"run {row}" for row in range(arr.shape[0])]
     fig, ax = plt.subplots(figsize=(7, 7))
-    ref = scenario.reference_table()
-    closed = np.vstack([ref, ref[:1]])
-    ax.plot(closed[:, 0], closed[:, 1], "k-", lw=1.5, label="reference")
-    for obs in scenario.obstacles:
-        ax.add_patch(plt.Circle((obs.x, obs.y), obs.radius, color="0.35", alpha=0.8))
-        ax.add_patch(
-            plt.Circle(
-                (obs.x, obs.y),
-                obs.radius + scenario.robot_radius,
-                fill=False,
-                ls="--",
-                color="0.35",
-            )
-        )
-    margin = scenario.robot_radius
-    collided_label = False
-    for row in range(min(max_paths, arr.shape[0])):
-        xy = arr[row, :, :2]
-        if labels is not None:
-            label = labels[row]
-        else:
-            label = f"seed {seeds[row]}" if seeds is not None else f"run {row}"
-        ax.plot(xy[:, 0], xy[:, 1], "-", lw=1.0, alpha=0.85, label=label)
-        hit = np.zeros(len(xy), dtype=bool)
-        for obs in scenario.obstacles:
-            hit |= np.hypot(xy[:, 0] - obs.x, xy[:, 1] - obs.y) < obs.radius + margin
-        if hit.any():
-            ax.plot(
-                xy[hit, 0],
-                xy[hit, 1],
-                "rx",
-                ms=7,
-                mew=2,
-                label=None if collided_label else "collision",
-            )
-            collided_label = True
+    _draw_scene(ax, plt, scenario)
+    _draw_paths(ax, scenario, arr, labels, max_paths)
     ax.plot(*scenario.initial_state[:2], "g^", ms=9, label="start")
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
@@ -115,31 +118,9 @@ def plot_trajectories(
     ax.text(
         0.01,
         0.01,
-        f"obstacles (grey) with the {scenario.robot_radius} m robot-radius margin (dashed)",
+        f"scenario {scenario.name}; obstacles (grey) with the {scenario.robot_radius} m "
+        "robot-radius margin (dashed)",
         transform=ax.transAxes,
         fontsize=7,
     )
-    return save_figure(fig, path)
-
-
-def plot_curves(
-    curves: dict[str, Sequence[float]],
-    path: str | Path,
-    xlabel: str,
-    ylabel: str,
-    title: str,
-    logy: bool = False,
-) -> Path:
-    """Line plot of named curves (e.g. convergence or loss curves) to a PNG."""
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for name, values in curves.items():
-        ax.plot(np.arange(len(values)), np.asarray(values, dtype=float), label=name)
-    if logy:
-        ax.set_yscale("log")
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend()
     return save_figure(fig, path)

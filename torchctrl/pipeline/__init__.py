@@ -1,9 +1,11 @@
 """``torchctrl pipeline``: from nothing to trained, exported and evaluated policies.
 
-See :mod:`torchctrl.pipeline.run` for the stages and :mod:`torchctrl.pipeline.stages` for
-the up-to-date logic.
+See :mod:`torchctrl.pipeline.run` for the stages, :mod:`torchctrl.pipeline.config` for the
+configuration and where the outputs go, and :mod:`torchctrl.pipeline.stages` for the
+up-to-date logic.
 """
 
-from torchctrl.pipeline.run import PipelineConfig, run_pipeline
+from torchctrl.pipeline.config import OutputDirs, PipelineConfig, output_dirs
+from torchctrl.pipeline.run import run_pipeline
 
-__all__ = ["PipelineConfig", "run_pipeline"]
+__all__ = ["PipelineConfig", "OutputDirs", "output_dirs", "run_pipeline"]

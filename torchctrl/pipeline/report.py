@@ -1,11 +1,12 @@
-"""The pipeline's report: one JSON and one Markdown file, side by side with the report's Table I."""
+"""The pipeline's Markdown report: one table per scenario and simulator, each naming its
+scenario, beside the report's Table I (``docs/report.md``) where the scenario is its setting."""
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-__all__ = ["REPORT_TABLE_I", "markdown_report"]
+__all__ = ["REPORT_TABLE_I", "QUICK_BANNER", "markdown_report", "kinematic_table", "bound_of"]
 
 REPORT_TABLE_I: dict[str, dict[str, float]] = {
     "cec": {"per_step_ms": 175.14, "err_trans": 109.32, "err_rot": 103.34, "total_cpu_s": 42.09},
@@ -13,14 +14,23 @@ REPORT_TABLE_I: dict[str, dict[str, float]] = {
 }
 """The seed report's Table I (course2025 scenario, course metric, one unseeded run)."""
 
+QUICK_BANNER = (
+    "> **Quick (reduced) run.** A small GPI grid, few demonstrations, DAgger rounds, epochs "
+    "and seeds: these numbers check that the pipeline works end to end. They are not "
+    "comparable with a full run's, nor with the report's Table I."
+)
+"""The first paragraph of a quick run's report."""
+
 
 def _pm(stats: Mapping[str, float], digits: int = 1) -> str:
     return f"{stats['mean']:.{digits}f} ± {stats['std']:.{digits}f}"
 
 
-def _method(policy_name: str) -> str:
-    """'gpi-tabular:gpi' → 'gpi', 'mlp:mlp' → 'mlp', 'cec' → 'cec'."""
-    kind = policy_name.split(":")[0]
+def _method(record: Mapping[str, Any]) -> str:
+    """The record's method; else from its policy name ('gpi-tabular:gpi' → 'gpi')."""
+    if "method" in record:
+        return str(record["method"])
+    kind = str(record["policy"]).split(":")[0]
     return {"gpi-tabular": "gpi"}.get(kind, kind)
 
 
@@ -33,53 +43,97 @@ def _latency(record: Mapping[str, Any]) -> str:
     return f"{lat['median']:.0f} µs (p95 {lat['p95']:.0f})"
 
 
-def _kinematic_table(records: Sequence[Mapping[str, Any]], scenario: str) -> list[str]:
-    rows = [r for r in records if r["scenario"] == scenario]
-    lines = [
-        "| method | per-step time (1 state, 1 thread) | course err_trans | course err_rot | "
-        "aligned err_trans | aligned err_rot | seeds with a collision | min clearance [m] | "
-        "report's Table I (trans / rot, per step) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
-    ]
+def _seed_range(records: Sequence[Mapping[str, Any]]) -> str:
+    seeds = records[0]["seeds"] if records else []
+    return f"{len(seeds)} noise seeds ({seeds[0]}–{seeds[-1]})" if seeds else "no seeds"
+
+
+def bound_of(bounds: Mapping[str, Mapping[str, Any]] | None, scenario: str) -> float | None:
+    """The clairvoyant lower bound's mean stage cost for ``scenario`` (None if not given)."""
+    if not bounds or scenario not in bounds:
+        return None
+    return float(bounds[scenario]["clairvoyant"]["mean_stage_cost"]["mean"])
+
+
+def _cost_cells(record: Mapping[str, Any], show: bool, bound: float | None) -> list[str]:
+    """Mean stage cost (± std) and its ratio to the bound, when the table has them."""
+    cells = []
+    cost = record.get("mean_stage_cost")
+    if show:
+        cells.append(_pm(cost, 3) if cost else "–")
+    if bound is not None:
+        cells.append(f"{cost['mean'] / bound:.2f}×" if cost else "–")
+    return cells
+
+
+def kinematic_table(
+    rows: Sequence[Mapping[str, Any]], table_i: bool = False, bound: float | None = None
+) -> list[str]:
+    """Markdown lines of one scenario's kinematic table (one row per record)."""
+    show_cost = any("mean_stage_cost" in r for r in rows)
+    header = ["method", "per-step time (1 state, 1 thread)"]
+    header += ["mean stage cost"] if show_cost else []
+    header += ["cost ÷ bound"] if bound is not None else []
+    header += ["course err_trans", "course err_rot", "aligned err_trans", "aligned err_rot"]
+    header += ["seeds with a collision", "min clearance [m]"]
+    header += ["report's Table I (trans / rot, per step)"] if table_i else []
+    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     for r in rows:
-        method = _method(r["policy"])
-        ref = REPORT_TABLE_I.get(method) if scenario == "course2025" else None
-        ref_text = (
-            f"{ref['err_trans']:.2f} / {ref['err_rot']:.2f}, {ref['per_step_ms']} ms"
-            if ref
-            else "–"
-        )
-        col = r["collisions"]
+        method = _method(r)
         clearance = r.get("min_clearance_m")
-        lines.append(
-            f"| {method} | {_latency(r)} | {_pm(r['course']['err_trans'])} | "
-            f"{_pm(r['course']['err_rot'])} | {_pm(r['aligned']['err_trans'])} | "
-            f"{_pm(r['aligned']['err_rot'])} | {col['seeds']}/{len(r['seeds'])} | "
-            f"{clearance['min']:.3f} | {ref_text} |"
-            if clearance
-            else f"| {method} | {_latency(r)} | … | | | | | | {ref_text} |"
-        )
+        cells = [method, _latency(r), *_cost_cells(r, show_cost, bound)]
+        cells += [_pm(r[m][e]) for m in ("course", "aligned") for e in ("err_trans", "err_rot")]
+        cells += [f"{r['collisions']['seeds']}/{len(r['seeds'])}"]
+        cells += [f"{clearance['min']:.3f}" if clearance else "– (no obstacles)"]
+        if table_i:
+            ref = REPORT_TABLE_I.get(method)
+            cells.append(
+                f"{ref['err_trans']:.2f} / {ref['err_rot']:.2f}, {ref['per_step_ms']} ms"
+                if ref
+                else "–"
+            )
+        lines.append("| " + " | ".join(cells) + " |")
     return lines
 
 
-def _mujoco_table(records: Sequence[Mapping[str, Any]], scenario: str) -> list[str]:
-    rows = [r for r in records if r["scenario"] == scenario]
-    if not rows:
-        return []
-    lines = [
-        "| method | seeds | course err_trans | course err_rot | kinematic err_trans (same seeds) "
-        "| gap | seeds with a contact |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
-    ]
+def _mujoco_table(rows: Sequence[Mapping[str, Any]]) -> list[str]:
+    show_cost = any("mean_stage_cost" in r for r in rows)
+    header = ["method", "seeds", *(["mean stage cost"] if show_cost else [])]
+    header += ["course err_trans", "course err_rot", "kinematic err_trans (same seeds)", "gap"]
+    header += ["seeds with a contact"]
+    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     for r in rows:
         gap = (r.get("gap") or {}).get("course", {}).get("err_trans", {})
         kin, rel = gap.get("kinematic"), gap.get("rel")
         contacts = r.get("mujoco", {}).get("contact_collisions", {}).get("seeds", "–")
-        lines.append(
-            f"| {_method(r['policy'])} | {len(r['seeds'])} | {_pm(r['course']['err_trans'])} | "
-            f"{_pm(r['course']['err_rot'])} | {'–' if kin is None else f'{kin:.1f}'} | "
-            f"{'–' if rel is None else f'{100 * rel:+.1f} %'} | {contacts}/{len(r['seeds'])} |"
-        )
+        cells = [_method(r), str(len(r["seeds"])), *_cost_cells(r, show_cost, None)]
+        cells += [_pm(r["course"]["err_trans"]), _pm(r["course"]["err_rot"])]
+        cells += ["–" if kin is None else f"{kin:.1f}"]
+        cells += ["–" if rel is None else f"{100 * rel:+.1f} %", f"{contacts}/{len(r['seeds'])}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def _preamble(
+    kinematic: Sequence[Mapping[str, Any]], meta: Mapping[str, Any], quick: bool, table_i: bool
+) -> list[str]:
+    lines = ["# torchctrl results", ""]
+    if quick:
+        lines += [QUICK_BANNER, ""]
+    lines += [
+        f"Generated by `torchctrl pipeline` (torchctrl {meta.get('torchctrl_version')}, "
+        f"commit {meta.get('git_commit')}, {meta.get('date')}).",
+        "",
+        f"Kinematic simulator: {_seed_range(kinematic)}, the same noise sequence for every "
+        "method (common random numbers); mean ± std over seeds. **course** metric: "
+        "Σ‖p_{k+1} − r_k‖ and Σ|θ_{k+1} − α_k| (the report's Table I); **aligned**: "
+        "Σ‖p_k − r_k‖, Σ|θ_k − α_k|; **mean stage cost**: the stage cost of "
+        "`docs/problem.md` on the aligned error, undiscounted, averaged over the episode's "
+        "steps.",
+        "",
+    ]
+    if table_i:
+        lines += ["The report's Table I numbers are from one unseeded run.", ""]
     return lines
 
 
@@ -87,34 +141,57 @@ def markdown_report(
     kinematic: Sequence[Mapping[str, Any]],
     mujoco: Sequence[Mapping[str, Any]],
     meta: Mapping[str, Any],
-    figures: Sequence[str] = (),
+    figures: Sequence[Mapping[str, str]] = (),
+    *,
+    scenarios: Mapping[str, str] | None = None,
+    quick: bool = False,
+    table_i_scenario: str | None = None,
+    bounds: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> str:
-    """The Markdown report: per scenario a Table-I-like table, MuJoCo results, figures."""
-    seeds = kinematic[0]["seeds"] if kinematic else []
-    lines = [
-        "# torchctrl results",
-        "",
-        f"Generated by `torchctrl pipeline` (torchctrl {meta.get('torchctrl_version')}, "
-        f"commit {meta.get('git_commit')}, {meta.get('date')}).",
-        "",
-        f"Kinematic simulator: {len(seeds)} noise seeds ({seeds[0] if seeds else ''}–"
-        f"{seeds[-1] if seeds else ''}), the same noise sequence for every method (common random "
-        "numbers); mean ± std over seeds. **course** metric: Σ‖p_{k+1} − r_k‖ and "
-        "Σ|θ_{k+1} − α_k| (the report's Table I; a robot on the reference scores 63.0 / 39.0); "
-        "**aligned**: Σ‖p_k − r_k‖, Σ|θ_k − α_k|. The report's numbers are from one unseeded run "
-        "on the course2025 (Euler) plant.",
-        "",
-    ]
-    for scenario in dict.fromkeys(r["scenario"] for r in kinematic):
-        lines += [f"## Scenario `{scenario}` (kinematic)", ""]
-        lines += _kinematic_table(kinematic, scenario)
+    """The Markdown report: per scenario a Table-I-like kinematic table, the MuJoCo table,
+    the figures; every caption names its scenario.
+
+    Args:
+        kinematic, mujoco: :func:`torchctrl.metrics.summarize`-style records (``method``,
+            ``scenario``, ``seeds``, the metrics; ``mean_stage_cost`` gives its column).
+        meta: provenance (version, commit, date).
+        figures: ``{"path", "caption"}`` per figure, paths relative to the report.
+        scenarios: scenario name → description for the captions.
+        quick: a reduced run; the report opens with :data:`QUICK_BANNER`.
+        table_i_scenario: the scenario whose table gets the report's Table I column.
+        bounds: scenario name → a ``torchctrl bound`` result; its
+            ``clairvoyant.mean_stage_cost.mean`` gives each policy's cost ratio to the bound.
+    """
+    descriptions = dict(scenarios or {})
+    names = list(dict.fromkeys(r["scenario"] for r in kinematic))
+    lines = _preamble(kinematic, meta, quick, table_i_scenario in names)
+    number = 0
+    for name in names:
+        rows = [r for r in kinematic if r["scenario"] == name]
+        number += 1
+        about = f" ({descriptions[name]})" if name in descriptions else ""
+        lines += [f"## Scenario `{name}` (kinematic)", ""]
+        lines += [
+            f"**Table {number}.** Scenario `{name}`{about}, kinematic simulator, "
+            f"{_seed_range(rows)}.",
+            "",
+        ]
+        lines += kinematic_table(rows, name == table_i_scenario, bound_of(bounds, name))
         lines.append("")
-    for scenario in dict.fromkeys(r["scenario"] for r in mujoco):
-        lines += [f"## Scenario `{scenario}` in MuJoCo", ""]
-        lines += _mujoco_table(mujoco, scenario)
+    for name in dict.fromkeys(r["scenario"] for r in mujoco):
+        rows = [r for r in mujoco if r["scenario"] == name]
+        number += 1
+        lines += [f"## Scenario `{name}` in MuJoCo", ""]
+        lines += [
+            f"**Table {number}.** Scenario `{name}` in MuJoCo (the physics is the plant), "
+            f"{_seed_range(rows)}; gap = MuJoCo vs the kinematic simulator on the same seeds.",
+            "",
+        ]
+        lines += _mujoco_table(rows)
         lines.append("")
     if figures:
         lines += ["## Figures", ""]
-        lines += [f"![{name}]({name})" for name in figures]
-        lines.append("")
+        for index, fig in enumerate(figures, start=1):
+            lines += [f"![{fig['caption']}]({fig['path']})", ""]
+            lines += [f"*Figure {index}.* {fig['caption']}.", ""]
     return "\n".join(lines)

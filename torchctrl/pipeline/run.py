@@ -1,377 +1,636 @@
-"""The main job: GPI → CEC demonstrations → distillation → evaluation → report.
+"""The main job: GPI → CEC demonstrations → distillation → evaluation → report, on one scenario.
 
-Stages (each skipped when its outputs are up to date, see :mod:`torchctrl.pipeline.stages`):
+Every stage trains and evaluates on :attr:`PipelineConfig.scenario` (the *training* scenario)
+and on its twin under the other plant model (:func:`~torchctrl.pipeline.config.other_plant_twin`,
+the robustness column; for ``seed`` that is ``course2025``, the report's Table I setting).
 
-1. ``gpi``: solve the MDP and export ``checkpoints/gpi.pt`` (``torchctrl gpi`` with
-   :data:`GPI_SETTINGS`).
-2. ``demos``: CEC demonstrations for each training scenario, as ``torchctrl distill --collect``
-   collects them (``torchctrl.cec.demos.generate_demos``).
-3. ``distill``: behaviour cloning + DAgger, export ``checkpoints/mlp.pt`` and ``mlp.pt2``
-   (``torchctrl distill``).
-4. ``evaluate``: baseline, CEC, GPI and MLP on both scenarios in the batched kinematic
-   simulator, the same seeds for all (common random numbers); the results go into each
-   checkpoint's ``meta.json`` (``metrics.pipeline``) and trajectory figures are drawn.
-5. ``mujoco``: the same four in MuJoCo on the first seeds of the training scenario (MuJoCo
-   is the plant, so the scenarios' plant models do not apply), with the gap to the
-   kinematic run on the same seeds.
-6. ``report``: ``results/results.json``, ``results/report.md`` and the figures.
+Stages (each skipped when up to date, see :mod:`torchctrl.pipeline.stages`), each a
+module-level function that takes configuration objects and returns a JSON-ready summary:
 
-The training stages run the same code as their commands (their argument lists are the stage
-configurations), so a stage's result equals running its command by hand. Everything logs
-under one TensorBoard directory (``--logdir``, default ``runs/pipeline``).
+1. ``gpi`` (:func:`stage_gpi`): solve the MDP of the training scenario and export ``gpi.pt``
+   (:func:`torchctrl.gpi.train.train`).
+2. ``demos`` (:func:`stage_demos`): CEC demonstrations on the training scenario's plant and on
+   its twin's (:func:`torchctrl.cec.demos.generate_demos`).
+3. ``distill`` (:func:`stage_distill`): behaviour cloning + DAgger on both plants, export
+   ``mlp.pt`` and ``mlp.pt2`` (:func:`torchctrl.distill.run.train_and_export`).
+4. ``evaluate`` (:func:`stage_evaluate`): baseline, CEC, GPI and MLP on both scenarios in the
+   batched kinematic simulator, the same seeds for all (common random numbers); the results
+   go into each policy file's ``meta.json`` (``metrics.pipeline``), and trajectory figures
+   are drawn.
+5. ``mujoco`` (:func:`stage_mujoco`): the same four in MuJoCo on the first seeds of the
+   training scenario (MuJoCo is the plant, so the plant model does not apply), with the gap to
+   the kinematic run on the same seeds.
+6. ``report`` (:func:`stage_report`): ``results.json``, ``report.md``
+   (:mod:`torchctrl.pipeline.report`).
+
+Everything logs under one TensorBoard directory; where the outputs go is
+:func:`~torchctrl.pipeline.config.output_dirs`.
 """
 
 from __future__ import annotations
 
-import json
-import shutil
-from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+import dataclasses
+import functools
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import torch
-
-from torchctrl.io import atomic_write_json, atomic_write_text, provenance
-from torchctrl.pipeline.report import markdown_report
+from torchctrl.cec.demos import DemoConfig
+from torchctrl.distill.config import DistillConfig
+from torchctrl.gpi.train import GpiConfig
+from torchctrl.io import atomic_write_bytes, atomic_write_json, atomic_write_text, provenance
+from torchctrl.pipeline.config import (
+    OutputDirs,
+    PipelineConfig,
+    other_plant_twin,
+    output_dirs,
+    slug,
+)
 from torchctrl.pipeline.stages import Stage, StageResult, run_stages
-from torchctrl.scenario import ConfigError, load_scenario
+from torchctrl.scenario import PRESETS, Scenario, load_scenario
 
-__all__ = ["PipelineConfig", "run_pipeline", "EVAL_SCENARIOS"]
+__all__ = [
+    "PipelineConfig",
+    "ScenarioPair",
+    "EvaluationPlan",
+    "ReportPlan",
+    "PipelinePlan",
+    "METHODS",
+    "build_plan",
+    "build_stages",
+    "run_pipeline",
+    "stage_gpi",
+    "stage_demos",
+    "stage_distill",
+    "stage_evaluate",
+    "stage_mujoco",
+    "stage_report",
+]
 
-EVAL_SCENARIOS = ("seed", "course2025")
-"""Every method is evaluated on both scenarios."""
+METHODS = ("baseline", "cec", "gpi", "mlp")
+"""The compared methods, in table order: the course's proportional baseline, the CEC, and
+the two trained policy files."""
 
-GPI_SETTINGS = ("--xy-range", "1.25", "--gamma", "0.9")
-"""The shipped GPI policy's deviations from ``torchctrl gpi``'s defaults (the report's grid):
-the same 29 × 29 × 20 × 100 nodes and 25 actions over position errors of ±1.25 m instead of
-±3 m (cells of 0.089 m instead of 0.21 m; the closed loop stays within ±1.3 m), and γ = 0.9.
-Measured on seeds 0–99, course2025, course metric: 84.3 / 67.2 vs 89.7 / 71.8 with the
-defaults; the aligned metric improves too (54.7 vs 57.6 m)."""
+CEC_LATENCY_CALLS = 60
+"""Single-state CEC calls timed per scenario (a solve takes about a millisecond, so fewer
+calls than for the file policies)."""
 
 
 @dataclass(frozen=True)
-class PipelineConfig:
-    """Options of ``torchctrl pipeline``."""
+class ScenarioPair:
+    """The training scenario and its twin under the other plant model, with the spec (preset
+    name or file) each stage loads them by."""
 
-    scenario: str = "seed"
-    """Scenario the policies are trained for (preset or file)."""
-    quick: bool = False
-    """A reduced run (small GPI grid, few demonstrations, few seeds) for CI: minutes."""
-    seeds: int = 100
-    """Kinematic evaluation: noise seeds first_seed … first_seed + seeds − 1."""
-    mujoco_seeds: int = 10
-    """MuJoCo evaluation: the first this many of those seeds."""
-    first_seed: int = 0
-    """First evaluation noise seed."""
-    seed: int = 0
-    """Training seed of every stage."""
-    results: str = "results"
-    """Where the report, the JSON record and the figures go."""
-    checkpoints: str = "checkpoints"
-    """Where gpi.pt, mlp.pt and mlp.pt2 go."""
-    logdir: str = "runs/pipeline"
-    """The one TensorBoard directory (each stage writes a run under it)."""
-    force: tuple[str, ...] = field(default_factory=tuple)
-    """Stages to redo even if up to date (``"all"`` for every stage)."""
-
-    def __post_init__(self) -> None:
-        if self.seeds < 1:
-            raise ConfigError(f"seeds: must be ≥ 1, got {self.seeds}")
-        if not 0 <= self.mujoco_seeds <= self.seeds:
-            raise ConfigError(f"mujoco_seeds: must be in [0, seeds], got {self.mujoco_seeds}")
-        load_scenario(self.scenario)  # fails early with the field named
+    training: Scenario
+    """The scenario the policies are trained for."""
+    twin: Scenario
+    """The same task under the other plant model."""
+    training_spec: str
+    """How stages load ``training``: the pipeline's ``scenario`` option."""
+    twin_spec: str
+    """How stages load ``twin``: a preset name, or a file the pipeline writes."""
 
     @property
-    def eval_seeds(self) -> list[int]:
-        return list(range(self.first_seed, self.first_seed + self.seeds))
+    def scenarios(self) -> tuple[Scenario, Scenario]:
+        return (self.training, self.twin)
+
+    @property
+    def specs(self) -> tuple[str, str]:
+        return (self.training_spec, self.twin_spec)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Both scenarios in full, so that an edited scenario file makes the stages stale."""
+        return {sc.name: sc.to_dict() for sc in self.scenarios}
+
+    def descriptions(self) -> dict[str, str]:
+        """Scenario name → what it is, for the report's captions."""
+        return {
+            self.training.name: f"the training scenario, {self.training.plant} plant",
+            self.twin.name: (
+                f"the training scenario `{self.training.name}` under the {self.twin.plant} "
+                "plant, for robustness"
+            ),
+        }
 
 
-def _cli(argv: Sequence[str]) -> None:
-    from torchctrl.cli import main
-
-    code = main([str(a) for a in argv])
-    if code != 0:
-        raise RuntimeError(f"'torchctrl {' '.join(map(str, argv))}' exited with {code}")
-
-
-def _training_argv(config: PipelineConfig, paths: dict[str, Path]) -> dict[str, list[str]]:
-    """The command lines of the training stages (their stage configurations)."""
-    logdir = config.logdir
-    gpi = [
-        "gpi", "--scenario", config.scenario, "--out", paths["gpi"], "--logdir", logdir,
-        "--run-name", "gpi", "--seed", config.seed, "--eval-seeds", config.seeds,
-        *GPI_SETTINGS,
-    ]  # fmt: skip
-    distill = [
-        "distill", *[paths[f"demos_{name}"] for name in EVAL_SCENARIOS],
-        "--out", paths["mlp"], "--logdir", logdir, "--seed", config.seed,
-        "--summary-seeds", config.seeds,
-    ]  # fmt: skip
-    if config.quick:
-        gpi += ["--grid", "13,13,12", "--eval-seeds", "4", "--no-progress"]
-        distill += [
-            "--dagger-rounds", "1", "--dagger-seeds", "2", "--eval-seeds", "2",
-            "--epochs", "15", "--summary-seeds", "3",
-        ]  # fmt: skip
-    return {key: [str(a) for a in argv] for key, argv in {"gpi": gpi, "distill": distill}.items()}
+def scenario_pair(spec: str, data_dir: Path) -> ScenarioPair:
+    """The training scenario ``spec`` and its other-plant twin; a twin that is not a preset
+    is loaded from ``data_dir/scenario_<name>.json`` (written by :func:`write_scenario_files`)."""
+    training = load_scenario(spec)
+    twin = other_plant_twin(training)
+    if PRESETS.get(twin.name) == twin:
+        twin_spec = twin.name
+    else:
+        twin_spec = str(data_dir / f"scenario_{slug(twin.name)}.json")
+    return ScenarioPair(training, twin, spec, twin_spec)
 
 
-def _demo_configs(config: PipelineConfig) -> dict[str, Any]:
-    """The demonstrations exactly as ``torchctrl distill --collect`` would collect them
-    (same teacher CEC, episodes, steps and seeds), one file per training scenario."""
-    from torchctrl.cec.demos import DemoConfig
-    from torchctrl.distill.config import DistillConfig
+def write_scenario_files(pair: ScenarioPair) -> None:
+    """Write the twin's scenario file when it is not a preset (and differs from what is there)."""
+    if pair.twin_spec in PRESETS:
+        return
+    path = Path(pair.twin_spec)
+    if path.is_file() and load_scenario(path) == pair.twin:
+        return
+    pair.twin.to_file(path)
 
-    distill = DistillConfig()
-    episodes, steps = (4, 40) if config.quick else (distill.demo_episodes, distill.demo_steps)
-    return {
-        name: DemoConfig(
-            scenario=name,
-            episodes=episodes,
-            steps=steps,
-            seed=distill.demo_seed + i,
-            workers=distill.workers,
-            cec=distill.teacher(),
+
+@dataclass(frozen=True)
+class EvaluationPlan:
+    """One evaluation stage: every method on some scenarios, the same noise seeds for all."""
+
+    scenarios: tuple[Scenario, ...]
+    """The scenarios, each run under its own plant (kinematic) or in MuJoCo."""
+    seeds: tuple[int, ...]
+    """Noise seeds (common random numbers)."""
+    policy_files: Mapping[str, Path]
+    """Method → its exported policy file (``gpi``, ``mlp``)."""
+    out: Path
+    """The JSON file of records and figures."""
+    figures: Path
+    """Directory of the trajectory figures."""
+    logdir: Path
+    """TensorBoard run directory (kinematic evaluation only)."""
+
+    def figure_path(self, method: str, scenario: Scenario, simulator: str) -> Path:
+        prefix = "trajectories" if simulator == "kinematic" else simulator
+        return self.figures / f"{prefix}_{method}_{slug(scenario.name)}.png"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "scenarios": {sc.name: sc.to_dict() for sc in self.scenarios},
+            "seeds": list(self.seeds),
+            "methods": list(METHODS),
+            "policy_files": {k: str(v) for k, v in self.policy_files.items()},
+            "out": str(self.out),
+            "figures": str(self.figures),
+            "cec_latency_calls": CEC_LATENCY_CALLS,
+        }
+
+
+@dataclass(frozen=True)
+class ReportPlan:
+    """What the report stage reads and writes."""
+
+    kinematic: Path
+    """The kinematic evaluation's JSON."""
+    mujoco: Path
+    """The MuJoCo evaluation's JSON."""
+    gpi_figure: Path
+    """GPI's convergence figure."""
+    results: Path
+    """The results directory (figure paths are relative to it)."""
+    training: str
+    """The training scenario's name."""
+    descriptions: Mapping[str, str]
+    """Scenario name → its description."""
+    table_i_scenario: str | None
+    """The scenario whose table gets the report's Table I column (None: none)."""
+    quick: bool
+    """The run is a quick (reduced) one."""
+    config: Mapping[str, Any]
+    """The pipeline configuration, recorded in ``results.json``."""
+
+    @property
+    def json_out(self) -> Path:
+        return self.results / "results.json"
+
+    @property
+    def md_out(self) -> Path:
+        return self.results / "report.md"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            **{k: str(getattr(self, k)) for k in ("kinematic", "mujoco", "gpi_figure", "results")},
+            "training": self.training,
+            "descriptions": dict(self.descriptions),
+            "table_i_scenario": self.table_i_scenario,
+            "quick": self.quick,
+            "config": dict(self.config),
+        }
+
+
+@dataclass(frozen=True)
+class PipelinePlan:
+    """Every stage's configuration object and output paths, resolved from a PipelineConfig."""
+
+    config: PipelineConfig
+    """What was asked for."""
+    pair: ScenarioPair
+    """The training scenario and its twin."""
+    dirs: OutputDirs
+    """Where the outputs go."""
+    gpi: GpiConfig
+    """The GPI stage's configuration."""
+    demos: tuple[tuple[str, DemoConfig, Path], ...]
+    """(scenario name, configuration, output file) of each demonstration file."""
+    distill: DistillConfig
+    """The distillation's configuration."""
+    kinematic: EvaluationPlan
+    """The kinematic evaluation (both scenarios)."""
+    mujoco: EvaluationPlan
+    """The MuJoCo evaluation (the training scenario, the first seeds)."""
+    report: ReportPlan
+    """The report."""
+
+    @property
+    def mlp(self) -> Path:
+        return self.dirs.checkpoints / "mlp.pt"
+
+    @property
+    def gpi_figure(self) -> Path:
+        return self.dirs.figures / "gpi_convergence.png"
+
+
+def _demo_configs(
+    distill: DistillConfig, pair: ScenarioPair, data: Path
+) -> tuple[tuple[str, DemoConfig, Path], ...]:
+    """The demonstrations as ``torchctrl distill --collect`` collects them (same teacher CEC,
+    episodes, steps and seeds: scenario i uses demo_seed + i), one file per plant."""
+    return tuple(
+        (
+            sc.name,
+            DemoConfig(
+                scenario=spec,
+                episodes=distill.demo_episodes,
+                steps=distill.demo_steps,
+                seed=distill.demo_seed + i,
+                workers=distill.workers,
+                cec=distill.teacher(),
+            ),
+            data / f"cec_demos_{slug(sc.name)}.pt",
         )
-        for i, name in enumerate(EVAL_SCENARIOS)
+        for i, (sc, spec) in enumerate(zip(pair.scenarios, pair.specs, strict=True))
+    )
+
+
+def build_plan(config: PipelineConfig) -> PipelinePlan:
+    """Resolve ``config`` into the stages' configurations and paths (nothing is written)."""
+    training = load_scenario(config.scenario)
+    dirs = output_dirs(config, training)
+    pair = scenario_pair(config.scenario, dirs.data)
+    ckpt = dirs.checkpoints
+    gpi = dataclasses.replace(
+        config.gpi_settings(),
+        scenario=pair.training_spec,
+        out=str(ckpt / "gpi.pt"),
+        checkpoint=str(ckpt / "gpi.state.pt"),
+        logdir=str(dirs.logdir),
+        run_name="gpi",
+        seed=config.seed,
+        eval_seeds=config.seed_count,
+        eval_scenarios=",".join(pair.specs),
+        progress=config.progress,
+    )
+    distill = dataclasses.replace(config.distill_settings(), scenarios=pair.specs, seed=config.seed)
+    files = {"gpi": ckpt / "gpi.pt", "mlp": ckpt / "mlp.pt"}
+    seeds = tuple(config.eval_seeds)
+    kinematic = EvaluationPlan(
+        pair.scenarios, seeds, files, dirs.data / "kinematic.json", dirs.figures,
+        dirs.logdir / "evaluate",
+    )  # fmt: skip
+    mujoco = EvaluationPlan(
+        (pair.training,), seeds[: config.mujoco_seed_count], files, dirs.data / "mujoco.json",
+        dirs.figures, dirs.logdir / "mujoco",
+    )  # fmt: skip
+    table_i = next((sc.name for sc in pair.scenarios if sc == PRESETS["course2025"]), None)
+    recorded = {k: v for k, v in config.to_dict().items() if k not in ("force", "progress")}
+    report = ReportPlan(
+        kinematic=kinematic.out,
+        mujoco=mujoco.out,
+        gpi_figure=dirs.figures / "gpi_convergence.png",
+        results=dirs.results,
+        training=pair.training.name,
+        descriptions=pair.descriptions(),
+        table_i_scenario=None if config.quick else table_i,
+        quick=config.quick,
+        config=recorded,
+    )
+    return PipelinePlan(
+        config, pair, dirs, gpi, _demo_configs(distill, pair, dirs.data), distill, kinematic,
+        mujoco, report,
+    )  # fmt: skip
+
+
+# ------------------------------------------------------------------------------- the stages
+def stage_gpi(config: GpiConfig, figure: Path) -> dict[str, Any]:
+    """Solve, export and check GPI (:func:`torchctrl.gpi.train.train`); copy its convergence
+    figure to ``figure``. Returns the solve summary."""
+    from torchctrl.gpi.train import train
+
+    summary = train(config)
+    atomic_write_bytes(figure, Path(summary["convergence_png"]).read_bytes())
+    return {key: summary[key] for key in ("solve", "grid", "mode")}
+
+
+def stage_demos(
+    jobs: Sequence[tuple[str, DemoConfig, Path]], progress: bool = True
+) -> dict[str, Any]:
+    """Generate each demonstration file; returns their summaries by scenario name."""
+    from torchctrl.cec.demos import generate_demos
+
+    return {
+        name: generate_demos(demo, out=path, progress=progress).summary for name, demo, path in jobs
     }
 
 
-def _policies(paths: dict[str, Path]) -> list[tuple[str, str]]:
-    """(method, spec) of the four compared methods; spec: 'baseline', 'cec' or a file."""
-    return [
-        ("baseline", "baseline"),
-        ("cec", "cec"),
-        ("gpi", str(paths["gpi"])),
-        ("mlp", str(paths["mlp"])),
-    ]
+def stage_distill(
+    config: DistillConfig,
+    demos: Sequence[Path],
+    out: Path,
+    logdir: Path,
+    summary_seeds: int,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Distil the CEC into an MLP and export it
+    (:func:`torchctrl.distill.run.train_and_export`); returns its description and metrics."""
+    from torchctrl.distill.run import train_and_export
+
+    outcome = train_and_export(
+        config, demos, out, logdir, summary_seeds=summary_seeds, progress=progress
+    )
+    return {
+        "description": outcome.description,
+        "train_s": outcome.train_s,
+        "total_s": outcome.total_s,
+        "metrics": outcome.metrics,
+    }
 
 
-def _metrics_entry(records: Sequence[dict[str, Any]], seeds: Sequence[int]) -> dict[str, Any]:
+def _policy(method: str, files: Mapping[str, Path], scenario: Scenario) -> tuple[str, Any]:
+    """(display name, policy) of a method on a scenario: the baseline and the CEC are built
+    for it, the trained policies are loaded from their files."""
+    from torchctrl.cec import CECPolicy
+    from torchctrl.evaluate import resolve_policy
+
+    if method == "cec":
+        return "cec", CECPolicy(scenario, record=False)
+    return resolve_policy("baseline" if method == "baseline" else str(files[method]), scenario)
+
+
+def _figure(
+    plan: EvaluationPlan, scenario: Scenario, rollout: Any, method: str, simulator: str
+) -> dict[str, str]:
+    """Draw a trajectory figure; returns its path (relative to the results) and caption."""
+    from torchctrl.plotting import plot_trajectories
+
+    path = plan.figure_path(method, scenario, simulator)
+    title = f"{method} on scenario {scenario.name} ({simulator})"
+    plot_trajectories(scenario, rollout, path, title=title)
+    seeds = rollout.seeds
+    caption = (
+        f"{method} on scenario `{scenario.name}` ({simulator}, {scenario.plant} plant"
+        if simulator == "kinematic"
+        else f"{method} on scenario `{scenario.name}` ({simulator}"
+    ) + f"; the first {min(5, len(seeds))} of seeds {seeds[0]}–{seeds[-1]})"
+    return {"path": path.relative_to(plan.figures.parent).as_posix(), "caption": caption}
+
+
+def _log_record(writer: Any, record: Mapping[str, Any], method: str) -> None:
+    """The record's means and collision rate as TensorBoard scalars under eval/<scenario>/."""
+    prefix = f"eval/{record['scenario']}"
+    for metric in ("course", "aligned"):
+        for err in ("err_trans", "err_rot"):
+            writer.add_scalar(f"{prefix}/{metric}_{err}/{method}", record[metric][err]["mean"], 0)
+    if "mean_stage_cost" in record:
+        writer.add_scalar(
+            f"{prefix}/mean_stage_cost/{method}", record["mean_stage_cost"]["mean"], 0
+        )
+    writer.add_scalar(f"{prefix}/collision_rate/{method}", record["collisions"]["seed_rate"], 0)
+
+
+def _metrics_entry(records: Sequence[Mapping[str, Any]], seeds: Sequence[int]) -> dict[str, Any]:
+    """What a policy file's ``meta.json`` records of the pipeline's kinematic evaluation."""
     out: dict[str, Any] = {
         "simulator": "torchctrl.sim (kinematic, common random numbers)",
         "seeds": [seeds[0], seeds[-1]],
     }
     for rec in records:
-        out[rec["scenario"]] = {
+        entry: dict[str, Any] = {
             metric: {err: rec[metric][err] for err in ("err_trans", "err_rot")}
             for metric in ("course", "aligned")
         }
-        out[rec["scenario"]]["collision_seeds"] = rec["collisions"]["seeds"]
-        out[rec["scenario"]]["latency_us"] = rec.get("latency_us")
+        if "mean_stage_cost" in rec:
+            entry["mean_stage_cost"] = rec["mean_stage_cost"]
+        entry["collision_seeds"] = rec["collisions"]["seeds"]
+        entry["latency_us"] = rec.get("latency_us")
+        out[rec["scenario"]] = entry
     return out
 
 
-def run_pipeline(config: PipelineConfig) -> list[StageResult]:
-    """Run (or skip) every stage; returns the stage results. See the module docstring."""
+def stage_evaluate(plan: EvaluationPlan) -> dict[str, Any]:
+    """Every method on every scenario of ``plan`` in the kinematic simulator; single-state
+    latencies (the file policies and the baseline timed in interleaved rounds, so a load
+    burst hits all alike); the results go into the policy files' ``metrics.pipeline``."""
     from torch.utils.tensorboard import SummaryWriter
 
-    from torchctrl.cec import CECPolicy
-    from torchctrl.evaluate import evaluate_policy, measure_latencies, resolve_policy
-    from torchctrl.export import load_policy, policy_meta, save_policy, update_policy_metrics
-    from torchctrl.plotting import plot_trajectories
-    from torchctrl.policies import ProportionalPolicy
+    from torchctrl.evaluate import evaluate_policy, measure_latencies
+    from torchctrl.export import update_policy_metrics
 
-    results = Path(config.results)
-    ckpt = Path(config.checkpoints)
-    figures = results / "figures"
-    data = results / "data"
-    paths: dict[str, Path] = {
-        "gpi": ckpt / "gpi.pt",
-        "mlp": ckpt / "mlp.pt",
-        "mlp_pt2": ckpt / "mlp.pt2",
-        "baseline": data / "baseline.pt",
-        "kinematic": data / "kinematic.json",
-        "mujoco": data / "mujoco.json",
-        "json": results / "results.json",
-        "md": results / "report.md",
+    writer = SummaryWriter(str(plan.logdir))
+    records: list[dict[str, Any]] = []
+    figures: list[dict[str, str]] = []
+    timed: dict[str, tuple[Any, Any]] = {}  # "method/scenario" → (policy, rollout)
+    by_key: dict[str, dict[str, Any]] = {}
+    for method in METHODS:
+        for sc in plan.scenarios:
+            name, policy = _policy(method, plan.policy_files, sc)
+            calls = CEC_LATENCY_CALLS if method == "cec" else 0
+            (rec,), (rollout,) = evaluate_policy((name, policy), [sc], plan.seeds, calls)
+            rec["method"] = method
+            if method != "cec":
+                timed[f"{method}/{sc.name}"] = (policy, rollout)
+                by_key[f"{method}/{sc.name}"] = rec
+            figures.append(_figure(plan, sc, rollout, method, "kinematic"))
+            _log_record(writer, rec, method)
+            records.append(rec)
+    for key, latency in measure_latencies(timed).items():
+        by_key[key]["latency_us"] = latency
+    for method, path in plan.policy_files.items():
+        mine = [r for r in records if r["method"] == method]
+        update_policy_metrics(path, {"pipeline": _metrics_entry(mine, plan.seeds)})
+    writer.close()
+    atomic_write_json(plan.out, {"records": records, "figures": figures})
+    return {"records": len(records)}
+
+
+def stage_mujoco(plan: EvaluationPlan) -> dict[str, Any]:
+    """Every method in MuJoCo on the scenarios of ``plan`` (MuJoCo is the plant), with the
+    gap to the kinematic simulator on the same seeds."""
+    from torchctrl.evaluate import evaluate_policy
+    from torchctrl.mujoco_sim.evaluate import kinematic_gap, simulate_mujoco, summarize_mujoco
+
+    records: list[dict[str, Any]] = []
+    figures: list[dict[str, str]] = []
+    for method in METHODS if plan.seeds else ():
+        for sc in plan.scenarios:
+            name, policy = _policy(method, plan.policy_files, sc)
+            result = simulate_mujoco(sc, policy, plan.seeds)
+            record = summarize_mujoco(result, name)
+            _, policy = _policy(method, plan.policy_files, sc)  # a fresh CEC: no warm start
+            (kin,), _ = evaluate_policy((name, policy), [sc], plan.seeds, 0)
+            record["gap"] = kinematic_gap(record, kin)
+            record["method"] = method
+            figures.append(_figure(plan, sc, result.rollout, method, "mujoco"))
+            records.append(record)
+    atomic_write_json(plan.out, {"records": records, "figures": figures})
+    return {"records": len(records)}
+
+
+def stage_report(
+    plan: ReportPlan, bounds: Mapping[str, Mapping[str, Any]] | None = None
+) -> dict[str, Any]:
+    """``results.json`` and ``report.md`` from the evaluations' JSON files.
+
+    ``bounds``: scenario name → a ``torchctrl bound`` result (``clairvoyant.mean_stage_cost.
+    mean``); each policy's mean stage cost is then also given as a ratio to it.
+    """
+    import json
+
+    from torchctrl.pipeline.report import markdown_report
+
+    kinematic = json.loads(plan.kinematic.read_text())
+    mujoco = json.loads(plan.mujoco.read_text())
+    figures = [
+        {
+            "path": plan.gpi_figure.relative_to(plan.results).as_posix(),
+            "caption": f"GPI convergence on scenario `{plan.training}`",
+        },
+        *kinematic["figures"],
+        *mujoco["figures"],
+    ]
+    meta = provenance()
+    record = {
+        "config": dict(plan.config),
+        "quick": plan.quick,
+        "training_scenario": plan.training,
+        "scenarios": dict(plan.descriptions),
+        "provenance": meta,
+        "kinematic": kinematic["records"],
+        "mujoco": mujoco["records"],
+        "figures": figures,
+        "bounds": dict(bounds) if bounds else None,
     }
-    for name in EVAL_SCENARIOS:
-        paths[f"demos_{name}"] = data / f"cec_demos_{name}.pt"
-    argv = _training_argv(config, paths)
-    scenarios = [load_scenario(name) for name in EVAL_SCENARIOS]
-    seeds = config.eval_seeds
-    mujoco_seeds = seeds[: config.mujoco_seeds]
-    base_config = {"quick": config.quick, "scenario": config.scenario}
+    atomic_write_json(plan.json_out, record)
+    text = markdown_report(
+        kinematic["records"],
+        mujoco["records"],
+        meta,
+        figures,
+        scenarios=plan.descriptions,
+        quick=plan.quick,
+        table_i_scenario=plan.table_i_scenario,
+        bounds=bounds,
+    )
+    atomic_write_text(plan.md_out, text)
+    return {"report": str(plan.md_out)}
 
-    def cec_policy(scenario: Any) -> CECPolicy:
-        return CECPolicy(scenario, record=False)
 
-    def run_gpi() -> dict[str, Any]:
-        _cli(argv["gpi"])
-        convergence = Path(config.logdir) / "gpi" / "convergence.png"
-        if convergence.exists():
-            figures.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(convergence, figures / "gpi_convergence.png")
-        return {"metrics": load_policy(paths["gpi"]).meta["metrics"]}
+# ---------------------------------------------------------------------------- the pipeline
+def _figure_paths(plan: EvaluationPlan, simulator: str) -> list[Path]:
+    """The trajectory figures an evaluation stage draws (none without seeds)."""
+    methods = METHODS if plan.seeds else ()
+    return [plan.figure_path(m, sc, simulator) for m in methods for sc in plan.scenarios]
 
-    demo_configs = _demo_configs(config)
 
-    def run_demos() -> dict[str, Any]:
-        from torchctrl.cec.demos import generate_demos
-
-        summaries = {}
-        for name, demo_config in demo_configs.items():
-            demos = generate_demos(demo_config, out=paths[f"demos_{name}"])
-            summaries[name] = demos.summary
-        return summaries
-
-    def run_distill() -> dict[str, Any]:
-        _cli(argv["distill"])
-        return {"metrics": load_policy(paths["mlp"]).meta["metrics"]}
-
-    def run_evaluate() -> dict[str, Any]:
-        scenario = load_scenario(config.scenario)
-        save_policy(
-            ProportionalPolicy(scenario),
-            paths["baseline"],
-            policy_meta("baseline", scenario, {"k_v": 0.55, "k_w": 1.0}),
-        )
-        writer = SummaryWriter(str(Path(config.logdir) / "evaluate"))
-        records: list[dict[str, Any]] = []
-        files: dict[str, list[dict[str, Any]]] = {}  # policy file → its records
-        timed: dict[str, tuple[Any, Any]] = {}  # "method/scenario" → (policy, rollout)
-        timed_records: dict[str, dict[str, Any]] = {}
-        for method, spec in _policies(paths):
-            recs, rollouts = [], []
-            for sc in scenarios:
-                if spec == "cec":  # ~1 ms a call: timed on its own, on 60 calls
-                    r, ro = evaluate_policy(("cec", cec_policy(sc)), [sc], seeds, latency_calls=60)
-                else:
-                    name, policy = resolve_policy(spec, sc)
-                    r, ro = evaluate_policy((name, policy), [sc], seeds, latency_calls=0)
-                    timed[f"{method}/{sc.name}"] = (policy, ro[0])
-                    timed_records[f"{method}/{sc.name}"] = r[0]
-                recs += r
-                rollouts += ro
-            for rec, rollout, sc in zip(recs, rollouts, scenarios, strict=True):
-                rec["method"] = method
-                path = figures / f"trajectories_{method}_{sc.name}.png"
-                plot_trajectories(sc, rollout, path, title=f"{method} on {sc.name} (kinematic)")
-                for metric in ("course", "aligned"):
-                    for err in ("err_trans", "err_rot"):
-                        writer.add_scalar(
-                            f"eval/{sc.name}/{metric}_{err}/{method}", rec[metric][err]["mean"], 0
-                        )
-                writer.add_scalar(
-                    f"eval/{sc.name}/collision_rate/{method}", rec["collisions"]["seed_rate"], 0
-                )
-            if spec.endswith(".pt"):
-                files[spec] = recs
-            records += recs
-        # single-state latency of the file policies, interleaved (a load burst hits all alike)
-        for key, latency in measure_latencies(timed).items():
-            timed_records[key]["latency_us"] = latency
-        for spec, recs in files.items():
-            update_policy_metrics(spec, {"pipeline": _metrics_entry(recs, seeds)})
-        writer.close()
-        atomic_write_json(paths["kinematic"], records)
-        return {}
-
-    def run_mujoco() -> dict[str, Any]:
-        from torchctrl.mujoco_sim.evaluate import (
-            evaluate_mujoco,
-            kinematic_gap,
-            simulate_mujoco,
-            summarize_mujoco,
-        )
-
-        records: list[dict[str, Any]] = []
-        if not mujoco_seeds:
-            atomic_write_json(paths["mujoco"], records)
-            return {}
-        files = {"baseline": paths["baseline"], "gpi": paths["gpi"], "mlp": paths["mlp"]}
-        # MuJoCo is the plant here, so the scenarios' plant field does not matter: the
-        # training scenario is evaluated, and the gap is to its kinematic plant.
-        for method, _spec in _policies(paths):
-            for sc in [load_scenario(config.scenario)]:
-                if method == "cec":
-                    result = simulate_mujoco(sc, cec_policy(sc), mujoco_seeds)
-                    record = summarize_mujoco(result, "cec")
-                    kin, _ = evaluate_policy(("cec", cec_policy(sc)), [sc], mujoco_seeds, 0)
-                    record["gap"] = kinematic_gap(record, kin[0])
-                else:
-                    evaluation = evaluate_mujoco(files[method], mujoco_seeds, scenario=sc)
-                    record = evaluation.mujoco
-                    record["gap"] = evaluation.gap
-                    plot_trajectories(
-                        sc,
-                        evaluation.mujoco_rollout.rollout,
-                        figures / f"mujoco_{method}_{sc.name}.png",
-                        title=f"{method} on {sc.name} (MuJoCo)",
-                    )
-                record["method"] = method
-                records.append(record)
-        atomic_write_json(paths["mujoco"], records)
-        return {}
-
-    def run_report() -> dict[str, Any]:
-        kinematic = json.loads(paths["kinematic"].read_text())
-        mujoco = json.loads(paths["mujoco"].read_text())
-        meta = provenance()
-        figure_names = sorted(p.relative_to(results).as_posix() for p in figures.glob("*.png"))
-        atomic_write_json(
-            paths["json"],
-            {
-                "config": asdict(config),
-                "provenance": meta,
-                "kinematic": kinematic,
-                "mujoco": mujoco,
-                "figures": figure_names,
-            },
-        )
-        atomic_write_text(paths["md"], markdown_report(kinematic, mujoco, meta, figure_names))
-        return {}
-
-    eval_config = {**base_config, "seeds": seeds}
-    stages = [
+def _training_stages(plan: PipelinePlan) -> list[Stage]:
+    """gpi, demos, distill: their configurations (stamp keys), outputs and work."""
+    pair, scenarios, progress = plan.pair, plan.pair.to_dict(), plan.config.progress
+    gpi_key = {k: v for k, v in plan.gpi.to_dict().items() if k != "progress"}
+    gpi_outputs = [Path(plan.gpi.out), plan.gpi.checkpoint_path, plan.gpi_figure]
+    demo_files = [path for _, _, path in plan.demos]
+    distill_key = {
+        "distill": plan.distill.to_dict(),
+        "summary_seeds": plan.config.seed_count,
+        "out": str(plan.mlp),
+        "scenarios": scenarios,
+    }
+    distill_outputs = [plan.mlp, plan.mlp.with_suffix(".pt2"), plan.mlp.with_suffix(".state.pt")]
+    distill = functools.partial(
+        stage_distill,
+        plan.distill,
+        demo_files,
+        plan.mlp,
+        plan.dirs.logdir,
+        plan.config.seed_count,
+        progress,
+    )
+    return [
         Stage(
             "gpi",
-            "GPI: solve the MDP, export gpi.pt",
-            {"argv": argv["gpi"]},
-            [paths["gpi"]],
-            run_gpi,
+            f"GPI on {pair.training.name}: solve the MDP, export gpi.pt",
+            {"gpi": gpi_key, "scenarios": scenarios},
+            gpi_outputs,
+            functools.partial(stage_gpi, plan.gpi, plan.gpi_figure),
         ),
         Stage(
             "demos",
-            "CEC demonstrations",
-            {name: c.to_dict() for name, c in demo_configs.items()},
-            [paths[f"demos_{n}"] for n in EVAL_SCENARIOS],
-            run_demos,
+            f"CEC demonstrations on {pair.training.name} and {pair.twin.name}",
+            {"demos": {name: d.to_dict() for name, d, _ in plan.demos}, "scenarios": scenarios},
+            demo_files,
+            functools.partial(stage_demos, plan.demos, progress),
         ),
         Stage(
             "distill",
             "distil the CEC into an MLP (BC + DAgger), export mlp.pt/.pt2",
-            {"argv": argv["distill"]},
-            [paths["mlp"], paths["mlp_pt2"]],
-            run_distill,
+            distill_key,
+            distill_outputs,
+            distill,
             depends_on=("demos",),
         ),
+    ]
+
+
+def _evaluation_stages(plan: PipelinePlan) -> list[Stage]:
+    """evaluate, mujoco, report: their configurations (stamp keys), outputs and work."""
+    kin, mj, report = plan.kinematic, plan.mujoco, plan.report
+    names = " and ".join(sc.name for sc in kin.scenarios)
+    return [
         Stage(
             "evaluate",
-            f"evaluate baseline, CEC, GPI, MLP on {len(seeds)} seeds × 2 scenarios (kinematic)",
-            eval_config,
-            [paths["kinematic"], paths["baseline"]],
-            run_evaluate,
+            f"baseline, CEC, GPI, MLP on {len(kin.seeds)} seeds × {names} (kinematic)",
+            kin.to_dict(),
+            [kin.out, *_figure_paths(kin, "kinematic")],
+            functools.partial(stage_evaluate, kin),
             depends_on=("gpi", "distill"),
+            amends=list(kin.policy_files.values()),
         ),
         Stage(
             "mujoco",
-            f"evaluate the four in MuJoCo on {len(mujoco_seeds)} seeds",
-            {**eval_config, "mujoco_seeds": mujoco_seeds},
-            [paths["mujoco"]],
-            run_mujoco,
+            f"the four in MuJoCo on {len(mj.seeds)} seeds × {plan.pair.training.name}",
+            mj.to_dict(),
+            [mj.out, *_figure_paths(mj, "mujoco")],
+            functools.partial(stage_mujoco, mj),
             depends_on=("evaluate",),
         ),
         Stage(
             "report",
-            "write results/report.md, results/results.json",
-            {**base_config},
-            [paths["json"], paths["md"]],
-            run_report,
-            depends_on=("evaluate", "mujoco"),
+            f"write {report.md_out} and {report.json_out}",
+            report.to_dict(),
+            [report.json_out, report.md_out],
+            functools.partial(stage_report, report),
+            depends_on=("gpi", "evaluate", "mujoco"),
         ),
     ]
-    torch.manual_seed(config.seed)
-    return run_stages(stages, results / "stamps", force=config.force)
+
+
+def build_stages(plan: PipelinePlan) -> list[Stage]:
+    """The six stages of ``plan``, in order."""
+    return _training_stages(plan) + _evaluation_stages(plan)
+
+
+def run_pipeline(
+    config: PipelineConfig, announce: Callable[[str], None] = print
+) -> list[StageResult]:
+    """Run (or skip) every stage; returns the stage results. See the module docstring."""
+    plan = build_plan(config)
+    dirs = plan.dirs
+    kind = "quick (reduced) run" if config.quick else "full run"
+    announce(
+        f"torchctrl pipeline, {kind} on scenario {plan.pair.training.name} and "
+        f"{plan.pair.twin.name}: checkpoints → {dirs.checkpoints}, results → {dirs.results}, "
+        f"TensorBoard → {dirs.logdir}"
+    )
+    write_scenario_files(plan.pair)
+    return run_stages(build_stages(plan), dirs.stamps, force=config.force, announce=announce)

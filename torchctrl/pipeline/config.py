@@ -1,0 +1,291 @@
+"""The pipeline's configuration, the scenario pair it evaluates on, and where its outputs go.
+
+:class:`PipelineConfig` is what ``torchctrl pipeline`` builds (``--config FILE`` loads it from
+a TOML table through :meth:`PipelineConfig.from_dict`). The training scenario is evaluated
+under its own plant and under the other plant model (:func:`other_plant_twin`); the default
+``seed`` scenario's twin is the ``course2025`` preset, the report's Table I setting.
+
+Outputs (:func:`output_dirs`): the default scenario's full run writes ``checkpoints/``,
+``results/`` and ``runs/pipeline``; any other scenario and every quick run write under
+``runs/<scenario>-<digest>[-quick]/`` (``checkpoints``, ``results``, ``tb``), so that they
+never overwrite the shipped files. Directories given explicitly are used as they are.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import re
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from torchctrl.distill.config import DistillConfig
+from torchctrl.gpi.grid import GridConfig
+from torchctrl.gpi.solver import SolverConfig
+from torchctrl.gpi.train import GpiConfig
+from torchctrl.scenario import PRESETS, ConfigError, Scenario, load_scenario, preset, require_int
+
+__all__ = [
+    "DEFAULT_SCENARIO",
+    "PipelineConfig",
+    "OutputDirs",
+    "output_dirs",
+    "run_directory",
+    "other_plant_twin",
+    "pipeline_gpi_config",
+]
+
+DEFAULT_SCENARIO = "seed"
+"""The scenario whose full run writes the shipped ``checkpoints/`` and ``results/``."""
+
+QUICK_GRID = {"x_points": 13, "y_points": 13, "theta_bins": 12}
+"""A quick run's GPI grid (nodes per axis; range and actions as configured)."""
+
+QUICK_DISTILL = {
+    "demo_episodes": 24,
+    "demo_steps": 100,
+    "dagger_rounds": 2,
+    "dagger_seeds": 6,
+    "eval_seeds": 4,
+    "safety_seeds": 8,
+    "epochs": 200,
+    "patience": 20,
+}
+"""A quick run's distillation sizes (the rest of the distillation configuration applies)."""
+
+
+def pipeline_gpi_config() -> GpiConfig:
+    """The pipeline's GPI settings: the report's grid (29 × 29 × 20 nodes per reference phase,
+    5 × 5 actions) over position errors of ±1.25 m instead of ±3 m, with γ = 0.9.
+
+    The narrower range spends the same nodes on the errors the closed loop actually visits
+    (cells of 2.5 m / 28 ≈ 0.089 m instead of 6 m / 28 ≈ 0.21 m); a closed loop that leaves it
+    enters the absorbing lost state, which the MDP charges ``mdp.lost_cost`` per step.
+    """
+    return GpiConfig(
+        grid=GridConfig(x_range=(-1.25, 1.25), y_range=(-1.25, 1.25)),
+        solver=SolverConfig(gamma=0.9),
+    )
+
+
+def _as_tuples(value: Any) -> Any:
+    """Lists (from TOML/JSON) to tuples, recursively; dataclass fields hold tuples."""
+    if isinstance(value, list):
+        return tuple(_as_tuples(v) for v in value)
+    return value
+
+
+def config_from_mapping(cls: type, data: Any, where: str = "") -> Any:
+    """Build the dataclass ``cls`` from a dict like ``dataclasses.asdict``'s (nested dataclass
+    fields from nested dicts, lists as tuples); unknown keys and bad values raise
+    :class:`ConfigError` naming the field."""
+    label = where or "config"
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{label}: must be a table, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ConfigError(f"{label}: unknown key(s) {unknown}; known: {sorted(known)}")
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        hint = hints[name]
+        inner = f"{where}.{name}" if where else name
+        if dataclasses.is_dataclass(hint) and isinstance(hint, type):
+            kwargs[name] = config_from_mapping(hint, value, inner)
+        else:
+            kwargs[name] = _as_tuples(value)
+    try:
+        return cls(**kwargs)
+    except TypeError as exc:  # a value of the wrong type inside a validation
+        raise ConfigError(f"{label}: {exc}") from exc
+
+
+def _plain(value: Any) -> Any:
+    """A dataclass as nested dicts (tuples as lists): what :func:`config_from_mapping` reads."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, (tuple, list)):
+        return [_plain(v) for v in value]
+    return value
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Options of ``torchctrl pipeline``: GPI → CEC demonstrations → distillation →
+    kinematic and MuJoCo evaluation → report, all on one scenario."""
+
+    scenario: str = DEFAULT_SCENARIO
+    """The scenario every stage trains and evaluates on (a preset name or a .toml/.json
+    file); it is also evaluated under the other plant model (exact ↔ Euler)."""
+    quick: bool = False
+    """A reduced run for CI and smoke tests (a 13 × 13 × 12 GPI grid, fewer demonstrations,
+    DAgger rounds and epochs, 5 kinematic and 2 MuJoCo seeds by default), written to a
+    directory of its own; its report says it is not comparable with a full run."""
+    seeds: int | None = None
+    """Kinematic evaluation: noise seeds first_seed … first_seed + seeds − 1 (None: 100, or 5
+    with quick)."""
+    mujoco_seeds: int | None = None
+    """MuJoCo evaluation: the first this many of those seeds (None: 10, or 2 with quick)."""
+    first_seed: int = 0
+    """First evaluation noise seed."""
+    seed: int = 0
+    """Training seed of every stage (GPI's closed-loop check uses seeds seed, seed + 1, …)."""
+    checkpoints: str | None = None
+    """Where gpi.pt, mlp.pt and mlp.pt2 go (None: see :func:`output_dirs`)."""
+    results: str | None = None
+    """Where the report, the JSON record and the figures go (None: see :func:`output_dirs`)."""
+    logdir: str | None = None
+    """The one TensorBoard directory; each stage writes a run under it (None: see
+    :func:`output_dirs`)."""
+    gpi: GpiConfig = field(default_factory=pipeline_gpi_config)
+    """GPI's grid, MDP, solver and exported-policy settings (default
+    :func:`pipeline_gpi_config`). The pipeline sets its scenario, out, checkpoint, logdir,
+    run_name, seed, eval_seeds, eval_scenarios and progress."""
+    distill: DistillConfig = field(default_factory=DistillConfig)
+    """Demonstrations (demo_episodes, demo_steps, demo_seed, workers, teacher margin) and the
+    distillation. The pipeline sets its scenarios (the training scenario and its other-plant
+    twin) and seed."""
+    force: tuple[str, ...] = ()
+    """Stages to redo even if up to date (``"all"`` for every stage)."""
+    progress: bool = True
+    """Show the training stages' progress bars."""
+
+    def __post_init__(self) -> None:
+        for name, minimum in (("seeds", 1), ("mujoco_seeds", 0)):
+            value = getattr(self, name)
+            if value is not None:
+                require_int(value, name, minimum)
+        require_int(self.first_seed, "first_seed", 0)
+        require_int(self.seed, "seed", 0)
+        if self.mujoco_seed_count > self.seed_count:
+            raise ConfigError(
+                f"mujoco_seeds: must be ≤ seeds ({self.seed_count}), got {self.mujoco_seed_count}"
+            )
+        if not isinstance(self.gpi, GpiConfig):
+            raise ConfigError(f"gpi: must be a GpiConfig, got {type(self.gpi).__name__}")
+        if not isinstance(self.distill, DistillConfig):
+            raise ConfigError(
+                f"distill: must be a DistillConfig, got {type(self.distill).__name__}"
+            )
+        force = (self.force,) if isinstance(self.force, str) else tuple(self.force)
+        object.__setattr__(self, "force", force)
+        load_scenario(self.scenario)  # fails early, with the field named
+
+    @property
+    def seed_count(self) -> int:
+        """The number of kinematic evaluation seeds."""
+        return self.seeds if self.seeds is not None else (5 if self.quick else 100)
+
+    @property
+    def mujoco_seed_count(self) -> int:
+        """The number of MuJoCo evaluation seeds."""
+        if self.mujoco_seeds is not None:
+            return self.mujoco_seeds
+        return min(2 if self.quick else 10, self.seed_count)
+
+    @property
+    def eval_seeds(self) -> list[int]:
+        """The kinematic evaluation's noise seeds."""
+        return list(range(self.first_seed, self.first_seed + self.seed_count))
+
+    def gpi_settings(self) -> GpiConfig:
+        """``gpi``, with the quick grid when ``quick``."""
+        if not self.quick:
+            return self.gpi
+        return dataclasses.replace(self.gpi, grid=dataclasses.replace(self.gpi.grid, **QUICK_GRID))
+
+    def distill_settings(self) -> DistillConfig:
+        """``distill``, with the quick sizes when ``quick``."""
+        return dataclasses.replace(self.distill, **QUICK_DISTILL) if self.quick else self.distill
+
+    def to_dict(self) -> dict[str, Any]:
+        """Nested plain dict (tuples as lists); :meth:`from_dict` inverts it."""
+        return _plain(self)  # type: ignore[no-any-return]
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> PipelineConfig:
+        """From a dict like :meth:`to_dict`'s, e.g. a parsed TOML file (keys may be omitted;
+        unknown keys fail, naming the table)."""
+        return config_from_mapping(cls, data)  # type: ignore[no-any-return]
+
+
+def other_plant_twin(scenario: Scenario) -> Scenario:
+    """The same task under the other plant model (exact ↔ Euler).
+
+    It is named like the preset it equals apart from the name (the ``seed`` preset's twin is
+    ``course2025``, and vice versa), else ``<name>-<plant>``.
+    """
+    plant = "euler" if scenario.plant == "exact" else "exact"
+    twin = dataclasses.replace(scenario, plant=plant)
+    for name, shipped in PRESETS.items():
+        if dataclasses.replace(twin, name=name) == shipped:
+            return shipped
+    return dataclasses.replace(twin, name=f"{scenario.name}-{plant}")
+
+
+def slug(name: str) -> str:
+    """A scenario name as a file-name part: runs of other characters than [A-Za-z0-9_.-]
+    become one '-'."""
+    return re.sub(r"[^A-Za-z0-9_.-]+", "-", name).strip("-.") or "scenario"
+
+
+def scenario_digest(scenario: Scenario) -> str:
+    """The first 8 hex digits of the sha256 of the scenario's canonical JSON."""
+    blob = json.dumps(scenario.to_dict(), sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:8]
+
+
+def run_directory(scenario: Scenario, quick: bool) -> Path:
+    """``runs/<scenario name>-<digest>[-quick]``: a run's own directory."""
+    suffix = "-quick" if quick else ""
+    return Path("runs") / f"{slug(scenario.name)}-{scenario_digest(scenario)}{suffix}"
+
+
+@dataclass(frozen=True)
+class OutputDirs:
+    """Where one pipeline run writes."""
+
+    checkpoints: Path
+    """gpi.pt, mlp.pt, mlp.pt2 and their state files."""
+    results: Path
+    """report.md, results.json, figures/, data/ and the stage stamps."""
+    logdir: Path
+    """TensorBoard runs, one per stage."""
+
+    @property
+    def figures(self) -> Path:
+        return self.results / "figures"
+
+    @property
+    def data(self) -> Path:
+        return self.results / "data"
+
+    @property
+    def stamps(self) -> Path:
+        return self.results / "stamps"
+
+
+def output_dirs(config: PipelineConfig, scenario: Scenario | None = None) -> OutputDirs:
+    """The directories of a run (relative to the working directory unless given absolute).
+
+    The default scenario's full run: ``checkpoints``, ``results``, ``runs/pipeline``. Any
+    other scenario, and every quick run: ``<run_directory>/checkpoints``, ``…/results``,
+    ``…/tb``. Each of ``config.checkpoints``, ``config.results`` and ``config.logdir`` that is
+    given replaces its default.
+    """
+    scenario = scenario if scenario is not None else load_scenario(config.scenario)
+    if scenario == preset(DEFAULT_SCENARIO) and not config.quick:
+        defaults = (Path("checkpoints"), Path("results"), Path("runs") / "pipeline")
+    else:
+        run = run_directory(scenario, config.quick)
+        defaults = (run / "checkpoints", run / "results", run / "tb")
+    given = (config.checkpoints, config.results, config.logdir)
+    checkpoints, results, logdir = (
+        Path(g) if g else d for g, d in zip(given, defaults, strict=True)
+    )
+    return OutputDirs(checkpoints=checkpoints, results=results, logdir=logdir)
