@@ -2,60 +2,128 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
-import os
-import subprocess
-import sys
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from tests.conftest import REPO_ROOT, run_python
+from torchctrl.export import load_policy
+from torchctrl.pipeline.report import QUICK_BANNER
 
 SHIPPED = ("gpi.pt", "mlp.pt")
 
 
+QUICK_RUN = """
+import json
+from torchctrl.pipeline import PipelineConfig, output_dirs, run_pipeline
+config = PipelineConfig(quick=True, progress=False)
+results = run_pipeline(config, announce=lambda _m: None)
+print(json.dumps({"skipped": [r.skipped for r in results],
+                  "results": str(output_dirs(config).results),
+                  "checkpoints": str(output_dirs(config).checkpoints),
+                  "logdir": str(output_dirs(config).logdir)}))
+"""
+
+
+def _digests(folder: Path) -> dict[str, str]:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir())}
+
+
+def _tables(report: str) -> list[tuple[str, list[str], list[list[str]]]]:
+    """(caption, header cells, rows of cells) of every Markdown table in the report."""
+    tables: list[tuple[str, list[str], list[list[str]]]] = []
+    caption = ""
+    lines = report.splitlines()
+    for i, line in enumerate(lines):
+        if line.startswith("**Table"):
+            caption = line
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if line.startswith("|") and i + 1 < len(lines) and lines[i + 1].startswith("| ---"):
+            tables.append((caption, cells, []))
+            caption = ""
+        elif line.startswith("|") and not line.startswith("| ---") and tables:
+            tables[-1][2].append(cells)
+    return tables
+
+
+def _check_report_against_record(report: str, record: dict) -> None:
+    """Every table has a caption naming its scenario, and its rows are results.json's."""
+    tables = _tables(report)
+    kinematic = {(r["scenario"], r["method"]): r for r in record["kinematic"]}
+    mujoco = {(r["scenario"], r["method"]): r for r in record["mujoco"]}
+    assert len(tables) == 3
+    for caption, header, rows in tables:
+        names = [name for name in record["scenarios"] if f"Scenario `{name}`" in caption]
+        assert len(names) == 1, caption
+        source = mujoco if "MuJoCo" in caption else kinematic
+        assert sorted(row[0] for row in rows) == sorted(m for s, m in source if s == names[0])
+        for row in rows:
+            rec = source[(names[0], row[0])]
+            cell = dict(zip(header, row, strict=True))
+            trans = rec["course"]["err_trans"]
+            assert cell["course err_trans"] == f"{trans['mean']:.1f} ± {trans['std']:.1f}"
+            if source is kinematic:
+                rot = rec["aligned"]["err_rot"]
+                assert cell["aligned err_rot"] == f"{rot['mean']:.1f} ± {rot['std']:.1f}"
+                hits = f"{rec['collisions']['seeds']}/{len(rec['seeds'])}"
+                assert cell["seeds with a collision"] == hits
+            if "mean_stage_cost" in rec:
+                assert cell["mean stage cost"].startswith(f"{rec['mean_stage_cost']['mean']:.3f}")
+
+
 @pytest.mark.slow
 def test_quick_pipeline_end_to_end(tmp_path: Path) -> None:
-    args = [
-        sys.executable, "-m", "torchctrl.cli", "pipeline", "--quick",
-        "--results", str(tmp_path / "results"), "--checkpoints", str(tmp_path / "ckpt"),
-        "--logdir", str(tmp_path / "runs"),
-    ]  # fmt: skip
-    env = {**os.environ, "PYTHONWARNINGS": "ignore::DeprecationWarning"}
-    proc = subprocess.run(args, capture_output=True, text=True, timeout=1500, env=env, cwd=tmp_path)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    results = tmp_path / "results"
+    shutil.copytree(REPO_ROOT / "checkpoints", tmp_path / "checkpoints")
+    shipped = _digests(tmp_path / "checkpoints")
+    out = json.loads(run_python(QUICK_RUN, cwd=tmp_path, timeout=1200).splitlines()[-1])
+    assert not any(out["skipped"])
+    # a quick run writes under a directory of its own and leaves checkpoints/ as it was
+    assert _digests(tmp_path / "checkpoints") == shipped
+    results, ckpt = tmp_path / out["results"], tmp_path / out["checkpoints"]
+    assert results.parts[-3] == "runs" and results.parent.name.endswith("-quick")
     record = json.loads((results / "results.json").read_text())
+    assert record["quick"] is True and record["training_scenario"] == "seed"
+    assert list(record["scenarios"]) == ["seed", "course2025"]
     methods = {(r["method"], r["scenario"]) for r in record["kinematic"]}
     assert methods == {
         (m, s) for m in ("baseline", "cec", "gpi", "mlp") for s in ("seed", "course2025")
     }
-    assert {r["method"] for r in record["mujoco"]} == {"baseline", "cec", "gpi", "mlp"}
-    assert record["provenance"]["torchctrl_version"] and record["config"]["quick"] is True
+    assert {(r["method"], r["scenario"]) for r in record["mujoco"]} == {
+        (m, "seed") for m in ("baseline", "cec", "gpi", "mlp")
+    }
     report = (results / "report.md").read_text()
-    for needle in (
-        "## Scenario `course2025` (kinematic)",
-        "| gpi |",
-        "| mlp |",
-        "MuJoCo",
-        "109.32",
-    ):
-        assert needle in report
+    assert report.startswith("# torchctrl results\n\n" + QUICK_BANNER)
+    # a quick run is not compared with the report's Table I
+    assert not any(any("Table I" in h for h in header) for _, header, _ in _tables(report))
+    _check_report_against_record(report, record)
+    # the quick policies are not nonsense: no collision, tracking near the CEC's
+    kin = {(r["method"], r["scenario"]): r for r in record["kinematic"]}
+    for method in ("gpi", "mlp"):
+        for scenario in ("seed", "course2025"):
+            rec, cec = kin[(method, scenario)], kin[("cec", scenario)]
+            assert rec["collisions"]["seeds"] == 0, (method, scenario)
+            ratio = rec["course"]["err_trans"]["mean"] / cec["course"]["err_trans"]["mean"]
+            assert ratio < 1.15, (method, scenario, ratio)
     from matplotlib.image import imread
 
-    for name in record["figures"]:
-        image = imread(results / name)
-        assert float(np.std(image[..., :3])) > 0.02, name
-    assert "figures/gpi_convergence.png" in record["figures"]
-    events = list((tmp_path / "runs").rglob("events.out.tfevents.*"))
+    assert len(record["figures"]) == 1 + 8 + 4
+    for figure in record["figures"]:
+        assert "`seed`" in figure["caption"] or "`course2025`" in figure["caption"]
+        image = imread(results / figure["path"])
+        assert float(np.std(image[..., :3])) > 0.02, figure
+    events = list((tmp_path / out["logdir"]).rglob("events.out.tfevents.*"))
     assert {p.parent.name for p in events} >= {"gpi", "evaluate"} and len(events) >= 3
     for name in ("gpi.pt", "mlp.pt", "mlp.pt2"):
-        assert (tmp_path / "ckpt" / name).stat().st_size > 1000
+        assert (ckpt / name).stat().st_size > 1000
+    meta = load_policy(ckpt / "mlp.pt").meta
+    assert set(meta["metrics"]["pipeline"]) >= {"seed", "course2025"}
     # a second run finds every stage up to date
-    proc = subprocess.run(args, capture_output=True, text=True, timeout=600, env=env, cwd=tmp_path)
-    assert proc.returncode == 0 and proc.stdout.count("up to date, skipped") == 6, proc.stdout
+    again = json.loads(run_python(QUICK_RUN, cwd=tmp_path, timeout=600).splitlines()[-1])
+    assert all(again["skipped"]) and len(again["skipped"]) == 6
 
 
 @pytest.mark.parametrize("name", SHIPPED)
