@@ -287,13 +287,21 @@ def build_plan(config: PipelineConfig) -> PipelinePlan:
     files = {"gpi": ckpt / "gpi.pt", "mlp": ckpt / "mlp.pt"}
     seeds = tuple(config.eval_seeds)
     kinematic = EvaluationPlan(
-        pair.scenarios, seeds, files, dirs.data / "kinematic.json", dirs.figures,
-        dirs.logdir / "evaluate",
-    )  # fmt: skip
+        scenarios=pair.scenarios,
+        seeds=seeds,
+        policy_files=files,
+        out=dirs.data / "kinematic.json",
+        figures=dirs.figures,
+        logdir=dirs.logdir / "evaluate",
+    )
     mujoco = EvaluationPlan(
-        (pair.training,), seeds[: config.mujoco_seed_count], files, dirs.data / "mujoco.json",
-        dirs.figures, dirs.logdir / "mujoco",
-    )  # fmt: skip
+        scenarios=(pair.training,),
+        seeds=seeds[: config.mujoco_seed_count],
+        policy_files=files,
+        out=dirs.data / "mujoco.json",
+        figures=dirs.figures,
+        logdir=dirs.logdir / "mujoco",
+    )
     table_i = next((sc.name for sc in pair.scenarios if sc == PRESETS["course2025"]), None)
     recorded = {k: v for k, v in config.to_dict().items() if k not in ("force", "progress")}
     report = ReportPlan(
@@ -307,10 +315,8 @@ def build_plan(config: PipelineConfig) -> PipelinePlan:
         quick=config.quick,
         config=recorded,
     )
-    return PipelinePlan(
-        config, pair, dirs, gpi, _demo_configs(distill, pair, dirs.data), distill, kinematic,
-        mujoco, report,
-    )  # fmt: skip
+    demos = _demo_configs(distill, pair, dirs.data)
+    return PipelinePlan(config, pair, dirs, gpi, demos, distill, kinematic, mujoco, report)
 
 
 # ------------------------------------------------------------------------------- the stages
