@@ -1,0 +1,77 @@
+"""parallel_map: the same ordered results on every backend and worker count."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from torchctrl.parallel import ParallelConfig, parallel_map
+from torchctrl.scenario import ConfigError
+
+
+def make_noisy_square(scale: float):
+    """A worker with per-process state (its pid) whose result depends on the item alone."""
+    pid = os.getpid()
+
+    def work(seed: int) -> tuple[int, float, int]:
+        value = float(np.random.default_rng(seed).normal() * scale)
+        return seed, value * value, pid
+
+    return work
+
+
+def _values(results):
+    return [(seed, value) for seed, value, _ in results]
+
+
+def test_local_workers_give_the_serial_results_in_order():
+    items = list(range(13))
+    serial = parallel_map(make_noisy_square, 2.0, items, ParallelConfig(workers=1))
+    pooled = parallel_map(make_noisy_square, 2.0, items, ParallelConfig(workers=2))
+    assert [s for s, _, _ in serial] == items
+    assert _values(pooled) == _values(serial)
+    assert len({pid for _, _, pid in serial}) == 1
+    assert len({pid for _, _, pid in pooled}) == 2  # really two processes
+    assert all(pid != os.getpid() for _, _, pid in pooled)
+
+
+def test_on_result_sees_every_result():
+    seen = []
+    parallel_map(make_noisy_square, 1.0, [3, 1, 2], ParallelConfig(workers=2), seen.append)
+    assert sorted(s for s, _, _ in seen) == [1, 2, 3]
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"backend": "dask"}, "backend"),
+        ({"workers": 0}, "workers"),
+        ({"address": "x:1"}, "address"),
+    ],
+)
+def test_config_is_validated(kwargs, field):
+    with pytest.raises(ConfigError, match=field):
+        ParallelConfig(**kwargs)
+
+
+@pytest.mark.slow
+def test_ray_gives_the_local_results():
+    ray = pytest.importorskip("ray")
+    import sys
+
+    from ray import cloudpickle
+
+    # the test's worker lives in this test module, which Ray's workers cannot import
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    items = list(range(9))
+    local = parallel_map(make_noisy_square, 3.0, items, ParallelConfig(workers=2))
+    try:
+        on_ray = parallel_map(
+            make_noisy_square, 3.0, items, ParallelConfig(backend="ray", workers=2)
+        )
+    finally:
+        ray.shutdown()
+    assert _values(on_ray) == _values(local)
+    assert all(pid != os.getpid() for _, _, pid in on_ray)
