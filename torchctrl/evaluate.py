@@ -1,39 +1,52 @@
-"""Evaluate a policy in the batched kinematic simulator, on one or more scenarios.
+"""Scoring on top of the closed loop: kinematic and MuJoCo evaluation of any policy.
 
-The front door of every closed-loop summary: ``evaluate_policy`` runs a policy on the same
-seeds (common random numbers) in each scenario and returns :func:`torchctrl.metrics.summarize`
-records, plus a single-state latency measurement (what one robot pays per control step).
+The front door of every closed-loop summary. Every policy enters through
+:func:`torchctrl.sim.as_policy` (a built-in name, a policy file, a CEC, a torch module):
+
+* :func:`evaluate_policy` runs it on the same seeds (common random numbers) in each scenario's
+  kinematic plant and returns :func:`torchctrl.metrics.summarize` records, plus a single-state
+  latency measurement (what one robot pays per control step);
+* :func:`evaluate_mujoco` runs it on the MuJoCo plant and in the kinematic one on the same
+  seeds, and returns both records and the gap between them (:func:`kinematic_gap`).
+
+The plants (:mod:`torchctrl.plant`, :mod:`torchctrl.mujoco_sim`) know nothing of this module.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
-from torchctrl.export import load_policy
-from torchctrl.metrics import format_table, summarize
-from torchctrl.policies import ProportionalPolicy
+from torchctrl.metrics import METRICS, format_table, stats, summarize
 from torchctrl.scenario import Scenario, load_scenario
-from torchctrl.sim import Policy, Rollout, simulate
+from torchctrl.sim import BUILTIN_POLICIES, Policy, Rollout, as_policy, simulate
+
+if TYPE_CHECKING:
+    from torchctrl.mujoco_sim.evaluate import MujocoRollout
+    from torchctrl.mujoco_sim.mjcf import RobotConfig
 
 __all__ = [
     "BUILTIN_POLICIES",
+    "MujocoEvaluation",
     "resolve_policy",
     "measure_latency",
     "measure_latencies",
     "time_interleaved",
     "evaluate_policy",
+    "evaluate_mujoco",
+    "format_mujoco_report",
+    "kinematic_gap",
     "scenarios_from_arg",
+    "summarize_mujoco",
 ]
-
-BUILTIN_POLICIES = ("baseline",)
-"""Policy names that need no file (built from the scenario being evaluated)."""
 
 
 def scenarios_from_arg(spec: str) -> list[Scenario]:
@@ -43,17 +56,11 @@ def scenarios_from_arg(spec: str) -> list[Scenario]:
     return [load_scenario(part.strip()) for part in spec.split(",") if part.strip()]
 
 
-def resolve_policy(spec: str, scenario: Scenario) -> tuple[str, Policy]:
-    """A (display name, policy) from ``"baseline"`` or a path to an exported policy file."""
-    if spec == "baseline":
-        return "baseline", torch.jit.script(ProportionalPolicy(scenario))
-    path = Path(spec)
-    if path.suffix == ".pt" or path.exists():
-        loaded = load_policy(path)
-        return f"{loaded.kind}:{path.stem}", loaded.module
-    raise ValueError(
-        f"policy: {spec!r} is neither a built-in policy {list(BUILTIN_POLICIES)} nor a file"
-    )
+def resolve_policy(spec: Any, scenario: Scenario) -> tuple[str, Policy]:
+    """(display name, policy) of anything :func:`torchctrl.sim.as_policy` takes (a built-in
+    name such as ``"baseline"``, a policy file path, a CEC, a module), for ``scenario``."""
+    named = as_policy(spec, scenario)
+    return named.name, named.policy
 
 
 def _latency_inputs(rollout: Rollout) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -143,19 +150,21 @@ def measure_latency(
 
 
 def evaluate_policy(
-    spec: str | tuple[str, Policy],
+    spec: Any,
     scenarios: Sequence[Scenario],
     seeds: Sequence[int],
     latency_calls: int = 1000,
 ) -> tuple[list[dict[str, Any]], list[Rollout]]:
-    """Run a policy on each scenario with the same seeds; records and rollouts.
+    """Run a policy on each scenario's kinematic plant with the same seeds; records, rollouts.
 
-    ``spec`` is ``"baseline"``, a policy file path, or an already-built (name, policy) pair.
+    ``spec`` is anything :func:`torchctrl.sim.as_policy` takes: ``"baseline"``, ``"cec"``, a
+    policy file path, a (name, policy) pair, a CEC, a module. A built-in name is built anew
+    for each scenario; a file is loaded once per scenario.
     Each record gets ``latency_us`` (single-state calls) unless ``latency_calls`` is 0.
     """
     records, rollouts = [], []
     for scenario in scenarios:
-        name, policy = resolve_policy(spec, scenario) if isinstance(spec, str) else spec
+        name, policy = resolve_policy(spec, scenario)
         rollout = simulate(scenario, policy, seeds)
         record = summarize(rollout, name)
         if latency_calls > 0:
@@ -171,3 +180,223 @@ def print_records(records: Sequence[dict[str, Any]], as_json: bool = False) -> N
         print(json.dumps(list(records), indent=2))
     else:
         print(format_table(records))
+
+
+def summarize_mujoco(result: MujocoRollout, policy_name: str) -> dict[str, Any]:
+    """:func:`torchctrl.metrics.summarize` of the MuJoCo states plus a ``mujoco`` section.
+
+    ``plant`` is ``"mujoco"``. ``collisions`` is the geometric check on the MuJoCo states;
+    ``mujoco.contact_collisions`` counts MuJoCo's chassis–obstacle contacts (steps, seeds with
+    ≥ 1, per seed), ``mujoco.max_penetration_m`` the deepest one, and
+    ``mujoco.physics_s_per_episode`` the MuJoCo stepping time of one episode,
+    ``mujoco.max_tilt_deg`` the largest tilt of the base and ``mujoco.tipped_seeds`` the seeds
+    whose base tilted past :data:`TIPPED_DEG` (their states are not a unicycle's any more).
+    """
+    from torchctrl.mujoco_sim.evaluate import TIPPED_DEG as tipped_deg
+
+    record = summarize(result.rollout, policy_name)
+    record["plant"] = "mujoco"
+    per_seed = result.contacts.sum(dim=1)
+    batch = result.rollout.batch_size
+    record["mujoco"] = {
+        "contact_collisions": {
+            "steps": int(per_seed.sum()),
+            "seeds": int((per_seed > 0).sum()),
+            "seed_rate": float((per_seed > 0).double().mean()),
+            "step_rate": float(result.contacts.double().mean()),
+            "per_seed": per_seed.tolist(),
+        },
+        "max_penetration_m": float(result.penetration.max()),
+        "max_tilt_deg": float(torch.rad2deg(result.tilt.max())),
+        "tipped_seeds": [
+            seed
+            for seed, t in zip(
+                result.rollout.seeds, result.tilt.max(dim=1).values.tolist(), strict=True
+            )
+            if math.degrees(t) > tipped_deg
+        ],
+        "physics_s_per_episode": result.physics_s / batch,
+        "substeps_per_control": result.substeps,
+        "timestep_s": result.robot.timestep,
+        "disturbance": "w_k = draw_noise(scenario, seed, T)[k] added to the base pose "
+        "(x, y, yaw about world z) once per control period, after integrating u_k for Δ",
+        "robot": asdict(result.robot),
+    }
+    return record
+
+
+def kinematic_gap(
+    mujoco_record: dict[str, Any], kinematic_record: dict[str, Any]
+) -> dict[str, Any]:
+    """MuJoCo − kinematic for each metric's err_trans and err_rot (means over the same seeds).
+
+    Per metric and error: ``mujoco``, ``kinematic`` (means), ``abs`` (difference),
+    ``rel`` (difference / kinematic mean) and ``per_seed_rel`` stats of the per-seed ratio − 1.
+    Also the collision counts of both.
+    """
+    if mujoco_record["seeds"] != kinematic_record["seeds"]:
+        raise ValueError("gap: the two records were run on different seeds")
+    gap: dict[str, Any] = {}
+    for metric in METRICS:
+        gap[metric] = {}
+        for err in ("err_trans", "err_rot"):
+            mj = mujoco_record[metric][err]["mean"]
+            kin = kinematic_record[metric][err]["mean"]
+            mj_seed = np.asarray(mujoco_record[metric]["per_seed"][err], dtype=float)
+            kin_seed = np.asarray(kinematic_record[metric]["per_seed"][err], dtype=float)
+            gap[metric][err] = {
+                "mujoco": mj,
+                "kinematic": kin,
+                "abs": mj - kin,
+                "rel": (mj - kin) / kin if kin != 0 else float("nan"),
+                "per_seed_rel": stats(mj_seed / np.where(kin_seed == 0, np.nan, kin_seed) - 1.0),
+            }
+    gap["collisions"] = {
+        "mujoco_contact_seeds": mujoco_record["mujoco"]["contact_collisions"]["seeds"],
+        "mujoco_geometric_seeds": mujoco_record["collisions"]["seeds"],
+        "kinematic_geometric_seeds": kinematic_record["collisions"]["seeds"],
+    }
+    return gap
+
+
+@dataclass(frozen=True)
+class MujocoEvaluation:
+    """The result of :func:`evaluate_mujoco`."""
+
+    mujoco: dict[str, Any]
+    """:func:`summarize_mujoco` record."""
+    kinematic: dict[str, Any] | None
+    """The kinematic evaluator's record for the same policy and seeds (None if skipped)."""
+    gap: dict[str, Any] | None
+    """:func:`kinematic_gap` (None if the kinematic run was skipped)."""
+    mujoco_rollout: MujocoRollout
+    """The MuJoCo run."""
+    kinematic_rollout: Rollout | None
+    """The kinematic run."""
+    scenario: Scenario
+    """The scenario evaluated."""
+    scenario_differs: list[str] = field(default_factory=list)
+    """Scenario fields that differ from the one the policy was trained for."""
+
+    def to_json(self) -> dict[str, Any]:
+        """A JSON-ready dict: ``records`` (MuJoCo, kinematic), ``gap``, ``scenario_differs``."""
+        records = [self.mujoco] + ([self.kinematic] if self.kinematic is not None else [])
+        return {
+            "records": records,
+            "gap": self.gap,
+            "scenario_differs_from_policy": self.scenario_differs,
+        }
+
+
+def _mujoco_scenario(scenario: str | Scenario | None, policy: Any) -> tuple[Scenario | None, Any]:
+    """(the scenario given, the policy spec), a policy file loaded once when ``scenario``
+    must come from its meta.json."""
+    from torchctrl.export import load_policy
+
+    if isinstance(scenario, Scenario):
+        return scenario, policy
+    if scenario is not None and scenario != "policy":
+        return load_scenario(scenario), policy
+    if isinstance(policy, (str, Path)) and str(policy) not in BUILTIN_POLICIES:
+        policy = load_policy(policy)
+    return None, policy
+
+
+def evaluate_mujoco(
+    policy: Any,
+    seeds: Sequence[int],
+    scenario: str | Scenario | None = None,
+    robot: RobotConfig | None = None,
+    kinematic: bool = True,
+    progress: bool = False,
+) -> MujocoEvaluation:
+    """Run a policy in MuJoCo and (by default) kinematically on the same seeds; score both.
+
+    Args:
+        policy: anything :func:`torchctrl.sim.as_policy` takes: a policy file
+            (``docs/policy.md``, loaded through the contract alone), ``"baseline"``,
+            ``"cec"``, a CEC, a torch module, a (name, policy) pair.
+        seeds: noise seeds (common random numbers for both simulators).
+        scenario: a Scenario, a preset name or file, or None/"policy" for the policy's own
+            (a file's meta.json, a CEC's scenario).
+        robot: MuJoCo robot parameters.
+        kinematic: also run :func:`evaluate_policy` and compute the gap.
+        progress: tqdm bar over the MuJoCo steps.
+
+    Raises:
+        ValueError: no scenario given for a policy that does not carry one.
+        ConfigError: the scenario's Δ, reference or bounds differ from the policy's own.
+    """
+    from torchctrl.mujoco_sim.evaluate import check_scenario_matches, simulate_mujoco
+
+    sc, policy = _mujoco_scenario(scenario, policy)
+    named = as_policy(policy, sc)
+    if sc is None:
+        if named.trained_for is None:
+            raise ValueError(f"scenario: {named.name!r} carries no scenario of its own; give one")
+        sc = named.trained_for
+    differs = [] if named.trained_for is None else check_scenario_matches(sc, named.trained_for)
+    result = simulate_mujoco(sc, named.policy, seeds, robot=robot, progress=progress)
+    record = summarize_mujoco(result, named.name)
+    kin_record: dict[str, Any] | None = None
+    kin_rollout: Rollout | None = None
+    gap = None
+    if kinematic:
+        records, rollouts = evaluate_policy(named, [sc], list(seeds))
+        kin_record, kin_rollout = records[0], rollouts[0]
+        gap = kinematic_gap(record, kin_record)
+    return MujocoEvaluation(
+        mujoco=record,
+        kinematic=kin_record,
+        gap=gap,
+        mujoco_rollout=result,
+        kinematic_rollout=kin_rollout,
+        scenario=sc,
+        scenario_differs=differs,
+    )
+
+
+def format_mujoco_report(evaluation: MujocoEvaluation) -> str:
+    """The metrics table (rows ``<scenario>/mujoco`` and ``<scenario>/kin``), contacts, gap."""
+    mj = evaluation.mujoco
+    rows = [{**mj, "scenario": f"{mj['scenario']}/mujoco"}]
+    if evaluation.kinematic is not None:
+        kin = evaluation.kinematic
+        rows.append({**kin, "scenario": f"{kin['scenario']}/kin"})
+    lines = [format_table(rows)]
+    contact = mj["mujoco"]["contact_collisions"]
+    n = len(mj["seeds"])
+    lines.append(
+        f"MuJoCo contacts chassis–obstacle: {contact['seeds']}/{n} seeds, {contact['steps']} "
+        f"control steps, deepest {mj['mujoco']['max_penetration_m'] * 100:.1f} cm; geometric "
+        f"check on the MuJoCo states: {mj['collisions']['seeds']}/{n} seeds, "
+        f"{mj['collisions']['steps']} states; largest tilt {mj['mujoco']['max_tilt_deg']:.1f}°"
+    )
+    lines.append(
+        f"MuJoCo stepping: {mj['mujoco']['physics_s_per_episode']:.2f} s per {mj['steps']}-step "
+        f"episode ({mj['mujoco']['substeps_per_control']} substeps of "
+        f"{mj['mujoco']['timestep_s'] * 1e3:g} ms per control period)"
+    )
+    if mj["mujoco"]["tipped_seeds"]:
+        from torchctrl.mujoco_sim.evaluate import TIPPED_DEG
+
+        lines.append(
+            f"WARNING: the robot tipped over (tilt > {TIPPED_DEG:g}°) in seeds "
+            f"{mj['mujoco']['tipped_seeds']}"
+        )
+    if evaluation.gap is not None:
+        for metric in METRICS:
+            parts = []
+            for err in ("err_trans", "err_rot"):
+                g = evaluation.gap[metric][err]
+                parts.append(
+                    f"{err} {g['mujoco']:.2f} vs {g['kinematic']:.2f} "
+                    f"({g['abs']:+.2f}, {100 * g['rel']:+.1f} %)"
+                )
+            lines.append(f"gap MuJoCo − kinematic, {metric}: " + "; ".join(parts))
+    if evaluation.scenario_differs:
+        lines.append(
+            "note: the scenario differs from the policy's training scenario in "
+            + ", ".join(evaluation.scenario_differs)
+        )
+    return "\n".join(lines)

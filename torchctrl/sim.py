@@ -1,11 +1,17 @@
-"""A batched closed-loop simulator with common random numbers.
+"""The closed loop: any policy on any plant, with common random numbers, in batches.
 
-``simulate`` runs any controller ``u = policy(state, k)`` (``state`` float32 ``[B, 3]`` world
-(x, y, θ), ``k`` int64 ``[B]`` step index; returns ``[B, 2]`` (v, ω)) for B noise seeds at
-once. The noise of each seed is drawn up front from its own generator
+:func:`closed_loop` is the one loop of torchctrl. It runs a controller
+``u = policy(state, k)`` (``state`` float32 ``[B, 3]`` world (x, y, θ), ``k`` int64 ``[B]``
+step index; returns ``[B, 2]`` (v, ω)) on a :class:`torchctrl.plant.Plant` for B noise seeds
+at once. The noise of each seed is drawn up front from its own generator
 (:func:`draw_noise`), so two controllers run on the same seed see exactly the same
-disturbances, and a batch gives the same trajectories as running the seeds one by one.
-The plant is integrated in float64.
+disturbances, in every plant, and a batch gives the same trajectories as running the seeds
+one by one. Kinematic evaluation (:func:`simulate`), MuJoCo evaluation, rendering,
+demonstrations and DAgger all run through it.
+
+:func:`as_policy` is the one door for controllers: a built-in name (``"baseline"``,
+``"cec"``), a policy file (``docs/policy.md``), a loaded file, a :class:`torchctrl.cec.CECPolicy`,
+a torch module or any callable with the signature above.
 """
 
 from __future__ import annotations
@@ -13,20 +19,29 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 import torch
 
-from torchctrl.model import dynamics, obstacle_clearance
+from torchctrl.model import obstacle_clearance
+from torchctrl.plant import KinematicPlant, Plant
 from torchctrl.scenario import Scenario
 
 __all__ = [
+    "BUILTIN_POLICIES",
     "Policy",
+    "NamedPolicy",
     "Rollout",
+    "StepEvent",
     "SimulationError",
+    "as_policy",
     "call_policy",
     "check_run",
+    "closed_loop",
     "min_clearance",
     "draw_noise",
+    "draw_noise_batch",
     "simulate",
 ]
 
@@ -59,6 +74,12 @@ class Rollout:
     clearance: torch.Tensor = field(init=False)
     """[B, T + 1] smallest obstacle clearance of the robot disc at each state (< 0: collision),
     derived from ``states`` and the scenario's obstacles (:func:`min_clearance`)."""
+    info: dict[str, torch.Tensor] = field(default_factory=dict)
+    """The plant's per-step reports, each [B, T] (``collision``, and the plant's own)."""
+    plant_s: float = 0.0
+    """Wall time spent in the plant's steps for the whole batch, seconds."""
+    first_step: int = 0
+    """Step index k of x_0 (the policy saw k = first_step + t at step t)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "clearance", min_clearance(self.states, self.scenario))
@@ -81,6 +102,11 @@ def draw_noise(scenario: Scenario, seed: int, steps: int) -> torch.Tensor:
     gen = torch.Generator().manual_seed(int(seed))
     std = torch.tensor(scenario.noise_std, dtype=torch.float64)
     return torch.randn(steps, 3, generator=gen, dtype=torch.float64) * std
+
+
+def draw_noise_batch(scenario: Scenario, seeds: Sequence[int], steps: int) -> torch.Tensor:
+    """[B, steps, 3]: :func:`draw_noise` of each seed, stacked."""
+    return torch.stack([draw_noise(scenario, s, steps) for s in seeds])
 
 
 def min_clearance(states: torch.Tensor, scenario: Scenario) -> torch.Tensor:
@@ -145,6 +171,130 @@ def call_policy(
     return torch.clamp(u, low, high), seconds, clamped
 
 
+@dataclass(frozen=True)
+class StepEvent:
+    """What :func:`closed_loop` hands its ``on_step`` callback after each control step."""
+
+    t: int
+    """Step within the run (0 … T − 1)."""
+    k: int
+    """Step index the policy saw (``first_step + t``)."""
+    states: torch.Tensor
+    """[B, 3] float64 x_t."""
+    controls: torch.Tensor
+    """[B, 2] float64 u_t as applied (clamped)."""
+    next_states: torch.Tensor
+    """[B, 3] float64 x_{t+1}."""
+    info: dict[str, torch.Tensor]
+    """The plant's [B] reports on the step (``collision``, ...)."""
+    plant: Plant
+    """The plant (e.g. to render it)."""
+
+
+def _initial_states(
+    scenario: Scenario, initial_states: Sequence[float] | torch.Tensor | None, batch: int
+) -> torch.Tensor:
+    x0 = torch.as_tensor(
+        scenario.initial_state if initial_states is None else initial_states, dtype=torch.float64
+    )
+    if x0.shape == (3,):
+        x0 = x0.expand(batch, 3)
+    if x0.shape != (batch, 3):
+        raise ValueError(f"initial_states: expected [3] or [{batch}, 3], got {tuple(x0.shape)}")
+    return x0.clone()
+
+
+def _run_noise(
+    scenario: Scenario, seeds: tuple[int, ...], steps: int, noise: torch.Tensor | None
+) -> torch.Tensor:
+    if noise is None:
+        return draw_noise_batch(scenario, seeds, steps)
+    noise = torch.as_tensor(noise, dtype=torch.float64)
+    if noise.shape != (len(seeds), steps, 3):
+        raise ValueError(
+            f"noise: expected [{len(seeds)}, {steps}, 3] (seeds × steps), got {tuple(noise.shape)}"
+        )
+    return noise
+
+
+def _step_range(steps: int, progress: str | None) -> Any:
+    if progress is None:
+        return range(steps)
+    from tqdm import tqdm
+
+    return tqdm(range(steps), desc=progress, unit="step", leave=False)
+
+
+def closed_loop(
+    plant: Plant,
+    policy: Policy,
+    seeds: Sequence[int],
+    steps: int | None = None,
+    initial_states: Sequence[float] | torch.Tensor | None = None,
+    first_step: int = 0,
+    noise: torch.Tensor | None = None,
+    on_step: Callable[[StepEvent], None] | None = None,
+    progress: str | None = None,
+) -> Rollout:
+    """Run ``policy`` on ``plant`` in closed loop, one batch row per seed.
+
+    At step t (k = ``first_step`` + t) the policy sees x_t as float32 [B, 3] and k as int64
+    [B] (:func:`call_policy`: shape and finiteness checked, clamped to the bounds, clamps
+    counted); the plant applies u_t and the noise w_t of each row:
+    x_{t+1} = plant.step(u_t, w_t).
+
+    Args:
+        plant: B robots of the scenario (:class:`torchctrl.plant.Plant`).
+        policy: ``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``.
+        seeds: one noise seed per batch row (B = len(seeds)).
+        steps: run length T (default ``scenario.episode_steps``).
+        initial_states: (x, y, θ) for all rows, or ``[B, 3]`` (default the scenario's).
+        first_step: the step index k of x_0 (the reference phase the run starts at).
+        noise: [B, T, 3] motion noise; default :func:`draw_noise` of each seed for T steps.
+        on_step: called with a :class:`StepEvent` after every step (rendering, logging).
+        progress: a tqdm bar over the steps with this label (None: no bar).
+
+    Raises:
+        SimulationError: the policy returned a wrong shape or a non-finite control.
+    """
+    scenario = plant.scenario
+    seeds, steps = check_run(scenario, seeds, steps)
+    batch = len(seeds)
+    noise = _run_noise(scenario, seeds, steps, noise)
+    states = torch.empty(batch, steps + 1, 3, dtype=torch.float64)
+    states[:, 0] = plant.reset(_initial_states(scenario, initial_states, batch))
+    controls = torch.empty(batch, steps, 2, dtype=torch.float64)
+    step_time = torch.empty(steps, dtype=torch.float64)
+    low = torch.tensor(scenario.control_low, dtype=torch.float64)
+    high = torch.tensor(scenario.control_high, dtype=torch.float64)
+    infos: list[dict[str, torch.Tensor]] = []
+    clamped, plant_s = 0, 0.0
+    with torch.no_grad():
+        for t in _step_range(steps, progress):
+            k = first_step + t
+            u, step_time[t], n_clamped = call_policy(policy, states[:, t], k, seeds, low, high)
+            clamped += n_clamped
+            controls[:, t] = u
+            start = time.perf_counter()
+            states[:, t + 1] = plant.step(u, noise[:, t])
+            plant_s += time.perf_counter() - start
+            infos.append(plant.info())
+            if on_step is not None:
+                on_step(StepEvent(t, k, states[:, t], u, states[:, t + 1], infos[-1], plant))
+    return Rollout(
+        scenario=scenario,
+        seeds=seeds,
+        states=states,
+        controls=controls,
+        noise=noise,
+        step_time_s=step_time,
+        clamped=clamped,
+        info={key: torch.stack([i[key] for i in infos], dim=1) for key in infos[0]},
+        plant_s=plant_s,
+        first_step=first_step,
+    )
+
+
 def simulate(
     scenario: Scenario,
     policy: Policy,
@@ -152,7 +302,9 @@ def simulate(
     steps: int | None = None,
     initial_state: Sequence[float] | torch.Tensor | None = None,
 ) -> Rollout:
-    """Run ``policy`` in closed loop for every seed at once.
+    """Run ``policy`` in closed loop on the scenario's kinematic plant, every seed at once.
+
+    :func:`closed_loop` on a :class:`torchctrl.plant.KinematicPlant` (float64).
 
     Args:
         scenario: the task (plant, Δ, bounds, noise, obstacles).
@@ -164,31 +316,96 @@ def simulate(
     Raises:
         SimulationError: the policy returned a wrong shape or a non-finite control.
     """
-    seeds, steps = check_run(scenario, seeds, steps)
-    batch = len(seeds)
-    noise = torch.stack([draw_noise(scenario, s, steps) for s in seeds])
-    x0 = torch.as_tensor(
-        scenario.initial_state if initial_state is None else initial_state, dtype=torch.float64
-    )
-    states = torch.empty(batch, steps + 1, 3, dtype=torch.float64)
-    states[:, 0] = x0.expand(batch, 3)
-    controls = torch.empty(batch, steps, 2, dtype=torch.float64)
-    step_time = torch.empty(steps, dtype=torch.float64)
-    low = torch.tensor(scenario.control_low, dtype=torch.float64)
-    high = torch.tensor(scenario.control_high, dtype=torch.float64)
-    clamped = 0
-    with torch.no_grad():
-        for k in range(steps):
-            u, step_time[k], n_clamped = call_policy(policy, states[:, k], k, seeds, low, high)
-            clamped += n_clamped
-            controls[:, k] = u
-            states[:, k + 1] = dynamics(states[:, k], u, scenario.dt, scenario.plant, noise[:, k])
-    return Rollout(
-        scenario=scenario,
-        seeds=seeds,
-        states=states,
-        controls=controls,
-        noise=noise,
-        step_time_s=step_time,
-        clamped=clamped,
-    )
+    return closed_loop(KinematicPlant(scenario), policy, seeds, steps, initial_state)
+
+
+# --------------------------------------------------------------------------- the policy door
+BUILTIN_POLICIES = ("baseline", "cec")
+"""Policy names that need no file (built from the scenario they run in)."""
+
+
+@dataclass(frozen=True)
+class NamedPolicy:
+    """A controller as every loop takes it, with the name its records carry."""
+
+    name: str
+    """Display name (``"baseline"``, ``"cec"``, ``"<kind>:<file stem>"``, a class name)."""
+    policy: Policy
+    """``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``."""
+    trained_for: Scenario | None = None
+    """The scenario the policy was made for (a file's meta.json, a CEC's), None if unknown."""
+
+    def __call__(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        return self.policy(state, k)
+
+
+def _is_cec(obj: Any) -> bool:
+    # A CECPolicy instance exists only once its module is imported: no CasADi import here.
+    import sys
+
+    module = sys.modules.get("torchctrl.cec.controller")
+    return module is not None and isinstance(obj, module.CECPolicy)
+
+
+def _callable_name(obj: Any) -> str:
+    if _is_cec(obj):
+        return "cec"
+    if isinstance(obj, torch.jit.ScriptModule):
+        return str(obj.original_name)
+    return str(getattr(obj, "__name__", type(obj).__name__))
+
+
+def as_policy(spec: Any, scenario: Scenario | None = None, name: str | None = None) -> NamedPolicy:
+    """The one door for controllers: ``spec`` as a :class:`NamedPolicy`.
+
+    ``spec`` is one of: a built-in name of :data:`BUILTIN_POLICIES` (``"baseline"``: the
+    course's proportional controller, ``"cec"``: :class:`torchctrl.cec.CECPolicy`; both built
+    from ``scenario``, which they need); a policy file path (loaded through the contract,
+    :func:`torchctrl.export.load_policy`); a :class:`torchctrl.export.LoadedPolicy`; a
+    (name, policy) pair; a :class:`NamedPolicy`; or any callable
+    ``u[B, 2] = f(state[B, 3] float32, k[B] int64)`` (a CECPolicy, a torch module, a function).
+    ``name`` overrides the display name.
+
+    Raises:
+        ValueError: an unknown name, or a built-in without a scenario.
+        PolicyFileError: a file that is not a policy.
+        TypeError: anything else that is not callable.
+    """
+    from torchctrl.export import LoadedPolicy, load_policy
+
+    if isinstance(spec, NamedPolicy):
+        return spec if name is None else NamedPolicy(name, spec.policy, spec.trained_for)
+    if isinstance(spec, tuple) and len(spec) == 2 and isinstance(spec[0], str):
+        inner = as_policy(spec[1], scenario)
+        return NamedPolicy(name or spec[0], inner.policy, inner.trained_for)
+    if isinstance(spec, str) and spec in BUILTIN_POLICIES:
+        if scenario is None:
+            raise ValueError(f"policy: {spec!r} is built from a scenario; none was given")
+        return NamedPolicy(name or spec, _builtin(spec, scenario), scenario)
+    if isinstance(spec, (str, Path)):
+        path = Path(spec)
+        if not (path.suffix == ".pt" or path.exists()):
+            raise ValueError(
+                f"policy: {str(spec)!r} is neither a built-in policy {list(BUILTIN_POLICIES)} "
+                "nor a file"
+            )
+        spec = load_policy(path)
+    if isinstance(spec, LoadedPolicy):
+        return NamedPolicy(name or f"{spec.kind}:{spec.path.stem}", spec.module, spec.scenario)
+    if not callable(spec):
+        raise TypeError(
+            f"policy: expected a name, a policy file or a callable, got {type(spec).__name__}"
+        )
+    trained = getattr(spec, "scenario", None)
+    trained = trained if isinstance(trained, Scenario) else None
+    return NamedPolicy(name or _callable_name(spec), spec, trained)
+
+
+def _builtin(spec: str, scenario: Scenario) -> Policy:
+    if spec == "baseline":
+        from torchctrl.policies import ProportionalPolicy
+
+        return torch.jit.script(ProportionalPolicy(scenario))  # type: ignore[no-any-return]
+    from torchctrl.cec import CECPolicy
+
+    return CECPolicy(scenario, record=False)

@@ -1,0 +1,88 @@
+"""B MuJoCo robots as one :class:`torchctrl.plant.Plant`.
+
+Row b is a :class:`~torchctrl.mujoco_sim.env.MujocoRobot` with its own ``MjData``; all rows
+share one compiled model. ``step`` holds u_b for Δ on robot b, then applies the motion noise
+w_b as the robot's pose disturbance (:meth:`MujocoRobot.step`), so the kinematic noise of a
+seed is the MuJoCo disturbance of that seed. ``info`` reports, per row:
+
+* ``collision`` (bool): a penetrating chassis–obstacle contact after at least one substep;
+* ``penetration`` (float64, m): the deepest such contact (0 without);
+* ``tilt`` (float64, rad): the base's tilt after the step (0: upright).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from torchctrl.mujoco_sim.env import MujocoRobot
+from torchctrl.mujoco_sim.mjcf import RobotConfig
+from torchctrl.scenario import Scenario
+
+__all__ = ["MujocoPlant"]
+
+
+class MujocoPlant:
+    """MuJoCo robots of one scenario, one per batch row (see the module docstring).
+
+    Args:
+        scenario: the task (robot radius, obstacles, Δ, bounds).
+        robot: physical parameters (default :class:`RobotConfig`).
+        markers: include the visual reference markers in the model.
+
+    The model is compiled at construction, with one robot at rest at the scenario's initial
+    state; :meth:`reset` adds or drops robots to match the batch.
+    """
+
+    def __init__(
+        self, scenario: Scenario, robot: RobotConfig | None = None, markers: bool = True
+    ) -> None:
+        self.scenario = scenario
+        self.robot = robot or RobotConfig()
+        self.robots = [MujocoRobot(scenario, self.robot, markers=markers)]
+        self.substeps = self.robots[0].substeps
+        """MuJoCo steps per control period."""
+        self.commands = np.zeros((1, 2))
+        """[B, 2] the controls of the step in progress (or of the last one)."""
+        self.on_substep: Callable[[int, int], None] | None = None
+        """Called as ``on_substep(row, substep)`` after every MuJoCo step (rendering)."""
+        self._info: dict[str, torch.Tensor] = {}
+
+    def reset(self, initial_states: torch.Tensor) -> torch.Tensor:
+        states = torch.as_tensor(initial_states, dtype=torch.float64)
+        batch = int(states.shape[0])
+        del self.robots[batch:]
+        while len(self.robots) < batch:
+            self.robots.append(self.robots[0].clone())
+        for bot, x0 in zip(self.robots, states.tolist(), strict=True):
+            bot.reset(x0)
+        self.commands = np.zeros((batch, 2))
+        return torch.tensor(np.stack([bot.state for bot in self.robots]))
+
+    def step(self, controls: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        u = controls.detach().to(torch.float64).numpy()
+        w = noise.detach().to(torch.float64).numpy()
+        self.commands = u
+        batch = len(self.robots)
+        states = torch.empty(batch, 3, dtype=torch.float64)
+        contact = torch.zeros(batch, dtype=torch.bool)
+        depth = torch.zeros(batch, dtype=torch.float64)
+        tilt = torch.zeros(batch, dtype=torch.float64)
+        for b, bot in enumerate(self.robots):
+            hook = None if self.on_substep is None else _row_hook(self.on_substep, b)
+            state, info = bot.step(u[b], w[b], on_substep=hook)
+            states[b] = torch.from_numpy(state)
+            contact[b] = info.contact
+            depth[b] = info.max_penetration
+            tilt[b] = bot.tilt
+        self._info = {"collision": contact, "penetration": depth, "tilt": tilt}
+        return states
+
+    def info(self) -> dict[str, torch.Tensor]:
+        return self._info
+
+
+def _row_hook(hook: Callable[[int, int], None], row: int) -> Callable[[int], None]:
+    return lambda i: hook(row, i)
