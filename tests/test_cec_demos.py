@@ -15,6 +15,7 @@ from torchctrl.cec.report_baseline import ReportCEC
 from torchctrl.cli import main
 from torchctrl.model import dynamics, error_state, reference_state
 from torchctrl.scenario import ConfigError, preset
+from torchctrl.sim import draw_noise
 
 
 def test_demos_file_round_trip_labels_and_determinism(tmp_path: Path) -> None:
@@ -46,6 +47,12 @@ def test_demos_file_round_trip_labels_and_determinism(tmp_path: Path) -> None:
     assert dart.any() and (~dart).any()
     assert np.allclose(t["u"][~dart].numpy(), t["u_applied"][~dart].numpy())
     assert not np.allclose(t["u"][dart].numpy(), t["u_applied"][dart].numpy())
+    # the motion noise is the loop's: draw_noise of the episode's noise seed, exactly
+    first = t["episode"] == 0
+    noise = draw_noise(demos.scenario, int(t["noise_seed"][first][0]), cfg.steps)
+    states, applied = t["state"][first], t["u_applied"][first]
+    nxt = dynamics(states[:-1], applied[:-1], 0.5, demos.scenario.plant, noise[:-1])
+    torch.testing.assert_close(nxt, states[1:], atol=1e-12, rtol=0)
     # episodes start at different phases
     starts = t["k"][t["t"] == 0]
     assert len(set(starts.tolist())) > 1

@@ -241,7 +241,9 @@ def closed_loop(
     At step t (k = ``first_step`` + t) the policy sees x_t as float32 [B, 3] and k as int64
     [B] (:func:`call_policy`: shape and finiteness checked, clamped to the bounds, clamps
     counted); the plant applies u_t and the noise w_t of each row:
-    x_{t+1} = plant.step(u_t, w_t).
+    x_{t+1} = plant.step(u_t, w_t). A policy with a ``reset()`` method (a
+    :class:`torchctrl.cec.CECPolicy`: its warm starts and records) is reset first, so a run
+    depends on its seeds alone, not on what the policy ran before.
 
     Args:
         plant: B robots of the scenario (:class:`torchctrl.plant.Plant`).
@@ -269,6 +271,9 @@ def closed_loop(
     high = torch.tensor(scenario.control_high, dtype=torch.float64)
     infos: list[dict[str, torch.Tensor]] = []
     clamped, plant_s = 0, 0.0
+    reset = getattr(policy, "reset", None)
+    if callable(reset):
+        reset()
     with torch.no_grad():
         for t in _step_range(steps, progress):
             k = first_step + t

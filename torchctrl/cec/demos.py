@@ -1,8 +1,9 @@
 """Demonstrations from the CEC: closed-loop rollouts labelled with the CEC's controls.
 
-:func:`generate_demos` runs closed-loop CEC episodes from perturbed initial states and phases
-(episode e starts at a random step k₀ ∈ [0, period) near the reference point r_{k₀}, with
-position and heading perturbations), in the scenario's plant with its motion noise.
+:func:`generate_demos` runs closed-loop CEC episodes (:func:`torchctrl.sim.closed_loop` on the
+scenario's kinematic plant, with its motion noise drawn by :func:`torchctrl.sim.draw_noise`)
+from perturbed initial states and phases (episode e starts at a random step k₀ ∈ [0, period)
+near the reference point r_{k₀}, with position and heading perturbations).
 Optionally (DART-style) Gaussian noise is added to the *executed* control of a fraction of the
 episodes, so the data covers recoveries from off-nominal states; the label is always the
 CEC's own (noise-free) control. Episodes run in worker processes (one CasADi solver per
@@ -29,6 +30,7 @@ File format (``torchctrl-cec-demos/1``), one ``torch.save`` file written atomica
   ``episode``    [S] int32    episode id
   ``t``          [S] int32    step within the episode
   ``dart``       [S] bool     the episode had DART noise on the executed controls
+  ``noise_seed`` [S] int64    the episode's motion noise is ``draw_noise(scenario, noise_seed)``
   ============== ============ ===========================================================
 
 * ``"statuses"``: the status names (:data:`torchctrl.cec.controller.STATUSES`)
@@ -58,10 +60,12 @@ import numpy as np
 import torch
 
 from torchctrl.cec.config import CECConfig
-from torchctrl.cec.controller import STATUSES, CECController
+from torchctrl.cec.controller import STATUSES, CECController, CECSolution
 from torchctrl.io import atomic_write, provenance
-from torchctrl.model import dynamics, error_state, obstacle_clearance
+from torchctrl.model import error_state, obstacle_clearance
+from torchctrl.plant import KinematicPlant
 from torchctrl.scenario import Scenario, load_scenario, require, require_int
+from torchctrl.sim import closed_loop
 
 __all__ = ["DEMOS_FORMAT", "DemoConfig", "CECDemos", "generate_demos", "load_demos"]
 
@@ -80,8 +84,9 @@ class DemoConfig:
     steps: int = 100
     """Control steps per episode (each is one labelled state)."""
     seed: int = 0
-    """Seed of the initial states, phases, motion noise and DART noise (episode e uses the
-    NumPy generator seeded with (seed, e), independent of the worker count)."""
+    """Seed of the initial states, phases, DART noise and motion noise (episode e uses the
+    NumPy generator seeded with (seed, e), independent of the worker count; it draws the
+    noise seed whose :func:`torchctrl.sim.draw_noise` is the episode's motion noise)."""
     random_phase: bool = True
     """Start each episode at a uniformly random k₀ ∈ [0, period) (else k₀ = 0)."""
     init_pos_std: float = 0.3
@@ -178,49 +183,61 @@ def _initial_state(
     raise RuntimeError("could not sample a collision-free initial state in 1000 tries")
 
 
+class _Labeller:
+    """The demonstration loop's policy (one row): solves the CEC at every visited state (the
+    label, kept in ``solutions``) and returns the executed control, the label plus the
+    episode's DART noise of that step, clipped to the bounds."""
+
+    def __init__(self, ctrl: CECController, scenario: Scenario, dart: np.ndarray | None) -> None:
+        self.ctrl = ctrl
+        self.dart = dart
+        self.low, self.high = np.array(scenario.control_low), np.array(scenario.control_high)
+        self.solutions: list[CECSolution] = []
+
+    def __call__(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        sol = self.ctrl.solve(state[0].to(torch.float64).numpy(), int(k[0]))
+        u = sol.u if self.dart is None else sol.u + self.dart[len(self.solutions)]
+        self.solutions.append(sol)
+        return torch.from_numpy(np.clip(u, self.low, self.high)[None])
+
+
 def _run_episode(
     ctrl: CECController, scenario: Scenario, ref: np.ndarray, cfg: DemoConfig, episode: int
 ) -> dict[str, np.ndarray]:
+    """One labelled closed-loop episode through :func:`torchctrl.sim.closed_loop`.
+
+    The episode's generator (seeded with (seed, episode)) draws, in this order, the start
+    (k₀, x₀), whether it has DART noise, the DART noise [steps, 2] and the noise seed whose
+    :func:`torchctrl.sim.draw_noise` is the motion noise.
+    """
     cpu_start = time.process_time()
     rng = np.random.default_rng([cfg.seed, episode])
-    k0, x = _initial_state(scenario, ref, rng, cfg)
+    k0, x0 = _initial_state(scenario, ref, rng, cfg)
     dart = bool(rng.random() < cfg.dart_fraction) and max(cfg.dart_std) > 0
-    steps, T = cfg.steps, ctrl.horizon
-    low, high = np.array(scenario.control_low), np.array(scenario.control_high)
-    noise_std = np.array(scenario.noise_std)
-    dart_std = np.array(cfg.dart_std)
-    out: dict[str, np.ndarray] = {
-        "state": np.empty((steps, 3)),
-        "k": np.empty(steps, dtype=np.int64),
-        "u": np.empty((steps, 2)),
-        "u_applied": np.empty((steps, 2)),
-        "plan_u": np.empty((steps, T, 2), dtype=np.float32),
-        "plan_x": np.empty((steps, T + 1, 3), dtype=np.float32),
-        "status": np.empty(steps, dtype=np.int8),
-        "solve_ms": np.empty(steps, dtype=np.float32),
-        "max_slack": np.empty(steps, dtype=np.float32),
-    }
+    dart_noise = np.array(cfg.dart_std) * rng.standard_normal((cfg.steps, 2)) if dart else None
+    noise_seed = int(rng.integers(2**63 - 1))
     ctrl.reset()
-    for t in range(steps):
-        k = k0 + t
-        sol = ctrl.solve(x, k)
-        u_exec = sol.u + dart_std * rng.standard_normal(2) if dart else sol.u.copy()
-        u_exec = np.clip(u_exec, low, high)
-        out["state"][t] = x
-        out["k"][t] = k
-        out["u"][t] = sol.u
-        out["u_applied"][t] = u_exec
-        out["plan_u"][t] = sol.plan_u
-        out["plan_x"][t] = sol.plan_x
-        out["status"][t] = STATUSES.index(sol.status)
-        out["solve_ms"][t] = sol.solve_ms
-        out["max_slack"][t] = sol.max_slack
-        w = noise_std * rng.standard_normal(3)
-        x = np.asarray(dynamics(x, u_exec, scenario.dt, scenario.plant, w), dtype=float)
+    labeller = _Labeller(ctrl, scenario, dart_noise)
+    run = closed_loop(
+        KinematicPlant(scenario), labeller, [noise_seed], cfg.steps, x0, first_step=k0
+    )
+    sols = labeller.solutions
+    out: dict[str, np.ndarray] = {
+        "state": run.states[0, :-1].numpy(),
+        "k": np.arange(k0, k0 + cfg.steps, dtype=np.int64),
+        "u": np.stack([s.u for s in sols]),
+        "u_applied": run.controls[0].numpy(),
+        "plan_u": np.stack([s.plan_u for s in sols]).astype(np.float32),
+        "plan_x": np.stack([s.plan_x for s in sols]).astype(np.float32),
+        "status": np.array([STATUSES.index(s.status) for s in sols], dtype=np.int8),
+        "solve_ms": np.array([s.solve_ms for s in sols], dtype=np.float32),
+        "max_slack": np.array([s.max_slack for s in sols], dtype=np.float32),
+    }
     out["error"] = np.asarray(error_state(out["state"], ref[out["k"] % scenario.period_steps]))
-    out["episode"] = np.full(steps, episode, dtype=np.int32)
-    out["t"] = np.arange(steps, dtype=np.int32)
-    out["dart"] = np.full(steps, dart, dtype=bool)
+    out["episode"] = np.full(cfg.steps, episode, dtype=np.int32)
+    out["t"] = np.arange(cfg.steps, dtype=np.int32)
+    out["dart"] = np.full(cfg.steps, dart, dtype=bool)
+    out["noise_seed"] = np.full(cfg.steps, noise_seed, dtype=np.int64)
     out["_cpu_s"] = np.array([time.process_time() - cpu_start])
     return out
 
@@ -242,24 +259,12 @@ def _worker_episode(episode: int) -> dict[str, np.ndarray]:
     )
 
 
-def generate_demos(
-    cfg: DemoConfig,
-    out: str | Path | None = None,
-    scenario: Scenario | None = None,
-    progress: bool = True,
-) -> CECDemos:
-    """Generate the demonstrations; write them to ``out`` (atomically) if given.
-
-    Args:
-        cfg: what to generate.
-        out: file path (``.pt``), or None to only return the data.
-        scenario: overrides ``cfg.scenario`` (e.g. a scenario built in code).
-        progress: show a tqdm bar (labelled states).
-    """
+def _run_episodes(
+    cfg: DemoConfig, scenario: Scenario, progress: bool
+) -> list[dict[str, np.ndarray]]:
+    """Every episode's arrays, in episode order (in this process or in ``cfg.workers``)."""
     from tqdm import tqdm
 
-    scenario = scenario or load_scenario(cfg.scenario)
-    start = time.perf_counter()
     results: list[dict[str, np.ndarray]] = []
     bar = tqdm(total=cfg.episodes * cfg.steps, unit="state", desc="cec demos", disable=not progress)
     if cfg.workers == 1:
@@ -280,16 +285,18 @@ def generate_demos(
                 results.append(res)
                 bar.update(cfg.steps)
     bar.close()
-    wall = time.perf_counter() - start
     results.sort(key=lambda r: int(r["episode"][0]))
-    cpu_s = float(sum(float(r.pop("_cpu_s")[0]) for r in results))
-    tensors = {
-        key: torch.from_numpy(np.concatenate([r[key] for r in results])) for key in results[0]
-    }
+    return results
+
+
+def _summary(
+    tensors: Mapping[str, torch.Tensor], cfg: DemoConfig, wall: float, cpu_s: float
+) -> dict[str, Any]:
+    """Counts, timing and throughput of a run (the file's ``"summary"``)."""
     status = tensors["status"].to(torch.int64)
     solve_ms = tensors["solve_ms"].to(torch.float64)
     n = int(status.numel())
-    summary = {
+    return {
         "samples": n,
         "episodes": cfg.episodes,
         "wall_s": wall,
@@ -307,13 +314,37 @@ def generate_demos(
         "max_slack": float(tensors["max_slack"].max()),
         "dart_samples": int(tensors["dart"].sum()),
     }
+
+
+def generate_demos(
+    cfg: DemoConfig,
+    out: str | Path | None = None,
+    scenario: Scenario | None = None,
+    progress: bool = True,
+) -> CECDemos:
+    """Generate the demonstrations; write them to ``out`` (atomically) if given.
+
+    Args:
+        cfg: what to generate.
+        out: file path (``.pt``), or None to only return the data.
+        scenario: overrides ``cfg.scenario`` (e.g. a scenario built in code).
+        progress: show a tqdm bar (labelled states).
+    """
+    scenario = scenario or load_scenario(cfg.scenario)
+    start = time.perf_counter()
+    results = _run_episodes(cfg, scenario, progress)
+    wall = time.perf_counter() - start
+    cpu_s = float(sum(float(r.pop("_cpu_s")[0]) for r in results))
+    tensors = {
+        key: torch.from_numpy(np.concatenate([r[key] for r in results])) for key in results[0]
+    }
     payload = {
         "format": DEMOS_FORMAT,
         "tensors": tensors,
         "statuses": list(STATUSES),
         "config": cfg.to_dict(),
         "scenario": scenario.to_dict(),
-        "summary": summary,
+        "summary": _summary(tensors, cfg, wall, cpu_s),
         "provenance": json.loads(json.dumps(provenance(), default=str)),
     }
     if out is not None:

@@ -24,8 +24,9 @@ import numpy as np
 
 from torchctrl.mujoco_sim.env import MujocoRobot
 from torchctrl.mujoco_sim.mjcf import RobotConfig
+from torchctrl.mujoco_sim.plant import MujocoPlant
 from torchctrl.scenario import ConfigError, Scenario, require_int
-from torchctrl.sim import Policy, draw_noise
+from torchctrl.sim import Policy, StepEvent, closed_loop, draw_noise
 
 __all__ = [
     "RenderError",
@@ -128,6 +129,38 @@ class FrameRenderer:
         self.close()
 
 
+class _Film:
+    """Frames of one robot's episode: one after each control step, and ``frames_per_step − 1``
+    spread over its substeps. Each frame is labelled with the step, the command (v, ω) and the
+    count of control steps with a chassis–obstacle contact before it."""
+
+    def __init__(
+        self, cam: FrameRenderer, plant: MujocoPlant, video: VideoConfig, name: str, seed: int
+    ) -> None:
+        self.cam, self.plant = cam, plant
+        self.every = max(1, plant.substeps // video.frames_per_step)
+        self.prefix = f"{name} seed {seed}"
+        self.k = 0
+        self.contact_steps = 0
+        self.frames = [cam.render(f"{self.prefix}  k=0  t=0.0 s")]
+
+    def _label(self) -> str:
+        v, w = (float(c) for c in self.plant.commands[0])
+        return (
+            f"{self.prefix}  k={self.k}  t={self.k * self.plant.scenario.dt:.1f} s  "
+            f"v={v:.2f} w={w:+.2f}  contact steps {self.contact_steps}"
+        )
+
+    def on_substep(self, row: int, i: int) -> None:
+        if (i + 1) % self.every == 0 and (i + 1) < self.plant.substeps:
+            self.frames.append(self.cam.render(self._label()))
+
+    def on_step(self, event: StepEvent) -> None:
+        self.frames.append(self.cam.render(self._label()))
+        self.contact_steps += int(event.info["collision"][0])
+        self.k = event.t + 1
+
+
 def render_episode(
     scenario: Scenario,
     policy: Policy,
@@ -136,45 +169,26 @@ def render_episode(
     video: VideoConfig | None = None,
     name: str = "",
 ) -> list[np.ndarray]:
-    """Run one seed's episode in MuJoCo (as :func:`simulate_mujoco` does) and film it.
+    """Run one seed's episode in MuJoCo through :func:`torchctrl.sim.closed_loop` and film it.
 
-    The closed loop is the same as the evaluator's for that seed (same reset, same held
-    controls, same disturbances), so the film shows the run that was scored.
+    The closed loop is the evaluator's for that seed (same plant, same reset, same held
+    controls, same disturbances: the seed's whole-episode :func:`torchctrl.sim.draw_noise`,
+    of which the first ``video.max_steps`` are filmed), so the film shows the run that was
+    scored.
 
     Returns the frames, each [H, W, 3] uint8.
     """
-    import torch
-
     video = video or VideoConfig()
-    bot = MujocoRobot(scenario, robot)
-    bot.reset()
+    plant = MujocoPlant(scenario, robot)
     steps = scenario.episode_steps
     if video.max_steps is not None:
         steps = min(steps, video.max_steps)
-    noise = draw_noise(scenario, seed, scenario.episode_steps).numpy()
-    every = max(1, bot.substeps // video.frames_per_step)
-    frames: list[np.ndarray] = []
-    contact_so_far = 0
-    with FrameRenderer(bot, video.width, video.height) as cam:
-        frames.append(cam.render(f"{name} seed {seed}  k=0  t=0.0 s"))
-        with torch.no_grad():
-            for k in range(steps):
-                state = torch.tensor(bot.state[None], dtype=torch.float32)
-                u = torch.as_tensor(policy(state, torch.tensor([k], dtype=torch.int64)))
-                u_np = u.to(torch.float64).numpy()[0]
-                label = (
-                    f"{name} seed {seed}  k={k}  t={k * scenario.dt:.1f} s  "
-                    f"v={u_np[0]:.2f} w={u_np[1]:+.2f}  contact steps {contact_so_far}"
-                )
-
-                def shoot(i: int, label: str = label) -> None:
-                    if (i + 1) % every == 0 and (i + 1) < bot.substeps:
-                        frames.append(cam.render(label))
-
-                _, info = bot.step(u_np, noise[k], on_substep=shoot)
-                contact_so_far += int(info.contact)
-                frames.append(cam.render(label))
-    return frames
+    noise = draw_noise(scenario, seed, scenario.episode_steps)[None, :steps]
+    with FrameRenderer(plant.robots[0], video.width, video.height) as cam:
+        film = _Film(cam, plant, video, name, seed)
+        plant.on_substep = film.on_substep
+        closed_loop(plant, policy, [seed], steps, noise=noise, on_step=film.on_step)
+    return film.frames
 
 
 def write_video(frames: Sequence[np.ndarray], path: str | Path, fps: float = 16.0) -> Path:
