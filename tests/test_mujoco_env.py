@@ -204,3 +204,33 @@ def test_contact_sensor_agrees_with_the_contact_list() -> None:
     for _ in range(3):
         bot.step((1.0, 0.5), on_substep=compare)
     assert any(seen) and not all(seen)
+
+
+def _obstacle_cylinders(model: mujoco.MjModel) -> list[int]:
+    names = [model.geom(i).name for i in range(model.ngeom)]
+    return [i for i, name in enumerate(names) if name.startswith("obstacle_")]
+
+
+def test_three_obstacles_give_three_cylinders_and_each_is_felt() -> None:
+    obstacles = (Obstacle(3.0, 3.0, 0.3), Obstacle(-3.0, -3.0, 0.4), Obstacle(0.0, -3.2, 0.2))
+    scenario = Scenario(name="three", obstacles=obstacles)
+    model = mujoco.MjModel.from_xml_string(build_mjcf(scenario))
+    ids = _obstacle_cylinders(model)
+    assert len(ids) == 3
+    for i, obs in zip(ids, obstacles, strict=True):
+        assert model.geom_type[i] == mujoco.mjtGeom.mjGEOM_CYLINDER
+        assert tuple(model.geom_pos[i][:2]) == pytest.approx((obs.x, obs.y))
+        assert model.geom_size[i][0] == pytest.approx(obs.radius)
+    bot = MujocoRobot(scenario)
+    for obs in obstacles:  # the contact sensor sees every one of them
+        bot.reset((obs.x + obs.radius + scenario.robot_radius - 0.05, obs.y, math.pi))
+        assert bot.step((0.1, 0.0))[1].contact
+
+
+def test_a_scenario_without_obstacles_has_no_cylinder_and_runs() -> None:
+    scenario = Scenario(name="empty", obstacles=())
+    model = mujoco.MjModel.from_xml_string(build_mjcf(scenario))
+    assert _obstacle_cylinders(model) == [] and model.nsensor == 0
+    bot = MujocoRobot(scenario)
+    state, info = bot.step((0.5, 0.2), noise=(0.01, -0.01, 0.02))
+    assert not info.contact and np.isfinite(state).all()

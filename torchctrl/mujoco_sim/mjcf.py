@@ -187,47 +187,16 @@ def _vec(*xs: float) -> str:
     return " ".join(_f(x) for x in xs)
 
 
-def build_mjcf(scenario: Scenario, robot: RobotConfig | None = None, markers: bool = True) -> str:
-    """The MJCF XML text of the robot and the scenario's obstacles.
-
-    Args:
-        scenario: supplies the robot radius (the chassis disc), the obstacles (cylinders of
-            their radius at their positions), the initial pose and the reference.
-        robot: the physical parameters (default :class:`RobotConfig`).
-        markers: also add visual-only markers (no collisions, no mass): the reference path as
-            small dots and a mocap sphere ``reference_marker`` for the current reference point.
-
-    Returns:
-        The model as MJCF text (load it with ``mujoco.MjModel.from_xml_string``).
-    """
-    robot = robot or RobotConfig()
-    robot.check_fits(scenario)
-    r = robot.wheel_radius
-    radius = scenario.robot_radius
-    x0, y0, th0 = scenario.initial_state
-    # Base origin: axle midpoint at wheel-centre height above the floor (z = r).
-    chassis_z = robot.chassis_clearance + robot.chassis_height / 2 - r
-    caster_z = robot.caster_radius - r
-    com_z = robot.com_height - r
-    m = robot.base_mass
-    # Inertia of the base as a solid disc of the chassis size (a reasonable estimate).
-    ixx = m * (3 * radius**2 + robot.chassis_height**2) / 12
-    izz = m * radius**2 / 2
-    mw = robot.wheel_mass
-    iw_axis = mw * r**2 / 2
-    iw_other = mw * (3 * r**2 + robot.wheel_width**2) / 12
-    half = robot.wheel_separation / 2
-    tau = robot.torque_limit
-    w_max = (scenario.v_bounds[1] + max(abs(b) for b in scenario.w_bounds) * half) / r
-    ctrl_max = 2.0 * max(w_max, 1e-6)
+def _header(scenario: Scenario, robot: RobotConfig) -> list[str]:
+    """Compiler, options, visual settings, the floor's texture and the floor plane."""
+    x0, y0, _ = scenario.initial_state
     extent = 2.0 + max(
         [abs(x0), abs(y0)]
         + [abs(o.x) + o.radius for o in scenario.obstacles]
         + [abs(o.y) + o.radius for o in scenario.obstacles]
         + [float(abs(v)) for v in scenario.reference_table()[:, :2].ravel()]
     )
-    quat = _vec(math.cos(th0 / 2), 0.0, 0.0, math.sin(th0 / 2))
-    lines = [
+    return [
         f'<mujoco model="torchctrl_diffdrive_{scenario.name}">',
         '  <compiler angle="radian" autolimits="true"/>',
         f'  <option timestep="{_f(robot.timestep)}" integrator="implicitfast" gravity="0 0 -9.81"/>',
@@ -245,22 +214,47 @@ def build_mjcf(scenario: Scenario, robot: RobotConfig | None = None, markers: bo
         f'    <geom name="floor" type="plane" size="{_f(extent)} {_f(extent)} 0.1" '
         'material="grid" contype="1" conaffinity="1" condim="1"/>',
     ]
-    # The obstacles live in one static body, so that one contact sensor sees all of them.
-    lines.append('    <body name="obstacles">')
+
+
+def _obstacles(scenario: Scenario, robot: RobotConfig) -> list[str]:
+    """One cylinder ``obstacle_<i>`` per obstacle of the scenario (none for none), in one
+    static body, so that one contact sensor sees all of them."""
+    half = robot.obstacle_height / 2
+    lines = ['    <body name="obstacles">']
     for i, obs in enumerate(scenario.obstacles):
         lines.append(
             f'      <geom name="obstacle_{i}" type="cylinder" size="{_f(obs.radius)} '
-            f'{_f(robot.obstacle_height / 2)}" pos="{_vec(obs.x, obs.y, robot.obstacle_height / 2)}" '
+            f'{_f(half)}" pos="{_vec(obs.x, obs.y, half)}" '
             'rgba="0.45 0.45 0.5 1" contype="2" conaffinity="2" solref="0.01 1"/>'
         )
     lines.append("    </body>")
-    if markers:
-        for k, (rx, ry, _) in enumerate(scenario.reference_table()):
-            lines.append(
-                f'    <site name="ref_{k}" type="box" size="0.022 0.022 0.002" pos="{_vec(rx, ry, 0.005)}" '
-                'rgba="0.1 0.1 0.1 0.6"/>'
-            )
-    lines += [
+    return lines
+
+
+def _reference_dots(scenario: Scenario) -> list[str]:
+    """Visual-only dots along the reference path."""
+    return [
+        f'    <site name="ref_{k}" type="box" size="0.022 0.022 0.002" pos="{_vec(rx, ry, 0.005)}" '
+        'rgba="0.1 0.1 0.1 0.6"/>'
+        for k, (rx, ry, _) in enumerate(scenario.reference_table())
+    ]
+
+
+def _base(scenario: Scenario, robot: RobotConfig) -> list[str]:
+    """The free-floating base: chassis, heading mark, caster and the two wheel bodies."""
+    r = robot.wheel_radius
+    radius = scenario.robot_radius
+    x0, y0, th0 = scenario.initial_state
+    # Base origin: axle midpoint at wheel-centre height above the floor (z = r).
+    chassis_z = robot.chassis_clearance + robot.chassis_height / 2 - r
+    caster_z = robot.caster_radius - r
+    com_z = robot.com_height - r
+    m = robot.base_mass
+    # Inertia of the base as a solid disc of the chassis size (a reasonable estimate).
+    ixx = m * (3 * radius**2 + robot.chassis_height**2) / 12
+    izz = m * radius**2 / 2
+    quat = _vec(math.cos(th0 / 2), 0.0, 0.0, math.sin(th0 / 2))
+    lines = [
         f'    <body name="base" pos="{_vec(x0, y0, r)}" quat="{quat}">',
         '      <freejoint name="base"/>',
         f'      <inertial pos="{_vec(-robot.com_offset, 0.0, com_z)}" mass="{_f(m)}" '
@@ -274,6 +268,17 @@ def build_mjcf(scenario: Scenario, robot: RobotConfig | None = None, markers: bo
         f'pos="{_vec(-robot.caster_offset, 0.0, caster_z)}" rgba="0.2 0.2 0.2 1" contype="1" '
         'conaffinity="1" condim="1" mass="0"/>',
     ]
+    return lines + _wheels(robot) + ["    </body>"]
+
+
+def _wheels(robot: RobotConfig) -> list[str]:
+    """The two driven wheels on hinge joints about the body y axis."""
+    r = robot.wheel_radius
+    mw = robot.wheel_mass
+    iw_axis = mw * r**2 / 2
+    iw_other = mw * (3 * r**2 + robot.wheel_width**2) / 12
+    half = robot.wheel_separation / 2
+    lines: list[str] = []
     for side, sign in (("left", 1.0), ("right", -1.0)):
         lines += [
             f'      <body name="wheel_{side}" pos="{_vec(0.0, sign * half, 0.0)}">',
@@ -285,15 +290,22 @@ def build_mjcf(scenario: Scenario, robot: RobotConfig | None = None, markers: bo
             f'condim="3" friction="{_f(robot.wheel_friction)} 0.005 0.0001" mass="0"/>',
             "      </body>",
         ]
-    lines += ["    </body>"]
-    if markers:
-        rx0, ry0, _ = scenario.reference_table()[0]
-        lines += [
-            f'    <body name="reference_marker" mocap="true" pos="{_vec(rx0, ry0, 0.05)}">',
-            '      <geom name="reference_marker" type="sphere" size="0.06" rgba="0.9 0.2 0.2 0.8"/>',
-            "    </body>",
-        ]
-    lines += ["  </worldbody>"]
+    return lines
+
+
+def _reference_marker(scenario: Scenario) -> list[str]:
+    """The mocap sphere ``reference_marker`` for the current reference point."""
+    rx0, ry0, _ = scenario.reference_table()[0]
+    return [
+        f'    <body name="reference_marker" mocap="true" pos="{_vec(rx0, ry0, 0.05)}">',
+        '      <geom name="reference_marker" type="sphere" size="0.06" rgba="0.9 0.2 0.2 0.8"/>',
+        "    </body>",
+    ]
+
+
+def _sensor_and_actuators(scenario: Scenario, robot: RobotConfig) -> list[str]:
+    """The chassis–obstacle contact sensor (with obstacles) and the wheel velocity servos."""
+    lines: list[str] = []
     if scenario.obstacles:
         # Chassis–obstacle contacts: how many, and the deepest (most negative distance).
         lines += [
@@ -302,11 +314,44 @@ def build_mjcf(scenario: Scenario, robot: RobotConfig | None = None, markers: bo
             'data="found dist" reduce="mindist" num="1"/>',
             "  </sensor>",
         ]
+    half = robot.wheel_separation / 2
+    tau = robot.torque_limit
+    w_max = (
+        scenario.v_bounds[1] + max(abs(b) for b in scenario.w_bounds) * half
+    ) / robot.wheel_radius
+    ctrl_max = 2.0 * max(w_max, 1e-6)
     lines += ["  <actuator>"]
     for side in ("left", "right"):
         lines.append(
             f'    <velocity name="wheel_{side}" joint="wheel_{side}" kv="{_f(robot.actuator_kv)}" '
             f'ctrlrange="{_vec(-ctrl_max, ctrl_max)}" forcerange="{_vec(-tau, tau)}"/>'
         )
-    lines += ["  </actuator>", "</mujoco>", ""]
+    return lines + ["  </actuator>"]
+
+
+def build_mjcf(scenario: Scenario, robot: RobotConfig | None = None, markers: bool = True) -> str:
+    """The MJCF XML text of the robot and the scenario's obstacles.
+
+    Args:
+        scenario: supplies the robot radius (the chassis disc), the obstacles (one cylinder
+            each, of their radius at their positions; none for a scenario without
+            obstacles), the initial pose and the reference.
+        robot: the physical parameters (default :class:`RobotConfig`).
+        markers: also add visual-only markers (no collisions, no mass): the reference path as
+            small dots and a mocap sphere ``reference_marker`` for the current reference point.
+
+    Returns:
+        The model as MJCF text (load it with ``mujoco.MjModel.from_xml_string``).
+    """
+    robot = robot or RobotConfig()
+    robot.check_fits(scenario)
+    lines = _header(scenario, robot) + _obstacles(scenario, robot)
+    if markers:
+        lines += _reference_dots(scenario)
+    lines += _base(scenario, robot)
+    if markers:
+        lines += _reference_marker(scenario)
+    lines += ["  </worldbody>"]
+    lines += _sensor_and_actuators(scenario, robot)
+    lines += ["</mujoco>", ""]
     return "\n".join(lines)
