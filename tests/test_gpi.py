@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from tests.conftest import PERIOD, tiny_grid, tiny_model, tiny_scenario
 from torchctrl.gpi import (
     CheckpointMismatch,
     Grid,
@@ -16,7 +17,6 @@ from torchctrl.gpi import (
     SolverConfig,
     axis_weights,
     bellman_residual,
-    build_transitions,
     check_compatible,
     graded_nodes,
     load_checkpoint,
@@ -25,33 +25,9 @@ from torchctrl.gpi import (
 )
 from torchctrl.gpi.transitions import separable_means
 from torchctrl.model import error_dynamics, reference_state, stage_cost
-from torchctrl.scenario import ConfigError, LissajousReference, preset
+from torchctrl.scenario import ConfigError, preset
 
-PERIOD = 4
-
-
-def tiny_scenario(noise=(0.04, 0.04, 0.004), plant="exact"):
-    """The seed task with a 4-step reference period (so dense matrices stay small)."""
-    dt = 0.5
-    a = 2 * math.pi / (PERIOD * dt)
-    ref = LissajousReference(frequency=(a, 3 * a), period_steps=PERIOD, amplitude=(1.0, 1.0))
-    return preset("seed").replace(reference=ref, noise_std=tuple(noise), plant=plant, name="tiny")
-
-
-TINY_GRID = GridConfig(
-    x_points=5,
-    y_points=5,
-    theta_bins=4,
-    x_range=(-2.0, 2.0),
-    y_range=(-2.0, 2.0),
-    v_actions=2,
-    w_actions=2,
-)
-
-
-def tiny_model(noise=(0.04, 0.04, 0.004), grid=TINY_GRID, mdp=None, plant="exact"):
-    sc = tiny_scenario(noise, plant)
-    return build_transitions(sc, Grid(grid, sc), mdp or MDPConfig())
+TINY_GRID = tiny_grid()
 
 
 # --------------------------------------------------------------------------- axis weights

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.test_gpi import tiny_model
+from tests.conftest import tiny_model
 from torchctrl.cli import main
 from torchctrl.export import load_policy, policy_meta, save_policy
 from torchctrl.gpi import GpiConfig, SolverConfig, make_policy, solve, train

@@ -62,6 +62,11 @@ class KinematicPlant:
         self.scenario = scenario
         self._states = torch.empty(0, 3, dtype=torch.float64)
 
+    @property
+    def states(self) -> torch.Tensor:
+        """[B, 3] float64 current states (the policy sees them rounded to float32)."""
+        return self._states
+
     def reset(self, initial_states: torch.Tensor) -> torch.Tensor:
         self._states = torch.as_tensor(initial_states, dtype=torch.float64).clone()
         return self._states

@@ -186,16 +186,24 @@ def _initial_state(
 class _Labeller:
     """The demonstration loop's policy (one row): solves the CEC at every visited state (the
     label, kept in ``solutions``) and returns the executed control, the label plus the
-    episode's DART noise of that step, clipped to the bounds."""
+    episode's DART noise of that step, clipped to the bounds. The CEC labels the plant's
+    float64 state (the recorded ``state``), not the float32 copy the loop passes."""
 
-    def __init__(self, ctrl: CECController, scenario: Scenario, dart: np.ndarray | None) -> None:
+    def __init__(
+        self,
+        ctrl: CECController,
+        plant: KinematicPlant,
+        dart: np.ndarray | None,
+    ) -> None:
         self.ctrl = ctrl
+        self.plant = plant
         self.dart = dart
+        scenario = plant.scenario
         self.low, self.high = np.array(scenario.control_low), np.array(scenario.control_high)
         self.solutions: list[CECSolution] = []
 
     def __call__(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-        sol = self.ctrl.solve(state[0].to(torch.float64).numpy(), int(k[0]))
+        sol = self.ctrl.solve(self.plant.states[0].numpy(), int(k[0]))
         u = sol.u if self.dart is None else sol.u + self.dart[len(self.solutions)]
         self.solutions.append(sol)
         return torch.from_numpy(np.clip(u, self.low, self.high)[None])
@@ -217,10 +225,9 @@ def _run_episode(
     dart_noise = np.array(cfg.dart_std) * rng.standard_normal((cfg.steps, 2)) if dart else None
     noise_seed = int(rng.integers(2**63 - 1))
     ctrl.reset()
-    labeller = _Labeller(ctrl, scenario, dart_noise)
-    run = closed_loop(
-        KinematicPlant(scenario), labeller, [noise_seed], cfg.steps, x0, first_step=k0
-    )
+    plant = KinematicPlant(scenario)
+    labeller = _Labeller(ctrl, plant, dart_noise)
+    run = closed_loop(plant, labeller, [noise_seed], cfg.steps, x0, first_step=k0)
     sols = labeller.solutions
     out: dict[str, np.ndarray] = {
         "state": run.states[0, :-1].numpy(),
