@@ -1,9 +1,10 @@
-"""The evaluator's latency measurement: interleaved, one torch thread, thread count restored."""
+"""The evaluator: the policy door, latency measurement, kinematic and MuJoCo scoring of any policy."""
 
 from __future__ import annotations
 
 import time
 
+import pytest
 import torch
 
 from torchctrl.evaluate import measure_latencies, measure_latency
@@ -43,3 +44,71 @@ def test_latencies_are_interleaved_and_ordered() -> None:
     one = measure_latency(fast, rollout, calls=30, warmup=5, threads=2)
     assert one["threads"] == 2.0 and one["median"] > 0
     assert torch.get_num_threads() == threads
+
+
+# --------------------------------------------------------------------------- the policy door
+def test_every_kind_of_policy_enters_through_as_policy(tmp_path) -> None:
+    from torchctrl.cec import CECPolicy
+    from torchctrl.export import PolicyFileError, load_policy, policy_meta, save_policy
+    from torchctrl.sim import as_policy
+
+    scenario = preset("seed")
+    path = tmp_path / "base.pt"
+    save_policy(ProportionalPolicy(scenario), path, policy_meta("baseline", scenario, {}))
+    module = ProportionalPolicy(scenario)
+    cases = {
+        "baseline": as_policy("baseline", scenario),
+        "baseline:base": as_policy(path),
+        "baseline:base ": as_policy(load_policy(path), name="baseline:base "),
+        "ProportionalPolicy": as_policy(module),
+        "mine": as_policy(("mine", module)),
+        "cec": as_policy(CECPolicy(scenario, record=False)),
+        "built-in cec": as_policy("cec", scenario, name="built-in cec"),
+        "<lambda>": as_policy(lambda s, k: module(s, k)),
+    }
+    unknown = {"ProportionalPolicy", "mine", "<lambda>"}  # they carry no scenario of their own
+    for name, named in cases.items():
+        assert named.name == name and callable(named.policy)
+        assert named.trained_for == (None if name in unknown else scenario)
+    with pytest.raises(ValueError, match="^policy: 'nothing'"):
+        as_policy("nothing", scenario)
+    with pytest.raises(ValueError, match="^policy: 'baseline' is built from a scenario"):
+        as_policy("baseline")
+    with pytest.raises(TypeError, match="^policy:"):
+        as_policy(3.0)
+    with pytest.raises(PolicyFileError):
+        as_policy(tmp_path / "missing.pt")
+
+
+def test_a_file_and_the_same_module_in_memory_score_the_same(tmp_path) -> None:
+    from torchctrl.evaluate import evaluate_policy
+    from torchctrl.export import policy_meta, save_policy
+
+    scenario = preset("seed").replace(episode_steps=30)
+    path = tmp_path / "base.pt"
+    save_policy(ProportionalPolicy(scenario), path, policy_meta("baseline", scenario, {}))
+    (from_file,), (ro_file,) = evaluate_policy(str(path), [scenario], [3, 4], latency_calls=0)
+    (in_memory,), (ro_mem,) = evaluate_policy(
+        ("baseline:base", ProportionalPolicy(scenario)), [scenario], [3, 4], latency_calls=0
+    )
+    assert torch.equal(ro_file.states, ro_mem.states)
+    assert from_file["policy"] == in_memory["policy"] == "baseline:base"
+    assert from_file["course"] == in_memory["course"]
+
+
+def test_mujoco_evaluation_takes_a_module_and_the_cec() -> None:
+    from torchctrl.cec import CECPolicy
+    from torchctrl.evaluate import evaluate_mujoco
+    from torchctrl.mujoco_sim.evaluate import simulate_mujoco
+
+    scenario = preset("seed").replace(episode_steps=4)
+    module = evaluate_mujoco(ProportionalPolicy(scenario), [2], scenario=scenario)
+    assert module.mujoco["policy"] == "ProportionalPolicy" and module.scenario_differs == []
+    with pytest.raises(ValueError, match="^scenario: 'ProportionalPolicy' carries no scenario"):
+        evaluate_mujoco(ProportionalPolicy(scenario), [2])
+    cec = evaluate_mujoco("cec", [2], scenario=scenario)
+    assert cec.mujoco["policy"] == "cec" and cec.kinematic["policy"] == "cec"
+    alone = simulate_mujoco(scenario, CECPolicy(scenario), [2]).rollout.states
+    assert torch.equal(cec.mujoco_rollout.rollout.states, alone)
+    again = evaluate_mujoco(CECPolicy(scenario), [2], kinematic=False)  # its own scenario
+    assert torch.equal(again.mujoco_rollout.rollout.states, alone)

@@ -231,3 +231,29 @@ def test_one_full_episode_takes_at_most_five_seconds(baseline_file: Path) -> Non
     elapsed = time.perf_counter() - start
     assert result.rollout.states.shape[1] == 241
     assert elapsed <= 5.0, f"one episode took {elapsed:.2f} s"
+
+
+def test_the_plants_know_nothing_of_scoring() -> None:
+    """Importing the plants (and running one) loads neither the evaluator nor the metrics."""
+    out = run_python(
+        "import sys, torch\n"
+        "import torchctrl.plant, torchctrl.sim, torchctrl.gym_env\n"
+        "import torchctrl.mujoco_sim.env, torchctrl.mujoco_sim.mjcf, torchctrl.mujoco_sim.plant\n"
+        "import torchctrl.mujoco_sim.evaluate, torchctrl.mujoco_sim.render\n"
+        "from torchctrl.mujoco_sim.evaluate import simulate_mujoco\n"
+        "from torchctrl.scenario import preset\n"
+        "sc = preset('seed').replace(episode_steps=2)\n"
+        "simulate_mujoco(sc, lambda s, k: torch.zeros(s.shape[0], 2), [0])\n"
+        "print(sorted(m for m in ('torchctrl.evaluate', 'torchctrl.metrics') if m in sys.modules))\n"
+    )
+    assert out.strip() == "[]"
+
+
+def test_old_scoring_names_still_resolve_from_the_mujoco_module() -> None:
+    import torchctrl.evaluate as scoring
+    import torchctrl.mujoco_sim.evaluate as mj
+
+    assert mj.evaluate_mujoco is scoring.evaluate_mujoco
+    assert mj.format_report is scoring.format_mujoco_report
+    with pytest.raises(AttributeError):
+        mj.no_such_name  # noqa: B018
