@@ -1,11 +1,13 @@
-"""MuJoCo closed-loop evaluation of exported policies (a physics plant for the kinematic task).
+"""MuJoCo as a physics plant for the kinematic task (it knows nothing of scores).
 
 * :mod:`~torchctrl.mujoco_sim.mjcf`: the differential-drive robot and the obstacles as MJCF,
   generated from a :class:`~torchctrl.scenario.Scenario`.
 * :mod:`~torchctrl.mujoco_sim.env`: :class:`MujocoRobot`, (v, ω) held for Δ, seeded pose
   disturbances, chassis–obstacle contacts.
-* :mod:`~torchctrl.mujoco_sim.evaluate`: batched closed loop of any policy, the metrics of the
-  kinematic evaluator and the gap between the two.
+* :mod:`~torchctrl.mujoco_sim.plant`: :class:`MujocoPlant`, B robots as one
+  :class:`torchctrl.plant.Plant` for :func:`torchctrl.sim.closed_loop`.
+* :mod:`~torchctrl.mujoco_sim.evaluate`: :func:`simulate_mujoco`, the closed loop of any policy
+  on it (scored by :func:`torchctrl.evaluate.evaluate_mujoco`, beside the kinematic plant).
 * :mod:`~torchctrl.mujoco_sim.render`: offscreen rendering to GIF/MP4.
 
 The package is not called ``mujoco`` so that it never shadows the MuJoCo library.
@@ -32,8 +34,9 @@ Design choices (what ``torchctrl mujoco`` measures):
   geometric check, centre distance < obstacle + robot radius at the states x_1 … x_T) is
   reported beside it. The contact check also sees the path between two states.
 * **Metrics.** The MuJoCo states form a :class:`torchctrl.sim.Rollout`, so both tracking
-  metrics and the table are those of :mod:`torchctrl.metrics`; the gap is MuJoCo minus the
-  kinematic simulator (:func:`torchctrl.evaluate.evaluate_policy`) on the same seeds.
+  metrics and the table are those of :mod:`torchctrl.metrics` (applied in
+  :mod:`torchctrl.evaluate`); the gap is MuJoCo minus the kinematic simulator on the same
+  seeds.
 * **Rendering.** Offscreen via ``MUJOCO_GL=egl`` (Debian: ``libegl1 libegl-mesa0
   libgl1-mesa-dri libopengl0``, Mesa's software rasteriser, no GPU needed) or ``osmesa``
   (``libosmesa6``); GIF via Pillow, MP4 via the optional ``imageio-ffmpeg``.
@@ -41,5 +44,6 @@ Design choices (what ``torchctrl mujoco`` measures):
 
 from torchctrl.mujoco_sim.env import MujocoRobot, StepInfo
 from torchctrl.mujoco_sim.mjcf import RobotConfig, build_mjcf, wheel_speeds
+from torchctrl.mujoco_sim.plant import MujocoPlant
 
-__all__ = ["MujocoRobot", "StepInfo", "RobotConfig", "build_mjcf", "wheel_speeds"]
+__all__ = ["MujocoPlant", "MujocoRobot", "StepInfo", "RobotConfig", "build_mjcf", "wheel_speeds"]
