@@ -11,7 +11,7 @@ import torch
 from torchctrl.export import load_policy
 from torchctrl.policies import ProportionalPolicy
 from torchctrl.scenario import preset
-from torchctrl.sim import simulate
+from torchctrl.sim import closed_loop, simulate
 
 REFERENCE = Path(__file__).parent / "data" / "closed_loop_reference.json"
 """States recorded with the per-plant loops before :func:`torchctrl.sim.closed_loop`
@@ -49,3 +49,44 @@ def test_mujoco_states_match_the_recorded_loop(recorded, kind: str, seeds, steps
     expected = torch.tensor(recorded[f"mujoco/seed/{kind}"], dtype=torch.float64)
     torch.testing.assert_close(result.rollout.states, expected, atol=1e-12, rtol=0)
     assert result.contacts.tolist() == recorded[f"mujoco/seed/{kind}/contacts"]
+
+
+def test_both_plants_follow_the_protocol_and_report_collisions() -> None:
+    from torchctrl.mujoco_sim.plant import MujocoPlant
+    from torchctrl.plant import KinematicPlant, Plant
+
+    scenario = preset("seed").replace(episode_steps=14)
+    policy = _policy("baseline", scenario)  # drives into an obstacle around step 6
+    for plant in (KinematicPlant(scenario), MujocoPlant(scenario)):
+        assert isinstance(plant, Plant)
+        run = closed_loop(plant, policy, [1])
+        assert run.info["collision"].shape == (1, 14) and bool(run.info["collision"].any())
+    kinematic = closed_loop(KinematicPlant(scenario), policy, [1])
+    assert torch.equal(kinematic.info["collision"], kinematic.collisions[:, 1:])
+
+
+def test_closed_loop_options_and_bad_input() -> None:
+    from torchctrl.plant import KinematicPlant
+    from torchctrl.sim import StepEvent, draw_noise
+
+    scenario = preset("seed")
+    policy = _policy("baseline", scenario)
+    events: list[StepEvent] = []
+    x0 = torch.tensor([[0.0, 0.0, 0.0], [1.0, -1.0, 0.5]], dtype=torch.float64)
+    noise = torch.zeros(2, 5, 3, dtype=torch.float64)
+    run = closed_loop(
+        KinematicPlant(scenario), policy, [0, 1], 5, x0, first_step=7, noise=noise,
+        on_step=events.append,
+    )  # fmt: skip
+    assert (
+        torch.equal(run.states[:, 0], x0) and run.first_step == 7 and torch.equal(run.noise, noise)
+    )
+    assert [e.k for e in events] == [7, 8, 9, 10, 11] and [e.t for e in events] == list(range(5))
+    assert torch.equal(events[-1].next_states, run.states[:, -1])
+    # with the default noise, a seed's row sees draw_noise of that seed
+    assert torch.equal(closed_loop(KinematicPlant(scenario), policy, [3], 5).noise[0],
+                       draw_noise(scenario, 3, 5))  # fmt: skip
+    with pytest.raises(ValueError, match="^noise:"):
+        closed_loop(KinematicPlant(scenario), policy, [0], 5, noise=noise)
+    with pytest.raises(ValueError, match="^initial_states:"):
+        closed_loop(KinematicPlant(scenario), policy, [0], 5, x0)

@@ -109,18 +109,17 @@ def simulate_mujoco(
         SimulationError: the policy returned a wrong shape or a non-finite control.
     """
     plant = MujocoPlant(scenario, robot)
-
-    def notify(event: StepEvent) -> None:
-        assert on_step is not None
-        on_step(event.t, plant.robots)
-
+    notify: Callable[[StepEvent], None] | None = None
+    if on_step is not None:
+        callback = on_step
+        notify = lambda event: callback(event.t, plant.robots)  # noqa: E731
     rollout = closed_loop(
         plant,
         policy,
         seeds,
         steps,
         initial_state,
-        on_step=None if on_step is None else notify,
+        on_step=notify,
         progress="mujoco" if progress else None,
     )
     return MujocoRollout(
