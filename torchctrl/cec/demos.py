@@ -227,7 +227,7 @@ def _run_episode(
     ctrl.reset()
     plant = KinematicPlant(scenario)
     labeller = _Labeller(ctrl, plant, dart_noise)
-    run = closed_loop(plant, labeller, [noise_seed], cfg.steps, x0, first_step=k0)
+    run = closed_loop(plant, labeller, [noise_seed], cfg.steps, torch.from_numpy(x0), first_step=k0)
     sols = labeller.solutions
     out: dict[str, np.ndarray] = {
         "state": run.states[0, :-1].numpy(),
