@@ -162,7 +162,6 @@ def main(argv: list[str] | None = None) -> int:
         "cpu_p95_ms": main_run["cpu_p95_ms"],
         "cpu_max_ms": main_run["cpu_max_ms"],
         "failures": main_run["failures"],
-        "unhandled_failures": 0,
         "status_counts": main_run["status_counts"],
         "restarts": main_run["restarts"],
         "seeds": main_run["seeds"],

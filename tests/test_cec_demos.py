@@ -89,13 +89,15 @@ def test_cec_command_prints_the_table_and_writes_json(tmp_path: Path, capsys) ->
     data = json.loads(out.read_text())
     rec = data["records"][0]
     assert rec["scenario"] == "seed" and rec["cec"]["solves"] == 240
-    assert rec["cec"]["unhandled_failures"] == 0
+    statuses = rec["cec"]["status_counts"]
+    assert sum(statuses.values()) == 240
+    assert rec["cec"]["failures"] == 240 - statuses.get("ok", 0)
 
 
 def test_demos_command_writes_a_loadable_file(tmp_path: Path, capsys) -> None:
     out = tmp_path / "d.pt"
     args = ["demos", "--episodes", "2", "--steps", "5", "--workers", "1", "--out", str(out)]
-    assert main(args + ["--no-progress", "--solver", "ipopt"]) == 0
+    assert main(args + ["--no-progress", "--cec.solver", "ipopt"]) == 0
     assert "labelled states" in capsys.readouterr().out
     demos = load_demos(out)
     assert len(demos) == 10 and demos.config["cec"]["solver"] == "ipopt"

@@ -1,59 +1,153 @@
-"""The ``torchctrl`` command line: one subcommand per job.
+"""The ``torchctrl`` command line: one subcommand per job, each made from a frozen dataclass.
 
-Each subcommand lives in a module listed in :data:`COMMAND_MODULES`; the module exposes
-``register(subparsers)`` which adds its parser and sets ``func`` (called with the parsed
-arguments, returning an exit code).
+Each subcommand is a dataclass listed in :data:`COMMANDS` (its fields are the flags, its field
+docstrings the help, nested configurations are reachable as ``--cec.horizon`` and so on) with
+a ``run()`` method that calls the library and prints. The parsing is done by ``tyro``.
+
+Every user error, from the parser, a configuration's validation, a scenario or policy file or
+a missing file, ends the command with one line ``torchctrl: <message>`` on stderr and exit
+code 2, before any work starts; Ctrl-C ends it with one line and exit code 130.
 """
 
 from __future__ import annotations
 
-import argparse
+import contextlib
 import importlib
+import io
+import re
 import sys
 from collections.abc import Sequence
+from typing import Annotated, Any, Union
 
-__all__ = ["main", "build_parser", "COMMAND_MODULES"]
+__all__ = ["main", "COMMANDS", "UsageError"]
 
-COMMAND_MODULES: tuple[str, ...] = (
-    "torchctrl.commands.pipeline_cmd",
-    "torchctrl.commands.eval_cmd",
-    "torchctrl.commands.gpi_cmd",
-    "torchctrl.commands.cec_cmd",
-    "torchctrl.commands.demos_cmd",
-    "torchctrl.commands.distill_cmd",
-    "torchctrl.commands.mujoco_cmd",
-    "torchctrl.commands.scenario_cmd",
+COMMANDS: dict[str, tuple[str, str]] = {
+    "pipeline": (
+        "torchctrl.commands.pipeline_cmd:PipelineCommand",
+        "the main job: train GPI and the MLP, evaluate all methods, write the report",
+    ),
+    "eval": (
+        "torchctrl.commands.eval_cmd:EvalCommand",
+        "evaluate a policy (built-in or exported .pt file) in the kinematic simulator",
+    ),
+    "gpi": (
+        "torchctrl.commands.gpi_cmd:GpiCommand",
+        "solve the discretised stochastic MDP (GPI/VI/PI) and export the tabular policy",
+    ),
+    "cec": (
+        "torchctrl.commands.cec_cmd:CecCommand",
+        "run the receding-horizon CEC (CasADi) closed loop and print the results table",
+    ),
+    "demos": (
+        "torchctrl.commands.demos_cmd:DemosCommand",
+        "generate CEC demonstrations (states labelled with CEC controls) for distillation",
+    ),
+    "distill": (
+        "torchctrl.commands.distill_cmd:DistillCommand",
+        "distil the CEC into a small MLP policy (behaviour cloning + DAgger) and export it",
+    ),
+    "mujoco": (
+        "torchctrl.commands.mujoco_cmd:MujocoCommandConfig",
+        "evaluate an exported policy file on the MuJoCo differential-drive robot",
+    ),
+    "scenario": (
+        "torchctrl.commands.scenario_cmd:ScenarioCommand",
+        "show a scenario (preset or file) as JSON, or save it to a .toml/.json file",
+    ),
+}
+"""Subcommand name → (``module:class`` of its dataclass, one line for the command list)."""
+
+DESCRIPTION = (
+    "Stochastic optimal control of a differential-drive robot tracking a periodic reference "
+    "among obstacles. Run 'torchctrl COMMAND --help' for a command's options."
 )
-"""Modules that each contribute one subcommand."""
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="torchctrl",
-        description=(
-            "Stochastic optimal control of a differential-drive robot tracking a periodic "
-            "reference among obstacles. Run 'torchctrl COMMAND --help' for a command's options."
-        ),
-    )
-    from torchctrl import __version__
+class UsageError(Exception):
+    """The command line was refused by the parser (the message is one line)."""
 
-    parser.add_argument("--version", action="version", version=f"torchctrl {__version__}")
-    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for module_name in COMMAND_MODULES:
-        importlib.import_module(module_name).register(subparsers)
-    return parser
+
+def _command_class(name: str) -> type:
+    module, cls = COMMANDS[name][0].split(":")
+    return getattr(importlib.import_module(module), cls)  # type: ignore[no-any-return]
+
+
+def _one_line(box: str, command: str | None) -> str:
+    """tyro's boxed parse error as one line: the first block of the box without its borders
+    (a value error's list of attempted types left out), and for a parse error a pointer to
+    the command's ``--help``."""
+    text = re.sub(r"\x1b\[[0-9;]*m", "", box)
+    rows = []
+    for line in text.splitlines():
+        row = line.strip().strip("│╭╮╰╯|+").strip()
+        if row and not re.fullmatch(r"[─━═\-+ ]+.*[─━═\-+]+|[─━═\-+ ]+", row):
+            rows.append(row)
+        elif rows and row:
+            break  # a rule: the first block ends
+    message = " ".join(" ".join(rows).split()).split(" Got errors:")[0]
+    message = re.sub(r"^Error parsing [\w.\-]+: (?=[\w.]+: )", "", message)
+    message = re.sub(r"\s+\.$", ".", message) or "invalid command line"
+    if "For full helptext, run" not in text:
+        return message
+    return message + f" (see 'torchctrl {command + ' ' if command else ''}--help')"
+
+
+def _parse(argv: Sequence[str]) -> Any:
+    """The command dataclass for ``argv``; None if help was printed."""
+    import tyro
+
+    name = argv[0] if argv else None
+    options = []
+    for command, (_, summary) in COMMANDS.items():
+        cls = _command_class(command)
+        settings: dict[str, Any] = {"description": summary if command != name else None}
+        if command == name and hasattr(cls, "cli_default"):
+            default = cls.cli_default(argv[1:])  # a --config file's values, or None
+            if default is not None:
+                settings["default"] = default
+        options.append(Annotated[cls, tyro.conf.subcommand(command, **settings)])
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            command_object = tyro.cli(
+                Union[tuple(options)],  # type: ignore[arg-type]  # noqa: UP007
+                args=list(argv),
+                prog="torchctrl",
+                description=DESCRIPTION,
+            )
+    except SystemExit as exc:
+        if exc.code in (0, None):
+            return None
+        raise UsageError(
+            _one_line(captured.getvalue(), name if name in COMMANDS else None)
+        ) from None
+    sys.stderr.write(captured.getvalue())
+    return command_object
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    """Run ``torchctrl ARGV``; returns the exit code (0, 2 for a user error, 130 for Ctrl-C)."""
+    from torchctrl.export import PolicyFileError
     from torchctrl.scenario import ConfigError
 
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["--version"]:
+        from torchctrl import __version__
+
+        print(f"torchctrl {__version__}")
+        return 0
     try:
-        return int(args.func(args) or 0)
-    except ConfigError as exc:
-        print(f"torchctrl: configuration error: {exc}", file=sys.stderr)
-        return 2
+        command = _parse(argv)
+        return 0 if command is None else int(command.run() or 0)
+    except KeyboardInterrupt:
+        print("torchctrl: interrupted", file=sys.stderr)
+        return 130
+    except (UsageError, ConfigError, PolicyFileError) as exc:
+        message = str(exc)
+    except (FileNotFoundError, IsADirectoryError, PermissionError) as exc:
+        message = f"{exc.filename}: {exc.strerror}" if exc.filename else str(exc)
+    print(f"torchctrl: {' '.join(message.split())}", file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":

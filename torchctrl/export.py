@@ -102,18 +102,34 @@ def save_policy(
 
 
 def load_policy(path: str | Path) -> LoadedPolicy:
-    """Load a policy file on the CPU and check its ``meta.json`` against the contract."""
+    """Load a policy file on the CPU and check its ``meta.json`` against the contract.
+
+    Every file that cannot be used (missing, a directory, truncated, not TorchScript, no or
+    unreadable ``meta.json``, another format, a scenario that does not build) raises
+    :class:`PolicyFileError` with a one-line message that starts with the path.
+    """
     path = Path(path)
     if not path.is_file():
-        raise PolicyFileError(f"{path}: no such policy file")
+        what = "is a directory, not a policy file" if path.is_dir() else "no such policy file"
+        raise PolicyFileError(f"{path}: {what}")
     extra = {"meta.json": ""}
     try:
         module = torch.jit.load(str(path), map_location="cpu", _extra_files=extra)
-    except RuntimeError as exc:
-        raise PolicyFileError(f"{path}: not a TorchScript file ({exc})") from exc
+    except Exception as exc:  # torch raises RuntimeError, ValueError, … for a corrupt file
+        reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0].split(". ")[0]
+        raise PolicyFileError(
+            f"{path}: not a TorchScript policy file (truncated or another format: {reason})"
+        ) from None
     if not extra["meta.json"]:
         raise PolicyFileError(f"{path}: no meta.json inside; not a torchctrl policy file")
-    meta = json.loads(extra["meta.json"])
+    try:
+        meta = json.loads(extra["meta.json"])
+    except ValueError as exc:
+        raise PolicyFileError(f"{path}: meta.json is not valid JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise PolicyFileError(
+            f"{path}: meta.json must hold a JSON object, got a {type(meta).__name__}"
+        )
     if meta.get("format") != POLICY_FORMAT:
         raise PolicyFileError(
             f"{path}: format {meta.get('format')!r}, this torchctrl reads {POLICY_FORMAT!r}"
@@ -121,6 +137,10 @@ def load_policy(path: str | Path) -> LoadedPolicy:
     missing = [key for key in _REQUIRED_META if key not in meta]
     if missing:
         raise PolicyFileError(f"{path}: meta.json lacks {missing}")
+    try:
+        Scenario.from_dict(meta["scenario"])
+    except (ValueError, TypeError, KeyError, AttributeError) as exc:  # ConfigError: ValueError
+        raise PolicyFileError(f"{path}: meta.json scenario: {exc}") from None
     return LoadedPolicy(module=module, meta=meta, path=path)
 
 

@@ -1,17 +1,41 @@
-"""Atomic file writes and run provenance (package version, git commit, date)."""
+"""Atomic file writes, configuration files and run provenance (version, git commit, date).
+
+Configuration files (scenarios, training configurations) are TOML or JSON tables read by
+:func:`read_config_file`; :func:`dataclass_from_dict` builds a frozen config dataclass from
+such a table, refusing unknown keys and values of the wrong type with a one-line
+:class:`torchctrl.scenario.ConfigError` that names the key, and :func:`load_config` does both
+for a file, naming the file in every message.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import json
 import os
 import subprocess
 import tempfile
-from collections.abc import Callable
+import types
+import typing
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, TypeVar
 
-__all__ = ["atomic_write_text", "atomic_write_bytes", "atomic_write", "provenance", "git_commit"]
+__all__ = [
+    "atomic_write_text",
+    "atomic_write_bytes",
+    "atomic_write",
+    "atomic_write_json",
+    "check_output_path",
+    "read_config_file",
+    "check_keys",
+    "dataclass_from_dict",
+    "load_config",
+    "provenance",
+    "git_commit",
+]
+
+T = TypeVar("T")
 
 
 def atomic_write(path: str | Path, write: Callable[[Path], object]) -> None:
@@ -45,6 +69,156 @@ def atomic_write_text(path: str | Path, text: str) -> None:
 def atomic_write_json(path: str | Path, obj: Any) -> None:
     """Write indented JSON atomically."""
     atomic_write_text(path, json.dumps(obj, indent=2, default=str) + "\n")
+
+
+def check_output_path(
+    path: str | Path, field_name: str, suffixes: Iterable[str] | None = None
+) -> None:
+    """Refuse an output path that cannot be written as a file, before any work is done.
+
+    ``ConfigError("field_name: …")`` if ``path`` is an existing directory, if a parent is an
+    existing non-directory, or if its suffix is not one of ``suffixes`` (lower case, with the
+    dot; None: any suffix).
+    """
+    from torchctrl.scenario import ConfigError
+
+    path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"{field_name}: {path} is a directory; give a file path")
+    if suffixes is not None and path.suffix.lower() not in tuple(suffixes):
+        raise ConfigError(
+            f"{field_name}: {path.name!r} must end in {' or '.join(sorted(suffixes))}"
+        )
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ConfigError(f"{field_name}: {parent} is not a directory")
+            break
+
+
+def read_config_file(path: str | Path, what: str = "config file") -> dict[str, Any]:
+    """The top-level table of a ``.toml`` or ``.json`` file.
+
+    Raises ``ConfigError("what: …")`` naming the file for a wrong suffix, a missing file, a
+    syntax error, an empty file or a top level that is not a table/object.
+    """
+    from torchctrl.scenario import ConfigError
+
+    path = Path(path)
+    if path.suffix not in (".toml", ".json"):
+        raise ConfigError(f"{what}: expected a .toml or .json file, got {path.name!r}")
+    if not path.is_file():
+        raise ConfigError(f"{what}: {path} does not exist")
+    text = path.read_text()
+    if not text.strip():
+        raise ConfigError(f"{what}: {path} is empty")
+    try:
+        if path.suffix == ".toml":
+            import tomllib
+
+            data: Any = tomllib.loads(text)
+        else:
+            data = json.loads(text)
+    except ValueError as exc:  # tomllib.TOMLDecodeError and JSONDecodeError
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ConfigError(f"{what}: {path} is not valid {path.suffix[1:]}: {reason}") from exc
+    if not isinstance(data, dict):
+        raise ConfigError(
+            f"{what}: {path} must hold a table/object at the top level, got a {type(data).__name__}"
+        )
+    return data
+
+
+def check_keys(data: Mapping[str, Any], known: Iterable[str], where: str) -> None:
+    """``ConfigError("where: unknown key(s) […]; known: […]")`` unless every key is known
+    (no ``where:`` prefix when ``where`` is empty)."""
+    from torchctrl.scenario import ConfigError
+
+    known = sorted(known)
+    unknown = sorted(set(data) - set(known))
+    if unknown:
+        prefix = f"{where}: " if where else ""
+        raise ConfigError(f"{prefix}unknown key(s) {unknown}; known: {known}")
+
+
+def _at(where: str, name: str) -> str:
+    return f"{where}.{name}" if where else name
+
+
+def _convert(value: Any, hint: Any, where: str) -> Any:
+    """``value`` (parsed TOML/JSON) as the annotated type ``hint``; ConfigError if it is not."""
+    from torchctrl.scenario import ConfigError
+
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if dataclasses.is_dataclass(hint) and isinstance(hint, type):
+        return dataclass_from_dict(hint, value, where)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        options = [a for a in args if a is not type(None)]
+        return _convert(value, options[0], where) if len(options) == 1 else value
+    if origin is Literal:
+        if value not in args:
+            raise ConfigError(f"{where}: must be one of {list(args)}, got {value!r}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(v, args[0], where) for v in value)
+        if args and len(value) != len(args):
+            raise ConfigError(f"{where}: expected {len(args)} values, got {value!r}")
+        return tuple(_convert(v, a, where) for v, a in zip(value, args, strict=True))
+    if hint in _SCALARS:
+        description, accepts = _SCALARS[hint]
+        if not accepts(value):
+            raise ConfigError(f"{where}: expected {description}, got {value!r}")
+        return hint(value) if hint in (float, Path) else value
+    return value
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+_SCALARS: dict[Any, tuple[str, Callable[[Any], bool]]] = {
+    bool: ("true or false", lambda v: isinstance(v, bool)),
+    int: ("an integer", _is_int),
+    float: ("a number", lambda v: _is_int(v) or isinstance(v, float)),
+    str: ("a string", lambda v: isinstance(v, str)),
+    Path: ("a path", lambda v: isinstance(v, str)),
+}
+"""Annotation → (what the message calls it, which parsed TOML/JSON values it accepts)."""
+
+
+def dataclass_from_dict(cls: type[T], data: Any, where: str = "") -> T:
+    """Build the (frozen) dataclass ``cls`` from a parsed TOML/JSON table.
+
+    Nested dataclass fields take tables, tuple fields take lists; every value is checked
+    against the field's annotation (int, float, str, bool, Path, Literal, optional, tuple), and
+    unknown keys are refused. Messages name the key, dotted below ``where`` (e.g.
+    ``grid.x_points: expected an integer, got '29'``). The class's own validation then runs.
+    """
+    from torchctrl.scenario import ConfigError
+
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{where or 'config'}: must be a table/object, got {data!r}")
+    fields = {f.name for f in dataclasses.fields(cls) if f.init}  # type: ignore[arg-type]
+    check_keys(data, fields, where)
+    hints = typing.get_type_hints(cls)
+    return cls(**{k: _convert(v, hints[k], _at(where, k)) for k, v in data.items()})
+
+
+def load_config(cls: type[T], path: str | Path) -> T:
+    """:func:`dataclass_from_dict` on the table in a ``.toml``/``.json`` file; every error
+    (unknown key, wrong type, invalid value) is a one-line ConfigError starting with the file."""
+    from torchctrl.scenario import ConfigError
+
+    data = read_config_file(path)
+    try:
+        return dataclass_from_dict(cls, data)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
 
 
 def git_commit(cwd: str | Path | None = None) -> str | None:

@@ -24,6 +24,7 @@ from typing import Any, Literal
 import numpy as np
 
 from torchctrl._ops import ops_for
+from torchctrl.io import check_keys
 
 __all__ = [
     "ConfigError",
@@ -295,9 +296,7 @@ class Scenario:
                 merged[key] = {**merged[key], **value}
             else:
                 merged[key] = value
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(merged) - known)
-        require(not unknown, "scenario", f"unknown field(s) {unknown}; known: {sorted(known)}")
+        check_keys(merged, (f.name for f in dataclasses.fields(cls)), "scenario")
         kwargs: dict[str, Any] = dict(merged)
         if "reference" in kwargs:
             ref = dict(kwargs["reference"])
@@ -326,24 +325,9 @@ class Scenario:
     @classmethod
     def from_file(cls, path: str | Path) -> Scenario:
         """Load a ``.toml`` or ``.json`` scenario file."""
-        path = Path(path)
-        if path.suffix not in (".toml", ".json"):
-            raise ConfigError(f"scenario file: expected a .toml or .json file, got {path.name!r}")
-        if not path.is_file():
-            raise ConfigError(f"scenario file: {path} does not exist")
-        text = path.read_text()
-        try:
-            if path.suffix == ".toml":
-                import tomllib
+        from torchctrl.io import read_config_file
 
-                data = tomllib.loads(text)
-            else:
-                data = json.loads(text)
-        except ValueError as exc:  # tomllib.TOMLDecodeError and JSONDecodeError
-            raise ConfigError(
-                f"scenario file: {path} is not valid {path.suffix[1:]}: {exc}"
-            ) from exc
-        return cls.from_dict(data)
+        return cls.from_dict(read_config_file(path, "scenario file"))
 
     def to_file(self, path: str | Path) -> None:
         """Write the scenario as ``.toml`` or ``.json`` (by the suffix), atomically."""
@@ -361,9 +345,7 @@ class Scenario:
 
 def _build(cls: type, data: Any, field_name: str) -> Any:
     require(isinstance(data, Mapping), field_name, f"must be a table/object, got {data!r}")
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - known)
-    require(not unknown, field_name, f"unknown key(s) {unknown}; known: {sorted(known)}")
+    check_keys(data, (f.name for f in dataclasses.fields(cls)), field_name)
     kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
     return cls(**kwargs)
 

@@ -2,41 +2,46 @@
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from torchctrl.io import atomic_write_json, provenance
-from torchctrl.scenario import Scenario
+from torchctrl.commands._options import SeedRange, as_plain
+from torchctrl.io import atomic_write_json, check_output_path, provenance
+from torchctrl.scenario import ConfigError, Scenario, load_scenario
 from torchctrl.sim import Rollout
 
 
-def add_evaluation_arguments(parser: argparse.ArgumentParser, default_seeds: int) -> None:
-    """--seeds, --first-seed, --scenario, --json, --out, --plot."""
-    parser.add_argument("--seeds", type=int, default=default_seeds, help="number of noise seeds")
-    parser.add_argument("--first-seed", type=int, default=0, help="seeds are first..first+N-1")
-    parser.add_argument(
-        "--scenario",
-        default="both",
-        help="'both' (seed and course2025), a preset, a scenario file, or a comma list",
-    )
-    parser.add_argument("--json", action="store_true", help="print JSON instead of the table")
-    parser.add_argument("--out", type=Path, help="also write the JSON record to this file")
-    parser.add_argument(
-        "--plot", type=Path, help="write trajectory PNGs (PATH with the scenario name added)"
-    )
+@dataclass(frozen=True)
+class EvaluationOptions(SeedRange):
+    """Where a policy is evaluated and what is written (checked before the evaluation runs)."""
 
+    scenario: tuple[str, ...] = ("seed", "course2025")
+    """Scenarios to evaluate on, each a preset name or a TOML/JSON scenario file."""
+    json: bool = False
+    """Print the records as JSON instead of the table."""
+    out: Path | None = None
+    """Also write the JSON record (with the configuration and provenance) to this file."""
+    plot: Path | None = None
+    """Write trajectory PNGs: PATH with the scenario name added before the suffix."""
 
-def evaluation_seeds(args: argparse.Namespace, command: str) -> list[int]:
-    """The seeds first_seed … first_seed + seeds − 1; fails clearly for --seeds < 1."""
-    if args.seeds < 1:
-        raise SystemExit(f"torchctrl {command}: --seeds must be ≥ 1")
-    return list(range(args.first_seed, args.first_seed + args.seeds))
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not self.scenario:
+            raise ConfigError("scenario: give at least one preset name or scenario file")
+        if self.out is not None:
+            check_output_path(self.out, "out")
+        if self.plot is not None:
+            check_output_path(self.plot, "plot", (".png",))
+
+    def scenarios(self) -> list[Scenario]:
+        """The scenarios, loaded (a bad name or file fails here, before any work)."""
+        return [load_scenario(spec) for spec in self.scenario]
 
 
 def write_outputs(
-    args: argparse.Namespace,
+    options: EvaluationOptions,
     scenarios: Sequence[Scenario],
     records: Sequence[dict[str, Any]],
     rollouts: Sequence[Rollout],
@@ -44,26 +49,24 @@ def write_outputs(
 ) -> None:
     """``--out``: the records with the command's configuration and provenance;
     ``--plot``: one trajectory PNG per scenario."""
-    if args.out:
-        config = {
-            k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items() if k != "func"
-        }
+    if options.out:
         atomic_write_json(
-            args.out,
+            options.out,
             {
-                "config": config,
+                "config": as_plain(options),
                 **dict(extra or {}),
                 "records": list(records),
                 "provenance": provenance(),
             },
         )
-    if args.plot:
+    if options.plot:
         from torchctrl.plotting import plot_trajectories
 
+        plot = options.plot
         for scenario, rollout, record in zip(scenarios, rollouts, records, strict=True):
-            target = args.plot.with_name(f"{args.plot.stem}_{scenario.name}{args.plot.suffix}")
+            target = plot.with_name(f"{plot.stem}_{scenario.name}{plot.suffix}")
             plot_trajectories(
                 scenario, rollout, target, title=f"{record['policy']} on {scenario.name}"
             )
-            if not args.json:
+            if not options.json:
                 print(f"wrote {target}")

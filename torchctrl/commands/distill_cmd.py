@@ -3,140 +3,88 @@ it (TorchScript ``mlp.pt`` + ``torch.export`` ``mlp.pt2``) and compare it with t
 
 from __future__ import annotations
 
-import argparse
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated, ClassVar
 
-from torchctrl.distill.config import DistillConfig, NetworkConfig
+import tyro
 
-DEFAULT_OUT = Path("checkpoints/mlp.pt")
-
-
-def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    parser = subparsers.add_parser(
-        "distill",
-        help="distil the CEC into a small MLP policy (behaviour cloning + DAgger) and export it",
-        description=(
-            "Behaviour cloning on CEC demonstrations (files from 'torchctrl demos', or "
-            "--collect to generate them), then DAgger rounds (the MLP drives the simulator, "
-            "the CEC labels the states it visits). Exports the TorchScript policy (kind 'mlp', "
-            "frozen) and a torch.export program beside it (.pt2), then prints the closed-loop "
-            "summary of the MLP next to the CEC's on the same noise seeds. TensorBoard logs go "
-            "to LOGDIR/<run name>."
-        ),
-    )
-    parser.add_argument(
-        "demos",
-        nargs="*",
-        type=Path,
-        help="CEC demonstration file(s) (torchctrl demos); or use --collect",
-    )
-    parser.add_argument(
-        "--collect",
-        action="store_true",
-        help="generate the demonstrations now (both training scenarios' plants)",
-    )
-    defaults = DistillConfig()
-    parser.add_argument(
-        "--dagger-rounds", type=int, default=defaults.dagger_rounds, help="DAgger rounds"
-    )
-    parser.add_argument("--logdir", type=Path, default=Path("runs"), help="TensorBoard root")
-    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="TorchScript policy file")
-    parser.add_argument("--seed", type=int, default=0, help="training seed")
-    parser.add_argument(
-        "--summary-seeds",
-        type=int,
-        default=100,
-        help="noise seeds 0..N-1 of the final MLP-vs-CEC summary (0 skips it)",
-    )
-    parser.add_argument(
-        "--scenarios",
-        default=",".join(defaults.scenarios),
-        help="comma list of training scenarios (presets or files); the first is the policy's",
-    )
-    parser.add_argument(
-        "--demo-episodes",
-        type=int,
-        default=defaults.demo_episodes,
-        help="with --collect: demonstration episodes per scenario",
-    )
-    parser.add_argument(
-        "--dagger-seeds",
-        type=int,
-        default=defaults.dagger_seeds,
-        help="MLP rollouts per scenario and DAgger round",
-    )
-    parser.add_argument(
-        "--eval-seeds",
-        type=int,
-        default=defaults.eval_seeds,
-        help="held-out seeds per scenario for the per-round evaluation",
-    )
-    parser.add_argument("--epochs", type=int, default=defaults.epochs, help="max epochs per phase")
-    parser.add_argument(
-        "--hidden",
-        default=",".join(str(h) for h in defaults.network.hidden),
-        help="hidden-layer widths, comma separated",
-    )
-    parser.add_argument(
-        "--teacher-extra-margin",
-        type=float,
-        default=defaults.teacher_extra_margin,
-        help="metres added to the CEC's obstacle back-off for the labelling CEC (0: default CEC)",
-    )
-    parser.add_argument("--save-data", type=Path, help="also save the aggregated training data")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
-    parser.set_defaults(func=run)
+from torchctrl.commands._options import ConfigFileOption, ProgressOption
+from torchctrl.distill.config import DistillConfig
+from torchctrl.io import check_output_path
+from torchctrl.scenario import ConfigError, require_int
 
 
-def _config(args: argparse.Namespace) -> DistillConfig:
-    try:
-        hidden = tuple(int(h) for h in str(args.hidden).split(",") if h.strip())
-    except ValueError as exc:
-        from torchctrl.scenario import ConfigError
+@dataclass(frozen=True)
+class DistillCommand(ConfigFileOption, ProgressOption):
+    """Behaviour cloning on CEC demonstrations (files from 'torchctrl demos', or --collect to
+    generate them), then DAgger rounds (the MLP drives the simulator, the CEC labels the
+    states it visits). Exports the TorchScript policy (kind 'mlp', frozen) and a torch.export
+    program beside it (.pt2), then prints the closed-loop summary of the MLP next to the
+    CEC's on the same noise seeds. TensorBoard logs go to LOGDIR/<run name>. A --config file
+    holds a DistillConfig (its network as a [network] table)."""
 
-        raise ConfigError(
-            f"hidden: expected comma-separated integers, got {args.hidden!r}"
-        ) from exc
-    return DistillConfig(
-        network=NetworkConfig(hidden=hidden),
-        scenarios=tuple(s.strip() for s in str(args.scenarios).split(",") if s.strip()),
-        seed=args.seed,
-        dagger_rounds=args.dagger_rounds,
-        demo_episodes=args.demo_episodes,
-        dagger_seeds=args.dagger_seeds,
-        eval_seeds=args.eval_seeds,
-        epochs=args.epochs,
-        teacher_extra_margin=args.teacher_extra_margin,
-    )
+    config_field: ClassVar[str] = "distill"
+    demo_files: Annotated[tuple[Path, ...], tyro.conf.Positional] = ()
+    """CEC demonstration file(s) from 'torchctrl demos' (or --collect)."""
+    collect: bool = False
+    """Generate the demonstrations now (every training scenario's plant), instead of files."""
+    distill: Annotated[DistillConfig, tyro.conf.arg(name="")] = field(default_factory=DistillConfig)
+    """How the network is trained."""
+    out: Path = Path("checkpoints/mlp.pt")
+    """The TorchScript policy file (the .pt2 and .state.pt go beside it)."""
+    logdir: Path = Path("runs")
+    """TensorBoard root."""
+    first_seed: int = 0
+    """First noise seed of the final MLP-vs-CEC summary."""
+    seeds: int = 100
+    """Number of noise seeds of the final MLP-vs-CEC summary (0 skips it)."""
+    save_data: Path | None = None
+    """Also save the aggregated training data to this file."""
 
+    def __post_init__(self) -> None:
+        if bool(self.demo_files) == self.collect:
+            raise ConfigError(
+                "demo_files: give demonstration file(s) (from 'torchctrl demos') or --collect, "
+                "not both and not neither"
+            )
+        missing = [str(p) for p in self.demo_files if not p.is_file()]
+        if missing:
+            raise ConfigError(f"demo_files: no such demonstration file(s) {missing}")
+        require_int(self.first_seed, "first_seed", 0)
+        require_int(self.seeds, "seeds", 0)
+        check_output_path(self.out, "out", (".pt",))
+        if self.save_data is not None:
+            check_output_path(self.save_data, "save_data")
 
-def run(args: argparse.Namespace) -> int:
-    from torchctrl.distill.run import ratio_line, train_and_export
-    from torchctrl.evaluate import print_records
+    def run(self) -> int:
+        from torchctrl.distill.run import ratio_line, train_and_export
+        from torchctrl.evaluate import print_records
+        from torchctrl.scenario import load_scenario
 
-    if bool(args.demos) == bool(args.collect):
-        raise SystemExit(
-            "torchctrl distill: give demonstration file(s) (from 'torchctrl demos') or "
-            "--collect, not both and not neither"
+        for spec in self.distill.scenarios:  # a bad name or file fails before any training
+            load_scenario(spec)
+        outcome = train_and_export(
+            self.distill,
+            self.demo_files or None,
+            self.out,
+            self.logdir,
+            summary_seeds=self.seeds,
+            first_seed=self.first_seed,
+            progress=self.progress,
+            save_data=self.save_data,
         )
-    outcome = train_and_export(
-        _config(args),
-        args.demos or None,
-        args.out,
-        args.logdir,
-        summary_seeds=args.summary_seeds,
-        progress=not args.no_progress,
-        save_data=args.save_data,
-    )
-    print(
-        f"distilled in {outcome.train_s:.1f} s: {outcome.description}; wrote {outcome.pt}, "
-        f"{outcome.pt2} and {outcome.state}" + (f" and {args.save_data}" if args.save_data else "")
-    )
-    if not outcome.records:
+        print(
+            f"distilled in {outcome.train_s:.1f} s: {outcome.description}; wrote {outcome.pt}, "
+            f"{outcome.pt2} and {outcome.state}"
+            + (f" and {self.save_data}" if self.save_data else "")
+        )
+        if not outcome.records:
+            return 0
+        last = self.first_seed + self.seeds - 1
+        print(f"closed loop on noise seeds {self.first_seed}..{last} (same noise for both):")
+        print_records([r for pair in outcome.records for r in pair])
+        for mine, cec in outcome.records:
+            print(ratio_line(mine, cec))
+        print(f"total {outcome.total_s:.1f} s (distillation {outcome.train_s:.1f} s)")
         return 0
-    print(f"closed loop on noise seeds 0..{args.summary_seeds - 1} (same noise for both):")
-    print_records([r for pair in outcome.records for r in pair])
-    for mine, cec in outcome.records:
-        print(ratio_line(mine, cec))
-    print(f"total {outcome.total_s:.1f} s (distillation {outcome.train_s:.1f} s)")
-    return 0

@@ -1,40 +1,44 @@
-"""``torchctrl eval``: a policy in the batched kinematic simulator, on both scenarios."""
+"""``torchctrl eval``: a policy in the batched kinematic simulator, on each scenario."""
 
 from __future__ import annotations
 
-import argparse
+from dataclasses import dataclass
+from pathlib import Path
 
-from torchctrl.commands._evaluation import (
-    add_evaluation_arguments,
-    evaluation_seeds,
-    write_outputs,
-)
-from torchctrl.evaluate import BUILTIN_POLICIES, evaluate_policy, print_records, scenarios_from_arg
+from torchctrl.commands._evaluation import EvaluationOptions, write_outputs
+from torchctrl.scenario import ConfigError
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    parser = subparsers.add_parser(
-        "eval",
-        help="evaluate a policy (built-in or exported .pt file) in the kinematic simulator",
-        description=(
-            "Run a policy closed-loop over N noise seeds (the same noise for every policy: "
-            "common random numbers) and print both tracking metrics (course and aligned), "
-            "collisions of the robot disc, clearance, effort and controller time."
-        ),
-    )
-    parser.add_argument(
-        "--policy",
-        default="baseline",
-        help=f"built-in {list(BUILTIN_POLICIES)} or a path to an exported policy file",
-    )
-    add_evaluation_arguments(parser, default_seeds=100)
-    parser.set_defaults(func=run)
+@dataclass(frozen=True)
+class EvalCommand(EvaluationOptions):
+    """Run a policy closed-loop over N noise seeds (the same noise for every policy: common
+    random numbers) and print both tracking metrics (course and aligned), collisions of the
+    robot disc, clearance, effort and controller time."""
 
+    policy: str = "baseline"
+    """The built-in ``baseline`` or an exported policy file (``docs/policy.md``)."""
+    seeds: int = 100
+    """Number of evaluation noise seeds (first_seed … first_seed + seeds − 1)."""
 
-def run(args: argparse.Namespace) -> int:
-    seeds = evaluation_seeds(args, "eval")
-    scenarios = scenarios_from_arg(args.scenario)
-    records, rollouts = evaluate_policy(args.policy, scenarios, seeds)
-    print_records(records, as_json=args.json)
-    write_outputs(args, scenarios, records, rollouts)
-    return 0
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.policy != "baseline" and not (
+            self.policy.endswith(".pt") or Path(self.policy).exists()
+        ):
+            raise ConfigError(
+                f"policy: {self.policy!r} is neither the built-in 'baseline' nor a .pt file"
+            )
+
+    def run(self) -> int:
+        from torchctrl.evaluate import evaluate_policy, print_records
+        from torchctrl.export import load_policy
+
+        scenarios = self.scenarios()
+        spec: str | tuple[str, object] = self.policy
+        if self.policy != "baseline":
+            loaded = load_policy(self.policy)
+            spec = (f"{loaded.kind}:{Path(self.policy).stem}", loaded.module)
+        records, rollouts = evaluate_policy(spec, scenarios, self.seed_list)  # type: ignore[arg-type]
+        print_records(records, as_json=self.json)
+        write_outputs(self, scenarios, records, rollouts)
+        return 0

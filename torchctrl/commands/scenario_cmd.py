@@ -2,30 +2,37 @@
 
 from __future__ import annotations
 
-import argparse
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
 
-from torchctrl.scenario import PRESETS, load_scenario
+import tyro
 
-
-def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    parser = subparsers.add_parser(
-        "scenario",
-        help="show a scenario (preset or file) as JSON, or save it to a .toml/.json file",
-        description=(
-            "Show a scenario, or write it to a file to edit. A scenario file may start with "
-            f'base = "seed" and override only what differs. Presets: {", ".join(PRESETS)}.'
-        ),
-    )
-    parser.add_argument("scenario", nargs="?", default="seed", help="preset name or file")
-    parser.add_argument("--save", metavar="PATH", help="write it to PATH (.toml or .json)")
-    parser.set_defaults(func=run)
+from torchctrl.io import check_output_path
 
 
-def run(args: argparse.Namespace) -> int:
-    scenario = load_scenario(args.scenario)
-    if args.save:
-        scenario.to_file(args.save)
-        print(f"wrote {args.save}")
-    else:
-        print(scenario.to_json())
-    return 0
+@dataclass(frozen=True)
+class ScenarioCommand:
+    """Show a scenario as JSON, or write it to a .toml/.json file to edit. A scenario file may
+    start with base = "seed" and override only what differs."""
+
+    scenario: Annotated[str, tyro.conf.Positional] = "seed"
+    """A preset name (``torchctrl.scenario.PRESETS``: seed, course2025) or a TOML/JSON
+    scenario file."""
+    save: Path | None = None
+    """Write the scenario to this file (.toml or .json) instead of printing it."""
+
+    def __post_init__(self) -> None:
+        if self.save is not None:
+            check_output_path(self.save, "save", (".toml", ".json"))
+
+    def run(self) -> int:
+        from torchctrl.scenario import load_scenario
+
+        scenario = load_scenario(self.scenario)
+        if self.save:
+            scenario.to_file(self.save)
+            print(f"wrote {self.save}")
+        else:
+            print(scenario.to_json())
+        return 0

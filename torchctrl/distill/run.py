@@ -105,11 +105,12 @@ def train_and_export(
     summary_seeds: int = 100,
     progress: bool = True,
     save_data: str | Path | None = None,
+    first_seed: int = 0,
 ) -> DistillOutcome:
     """Train (BC on ``demo_paths`` or freshly collected demonstrations, then DAgger), export
     ``out`` (``.pt``), its ``.pt2`` and ``.state.pt``, then, unless ``summary_seeds`` is 0,
-    evaluate MLP and CEC on noise seeds ``0 … summary_seeds − 1`` of every training scenario
-    and record that in the files' ``meta.json``."""
+    evaluate MLP and CEC on noise seeds ``first_seed … first_seed + summary_seeds − 1`` of
+    every training scenario and record that in the files' ``meta.json``."""
     import torch
 
     from torchctrl.cec import CECPolicy
@@ -167,7 +168,7 @@ def train_and_export(
         ),
     )
     if summary_seeds:
-        seeds = list(range(summary_seeds))
+        seeds = list(range(first_seed, first_seed + summary_seeds))
         mlp_records, _ = evaluate_policy(str(pt), scenarios, seeds)
         for sc, mine in zip(scenarios, mlp_records, strict=True):
             (cec,), _ = evaluate_policy(

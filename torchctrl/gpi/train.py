@@ -10,7 +10,6 @@ step 0). The convergence curve is written as ``convergence.png`` in the run dire
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
 from collections.abc import Mapping, Sequence
@@ -25,6 +24,7 @@ from torchctrl.gpi.grid import Grid, GridConfig
 from torchctrl.gpi.policy import GpiTabularPolicy
 from torchctrl.gpi.solver import SolverConfig, SolveResult, SweepInfo, bellman_residual, solve
 from torchctrl.gpi.transitions import MDPConfig, TransitionModel, build_transitions
+from torchctrl.io import dataclass_from_dict, load_config
 from torchctrl.scenario import ConfigError, Scenario, load_scenario, require_int
 
 __all__ = ["GpiConfig", "train", "make_policy", "plot_convergence", "config_from_file"]
@@ -43,7 +43,7 @@ class GpiConfig:
     solver: SolverConfig = field(default_factory=SolverConfig)
     """Method, discount, tolerances."""
     seed: int = 0
-    """Seed of the run: the evaluation uses noise seeds seed … seed + eval_seeds − 1."""
+    """Seed of torch's generator for the run."""
     device: str = "cpu"
     """Where the MDP is built and solved ("cpu" or "cuda")."""
     out: str = "checkpoints/gpi.pt"
@@ -75,8 +75,10 @@ class GpiConfig:
     """Lookahead candidate controls: n_v × n_ω values on linspace over the control bounds."""
     compare_lookahead: bool = True
     """Also evaluate the other mode and record both in the metrics."""
-    eval_seeds: int = 100
-    """Noise seeds of the closed-loop evaluation (0 = skip the evaluation)."""
+    first_seed: int = 0
+    """First noise seed of the closed-loop evaluation: seeds first_seed … first_seed + seeds − 1."""
+    seeds: int = 100
+    """Number of noise seeds of the closed-loop evaluation (0 = skip the evaluation)."""
     eval_scenarios: str = "both"
     """Scenarios of the closed-loop evaluation ("both" = seed and course2025)."""
     verify: bool = True
@@ -89,7 +91,8 @@ class GpiConfig:
             raise ConfigError(f"device: must be 'cpu' or 'cuda[:N]', got {self.device!r}")
         if str(self.device).startswith("cuda") and not torch.cuda.is_available():
             raise ConfigError(f"device: {self.device!r} requested but CUDA is not available")
-        require_int(self.eval_seeds, "eval_seeds", 0)
+        require_int(self.seeds, "seeds", 0)
+        require_int(self.first_seed, "first_seed", 0)
         if not isinstance(self.seed, int):
             raise ConfigError(f"seed: must be an int, got {self.seed!r}")
         if not self.out:
@@ -136,45 +139,15 @@ class GpiConfig:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> GpiConfig:
         """From a dict like :meth:`to_dict` (e.g. a parsed TOML file); unknown keys fail."""
-        data = dict(data)
-        sections = {"grid": GridConfig, "mdp": MDPConfig, "solver": SolverConfig}
-        kwargs: dict[str, Any] = {}
-        for name, klass in sections.items():
-            if name in data:
-                section = data.pop(name)
-                if not isinstance(section, Mapping):
-                    raise ConfigError(f"{name}: must be a table, got {section!r}")
-                known = {f.name for f in dataclasses.fields(klass)}
-                unknown = sorted(set(section) - known)
-                if unknown:
-                    raise ConfigError(f"{name}: unknown key(s) {unknown}; known: {sorted(known)}")
-                kwargs[name] = klass(
-                    **{k: tuple(v) if isinstance(v, list) else v for k, v in section.items()}
-                )
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ConfigError(f"config: unknown key(s) {unknown}; known: {sorted(known)}")
-        return cls(**data, **kwargs)
+        return dataclass_from_dict(cls, data)
 
     def replace(self, **changes: Any) -> GpiConfig:
         return dataclasses.replace(self, **changes)
 
 
 def config_from_file(path: str | Path) -> GpiConfig:
-    """Load a ``.toml`` or ``.json`` GPI configuration file."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"config: no such file {path}")
-    if path.suffix == ".toml":
-        import tomllib
-
-        data = tomllib.loads(path.read_text())
-    elif path.suffix == ".json":
-        data = json.loads(path.read_text())
-    else:
-        raise ConfigError(f"config: expected a .toml or .json file, got {path.name!r}")
-    return GpiConfig.from_dict(data)
+    """Load a ``.toml`` or ``.json`` GPI configuration file ([grid], [mdp], [solver] tables)."""
+    return load_config(GpiConfig, path)
 
 
 def lookahead_candidates(scenario: Scenario, grid: tuple[int, int]) -> torch.Tensor:
@@ -273,7 +246,7 @@ def _markdown_config(config: GpiConfig) -> str:
 def _closed_loop(policy_module: Any, name: str, config: GpiConfig) -> list[dict[str, Any]]:
     from torchctrl.evaluate import evaluate_policy, scenarios_from_arg
 
-    seeds = list(range(config.seed, config.seed + config.eval_seeds))
+    seeds = list(range(config.first_seed, config.first_seed + config.seeds))
     records, _ = evaluate_policy(
         (name, policy_module), scenarios_from_arg(config.eval_scenarios), seeds
     )
@@ -426,13 +399,13 @@ def train(config: GpiConfig) -> dict[str, Any]:
         "mode": training["mode"],
     }
     del model  # free the MDP before the closed-loop evaluation
-    if config.eval_seeds > 0:
+    if config.seeds > 0:
         loaded = load_policy(config.out)
         mode = str(training["mode"])
         records = _closed_loop(loaded.module, f"gpi-{mode}", config)
         metrics: dict[str, Any] = {
             "evaluated_with": "torchctrl.evaluate.evaluate_policy (batched kinematic simulator)",
-            "seeds": [config.seed, config.seed + config.eval_seeds - 1],
+            "seeds": [config.first_seed, config.first_seed + config.seeds - 1],
             "metrics_note": "course: x_{k+1} vs r_k (report Table I); aligned: x_k vs r_k",
             mode: _metrics_entry(records),
         }

@@ -13,7 +13,44 @@ from torch import nn
 
 from torchctrl.scenario import Scenario
 
-__all__ = ["TrackingPolicy"]
+__all__ = ["TrackingPolicy", "dtype_name"]
+
+
+def dtype_name(dtype: torch.dtype) -> str:
+    """``"torch.float64"`` for ``torch.float64``, also inside TorchScript (where ``str(dtype)``
+    gives the scalar-type code, e.g. ``"7"``)."""
+    dtypes = [
+        torch.float32,
+        torch.float64,
+        torch.float16,
+        torch.bfloat16,
+        torch.int64,
+        torch.int32,
+        torch.int16,
+        torch.int8,
+        torch.uint8,
+        torch.bool,
+        torch.complex64,
+        torch.complex128,
+    ]
+    names = [
+        "torch.float32",
+        "torch.float64",
+        "torch.float16",
+        "torch.bfloat16",
+        "torch.int64",
+        "torch.int32",
+        "torch.int16",
+        "torch.int8",
+        "torch.uint8",
+        "torch.bool",
+        "torch.complex64",
+        "torch.complex128",
+    ]
+    for i in range(len(dtypes)):
+        if dtype == dtypes[i]:
+            return names[i]
+    return "scalar type " + str(dtype)
 
 
 class TrackingPolicy(nn.Module):
@@ -44,7 +81,7 @@ class TrackingPolicy(nn.Module):
                 "state must have shape [B, 3] (x, y, theta), got " + str(list(state.shape))
             )
         if state.dtype != torch.float32:
-            raise TypeError("state must be float32, got " + str(state.dtype))
+            raise TypeError("state must be float32, got " + dtype_name(state.dtype))
         if k.dim() != 1 or k.size(0) != state.size(0):
             raise ValueError(
                 "k must have shape [B] matching state, got "
@@ -53,7 +90,7 @@ class TrackingPolicy(nn.Module):
                 + str(list(state.shape))
             )
         if k.dtype != torch.int64:
-            raise TypeError("k must be int64, got " + str(k.dtype))
+            raise TypeError("k must be int64, got " + dtype_name(k.dtype))
         # x − x is NaN exactly where x is NaN or ±inf (cheaper than isfinite(x).all())
         if bool(torch.isnan(state - state).any()):
             raise ValueError("state contains NaN or infinite values")
