@@ -3,26 +3,13 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
-from tests.conftest import REPO_ROOT
-
-
-def _cli(*args: str, cwd: Path = REPO_ROOT) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "PYTHONWARNINGS": "ignore::DeprecationWarning"}
-    return subprocess.run(
-        [sys.executable, "-m", "torchctrl.cli", *args],
-        cwd=cwd,
-        capture_output=True,
-        text=True,
-        timeout=300,
-        env=env,
-    )
+from tests.conftest import run_cli as _cli
+from torchctrl.cli import main
 
 
 def test_help_lists_every_command() -> None:
@@ -63,3 +50,46 @@ def test_table_output_and_config_errors(tmp_path: Path) -> None:
     assert proc.returncode == 0 and (tmp_path / "mine.toml").exists()
     proc = _cli("eval", "--scenario", "nonexistent")
     assert proc.returncode == 2 and "unknown scenario preset" in proc.stderr
+
+
+def test_version_and_help_come_from_the_dataclasses(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["--version"]) == 0 and capsys.readouterr().out.startswith("torchctrl ")
+    assert main(["gpi", "--help"]) == 0
+    text = capsys.readouterr().out
+    # nested library configs are reachable, each field's docstring is its help
+    for flag in ("--grid.x-points", "--solver.gamma", "--mdp.collision-cost", "--first-seed"):
+        assert flag in text, flag
+    assert "Number of nodes on the p̃x axis" in text
+    assert "--eval-seeds" not in text  # evaluation seeds are --first-seed/--seeds everywhere
+    for command in ("eval", "cec", "mujoco", "distill", "pipeline"):
+        assert main([command, "--help"]) == 0
+        text = capsys.readouterr().out
+        assert "--first-seed" in text and "--seeds" in text, command
+        assert text.count("--progress, --no-progress") <= 1, command
+
+
+def test_config_file_then_flags(tmp_path: Path) -> None:
+    """--config fills the command's library config; flags override it; typos are refused."""
+    config = tmp_path / "cec.toml"
+    config.write_text("horizon = 12\nsolver = 'ipopt'\n")
+    out = tmp_path / "cec.json"
+    proc = _cli(
+        "cec", "--config", str(config), "--cec.solver", "fatrop", "--seeds", "1",
+        "--scenario", str(_short_scenario(tmp_path)), "--json", "--out", str(out),
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    saved = json.loads(out.read_text())["config"]
+    assert saved["cec"]["horizon"] == 12 and saved["cec"]["solver"] == "fatrop"
+    config.write_text("horizon = 12\nhorizn = 3\n")
+    proc = _cli("cec", "--config", str(config))
+    assert proc.returncode == 2
+    assert proc.stderr.count("\n") == 1 and "horizn" in proc.stderr and str(config) in proc.stderr
+    config.write_text('horizon = "12"\n')
+    proc = _cli("cec", "--config", str(config))
+    assert proc.returncode == 2 and "horizon: expected an integer" in proc.stderr
+
+
+def _short_scenario(tmp_path: Path) -> Path:
+    path = tmp_path / "short.toml"
+    path.write_text('base = "seed"\nname = "short"\nepisode_steps = 5\n')
+    return path

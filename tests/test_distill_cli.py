@@ -9,14 +9,19 @@ import pytest
 from torchctrl.cli import main
 
 
-def test_distill_needs_demonstrations_or_collect(tmp_path: Path) -> None:
-    with pytest.raises(SystemExit, match="--collect"):
-        main(["distill", "--out", str(tmp_path / "m.pt")])
-    with pytest.raises(SystemExit, match="not both"):
-        main(["distill", str(tmp_path / "d.pt"), "--collect"])
-    with pytest.raises(SystemExit, match="no such demonstration file"):
-        main(["distill", str(tmp_path / "missing.pt")])
-    assert main(["distill", "--collect", "--epochs", "0"]) == 2  # ConfigError → exit code 2
+def test_distill_needs_demonstrations_or_collect(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cases = [
+        (["distill", "--out", str(tmp_path / "m.pt")], "--collect"),
+        (["distill", str(tmp_path / "d.pt"), "--collect"], "not both"),
+        (["distill", str(tmp_path / "missing.pt")], "no such demonstration file"),
+        (["distill", "--collect", "--epochs", "0"], "epochs: must be an integer ≥ 1"),
+    ]
+    for argv, needle in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert needle in err and err.count("\n") == 1, err
 
 
 @pytest.mark.slow
@@ -41,9 +46,10 @@ def test_distill_command_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixtur
         "1",
         "--epochs",
         "5",
-        "--hidden",
-        "16,16",
-        "--summary-seeds",
+        "--network.hidden",
+        "16",
+        "16",
+        "--seeds",
         "2",
         "--logdir",
         str(tmp_path / "runs"),

@@ -269,7 +269,7 @@ def test_cli_trains_exports_resumes_and_refuses(tmp_path, capsys):
     # a small real grid on the seed scenario (the reference period is 100 layers)
     cfg = tmp_path / "gpi.toml"
     cfg.write_text(
-        "eval_seeds = 2\ncompare_lookahead = false\n"
+        "seeds = 2\ncompare_lookahead = false\n"
         "[grid]\nx_points = 7\ny_points = 7\ntheta_bins = 6\nv_actions = 2\nw_actions = 3\n"
         "[solver]\ntol = 1e-3\n"
     )
@@ -284,7 +284,7 @@ def test_cli_trains_exports_resumes_and_refuses(tmp_path, capsys):
         str(tmp_path / "runs"),
         "--no-progress",
     ]
-    assert main(base + ["--run-name", "r1", "--seed", "3"]) == 0
+    assert main(base + ["--run-name", "r1", "--first-seed", "3"]) == 0
     text = capsys.readouterr().out
     assert "converged=True" in text and "course2025" in text
     loaded = load_policy(out)
@@ -300,12 +300,12 @@ def test_cli_trains_exports_resumes_and_refuses(tmp_path, capsys):
     assert (run_dir / "convergence.png").stat().st_size > 1000
     assert any(p.name.startswith("events.out.tfevents") for p in run_dir.iterdir())
     # resume from the checkpoint: converges in one or two improvement sweeps
-    assert main(base + ["--run-name", "r2", "--resume", str(state), "--eval-seeds", "0"]) == 0
+    assert main(base + ["--run-name", "r2", "--resume", str(state), "--seeds", "0"]) == 0
     meta = load_policy(out).meta
     assert meta["training"]["solve"]["improvements"] <= 2
     # a checkpoint of another grid is refused with a clear message
     code = main(
-        base + ["--run-name", "r3", "--grid", "9,7,6", "--resume", str(state), "--eval-seeds", "0"]
+        base + ["--run-name", "r3", "--grid.x-points", "9", "--resume", str(state), "--seeds", "0"]
     )
     assert code == 2
     assert "different grid" in capsys.readouterr().err
@@ -316,7 +316,7 @@ def full_grid_summary(tmp_path_factory):
     """The default configuration trained and evaluated from the exported file (100 seeds)."""
     tmp = tmp_path_factory.mktemp("gpi_full")
     return train(
-        GpiConfig(out=str(tmp / "gpi.pt"), logdir=str(tmp / "runs"), progress=False, eval_seeds=100)
+        GpiConfig(out=str(tmp / "gpi.pt"), logdir=str(tmp / "runs"), progress=False, seeds=100)
     )
 
 

@@ -179,7 +179,7 @@ def test_cli_rejects_a_file_that_is_not_a_policy(tmp_path: Path) -> None:
 
     bogus = tmp_path / "bogus.pt"
     bogus.write_bytes(b"not torchscript")
-    assert main(["mujoco", str(bogus), "--seeds", "1", "--no-progress", "--plot", "none"]) == 2
+    assert main(["mujoco", str(bogus), "--seeds", "1", "--no-progress"]) == 2
 
 
 def test_a_policy_written_without_torchctrl_runs(tmp_path: Path) -> None:

@@ -93,7 +93,7 @@ save_policy(ProportionalPolicy(sc), {str(policy)!r}, policy_meta("baseline", sc,
 sc.replace(episode_steps=4).to_file({str(tmp_path / "short.json")!r})
 from torchctrl.cli import main
 sys.exit(main(["mujoco", {str(policy)!r}, "--scenario", {str(tmp_path / "short.json")!r},
-               "--seeds", "1", "--no-kinematic", "--no-progress", "--plot", "none",
+               "--seeds", "1", "--no-kinematic", "--no-progress",
                "--json", "--video", {str(gif)!r}, "--video-steps", "3"]))
 """
     proc = _run(code, backend)

@@ -77,7 +77,7 @@ def test_invalid_parts_name_the_field() -> None:
 def test_dict_round_trip_and_unknown_keys() -> None:
     for scenario in PRESETS.values():
         assert Scenario.from_dict(json.loads(scenario.to_json())) == scenario
-    with pytest.raises(ConfigError, match=r"unknown field\(s\) \['nosie_std'\]"):
+    with pytest.raises(ConfigError, match=r"^scenario: unknown key\(s\) \['nosie_std'\]"):
         Scenario.from_dict({"base": "seed", "nosie_std": [0, 0, 0]})
     with pytest.raises(ConfigError, match=r"^reference.kind:"):
         Scenario.from_dict({"base": "seed", "reference": {"kind": "spiral"}})

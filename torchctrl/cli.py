@@ -72,19 +72,27 @@ def _command_class(name: str) -> type:
     return getattr(importlib.import_module(module), cls)  # type: ignore[no-any-return]
 
 
+_RULE = re.compile(r"[─━═\-+ ]+(.*[─━═\-+])?")
+"""A box border or a horizontal rule (possibly with a title in it), corners stripped."""
+
+
 def _one_line(box: str, command: str | None) -> str:
-    """tyro's boxed parse error as one line: the first block of the box without its borders
-    (a value error's list of attempted types left out), and for a parse error a pointer to
-    the command's ``--help``."""
+    """tyro's parse error as one line: its first block of text without the title, borders
+    and rules (a value error's list of attempted types left out), and for a parse error a
+    pointer to the command's ``--help``."""
     text = re.sub(r"\x1b\[[0-9;]*m", "", box)
-    rows = []
-    for line in text.splitlines():
-        row = line.strip().strip("│╭╮╰╯|+").strip()
-        if row and not re.fullmatch(r"[─━═\-+ ]+.*[─━═\-+]+|[─━═\-+ ]+", row):
-            rows.append(row)
-        elif rows and row:
-            break  # a rule: the first block ends
-    message = " ".join(" ".join(rows).split()).split(" Got errors:")[0]
+    rows = [line.strip().strip("│╭╮╰╯|+").strip() for line in text.splitlines()]
+    rows = [row for row in rows if row]
+    blocks: list[list[str]] = [[]]
+    for row in rows:
+        if _RULE.fullmatch(row):
+            blocks.append([])
+        else:
+            blocks[-1].append(row)
+    if rows and not _RULE.fullmatch(rows[0]):
+        blocks = blocks[1:]  # plain text (no box): the first block is the title
+    first = next((block for block in blocks if block), [])
+    message = " ".join(" ".join(first).split()).split(" Got errors:")[0]
     message = re.sub(r"^Error parsing [\w.\-]+: (?=[\w.]+: )", "", message)
     message = re.sub(r"\s+\.$", ".", message) or "invalid command line"
     if "For full helptext, run" not in text:

@@ -118,7 +118,7 @@ def load_policy(path: str | Path) -> LoadedPolicy:
     except Exception as exc:  # torch raises RuntimeError, ValueError, … for a corrupt file
         reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0].split(". ")[0]
         raise PolicyFileError(
-            f"{path}: not a TorchScript policy file (truncated or another format: {reason})"
+            f"{path}: not a TorchScript file (truncated or another format: {reason})"
         ) from None
     if not extra["meta.json"]:
         raise PolicyFileError(f"{path}: no meta.json inside; not a torchctrl policy file")
