@@ -64,7 +64,7 @@ def _cec_run(scenario: Any, config: Any, seeds: list[int]) -> tuple[dict[str, An
     return out, policy
 
 
-def main(argv: list[str] | None = None) -> int:
+def _args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", default="course2025")
     parser.add_argument("--seeds", type=int, default=100)
@@ -79,50 +79,70 @@ def main(argv: list[str] | None = None) -> int:
     if args.quick:
         args.seeds, args.baseline_steps, args.ablation_seeds = 4, 10, 2
         args.demo_episodes, args.demo_steps = 4, 50
+    return args
 
-    import torch
 
-    from torchctrl.cec import CECConfig
-    from torchctrl.cec.demos import DemoConfig, generate_demos
+def _baseline(
+    scenario: Any, config: Any, policy: Any, seeds: list[int], steps: int
+) -> dict[str, Any]:
+    """The report's approach on the same (first) seeds and steps as the CEC's main run."""
     from torchctrl.cec.report_baseline import ReportCEC
-    from torchctrl.io import provenance
     from torchctrl.metrics import summarize
-    from torchctrl.scenario import load_scenario
     from torchctrl.sim import simulate
 
-    torch.set_num_threads(1)
-    scenario = load_scenario(args.scenario)
-    seeds = list(range(args.seeds))
-    config = CECConfig()
-
-    main_run, policy = _cec_run(scenario, config, seeds)
-
-    # the report's approach on the same (first) seeds and steps
-    base_seeds = seeds[: args.baseline_seeds]
     baseline = ReportCEC(scenario, horizon=config.horizon, discount=config.discount)
-    base_roll = simulate(scenario, baseline, base_seeds, steps=args.baseline_steps)
-    base_rec = summarize(base_roll, "report-cec")
+    base_rec = summarize(simulate(scenario, baseline, seeds, steps=steps), "report-cec")
     base_ms = np.array(baseline.solve_ms)
     ours_same = np.array(
-        [
-            s.solve_ms
-            for row in policy.solutions[: len(base_seeds)]
-            for s in row[: args.baseline_steps]
-        ]
+        [s.solve_ms for row in policy.solutions[: len(seeds)] for s in row[:steps]]
     )
-
-    # warm-start and solver ablations on the first seeds
-    abl_seeds = seeds[: args.ablation_seeds]
-    warm_sub = {
-        "median_ms": float(
-            np.median([s.solve_ms for row in policy.solutions[: len(abl_seeds)] for s in row])
-        ),
+    return {
+        "baseline": "report approach: new Opti NLP every step, cold start (zeros), IPOPT, hard constraints",
+        "baseline_seeds": seeds,
+        "baseline_steps": steps,
+        "baseline_median_ms": float(np.median(base_ms)),
+        "baseline_p95_ms": float(np.percentile(base_ms, 95)),
+        "baseline_failures": int(baseline.counts.get("failed", 0)),
+        "baseline_collision_steps": base_rec["collisions"]["steps"],
+        "cec_median_ms_same_seeds_steps": float(np.median(ours_same)),
+        "speedup_vs_baseline": float(np.median(base_ms) / np.median(ours_same)),
     }
-    cold, _ = _cec_run(scenario, CECConfig(warm_start=False), abl_seeds)
-    ipopt, _ = _cec_run(scenario, CECConfig(solver="ipopt", fallback_solver="fatrop"), abl_seeds)
-    warm_same, _ = _cec_run(scenario, config, abl_seeds)
 
-    # demonstrations on the workers
+
+def _brief(run: dict[str, Any]) -> dict[str, Any]:
+    keys = ("median_ms", "p95_ms", "cpu_median_ms", "mean_iterations", "failures")
+    return {
+        **{k: run[k] for k in (*keys, "collision_seeds")},
+        "course_err_trans": run["course"]["err_trans"]["mean"],
+        "course_err_rot": run["course"]["err_rot"]["mean"],
+        "aligned_err_trans": run["aligned"]["err_trans"]["mean"],
+        "aligned_err_rot": run["aligned"]["err_rot"]["mean"],
+    }
+
+
+def _ablation(scenario: Any, config: Any, policy: Any, seeds: list[int]) -> dict[str, Any]:
+    """Warm-start and solver ablations on the first seeds."""
+    from torchctrl.cec import CECConfig
+
+    in_main = [s.solve_ms for row in policy.solutions[: len(seeds)] for s in row]
+    cold, _ = _cec_run(scenario, CECConfig(warm_start=False), seeds)
+    ipopt, _ = _cec_run(scenario, CECConfig(solver="ipopt", fallback_solver="fatrop"), seeds)
+    warm_same, _ = _cec_run(scenario, config, seeds)
+    return {
+        "ablation_seeds": len(seeds),
+        "ablation": {
+            "warm_fatrop": _brief(warm_same),
+            "cold_fatrop": _brief(cold),
+            "warm_ipopt": _brief(ipopt),
+            "warm_fatrop_in_main_run_median_ms": float(np.median(in_main)),
+        },
+    }
+
+
+def _demos(args: argparse.Namespace, config: Any) -> dict[str, Any]:
+    """Labelled states per second of the demonstrations on the workers."""
+    from torchctrl.cec.demos import DemoConfig, generate_demos
+
     demo_cfg = DemoConfig(
         scenario=args.scenario,
         episodes=args.demo_episodes,
@@ -130,82 +150,58 @@ def main(argv: list[str] | None = None) -> int:
         workers=args.workers,
         cec=config,
     )
-    demos = generate_demos(demo_cfg, progress=False)
+    summary = generate_demos(demo_cfg, progress=False).summary
+    kept = (
+        "samples",
+        "episodes",
+        "wall_s",
+        "workers",
+        "worker_cpu_s",
+        "states_per_cpu_s",
+        "status_counts",
+        "solve_ms",
+    )
+    return {
+        "demos_per_s": summary["states_per_s"],
+        "demos_projected_per_s": summary["projected_states_per_s"],
+        "demos_note": "demos_per_s: measured wall rate with the workers (incl. start-up) on this shared machine; demos_projected_per_s: workers x labelled states per worker CPU-second (dedicated cores)",
+        "demos": {k: summary[k] for k in kept},
+    }
 
-    def brief(run: dict[str, Any]) -> dict[str, Any]:
-        keys = (
-            "median_ms",
-            "p95_ms",
-            "cpu_median_ms",
-            "mean_iterations",
-            "failures",
-            "collision_seeds",
-        )
-        return {
-            **{k: run[k] for k in keys},
-            "course_err_trans": run["course"]["err_trans"]["mean"],
-            "course_err_rot": run["course"]["err_rot"]["mean"],
-            "aligned_err_trans": run["aligned"]["err_trans"]["mean"],
-            "aligned_err_rot": run["aligned"]["err_rot"]["mean"],
-        }
 
+def main(argv: list[str] | None = None) -> int:
+    args = _args(argv)
+    import torch
+
+    from torchctrl.cec import CECConfig
+    from torchctrl.io import provenance
+    from torchctrl.scenario import load_scenario
+
+    torch.set_num_threads(1)
+    scenario = load_scenario(args.scenario)
+    seeds = list(range(args.seeds))
+    config = CECConfig()
+    main_run, policy = _cec_run(scenario, config, seeds)
+    copied = (
+        *("median_ms", "p95_ms", "max_ms"),
+        *("cpu_median_ms", "cpu_p95_ms", "cpu_max_ms"),
+        *("failures", "status_counts", "restarts", "seeds", "solves", "mean_iterations"),
+    )
     result = {
         "bench": "cec",
         "scenario": scenario.name,
         "metric_note": "course: x_{k+1} vs r_k (report Table I); aligned: x_k vs r_k; sums over 240 steps, mean over seeds",
         "config": config.__dict__,
-        "median_ms": main_run["median_ms"],
-        "p95_ms": main_run["p95_ms"],
-        "max_ms": main_run["max_ms"],
         "timing_note": "median/p95/max_ms: wall time per CEC step (what the targets are on); cpu_*: thread CPU time of the same steps (excludes time the shared machine gave to other processes)",
-        "cpu_median_ms": main_run["cpu_median_ms"],
-        "cpu_p95_ms": main_run["cpu_p95_ms"],
-        "cpu_max_ms": main_run["cpu_max_ms"],
-        "failures": main_run["failures"],
-        "status_counts": main_run["status_counts"],
-        "restarts": main_run["restarts"],
-        "seeds": main_run["seeds"],
-        "solves": main_run["solves"],
-        "mean_iterations": main_run["mean_iterations"],
+        **{k: main_run[k] for k in copied},
         "course_err_trans": main_run["course"]["err_trans"],
         "course_err_rot": main_run["course"]["err_rot"],
         "aligned_err_trans": main_run["aligned"]["err_trans"],
         "aligned_err_rot": main_run["aligned"]["err_rot"],
-        "collision_seeds": main_run["collision_seeds"],
-        "collision_steps": main_run["collision_steps"],
-        "min_clearance_m": main_run["min_clearance_m"],
-        "baseline": "report approach: new Opti NLP every step, cold start (zeros), IPOPT, hard constraints",
-        "baseline_seeds": base_seeds,
-        "baseline_steps": args.baseline_steps,
-        "baseline_median_ms": float(np.median(base_ms)),
-        "baseline_p95_ms": float(np.percentile(base_ms, 95)),
-        "baseline_failures": int(baseline.counts.get("failed", 0)),
-        "baseline_collision_steps": base_rec["collisions"]["steps"],
-        "cec_median_ms_same_seeds_steps": float(np.median(ours_same)),
-        "speedup_vs_baseline": float(np.median(base_ms) / np.median(ours_same)),
-        "ablation_seeds": len(abl_seeds),
-        "ablation": {
-            "warm_fatrop": brief(warm_same),
-            "cold_fatrop": brief(cold),
-            "warm_ipopt": brief(ipopt),
-            "warm_fatrop_in_main_run_median_ms": warm_sub["median_ms"],
-        },
-        "demos_per_s": demos.summary["states_per_s"],
-        "demos_projected_per_s": demos.summary["projected_states_per_s"],
-        "demos_note": "demos_per_s: measured wall rate with the workers (incl. start-up) on this shared machine; demos_projected_per_s: workers x labelled states per worker CPU-second (dedicated cores)",
-        "demos": {
-            k: demos.summary[k]
-            for k in (
-                "samples",
-                "episodes",
-                "wall_s",
-                "workers",
-                "worker_cpu_s",
-                "states_per_cpu_s",
-                "status_counts",
-                "solve_ms",
-            )
-        },
+        **{k: main_run[k] for k in ("collision_seeds", "collision_steps", "min_clearance_m")},
+        **_baseline(scenario, config, policy, seeds[: args.baseline_seeds], args.baseline_steps),
+        **_ablation(scenario, config, policy, seeds[: args.ablation_seeds]),
+        **_demos(args, config),
         "provenance": json.loads(json.dumps(provenance(), default=str)),
     }
     json.dump(result, sys.stdout, indent=2, default=str)
