@@ -102,3 +102,18 @@ def random_mlp_policy(scenario: Scenario, config: Any = None, scale: float = 1.0
         for p in policy.net.parameters():
             p.mul_(scale)
     return policy
+
+
+def run_cli(
+    *args: str, cwd: Path | None = None, timeout: float = 300
+) -> subprocess.CompletedProcess[str]:
+    """``python3 -m torchctrl.cli ARGS`` in a fresh process, as a user runs it."""
+    env = {**os.environ, "PYTHONWARNINGS": "ignore::DeprecationWarning"}
+    return subprocess.run(
+        [sys.executable, "-m", "torchctrl.cli", *args],
+        cwd=cwd or REPO_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+    )

@@ -26,6 +26,7 @@ from typing import Any, Literal
 import numpy as np
 
 from torchctrl._ops import ops_for
+from torchctrl.io import check_keys
 
 __all__ = [
     "ConfigError",
@@ -352,9 +353,7 @@ class Scenario:
                 merged[key] = {**merged[key], **value}
             else:
                 merged[key] = value
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(merged) - known, key=str)
-        require(not unknown, "scenario", f"unknown field(s) {unknown}; known: {sorted(known)}")
+        check_keys(merged, (f.name for f in dataclasses.fields(cls)), "scenario")
         kwargs: dict[str, Any] = dict(merged)
         if "reference" in kwargs:
             kwargs["reference"] = _build_reference(kwargs["reference"])
@@ -386,24 +385,10 @@ class Scenario:
         file, or one that is not a table/object at the top, is refused. Every error names
         the field and the file.
         """
-        path = Path(path)
-        if path.suffix not in (".toml", ".json"):
-            raise ConfigError(f"scenario file: expected a .toml or .json file, got {path.name!r}")
-        if not path.is_file():
-            raise ConfigError(f"scenario file: {path} does not exist or is not a file")
-        try:
-            text = path.read_text(encoding="utf-8")
-            if path.suffix == ".toml":
-                import tomllib
+        from torchctrl.io import read_config_file
 
-                data = tomllib.loads(text)
-            else:
-                data = json.loads(text) if text.strip() else {}
-        except (OSError, ValueError) as exc:  # unreadable, not UTF-8, TOML or JSON syntax
-            raise ConfigError(
-                f"scenario file: {path} is not valid {path.suffix[1:]}: {exc}"
-            ) from exc
-        if isinstance(data, Mapping) and not data:
+        data = read_config_file(path, "scenario file")
+        if not data:
             raise ConfigError(
                 f'scenario file: {path} is empty; give its fields, or base = "seed" to start '
                 "from a preset"
@@ -430,9 +415,7 @@ class Scenario:
 def _build(cls: type, data: Any, field_name: str) -> Any:
     """``cls(**data)`` for a file's table, lists made tuples; unknown keys are refused."""
     require(isinstance(data, Mapping), field_name, f"must be a table/object, got {data!r}")
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - known, key=str)
-    require(not unknown, field_name, f"unknown key(s) {unknown}; known: {sorted(known)}")
+    check_keys(data, (f.name for f in dataclasses.fields(cls)), field_name)
     missing = [
         f.name
         for f in dataclasses.fields(cls)

@@ -145,7 +145,7 @@ class PipelineConfig:
     gpi: GpiConfig = field(default_factory=pipeline_gpi_config)
     """GPI's grid, MDP, solver and exported-policy settings (default
     :func:`pipeline_gpi_config`). The pipeline sets its scenario, out, checkpoint, logdir,
-    run_name, seed, eval_seeds, eval_scenarios and progress."""
+    run_name, seed, seeds, first_seed, eval_scenarios and progress."""
     distill: DistillConfig = field(default_factory=DistillConfig)
     """Demonstrations (demo_episodes, demo_steps, demo_seed, workers, teacher margin) and the
     distillation. The pipeline sets its scenarios (the training scenario and its other-plant

@@ -279,7 +279,8 @@ def build_plan(config: PipelineConfig) -> PipelinePlan:
         logdir=str(dirs.logdir),
         run_name="gpi",
         seed=config.seed,
-        eval_seeds=config.seed_count,
+        seeds=config.seed_count,
+        first_seed=config.first_seed,
         eval_scenarios=",".join(pair.specs),
         progress=config.progress,
     )
