@@ -223,7 +223,7 @@ def test_empty_json_file_is_refused(tmp_path: Path, text: str) -> None:
         ("[cost]\nq = true", "cost.q"),
         ("[cost]\nQ = [8.0, true]", "cost.Q"),
         ('[cost]\nR = "1"', "cost.R"),
-        ("nosie_std = [0.0, 0.0, 0.0]", r"scenario: unknown field\(s\) \['nosie_std'\]"),
+        ("nosie_std = [0.0, 0.0, 0.0]", r"scenario: unknown key\(s\) \['nosie_std'\]"),
     ],
 )
 def test_wrong_types_in_a_file_name_the_field_and_the_file(
@@ -241,9 +241,6 @@ def test_wrong_types_in_a_file_name_the_field_and_the_file(
 @pytest.mark.parametrize(
     ("text", "field"),
     [
-        ("[1]", "scenario: the top level must be a table/object"),
-        ('["base", "seed"]', "scenario: the top level must be a table/object"),
-        ('"seed"', "scenario: the top level must be a table/object"),
         ('{"base": "seed", "dt": "0.5"}', "dt"),
         ('{"base": "seed", "initial_state": 1.3}', "initial_state"),
         ('{"base": "seed", "obstacles": [{"x": 0, "y": 3, "radius": "big"}]}', "obstacles.radius"),
@@ -261,6 +258,14 @@ def test_wrong_types_in_a_json_file_name_the_field_and_the_file(
         load_scenario(path)
 
 
+@pytest.mark.parametrize("text", ["[1]", '["base", "seed"]', '"seed"'])
+def test_a_json_file_that_is_not_an_object_is_refused(tmp_path: Path, text: str) -> None:
+    path = tmp_path / "bad.json"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=r"^scenario file: .*bad.json must hold a table/object"):
+        load_scenario(path)
+
+
 def test_malformed_or_missing_files_name_the_file(tmp_path: Path) -> None:
     broken = tmp_path / "broken.toml"
     broken.write_text("dt = \n")
@@ -268,7 +273,7 @@ def test_malformed_or_missing_files_name_the_file(tmp_path: Path) -> None:
         load_scenario(broken)
     binary = tmp_path / "binary.json"
     binary.write_bytes(b"\xff\xfe\x00garbage")
-    with pytest.raises(ConfigError, match=r"^scenario file: .*binary.json is not valid json"):
+    with pytest.raises(ConfigError, match=r"^scenario file: .*binary.json cannot be read as UTF-8"):
         load_scenario(binary)
     with pytest.raises(ConfigError, match=r"^scenario file: .*nowhere.toml does not exist"):
         load_scenario(tmp_path / "nowhere.toml")

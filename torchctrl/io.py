@@ -109,7 +109,10 @@ def read_config_file(path: str | Path, what: str = "config file") -> dict[str, A
         raise ConfigError(f"{what}: expected a .toml or .json file, got {path.name!r}")
     if not path.is_file():
         raise ConfigError(f"{what}: {path} does not exist")
-    text = path.read_text()
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{what}: {path} cannot be read as UTF-8 text: {exc}") from exc
     if not text.strip():
         raise ConfigError(f"{what}: {path} is empty")
     try:
