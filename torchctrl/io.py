@@ -108,7 +108,7 @@ def read_config_file(path: str | Path, what: str = "config file") -> dict[str, A
     if path.suffix not in (".toml", ".json"):
         raise ConfigError(f"{what}: expected a .toml or .json file, got {path.name!r}")
     if not path.is_file():
-        raise ConfigError(f"{what}: {path} does not exist")
+        raise ConfigError(f"{what}: {path} does not exist or is not a file")
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
