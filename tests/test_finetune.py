@@ -1,0 +1,148 @@
+"""Closed-loop fine-tuning: the differentiable rollout's gradient, the keep rule, resume."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from torchctrl.distill.config import NetworkConfig
+from torchctrl.distill.finetune import (
+    FinetuneConfig,
+    barrier_margin,
+    closed_loop_loss,
+    finetune,
+    mean_stage_cost,
+)
+from torchctrl.distill.network import MLPPolicy
+from torchctrl.scenario import ConfigError, preset
+from torchctrl.sim import simulate
+
+
+def _tiny_policy(scenario, seed=0):
+    torch.manual_seed(seed)
+    return MLPPolicy(scenario, NetworkConfig(ref_offsets=(0, 2), hidden=(6,)))
+
+
+def test_gradient_matches_finite_differences():
+    scenario = preset("seed")
+    # start next to the obstacle at (1, 2) so the barrier is active
+    policy = _tiny_policy(scenario).double()
+    x0 = torch.tensor([[1.0, 1.05, 1.0], [0.8, 1.2, 0.3]], dtype=torch.float64)
+    noise = 0.04 * torch.randn(2, 6, 3, generator=torch.Generator().manual_seed(1)).double()
+    other = torch.tensor([False, True])
+
+    def loss() -> torch.Tensor:
+        cost, barrier, _ = closed_loop_loss(policy, scenario, x0, noise, other, 0.3, 50.0)
+        return cost + barrier
+
+    assert closed_loop_loss(policy, scenario, x0, noise, other, 0.3, 50.0)[1].item() > 0
+    policy.zero_grad()
+    loss().backward()
+    for param in policy.net.parameters():
+        flat, grad = param.data.view(-1), param.grad.view(-1)
+        for i in range(0, flat.numel(), max(1, flat.numel() // 4)):
+            saved = float(flat[i])
+            flat[i] = saved + 1e-6
+            up = loss().item()
+            flat[i] = saved - 1e-6
+            down = loss().item()
+            flat[i] = saved
+            numeric = (up - down) / 2e-6
+            assert abs(numeric - float(grad[i])) <= 1e-5 * max(1.0, abs(numeric))
+
+
+def test_mean_stage_cost_of_the_reference_is_its_control_effort():
+    scenario = preset("seed")
+    steps = 5
+    from torchctrl.model import reference_state
+
+    states = reference_state(scenario, torch.arange(steps + 1))[None]  # on the reference
+    controls = torch.tensor([[[0.5, 0.2]] * steps], dtype=torch.float64)
+    expected = 0.5**2 * scenario.cost.R[0] + 0.2**2 * scenario.cost.R[1]
+    assert float(mean_stage_cost(states, controls, scenario)[0]) == pytest.approx(expected)
+
+
+def test_barrier_margin_grows_with_the_noise():
+    scenario = preset("seed")
+    louder = dataclasses.replace(scenario, noise_std=tuple(2 * s for s in scenario.noise_std))
+    assert barrier_margin(louder, 1e-3) == pytest.approx(2 * barrier_margin(scenario, 1e-3))
+    assert barrier_margin(scenario, 1e-4) > barrier_margin(scenario, 1e-3)
+
+
+def _quick_config(**changes):
+    base = {
+        "iterations": 4,
+        "batch": 8,
+        "steps": 30,
+        "lr": 3e-3,
+        "val_seeds": 4,
+        "val_every": 2,
+        "val_noise_scales": (1.0,),
+    }
+    return FinetuneConfig(**{**base, **changes})
+
+
+def test_a_colliding_start_is_never_replaced_by_a_colliding_update():
+    from torchctrl.scenario import Obstacle
+
+    # a network that drives straight ahead at full speed, into an obstacle 0.9 m ahead
+    scenario = dataclasses.replace(preset("seed"), obstacles=(Obstacle(1.3, 0.9, 0.5),))
+    start = _tiny_policy(scenario)
+    with torch.no_grad():
+        start.net[-1].weight.zero_()
+        start.net[-1].bias.copy_(torch.tensor([5.0, 0.0]))
+    result = finetune(start, _quick_config(), scenario, progress=False)
+    assert all(not h["kept"] for h in result.history)
+    assert all(h["val"]["colliding_seeds"] > 0 for h in result.history)
+    assert result.selected_iteration == 0
+    for a, b in zip(result.policy.state_dict().values(), start.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_without_obstacles_it_lowers_the_validation_cost_and_resumes_exactly(tmp_path):
+    scenario = dataclasses.replace(preset("seed"), obstacles=(), name="free")
+    start = _tiny_policy(scenario, seed=3)
+    config = _quick_config()
+    full = finetune(start, config, scenario, progress=False)
+    assert full.history[0]["kept"] and full.selected_iteration > 0
+    assert min(h["val"]["score"] for h in full.history[1:]) < full.history[0]["val"]["score"]
+    # interrupted after the first validation, then resumed from its checkpoint
+    ckpt = tmp_path / "ft.ckpt"
+
+    def stop_at_two(record):
+        if record["iteration"] == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        finetune(
+            start, config, scenario, checkpoint=ckpt, progress=False, on_validation=stop_at_two
+        )
+    resumed = finetune(start, config, scenario, checkpoint=ckpt, resume=True, progress=False)
+    for a, b in zip(
+        resumed.policy.state_dict().values(), full.policy.state_dict().values(), strict=True
+    ):
+        assert torch.equal(a, b)
+    with pytest.raises(ConfigError, match="different"):
+        finetune(
+            start, _quick_config(lr=1e-3), scenario, checkpoint=ckpt, resume=True, progress=False
+        )
+
+
+def test_validation_agrees_with_the_simulator():
+    scenario = preset("seed")
+    policy = _tiny_policy(scenario)
+    with torch.no_grad():
+        rollout = simulate(scenario, policy, range(3))
+    per_seed = mean_stage_cost(rollout.states, rollout.controls, scenario)
+    by_hand = []
+    from torchctrl.model import error_state, reference_state, stage_cost
+
+    for b in range(3):
+        total = 0.0
+        for k in range(rollout.controls.shape[1]):
+            err = error_state(rollout.states[b, k], reference_state(scenario, torch.tensor(k)))
+            total += float(stage_cost(err, rollout.controls[b, k], scenario.cost))
+        by_hand.append(total / rollout.controls.shape[1])
+    assert per_seed.tolist() == pytest.approx(by_hand, rel=1e-12)

@@ -1,0 +1,466 @@
+"""Closed-loop fine-tuning of the distilled MLP: gradient descent through the simulator.
+
+The distilled network imitates the CEC, and so inherits the CEC's fixed safety back-off. This
+module optimises the network on the task's own objective instead (differentiable predictive
+control, started from the teacher): for a batch of B noise draws w^(b) it rolls the policy
+π_φ out through the differentiable plant and minimises
+
+    J(φ) = 1/(B·T) Σ_b Σ_{k<T} [ L(e_k^(b), u_k^(b)) + λ · Σ_j β(c_{k,j}^(b)) ],
+    x_{k+1}^(b) = f(x_k^(b), π_φ(x_k^(b), k)) + s_b · w_k^(b),
+
+where L is the stage cost on the aligned error (``docs/problem.md``), c_{k,j} = ‖p_k − o_j‖ −
+ρ_j − r_robot the clearance of the robot disc to obstacle j, and β(c) = relu(m − c)² a smooth
+barrier that starts m metres before contact. The barrier margin m is derived from the noise:
+m = z_{1−ε} · σ_p with σ_p the per-step position noise and ε the per-step collision risk
+(:attr:`FinetuneConfig.collision_risk`), i.e. one step of noise from the barrier's edge reaches
+contact with probability ε. Each draw's noise is scaled by s_b, drawn uniformly from
+:attr:`FinetuneConfig.noise_scale`, so the policy keeps room for more noise than it is trained
+at. The draws alternate between the scenario's own plant and the other plant model
+(:attr:`FinetuneConfig.other_plant_share`).
+
+Safety is checked, not assumed: after every ``val_every`` updates the policy is run in the
+exact (float64) simulator on held-out validation seeds at every noise scale of
+``val_noise_scales`` and on both plants. A policy is kept only when no validation seed collides;
+of those, the one with the lowest validation mean stage cost (own plant, noise scale 1) wins.
+When no update passes, the starting network is returned unchanged.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from statistics import NormalDist
+from typing import Any
+
+import torch
+
+from torchctrl.distill.config import NetworkConfig
+from torchctrl.distill.network import MLPPolicy
+from torchctrl.io import atomic_write
+from torchctrl.model import dynamics, error_state, reference_state, stage_cost
+from torchctrl.scenario import ConfigError, Scenario, load_scenario, require, require_int
+
+__all__ = [
+    "FinetuneConfig",
+    "FinetuneResult",
+    "barrier_margin",
+    "closed_loop_loss",
+    "finetune",
+    "load_mlp_state",
+    "mean_stage_cost",
+    "mlp_state_payload",
+]
+
+STATE_FORMAT = "torchctrl-mlp-state/1"
+CHECKPOINT_FORMAT = "torchctrl-finetune/1"
+
+
+@dataclass(frozen=True)
+class FinetuneConfig:
+    """Closed-loop fine-tuning of a distilled MLP (see the module docstring)."""
+
+    scenario: str = "seed"
+    """The task (preset or file); the policy's own plant is the scenario's."""
+    iterations: int = 300
+    """Gradient updates."""
+    batch: int = 256
+    """Noise draws B per update."""
+    steps: int | None = None
+    """Steps T of each differentiable rollout (default: the scenario's episode length)."""
+    lr: float = 1e-4
+    """Adam learning rate."""
+    grad_clip: float = 1.0
+    """Global gradient-norm clip."""
+    collision_risk: float = 1e-3
+    """ε: the barrier margin is m = z_{1−ε}·σ_p (σ_p = the larger position noise std)."""
+    barrier_weight: float = 1000.0
+    """λ: weight of the barrier Σ_j relu(m − c_j)² (cost units per m²)."""
+    noise_scale: tuple[float, float] = (1.0, 1.5)
+    """Each training draw's noise is multiplied by s ~ U(low, high)."""
+    other_plant_share: float = 0.5
+    """Fraction of the training draws simulated with the other plant model (exact ↔ euler)."""
+    val_seeds: int = 100
+    """Held-out validation noise seeds per plant and noise scale."""
+    val_first_seed: int = 900_000
+    """First validation seed (disjoint from the evaluation seeds 0 … 99 of the reports)."""
+    val_noise_scales: tuple[float, ...] = (1.0, 1.25)
+    """Noise scales at which a kept policy must have no colliding validation seed."""
+    val_every: int = 10
+    """Validate (and checkpoint) after every this many updates."""
+    seed: int = 0
+    """Seed of the training draws."""
+    threads: int | None = None
+    """torch threads (None: torch's default)."""
+
+    def __post_init__(self) -> None:
+        require_int(self.iterations, "iterations", 0)
+        require_int(self.batch, "batch", 1)
+        if self.steps is not None:
+            require_int(self.steps, "steps", 1)
+        for name in ("lr", "grad_clip", "barrier_weight"):
+            value = getattr(self, name)
+            require(math.isfinite(value) and value > 0, name, f"must be > 0, got {value!r}")
+        require(
+            0 < self.collision_risk < 0.5,
+            "collision_risk",
+            f"must be in (0, 0.5), got {self.collision_risk!r}",
+        )
+        low, high = self.noise_scale
+        require(0 <= low <= high, "noise_scale", f"needs 0 ≤ low ≤ high, got {self.noise_scale}")
+        require(
+            0 <= self.other_plant_share <= 1,
+            "other_plant_share",
+            f"must be in [0, 1], got {self.other_plant_share!r}",
+        )
+        require_int(self.val_seeds, "val_seeds", 1)
+        require_int(self.val_first_seed, "val_first_seed", 0)
+        require(
+            len(self.val_noise_scales) >= 1 and all(s > 0 for s in self.val_noise_scales),
+            "val_noise_scales",
+            f"needs ≥ 1 positive scale, got {self.val_noise_scales}",
+        )
+        require_int(self.val_every, "val_every", 1)
+        require_int(self.seed, "seed", 0)
+        if self.threads is not None:
+            require_int(self.threads, "threads", 1)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def barrier_margin(scenario: Scenario, collision_risk: float) -> float:
+    """m = z_{1−ε} · max(σ_x, σ_y): one step of position noise crosses m with probability ε."""
+    sigma = max(scenario.noise_std[0], scenario.noise_std[1])
+    return NormalDist().inv_cdf(1.0 - collision_risk) * sigma
+
+
+def other_plant(plant: str) -> str:
+    """The other plant model (the robustness twin): exact ↔ euler."""
+    return "euler" if plant == "exact" else "exact"
+
+
+def mean_stage_cost(
+    states: torch.Tensor, controls: torch.Tensor, scenario: Scenario
+) -> torch.Tensor:
+    """Per-seed mean stage cost [B] of states [B, T + 1, 3] and controls [B, T, 2]: the mean
+    over k < T of L(p_k − r_k, wrap(θ_k − α_k), u_k)."""
+    steps = controls.shape[1]
+    ref = reference_state(scenario, torch.arange(steps)).to(states.dtype)  # [T, 3]
+    err = error_state(states[:, :steps], ref.expand(states.shape[0], steps, 3))
+    return stage_cost(err, controls, scenario.cost).mean(dim=1)
+
+
+def closed_loop_loss(
+    policy: MLPPolicy,
+    scenario: Scenario,
+    x0: torch.Tensor,
+    noise: torch.Tensor,
+    other: torch.Tensor,
+    margin: float,
+    barrier_weight: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Differentiable rollout: (mean stage cost, mean barrier, min clearance), each a scalar.
+
+    Args:
+        policy: the network (its ``act`` is differentiable in its parameters).
+        x0: [B, 3] initial states.
+        noise: [B, T, 3] the additive noise of each draw and step.
+        other: [B] bool, True where the draw uses the other plant model.
+        margin: m of the barrier (metres).
+        barrier_weight: λ.
+    """
+    batch, steps, _ = noise.shape
+    plant = scenario.plant
+    alt = other_plant(plant)
+    obstacles = torch.tensor(
+        [[o.x, o.y, o.radius + scenario.robot_radius] for o in scenario.obstacles],
+        dtype=x0.dtype,
+    ).reshape(-1, 3)
+    ref = reference_state(scenario, torch.arange(steps)).to(x0.dtype)  # [T, 3]
+    mask = other.reshape(-1, 1)
+    x = x0
+    cost = x0.new_zeros(())
+    barrier = x0.new_zeros(())
+    closest = x0.new_full((), float("inf"))
+    for k in range(steps):
+        ks = torch.full((batch,), k, dtype=torch.int64)
+        u = policy.act(x, ks)
+        cost = cost + stage_cost(error_state(x, ref[k].expand(batch, 3)), u, scenario.cost).mean()
+        nxt = dynamics(x, u, scenario.dt, plant, noise[:, k])
+        if bool(other.any()):
+            nxt = torch.where(mask, dynamics(x, u, scenario.dt, alt, noise[:, k]), nxt)
+        x = nxt
+        if obstacles.shape[0]:
+            gap = torch.cdist(x[:, :2], obstacles[:, :2]) - obstacles[:, 2]  # [B, M]
+            barrier = barrier + torch.relu(margin - gap).square().sum(dim=1).mean()
+            closest = torch.minimum(closest, gap.min().detach())
+    return cost / steps, barrier_weight * barrier / steps, closest
+
+
+@dataclass
+class FinetuneResult:
+    """The kept policy and the training record."""
+
+    policy: MLPPolicy
+    """The best network that passed validation (or the starting one)."""
+    history: list[dict[str, Any]] = field(default_factory=list)
+    """One entry per validation: iteration, cost, barrier, grad norm, val metrics, kept."""
+    selected_iteration: int = 0
+    """Update count of the kept policy (0: the starting network)."""
+    margin: float = 0.0
+    """The barrier margin m that was used (metres)."""
+    seconds: float = 0.0
+    """Wall time."""
+
+
+def _validation(policy: MLPPolicy, scenario: Scenario, config: FinetuneConfig) -> dict[str, Any]:
+    """Exact-simulator check: colliding seeds per (plant, noise scale), mean stage cost."""
+    from torchctrl.sim import simulate
+
+    seeds = list(range(config.val_first_seed, config.val_first_seed + config.val_seeds))
+    out: dict[str, Any] = {"colliding_seeds": 0, "runs": {}}
+    for plant in (scenario.plant, other_plant(scenario.plant)):
+        for scale in config.val_noise_scales:
+            noisy = dataclasses.replace(
+                scenario, plant=plant, noise_std=tuple(s * scale for s in scenario.noise_std)
+            )
+            with torch.no_grad():
+                rollout = simulate(noisy, policy, seeds)
+            hits = int((rollout.collisions[:, 1:].sum(dim=1) > 0).sum())
+            cost = float(mean_stage_cost(rollout.states, rollout.controls, noisy).mean())
+            out["runs"][f"{plant}@{scale:g}"] = {"colliding_seeds": hits, "mean_stage_cost": cost}
+            out["colliding_seeds"] += hits
+    out["score"] = out["runs"][f"{scenario.plant}@{config.val_noise_scales[0]:g}"][
+        "mean_stage_cost"
+    ]
+    return out
+
+
+def _draws(
+    scenario: Scenario, config: FinetuneConfig, iteration: int, steps: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Training noise [B, T, 3] (scaled per draw) and the other-plant mask [B] of an update."""
+    gen = torch.Generator().manual_seed(config.seed * 1_000_003 + iteration)
+    std = torch.tensor(scenario.noise_std, dtype=torch.float32)
+    low, high = config.noise_scale
+    scale = low + (high - low) * torch.rand(config.batch, 1, 1, generator=gen)
+    noise = torch.randn(config.batch, steps, 3, generator=gen) * std * scale
+    other = torch.rand(config.batch, generator=gen) < config.other_plant_share
+    return noise, other
+
+
+def mlp_state_payload(policy: MLPPolicy) -> dict[str, Any]:
+    """The unfused network and its configuration (``.state.pt``; see :func:`load_mlp_state`)."""
+    net = policy.config
+    return {
+        "format": STATE_FORMAT,
+        "network": {
+            "ref_offsets": list(net.ref_offsets),
+            "hidden": list(net.hidden),
+            "activation": net.activation,
+            "feature_clip": net.feature_clip,
+        },
+        "state_dict": policy.state_dict(),
+    }
+
+
+def load_mlp_state(path: str | Path, scenario: Scenario) -> MLPPolicy:
+    """Rebuild the unfused :class:`MLPPolicy` of ``scenario`` from a ``.state.pt`` file."""
+    try:
+        payload = torch.load(str(path), map_location="cpu", weights_only=False)
+    except (OSError, RuntimeError, EOFError) as exc:
+        raise ConfigError(f"{path}: not a readable MLP state file ({exc})") from exc
+    if not isinstance(payload, dict) or payload.get("format") != STATE_FORMAT:
+        raise ConfigError(f"{path}: not a {STATE_FORMAT} file")
+    net = payload["network"]
+    config = NetworkConfig(
+        ref_offsets=tuple(net["ref_offsets"]),
+        hidden=tuple(net["hidden"]),
+        activation=net["activation"],
+        feature_clip=float(net["feature_clip"]),
+    )
+    policy = MLPPolicy(scenario, config)
+    policy.load_state_dict(payload["state_dict"])
+    return policy
+
+
+def _save_checkpoint(path: Path, state: dict[str, Any]) -> None:
+    atomic_write(path, lambda tmp: torch.save({"format": CHECKPOINT_FORMAT, **state}, str(tmp)))
+
+
+def finetune(
+    start: MLPPolicy,
+    config: FinetuneConfig,
+    scenario: Scenario | None = None,
+    logdir: str | Path | None = None,
+    checkpoint: str | Path | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    on_validation: Callable[[dict[str, Any]], None] | None = None,
+) -> FinetuneResult:
+    """Fine-tune ``start`` (not modified) by closed-loop gradient descent; see the module doc.
+
+    Args:
+        start: the distilled network.
+        config: the optimisation.
+        scenario: overrides ``config.scenario``.
+        logdir: TensorBoard run directory (tags ``finetune/…``), or None.
+        checkpoint: where to write the resumable state after every validation, or None.
+        resume: continue from ``checkpoint`` if it exists (same configuration only).
+        progress: show a tqdm bar.
+        on_validation: called with each validation record.
+    """
+    from tqdm import tqdm
+
+    scenario = scenario or load_scenario(config.scenario)
+    if config.threads is not None:
+        torch.set_num_threads(config.threads)
+    steps = config.steps or scenario.episode_steps
+    margin = barrier_margin(scenario, config.collision_risk)
+    policy = copy.deepcopy(start).float().train()
+    optimiser = torch.optim.Adam(policy.parameters(), lr=config.lr)
+    best_state = copy.deepcopy(policy.state_dict())
+    best_score, first_iteration, selected = math.inf, 0, 0
+    history: list[dict[str, Any]] = []
+    ckpt = Path(checkpoint) if checkpoint is not None else None
+    if resume and ckpt is not None and ckpt.exists():
+        saved = torch.load(str(ckpt), map_location="cpu", weights_only=False)
+        if saved.get("format") != CHECKPOINT_FORMAT or saved.get("config") != config.to_dict():
+            raise ConfigError(f"{ckpt}: checkpoint of a different fine-tuning configuration")
+        policy.load_state_dict(saved["policy"])
+        optimiser.load_state_dict(saved["optimiser"])
+        best_state, best_score = saved["best_state"], saved["best_score"]
+        first_iteration, selected, history = saved["iteration"], saved["selected"], saved["history"]
+    writer = None
+    if logdir is not None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(logdir))
+        writer.add_text("config", _markdown(config, margin), 0)
+    x0 = torch.tensor(scenario.initial_state, dtype=torch.float32).expand(config.batch, 3)
+    started = time.perf_counter()
+    if first_iteration == 0:
+        record = _validate_and_keep(policy, scenario, config, 0, {}, history)
+        if record["kept"]:
+            best_state, best_score = copy.deepcopy(policy.state_dict()), record["val"]["score"]
+        if on_validation:
+            on_validation(record)
+    bar = tqdm(
+        range(first_iteration, config.iterations),
+        desc="fine-tune",
+        disable=not progress,
+        initial=first_iteration,
+        total=config.iterations,
+    )
+    for iteration in bar:
+        noise, other = _draws(scenario, config, iteration, steps)
+        cost, barrier, closest = closed_loop_loss(
+            policy, scenario, x0, noise, other, margin, config.barrier_weight
+        )
+        optimiser.zero_grad(set_to_none=True)
+        (cost + barrier).backward()
+        grad_norm = float(torch.nn.utils.clip_grad_norm_(policy.parameters(), config.grad_clip))
+        optimiser.step()
+        train = {
+            "cost": cost.item(),
+            "barrier": barrier.item(),
+            "grad_norm": grad_norm,
+            "min_clearance": float(closest),
+        }
+        if writer is not None:
+            for key, value in train.items():
+                writer.add_scalar(f"finetune/{key}", value, iteration + 1)
+        bar.set_postfix(cost=f"{train['cost']:.3f}", barrier=f"{train['barrier']:.3f}")
+        done = iteration + 1
+        if done % config.val_every and done != config.iterations:
+            continue
+        record = _validate_and_keep(policy, scenario, config, done, train, history)
+        if record["kept"] and record["val"]["score"] < best_score:
+            best_state, best_score, selected = (
+                copy.deepcopy(policy.state_dict()),
+                record["val"]["score"],
+                done,
+            )
+        record["selected"] = selected
+        if writer is not None:
+            writer.add_scalar(
+                "finetune/val_collision_rate",
+                record["val"]["colliding_seeds"]
+                / (config.val_seeds * 2 * len(config.val_noise_scales)),
+                done,
+            )
+            writer.add_scalar("finetune/val_mean_stage_cost", record["val"]["score"], done)
+        if ckpt is not None:
+            _save_checkpoint(
+                ckpt,
+                {
+                    "config": config.to_dict(),
+                    "policy": policy.state_dict(),
+                    "optimiser": optimiser.state_dict(),
+                    "best_state": best_state,
+                    "best_score": best_score,
+                    "iteration": done,
+                    "selected": selected,
+                    "history": history,
+                },
+            )
+        if on_validation:
+            on_validation(record)
+    bar.close()
+    if writer is not None:
+        writer.close()
+    kept = copy.deepcopy(start).float()
+    kept.load_state_dict(best_state)
+    return FinetuneResult(
+        policy=kept.eval(),
+        history=history,
+        selected_iteration=selected,
+        margin=margin,
+        seconds=time.perf_counter() - started,
+    )
+
+
+def _validate_and_keep(
+    policy: MLPPolicy,
+    scenario: Scenario,
+    config: FinetuneConfig,
+    iteration: int,
+    train: dict[str, float],
+    history: list[dict[str, Any]],
+) -> dict[str, Any]:
+    policy.eval()
+    val = _validation(policy, scenario, config)
+    policy.train()
+    record = {"iteration": iteration, **train, "val": val, "kept": val["colliding_seeds"] == 0}
+    history.append(record)
+    return record
+
+
+def _markdown(config: FinetuneConfig, margin: float) -> str:
+    rows = [f"| {k} | {v} |" for k, v in config.to_dict().items()]
+    return "\n".join(
+        ["| field | value |", "| --- | --- |", *rows, f"| barrier margin m | {margin:.4f} m |"]
+    )
+
+
+def training_record(result: FinetuneResult, config: FinetuneConfig) -> dict[str, Any]:
+    """The ``finetune`` entry of the exported file's ``training`` metadata."""
+    return {
+        "config": config.to_dict(),
+        "barrier_margin_m": result.margin,
+        "selected_iteration": result.selected_iteration,
+        "seconds": result.seconds,
+        "validation": [
+            {"iteration": h["iteration"], "kept": h["kept"], **h["val"]} for h in result.history
+        ],
+    }
+
+
+def seeds_of(config: FinetuneConfig) -> Sequence[int]:
+    """The validation seeds (documented in reports)."""
+    return range(config.val_first_seed, config.val_first_seed + config.val_seeds)
