@@ -79,7 +79,6 @@ def _quick_config(**changes):
         "lr": 3e-3,
         "val_seeds": 4,
         "val_every": 2,
-        "val_noise_scales": (1.0,),
     }
     return FinetuneConfig(**{**base, **changes})
 

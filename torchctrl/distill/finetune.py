@@ -19,9 +19,11 @@ at. The draws alternate between the scenario's own plant and the other plant mod
 (:attr:`FinetuneConfig.other_plant_share`).
 
 Safety is checked, not assumed: after every ``val_every`` updates the policy is run in the
-exact (float64) simulator on held-out validation seeds at every noise scale of
-``val_noise_scales`` and on both plants. A policy is kept only when no validation seed collides;
-of those, the one with the lowest validation mean stage cost (own plant, noise scale 1) wins.
+exact (float64) simulator on held-out validation seeds, on both plants, at the scenario's noise
+and at ``robust_noise_scale`` times it. A policy is kept only when no validation seed collides
+at the scenario's noise and at most ``robust_max_collision_rate`` of the seeds collide at the
+larger noise; of those, the one with the lowest validation mean stage cost (own plant, the
+scenario's noise) wins.
 When no update passes, the starting network is returned unchanged.
 """
 
@@ -88,8 +90,11 @@ class FinetuneConfig:
     """Held-out validation noise seeds per plant and noise scale."""
     val_first_seed: int = 900_000
     """First validation seed (disjoint from the evaluation seeds 0 … 99 of the reports)."""
-    val_noise_scales: tuple[float, ...] = (1.0, 1.25)
-    """Noise scales at which a kept policy must have no colliding validation seed."""
+    robust_noise_scale: float = 1.25
+    """The validation's second noise level, as a multiple of the scenario's."""
+    robust_max_collision_rate: float = 0.02
+    """The largest fraction of validation seeds (per plant) that may collide at the second
+    noise level for a policy to be kept (none may at the scenario's own noise)."""
     val_every: int = 10
     """Validate (and checkpoint) after every this many updates."""
     seed: int = 0
@@ -120,9 +125,14 @@ class FinetuneConfig:
         require_int(self.val_seeds, "val_seeds", 1)
         require_int(self.val_first_seed, "val_first_seed", 0)
         require(
-            len(self.val_noise_scales) >= 1 and all(s > 0 for s in self.val_noise_scales),
-            "val_noise_scales",
-            f"needs ≥ 1 positive scale, got {self.val_noise_scales}",
+            math.isfinite(self.robust_noise_scale) and self.robust_noise_scale > 0,
+            "robust_noise_scale",
+            f"must be > 0, got {self.robust_noise_scale!r}",
+        )
+        require(
+            0 <= self.robust_max_collision_rate <= 1,
+            "robust_max_collision_rate",
+            f"must be in [0, 1], got {self.robust_max_collision_rate!r}",
         )
         require_int(self.val_every, "val_every", 1)
         require_int(self.seed, "seed", 0)
@@ -219,13 +229,15 @@ class FinetuneResult:
 
 
 def _validation(policy: MLPPolicy, scenario: Scenario, config: FinetuneConfig) -> dict[str, Any]:
-    """Exact-simulator check: colliding seeds per (plant, noise scale), mean stage cost."""
+    """Exact-simulator check on both plants at the scenario's noise and the robust level:
+    colliding seeds and mean stage cost per run, whether the keep rule passes, the score."""
     from torchctrl.sim import simulate
 
     seeds = list(range(config.val_first_seed, config.val_first_seed + config.val_seeds))
-    out: dict[str, Any] = {"colliding_seeds": 0, "runs": {}}
+    allowed = math.floor(config.robust_max_collision_rate * config.val_seeds)
+    out: dict[str, Any] = {"colliding_seeds": 0, "passed": True, "runs": {}}
     for plant in (scenario.plant, other_plant(scenario.plant)):
-        for scale in config.val_noise_scales:
+        for scale in (1.0, config.robust_noise_scale):
             noisy = dataclasses.replace(
                 scenario, plant=plant, noise_std=tuple(s * scale for s in scenario.noise_std)
             )
@@ -235,9 +247,8 @@ def _validation(policy: MLPPolicy, scenario: Scenario, config: FinetuneConfig) -
             cost = float(mean_stage_cost(rollout.states, rollout.controls, noisy).mean())
             out["runs"][f"{plant}@{scale:g}"] = {"colliding_seeds": hits, "mean_stage_cost": cost}
             out["colliding_seeds"] += hits
-    out["score"] = out["runs"][f"{scenario.plant}@{config.val_noise_scales[0]:g}"][
-        "mean_stage_cost"
-    ]
+            out["passed"] &= hits <= (allowed if scale != 1.0 else 0)
+    out["score"] = out["runs"][f"{scenario.plant}@1"]["mean_stage_cost"]
     return out
 
 
@@ -390,8 +401,7 @@ def finetune(
         if writer is not None:
             writer.add_scalar(
                 "finetune/val_collision_rate",
-                record["val"]["colliding_seeds"]
-                / (config.val_seeds * 2 * len(config.val_noise_scales)),
+                record["val"]["colliding_seeds"] / (config.val_seeds * 4),
                 done,
             )
             writer.add_scalar("finetune/val_mean_stage_cost", record["val"]["score"], done)
@@ -436,7 +446,7 @@ def _validate_and_keep(
     policy.eval()
     val = _validation(policy, scenario, config)
     policy.train()
-    record = {"iteration": iteration, **train, "val": val, "kept": val["colliding_seeds"] == 0}
+    record = {"iteration": iteration, **train, "val": val, "kept": val["passed"]}
     history.append(record)
     return record
 
