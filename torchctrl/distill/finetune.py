@@ -5,12 +5,13 @@ module optimises the network on the task's own objective instead (differentiable
 control, started from the teacher): for a batch of B noise draws w^(b) it rolls the policy
 π_φ out through the differentiable plant and minimises
 
-    J(φ) = 1/(B·T) Σ_b Σ_{k<T} [ L(e_k^(b), u_k^(b)) + λ · Σ_j β(c_{k,j}^(b)) ],
+    J(φ) = 1/(B·T) Σ_b Σ_{k<T} [ L(e_k^(b), u_k^(b)) + Σ_j β(c_{k,j}^(b)) ],
     x_{k+1}^(b) = f(x_k^(b), π_φ(x_k^(b), k)) + s_b · w_k^(b),
 
 where L is the stage cost on the aligned error (``docs/problem.md``), c_{k,j} = ‖p_k − o_j‖ −
-ρ_j − r_robot the clearance of the robot disc to obstacle j, and β(c) = relu(m − c)² a smooth
-barrier that starts m metres before contact. The barrier margin m is derived from the noise:
+ρ_j − r_robot the clearance of the robot disc to obstacle j, and
+β(c) = λ·relu(m − c)² + λ_c·relu(−c)² a smooth barrier that starts m metres before contact and
+steepens at contact (λ_c ≫ λ: a draw that really collides dominates its batch's gradient). The barrier margin m is derived from the noise:
 m = z_{1−ε} · σ_p with σ_p the per-step position noise and ε the per-step collision risk
 (:attr:`FinetuneConfig.collision_risk`), i.e. one step of noise from the barrier's edge reaches
 contact with probability ε. Each draw's noise is scaled by s_b, drawn uniformly from
@@ -82,6 +83,8 @@ class FinetuneConfig:
     """ε: the barrier margin is m = z_{1−ε}·σ_p (σ_p = the larger position noise std)."""
     barrier_weight: float = 1000.0
     """λ: weight of the barrier Σ_j relu(m − c_j)² (cost units per m²)."""
+    contact_weight: float = 1e5
+    """λ_c: weight of the contact term Σ_j relu(−c_j)² (cost units per m²)."""
     noise_scale: tuple[float, float] = (1.0, 1.5)
     """Each training draw's noise is multiplied by s ~ U(low, high)."""
     other_plant_share: float = 0.5
@@ -107,7 +110,7 @@ class FinetuneConfig:
         require_int(self.batch, "batch", 1)
         if self.steps is not None:
             require_int(self.steps, "steps", 1)
-        for name in ("lr", "grad_clip", "barrier_weight"):
+        for name in ("lr", "grad_clip", "barrier_weight", "contact_weight"):
             value = getattr(self, name)
             require(math.isfinite(value) and value > 0, name, f"must be > 0, got {value!r}")
         require(
@@ -173,6 +176,7 @@ def closed_loop_loss(
     other: torch.Tensor,
     margin: float,
     barrier_weight: float,
+    contact_weight: float = 0.0,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Differentiable rollout: (mean stage cost, mean barrier, min clearance), each a scalar.
 
@@ -183,6 +187,7 @@ def closed_loop_loss(
         other: [B] bool, True where the draw uses the other plant model.
         margin: m of the barrier (metres).
         barrier_weight: λ.
+        contact_weight: λ_c.
     """
     batch, steps, _ = noise.shape
     plant = scenario.plant
@@ -207,9 +212,12 @@ def closed_loop_loss(
         x = nxt
         if obstacles.shape[0]:
             gap = torch.cdist(x[:, :2], obstacles[:, :2]) - obstacles[:, 2]  # [B, M]
-            barrier = barrier + torch.relu(margin - gap).square().sum(dim=1).mean()
+            penalty = barrier_weight * torch.relu(margin - gap).square()
+            if contact_weight:
+                penalty = penalty + contact_weight * torch.relu(-gap).square()
+            barrier = barrier + penalty.sum(dim=1).mean()
             closest = torch.minimum(closest, gap.min().detach())
-    return cost / steps, barrier_weight * barrier / steps, closest
+    return cost / steps, barrier / steps, closest
 
 
 @dataclass
@@ -371,7 +379,7 @@ def finetune(
     for iteration in bar:
         noise, other = _draws(scenario, config, iteration, steps)
         cost, barrier, closest = closed_loop_loss(
-            policy, scenario, x0, noise, other, margin, config.barrier_weight
+            policy, scenario, x0, noise, other, margin, config.barrier_weight, config.contact_weight
         )
         optimiser.zero_grad(set_to_none=True)
         (cost + barrier).backward()
