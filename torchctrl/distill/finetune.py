@@ -482,3 +482,55 @@ def training_record(result: FinetuneResult, config: FinetuneConfig) -> dict[str,
 def seeds_of(config: FinetuneConfig) -> Sequence[int]:
     """The validation seeds (documented in reports)."""
     return range(config.val_first_seed, config.val_first_seed + config.val_seeds)
+
+
+def distilled_file(state_path: str | Path) -> Path:
+    """The policy file a ``.state.pt`` sits beside (``mlp.state.pt`` → ``mlp.pt``)."""
+    path = Path(state_path)
+    name = path.name.removesuffix(".state.pt")
+    return path.with_name(name + ".pt")
+
+
+def finetune_and_export(
+    start: str | Path,
+    out: str | Path,
+    config: FinetuneConfig,
+    logdir: str | Path | None = None,
+    checkpoint: str | Path | None = None,
+    resume: bool = False,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Fine-tune the network of ``start`` (a ``.state.pt``) on ``config.scenario`` and export
+    the kept one to ``out`` (TorchScript, + ``.pt2`` + ``.state.pt``) with its training record
+    (the distilled file's ``training`` under ``distilled``, if that file exists).
+
+    Returns a JSON-ready summary: the files, the selected update, the first and the kept
+    validation records.
+    """
+    from torchctrl.distill.network import export_mlp
+    from torchctrl.export import PolicyFileError, load_policy
+
+    scenario = load_scenario(config.scenario)
+    out = Path(out)
+    policy = load_mlp_state(start, scenario)
+    checkpoint = Path(checkpoint) if checkpoint is not None else out.with_suffix(".ckpt")
+    result = finetune(policy, config, scenario, logdir, checkpoint, resume, progress)
+    training: dict[str, Any] = {"finetune": training_record(result, config), "start": str(start)}
+    try:
+        training["distilled"] = load_policy(distilled_file(start)).meta.get("training")
+    except PolicyFileError:
+        training["distilled"] = None
+    pt, pt2 = export_mlp(result.policy, out, scenario, training)
+    state = pt.with_name(pt.stem + ".state.pt")
+    atomic_write(state, lambda tmp: torch.save(mlp_state_payload(result.policy), str(tmp)))
+    kept = next((h for h in result.history if h["iteration"] == result.selected_iteration), None)
+    return {
+        "out": str(pt),
+        "pt2": str(pt2),
+        "state": str(state),
+        "selected_iteration": result.selected_iteration,
+        "barrier_margin_m": result.margin,
+        "seconds": result.seconds,
+        "start_validation": result.history[0]["val"] if result.history else None,
+        "kept_validation": kept["val"] if kept else None,
+    }
