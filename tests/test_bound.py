@@ -100,7 +100,7 @@ def _per_draw_below(scenario: Scenario, policy: object, steps: int, seed: int) -
     """Per draw, min_u J(u; w) ≤ J(π; w) for a policy that keeps the disc clear (common
     random numbers); the reported per-draw cost is what the simulator gives for the bound's
     controls; a colliding policy seed is no comparison (it left the feasible set)."""
-    config = BoundConfig(steps=steps, draws=3, seed=seed, workers=1, restarts=1)
+    config = BoundConfig(steps=steps, draws=3, first_seed=seed, workers=1, restarts=1)
     result = compute_bound(config, scenario)
     rec = result.to_dict()
     per_draw = rec["clairvoyant"]["mean_stage_cost"]["per_draw"]
@@ -174,7 +174,7 @@ def test_reference_guess_is_continuous(seed_scenario: Scenario) -> None:
         ({"steps": 0}, "steps"),
         ({"restart_std": -1.0}, "restart_std"),
         ({"tol": 0.0}, "tol"),
-        ({"seed": -1}, "seed"),
+        ({"first_seed": -1}, "first_seed"),
     ],
 )
 def test_config_errors(kwargs: dict, field: str) -> None:

@@ -73,8 +73,8 @@ class BoundConfig:
     """Scenario: a preset name (``seed``, ``course2025``) or a ``.toml``/``.json`` file."""
     draws: int = 10
     """N: noise draws of the perfect-information bound (one full-episode NLP each)."""
-    seed: int = 0
-    """Noise seed of the first draw; draw i uses seed + i, the noise the simulator and the
+    first_seed: int = 0
+    """Noise seed of the first draw; draw i uses first_seed + i, the noise the simulator and the
     evaluator give that seed (common random numbers with every policy evaluated on it)."""
     restarts: int = 2
     """Perturbed starts per NLP after the deterministic ones (the reference and, for a draw,
@@ -102,7 +102,7 @@ class BoundConfig:
             "must be a preset name or a scenario file",
         )
         require_int(self.draws, "draws", 1)
-        require_int(self.seed, "seed", 0)
+        require_int(self.first_seed, "first_seed", 0)
         require_int(self.restarts, "restarts", 0)
         require(
             math.isfinite(self.restart_std) and self.restart_std >= 0,
@@ -129,8 +129,8 @@ class BoundConfig:
 
     @property
     def seeds(self) -> tuple[int, ...]:
-        """The noise seeds of the draws: seed, seed + 1, …, seed + draws − 1."""
-        return tuple(range(self.seed, self.seed + self.draws))
+        """The noise seeds of the draws: first_seed, …, first_seed + draws − 1."""
+        return tuple(range(self.first_seed, self.first_seed + self.draws))
 
 
 @dataclass(frozen=True)

@@ -50,9 +50,17 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "torchctrl.commands.mujoco_cmd:MujocoCommandConfig",
         "evaluate an exported policy file on the MuJoCo differential-drive robot",
     ),
+    "bound": (
+        "torchctrl.commands.bound_cmd:BoundCommand",
+        "the noise-free optimum and the perfect-information lower bound of a scenario",
+    ),
+    "finetune": (
+        "torchctrl.commands.finetune_cmd:FinetuneCommand",
+        "fine-tune a distilled MLP by gradient descent through the closed loop, export it",
+    ),
     "scenario": (
         "torchctrl.commands.scenario_cmd:ScenarioCommand",
-        "show a scenario (preset or file) as JSON, or save it to a .toml/.json file",
+        "show a scenario (preset, file or random) as JSON, or save it to a .toml/.json file",
     ),
 }
 """Subcommand name → (``module:class`` of its dataclass, one line for the command list)."""
