@@ -48,7 +48,7 @@ import torch
 from torchctrl.gpi.transitions import TransitionModel, make_csr
 from torchctrl.scenario import ConfigError, require_int
 
-__all__ = ["SolverConfig", "SolveResult", "SweepInfo", "solve", "bellman_residual", "greedy"]
+__all__ = ["SolverConfig", "SolveResult", "SweepInfo", "solve", "bellman_residual"]
 
 Method = Literal["gpi", "vi", "pi"]
 
@@ -166,20 +166,6 @@ def _layer_q(
     return q.view(model.grid.n_states, model.grid.n_actions)
 
 
-def greedy(
-    model: TransitionModel, values: torch.Tensor, gamma: float
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """(T V)[N, S] and the greedy policy [N, S] of ``values`` (Jacobi: every layer from V)."""
-    n = model.grid.period
-    tv = torch.empty(n, model.grid.n_states, dtype=torch.float64, device=values.device)
-    pol = torch.empty(n, model.grid.n_states, dtype=torch.int64, device=values.device)
-    for k in range(n):
-        q = _layer_q(model, k, values[(k + 1) % n], gamma)
-        best, arg = q.min(dim=1)
-        tv[k], pol[k] = best.double(), arg
-    return tv, pol
-
-
 def bellman_residual(model: TransitionModel, values: torch.Tensor, gamma: float) -> float:
     """‖T V − V‖∞ over all layers, computed in float64 arithmetic (independent check)."""
     n, s = model.grid.period, model.grid.n_states
@@ -212,6 +198,133 @@ class _PolicyRows:
         self.dtype = torch.float64 if exact else torch.float32
 
 
+Backup = Callable[[int, torch.Tensor], torch.Tensor]
+"""backup(k, V_{k+1}) → the new V_k [S] (float64), one layer of a sweep."""
+
+
+def _sweep(values: torch.Tensor, backup: Backup, gauss_seidel: bool) -> tuple[float, int]:
+    """One sweep V_k ← backup(k, V_{k+1}) over all layers; returns (residual, backups).
+
+    Gauss–Seidel: backward in k, each layer from the already-updated next one; then only layer
+    N − 1 can violate V = backup(V), so the residual is that layer's, from one more backup
+    (which does not change V). Jacobi: every layer from the old values, residual
+    ‖new − old‖∞ over all layers.
+    """
+    n = values.shape[0]
+    s = values.shape[1] - 1
+    if gauss_seidel:
+        for k in range(n - 1, -1, -1):
+            values[k, :s] = backup(k, values[(k + 1) % n])
+        check = backup(n - 1, values[0])
+        return float((check - values[n - 1, :s]).abs().max()), n + 1
+    new = torch.stack([backup(k, values[(k + 1) % n]) for k in range(n)])
+    residual = float((new - values[:, :s]).abs().max())
+    values[:, :s] = new
+    return residual, n
+
+
+class _History:
+    """The sweep record: numbers each sweep, summarises V and calls the ``on_sweep`` hook."""
+
+    def __init__(self, on_sweep: Callable[[SweepInfo], None] | None) -> None:
+        self.sweeps: list[SweepInfo] = []
+        self.on_sweep = on_sweep
+
+    def add(self, values: torch.Tensor, kind: str, res: float, changes: int, t0: float) -> None:
+        grid_v = values[:, :-1]
+        info = SweepInfo(
+            index=len(self.sweeps),
+            kind=kind,
+            residual=res,
+            policy_changes=changes,
+            seconds=time.perf_counter() - t0,
+            v_min=float(grid_v.min()),
+            v_max=float(grid_v.max()),
+            v_mean=float(grid_v.mean()),
+        )
+        self.sweeps.append(info)
+        if self.on_sweep is not None:
+            self.on_sweep(info)
+
+
+def _improve(
+    model: TransitionModel,
+    values: torch.Tensor,
+    greedy_pol: torch.Tensor,
+    prev_policy: torch.Tensor | None,
+    cfg: SolverConfig,
+    exact: bool,
+) -> tuple[float, int, torch.Tensor]:
+    """One Bellman optimality sweep: updates ``values`` and ``greedy_pol`` in place.
+
+    Returns (residual, backups, gaps [N, S]) with gaps = Q(e, π_prev(e)) − min_u Q(e, u),
+    how much worse the previous greedy action is (0 without a previous policy).
+    """
+    gaps = torch.zeros_like(values[:, :-1])
+
+    def backup(k: int, v_next: torch.Tensor) -> torch.Tensor:
+        q = _layer_q(model, k, v_next, cfg.gamma, exact)
+        best, arg = q.min(dim=1)
+        if prev_policy is not None:
+            gaps[k] = (q.gather(1, prev_policy[k].unsqueeze(1)).squeeze(1) - best).double()
+        greedy_pol[k] = arg
+        return best.double()
+
+    residual, backups = _sweep(values, backup, cfg.gauss_seidel)
+    return residual, backups, gaps
+
+
+def _evaluation_sweeps(cfg: SolverConfig) -> int:
+    """Evaluation sweeps after an improvement: 0 (VI), ``eval_sweeps`` (GPI) or up to
+    ``max_eval_sweeps`` (PI, stopped early at ``pi_eval_tol``)."""
+    if cfg.method == "vi":
+        return 0
+    return cfg.eval_sweeps if cfg.method == "gpi" else cfg.max_eval_sweeps
+
+
+def _evaluate(
+    model: TransitionModel,
+    values: torch.Tensor,
+    policy: torch.Tensor,
+    cfg: SolverConfig,
+    exact: bool,
+    history: _History,
+) -> int:
+    """Policy-evaluation sweeps V_k ← L_k^π + γ P_k^π V_{k+1} (in place); returns the backups."""
+    sweeps = _evaluation_sweeps(cfg)
+    if sweeps == 0:
+        return 0
+    rows = _PolicyRows(model, policy, exact)
+
+    def backup(k: int, v_next: torch.Tensor) -> torch.Tensor:
+        v = torch.addmv(rows.cost[k], rows.layers[k], v_next.to(rows.dtype), alpha=cfg.gamma)
+        return v.double()
+
+    total = 0
+    for _ in range(sweeps):
+        t0 = time.perf_counter()
+        residual, backups = _sweep(values, backup, cfg.gauss_seidel)
+        total += backups
+        history.add(values, "eval", residual, 0, t0)
+        if cfg.method == "pi" and residual <= cfg.pi_eval_tol:
+            break
+    return total
+
+
+def _start_values(
+    model: TransitionModel, gamma: float, values: torch.Tensor | None
+) -> torch.Tensor:
+    """A float64 copy of ``values`` [N, S + 1] (default 0) with the lost entry at V_lost."""
+    if values is None:
+        return _init_values(model, gamma)
+    n, s = model.grid.period, model.grid.n_states
+    if tuple(values.shape) != (n, s + 1):
+        raise ConfigError(f"values: expected shape {(n, s + 1)}, got {tuple(values.shape)}")
+    values = values.to(device=model.device, dtype=torch.float64).clone()
+    values[:, s] = model.lost_value(gamma)
+    return values
+
+
 def solve(
     model: TransitionModel,
     config: SolverConfig | None = None,
@@ -230,79 +343,19 @@ def solve(
     """
     cfg = config or SolverConfig()
     n, s = model.grid.period, model.grid.n_states
-    gamma = cfg.gamma
-    device = model.device
-    if values is None:
-        values = _init_values(model, gamma)
-    else:
-        expected = (n, s + 1)
-        if tuple(values.shape) != expected:
-            raise ConfigError(f"values: expected shape {expected}, got {tuple(values.shape)}")
-        values = values.to(device=device, dtype=torch.float64).clone()
-        values[:, s] = model.lost_value(gamma)
-    prev_policy = policy.to(device) if policy is not None else None
-    greedy_pol = torch.zeros(n, s, dtype=torch.int64, device=device)
-    history: list[SweepInfo] = []
-    backups = eval_backups = 0
-    sweep_index = 0
+    start = time.perf_counter()
+    values = _start_values(model, cfg.gamma, values)
+    prev_policy = policy.to(model.device) if policy is not None else None
+    greedy_pol = torch.zeros(n, s, dtype=torch.int64, device=model.device)
+    history = _History(on_sweep)
+    backups = eval_backups = improvements = 0
     converged = False
     residual = math.inf
-    improvements = 0
-    start = time.perf_counter()
-
-    def report(kind: str, res: float, changes: int, seconds: float) -> None:
-        nonlocal sweep_index
-        grid_v = values[:, :s]
-        info = SweepInfo(
-            index=sweep_index,
-            kind=kind,
-            residual=res,
-            policy_changes=changes,
-            seconds=seconds,
-            v_min=float(grid_v.min()),
-            v_max=float(grid_v.max()),
-            v_mean=float(grid_v.mean()),
-        )
-        sweep_index += 1
-        history.append(info)
-        if on_sweep is not None:
-            on_sweep(info)
-
     exact = cfg.precision == "float64"
     for _ in range(cfg.max_sweeps):
         t0 = time.perf_counter()
-        # ---- improvement sweep (Bellman optimality), Gauss–Seidel backward in k
-        gaps = torch.zeros(n, s, dtype=torch.float64, device=device)
-        if cfg.gauss_seidel:
-            for k in range(n - 1, -1, -1):
-                q = _layer_q(model, k, values[(k + 1) % n], gamma, exact)
-                best, arg = q.min(dim=1)
-                if prev_policy is not None:
-                    gaps[k] = (q.gather(1, prev_policy[k].unsqueeze(1)).squeeze(1) - best).double()
-                values[k, :s] = best.double()
-                greedy_pol[k] = arg
-            backups += n
-            # only layer N − 1 can violate V = TV now: check it with one more backup
-            q = _layer_q(model, n - 1, values[0], gamma, exact)
-            best, arg = q.min(dim=1)
-            residual = float((best.double() - values[n - 1, :s]).abs().max())
-            if prev_policy is not None:
-                gaps[n - 1] = (
-                    q.gather(1, prev_policy[n - 1].unsqueeze(1)).squeeze(1) - best
-                ).double()
-            greedy_pol[n - 1] = arg
-            backups += 1
-        else:
-            tv = torch.empty(n, s, dtype=torch.float64, device=device)
-            for k in range(n):
-                q = _layer_q(model, k, values[(k + 1) % n], gamma, exact)
-                best, arg = q.min(dim=1)
-                if prev_policy is not None:
-                    gaps[k] = (q.gather(1, prev_policy[k].unsqueeze(1)).squeeze(1) - best).double()
-                tv[k], greedy_pol[k] = best.double(), arg
-            backups += n
-            residual = float((tv - values[:, :s]).abs().max())
-            values[:, :s] = tv
+        residual, done, gaps = _improve(model, values, greedy_pol, prev_policy, cfg, exact)
+        backups += done
         improvements += 1
         threshold = max(cfg.tol, cfg.rel_tol * float(values[:, :s].abs().max()))
         # a changed action counts only if the previous one is worse by more than the
@@ -312,57 +365,14 @@ def solve(
         else:
             changes = int(((greedy_pol != prev_policy) & (gaps > threshold)).sum())
         prev_policy = greedy_pol.clone()
-        report("improve" if not exact else "improve64", residual, changes, time.perf_counter() - t0)
+        history.add(values, "improve64" if exact else "improve", residual, changes, t0)
         if residual <= threshold and changes == 0:
             if exact or cfg.precision == "float32":
                 converged = True
                 break
             exact = True  # mixed: the float32 iteration converged, refine in float64
             continue
-        # ---- evaluation sweeps of the greedy policy (its rows only)
-        sweeps = (
-            0
-            if cfg.method == "vi"
-            else (cfg.eval_sweeps if cfg.method == "gpi" else cfg.max_eval_sweeps)
-        )
-        if sweeps == 0:
-            continue
-        rows = _PolicyRows(model, greedy_pol, exact)
-        for _j in range(sweeps):
-            t0 = time.perf_counter()
-            if cfg.gauss_seidel:
-                for k in range(n - 1, -1, -1):
-                    v = torch.addmv(
-                        rows.cost[k],
-                        rows.layers[k],
-                        values[(k + 1) % n].to(rows.dtype),
-                        alpha=gamma,
-                    )
-                    values[k, :s] = v.double()
-                check = torch.addmv(
-                    rows.cost[n - 1], rows.layers[n - 1], values[0].to(rows.dtype), alpha=gamma
-                )
-                eval_res = float((check.double() - values[n - 1, :s]).abs().max())
-                eval_backups += n + 1
-            else:
-                new = torch.stack(
-                    [
-                        torch.addmv(
-                            rows.cost[k],
-                            rows.layers[k],
-                            values[(k + 1) % n].to(rows.dtype),
-                            alpha=gamma,
-                        ).double()
-                        for k in range(n)
-                    ]
-                )
-                eval_res = float((new - values[:, :s]).abs().max())
-                values[:, :s] = new
-                eval_backups += n
-            report("eval", eval_res, 0, time.perf_counter() - t0)
-            if cfg.method == "pi" and eval_res <= cfg.pi_eval_tol:
-                break
-        del rows
+        eval_backups += _evaluate(model, values, greedy_pol, cfg, exact, history)
     return SolveResult(
         values=values,
         policy=greedy_pol,
@@ -372,5 +382,5 @@ def solve(
         backups=backups,
         eval_backups=eval_backups,
         solve_s=time.perf_counter() - start,
-        history=history,
+        history=history.sweeps,
     )
