@@ -48,9 +48,7 @@ the block rows of the global matrix with rows (k, e, u) and columns (k + 1, e′
 
 from __future__ import annotations
 
-import ctypes
 import math
-import sys
 import time
 import warnings
 from collections.abc import Callable
@@ -339,25 +337,6 @@ def _prune_axis(
     return w / total.unsqueeze(1), lost / total
 
 
-def _advise_hugepages(t: torch.Tensor) -> None:
-    """Ask Linux for transparent huge pages on a large CPU buffer (fewer page faults and
-    TLB misses when the MDP is written and streamed). A no-op elsewhere or on failure."""
-    if t.device.type != "cpu" or not sys.platform.startswith("linux"):
-        return
-    nbytes = t.numel() * t.element_size()
-    if nbytes < (8 << 20):
-        return
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        page = 2 << 20
-        start = (t.data_ptr() + page - 1) // page * page
-        end = (t.data_ptr() + nbytes) // page * page
-        if end > start:
-            libc.madvise(ctypes.c_void_p(start), ctypes.c_size_t(end - start), 14)  # MADV_HUGEPAGE
-    except (OSError, AttributeError):
-        pass
-
-
 def _interleave(dst: torch.Tensor, src: torch.Tensor, block: int = 8192) -> None:
     """dst[r, c] = src[c, r] for dst [R, W], src [W, R], in cache-sized row blocks."""
     rows = dst.shape[0]
@@ -380,7 +359,6 @@ def separable_means(
         μx [Nx, Nθ, A], μy [Ny, Nθ, A], μθ [Nθ, A] (float64, θ̃ wrapped).
     """
     f64 = torch.float64
-    n = grid.period
     refs = reference_state(scenario, torch.tensor([k, k + 1], dtype=f64)).to(device)
     th = grid.theta_nodes.to(device)
     acts = grid.actions.to(device)
@@ -403,10 +381,147 @@ def separable_means(
         )
         return mu.reshape(shape)
 
-    del n
     mx = means(grid.x_nodes.to(device), 0)
     my = means(grid.y_nodes.to(device), 1)
     return mx[..., 0], my[..., 1], mx[0, :, :, 2]
+
+
+def _check_sizes(grid: Grid, config: MDPConfig) -> None:
+    """Refuse windows wider than an axis and layers too large for int32 CSR indices."""
+    nx, ny, nt = grid.shape
+    mx, my, mt = config.window
+    for name, m, size in (("x", mx, nx), ("y", my, ny), ("theta", mt, nt)):
+        if m > size:
+            raise ConfigError(f"mdp.window: {m} nodes on the {name} axis, which has only {size}")
+    rows = grid.n_states * grid.n_actions
+    if grid.n_states + 1 >= 2**31 or rows * (mx * my * mt + 1) >= 2**31:
+        raise ConfigError("grid: a time layer is too large for int32 CSR indices")
+
+
+@dataclass
+class _LayerFactors:
+    """The separable factors of one time layer's rows (ta = Nθ·A).
+
+    ``wxt``/``cxt`` [mx, mθ, Nx, ta]: the x·θ corner weights (float32) and column offsets
+    (int32), ``wy``/``cy`` [my, Ny, ta] the y ones, ``lx`` [Nx, 1, ta] and ``ly`` [1, Ny, ta]
+    the per-axis lost mass, ``mux`` [Nx, Nθ, A] and ``muy`` [Ny, Nθ, A] the mean next errors.
+    """
+
+    wxt: torch.Tensor
+    cxt: torch.Tensor
+    wy: torch.Tensor
+    cy: torch.Tensor
+    lx: torch.Tensor
+    ly: torch.Tensor
+    mux: torch.Tensor
+    muy: torch.Tensor
+
+
+def _layer_factors(
+    scenario: Scenario, grid: Grid, config: MDPConfig, k: int, device: torch.device
+) -> _LayerFactors:
+    """Per-axis weights of layer k, the heading factor folded into the x factor.
+
+    The heading factor depends on (θ, a) only: folding it into the x factor on the small
+    [Nx, θ·A] arrays first makes each corner of a row cost one multiply (value) and one add
+    (column) over the big array.
+    """
+    f32, i32 = torch.float32, torch.int32
+    nx, ny, nt = grid.shape
+    mx, my, mt = config.window
+    sig_x, sig_y, sig_t = scenario.noise_std
+    mux, muy, mut = separable_means(scenario, grid, k, device)
+    ix, wx, lx = axis_weights(mux.reshape(-1), grid.x_nodes.to(device), sig_x, mx, False)
+    iy, wy, ly = axis_weights(muy.reshape(-1), grid.y_nodes.to(device), sig_y, my, False)
+    it, wt, lt = axis_weights(mut.reshape(-1), grid.theta_nodes.to(device), sig_t, mt, True)
+    wx, lx = _prune_axis(wx, lx, config.prune_below)
+    wy, ly = _prune_axis(wy, ly, config.prune_below)
+    wt, _ = _prune_axis(wt, lt, config.prune_below)
+    ta = nt * grid.n_actions
+    wxt = wx.view(nx, ta, mx, 1) * wt.view(1, ta, 1, mt)
+    cxt = ix.view(nx, ta, mx, 1) * (ny * nt) + it.view(1, ta, 1, mt)
+    return _LayerFactors(
+        wxt=wxt.permute(2, 3, 0, 1).to(f32).contiguous(),
+        cxt=cxt.permute(2, 3, 0, 1).to(i32).contiguous(),
+        wy=wy.view(ny, ta, my).permute(2, 0, 1).to(f32).contiguous(),
+        cy=(iy * nt).view(ny, ta, my).permute(2, 0, 1).to(i32).contiguous(),
+        lx=lx.to(f32).view(nx, 1, ta),
+        ly=ly.to(f32).view(1, ny, ta),
+        mux=mux,
+        muy=muy,
+    )
+
+
+def _fill_layer(
+    vals: torch.Tensor,
+    cols: torch.Tensor,
+    f: _LayerFactors,
+    grid: Grid,
+    config: MDPConfig,
+    scratch: tuple[torch.Tensor, torch.Tensor],
+) -> None:
+    """Write one layer's rows: vals, cols [rows, corners + 1] (the last entry: the lost column).
+
+    In chunks of whole x-slabs (≤ ``chunk_rows`` rows), corners are computed corner-major into
+    the contiguous scratch buffers (fast, vectorised) and interleaved into the rows by a
+    cache-blocked transposing copy.
+    """
+    nx, ny, nt = grid.shape
+    mx, my, mt = config.window
+    corners = mx * my * mt
+    width = corners + 1
+    ta = nt * grid.n_actions
+    slab_rows = ny * ta
+    xs_per_chunk = max(1, config.chunk_rows // slab_rows)
+    v_scratch, c_scratch = scratch
+    for x0 in range(0, nx, xs_per_chunk):
+        x1 = min(nx, x0 + xs_per_chunk)
+        chunk = (x1 - x0) * slab_rows
+        v_cm = v_scratch[: width * chunk].view(width, x1 - x0, ny, ta)
+        c_cm = c_scratch[: width * chunk].view(width, x1 - x0, ny, ta)
+        corner = 0
+        for ax in range(mx):
+            for ay in range(my):
+                for at in range(mt):
+                    wxt, cxt = f.wxt[ax, at, x0:x1].unsqueeze(1), f.cxt[ax, at, x0:x1].unsqueeze(1)
+                    torch.mul(wxt, f.wy[ay].unsqueeze(0), out=v_cm[corner])
+                    torch.add(cxt, f.cy[ay].unsqueeze(0), out=c_cm[corner])
+                    corner += 1
+        lxc = f.lx[x0:x1]
+        torch.sub(lxc + f.ly, lxc * f.ly, out=v_cm[corners])
+        c_cm[corners] = grid.n_states
+        r0 = x0 * slab_rows
+        _interleave(vals[r0 : r0 + chunk], v_cm.view(width, chunk))
+        _interleave(cols[r0 : r0 + chunk], c_cm.view(width, chunk))
+
+
+def _layer_cost(
+    scenario: Scenario,
+    config: MDPConfig,
+    grid: Grid,
+    k: int,
+    refs: torch.Tensor,
+    f: _LayerFactors,
+    tracking: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+) -> torch.Tensor:
+    """L(k, e, u) [S·A] float32: tracking and control cost plus the collision penalty.
+
+    ``tracking`` = (states [S, 3], the state part of the stage cost [S], the control part [A]).
+    """
+    nx, ny, nt = grid.shape
+    a_count = grid.n_actions
+    states, track_cost, control_cost = tracking
+    if config.collision_mode == "node":
+        penalty = _collision_penalty(
+            scenario, config, states[:, 0] + refs[k, 0], states[:, 1] + refs[k, 1]
+        )
+        total = (track_cost + penalty).unsqueeze(1) + control_cost.unsqueeze(0)
+        return total.reshape(-1).to(torch.float32)
+    base = (track_cost.unsqueeze(1) + control_cost.unsqueeze(0)).view(nx, ny, nt, a_count)
+    k1 = (k + 1) % grid.period
+    px = (f.mux + refs[k1, 0]).view(nx, 1, nt, a_count)
+    py = (f.muy + refs[k1, 1]).view(1, ny, nt, a_count)
+    return (base.to(torch.float32) + _expected_next_collision(scenario, config, px, py)).reshape(-1)
 
 
 def build_transitions(
@@ -415,7 +530,6 @@ def build_transitions(
     config: MDPConfig | None = None,
     device: str | torch.device = "cpu",
     progress: Callable[[int], None] | None = None,
-    use_hugepages: bool = False,
 ) -> TransitionModel:
     """Build the per-layer transition matrices and stage costs (see the module doc).
 
@@ -435,117 +549,39 @@ def build_transitions(
     config = config or MDPConfig()
     device = torch.device(device)
     start_time = time.perf_counter()
+    _check_sizes(grid, config)
     f64, f32, i32 = torch.float64, torch.float32, torch.int32
-    nx, ny, nt = grid.shape
     s_count, a_count, n = grid.n_states, grid.n_actions, grid.period
-    mx, my, mt = config.window
-    for name, m, size in (("x", mx, nx), ("y", my, ny), ("theta", mt, nt)):
-        if m > size:
-            raise ConfigError(f"mdp.window: {m} nodes on the {name} axis, which has only {size}")
-    if s_count + 1 >= 2**31 or s_count * a_count * (mx * my * mt + 1) >= 2**31:
-        raise ConfigError("grid: a time layer is too large for int32 CSR indices")
-    sig_x, sig_y, sig_t = scenario.noise_std
-    x_nodes = grid.x_nodes.to(device)
-    y_nodes = grid.y_nodes.to(device)
-    t_nodes = grid.theta_nodes.to(device)
-    states = grid.states().to(device)  # [S, 3]
-    actions = grid.actions.to(device)  # [A, 2]
-    refs = reference_state(scenario, torch.arange(n, dtype=f64)).to(device)  # [N, 3]
-    corners = mx * my * mt
-    width = corners + 1
+    width = config.window[0] * config.window[1] * config.window[2] + 1
     rows = s_count * a_count
+    states = grid.states().to(device)  # [S, 3]
+    refs = reference_state(scenario, torch.arange(n, dtype=f64)).to(device)  # [N, 3]
     crow = torch.arange(0, rows * width + 1, width, dtype=i32, device=device)  # shared by layers
-    cost = torch.empty(n, rows, dtype=f32, device=device)
     control_cost = stage_cost(
-        torch.zeros(a_count, 3, dtype=f64, device=device), actions, scenario.cost
+        torch.zeros(a_count, 3, dtype=f64, device=device), grid.actions.to(device), scenario.cost
     )
     track_cost = stage_cost(
         states, torch.zeros(s_count, 2, dtype=f64, device=device), scenario.cost
     )
-    # x-slabs per chunk: rows of one chunk = xs · Ny · Nθ · A
-    slab_rows = ny * nt * a_count
-    xs_per_chunk = max(1, config.chunk_rows // slab_rows)
+    slab_rows = grid.shape[1] * grid.shape[2] * a_count
+    scratch_size = width * min(rows, max(1, config.chunk_rows // slab_rows) * slab_rows)
+    scratch = (
+        torch.empty(scratch_size, dtype=f32, device=device),
+        torch.empty(scratch_size, dtype=i32, device=device),
+    )
+    values_all = torch.empty(n, rows, width, dtype=f32, device=device)
+    cols_all = torch.empty(n, rows, width, dtype=i32, device=device)
+    cost = torch.empty(n, rows, dtype=f32, device=device)
     layers: list[torch.Tensor] = []
-    values_all = torch.empty(n * rows * width, dtype=f32, device=device)
-    cols_all = torch.empty(n * rows * width, dtype=i32, device=device)
-    if use_hugepages:
-        _advise_hugepages(values_all)
-        _advise_hugepages(cols_all)
-    scratch = width * min(rows, xs_per_chunk * slab_rows)
-    v_scratch = torch.empty(scratch, dtype=f32, device=device)
-    c_scratch = torch.empty(scratch, dtype=i32, device=device)
     for k in range(n):
-        mux, muy, mut = separable_means(scenario, grid, k, device)
-        ix, wx, lx = axis_weights(mux.reshape(-1), x_nodes, sig_x, mx, periodic=False)
-        iy, wy, ly = axis_weights(muy.reshape(-1), y_nodes, sig_y, my, periodic=False)
-        it, wt, lt = axis_weights(mut.reshape(-1), t_nodes, sig_t, mt, periodic=True)
-        wx, lx = _prune_axis(wx, lx, config.prune_below)
-        wy, ly = _prune_axis(wy, ly, config.prune_below)
-        wt, _ = _prune_axis(wt, lt, config.prune_below)
-        # The heading factor depends on (θ, a) only: fold it into the x factor on the small
-        # [Nx, θ·A] arrays first, so each corner of a row costs one multiply (value) and one
-        # add (column) over the big array. Corners are computed corner-major into contiguous
-        # scratch buffers (fast, vectorised) and interleaved into the rows by a cache-blocked
-        # transposing copy.
-        ta = nt * a_count
-        wxt = (
-            (wx.view(nx, ta, mx, 1) * wt.view(1, ta, 1, mt))
-            .permute(2, 3, 0, 1)
-            .to(f32)
-            .contiguous()
+        factors = _layer_factors(scenario, grid, config, k, device)
+        _fill_layer(values_all[k], cols_all[k], factors, grid, config, scratch)
+        cost[k] = _layer_cost(
+            scenario, config, grid, k, refs, factors, (states, track_cost, control_cost)
         )
-        cxt = (
-            (ix.view(nx, ta, mx, 1) * (ny * nt) + it.view(1, ta, 1, mt))
-            .permute(2, 3, 0, 1)
-            .to(i32)
-            .contiguous()
+        layers.append(
+            make_csr(crow, cols_all[k].view(-1), values_all[k].view(-1), (rows, s_count + 1))
         )
-        wy3 = wy.view(ny, ta, my).permute(2, 0, 1).to(f32).contiguous()
-        cy3 = (iy * nt).view(ny, ta, my).permute(2, 0, 1).to(i32).contiguous()
-        lx2 = lx.to(f32).view(nx, 1, ta)
-        ly2 = ly.to(f32).view(1, ny, ta)
-        vals = values_all[k * rows * width : (k + 1) * rows * width].view(rows, width)
-        cols = cols_all[k * rows * width : (k + 1) * rows * width].view(rows, width)
-        for x0 in range(0, nx, xs_per_chunk):
-            x1 = min(nx, x0 + xs_per_chunk)
-            chunk = (x1 - x0) * slab_rows
-            v_cm = v_scratch[: width * chunk].view(width, x1 - x0, ny, ta)
-            c_cm = c_scratch[: width * chunk].view(width, x1 - x0, ny, ta)
-            corner = 0
-            for ax in range(mx):
-                for ay in range(my):
-                    for at in range(mt):
-                        torch.mul(
-                            wxt[ax, at, x0:x1].unsqueeze(1), wy3[ay].unsqueeze(0), out=v_cm[corner]
-                        )
-                        torch.add(
-                            cxt[ax, at, x0:x1].unsqueeze(1), cy3[ay].unsqueeze(0), out=c_cm[corner]
-                        )
-                        corner += 1
-            lxc = lx2[x0:x1]
-            torch.sub(lxc + ly2, lxc * ly2, out=v_cm[corners])
-            c_cm[corners] = s_count
-            r0 = x0 * slab_rows
-            _interleave(vals[r0 : r0 + chunk], v_cm.view(width, chunk))
-            _interleave(cols[r0 : r0 + chunk], c_cm.view(width, chunk))
-        if config.collision_mode == "node":
-            penalty = _collision_penalty(
-                scenario, config, states[:, 0] + refs[k, 0], states[:, 1] + refs[k, 1]
-            )
-            cost[k] = (
-                ((track_cost + penalty).unsqueeze(1) + control_cost.unsqueeze(0))
-                .reshape(-1)
-                .to(f32)
-            )
-        else:
-            base = (track_cost.unsqueeze(1) + control_cost.unsqueeze(0)).view(nx, ny, nt, a_count)
-            k1 = (k + 1) % n
-            px = (mux + refs[k1, 0]).view(nx, 1, nt, a_count)
-            py = (muy + refs[k1, 1]).view(1, ny, nt, a_count)
-            cost[k] = (base.to(f32) + _expected_next_collision(scenario, config, px, py)).reshape(
-                -1
-            )
-        layers.append(make_csr(crow, cols.view(-1), vals.view(-1), (rows, s_count + 1)))
         if progress is not None:
             progress(1)
     model = TransitionModel(
