@@ -81,6 +81,49 @@ def plant_step_mean(
     return torch.stack([nx, ny, nt], dim=-1)
 
 
+def _check_tables(grid: Grid, policy: torch.Tensor, values: torch.Tensor) -> None:
+    """Refuse a policy [N, S] or values [N, S + 1] (or [N, S]) of the wrong shape."""
+    n, s = grid.period, grid.n_states
+    if tuple(policy.shape) != (n, s):
+        raise ValueError(f"policy: expected shape {(n, s)}, got {tuple(policy.shape)}")
+    if tuple(values.shape) not in ((n, s + 1), (n, s)):
+        raise ValueError(f"values: expected shape {(n, s + 1)}, got {tuple(values.shape)}")
+
+
+def _uniform(nodes: torch.Tensor) -> bool:
+    """Whether the axis nodes are equally spaced (to 1e-9 of the spacing)."""
+    d = nodes[1:] - nodes[:-1]
+    return bool((d - d.mean()).abs().max() <= 1e-9 * float(d.mean().abs()))
+
+
+def _collision_moves(scenario: Scenario, cand: torch.Tensor) -> torch.Tensor:
+    """[C, P, J, 3] mean moves from the origin pose: P = 2 plant models (0 the scenario's, 1
+    the other of "exact"/"euler"), J = 1 + E: 0 the candidate's step, j ≥ 1 the candidate
+    followed by the slow escape move (v_min, ω_j), ω_j ∈ {ω_min, 0, ω_max}."""
+    f64 = torch.float64
+    c = cand.shape[0]
+    dt = float(scenario.dt)
+    own_exact = scenario.plant == "exact"
+    v_min = float(scenario.control_low[0])
+    escapes = torch.tensor(
+        [
+            [v_min, float(scenario.control_low[1])],
+            [v_min, 0.0],
+            [v_min, float(scenario.control_high[1])],
+        ],
+        dtype=f64,
+    )
+    e = escapes.shape[0]
+    zero = torch.zeros(c, 3, dtype=f64)
+    moves = torch.zeros(c, 2, 1 + e, 3, dtype=f64)
+    for p, exact in enumerate((own_exact, not own_exact)):
+        first = plant_step_mean(zero, cand, dt, exact)  # [C, 3]
+        moves[:, p, 0] = first
+        for j in range(e):
+            moves[:, p, 1 + j] = plant_step_mean(first, escapes[j].expand(c, 2), dt, exact)
+    return moves
+
+
 class GpiTabularPolicy(TrackingPolicy):
     """Tabular GPI policy ``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``.
 
@@ -89,7 +132,8 @@ class GpiTabularPolicy(TrackingPolicy):
     ``theta_ext`` [Nθ + 2]), ``actions`` [A, 2], ``table`` [N, Nx, Ny, Nθ] int16 greedy action
     indices, ``values_pad`` [N, Nx + 2, Ny + 2, Nθ] (lookahead: V with one V_lost node on each
     side of x and y; ``x_pad``/``y_pad`` their nodes).
-    The fused lookahead's tables are described in :meth:`_init_fused`.
+    The fused lookahead's tables are described in :meth:`_init_value_tables` and
+    :meth:`_init_collision_tables`.
     """
 
     lookahead: bool
@@ -157,19 +201,8 @@ class GpiTabularPolicy(TrackingPolicy):
         next_collision: tuple[float, float] | None = None,
     ) -> None:
         super().__init__(scenario)
+        _check_tables(grid, policy, values)
         nx, ny, nt = grid.shape
-        n = grid.period
-        if tuple(policy.shape) != (n, grid.n_states):
-            raise ValueError(
-                f"policy: expected shape {(n, grid.n_states)}, got {tuple(policy.shape)}"
-            )
-        if tuple(values.shape) != (n, grid.n_states + 1) and tuple(values.shape) != (
-            n,
-            grid.n_states,
-        ):
-            raise ValueError(
-                f"values: expected shape {(n, grid.n_states + 1)}, got {tuple(values.shape)}"
-            )
         f32 = torch.float32
         xs, ys, ts = grid.x_nodes, grid.y_nodes, grid.theta_nodes
         self.register_buffer("x_mid", (0.5 * (xs[1:] + xs[:-1])).to(f32))
@@ -177,37 +210,11 @@ class GpiTabularPolicy(TrackingPolicy):
         ext = torch.cat([ts[-1:] - 2 * math.pi, ts, ts[:1] + 2 * math.pi])
         self.register_buffer("theta_mid", (0.5 * (ext[1:] + ext[:-1])).to(f32))
         self.register_buffer("theta_ext", ext.to(f32))
-        cand = (
-            grid.actions if candidates is None else torch.as_tensor(candidates, dtype=torch.float64)
-        )
-        if cand.dim() != 2 or cand.shape[1] != 2:
-            raise ValueError(f"candidates: expected [C, 2] controls, got {tuple(cand.shape)}")
-        low = torch.tensor(scenario.control_low, dtype=torch.float64)
-        high = torch.tensor(scenario.control_high, dtype=torch.float64)
-        for name, controls in (("candidates", cand), ("actions", grid.actions)):
-            if not bool(((controls >= low - 1e-9) & (controls <= high + 1e-9)).all()):
-                raise ValueError(f"{name}: every control must lie inside the control bounds")
-        # forward() returns these rows unclamped: make them exactly feasible in float32
-        low32, high32 = low.to(f32), high.to(f32)
-        cand = torch.maximum(torch.minimum(cand.to(f32), high32), low32).double()
-        self.register_buffer("candidates", cand.to(f32))
-        self.register_buffer(
-            "actions", torch.maximum(torch.minimum(grid.actions.to(f32), high32), low32)
-        )
-        # per-candidate constants of the mean plant step: p⁺ = p + gain·[cos, sin](θ + turn)
-        zero = torch.zeros(cand.shape[0], 3, dtype=torch.float64)
-        unit = plant_step_mean(zero, cand, float(scenario.dt), scenario.plant == "exact")
-        self.register_buffer("cand_gain", torch.hypot(unit[:, 0], unit[:, 1]).to(f32))
-        self.register_buffer("cand_turn", torch.atan2(unit[:, 1], unit[:, 0]).to(f32))
-        self.register_buffer("cand_dtheta", unit[:, 2].to(f32))
-        self.register_buffer(
-            "cand_effort",
-            (cand * cand * torch.tensor(scenario.cost.R, dtype=torch.float64)).sum(1).to(f32),
-        )
+        cand = self._init_candidates(scenario, grid, candidates)
         # corner offsets of the 8-corner interpolation (x, y, θ bits)
         bits = torch.tensor([[c >> 2 & 1, c >> 1 & 1, c & 1] for c in range(8)], dtype=torch.int64)
         self.register_buffer("corner_bits", bits)
-        # the MDP's expected next-step collision penalty (collision_mode="next"), if any
+        # the expected next-step collision charge, if any
         obs = torch.tensor(
             [[o.x, o.y, o.radius + scenario.robot_radius] for o in scenario.obstacles], dtype=f32
         ).reshape(-1, 3)
@@ -216,6 +223,7 @@ class GpiTabularPolicy(TrackingPolicy):
         self.collision_cost = float(next_collision[0]) if next_collision is not None else 0.0
         self.collision_margin = float(next_collision[1]) if next_collision is not None else 0.0
         self.position_sigma = float(max(scenario.noise_std[0], scenario.noise_std[1]))
+        n = grid.period
         self.register_buffer("table", policy.to(torch.int16).reshape(n, nx, ny, nt).cpu())
         table_values = values[:, : grid.n_states].to(f32).reshape(n, nx, ny, nt).cpu()
         # the lookahead's table: one extra node on each side of x and y holding V_lost, so that
@@ -234,14 +242,66 @@ class GpiTabularPolicy(TrackingPolicy):
         self.n_theta = nt
         self._init_fused(grid, cand, scenario)
 
+    def _init_candidates(
+        self, scenario: Scenario, grid: Grid, candidates: torch.Tensor | None
+    ) -> torch.Tensor:
+        """Register ``candidates`` [C, 2], ``actions`` [A, 2] and the candidates' constants of
+        the mean plant step, p⁺ = p + gain·[cos, sin](θ + turn), θ⁺ = θ + dtheta, and effort
+        uᵀRu; returns the candidates (float64, exactly feasible in float32)."""
+        f32 = torch.float32
+        cand = (
+            grid.actions if candidates is None else torch.as_tensor(candidates, dtype=torch.float64)
+        )
+        if cand.dim() != 2 or cand.shape[1] != 2:
+            raise ValueError(f"candidates: expected [C, 2] controls, got {tuple(cand.shape)}")
+        low = torch.tensor(scenario.control_low, dtype=torch.float64)
+        high = torch.tensor(scenario.control_high, dtype=torch.float64)
+        for name, controls in (("candidates", cand), ("actions", grid.actions)):
+            if not bool(((controls >= low - 1e-9) & (controls <= high + 1e-9)).all()):
+                raise ValueError(f"{name}: every control must lie inside the control bounds")
+        # forward() returns these rows unclamped: make them exactly feasible in float32
+        low32, high32 = low.to(f32), high.to(f32)
+        cand = torch.maximum(torch.minimum(cand.to(f32), high32), low32).double()
+        self.register_buffer("candidates", cand.to(f32))
+        self.register_buffer(
+            "actions", torch.maximum(torch.minimum(grid.actions.to(f32), high32), low32)
+        )
+        zero = torch.zeros(cand.shape[0], 3, dtype=torch.float64)
+        unit = plant_step_mean(zero, cand, float(scenario.dt), scenario.plant == "exact")
+        self.register_buffer("cand_gain", torch.hypot(unit[:, 0], unit[:, 1]).to(f32))
+        self.register_buffer("cand_turn", torch.atan2(unit[:, 1], unit[:, 0]).to(f32))
+        self.register_buffer("cand_dtheta", unit[:, 2].to(f32))
+        self.register_buffer(
+            "cand_effort",
+            (cand * cand * torch.tensor(scenario.cost.R, dtype=torch.float64)).sum(1).to(f32),
+        )
+        return cand
+
     def _init_fused(self, grid: Grid, cand: torch.Tensor, scenario: Scenario) -> None:
         """Tables of the fused lookahead (:meth:`act_fused`, uniform axes only).
 
         Every plant step is rotation-equivariant: a move from the pose (p, θ) lands at
         p + R(θ)·d, with d the same move's displacement from the origin pose. So the tables
-        hold displacements d, and at run time only cos θ and sin θ are computed.
+        hold displacements d, and at run time only cos θ and sin θ are computed. The value
+        part is :meth:`_init_value_tables`, the collision part :meth:`_init_collision_tables`.
+        """
+        xs, ys, ts = grid.x_nodes.double(), grid.y_nodes.double(), grid.theta_nodes.double()
+        nt = ts.numel()
+        dth = 2 * math.pi / nt
+        theta_ok = nt >= 2 and bool(
+            (ts - (ts[0] + dth * torch.arange(nt, dtype=torch.float64))).abs().max() < 1e-9
+        )
+        self.n_cand = cand.shape[0]
+        moves = _collision_moves(scenario, cand)  # [C, P, J, 3]
+        self._init_value_tables(grid, moves[:, 0, 0])
+        self.fast = _uniform(xs) and _uniform(ys) and theta_ok and self.values_ext.numel() < 2**24
+        self._init_collision_tables(moves[..., :2])
+        self.register_buffer("cand_effort_row", self.cand_effort.view(1, -1).clone())
 
-        Value part (C candidates, the MDP's plant model, one step; cell units):
+    def _init_value_tables(self, grid: Grid, own: torch.Tensor) -> None:
+        """The value part of the fused lookahead: C candidates, the MDP's plant model, one step,
+        in cell units. ``own`` [C, 3]: each candidate's mean step (d_x, d_y, Δθ) from the
+        origin pose.
 
         * ``layer_row`` [N, 4, 1]: per time layer k, the bias of the map to cell units
           u = x·inv + bias, bias = −(r_{(k+1) mod N} + origin)·inv + pad (pad = 1 on x, y: the
@@ -255,64 +315,16 @@ class GpiTabularPolicy(TrackingPolicy):
         * ``cell_period``/``cell_top`` [3, 1]: u is wrapped by u − P·floor(u/P) (P = Nθ on θ,
           2²⁰ on x, y, which sends u < 0 far past the top) and clamped to the last cell
           (the pad on x, y: V_lost).
-
-        Collision part (D = C·P·J moves: P = 2 plant models, 0 the MDP's and 1 the other of
-        "exact"/"euler"; J = 1 + E columns, 0 the candidate's step and j ≥ 1 the candidate
-        followed by the slow escape move (v_min, ω_j), ω_j ∈ {ω_min, 0, ω_max}; O obstacles):
-
-        * ``move_xy`` [1, 2, D, 1]: the displacements d in the robot frame; the obstacles'
-          offsets q = R(θ)ᵀ(o − p) are rotated into that frame instead, dist = |d − q|.
-        * ``risk_scale`` [D, 1], ``risk_offset`` [D, O]: erfc(dist·s_j − reach·s_j)
-          = 2·P(clearance < margin), s_j = 1/(σ_j√2) (σ after one step, σ√2 after two).
-        * ``risk_mix`` [P·J·O, E]: Σ over plants and obstacles of the column-0 and column-j
-          terms, times ½·collision_cost; the score takes the safest escape move (min over E).
-        * ``near_dist2`` [1, O]: beyond this squared distance from every obstacle centre all
-          scaled clearances exceed the clamp (6, erfc < 3e-17 per term), so every candidate
-          carries the same collision term and it is skipped.
         """
-        f32 = torch.float32
-        f64 = torch.float64
+        f32, f64 = torch.float32, torch.float64
         xs, ys, ts = grid.x_nodes.double(), grid.y_nodes.double(), grid.theta_nodes.double()
         nx, ny, nt = xs.numel(), ys.numel(), ts.numel()
-
-        def uniform(nodes: torch.Tensor) -> bool:
-            d = nodes[1:] - nodes[:-1]
-            return bool((d - d.mean()).abs().max() <= 1e-9 * float(d.mean().abs()))
-
         dth = 2 * math.pi / nt
-        theta_ok = nt >= 2 and bool(
-            (ts - (ts[0] + dth * torch.arange(nt, dtype=f64))).abs().max() < 1e-9
-        )
-        c = cand.shape[0]
-        self.n_cand = c
-        dt = float(scenario.dt)
-        own_exact = scenario.plant == "exact"
-        v_min = float(scenario.control_low[0])
-        escapes = torch.tensor(
-            [
-                [v_min, float(scenario.control_low[1])],
-                [v_min, 0.0],
-                [v_min, float(scenario.control_high[1])],
-            ],
-            dtype=f64,
-        )
-        e = escapes.shape[0]
-        zero = torch.zeros(c, 3, dtype=f64)
-        moves = torch.zeros(c, 2, 1 + e, 2, dtype=f64)  # [C, P, J, xy]
-        steps = [plant_step_mean(zero, cand, dt, exact) for exact in (own_exact, not own_exact)]
-        for p, exact in enumerate((own_exact, not own_exact)):
-            first = steps[p]  # [C, 3]
-            moves[:, p, 0] = first[:, :2]
-            for j in range(e):
-                moves[:, p, 1 + j] = plant_step_mean(first, escapes[j].expand(c, 2), dt, exact)[
-                    :, :2
-                ]
-        own = steps[0]  # [C, 3]: the MDP's plant model
         inv = torch.tensor(
             [(nx - 1) / float(xs[-1] - xs[0]), (ny - 1) / float(ys[-1] - ys[0]), 1.0 / dth],
             dtype=f64,
         )
-        zeros_c = torch.zeros(c, dtype=f64)
+        zeros_c = torch.zeros(own.shape[0], dtype=f64)
         a_rows = torch.stack([own[:, 0], own[:, 1], zeros_c]) * inv.view(3, 1)
         b_rows = torch.stack([-own[:, 1], own[:, 0], zeros_c]) * inv.view(3, 1)
         const = torch.stack([zeros_c, zeros_c, own[:, 2]]) * inv.view(3, 1)
@@ -324,7 +336,6 @@ class GpiTabularPolicy(TrackingPolicy):
         idx = torch.remainder(torch.arange(n) + 1, n)
         padded = self.values_pad  # [N, Nx + 2, Ny + 2, Nθ]
         ext = torch.cat([padded, padded[..., :1]], dim=3).contiguous()
-        self.fast = uniform(xs) and uniform(ys) and theta_ok and ext.numel() < 2**24
         self.register_buffer("values_ext", (self.gamma * ext).reshape(-1))
         block = (nx + 2) * (ny + 2) * (nt + 1)
         strides = torch.tensor([(ny + 2) * (nt + 1), nt + 1, 1], dtype=f64)
@@ -350,7 +361,24 @@ class GpiTabularPolicy(TrackingPolicy):
         bits32 = bits.t().reshape(3, 1, 8).to(f32).contiguous()
         self.register_buffer("corner_base", 1.0 - bits32)
         self.register_buffer("corner_sign", 2.0 * bits32 - 1.0)
-        # collision term
+
+    def _init_collision_tables(self, moves: torch.Tensor) -> None:
+        """The collision part of the fused lookahead. ``moves`` [C, P, J, 2]: D = C·P·J
+        displacements from the origin pose (:func:`_collision_moves`), O obstacles.
+
+        * ``move_xy`` [1, 2, D, 1]: the displacements d in the robot frame; the obstacles'
+          offsets q = R(θ)ᵀ(o − p) are rotated into that frame instead, dist = |d − q|.
+        * ``risk_scale`` [D, 1], ``risk_offset`` [D, O]: erfc(dist·s_j − reach·s_j)
+          = 2·P(clearance < margin), s_j = 1/(σ_j√2) (σ after one step, σ√2 after two).
+        * ``risk_mix`` [P·J·O, E]: Σ over plants and obstacles of the column-0 and column-j
+          terms, times ½·collision_cost; the score takes the safest escape move (min over E).
+        * ``near_dist2`` [1, O]: beyond this squared distance from every obstacle centre all
+          scaled clearances exceed the clamp (6, erfc < 3e-17 per term), so every candidate
+          carries the same collision term and it is skipped.
+        """
+        f32, f64 = torch.float32, torch.float64
+        c, plants, j_count = moves.shape[0], moves.shape[1], moves.shape[2]
+        e = j_count - 1
         obs = self.obstacles.double()  # [O, 3]: centre, radius + robot radius
         o = obs.shape[0]
         self.register_buffer("obs_centres", obs[:, :2].t().reshape(1, 2, o).to(f32))
@@ -358,14 +386,14 @@ class GpiTabularPolicy(TrackingPolicy):
         self.register_buffer("move_xy", d_xy.t().reshape(1, 2, -1, 1).to(f32).contiguous())
         sigma = self.position_sigma
         self.collision_scale = 1.0 / (sigma * math.sqrt(2.0)) if sigma > 0 else 0.0
-        col_scale = torch.full((1 + e,), self.collision_scale / math.sqrt(2.0), dtype=f64)
+        col_scale = torch.full((j_count,), self.collision_scale / math.sqrt(2.0), dtype=f64)
         col_scale[0] = self.collision_scale
-        scale = col_scale.repeat(c * 2).view(-1, 1)  # [D, 1]
+        scale = col_scale.repeat(c * plants).view(-1, 1)  # [D, 1]
         reach = (obs[:, 2] + self.collision_margin).reshape(1, o)
         self.register_buffer("risk_scale", scale.to(f32))
         self.register_buffer("risk_offset", (-scale * reach).to(f32))  # [D, O]
         self.register_buffer("risk_reach", reach.to(f32))
-        mix = torch.zeros(2, 1 + e, max(o, 1), e, dtype=f64)
+        mix = torch.zeros(plants, j_count, max(o, 1), e, dtype=f64)
         for j in range(e):
             mix[:, 0, :, j] = 1.0
             mix[:, 1 + j, :, j] = 1.0
@@ -379,7 +407,6 @@ class GpiTabularPolicy(TrackingPolicy):
         near = reach + longest + slack + 1e-3
         self.register_buffer("near_dist2", (near * near).to(f32))
         self.register_buffer("swap_sign", torch.tensor([1.0, -1.0], dtype=f32).view(1, 2, 1))
-        self.register_buffer("cand_effort_row", self.cand_effort.view(1, -1).clone())
 
     # ----------------------------------------------------------------- nearest cell
     def nearest_indices(
