@@ -7,11 +7,18 @@ import json
 import os
 import subprocess
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_write_text", "atomic_write_bytes", "atomic_write", "provenance", "git_commit"]
+__all__ = [
+    "atomic_write_text",
+    "atomic_write_bytes",
+    "atomic_write",
+    "config_markdown",
+    "provenance",
+    "git_commit",
+]
 
 
 def atomic_write(path: str | Path, write: Callable[[Path], object]) -> None:
@@ -80,3 +87,19 @@ def provenance() -> dict[str, Any]:
         "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "torch_version": torch.__version__,
     }
+
+
+def config_markdown(config: Any) -> str:
+    """A ``| key | value |`` Markdown table of a config (its ``to_dict()``, or a mapping), for
+    TensorBoard's text tab; nested tables become dotted keys (``grid.x_points``)."""
+    lines = ["| key | value |", "| --- | --- |"]
+
+    def walk(prefix: str, obj: Any) -> None:
+        if isinstance(obj, Mapping):
+            for key, value in obj.items():
+                walk(f"{prefix}.{key}" if prefix else str(key), value)
+        else:
+            lines.append(f"| {prefix} | `{obj}` |")
+
+    walk("", config if isinstance(config, Mapping) else config.to_dict())
+    return "\n".join(lines)

@@ -256,20 +256,6 @@ def plot_convergence(
     return save_figure(fig, path)
 
 
-def _markdown_config(config: GpiConfig) -> str:
-    lines = ["| key | value |", "| --- | --- |"]
-
-    def walk(prefix: str, obj: Any) -> None:
-        if isinstance(obj, Mapping):
-            for k, v in obj.items():
-                walk(f"{prefix}.{k}" if prefix else str(k), v)
-        else:
-            lines.append(f"| {prefix} | {obj} |")
-
-    walk("", config.to_dict())
-    return "\n".join(lines)
-
-
 def _closed_loop(policy_module: Any, name: str, config: GpiConfig) -> list[dict[str, Any]]:
     from torchctrl.evaluate import evaluate_policy, scenarios_from_arg
 
@@ -294,36 +280,15 @@ def _metrics_entry(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def train(config: GpiConfig) -> dict[str, Any]:
-    """Build, solve, checkpoint, export and evaluate; returns a JSON-ready summary."""
-    from torch.utils.tensorboard import SummaryWriter
+def _solve_logged(
+    model: TransitionModel,
+    config: GpiConfig,
+    writer: Any,
+    values0: torch.Tensor | None,
+    policy0: torch.Tensor | None,
+) -> SolveResult:
+    """:func:`solve` with a tqdm bar and every sweep logged to TensorBoard."""
     from tqdm import tqdm
-
-    from torchctrl.export import load_policy, policy_meta, save_policy, update_policy_metrics
-    from torchctrl.metrics import format_table
-
-    torch.manual_seed(config.seed)
-    scenario: Scenario = load_scenario(config.scenario)
-    grid = Grid(config.grid, scenario)
-    run_name = config.run_name or time.strftime("gpi-%Y%m%d-%H%M%S", time.gmtime())
-    run_dir = Path(config.logdir) / run_name
-    writer = SummaryWriter(str(run_dir))
-    writer.add_text("gpi/config", _markdown_config(config), 0)
-    writer.add_text("gpi/grid", grid.describe(), 0)
-
-    values0 = policy0 = None
-    if config.resume:
-        ckpt = load_checkpoint(config.resume)
-        check_compatible(ckpt, grid, scenario, config.resume)
-        values0, policy0 = ckpt["values"], ckpt["policy"].long()
-
-    bar = tqdm(
-        total=grid.period, desc="build MDP (layers)", disable=not config.progress, leave=False
-    )
-    model = build_transitions(scenario, grid, config.mdp, device=config.device, progress=bar.update)
-    bar.close()
-    writer.add_scalar("gpi/build_s", model.build_s, 0)
-    writer.add_scalar("gpi/nnz", model.nnz, 0)
 
     sweeps = tqdm(desc="solve (sweeps)", disable=not config.progress, unit="sweep")
 
@@ -345,7 +310,14 @@ def train(config: GpiConfig) -> dict[str, Any]:
     result = solve(model, config.solver, values=values0, policy=policy0, on_sweep=on_sweep)
     sweeps.close()
     writer.add_scalar("gpi/solve_s", result.solve_s, 0)
-    solve_summary: dict[str, Any] = {
+    return result
+
+
+def _solve_summary(
+    model: TransitionModel, result: SolveResult, config: GpiConfig
+) -> dict[str, Any]:
+    """The solve's record (with the float64 residual check if ``config.verify``)."""
+    summary: dict[str, Any] = {
         "converged": result.converged,
         "bellman_residual": result.residual,
         "improvements": result.improvements,
@@ -360,25 +332,18 @@ def train(config: GpiConfig) -> dict[str, Any]:
     }
     if config.verify:
         t0 = time.perf_counter()
-        solve_summary["bellman_residual_float64"] = bellman_residual(
+        summary["bellman_residual_float64"] = bellman_residual(
             model, result.values, config.solver.gamma
         )
-        solve_summary["verify_s"] = time.perf_counter() - t0
-    save_checkpoint(
-        config.checkpoint_path,
-        values=result.values,
-        policy=result.policy,
-        grid=grid,
-        scenario=scenario,
-        config=config.to_dict(),
-        solve=solve_summary,
-    )
-    png = plot_convergence(
-        result.history, run_dir / "convergence.png", title=f"GPI convergence, {grid.describe()}"
-    )
+        summary["verify_s"] = time.perf_counter() - t0
+    return summary
 
-    gamma = config.solver.gamma
-    training = {
+
+def _training_record(
+    config: GpiConfig, grid: Grid, solve_summary: dict[str, Any]
+) -> dict[str, Any]:
+    """The ``training`` section of the exported policy's metadata."""
+    return {
         "config": config.to_dict(),
         "grid": {
             "shape": list(grid.shape),
@@ -392,30 +357,103 @@ def train(config: GpiConfig) -> dict[str, Any]:
         "lookahead_collision_cost": config.lookahead_collision_cost if config.lookahead else None,
         "solve": {k: v for k, v in solve_summary.items() if k != "history"},
     }
-    module = make_policy(
+
+
+def _policy_for(
+    model: TransitionModel, result: SolveResult, config: GpiConfig, lookahead: bool
+) -> GpiTabularPolicy:
+    """:func:`make_policy` with the run's lookahead settings, in the given mode."""
+    return make_policy(
         model,
         result,
-        gamma,
-        config.lookahead,
+        config.solver.gamma,
+        lookahead,
         config.lookahead_grid,
         config.lookahead_margin,
         config.lookahead_collision_cost,
     )
-    other_module = (
-        make_policy(
-            model,
-            result,
-            gamma,
-            not config.lookahead,
-            config.lookahead_grid,
-            config.lookahead_margin,
-            config.lookahead_collision_cost,
-        )
+
+
+def _evaluate_exported(
+    config: GpiConfig, mode: str, other_module: GpiTabularPolicy | None, writer: Any
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """Closed-loop evaluation of the exported file (and of the other mode, if given): the
+    metrics written into the file and the records; logs the errors and collision rates."""
+    from torchctrl.export import load_policy
+
+    records = _closed_loop(load_policy(config.out).module, f"gpi-{mode}", config)
+    metrics: dict[str, Any] = {
+        "evaluated_with": "torchctrl.evaluate.evaluate_policy (batched kinematic simulator)",
+        "seeds": [config.seed, config.seed + config.eval_seeds - 1],
+        "metrics_note": "course: x_{k+1} vs r_k (report Table I); aligned: x_k vs r_k",
+        mode: _metrics_entry(records),
+    }
+    all_records = list(records)
+    if other_module is not None:
+        other_name = "nearest" if mode == "lookahead" else "lookahead"
+        scripted = torch.jit.freeze(torch.jit.script(other_module).eval())
+        other_records = _closed_loop(scripted, f"gpi-{other_name}", config)
+        metrics[other_name] = _metrics_entry(other_records)
+        all_records += other_records
+    for rec in all_records:
+        prefix = f"eval/{rec['policy']}/{rec['scenario']}"
+        writer.add_scalar(f"{prefix}/course_err_trans", rec["course"]["err_trans"]["mean"], 0)
+        writer.add_scalar(f"{prefix}/course_err_rot", rec["course"]["err_rot"]["mean"], 0)
+        writer.add_scalar(f"{prefix}/collision_rate", rec["collisions"]["seed_rate"], 0)
+    return metrics, all_records
+
+
+def train(config: GpiConfig) -> dict[str, Any]:
+    """Build, solve, checkpoint, export and evaluate; returns a JSON-ready summary."""
+    from torch.utils.tensorboard import SummaryWriter
+    from tqdm import tqdm
+
+    from torchctrl.export import policy_meta, save_policy, update_policy_metrics
+    from torchctrl.io import config_markdown
+    from torchctrl.metrics import format_table
+
+    torch.manual_seed(config.seed)
+    scenario: Scenario = load_scenario(config.scenario)
+    grid = Grid(config.grid, scenario)
+    run_name = config.run_name or time.strftime("gpi-%Y%m%d-%H%M%S", time.gmtime())
+    run_dir = Path(config.logdir) / run_name
+    writer = SummaryWriter(str(run_dir))
+    writer.add_text("gpi/config", config_markdown(config), 0)
+    writer.add_text("gpi/grid", grid.describe(), 0)
+    values0 = policy0 = None
+    if config.resume:
+        ckpt = load_checkpoint(config.resume)
+        check_compatible(ckpt, grid, scenario, config.resume)
+        values0, policy0 = ckpt["values"], ckpt["policy"].long()
+    bar = tqdm(
+        total=grid.period, desc="build MDP (layers)", disable=not config.progress, leave=False
+    )
+    model = build_transitions(scenario, grid, config.mdp, device=config.device, progress=bar.update)
+    bar.close()
+    writer.add_scalar("gpi/build_s", model.build_s, 0)
+    writer.add_scalar("gpi/nnz", model.nnz, 0)
+    result = _solve_logged(model, config, writer, values0, policy0)
+    solve_summary = _solve_summary(model, result, config)
+    save_checkpoint(
+        config.checkpoint_path,
+        values=result.values,
+        policy=result.policy,
+        grid=grid,
+        scenario=scenario,
+        config=config.to_dict(),
+        solve=solve_summary,
+    )
+    png = plot_convergence(
+        result.history, run_dir / "convergence.png", title=f"GPI convergence, {grid.describe()}"
+    )
+    training = _training_record(config, grid, solve_summary)
+    module = _policy_for(model, result, config, config.lookahead)
+    other = (
+        _policy_for(model, result, config, not config.lookahead)
         if config.compare_lookahead
         else None
     )
-    meta = policy_meta("gpi-tabular", scenario, training, {})
-    save_policy(module, config.out, meta)
+    save_policy(module, config.out, policy_meta("gpi-tabular", scenario, training, {}))
     summary: dict[str, Any] = {
         "out": config.out,
         "checkpoint": str(config.checkpoint_path),
@@ -427,42 +465,10 @@ def train(config: GpiConfig) -> dict[str, Any]:
     }
     del model  # free the MDP before the closed-loop evaluation
     if config.eval_seeds > 0:
-        loaded = load_policy(config.out)
-        mode = str(training["mode"])
-        records = _closed_loop(loaded.module, f"gpi-{mode}", config)
-        metrics: dict[str, Any] = {
-            "evaluated_with": "torchctrl.evaluate.evaluate_policy (batched kinematic simulator)",
-            "seeds": [config.seed, config.seed + config.eval_seeds - 1],
-            "metrics_note": "course: x_{k+1} vs r_k (report Table I); aligned: x_k vs r_k",
-            mode: _metrics_entry(records),
-        }
-        all_records = list(records)
-        if other_module is not None:
-            other = not config.lookahead
-            other_name = "lookahead" if other else "nearest"
-            scripted = torch.jit.freeze(torch.jit.script(other_module).eval())
-            other_records = _closed_loop(scripted, f"gpi-{other_name}", config)
-            metrics[other_name] = _metrics_entry(other_records)
-            all_records += other_records
+        metrics, records = _evaluate_exported(config, training["mode"], other, writer)
         update_policy_metrics(config.out, metrics)
-        for rec in all_records:
-            writer.add_scalar(
-                f"eval/{rec['policy']}/{rec['scenario']}/course_err_trans",
-                rec["course"]["err_trans"]["mean"],
-                0,
-            )
-            writer.add_scalar(
-                f"eval/{rec['policy']}/{rec['scenario']}/course_err_rot",
-                rec["course"]["err_rot"]["mean"],
-                0,
-            )
-            writer.add_scalar(
-                f"eval/{rec['policy']}/{rec['scenario']}/collision_rate",
-                rec["collisions"]["seed_rate"],
-                0,
-            )
         summary["metrics"] = metrics
-        summary["table"] = format_table(all_records)
+        summary["table"] = format_table(records)
     writer.flush()
     writer.close()
     return summary
