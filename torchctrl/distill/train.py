@@ -28,7 +28,7 @@ import io
 import math
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -43,6 +43,7 @@ from torchctrl.distill.config import DistillConfig
 from torchctrl.distill.data import LabelledStates, collect_dagger, collect_demonstrations
 from torchctrl.distill.network import MLPPolicy
 from torchctrl.evaluate import evaluate_policy
+from torchctrl.io import config_markdown
 from torchctrl.scenario import ConfigError, Scenario, load_scenario
 from torchctrl.sim import Rollout
 
@@ -128,6 +129,22 @@ def sample_weights(
     return 1.0 + config.obstacle_weight * torch.exp(-clearance / config.obstacle_scale)
 
 
+def _phase_tensors(
+    policy: MLPPolicy, data: LabelledStates, config: DistillConfig, set_normalisation: bool
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(z [n, F] normalised features, target [n, 2] in half-range units, sample weights [n],
+    train indices, val indices); sets μ, σ from the training split first if asked."""
+    with torch.no_grad():
+        features = policy.features(data.states, data.k)
+        target = policy.from_control(data.controls).clamp(-1.0, 1.0)
+    train_idx, val_idx = _split(data, config.val_fraction, config.seed)
+    if set_normalisation:
+        policy.set_normalisation(features[train_idx])
+    with torch.no_grad():
+        z = policy.normalised(features)
+    return z, target, sample_weights(policy, features, config), train_idx, val_idx
+
+
 def fit(
     policy: MLPPolicy,
     data: LabelledStates,
@@ -149,16 +166,10 @@ def fit(
     far over all phases).
     """
     start = time.perf_counter()
-    with torch.no_grad():
-        features = policy.features(data.states, data.k)
-        target = policy.from_control(data.controls).clamp(-1.0, 1.0)
-    train_idx, val_idx = _split(data, config.val_fraction, config.seed)
-    if set_normalisation:
-        policy.set_normalisation(features[train_idx])
-    with torch.no_grad():
-        z = policy.normalised(features)
+    z, target, sample_w, train_idx, val_idx = _phase_tensors(
+        policy, data, config, set_normalisation
+    )
     weights = torch.tensor([1.0, config.omega_weight])
-    sample_w = sample_weights(policy, features, config)
     lr = config.lr * (1.0 if set_normalisation else lr_factor)
     optimiser = torch.optim.AdamW(policy.net.parameters(), lr=lr, weight_decay=config.weight_decay)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(
@@ -178,16 +189,8 @@ def fit(
     for epoch in bar:
         policy.train()
         perm = train_idx[torch.randperm(train_idx.numel(), generator=gen)]
-        total, count = 0.0, 0
-        for batch in perm.split(config.batch_size):
-            loss = loss_of(batch)
-            optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            optimiser.step()
-            total += float(loss.detach()) * batch.numel()
-            count += batch.numel()
+        train_loss = _epoch(loss_of, optimiser, perm.split(config.batch_size))
         schedule.step()
-        train_loss = total / max(count, 1)
         policy.eval()
         with torch.no_grad():
             val_loss = float(loss_of(val_idx))
@@ -201,6 +204,8 @@ def fit(
             break
     policy.net.load_state_dict(best[2])
     policy.eval()
+    if writer is not None:
+        writer.add_scalar("distill/best_val_loss", best[0], step + epoch)
     result = PhaseResult(
         name=name,
         epochs=epoch + 1,
@@ -211,9 +216,24 @@ def fit(
         n_val=int(val_idx.numel()),
         seconds=time.perf_counter() - start,
     )
-    if writer is not None:
-        writer.add_scalar("distill/best_val_loss", best[0], step + epoch)
     return result, step + epoch + 1
+
+
+def _epoch(
+    loss_of: Callable[[torch.Tensor], torch.Tensor],
+    optimiser: torch.optim.Optimizer,
+    batches: Sequence[torch.Tensor],
+) -> float:
+    """One pass of optimiser steps over the mini-batches; the sample-weighted mean loss."""
+    total, count = 0.0, 0
+    for batch in batches:
+        loss = loss_of(batch)
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        optimiser.step()
+        total += float(loss.detach()) * batch.numel()
+        count += batch.numel()
+    return total / max(count, 1)
 
 
 def closed_loop_summary(
@@ -287,12 +307,109 @@ def _log_figure(
     writer.add_image("eval/trajectories", np.asarray(image)[..., :3], step, dataformats="HWC")
 
 
-def _config_markdown(config: DistillConfig, extra: dict[str, Any]) -> str:
-    rows = ["| field | value |", "| --- | --- |"]
-    flat = {**config.to_dict(), **extra}
-    for key, value in flat.items():
-        rows.append(f"| {key} | `{value}` |")
-    return "\n".join(rows)
+def _cec_reference(
+    scenarios: Sequence[Scenario], cec_config: CECConfig, seeds: Sequence[int], writer: Any
+) -> dict[str, Any]:
+    """The labelling CEC's closed-loop summary on the held-out seeds (logged as text)."""
+    cec_eval = _merge_summaries(
+        [
+            closed_loop_summary("cec", CECPolicy(sc, cec_config, record=False), [sc], seeds)
+            for sc in scenarios
+        ]
+    )
+    for name, values in cec_eval["per_scenario"].items():
+        for key, value in values.items():
+            writer.add_text(f"eval/cec/{name}/{key}", f"{value:.4f}", 0)
+    return cec_eval
+
+
+def _mlp_summary(
+    policy: MLPPolicy, scenarios: Sequence[Scenario], config: DistillConfig
+) -> dict[str, Any]:
+    """The MLP's closed-loop summary on the held-out seeds, with the collision rate and the
+    minimum clearance on the safety seeds added per scenario (``safety_*``)."""
+    first = config.eval_first_seed
+    seeds = list(range(first, first + config.eval_seeds))
+    summary = closed_loop_summary("mlp", policy, scenarios, seeds)
+    if config.safety_seeds:
+        first = config.safety_first_seed
+        safety = closed_loop_summary(
+            "mlp", policy, scenarios, list(range(first, first + config.safety_seeds))
+        )
+        for name, values in safety["per_scenario"].items():
+            summary["per_scenario"][name]["safety_collision_rate"] = values["collision_rate"]
+            summary["per_scenario"][name]["safety_min_clearance"] = values["min_clearance"]
+        summary["mean"]["safety_collision_rate"] = safety["mean"]["collision_rate"]
+    return summary
+
+
+def _add_time(timings: dict[str, float], key: str, start: float) -> None:
+    timings[key] = timings.get(key, 0.0) + time.perf_counter() - start
+
+
+def _dagger_data(
+    policy: MLPPolicy,
+    scenarios: Sequence[Scenario],
+    config: DistillConfig,
+    cec_config: CECConfig,
+    rnd: int,
+    progress: bool,
+) -> LabelledStates:
+    """Round ``rnd``'s DAgger samples: the current MLP rolled out, the CEC labelling."""
+    first = config.dagger_first_seed + (rnd - 1) * config.dagger_seeds
+    seeds = list(range(first, first + config.dagger_seeds))
+    with torch.no_grad():
+        learner = torch.jit.script(copy.deepcopy(policy).eval())
+    new, _ = collect_dagger(
+        scenarios, learner, seeds, config.dagger_beta, cec_config, progress=progress
+    )
+    return new
+
+
+def _train_phases(
+    policy: MLPPolicy,
+    data: LabelledStates,
+    scenarios: Sequence[Scenario],
+    config: DistillConfig,
+    cec_config: CECConfig,
+    cec_eval: dict[str, Any],
+    gen: torch.Generator,
+    writer: SummaryWriter,
+    timings: dict[str, float],
+    progress: bool,
+) -> tuple[list[PhaseResult], list[dict[str, Any]], list[dict[str, torch.Tensor]], LabelledStates]:
+    """Behaviour cloning (round 0), then the DAgger rounds, each trained and evaluated in
+    closed loop; returns (phases, their summaries, their state dicts, the aggregated data)."""
+    phases: list[PhaseResult] = []
+    evals: list[dict[str, Any]] = []
+    snapshots: list[dict[str, torch.Tensor]] = []
+    step = 0
+    base_state: dict[str, torch.Tensor] = {}
+    for rnd in range(config.dagger_rounds + 1):
+        if rnd > 0:
+            start = time.perf_counter()
+            data = data.concat(_dagger_data(policy, scenarios, config, cec_config, rnd, progress))
+            _add_time(timings, "collect_dagger", start)
+            writer.add_scalar("distill/dataset_size", len(data), rnd)
+            if not config.warm_start_rounds:
+                policy.net.load_state_dict(base_state)
+        start = time.perf_counter()
+        lr_factor = config.finetune_lr_factor if rnd > 0 and config.warm_start_rounds else 1.0
+        name = f"dagger{rnd}" if rnd > 0 else "bc"
+        result, step = fit(
+            policy, data, config, gen, writer, step, name, rnd == 0, progress, lr_factor
+        )
+        _add_time(timings, "train", start)
+        phases.append(result)
+        start = time.perf_counter()
+        evals.append(_mlp_summary(policy, scenarios, config))
+        _add_time(timings, "mlp_eval", start)
+        snapshots.append(copy.deepcopy(policy.state_dict()))
+        title = f"MLP after DAgger round {rnd}" if rnd > 0 else "MLP after behaviour cloning"
+        _log_eval(writer, evals[-1], cec_eval, rnd, scenarios, title)
+        if rnd == 0:
+            base_state = copy.deepcopy(policy.net.state_dict())
+    return phases, evals, snapshots, data
 
 
 def distill(
@@ -320,14 +437,8 @@ def distill(
     run_name = run_name or f"distill_{time.strftime('%Y%m%d-%H%M%S')}_seed{config.seed}"
     run_dir = Path(logdir) / run_name
     writer = SummaryWriter(str(run_dir))
-    writer.add_text(
-        "config",
-        _config_markdown(
-            config, {"cec": cec_config.__dict__, "demos": "given" if demos else "collect"}
-        ),
-        0,
-    )
-
+    extra = {"cec": cec_config.__dict__, "demos": "given" if demos else "collect"}
+    writer.add_text("config", config_markdown({**config.to_dict(), **extra}), 0)
     if demos is None:
         start = time.perf_counter()
         demos = collect_demonstrations(
@@ -339,83 +450,17 @@ def distill(
             cec_config,
             progress=progress,
         )
-        timings["collect_demonstrations"] = time.perf_counter() - start
+        _add_time(timings, "collect_demonstrations", start)
     data = demos
     writer.add_scalar("distill/dataset_size", len(data), 0)
-
     policy = MLPPolicy(scenarios[0], config.network)
+    start = time.perf_counter()
     eval_seeds = list(range(config.eval_first_seed, config.eval_first_seed + config.eval_seeds))
-    start = time.perf_counter()
-    cec_evals = [
-        closed_loop_summary("cec", CECPolicy(sc, cec_config, record=False), [sc], eval_seeds)
-        for sc in scenarios
-    ]
-    cec_eval = _merge_summaries(cec_evals)
-    timings["cec_reference_eval"] = time.perf_counter() - start
-    for name, values in cec_eval["per_scenario"].items():
-        for key, value in values.items():
-            writer.add_text(f"eval/cec/{name}/{key}", f"{value:.4f}", 0)
-
-    phases: list[PhaseResult] = []
-    evals: list[dict[str, Any]] = []
-    snapshots: list[dict[str, torch.Tensor]] = []
-    step = 0
-    start = time.perf_counter()
-    result, step = fit(policy, data, config, gen, writer, step, "bc", True, progress)
-    timings["train"] = time.perf_counter() - start
-    phases.append(result)
-
-    safety_seeds = list(
-        range(config.safety_first_seed, config.safety_first_seed + config.safety_seeds)
+    cec_eval = _cec_reference(scenarios, cec_config, eval_seeds, writer)
+    _add_time(timings, "cec_reference_eval", start)
+    phases, evals, snapshots, data = _train_phases(
+        policy, data, scenarios, config, cec_config, cec_eval, gen, writer, timings, progress
     )
-
-    def evaluate_phase(index: int, title: str) -> None:
-        start = time.perf_counter()
-        summary = closed_loop_summary("mlp", policy, scenarios, eval_seeds)
-        if safety_seeds:
-            safety = closed_loop_summary("mlp", policy, scenarios, safety_seeds)
-            for name, values in safety["per_scenario"].items():
-                summary["per_scenario"][name]["safety_collision_rate"] = values["collision_rate"]
-                summary["per_scenario"][name]["safety_min_clearance"] = values["min_clearance"]
-            summary["mean"]["safety_collision_rate"] = safety["mean"]["collision_rate"]
-        timings["mlp_eval"] = timings.get("mlp_eval", 0.0) + time.perf_counter() - start
-        evals.append(summary)
-        snapshots.append(copy.deepcopy(policy.state_dict()))
-        _log_eval(writer, summary, cec_eval, index, scenarios, title)
-
-    evaluate_phase(0, "MLP after behaviour cloning")
-    base_state = copy.deepcopy(policy.net.state_dict())
-    for rnd in range(1, config.dagger_rounds + 1):
-        start = time.perf_counter()
-        first = config.dagger_first_seed + (rnd - 1) * config.dagger_seeds
-        seeds = list(range(first, first + config.dagger_seeds))
-        with torch.no_grad():
-            learner = torch.jit.script(copy.deepcopy(policy).eval())
-        new, _ = collect_dagger(
-            scenarios, learner, seeds, config.dagger_beta, cec_config, progress=progress
-        )
-        data = data.concat(new)
-        timings["collect_dagger"] = timings.get("collect_dagger", 0.0) + time.perf_counter() - start
-        writer.add_scalar("distill/dataset_size", len(data), rnd)
-        if not config.warm_start_rounds:
-            policy.net.load_state_dict(base_state)
-        start = time.perf_counter()
-        result, step = fit(
-            policy,
-            data,
-            config,
-            gen,
-            writer,
-            step,
-            f"dagger{rnd}",
-            False,
-            progress,
-            config.finetune_lr_factor if config.warm_start_rounds else 1.0,
-        )
-        timings["train"] += time.perf_counter() - start
-        phases.append(result)
-        evaluate_phase(rnd, f"MLP after DAgger round {rnd}")
-
     scores = [score_against(s, cec_eval) for s in evals]
     selected = int(np.argmin(scores))
     policy.load_state_dict(snapshots[selected])
