@@ -209,17 +209,16 @@ def policy_latency(checkpoint: str, calls: int) -> dict[str, Any]:
     from torchctrl.gpi import Grid
     from torchctrl.gpi.checkpoint import load_checkpoint
     from torchctrl.gpi.policy import GpiTabularPolicy
-    from torchctrl.gpi.train import GpiConfig, lookahead_candidates
+    from torchctrl.gpi.train import GpiConfig, lookahead_candidates, lookahead_margin
     from torchctrl.scenario import Scenario
 
     ckpt = load_checkpoint(checkpoint)
-    cfg = GpiConfig.from_dict(
-        {k: v for k, v in ckpt["config"].items() if k in ("grid", "mdp", "solver", "scenario")}
-    )
+    keys = ("grid", "mdp", "solver", "scenario", "lookahead_margin", "lookahead_margin_sigmas")
+    cfg = GpiConfig.from_dict({k: v for k, v in ckpt["config"].items() if k in keys})
     scenario = Scenario.from_dict(ckpt["scenario"])
     grid = Grid(cfg.grid, scenario)
     gamma = cfg.solver.gamma
-    margin = ckpt["config"].get("lookahead_margin") or cfg.mdp.collision_margin
+    margin = lookahead_margin(cfg, scenario)
     lost = cfg.mdp.lost_cost / (1 - gamma)
     charge = ckpt["config"].get("lookahead_collision_cost") or (
         cfg.mdp.collision_cost + gamma * lost

@@ -23,9 +23,11 @@ from torchctrl.gpi import (
     save_checkpoint,
     solve,
 )
-from torchctrl.gpi.transitions import separable_means
+from torchctrl.gpi.grid import auto_xy_range
+from torchctrl.gpi.train import GpiConfig, lookahead_margin, make_policy
+from torchctrl.gpi.transitions import mdp_margin, separable_means
 from torchctrl.model import error_dynamics, reference_state, stage_cost
-from torchctrl.scenario import ConfigError, LissajousReference, preset
+from torchctrl.scenario import ConfigError, LissajousReference, Obstacle, preset
 
 PERIOD = 4
 
@@ -330,6 +332,78 @@ def test_wider_window_stays_a_distribution():
     assert model.stats["row_width"] == 28
     dense = model.dense_layer(1)
     assert torch.allclose(dense.sum(1), torch.ones(dense.shape[0], dtype=torch.float64), atol=1e-6)
+
+
+# --------------------------------------------------------------------------- any scenario
+def _scenario_60(obstacles):
+    """A Lissajous with a 60-step period (x: one cycle, y: two) and the given obstacles."""
+    a = 2 * math.pi / (60 * 0.5)
+    ref = LissajousReference(frequency=(a, 2 * a), period_steps=60, amplitude=(1.5, 1.0))
+    return preset("seed").replace(reference=ref, obstacles=tuple(obstacles), name="p60")
+
+
+@pytest.mark.parametrize("plant", ["exact", "euler"])
+@pytest.mark.parametrize(
+    "obstacles",
+    [(), (Obstacle(0.0, 1.0, 0.3), Obstacle(-1.5, 0.0, 0.4), Obstacle(0.6, -0.8, 0.25))],
+    ids=["no-obstacles", "three-obstacles"],
+)
+def test_tiny_mdp_on_any_scenario_matches_dense_value_iteration(obstacles, plant):
+    sc = _scenario_60(obstacles).replace(plant=plant)
+    grid = Grid(TINY_GRID, sc)
+    model = build_transitions(sc, grid, MDPConfig(collision_mode="next"))
+    assert len(model.layers) == 60 and grid.period == 60
+    dense = model.dense_layer(59)  # the last layer goes to layer 0 (k mod 60)
+    assert torch.allclose(dense.sum(1), torch.ones(dense.shape[0], dtype=torch.float64), atol=1e-6)
+    states, a = grid.states(), grid.n_actions
+    base = stage_cost(
+        states.repeat_interleave(a, 0), grid.actions.repeat(states.shape[0], 1), sc.cost
+    )
+    if not obstacles:  # no collision term at all: the cost is the stage cost
+        assert torch.allclose(model.cost.double(), base.expand(60, -1), rtol=1e-6, atol=1e-4)
+    else:  # the penalty is charged somewhere in every obstacle's neighbourhood
+        assert float((model.cost.double() - base).max()) > 100.0
+    cfg = SolverConfig(gamma=0.9, tol=1e-9, precision="float64")
+    res = solve(model, cfg)
+    v_ref, _ = dense_value_iteration(model, cfg.gamma)
+    assert res.converged
+    assert np.abs(res.values[:, : grid.n_states].numpy() - v_ref).max() < 1e-6
+    for lookahead in (False, True):
+        policy = torch.jit.script(make_policy(model, res, 0.9, lookahead, (3, 3), 0.08))
+        ref = torch.tensor(sc.reference_table(), dtype=torch.float32)
+        k = torch.arange(0, 120, 7)
+        u = policy(ref[k % 60] + 0.1, k)
+        assert u.shape == (k.numel(), 2) and bool(torch.isfinite(u).all())
+        low, high = torch.tensor(sc.control_low), torch.tensor(sc.control_high)
+        assert bool(((u >= low - 1e-6) & (u <= high + 1e-6)).all())
+
+
+def test_derived_margins_and_range_grow_with_the_noise():
+    seed = preset("seed")
+    noisy = seed.replace(noise_std=(0.08, 0.08, 0.008))
+    # the defaults reproduce the documented values at σ = 0.04 m: 1.5σ and 2σ
+    assert mdp_margin(seed, MDPConfig()) == pytest.approx(0.06)
+    assert lookahead_margin(GpiConfig(), seed) == pytest.approx(0.08)
+    assert mdp_margin(noisy, MDPConfig()) == pytest.approx(0.12)
+    assert lookahead_margin(GpiConfig(), noisy) == pytest.approx(0.16)
+    # explicit values override the derivation
+    assert mdp_margin(noisy, MDPConfig(collision_margin=0.05)) == 0.05
+    assert lookahead_margin(GpiConfig(lookahead_margin=0.1), noisy) == 0.1
+    # auto range: keep-out radius 0.8 + turn drift + 3σ, one guard cell; grows with σ by 3Δσ
+    r, r2 = auto_xy_range(seed, 29), auto_xy_range(noisy, 29)
+    assert 0.8 + 3 * 0.04 < r < 1.5
+    assert r2 - r == pytest.approx(3 * 0.04 * 28 / 26)
+    grid = Grid(GridConfig(xy_range="auto"), seed)
+    assert float(grid.x_nodes[-1]) == pytest.approx(r) and float(grid.y_nodes[0]) == -r
+    assert float(Grid(GridConfig(xy_range=1.25), seed).x_nodes[0]) == -1.25
+    # no obstacle the reference enters: the initial error dominates
+    assert auto_xy_range(seed.replace(obstacles=()), 29) < r
+    with pytest.raises(ConfigError, match="grid.xy_range"):
+        GridConfig(xy_range=-1.0)
+    with pytest.raises(ConfigError, match="grid.xy_range"):
+        GridConfig(xy_range="wide")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="mdp.margin_sigmas"):
+        MDPConfig(margin_sigmas=-1.0)
 
 
 # --------------------------------------------------------------------------- checkpoints

@@ -16,6 +16,24 @@ Axes may be non-uniform: either give the nodes explicitly (``x_nodes=...``) or s
 the centre c of the range; g → 0 is uniform).
 
 Actions are the product ``v_values × w_values``; action index a = iv · Nω + iω.
+
+**Derived position range** (``xy_range = "auto"``, :func:`auto_xy_range`): both position axes
+span [−R, R] with R the largest tracking error the closed loop can be forced into, plus noise
+and one guard cell,
+
+    R₀ = max(‖p₀ − r₀‖, ρ′) + D_turn + D_speed + 3σ_p,     R = max(R₀·(N − 1)/(N − 3), Δ·v_max),
+
+* ‖p₀ − r₀‖: the error of the initial state;
+* ρ′ = max ρ_m + r_robot over the obstacles whose keep-out disc the reference enters (0 if
+  none): the robot is held on that disc's rim while the reference crosses it;
+* D_turn: the lateral drift of a robot that turns at most |ω|_max while the reference turns
+  faster, max over the period of Σ Δ·max(v_min, |ṙ_k|)·sin(min(φ_k, π/2)) along a run with
+  heading lag φ_{k+1} = (φ_k + (|α̇_k| − |ω|_max)·Δ)₊ (the sum restarts when φ = 0);
+* D_speed: the along-track lag where the reference outruns v_max, max over the period of the
+  running sum Σ Δ·(|ṙ_k| − v_max) restarted at 0;
+* σ_p = max(σx, σy); N the points per position axis: the factor adds one cell beyond R₀ on
+  each side, so the closed loop's states keep one cell off the lost boundary; the floor
+  Δ·v_max is one step of travel at full speed.
 """
 
 from __future__ import annotations
@@ -24,14 +42,14 @@ import hashlib
 import json
 import math
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
 
 from torchctrl.scenario import ConfigError, Scenario, require_int
 
-__all__ = ["GridConfig", "Grid", "graded_nodes"]
+__all__ = ["GridConfig", "Grid", "auto_xy_range", "graded_nodes"]
 
 
 def _req(ok: bool, name: str, msg: str) -> None:
@@ -52,6 +70,50 @@ def graded_nodes(lo: float, hi: float, n: int, grading: float) -> np.ndarray:
         nodes = c + h * np.sinh(grading * u) / math.sinh(grading)
     nodes[0], nodes[-1] = lo, hi
     return nodes
+
+
+def _restarted_max(increments: np.ndarray) -> float:
+    """max over the (twice repeated, periodic) sequence of the running sum s ← (s + d)₊."""
+    best = total = 0.0
+    for d in np.concatenate([increments, increments]):
+        total = max(0.0, total + float(d))
+        best = max(best, total)
+    return best
+
+
+def auto_xy_range(scenario: Scenario, points: int) -> float:
+    """The derived half-width R of the position axes (the formula is in the module doc).
+
+    The reference is sampled 16 times per step for the keep-out test; speeds and turn rates
+    are finite differences of the per-step reference (any periodic reference).
+    """
+    n, dt = scenario.period_steps, scenario.dt
+    fine = np.arange(16 * n, dtype=float) / 16.0
+    rx, ry, _ = scenario.reference.evaluate(fine, dt)
+    keep_out = 0.0
+    for obs in scenario.obstacles:
+        reach = obs.radius + scenario.robot_radius
+        if float(np.hypot(rx - obs.x, ry - obs.y).min()) < reach:
+            keep_out = max(keep_out, reach)
+    ref = scenario.reference_table()
+    nxt = np.roll(ref, -1, axis=0)
+    speed = np.hypot(nxt[:, 0] - ref[:, 0], nxt[:, 1] - ref[:, 1]) / dt
+    turn = np.abs(np.angle(np.exp(1j * (nxt[:, 2] - ref[:, 2])))) / dt
+    v_min, v_max = scenario.v_bounds
+    w_max = max(abs(w) for w in scenario.w_bounds)
+    lag = phi = best_drift = 0.0
+    for k in list(range(n)) * 2:
+        phi = max(0.0, phi + (float(turn[k]) - w_max) * dt)
+        lag = lag + dt * max(v_min, float(speed[k])) * math.sin(min(phi, math.pi / 2))
+        lag = lag if phi > 0 else 0.0
+        best_drift = max(best_drift, lag)
+    d_speed = _restarted_max(dt * (speed - v_max))
+    x0, y0, _ = scenario.initial_state
+    e0 = math.hypot(x0 - ref[0, 0], y0 - ref[0, 1])
+    sigma = max(scenario.noise_std[0], scenario.noise_std[1])
+    r0 = max(e0, keep_out) + best_drift + d_speed + 3.0 * sigma
+    guard = (points - 1) / (points - 3) if points > 3 else 2.0
+    return max(r0 * guard, dt * v_max)
 
 
 def _check_nodes(name: str, nodes: tuple[float, ...], minimum: int) -> None:
@@ -75,6 +137,10 @@ class GridConfig:
     """[min, max] of p̃x in metres."""
     y_range: tuple[float, float] = (-3.0, 3.0)
     """[min, max] of p̃y in metres."""
+    xy_range: float | Literal["auto"] | None = None
+    """Both position axes over [−R, R] (overrides ``x_range`` and ``y_range``): R in metres,
+    or ``"auto"`` = derived from the scenario (:func:`auto_xy_range`: the largest forced
+    tracking error + 3σ + one cell); None: ``x_range`` and ``y_range``."""
     grading: float = 0.0
     """Non-uniform position axes: 0 = uniform, > 0 = denser near the middle (sinh map)."""
     x_nodes: tuple[float, ...] | None = None
@@ -100,6 +166,11 @@ class GridConfig:
             _req(len(lo_hi) == 2 and lo_hi[0] < lo_hi[1], name, f"needs lo < hi, got {lo_hi!r}")
             _req(lo_hi[0] < 0.0 < lo_hi[1], name, f"must contain 0 (zero error), got {lo_hi!r}")
             object.__setattr__(self, name, lo_hi)
+        if self.xy_range is not None and self.xy_range != "auto":
+            r = self.xy_range
+            ok = isinstance(r, (int, float)) and not isinstance(r, bool) and math.isfinite(r)
+            _req(ok and r > 0, "xy_range", f"must be > 0 m, 'auto' or None, got {r!r}")
+            object.__setattr__(self, "xy_range", float(r))
         _req(
             math.isfinite(self.grading) and self.grading >= 0,
             "grading",
@@ -143,15 +214,21 @@ class Grid:
     def __init__(self, config: GridConfig, scenario: Scenario) -> None:
         self.config = config
         c = config
+        x_range, y_range = c.x_range, c.y_range
+        if c.xy_range == "auto":
+            r = auto_xy_range(scenario, min(c.x_points, c.y_points))
+            x_range = y_range = (-r, r)
+        elif c.xy_range is not None:
+            x_range = y_range = (-float(c.xy_range), float(c.xy_range))
         x = (
             np.asarray(c.x_nodes)
             if c.x_nodes is not None
-            else graded_nodes(*c.x_range, c.x_points, c.grading)
+            else graded_nodes(*x_range, c.x_points, c.grading)
         )
         y = (
             np.asarray(c.y_nodes)
             if c.y_nodes is not None
-            else graded_nodes(*c.y_range, c.y_points, c.grading)
+            else graded_nodes(*y_range, c.y_points, c.grading)
         )
         th = (
             np.asarray(c.theta_nodes)

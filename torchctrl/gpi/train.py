@@ -24,10 +24,18 @@ from torchctrl.gpi.checkpoint import check_compatible, load_checkpoint, save_che
 from torchctrl.gpi.grid import Grid, GridConfig
 from torchctrl.gpi.policy import GpiTabularPolicy
 from torchctrl.gpi.solver import SolverConfig, SolveResult, SweepInfo, bellman_residual, solve
-from torchctrl.gpi.transitions import MDPConfig, TransitionModel, build_transitions
+from torchctrl.gpi.transitions import MDPConfig, TransitionModel, build_transitions, mdp_margin
 from torchctrl.scenario import ConfigError, Scenario, load_scenario, require_int
 
-__all__ = ["GpiConfig", "train", "make_policy", "plot_convergence", "config_from_file"]
+__all__ = [
+    "GpiConfig",
+    "config_from_file",
+    "lookahead_candidates",
+    "lookahead_margin",
+    "make_policy",
+    "plot_convergence",
+    "train",
+]
 
 
 @dataclass(frozen=True)
@@ -58,14 +66,17 @@ class GpiConfig:
     """Run directory name (default: gpi-<UTC time>)."""
     lookahead: bool = True
     """Exported policy mode: one-step lookahead over interpolated V (True) or nearest cell."""
-    lookahead_margin: float | None = 0.08
+    lookahead_margin: float | None = None
     """Lookahead's collision back-off (m): each candidate is charged collision_cost ·
     Σ_{plant, obstacle} P(next clearance < this), p⁺ ~ N(mean step, σ²I), with the mean step
     of *both* plant models (exact and Euler: they differ by up to Δ·v·sin(ωΔ/2) ≈ 0.12 m, and
-    the deployed plant may be either), so the back-off only has to cover the noise: the
-    default is 2σ (σ = 0.04 m). The worst-case-over-plants check needs uniform axes (the fused
-    lookahead); on non-uniform axes the lookahead checks the MDP's plant model only. None:
-    the MDP's margin if its collision_mode is "next", else no collision term."""
+    the deployed plant may be either), so the back-off only has to cover the noise. The
+    worst-case-over-plants check needs uniform axes (the fused lookahead); on non-uniform axes
+    the lookahead checks the MDP's plant model only. None: derived from the noise,
+    lookahead_margin_sigmas · max(σx, σy) (:func:`lookahead_margin`)."""
+    lookahead_margin_sigmas: float = 2.0
+    """z of the derived lookahead back-off z·σ_p: one step of position noise crosses it
+    (radially) with probability 1 − Φ(z) (2: 2.3 %). Ignored when ``lookahead_margin`` is set."""
     lookahead_collision_cost: float | None = None
     """Lookahead's charge per unit collision probability. None: the MDP's collision_cost +
     γ·V_lost, so that a predicted collision is never cheaper than leaving the grid (with the
@@ -99,6 +110,14 @@ class GpiConfig:
         ):
             raise ConfigError(
                 f"lookahead_margin: must be ≥ 0 or None, got {self.lookahead_margin!r}"
+            )
+        if not (
+            isinstance(self.lookahead_margin_sigmas, (int, float))
+            and math.isfinite(self.lookahead_margin_sigmas)
+            and self.lookahead_margin_sigmas >= 0
+        ):
+            raise ConfigError(
+                f"lookahead_margin_sigmas: must be ≥ 0, got {self.lookahead_margin_sigmas!r}"
             )
         if self.lookahead_collision_cost is not None and not (
             math.isfinite(self.lookahead_collision_cost) and self.lookahead_collision_cost >= 0
@@ -177,6 +196,13 @@ def config_from_file(path: str | Path) -> GpiConfig:
     return GpiConfig.from_dict(data)
 
 
+def lookahead_margin(config: GpiConfig, scenario: Scenario) -> float:
+    """The lookahead's back-off in metres: ``lookahead_margin`` if set, else z·max(σx, σy)."""
+    if config.lookahead_margin is not None:
+        return float(config.lookahead_margin)
+    return config.lookahead_margin_sigmas * max(scenario.noise_std[0], scenario.noise_std[1])
+
+
 def lookahead_candidates(scenario: Scenario, grid: tuple[int, int]) -> torch.Tensor:
     """[n_v·n_ω, 2] candidate controls on a linspace grid over the control bounds."""
     v = torch.linspace(*scenario.v_bounds, grid[0], dtype=torch.float64)
@@ -196,7 +222,8 @@ def make_policy(
     """The exportable module for a solved MDP (lookahead candidates: the MDP's actions by default).
 
     The lookahead's collision charge is ``lookahead_collision_cost`` (None: the MDP's
-    collision_cost + γ·V_lost) per unit probability, with back-off ``lookahead_margin``.
+    collision_cost + γ·V_lost) per unit probability, with back-off ``lookahead_margin`` (None:
+    the MDP's margin if its collision_mode is "next", else no collision term).
     """
     candidates = (
         None if lookahead_grid is None else lookahead_candidates(model.scenario, lookahead_grid)
@@ -210,7 +237,7 @@ def make_policy(
     if lookahead_margin is not None:
         next_collision: tuple[float, float] | None = (charge, lookahead_margin)
     elif cfg.collision_mode == "next":
-        next_collision = (charge, cfg.collision_margin)
+        next_collision = (charge, mdp_margin(model.scenario, cfg))
     else:
         next_collision = None
     return GpiTabularPolicy(
@@ -340,9 +367,9 @@ def _solve_summary(
 
 
 def _training_record(
-    config: GpiConfig, grid: Grid, solve_summary: dict[str, Any]
+    config: GpiConfig, grid: Grid, scenario: Scenario, solve_summary: dict[str, Any]
 ) -> dict[str, Any]:
-    """The ``training`` section of the exported policy's metadata."""
+    """The ``training`` section of the exported policy's metadata (derived values resolved)."""
     return {
         "config": config.to_dict(),
         "grid": {
@@ -353,7 +380,9 @@ def _training_record(
         },
         "mode": "lookahead" if config.lookahead else "nearest",
         "lookahead_candidates": list(config.lookahead_grid) if config.lookahead else None,
-        "lookahead_margin": config.lookahead_margin if config.lookahead else None,
+        "lookahead_margin": lookahead_margin(config, scenario) if config.lookahead else None,
+        "mdp_margin": mdp_margin(scenario, config.mdp),
+        "xy_range": [float(grid.x_nodes[0]), float(grid.x_nodes[-1])],
         "lookahead_collision_cost": config.lookahead_collision_cost if config.lookahead else None,
         "solve": {k: v for k, v in solve_summary.items() if k != "history"},
     }
@@ -369,7 +398,7 @@ def _policy_for(
         config.solver.gamma,
         lookahead,
         config.lookahead_grid,
-        config.lookahead_margin,
+        lookahead_margin(config, model.scenario),
         config.lookahead_collision_cost,
     )
 
@@ -446,7 +475,7 @@ def train(config: GpiConfig) -> dict[str, Any]:
     png = plot_convergence(
         result.history, run_dir / "convergence.png", title=f"GPI convergence, {grid.describe()}"
     )
-    training = _training_record(config, grid, solve_summary)
+    training = _training_record(config, grid, scenario, solve_summary)
     module = _policy_for(model, result, config, config.lookahead)
     other = (
         _policy_for(model, result, config, not config.lookahead)

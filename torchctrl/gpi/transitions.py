@@ -33,11 +33,15 @@ renormalised (it avoids float32 subnormals; their mass is < 1e-11 per row).
 **Stage cost.** L(k, e, u) = p̃ᵀQp̃ + q(1 − cos θ̃)² + uᵀRu (:func:`torchctrl.model.stage_cost`)
 plus a large collision penalty ``collision_cost`` (default 1000, i.e. more than any tracking
 cost on the grid and ~1/6 of the lost state's value), charged either (``collision_mode="node"``)
-when the robot disc at the node, p = p̃ + r_k, is closer than ``collision_margin`` to an obstacle
+when the robot disc at the node, p = p̃ + r_k, is closer than the margin m to an obstacle
 (clearance from :func:`torchctrl.model.obstacle_clearance`), or (``"next"``) in expectation at
-the next step: collision_cost · P(clearance of p⁺ < margin) with p⁺ ~ N(μ_p + r_{k+1}, σ²I),
-evaluated from the continuous mean so the grid resolution does not blur the obstacle. The
-margin backs the penalty off for the noise and the discretisation.
+the next step: collision_cost · P(clearance of p⁺ < m) with p⁺ ~ N(μ_p + r_{k+1}, σ²I),
+evaluated from the continuous mean so the grid resolution does not blur the obstacle.
+
+**Margin.** m backs the penalty off for the noise (:func:`mdp_margin`): m = z·σ_p with
+σ_p = max(σx, σy) and z = ``margin_sigmas`` (default 1.5), the clearance that one step of
+position noise crosses in the radial direction with probability ε = 1 − Φ(z) (6.7 % at 1.5);
+so the margin grows with the scenario's noise. ``collision_margin`` (metres) overrides it.
 
 **Storage.** One CSR matrix per time layer k (float32 values, int32 indices), rows
 (e, u) ↦ s · A + a, columns e′ of layer k + 1 (mod N) plus the lost column S; together they are
@@ -68,6 +72,7 @@ __all__ = [
     "axis_weights",
     "build_transitions",
     "make_csr",
+    "mdp_margin",
 ]
 
 _SQRT2 = math.sqrt(2.0)
@@ -83,11 +88,18 @@ class MDPConfig:
     prune_below: float = 1e-12
     """Transition probabilities below this are dropped (the row is renormalised)."""
     lost_cost: float = 300.0
-    """Stage cost per step of the absorbing lost state (left the grid)."""
+    """Stage cost per step of the absorbing lost state (left the grid), forever: V_lost =
+    lost_cost/(1 − γ). It must exceed every stage cost on the grid (max p̃ᵀQp̃ + 4q + uᵀRu, 166
+    on the ±3 m grid), so that leaving the grid never looks cheaper than staying on it."""
     collision_cost: float = 1000.0
-    """Penalty added to the stage cost where the robot disc is within the margin of an obstacle."""
-    collision_margin: float = 0.06
-    """Clearance (metres, robot disc to obstacle edge) below which the collision penalty applies."""
+    """Penalty added to the stage cost where the robot disc is within the margin of an obstacle
+    (per unit probability in the "next" mode); larger than any tracking cost on the grid."""
+    collision_margin: float | None = None
+    """Clearance (metres, robot disc to obstacle edge) below which the collision penalty
+    applies. None: derived from the noise, margin_sigmas · max(σx, σy) (:func:`mdp_margin`)."""
+    margin_sigmas: float = 1.5
+    """z of the derived margin z·σ_p: one step of position noise crosses it (radially) with
+    probability 1 − Φ(z) (1.5: 6.7 %). Ignored when ``collision_margin`` is given."""
     collision_mode: str = "next"
     """Where the collision penalty is charged: ``"node"`` = at the current grid node (clearance
     of p̃ + r_k < margin), ``"next"`` = in expectation at the next step, collision_cost ·
@@ -103,9 +115,11 @@ class MDPConfig:
         object.__setattr__(self, "window", window)
         if not (0.0 <= self.prune_below < 1e-3):
             raise ConfigError(f"mdp.prune_below: must be in [0, 1e-3), got {self.prune_below!r}")
-        for name in ("lost_cost", "collision_cost", "collision_margin"):
+        for name in ("lost_cost", "collision_cost", "collision_margin", "margin_sigmas"):
             value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
+            if value is None and name == "collision_margin":
+                continue
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ConfigError(f"mdp.{name}: must be finite and ≥ 0, got {value!r}")
         if self.collision_mode not in ("node", "next"):
             raise ConfigError(
@@ -115,6 +129,13 @@ class MDPConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+
+def mdp_margin(scenario: Scenario, config: MDPConfig) -> float:
+    """The collision margin m in metres: ``collision_margin`` if given, else z·max(σx, σy)."""
+    if config.collision_margin is not None:
+        return float(config.collision_margin)
+    return config.margin_sigmas * max(scenario.noise_std[0], scenario.noise_std[1])
 
 
 def _phi_cdf(z: torch.Tensor) -> torch.Tensor:
@@ -292,7 +313,7 @@ def _collision_penalty(
         return torch.zeros_like(pos_x)
     clearance = torch.stack(obstacle_clearance(pos_x, pos_y, scenario), dim=-1).min(dim=-1).values
     return torch.where(
-        clearance < config.collision_margin,
+        clearance < mdp_margin(scenario, config),
         torch.full_like(pos_x, config.collision_cost),
         torch.zeros_like(pos_x),
     )
@@ -301,7 +322,7 @@ def _collision_penalty(
 def _expected_next_collision(
     scenario: Scenario, config: MDPConfig, px: torch.Tensor, py: torch.Tensor
 ) -> torch.Tensor:
-    """collision_cost · P(robot disc within ``margin`` of an obstacle at the next step).
+    """collision_cost · P(robot disc within the margin of an obstacle at the next step).
 
     The next position is N((px, py), σ²I) with σ = the larger position noise; per obstacle the
     probability is Φ((margin − d)/σ) with d the clearance of the mean (exact in the radial
@@ -313,12 +334,11 @@ def _expected_next_collision(
     sigma = max(scenario.noise_std[0], scenario.noise_std[1])
     total = torch.zeros(shape, dtype=torch.float32, device=px.device)
     px32, py32 = px.to(torch.float32), py.to(torch.float32)
+    margin = mdp_margin(scenario, config)
     for obs in scenario.obstacles:
         # the squares are small broadcast factors; only their sum is full size
         dist = torch.sqrt((px32 - obs.x) ** 2 + (py32 - obs.y) ** 2)
-        reach = (
-            config.collision_margin + obs.radius + scenario.robot_radius
-        )  # collide if dist < reach
+        reach = margin + obs.radius + scenario.robot_radius  # penalised if dist < reach
         if sigma > 0:
             total += torch.special.ndtr((reach - dist) / sigma)
         else:
