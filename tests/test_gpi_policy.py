@@ -169,12 +169,40 @@ def test_fused_lookahead_equals_the_generic_path(solved):
     assert torch.equal(fused(state[3:4], k[3:4]), uf[3:4])
 
 
+def test_lookahead_off_the_grid_steers_back_toward_it(solved):
+    """Beyond the padded grid every candidate's Ṽ is V_lost: the distance charge must make
+    both lookahead paths pick the candidate whose next error is least far off the grid."""
+    model, res = solved
+    cand, (fused, generic) = _fused_and_generic(model, res)
+    sc = model.scenario
+    ref = torch.tensor(sc.reference_table(), dtype=torch.float64)
+    k = torch.arange(8)
+    offset = torch.tensor([[6.0, 0.0, 0.0], [0.0, -7.0, 1.0], [-6.5, 6.5, 3.0], [8.0, 8.0, -2.0]])
+    state = (ref[k % sc.period_steps] + offset.repeat(2, 1)).float()
+    x_hi, y_hi = float(model.grid.x_nodes[-1]), float(model.grid.y_nodes[-1])
+    pad_x, pad_y = (
+        x_hi + (x_hi - float(model.grid.x_nodes[-2])),
+        y_hi + (y_hi - float(model.grid.y_nodes[-2])),
+    )
+    for module in (fused, generic):
+        u = module(state, k)
+        for b in range(k.numel()):
+            nxt = dynamics(
+                state[b : b + 1].double().expand(cand.shape[0], 3), cand, sc.dt, sc.plant
+            )
+            err = nxt[:, :2] - ref[(k[b] + 1) % sc.period_steps, :2]
+            beyond = (err[:, 0].abs() - pad_x).clamp(min=0) + (err[:, 1].abs() - pad_y).clamp(min=0)
+            chosen = int((cand.float() == u[b]).all(1).nonzero()[0])
+            assert float(beyond[chosen]) <= float(beyond.min()) + 1e-3
+
+
 @pytest.mark.parametrize("where", ["near", "anywhere"])
 def test_fused_lookahead_charges_collisions_under_both_plant_models(solved, where):
     """The fused score is uᵀRu + γ·Ṽ(exact-model error) + cost·[Σ_plant,obstacle P(clearance
     of p⁺ < margin) + min_escape Σ_plant,obstacle P(clearance of p⁺⁺ < margin)], p⁺ ~ N(mean
     step of that plant, σ²I), p⁺⁺ ~ N(mean of a slow escape move (v_min, ω ∈ {−1, 0, 1}) after
-    it, 2σ²I), checked against an eager reference built on torchctrl.model.dynamics that always
+    it, 2σ²I), plus lost_cost per metre of the next error beyond the padded grid, checked
+    against an eager reference built on torchctrl.model.dynamics that always
     computes the collision term (the fused path skips it far from every obstacle)."""
     model, res = solved
     sc = model.scenario
@@ -219,7 +247,12 @@ def test_fused_lookahead_charges_collisions_under_both_plant_models(solved, wher
                 d2 = torch.cdist(dynamics(x1, esc, sc.dt, plant)[:, :2], obs[:, :2]) - obs[:, 2]
                 second[j] += (0.5 * torch.erfc((d2 - margin) / (2 * sigma))).sum(1)
         risk += second.min(0).values  # the safest escape move for both plants
-        score = (cand * cand * r).sum(1) + 0.95 * v + 1000.0 * risk
+        # off the padded grid: lost_cost = (1 − γ)·V_lost per metre beyond it
+        xp, yp = fused.x_pad.double(), fused.y_pad.double()
+        beyond = (xp[0] - err[:, 0]).clamp(min=0) + (err[:, 0] - xp[-1]).clamp(min=0)
+        beyond += (yp[0] - err[:, 1]).clamp(min=0) + (err[:, 1] - yp[-1]).clamp(min=0)
+        off_grid = model.config.lost_cost * beyond
+        score = (cand * cand * r).sum(1) + 0.95 * v + 1000.0 * risk + off_grid
         charged += int(risk.max() > 1e-3)
         chosen = score[(cand.float() == u[i]).all(1)]
         assert float(chosen.min() - score.min()) <= 1e-3 * max(1.0, float(score.min().abs()))

@@ -10,7 +10,9 @@ recorded in the file's metadata):
 * **one-step lookahead** (``lookahead=True``): u = argmin_u uᵀRu + γ·Ṽ_{k+1}(μ(x, u)) over the
   action set, with μ the mean next error of the plant model the MDP was built on and Ṽ the
   multilinear interpolation of the solved values (blending into the lost value over one
-  edge cell outside the grid, the lost value beyond). The state
+  edge cell outside the grid, the lost value beyond, plus ``off_grid_slope`` (default
+  lost_cost) per metre beyond, so that a robot pushed off the grid steers back toward it
+  instead of choosing among equal values). The state
   part of the stage cost does not depend on u, so it drops out of the argmin; with the MDP's
   ``collision_mode="next"`` the expected next-step collision penalty (which does depend on u)
   is added for each candidate. The candidate
@@ -143,6 +145,7 @@ class GpiTabularPolicy(TrackingPolicy):
     position_sigma: float
     gamma: float
     lost_value: float
+    off_grid_slope: float
     dt: float
     exact_plant: bool
     n_theta: int
@@ -168,6 +171,8 @@ class GpiTabularPolicy(TrackingPolicy):
     move_xy: torch.Tensor
     near_dist2: torch.Tensor
     obs_centres: torch.Tensor
+    off_grid_scale: torch.Tensor
+    pad_top: torch.Tensor
     obstacles: torch.Tensor
     quarter_turn: torch.Tensor
     risk_mix: torch.Tensor
@@ -199,6 +204,7 @@ class GpiTabularPolicy(TrackingPolicy):
         lookahead: bool = False,
         candidates: torch.Tensor | None = None,
         next_collision: tuple[float, float] | None = None,
+        off_grid_slope: float | None = None,
     ) -> None:
         super().__init__(scenario)
         _check_tables(grid, policy, values)
@@ -237,6 +243,11 @@ class GpiTabularPolicy(TrackingPolicy):
         self.lookahead = bool(lookahead)
         self.gamma = float(gamma)
         self.lost_value = float(lost_value)
+        # beyond the padded grid Ṽ = V_lost for every candidate: charge the distance beyond it
+        # (default: lost_cost = (1 − γ)·V_lost per metre), so a robot off the grid steers back
+        self.off_grid_slope = (
+            float((1.0 - gamma) * lost_value) if off_grid_slope is None else float(off_grid_slope)
+        )
         self.dt = float(scenario.dt)
         self.exact_plant = scenario.plant == "exact"
         self.n_theta = nt
@@ -348,6 +359,9 @@ class GpiTabularPolicy(TrackingPolicy):
         row = torch.cat([bias, (idx.to(f64) * block).unsqueeze(1)], dim=1)
         self.register_buffer("layer_row", row.to(f32).unsqueeze(2))  # [N, 4, 1]
         self.register_buffer("cell_inv", inv.to(f32).view(3, 1))
+        self.register_buffer("pad_top", torch.tensor([nx + 1.0, ny + 1.0], dtype=f32).view(1, 2, 1))
+        scale = self.off_grid_slope / inv[:2]  # per cell unit beyond the padded grid
+        self.register_buffer("off_grid_scale", scale.to(f32).view(1, 2, 1))
         far = float(2**20)
         self.register_buffer(
             "cell_period", torch.tensor([far, far, float(nt)], dtype=f32).view(3, 1)
@@ -504,6 +518,10 @@ class GpiTabularPolicy(TrackingPolicy):
         layers = k1.unsqueeze(1).expand(b, na).reshape(b * na)
         v = self.interpolate(layers, mu).reshape(b, na)
         score = self.cand_effort + self.gamma * v
+        if self.off_grid_slope > 0:
+            bx = torch.relu(self.x_pad[0] - ex) + torch.relu(ex - self.x_pad[-1])
+            by = torch.relu(self.y_pad[0] - ey) + torch.relu(ey - self.y_pad[-1])
+            score = score + self.off_grid_slope * (bx + by)
         if self.use_next_collision:
             dx = px.unsqueeze(2) - self.obstacles[:, 0]
             dy = py.unsqueeze(2) - self.obstacles[:, 1]
@@ -537,6 +555,8 @@ class GpiTabularPolicy(TrackingPolicy):
         sin_t = rot.narrow(1, 1, 1)
         u = torch.addcmul(row.narrow(1, 0, 3), state.unsqueeze(2), self.cell_inv) + self.step_const
         u = torch.addcmul(torch.addcmul(u, cos_t, self.step_cos), sin_t, self.step_sin)
+        uxy = u.narrow(1, 0, 2)  # [B, 2, C]: beyond [0, N + 1] is beyond the padded grid
+        beyond = torch.relu(uxy - self.pad_top) + torch.relu(-uxy)
         u = torch.clamp(torch.remainder(u, self.cell_period), max=self.cell_top)  # [B, 3, C]
         cell = torch.floor(u)
         frac = u - cell
@@ -544,6 +564,8 @@ class GpiTabularPolicy(TrackingPolicy):
         corner = torch.take(self.values_ext, (flat.unsqueeze(2) + self.corner_off).long())
         w = torch.addcmul(self.corner_base, self.corner_sign, frac.unsqueeze(3)).prod(dim=1)
         score = (w * corner).sum(dim=2) + self.cand_effort_row  # [B, C]
+        if self.off_grid_slope > 0:
+            score = score + (beyond * self.off_grid_scale).sum(dim=1)
         if self.use_next_collision:
             offset = self.obs_centres - state.narrow(1, 0, 2).unsqueeze(2)  # [B, 2, O]: o − p
             if bool(((offset * offset).sum(dim=1) < self.near_dist2).any()):
