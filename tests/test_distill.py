@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from tests.conftest import SMALL_NETWORK, random_mlp_policy
 from torchctrl.cec import CECController
 from torchctrl.distill.config import DistillConfig, NetworkConfig
 from torchctrl.distill.data import LabelledStates, collect_dagger, collect_demonstrations
@@ -20,23 +21,6 @@ from torchctrl.distill.features import (
 from torchctrl.distill.network import FusedMLPPolicy, MLPPolicy
 from torchctrl.distill.train import fit
 from torchctrl.scenario import ConfigError, Scenario
-
-SMALL = NetworkConfig(ref_offsets=(0, 1, 3, 6), hidden=(16, 16))
-
-
-def _random_policy(
-    scenario: Scenario, config: NetworkConfig = SMALL, scale: float = 1.0
-) -> MLPPolicy:
-    """A policy with seeded random weights and a non-trivial normalisation (weights scaled
-    by ``scale`` so that the output saturates for a large one)."""
-    torch.manual_seed(0)
-    policy = MLPPolicy(scenario, config).eval()
-    with torch.no_grad():
-        states = torch.randn(500, 3) * torch.tensor([2.0, 2.0, 3.0])
-        policy.set_normalisation(policy.features(states, torch.randint(0, 100, (500,))))
-        for p in policy.net.parameters():
-            p.mul_(scale)
-    return policy
 
 
 def _states(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -95,12 +79,12 @@ def test_features_are_the_robot_frame_quantities(seed_scenario: Scenario) -> Non
 def test_rigid_motion_of_the_whole_scene_gives_the_same_control(
     seed_scenario: Scenario, fused: bool
 ) -> None:
-    policy = _random_policy(seed_scenario)
+    policy = random_mlp_policy(seed_scenario)
     angle, shift = 2.1, (-7.5, 3.25)
     ref, obs = rigid_transform_scene(
         seed_scenario.reference_table(), seed_scenario.obstacle_array(), angle, shift
     )
-    moved = MLPPolicy(seed_scenario, SMALL, reference_table=ref, obstacles=obs).eval()
+    moved = MLPPolicy(seed_scenario, SMALL_NETWORK, reference_table=ref, obstacles=obs).eval()
     moved.load_state_dict(
         policy.state_dict()
         | {
@@ -122,7 +106,7 @@ def test_rigid_motion_of_the_whole_scene_gives_the_same_control(
 
 @pytest.mark.parametrize("fused", [False, True])
 def test_output_always_inside_the_bounds(seed_scenario: Scenario, fused: bool) -> None:
-    policy = _random_policy(seed_scenario, scale=50.0)  # saturating weights
+    policy = random_mlp_policy(seed_scenario, scale=50.0)  # saturating weights
     module = torch.jit.script(FusedMLPPolicy(policy) if fused else policy)
     states, k = _states(2000)
     absurd = torch.tensor(
@@ -155,7 +139,7 @@ def test_output_always_inside_the_bounds(seed_scenario: Scenario, fused: bool) -
 
 @pytest.mark.parametrize("fused", [False, True])
 def test_nan_and_bad_inputs_are_rejected(seed_scenario: Scenario, fused: bool) -> None:
-    policy = _random_policy(seed_scenario)
+    policy = random_mlp_policy(seed_scenario)
     module = torch.jit.script(FusedMLPPolicy(policy) if fused else policy)
     with pytest.raises(Exception, match="NaN"):
         module(torch.tensor([[math.nan, 0.0, 0.0]]), torch.tensor([0]))
@@ -170,7 +154,7 @@ def test_nan_and_bad_inputs_are_rejected(seed_scenario: Scenario, fused: bool) -
 def test_fused_module_equals_the_plain_one(seed_scenario: Scenario) -> None:
     for activation in ("silu", "tanh", "relu"):
         cfg = NetworkConfig(ref_offsets=(0, 1, 2, 5, 9), hidden=(24, 12), activation=activation)
-        policy = _random_policy(seed_scenario, cfg, scale=2.0)
+        policy = random_mlp_policy(seed_scenario, cfg, scale=2.0)
         states, k = _states(500, seed=3)
         fused = FusedMLPPolicy(policy)
         with torch.no_grad():
@@ -244,7 +228,7 @@ def test_behaviour_cloning_fits_the_demonstrations(
 ) -> None:
     scenario, demos = short_demos
     config = DistillConfig(epochs=150, patience=0, batch_size=64, lr=1e-2, val_fraction=0.25)
-    policy = MLPPolicy(scenario, SMALL)
+    policy = MLPPolicy(scenario, SMALL_NETWORK)
     with torch.no_grad():
         before = float((policy(demos.states, demos.k) - demos.controls).abs().mean())
         scaled = policy.from_control(policy(demos.states, demos.k)) - policy.from_control(
@@ -265,7 +249,7 @@ def test_dagger_rollout_is_driven_by_the_learner_and_labelled_by_the_cec(
     short_demos: tuple[Scenario, LabelledStates],
 ) -> None:
     scenario, _ = short_demos
-    learner = torch.jit.script(_random_policy(scenario))
+    learner = torch.jit.script(random_mlp_policy(scenario))
     data, rollouts = collect_dagger([scenario], learner, [5], beta=0.0, progress=False)
     rollout = rollouts[0]
     with torch.no_grad():

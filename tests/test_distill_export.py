@@ -9,8 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from tests.conftest import run_python
-from tests.test_distill import _random_policy
+from tests.conftest import random_mlp_policy, run_python
 from torchctrl.distill.config import NetworkConfig
 from torchctrl.distill.network import MLPPolicy, export_mlp, load_pt2
 from torchctrl.export import POLICY_FORMAT, load_policy
@@ -20,7 +19,7 @@ CFG = NetworkConfig(ref_offsets=(0, 1, 2, 4, 8), hidden=(32, 32))
 
 
 def _trained_like_policy(scenario: Scenario) -> MLPPolicy:
-    return _random_policy(scenario, CFG, scale=3.0)
+    return random_mlp_policy(scenario, CFG, scale=3.0)
 
 
 @pytest.mark.parametrize("fused", [True, False])

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from tests.conftest import GPI_PERIOD, GPI_TINY_GRID, gpi_tiny_model, gpi_tiny_scenario
 from torchctrl.gpi import (
     CheckpointMismatch,
     Grid,
@@ -28,32 +29,6 @@ from torchctrl.gpi.train import GpiConfig, lookahead_margin, make_policy
 from torchctrl.gpi.transitions import mdp_margin, separable_means
 from torchctrl.model import error_dynamics, reference_state, stage_cost
 from torchctrl.scenario import ConfigError, LissajousReference, Obstacle, preset
-
-PERIOD = 4
-
-
-def tiny_scenario(noise=(0.04, 0.04, 0.004), plant="exact"):
-    """The seed task with a 4-step reference period (so dense matrices stay small)."""
-    dt = 0.5
-    a = 2 * math.pi / (PERIOD * dt)
-    ref = LissajousReference(frequency=(a, 3 * a), period_steps=PERIOD, amplitude=(1.0, 1.0))
-    return preset("seed").replace(reference=ref, noise_std=tuple(noise), plant=plant, name="tiny")
-
-
-TINY_GRID = GridConfig(
-    x_points=5,
-    y_points=5,
-    theta_bins=4,
-    x_range=(-2.0, 2.0),
-    y_range=(-2.0, 2.0),
-    v_actions=2,
-    w_actions=2,
-)
-
-
-def tiny_model(noise=(0.04, 0.04, 0.004), grid=TINY_GRID, mdp=None, plant="exact"):
-    sc = tiny_scenario(noise, plant)
-    return build_transitions(sc, Grid(grid, sc), mdp or MDPConfig())
 
 
 # --------------------------------------------------------------------------- axis weights
@@ -111,11 +86,11 @@ def test_graded_and_explicit_axes():
 
 # --------------------------------------------------------------------------- the MDP
 def test_separable_means_equal_full_error_dynamics():
-    sc = tiny_scenario()
-    grid = Grid(TINY_GRID, sc)
+    sc = gpi_tiny_scenario()
+    grid = Grid(GPI_TINY_GRID, sc)
     for plant in ("exact", "euler"):
         sc_p = sc.replace(plant=plant)
-        for k in (0, PERIOD - 1):
+        for k in (0, GPI_PERIOD - 1):
             mx, my, mt = separable_means(sc_p, grid, k, torch.device("cpu"))
             e = grid.states()
             s, a = e.shape[0], grid.n_actions
@@ -139,9 +114,9 @@ def test_separable_means_equal_full_error_dynamics():
 
 
 def test_rows_sum_to_one_and_lost_column():
-    model = tiny_model()
+    model = gpi_tiny_model()
     s = model.grid.n_states
-    for k in range(PERIOD):
+    for k in range(GPI_PERIOD):
         dense = model.dense_layer(k)
         assert dense.shape == (s * model.grid.n_actions, s + 1)
         assert torch.all(dense >= 0)
@@ -149,11 +124,11 @@ def test_rows_sum_to_one_and_lost_column():
             dense.sum(1), torch.ones(dense.shape[0], dtype=torch.float64), atol=1e-6
         )
     # some mass is lost from the edge of this small grid, none from its centre
-    lost = torch.cat([model.dense_layer(k)[:, s] for k in range(PERIOD)])
+    lost = torch.cat([model.dense_layer(k)[:, s] for k in range(GPI_PERIOD)])
     assert float(lost.max()) > 0.5 and float(lost.min()) == 0.0
     # the global matrix has rows (k, e, u) and columns (k + 1, e') + lost
     g = model.global_csr().to_dense()
-    assert g.shape == (PERIOD * s * model.grid.n_actions, PERIOD * s + 1)
+    assert g.shape == (GPI_PERIOD * s * model.grid.n_actions, GPI_PERIOD * s + 1)
     assert torch.allclose(g.sum(1).double(), torch.ones(g.shape[0], dtype=torch.float64), atol=1e-6)
     block = g[: s * model.grid.n_actions, s : 2 * s]  # layer 0 → layer 1
     assert torch.allclose(block, model.dense_layer(0)[:, :s].float())
@@ -196,9 +171,9 @@ def _deterministic_interp(model, k):
 
 
 def test_zero_noise_is_the_deterministic_model():
-    model = tiny_model(noise=(0.0, 0.0, 0.0))
-    near = tiny_model(noise=(1e-9, 1e-9, 1e-9))
-    for k in range(PERIOD):
+    model = gpi_tiny_model(noise=(0.0, 0.0, 0.0))
+    near = gpi_tiny_model(noise=(1e-9, 1e-9, 1e-9))
+    for k in range(GPI_PERIOD):
         expected = _deterministic_interp(model, k)
         assert np.allclose(model.dense_layer(k).numpy(), expected, atol=1e-6)
         assert torch.allclose(near.dense_layer(k), model.dense_layer(k), atol=1e-6)
@@ -206,20 +181,20 @@ def test_zero_noise_is_the_deterministic_model():
 
 def test_noise_changes_the_values():
     cfg = SolverConfig(tol=1e-6, precision="float64", gamma=0.9)
-    v0 = solve(tiny_model(noise=(0.0, 0.0, 0.0)), cfg).values
-    v1 = solve(tiny_model(), cfg).values
-    v2 = solve(tiny_model(noise=(0.3, 0.3, 0.2)), cfg).values
+    v0 = solve(gpi_tiny_model(noise=(0.0, 0.0, 0.0)), cfg).values
+    v1 = solve(gpi_tiny_model(), cfg).values
+    v2 = solve(gpi_tiny_model(noise=(0.3, 0.3, 0.2)), cfg).values
     assert float((v1 - v0).abs().max()) > 1e-3
     assert float((v2 - v1).abs().max()) > 1.0
 
 
 def test_stage_cost_and_collision_penalty():
     mdp = MDPConfig(collision_mode="node", collision_cost=1000.0, collision_margin=0.1)
-    model = tiny_model(mdp=mdp)
+    model = gpi_tiny_model(mdp=mdp)
     sc, grid = model.scenario, model.grid
     e = grid.states()
     a = grid.n_actions
-    for k in range(PERIOD):
+    for k in range(GPI_PERIOD):
         ref = reference_state(sc, torch.tensor(float(k)))
         base = stage_cost(e.repeat_interleave(a, 0), grid.actions.repeat(e.shape[0], 1), sc.cost)
         px = (e[:, 0] + ref[0]).repeat_interleave(a)
@@ -238,13 +213,13 @@ def test_stage_cost_and_collision_penalty():
 
 def test_expected_next_step_collision_penalty():
     mdp = MDPConfig(collision_mode="next", collision_cost=1000.0, collision_margin=0.05)
-    model = tiny_model(mdp=mdp)
+    model = gpi_tiny_model(mdp=mdp)
     sc, grid = model.scenario, model.grid
     e = grid.states()
     a = grid.n_actions
     ee, uu = e.repeat_interleave(a, 0), grid.actions.repeat(e.shape[0], 1)
-    for k in range(PERIOD):
-        ref = reference_state(sc, torch.tensor([k, (k + 1) % PERIOD]))
+    for k in range(GPI_PERIOD):
+        ref = reference_state(sc, torch.tensor([k, (k + 1) % GPI_PERIOD]))
         mu = error_dynamics(ee, uu, ref[0].expand_as(ee), ref[1].expand_as(ee), sc.dt, sc.plant)
         px, py = mu[:, 0] + ref[1, 0], mu[:, 1] + ref[1, 1]
         prob = torch.zeros_like(px)
@@ -285,7 +260,7 @@ def dense_value_iteration(model, gamma, tol=1e-12, max_iter=100000):
     ids=["vi", "gpi", "pi", "gpi-jacobi", "gpi-mixed"],
 )
 def test_solvers_match_dense_numpy_value_iteration(cfg):
-    model = tiny_model()
+    model = gpi_tiny_model()
     v_ref, q_ref = dense_value_iteration(model, cfg.gamma)
     res = solve(model, cfg)
     assert res.converged
@@ -302,7 +277,7 @@ def test_solvers_match_dense_numpy_value_iteration(cfg):
 
 
 def test_default_precision_meets_tolerance_in_float64():
-    model = tiny_model()
+    model = gpi_tiny_model()
     res = solve(model, SolverConfig(tol=1e-3))
     assert res.converged and res.residual <= 1e-3
     assert bellman_residual(model, res.values, 0.95) <= 1e-3
@@ -311,7 +286,7 @@ def test_default_precision_meets_tolerance_in_float64():
 
 
 def test_iteration_cap_is_a_guard_not_the_stop_rule():
-    model = tiny_model()
+    model = gpi_tiny_model()
     res = solve(model, SolverConfig(method="vi", max_sweeps=1))
     assert not res.converged and res.improvements == 1
 
@@ -328,7 +303,7 @@ def test_solver_config_validation():
 
 
 def test_wider_window_stays_a_distribution():
-    model = tiny_model(noise=(0.5, 0.5, 0.3), mdp=MDPConfig(window=(3, 3, 3)))
+    model = gpi_tiny_model(noise=(0.5, 0.5, 0.3), mdp=MDPConfig(window=(3, 3, 3)))
     assert model.stats["row_width"] == 28
     dense = model.dense_layer(1)
     assert torch.allclose(dense.sum(1), torch.ones(dense.shape[0], dtype=torch.float64), atol=1e-6)
@@ -350,7 +325,7 @@ def _scenario_60(obstacles):
 )
 def test_tiny_mdp_on_any_scenario_matches_dense_value_iteration(obstacles, plant):
     sc = _scenario_60(obstacles).replace(plant=plant)
-    grid = Grid(TINY_GRID, sc)
+    grid = Grid(GPI_TINY_GRID, sc)
     model = build_transitions(sc, grid, MDPConfig(collision_mode="next"))
     assert len(model.layers) == 60 and grid.period == 60
     dense = model.dense_layer(59)  # the last layer goes to layer 0 (k mod 60)
@@ -408,7 +383,7 @@ def test_derived_margins_and_range_grow_with_the_noise():
 
 # --------------------------------------------------------------------------- checkpoints
 def test_checkpoint_round_trip_and_refusals(tmp_path):
-    model = tiny_model()
+    model = gpi_tiny_model()
     res = solve(model, SolverConfig())
     path = tmp_path / "gpi.state.pt"
     save_checkpoint(

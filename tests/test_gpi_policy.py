@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.test_gpi import tiny_model
+from tests.conftest import gpi_tiny_model
 from torchctrl.cli import main
 from torchctrl.export import load_policy, policy_meta, save_policy
 from torchctrl.gpi import GpiConfig, SolverConfig, make_policy, solve, train
@@ -21,7 +21,7 @@ from torchctrl.model import dynamics
 
 @pytest.fixture(scope="module")
 def solved():
-    model = tiny_model()
+    model = gpi_tiny_model()
     res = solve(model, SolverConfig())
     return model, res
 
