@@ -269,6 +269,53 @@ def policy_latency(checkpoint: str, calls: int) -> dict[str, Any]:
     return out
 
 
+def run_sweep(args: argparse.Namespace, child_flags: list[str], threads: int) -> dict[str, Any]:
+    """The ``--grid``/``--theta`` sweep: each point in a child process, plus the largest grid
+    predicted to fit in ``--memory-gib``."""
+    points = []
+    for nt in (int(v) for v in args.theta.split(",")):
+        for nx in (int(v) for v in args.grid.split(",")):
+            pred = predicted_gib(nx, nt)
+            if pred > args.max_gib:
+                points.append(
+                    {
+                        "grid": [nx, nx, nt, 100],
+                        "skipped": f"predicted MDP {pred:.1f} GiB > --max-gib {args.max_gib}",
+                        "predicted_mdp_gib": pred,
+                    }
+                )
+                continue
+            res = run_child(["--single", f"{nx},{nt}", *child_flags], timeout=1800)
+            res["predicted_mdp_gib"] = pred
+            res.pop("sweep_history", None)
+            points.append(res)
+            print(
+                json.dumps(
+                    {
+                        "progress": res.get("grid"),
+                        "build_s": res.get("build_s"),
+                        "solve_s": res.get("solve_s"),
+                        "peak_rss_gib": res.get("peak_rss_gib"),
+                    }
+                ),
+                file=sys.stderr,
+            )
+    # largest square grid that fits: storage + ~1 GiB of working memory, per θ resolution
+    largest = {}
+    for nt in (int(v) for v in args.theta.split(",")):
+        nx = 3
+        while predicted_gib(nx + 2, nt) + 1.0 <= args.memory_gib:
+            nx += 2
+        largest[str(nt)] = {"points_per_axis": nx, "predicted_mdp_gib": predicted_gib(nx, nt)}
+    return {
+        "threads": threads,
+        "bandwidth_probe_gbps": bandwidth_probe()["median_gbps"],
+        "sweep": points,
+        "largest_fitting_grid": largest,
+        "memory_gib": args.memory_gib,
+    }
+
+
 def main() -> None:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -313,53 +360,7 @@ def main() -> None:
         return
     child_flags = ["--threads", str(threads), "--repeats", str(args.repeats)]
     if args.grid:
-        points = []
-        for nt in (int(v) for v in args.theta.split(",")):
-            for nx in (int(v) for v in args.grid.split(",")):
-                pred = predicted_gib(nx, nt)
-                if pred > args.max_gib:
-                    points.append(
-                        {
-                            "grid": [nx, nx, nt, 100],
-                            "skipped": f"predicted MDP {pred:.1f} GiB > --max-gib {args.max_gib}",
-                            "predicted_mdp_gib": pred,
-                        }
-                    )
-                    continue
-                res = run_child(["--single", f"{nx},{nt}", *child_flags], timeout=1800)
-                res["predicted_mdp_gib"] = pred
-                res.pop("sweep_history", None)
-                points.append(res)
-                print(
-                    json.dumps(
-                        {
-                            "progress": res.get("grid"),
-                            "build_s": res.get("build_s"),
-                            "solve_s": res.get("solve_s"),
-                            "peak_rss_gib": res.get("peak_rss_gib"),
-                        }
-                    ),
-                    file=sys.stderr,
-                )
-        # largest square grid that fits: storage + ~1 GiB of working memory, per θ resolution
-        largest = {}
-        for nt in (int(v) for v in args.theta.split(",")):
-            nx = 3
-            while predicted_gib(nx + 2, nt) + 1.0 <= args.memory_gib:
-                nx += 2
-            largest[str(nt)] = {"points_per_axis": nx, "predicted_mdp_gib": predicted_gib(nx, nt)}
-        print(
-            json.dumps(
-                {
-                    "threads": threads,
-                    "bandwidth_probe_gbps": bandwidth_probe()["median_gbps"],
-                    "sweep": points,
-                    "largest_fitting_grid": largest,
-                    "memory_gib": args.memory_gib,
-                },
-                indent=1,
-            )
-        )
+        print(json.dumps(run_sweep(args, child_flags, threads), indent=1))
         return
     probe = bandwidth_probe()
     main_res = run_child(["--single", "29,20", *child_flags], timeout=1800)
