@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.conftest import random_mlp_policy, small_network
+from tests.conftest import SMALL_NETWORK, random_mlp_policy
 from torchctrl.cec import CECController
 from torchctrl.distill.config import DistillConfig, NetworkConfig
 from torchctrl.distill.data import LabelledStates, collect_dagger, collect_demonstrations
@@ -21,8 +21,6 @@ from torchctrl.distill.features import (
 from torchctrl.distill.network import FusedMLPPolicy, MLPPolicy
 from torchctrl.distill.train import fit
 from torchctrl.scenario import ConfigError, Scenario
-
-SMALL = small_network()
 
 
 def _states(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -86,7 +84,7 @@ def test_rigid_motion_of_the_whole_scene_gives_the_same_control(
     ref, obs = rigid_transform_scene(
         seed_scenario.reference_table(), seed_scenario.obstacle_array(), angle, shift
     )
-    moved = MLPPolicy(seed_scenario, SMALL, reference_table=ref, obstacles=obs).eval()
+    moved = MLPPolicy(seed_scenario, SMALL_NETWORK, reference_table=ref, obstacles=obs).eval()
     moved.load_state_dict(
         policy.state_dict()
         | {
@@ -230,7 +228,7 @@ def test_behaviour_cloning_fits_the_demonstrations(
 ) -> None:
     scenario, demos = short_demos
     config = DistillConfig(epochs=150, patience=0, batch_size=64, lr=1e-2, val_fraction=0.25)
-    policy = MLPPolicy(scenario, SMALL)
+    policy = MLPPolicy(scenario, SMALL_NETWORK)
     with torch.no_grad():
         before = float((policy(demos.states, demos.k) - demos.controls).abs().mean())
         scaled = policy.from_control(policy(demos.states, demos.k)) - policy.from_control(

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.conftest import PERIOD, tiny_grid, tiny_model, tiny_scenario
+from tests.conftest import GPI_PERIOD, GPI_TINY_GRID, gpi_tiny_model, gpi_tiny_scenario
 from torchctrl.gpi import (
     CheckpointMismatch,
     Grid,
@@ -17,17 +17,18 @@ from torchctrl.gpi import (
     SolverConfig,
     axis_weights,
     bellman_residual,
+    build_transitions,
     check_compatible,
     graded_nodes,
     load_checkpoint,
     save_checkpoint,
     solve,
 )
-from torchctrl.gpi.transitions import separable_means
+from torchctrl.gpi.grid import auto_xy_range
+from torchctrl.gpi.train import GpiConfig, lookahead_margin, make_policy
+from torchctrl.gpi.transitions import mdp_margin, separable_means
 from torchctrl.model import error_dynamics, reference_state, stage_cost
-from torchctrl.scenario import ConfigError, preset
-
-TINY_GRID = tiny_grid()
+from torchctrl.scenario import ConfigError, LissajousReference, Obstacle, preset
 
 
 # --------------------------------------------------------------------------- axis weights
@@ -85,11 +86,11 @@ def test_graded_and_explicit_axes():
 
 # --------------------------------------------------------------------------- the MDP
 def test_separable_means_equal_full_error_dynamics():
-    sc = tiny_scenario()
-    grid = Grid(TINY_GRID, sc)
+    sc = gpi_tiny_scenario()
+    grid = Grid(GPI_TINY_GRID, sc)
     for plant in ("exact", "euler"):
         sc_p = sc.replace(plant=plant)
-        for k in (0, PERIOD - 1):
+        for k in (0, GPI_PERIOD - 1):
             mx, my, mt = separable_means(sc_p, grid, k, torch.device("cpu"))
             e = grid.states()
             s, a = e.shape[0], grid.n_actions
@@ -113,9 +114,9 @@ def test_separable_means_equal_full_error_dynamics():
 
 
 def test_rows_sum_to_one_and_lost_column():
-    model = tiny_model()
+    model = gpi_tiny_model()
     s = model.grid.n_states
-    for k in range(PERIOD):
+    for k in range(GPI_PERIOD):
         dense = model.dense_layer(k)
         assert dense.shape == (s * model.grid.n_actions, s + 1)
         assert torch.all(dense >= 0)
@@ -123,11 +124,11 @@ def test_rows_sum_to_one_and_lost_column():
             dense.sum(1), torch.ones(dense.shape[0], dtype=torch.float64), atol=1e-6
         )
     # some mass is lost from the edge of this small grid, none from its centre
-    lost = torch.cat([model.dense_layer(k)[:, s] for k in range(PERIOD)])
+    lost = torch.cat([model.dense_layer(k)[:, s] for k in range(GPI_PERIOD)])
     assert float(lost.max()) > 0.5 and float(lost.min()) == 0.0
     # the global matrix has rows (k, e, u) and columns (k + 1, e') + lost
     g = model.global_csr().to_dense()
-    assert g.shape == (PERIOD * s * model.grid.n_actions, PERIOD * s + 1)
+    assert g.shape == (GPI_PERIOD * s * model.grid.n_actions, GPI_PERIOD * s + 1)
     assert torch.allclose(g.sum(1).double(), torch.ones(g.shape[0], dtype=torch.float64), atol=1e-6)
     block = g[: s * model.grid.n_actions, s : 2 * s]  # layer 0 → layer 1
     assert torch.allclose(block, model.dense_layer(0)[:, :s].float())
@@ -170,9 +171,9 @@ def _deterministic_interp(model, k):
 
 
 def test_zero_noise_is_the_deterministic_model():
-    model = tiny_model(noise=(0.0, 0.0, 0.0))
-    near = tiny_model(noise=(1e-9, 1e-9, 1e-9))
-    for k in range(PERIOD):
+    model = gpi_tiny_model(noise=(0.0, 0.0, 0.0))
+    near = gpi_tiny_model(noise=(1e-9, 1e-9, 1e-9))
+    for k in range(GPI_PERIOD):
         expected = _deterministic_interp(model, k)
         assert np.allclose(model.dense_layer(k).numpy(), expected, atol=1e-6)
         assert torch.allclose(near.dense_layer(k), model.dense_layer(k), atol=1e-6)
@@ -180,20 +181,20 @@ def test_zero_noise_is_the_deterministic_model():
 
 def test_noise_changes_the_values():
     cfg = SolverConfig(tol=1e-6, precision="float64", gamma=0.9)
-    v0 = solve(tiny_model(noise=(0.0, 0.0, 0.0)), cfg).values
-    v1 = solve(tiny_model(), cfg).values
-    v2 = solve(tiny_model(noise=(0.3, 0.3, 0.2)), cfg).values
+    v0 = solve(gpi_tiny_model(noise=(0.0, 0.0, 0.0)), cfg).values
+    v1 = solve(gpi_tiny_model(), cfg).values
+    v2 = solve(gpi_tiny_model(noise=(0.3, 0.3, 0.2)), cfg).values
     assert float((v1 - v0).abs().max()) > 1e-3
     assert float((v2 - v1).abs().max()) > 1.0
 
 
 def test_stage_cost_and_collision_penalty():
     mdp = MDPConfig(collision_mode="node", collision_cost=1000.0, collision_margin=0.1)
-    model = tiny_model(mdp=mdp)
+    model = gpi_tiny_model(mdp=mdp)
     sc, grid = model.scenario, model.grid
     e = grid.states()
     a = grid.n_actions
-    for k in range(PERIOD):
+    for k in range(GPI_PERIOD):
         ref = reference_state(sc, torch.tensor(float(k)))
         base = stage_cost(e.repeat_interleave(a, 0), grid.actions.repeat(e.shape[0], 1), sc.cost)
         px = (e[:, 0] + ref[0]).repeat_interleave(a)
@@ -212,13 +213,13 @@ def test_stage_cost_and_collision_penalty():
 
 def test_expected_next_step_collision_penalty():
     mdp = MDPConfig(collision_mode="next", collision_cost=1000.0, collision_margin=0.05)
-    model = tiny_model(mdp=mdp)
+    model = gpi_tiny_model(mdp=mdp)
     sc, grid = model.scenario, model.grid
     e = grid.states()
     a = grid.n_actions
     ee, uu = e.repeat_interleave(a, 0), grid.actions.repeat(e.shape[0], 1)
-    for k in range(PERIOD):
-        ref = reference_state(sc, torch.tensor([k, (k + 1) % PERIOD]))
+    for k in range(GPI_PERIOD):
+        ref = reference_state(sc, torch.tensor([k, (k + 1) % GPI_PERIOD]))
         mu = error_dynamics(ee, uu, ref[0].expand_as(ee), ref[1].expand_as(ee), sc.dt, sc.plant)
         px, py = mu[:, 0] + ref[1, 0], mu[:, 1] + ref[1, 1]
         prob = torch.zeros_like(px)
@@ -259,7 +260,7 @@ def dense_value_iteration(model, gamma, tol=1e-12, max_iter=100000):
     ids=["vi", "gpi", "pi", "gpi-jacobi", "gpi-mixed"],
 )
 def test_solvers_match_dense_numpy_value_iteration(cfg):
-    model = tiny_model()
+    model = gpi_tiny_model()
     v_ref, q_ref = dense_value_iteration(model, cfg.gamma)
     res = solve(model, cfg)
     assert res.converged
@@ -276,7 +277,7 @@ def test_solvers_match_dense_numpy_value_iteration(cfg):
 
 
 def test_default_precision_meets_tolerance_in_float64():
-    model = tiny_model()
+    model = gpi_tiny_model()
     res = solve(model, SolverConfig(tol=1e-3))
     assert res.converged and res.residual <= 1e-3
     assert bellman_residual(model, res.values, 0.95) <= 1e-3
@@ -285,7 +286,7 @@ def test_default_precision_meets_tolerance_in_float64():
 
 
 def test_iteration_cap_is_a_guard_not_the_stop_rule():
-    model = tiny_model()
+    model = gpi_tiny_model()
     res = solve(model, SolverConfig(method="vi", max_sweeps=1))
     assert not res.converged and res.improvements == 1
 
@@ -302,15 +303,87 @@ def test_solver_config_validation():
 
 
 def test_wider_window_stays_a_distribution():
-    model = tiny_model(noise=(0.5, 0.5, 0.3), mdp=MDPConfig(window=(3, 3, 3)))
+    model = gpi_tiny_model(noise=(0.5, 0.5, 0.3), mdp=MDPConfig(window=(3, 3, 3)))
     assert model.stats["row_width"] == 28
     dense = model.dense_layer(1)
     assert torch.allclose(dense.sum(1), torch.ones(dense.shape[0], dtype=torch.float64), atol=1e-6)
 
 
+# --------------------------------------------------------------------------- any scenario
+def _scenario_60(obstacles):
+    """A Lissajous with a 60-step period (x: one cycle, y: two) and the given obstacles."""
+    a = 2 * math.pi / (60 * 0.5)
+    ref = LissajousReference(frequency=(a, 2 * a), period_steps=60, amplitude=(1.5, 1.0))
+    return preset("seed").replace(reference=ref, obstacles=tuple(obstacles), name="p60")
+
+
+@pytest.mark.parametrize("plant", ["exact", "euler"])
+@pytest.mark.parametrize(
+    "obstacles",
+    [(), (Obstacle(0.0, 1.0, 0.3), Obstacle(-1.5, 0.0, 0.4), Obstacle(0.6, -0.8, 0.25))],
+    ids=["no-obstacles", "three-obstacles"],
+)
+def test_tiny_mdp_on_any_scenario_matches_dense_value_iteration(obstacles, plant):
+    sc = _scenario_60(obstacles).replace(plant=plant)
+    grid = Grid(GPI_TINY_GRID, sc)
+    model = build_transitions(sc, grid, MDPConfig(collision_mode="next"))
+    assert len(model.layers) == 60 and grid.period == 60
+    dense = model.dense_layer(59)  # the last layer goes to layer 0 (k mod 60)
+    assert torch.allclose(dense.sum(1), torch.ones(dense.shape[0], dtype=torch.float64), atol=1e-6)
+    states, a = grid.states(), grid.n_actions
+    base = stage_cost(
+        states.repeat_interleave(a, 0), grid.actions.repeat(states.shape[0], 1), sc.cost
+    )
+    if not obstacles:  # no collision term at all: the cost is the stage cost
+        assert torch.allclose(model.cost.double(), base.expand(60, -1), rtol=1e-6, atol=1e-4)
+    else:  # the penalty is charged somewhere in every obstacle's neighbourhood
+        assert float((model.cost.double() - base).max()) > 100.0
+    cfg = SolverConfig(gamma=0.9, tol=1e-9, precision="float64")
+    res = solve(model, cfg)
+    v_ref, _ = dense_value_iteration(model, cfg.gamma)
+    assert res.converged
+    assert np.abs(res.values[:, : grid.n_states].numpy() - v_ref).max() < 1e-6
+    for lookahead in (False, True):
+        policy = torch.jit.script(make_policy(model, res, 0.9, lookahead, (3, 3), 0.08))
+        ref = torch.tensor(sc.reference_table(), dtype=torch.float32)
+        k = torch.arange(0, 120, 7)
+        u = policy(ref[k % 60] + 0.1, k)
+        assert u.shape == (k.numel(), 2) and bool(torch.isfinite(u).all())
+        low, high = torch.tensor(sc.control_low), torch.tensor(sc.control_high)
+        assert bool(((u >= low - 1e-6) & (u <= high + 1e-6)).all())
+
+
+def test_derived_margins_and_range_grow_with_the_noise():
+    seed = preset("seed")
+    noisy = seed.replace(noise_std=(0.08, 0.08, 0.008))
+    # the defaults reproduce the documented values at σ = 0.04 m: 1.5σ and 2σ
+    assert mdp_margin(seed, MDPConfig()) == pytest.approx(0.06)
+    assert lookahead_margin(GpiConfig(), seed) == pytest.approx(0.08)
+    assert mdp_margin(noisy, MDPConfig()) == pytest.approx(0.12)
+    assert lookahead_margin(GpiConfig(), noisy) == pytest.approx(0.16)
+    # explicit values override the derivation
+    assert mdp_margin(noisy, MDPConfig(collision_margin=0.05)) == 0.05
+    assert lookahead_margin(GpiConfig(lookahead_margin=0.1), noisy) == 0.1
+    # auto range: keep-out radius 0.8 + turn drift + 3σ, one guard cell; grows with σ by 3Δσ
+    r, r2 = auto_xy_range(seed, 29), auto_xy_range(noisy, 29)
+    assert 0.8 + 3 * 0.04 < r < 1.5
+    assert r2 - r == pytest.approx(3 * 0.04 * 28 / 26)
+    grid = Grid(GridConfig(xy_range="auto"), seed)
+    assert float(grid.x_nodes[-1]) == pytest.approx(r) and float(grid.y_nodes[0]) == -r
+    assert float(Grid(GridConfig(xy_range=1.25), seed).x_nodes[0]) == -1.25
+    # no obstacle the reference enters: the initial error dominates
+    assert auto_xy_range(seed.replace(obstacles=()), 29) < r
+    with pytest.raises(ConfigError, match="grid.xy_range"):
+        GridConfig(xy_range=-1.0)
+    with pytest.raises(ConfigError, match="grid.xy_range"):
+        GridConfig(xy_range="wide")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="mdp.margin_sigmas"):
+        MDPConfig(margin_sigmas=-1.0)
+
+
 # --------------------------------------------------------------------------- checkpoints
 def test_checkpoint_round_trip_and_refusals(tmp_path):
-    model = tiny_model()
+    model = gpi_tiny_model()
     res = solve(model, SolverConfig())
     path = tmp_path / "gpi.state.pt"
     save_checkpoint(

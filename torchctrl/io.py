@@ -31,6 +31,7 @@ __all__ = [
     "check_keys",
     "dataclass_from_dict",
     "load_config",
+    "config_markdown",
     "provenance",
     "git_commit",
 ]
@@ -257,3 +258,19 @@ def provenance() -> dict[str, Any]:
         "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "torch_version": torch.__version__,
     }
+
+
+def config_markdown(config: Any) -> str:
+    """A ``| key | value |`` Markdown table of a config (its ``to_dict()``, or a mapping), for
+    TensorBoard's text tab; nested tables become dotted keys (``grid.x_points``)."""
+    lines = ["| key | value |", "| --- | --- |"]
+
+    def walk(prefix: str, obj: Any) -> None:
+        if isinstance(obj, Mapping):
+            for key, value in obj.items():
+                walk(f"{prefix}.{key}" if prefix else str(key), value)
+        else:
+            lines.append(f"| {prefix} | `{obj}` |")
+
+    walk("", config if isinstance(config, Mapping) else config.to_dict())
+    return "\n".join(lines)

@@ -23,11 +23,19 @@ from torchctrl.gpi.checkpoint import check_compatible, load_checkpoint, save_che
 from torchctrl.gpi.grid import Grid, GridConfig
 from torchctrl.gpi.policy import GpiTabularPolicy
 from torchctrl.gpi.solver import SolverConfig, SolveResult, SweepInfo, bellman_residual, solve
-from torchctrl.gpi.transitions import MDPConfig, TransitionModel, build_transitions
+from torchctrl.gpi.transitions import MDPConfig, TransitionModel, build_transitions, mdp_margin
 from torchctrl.io import dataclass_from_dict, load_config
 from torchctrl.scenario import ConfigError, Scenario, load_scenario, require_int
 
-__all__ = ["GpiConfig", "train", "make_policy", "plot_convergence", "config_from_file"]
+__all__ = [
+    "GpiConfig",
+    "config_from_file",
+    "lookahead_candidates",
+    "lookahead_margin",
+    "make_policy",
+    "plot_convergence",
+    "train",
+]
 
 
 @dataclass(frozen=True)
@@ -58,14 +66,17 @@ class GpiConfig:
     """Run directory name (default: gpi-<UTC time>)."""
     lookahead: bool = True
     """Exported policy mode: one-step lookahead over interpolated V (True) or nearest cell."""
-    lookahead_margin: float | None = 0.08
+    lookahead_margin: float | None = None
     """Lookahead's collision back-off (m): each candidate is charged collision_cost ·
     Σ_{plant, obstacle} P(next clearance < this), p⁺ ~ N(mean step, σ²I), with the mean step
     of *both* plant models (exact and Euler: they differ by up to Δ·v·sin(ωΔ/2) ≈ 0.12 m, and
-    the deployed plant may be either), so the back-off only has to cover the noise: the
-    default is 2σ (σ = 0.04 m). The worst-case-over-plants check needs uniform axes (the fused
-    lookahead); on non-uniform axes the lookahead checks the MDP's plant model only. None:
-    the MDP's margin if its collision_mode is "next", else no collision term."""
+    the deployed plant may be either), so the back-off only has to cover the noise. The
+    worst-case-over-plants check needs uniform axes (the fused lookahead); on non-uniform axes
+    the lookahead checks the MDP's plant model only. None: derived from the noise,
+    lookahead_margin_sigmas · max(σx, σy) (:func:`lookahead_margin`)."""
+    lookahead_margin_sigmas: float = 2.0
+    """z of the derived lookahead back-off z·σ_p: one step of position noise crosses it
+    (radially) with probability 1 − Φ(z) (2: 2.3 %). Ignored when ``lookahead_margin`` is set."""
     lookahead_collision_cost: float | None = None
     """Lookahead's charge per unit collision probability. None: the MDP's collision_cost +
     γ·V_lost, so that a predicted collision is never cheaper than leaving the grid (with the
@@ -102,6 +113,14 @@ class GpiConfig:
         ):
             raise ConfigError(
                 f"lookahead_margin: must be ≥ 0 or None, got {self.lookahead_margin!r}"
+            )
+        if not (
+            isinstance(self.lookahead_margin_sigmas, (int, float))
+            and math.isfinite(self.lookahead_margin_sigmas)
+            and self.lookahead_margin_sigmas >= 0
+        ):
+            raise ConfigError(
+                f"lookahead_margin_sigmas: must be ≥ 0, got {self.lookahead_margin_sigmas!r}"
             )
         if self.lookahead_collision_cost is not None and not (
             math.isfinite(self.lookahead_collision_cost) and self.lookahead_collision_cost >= 0
@@ -150,6 +169,13 @@ def config_from_file(path: str | Path) -> GpiConfig:
     return load_config(GpiConfig, path)
 
 
+def lookahead_margin(config: GpiConfig, scenario: Scenario) -> float:
+    """The lookahead's back-off in metres: ``lookahead_margin`` if set, else z·max(σx, σy)."""
+    if config.lookahead_margin is not None:
+        return float(config.lookahead_margin)
+    return config.lookahead_margin_sigmas * max(scenario.noise_std[0], scenario.noise_std[1])
+
+
 def lookahead_candidates(scenario: Scenario, grid: tuple[int, int]) -> torch.Tensor:
     """[n_v·n_ω, 2] candidate controls on a linspace grid over the control bounds."""
     v = torch.linspace(*scenario.v_bounds, grid[0], dtype=torch.float64)
@@ -169,7 +195,8 @@ def make_policy(
     """The exportable module for a solved MDP (lookahead candidates: the MDP's actions by default).
 
     The lookahead's collision charge is ``lookahead_collision_cost`` (None: the MDP's
-    collision_cost + γ·V_lost) per unit probability, with back-off ``lookahead_margin``.
+    collision_cost + γ·V_lost) per unit probability, with back-off ``lookahead_margin`` (None:
+    the MDP's margin if its collision_mode is "next", else no collision term).
     """
     candidates = (
         None if lookahead_grid is None else lookahead_candidates(model.scenario, lookahead_grid)
@@ -183,7 +210,7 @@ def make_policy(
     if lookahead_margin is not None:
         next_collision: tuple[float, float] | None = (charge, lookahead_margin)
     elif cfg.collision_mode == "next":
-        next_collision = (charge, cfg.collision_margin)
+        next_collision = (charge, mdp_margin(model.scenario, cfg))
     else:
         next_collision = None
     return GpiTabularPolicy(
@@ -229,20 +256,6 @@ def plot_convergence(
     return save_figure(fig, path)
 
 
-def _markdown_config(config: GpiConfig) -> str:
-    lines = ["| key | value |", "| --- | --- |"]
-
-    def walk(prefix: str, obj: Any) -> None:
-        if isinstance(obj, Mapping):
-            for k, v in obj.items():
-                walk(f"{prefix}.{k}" if prefix else str(k), v)
-        else:
-            lines.append(f"| {prefix} | {obj} |")
-
-    walk("", config.to_dict())
-    return "\n".join(lines)
-
-
 def _closed_loop(policy_module: Any, name: str, config: GpiConfig) -> list[dict[str, Any]]:
     from torchctrl.evaluate import evaluate_policy, scenarios_from_arg
 
@@ -267,36 +280,15 @@ def _metrics_entry(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def train(config: GpiConfig) -> dict[str, Any]:
-    """Build, solve, checkpoint, export and evaluate; returns a JSON-ready summary."""
-    from torch.utils.tensorboard import SummaryWriter
+def _solve_logged(
+    model: TransitionModel,
+    config: GpiConfig,
+    writer: Any,
+    values0: torch.Tensor | None,
+    policy0: torch.Tensor | None,
+) -> SolveResult:
+    """:func:`solve` with a tqdm bar and every sweep logged to TensorBoard."""
     from tqdm import tqdm
-
-    from torchctrl.export import load_policy, policy_meta, save_policy, update_policy_metrics
-    from torchctrl.metrics import format_table
-
-    torch.manual_seed(config.seed)
-    scenario: Scenario = load_scenario(config.scenario)
-    grid = Grid(config.grid, scenario)
-    run_name = config.run_name or time.strftime("gpi-%Y%m%d-%H%M%S", time.gmtime())
-    run_dir = Path(config.logdir) / run_name
-    writer = SummaryWriter(str(run_dir))
-    writer.add_text("gpi/config", _markdown_config(config), 0)
-    writer.add_text("gpi/grid", grid.describe(), 0)
-
-    values0 = policy0 = None
-    if config.resume:
-        ckpt = load_checkpoint(config.resume)
-        check_compatible(ckpt, grid, scenario, config.resume)
-        values0, policy0 = ckpt["values"], ckpt["policy"].long()
-
-    bar = tqdm(
-        total=grid.period, desc="build MDP (layers)", disable=not config.progress, leave=False
-    )
-    model = build_transitions(scenario, grid, config.mdp, device=config.device, progress=bar.update)
-    bar.close()
-    writer.add_scalar("gpi/build_s", model.build_s, 0)
-    writer.add_scalar("gpi/nnz", model.nnz, 0)
 
     sweeps = tqdm(desc="solve (sweeps)", disable=not config.progress, unit="sweep")
 
@@ -318,7 +310,14 @@ def train(config: GpiConfig) -> dict[str, Any]:
     result = solve(model, config.solver, values=values0, policy=policy0, on_sweep=on_sweep)
     sweeps.close()
     writer.add_scalar("gpi/solve_s", result.solve_s, 0)
-    solve_summary: dict[str, Any] = {
+    return result
+
+
+def _solve_summary(
+    model: TransitionModel, result: SolveResult, config: GpiConfig
+) -> dict[str, Any]:
+    """The solve's record (with the float64 residual check if ``config.verify``)."""
+    summary: dict[str, Any] = {
         "converged": result.converged,
         "bellman_residual": result.residual,
         "improvements": result.improvements,
@@ -333,10 +332,110 @@ def train(config: GpiConfig) -> dict[str, Any]:
     }
     if config.verify:
         t0 = time.perf_counter()
-        solve_summary["bellman_residual_float64"] = bellman_residual(
+        summary["bellman_residual_float64"] = bellman_residual(
             model, result.values, config.solver.gamma
         )
-        solve_summary["verify_s"] = time.perf_counter() - t0
+        summary["verify_s"] = time.perf_counter() - t0
+    return summary
+
+
+def _training_record(
+    config: GpiConfig, grid: Grid, scenario: Scenario, solve_summary: dict[str, Any]
+) -> dict[str, Any]:
+    """The ``training`` section of the exported policy's metadata (derived values resolved)."""
+    return {
+        "config": config.to_dict(),
+        "grid": {
+            "shape": list(grid.shape),
+            "period": grid.period,
+            "actions": grid.n_actions,
+            "fingerprint": grid.fingerprint(),
+        },
+        "mode": "lookahead" if config.lookahead else "nearest",
+        "lookahead_candidates": list(config.lookahead_grid) if config.lookahead else None,
+        "lookahead_margin": lookahead_margin(config, scenario) if config.lookahead else None,
+        "mdp_margin": mdp_margin(scenario, config.mdp),
+        "xy_range": [float(grid.x_nodes[0]), float(grid.x_nodes[-1])],
+        "lookahead_collision_cost": config.lookahead_collision_cost if config.lookahead else None,
+        "solve": {k: v for k, v in solve_summary.items() if k != "history"},
+    }
+
+
+def _policy_for(
+    model: TransitionModel, result: SolveResult, config: GpiConfig, lookahead: bool
+) -> GpiTabularPolicy:
+    """:func:`make_policy` with the run's lookahead settings, in the given mode."""
+    return make_policy(
+        model,
+        result,
+        config.solver.gamma,
+        lookahead,
+        config.lookahead_grid,
+        lookahead_margin(config, model.scenario),
+        config.lookahead_collision_cost,
+    )
+
+
+def _evaluate_exported(
+    config: GpiConfig, mode: str, other_module: GpiTabularPolicy | None, writer: Any
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """Closed-loop evaluation of the exported file (and of the other mode, if given): the
+    metrics written into the file and the records; logs the errors and collision rates."""
+    from torchctrl.export import load_policy
+
+    records = _closed_loop(load_policy(config.out).module, f"gpi-{mode}", config)
+    metrics: dict[str, Any] = {
+        "evaluated_with": "torchctrl.evaluate.evaluate_policy (batched kinematic simulator)",
+        "seeds": [config.first_seed, config.first_seed + config.seeds - 1],
+        "metrics_note": "course: x_{k+1} vs r_k (report Table I); aligned: x_k vs r_k",
+        mode: _metrics_entry(records),
+    }
+    all_records = list(records)
+    if other_module is not None:
+        other_name = "nearest" if mode == "lookahead" else "lookahead"
+        scripted = torch.jit.freeze(torch.jit.script(other_module).eval())
+        other_records = _closed_loop(scripted, f"gpi-{other_name}", config)
+        metrics[other_name] = _metrics_entry(other_records)
+        all_records += other_records
+    for rec in all_records:
+        prefix = f"eval/{rec['policy']}/{rec['scenario']}"
+        writer.add_scalar(f"{prefix}/course_err_trans", rec["course"]["err_trans"]["mean"], 0)
+        writer.add_scalar(f"{prefix}/course_err_rot", rec["course"]["err_rot"]["mean"], 0)
+        writer.add_scalar(f"{prefix}/collision_rate", rec["collisions"]["seed_rate"], 0)
+    return metrics, all_records
+
+
+def train(config: GpiConfig) -> dict[str, Any]:
+    """Build, solve, checkpoint, export and evaluate; returns a JSON-ready summary."""
+    from torch.utils.tensorboard import SummaryWriter
+    from tqdm import tqdm
+
+    from torchctrl.export import policy_meta, save_policy, update_policy_metrics
+    from torchctrl.io import config_markdown
+    from torchctrl.metrics import format_table
+
+    torch.manual_seed(config.seed)
+    scenario: Scenario = load_scenario(config.scenario)
+    grid = Grid(config.grid, scenario)
+    run_name = config.run_name or time.strftime("gpi-%Y%m%d-%H%M%S", time.gmtime())
+    run_dir = Path(config.logdir) / run_name
+    writer = SummaryWriter(str(run_dir))
+    writer.add_text("gpi/config", config_markdown(config), 0)
+    writer.add_text("gpi/grid", grid.describe(), 0)
+    values0 = policy0 = None
+    if config.resume:
+        ckpt = load_checkpoint(config.resume)
+        check_compatible(ckpt, grid, scenario, config.resume)
+        values0, policy0 = ckpt["values"], ckpt["policy"].long()
+    bar = tqdm(
+        total=grid.period, desc="build MDP (layers)", disable=not config.progress, leave=False
+    )
+    model = build_transitions(scenario, grid, config.mdp, device=config.device, progress=bar.update)
+    bar.close()
+    writer.add_scalar("gpi/build_s", model.build_s, 0)
+    writer.add_scalar("gpi/nnz", model.nnz, 0)
+    result = _solve_logged(model, config, writer, values0, policy0)
+    solve_summary = _solve_summary(model, result, config)
     save_checkpoint(
         config.checkpoint_path,
         values=result.values,
@@ -349,46 +448,14 @@ def train(config: GpiConfig) -> dict[str, Any]:
     png = plot_convergence(
         result.history, run_dir / "convergence.png", title=f"GPI convergence, {grid.describe()}"
     )
-
-    gamma = config.solver.gamma
-    training = {
-        "config": config.to_dict(),
-        "grid": {
-            "shape": list(grid.shape),
-            "period": grid.period,
-            "actions": grid.n_actions,
-            "fingerprint": grid.fingerprint(),
-        },
-        "mode": "lookahead" if config.lookahead else "nearest",
-        "lookahead_candidates": list(config.lookahead_grid) if config.lookahead else None,
-        "lookahead_margin": config.lookahead_margin if config.lookahead else None,
-        "lookahead_collision_cost": config.lookahead_collision_cost if config.lookahead else None,
-        "solve": {k: v for k, v in solve_summary.items() if k != "history"},
-    }
-    module = make_policy(
-        model,
-        result,
-        gamma,
-        config.lookahead,
-        config.lookahead_grid,
-        config.lookahead_margin,
-        config.lookahead_collision_cost,
-    )
-    other_module = (
-        make_policy(
-            model,
-            result,
-            gamma,
-            not config.lookahead,
-            config.lookahead_grid,
-            config.lookahead_margin,
-            config.lookahead_collision_cost,
-        )
+    training = _training_record(config, grid, scenario, solve_summary)
+    module = _policy_for(model, result, config, config.lookahead)
+    other = (
+        _policy_for(model, result, config, not config.lookahead)
         if config.compare_lookahead
         else None
     )
-    meta = policy_meta("gpi-tabular", scenario, training, {})
-    save_policy(module, config.out, meta)
+    save_policy(module, config.out, policy_meta("gpi-tabular", scenario, training, {}))
     summary: dict[str, Any] = {
         "out": config.out,
         "checkpoint": str(config.checkpoint_path),
@@ -400,42 +467,10 @@ def train(config: GpiConfig) -> dict[str, Any]:
     }
     del model  # free the MDP before the closed-loop evaluation
     if config.seeds > 0:
-        loaded = load_policy(config.out)
-        mode = str(training["mode"])
-        records = _closed_loop(loaded.module, f"gpi-{mode}", config)
-        metrics: dict[str, Any] = {
-            "evaluated_with": "torchctrl.evaluate.evaluate_policy (batched kinematic simulator)",
-            "seeds": [config.first_seed, config.first_seed + config.seeds - 1],
-            "metrics_note": "course: x_{k+1} vs r_k (report Table I); aligned: x_k vs r_k",
-            mode: _metrics_entry(records),
-        }
-        all_records = list(records)
-        if other_module is not None:
-            other = not config.lookahead
-            other_name = "lookahead" if other else "nearest"
-            scripted = torch.jit.freeze(torch.jit.script(other_module).eval())
-            other_records = _closed_loop(scripted, f"gpi-{other_name}", config)
-            metrics[other_name] = _metrics_entry(other_records)
-            all_records += other_records
+        metrics, records = _evaluate_exported(config, training["mode"], other, writer)
         update_policy_metrics(config.out, metrics)
-        for rec in all_records:
-            writer.add_scalar(
-                f"eval/{rec['policy']}/{rec['scenario']}/course_err_trans",
-                rec["course"]["err_trans"]["mean"],
-                0,
-            )
-            writer.add_scalar(
-                f"eval/{rec['policy']}/{rec['scenario']}/course_err_rot",
-                rec["course"]["err_rot"]["mean"],
-                0,
-            )
-            writer.add_scalar(
-                f"eval/{rec['policy']}/{rec['scenario']}/collision_rate",
-                rec["collisions"]["seed_rate"],
-                0,
-            )
         summary["metrics"] = metrics
-        summary["table"] = format_table(all_records)
+        summary["table"] = format_table(records)
     writer.flush()
     writer.close()
     return summary

@@ -60,16 +60,16 @@ QUICK_DISTILL = {
 
 def pipeline_gpi_config() -> GpiConfig:
     """The pipeline's GPI settings: the report's grid (29 × 29 × 20 nodes per reference phase,
-    5 × 5 actions) over position errors of ±1.25 m instead of ±3 m, with γ = 0.9.
+    5 × 5 actions) over the position-error range derived from the scenario
+    (``xy_range = "auto"``, :func:`torchctrl.gpi.grid.auto_xy_range`: the largest error the
+    reference's excess speed and turn rate and its obstacles force, plus 3σ and a guard cell)
+    instead of the report's ±3 m, with γ = 0.9.
 
-    The narrower range spends the same nodes on the errors the closed loop actually visits
-    (cells of 2.5 m / 28 ≈ 0.089 m instead of 6 m / 28 ≈ 0.21 m); a closed loop that leaves it
-    enters the absorbing lost state, which the MDP charges ``mdp.lost_cost`` per step.
+    The derived range spends the same nodes on the errors the closed loop actually visits; a
+    closed loop that leaves it enters the absorbing lost state, which the MDP charges
+    ``mdp.lost_cost`` per step.
     """
-    return GpiConfig(
-        grid=GridConfig(x_range=(-1.25, 1.25), y_range=(-1.25, 1.25)),
-        solver=SolverConfig(gamma=0.9),
-    )
+    return GpiConfig(grid=GridConfig(xy_range="auto"), solver=SolverConfig(gamma=0.9))
 
 
 def _as_tuples(value: Any) -> Any:
