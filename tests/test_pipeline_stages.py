@@ -141,7 +141,7 @@ def test_config_round_trips_and_refuses_bad_values() -> None:
     )
     data = json.loads(json.dumps(config.to_dict()))  # through plain JSON: lists, no tuples
     assert PipelineConfig.from_dict(data) == config
-    assert PipelineConfig().gpi.grid.x_range == (-1.25, 1.25)
+    assert PipelineConfig().gpi.grid.xy_range == "auto"
     assert PipelineConfig().gpi.solver.gamma == 0.9
     assert PipelineConfig.from_dict({"gpi": {"solver": {"gamma": 0.8}}}).gpi.solver.gamma == 0.8
     with pytest.raises(ConfigError, match=r"^gpi\.solver: unknown key"):
