@@ -175,11 +175,13 @@ def test_every_stage_trains_and_evaluates_on_the_given_scenario(tmp_path: Path) 
     assert [sc.name for sc in plan.mujoco.scenarios] == ["mine"]
     assert plan.report.table_i_scenario is None
     stages = build_stages(plan)
-    assert [s.name for s in stages] == ["gpi", "demos", "distill", "evaluate", "mujoco", "report"]
+    names = ["gpi", "demos", "distill", "finetune", "bound", "evaluate", "mujoco", "report"]
+    assert [s.name for s in stages] == names
+    assert plan.finetune.scenario == str(path) and plan.bound == PipelineConfig().bound
     # each stage's key holds the scenarios in full, so an edited file makes it stale
-    for stage in stages[:3]:
+    for stage in stages[:5]:
         assert stage.config["scenarios"]["mine"]["obstacles"][1]["radius"] == 0.2
-    assert stages[3].config["scenarios"]["mine-euler"]["plant"] == "euler"
+    assert stages[5].config["scenarios"]["mine-euler"]["plant"] == "euler"
 
 
 def _record(method: str, scenario: str, cost: float) -> dict:
@@ -199,7 +201,13 @@ def _record(method: str, scenario: str, cost: float) -> dict:
 
 def test_report_names_the_scenario_and_gives_the_cost_and_its_ratio_to_the_bound() -> None:
     records = [_record("cec", "mine", 1.2), _record("gpi", "mine", 1.5), _record("gpi", "b", 2)]
-    bounds = {"mine": {"clairvoyant": {"mean_stage_cost": {"mean": 0.8, "std": 0.01}}}}
+    bounds = {
+        "mine": {
+            "noise_free": {"mean_stage_cost": 0.75},
+            "clairvoyant": {"mean_stage_cost": {"mean": 0.8, "std": 0.01, "draws": 10}},
+            "solver": {"failed_problems": 0},
+        }
+    }
     text = markdown_report(records, [], {}, [], quick=True, bounds=bounds)
     assert text.splitlines()[2] == QUICK_BANNER
     captions = [line for line in text.splitlines() if line.startswith("**Table")]
@@ -207,4 +215,5 @@ def test_report_names_the_scenario_and_gives_the_cost_and_its_ratio_to_the_bound
     assert "| cec | – | 1.200 ± 0.010 | 1.50× |" in text
     assert "| gpi | – | 1.875 | " not in text and "| gpi | – | 1.500 ± 0.010 | 1.88× |" in text
     assert "| gpi | – | 2.000 ± 0.010 | 80.0 ± 1.0 |" in text  # no bound for b
+    assert "optimum has a mean stage cost of 0.750" in text and "0.800 ± 0.010 over 10" in text
     assert "Quick" not in markdown_report(records, [], {}, [])

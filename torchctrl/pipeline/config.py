@@ -23,7 +23,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from torchctrl.bound import BoundConfig
 from torchctrl.distill.config import DistillConfig
+from torchctrl.distill.finetune import FinetuneConfig
 from torchctrl.gpi.grid import GridConfig
 from torchctrl.gpi.solver import SolverConfig
 from torchctrl.gpi.train import GpiConfig
@@ -56,6 +58,12 @@ QUICK_DISTILL = {
     "patience": 20,
 }
 """A quick run's distillation sizes (the rest of the distillation configuration applies)."""
+
+QUICK_FINETUNE = {"iterations": 20, "batch": 32, "val_seeds": 20, "val_every": 10}
+"""A quick run's fine-tuning sizes."""
+
+QUICK_BOUND = {"draws": 2, "restarts": 0}
+"""A quick run's bound: two draws, no perturbed restarts."""
 
 
 def pipeline_gpi_config() -> GpiConfig:
@@ -150,6 +158,13 @@ class PipelineConfig:
     """Demonstrations (demo_episodes, demo_steps, demo_seed, workers, teacher margin) and the
     distillation. The pipeline sets its scenarios (the training scenario and its other-plant
     twin) and seed."""
+    finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
+    """Closed-loop fine-tuning of the distilled MLP (the shipped ``mlp.pt``; the distilled-only
+    network stays as ``mlp_distilled.pt``, the ablation). The pipeline sets its scenario and
+    seed."""
+    bound: BoundConfig = field(default_factory=BoundConfig)
+    """The perfect-information lower bound every policy's mean stage cost is compared with.
+    The pipeline sets its scenario (it is computed for both scenarios)."""
     force: tuple[str, ...] = ()
     """Stages to redo even if up to date (``"all"`` for every stage)."""
     progress: bool = True
@@ -168,6 +183,9 @@ class PipelineConfig:
             )
         if not isinstance(self.gpi, GpiConfig):
             raise ConfigError(f"gpi: must be a GpiConfig, got {type(self.gpi).__name__}")
+        for name, cls in (("finetune", FinetuneConfig), ("bound", BoundConfig)):
+            if not isinstance(getattr(self, name), cls):
+                raise ConfigError(f"{name}: must be a {cls.__name__}")
         if not isinstance(self.distill, DistillConfig):
             raise ConfigError(
                 f"distill: must be a DistillConfig, got {type(self.distill).__name__}"
@@ -202,6 +220,14 @@ class PipelineConfig:
     def distill_settings(self) -> DistillConfig:
         """``distill``, with the quick sizes when ``quick``."""
         return dataclasses.replace(self.distill, **QUICK_DISTILL) if self.quick else self.distill
+
+    def finetune_settings(self) -> FinetuneConfig:
+        """``finetune``, with the quick sizes when ``quick``."""
+        return dataclasses.replace(self.finetune, **QUICK_FINETUNE) if self.quick else self.finetune
+
+    def bound_settings(self) -> BoundConfig:
+        """``bound``, with the quick sizes when ``quick``."""
+        return dataclasses.replace(self.bound, **QUICK_BOUND) if self.quick else self.bound
 
     def to_dict(self) -> dict[str, Any]:
         """Nested plain dict (tuples as lists); :meth:`from_dict` inverts it."""

@@ -137,6 +137,19 @@ def _preamble(
     return lines
 
 
+def _bound_line(name: str, bound: Mapping[str, Any]) -> str:
+    """One sentence with the scenario's noise-free optimum and perfect-information bound."""
+    free, clair = bound["noise_free"], bound["clairvoyant"]["mean_stage_cost"]
+    return (
+        f"How far from optimal, scenario `{name}`: the noise-free full-episode optimum has a "
+        f"mean stage cost of {free['mean_stage_cost']:.3f}; the perfect-information "
+        f"(clairvoyant) lower bound is {clair['mean']:.3f} ± {clair['std']:.3f} over "
+        f"{clair['draws']} noise draws ({bound['solver']['failed_problems']} failed). "
+        '"cost / bound" is each policy\'s optimality gap (1 would be optimal; the bound is '
+        "only as tight as the NLP solver: docs/bound.md)."
+    )
+
+
 def markdown_report(
     kinematic: Sequence[Mapping[str, Any]],
     mujoco: Sequence[Mapping[str, Any]],
@@ -178,6 +191,8 @@ def markdown_report(
         ]
         lines += kinematic_table(rows, name == table_i_scenario, bound_of(bounds, name))
         lines.append("")
+        if bounds and name in bounds:
+            lines += [_bound_line(name, bounds[name]), ""]
     for name in dict.fromkeys(r["scenario"] for r in mujoco):
         rows = [r for r in mujoco if r["scenario"] == name]
         number += 1

@@ -12,15 +12,20 @@ module-level function that takes configuration objects and returns a JSON-ready 
 2. ``demos`` (:func:`stage_demos`): CEC demonstrations on the training scenario's plant and on
    its twin's (:func:`torchctrl.cec.demos.generate_demos`).
 3. ``distill`` (:func:`stage_distill`): behaviour cloning + DAgger on both plants, export
-   ``mlp.pt`` and ``mlp.pt2`` (:func:`torchctrl.distill.run.train_and_export`).
-4. ``evaluate`` (:func:`stage_evaluate`): baseline, CEC, GPI and MLP on both scenarios in the
+   ``mlp_distilled.pt`` and ``.pt2`` (:func:`torchctrl.distill.run.train_and_export`).
+4. ``finetune`` (:func:`stage_finetune`): closed-loop fine-tuning of that network through the
+   differentiable simulator, kept only where no held-out validation seed collides; export
+   ``mlp.pt`` and ``mlp.pt2`` (:func:`torchctrl.distill.finetune.finetune_and_export`).
+5. ``bound`` (:func:`stage_bound`): the noise-free optimum and the perfect-information lower
+   bound of both scenarios (:func:`torchctrl.bound.compute_bound`).
+6. ``evaluate`` (:func:`stage_evaluate`): baseline, CEC, GPI and both MLPs on both scenarios in the
    batched kinematic simulator, the same seeds for all (common random numbers); the results
    go into each policy file's ``meta.json`` (``metrics.pipeline``), and trajectory figures
    are drawn.
-5. ``mujoco`` (:func:`stage_mujoco`): the same four in MuJoCo on the first seeds of the
+7. ``mujoco`` (:func:`stage_mujoco`): the same five in MuJoCo on the first seeds of the
    training scenario (MuJoCo is the plant, so the plant model does not apply), with the gap to
    the kinematic run on the same seeds.
-6. ``report`` (:func:`stage_report`): ``results.json``, ``report.md``
+8. ``report`` (:func:`stage_report`): ``results.json``, ``report.md``
    (:mod:`torchctrl.pipeline.report`).
 
 Everything logs under one TensorBoard directory; where the outputs go is
@@ -36,8 +41,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from torchctrl.bound import BoundConfig
 from torchctrl.cec.demos import DemoConfig
 from torchctrl.distill.config import DistillConfig
+from torchctrl.distill.finetune import FinetuneConfig
 from torchctrl.gpi.train import GpiConfig
 from torchctrl.io import atomic_write_bytes, atomic_write_json, atomic_write_text, provenance
 from torchctrl.pipeline.config import (
@@ -63,14 +70,17 @@ __all__ = [
     "stage_gpi",
     "stage_demos",
     "stage_distill",
+    "stage_finetune",
+    "stage_bound",
     "stage_evaluate",
     "stage_mujoco",
     "stage_report",
 ]
 
-METHODS = ("baseline", "cec", "gpi", "mlp")
+METHODS = ("baseline", "cec", "gpi", "mlp_distilled", "mlp")
 """The compared methods, in table order: the course's proportional baseline, the CEC, and
-the two trained policy files."""
+the trained policy files: GPI, the distilled MLP (the ablation) and the fine-tuned MLP (the
+shipped ``mlp.pt``)."""
 
 CEC_LATENCY_CALLS = 60
 """Single-state CEC calls timed per scenario (a solve takes about a millisecond, so fewer
@@ -227,6 +237,10 @@ class PipelinePlan:
     """(scenario name, configuration, output file) of each demonstration file."""
     distill: DistillConfig
     """The distillation's configuration."""
+    finetune: FinetuneConfig
+    """The closed-loop fine-tuning of the distilled MLP."""
+    bound: BoundConfig
+    """The perfect-information bound (computed for both scenarios)."""
     kinematic: EvaluationPlan
     """The kinematic evaluation (both scenarios)."""
     mujoco: EvaluationPlan
@@ -237,6 +251,14 @@ class PipelinePlan:
     @property
     def mlp(self) -> Path:
         return self.dirs.checkpoints / "mlp.pt"
+
+    @property
+    def mlp_distilled(self) -> Path:
+        return self.dirs.checkpoints / "mlp_distilled.pt"
+
+    @property
+    def bound_out(self) -> Path:
+        return self.dirs.data / "bound.json"
 
     @property
     def gpi_figure(self) -> Path:
@@ -285,7 +307,14 @@ def build_plan(config: PipelineConfig) -> PipelinePlan:
         progress=config.progress,
     )
     distill = dataclasses.replace(config.distill_settings(), scenarios=pair.specs, seed=config.seed)
-    files = {"gpi": ckpt / "gpi.pt", "mlp": ckpt / "mlp.pt"}
+    files = {
+        "gpi": ckpt / "gpi.pt",
+        "mlp_distilled": ckpt / "mlp_distilled.pt",
+        "mlp": ckpt / "mlp.pt",
+    }
+    finetune = dataclasses.replace(
+        config.finetune_settings(), scenario=pair.training_spec, seed=config.seed
+    )
     seeds = tuple(config.eval_seeds)
     kinematic = EvaluationPlan(
         scenarios=pair.scenarios,
@@ -317,7 +346,10 @@ def build_plan(config: PipelineConfig) -> PipelinePlan:
         config=recorded,
     )
     demos = _demo_configs(distill, pair, dirs.data)
-    return PipelinePlan(config, pair, dirs, gpi, demos, distill, kinematic, mujoco, report)
+    bound = config.bound_settings()
+    return PipelinePlan(
+        config, pair, dirs, gpi, demos, distill, finetune, bound, kinematic, mujoco, report
+    )
 
 
 # ------------------------------------------------------------------------------- the stages
@@ -362,6 +394,37 @@ def stage_distill(
         "train_s": outcome.train_s,
         "total_s": outcome.total_s,
         "metrics": outcome.metrics,
+    }
+
+
+def stage_finetune(
+    config: FinetuneConfig, start: Path, out: Path, logdir: Path, progress: bool = True
+) -> dict[str, Any]:
+    """Fine-tune the distilled network (its ``.state.pt``) in closed loop and export the kept
+    one (:func:`torchctrl.distill.finetune.finetune_and_export`)."""
+    from torchctrl.distill.finetune import finetune_and_export
+
+    return finetune_and_export(
+        start, out, config, logdir=logdir, checkpoint=out.with_suffix(".ckpt"), progress=progress
+    )
+
+
+def stage_bound(config: BoundConfig, pair: ScenarioPair, out: Path) -> dict[str, Any]:
+    """The noise-free optimum and the perfect-information bound of both scenarios
+    (:func:`torchctrl.bound.compute_bound`), written to ``out`` as {scenario name: result}."""
+    from torchctrl.bound import compute_bound
+
+    results = {
+        sc.name: compute_bound(dataclasses.replace(config, scenario=spec), sc).to_dict()
+        for sc, spec in zip(pair.scenarios, pair.specs, strict=True)
+    }
+    atomic_write_json(out, results)
+    return {
+        name: {
+            "noise_free": r["noise_free"]["mean_stage_cost"],
+            "clairvoyant": r["clairvoyant"]["mean_stage_cost"]["mean"],
+        }
+        for name, r in results.items()
     }
 
 
@@ -485,16 +548,15 @@ def stage_mujoco(plan: EvaluationPlan) -> dict[str, Any]:
     return {"records": len(records)}
 
 
-def stage_report(
-    plan: ReportPlan, bounds: Mapping[str, Mapping[str, Any]] | None = None
-) -> dict[str, Any]:
+def stage_report(plan: ReportPlan, bound_file: Path | None = None) -> dict[str, Any]:
     """``results.json`` and ``report.md`` from the evaluations' JSON files.
 
-    ``bounds``: scenario name → a ``torchctrl bound`` result (``clairvoyant.mean_stage_cost.
-    mean``); each policy's mean stage cost is then also given as a ratio to it.
+    ``bound_file``: the bound stage's JSON (scenario name → a ``torchctrl bound`` result);
+    each policy's mean stage cost is then also given as a ratio to its clairvoyant mean.
     """
     import json
 
+    bounds = json.loads(bound_file.read_text()) if bound_file is not None else None
     from torchctrl.pipeline.report import markdown_report
 
     kinematic = json.loads(plan.kinematic.read_text())
@@ -553,14 +615,24 @@ def _training_stages(plan: PipelinePlan) -> list[Stage]:
         "out": str(plan.mlp),
         "scenarios": scenarios,
     }
-    distill_outputs = [plan.mlp, plan.mlp.with_suffix(".pt2"), plan.mlp.with_suffix(".state.pt")]
+    distilled = plan.mlp_distilled
+    distill_outputs = [distilled, distilled.with_suffix(".pt2"), _state_file(distilled)]
+    # the evaluation stage compares the MLP with the CEC on the evaluation seeds
     distill = functools.partial(
-        stage_distill,
-        plan.distill,
-        demo_files,
+        stage_distill, plan.distill, demo_files, distilled, plan.dirs.logdir, 0, progress
+    )
+    finetune_key = {
+        "finetune": plan.finetune.to_dict(),
+        "start": str(_state_file(distilled)),
+        "scenarios": scenarios,
+    }
+    finetune_outputs = [plan.mlp, plan.mlp.with_suffix(".pt2"), _state_file(plan.mlp)]
+    finetune = functools.partial(
+        stage_finetune,
+        plan.finetune,
+        _state_file(distilled),
         plan.mlp,
-        plan.dirs.logdir,
-        plan.config.seed_count,
+        plan.dirs.logdir / "finetune",
         progress,
     )
     return [
@@ -580,13 +652,33 @@ def _training_stages(plan: PipelinePlan) -> list[Stage]:
         ),
         Stage(
             "distill",
-            "distil the CEC into an MLP (BC + DAgger), export mlp.pt/.pt2",
+            "distil the CEC into an MLP (BC + DAgger), export mlp_distilled.pt/.pt2",
             distill_key,
             distill_outputs,
             distill,
             depends_on=("demos",),
         ),
+        Stage(
+            "finetune",
+            "fine-tune the MLP in closed loop (validated on held-out seeds), export mlp.pt/.pt2",
+            finetune_key,
+            finetune_outputs,
+            finetune,
+            depends_on=("distill",),
+        ),
+        Stage(
+            "bound",
+            f"the perfect-information bound on {pair.training.name} and {pair.twin.name}",
+            {"bound": dataclasses.asdict(plan.bound), "scenarios": scenarios},
+            [plan.bound_out],
+            functools.partial(stage_bound, plan.bound, pair, plan.bound_out),
+        ),
     ]
+
+
+def _state_file(policy_file: Path) -> Path:
+    """The ``.state.pt`` beside a policy file (``mlp.pt`` → ``mlp.state.pt``)."""
+    return policy_file.with_name(policy_file.stem + ".state.pt")
 
 
 def _evaluation_stages(plan: PipelinePlan) -> list[Stage]:
@@ -600,7 +692,7 @@ def _evaluation_stages(plan: PipelinePlan) -> list[Stage]:
             kin.to_dict(),
             [kin.out, *_figure_paths(kin, "kinematic")],
             functools.partial(stage_evaluate, kin),
-            depends_on=("gpi", "distill"),
+            depends_on=("gpi", "distill", "finetune"),
             amends=list(kin.policy_files.values()),
         ),
         Stage(
@@ -616,14 +708,14 @@ def _evaluation_stages(plan: PipelinePlan) -> list[Stage]:
             f"write {report.md_out} and {report.json_out}",
             report.to_dict(),
             [report.json_out, report.md_out],
-            functools.partial(stage_report, report),
-            depends_on=("gpi", "evaluate", "mujoco"),
+            functools.partial(stage_report, report, plan.bound_out),
+            depends_on=("gpi", "bound", "evaluate", "mujoco"),
         ),
     ]
 
 
 def build_stages(plan: PipelinePlan) -> list[Stage]:
-    """The six stages of ``plan``, in order."""
+    """The eight stages of ``plan``, in order."""
     return _training_stages(plan) + _evaluation_stages(plan)
 
 
