@@ -89,20 +89,22 @@ def test_quick_pipeline_end_to_end(tmp_path: Path) -> None:
     assert record["quick"] is True and record["training_scenario"] == "seed"
     assert list(record["scenarios"]) == ["seed", "course2025"]
     methods = {(r["method"], r["scenario"]) for r in record["kinematic"]}
-    assert methods == {
-        (m, s) for m in ("baseline", "cec", "gpi", "mlp") for s in ("seed", "course2025")
-    }
-    assert {(r["method"], r["scenario"]) for r in record["mujoco"]} == {
-        (m, "seed") for m in ("baseline", "cec", "gpi", "mlp")
-    }
     report = (results / "report.md").read_text()
+    all_methods = ("baseline", "cec", "gpi", "mlp_distilled", "mlp")
+    assert methods == {(m, s) for m in all_methods for s in ("seed", "course2025")}
+    assert {(r["method"], r["scenario"]) for r in record["mujoco"]} == {
+        (m, "seed") for m in all_methods
+    }
+    # the bound of both scenarios is in the record and each table gives cost / bound
+    assert set(record["bounds"]) == {"seed", "course2025"}
+    assert report.count("perfect-information (clairvoyant) lower bound") == 2
     assert report.startswith("# torchctrl results\n\n" + QUICK_BANNER)
     # a quick run is not compared with the report's Table I
     assert not any(any("Table I" in h for h in header) for _, header, _ in _tables(report))
     _check_report_against_record(report, record)
     # the quick policies are not nonsense: no collision, tracking near the CEC's
     kin = {(r["method"], r["scenario"]): r for r in record["kinematic"]}
-    for method in ("gpi", "mlp"):
+    for method in ("gpi", "mlp_distilled", "mlp"):
         for scenario in ("seed", "course2025"):
             rec, cec = kin[(method, scenario)], kin[("cec", scenario)]
             assert rec["collisions"]["seeds"] == 0, (method, scenario)
@@ -110,17 +112,18 @@ def test_quick_pipeline_end_to_end(tmp_path: Path) -> None:
             assert ratio < 1.15, (method, scenario, ratio)
     from matplotlib.image import imread
 
-    assert len(record["figures"]) == 1 + 8 + 4
+    assert len(record["figures"]) == 1 + 10 + 5
     for figure in record["figures"]:
         assert "`seed`" in figure["caption"] or "`course2025`" in figure["caption"]
         image = imread(results / figure["path"])
         assert float(np.std(image[..., :3])) > 0.02, figure
     events = list((tmp_path / out["logdir"]).rglob("events.out.tfevents.*"))
-    assert {p.parent.name for p in events} >= {"gpi", "evaluate"} and len(events) >= 3
-    for name in ("gpi.pt", "mlp.pt", "mlp.pt2"):
+    assert {p.parent.name for p in events} >= {"gpi", "evaluate", "finetune"} and len(events) >= 4
+    for name in ("gpi.pt", "mlp.pt", "mlp.pt2", "mlp_distilled.pt", "mlp_distilled.pt2"):
         assert (ckpt / name).stat().st_size > 1000
     meta = load_policy(ckpt / "mlp.pt").meta
     assert set(meta["metrics"]["pipeline"]) >= {"seed", "course2025"}
+    assert meta["training"]["finetune"]["validation"][0]["iteration"] == 0
     # a second run finds every stage up to date
     again = json.loads(run_python(QUICK_RUN, cwd=tmp_path, timeout=600).splitlines()[-1])
     assert all(again["skipped"]) and len(again["skipped"]) == 8
