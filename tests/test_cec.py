@@ -122,7 +122,7 @@ def test_state_inside_the_inflated_obstacle_gives_a_bounded_control_and_a_report
     assert scenario.v_bounds[0] <= sol.u[0] <= scenario.v_bounds[1]
     assert scenario.w_bounds[0] <= sol.u[1] <= scenario.w_bounds[1]
     assert sol.status in STATUSES
-    keep_out = obstacle.radius + scenario.robot_radius + ctrl.config.obstacle_margin
+    keep_out = obstacle.radius + scenario.robot_radius + ctrl.nlp.margins[0]
     assert sol.initial_clearance == pytest.approx(distance - keep_out)
     assert sol.constraint_violation >= keep_out - distance - 1e-9 > 0
     if keep_out - distance > scenario.dt * scenario.v_bounds[1]:  # one step cannot leave
@@ -216,7 +216,10 @@ def test_obstacle_free_and_many_obstacle_scenarios_build_without_code_change() -
         ({"horizon": 1}, "horizon"),
         ({"discount": 0.0}, "discount"),
         ({"solver": "snopt"}, "solver"),
-        ({"obstacle_margin": -0.1}, "obstacle_margin"),
+        ({"collision_risk": 0.0}, "collision_risk"),
+        ({"collision_risk": 0.5}, "collision_risk"),
+        ({"risk_horizon": 0}, "risk_horizon"),
+        ({"multi_start": "sometimes"}, "multi_start"),
         ({"slack_l1": 0.0, "slack_l2": 0.0}, "slack_l1"),
         ({"model": "rk4"}, "model"),
     ],
@@ -234,34 +237,16 @@ def test_bad_state_is_a_clear_error() -> None:
         ctrl.solve(np.zeros(2), 0)
 
 
-def test_margins_tighten_along_the_horizon() -> None:
-    cfg = CECConfig(
-        obstacle_margin=0.1,
-        obstacle_margin_growth=0.05,
-        obstacle_margin_max=0.3,
-        obstacle_margin_profile="linear",
-    )
-    margins = cfg.margins()
-    assert margins[0] == pytest.approx(0.1) and margins[2] == pytest.approx(0.2)
-    assert max(margins) == pytest.approx(0.3) and len(margins) == cfg.horizon
-    nlp = CECNLP(Scenario(), cfg)
+def test_nlp_keep_out_radii_are_the_configs_margins_per_stage() -> None:
+    scenario, cfg = Scenario(), CECConfig(horizon=6, risk_horizon=3)
+    nlp = CECNLP(scenario, cfg)
+    margins = np.array(cfg.margins(scenario))
     assert nlp.keep_out_stages.shape == (cfg.horizon, 2)
-    assert nlp.keep_out_stages[-1, 0] == pytest.approx(0.5 + 0.3 + 0.3)
-
-
-def test_sqrt_margin_profile_grows_like_accumulated_noise() -> None:
-    cfg = CECConfig(obstacle_margin=0.15, obstacle_margin_profile="sqrt", obstacle_margin_max=0.35)
-    margins = np.array(cfg.margins())
-    k = np.arange(1, cfg.horizon + 1)
-    np.testing.assert_allclose(margins, np.minimum(0.15 * np.sqrt(k), 0.35), atol=1e-12)
-    assert margins[0] == pytest.approx(0.15)  # the executed step: one step of noise
-    assert np.all(np.diff(margins) >= 0)
-    nlp = CECNLP(Scenario(), cfg)
-    np.testing.assert_allclose(nlp.keep_out_stages[:, 1], 0.5 + 0.3 + margins, atol=1e-12)
-    with pytest.raises(ConfigError, match="^obstacle_margin_profile"):
-        CECConfig(obstacle_margin_profile="cubic")  # type: ignore[arg-type]
-    with pytest.raises(ConfigError, match="^multi_start"):
-        CECConfig(multi_start="sometimes")  # type: ignore[arg-type]
+    np.testing.assert_allclose(nlp.keep_out_stages, 0.8 + np.tile(margins[:, None], 2), atol=1e-12)
+    np.testing.assert_allclose(nlp.keep_out, 0.5 + 0.3 + margins[0], atol=1e-12)
+    # a plan state exactly on stage k's keep-out circle has zero clearance there
+    xy = np.array([[-2.0 + 0.8 + margins[k], -2.0] for k in range(cfg.horizon)])
+    np.testing.assert_allclose(nlp.clearance(xy, stages=True)[:, 0], 0.0, atol=1e-12)
 
 
 def test_closed_loop_on_course2025_is_collision_free_and_beats_the_report() -> None:

@@ -4,17 +4,40 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from statistics import NormalDist
 from typing import Literal
 
-from torchctrl.scenario import require, require_int
+from torchctrl.scenario import Scenario, require, require_int
 
-__all__ = ["CECConfig", "SOLVERS", "PREDICTION_MODELS"]
+__all__ = ["CECConfig", "SOLVERS", "PREDICTION_MODELS", "noise_spread"]
 
 SOLVERS = ("fatrop", "ipopt")
 """NLP solvers shipped in the CasADi wheel that the CEC can use."""
 
 PREDICTION_MODELS = ("exact", "euler", "plant")
 """Prediction models: the exact sinc arc, the Euler step, or whatever the scenario's plant is."""
+
+
+def noise_spread(scenario: Scenario, k: int) -> float:
+    """σ_k: standard deviation, along any direction, of the position error that k steps of
+    motion noise give a state planned k steps ahead (metres; 0 for k = 0).
+
+    Model (open loop, linearised, Gaussian): the realised state follows the plan's controls
+    u_0 … u_{k−1}, and the noise w_j = (w_x, w_y, w_θ) ~ N(0, diag(σ_x², σ_y², σ_θ²)) enters
+    x_j (j = 1 … k) independently. Its position part adds to p_k directly. Its heading part
+    turns every later displacement of length v·Δ ≤ v_max·Δ by w_θ, moving p_k sideways by at
+    most v_max·Δ·(k − j)·w_θ. Along a unit normal n the error is then Gaussian with variance
+
+        σ_k² ≤ k·σ_p² + σ_θ²·(v_max·Δ)²·Σ_{j=1}^{k} (k − j)²
+             = k·σ_p² + σ_θ²·(v_max·Δ)²·(k − 1)·k·(2k − 1)/6,       σ_p = max(σ_x, σ_y),
+
+    and the right-hand side is returned. The top speed and the larger position σ make it an
+    upper bound for every heading, speed and obstacle direction of that model.
+    """
+    sx, sy, sth = scenario.noise_std
+    lever = scenario.v_bounds[1] * scenario.dt
+    heading = sth * sth * lever * lever * (k - 1) * k * (2 * k - 1) / 6 if k > 0 else 0.0
+    return math.sqrt(k * max(sx, sy) ** 2 + heading)
 
 
 @dataclass(frozen=True)
@@ -44,21 +67,15 @@ class CECConfig:
     """Initial barrier parameter (small because the warm start is close to the optimum)."""
     warm_start: bool = True
     """Start each solve from the shifted previous solution (primal; duals for IPOPT)."""
-    obstacle_margin: float = 0.17
-    """Back-off δ_1 in metres added to obstacle + robot radius for the first planned state
-    x_1 (one step of motion noise acts before it is re-planned); the later states get the
-    tightened δ_k of ``obstacle_margin_profile``."""
-    obstacle_margin_growth: float = 0.0
-    """Linear part of the tightening along the horizon, metres per step (see
-    ``obstacle_margin_profile``). A plan then keeps its later states further out, leaving
-    room to absorb the noise that accumulates before they are re-planned."""
-    obstacle_margin_max: float = 0.35
-    """δ_max: cap of the tightened margin (metres)."""
-    obstacle_margin_profile: Literal["linear", "sqrt"] = "sqrt"
-    """Shape of the tightening along the horizon: ``"linear"``, δ_k = δ_1 + (k − 1)·growth,
-    or ``"sqrt"``, δ_k = δ_1·√k + (k − 1)·growth (the spread σ√k of k steps of accumulated
-    noise, which the robot cannot cancel while it turns in place at v_min next to an
-    obstacle); both capped at δ_max and never below δ_1."""
+    collision_risk: float = 1e-5
+    """ε: the design probability per step that the robot disc enters an obstacle's keep-out
+    disc r_j + r_robot, under the linear-Gaussian noise model of :func:`noise_spread`; each
+    planned state's constraint is backed off by δ_k = z_{1−ε}·σ_k (see :meth:`margins`)."""
+    risk_horizon: int = 4
+    """K: the back-off of x_k covers the noise of min(k, K) open-loop steps. The controller
+    re-plans every step, so the plan's later states need room for the noise that arrives
+    before the closed loop has rejected it, not for the open-loop spread of the whole
+    horizon (which would push the plan away from the obstacles by z·σ_T)."""
     contact_margin: float = 0.05
     """Second-tier keep-out: r_j + r_robot + this (metres), with its own, much heavier slack
     penalty, so that a plan which must break the back-off margin still keeps off contact."""
@@ -106,18 +123,12 @@ class CECConfig:
         for name in ("max_iter", "fallback_max_iter"):
             require_int(getattr(self, name), name, 1)
         require(
-            math.isfinite(self.obstacle_margin) and self.obstacle_margin >= 0,
-            "obstacle_margin",
-            f"must be ≥ 0, got {self.obstacle_margin!r}",
+            math.isfinite(self.collision_risk) and 0 < self.collision_risk < 0.5,
+            "collision_risk",
+            f"must be in (0, 0.5), got {self.collision_risk!r}",
         )
-        for name in (
-            "obstacle_margin_growth",
-            "obstacle_margin_max",
-            "heading_lookahead",
-            "contact_margin",
-            "contact_slack_l1",
-            "contact_slack_l2",
-        ):
+        require_int(self.risk_horizon, "risk_horizon", 1)
+        for name in ("heading_lookahead", "contact_margin", "contact_slack_l1", "contact_slack_l2"):
             value = getattr(self, name)
             require(math.isfinite(value) and value >= 0, name, f"must be ≥ 0, got {value!r}")
         for name in ("slack_l1", "slack_l2"):
@@ -129,32 +140,26 @@ class CECConfig:
             "slack_l1 and slack_l2 cannot both be 0 (the slacks would be free)",
         )
         require(
-            self.obstacle_margin_profile in ("linear", "sqrt"),
-            "obstacle_margin_profile",
-            f"must be 'linear' or 'sqrt', got {self.obstacle_margin_profile!r}",
-        )
-        require(
             self.multi_start in ("contact", "always"),
             "multi_start",
             f"must be 'contact' or 'always', got {self.multi_start!r}",
         )
         require_int(self.print_level, "print_level", 0)
 
-    def margins(self) -> list[float]:
-        """δ_1 … δ_T, the back-off of each planned state x_1 … x_T (metres)."""
-        scale = [
-            math.sqrt(k + 1) if self.obstacle_margin_profile == "sqrt" else 1.0
-            for k in range(self.horizon)
-        ]
+    def margins(self, scenario: Scenario) -> list[float]:
+        """δ_1 … δ_T, the back-off of each planned state x_1 … x_T (metres).
+
+        δ_k = z_{1−ε}·σ_{min(k, K)} with z the standard normal quantile, ε =
+        :attr:`collision_risk`, K = :attr:`risk_horizon` and σ_k = :func:`noise_spread`. Under
+        the model of :func:`noise_spread`, a realised state whose plan keeps its centre
+        r_j + r_robot + δ_k from obstacle j lies outside the disc r_j + r_robot with
+        probability ≥ 1 − ε: the disc lies beyond the tangent line at the planned distance,
+        and the noise along that line's normal is N(0, ≤ σ_k²).
+        """
+        z = NormalDist().inv_cdf(1.0 - self.collision_risk)
         return [
-            max(
-                self.obstacle_margin,
-                min(
-                    self.obstacle_margin * scale[k] + k * self.obstacle_margin_growth,
-                    self.obstacle_margin_max,
-                ),
-            )
-            for k in range(self.horizon)
+            z * noise_spread(scenario, min(k, self.risk_horizon))
+            for k in range(1, self.horizon + 1)
         ]
 
     def prediction_plant(self, scenario_plant: str) -> str:

@@ -110,12 +110,18 @@ class CECController:
     Args:
         scenario: the task (reference, bounds, obstacles, cost weights, Δ).
         config: NLP and solver settings.
+        nlp: an already compiled :class:`CECNLP` of this scenario and configuration to share
+            (see :meth:`clone`); built when None.
     """
 
-    def __init__(self, scenario: Scenario, config: CECConfig | None = None) -> None:
+    def __init__(
+        self, scenario: Scenario, config: CECConfig | None = None, nlp: CECNLP | None = None
+    ) -> None:
         self.scenario = scenario
         self.config = config or CECConfig()
-        self.nlp = CECNLP(scenario, self.config)
+        if nlp is not None and (nlp.scenario != scenario or nlp.config != self.config):
+            raise ValueError("nlp: built for another scenario or configuration")
+        self.nlp = nlp if nlp is not None else CECNLP(scenario, self.config)
         self.horizon = self.config.horizon
         self._ref = scenario.reference_table()
         self._low = np.array(scenario.control_low)
@@ -130,16 +136,15 @@ class CECController:
         self._shift_age = 0
 
     # ----------------------------------------------------------------- public API
+    def clone(self) -> CECController:
+        """A fresh controller (cold, zero counters) sharing this one's compiled NLP."""
+        return CECController(self.scenario, self.config, nlp=self.nlp)
+
     def reset(self) -> None:
         """Forget the warm start (the next solve starts cold). Counters are kept."""
         self._last = None
         self._last_raw = None
         self._shift_age = 0
-
-    @property
-    def last_solution(self) -> CECSolution | None:
-        """The most recent solution (the warm start of the next consecutive step)."""
-        return self._last
 
     def reference_window(self, k: int) -> np.ndarray:
         """r_k … r_{k+T}: [T + 1, 3] (rx, ry, α), indices mod the period."""
@@ -173,100 +178,15 @@ class CECController:
         k = int(k)
         p = self.nlp.parameters(state, self.reference_window(k))
         w0, lam_g0, lam_x0, warm = self._guess(state, k, warm_start)
-
-        iterations = 0
-        raw: RawSolve | None = None
-        status: Status = "safe_control"
-        attempts: list[str] = [self.config.solver]
-        if self.config.fallback_solver not in ("none", self.config.solver):
-            attempts.append(self.config.fallback_solver)
-        for i, name in enumerate(attempts):
-            use_duals = name == "ipopt" and self.config.warm_start
-            result = self.nlp.solve(
-                name,
-                p,
-                w0,
-                lam_g0 if use_duals else None,
-                lam_x0 if use_duals else None,
-            )
-            iterations += max(result.iterations, 0)
-            raw = result
-            if result.success:
-                status = "ok" if i == 0 else "ok_fallback_solver"
-                break
-
-        nlp = self.nlp
-        restarted = False
-        if (
-            self.config.restart_on_slack
-            and nlp.n_obstacles
-            and (
-                self.config.multi_start == "always"
-                or raw is None
-                or not raw.success
-                or nlp.max_contact_slack(raw.w) > SLACK_RESTART
-            )
-        ):
-            # The plan reaches the contact tier (or no solve converged): the warm start may sit
-            # in the wrong homotopy class (passing the obstacle on the wrong side, turning
-            # towards it). Try a few other guesses and keep the cheapest converged plan.
-            restarted = True
-            self.restarts["triggered"] += 1
-            for guess in self._restart_guesses(state, k):
-                result = nlp.solve(self.config.solver, p, guess)
-                iterations += max(result.iterations, 0)
-                if result.success and (raw is None or not raw.success or result.cost < raw.cost):
-                    if raw is not None and raw.success:
-                        self.restarts["improved"] += 1
-                    else:
-                        status = "ok"
-                    raw = result
-        if raw is not None and raw.success:
-            w = raw.w
-            plan_u = np.clip(nlp.plan_controls(w), self._low, self._high)
-            plan_x = nlp.plan_states(w, state)
-            max_slack = nlp.max_slack(w)
-            cost = raw.cost
-            solver = raw.solver
-            self._last_raw = raw
-            self._shift_age = 0
-        else:
-            cost = math.nan
-            solver = "none"
-            self._last_raw = None
-            prev = self._last
-            if prev is not None and prev.k == k - 1 and self._shift_age + 1 < self.horizon:
-                status = "shifted_plan"
-                self._shift_age += 1
-                plan_u = np.vstack([prev.plan_u[1:], prev.plan_u[-1:]])
-            else:
-                status = "safe_control"
-                self._shift_age = 0
-                plan_u = np.tile(self._safe_control(state, k), (self.horizon, 1))
-            plan_x = np.vstack([state[None], nlp.rollout(state, plan_u)])
-            clear = (
-                nlp.clearance(plan_x[1:, :2], stages=True) if nlp.n_obstacles else np.zeros((1, 1))
-            )
-            max_slack = float(max(0.0, -clear.min()))
-        init_clear = float(nlp.clearance(state[None, :2]).min()) if nlp.n_obstacles else math.inf
-        solution = CECSolution(
-            u=plan_u[0].copy(),
-            plan_u=plan_u,
-            plan_x=plan_x,
-            k=k,
-            status=status,
-            solver=solver,
-            return_status=raw.return_status if raw is not None else "none",
-            iterations=iterations,
-            solve_ms=(time.perf_counter() - start) * 1e3,
-            cpu_ms=(time.thread_time() - cpu_start) * 1e3,
-            cost=cost,
-            max_slack=max_slack,
-            restarted=restarted,
-            initial_clearance=init_clear,
-            warm=warm,
+        raw, status, iterations = self._solve_chain(p, w0, lam_g0, lam_x0)
+        restarted = self._needs_restart(raw)
+        if restarted:
+            raw, status, more = self._multi_start(state, k, p, raw, status)
+            iterations += more
+        solution = self._solution(
+            state, k, raw, status, iterations, warm, restarted, (start, cpu_start)
         )
-        self.counts[status] += 1
+        self.counts[solution.status] += 1
         self._last = solution
         return solution
 
@@ -275,6 +195,119 @@ class CECController:
         return self.solve(state, k).u
 
     # ----------------------------------------------------------------- internals
+    def _solve_chain(
+        self,
+        p: np.ndarray,
+        w0: np.ndarray,
+        lam_g0: np.ndarray | None,
+        lam_x0: np.ndarray | None,
+    ) -> tuple[RawSolve | None, Status, int]:
+        """The primary solver, then the fallback solver, from the same guess, until one
+        converges: (last result, status, iterations used)."""
+        iterations = 0
+        raw: RawSolve | None = None
+        attempts = [self.config.solver]
+        if self.config.fallback_solver not in ("none", self.config.solver):
+            attempts.append(self.config.fallback_solver)
+        for i, name in enumerate(attempts):
+            use_duals = name == "ipopt" and self.config.warm_start
+            raw = self.nlp.solve(
+                name, p, w0, lam_g0 if use_duals else None, lam_x0 if use_duals else None
+            )
+            iterations += max(raw.iterations, 0)
+            if raw.success:
+                return raw, "ok" if i == 0 else "ok_fallback_solver", iterations
+        return raw, "safe_control", iterations
+
+    def _needs_restart(self, raw: RawSolve | None) -> bool:
+        """The multi-start runs (see :attr:`CECConfig.multi_start`)."""
+        cfg = self.config
+        if not (cfg.restart_on_slack and self.nlp.n_obstacles):
+            return False
+        if cfg.multi_start == "always" or raw is None or not raw.success:
+            return True
+        return self.nlp.max_contact_slack(raw.w) > SLACK_RESTART
+
+    def _multi_start(
+        self, state: np.ndarray, k: int, p: np.ndarray, raw: RawSolve | None, status: Status
+    ) -> tuple[RawSolve | None, Status, int]:
+        """Solve from the other guesses of :meth:`_restart_guesses` and keep the cheapest
+        converged plan: the warm start may sit in the wrong homotopy class (passing the
+        obstacle on the wrong side, turning towards it), which one local solve cannot
+        leave. Returns (best result, its status, iterations used)."""
+        self.restarts["triggered"] += 1
+        iterations = 0
+        for guess in self._restart_guesses(state, k):
+            result = self.nlp.solve(self.config.solver, p, guess)
+            iterations += max(result.iterations, 0)
+            if not result.success:
+                continue
+            if raw is not None and raw.success:
+                if result.cost >= raw.cost:
+                    continue
+                self.restarts["improved"] += 1
+            else:
+                status = "ok"
+            raw = result
+        return raw, status, iterations
+
+    def _solution(
+        self,
+        state: np.ndarray,
+        k: int,
+        raw: RawSolve | None,
+        status: Status,
+        iterations: int,
+        warm: bool,
+        restarted: bool,
+        started: tuple[float, float],
+    ) -> CECSolution:
+        """The step's :class:`CECSolution`: the converged plan, or else the shifted previous
+        plan or the safe control. ``started`` = (perf_counter, thread_time) at the step's
+        start, for its wall and CPU times."""
+        nlp = self.nlp
+        if raw is not None and raw.success:
+            plan_u = np.clip(nlp.plan_controls(raw.w), self._low, self._high)
+            plan_x = nlp.plan_states(raw.w, state)
+            max_slack, cost, solver = nlp.max_slack(raw.w), raw.cost, raw.solver
+            self._last_raw = raw
+            self._shift_age = 0
+        else:
+            status, plan_u = self._fallback_plan(state, k)
+            plan_x = np.vstack([state[None], nlp.rollout(state, plan_u)])
+            clear = nlp.clearance(plan_x[1:, :2], stages=True) if nlp.n_obstacles else None
+            max_slack = float(max(0.0, -clear.min())) if clear is not None else 0.0
+            cost, solver = math.nan, "none"
+            self._last_raw = None
+        init_clear = float(nlp.clearance(state[None, :2]).min()) if nlp.n_obstacles else math.inf
+        return CECSolution(
+            u=plan_u[0].copy(),
+            plan_u=plan_u,
+            plan_x=plan_x,
+            k=k,
+            status=status,
+            solver=solver,
+            return_status=raw.return_status if raw is not None else "none",
+            iterations=iterations,
+            solve_ms=(time.perf_counter() - started[0]) * 1e3,
+            cpu_ms=(time.thread_time() - started[1]) * 1e3,
+            cost=cost,
+            max_slack=max_slack,
+            restarted=restarted,
+            initial_clearance=init_clear,
+            warm=warm,
+        )
+
+    def _fallback_plan(self, state: np.ndarray, k: int) -> tuple[Status, np.ndarray]:
+        """No solver converged: the previous plan shifted by one step while it has steps
+        left, else the safe control held over the horizon. (status, controls [T, 2])."""
+        prev = self._last
+        if prev is not None and prev.k == k - 1 and self._shift_age + 1 < self.horizon:
+            self._shift_age += 1
+            return "shifted_plan", np.vstack([prev.plan_u[1:], prev.plan_u[-1:]])
+        self._shift_age = 0
+        return "safe_control", np.tile(self._safe_control(state, k), (self.horizon, 1))
+
     def _restart_guesses(self, state: np.ndarray, k: int) -> list[np.ndarray]:
         """Other initial guesses: the cold feed-forward one, and hard left/right turns at the
         lowest speed, each rolled out from the state."""
@@ -383,14 +416,6 @@ class CECPolicy:
         self.record = record
         self.solutions: list[list[CECSolution]] = []
 
-    def _controller(self) -> CECController:
-        ctrl = CECController.__new__(CECController)
-        ctrl.__dict__.update(self._template.__dict__)
-        ctrl.counts = Counter()
-        ctrl.restarts = Counter()
-        ctrl.reset()
-        return ctrl
-
     def reset(self) -> None:
         """Drop all per-row controllers and records."""
         self.controllers = []
@@ -424,7 +449,7 @@ class CECPolicy:
             raise ValueError(f"k: expected [B] matching state, got {tuple(k.shape)}")
         batch = state.shape[0]
         if len(self.controllers) != batch:
-            self.controllers = [self._controller() for _ in range(batch)]
+            self.controllers = [self._template.clone() for _ in range(batch)]
             self.solutions = [[] for _ in range(batch)]
         states = state.detach().cpu().to(torch.float64).numpy()
         ks = k.detach().cpu().numpy()

@@ -10,8 +10,8 @@ Multiple shooting in world coordinates, horizon T, noise replaced by its mean (z
 with e_k = error_state(x_k, r_{τ+k}), L the scenario's stage cost
 p̃ᵀQp̃ + q(1 − cos θ̃)² + uᵀRu, L_T the same without the control term, f =
 :func:`torchctrl.model.dynamics` called on CasADi symbols (the simulator's model, never a
-second copy), δ_k the back-off margin (optionally growing along the horizon: constraint
-tightening) and s the penalised slacks. The fixed initial stage x_0 is
+second copy), δ_k the chance-constraint back-off of :meth:`CECConfig.margins` (it grows
+along the horizon with the noise accumulated up to stage k) and s the penalised slacks. The fixed initial stage x_0 is
 not constrained, so a measured state inside the margin (or the obstacle) still has a
 solution, reported through the slacks.
 
@@ -73,11 +73,44 @@ class RawSolve:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
+class VectorLayout:
+    """Named blocks of one flat CasADi vector, in the order they are added.
+
+    Each block's indices follow from the sizes of the blocks before it, so no offset is kept
+    by hand. :meth:`index` stacks the occurrences of one name (one per stage): [count, size].
+    """
+
+    def __init__(self) -> None:
+        self.parts: list[ca.SX] = []
+        self.size = 0
+        self._index: dict[str, list[np.ndarray]] = {}
+
+    def add(self, name: str, part: ca.SX) -> ca.SX:
+        """Append ``part`` (a column) as the next block named ``name``; returns it."""
+        n = part.shape[0]
+        self._index.setdefault(name, []).append(np.arange(self.size, self.size + n))
+        self.parts.append(part)
+        self.size += n
+        return part
+
+    def index(self, name: str) -> np.ndarray:
+        """[count, size] int64 indices of the blocks named ``name`` ([0, 0] if none)."""
+        blocks = self._index.get(name)
+        return np.stack(blocks) if blocks else np.zeros((0, 0), dtype=np.int64)
+
+    def vector(self) -> ca.SX:
+        """The blocks stacked into one column."""
+        return ca.vertcat(*self.parts) if self.parts else ca.SX(0, 1)
+
+
 class CECNLP:
     """The parametric NLP and its solvers, built once.
 
-    Attributes (index arrays into the decision vector ``w`` / constraints ``g``):
-        ``idx_u`` [T, 2], ``idx_x`` [T, 3] (x_1 … x_T), ``idx_s`` [T, m] (s_1 … s_T).
+    Attributes (index arrays into the decision vector ``w`` / constraints ``g``, derived from
+    :attr:`w_layout` and :attr:`g_layout`): ``idx_u`` [T, 2], ``idx_x`` [T, 3] (x_1 … x_T),
+    ``idx_s`` [T, m] (s_1 … s_T), ``idx_c`` [T, m or 0] (contact slacks), ``idx_s0`` /
+    ``idx_c0`` (the executed step's slacks, possibly empty), ``idx_gap`` [T, 3] and
+    ``idx_obs`` [T, rows] (stages 1 … T).
     """
 
     def __init__(self, scenario: Scenario, config: CECConfig) -> None:
@@ -85,183 +118,158 @@ class CECNLP:
         self.config = config
         self.horizon = T = config.horizon
         self.plant = config.prediction_plant(scenario.plant)
-        obstacles = scenario.obstacle_array()
+        self.obstacles = obstacles = scenario.obstacle_array()
         self.n_obstacles = m = obstacles.shape[0]
-        self.margins = np.array(config.margins())
-        """[T] back-off δ_k of the planned states x_1 … x_T."""
+        self.margins = np.array(config.margins(scenario))
+        """[T] back-off δ_k of the planned states x_1 … x_T (:meth:`CECConfig.margins`)."""
         self.keep_out_stages = obstacles[None, :, 2] + scenario.robot_radius + self.margins[:, None]
         """[T, m] keep-out radii r_j + r_robot + δ_k of x_1 … x_T."""
         self.keep_out = self.keep_out_stages[0]
         """[m] keep-out radii of the first planned state (the smallest margin)."""
-        self.obstacles = obstacles
-
-        # --- the dynamics, from the one model -----------------------------------------
-        xs, us = ca.SX.sym("x", 3), ca.SX.sym("u", 2)
-        self.f = ca.Function(
-            "f", [xs, us], [dynamics(xs, us, scenario.dt, self.plant)], ["x", "u"], ["x_next"]
-        )
-        """CasADi x⁺ = f(x, u) of the prediction model (noise-free)."""
-        self._roll = {n: self.f.mapaccum(n) for n in (1, T)}
-
-        # --- variables ------------------------------------------------------------------
-        x0 = ca.SX.sym("x0", 3)
-        ref = ca.SX.sym("ref", 3 * (T + 1))
-        X = [x0] + [ca.SX.sym(f"x{k}", 3) for k in range(1, T + 1)]
-        U = [ca.SX.sym(f"u{k}", 2) for k in range(T)]
-        # The executed step runs on the scenario's plant: when the prediction model differs
-        # (the exact arc on the Euler plant), x_1 is also constrained as the plant will
-        # produce it (up to noise), with its own slacks s_0 in stage 0.
-        self.plant_step_constraint = bool(m) and self.plant != scenario.plant
-        m0 = m if self.plant_step_constraint else 0
-        S = [ca.SX.sym("s0", m0)] + [ca.SX.sym(f"s{k}", m) for k in range(1, T + 1)]
-        # second tier: slacks c_k of the actual contact radius r_j + r_robot + contact margin,
-        # penalised far more, so a plan that must break the margin still avoids contact
-        contact = config.contact_slack_l1 > 0 or config.contact_slack_l2 > 0
-        mc0, mc = (m0, m) if contact else (0, 0)
-        C = [ca.SX.sym("c0", mc0)] + [ca.SX.sym(f"c{k}", mc) for k in range(1, T + 1)]
         self.contact_radius = obstacles[:, 2] + scenario.robot_radius + config.contact_margin
         """[m] r_j + r_robot + contact margin (the second-tier keep-out)."""
-        self.f_plant = ca.Function(
-            "f_plant",
-            [xs, us],
-            [dynamics(xs, us, scenario.dt, scenario.plant)],
-            ["x", "u"],
-            ["x_next"],
-        )
+        self.contact = config.contact_slack_l1 > 0 or config.contact_slack_l2 > 0
+        """The second (contact) tier is on."""
+        self.plant_step_constraint = bool(m) and self.plant != scenario.plant
+        """x_1 is also constrained as the scenario's plant will produce it (stage-0 slacks)."""
+        self.f = self._model(self.plant)
+        """CasADi x⁺ = f(x, u) of the prediction model (noise-free)."""
+        self.f_plant = self._model(scenario.plant)
         """CasADi x⁺ = f(x, u) of the scenario's plant (noise-free)."""
-        w_parts: list[ca.SX] = []
-        lbw: list[float] = []
-        ubw: list[float] = []
-        idx_u, idx_x, idx_s, idx_c = [], [], [], []
-        pos = 0
+        self._roll = {n: self.f.mapaccum(n) for n in (1, T)}
 
-        def add(var: ca.SX, lo: list[float], hi: list[float]) -> list[int]:
-            nonlocal pos
-            w_parts.append(var)
-            lbw.extend(lo)
-            ubw.extend(hi)
-            n = var.shape[0]
-            out = list(range(pos, pos + n))
-            pos += n
-            return out
+        x0, ref = ca.SX.sym("x0", 3), ca.SX.sym("ref", 3 * (T + 1))
+        self.w_layout, sym = self._decision_variables(x0)
+        self.g_layout = self._constraints(sym)
+        for name in ("u", "x", "s", "c", "s0", "c0"):
+            setattr(self, f"idx_{name}", self.w_layout.index(name))
+        self.idx_s0, self.idx_c0 = self.idx_s0.ravel(), self.idx_c0.ravel()
+        self.idx_gap = self.g_layout.index("gap")
+        self.idx_obs = self.g_layout.index("obs")
+        self.n_w, self.n_g = self.w_layout.size, self.g_layout.size
 
-        low, high = list(scenario.control_low), list(scenario.control_high)
-        for k in range(T + 1):
-            if k > 0:
-                idx_x.append(add(X[k], [-math.inf] * 3, [math.inf] * 3))
-            if k < T:
-                idx_u.append(add(U[k], low, high))
-            if k == 0:
-                idx_s0 = add(S[0], [0.0] * m0, [math.inf] * m0) if m0 else []
-                idx_c0 = add(C[0], [0.0] * mc0, [math.inf] * mc0) if mc0 else []
-            if k > 0:
-                idx_s.append(add(S[k], [0.0] * m, [math.inf] * m) if m else [])
-                idx_c.append(add(C[k], [0.0] * mc, [math.inf] * mc) if mc else [])
-        self.idx_u = np.array(idx_u, dtype=np.int64).reshape(T, 2)
-        self.idx_x = np.array(idx_x, dtype=np.int64).reshape(T, 3)
-        self.idx_s = np.array(idx_s, dtype=np.int64).reshape(T, m)
-        self.idx_s0 = np.array(idx_s0, dtype=np.int64).reshape(m0)
-        self.idx_c = np.array(idx_c, dtype=np.int64).reshape(T, mc)
-        self.idx_c0 = np.array(idx_c0, dtype=np.int64).reshape(mc0)
-        self.n_w = pos
-
-        # --- constraints, in fatrop's stage order ---------------------------------------
-        def obstacle_rows(k: int) -> list[ca.SX]:
-            # k ≥ 1: the planned x_k; k = 0: the plant's x_1 = f_plant(x_0, u_0)
-            point = X[k] if k > 0 else self.f_plant(X[0], U[0])
-            stage = max(k, 1) - 1
-            rows = []
-            for j, (ox, oy, _) in enumerate(obstacles):
-                dx, dy = point[0] - ox, point[1] - oy
-                dist = ca.sqrt(dx * dx + dy * dy + SQRT_EPS)
-                rows.append(dist + S[k][j] - float(self.keep_out_stages[stage, j]))
-            if contact:
-                for j, (ox, oy, _) in enumerate(obstacles):
-                    dx, dy = point[0] - ox, point[1] - oy
-                    dist = ca.sqrt(dx * dx + dy * dy + SQRT_EPS)
-                    rows.append(dist + C[k][j] - float(self.contact_radius[j]))
-            if k > 0 and lookahead > 0:
-                # the point `lookahead` ahead of x_k along its heading must be clear too: the
-                # robot cannot stop (v ≥ v_min), so facing the zone needs room to turn away
-                ax = X[k][0] + lookahead * ca.cos(X[k][2])
-                ay = X[k][1] + lookahead * ca.sin(X[k][2])
-                for j, (ox, oy, _) in enumerate(obstacles):
-                    dx, dy = ax - ox, ay - oy
-                    dist = ca.sqrt(dx * dx + dy * dy + SQRT_EPS)
-                    rows.append(dist + S[k][j] - float(self.keep_out_stages[stage, j]))
-            return rows
-
-        lookahead = config.heading_lookahead
-        rows_per_stage = m * (1 + (lookahead > 0)) + mc
-        g_parts: list[ca.SX] = []
-        lbg: list[float] = []
-        ubg: list[float] = []
-        idx_gap, idx_obs = [], []
-        gpos = 0
-
-        def add_g(rows: list[ca.SX], lo: float, hi: float) -> list[int]:
-            nonlocal gpos
-            g_parts.extend(rows)
-            lbg.extend([lo] * len(rows))
-            ubg.extend([hi] * len(rows))
-            out = list(range(gpos, gpos + len(rows)))
-            gpos += len(rows)
-            return out
-
-        for k in range(T):
-            gap = X[k + 1] - self.f(X[k], U[k])
-            idx_gap.append(add_g([gap[i] for i in range(3)], 0.0, 0.0))
-            if k == 0 and m0:
-                self.idx_obs0 = np.array(add_g(obstacle_rows(0), 0.0, math.inf), dtype=np.int64)
-            if k > 0 and m:
-                idx_obs.append(add_g(obstacle_rows(k), 0.0, math.inf))
-        if m:
-            idx_obs.append(add_g(obstacle_rows(T), 0.0, math.inf))
-        self.idx_gap = np.array(idx_gap, dtype=np.int64).reshape(T, 3)
-        self.idx_obs = np.array(idx_obs, dtype=np.int64).reshape(T if m else 0, rows_per_stage)
-        self.n_g = gpos
-
-        # --- objective ------------------------------------------------------------------
-        cost = scenario.cost
-        J: ca.SX = ca.SX(0)
-        zero_u = ca.SX.zeros(2)
-        for k in range(T + 1):
-            e = error_state(X[k], ref[3 * k : 3 * k + 3])
-            if k < T:
-                J += config.discount**k * stage_cost(e, U[k], cost)
-            else:
-                J += stage_cost(e, zero_u, cost)
-            if (k > 0 and m) or (k == 0 and m0):
-                J += config.slack_l1 * ca.sum1(S[k]) + config.slack_l2 * ca.sumsqr(S[k])
-                if contact:
-                    J += config.contact_slack_l1 * ca.sum1(C[k])
-                    J += config.contact_slack_l2 * ca.sumsqr(C[k])
-
-        w = ca.vertcat(*w_parts)
-        g = ca.vertcat(*g_parts) if g_parts else ca.SX(0, 1)
-        p = ca.vertcat(x0, ref)
+        w, g, p = self.w_layout.vector(), self.g_layout.vector(), ca.vertcat(x0, ref)
+        J = self._objective(sym, ref)
         self.n_p = p.shape[0]
         self._nlp = {"x": w, "p": p, "f": J, "g": g}
-        self.lbw = ca.DM(lbw)
-        self.ubw = ca.DM(ubw)
-        self.lbg = ca.DM(lbg)
-        self.ubg = ca.DM(ubg)
-        self._lbw_np = np.array(lbw)
-        self._ubw_np = np.array(ubw)
+        self._bounds()
+        m0 = self.idx_s0.size
+        mc0, mc = self.idx_c0.size, self.idx_c.shape[1]
+        rows = self.idx_obs.shape[1] if m else 0
         self.stage_structure = {
             "N": T,
             "nx": [0] + [3] * T,
             "nu": [2 + m0 + mc0] + [2 + m + mc] * (T - 1) + [m + mc],
-            "ng": [m0 + mc0] + [rows_per_stage] * T,
+            "ng": [m0 + mc0] + [rows] * T,
         }
         self.objective = ca.Function("J", [w, p], [J], ["w", "p"], ["J"])
         """CasADi J(w, p)."""
         self.constraints = ca.Function("g", [w, p], [g], ["w", "p"], ["g"])
         """CasADi g(w, p)."""
-
         self._solvers: dict[str, ca.Function] = {}
         for name in {config.solver, config.fallback_solver} - {"none"}:
             self._solvers[name] = self._build_solver(name)
+
+    # ------------------------------------------------------------------ construction
+    def _model(self, plant: str) -> ca.Function:
+        xs, us = ca.SX.sym("x", 3), ca.SX.sym("u", 2)
+        out = dynamics(xs, us, self.scenario.dt, plant)
+        return ca.Function(f"f_{plant}", [xs, us], [out], ["x", "u"], ["x_next"])
+
+    def _decision_variables(self, x0: ca.SX) -> tuple[VectorLayout, dict[str, list[ca.SX]]]:
+        """The decision vector in fatrop's stage order (module docstring) and its symbols.
+
+        ``sym["x"]`` is x_0 … x_T (x_0 the parameter), ``sym["u"]`` u_0 … u_{T−1},
+        ``sym["s"]`` / ``sym["c"]`` the back-off / contact slacks s_0 … s_T (s_0 sized 0
+        unless the executed step is constrained on the plant).
+        """
+        T, m = self.horizon, self.n_obstacles
+        m0 = m if self.plant_step_constraint else 0
+        mc0, mc = (m0, m) if self.contact else (0, 0)
+        layout = VectorLayout()
+        sym: dict[str, list[ca.SX]] = {"x": [x0], "u": [], "s": [], "c": []}
+        for k in range(T + 1):
+            if k > 0:
+                sym["x"].append(layout.add("x", ca.SX.sym(f"x{k}", 3)))
+            if k < T:
+                sym["u"].append(layout.add("u", ca.SX.sym(f"u{k}", 2)))
+            tag = "0" if k == 0 else ""
+            sym["s"].append(layout.add("s" + tag, ca.SX.sym(f"s{k}", m0 if k == 0 else m)))
+            sym["c"].append(layout.add("c" + tag, ca.SX.sym(f"c{k}", mc0 if k == 0 else mc)))
+        return layout, sym
+
+    def _obstacle_rows(self, k: int, sym: dict[str, list[ca.SX]]) -> list[ca.SX]:
+        """Keep-out rows of stage k ≥ 1 (the planned x_k), or k = 0 (the plant's x_1)."""
+        X, U, S, C = sym["x"], sym["u"], sym["s"], sym["c"]
+        point = X[k] if k > 0 else self.f_plant(X[0], U[0])
+        keep_out = self.keep_out_stages[max(k, 1) - 1]
+
+        def distances(px: ca.SX, py: ca.SX) -> list[ca.SX]:
+            out = []
+            for ox, oy, _ in self.obstacles:
+                dx, dy = px - ox, py - oy
+                out.append(ca.sqrt(dx * dx + dy * dy + SQRT_EPS))
+            return out
+
+        dist = distances(point[0], point[1])
+        rows = [d + S[k][j] - float(keep_out[j]) for j, d in enumerate(dist)]
+        if self.contact:
+            rows += [d + C[k][j] - float(self.contact_radius[j]) for j, d in enumerate(dist)]
+        lookahead = self.config.heading_lookahead
+        if k > 0 and lookahead > 0:
+            # the point `lookahead` ahead of x_k along its heading must be clear too: the
+            # robot cannot stop (v ≥ v_min), so facing the zone needs room to turn away
+            ahead = distances(
+                X[k][0] + lookahead * ca.cos(X[k][2]), X[k][1] + lookahead * ca.sin(X[k][2])
+            )
+            rows += [d + S[k][j] - float(keep_out[j]) for j, d in enumerate(ahead)]
+        return rows
+
+    def _constraints(self, sym: dict[str, list[ca.SX]]) -> VectorLayout:
+        """Gap and keep-out rows in fatrop's stage order (module docstring)."""
+        X, U = sym["x"], sym["u"]
+        layout = VectorLayout()
+        for k in range(self.horizon):
+            layout.add("gap", X[k + 1] - self.f(X[k], U[k]))
+            if k == 0 and self.plant_step_constraint:
+                layout.add("obs0", ca.vertcat(*self._obstacle_rows(0, sym)))
+            if k > 0 and self.n_obstacles:
+                layout.add("obs", ca.vertcat(*self._obstacle_rows(k, sym)))
+        if self.n_obstacles:
+            layout.add("obs", ca.vertcat(*self._obstacle_rows(self.horizon, sym)))
+        return layout
+
+    def _objective(self, sym: dict[str, list[ca.SX]], ref: ca.SX) -> ca.SX:
+        """Σ γ^k L(e_k, u_k) + L_T(e_T) + the slack penalties of both tiers."""
+        cfg, T = self.config, self.horizon
+        cost = self.scenario.cost
+        J: ca.SX = ca.SX(0)
+        for k in range(T + 1):
+            e = error_state(sym["x"][k], ref[3 * k : 3 * k + 3])
+            if k < T:
+                J += cfg.discount**k * stage_cost(e, sym["u"][k], cost)
+            else:
+                J += stage_cost(e, ca.SX.zeros(2), cost)
+            s, c = sym["s"][k], sym["c"][k]
+            if s.shape[0]:
+                J += cfg.slack_l1 * ca.sum1(s) + cfg.slack_l2 * ca.sumsqr(s)
+            if c.shape[0]:
+                J += cfg.contact_slack_l1 * ca.sum1(c)
+                J += cfg.contact_slack_l2 * ca.sumsqr(c)
+        return J
+
+    def _bounds(self) -> None:
+        """Control bounds on u, s ≥ 0 and c ≥ 0 on the slacks; gaps = 0, keep-out rows ≥ 0."""
+        lbw, ubw = np.full(self.n_w, -math.inf), np.full(self.n_w, math.inf)
+        lbw[self.idx_u] = self.scenario.control_low
+        ubw[self.idx_u] = self.scenario.control_high
+        for idx in (self.idx_s, self.idx_c, self.idx_s0, self.idx_c0):
+            lbw[idx] = 0.0
+        lbg, ubg = np.zeros(self.n_g), np.full(self.n_g, math.inf)
+        ubg[self.idx_gap] = 0.0
+        self._lbw_np, self._ubw_np = lbw, ubw
+        self.lbw, self.ubw = ca.DM(lbw), ca.DM(ubw)
+        self.lbg, self.ubg = ca.DM(lbg), ca.DM(ubg)
 
     # ------------------------------------------------------------------ solvers
     def _build_solver(self, name: str) -> ca.Function:
