@@ -61,10 +61,8 @@ def test_config_validation_names_the_field() -> None:
         DistillConfig(dagger_beta=1.5)
     with pytest.raises(ConfigError, match="^epochs:"):
         DistillConfig(epochs=0)
-    with pytest.raises(ConfigError, match="^teacher_extra_margin:"):
-        DistillConfig(teacher_extra_margin=-0.1)
-    base = DistillConfig(teacher_extra_margin=0.0).teacher().obstacle_margin
-    assert DistillConfig(teacher_extra_margin=0.05).teacher().obstacle_margin == base + 0.05
+    with pytest.raises(ConfigError, match="^teacher_collision_risk:"):
+        DistillConfig(teacher_collision_risk=0.0)
 
 
 def test_parameter_count_of_the_default_network(seed_scenario: Scenario) -> None:

@@ -9,13 +9,16 @@ from typing import Literal
 
 from torchctrl.scenario import Scenario, require, require_int
 
-__all__ = ["CECConfig", "SOLVERS", "PREDICTION_MODELS", "noise_spread"]
+__all__ = ["CECConfig", "SOLVERS", "PREDICTION_MODELS", "MULTI_STARTS", "noise_spread"]
 
 SOLVERS = ("fatrop", "ipopt")
 """NLP solvers shipped in the CasADi wheel that the CEC can use."""
 
 PREDICTION_MODELS = ("exact", "euler", "plant")
 """Prediction models: the exact sinc arc, the Euler step, or whatever the scenario's plant is."""
+
+MULTI_STARTS = ("off", "contact", "near", "always")
+"""When the CEC runs its multi-start (see :attr:`CECConfig.multi_start`)."""
 
 
 def noise_spread(scenario: Scenario, k: int) -> float:
@@ -71,7 +74,7 @@ class CECConfig:
     """ε: the design probability per step that the robot disc enters an obstacle's keep-out
     disc r_j + r_robot, under the linear-Gaussian noise model of :func:`noise_spread`; each
     planned state's constraint is backed off by δ_k = z_{1−ε}·σ_k (see :meth:`margins`)."""
-    risk_horizon: int = 4
+    risk_horizon: int = 3
     """K: the back-off of x_k covers the noise of min(k, K) open-loop steps. The controller
     re-plans every step, so the plan's later states need room for the noise that arrives
     before the closed loop has rejected it, not for the open-loop spread of the whole
@@ -92,14 +95,20 @@ class CECConfig:
     """Linear (exact-penalty) weight on the obstacle slacks s ≥ 0 (per metre)."""
     slack_l2: float = 1000.0
     """Quadratic weight on the obstacle slacks."""
-    restart_on_slack: bool = True
-    """When a plan reaches the contact tier (contact slack > 1 mm) or no solver converged,
-    also solve from other guesses (cold feed-forward, hard turns at v_min) and keep the
-    cheapest converged plan."""
-    multi_start: Literal["contact", "always"] = "contact"
-    """When to run the multi-start: ``"contact"`` (the plan reaches the contact tier or no
-    solver converged, see ``restart_on_slack``) or ``"always"`` (every step: ~15× the solve
-    time, and measured no better tracking on course2025 than the warm chain alone)."""
+    multi_start: Literal["off", "contact", "near", "always"] = "contact"
+    """When to solve from other guesses as well and keep the cheapest converged plan (a local
+    solve keeps the homotopy class of its warm start, e.g. the far side of an obstacle):
+    ``"off"``; ``"contact"``: when the plan reaches the contact tier (contact slack > 1 mm)
+    or no solver converged, from the cold feed-forward guess and hard turns at v_min;
+    ``"near"``: those, and also, when the plan breaks its back-off (slack > 1 mm: the noise
+    pushed the robot in, or the plan presses against an obstacle), from a guess passing the
+    nearest obstacle within v_max·Δ of the plan or the reference window on each side;
+    ``"always"``: all of them at every step."""
+    switch_margin: float = 0.2
+    """A multi-start plan replaces the converged plan of the first guess only if its cost is
+    lower by more than this fraction of it: hysteresis, so that the controller does not flip
+    between plans of near-equal horizon cost that pass an obstacle on different sides (the
+    horizon cannot tell which is cheaper in the long run). 0: any cheaper plan."""
     print_level: int = 0
     """Solver verbosity (0: silent)."""
 
@@ -131,7 +140,7 @@ class CECConfig:
         for name in ("heading_lookahead", "contact_margin", "contact_slack_l1", "contact_slack_l2"):
             value = getattr(self, name)
             require(math.isfinite(value) and value >= 0, name, f"must be ≥ 0, got {value!r}")
-        for name in ("slack_l1", "slack_l2"):
+        for name in ("slack_l1", "slack_l2", "switch_margin"):
             value = getattr(self, name)
             require(math.isfinite(value) and value >= 0, name, f"must be ≥ 0, got {value!r}")
         require(
@@ -140,9 +149,9 @@ class CECConfig:
             "slack_l1 and slack_l2 cannot both be 0 (the slacks would be free)",
         )
         require(
-            self.multi_start in ("contact", "always"),
+            self.multi_start in MULTI_STARTS,
             "multi_start",
-            f"must be 'contact' or 'always', got {self.multi_start!r}",
+            f"must be one of {MULTI_STARTS}, got {self.multi_start!r}",
         )
         require_int(self.print_level, "print_level", 0)
 

@@ -14,11 +14,15 @@ solve's status is checked. On failure the fallback chain is
 2. the previous plan shifted by one step (``status="shifted_plan"``) while it has steps left,
 3. a safe control (``status="safe_control"``): v_min, turning towards the reference heading,
 
-and every use of a fallback is counted in :attr:`CECController.counts`. When a converged plan
-still reaches the second (contact) keep-out tier, or nothing converged, the step is also solved
-from a few other guesses (cold feed-forward, hard left/right turns at v_min) and the cheapest
-converged plan is kept (:attr:`CECController.restarts`): the warm start can sit in the wrong
-homotopy class (passing an obstacle on the wrong side), which a single local solve cannot leave.
+and every use of a fallback is counted in :attr:`CECController.counts`. The warm start can sit
+in the wrong homotopy class (passing an obstacle on the far side, or pressed against it while
+the reference runs away on the other side), which a single local solve cannot leave. So the
+step is also solved from other guesses (:attr:`CECConfig.multi_start`,
+:attr:`CECController.restarts`): from the cold feed-forward guess and hard left/right turns at
+v_min when a converged plan still reaches the second (contact) tier or nothing converged, and,
+in the ``"near"`` mode, from a guess on each side of the nearest obstacle when the plan breaks
+its back-off. Another guess's converged plan replaces the first one only when it is cheaper
+by more than :attr:`CECConfig.switch_margin`.
 
 Per-state API (also used to label states for distillation / DAgger)::
 
@@ -40,6 +44,7 @@ import numpy as np
 import torch
 
 from torchctrl.cec.config import CECConfig
+from torchctrl.cec.guesses import nearest_obstacle, side_path
 from torchctrl.cec.nlp import CECNLP, RawSolve
 from torchctrl.model import wrap_angle
 from torchctrl.scenario import Scenario
@@ -47,7 +52,8 @@ from torchctrl.scenario import Scenario
 __all__ = ["CECSolution", "CECController", "CECPolicy", "STATUSES", "SLACK_RESTART"]
 
 SLACK_RESTART = 1e-3
-"""A plan whose largest contact-tier slack exceeds this (metres) triggers the multi-start."""
+"""A plan whose largest slack exceeds this (metres) triggers the multi-start (see
+:attr:`CECConfig.multi_start`)."""
 
 STATUSES = ("ok", "ok_fallback_solver", "shifted_plan", "safe_control")
 """Solve outcomes, best first: primary solver converged; fallback solver converged; previous
@@ -129,8 +135,9 @@ class CECController:
         self.counts: Counter[str] = Counter()
         """Number of solves per status since construction (see :data:`STATUSES`)."""
         self.restarts: Counter[str] = Counter()
-        """Multi-start rescues: ``triggered`` (plan broke the keep-out zone) and ``improved``
-        (another guess gave a cheaper converged plan)."""
+        """Multi-starts: ``triggered`` (steps that ran one), ``near`` (of those, with guesses on
+        each side of a nearby obstacle) and ``improved`` (another guess gave a cheaper
+        converged plan)."""
         self._last: CECSolution | None = None
         self._last_raw: RawSolve | None = None
         self._shift_age = 0
@@ -179,10 +186,11 @@ class CECController:
         p = self.nlp.parameters(state, self.reference_window(k))
         w0, lam_g0, lam_x0, warm = self._guess(state, k, warm_start)
         raw, status, iterations = self._solve_chain(p, w0, lam_g0, lam_x0)
-        restarted = self._needs_restart(raw)
-        if restarted:
-            raw, status, more = self._multi_start(state, k, p, raw, status)
+        guesses = self._restart_guesses(state, k, w0, raw)
+        if guesses:
+            raw, status, more = self._multi_start(p, guesses, raw, status)
             iterations += more
+        restarted = bool(guesses)
         solution = self._solution(
             state, k, raw, status, iterations, warm, restarted, (start, cpu_start)
         )
@@ -219,37 +227,48 @@ class CECController:
                 return raw, "ok" if i == 0 else "ok_fallback_solver", iterations
         return raw, "safe_control", iterations
 
-    def _needs_restart(self, raw: RawSolve | None) -> bool:
-        """The multi-start runs (see :attr:`CECConfig.multi_start`)."""
-        cfg = self.config
-        if not (cfg.restart_on_slack and self.nlp.n_obstacles):
-            return False
-        if cfg.multi_start == "always" or raw is None or not raw.success:
-            return True
-        return self.nlp.max_contact_slack(raw.w) > SLACK_RESTART
+    def _restart_guesses(
+        self, state: np.ndarray, k: int, w0: np.ndarray, raw: RawSolve | None
+    ) -> list[np.ndarray]:
+        """The other guesses of the multi-start (:attr:`CECConfig.multi_start`) for this step,
+        given the first guess ``w0`` and its result ``raw``; empty if it does not run."""
+        mode, nlp = self.config.multi_start, self.nlp
+        if mode == "off" or not nlp.n_obstacles:
+            return []
+        guesses = []
+        failed = raw is None or not raw.success
+        if mode == "always" or failed or nlp.max_contact_slack(raw.w) > SLACK_RESTART:
+            guesses += [self._cold_guess(state, k)] + self._turn_guesses(state)
+        if mode == "always" or (
+            mode == "near" and (failed or nlp.max_slack(raw.w) > SLACK_RESTART)
+        ):
+            guesses += self._side_guesses(state, k, w0)
+        return guesses
 
     def _multi_start(
-        self, state: np.ndarray, k: int, p: np.ndarray, raw: RawSolve | None, status: Status
+        self, p: np.ndarray, guesses: list[np.ndarray], raw: RawSolve | None, status: Status
     ) -> tuple[RawSolve | None, Status, int]:
-        """Solve from the other guesses of :meth:`_restart_guesses` and keep the cheapest
-        converged plan: the warm start may sit in the wrong homotopy class (passing the
-        obstacle on the wrong side, turning towards it), which one local solve cannot
-        leave. Returns (best result, its status, iterations used)."""
+        """Solve from each guess and keep the cheapest converged plan (only converged solves
+        count); it replaces the first guess's converged plan ``raw`` only when cheaper by more
+        than :attr:`CECConfig.switch_margin`. Returns (best result, its status, iterations
+        used)."""
         self.restarts["triggered"] += 1
         iterations = 0
-        for guess in self._restart_guesses(state, k):
+        first = raw if raw is not None and raw.success else None
+        best = first
+        for guess in guesses:
             result = self.nlp.solve(self.config.solver, p, guess)
             iterations += max(result.iterations, 0)
-            if not result.success:
+            if not result.success or (best is not None and result.cost >= best.cost):
                 continue
-            if raw is not None and raw.success:
-                if result.cost >= raw.cost:
-                    continue
-                self.restarts["improved"] += 1
-            else:
-                status = "ok"
-            raw = result
-        return raw, status, iterations
+            if first is not None and result.cost > (1 - self.config.switch_margin) * first.cost:
+                continue
+            best = result
+        if best is None:
+            return raw, status, iterations
+        if best is not first:
+            self.restarts["improved"] += 1
+        return best, status if first is not None else "ok", iterations
 
     def _solution(
         self,
@@ -308,17 +327,38 @@ class CECController:
         self._shift_age = 0
         return "safe_control", np.tile(self._safe_control(state, k), (self.horizon, 1))
 
-    def _restart_guesses(self, state: np.ndarray, k: int) -> list[np.ndarray]:
-        """Other initial guesses: the cold feed-forward one, and hard left/right turns at the
-        lowest speed, each rolled out from the state."""
-        T = self.horizon
-        guesses = [self._cold_guess(state, k)]
-        for v in (self._low[0],):
-            for w in (self._low[1], self._high[1]):
-                controls = np.tile([v, w], (T, 1))
-                guesses.append(
-                    self.nlp.assemble(state, controls, self.nlp.rollout(state, controls))
-                )
+    def _turn_guesses(self, state: np.ndarray) -> list[np.ndarray]:
+        """Hard left and right turns at the lowest speed, rolled out from the state."""
+        guesses = []
+        for w in (self._low[1], self._high[1]):
+            controls = np.tile([self._low[0], w], (self.horizon, 1))
+            guesses.append(self.nlp.assemble(state, controls, self.nlp.rollout(state, controls)))
+        return guesses
+
+    def _side_guesses(self, state: np.ndarray, k: int, w0: np.ndarray) -> list[np.ndarray]:
+        """Guesses passing the nearest obstacle on its left and on its right, when the plan
+        ``w0`` or the reference window comes within v_max·Δ of its keep-out radius."""
+        nlp = self.nlp
+        targets = self.reference_window(k)[1:, :2]
+        points = np.vstack([w0[nlp.idx_x][:, :2], targets])
+        radii = np.vstack([nlp.keep_out_stages, nlp.keep_out_stages])
+        step = self._high[0] * self.scenario.dt
+        j = nearest_obstacle(points, nlp.obstacles[:, :2], radii, step)
+        if j is None:
+            return []
+        self.restarts["near"] += 1
+        guesses = []
+        for side in (1.0, -1.0):
+            states = side_path(
+                state, targets, nlp.obstacles[j, :2], nlp.keep_out_stages[:, j], side, step
+            )
+            xy = np.vstack([state[None, :2], states[:, :2]])
+            th = np.concatenate([[state[2]], states[:, 2]])
+            controls = (
+                np.column_stack([np.linalg.norm(np.diff(xy, axis=0), axis=1), np.diff(th)])
+                / self.scenario.dt
+            )
+            guesses.append(nlp.assemble(state, controls, states))
         return guesses
 
     def _safe_control(self, state: np.ndarray, k: int) -> np.ndarray:

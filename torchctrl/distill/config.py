@@ -92,11 +92,11 @@ class DistillConfig:
     """Seed of the demonstration episodes (scenario i uses demo_seed + i)."""
     workers: int = 2
     """Worker processes for collecting the demonstrations (one CasADi solver each)."""
-    teacher_extra_margin: float = 0.10
-    """The labelling CEC is ``CECConfig()`` with its obstacle back-off δ increased by this
-    many metres: a slightly more cautious teacher, so that the network's own imitation error
-    (a few cm near the obstacles) does not eat the CEC's safety margin. 0: the CEC's
-    default."""
+    teacher_collision_risk: float = 1e-9
+    """ε of the labelling CEC (:attr:`torchctrl.cec.CECConfig.collision_risk`): a stricter
+    risk than the CEC's own, so that its back-off z_{1−ε}·σ_k, derived from the scenario's
+    noise in the same way, also leaves room for the network's imitation error near the
+    obstacles."""
     dagger_rounds: int = 6
     """DAgger rounds after behaviour cloning (0: behaviour cloning only)."""
     dagger_seeds: int = 12
@@ -183,9 +183,9 @@ class DistillConfig:
             "must be ≥ 1 when dagger_rounds > 0",
         )
         require(
-            math.isfinite(self.teacher_extra_margin) and self.teacher_extra_margin >= 0,
-            "teacher_extra_margin",
-            f"must be ≥ 0, got {self.teacher_extra_margin!r}",
+            math.isfinite(self.teacher_collision_risk) and 0 < self.teacher_collision_risk < 0.5,
+            "teacher_collision_risk",
+            f"must be in (0, 0.5), got {self.teacher_collision_risk!r}",
         )
         require(
             math.isfinite(self.dagger_beta) and 0.0 <= self.dagger_beta <= 1.0,
@@ -216,14 +216,8 @@ class DistillConfig:
         return asdict(self)
 
     def teacher(self) -> Any:
-        """The :class:`torchctrl.cec.CECConfig` of the labelling CEC."""
-        import dataclasses
-
+        """The :class:`torchctrl.cec.CECConfig` of the labelling CEC: the default one at
+        :attr:`teacher_collision_risk`."""
         from torchctrl.cec import CECConfig
 
-        default = CECConfig()
-        if self.teacher_extra_margin == 0:
-            return default
-        return dataclasses.replace(
-            default, obstacle_margin=default.obstacle_margin + self.teacher_extra_margin
-        )
+        return CECConfig(collision_risk=self.teacher_collision_risk)

@@ -1,0 +1,300 @@
+"""Random scenarios: a Lissajous reference, obstacles near it, a safe start, a noise level.
+
+:func:`random_scenario` draws a task deterministically from a seed (a NumPy ``Generator``
+per part, spawned from ``SeedSequence(seed)``):
+
+- **Reference.** r(t) = (A sin(a t + φx), B sin(b t + φy)) with amplitudes A, B uniform in
+  :data:`AMPLITUDE_RANGE`, a coprime cycle pair (nx, ny) from :data:`CYCLE_PAIRS`, phases
+  uniform in [0, 2π) and a period of T steps, so a = 2π nx / (T Δ) and b = 2π ny / (T Δ):
+  both sinusoids close after exactly T steps. The speed |ṙ| ≤ (2π / (T Δ)) √((A nx)² + (B ny)²),
+  so T is drawn uniformly from the integers in [max(T_lo, T_v), max(T_hi, T_v)] with
+  T_v = ⌈2π √((A nx)² + (B ny)²) / (Δ v_max)⌉ and (T_lo, T_hi) = :data:`PERIOD_RANGE`:
+  the reference never asks for more than v_max. Draws that slow it below v_min anywhere (the
+  cusps of a degenerate Lissajous) or turn it faster than :data:`MAX_TURN_RATE_FACTOR` · ω_max
+  are drawn again: its turn rate may exceed ω_max at the lobes, as the default's does
+  (about 2.3 ω_max), but no lobe is much sharper than the default's.
+- **Obstacles.** K discs (uniform in 0…:data:`MAX_OBSTACLES` unless given), radius uniform in
+  :data:`OBSTACLE_RADIUS_RANGE`, each centred at a distance uniform in :data:`PATH_OFFSET_RANGE`
+  from a random reference point along its normal, so the robot has to leave the reference to
+  pass. A draw is kept only if the centre is at least the lower offset from the whole path,
+  the keep-out discs (obstacle radius + robot radius) do not overlap, the start clears every
+  keep-out disc by ``start_clearance``, and at most :data:`MAX_BLOCKED_FRACTION` of the path
+  lies inside keep-out discs. Since the keep-out discs are disjoint, the free plane is
+  connected: no group of obstacles walls off part of the path. When K obstacles cannot be
+  placed by a reference, a new reference is drawn.
+- **Start.** The reference's first point and heading (x, y, θ) = (r(0), α(0)).
+- **Noise.** σ = s · σ_base for the three components together, s log-uniform in
+  :data:`NOISE_SCALE_RANGE` unless given.
+
+Everything else (Δ, episode, bounds, robot radius, cost, plant) comes from ``base``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from torchctrl.scenario import (
+    ConfigError,
+    LissajousReference,
+    Obstacle,
+    Scenario,
+    load_scenario,
+    require,
+    require_int,
+)
+
+__all__ = [
+    "AMPLITUDE_RANGE",
+    "CYCLE_PAIRS",
+    "PERIOD_RANGE",
+    "MAX_TURN_RATE_FACTOR",
+    "MAX_OBSTACLES",
+    "OBSTACLE_RADIUS_RANGE",
+    "PATH_OFFSET_RANGE",
+    "MAX_BLOCKED_FRACTION",
+    "NOISE_SCALE_RANGE",
+    "RandomScenarioConfig",
+    "random_scenario",
+    "run_random_scenario",
+]
+
+AMPLITUDE_RANGE: tuple[float, float] = (1.2, 2.5)
+"""Range of the Lissajous amplitudes A and B, metres."""
+CYCLE_PAIRS: tuple[tuple[int, int], ...] = ((1, 2), (2, 1), (1, 3), (3, 1), (2, 3), (3, 2))
+"""Whole cycles (nx, ny) of the x and y sinusoids per period: coprime, so the curve is closed."""
+PERIOD_RANGE: tuple[int, int] = (80, 160)
+"""Range of the period in control steps (raised where v_max requires a slower reference)."""
+MAX_TURN_RATE_FACTOR: float = 2.5
+"""Largest reference turn rate |α̇| as a multiple of max(|ω_min|, |ω_max|)."""
+MAX_OBSTACLES: int = 4
+"""Most obstacles a random scenario has."""
+OBSTACLE_RADIUS_RANGE: tuple[float, float] = (0.3, 0.6)
+"""Range of the obstacle radii, metres."""
+PATH_OFFSET_RANGE: tuple[float, float] = (0.2, 0.9)
+"""Range of the distance from an obstacle's centre to the reference point it is placed by."""
+MAX_BLOCKED_FRACTION: float = 1.0 / 3.0
+"""Largest fraction of the reference path (by time) inside keep-out discs."""
+NOISE_SCALE_RANGE: tuple[float, float] = (0.5, 2.0)
+"""Range of the noise scale s (σ = s · σ_base), drawn log-uniformly."""
+
+_SAMPLES_PER_STEP = 16  # path samples per control step for the distance and speed checks
+_TRIES = 200  # draws per obstacle (and per reference) before starting over
+
+
+@dataclass(frozen=True)
+class RandomScenarioConfig:
+    """What ``torchctrl scenario random`` generates, and where it writes it."""
+
+    seed: int = 0
+    """Seed of the generator; the same seed gives the same scenario."""
+    obstacles: int | None = None
+    """Number of obstacles (0–4); drawn from the seed when not given."""
+    noise_scale: float | None = None
+    """σ as a multiple of the base scenario's noise; drawn in [0.5, 2] when not given."""
+    base: str = "seed"
+    """Preset name or scenario file giving Δ, episode, bounds, robot radius, cost and plant."""
+    start_clearance: float = 0.5
+    """Least distance in metres from the start to every obstacle's keep-out disc."""
+    save: Path | None = None
+    """Write the scenario to this ``.toml`` or ``.json`` file (atomically)."""
+
+    def __post_init__(self) -> None:
+        _check_draw(self.seed, self.obstacles, self.noise_scale, self.start_clearance)
+        require(isinstance(self.base, str) and self.base != "", "base", "must be non-empty")
+        if self.save is not None:
+            save = Path(self.save)
+            require(
+                save.suffix in (".toml", ".json"),
+                "save",
+                f"expected a .toml or .json file, got {str(save)!r}",
+            )
+            require(not save.is_dir(), "save", f"{save} is a directory")
+
+
+def _check_draw(
+    seed: int, obstacles: int | None, noise_scale: float | None, start_clearance: float
+) -> None:
+    """Validate the arguments shared by the config and :func:`random_scenario`."""
+    require_int(seed, "seed", 0)
+    if obstacles is not None:
+        require_int(obstacles, "obstacles", 0)
+        require(
+            obstacles <= MAX_OBSTACLES,
+            "obstacles",
+            f"must be at most {MAX_OBSTACLES}, got {obstacles}",
+        )
+    for name, value in (("noise_scale", noise_scale), ("start_clearance", start_clearance)):
+        if value is not None:
+            require(
+                isinstance(value, (int, float))
+                and not isinstance(value, bool)
+                and 0 <= value < math.inf,
+                name,
+                f"must be a finite number ≥ 0, got {value!r}",
+            )
+
+
+def run_random_scenario(config: RandomScenarioConfig) -> Scenario:
+    """Generate the scenario of ``config``; write it to ``config.save`` when set."""
+    scenario = random_scenario(
+        config.seed,
+        obstacles=config.obstacles,
+        noise_scale=config.noise_scale,
+        base=config.base,
+        start_clearance=config.start_clearance,
+    )
+    if config.save is not None:
+        scenario.to_file(config.save)
+    return scenario
+
+
+def random_scenario(
+    seed: int,
+    obstacles: int | None = None,
+    noise_scale: float | None = None,
+    base: Scenario | str = "seed",
+    start_clearance: float = 0.5,
+) -> Scenario:
+    """A random, valid scenario drawn from ``seed`` (see the module docstring for the law).
+
+    The obstacle count, the noise scale and the shape (reference and obstacles) use separate
+    generators, so giving ``obstacles`` or ``noise_scale`` leaves the other draws as they are
+    (except where the given count cannot be placed by the first reference drawn).
+    The name is ``random-<seed>``, with ``-k<K>`` / ``-s<scale>`` when those are given.
+    """
+    _check_draw(seed, obstacles, noise_scale, start_clearance)
+    base_scenario = base if isinstance(base, Scenario) else load_scenario(base)
+    count_rng, noise_rng, ref_rng, obs_rng = (
+        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4)
+    )
+    drawn_count = int(count_rng.integers(0, MAX_OBSTACLES + 1))
+    low, high = NOISE_SCALE_RANGE
+    drawn_scale = float(math.exp(noise_rng.uniform(math.log(low), math.log(high))))
+    count = drawn_count if obstacles is None else obstacles
+    scale = drawn_scale if noise_scale is None else float(noise_scale)
+    name = f"random-{seed}"
+    if obstacles is not None:
+        name += f"-k{obstacles}"
+    if noise_scale is not None:
+        name += f"-s{scale:g}"
+    for _ in range(_TRIES):
+        reference = _draw_reference(ref_rng, base_scenario)
+        path = _fine_path(reference, base_scenario.dt)
+        start = (float(path[0, 0]), float(path[0, 1]), float(path[0, 2]))
+        placed = _place_obstacles(obs_rng, path, count, base_scenario.robot_radius, start_clearance)
+        if placed is not None:
+            return base_scenario.replace(
+                name=name,
+                reference=reference,
+                obstacles=placed,
+                initial_state=start,
+                noise_std=tuple(scale * s for s in base_scenario.noise_std),
+            )
+    raise ConfigError(
+        f"obstacles: could not place {count} obstacle(s) clear of the start and of each other "
+        f"after {_TRIES} references (seed {seed})"
+    )
+
+
+def _draw_reference(rng: np.random.Generator, base: Scenario) -> LissajousReference:
+    """A whole-period Lissajous with speed in [v_min, v_max] and a bounded turn rate.
+
+    Draws that are too slow somewhere or turn faster than ``MAX_TURN_RATE_FACTOR · max|ω|``
+    are drawn again.
+    """
+    v_min, v_max = base.v_bounds
+    for _ in range(_TRIES):
+        amp_x, amp_y = rng.uniform(*AMPLITUDE_RANGE, size=2)
+        n_x, n_y = CYCLE_PAIRS[int(rng.integers(len(CYCLE_PAIRS)))]
+        speed_steps = 2 * math.pi * math.hypot(amp_x * n_x, amp_y * n_y) / (base.dt * v_max)
+        t_v = math.ceil(speed_steps)
+        period = int(rng.integers(max(PERIOD_RANGE[0], t_v), max(PERIOD_RANGE[1], t_v) + 1))
+        omega = 2 * math.pi / (period * base.dt)
+        reference = LissajousReference(
+            amplitude=(float(amp_x), float(amp_y)),
+            frequency=(n_x * omega, n_y * omega),
+            phase=tuple(float(p) for p in rng.uniform(0.0, 2 * math.pi, size=2)),
+            period_steps=period,
+        )
+        speed, turn_rate = _speed_and_turn_rate(reference, base.dt)
+        turn_cap = MAX_TURN_RATE_FACTOR * max(abs(w) for w in base.w_bounds)
+        if speed.min() >= v_min and np.abs(turn_rate).max() <= turn_cap:
+            return reference
+    raise ConfigError(
+        f"v_bounds: no random reference keeps its speed within {base.v_bounds} m/s "
+        f"at Δ = {base.dt} s"
+    )
+
+
+def _sample_times(reference: LissajousReference, dt: float) -> np.ndarray:
+    """Sample times over one period, [period_steps · _SAMPLES_PER_STEP], seconds."""
+    n = reference.period_steps * _SAMPLES_PER_STEP
+    return np.arange(n, dtype=float) * (reference.period_steps * dt / n)
+
+
+def _speed_and_turn_rate(reference: LissajousReference, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """|ṙ(t)| (m/s) and α̇(t) = (ṙx r̈y − ṙy r̈x) / |ṙ|² (rad/s) over one period of samples."""
+    t = _sample_times(reference, dt)
+    (amp_x, amp_y), (f_x, f_y), (p_x, p_y) = (
+        reference.amplitude,
+        reference.frequency,
+        reference.phase,
+    )
+    vx, vy = amp_x * f_x * np.cos(f_x * t + p_x), amp_y * f_y * np.cos(f_y * t + p_y)
+    ax, ay = -amp_x * f_x**2 * np.sin(f_x * t + p_x), -amp_y * f_y**2 * np.sin(f_y * t + p_y)
+    speed = np.hypot(vx, vy)
+    return speed, (vx * ay - vy * ax) / np.maximum(speed, 1e-12) ** 2
+
+
+def _fine_path(reference: LissajousReference, dt: float) -> np.ndarray:
+    """(x, y, α) of the reference on the sample times, shape [n_samples, 3]."""
+    k = _sample_times(reference, dt) / dt
+    return np.stack(reference.evaluate(k, dt), axis=-1)
+
+
+def _place_obstacles(
+    rng: np.random.Generator,
+    path: np.ndarray,
+    count: int,
+    robot_radius: float,
+    start_clearance: float,
+) -> tuple[Obstacle, ...] | None:
+    """``count`` obstacles by the path meeting the module's placement rules, or None."""
+    placed: list[Obstacle] = []
+    blocked = np.zeros(len(path), dtype=bool)
+    for _ in range(count):
+        for _ in range(_TRIES):
+            candidate = _draw_obstacle(rng, path)
+            keep_out = candidate.radius + robot_radius
+            dist = np.hypot(path[:, 0] - candidate.x, path[:, 1] - candidate.y)
+            clear_start = dist[0] >= keep_out + start_clearance
+            off_centre = dist.min() >= PATH_OFFSET_RANGE[0]
+            apart = all(
+                math.hypot(o.x - candidate.x, o.y - candidate.y)
+                >= o.radius + candidate.radius + 2 * robot_radius
+                for o in placed
+            )
+            now_blocked = blocked | (dist < keep_out)
+            if clear_start and off_centre and apart and now_blocked.mean() <= MAX_BLOCKED_FRACTION:
+                placed.append(candidate)
+                blocked = now_blocked
+                break
+        else:
+            return None
+    return tuple(placed)
+
+
+def _draw_obstacle(rng: np.random.Generator, path: np.ndarray) -> Obstacle:
+    """A disc beside a random path point, offset along the path's normal to a random side."""
+    x, y, heading = path[int(rng.integers(len(path)))]
+    offset = rng.uniform(*PATH_OFFSET_RANGE) * rng.choice((-1.0, 1.0))
+    radius = rng.uniform(*OBSTACLE_RADIUS_RANGE)
+    return Obstacle(
+        float(x - offset * math.sin(heading)),
+        float(y + offset * math.cos(heading)),
+        float(radius),
+    )
