@@ -9,18 +9,9 @@ import pytest
 import torch
 
 from torchctrl.cec import CECNLP, STATUSES, CECConfig, CECController, CECPolicy
-from torchctrl.cec.guesses import nearest_obstacle, side_path
-from torchctrl.model import dynamics, error_state, stage_cost
+from torchctrl.model import dynamics, error_state
 from torchctrl.scenario import ConfigError, Obstacle, Scenario, preset
 from torchctrl.sim import simulate
-
-
-def mean_stage_cost(rollout) -> torch.Tensor:
-    """[B] mean over the steps of the stage cost on the aligned error and the applied u."""
-    sc, steps = rollout.scenario, rollout.controls.shape[1]
-    ref = torch.tensor(sc.reference_table())[torch.arange(steps) % sc.period_steps]
-    err = error_state(rollout.states[:, :steps], ref.expand(rollout.batch_size, steps, 3))
-    return stage_cost(err, rollout.controls, sc.cost).mean(dim=1)
 
 
 def straight_window(x0: float, y0: float, heading: float, speed: float, dt: float, n: int):
@@ -281,50 +272,3 @@ def test_hundred_seeds_without_collision_or_unhandled_failure(name: str) -> None
     rollout = simulate(scenario, policy, seeds=range(100))
     assert int(rollout.collisions.sum()) == 0
     assert sum(policy.counts.values()) == 100 * scenario.episode_steps
-
-
-def test_side_path_passes_the_disc_on_the_chosen_side() -> None:
-    # targets run straight through a disc at the origin, left to right
-    targets = np.column_stack([np.linspace(-1.5, 2.0, 8), np.zeros(8)])
-    radii = np.full(8, 0.9)
-    state = np.array([-2.0, 0.0, 0.0])
-    for side in (1.0, -1.0):
-        path = side_path(state, targets, np.zeros(2), radii, side, step=0.5)
-        dist = np.linalg.norm(path[:, :2], axis=1)
-        assert np.all(dist >= radii - 1e-9)  # no point inside the disc
-        assert np.all(side * path[:, 1] >= -1e-9)  # on the chosen side of the line
-        assert np.any(side * path[:, 1] > 0.5)  # and actually moved there
-        steps = np.linalg.norm(np.diff(np.vstack([state[None, :2], path[:, :2]]), axis=0), axis=1)
-        assert steps[0] <= 0.5 + 1e-9  # the first point is one step's reach away
-        seg = np.diff(np.vstack([state[None, :2], path[:, :2]]), axis=0)
-        moving = np.linalg.norm(seg, axis=1) > 1e-9
-        np.testing.assert_allclose(
-            np.cos(path[moving, 2]) * seg[moving, 1] - np.sin(path[moving, 2]) * seg[moving, 0],
-            0.0,
-            atol=1e-9,
-        )  # each heading is its segment's direction
-
-
-def test_nearest_obstacle_is_the_least_clear_within_reach() -> None:
-    centres = np.array([[0.0, 0.0], [3.0, 0.0]])
-    points = np.array([[1.2, 0.0], [2.0, 0.0]])
-    keep_out = np.full((2, 2), 0.8)
-    assert nearest_obstacle(points, centres, keep_out, reach=0.5) == 1  # 0.2 vs 0.4 clear
-    assert nearest_obstacle(points, centres, keep_out, reach=0.1) is None
-    assert nearest_obstacle(points, centres[:0], keep_out[:, :0], reach=1.0) is None
-
-
-def test_multi_start_near_an_obstacle_leaves_a_far_side_local_minimum() -> None:
-    # on this seed the default multi-start ("contact") swings round the far side of the
-    # obstacle at (1, 2) and pays a multiple of the other seeds' cost; "near" runs the side
-    # guesses when the plan breaks its back-off, and finds the near side
-    scenario = preset("seed")
-    costs = {}
-    for mode in ("contact", "near"):
-        policy = CECPolicy(scenario, CECConfig(multi_start=mode), record=False)
-        rollout = simulate(scenario, policy, seeds=[39])
-        assert not bool(rollout.collisions.any())
-        costs[mode] = float(mean_stage_cost(rollout)[0])
-        if mode == "near":
-            assert 0 < policy.restarts["near"] < 0.2 * scenario.episode_steps  # rare
-    assert costs["near"] < 0.6 * costs["contact"], costs

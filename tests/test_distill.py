@@ -273,7 +273,7 @@ def test_dagger_rollout_is_driven_by_the_learner_and_labelled_by_the_cec(
     # labels are the CEC's warm-started solves along the learner's trajectory
     cec = CECController(scenario)
     for i in range(3):
-        sol = cec.solve(rollout.states[0, i].numpy(), i)
+        sol = cec.solve(rollout.states[0, i].float().double().numpy(), i)  # as the policy sees it
         if i in data.k.tolist():
             j = data.k.tolist().index(i)
             np.testing.assert_allclose(data.controls[j].numpy(), sol.u, atol=1e-3)

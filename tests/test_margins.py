@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from torchctrl.cec import CECConfig, noise_spread
+from torchctrl.cec import CECNLP, CECConfig, noise_spread
 from torchctrl.distill.config import DistillConfig
 from torchctrl.model import dynamics
-from torchctrl.scenario import Scenario, preset
+from torchctrl.scenario import ConfigError, Scenario, preset
 
 
 def scaled(scenario: Scenario, factor: float) -> Scenario:
@@ -112,6 +112,22 @@ def test_margins_grow_strictly_with_the_noise_and_with_a_stricter_risk() -> None
     stricter = np.array(CECConfig(collision_risk=cfg.collision_risk / 10).margins(base))
     assert np.all(stricter > np.array(cfg.margins(base)))
     assert CECConfig().margins(base.replace(noise_std=(0.0, 0.0, 0.0))) == [0.0] * cfg.horizon
+
+
+def test_contact_tier_is_the_same_model_at_the_looser_risk() -> None:
+    base = preset("seed")
+    cfg = CECConfig(contact_risk=0.05)
+    z_c = NormalDist().inv_cdf(0.95)
+    for factor in (0.5, 1.0, 2.0):
+        sc = scaled(base, factor)
+        contact = np.array(cfg.contact_margins(sc))
+        expected = [z_c * noise_spread(sc, min(k, cfg.risk_horizon)) for k in range(1, 16)]
+        np.testing.assert_allclose(contact, expected, rtol=1e-12)
+        assert np.all(contact < np.array(cfg.margins(sc)))  # inside the back-off
+        nlp = CECNLP(sc, cfg)
+        np.testing.assert_allclose(nlp.contact_stages, 0.8 + np.tile(contact[:, None], 2))
+    with pytest.raises(ConfigError, match="^contact_risk:"):
+        CECConfig(collision_risk=1e-3, contact_risk=1e-4)  # tighter than the back-off
 
 
 def test_default_scenario_keeps_the_back_off_its_checkpoints_were_made_with() -> None:

@@ -17,7 +17,7 @@ SOLVERS = ("fatrop", "ipopt")
 PREDICTION_MODELS = ("exact", "euler", "plant")
 """Prediction models: the exact sinc arc, the Euler step, or whatever the scenario's plant is."""
 
-MULTI_STARTS = ("off", "contact", "near", "always")
+MULTI_STARTS = ("off", "contact", "always")
 """When the CEC runs its multi-start (see :attr:`CECConfig.multi_start`)."""
 
 
@@ -79,9 +79,11 @@ class CECConfig:
     re-plans every step, so the plan's later states need room for the noise that arrives
     before the closed loop has rejected it, not for the open-loop spread of the whole
     horizon (which would push the plan away from the obstacles by z·σ_T)."""
-    contact_margin: float = 0.05
-    """Second-tier keep-out: r_j + r_robot + this (metres), with its own, much heavier slack
-    penalty, so that a plan which must break the back-off margin still keeps off contact."""
+    contact_risk: float = 0.02
+    """ε_c ≥ ε: the risk level of the second-tier keep-out r_j + r_robot + z_{1−ε_c}·σ_min(k,K) (see
+    :meth:`contact_margins`), with its own, much heavier slack penalty: a plan that must break
+    the back-off (the noise pushed the robot in, or tracking pressure outweighs the back-off
+    slack penalty) still keeps each planned state's collision risk below ε_c."""
     contact_slack_l1: float = 1e5
     """Linear weight on the second-tier (contact) slacks; 0 with ``contact_slack_l2 = 0``
     disables the tier."""
@@ -95,15 +97,12 @@ class CECConfig:
     """Linear (exact-penalty) weight on the obstacle slacks s ≥ 0 (per metre)."""
     slack_l2: float = 1000.0
     """Quadratic weight on the obstacle slacks."""
-    multi_start: Literal["off", "contact", "near", "always"] = "contact"
-    """When to solve from other guesses as well and keep the cheapest converged plan (a local
-    solve keeps the homotopy class of its warm start, e.g. the far side of an obstacle):
-    ``"off"``; ``"contact"``: when the plan reaches the contact tier (contact slack > 1 mm)
-    or no solver converged, from the cold feed-forward guess and hard turns at v_min;
-    ``"near"``: those, and also, when the plan breaks its back-off (slack > 1 mm: the noise
-    pushed the robot in, or the plan presses against an obstacle), from a guess passing the
-    nearest obstacle within v_max·Δ of the plan or the reference window on each side;
-    ``"always"``: all of them at every step."""
+    multi_start: Literal["off", "contact", "always"] = "contact"
+    """When to solve from other guesses as well (the cold feed-forward guess, hard left and
+    right turns at v_min) and keep the cheapest converged plan (a local solve keeps the
+    homotopy class of its warm start, e.g. the far side of an obstacle): ``"off"``;
+    ``"contact"``: when the plan reaches the contact tier (contact slack > 1 mm) or no solver
+    converged; ``"always"``: at every step (several times the solve time)."""
     switch_margin: float = 0.2
     """A multi-start plan replaces the converged plan of the first guess only if its cost is
     lower by more than this fraction of it: hysteresis, so that the controller does not flip
@@ -137,7 +136,12 @@ class CECConfig:
             f"must be in (0, 0.5), got {self.collision_risk!r}",
         )
         require_int(self.risk_horizon, "risk_horizon", 1)
-        for name in ("heading_lookahead", "contact_margin", "contact_slack_l1", "contact_slack_l2"):
+        require(
+            math.isfinite(self.contact_risk) and self.collision_risk <= self.contact_risk < 0.5,
+            "contact_risk",
+            f"must be in [collision_risk, 0.5), got {self.contact_risk!r}",
+        )
+        for name in ("heading_lookahead", "contact_slack_l1", "contact_slack_l2"):
             value = getattr(self, name)
             require(math.isfinite(value) and value >= 0, name, f"must be ≥ 0, got {value!r}")
         for name in ("slack_l1", "slack_l2", "switch_margin"):
@@ -166,6 +170,15 @@ class CECConfig:
         and the noise along that line's normal is N(0, ≤ σ_k²).
         """
         z = NormalDist().inv_cdf(1.0 - self.collision_risk)
+        return [
+            z * noise_spread(scenario, min(k, self.risk_horizon))
+            for k in range(1, self.horizon + 1)
+        ]
+
+    def contact_margins(self, scenario: Scenario) -> list[float]:
+        """The second tier's margins beyond r_j + r_robot for x_1 … x_T (metres): those of
+        :meth:`margins` at the looser risk ε_c = :attr:`contact_risk`."""
+        z = NormalDist().inv_cdf(1.0 - self.contact_risk)
         return [
             z * noise_spread(scenario, min(k, self.risk_horizon))
             for k in range(1, self.horizon + 1)

@@ -19,9 +19,8 @@ in the wrong homotopy class (passing an obstacle on the far side, or pressed aga
 the reference runs away on the other side), which a single local solve cannot leave. So the
 step is also solved from other guesses (:attr:`CECConfig.multi_start`,
 :attr:`CECController.restarts`): from the cold feed-forward guess and hard left/right turns at
-v_min when a converged plan still reaches the second (contact) tier or nothing converged, and,
-in the ``"near"`` mode, from a guess on each side of the nearest obstacle when the plan breaks
-its back-off. Another guess's converged plan replaces the first one only when it is cheaper
+v_min when a converged plan still reaches the second (contact) tier or nothing converged.
+Another guess's converged plan replaces the first one only when it is cheaper
 by more than :attr:`CECConfig.switch_margin`.
 
 Per-state API (also used to label states for distillation / DAgger)::
@@ -44,7 +43,6 @@ import numpy as np
 import torch
 
 from torchctrl.cec.config import CECConfig
-from torchctrl.cec.guesses import nearest_obstacle, side_path
 from torchctrl.cec.nlp import CECNLP, RawSolve
 from torchctrl.model import wrap_angle
 from torchctrl.scenario import Scenario
@@ -135,9 +133,8 @@ class CECController:
         self.counts: Counter[str] = Counter()
         """Number of solves per status since construction (see :data:`STATUSES`)."""
         self.restarts: Counter[str] = Counter()
-        """Multi-starts: ``triggered`` (steps that ran one), ``near`` (of those, with guesses on
-        each side of a nearby obstacle) and ``improved`` (another guess gave a cheaper
-        converged plan)."""
+        """Multi-starts: ``triggered`` (steps that ran one) and ``improved`` (another guess's
+        converged plan replaced the first one)."""
         self._last: CECSolution | None = None
         self._last_raw: RawSolve | None = None
         self._shift_age = 0
@@ -186,7 +183,7 @@ class CECController:
         p = self.nlp.parameters(state, self.reference_window(k))
         w0, lam_g0, lam_x0, warm = self._guess(state, k, warm_start)
         raw, status, iterations = self._solve_chain(p, w0, lam_g0, lam_x0)
-        guesses = self._restart_guesses(state, k, w0, raw)
+        guesses = self._restart_guesses(state, k, raw)
         if guesses:
             raw, status, more = self._multi_start(p, guesses, raw, status)
             iterations += more
@@ -227,23 +224,16 @@ class CECController:
                 return raw, "ok" if i == 0 else "ok_fallback_solver", iterations
         return raw, "safe_control", iterations
 
-    def _restart_guesses(
-        self, state: np.ndarray, k: int, w0: np.ndarray, raw: RawSolve | None
-    ) -> list[np.ndarray]:
+    def _restart_guesses(self, state: np.ndarray, k: int, raw: RawSolve | None) -> list[np.ndarray]:
         """The other guesses of the multi-start (:attr:`CECConfig.multi_start`) for this step,
-        given the first guess ``w0`` and its result ``raw``; empty if it does not run."""
+        given the first guess's result ``raw``; empty if it does not run."""
         mode, nlp = self.config.multi_start, self.nlp
         if mode == "off" or not nlp.n_obstacles:
             return []
-        guesses = []
-        failed = raw is None or not raw.success
-        if mode == "always" or failed or nlp.max_contact_slack(raw.w) > SLACK_RESTART:
-            guesses += [self._cold_guess(state, k)] + self._turn_guesses(state)
-        if mode == "always" or (
-            mode == "near" and (failed or nlp.max_slack(raw.w) > SLACK_RESTART)
-        ):
-            guesses += self._side_guesses(state, k, w0)
-        return guesses
+        if mode == "contact" and raw is not None and raw.success:
+            if nlp.max_contact_slack(raw.w) <= SLACK_RESTART:
+                return []
+        return [self._cold_guess(state, k)] + self._turn_guesses(state)
 
     def _multi_start(
         self, p: np.ndarray, guesses: list[np.ndarray], raw: RawSolve | None, status: Status
@@ -333,32 +323,6 @@ class CECController:
         for w in (self._low[1], self._high[1]):
             controls = np.tile([self._low[0], w], (self.horizon, 1))
             guesses.append(self.nlp.assemble(state, controls, self.nlp.rollout(state, controls)))
-        return guesses
-
-    def _side_guesses(self, state: np.ndarray, k: int, w0: np.ndarray) -> list[np.ndarray]:
-        """Guesses passing the nearest obstacle on its left and on its right, when the plan
-        ``w0`` or the reference window comes within v_max·Δ of its keep-out radius."""
-        nlp = self.nlp
-        targets = self.reference_window(k)[1:, :2]
-        points = np.vstack([w0[nlp.idx_x][:, :2], targets])
-        radii = np.vstack([nlp.keep_out_stages, nlp.keep_out_stages])
-        step = self._high[0] * self.scenario.dt
-        j = nearest_obstacle(points, nlp.obstacles[:, :2], radii, step)
-        if j is None:
-            return []
-        self.restarts["near"] += 1
-        guesses = []
-        for side in (1.0, -1.0):
-            states = side_path(
-                state, targets, nlp.obstacles[j, :2], nlp.keep_out_stages[:, j], side, step
-            )
-            xy = np.vstack([state[None, :2], states[:, :2]])
-            th = np.concatenate([[state[2]], states[:, 2]])
-            controls = (
-                np.column_stack([np.linalg.norm(np.diff(xy, axis=0), axis=1), np.diff(th)])
-                / self.scenario.dt
-            )
-            guesses.append(nlp.assemble(state, controls, states))
         return guesses
 
     def _safe_control(self, state: np.ndarray, k: int) -> np.ndarray:

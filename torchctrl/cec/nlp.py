@@ -126,8 +126,9 @@ class CECNLP:
         """[T, m] keep-out radii r_j + r_robot + δ_k of x_1 … x_T."""
         self.keep_out = self.keep_out_stages[0]
         """[m] keep-out radii of the first planned state (the smallest margin)."""
-        self.contact_radius = obstacles[:, 2] + scenario.robot_radius + config.contact_margin
-        """[m] r_j + r_robot + contact margin (the second-tier keep-out)."""
+        contact = np.array(config.contact_margins(scenario))
+        self.contact_stages = obstacles[None, :, 2] + scenario.robot_radius + contact[:, None]
+        """[T, m] second-tier keep-out radii of x_1 … x_T (:meth:`CECConfig.contact_margins`)."""
         self.contact = config.contact_slack_l1 > 0 or config.contact_slack_l2 > 0
         """The second (contact) tier is on."""
         self.plant_step_constraint = bool(m) and self.plant != scenario.plant
@@ -214,7 +215,8 @@ class CECNLP:
         dist = distances(point[0], point[1])
         rows = [d + S[k][j] - float(keep_out[j]) for j, d in enumerate(dist)]
         if self.contact:
-            rows += [d + C[k][j] - float(self.contact_radius[j]) for j, d in enumerate(dist)]
+            contact = self.contact_stages[max(k, 1) - 1]
+            rows += [d + C[k][j] - float(contact[j]) for j, d in enumerate(dist)]
         lookahead = self.config.heading_lookahead
         if k > 0 and lookahead > 0:
             # the point `lookahead` ahead of x_k along its heading must be clear too: the
@@ -419,12 +421,12 @@ class CECNLP:
             w[self.idx_s] = np.maximum(0.0, -self.clearance(states[:, :2], stages=True)) + 1e-3
         if self.idx_c.size:
             d = np.linalg.norm(states[:, None, :2] - self.obstacles[:, :2], axis=-1)
-            w[self.idx_c] = np.maximum(0.0, self.contact_radius - d) + 1e-3
+            w[self.idx_c] = np.maximum(0.0, self.contact_stages - d) + 1e-3
         if self.idx_s0.size:
             x1 = np.asarray(self.f_plant(np.asarray(x0, float).reshape(3), w[self.idx_u[0]]))
             x1 = x1.reshape(1, 3)
             w[self.idx_s0] = np.maximum(0.0, -self.clearance(x1[:, :2])[0]) + 1e-3
             if self.idx_c0.size:
                 d0 = np.linalg.norm(x1[:, None, :2] - self.obstacles[:, :2], axis=-1)[0]
-                w[self.idx_c0] = np.maximum(0.0, self.contact_radius - d0) + 1e-3
+                w[self.idx_c0] = np.maximum(0.0, self.contact_stages[0] - d0) + 1e-3
         return w
