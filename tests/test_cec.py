@@ -272,3 +272,17 @@ def test_hundred_seeds_without_collision_or_unhandled_failure(name: str) -> None
     rollout = simulate(scenario, policy, seeds=range(100))
     assert int(rollout.collisions.sum()) == 0
     assert sum(policy.counts.values()) == 100 * scenario.episode_steps
+
+
+def test_clone_shares_the_compiled_nlp_and_nothing_else() -> None:
+    scenario = preset("seed")
+    ctrl = CECController(scenario, CECConfig(horizon=6))
+    first = ctrl.solve(np.array(scenario.initial_state), 0)
+    twin = ctrl.clone()
+    assert twin.nlp is ctrl.nlp and twin.config == ctrl.config
+    assert sum(twin.counts.values()) == 0 and sum(ctrl.counts.values()) == 1
+    again = twin.solve(np.array(scenario.initial_state), 1)  # cold: no previous plan of its own
+    assert not again.warm and ctrl.solve(np.array(scenario.initial_state), 1).warm
+    np.testing.assert_allclose(twin.solve(first.plan_x[0], 0, "cold").u, first.u, atol=1e-6)
+    with pytest.raises(ValueError, match="^nlp:"):
+        CECController(scenario, CECConfig(horizon=7), nlp=ctrl.nlp)
