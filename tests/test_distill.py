@@ -45,10 +45,8 @@ def test_config_validation_names_the_field() -> None:
         DistillConfig(dagger_beta=1.5)
     with pytest.raises(ConfigError, match="^epochs:"):
         DistillConfig(epochs=0)
-    with pytest.raises(ConfigError, match="^teacher_extra_margin:"):
-        DistillConfig(teacher_extra_margin=-0.1)
-    base = DistillConfig(teacher_extra_margin=0.0).teacher().obstacle_margin
-    assert DistillConfig(teacher_extra_margin=0.05).teacher().obstacle_margin == base + 0.05
+    with pytest.raises(ConfigError, match="^teacher_collision_risk:"):
+        DistillConfig(teacher_collision_risk=0.0)
 
 
 def test_parameter_count_of_the_default_network(seed_scenario: Scenario) -> None:
@@ -259,7 +257,7 @@ def test_dagger_rollout_is_driven_by_the_learner_and_labelled_by_the_cec(
     # labels are the CEC's warm-started solves along the learner's trajectory
     cec = CECController(scenario)
     for i in range(3):
-        sol = cec.solve(rollout.states[0, i].numpy(), i)
+        sol = cec.solve(rollout.states[0, i].float().double().numpy(), i)  # as the policy sees it
         if i in data.k.tolist():
             j = data.k.tolist().index(i)
             np.testing.assert_allclose(data.controls[j].numpy(), sol.u, atol=1e-3)
