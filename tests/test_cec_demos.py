@@ -63,8 +63,28 @@ def test_demos_file_round_trip_labels_and_determinism(tmp_path: Path) -> None:
     par = generate_demos(
         DemoConfig(episodes=4, steps=12, seed=3, workers=2, dart_fraction=0.5), progress=False
     )
-    for key in ("state", "u", "k", "episode"):
-        torch.testing.assert_close(par.tensors[key], t[key], atol=1e-9, rtol=0)
+    assert set(par.tensors) == set(t)
+    for key, value in t.items():
+        assert torch.equal(par.tensors[key], value), key
+    assert raw["timings"]["solve_ms"].shape == (48,)
+
+
+@pytest.mark.slow
+def test_demos_on_ray_equal_the_local_ones(tmp_path: Path) -> None:
+    """``--backend ray`` (a local Ray with two actors) gives the same tensors, bit for bit."""
+    ray = pytest.importorskip("ray")
+    local = tmp_path / "b.pt"
+    on_ray = tmp_path / "a.pt"
+    common = ["demos", "--scenario", "seed", "--episodes", "2", "--steps", "20", "--no-progress"]
+    assert main([*common, "--backend", "local", "--out", str(local)]) == 0
+    try:
+        assert main([*common, "--backend", "ray", "--out", str(on_ray)]) == 0
+    finally:
+        ray.shutdown()
+    a, b = load_demos(on_ray).tensors, load_demos(local).tensors
+    assert set(a) == set(b)
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
 
 
 def test_demo_config_validation_and_bad_file(tmp_path: Path) -> None:

@@ -25,7 +25,6 @@ File format (``torchctrl-cec-demos/1``), one ``torch.save`` file written atomica
   ``plan_u``     [S, T, 2]    the CEC's planned controls u_0 … u_{T−1} (float32)
   ``plan_x``     [S, T+1, 3]  the CEC's planned states x_0 … x_T (float32)
   ``status``     [S] int8     index into ``"statuses"`` (0 = "ok": primary solver converged)
-  ``solve_ms``   [S] f32      wall time of the CEC step
   ``max_slack``  [S] f32      largest obstacle slack of the plan (m; 0 = plan clear)
   ``episode``    [S] int32    episode id
   ``t``          [S] int32    step within the episode
@@ -33,6 +32,8 @@ File format (``torchctrl-cec-demos/1``), one ``torch.save`` file written atomica
   ``noise_seed`` [S] int64    the episode's motion noise is ``draw_noise(scenario, noise_seed)``
   ============== ============ ===========================================================
 
+* ``"timings"``: ``{"solve_ms": [S] f32}``, the wall time of each CEC step (a measurement,
+  kept apart from the tensors, which depend on the configuration alone)
 * ``"statuses"``: the status names (:data:`torchctrl.cec.controller.STATUSES`)
 * ``"config"``: the :class:`DemoConfig` as a dict (with the nested CEC configuration)
 * ``"scenario"``: :meth:`Scenario.to_dict` of the scenario
@@ -49,12 +50,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import multiprocessing as mp
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -63,6 +63,7 @@ from torchctrl.cec.config import CECConfig
 from torchctrl.cec.controller import STATUSES, CECController, CECSolution
 from torchctrl.io import atomic_write, provenance
 from torchctrl.model import error_state, obstacle_clearance
+from torchctrl.parallel import ParallelConfig, parallel_map
 from torchctrl.plant import KinematicPlant
 from torchctrl.scenario import Scenario, load_scenario, require, require_int
 from torchctrl.sim import closed_loop
@@ -98,7 +99,11 @@ class DemoConfig:
     dart_fraction: float = 0.5
     """Fraction of the episodes with DART noise (0 disables it)."""
     workers: int = 2
-    """Worker processes (1 runs in this process)."""
+    """Worker processes or Ray actors (1 runs in this process)."""
+    backend: Literal["local", "ray"] = "local"
+    """Where the episodes run: local processes or Ray (the same demonstrations either way)."""
+    address: str | None = None
+    """Ray only: the cluster to join (None: ``RAY_ADDRESS``, or a local Ray)."""
     cec: CECConfig = field(default_factory=CECConfig)
     """The controller that labels the states."""
 
@@ -121,6 +126,7 @@ class DemoConfig:
             f"must be in [0, 1], got {self.dart_fraction!r}",
         )
         require(isinstance(self.cec, CECConfig), "cec", "must be a CECConfig")
+        ParallelConfig(self.backend, self.workers, self.address)  # validates the three
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-compatible dict."""
@@ -249,59 +255,49 @@ def _run_episode(
     return out
 
 
-_WORKER: dict[str, Any] = {}
-
-
-def _worker_init(scenario_dict: dict[str, Any], cfg: DemoConfig) -> None:
+def _episode_worker(args: tuple[dict[str, Any], DemoConfig]) -> Callable[[int], dict[str, Any]]:
+    """A worker process's episode runner: one CEC (one compiled CasADi NLP) per process."""
+    scenario_dict, cfg = args
     scenario = Scenario.from_dict(scenario_dict)
-    _WORKER["scenario"] = scenario
-    _WORKER["cfg"] = cfg
-    _WORKER["ctrl"] = CECController(scenario, cfg.cec)
-    _WORKER["ref"] = scenario.reference_table()
+    ctrl = CECController(scenario, cfg.cec)
+    ref = scenario.reference_table()
 
+    def run(episode: int) -> dict[str, np.ndarray]:
+        return _run_episode(ctrl, scenario, ref, cfg, episode)
 
-def _worker_episode(episode: int) -> dict[str, np.ndarray]:
-    return _run_episode(
-        _WORKER["ctrl"], _WORKER["scenario"], _WORKER["ref"], _WORKER["cfg"], episode
-    )
+    return run
 
 
 def _run_episodes(
     cfg: DemoConfig, scenario: Scenario, progress: bool
 ) -> list[dict[str, np.ndarray]]:
-    """Every episode's arrays, in episode order (in this process or in ``cfg.workers``)."""
+    """Every episode's arrays, in episode order (:func:`torchctrl.parallel.parallel_map` on
+    ``cfg.workers`` local processes or Ray actors; each episode depends on its index alone)."""
     from tqdm import tqdm
 
-    results: list[dict[str, np.ndarray]] = []
     bar = tqdm(total=cfg.episodes * cfg.steps, unit="state", desc="cec demos", disable=not progress)
-    if cfg.workers == 1:
-        _worker_init(scenario.to_dict(), cfg)
-        try:
-            for e in range(cfg.episodes):
-                results.append(_worker_episode(e))
-                bar.update(cfg.steps)
-        finally:
-            _WORKER.clear()
-    else:
-        method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-        ctx = mp.get_context(method)
-        with ctx.Pool(
-            cfg.workers, initializer=_worker_init, initargs=(scenario.to_dict(), cfg)
-        ) as pool:
-            for res in pool.imap_unordered(_worker_episode, range(cfg.episodes)):
-                results.append(res)
-                bar.update(cfg.steps)
-    bar.close()
-    results.sort(key=lambda r: int(r["episode"][0]))
-    return results
+    try:
+        return parallel_map(
+            _episode_worker,
+            (scenario.to_dict(), cfg),
+            list(range(cfg.episodes)),
+            ParallelConfig(cfg.backend, cfg.workers, cfg.address),
+            on_result=lambda _episode: bar.update(cfg.steps),
+        )
+    finally:
+        bar.close()
 
 
 def _summary(
-    tensors: Mapping[str, torch.Tensor], cfg: DemoConfig, wall: float, cpu_s: float
+    tensors: Mapping[str, torch.Tensor],
+    solve_ms: torch.Tensor,
+    cfg: DemoConfig,
+    wall: float,
+    cpu_s: float,
 ) -> dict[str, Any]:
     """Counts, timing and throughput of a run (the file's ``"summary"``)."""
     status = tensors["status"].to(torch.int64)
-    solve_ms = tensors["solve_ms"].to(torch.float64)
+    solve_ms = solve_ms.to(torch.float64)
     n = int(status.numel())
     return {
         "samples": n,
@@ -342,6 +338,7 @@ def generate_demos(
     results = _run_episodes(cfg, scenario, progress)
     wall = time.perf_counter() - start
     cpu_s = float(sum(float(r.pop("_cpu_s")[0]) for r in results))
+    solve_ms = torch.from_numpy(np.concatenate([r.pop("solve_ms") for r in results]))
     tensors = {
         key: torch.from_numpy(np.concatenate([r[key] for r in results])) for key in results[0]
     }
@@ -351,7 +348,8 @@ def generate_demos(
         "statuses": list(STATUSES),
         "config": cfg.to_dict(),
         "scenario": scenario.to_dict(),
-        "summary": _summary(tensors, cfg, wall, cpu_s),
+        "timings": {"solve_ms": solve_ms},
+        "summary": _summary(tensors, solve_ms, cfg, wall, cpu_s),
         "provenance": json.loads(json.dumps(provenance(), default=str)),
     }
     if out is not None:
