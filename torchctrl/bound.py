@@ -35,13 +35,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import multiprocessing
 import time
-from collections.abc import Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
@@ -49,6 +47,7 @@ import torch
 
 from torchctrl.metrics import mean_stage_cost, stats, timing_stats, tracking_errors
 from torchctrl.model import dynamics, error_state, reference_state, stage_cost
+from torchctrl.parallel import ParallelConfig, parallel_map
 from torchctrl.scenario import ConfigError, Scenario, load_scenario, require, require_int
 from torchctrl.sim import Rollout, draw_noise, simulate
 
@@ -83,8 +82,12 @@ class BoundConfig:
     """Standard deviation of the Gaussian perturbation of a restart's states x_1 … x_T
     (x, y in metres, θ in radians); the controls are kept."""
     workers: int = 2
-    """Processes that solve the draws in parallel (one IPOPT solver each); 1 solves them in
-    this process."""
+    """Processes (or Ray actors) that solve the draws in parallel, one IPOPT solver each; 1
+    solves them in this process."""
+    backend: Literal["local", "ray"] = "local"
+    """Where the draws are solved: local processes or Ray (the same numbers either way)."""
+    address: str | None = None
+    """Ray only: the cluster to join (None: ``RAY_ADDRESS``, or a local Ray)."""
     steps: int | None = None
     """Episode length T in control steps; ``None`` is the scenario's ``episode_steps``."""
     tol: float = 1e-8
@@ -110,6 +113,7 @@ class BoundConfig:
             f"must be ≥ 0, got {self.restart_std!r}",
         )
         require_int(self.workers, "workers", 1)
+        ParallelConfig(self.backend, self.workers, self.address)  # validates the three
         if self.steps is not None:
             require_int(self.steps, "steps", 1)
         require(math.isfinite(self.tol) and self.tol > 0, "tol", f"must be > 0, got {self.tol!r}")
@@ -358,16 +362,17 @@ def _solve_problem(
     return ProblemResult(seed=seed, starts=tuple(starts), best=best, replay=replay)
 
 
-def _solve_draws(
-    scenario: Scenario,
-    config: BoundConfig,
-    steps: int,
-    seeds: Sequence[int],
-    warm: tuple[np.ndarray, np.ndarray] | None,
-) -> list[ProblemResult]:
-    """One worker's share: build the NLP once, solve each seed's problem."""
+def _draw_worker(
+    args: tuple[Scenario, BoundConfig, int, tuple[np.ndarray, np.ndarray] | None],
+) -> Callable[[int], ProblemResult]:
+    """A worker process's solver: the NLP is built once, then each seed's problem solved."""
+    scenario, config, steps, warm = args
     nlp = BoundNLP(scenario, steps, config)
-    return [_solve_problem(nlp, config, seed, warm) for seed in seeds]
+
+    def solve(seed: int) -> ProblemResult:
+        return _solve_problem(nlp, config, seed, warm)
+
+    return solve
 
 
 @dataclass(frozen=True)
@@ -474,11 +479,8 @@ def _solver_record(problems: Sequence[ProblemResult]) -> dict[str, Any]:
 
 
 def compute_bound(config: BoundConfig, scenario: Scenario | None = None) -> BoundResult:
-    """Solve the noise-free problem, then the N draws (``config.workers`` processes).
-
-    The worker processes are started with "spawn" (a fresh interpreter each: fork is unsafe
-    once torch and OpenMP have started threads), so a script that calls this with
-    ``workers > 1`` needs the usual ``if __name__ == "__main__":`` guard.
+    """Solve the noise-free problem, then the N draws (:func:`torchctrl.parallel.parallel_map`
+    on ``config.workers`` local processes or Ray actors, one NLP each).
 
     Args:
         config: what to compute; its ``scenario`` is loaded unless ``scenario`` is given.
@@ -493,20 +495,12 @@ def compute_bound(config: BoundConfig, scenario: Scenario | None = None) -> Boun
     if noise_free.best is not None:
         warm = (noise_free.best.states, noise_free.best.controls)
     middle = time.perf_counter()
-    seeds = config.seeds
-    workers = min(config.workers, len(seeds))
-    if workers == 1:
-        draws = _solve_draws(scenario, config, steps, seeds, warm)
-    else:
-        # spawn: a fresh interpreter per worker (fork is unsafe after torch/OpenMP started)
-        context = multiprocessing.get_context("spawn")
-        chunks = [seeds[i::workers] for i in range(workers)]
-        with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-            futures = [
-                pool.submit(_solve_draws, scenario, config, steps, chunk, warm) for chunk in chunks
-            ]
-            by_seed = {d.seed: d for f in futures for d in f.result()}
-        draws = [by_seed[s] for s in seeds]
+    draws = parallel_map(
+        _draw_worker,
+        (scenario, config, steps, warm),
+        list(config.seeds),
+        ParallelConfig(config.backend, config.workers, config.address),
+    )
     end = time.perf_counter()
     return BoundResult(
         scenario=scenario,
