@@ -312,6 +312,81 @@ def _save_checkpoint(path: Path, state: dict[str, Any]) -> None:
     atomic_write(path, lambda tmp: torch.save({"format": CHECKPOINT_FORMAT, **state}, str(tmp)))
 
 
+@dataclass
+class _Run:
+    """The mutable state of one fine-tuning run (what a checkpoint holds)."""
+
+    policy: MLPPolicy
+    optimiser: torch.optim.Optimizer
+    best_state: dict[str, Any]
+    best_score: float = math.inf
+    iteration: int = 0
+    selected: int = 0
+    history: list[dict[str, Any]] = field(default_factory=list)
+
+    @classmethod
+    def begin(cls, start: MLPPolicy, config: FinetuneConfig, ckpt: Path | None, resume: bool):
+        """A fresh run from ``start``, or the one saved in ``ckpt`` when resuming."""
+        policy = copy.deepcopy(start).float().train()
+        optimiser = torch.optim.Adam(policy.parameters(), lr=config.lr)
+        run = cls(policy, optimiser, copy.deepcopy(policy.state_dict()))
+        if resume and ckpt is not None and ckpt.exists():
+            saved = torch.load(str(ckpt), map_location="cpu", weights_only=False)
+            if saved.get("format") != CHECKPOINT_FORMAT or saved.get("config") != config.to_dict():
+                raise ConfigError(f"{ckpt}: checkpoint of a different fine-tuning configuration")
+            policy.load_state_dict(saved["policy"])
+            optimiser.load_state_dict(saved["optimiser"])
+            run.best_state, run.best_score = saved["best_state"], saved["best_score"]
+            run.iteration, run.selected = saved["iteration"], saved["selected"]
+            run.history = saved["history"]
+        return run
+
+    def keep_if_best(self, record: dict[str, Any]) -> None:
+        """Keep the current network if it passed validation with the lowest score so far."""
+        if record["kept"] and record["val"]["score"] < self.best_score:
+            self.best_state = copy.deepcopy(self.policy.state_dict())
+            self.best_score = record["val"]["score"]
+            self.selected = record["iteration"]
+        record["selected"] = self.selected
+
+    def save(self, ckpt: Path, config: FinetuneConfig) -> None:
+        _save_checkpoint(
+            ckpt,
+            {
+                "config": config.to_dict(),
+                "policy": self.policy.state_dict(),
+                "optimiser": self.optimiser.state_dict(),
+                "best_state": self.best_state,
+                "best_score": self.best_score,
+                "iteration": self.iteration,
+                "selected": self.selected,
+                "history": self.history,
+            },
+        )
+
+
+def _update(
+    run: _Run, scenario: Scenario, config: FinetuneConfig, x0: torch.Tensor, margin: float
+) -> dict[str, float]:
+    """One gradient step on a fresh batch of draws; returns the training figures."""
+    steps = config.steps or scenario.episode_steps
+    noise, other = _draws(scenario, config, run.iteration, steps)
+    cost, barrier, closest = closed_loop_loss(
+        run.policy, scenario, x0, noise, other, margin, config.barrier_weight, config.contact_weight
+    )
+    run.optimiser.zero_grad(set_to_none=True)
+    (cost + barrier).backward()
+    grad_norm = float(torch.nn.utils.clip_grad_norm_(run.policy.parameters(), config.grad_clip))
+    run.optimiser.step()
+    run.iteration += 1
+    return {
+        "cost": cost.item(),
+        "barrier": barrier.item(),
+        "grad_norm": grad_norm,
+        "min_clearance": float(closest),
+    }
+
+
 def finetune(
     start: MLPPolicy,
     config: FinetuneConfig,
@@ -332,112 +407,57 @@ def finetune(
         checkpoint: where to write the resumable state after every validation, or None.
         resume: continue from ``checkpoint`` if it exists (same configuration only).
         progress: show a tqdm bar.
-        on_validation: called with each validation record.
+        on_validation: called with each validation record (after the checkpoint is saved).
     """
+    from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
     scenario = scenario or load_scenario(config.scenario)
     if config.threads is not None:
         torch.set_num_threads(config.threads)
-    steps = config.steps or scenario.episode_steps
     margin = barrier_margin(scenario, config.collision_risk)
-    policy = copy.deepcopy(start).float().train()
-    optimiser = torch.optim.Adam(policy.parameters(), lr=config.lr)
-    best_state = copy.deepcopy(policy.state_dict())
-    best_score, first_iteration, selected = math.inf, 0, 0
-    history: list[dict[str, Any]] = []
     ckpt = Path(checkpoint) if checkpoint is not None else None
-    if resume and ckpt is not None and ckpt.exists():
-        saved = torch.load(str(ckpt), map_location="cpu", weights_only=False)
-        if saved.get("format") != CHECKPOINT_FORMAT or saved.get("config") != config.to_dict():
-            raise ConfigError(f"{ckpt}: checkpoint of a different fine-tuning configuration")
-        policy.load_state_dict(saved["policy"])
-        optimiser.load_state_dict(saved["optimiser"])
-        best_state, best_score = saved["best_state"], saved["best_score"]
-        first_iteration, selected, history = saved["iteration"], saved["selected"], saved["history"]
-    writer = None
-    if logdir is not None:
-        from torch.utils.tensorboard import SummaryWriter
-
-        writer = SummaryWriter(str(logdir))
+    run = _Run.begin(start, config, ckpt, resume)
+    writer = SummaryWriter(str(logdir)) if logdir is not None else None
+    if writer is not None:
         writer.add_text("config", _markdown(config, margin), 0)
     x0 = torch.tensor(scenario.initial_state, dtype=torch.float32).expand(config.batch, 3)
     started = time.perf_counter()
-    if first_iteration == 0:
-        record = _validate_and_keep(policy, scenario, config, 0, {}, history)
-        if record["kept"]:
-            best_state, best_score = copy.deepcopy(policy.state_dict()), record["val"]["score"]
+    if run.iteration == 0:
+        record = _validate_and_keep(run.policy, scenario, config, 0, {}, run.history)
+        run.keep_if_best(record)
         if on_validation:
             on_validation(record)
     bar = tqdm(
-        range(first_iteration, config.iterations),
-        desc="fine-tune",
-        disable=not progress,
-        initial=first_iteration,
-        total=config.iterations,
+        total=config.iterations, initial=run.iteration, desc="fine-tune", disable=not progress
     )
-    for iteration in bar:
-        noise, other = _draws(scenario, config, iteration, steps)
-        cost, barrier, closest = closed_loop_loss(
-            policy, scenario, x0, noise, other, margin, config.barrier_weight, config.contact_weight
-        )
-        optimiser.zero_grad(set_to_none=True)
-        (cost + barrier).backward()
-        grad_norm = float(torch.nn.utils.clip_grad_norm_(policy.parameters(), config.grad_clip))
-        optimiser.step()
-        train = {
-            "cost": cost.item(),
-            "barrier": barrier.item(),
-            "grad_norm": grad_norm,
-            "min_clearance": float(closest),
-        }
-        if writer is not None:
-            for key, value in train.items():
-                writer.add_scalar(f"finetune/{key}", value, iteration + 1)
+    while run.iteration < config.iterations:
+        train = _update(run, scenario, config, x0, margin)
+        bar.update(1)
         bar.set_postfix(cost=f"{train['cost']:.3f}", barrier=f"{train['barrier']:.3f}")
-        done = iteration + 1
-        if done % config.val_every and done != config.iterations:
+        for key, value in train.items() if writer is not None else ():
+            writer.add_scalar(f"finetune/{key}", value, run.iteration)  # type: ignore[union-attr]
+        if run.iteration % config.val_every and run.iteration != config.iterations:
             continue
-        record = _validate_and_keep(policy, scenario, config, done, train, history)
-        if record["kept"] and record["val"]["score"] < best_score:
-            best_state, best_score, selected = (
-                copy.deepcopy(policy.state_dict()),
-                record["val"]["score"],
-                done,
-            )
-        record["selected"] = selected
+        record = _validate_and_keep(run.policy, scenario, config, run.iteration, train, run.history)
+        run.keep_if_best(record)
         if writer is not None:
-            writer.add_scalar(
-                "finetune/val_collision_rate",
-                record["val"]["colliding_seeds"] / (config.val_seeds * 4),
-                done,
-            )
-            writer.add_scalar("finetune/val_mean_stage_cost", record["val"]["score"], done)
+            rate = record["val"]["colliding_seeds"] / (config.val_seeds * 4)
+            writer.add_scalar("finetune/val_collision_rate", rate, run.iteration)
+            writer.add_scalar("finetune/val_mean_stage_cost", record["val"]["score"], run.iteration)
         if ckpt is not None:
-            _save_checkpoint(
-                ckpt,
-                {
-                    "config": config.to_dict(),
-                    "policy": policy.state_dict(),
-                    "optimiser": optimiser.state_dict(),
-                    "best_state": best_state,
-                    "best_score": best_score,
-                    "iteration": done,
-                    "selected": selected,
-                    "history": history,
-                },
-            )
+            run.save(ckpt, config)
         if on_validation:
             on_validation(record)
     bar.close()
     if writer is not None:
         writer.close()
     kept = copy.deepcopy(start).float()
-    kept.load_state_dict(best_state)
+    kept.load_state_dict(run.best_state)
     return FinetuneResult(
         policy=kept.eval(),
-        history=history,
-        selected_iteration=selected,
+        history=run.history,
+        selected_iteration=run.selected,
         margin=margin,
         seconds=time.perf_counter() - started,
     )
