@@ -121,7 +121,7 @@ def test_contact_tier_is_the_same_model_at_the_looser_risk() -> None:
     for factor in (0.5, 1.0, 2.0):
         sc = scaled(base, factor)
         contact = np.array(cfg.contact_margins(sc))
-        expected = [z_c * noise_spread(sc, min(k, cfg.risk_horizon)) for k in range(1, 16)]
+        expected = [z_c * noise_spread(sc, min(k, cfg.risk_steps(sc))) for k in range(1, 16)]
         np.testing.assert_allclose(contact, expected, rtol=1e-12)
         assert np.all(contact < np.array(cfg.margins(sc)))  # inside the back-off
         nlp = CECNLP(sc, cfg)
@@ -131,13 +131,21 @@ def test_contact_tier_is_the_same_model_at_the_looser_risk() -> None:
 
 
 def test_default_scenario_keeps_the_back_off_its_checkpoints_were_made_with() -> None:
-    # the shipped controllers were built with 0.17·√k m capped at 0.35 m: the first stages
-    # (those the noise reaches before a re-plan can react) keep it, the later ones never exceed it
+    # the shipped controllers were built with 0.17·√k m capped at 0.35 m: the stages the
+    # noise reaches first keep it; the later ones grow on until the robot can turn round
     margins = np.array(CECConfig().margins(preset("seed")))
     k = np.arange(1, len(margins) + 1)
-    old = np.minimum(0.17 * np.sqrt(k), 0.35)
-    np.testing.assert_allclose(margins[:3], old[:3], atol=0.005)
-    assert np.all(margins <= old + 0.005)
+    np.testing.assert_allclose(margins[:4], np.minimum(0.17 * np.sqrt(k), 0.35)[:4], atol=0.005)
+
+
+def test_risk_horizon_is_derived_from_the_turn_rate_unless_given() -> None:
+    sc = preset("seed")  # π / (1 rad/s · 0.5 s) = 6.28 steps to turn round
+    assert CECConfig().risk_steps(sc) == 7
+    assert CECConfig().risk_steps(sc.replace(w_bounds=(-2.0, 2.0))) == 4
+    assert CECConfig().risk_steps(sc.replace(w_bounds=(-0.5, 0.5))) == 13
+    assert CECConfig(risk_horizon=2).risk_steps(sc) == 2
+    margins = CECConfig().margins(sc)
+    assert margins[6] > margins[5] and margins[6:] == [margins[6]] * (len(margins) - 6)
 
 
 def test_teacher_is_the_default_cec_at_its_stricter_risk() -> None:

@@ -74,14 +74,17 @@ class CECConfig:
     """ε: the design probability per step that the robot disc enters an obstacle's keep-out
     disc r_j + r_robot, under the linear-Gaussian noise model of :func:`noise_spread`; each
     planned state's constraint is backed off by δ_k = z_{1−ε}·σ_k (see :meth:`margins`)."""
-    risk_horizon: int = 3
+    risk_horizon: int | None = None
     """K: the back-off of x_k covers the noise of min(k, K) open-loop steps. The controller
     re-plans every step, so the plan's later states need room for the noise that arrives
     before the closed loop has rejected it, not for the open-loop spread of the whole
-    horizon (which would push the plan away from the obstacles by z·σ_T)."""
+    horizon (which would push the plan away from the obstacles by z·σ_T). None: derived
+    (:meth:`risk_steps`) as the steps the robot needs to turn round, ⌈π / (max|ω|·Δ)⌉: it
+    cannot stop (v ≥ v_min), so it can move away from a push in every direction only once it
+    has turned towards it."""
     contact_risk: float = 0.02
-    """ε_c ≥ ε: the risk level of the second-tier keep-out r_j + r_robot + z_{1−ε_c}·σ_min(k,K) (see
-    :meth:`contact_margins`), with its own, much heavier slack penalty: a plan that must break
+    """ε_c ≥ ε: the risk level of the second-tier keep-out r_j + r_robot + z_{1−ε_c}·σ_min(k,K)
+    (see :meth:`contact_margins`), with its own, much heavier slack penalty: a plan that must break
     the back-off (the noise pushed the robot in, or tracking pressure outweighs the back-off
     slack penalty) still keeps each planned state's collision risk below ε_c."""
     contact_slack_l1: float = 1e5
@@ -135,7 +138,8 @@ class CECConfig:
             "collision_risk",
             f"must be in (0, 0.5), got {self.collision_risk!r}",
         )
-        require_int(self.risk_horizon, "risk_horizon", 1)
+        if self.risk_horizon is not None:
+            require_int(self.risk_horizon, "risk_horizon", 1)
         require(
             math.isfinite(self.contact_risk) and self.collision_risk <= self.contact_risk < 0.5,
             "contact_risk",
@@ -159,30 +163,31 @@ class CECConfig:
         )
         require_int(self.print_level, "print_level", 0)
 
+    def risk_steps(self, scenario: Scenario) -> int:
+        """K of :attr:`risk_horizon`: the field, or ⌈π / (max(|ω_min|, |ω_max|)·Δ)⌉ when None."""
+        if self.risk_horizon is not None:
+            return self.risk_horizon
+        turn_rate = max(abs(w) for w in scenario.w_bounds)
+        return max(1, math.ceil(math.pi / (turn_rate * scenario.dt) - 1e-9))
+
     def margins(self, scenario: Scenario) -> list[float]:
         """δ_1 … δ_T, the back-off of each planned state x_1 … x_T (metres).
 
         δ_k = z_{1−ε}·σ_{min(k, K)} with z the standard normal quantile, ε =
-        :attr:`collision_risk`, K = :attr:`risk_horizon` and σ_k = :func:`noise_spread`. Under
+        :attr:`collision_risk`, K = :meth:`risk_steps` and σ_k = :func:`noise_spread`. Under
         the model of :func:`noise_spread`, a realised state whose plan keeps its centre
         r_j + r_robot + δ_k from obstacle j lies outside the disc r_j + r_robot with
         probability ≥ 1 − ε: the disc lies beyond the tangent line at the planned distance,
         and the noise along that line's normal is N(0, ≤ σ_k²).
         """
-        z = NormalDist().inv_cdf(1.0 - self.collision_risk)
-        return [
-            z * noise_spread(scenario, min(k, self.risk_horizon))
-            for k in range(1, self.horizon + 1)
-        ]
+        z, K = NormalDist().inv_cdf(1.0 - self.collision_risk), self.risk_steps(scenario)
+        return [z * noise_spread(scenario, min(k, K)) for k in range(1, self.horizon + 1)]
 
     def contact_margins(self, scenario: Scenario) -> list[float]:
         """The second tier's margins beyond r_j + r_robot for x_1 … x_T (metres): those of
         :meth:`margins` at the looser risk ε_c = :attr:`contact_risk`."""
-        z = NormalDist().inv_cdf(1.0 - self.contact_risk)
-        return [
-            z * noise_spread(scenario, min(k, self.risk_horizon))
-            for k in range(1, self.horizon + 1)
-        ]
+        z, K = NormalDist().inv_cdf(1.0 - self.contact_risk), self.risk_steps(scenario)
+        return [z * noise_spread(scenario, min(k, K)) for k in range(1, self.horizon + 1)]
 
     def prediction_plant(self, scenario_plant: str) -> str:
         """The plant string passed to :func:`torchctrl.model.dynamics` in the NLP."""
