@@ -162,3 +162,18 @@ def test_teacher_is_the_default_cec_at_its_stricter_risk() -> None:
         DistillConfig(teacher_collision_risk=1e-3).teacher().margins(sc)[0]
         > DistillConfig(teacher_collision_risk=1e-2).teacher().margins(sc)[0]
     )
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("which", ["twice_the_noise", "random"])
+def test_closed_loop_collision_frequency_stays_below_the_design_risk(which: str) -> None:
+    from torchctrl.cec import CECPolicy
+    from torchctrl.random_scenario import random_scenario
+    from torchctrl.sim import simulate
+
+    sc = scaled(preset("seed"), 2.0) if which == "twice_the_noise" else random_scenario(2, 3)
+    cfg = CECConfig()
+    rollout = simulate(sc, CECPolicy(sc, cfg, record=False), seeds=range(20))
+    collided = rollout.collisions[:, 1:]
+    assert not bool(collided.any(dim=1).any())  # no colliding seed
+    assert float(collided.double().mean()) < cfg.collision_risk
