@@ -92,7 +92,7 @@ class DistillConfig:
     """Seed of the demonstration episodes (scenario i uses demo_seed + i)."""
     workers: int = 2
     """Worker processes for collecting the demonstrations (one CasADi solver each)."""
-    teacher_collision_risk: float = 1e-9
+    teacher_collision_risk: float = 1e-7
     """ε of the labelling CEC (:attr:`torchctrl.cec.CECConfig.collision_risk`): a stricter
     risk than the CEC's own, so that its back-off z_{1−ε}·σ_k, derived from the scenario's
     noise in the same way, also leaves room for the network's imitation error near the
