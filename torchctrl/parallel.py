@@ -7,8 +7,11 @@ IPOPT is not safe, so every backend runs one solver per *process*, never per thr
 
 Backends (:class:`ParallelConfig`):
 
-- ``"local"``: ``workers`` processes of a :mod:`multiprocessing` pool (fork where available),
-  or the calling process itself when ``workers == 1``.
+- ``"local"``: ``workers`` processes of a :mod:`multiprocessing` pool, started with
+  ``spawn`` (a fresh interpreter: a forked child of a process whose torch/OpenMP thread pool
+  has run can deadlock in its first parallel op), each with one torch thread; or the calling
+  process itself when ``workers == 1``. A script that starts them needs the usual
+  ``if __name__ == "__main__":`` guard.
 - ``"ray"``: ``workers`` Ray actors. ``address`` (or the ``RAY_ADDRESS`` environment variable)
   joins a running cluster (``ray start --head`` on one machine, ``ray start --address …`` on
   the others); with neither, a local Ray with ``workers`` CPUs is started. Ray is an optional
@@ -73,6 +76,9 @@ the parent process)."""
 
 
 def _init_process(make_worker: WorkerFactory, worker_args: Any) -> None:
+    import torch
+
+    torch.set_num_threads(1)  # the pool's processes share the cores
     _PROCESS_WORKER[:] = [make_worker(worker_args)]
 
 
@@ -89,8 +95,7 @@ def _local_map(
         for index, item in enumerate(items):
             yield index, worker(item)
         return
-    method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-    ctx = mp.get_context(method)
+    ctx = mp.get_context("spawn")
     with ctx.Pool(
         min(workers, len(items)), initializer=_init_process, initargs=(make_worker, worker_args)
     ) as pool:
