@@ -17,7 +17,8 @@ REFERENCE = Path(__file__).parent / "data" / "closed_loop_reference.json"
 """States recorded with the per-plant loops before :func:`torchctrl.sim.closed_loop`
 existed (``sim.simulate`` and ``mujoco_sim.evaluate.simulate_mujoco`` at commit fda8256)."""
 
-SHIPPED_MLP = Path(__file__).resolve().parents[1] / "checkpoints" / "mlp.pt"
+SHIPPED_MLP = Path(__file__).parent / "data" / "mlp_reference.pt"
+"""The mlp.pt the reference states were recorded with (shipped before the loops were merged)."""
 
 
 @pytest.fixture(scope="module")

@@ -12,16 +12,11 @@ import pytest
 import torch
 
 from tests.conftest import REPO_ROOT, run_python
+from torchctrl.evaluate import evaluate_mujoco, kinematic_gap, summarize_mujoco
+from torchctrl.evaluate import format_mujoco_report as format_report
 from torchctrl.export import load_policy, policy_meta, save_policy
 from torchctrl.metrics import format_table, summarize
-from torchctrl.mujoco_sim.evaluate import (
-    check_scenario_matches,
-    evaluate_mujoco,
-    format_report,
-    kinematic_gap,
-    simulate_mujoco,
-    summarize_mujoco,
-)
+from torchctrl.mujoco_sim.evaluate import check_scenario_matches, simulate_mujoco
 from torchctrl.policies import ProportionalPolicy
 from torchctrl.scenario import ConfigError, Scenario, preset
 from torchctrl.sim import SimulationError, draw_noise, simulate
@@ -247,13 +242,3 @@ def test_the_plants_know_nothing_of_scoring() -> None:
         "print(sorted(m for m in ('torchctrl.evaluate', 'torchctrl.metrics') if m in sys.modules))\n"
     )
     assert out.strip() == "[]"
-
-
-def test_old_scoring_names_still_resolve_from_the_mujoco_module() -> None:
-    import torchctrl.evaluate as scoring
-    import torchctrl.mujoco_sim.evaluate as mj
-
-    assert mj.evaluate_mujoco is scoring.evaluate_mujoco
-    assert mj.format_report is scoring.format_mujoco_report
-    with pytest.raises(AttributeError):
-        mj.no_such_name  # noqa: B018

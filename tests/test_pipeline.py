@@ -14,7 +14,7 @@ from tests.conftest import REPO_ROOT, run_python
 from torchctrl.export import load_policy
 from torchctrl.pipeline.report import QUICK_BANNER
 
-SHIPPED = ("gpi.pt", "mlp.pt")
+SHIPPED = ("gpi.pt", "mlp.pt", "mlp_distilled.pt")
 
 
 QUICK_RUN = """

@@ -68,8 +68,9 @@ class MujocoCommandConfig(SeedRange, ProgressOption):
         if self.video is not None:
             # MuJoCo picks its OpenGL back-end when it is first imported: headless needs EGL.
             os.environ.setdefault("MUJOCO_GL", "egl")
+        from torchctrl.evaluate import evaluate_mujoco
+        from torchctrl.evaluate import format_mujoco_report as format_report
         from torchctrl.io import atomic_write_json, atomic_write_text, provenance
-        from torchctrl.mujoco_sim.evaluate import evaluate_mujoco, format_report
         from torchctrl.mujoco_sim.mjcf import RobotConfig, build_mjcf
 
         robot = RobotConfig(timestep=self.timestep)

@@ -10,16 +10,13 @@ per control step.
 This package is a plant: it knows nothing of scores. Scoring sits on top, in
 :mod:`torchctrl.evaluate` (:func:`~torchctrl.evaluate.evaluate_mujoco`,
 :func:`~torchctrl.evaluate.summarize_mujoco`, :func:`~torchctrl.evaluate.kinematic_gap`,
-:func:`~torchctrl.evaluate.format_mujoco_report`); those names are also reachable here, for
-existing callers, through a lazy attribute lookup that imports the scoring layer only when one
-of them is used.
+:func:`~torchctrl.evaluate.format_mujoco_report`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 
@@ -40,23 +37,6 @@ __all__ = [
 
 TIPPED_DEG = 30.0
 """A base tilted more than this (degrees) has tipped over; the evaluator reports the seed."""
-
-_SCORING = {
-    "MujocoEvaluation": "MujocoEvaluation",
-    "evaluate_mujoco": "evaluate_mujoco",
-    "summarize_mujoco": "summarize_mujoco",
-    "kinematic_gap": "kinematic_gap",
-    "format_report": "format_mujoco_report",
-}
-"""Names of the scoring layer (:mod:`torchctrl.evaluate`) reachable from this module."""
-
-
-def __getattr__(name: str) -> Any:
-    if name in _SCORING:
-        import importlib
-
-        return getattr(importlib.import_module("torchctrl.evaluate"), _SCORING[name])
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @dataclass(frozen=True)

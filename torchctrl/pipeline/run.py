@@ -528,8 +528,8 @@ def stage_evaluate(plan: EvaluationPlan) -> dict[str, Any]:
 def stage_mujoco(plan: EvaluationPlan) -> dict[str, Any]:
     """Every method in MuJoCo on the scenarios of ``plan`` (MuJoCo is the plant), with the
     gap to the kinematic simulator on the same seeds."""
-    from torchctrl.evaluate import evaluate_policy
-    from torchctrl.mujoco_sim.evaluate import kinematic_gap, simulate_mujoco, summarize_mujoco
+    from torchctrl.evaluate import evaluate_policy, kinematic_gap, summarize_mujoco
+    from torchctrl.mujoco_sim.evaluate import simulate_mujoco
 
     records: list[dict[str, Any]] = []
     figures: list[dict[str, str]] = []
