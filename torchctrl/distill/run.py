@@ -80,20 +80,22 @@ def summary_metrics(mlp: dict[str, Any], cec: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def _state_payload(policy: Any, config: DistillConfig) -> dict[str, Any]:
-    """The unfused network (``MLPPolicy.state_dict()``) and its configuration, so the policy
-    can be re-exported or fine-tuned without retraining: ``MLPPolicy(scenario,
-    NetworkConfig(**payload["network"])).load_state_dict(payload["state_dict"])``."""
-    net = config.network
+def _training_record(config: DistillConfig, result: Any) -> dict[str, Any]:
+    """The ``training`` entry of the exported file's meta: configuration, data, phases and the
+    held-out evaluations of every phase and of the CEC."""
+    phase = result.phases[result.selected]
     return {
-        "format": "torchctrl-mlp-state/1",
-        "network": {
-            "ref_offsets": list(net.ref_offsets),
-            "hidden": list(net.hidden),
-            "activation": net.activation,
-            "feature_clip": net.feature_clip,
-        },
-        "state_dict": policy.state_dict(),
+        "config": config.to_dict(),
+        "data": {"samples": len(result.data), "episodes": result.data.n_episodes},
+        "phases": [p.__dict__ for p in result.phases],
+        "selected_phase": phase.name,
+        "held_out_eval": [
+            {"phase": p.name, **e["per_scenario"]}
+            for p, e in zip(result.phases, result.evals, strict=True)
+        ],
+        "cec_held_out_eval": result.cec_eval["per_scenario"],
+        "timings_s": result.timings_s,
+        "run_dir": str(result.run_dir),
     }
 
 
@@ -115,6 +117,7 @@ def train_and_export(
 
     from torchctrl.cec import CECPolicy
     from torchctrl.distill.data import load_demonstrations
+    from torchctrl.distill.finetune import mlp_state_payload
     from torchctrl.distill.network import export_mlp, export_pt2
     from torchctrl.distill.train import check_compatible, distill
     from torchctrl.evaluate import evaluate_policy
@@ -139,22 +142,10 @@ def train_and_export(
     result = distill(config, demos, logdir, progress=progress)
     policy = result.policy
     phase = result.phases[result.selected]
-    training = {
-        "config": config.to_dict(),
-        "data": {"samples": len(result.data), "episodes": result.data.n_episodes},
-        "phases": [p.__dict__ for p in result.phases],
-        "selected_phase": phase.name,
-        "held_out_eval": [
-            {"phase": p.name, **e["per_scenario"]}
-            for p, e in zip(result.phases, result.evals, strict=True)
-        ],
-        "cec_held_out_eval": result.cec_eval["per_scenario"],
-        "timings_s": result.timings_s,
-        "run_dir": str(result.run_dir),
-    }
+    training = _training_record(config, result)
     pt, pt2 = export_mlp(policy, out, scenarios[0], training)
     state = pt.with_suffix(".state.pt")
-    atomic_write(state, lambda tmp: torch.save(_state_payload(policy, config), str(tmp)))
+    atomic_write(state, lambda tmp: torch.save(mlp_state_payload(policy), str(tmp)))
     if save_data:
         result.data.save(save_data)
     outcome = DistillOutcome(

@@ -14,10 +14,7 @@ never overwrite the shipped files. Directories given explicitly are used as they
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import re
-import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,7 +26,16 @@ from torchctrl.distill.finetune import FinetuneConfig
 from torchctrl.gpi.grid import GridConfig
 from torchctrl.gpi.solver import SolverConfig
 from torchctrl.gpi.train import GpiConfig
-from torchctrl.scenario import PRESETS, ConfigError, Scenario, load_scenario, preset, require_int
+from torchctrl.io import dataclass_from_dict
+from torchctrl.scenario import (
+    PRESETS,
+    ConfigError,
+    Scenario,
+    load_scenario,
+    preset,
+    require_int,
+    scenario_digest,
+)
 
 __all__ = [
     "DEFAULT_SCENARIO",
@@ -80,41 +86,9 @@ def pipeline_gpi_config() -> GpiConfig:
     return GpiConfig(grid=GridConfig(xy_range="auto"), solver=SolverConfig(gamma=0.9))
 
 
-def _as_tuples(value: Any) -> Any:
-    """Lists (from TOML/JSON) to tuples, recursively; dataclass fields hold tuples."""
-    if isinstance(value, list):
-        return tuple(_as_tuples(v) for v in value)
-    return value
-
-
-def config_from_mapping(cls: type, data: Any, where: str = "") -> Any:
-    """Build the dataclass ``cls`` from a dict like ``dataclasses.asdict``'s (nested dataclass
-    fields from nested dicts, lists as tuples); unknown keys and bad values raise
-    :class:`ConfigError` naming the field."""
-    label = where or "config"
-    if not isinstance(data, Mapping):
-        raise ConfigError(f"{label}: must be a table, got {data!r}")
-    hints = typing.get_type_hints(cls)
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise ConfigError(f"{label}: unknown key(s) {unknown}; known: {sorted(known)}")
-    kwargs: dict[str, Any] = {}
-    for name, value in data.items():
-        hint = hints[name]
-        inner = f"{where}.{name}" if where else name
-        if dataclasses.is_dataclass(hint) and isinstance(hint, type):
-            kwargs[name] = config_from_mapping(hint, value, inner)
-        else:
-            kwargs[name] = _as_tuples(value)
-    try:
-        return cls(**kwargs)
-    except TypeError as exc:  # a value of the wrong type inside a validation
-        raise ConfigError(f"{label}: {exc}") from exc
-
-
 def _plain(value: Any) -> Any:
-    """A dataclass as nested dicts (tuples as lists): what :func:`config_from_mapping` reads."""
+    """A dataclass as nested dicts (tuples as lists): what
+    :func:`torchctrl.io.dataclass_from_dict` reads."""
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
     if isinstance(value, (tuple, list)):
@@ -237,7 +211,7 @@ class PipelineConfig:
     def from_dict(cls, data: Mapping[str, Any]) -> PipelineConfig:
         """From a dict like :meth:`to_dict`'s, e.g. a parsed TOML file (keys may be omitted;
         unknown keys fail, naming the table)."""
-        return config_from_mapping(cls, data)  # type: ignore[no-any-return]
+        return dataclass_from_dict(cls, data)
 
 
 def other_plant_twin(scenario: Scenario) -> Scenario:
@@ -260,16 +234,10 @@ def slug(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "-", name).strip("-.") or "scenario"
 
 
-def scenario_digest(scenario: Scenario) -> str:
-    """The first 8 hex digits of the sha256 of the scenario's canonical JSON."""
-    blob = json.dumps(scenario.to_dict(), sort_keys=True)
-    return hashlib.sha256(blob.encode()).hexdigest()[:8]
-
-
 def run_directory(scenario: Scenario, quick: bool) -> Path:
     """``runs/<scenario name>-<digest>[-quick]``: a run's own directory."""
     suffix = "-quick" if quick else ""
-    return Path("runs") / f"{slug(scenario.name)}-{scenario_digest(scenario)}{suffix}"
+    return Path("runs") / f"{slug(scenario.name)}-{scenario_digest(scenario)[:8]}{suffix}"
 
 
 @dataclass(frozen=True)
