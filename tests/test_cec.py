@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from torchctrl.cec import CECNLP, STATUSES, CECConfig, CECController, CECPolicy
-from torchctrl.model import dynamics, error_state
+from torchctrl.model import dynamics, error_state, reference_state
 from torchctrl.scenario import ConfigError, Obstacle, Scenario, preset
 from torchctrl.sim import simulate
 
@@ -97,7 +97,11 @@ def test_straight_reference_without_obstacles_tracks_with_near_zero_error(solver
 
 def test_fatrop_and_ipopt_find_the_same_solution() -> None:
     scenario = preset("seed")
-    state, k = np.array([1.2, 0.3, 1.4]), 3
+    # near the reference where it turns (k = 30), clear of the obstacles: the NLP has one
+    # minimum there, so both interior-point solvers must find the same plan (nearer the
+    # obstacles a cold start may end in different local minima)
+    k = 30
+    state = np.asarray(reference_state(scenario, k)) + np.array([0.1, -0.1, 0.1])
     sols = {}
     for solver in ("fatrop", "ipopt"):
         ctrl = CECController(

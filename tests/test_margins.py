@@ -140,12 +140,12 @@ def test_default_scenario_keeps_the_back_off_its_checkpoints_were_made_with() ->
 
 def test_risk_horizon_is_derived_from_the_turn_rate_unless_given() -> None:
     sc = preset("seed")  # π / (1 rad/s · 0.5 s) = 6.28 steps to turn round
-    assert CECConfig().risk_steps(sc) == 7
-    assert CECConfig().risk_steps(sc.replace(w_bounds=(-2.0, 2.0))) == 4
-    assert CECConfig().risk_steps(sc.replace(w_bounds=(-0.5, 0.5))) == 13
+    assert CECConfig().risk_steps(sc) == 6
+    assert CECConfig().risk_steps(sc.replace(w_bounds=(-2.0, 2.0))) == 3
+    assert CECConfig().risk_steps(sc.replace(w_bounds=(-0.5, 0.5))) == 12
     assert CECConfig(risk_horizon=2).risk_steps(sc) == 2
     margins = CECConfig().margins(sc)
-    assert margins[6] > margins[5] and margins[6:] == [margins[6]] * (len(margins) - 6)
+    assert margins[5] > margins[4] and margins[5:] == [margins[5]] * (len(margins) - 5)
 
 
 def test_teacher_is_the_default_cec_at_its_stricter_risk() -> None:

@@ -79,9 +79,9 @@ class CECConfig:
     re-plans every step, so the plan's later states need room for the noise that arrives
     before the closed loop has rejected it, not for the open-loop spread of the whole
     horizon (which would push the plan away from the obstacles by z·σ_T). None: derived
-    (:meth:`risk_steps`) as the steps the robot needs to turn round, ⌈π / (max|ω|·Δ)⌉: it
-    cannot stop (v ≥ v_min), so it can move away from a push in every direction only once it
-    has turned towards it."""
+    (:meth:`risk_steps`) as the whole steps of full-rate turning within a half turn,
+    ⌊π / (max|ω|·Δ)⌋: the robot cannot stop (v ≥ v_min), so it can move away from a push in
+    every direction only once it has (almost) turned towards it."""
     contact_risk: float = 0.02
     """ε_c ≥ ε: the risk level of the second-tier keep-out r_j + r_robot + z_{1−ε_c}·σ_min(k,K)
     (see :meth:`contact_margins`), with its own, much heavier slack penalty: a plan that must break
@@ -164,11 +164,11 @@ class CECConfig:
         require_int(self.print_level, "print_level", 0)
 
     def risk_steps(self, scenario: Scenario) -> int:
-        """K of :attr:`risk_horizon`: the field, or ⌈π / (max(|ω_min|, |ω_max|)·Δ)⌉ when None."""
+        """K of :attr:`risk_horizon`: the field, or ⌊π / (max(|ω_min|, |ω_max|)·Δ)⌋ when None."""
         if self.risk_horizon is not None:
             return self.risk_horizon
         turn_rate = max(abs(w) for w in scenario.w_bounds)
-        return max(1, math.ceil(math.pi / (turn_rate * scenario.dt) - 1e-9))
+        return max(1, math.floor(math.pi / (turn_rate * scenario.dt) + 1e-9))
 
     def margins(self, scenario: Scenario) -> list[float]:
         """δ_1 … δ_T, the back-off of each planned state x_1 … x_T (metres).
