@@ -19,10 +19,10 @@ from pathlib import Path
 
 import torch
 
+from torchctrl import metrics
 from torchctrl.evaluate import scenarios_from_arg
 from torchctrl.export import load_policy
 from torchctrl.gpi import GpiConfig, GridConfig, MDPConfig, SolverConfig, train
-from torchctrl.model import stage_cost
 from torchctrl.scenario import Scenario, preset
 from torchctrl.sim import simulate
 
@@ -30,13 +30,7 @@ from torchctrl.sim import simulate
 def mean_stage_cost(path: str, scenario: Scenario, seeds: int) -> float:
     """The stage cost on the aligned error and the applied control, mean over steps and seeds."""
     rollout = simulate(scenario, load_policy(path).module, list(range(seeds)))
-    k = torch.arange(rollout.controls.shape[1])
-    ref = torch.tensor(scenario.reference_table())[k % scenario.period_steps]
-    err = rollout.states[:, :-1] - ref
-    err[..., 2] = torch.remainder(err[..., 2] + torch.pi, 2 * torch.pi) - torch.pi
-    return float(
-        stage_cost(err.reshape(-1, 3), rollout.controls.reshape(-1, 2), scenario.cost).mean()
-    )
+    return float(metrics.mean_stage_cost(rollout).mean())
 
 
 def main() -> None:

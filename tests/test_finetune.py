@@ -13,9 +13,9 @@ from torchctrl.distill.finetune import (
     barrier_margin,
     closed_loop_loss,
     finetune,
-    mean_stage_cost,
 )
 from torchctrl.distill.network import MLPPolicy
+from torchctrl.metrics import mean_stage_cost_of as mean_stage_cost
 from torchctrl.scenario import ConfigError, preset
 from torchctrl.sim import simulate
 

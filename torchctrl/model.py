@@ -28,6 +28,7 @@ __all__ = [
     "error_state",
     "error_dynamics",
     "stage_cost",
+    "other_plant",
     "obstacle_clearance",
 ]
 
@@ -95,6 +96,13 @@ def dynamics(state: Any, control: Any, dt: float, plant: str, noise: Any | None 
         nx, ny, nth = ops.unstack(noise, 3)
         nxt = [nxt[0] + nx, nxt[1] + ny, nxt[2] + nth]
     return ops.stack(nxt)
+
+
+def other_plant(plant: str) -> str:
+    """The other plant model, exact ↔ euler (the robustness twin of a scenario)."""
+    if plant not in ("exact", "euler"):
+        raise ValueError(f"plant: must be 'exact' or 'euler', got {plant!r}")
+    return "euler" if plant == "exact" else "exact"
 
 
 def reference_state(scenario: Scenario, k: Any) -> Any:

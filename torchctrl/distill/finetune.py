@@ -44,8 +44,9 @@ import torch
 
 from torchctrl.distill.config import NetworkConfig
 from torchctrl.distill.network import MLPPolicy
-from torchctrl.io import atomic_write
-from torchctrl.model import dynamics, error_state, reference_state, stage_cost
+from torchctrl.io import atomic_write, config_markdown
+from torchctrl.metrics import mean_stage_cost_of
+from torchctrl.model import dynamics, error_state, other_plant, reference_state, stage_cost
 from torchctrl.scenario import ConfigError, Scenario, load_scenario, require, require_int
 
 __all__ = [
@@ -55,7 +56,6 @@ __all__ = [
     "closed_loop_loss",
     "finetune",
     "load_mlp_state",
-    "mean_stage_cost",
     "mlp_state_payload",
 ]
 
@@ -152,22 +152,6 @@ def barrier_margin(scenario: Scenario, collision_risk: float) -> float:
     return NormalDist().inv_cdf(1.0 - collision_risk) * sigma
 
 
-def other_plant(plant: str) -> str:
-    """The other plant model (the robustness twin): exact ↔ euler."""
-    return "euler" if plant == "exact" else "exact"
-
-
-def mean_stage_cost(
-    states: torch.Tensor, controls: torch.Tensor, scenario: Scenario
-) -> torch.Tensor:
-    """Per-seed mean stage cost [B] of states [B, T + 1, 3] and controls [B, T, 2]: the mean
-    over k < T of L(p_k − r_k, wrap(θ_k − α_k), u_k)."""
-    steps = controls.shape[1]
-    ref = reference_state(scenario, torch.arange(steps)).to(states.dtype)  # [T, 3]
-    err = error_state(states[:, :steps], ref.expand(states.shape[0], steps, 3))
-    return stage_cost(err, controls, scenario.cost).mean(dim=1)
-
-
 def closed_loop_loss(
     policy: MLPPolicy,
     scenario: Scenario,
@@ -252,7 +236,7 @@ def _validation(policy: MLPPolicy, scenario: Scenario, config: FinetuneConfig) -
             with torch.no_grad():
                 rollout = simulate(noisy, policy, seeds)
             hits = int((rollout.collisions[:, 1:].sum(dim=1) > 0).sum())
-            cost = float(mean_stage_cost(rollout.states, rollout.controls, noisy).mean())
+            cost = float(mean_stage_cost_of(rollout.states, rollout.controls, noisy).mean())
             out["runs"][f"{plant}@{scale:g}"] = {"colliding_seeds": hits, "mean_stage_cost": cost}
             out["colliding_seeds"] += hits
             out["passed"] &= hits <= (allowed if scale != 1.0 else 0)
@@ -420,7 +404,9 @@ def finetune(
     run = _Run.begin(start, config, ckpt, resume)
     writer = SummaryWriter(str(logdir)) if logdir is not None else None
     if writer is not None:
-        writer.add_text("config", _markdown(config, margin), 0)
+        writer.add_text(
+            "config", config_markdown({**config.to_dict(), "barrier_margin_m": margin}), 0
+        )
     x0 = torch.tensor(scenario.initial_state, dtype=torch.float32).expand(config.batch, 3)
     started = time.perf_counter()
     if run.iteration == 0:
@@ -477,13 +463,6 @@ def _validate_and_keep(
     record = {"iteration": iteration, **train, "val": val, "kept": val["passed"]}
     history.append(record)
     return record
-
-
-def _markdown(config: FinetuneConfig, margin: float) -> str:
-    rows = [f"| {k} | {v} |" for k, v in config.to_dict().items()]
-    return "\n".join(
-        ["| field | value |", "| --- | --- |", *rows, f"| barrier margin m | {margin:.4f} m |"]
-    )
 
 
 def training_record(result: FinetuneResult, config: FinetuneConfig) -> dict[str, Any]:

@@ -27,6 +27,7 @@ from torchctrl.gpi.grid import GridConfig
 from torchctrl.gpi.solver import SolverConfig
 from torchctrl.gpi.train import GpiConfig
 from torchctrl.io import dataclass_from_dict
+from torchctrl.model import other_plant
 from torchctrl.scenario import (
     PRESETS,
     ConfigError,
@@ -220,7 +221,7 @@ def other_plant_twin(scenario: Scenario) -> Scenario:
     It is named like the preset it equals apart from the name (the ``seed`` preset's twin is
     ``course2025``, and vice versa), else ``<name>-<plant>``.
     """
-    plant = "euler" if scenario.plant == "exact" else "exact"
+    plant = other_plant(scenario.plant)
     twin = dataclasses.replace(scenario, plant=plant)
     for name, shipped in PRESETS.items():
         if dataclasses.replace(twin, name=name) == shipped:
