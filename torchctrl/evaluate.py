@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from torchctrl.metrics import METRICS, format_table, stats, summarize
+from torchctrl.metrics import METRICS, format_table, stats, summarize, timing_stats
 from torchctrl.scenario import Scenario, load_scenario
 from torchctrl.sim import BUILTIN_POLICIES, Policy, Rollout, as_policy, simulate
 
@@ -72,13 +72,7 @@ def _latency_inputs(rollout: Rollout) -> list[tuple[torch.Tensor, torch.Tensor]]
 
 
 def _summary(seconds: list[float], threads: int) -> dict[str, float]:
-    us = np.asarray(seconds) * 1e6
-    return {
-        "median": float(np.median(us)),
-        "p95": float(np.percentile(us, 95)),
-        "max": float(us.max()),
-        "threads": float(threads),
-    }
+    return {**timing_stats(seconds, 1e6), "threads": float(threads)}
 
 
 def time_interleaved(

@@ -62,6 +62,7 @@ import torch
 from torchctrl.cec.config import CECConfig
 from torchctrl.cec.controller import STATUSES, CECController, CECSolution
 from torchctrl.io import atomic_write, provenance
+from torchctrl.metrics import timing_stats
 from torchctrl.model import error_state, obstacle_clearance
 from torchctrl.parallel import ParallelConfig, parallel_map
 from torchctrl.plant import KinematicPlant
@@ -309,11 +310,7 @@ def _summary(
         "states_per_cpu_s": n / cpu_s,
         "projected_states_per_s": cfg.workers * n / cpu_s,
         "status_counts": {s: int((status == i).sum()) for i, s in enumerate(STATUSES)},
-        "solve_ms": {
-            "median": float(solve_ms.median()),
-            "p95": float(torch.quantile(solve_ms, 0.95)),
-            "max": float(solve_ms.max()),
-        },
+        "solve_ms": timing_stats(solve_ms.numpy(), 1.0),
         "max_slack": float(tensors["max_slack"].max()),
         "dart_samples": int(tensors["dart"].sum()),
     }

@@ -11,6 +11,7 @@ import numpy as np
 from torchctrl.cec import CECConfig, CECPolicy
 from torchctrl.commands._evaluation import EvaluationOptions, write_outputs
 from torchctrl.commands._options import ConfigFileOption
+from torchctrl.metrics import timing_stats
 
 
 @dataclass(frozen=True)
@@ -62,11 +63,7 @@ def solve_stats(policy: CECPolicy) -> dict[str, Any]:
     counts = dict(policy.counts)
     return {
         "solves": int(ms.size),
-        "solve_ms": {
-            "median": float(np.median(ms)),
-            "p95": float(np.percentile(ms, 95)),
-            "max": float(ms.max()),
-        },
+        "solve_ms": timing_stats(ms, 1.0),
         "iterations": {"median": float(np.median(iters)), "max": int(iters.max())},
         "status_counts": counts,
         "failures": int(sum(v for k, v in counts.items() if k != "ok")),
