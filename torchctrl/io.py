@@ -32,6 +32,7 @@ __all__ = [
     "dataclass_from_dict",
     "load_config",
     "config_markdown",
+    "plain_config",
     "provenance",
     "git_commit",
 ]
@@ -258,6 +259,18 @@ def provenance() -> dict[str, Any]:
         "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "torch_version": torch.__version__,
     }
+
+
+def plain_config(obj: Any) -> Any:
+    """A JSON-ready copy of a (nested) config dataclass: nested dicts, tuples as lists, paths
+    as strings (what :func:`dataclass_from_dict` reads back)."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: plain_config(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (tuple, list)):
+        return [plain_config(v) for v in obj]
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
 
 
 def config_markdown(config: Any) -> str:

@@ -7,8 +7,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from torchctrl.commands._options import SeedRange, as_plain
-from torchctrl.io import atomic_write_json, check_output_path, provenance
+from torchctrl.commands._options import SeedRange
+from torchctrl.io import atomic_write_json, check_output_path, plain_config, provenance
 from torchctrl.scenario import ConfigError, Scenario, load_scenario
 from torchctrl.sim import Rollout
 
@@ -53,7 +53,7 @@ def write_outputs(
         atomic_write_json(
             options.out,
             {
-                "config": as_plain(options),
+                "config": plain_config(options),
                 **dict(extra or {}),
                 "records": list(records),
                 "provenance": provenance(),

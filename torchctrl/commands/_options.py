@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import typing
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -73,14 +72,3 @@ def option_value(argv: Sequence[str], flag: str) -> str | None:
         elif token.startswith(flag + "="):
             value = token[len(flag) + 1 :]
     return value
-
-
-def as_plain(obj: Any) -> Any:
-    """A JSON-ready copy of a (nested) config dataclass: paths as strings, tuples as lists."""
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: as_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, (tuple, list)):
-        return [as_plain(v) for v in obj]
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj

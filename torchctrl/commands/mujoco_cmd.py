@@ -11,8 +11,8 @@ from typing import Annotated, Any
 
 import tyro
 
-from torchctrl.commands._options import ProgressOption, SeedRange, as_plain
-from torchctrl.io import check_output_path
+from torchctrl.commands._options import ProgressOption, SeedRange
+from torchctrl.io import check_output_path, plain_config
 from torchctrl.scenario import ConfigError
 
 
@@ -105,7 +105,7 @@ class MujocoCommandConfig(SeedRange, ProgressOption):
             for line in messages:
                 print(line)
         if self.out is not None:
-            payload = {**result, "config": as_plain(self), "provenance": provenance()}
+            payload = {**result, "config": plain_config(self), "provenance": provenance()}
             atomic_write_json(self.out, payload)
         return 0
 

@@ -26,7 +26,7 @@ from torchctrl.distill.finetune import FinetuneConfig
 from torchctrl.gpi.grid import GridConfig
 from torchctrl.gpi.solver import SolverConfig
 from torchctrl.gpi.train import GpiConfig
-from torchctrl.io import dataclass_from_dict
+from torchctrl.io import dataclass_from_dict, plain_config
 from torchctrl.model import other_plant
 from torchctrl.scenario import (
     PRESETS,
@@ -85,16 +85,6 @@ def pipeline_gpi_config() -> GpiConfig:
     ``mdp.lost_cost`` per step.
     """
     return GpiConfig(grid=GridConfig(xy_range="auto"), solver=SolverConfig(gamma=0.9))
-
-
-def _plain(value: Any) -> Any:
-    """A dataclass as nested dicts (tuples as lists): what
-    :func:`torchctrl.io.dataclass_from_dict` reads."""
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
-    if isinstance(value, (tuple, list)):
-        return [_plain(v) for v in value]
-    return value
 
 
 @dataclass(frozen=True)
@@ -206,7 +196,7 @@ class PipelineConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """Nested plain dict (tuples as lists); :meth:`from_dict` inverts it."""
-        return _plain(self)  # type: ignore[no-any-return]
+        return plain_config(self)  # type: ignore[no-any-return]
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> PipelineConfig:
