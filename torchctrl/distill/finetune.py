@@ -34,7 +34,7 @@ import copy
 import dataclasses
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from statistics import NormalDist
@@ -476,11 +476,6 @@ def training_record(result: FinetuneResult, config: FinetuneConfig) -> dict[str,
             {"iteration": h["iteration"], "kept": h["kept"], **h["val"]} for h in result.history
         ],
     }
-
-
-def seeds_of(config: FinetuneConfig) -> Sequence[int]:
-    """The validation seeds (documented in reports)."""
-    return range(config.val_first_seed, config.val_first_seed + config.val_seeds)
 
 
 def distilled_file(state_path: str | Path) -> Path:
