@@ -1,14 +1,9 @@
 """The model, written once: dynamics, error dynamics, angle wrapping, sinc and stage cost.
 
-Every function here takes torch tensors, NumPy arrays or CasADi symbols and dispatches on the
-type of its first array argument (:func:`torchctrl._ops.ops_for`). Conventions:
-
-* torch / NumPy: components on the last axis, any leading batch shape, e.g. ``state`` is
-  ``[B, 3]`` = (x, y, θ), ``control`` is ``[B, 2]`` = (v, ω), ``error`` is ``[B, 3]`` =
-  (p̃x, p̃y, θ̃). Scalars broadcast.
-* CasADi: column vectors, ``state`` is 3×1, ``control`` 2×1.
-
-Units: metres, radians, seconds.
+Every function takes torch tensors, NumPy arrays or CasADi symbols and dispatches on the type of
+its first array argument (:func:`torchctrl._ops.ops_for`). torch / NumPy: components on the last
+axis, any batch shape (``state`` [B, 3] = (x, y, θ), ``control`` [B, 2] = (v, ω), ``error``
+[B, 3] = (p̃x, p̃y, θ̃)), scalars broadcast; CasADi: columns (3×1, 2×1). Metres, radians, seconds.
 """
 
 from __future__ import annotations
@@ -16,21 +11,12 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import casadi
+import numpy as np
+import torch
+
 from torchctrl._ops import Ops, ops_for
 from torchctrl.scenario import CostWeights, Scenario
-
-__all__ = [
-    "SINC_TAYLOR_BELOW",
-    "sinc",
-    "wrap_angle",
-    "dynamics",
-    "reference_state",
-    "error_state",
-    "error_dynamics",
-    "stage_cost",
-    "other_plant",
-    "obstacle_clearance",
-]
 
 SINC_TAYLOR_BELOW = 1e-4
 """|x| below which sinc uses its Taylor series 1 − x²/6 + x⁴/120 (exact to float64 there)."""
@@ -38,18 +24,14 @@ SINC_TAYLOR_BELOW = 1e-4
 
 def _sinc(ops: Ops, x: Any) -> Any:
     small = ops.abs(x) < SINC_TAYLOR_BELOW
-    # Divide by a safe value on the small branch so neither branch ever produces NaN
-    # (CasADi's if_else and torch.where evaluate both branches, also for gradients).
+    # a safe divisor on the small branch: if_else / where evaluate both branches (and gradients)
     safe_x = ops.where(small, 1.0 + 0.0 * x, x)
     x2 = x * x
     return ops.where(small, 1.0 - x2 / 6.0 + x2 * x2 / 120.0, ops.sin(safe_x) / safe_x)
 
 
 def sinc(x: Any) -> Any:
-    """The unnormalised sinc, sin(x)/x with sinc(0) = 1, smooth (Taylor branch) near 0.
-
-    Not ``numpy.sinc`` (that is sin(πx)/(πx)).
-    """
+    """The unnormalised sinc sin(x)/x, sinc(0) = 1, Taylor branch near 0 (not ``numpy.sinc``)."""
     return _sinc(ops_for(x), x)
 
 
@@ -63,21 +45,11 @@ def wrap_angle(a: Any) -> Any:
 
 
 def dynamics(state: Any, control: Any, dt: float, plant: str, noise: Any | None = None) -> Any:
-    """One plant step x⁺ = f(x, u) + w. θ is not wrapped (the plant integrates it).
+    """One plant step x⁺ = f(x, u) + w for state (x, y, θ) [..., 3], control (v, ω) [..., 2].
 
-    ``plant="exact"``: the exact unicycle discretisation (report eq. 1),
-    p⁺ = p + Δ·v·sinc(ωΔ/2)·[cos(θ + ωΔ/2), sin(θ + ωΔ/2)], θ⁺ = θ + Δω.
-    ``plant="euler"``: p⁺ = p + Δ·v·[cos θ, sin θ], θ⁺ = θ + Δω (the course simulator).
-
-    Args:
-        state: (x, y, θ), torch/NumPy ``[..., 3]`` or CasADi 3×1.
-        control: (v, ω), ``[..., 2]`` or 2×1.
-        dt: control period Δ in seconds.
-        plant: ``"exact"`` or ``"euler"``.
-        noise: optional additive w, same shape as ``state``.
-
-    Returns:
-        The next state, same shape and back-end as ``state``.
+    ``"exact"`` (report eq. 1): p⁺ = p + Δ·v·sinc(ωΔ/2)·[cos, sin](θ + ωΔ/2), θ⁺ = θ + Δω;
+    ``"euler"`` (the course simulator): p⁺ = p + Δ·v·[cos θ, sin θ], θ⁺ = θ + Δω. θ is not
+    wrapped; ``noise`` w has the state's shape. Returns the next state, same shape and back-end.
     """
     ops = ops_for(state)
     x, y, th = ops.unstack(state, 3)
@@ -106,21 +78,15 @@ def other_plant(plant: str) -> str:
 
 
 def reference_state(scenario: Scenario, k: Any) -> Any:
-    """The reference (rx, ry, α) at step ``k`` (k mod period), components on the last axis.
+    """The reference (rx, ry, α) at step ``k`` (k mod period): [*k.shape, 3] (CasADi: 3×1).
 
-    ``k`` is a scalar, a NumPy array or a torch tensor (any integer or float dtype; torch
-    results are float64). Returns shape ``[*k.shape, 3]`` (a 3×1 column for a CasADi ``k``).
+    ``k``: a scalar, NumPy array or torch tensor of any dtype (torch results are float64).
     """
-    import casadi
-    import numpy as np
-    import torch
-
     if isinstance(k, torch.Tensor):
         k = k.to(torch.float64)
     elif not isinstance(k, (casadi.SX, casadi.MX, casadi.DM)):
         k = np.asarray(k, dtype=float)
-    ops = ops_for(k)
-    return ops.stack(list(scenario.reference.evaluate(k, scenario.dt)))
+    return ops_for(k).stack(list(scenario.reference.evaluate(k, scenario.dt)))
 
 
 def error_state(state: Any, reference: Any) -> Any:
@@ -140,16 +106,11 @@ def error_dynamics(
     plant: str,
     noise: Any | None = None,
 ) -> Any:
-    """e⁺ = g(e, u, w) of the report's eq. (3)–(4), with θ̃⁺ wrapped to [−π, π).
+    """e⁺ = g(e, u, w) of the report's eq. (3)–(4) = error_state(f(e + r_k, u) + w, r_{k+1}).
 
-    Computed as e⁺ = error_state(f(e + r_k, u) + w, r_{k+1}), which equals
-    p̃⁺ = p̃ + Δ·v·sinc(ωΔ/2)·[cos, sin](θ̃ + α_k + ωΔ/2) + (r_k − r_{k+1}) + w_p and
-    θ̃⁺ = θ̃ + Δω + (α_k − α_{k+1}) + w_θ for the exact plant.
-
-    Args:
-        error: (p̃x, p̃y, θ̃) ``[..., 3]``.
-        control: (v, ω) ``[..., 2]``.
-        reference, next_reference: r_k and r_{k+1} as (rx, ry, α) ``[..., 3]``.
+    Exact plant: p̃⁺ = p̃ + Δ·v·sinc(ωΔ/2)·[cos, sin](θ̃ + α_k + ωΔ/2) + (r_k − r_{k+1}) + w_p,
+    θ̃⁺ = θ̃ + Δω + (α_k − α_{k+1}) + w_θ, wrapped. error [..., 3], control [..., 2],
+    reference r_k and next_reference r_{k+1} (rx, ry, α) [..., 3].
     """
     ops = ops_for(error)
     ex, ey, eth = ops.unstack(error, 3)

@@ -1,22 +1,10 @@
 """The plant protocol of every closed loop, and the batched kinematic plant.
 
-A plant holds B robots (one per noise seed) and advances them one control period at a time:
-
-* ``reset(initial_states [B, 3]) -> states [B, 3]`` puts robot b at rest at its (x, y, θ);
-* ``step(controls [B, 2], noise [B, 3]) -> states [B, 3]`` holds u_k = (v, ω) for Δ and adds
-  the motion noise w_k, so that x_{k+1} = f(x_k, u_k) + w_k (``docs/problem.md``);
-* ``info() -> {name: [B] tensor}`` says what happened during the last step. Every plant
-  reports ``"collision"`` (bool): the robot disc touched an obstacle in that step. Other
-  entries are the plant's own (MuJoCo: penetration depth, tilt).
-
-All tensors are float64 on the CPU (``collision`` is bool). Controls arrive already clamped to
-the scenario's bounds. A plant knows nothing of policies, noise seeds or scores: the closed
-loop (:func:`torchctrl.sim.closed_loop`) draws the noise and calls the policy; the metrics
-(:mod:`torchctrl.metrics`) score the recorded states.
-
-:class:`KinematicPlant` is the scenario's plant model (:func:`torchctrl.model.dynamics`,
-``"exact"`` or ``"euler"``); the MuJoCo plant is
-:class:`torchctrl.mujoco_sim.plant.MujocoPlant`.
+A plant holds B robots (one per noise seed) and advances them one control period at a time,
+x_{k+1} = f(x_k, u_k) + w_k (``docs/problem.md``). All tensors are float64 on the CPU
+(``collision`` is bool); controls arrive already clamped to the scenario's bounds. The closed
+loop (:func:`torchctrl.sim.closed_loop`) draws the noise and calls the policy; the MuJoCo plant
+is :class:`torchctrl.mujoco_sim.plant.MujocoPlant`.
 """
 
 from __future__ import annotations
@@ -28,12 +16,10 @@ import torch
 from torchctrl.model import dynamics, obstacle_clearance
 from torchctrl.scenario import Scenario
 
-__all__ = ["Plant", "KinematicPlant"]
-
 
 @runtime_checkable
 class Plant(Protocol):
-    """B robots of one scenario, stepped together (see the module docstring)."""
+    """B robots of one scenario, stepped together."""
 
     scenario: Scenario
     """The task the robots run in (Δ, bounds, obstacles, plant model)."""
@@ -43,19 +29,19 @@ class Plant(Protocol):
         ...
 
     def step(self, controls: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
-        """Apply ``controls`` [B, 2] for Δ, then the noise [B, 3]; returns the states [B, 3]."""
+        """Hold ``controls`` [B, 2] for Δ, then add the noise [B, 3]; returns the states [B, 3]."""
         ...
 
     def info(self) -> dict[str, torch.Tensor]:
-        """[B] tensors about the last step; always ``"collision"`` (bool)."""
+        """[B] tensors about the last step: always ``"collision"`` (bool, the robot disc touched
+        an obstacle), plus the plant's own (MuJoCo: penetration depth, tilt)."""
         ...
 
 
 class KinematicPlant:
-    """The scenario's kinematic plant x_{k+1} = f(x_k, u_k) + w_k, batched, in float64.
+    """The scenario's plant model (:func:`torchctrl.model.dynamics`), batched, in float64.
 
-    ``collision`` after a step is the geometric check of the new state: the robot disc
-    overlaps an obstacle (centre distance < obstacle radius + robot radius).
+    ``collision`` after a step: the new state's robot disc overlaps an obstacle.
     """
 
     def __init__(self, scenario: Scenario) -> None:
