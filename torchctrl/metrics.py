@@ -1,15 +1,10 @@
 """Honest metrics: both tracking metrics, collisions, clearance, effort and controller time.
 
-The two tracking metrics of ``docs/problem.md`` are sums over the steps k = 0 … T−1 of a
-rollout, with heading differences wrapped to [−π, π):
-
-* ``course`` (the report's Table I): ‖p_{k+1} − r_k‖ and |θ_{k+1} − α_k|. A robot sitting
-  exactly on the reference scores about 63.0 / 39.0 on the default reference.
-* ``aligned``: ‖p_k − r_k‖ and |θ_k − α_k|, the state against the reference of the same step.
-
-The mean stage cost is (1/T) Σ_{k=0}^{T−1} L(e_k, u_k) with the scenario's stage cost L and the
-aligned error e_k = (p_k − r_k, wrap(θ_k − α_k)), undiscounted: the quantity the controllers
-optimise, and the one a lower bound (:mod:`torchctrl.bound`) is stated in.
+The tracking metrics of ``docs/problem.md`` sum over the steps k = 0 … T−1 of a rollout, headings
+wrapped to [−π, π): ``course`` (the report's Table I) ‖p_{k+1} − r_k‖ and |θ_{k+1} − α_k| (a robot
+exactly on the reference scores about 63.0 / 39.0 on the default reference); ``aligned`` ‖p_k − r_k‖
+and |θ_k − α_k|. The mean stage cost (1/T) Σ_k L(e_k, u_k), e_k = (p_k − r_k, wrap(θ_k − α_k)),
+undiscounted, is what the controllers optimise and a lower bound (:mod:`torchctrl.bound`) bounds.
 """
 
 from __future__ import annotations
@@ -25,29 +20,22 @@ from torchctrl.model import error_state, reference_state, stage_cost, wrap_angle
 from torchctrl.scenario import Scenario
 from torchctrl.sim import Rollout
 
-__all__ = [
-    "METRICS",
-    "tracking_errors",
-    "mean_stage_cost",
-    "mean_stage_cost_of",
-    "summarize",
-    "format_table",
-    "stats",
-    "timing_stats",
-]
-
 Metric = Literal["course", "aligned"]
 METRICS: tuple[Metric, ...] = ("course", "aligned")
+
+
+def _references(states: torch.Tensor, scenario: Scenario) -> torch.Tensor:
+    """r_k [T, 3] for checked states [B, T + 1, 3], in the states' dtype."""
+    if states.dim() != 3 or states.shape[-1] != 3 or states.shape[1] < 2:
+        raise ValueError(f"states: expected [B, T+1, 3] with T ≥ 1, got {tuple(states.shape)}")
+    return reference_state(scenario, torch.arange(states.shape[1] - 1)).to(states.dtype)
 
 
 def tracking_errors(
     states: torch.Tensor, scenario: Scenario, metric: Metric = "course"
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(err_trans[B], err_rot[B]) of states ``[B, T + 1, 3]`` (float64) under ``metric``."""
-    if states.dim() != 3 or states.shape[-1] != 3 or states.shape[1] < 2:
-        raise ValueError(f"states: expected [B, T+1, 3] with T ≥ 1, got {tuple(states.shape)}")
-    steps = states.shape[1] - 1
-    ref = reference_state(scenario, torch.arange(steps)).to(states.dtype)  # [T, 3]
+    ref = _references(states, scenario)
     if metric == "course":
         compared = states[:, 1:]
     elif metric == "aligned":
@@ -62,22 +50,16 @@ def tracking_errors(
 def mean_stage_cost_of(
     states: torch.Tensor, controls: torch.Tensor, scenario: Scenario
 ) -> torch.Tensor:
-    """Per seed (1/T) Σ_{k=0}^{T−1} L(e_k, u_k): [B] from states ``[B, T + 1, 3]`` and
-    controls ``[B, T, 2]``.
-
-    L is :func:`torchctrl.model.stage_cost` with the scenario's weights, e_k =
-    :func:`torchctrl.model.error_state` of x_k against r_k (the aligned error; x_T is not
-    charged), undiscounted.
-    """
-    if states.dim() != 3 or states.shape[-1] != 3 or states.shape[1] < 2:
-        raise ValueError(f"states: expected [B, T+1, 3] with T ≥ 1, got {tuple(states.shape)}")
-    batch, steps = states.shape[0], states.shape[1] - 1
-    if tuple(controls.shape) != (batch, steps, 2):
+    """[B] per seed (1/T) Σ_{k=0}^{T−1} L(e_k, u_k) (:func:`torchctrl.model.stage_cost`) of
+    states ``[B, T + 1, 3]`` and controls ``[B, T, 2]``, e_k the aligned error of x_k against r_k
+    (x_T is not charged), undiscounted."""
+    ref = _references(states, scenario)
+    expected = (states.shape[0], states.shape[1] - 1, 2)
+    if tuple(controls.shape) != expected:
         raise ValueError(
-            f"controls: expected {(batch, steps, 2)} for states {tuple(states.shape)}, "
+            f"controls: expected {expected} for states {tuple(states.shape)}, "
             f"got {tuple(controls.shape)}"
         )
-    ref = reference_state(scenario, torch.arange(steps)).to(states.dtype)  # [T, 3]
     error = error_state(states[:, :-1], ref)
     return stage_cost(error, controls.to(states.dtype), scenario.cost).mean(dim=1)
 
@@ -115,13 +97,11 @@ def timing_stats(seconds: Sequence[float] | np.ndarray, scale: float) -> dict[st
 def summarize(rollout: Rollout, policy_name: str) -> dict[str, Any]:
     """A JSON-ready record of a rollout: per-seed values and their statistics.
 
-    Keys: ``policy``, ``scenario``, ``plant``, ``seeds``, ``steps``, ``course`` and
-    ``aligned`` (each ``err_trans``/``err_rot`` stats plus per-seed lists),
-    ``mean_stage_cost`` (stats plus ``per_seed``, :func:`mean_stage_cost`), ``collisions``
-    (``steps``: colliding states in all seeds, ``seeds``: seeds with ≥ 1, ``seed_rate``,
-    ``step_rate``), ``min_clearance_m``, ``effort`` (Σ_k u_kᵀRu_k per seed),
-    ``controller_ms`` (per call for the whole batch: median, p95, max, n, ``batch``),
-    ``clamped_controls``.
+    Keys: ``policy``, ``scenario``, ``plant``, ``seeds``, ``steps``, ``course`` and ``aligned``
+    (``err_trans``/``err_rot`` stats, ``per_seed``), ``mean_stage_cost`` (stats, ``per_seed``),
+    ``collisions`` (``steps``: colliding states in all seeds, ``seeds``: seeds with ≥ 1,
+    ``seed_rate``, ``step_rate``), ``min_clearance_m``, ``effort`` (Σ_k u_kᵀRu_k per seed),
+    ``controller_ms`` (per batched call: median, p95, max, n, ``batch``), ``clamped_controls``.
     """
     scenario = rollout.scenario
     record: dict[str, Any] = {
@@ -165,27 +145,28 @@ def _pm(s: dict[str, float], digits: int = 2) -> str:
     return f"{s['mean']:8.{digits}f} ± {s['std']:6.{digits}f}"
 
 
+_COLUMNS = ("<12", "<11", ">18", ">18", ">18", ">18", ">18", ">9", ">9", ">8", ">7")
+
+
+def _row(cells: Sequence[str]) -> str:
+    return " ".join(format(cell, spec) for cell, spec in zip(cells, _COLUMNS, strict=True))
+
+
 def format_table(records: Sequence[dict[str, Any]]) -> str:
     """A plain-text table of :func:`summarize` records, one row per (policy, scenario)."""
-    header = (
-        f"{'policy':<12} {'scenario':<11} {'stage cost':>18} {'course err_trans':>18} "
-        f"{'course err_rot':>18} "
-        f"{'aligned err_trans':>18} {'aligned err_rot':>18} {'collide':>9} "
-        f"{'min clr m':>9} {'ms/call':>8} {'p95':>7}"
-    )
+    errors = [(metric, err) for metric in METRICS for err in ("err_trans", "err_rot")]
+    names = [f"{metric} {err}" for metric, err in errors]
+    titles = ["policy", "scenario", "stage cost", *names, "collide", "min clr m"]
+    header = _row([*titles, "ms/call", "p95"])
     lines = [header, "-" * len(header)]
     for rec in records:
-        col = rec["collisions"]
-        clr = rec["min_clearance_m"]
-        lines.append(
-            f"{rec['policy']:<12} {rec['scenario']:<11} {_pm(rec['mean_stage_cost'], 3):>18} "
-            f"{_pm(rec['course']['err_trans']):>18} "
-            f"{_pm(rec['course']['err_rot']):>18} {_pm(rec['aligned']['err_trans']):>18} "
-            f"{_pm(rec['aligned']['err_rot']):>18} "
-            f"{str(col['seeds']) + '/' + str(len(rec['seeds'])):>9} "
-            f"{(clr['min'] if clr else float('inf')):>9.3f} "
-            f"{rec['controller_ms']['median']:>8.3f} {rec['controller_ms']['p95']:>7.3f}"
-        )
+        clr, ms = rec["min_clearance_m"], rec["controller_ms"]
+        cells = [rec["policy"], rec["scenario"], _pm(rec["mean_stage_cost"], 3)]
+        cells += [_pm(rec[metric][err]) for metric, err in errors]
+        min_clr = clr["min"] if clr else float("inf")
+        cells += [f"{rec['collisions']['seeds']}/{len(rec['seeds'])}", f"{min_clr:.3f}"]
+        cells += [f"{ms['median']:.3f}", f"{ms['p95']:.3f}"]
+        lines.append(_row(cells))
     lines.append(
         "stage cost: mean over the steps of the stage cost on the aligned error; "
         "err: sums over the episode (course: x_{k+1} vs r_k as in the report's Table I; "
