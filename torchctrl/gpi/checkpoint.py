@@ -1,9 +1,7 @@
 """Solver checkpoints: V, the policy, the grid, the configuration, the scenario and provenance.
 
-A checkpoint is a ``torch.save`` dict written atomically (:func:`torchctrl.io.atomic_write`),
-so an interrupted run never leaves half a file. A run resumes from one only if it was made for
-the same grid (nodes, actions and period: :meth:`Grid.fingerprint`) and the same scenario;
-anything else is refused with a message that says what differs.
+A ``torch.save`` dict written atomically (:func:`torchctrl.io.atomic_write`). A run resumes from
+one only for the same grid (:meth:`Grid.fingerprint`) and scenario; else it says what differs.
 """
 
 from __future__ import annotations
@@ -19,19 +17,15 @@ from torchctrl.gpi.grid import Grid
 from torchctrl.io import atomic_write, provenance
 from torchctrl.scenario import ConfigError, Scenario
 
-__all__ = [
-    "CHECKPOINT_FORMAT",
-    "CheckpointMismatch",
-    "save_checkpoint",
-    "load_checkpoint",
-    "check_compatible",
-]
-
 CHECKPOINT_FORMAT = "torchctrl-gpi-checkpoint/1"
 
 
 class CheckpointMismatch(ConfigError):
     """The checkpoint was made for a different grid or scenario (or is not a GPI checkpoint)."""
+
+
+def _plain(data: Mapping[str, Any]) -> dict[str, Any]:
+    return json.loads(json.dumps(dict(data), default=str))
 
 
 def save_checkpoint(
@@ -53,9 +47,9 @@ def save_checkpoint(
         "grid_fingerprint": grid.fingerprint(),
         "grid_shape": list(grid.shape) + [grid.period, grid.n_actions],
         "scenario": scenario.to_dict(),
-        "config": json.loads(json.dumps(dict(config), default=str)),
-        "solve": json.loads(json.dumps(dict(solve), default=str)),
-        "provenance": json.loads(json.dumps(provenance(), default=str)),
+        "config": _plain(config),
+        "solve": _plain(solve),
+        "provenance": _plain(provenance()),
     }
     atomic_write(path, lambda tmp: torch.save(obj, tmp))
 
@@ -68,12 +62,12 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any unreadable file is the same user error
+        msg = f"resume: {path} is not a readable GPI checkpoint ({exc})"
+        raise CheckpointMismatch(msg) from exc
+    found = obj.get("format") if isinstance(obj, dict) else None
+    if found != CHECKPOINT_FORMAT:
         raise CheckpointMismatch(
-            f"resume: {path} is not a readable GPI checkpoint ({exc})"
-        ) from exc
-    if not isinstance(obj, dict) or obj.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointMismatch(
-            f"resume: {path} is not a GPI checkpoint (format {obj.get('format') if isinstance(obj, dict) else None!r}, "
+            f"resume: {path} is not a GPI checkpoint (format {found!r}, "
             f"expected {CHECKPOINT_FORMAT!r})"
         )
     return obj

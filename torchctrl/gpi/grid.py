@@ -1,39 +1,23 @@
 """The discretisation: error-state axes, the time index and the finite action set.
 
-The state of the tabular MDP is (k, e) with k = t mod N the reference phase (N =
-``scenario.period_steps``) and e = (p̃x, p̃y, θ̃) one node of the tensor grid
-``x_nodes × y_nodes × theta_nodes``. A flat state index within one time layer is
+The state of the tabular MDP is (k, e): k = t mod N the reference phase (N =
+``scenario.period_steps``), e = (p̃x, p̃y, θ̃) a node of ``x_nodes × y_nodes × theta_nodes``, flat
+index s = (ix · Ny + iy) · Nθ + iθ ∈ [0, S), S = Nx · Ny · Nθ; index S is the absorbing "lost"
+state (the robot left the bounded position axes). The heading axis is periodic, nodes in [−π, π)
+(±π not duplicated). Axes are explicit nodes or, with ``grading`` g > 0, x = c + h·sinh(g·u)/sinh(g)
+for uniform u ∈ [−1, 1] (denser near the centre c). Action a = iv · Nω + iω of ``v × w values``.
 
-    s = (ix · Ny + iy) · Nθ + iθ,      s ∈ [0, S),  S = Nx · Ny · Nθ,
-
-and index ``S`` is the absorbing "lost" state (the robot left the grid, see
-:mod:`torchctrl.gpi.transitions`). The heading axis is periodic: its nodes lie in [−π, π)
-and −π and +π are the same node (never duplicated). The position axes are bounded: leaving
-[x_0, x_{Nx−1}] means leaving the grid.
-
-Axes may be non-uniform: either give the nodes explicitly (``x_nodes=...``) or set
-``grading > 0``, which maps uniform u ∈ [−1, 1] to x = c + h·sinh(g·u)/sinh(g) (denser near
-the centre c of the range; g → 0 is uniform).
-
-Actions are the product ``v_values × w_values``; action index a = iv · Nω + iω.
-
-**Derived position range** (``xy_range = "auto"``, :func:`auto_xy_range`): both position axes
-span [−R, R] with R the largest tracking error the closed loop can be forced into, plus noise
-and one guard cell,
+**Derived position range** (``xy_range = "auto"``, :func:`auto_xy_range`): both axes span [−R, R],
 
     R₀ = max(‖p₀ − r₀‖, ρ′) + D_turn + D_speed + 3σ_p,     R = max(R₀·(N − 1)/(N − 3), Δ·v_max),
 
-* ‖p₀ − r₀‖: the error of the initial state;
-* ρ′ = max ρ_m + r_robot over the obstacles whose keep-out disc the reference enters (0 if
-  none): the robot is held on that disc's rim while the reference crosses it;
-* D_turn: the lateral drift of a robot that turns at most |ω|_max while the reference turns
-  faster, max over the period of Σ Δ·max(v_min, |ṙ_k|)·sin(min(φ_k, π/2)) along a run with
-  heading lag φ_{k+1} = (φ_k + (|α̇_k| − |ω|_max)·Δ)₊ (the sum restarts when φ = 0);
-* D_speed: the along-track lag where the reference outruns v_max, max over the period of the
-  running sum Σ Δ·(|ṙ_k| − v_max) restarted at 0;
-* σ_p = max(σx, σy); N the points per position axis: the factor adds one cell beyond R₀ on
-  each side, so the closed loop's states keep one cell off the lost boundary; the floor
-  Δ·v_max is one step of travel at full speed.
+with ‖p₀ − r₀‖ the initial error; ρ′ = max ρ_m + r_robot over the obstacles whose keep-out disc
+the reference enters (0 if none: the robot is held on the rim while the reference crosses it);
+D_turn the lateral drift while the reference turns faster than |ω|_max, max over the period of
+Σ Δ·max(v_min, |ṙ_k|)·sin(min(φ_k, π/2)) with heading lag φ_{k+1} = (φ_k + (|α̇_k| − |ω|_max)·Δ)₊
+(restarted when φ = 0); D_speed the along-track lag, max of the running sum Σ Δ·(|ṙ_k| − v_max)
+restarted at 0; σ_p = max(σx, σy). The factor adds one guard cell on each side (N points per
+axis); the floor Δ·v_max is one step at full speed.
 """
 
 from __future__ import annotations
@@ -41,27 +25,23 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 import torch
 
-from torchctrl.scenario import ConfigError, Scenario, require_int
-
-__all__ = ["GridConfig", "Grid", "auto_xy_range", "graded_nodes"]
+from torchctrl.io import plain_config
+from torchctrl.scenario import Scenario, require, require_int
 
 
 def _req(ok: bool, name: str, msg: str) -> None:
-    if not ok:
-        raise ConfigError(f"grid.{name}: {msg}")
+    require(ok, f"grid.{name}", msg)
 
 
 def graded_nodes(lo: float, hi: float, n: int, grading: float) -> np.ndarray:
-    """n nodes on [lo, hi], uniform for ``grading == 0``, denser near the middle for > 0.
-
-    x(u) = c + h·sinh(g·u)/sinh(g) with c = (lo + hi)/2, h = (hi − lo)/2, u = linspace(−1, 1, n).
-    """
+    """n nodes on [lo, hi]: x(u) = c + h·sinh(g·u)/sinh(g) (g = 0: c + h·u), c = (lo + hi)/2,
+    h = (hi − lo)/2, u = linspace(−1, 1, n)."""
     u = np.linspace(-1.0, 1.0, n)
     c, h = 0.5 * (lo + hi), 0.5 * (hi - lo)
     if grading == 0.0:
@@ -82,11 +62,8 @@ def _restarted_max(increments: np.ndarray) -> float:
 
 
 def auto_xy_range(scenario: Scenario, points: int) -> float:
-    """The derived half-width R of the position axes (the formula is in the module doc).
-
-    The reference is sampled 16 times per step for the keep-out test; speeds and turn rates
-    are finite differences of the per-step reference (any periodic reference).
-    """
+    """The derived half-width R of the position axes (module doc). The keep-out test samples the
+    reference 16 times per step; speeds and turn rates are its per-step finite differences."""
     n, dt = scenario.period_steps, scenario.dt
     fine = np.arange(16 * n, dtype=float) / 16.0
     rx, ry, _ = scenario.reference.evaluate(fine, dt)
@@ -114,13 +91,6 @@ def auto_xy_range(scenario: Scenario, points: int) -> float:
     r0 = max(e0, keep_out) + best_drift + d_speed + 3.0 * sigma
     guard = (points - 1) / (points - 3) if points > 3 else 2.0
     return max(r0 * guard, dt * v_max)
-
-
-def _check_nodes(name: str, nodes: tuple[float, ...], minimum: int) -> None:
-    arr = np.asarray(nodes, dtype=float)
-    _req(arr.ndim == 1 and arr.size >= minimum, name, f"needs ≥ {minimum} nodes, got {arr.size}")
-    _req(bool(np.all(np.isfinite(arr))), name, "nodes must be finite")
-    _req(bool(np.all(np.diff(arr) > 0)), name, "nodes must be strictly increasing")
 
 
 @dataclass(frozen=True)
@@ -171,93 +141,60 @@ class GridConfig:
             ok = isinstance(r, (int, float)) and not isinstance(r, bool) and math.isfinite(r)
             _req(ok and r > 0, "xy_range", f"must be > 0 m, 'auto' or None, got {r!r}")
             object.__setattr__(self, "xy_range", float(r))
-        _req(
-            math.isfinite(self.grading) and self.grading >= 0,
-            "grading",
-            f"must be ≥ 0, got {self.grading!r}",
-        )
-        for name, minimum in (("x_nodes", 3), ("y_nodes", 3), ("theta_nodes", 3)):
-            nodes = getattr(self, name)
-            if nodes is not None:
-                nodes = tuple(float(v) for v in nodes)
-                _check_nodes(name, nodes, minimum)
+        ok = math.isfinite(self.grading) and self.grading >= 0
+        _req(ok, "grading", f"must be ≥ 0, got {self.grading!r}")
+        for name in ("x_nodes", "y_nodes", "theta_nodes"):
+            if getattr(self, name) is not None:
+                nodes = tuple(float(v) for v in getattr(self, name))
+                arr = np.asarray(nodes, dtype=float)
+                _req(arr.ndim == 1 and arr.size >= 3, name, f"needs ≥ 3 nodes, got {arr.size}")
+                _req(bool(np.all(np.isfinite(arr))), name, "nodes must be finite")
+                _req(bool(np.all(np.diff(arr) > 0)), name, "nodes must be strictly increasing")
                 object.__setattr__(self, name, nodes)
         if self.theta_nodes is not None:
-            _req(
-                self.theta_nodes[0] >= -math.pi and self.theta_nodes[-1] < math.pi,
-                "theta_nodes",
-                "must lie in [−π, π) (the periodic axis has no duplicated ±π node)",
-            )
+            ok = self.theta_nodes[0] >= -math.pi and self.theta_nodes[-1] < math.pi
+            msg = "must lie in [−π, π) (the periodic axis has no duplicated ±π node)"
+            _req(ok, "theta_nodes", msg)
         for name in ("v_actions", "w_actions"):
             require_int(getattr(self, name), f"grid.{name}", 1)
         for name in ("v_values", "w_values"):
-            values = getattr(self, name)
-            if values is not None:
-                values = tuple(float(v) for v in values)
+            if getattr(self, name) is not None:
+                values = tuple(float(v) for v in getattr(self, name))
                 _req(len(values) >= 1 and all(map(math.isfinite, values)), name, "must be finite")
                 object.__setattr__(self, name, values)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (tuples as lists)."""
-        return json.loads(json.dumps(asdict(self)))
+        return plain_config(self)
+
+
+def _given(nodes: tuple[float, ...] | None, default: np.ndarray) -> np.ndarray:
+    return np.asarray(nodes) if nodes is not None else default
 
 
 class Grid:
-    """The concrete grid for one scenario: node tensors (float64, CPU) and actions.
-
-    Attributes:
-        x_nodes [Nx], y_nodes [Ny], theta_nodes [Nθ]: float64 nodes.
-        actions [A, 2]: float64 (v, ω), a = iv · Nω + iω.
-        period: N, the number of time layers.
-    """
+    """The concrete grid for one scenario: float64 CPU nodes ``x_nodes`` [Nx], ``y_nodes`` [Ny],
+    ``theta_nodes`` [Nθ], ``actions`` [A, 2] (v, ω) with a = iv · Nω + iω, and ``period`` N."""
 
     def __init__(self, config: GridConfig, scenario: Scenario) -> None:
-        self.config = config
-        c = config
+        c = self.config = config
         x_range, y_range = c.x_range, c.y_range
         if c.xy_range == "auto":
             r = auto_xy_range(scenario, min(c.x_points, c.y_points))
             x_range = y_range = (-r, r)
         elif c.xy_range is not None:
             x_range = y_range = (-float(c.xy_range), float(c.xy_range))
-        x = (
-            np.asarray(c.x_nodes)
-            if c.x_nodes is not None
-            else graded_nodes(*x_range, c.x_points, c.grading)
-        )
-        y = (
-            np.asarray(c.y_nodes)
-            if c.y_nodes is not None
-            else graded_nodes(*y_range, c.y_points, c.grading)
-        )
-        th = (
-            np.asarray(c.theta_nodes)
-            if c.theta_nodes is not None
-            else -math.pi + 2.0 * math.pi * np.arange(c.theta_bins) / c.theta_bins
-        )
-        v_lo, v_hi = scenario.v_bounds
-        w_lo, w_hi = scenario.w_bounds
-        v = (
-            np.asarray(c.v_values)
-            if c.v_values is not None
-            else np.linspace(v_lo, v_hi, c.v_actions)
-        )
-        w = (
-            np.asarray(c.w_values)
-            if c.w_values is not None
-            else np.linspace(w_lo, w_hi, c.w_actions)
-        )
-        eps = 1e-12
-        _req(
-            bool(np.all((v >= v_lo - eps) & (v <= v_hi + eps))),
-            "v_values",
-            f"must lie in the scenario's v bounds {scenario.v_bounds}, got {v.tolist()}",
-        )
-        _req(
-            bool(np.all((w >= w_lo - eps) & (w <= w_hi + eps))),
-            "w_values",
-            f"must lie in the scenario's ω bounds {scenario.w_bounds}, got {w.tolist()}",
-        )
+        x = _given(c.x_nodes, graded_nodes(*x_range, c.x_points, c.grading))
+        y = _given(c.y_nodes, graded_nodes(*y_range, c.y_points, c.grading))
+        uniform_theta = -math.pi + 2.0 * math.pi * np.arange(c.theta_bins) / c.theta_bins
+        th = _given(c.theta_nodes, uniform_theta)
+        v = _given(c.v_values, np.linspace(*scenario.v_bounds, c.v_actions))
+        w = _given(c.w_values, np.linspace(*scenario.w_bounds, c.w_actions))
+        checks = (("v_values", v, scenario.v_bounds, "v"), ("w_values", w, scenario.w_bounds, "ω"))
+        for name, values, bounds, symbol in checks:
+            inside = bool(np.all((values >= bounds[0] - 1e-12) & (values <= bounds[1] + 1e-12)))
+            msg = f"must lie in the scenario's {symbol} bounds {bounds}, got {values.tolist()}"
+            _req(inside, name, msg)
         self.x_nodes = torch.tensor(x, dtype=torch.float64)
         self.y_nodes = torch.tensor(y, dtype=torch.float64)
         self.theta_nodes = torch.tensor(th, dtype=torch.float64)
@@ -265,7 +202,6 @@ class Grid:
         self.actions = torch.tensor(np.stack([vv.ravel(), ww.ravel()], axis=1), dtype=torch.float64)
         self.period = scenario.period_steps
 
-    # ------------------------------------------------------------------ sizes
     @property
     def shape(self) -> tuple[int, int, int]:
         """(Nx, Ny, Nθ)."""
@@ -282,11 +218,6 @@ class Grid:
         """A."""
         return int(self.actions.shape[0])
 
-    @property
-    def lost(self) -> int:
-        """Index of the absorbing lost state inside a layer's value vector [S + 1]."""
-        return self.n_states
-
     def states(self) -> torch.Tensor:
         """All grid error states of one layer, [S, 3] float64, in flat index order."""
         gx, gy, gt = torch.meshgrid(self.x_nodes, self.y_nodes, self.theta_nodes, indexing="ij")
@@ -294,13 +225,10 @@ class Grid:
 
     def to_dict(self) -> dict[str, Any]:
         """Everything that defines the grid, as plain lists (for checkpoints and metadata)."""
-        return {
-            "x_nodes": self.x_nodes.tolist(),
-            "y_nodes": self.y_nodes.tolist(),
-            "theta_nodes": self.theta_nodes.tolist(),
-            "actions": self.actions.tolist(),
-            "period": self.period,
+        nodes = {
+            name: getattr(self, name).tolist() for name in ("x_nodes", "y_nodes", "theta_nodes")
         }
+        return {**nodes, "actions": self.actions.tolist(), "period": self.period}
 
     def fingerprint(self) -> str:
         """A short hash of :meth:`to_dict`: equal fingerprints mean the same grid."""
