@@ -1,38 +1,28 @@
 """Solvers for the tabular MDP: generalized policy iteration, value iteration, policy iteration.
 
-The MDP (:class:`torchctrl.gpi.transitions.TransitionModel`) has N time layers; layer k's
-transitions go to layer k + 1 (mod N) only. With V_k ∈ ℝ^{S+1} (the last entry is the lost
-state, fixed at V_lost = lost_cost / (1 − γ)) the Bellman operator of layer k is
+The MDP (:class:`~torchctrl.gpi.transitions.TransitionModel`) has N time layers, layer k going to
+layer k + 1 (mod N) only. With V_k ∈ ℝ^{S+1} (the last entry the lost state, fixed at V_lost =
+lost_cost / (1 − γ)) the Bellman operator of layer k is
 
     (T V)_k(e) = min_u Q_k(e, u),   Q_k = L_k + γ · P_k · V_{k+1}      (Q_k: [S, A])
 
-where P_k · V_{k+1} is one CSR sparse matrix–vector product (float32 values, the hot loop).
+with P_k · V_{k+1} one CSR sparse matrix–vector product (float32, the hot loop).
 
-**Gauss–Seidel in time.** A sweep updates the layers backward, k = N − 1, …, 0, each from the
-already-updated layer k + 1, so one sweep propagates values through a whole period: the error
-contracts by about γ^N per sweep (0.95¹⁰⁰ ≈ 0.006) instead of γ. After such a sweep every layer
-k < N − 1 satisfies V_k = (T V)_k exactly, so the Bellman residual ‖T V − V‖∞ is the
-residual of layer N − 1 alone, computed with one extra layer backup. (``gauss_seidel=False``
-gives the classical synchronous (Jacobi) sweep, for comparison.)
+**Gauss–Seidel in time.** A sweep updates k = N − 1, …, 0, each from the updated layer k + 1, so
+the error contracts by about γ^N per sweep (0.95¹⁰⁰ ≈ 0.006) instead of γ; afterwards only layer
+N − 1 can violate V = T V, so ‖T V − V‖∞ costs one extra layer backup (``gauss_seidel=False``:
+the synchronous Jacobi sweep).
 
-**Methods.** Every method alternates an *improvement* sweep (a Bellman optimality sweep that
-also yields the greedy policy) with ``eval_sweeps`` *evaluation* sweeps of that policy
-(V_k ← L_k^π + γ P_k^π V_{k+1}, on the policy's rows only, 1/A of the work):
+**Methods.** An *improvement* sweep (Bellman optimality, also the greedy policy) alternates with
+*evaluation* sweeps V_k ← L_k^π + γ P_k^π V_{k+1} on the policy's rows (1/A of the work):
+``"gpi"`` ``eval_sweeps`` of them (the report: 10 × (2 evaluations + 1 improvement)), ``"vi"``
+none, ``"pi"`` until the evaluation residual is ≤ ``pi_eval_tol``. All stop when the Bellman
+residual after an improvement is ≤ max(``tol``, ``rel_tol``·max|V|) **and** the greedy policy is
+unchanged; ``max_sweeps`` is a guard (``converged=False``).
 
-* ``"gpi"``: a fixed number of evaluation sweeps per improvement (``eval_sweeps``; the report
-  used 10 × (2 evaluations + 1 improvement), here the loop runs to convergence),
-* ``"vi"``: no evaluation sweeps (value iteration),
-* ``"pi"``: evaluate until the evaluation residual is below ``pi_eval_tol`` (policy iteration).
-
-All stop when the Bellman residual after an improvement sweep is ≤ max(``tol``,
-``rel_tol``·max|V|) **and** the greedy policy did not change since the previous improvement
-sweep; ``max_sweeps`` improvement sweeps is only a guard (the result then says
-``converged=False``).
-
-**Precision.** P and L are float32 (the MDP's definition); V is kept in float64 between
-sweeps and each backup runs in float32 (``addmv``). A float32 backup of values near
-V_lost = 6000 rounds by ~2.4e-4, below the default tolerance 1e-3;
-:func:`bellman_residual` recomputes the residual with float64 arithmetic to check it.
+**Precision.** P and L are float32; V is float64 between sweeps and each backup is a float32
+``addmv`` (near V_lost = 6000 it rounds by ~2.4e-4, below the default tol 1e-3);
+:func:`bellman_residual` checks the residual in float64.
 """
 
 from __future__ import annotations
@@ -40,15 +30,14 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import torch
 
 from torchctrl.gpi.transitions import TransitionModel, make_csr
+from torchctrl.io import plain_config
 from torchctrl.scenario import ConfigError, require_int
-
-__all__ = ["SolverConfig", "SolveResult", "SweepInfo", "solve", "bellman_residual"]
 
 Method = Literal["gpi", "vi", "pi"]
 
@@ -100,7 +89,7 @@ class SolverConfig:
             require_int(getattr(self, name), f"solver.{name}", lo)
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        return plain_config(self)
 
 
 @dataclass(frozen=True)
@@ -143,22 +132,14 @@ class SolveResult:
     history: list[SweepInfo] = field(default_factory=list)
 
 
-def _init_values(model: TransitionModel, gamma: float) -> torch.Tensor:
-    n, s = model.grid.period, model.grid.n_states
-    values = torch.zeros(n, s + 1, dtype=torch.float64, device=model.device)
-    values[:, s] = model.lost_value(gamma)
-    return values
-
-
 def _layer_q(
     model: TransitionModel, k: int, v_next: torch.Tensor, gamma: float, exact: bool = False
 ) -> torch.Tensor:
     """Q_k = L_k + γ P_k V_{k+1} as [S, A]: a float32 ``addmv``, or float64 if ``exact``."""
     p = model.layers[k]
     if exact:
-        vals = p.values()
-        buf = model.scratch_f64(vals.numel())
-        buf.copy_(vals)  # widen P's float32 values into a reused buffer (no fresh pages)
+        buf = model.scratch_f64(p.values().numel())
+        buf.copy_(p.values())  # widen P's float32 values into a reused buffer (no fresh pages)
         p64 = make_csr(p.crow_indices(), p.col_indices(), buf, (p.shape[0], p.shape[1]))
         q = torch.addmv(model.cost[k].double(), p64, v_next, beta=1.0, alpha=gamma)
     else:
@@ -176,42 +157,17 @@ def bellman_residual(model: TransitionModel, values: torch.Tensor, gamma: float)
     return worst
 
 
-class _PolicyRows:
-    """The rows (e, π(e)) of every layer as small CSR matrices [S, S + 1] plus their costs."""
-
-    def __init__(self, model: TransitionModel, policy: torch.Tensor, exact: bool = False) -> None:
-        s, a = model.grid.n_states, model.grid.n_actions
-        width = model.stats["row_width"]
-        rows = torch.arange(s, device=policy.device) * a
-        crow = torch.arange(0, s * width + 1, width, dtype=torch.int32, device=policy.device)
-        self.layers, self.cost = [], []
-        for k, p in enumerate(model.layers):
-            sel = rows + policy[k]
-            # index_select, not [sel]: several times faster for these row gathers
-            vals = p.values().view(-1, width).index_select(0, sel).reshape(-1)
-            cols = p.col_indices().view(-1, width).index_select(0, sel).reshape(-1)
-            cost = model.cost[k].index_select(0, sel)
-            if exact:
-                vals, cost = vals.double(), cost.double()
-            self.layers.append(make_csr(crow, cols, vals, (s, s + 1)))
-            self.cost.append(cost)
-        self.dtype = torch.float64 if exact else torch.float32
-
-
 Backup = Callable[[int, torch.Tensor], torch.Tensor]
 """backup(k, V_{k+1}) → the new V_k [S] (float64), one layer of a sweep."""
 
 
 def _sweep(values: torch.Tensor, backup: Backup, gauss_seidel: bool) -> tuple[float, int]:
-    """One sweep V_k ← backup(k, V_{k+1}) over all layers; returns (residual, backups).
+    """One sweep V_k ← backup(k, V_{k+1}) over all layers (in place); returns (residual, backups).
 
-    Gauss–Seidel: backward in k, each layer from the already-updated next one; then only layer
-    N − 1 can violate V = backup(V), so the residual is that layer's, from one more backup
-    (which does not change V). Jacobi: every layer from the old values, residual
-    ‖new − old‖∞ over all layers.
+    Gauss–Seidel: backward in k; the residual is layer N − 1's, from one more backup (which does
+    not change V). Jacobi: every layer from the old values, residual ‖new − old‖∞.
     """
-    n = values.shape[0]
-    s = values.shape[1] - 1
+    n, s = values.shape[0], values.shape[1] - 1
     if gauss_seidel:
         for k in range(n - 1, -1, -1):
             values[k, :s] = backup(k, values[(k + 1) % n])
@@ -232,16 +188,9 @@ class _History:
 
     def add(self, values: torch.Tensor, kind: str, res: float, changes: int, t0: float) -> None:
         grid_v = values[:, :-1]
-        info = SweepInfo(
-            index=len(self.sweeps),
-            kind=kind,
-            residual=res,
-            policy_changes=changes,
-            seconds=time.perf_counter() - t0,
-            v_min=float(grid_v.min()),
-            v_max=float(grid_v.max()),
-            v_mean=float(grid_v.mean()),
-        )
+        seconds = time.perf_counter() - t0
+        v_min, v_max, v_mean = (float(v) for v in (grid_v.min(), grid_v.max(), grid_v.mean()))
+        info = SweepInfo(len(self.sweeps), kind, res, changes, seconds, v_min, v_max, v_mean)
         self.sweeps.append(info)
         if self.on_sweep is not None:
             self.on_sweep(info)
@@ -255,11 +204,8 @@ def _improve(
     cfg: SolverConfig,
     exact: bool,
 ) -> tuple[float, int, torch.Tensor]:
-    """One Bellman optimality sweep: updates ``values`` and ``greedy_pol`` in place.
-
-    Returns (residual, backups, gaps [N, S]) with gaps = Q(e, π_prev(e)) − min_u Q(e, u),
-    how much worse the previous greedy action is (0 without a previous policy).
-    """
+    """One Bellman optimality sweep, updating ``values`` and ``greedy_pol`` in place; returns
+    (residual, backups, gaps [N, S]), gaps = Q(e, π_prev(e)) − min_u Q(e, u) (0 without π_prev)."""
     gaps = torch.zeros_like(values[:, :-1])
 
     def backup(k: int, v_next: torch.Tensor) -> torch.Tensor:
@@ -274,14 +220,6 @@ def _improve(
     return residual, backups, gaps
 
 
-def _evaluation_sweeps(cfg: SolverConfig) -> int:
-    """Evaluation sweeps after an improvement: 0 (VI), ``eval_sweeps`` (GPI) or up to
-    ``max_eval_sweeps`` (PI, stopped early at ``pi_eval_tol``)."""
-    if cfg.method == "vi":
-        return 0
-    return cfg.eval_sweeps if cfg.method == "gpi" else cfg.max_eval_sweeps
-
-
 def _evaluate(
     model: TransitionModel,
     values: torch.Tensor,
@@ -290,15 +228,30 @@ def _evaluate(
     exact: bool,
     history: _History,
 ) -> int:
-    """Policy-evaluation sweeps V_k ← L_k^π + γ P_k^π V_{k+1} (in place); returns the backups."""
-    sweeps = _evaluation_sweeps(cfg)
+    """Policy-evaluation sweeps V_k ← L_k^π + γ P_k^π V_{k+1} (in place): none (VI),
+    ``eval_sweeps`` (GPI) or up to ``max_eval_sweeps`` until ``pi_eval_tol`` (PI); returns the
+    backups. P^π is every layer's rows (e, π(e)) as a CSR matrix [S, S + 1]."""
+    if cfg.method == "vi":
+        return 0
+    sweeps = cfg.eval_sweeps if cfg.method == "gpi" else cfg.max_eval_sweeps
     if sweeps == 0:
         return 0
-    rows = _PolicyRows(model, policy, exact)
+    s, a = model.grid.n_states, model.grid.n_actions
+    width = model.stats["row_width"]
+    rows = torch.arange(s, device=policy.device) * a
+    crow = torch.arange(0, s * width + 1, width, dtype=torch.int32, device=policy.device)
+    dtype = torch.float64 if exact else torch.float32
+    layers, costs = [], []
+    for k, p in enumerate(model.layers):
+        sel = rows + policy[k]
+        # index_select, not [sel]: several times faster for these row gathers
+        vals = p.values().view(-1, width).index_select(0, sel).reshape(-1)
+        cols = p.col_indices().view(-1, width).index_select(0, sel).reshape(-1)
+        layers.append(make_csr(crow, cols, vals.to(dtype), (s, s + 1)))
+        costs.append(model.cost[k].index_select(0, sel).to(dtype))
 
     def backup(k: int, v_next: torch.Tensor) -> torch.Tensor:
-        v = torch.addmv(rows.cost[k], rows.layers[k], v_next.to(rows.dtype), alpha=cfg.gamma)
-        return v.double()
+        return torch.addmv(costs[k], layers[k], v_next.to(dtype), alpha=cfg.gamma).double()
 
     total = 0
     for _ in range(sweeps):
@@ -315,12 +268,13 @@ def _start_values(
     model: TransitionModel, gamma: float, values: torch.Tensor | None
 ) -> torch.Tensor:
     """A float64 copy of ``values`` [N, S + 1] (default 0) with the lost entry at V_lost."""
-    if values is None:
-        return _init_values(model, gamma)
     n, s = model.grid.period, model.grid.n_states
-    if tuple(values.shape) != (n, s + 1):
+    if values is None:
+        values = torch.zeros(n, s + 1, dtype=torch.float64, device=model.device)
+    elif tuple(values.shape) != (n, s + 1):
         raise ConfigError(f"values: expected shape {(n, s + 1)}, got {tuple(values.shape)}")
-    values = values.to(device=model.device, dtype=torch.float64).clone()
+    else:
+        values = values.to(device=model.device, dtype=torch.float64).clone()
     values[:, s] = model.lost_value(gamma)
     return values
 
@@ -332,15 +286,9 @@ def solve(
     policy: torch.Tensor | None = None,
     on_sweep: Callable[[SweepInfo], None] | None = None,
 ) -> SolveResult:
-    """Solve the MDP (see the module doc); optionally warm-started from ``values``/``policy``.
-
-    Args:
-        model: the built MDP.
-        config: method, γ, tolerances, caps.
-        values: [N, S + 1] initial values (default 0, lost state V_lost).
-        policy: [N, S] the previous greedy policy (for the first stability check).
-        on_sweep: called after every sweep with its :class:`SweepInfo`.
-    """
+    """Solve the MDP (module doc), warm-started from ``values`` [N, S + 1] (default 0, the lost
+    state V_lost) and ``policy`` [N, S] (the previous greedy policy, for the first stability
+    check); ``on_sweep`` is called after every sweep with its :class:`SweepInfo`."""
     cfg = config or SolverConfig()
     n, s = model.grid.period, model.grid.n_states
     start = time.perf_counter()
@@ -358,11 +306,10 @@ def solve(
         backups += done
         improvements += 1
         threshold = max(cfg.tol, cfg.rel_tol * float(values[:, :s].abs().max()))
-        # a changed action counts only if the previous one is worse by more than the
-        # tolerance (changes among actions tied within it are rounding, not instability)
-        if prev_policy is None:
-            changes = -1
-        else:
+        # a changed action counts only if the previous one is worse by more than the tolerance
+        # (changes among actions tied within it are rounding, not instability)
+        changes = -1
+        if prev_policy is not None:
             changes = int(((greedy_pol != prev_policy) & (gaps > threshold)).sum())
         prev_policy = greedy_pol.clone()
         history.add(values, "improve64" if exact else "improve", residual, changes, t0)
