@@ -1,79 +1,57 @@
 """The stochastic transition model P(e′ | k, e, u) and the stage cost L(k, e, u) of the MDP.
 
-**Mean.** For every time layer k, grid state e and action u the mean next error is
-μ = g(e, u, r_k, r_{k+1}) from :func:`torchctrl.model.error_dynamics` (the scenario's plant
-model, float64); the noise is w ~ N(0, diag(σx², σy², σθ²)) (``scenario.noise_std``), so
-e′ = μ + w with independent axes.
+**Mean.** The mean next error of layer k, grid state e and action u is μ = g(e, u, r_k, r_{k+1})
+(:func:`torchctrl.model.error_dynamics`, the scenario's plant, float64); e′ = μ + w with
+w ~ N(0, diag(σx², σy², σθ²)) (``scenario.noise_std``), independent axes.
 
-**Per-axis distribution.** On one axis with nodes y_0 < … < y_{m−1} (a window of m nodes
-around μ, ``MDPConfig.window``, default 2 = the cell that contains μ), the next coordinate X is
-mapped to the nodes by linear interpolation after clipping it into the window,
-X ↦ interp(clip(X, y_0, y_{m−1})). Its expected node weights are closed-form:
+**Per-axis distribution.** On a window of m nodes y_0 < … < y_{m−1} around μ
+(``MDPConfig.window``, default 2 = the cell containing μ), X ↦ interp(clip(X, y_0, y_{m−1}))
+has the closed-form expected node weights
 
     E[r_t] = (G(y_t) − G(y_{t+1})) / (y_{t+1} − y_t),   G(a) = E[(X − a)₊] = σ(zΦ(z) + φ(z)),
     z = (μ − a)/σ,   w_0 = 1 − E[r_0],   w_t = E[r_{t−1}] − E[r_t],   w_{m−1} = E[r_{m−2}],
 
-with r_t the ramp from y_t to y_{t+1}. The weights sum to 1 (telescoping), are never
-underflowing Gaussian point densities (G and Φ are differences of CDFs), reduce exactly to
-linear interpolation of the mean as σ → 0 (G(a) → (μ − a)₊), and spread mass over the window as
-σ grows (for σ ≫ cell the window's end nodes take the tails). With m = 2 on every axis this is
-the multilinear interpolation of the mean over the 8 corners, made noise-aware. The heading
-axis is periodic (node indices wrap, no ±π duplicate, no loss).
+r_t the ramp from y_t to y_{t+1}: they sum to 1, never underflow, reduce to linear interpolation
+of the mean as σ → 0 (G(a) → (μ − a)₊) and spread over the window as σ grows. m = 2 on every axis
+is the 8-corner multilinear interpolation of the mean, made noise-aware. The heading axis is
+periodic (indices wrap, no loss).
 
-**Lost state.** On a position axis whose window touches the grid edge, the probability that
-X falls beyond the edge node, Φ((y_0 − μ)/σ) or Φ((μ − y_last)/σ), is taken off the edge node
-and given to the absorbing "lost" state (column S of every layer): the robot left the grid.
-The lost state costs ``lost_cost`` per step forever, V_lost = lost_cost / (1 − γ) (6000 at the
-defaults γ = 0.95, 300 per step), more than any state inside the grid. Per row, with
-l_x, l_y the per-axis losses: P(lost) = 1 − (1 − l_x)(1 − l_y), the grid weights are the outer
-product of the per-axis weights scaled to 1 − P(lost), so every row sums to 1 (in float64;
-float32 storage rounds it by < 1e-6). Entries below ``prune_below`` are dropped and the row is
-renormalised (it avoids float32 subnormals; their mass is < 1e-11 per row).
+**Lost state.** Where a position window touches the grid edge, the mass beyond the edge node,
+Φ((y_0 − μ)/σ) or Φ((μ − y_last)/σ), goes to the absorbing lost state (column S of every layer),
+which costs ``lost_cost`` per step forever: V_lost = lost_cost / (1 − γ) (6000 at γ = 0.95, 300
+per step). Per row P(lost) = 1 − (1 − l_x)(1 − l_y) and the grid weights are the outer product of
+the per-axis weights times 1 − P(lost), so rows sum to 1 (float32 storage: to < 1e-6). Entries
+below ``prune_below`` are dropped and the row renormalised (no float32 subnormals).
 
-**Stage cost.** L(k, e, u) = p̃ᵀQp̃ + q(1 − cos θ̃)² + uᵀRu (:func:`torchctrl.model.stage_cost`)
-plus a large collision penalty ``collision_cost`` (default 1000, i.e. more than any tracking
-cost on the grid and ~1/6 of the lost state's value), charged either (``collision_mode="node"``)
-when the robot disc at the node, p = p̃ + r_k, is closer than the margin m to an obstacle
-(clearance from :func:`torchctrl.model.obstacle_clearance`), or (``"next"``) in expectation at
-the next step: collision_cost · P(clearance of p⁺ < m) with p⁺ ~ N(μ_p + r_{k+1}, σ²I),
-evaluated from the continuous mean so the grid resolution does not blur the obstacle.
+**Stage cost.** L(k, e, u) = p̃ᵀQp̃ + q(1 − cos θ̃)² + uᵀRu (:func:`torchctrl.model.stage_cost`) plus
+``collision_cost`` (default 1000: more than any tracking cost on the grid, ~1/6 of V_lost),
+charged (``collision_mode="node"``) where the robot disc at p = p̃ + r_k is closer than the margin
+m to an obstacle, or (``"next"``) as collision_cost · P(clearance of p⁺ < m), p⁺ ~ N(μ_p + r_{k+1},
+σ²I), from the continuous mean (the grid does not blur the obstacle). The margin
+(:func:`mdp_margin`) is m = z·max(σx, σy), z = ``margin_sigmas`` (1.5: one step of noise crosses
+it radially with probability 1 − Φ(z) = 6.7 %), unless ``collision_margin`` (metres) is given.
 
-**Margin.** m backs the penalty off for the noise (:func:`mdp_margin`): m = z·σ_p with
-σ_p = max(σx, σy) and z = ``margin_sigmas`` (default 1.5), the clearance that one step of
-position noise crosses in the radial direction with probability ε = 1 − Φ(z) (6.7 % at 1.5);
-so the margin grows with the scenario's noise. ``collision_margin`` (metres) overrides it.
-
-**Storage.** One CSR matrix per time layer k (float32 values, int32 indices), rows
-(e, u) ↦ s · A + a, columns e′ of layer k + 1 (mod N) plus the lost column S; together they are
-the block rows of the global matrix with rows (k, e, u) and columns (k + 1, e′)
-(:meth:`TransitionModel.global_csr`). It is built vectorised in chunks of at most
-``chunk_rows`` rows, so the peak memory of the build is bounded by the chunk, not the MDP.
+**Storage.** One CSR matrix per layer k (float32 values, int32 indices), rows (e, u) ↦ s · A + a,
+columns e′ of layer k + 1 (mod N) plus the lost column S (the block rows of
+:meth:`TransitionModel.global_csr`), built in chunks of ≤ ``chunk_rows`` rows (bounded memory).
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 import warnings
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
 
 from torchctrl.gpi.grid import Grid
+from torchctrl.io import plain_config
 from torchctrl.model import error_dynamics, obstacle_clearance, reference_state, stage_cost
 from torchctrl.scenario import ConfigError, Scenario, require_int
-
-__all__ = [
-    "separable_means",
-    "MDPConfig",
-    "TransitionModel",
-    "axis_weights",
-    "build_transitions",
-    "make_csr",
-    "mdp_margin",
-]
 
 _SQRT2 = math.sqrt(2.0)
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
@@ -88,23 +66,20 @@ class MDPConfig:
     prune_below: float = 1e-12
     """Transition probabilities below this are dropped (the row is renormalised)."""
     lost_cost: float = 300.0
-    """Stage cost per step of the absorbing lost state (left the grid), forever: V_lost =
-    lost_cost/(1 − γ). It must exceed every stage cost on the grid (max p̃ᵀQp̃ + 4q + uᵀRu, 166
-    on the ±3 m grid), so that leaving the grid never looks cheaper than staying on it."""
+    """Stage cost per step of the lost state (left the grid), forever: V_lost = lost_cost/(1 − γ);
+    above every stage cost on the grid (max p̃ᵀQp̃ + 4q + uᵀRu: 166 on the ±3 m grid)."""
     collision_cost: float = 1000.0
-    """Penalty added to the stage cost where the robot disc is within the margin of an obstacle
-    (per unit probability in the "next" mode); larger than any tracking cost on the grid."""
+    """Penalty where the robot disc is within the margin of an obstacle (per unit probability in
+    the "next" mode); larger than any tracking cost on the grid."""
     collision_margin: float | None = None
-    """Clearance (metres, robot disc to obstacle edge) below which the collision penalty
-    applies. None: derived from the noise, margin_sigmas · max(σx, σy) (:func:`mdp_margin`)."""
+    """Clearance (m, robot disc to obstacle edge) below which the penalty applies. None:
+    margin_sigmas · max(σx, σy) (:func:`mdp_margin`)."""
     margin_sigmas: float = 1.5
-    """z of the derived margin z·σ_p: one step of position noise crosses it (radially) with
-    probability 1 − Φ(z) (1.5: 6.7 %). Ignored when ``collision_margin`` is given."""
+    """z of the derived margin z·σ_p (one step of noise crosses it radially with probability
+    1 − Φ(z): 6.7 % at 1.5). Ignored when ``collision_margin`` is given."""
     collision_mode: str = "next"
-    """Where the collision penalty is charged: ``"node"`` = at the current grid node (clearance
-    of p̃ + r_k < margin), ``"next"`` = in expectation at the next step, collision_cost ·
-    P(clearance of the next position < margin) from the continuous mean next position and
-    the position noise (Φ of the signed radial distance), which the grid does not blur."""
+    """Where the penalty is charged: ``"node"`` at the grid node (clearance of p̃ + r_k < margin),
+    ``"next"`` collision_cost · P(next clearance < margin) from the continuous mean and noise."""
     chunk_rows: int = 1 << 21
     """Rows (state, action pairs) built per vectorised chunk: bounds the build's peak memory."""
 
@@ -117,9 +92,8 @@ class MDPConfig:
             raise ConfigError(f"mdp.prune_below: must be in [0, 1e-3), got {self.prune_below!r}")
         for name in ("lost_cost", "collision_cost", "collision_margin", "margin_sigmas"):
             value = getattr(self, name)
-            if value is None and name == "collision_margin":
-                continue
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+            ok = isinstance(value, (int, float)) and math.isfinite(value) and value >= 0
+            if not ok and not (value is None and name == "collision_margin"):
                 raise ConfigError(f"mdp.{name}: must be finite and ≥ 0, got {value!r}")
         if self.collision_mode not in ("node", "next"):
             raise ConfigError(
@@ -128,7 +102,7 @@ class MDPConfig:
         require_int(self.chunk_rows, "mdp.chunk_rows", 1)
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        return plain_config(self)
 
 
 def mdp_margin(scenario: Scenario, config: MDPConfig) -> float:
@@ -162,20 +136,10 @@ def _tail(d: torch.Tensor, sigma: float) -> torch.Tensor:
 def axis_weights(
     mu: torch.Tensor, nodes: torch.Tensor, sigma: float, window: int, periodic: bool
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Node indices, weights and lost mass of X ~ N(μ, σ²) on one axis (see the module doc).
-
-    Args:
-        mu: [R] float64 means.
-        nodes: [n] float64 strictly increasing nodes (for ``periodic``: inside [−π, π) and
-            period 2π).
-        sigma: noise standard deviation (≥ 0).
-        window: m ≥ 2 nodes per row (≤ n).
-        periodic: wrap indices (heading axis); no mass is lost.
-
-    Returns:
-        idx [R, m] int64 node indices, w [R, m] float64 weights ≥ 0, lost [R] float64 with
-        w.sum(1) + lost = 1.
-    """
+    """Node indices idx [R, m] (int64), weights w [R, m] ≥ 0 and lost mass [R] (w.sum(1) + lost
+    = 1) of X ~ N(μ, σ²) on one axis (module doc), for means ``mu`` [R] float64, strictly
+    increasing ``nodes`` [n] (``periodic``: inside [−π, π), period 2π, indices wrap, no loss),
+    σ ≥ 0 and a window of 2 ≤ m ≤ n nodes per row."""
     mu = mu.contiguous()
     n = int(nodes.numel())
     m = int(window)
@@ -284,25 +248,19 @@ class TransitionModel:
         return self.layers[k].to_dense().to(torch.float64)
 
     def global_csr(self) -> torch.Tensor:
-        """The one CSR matrix [N·S·A, N·S + 1], rows (k, e, u), columns (k + 1, e′) + lost.
-
-        Column of (k′, e′) = k′·S + e′; the lost state is the last column N·S.
-        """
-        s = self.grid.n_states
-        n = self.grid.period
+        """The one CSR matrix [N·S·A, N·S + 1], rows (k, e, u), columns k′·S + e′ of layer
+        k′ = k + 1 (mod N), the lost state the last column N·S."""
+        s, n = self.grid.n_states, self.grid.period
         crows, cols, vals = [torch.zeros(1, dtype=torch.int64, device=self.device)], [], []
         offset = 0
         for k, p in enumerate(self.layers):
             c = p.col_indices().to(torch.int64)
-            k1 = (k + 1) % n
-            cols.append(torch.where(c == s, n * s, c + k1 * s))
+            cols.append(torch.where(c == s, n * s, c + (k + 1) % n * s))
             vals.append(p.values())
             crows.append(p.crow_indices()[1:].to(torch.int64) + offset)
             offset += int(p.values().numel())
-        crow = torch.cat(crows)
-        return make_csr(
-            crow, torch.cat(cols), torch.cat(vals), (n * s * self.grid.n_actions, n * s + 1)
-        )
+        shape = (n * s * self.grid.n_actions, n * s + 1)
+        return make_csr(torch.cat(crows), torch.cat(cols), torch.cat(vals), shape)
 
 
 def _collision_penalty(
@@ -322,17 +280,14 @@ def _collision_penalty(
 def _expected_next_collision(
     scenario: Scenario, config: MDPConfig, px: torch.Tensor, py: torch.Tensor
 ) -> torch.Tensor:
-    """collision_cost · P(robot disc within the margin of an obstacle at the next step).
-
-    The next position is N((px, py), σ²I) with σ = the larger position noise; per obstacle the
-    probability is Φ((margin − d)/σ) with d the clearance of the mean (exact in the radial
-    direction for a disc much larger than σ), summed over obstacles and capped at 1.
-    """
+    """collision_cost · P(robot disc within the margin of an obstacle at the next step): for
+    p⁺ ~ N((px, py), σ²I), σ = max(σx, σy), Σ_obstacles Φ((margin − d)/σ) capped at 1, d the
+    clearance of the mean (exact radially for a disc much larger than σ)."""
     shape = torch.broadcast_shapes(px.shape, py.shape)
-    if not scenario.obstacles or config.collision_cost == 0.0:
-        return torch.zeros(shape, dtype=torch.float32, device=px.device)
-    sigma = max(scenario.noise_std[0], scenario.noise_std[1])
     total = torch.zeros(shape, dtype=torch.float32, device=px.device)
+    if not scenario.obstacles or config.collision_cost == 0.0:
+        return total
+    sigma = max(scenario.noise_std[0], scenario.noise_std[1])
     px32, py32 = px.to(torch.float32), py.to(torch.float32)
     margin = mdp_margin(scenario, config)
     for obs in scenario.obstacles:
@@ -368,16 +323,10 @@ def _interleave(dst: torch.Tensor, src: torch.Tensor, block: int = 8192) -> None
 def separable_means(
     scenario: Scenario, grid: Grid, k: int, device: torch.device
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The mean next error per axis, using that the error dynamics separate by axis.
-
-    μx depends on (p̃x, θ̃, u) only, μy on (p̃y, θ̃, u), μθ on (θ̃, u) (for both plants: the
-    position update depends on the heading, never on the other coordinate). Each is
-    evaluated with :func:`torchctrl.model.error_dynamics` on the reduced set, with the
-    other coordinate 0, instead of on all S·A rows.
-
-    Returns:
-        μx [Nx, Nθ, A], μy [Ny, Nθ, A], μθ [Nθ, A] (float64, θ̃ wrapped).
-    """
+    """μx [Nx, Nθ, A], μy [Ny, Nθ, A], μθ [Nθ, A] (float64, θ̃ wrapped): the mean next error per
+    axis. The error dynamics separate by axis (μx depends on (p̃x, θ̃, u) only, μy on (p̃y, θ̃, u),
+    μθ on (θ̃, u), for both plants), so :func:`torchctrl.model.error_dynamics` runs on these
+    reduced sets, the other coordinate 0, instead of on all S·A rows."""
     f64 = torch.float64
     refs = reference_state(scenario, torch.tensor([k, k + 1], dtype=f64)).to(device)
     th = grid.theta_nodes.to(device)
@@ -389,17 +338,10 @@ def separable_means(
         e = torch.zeros(npos, nt, na, 3, dtype=f64, device=device)
         e[..., axis] = pos.view(-1, 1, 1)
         e[..., 2] = th.view(1, -1, 1)
-        u = acts.view(1, 1, na, 2).expand(npos, nt, na, 2)
-        shape = e.shape
-        mu = error_dynamics(
-            e.reshape(-1, 3),
-            u.reshape(-1, 2),
-            refs[0].expand(e.numel() // 3, 3),
-            refs[1].expand(e.numel() // 3, 3),
-            scenario.dt,
-            scenario.plant,
-        )
-        return mu.reshape(shape)
+        u = acts.view(1, 1, na, 2).expand(npos, nt, na, 2).reshape(-1, 2)
+        ref, ref_next = refs[0].expand(u.shape[0], 3), refs[1].expand(u.shape[0], 3)
+        mu = error_dynamics(e.reshape(-1, 3), u, ref, ref_next, scenario.dt, scenario.plant)
+        return mu.reshape(e.shape)
 
     mx = means(grid.x_nodes.to(device), 0)
     my = means(grid.y_nodes.to(device), 1)
@@ -418,38 +360,31 @@ def _check_sizes(grid: Grid, config: MDPConfig) -> None:
         raise ConfigError("grid: a time layer is too large for int32 CSR indices")
 
 
-@dataclass
-class _LayerFactors:
-    """The separable factors of one time layer's rows (ta = Nθ·A).
+def _fill_layer(
+    vals: torch.Tensor,
+    cols: torch.Tensor,
+    scenario: Scenario,
+    grid: Grid,
+    config: MDPConfig,
+    k: int,
+    scratch: tuple[torch.Tensor, torch.Tensor],
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Write layer k's rows: vals, cols [rows, corners + 1] (the last entry: the lost column);
+    returns the mean next errors μx [Nx, Nθ, A], μy [Ny, Nθ, A].
 
-    ``wxt``/``cxt`` [mx, mθ, Nx, ta]: the x·θ corner weights (float32) and column offsets
-    (int32), ``wy``/``cy`` [my, Ny, ta] the y ones, ``lx`` [Nx, 1, ta] and ``ly`` [1, Ny, ta]
-    the per-axis lost mass, ``mux`` [Nx, Nθ, A] and ``muy`` [Ny, Nθ, A] the mean next errors.
-    """
-
-    wxt: torch.Tensor
-    cxt: torch.Tensor
-    wy: torch.Tensor
-    cy: torch.Tensor
-    lx: torch.Tensor
-    ly: torch.Tensor
-    mux: torch.Tensor
-    muy: torch.Tensor
-
-
-def _layer_factors(
-    scenario: Scenario, grid: Grid, config: MDPConfig, k: int, device: torch.device
-) -> _LayerFactors:
-    """Per-axis weights of layer k, the heading factor folded into the x factor.
-
-    The heading factor depends on (θ, a) only: folding it into the x factor on the small
-    [Nx, θ·A] arrays first makes each corner of a row cost one multiply (value) and one add
-    (column) over the big array.
+    Separable factors (ta = Nθ·A): the heading factor depends on (θ, a) only and is folded into
+    the x factor on the small arrays, x·θ weights ``wxt`` / column offsets ``cxt``
+    [mx, mθ, Nx, ta], y ones ``wy`` / ``cy`` [my, Ny, ta], lost mass ``lx`` [Nx, 1, ta] and
+    ``ly`` [1, Ny, ta], so each corner of a row costs one multiply and one add over the big
+    array. In chunks of whole x-slabs (≤ ``chunk_rows`` rows) the corners are computed
+    corner-major into the contiguous scratch buffers and interleaved into the rows by a
+    cache-blocked transposing copy.
     """
     f32, i32 = torch.float32, torch.int32
     nx, ny, nt = grid.shape
     mx, my, mt = config.window
     sig_x, sig_y, sig_t = scenario.noise_std
+    device = vals.device
     mux, muy, mut = separable_means(scenario, grid, k, device)
     ix, wx, lx = axis_weights(mux.reshape(-1), grid.x_nodes.to(device), sig_x, mx, False)
     iy, wy, ly = axis_weights(muy.reshape(-1), grid.y_nodes.to(device), sig_y, my, False)
@@ -458,39 +393,14 @@ def _layer_factors(
     wy, ly = _prune_axis(wy, ly, config.prune_below)
     wt, _ = _prune_axis(wt, lt, config.prune_below)
     ta = nt * grid.n_actions
-    wxt = wx.view(nx, ta, mx, 1) * wt.view(1, ta, 1, mt)
+    wxt = (wx.view(nx, ta, mx, 1) * wt.view(1, ta, 1, mt)).permute(2, 3, 0, 1).to(f32).contiguous()
     cxt = ix.view(nx, ta, mx, 1) * (ny * nt) + it.view(1, ta, 1, mt)
-    return _LayerFactors(
-        wxt=wxt.permute(2, 3, 0, 1).to(f32).contiguous(),
-        cxt=cxt.permute(2, 3, 0, 1).to(i32).contiguous(),
-        wy=wy.view(ny, ta, my).permute(2, 0, 1).to(f32).contiguous(),
-        cy=(iy * nt).view(ny, ta, my).permute(2, 0, 1).to(i32).contiguous(),
-        lx=lx.to(f32).view(nx, 1, ta),
-        ly=ly.to(f32).view(1, ny, ta),
-        mux=mux,
-        muy=muy,
-    )
-
-
-def _fill_layer(
-    vals: torch.Tensor,
-    cols: torch.Tensor,
-    f: _LayerFactors,
-    grid: Grid,
-    config: MDPConfig,
-    scratch: tuple[torch.Tensor, torch.Tensor],
-) -> None:
-    """Write one layer's rows: vals, cols [rows, corners + 1] (the last entry: the lost column).
-
-    In chunks of whole x-slabs (≤ ``chunk_rows`` rows), corners are computed corner-major into
-    the contiguous scratch buffers (fast, vectorised) and interleaved into the rows by a
-    cache-blocked transposing copy.
-    """
-    nx, ny, nt = grid.shape
-    mx, my, mt = config.window
+    cxt = cxt.permute(2, 3, 0, 1).to(i32).contiguous()
+    wy = wy.view(ny, ta, my).permute(2, 0, 1).to(f32).contiguous()
+    cy = (iy * nt).view(ny, ta, my).permute(2, 0, 1).to(i32).contiguous()
+    lx, ly = lx.to(f32).view(nx, 1, ta), ly.to(f32).view(1, ny, ta)
     corners = mx * my * mt
     width = corners + 1
-    ta = nt * grid.n_actions
     slab_rows = ny * ta
     xs_per_chunk = max(1, config.chunk_rows // slab_rows)
     v_scratch, c_scratch = scratch
@@ -499,49 +409,17 @@ def _fill_layer(
         chunk = (x1 - x0) * slab_rows
         v_cm = v_scratch[: width * chunk].view(width, x1 - x0, ny, ta)
         c_cm = c_scratch[: width * chunk].view(width, x1 - x0, ny, ta)
-        corner = 0
-        for ax in range(mx):
-            for ay in range(my):
-                for at in range(mt):
-                    wxt, cxt = f.wxt[ax, at, x0:x1].unsqueeze(1), f.cxt[ax, at, x0:x1].unsqueeze(1)
-                    torch.mul(wxt, f.wy[ay].unsqueeze(0), out=v_cm[corner])
-                    torch.add(cxt, f.cy[ay].unsqueeze(0), out=c_cm[corner])
-                    corner += 1
-        lxc = f.lx[x0:x1]
-        torch.sub(lxc + f.ly, lxc * f.ly, out=v_cm[corners])
+        for corner, (ax, ay, at) in enumerate(itertools.product(range(mx), range(my), range(mt))):
+            w_part = wxt[ax, at, x0:x1].unsqueeze(1)
+            torch.mul(w_part, wy[ay].unsqueeze(0), out=v_cm[corner])
+            torch.add(cxt[ax, at, x0:x1].unsqueeze(1), cy[ay].unsqueeze(0), out=c_cm[corner])
+        lxc = lx[x0:x1]
+        torch.sub(lxc + ly, lxc * ly, out=v_cm[corners])
         c_cm[corners] = grid.n_states
         r0 = x0 * slab_rows
         _interleave(vals[r0 : r0 + chunk], v_cm.view(width, chunk))
         _interleave(cols[r0 : r0 + chunk], c_cm.view(width, chunk))
-
-
-def _layer_cost(
-    scenario: Scenario,
-    config: MDPConfig,
-    grid: Grid,
-    k: int,
-    refs: torch.Tensor,
-    f: _LayerFactors,
-    tracking: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
-) -> torch.Tensor:
-    """L(k, e, u) [S·A] float32: tracking and control cost plus the collision penalty.
-
-    ``tracking`` = (states [S, 3], the state part of the stage cost [S], the control part [A]).
-    """
-    nx, ny, nt = grid.shape
-    a_count = grid.n_actions
-    states, track_cost, control_cost = tracking
-    if config.collision_mode == "node":
-        penalty = _collision_penalty(
-            scenario, config, states[:, 0] + refs[k, 0], states[:, 1] + refs[k, 1]
-        )
-        total = (track_cost + penalty).unsqueeze(1) + control_cost.unsqueeze(0)
-        return total.reshape(-1).to(torch.float32)
-    base = (track_cost.unsqueeze(1) + control_cost.unsqueeze(0)).view(nx, ny, nt, a_count)
-    k1 = (k + 1) % grid.period
-    px = (f.mux + refs[k1, 0]).view(nx, 1, nt, a_count)
-    py = (f.muy + refs[k1, 1]).view(1, ny, nt, a_count)
-    return (base.to(torch.float32) + _expected_next_collision(scenario, config, px, py)).reshape(-1)
+    return mux, muy
 
 
 def build_transitions(
@@ -551,39 +429,30 @@ def build_transitions(
     device: str | torch.device = "cpu",
     progress: Callable[[int], None] | None = None,
 ) -> TransitionModel:
-    """Build the per-layer transition matrices and stage costs (see the module doc).
+    """Build the per-layer transition matrices and stage costs (module doc) on ``device``;
+    ``progress(1)`` is called after every finished time layer (e.g. a tqdm ``update``).
 
-    Every row stores a fixed number of entries, mx·my·mθ grid corners + the lost column
-    (9 at the default window), so the build is a pure broadcast over
-    [Nx, Ny, Nθ, A, corners] with no compaction pass; pruned weights and a zero lost mass
-    are stored as explicit zeros. One time layer (at most ``chunk_rows`` rows at a time) is
-    in flight at once, which bounds the transient memory.
-
-    Args:
-        scenario: the task (plant, Δ, reference, σ, obstacles, cost weights).
-        grid: the discretisation.
-        config: build options (window, pruning, lost/collision penalties, chunking).
-        device: where to build and keep the tensors ("cpu" or "cuda").
-        progress: called with 1 after every finished time layer (e.g. a tqdm ``update``).
+    Every row stores mx·my·mθ grid corners + the lost column (9 at the default window), so the
+    build is a pure broadcast with no compaction pass (pruned weights and a zero lost mass are
+    explicit zeros); one time layer is in flight at once, at most ``chunk_rows`` rows at a time.
     """
     config = config or MDPConfig()
     device = torch.device(device)
     start_time = time.perf_counter()
     _check_sizes(grid, config)
     f64, f32, i32 = torch.float64, torch.float32, torch.int32
-    s_count, a_count, n = grid.n_states, grid.n_actions, grid.period
+    (nx, ny, nt), a_count, n = grid.shape, grid.n_actions, grid.period
+    s_count = grid.n_states
     width = config.window[0] * config.window[1] * config.window[2] + 1
     rows = s_count * a_count
     states = grid.states().to(device)  # [S, 3]
     refs = reference_state(scenario, torch.arange(n, dtype=f64)).to(device)  # [N, 3]
     crow = torch.arange(0, rows * width + 1, width, dtype=i32, device=device)  # shared by layers
-    control_cost = stage_cost(
-        torch.zeros(a_count, 3, dtype=f64, device=device), grid.actions.to(device), scenario.cost
-    )
-    track_cost = stage_cost(
-        states, torch.zeros(s_count, 2, dtype=f64, device=device), scenario.cost
-    )
-    slab_rows = grid.shape[1] * grid.shape[2] * a_count
+    no_state = torch.zeros(a_count, 3, dtype=f64, device=device)
+    control_cost = stage_cost(no_state, grid.actions.to(device), scenario.cost)  # [A]
+    no_control = torch.zeros(s_count, 2, dtype=f64, device=device)
+    track_cost = stage_cost(states, no_control, scenario.cost)  # [S]
+    slab_rows = ny * nt * a_count
     scratch_size = width * min(rows, max(1, config.chunk_rows // slab_rows) * slab_rows)
     scratch = (
         torch.empty(scratch_size, dtype=f32, device=device),
@@ -594,24 +463,25 @@ def build_transitions(
     cost = torch.empty(n, rows, dtype=f32, device=device)
     layers: list[torch.Tensor] = []
     for k in range(n):
-        factors = _layer_factors(scenario, grid, config, k, device)
-        _fill_layer(values_all[k], cols_all[k], factors, grid, config, scratch)
-        cost[k] = _layer_cost(
-            scenario, config, grid, k, refs, factors, (states, track_cost, control_cost)
-        )
-        layers.append(
-            make_csr(crow, cols_all[k].view(-1), values_all[k].view(-1), (rows, s_count + 1))
-        )
+        mux, muy = _fill_layer(values_all[k], cols_all[k], scenario, grid, config, k, scratch)
+        if config.collision_mode == "node":
+            pos_x, pos_y = states[:, 0] + refs[k, 0], states[:, 1] + refs[k, 1]
+            penalty = _collision_penalty(scenario, config, pos_x, pos_y)
+            total = (track_cost + penalty).unsqueeze(1) + control_cost.unsqueeze(0)
+            cost[k] = total.reshape(-1).to(f32)
+        else:
+            base = (track_cost.unsqueeze(1) + control_cost.unsqueeze(0)).view(nx, ny, nt, a_count)
+            k1 = (k + 1) % n
+            px = (mux + refs[k1, 0]).view(nx, 1, nt, a_count)
+            py = (muy + refs[k1, 1]).view(1, ny, nt, a_count)
+            collision = _expected_next_collision(scenario, config, px, py)
+            cost[k] = (base.to(f32) + collision).reshape(-1)
+        csr = make_csr(crow, cols_all[k].view(-1), values_all[k].view(-1), (rows, s_count + 1))
+        layers.append(csr)
         if progress is not None:
             progress(1)
-    model = TransitionModel(
-        grid=grid,
-        scenario=scenario,
-        config=config,
-        layers=layers,
-        cost=cost,
-        build_s=time.perf_counter() - start_time,
-    )
+    build_s = time.perf_counter() - start_time
+    model = TransitionModel(grid, scenario, config, layers, cost, build_s)
     model.stats = {
         "nnz": model.nnz,
         "rows": n * rows,
