@@ -1,10 +1,9 @@
-"""The GPI pipeline: build the MDP, solve it, checkpoint, export the policy, evaluate it.
+"""The GPI pipeline behind ``torchctrl gpi``: build the MDP, solve, checkpoint, export, evaluate.
 
-:func:`train` is what ``torchctrl gpi`` runs. Monitoring: tqdm bars for the build and the
-sweeps, and TensorBoard under ``logdir/run_name`` (``gpi/bellman_residual``,
-``gpi/eval_residual``, ``gpi/policy_changes``, ``gpi/value_min|max|mean``,
-``gpi/seconds_per_sweep``, ``gpi/build_s``, ``gpi/solve_s``, the configuration as text at
-step 0). The convergence curve is written as ``convergence.png`` in the run directory.
+Monitoring: tqdm bars for the build and the sweeps; TensorBoard under ``logdir/run_name``
+(``gpi/bellman_residual``, ``gpi/eval_residual``, ``gpi/policy_changes``,
+``gpi/value_min|max|mean``, ``gpi/seconds_per_sweep``, ``gpi/build_s``, ``gpi/solve_s``, the
+configuration as text); the convergence curve as ``convergence.png`` in the run directory.
 """
 
 from __future__ import annotations
@@ -24,18 +23,7 @@ from torchctrl.gpi.grid import Grid, GridConfig
 from torchctrl.gpi.policy import GpiTabularPolicy
 from torchctrl.gpi.solver import SolverConfig, SolveResult, SweepInfo, bellman_residual, solve
 from torchctrl.gpi.transitions import MDPConfig, TransitionModel, build_transitions, mdp_margin
-from torchctrl.io import dataclass_from_dict, load_config
 from torchctrl.scenario import ConfigError, Scenario, load_scenario, require_int
-
-__all__ = [
-    "GpiConfig",
-    "config_from_file",
-    "lookahead_candidates",
-    "lookahead_margin",
-    "make_policy",
-    "plot_convergence",
-    "train",
-]
 
 
 @dataclass(frozen=True)
@@ -67,21 +55,15 @@ class GpiConfig:
     lookahead: bool = True
     """Exported policy mode: one-step lookahead over interpolated V (True) or nearest cell."""
     lookahead_margin: float | None = None
-    """Lookahead's collision back-off (m): each candidate is charged collision_cost ·
-    Σ_{plant, obstacle} P(next clearance < this), p⁺ ~ N(mean step, σ²I), with the mean step
-    of *both* plant models (exact and Euler: they differ by up to Δ·v·sin(ωΔ/2) ≈ 0.12 m, and
-    the deployed plant may be either), so the back-off only has to cover the noise. The
-    worst-case-over-plants check needs uniform axes (the fused lookahead); on non-uniform axes
-    the lookahead checks the MDP's plant model only. None: derived from the noise,
-    lookahead_margin_sigmas · max(σx, σy) (:func:`lookahead_margin`)."""
+    """Lookahead's collision back-off (m): a candidate is charged collision_cost ·
+    Σ_{plant, obstacle} P(next clearance < this), p⁺ ~ N(mean step, σ²I), under both plant models
+    (uniform axes; else the MDP's only). None: lookahead_margin_sigmas · max(σx, σy)."""
     lookahead_margin_sigmas: float = 2.0
-    """z of the derived lookahead back-off z·σ_p: one step of position noise crosses it
-    (radially) with probability 1 − Φ(z) (2: 2.3 %). Ignored when ``lookahead_margin`` is set."""
+    """z of the derived back-off z·σ_p (one step of noise crosses it radially with probability
+    1 − Φ(z): 2.3 % at 2). Ignored when ``lookahead_margin`` is set."""
     lookahead_collision_cost: float | None = None
     """Lookahead's charge per unit collision probability. None: the MDP's collision_cost +
-    γ·V_lost, so that a predicted collision is never cheaper than leaving the grid (with the
-    MDP's 1000 alone, a robot lagging the reference preferred to hit an obstacle over the lost
-    state's 6000)."""
+    γ·V_lost, so that a predicted collision is never cheaper than leaving the grid."""
     lookahead_grid: tuple[int, int] = (9, 9)
     """Lookahead candidate controls: n_v × n_ω values on linspace over the control bounds."""
     compare_lookahead: bool = True
@@ -108,27 +90,13 @@ class GpiConfig:
             raise ConfigError(f"seed: must be an int, got {self.seed!r}")
         if not self.out:
             raise ConfigError("out: must be a path")
-        if self.lookahead_margin is not None and not (
-            math.isfinite(self.lookahead_margin) and self.lookahead_margin >= 0
-        ):
-            raise ConfigError(
-                f"lookahead_margin: must be ≥ 0 or None, got {self.lookahead_margin!r}"
-            )
-        if not (
-            isinstance(self.lookahead_margin_sigmas, (int, float))
-            and math.isfinite(self.lookahead_margin_sigmas)
-            and self.lookahead_margin_sigmas >= 0
-        ):
-            raise ConfigError(
-                f"lookahead_margin_sigmas: must be ≥ 0, got {self.lookahead_margin_sigmas!r}"
-            )
-        if self.lookahead_collision_cost is not None and not (
-            math.isfinite(self.lookahead_collision_cost) and self.lookahead_collision_cost >= 0
-        ):
-            raise ConfigError(
-                "lookahead_collision_cost: must be ≥ 0 or None, "
-                f"got {self.lookahead_collision_cost!r}"
-            )
+        for name in ("lookahead_margin", "lookahead_collision_cost"):
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"{name}: must be ≥ 0 or None, got {value!r}")
+        sigmas = self.lookahead_margin_sigmas
+        if not (isinstance(sigmas, (int, float)) and math.isfinite(sigmas) and sigmas >= 0):
+            raise ConfigError(f"lookahead_margin_sigmas: must be ≥ 0, got {sigmas!r}")
         lg = tuple(int(v) for v in self.lookahead_grid)
         if len(lg) != 2 or min(lg) < 1:
             raise ConfigError(
@@ -138,35 +106,17 @@ class GpiConfig:
 
     @property
     def checkpoint_path(self) -> Path:
-        if self.checkpoint:
-            return Path(self.checkpoint)
         out = Path(self.out)
-        return out.with_name(out.stem + ".state.pt")
+        return Path(self.checkpoint) if self.checkpoint else out.with_name(out.stem + ".state.pt")
 
     def to_dict(self) -> dict[str, Any]:
-        return {
-            **{
-                f.name: getattr(self, f.name)
-                for f in dataclasses.fields(self)
-                if f.name not in ("grid", "mdp", "solver")
-            },
-            "grid": self.grid.to_dict(),
-            "mdp": self.mdp.to_dict(),
-            "solver": self.solver.to_dict(),
-        }
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> GpiConfig:
-        """From a dict like :meth:`to_dict` (e.g. a parsed TOML file); unknown keys fail."""
-        return dataclass_from_dict(cls, data)
+        nested = ("grid", "mdp", "solver")
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        top = {k: v for k, v in values.items() if k not in nested}
+        return {**top, **{k: values[k].to_dict() for k in nested}}
 
     def replace(self, **changes: Any) -> GpiConfig:
         return dataclasses.replace(self, **changes)
-
-
-def config_from_file(path: str | Path) -> GpiConfig:
-    """Load a ``.toml`` or ``.json`` GPI configuration file ([grid], [mdp], [solver] tables)."""
-    return load_config(GpiConfig, path)
 
 
 def lookahead_margin(config: GpiConfig, scenario: Scenario) -> float:
@@ -202,17 +152,13 @@ def make_policy(
         None if lookahead_grid is None else lookahead_candidates(model.scenario, lookahead_grid)
     )
     cfg = model.config
-    charge = (
-        cfg.collision_cost + gamma * model.lost_value(gamma)
-        if lookahead_collision_cost is None
-        else lookahead_collision_cost
-    )
-    if lookahead_margin is not None:
-        next_collision: tuple[float, float] | None = (charge, lookahead_margin)
-    elif cfg.collision_mode == "next":
-        next_collision = (charge, mdp_margin(model.scenario, cfg))
-    else:
-        next_collision = None
+    charge = lookahead_collision_cost
+    if charge is None:
+        charge = cfg.collision_cost + gamma * model.lost_value(gamma)
+    margin = lookahead_margin
+    if margin is None and cfg.collision_mode == "next":
+        margin = mdp_margin(model.scenario, cfg)
+    next_collision = None if margin is None else (charge, margin)
     return GpiTabularPolicy(
         model.scenario,
         model.grid,
@@ -260,16 +206,13 @@ def _closed_loop(policy_module: Any, name: str, config: GpiConfig) -> list[dict[
     from torchctrl.evaluate import evaluate_policy, scenarios_from_arg
 
     seeds = list(range(config.first_seed, config.first_seed + config.seeds))
-    records, _ = evaluate_policy(
-        (name, policy_module), scenarios_from_arg(config.eval_scenarios), seeds
-    )
-    return records
+    scenarios = scenarios_from_arg(config.eval_scenarios)
+    return evaluate_policy((name, policy_module), scenarios, seeds)[0]
 
 
 def _metrics_entry(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for rec in records:
-        out[rec["scenario"]] = {
+    return {
+        rec["scenario"]: {
             "course": {k: rec["course"][k] for k in ("err_trans", "err_rot")},
             "aligned": {k: rec["aligned"][k] for k in ("err_trans", "err_rot")},
             "collisions": {k: rec["collisions"][k] for k in ("steps", "seeds", "seed_rate")},
@@ -277,7 +220,8 @@ def _metrics_entry(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
             "latency_us": rec.get("latency_us"),
             "controller_ms_batch": rec["controller_ms"],
         }
-    return out
+        for rec in records
+    }
 
 
 def _solve_logged(
@@ -332,9 +276,8 @@ def _solve_summary(
     }
     if config.verify:
         t0 = time.perf_counter()
-        summary["bellman_residual_float64"] = bellman_residual(
-            model, result.values, config.solver.gamma
-        )
+        residual = bellman_residual(model, result.values, config.solver.gamma)
+        summary["bellman_residual_float64"] = residual
         summary["verify_s"] = time.perf_counter() - t0
     return summary
 
@@ -359,21 +302,6 @@ def _training_record(
         "lookahead_collision_cost": config.lookahead_collision_cost if config.lookahead else None,
         "solve": {k: v for k, v in solve_summary.items() if k != "history"},
     }
-
-
-def _policy_for(
-    model: TransitionModel, result: SolveResult, config: GpiConfig, lookahead: bool
-) -> GpiTabularPolicy:
-    """:func:`make_policy` with the run's lookahead settings, in the given mode."""
-    return make_policy(
-        model,
-        result,
-        config.solver.gamma,
-        lookahead,
-        config.lookahead_grid,
-        lookahead_margin(config, model.scenario),
-        config.lookahead_collision_cost,
-    )
 
 
 def _evaluate_exported(
@@ -415,7 +343,7 @@ def train(config: GpiConfig) -> dict[str, Any]:
     from torchctrl.metrics import format_table
 
     torch.manual_seed(config.seed)
-    scenario: Scenario = load_scenario(config.scenario)
+    scenario = load_scenario(config.scenario)
     grid = Grid(config.grid, scenario)
     run_name = config.run_name or time.strftime("gpi-%Y%m%d-%H%M%S", time.gmtime())
     run_dir = Path(config.logdir) / run_name
@@ -449,12 +377,12 @@ def train(config: GpiConfig) -> dict[str, Any]:
         result.history, run_dir / "convergence.png", title=f"GPI convergence, {grid.describe()}"
     )
     training = _training_record(config, grid, scenario, solve_summary)
-    module = _policy_for(model, result, config, config.lookahead)
-    other = (
-        _policy_for(model, result, config, not config.lookahead)
-        if config.compare_lookahead
-        else None
-    )
+    margin = lookahead_margin(config, scenario)
+    settings = (config.lookahead_grid, margin, config.lookahead_collision_cost)
+    module = make_policy(model, result, config.solver.gamma, config.lookahead, *settings)
+    other = None
+    if config.compare_lookahead:
+        other = make_policy(model, result, config.solver.gamma, not config.lookahead, *settings)
     save_policy(module, config.out, policy_meta("gpi-tabular", scenario, training, {}))
     summary: dict[str, Any] = {
         "out": config.out,
