@@ -1,38 +1,25 @@
 """The deployable GPI policy: a TorchScript :class:`TrackingPolicy` of kind ``"gpi-tabular"``.
 
-At run time the module maps (state, k) to the error state e = (x − rx_k, y − ry_k,
-wrap(θ − α_k)) and the time layer k mod N, then acts in one of two modes (``lookahead``,
-recorded in the file's metadata):
+It maps (state, k) to the error e = (x − rx_k, y − ry_k, wrap(θ − α_k)) and the layer k mod N,
+then acts in one of two modes (``lookahead``, recorded in the file's metadata):
 
-* **nearest cell** (``lookahead=False``): the greedy action of the nearest grid node (nearest
-  on every axis, non-uniform axes included, the heading axis periodic; a state outside the
-  grid uses the nearest boundary node);
-* **one-step lookahead** (``lookahead=True``): u = argmin_u uᵀRu + γ·Ṽ_{k+1}(μ(x, u)) over the
-  action set, with μ the mean next error of the plant model the MDP was built on and Ṽ the
-  multilinear interpolation of the solved values (blending into the lost value over one
-  edge cell outside the grid, the lost value beyond, plus ``off_grid_slope`` (default
-  lost_cost) per metre beyond, so that a robot pushed off the grid steers back toward it
-  instead of choosing among equal values). The state
-  part of the stage cost does not depend on u, so it drops out of the argmin; with the MDP's
-  ``collision_mode="next"`` the expected next-step collision penalty (which does depend on u)
-  is added for each candidate. The candidate
-  controls default to the MDP's action set and may be a finer set inside the bounds.
+* **nearest cell**: the greedy action of the nearest grid node (per axis, θ periodic; outside the
+  grid the nearest boundary node);
+* **one-step lookahead**: u = argmin_u uᵀRu + γ·Ṽ_{k+1}(μ(x, u)) over the candidate controls
+  (default: the MDP's actions), μ the mean next error of the MDP's plant model, Ṽ the
+  multilinear interpolation of V (blending into V_lost over one edge cell outside the grid, plus
+  ``off_grid_slope`` per metre beyond, so a robot off the grid steers back); the state part of
+  the stage cost drops out of the argmin. With ``next_collision`` the collision charge is added.
 
-On uniform axes (the default grid) the lookahead runs as :meth:`GpiTabularPolicy.act_fused`:
-the same argmin for the value part in ~40 tensor ops (one cos for every one- and two-step
-position of every candidate under both plants, per-layer tables, padded θ-extended γ·V, one
-``take`` for the 8 corners of all candidates, one matmul that mixes the collision terms). Its collision term is charged under both plant models ("exact" and "euler",
-because the deployed plant may differ from the MDP's) and two steps ahead:
+On uniform axes the lookahead runs as :meth:`GpiTabularPolicy.act_fused` (~40 tensor ops, one
+``take`` for the 8 corners of all candidates, one matmul for the collision terms) and charges
 collision_cost · [Σ_{plant, obstacle} P(clearance of p⁺ < margin) + min_escape Σ_{plant,
-obstacle} P(clearance of p⁺⁺ < margin)], p⁺ ~ N(mean step, σ²I), p⁺⁺ ~ N(mean of a slow
-escape move (v_min, ω ∈ {ω_min, 0, ω_max}) after p⁺, 2σ²I): a candidate is safe only if the
-robot can still get away at the next step (one-step checks let the noise push a robot that
-sat at the margin into an obstacle it could not turn from, an Euler step moves along the old
-heading). Non-uniform axes use :meth:`GpiTabularPolicy.act_generic`
-(searchsorted cells, the MDP's plant only).
-
-The module holds its own TorchScript copy of the mean plant step (it must run without
-torchctrl); ``tests/test_gpi_policy.py`` checks it against :func:`torchctrl.model.dynamics`.
+obstacle} P(clearance of p⁺⁺ < margin)] under both plant models ("exact" and "euler": the
+deployed plant may differ), p⁺ ~ N(mean step, σ²I), p⁺⁺ ~ N(mean of a slow escape move
+(v_min, ω ∈ {ω_min, 0, ω_max}) after p⁺, 2σ²I): a candidate is safe only if the robot can still
+get away at the next step. Non-uniform axes use :meth:`GpiTabularPolicy.act_generic`
+(searchsorted cells, the MDP's plant only). The module holds its own TorchScript copy of the
+mean plant step (it runs without torchctrl; ``tests/test_gpi_policy.py`` checks it).
 """
 
 import math
@@ -42,8 +29,6 @@ import torch
 from torchctrl.gpi.grid import Grid
 from torchctrl.policies.base import TrackingPolicy
 from torchctrl.scenario import Scenario
-
-__all__ = ["GpiTabularPolicy", "plant_step_mean"]
 
 
 def _pad_nodes(nodes: torch.Tensor) -> torch.Tensor:
@@ -56,16 +41,11 @@ def _pad_nodes(nodes: torch.Tensor) -> torch.Tensor:
 def plant_step_mean(
     state: torch.Tensor, control: torch.Tensor, dt: float, exact: bool
 ) -> torch.Tensor:
-    """Noise-free plant step for [..., 3] states and [..., 2] controls (broadcasting).
-
-    ``exact``: p⁺ = p + Δ·v·sinc(ωΔ/2)·[cos, sin](θ + ωΔ/2); else Euler p⁺ = p + Δ·v·[cos, sin](θ).
-    θ⁺ = θ + Δω. Mirrors :func:`torchctrl.model.dynamics` (sinc Taylor branch below 1e-4).
-    """
-    x = state[..., 0]
-    y = state[..., 1]
-    th = state[..., 2]
-    v = control[..., 0]
-    w = control[..., 1]
+    """Noise-free plant step of :func:`torchctrl.model.dynamics` for [..., 3] states and [..., 2]
+    controls: p⁺ = p + Δ·v·sinc(ωΔ/2)·[cos, sin](θ + ωΔ/2) if ``exact``, else p + Δ·v·[cos, sin]θ;
+    θ⁺ = θ + Δω."""
+    x, y, th = state[..., 0], state[..., 1], state[..., 2]
+    v, w = control[..., 0], control[..., 1]
     if exact:
         half = 0.5 * w * dt
         small = torch.abs(half) < 1e-4
@@ -77,10 +57,9 @@ def plant_step_mean(
     else:
         gain = dt * v
         heading = th
-    nx = x + gain * torch.cos(heading)
-    ny = y + gain * torch.sin(heading)
-    nt = th + dt * w
-    return torch.stack([nx, ny, nt], dim=-1)
+    return torch.stack(
+        [x + gain * torch.cos(heading), y + gain * torch.sin(heading), th + dt * w], dim=-1
+    )
 
 
 def _check_tables(grid: Grid, policy: torch.Tensor, values: torch.Tensor) -> None:
@@ -99,25 +78,17 @@ def _uniform(nodes: torch.Tensor) -> bool:
 
 
 def _collision_moves(scenario: Scenario, cand: torch.Tensor) -> torch.Tensor:
-    """[C, P, J, 3] mean moves from the origin pose: P = 2 plant models (0 the scenario's, 1
-    the other of "exact"/"euler"), J = 1 + E: 0 the candidate's step, j ≥ 1 the candidate
-    followed by the slow escape move (v_min, ω_j), ω_j ∈ {ω_min, 0, ω_max}."""
-    f64 = torch.float64
-    c = cand.shape[0]
-    dt = float(scenario.dt)
-    own_exact = scenario.plant == "exact"
-    v_min = float(scenario.control_low[0])
-    escapes = torch.tensor(
-        [
-            [v_min, float(scenario.control_low[1])],
-            [v_min, 0.0],
-            [v_min, float(scenario.control_high[1])],
-        ],
-        dtype=f64,
-    )
+    """[C, P, J, 3] mean moves from the origin pose: P = 2 plant models (0 the scenario's, 1 the
+    other), J = 1 + E: 0 the candidate's step, j ≥ 1 the candidate then the slow escape move
+    (v_min, ω_j), ω_j ∈ {ω_min, 0, ω_max}."""
+    c, dt, own_exact = cand.shape[0], float(scenario.dt), scenario.plant == "exact"
+    low, high = scenario.control_low, scenario.control_high
+    v_min = float(low[0])
+    rows = [[v_min, float(low[1])], [v_min, 0.0], [v_min, float(high[1])]]
+    escapes = torch.tensor(rows, dtype=torch.float64)
     e = escapes.shape[0]
-    zero = torch.zeros(c, 3, dtype=f64)
-    moves = torch.zeros(c, 2, 1 + e, 3, dtype=f64)
+    zero = torch.zeros(c, 3, dtype=torch.float64)
+    moves = torch.zeros(c, 2, 1 + e, 3, dtype=torch.float64)
     for p, exact in enumerate((own_exact, not own_exact)):
         first = plant_step_mean(zero, cand, dt, exact)  # [C, 3]
         moves[:, p, 0] = first
@@ -129,13 +100,11 @@ def _collision_moves(scenario: Scenario, cand: torch.Tensor) -> torch.Tensor:
 class GpiTabularPolicy(TrackingPolicy):
     """Tabular GPI policy ``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``.
 
-    Buffers (float32 unless noted): ``x_mid``/``y_mid`` (axis-node midpoints, for the nearest
-    node), ``theta_mid`` [Nθ + 1] (midpoints of the periodically extended heading nodes
-    ``theta_ext`` [Nθ + 2]), ``actions`` [A, 2], ``table`` [N, Nx, Ny, Nθ] int16 greedy action
-    indices, ``values_pad`` [N, Nx + 2, Ny + 2, Nθ] (lookahead: V with one V_lost node on each
-    side of x and y; ``x_pad``/``y_pad`` their nodes).
-    The fused lookahead's tables are described in :meth:`_init_value_tables` and
-    :meth:`_init_collision_tables`.
+    Buffers (float32 unless noted): ``x_mid``/``y_mid`` (axis-node midpoints), ``theta_mid``
+    [Nθ + 1] (midpoints of the periodically extended heading nodes ``theta_ext`` [Nθ + 2]),
+    ``actions`` [A, 2], ``table`` [N, Nx, Ny, Nθ] int16 greedy actions, ``values_pad``
+    [N, Nx + 2, Ny + 2, Nθ] (V with one V_lost node each side of x and y at ``x_pad``/``y_pad``);
+    the fused lookahead's in :meth:`_init_value_tables` and :meth:`_init_collision_tables`.
     """
 
     lookahead: bool
@@ -146,8 +115,6 @@ class GpiTabularPolicy(TrackingPolicy):
     gamma: float
     lost_value: float
     off_grid_slope: float
-    dt: float
-    exact_plant: bool
     n_theta: int
     fast: bool
     n_cand: int
@@ -217,13 +184,11 @@ class GpiTabularPolicy(TrackingPolicy):
         self.register_buffer("theta_mid", (0.5 * (ext[1:] + ext[:-1])).to(f32))
         self.register_buffer("theta_ext", ext.to(f32))
         cand = self._init_candidates(scenario, grid, candidates)
-        # corner offsets of the 8-corner interpolation (x, y, θ bits)
+        # the (x, y, θ) bits of the 8 corners of the interpolation
         bits = torch.tensor([[c >> 2 & 1, c >> 1 & 1, c & 1] for c in range(8)], dtype=torch.int64)
         self.register_buffer("corner_bits", bits)
-        # the expected next-step collision charge, if any
-        obs = torch.tensor(
-            [[o.x, o.y, o.radius + scenario.robot_radius] for o in scenario.obstacles], dtype=f32
-        ).reshape(-1, 3)
+        reach = [[o.x, o.y, o.radius + scenario.robot_radius] for o in scenario.obstacles]
+        obs = torch.tensor(reach, dtype=f32).reshape(-1, 3)
         self.register_buffer("obstacles", obs)
         self.use_next_collision = next_collision is not None and obs.shape[0] > 0
         self.collision_cost = float(next_collision[0]) if next_collision is not None else 0.0
@@ -232,12 +197,9 @@ class GpiTabularPolicy(TrackingPolicy):
         n = grid.period
         self.register_buffer("table", policy.to(torch.int16).reshape(n, nx, ny, nt).cpu())
         table_values = values[:, : grid.n_states].to(f32).reshape(n, nx, ny, nt).cpu()
-        # the lookahead's table: one extra node on each side of x and y holding V_lost, so that
-        # Ṽ blends into V_lost over one cell outside the grid and is V_lost beyond
-        self.register_buffer(
-            "values_pad",
-            torch.nn.functional.pad(table_values, (0, 0, 1, 1, 1, 1), value=float(lost_value)),
-        )
+        # one V_lost node each side of x and y: Ṽ blends into V_lost over one cell outside
+        padded = torch.nn.functional.pad(table_values, (0, 0, 1, 1, 1, 1), value=float(lost_value))
+        self.register_buffer("values_pad", padded)
         self.register_buffer("x_pad", _pad_nodes(xs).to(f32))
         self.register_buffer("y_pad", _pad_nodes(ys).to(f32))
         self.lookahead = bool(lookahead)
@@ -245,11 +207,8 @@ class GpiTabularPolicy(TrackingPolicy):
         self.lost_value = float(lost_value)
         # beyond the padded grid Ṽ = V_lost for every candidate: charge the distance beyond it
         # (default: lost_cost = (1 − γ)·V_lost per metre), so a robot off the grid steers back
-        self.off_grid_slope = (
-            float((1.0 - gamma) * lost_value) if off_grid_slope is None else float(off_grid_slope)
-        )
-        self.dt = float(scenario.dt)
-        self.exact_plant = scenario.plant == "exact"
+        slope = (1.0 - gamma) * lost_value if off_grid_slope is None else off_grid_slope
+        self.off_grid_slope = float(slope)
         self.n_theta = nt
         self._init_fused(grid, cand, scenario)
 
@@ -259,14 +218,12 @@ class GpiTabularPolicy(TrackingPolicy):
         """Register ``candidates`` [C, 2], ``actions`` [A, 2] and the candidates' constants of
         the mean plant step, p⁺ = p + gain·[cos, sin](θ + turn), θ⁺ = θ + dtheta, and effort
         uᵀRu; returns the candidates (float64, exactly feasible in float32)."""
-        f32 = torch.float32
-        cand = (
-            grid.actions if candidates is None else torch.as_tensor(candidates, dtype=torch.float64)
-        )
+        f32, f64 = torch.float32, torch.float64
+        cand = grid.actions if candidates is None else torch.as_tensor(candidates, dtype=f64)
         if cand.dim() != 2 or cand.shape[1] != 2:
             raise ValueError(f"candidates: expected [C, 2] controls, got {tuple(cand.shape)}")
-        low = torch.tensor(scenario.control_low, dtype=torch.float64)
-        high = torch.tensor(scenario.control_high, dtype=torch.float64)
+        low = torch.tensor(scenario.control_low, dtype=f64)
+        high = torch.tensor(scenario.control_high, dtype=f64)
         for name, controls in (("candidates", cand), ("actions", grid.actions)):
             if not bool(((controls >= low - 1e-9) & (controls <= high + 1e-9)).all()):
                 raise ValueError(f"{name}: every control must lie inside the control bounds")
@@ -274,27 +231,21 @@ class GpiTabularPolicy(TrackingPolicy):
         low32, high32 = low.to(f32), high.to(f32)
         cand = torch.maximum(torch.minimum(cand.to(f32), high32), low32).double()
         self.register_buffer("candidates", cand.to(f32))
-        self.register_buffer(
-            "actions", torch.maximum(torch.minimum(grid.actions.to(f32), high32), low32)
-        )
-        zero = torch.zeros(cand.shape[0], 3, dtype=torch.float64)
+        actions = torch.maximum(torch.minimum(grid.actions.to(f32), high32), low32)
+        self.register_buffer("actions", actions)
+        zero = torch.zeros(cand.shape[0], 3, dtype=f64)
         unit = plant_step_mean(zero, cand, float(scenario.dt), scenario.plant == "exact")
         self.register_buffer("cand_gain", torch.hypot(unit[:, 0], unit[:, 1]).to(f32))
         self.register_buffer("cand_turn", torch.atan2(unit[:, 1], unit[:, 0]).to(f32))
         self.register_buffer("cand_dtheta", unit[:, 2].to(f32))
-        self.register_buffer(
-            "cand_effort",
-            (cand * cand * torch.tensor(scenario.cost.R, dtype=torch.float64)).sum(1).to(f32),
-        )
+        effort = (cand * cand * torch.tensor(scenario.cost.R, dtype=f64)).sum(1)
+        self.register_buffer("cand_effort", effort.to(f32))
         return cand
 
     def _init_fused(self, grid: Grid, cand: torch.Tensor, scenario: Scenario) -> None:
-        """Tables of the fused lookahead (:meth:`act_fused`, uniform axes only).
-
-        Every plant step is rotation-equivariant: a move from the pose (p, θ) lands at
-        p + R(θ)·d, with d the same move's displacement from the origin pose. So the tables
-        hold displacements d, and at run time only cos θ and sin θ are computed. The value
-        part is :meth:`_init_value_tables`, the collision part :meth:`_init_collision_tables`.
+        """Tables of the fused lookahead (:meth:`act_fused`, uniform axes only). Plant steps are
+        rotation-equivariant: a move from the pose (p, θ) lands at p + R(θ)·d, d its displacement
+        from the origin pose, so the tables hold d and at run time only cos θ, sin θ are computed.
         """
         xs, ys, ts = grid.x_nodes.double(), grid.y_nodes.double(), grid.theta_nodes.double()
         nt = ts.numel()
@@ -310,31 +261,25 @@ class GpiTabularPolicy(TrackingPolicy):
         self.register_buffer("cand_effort_row", self.cand_effort.view(1, -1).clone())
 
     def _init_value_tables(self, grid: Grid, own: torch.Tensor) -> None:
-        """The value part of the fused lookahead: C candidates, the MDP's plant model, one step,
-        in cell units. ``own`` [C, 3]: each candidate's mean step (d_x, d_y, Δθ) from the
-        origin pose.
+        """The value part of the fused lookahead (C candidates, the MDP's plant, one step, in cell
+        units); ``own`` [C, 3] each candidate's mean step (d_x, d_y, Δθ) from the origin pose.
 
-        * ``layer_row`` [N, 4, 1]: per time layer k, the bias of the map to cell units
-          u = x·inv + bias, bias = −(r_{(k+1) mod N} + origin)·inv + pad (pad = 1 on x, y: the
-          value table has one extra node on each side holding V_lost), and the flat offset of
-          layer k + 1 in ``values_ext``.
-        * ``step_const``, ``step_cos``, ``step_sin`` [3, C]: u⁺ = u + const + cos θ·A + sin θ·B
-          with A = inv ⊙ (d_x, d_y, 0), B = inv ⊙ (−d_y, d_x, 0), const = inv ⊙ (0, 0, Δθ).
-        * ``values_ext``: γ·V [N, Nx + 2, Ny + 2, Nθ + 1] flattened: x, y padded with V_lost,
-          the θ axis periodically extended by one column, so the 8 corners of a cell are
-          base + ``corner_off`` [8] (one ``take``).
-        * ``cell_period``/``cell_top`` [3, 1]: u is wrapped by u − P·floor(u/P) (P = Nθ on θ,
-          2²⁰ on x, y, which sends u < 0 far past the top) and clamped to the last cell
-          (the pad on x, y: V_lost).
+        * ``layer_row`` [N, 4, 1]: per layer k the bias of u = x·inv + bias, bias =
+          −(r_{(k+1) mod N} + origin)·inv + pad (pad = 1 on x, y: the V_lost nodes), and the flat
+          offset of layer k + 1 in ``values_ext``;
+        * ``step_const``, ``step_cos``, ``step_sin`` [3, C]: u⁺ = u + const + cos θ·A + sin θ·B,
+          A = inv ⊙ (d_x, d_y, 0), B = inv ⊙ (−d_y, d_x, 0), const = inv ⊙ (0, 0, Δθ);
+        * ``values_ext``: γ·V [N, Nx + 2, Ny + 2, Nθ + 1] flattened, θ periodically extended by
+          one column, so a cell's 8 corners are base + ``corner_off`` [8] (one ``take``);
+        * ``cell_period``/``cell_top`` [3, 1]: u ← u − P·floor(u/P) (P = Nθ on θ, 2²⁰ on x, y,
+          which sends u < 0 far past the top), clamped to the last cell (on x, y: V_lost).
         """
         f32, f64 = torch.float32, torch.float64
         xs, ys, ts = grid.x_nodes.double(), grid.y_nodes.double(), grid.theta_nodes.double()
         nx, ny, nt = xs.numel(), ys.numel(), ts.numel()
         dth = 2 * math.pi / nt
-        inv = torch.tensor(
-            [(nx - 1) / float(xs[-1] - xs[0]), (ny - 1) / float(ys[-1] - ys[0]), 1.0 / dth],
-            dtype=f64,
-        )
+        spans = [(nx - 1) / float(xs[-1] - xs[0]), (ny - 1) / float(ys[-1] - ys[0]), 1.0 / dth]
+        inv = torch.tensor(spans, dtype=f64)
         zeros_c = torch.zeros(own.shape[0], dtype=f64)
         a_rows = torch.stack([own[:, 0], own[:, 1], zeros_c]) * inv.view(3, 1)
         b_rows = torch.stack([-own[:, 1], own[:, 0], zeros_c]) * inv.view(3, 1)
@@ -363,32 +308,28 @@ class GpiTabularPolicy(TrackingPolicy):
         scale = self.off_grid_slope / inv[:2]  # per cell unit beyond the padded grid
         self.register_buffer("off_grid_scale", scale.to(f32).view(1, 2, 1))
         far = float(2**20)
-        self.register_buffer(
-            "cell_period", torch.tensor([far, far, float(nt)], dtype=f32).view(3, 1)
-        )
+        period = torch.tensor([far, far, float(nt)], dtype=f32)
+        self.register_buffer("cell_period", period.view(3, 1))
         top = 1e-4  # below the last node of the padded axis, so floor() stays inside the table
-        self.register_buffer(
-            "cell_top",
-            torch.tensor([nx + 1.0 - top, ny + 1.0 - top, nt - top], dtype=f32).view(3, 1),
-        )
+        tops = [nx + 1.0 - top, ny + 1.0 - top, nt - top]
+        self.register_buffer("cell_top", torch.tensor(tops, dtype=f32).view(3, 1))
         # per-axis weight of corner bit β: (1 − f) for β = 0, f for β = 1 = (1 − β) + (2β − 1)·f
         bits32 = bits.t().reshape(3, 1, 8).to(f32).contiguous()
         self.register_buffer("corner_base", 1.0 - bits32)
         self.register_buffer("corner_sign", 2.0 * bits32 - 1.0)
 
     def _init_collision_tables(self, moves: torch.Tensor) -> None:
-        """The collision part of the fused lookahead. ``moves`` [C, P, J, 2]: D = C·P·J
+        """The collision part of the fused lookahead; ``moves`` [C, P, J, 2] the D = C·P·J
         displacements from the origin pose (:func:`_collision_moves`), O obstacles.
 
-        * ``move_xy`` [1, 2, D, 1]: the displacements d in the robot frame; the obstacles'
-          offsets q = R(θ)ᵀ(o − p) are rotated into that frame instead, dist = |d − q|.
-        * ``risk_scale`` [D, 1], ``risk_offset`` [D, O]: erfc(dist·s_j − reach·s_j)
-          = 2·P(clearance < margin), s_j = 1/(σ_j√2) (σ after one step, σ√2 after two).
-        * ``risk_mix`` [P·J·O, E]: Σ over plants and obstacles of the column-0 and column-j
-          terms, times ½·collision_cost; the score takes the safest escape move (min over E).
-        * ``near_dist2`` [1, O]: beyond this squared distance from every obstacle centre all
-          scaled clearances exceed the clamp (6, erfc < 3e-17 per term), so every candidate
-          carries the same collision term and it is skipped.
+        * ``move_xy`` [1, 2, D, 1]: the displacements d in the robot frame (the obstacle offsets
+          q = R(θ)ᵀ(o − p) are rotated into it instead), dist = |d − q|;
+        * ``risk_scale`` [D, 1], ``risk_offset`` [D, O]: erfc(dist·s_j − reach·s_j) =
+          2·P(clearance < margin), s_j = 1/(σ_j√2) (σ after one step, σ√2 after two);
+        * ``risk_mix`` [P·J·O, E]: ½·collision_cost · Σ over plants and obstacles of the column-0
+          and column-j terms; the score takes the safest escape move (min over E);
+        * ``near_dist2`` [1, O]: beyond it from every obstacle centre all scaled clearances
+          exceed the clamp (6, erfc < 3e-17 per term): the same term for every candidate, skipped.
         """
         f32, f64 = torch.float32, torch.float64
         c, plants, j_count = moves.shape[0], moves.shape[1], moves.shape[2]
@@ -411,9 +352,8 @@ class GpiTabularPolicy(TrackingPolicy):
         for j in range(e):
             mix[:, 0, :, j] = 1.0
             mix[:, 1 + j, :, j] = 1.0
-        self.register_buffer(
-            "risk_mix", (0.5 * self.collision_cost * mix[:, :, :o]).reshape(-1, e).to(f32)
-        )
+        mix = (0.5 * self.collision_cost * mix[:, :, :o]).reshape(-1, e)
+        self.register_buffer("risk_mix", mix.to(f32))
         clamp_z = 6.0
         min_scale = float(col_scale.min()) if sigma > 0 else float("inf")
         slack = clamp_z / min_scale if sigma > 0 else 0.0
@@ -440,20 +380,16 @@ class GpiTabularPolicy(TrackingPolicy):
         """Cell index, interpolation fraction and inside-mask of μ on a bounded axis."""
         n = nodes.size(0)
         i = torch.clamp(torch.searchsorted(nodes, mu.contiguous(), right=True) - 1, 0, n - 2)
-        lo = nodes[i]
-        hi = nodes[i + 1]
+        lo, hi = nodes[i], nodes[i + 1]
         t = torch.clamp((mu - lo) / (hi - lo), 0.0, 1.0)
         inside = (mu >= nodes[0]) & (mu <= nodes[n - 1])
         return i, t, inside
 
     def interpolate(self, layer: torch.Tensor, mu: torch.Tensor) -> torch.Tensor:
-        """Multilinear interpolation of V at errors mu [M, 3] on time layers ``layer`` [M].
-
-        On the padded table (x, y extended by one node on each side holding V_lost): inside
-        the grid the plain interpolation of V, within one edge cell outside it a blend into
-        V_lost, beyond that V_lost. The 8 corners are gathered at once: flat index of corner
-        (bx, by, bθ) = ((layer·(Nx + 2) + ix + bx)·(Ny + 2) + iy + by)·Nθ + iθ_{bθ}.
-        """
+        """Multilinear interpolation of V at errors mu [M, 3] on time layers ``layer`` [M], on the
+        padded table: V inside the grid, a blend into V_lost over one edge cell, V_lost beyond.
+        Corner (bx, by, bθ) has the flat index ((layer·(Nx + 2) + ix + bx)·(Ny + 2) + iy + by)·Nθ
+        + iθ_{bθ}; the 8 corners are gathered at once."""
         ix, tx, inx = self._axis(self.x_pad, mu[:, 0])
         iy, ty, iny = self._axis(self.y_pad, mu[:, 1])
         two_pi = 2.0 * math.pi
@@ -464,18 +400,13 @@ class GpiTabularPolicy(TrackingPolicy):
         )
         t0 = self.theta_ext[e]
         tt = torch.clamp((th - t0) / (self.theta_ext[e + 1] - t0), 0.0, 1.0)
-        nx = self.values_pad.size(1)
-        ny = self.values_pad.size(2)
-        bx = self.corner_bits[:, 0]
-        by = self.corner_bits[:, 1]
-        bt = self.corner_bits[:, 2]
+        nx, ny = self.values_pad.size(1), self.values_pad.size(2)
+        bx, by, bt = self.corner_bits[:, 0], self.corner_bits[:, 1], self.corner_bits[:, 2]
         it = torch.remainder(e.unsqueeze(1) - 1 + bt, self.n_theta)
         flat = ((layer * nx + ix).unsqueeze(1) + bx) * ny + iy.unsqueeze(1) + by
         flat = flat * self.n_theta + it
         corner = self.values_pad.reshape(-1)[flat]  # [M, 8]
-        fx = tx.unsqueeze(1)
-        fy = ty.unsqueeze(1)
-        ft = tt.unsqueeze(1)
+        fx, fy, ft = tx.unsqueeze(1), ty.unsqueeze(1), tt.unsqueeze(1)
         w = (
             torch.where(bx == 1, fx, 1.0 - fx)
             * torch.where(by == 1, fy, 1.0 - fy)
@@ -489,30 +420,27 @@ class GpiTabularPolicy(TrackingPolicy):
         if not self.lookahead:
             error = self.error_state(state, k)
             ix, iy, it = self.nearest_indices(error)
-            a = self.table[layer, ix, iy, it].long()
-            return self.actions[a]
+            return self.actions[self.table[layer, ix, iy, it].long()]
         if self.fast:
             return self.act_fused(state, layer)
         return self.act_generic(state, layer)
 
     def forward(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-        """Checked inputs → :meth:`act`. The result is a row of ``candidates`` or ``actions``,
-        both checked to lie inside the control bounds at construction: no clamp needed."""
+        """Checked inputs → :meth:`act`: a row of ``candidates`` or ``actions``, both inside the
+        control bounds (checked at construction), so no clamp."""
         self.check_inputs(state, k)
         return self.act(state, k)
 
     def act_generic(self, state: torch.Tensor, layer: torch.Tensor) -> torch.Tensor:
         """The lookahead on any axes (searchsorted cells; non-uniform axes), MDP plant only."""
-        b = state.size(0)
-        na = self.candidates.size(0)
+        b, na = state.size(0), self.candidates.size(0)
         # mean next state for every candidate (plant_step_mean with per-candidate constants)
         k1 = torch.remainder(layer + 1, self.period)
         ref1 = self.reference[k1]  # [B, 3]
         heading = state[:, 2:3] + self.cand_turn
         px = state[:, 0:1] + self.cand_gain * torch.cos(heading)  # [B, C]
         py = state[:, 1:2] + self.cand_gain * torch.sin(heading)
-        ex = px - ref1[:, 0:1]
-        ey = py - ref1[:, 1:2]
+        ex, ey = px - ref1[:, 0:1], py - ref1[:, 1:2]
         et = state[:, 2:3] + self.cand_dtheta - ref1[:, 2:3]
         mu = torch.stack([ex, ey, et], dim=2).reshape(b * na, 3)
         layers = k1.unsqueeze(1).expand(b, na).reshape(b * na)
@@ -532,27 +460,21 @@ class GpiTabularPolicy(TrackingPolicy):
             else:
                 prob = (d < self.collision_margin).to(d.dtype)
             score = score + self.collision_cost * torch.clamp(prob.sum(dim=2), max=1.0)
-        a = torch.argmin(score, dim=1)
-        return self.candidates[a]
+        return self.candidates[torch.argmin(score, dim=1)]
 
     def act_fused(self, state: torch.Tensor, layer: torch.Tensor) -> torch.Tensor:
-        """The lookahead in a few fused ops (uniform axes): the same argmin as
-        :meth:`act_generic` for the value part; the collision term is charged under both plant
-        models (the MDP's and the other one: the deployed plant may be either) at p⁺ and at
-        the safest slow escape move after it (see the module docstring).
-
-        Shapes (tables in :meth:`_init_fused`): the next errors of the C candidates in cell
-        units u⁺ [B, 3, C] (wrapped on θ, clamped to the padded table); the 8 corner values
-        of γ·V by one ``take`` [B, C, 8] at flat indices computed exactly in float32 (the
-        table has < 2²⁴ entries); multilinear weights Π_axis (1 − β) + (2β − 1)·f. Collision:
-        dist [B, D, O] between the D moves and the obstacles in the robot frame, erfc of the
-        scaled clearances mixed by ``risk_mix`` into [B, C, E], minimised over E.
-        """
+        """The lookahead in a few fused ops (uniform axes): :meth:`act_generic`'s argmin for the
+        value part; the collision term under both plant models at p⁺ and at the safest slow
+        escape move after it (module doc). Shapes (tables in :meth:`_init_fused`): next errors
+        of the C candidates in cell units u⁺ [B, 3, C] (θ wrapped, clamped to the padded table);
+        the 8 corners of γ·V by one ``take`` [B, C, 8] at flat indices exact in float32 (< 2²⁴
+        entries); weights Π_axis (1 − β) + (2β − 1)·f. Collision: dist [B, D, O] between the D
+        moves and the obstacles in the robot frame, erfc of the scaled clearances mixed by
+        ``risk_mix`` into [B, C, E], minimised over E."""
         b = state.size(0)
         row = self.layer_row.index_select(0, layer)  # [B, 4, 1]
         rot = torch.cos(state.narrow(1, 2, 1) + self.quarter_turn).unsqueeze(2)  # [B, 2, 1]
-        cos_t = rot.narrow(1, 0, 1)  # [B, 1, 1]
-        sin_t = rot.narrow(1, 1, 1)
+        cos_t, sin_t = rot.narrow(1, 0, 1), rot.narrow(1, 1, 1)  # [B, 1, 1]
         u = torch.addcmul(row.narrow(1, 0, 3), state.unsqueeze(2), self.cell_inv) + self.step_const
         u = torch.addcmul(torch.addcmul(u, cos_t, self.step_cos), sin_t, self.step_sin)
         uxy = u.narrow(1, 0, 2)  # [B, 2, C]: beyond [0, N + 1] is beyond the padded grid
