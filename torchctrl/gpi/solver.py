@@ -179,54 +179,13 @@ def _sweep(values: torch.Tensor, backup: Backup, gauss_seidel: bool) -> tuple[fl
     return residual, n
 
 
-class _History:
-    """The sweep record: numbers each sweep, summarises V and calls the ``on_sweep`` hook."""
-
-    def __init__(self, on_sweep: Callable[[SweepInfo], None] | None) -> None:
-        self.sweeps: list[SweepInfo] = []
-        self.on_sweep = on_sweep
-
-    def add(self, values: torch.Tensor, kind: str, res: float, changes: int, t0: float) -> None:
-        grid_v = values[:, :-1]
-        seconds = time.perf_counter() - t0
-        v_min, v_max, v_mean = (float(v) for v in (grid_v.min(), grid_v.max(), grid_v.mean()))
-        info = SweepInfo(len(self.sweeps), kind, res, changes, seconds, v_min, v_max, v_mean)
-        self.sweeps.append(info)
-        if self.on_sweep is not None:
-            self.on_sweep(info)
-
-
-def _improve(
-    model: TransitionModel,
-    values: torch.Tensor,
-    greedy_pol: torch.Tensor,
-    prev_policy: torch.Tensor | None,
-    cfg: SolverConfig,
-    exact: bool,
-) -> tuple[float, int, torch.Tensor]:
-    """One Bellman optimality sweep, updating ``values`` and ``greedy_pol`` in place; returns
-    (residual, backups, gaps [N, S]), gaps = Q(e, π_prev(e)) − min_u Q(e, u) (0 without π_prev)."""
-    gaps = torch.zeros_like(values[:, :-1])
-
-    def backup(k: int, v_next: torch.Tensor) -> torch.Tensor:
-        q = _layer_q(model, k, v_next, cfg.gamma, exact)
-        best, arg = q.min(dim=1)
-        if prev_policy is not None:
-            gaps[k] = (q.gather(1, prev_policy[k].unsqueeze(1)).squeeze(1) - best).double()
-        greedy_pol[k] = arg
-        return best.double()
-
-    residual, backups = _sweep(values, backup, cfg.gauss_seidel)
-    return residual, backups, gaps
-
-
 def _evaluate(
     model: TransitionModel,
     values: torch.Tensor,
     policy: torch.Tensor,
     cfg: SolverConfig,
     exact: bool,
-    history: _History,
+    record: Callable[[str, float, int, float], None],
 ) -> int:
     """Policy-evaluation sweeps V_k ← L_k^π + γ P_k^π V_{k+1} (in place): none (VI),
     ``eval_sweeps`` (GPI) or up to ``max_eval_sweeps`` until ``pi_eval_tol`` (PI); returns the
@@ -258,7 +217,7 @@ def _evaluate(
         t0 = time.perf_counter()
         residual, backups = _sweep(values, backup, cfg.gauss_seidel)
         total += backups
-        history.add(values, "eval", residual, 0, t0)
+        record("eval", residual, 0, t0)
         if cfg.method == "pi" and residual <= cfg.pi_eval_tol:
             break
     return total
@@ -295,14 +254,31 @@ def solve(
     values = _start_values(model, cfg.gamma, values)
     prev_policy = policy.to(model.device) if policy is not None else None
     greedy_pol = torch.zeros(n, s, dtype=torch.int64, device=model.device)
-    history = _History(on_sweep)
+    gaps = torch.zeros(n, s, dtype=torch.float64, device=model.device)  # Q(e, π_prev) − min Q
+    history: list[SweepInfo] = []
     backups = eval_backups = improvements = 0
     converged = False
     residual = math.inf
     exact = cfg.precision == "float64"
+
+    def record(kind: str, res: float, changes: int, t0: float) -> None:
+        seconds, grid_v = time.perf_counter() - t0, values[:, :s]
+        v_min, v_max, v_mean = (float(v) for v in (grid_v.min(), grid_v.max(), grid_v.mean()))
+        history.append(SweepInfo(len(history), kind, res, changes, seconds, v_min, v_max, v_mean))
+        if on_sweep is not None:
+            on_sweep(history[-1])
+
+    def improve(k: int, v_next: torch.Tensor) -> torch.Tensor:
+        q = _layer_q(model, k, v_next, cfg.gamma, exact)
+        best, arg = q.min(dim=1)
+        if prev_policy is not None:
+            gaps[k] = (q.gather(1, prev_policy[k].unsqueeze(1)).squeeze(1) - best).double()
+        greedy_pol[k] = arg
+        return best.double()
+
     for _ in range(cfg.max_sweeps):
         t0 = time.perf_counter()
-        residual, done, gaps = _improve(model, values, greedy_pol, prev_policy, cfg, exact)
+        residual, done = _sweep(values, improve, cfg.gauss_seidel)
         backups += done
         improvements += 1
         threshold = max(cfg.tol, cfg.rel_tol * float(values[:, :s].abs().max()))
@@ -312,14 +288,14 @@ def solve(
         if prev_policy is not None:
             changes = int(((greedy_pol != prev_policy) & (gaps > threshold)).sum())
         prev_policy = greedy_pol.clone()
-        history.add(values, "improve64" if exact else "improve", residual, changes, t0)
+        record("improve64" if exact else "improve", residual, changes, t0)
         if residual <= threshold and changes == 0:
             if exact or cfg.precision == "float32":
                 converged = True
                 break
             exact = True  # mixed: the float32 iteration converged, refine in float64
             continue
-        eval_backups += _evaluate(model, values, greedy_pol, cfg, exact, history)
+        eval_backups += _evaluate(model, values, greedy_pol, cfg, exact, record)
     return SolveResult(
         values=values,
         policy=greedy_pol,
@@ -329,5 +305,5 @@ def solve(
         backups=backups,
         eval_backups=eval_backups,
         solve_s=time.perf_counter() - start,
-        history=history.sweeps,
+        history=history,
     )
