@@ -1,39 +1,32 @@
 """The stochastic transition model P(e′ | k, e, u) and the stage cost L(k, e, u) of the MDP.
 
-**Mean.** The mean next error of layer k, grid state e and action u is μ = g(e, u, r_k, r_{k+1})
-(:func:`torchctrl.model.error_dynamics`, the scenario's plant, float64); e′ = μ + w with
-w ~ N(0, diag(σx², σy², σθ²)) (``scenario.noise_std``), independent axes.
+**Mean.** e′ = μ + w, μ = g(e, u, r_k, r_{k+1}) (:func:`torchctrl.model.error_dynamics`, the
+scenario's plant, float64), w ~ N(0, diag(σx², σy², σθ²)) (``scenario.noise_std``).
 
-**Per-axis distribution.** On a window of m nodes y_0 < … < y_{m−1} around μ
-(``MDPConfig.window``, default 2 = the cell containing μ), X ↦ interp(clip(X, y_0, y_{m−1}))
-has the closed-form expected node weights
+**Per-axis distribution.** On a window of m nodes y_0 < … < y_{m−1} around μ (``window``; 2 =
+the cell containing μ), X ↦ interp(clip(X, y_0, y_{m−1})) has the expected node weights
 
     E[r_t] = (G(y_t) − G(y_{t+1})) / (y_{t+1} − y_t),   G(a) = E[(X − a)₊] = σ(zΦ(z) + φ(z)),
-    z = (μ − a)/σ,   w_0 = 1 − E[r_0],   w_t = E[r_{t−1}] − E[r_t],   w_{m−1} = E[r_{m−2}],
+    z = (μ − a)/σ,   w_0 = 1 − E[r_0],   w_t = E[r_{t−1}] − E[r_t],   w_{m−1} = E[r_{m−2}]
 
-r_t the ramp from y_t to y_{t+1}: they sum to 1, never underflow, reduce to linear interpolation
-of the mean as σ → 0 (G(a) → (μ − a)₊) and spread over the window as σ grows. m = 2 on every axis
-is the 8-corner multilinear interpolation of the mean, made noise-aware. The heading axis is
-periodic (indices wrap, no loss).
+(r_t the ramp from y_t to y_{t+1}): they sum to 1, never underflow and reduce to the linear
+interpolation of μ as σ → 0 (m = 2 on every axis: the 8-corner interpolation, noise-aware). The
+heading axis is periodic (indices wrap, no loss).
 
 **Lost state.** Where a position window touches the grid edge, the mass beyond the edge node,
-Φ((y_0 − μ)/σ) or Φ((μ − y_last)/σ), goes to the absorbing lost state (column S of every layer),
-which costs ``lost_cost`` per step forever: V_lost = lost_cost / (1 − γ) (6000 at γ = 0.95, 300
-per step). Per row P(lost) = 1 − (1 − l_x)(1 − l_y) and the grid weights are the outer product of
-the per-axis weights times 1 − P(lost), so rows sum to 1 (float32 storage: to < 1e-6). Entries
-below ``prune_below`` are dropped and the row renormalised (no float32 subnormals).
+Φ((y_0 − μ)/σ) or Φ((μ − y_last)/σ), goes to the absorbing lost state (column S), which costs
+``lost_cost`` per step forever: V_lost = lost_cost / (1 − γ). P(lost) = 1 − (1 − l_x)(1 − l_y);
+the grid weights are the outer product of the axes' times 1 − P(lost), so rows sum to 1. Entries
+below ``prune_below`` are dropped and the row renormalised.
 
-**Stage cost.** L(k, e, u) = p̃ᵀQp̃ + q(1 − cos θ̃)² + uᵀRu (:func:`torchctrl.model.stage_cost`) plus
-``collision_cost`` (default 1000: more than any tracking cost on the grid, ~1/6 of V_lost),
-charged (``collision_mode="node"``) where the robot disc at p = p̃ + r_k is closer than the margin
-m to an obstacle, or (``"next"``) as collision_cost · P(clearance of p⁺ < m), p⁺ ~ N(μ_p + r_{k+1},
-σ²I), from the continuous mean (the grid does not blur the obstacle). The margin
-(:func:`mdp_margin`) is m = z·max(σx, σy), z = ``margin_sigmas`` (1.5: one step of noise crosses
-it radially with probability 1 − Φ(z) = 6.7 %), unless ``collision_margin`` (metres) is given.
+**Stage cost.** L = p̃ᵀQp̃ + q(1 − cos θ̃)² + uᵀRu (:func:`torchctrl.model.stage_cost`) plus
+``collision_cost``, charged (``collision_mode="node"``) where the robot disc at p̃ + r_k is closer
+than the margin m to an obstacle, or (``"next"``) as collision_cost · P(clearance of p⁺ < m),
+p⁺ ~ N(μ_p + r_{k+1}, σ²I). m = z·max(σx, σy) (:func:`mdp_margin`, z = ``margin_sigmas``: one
+step of noise crosses it radially with probability 1 − Φ(z)) unless ``collision_margin`` is set.
 
-**Storage.** One CSR matrix per layer k (float32 values, int32 indices), rows (e, u) ↦ s · A + a,
-columns e′ of layer k + 1 (mod N) plus the lost column S (the block rows of
-:meth:`TransitionModel.global_csr`), built in chunks of ≤ ``chunk_rows`` rows (bounded memory).
+**Storage.** One CSR matrix per layer k (float32 values, int32 indices), rows s · A + a, columns
+e′ of layer k + 1 (mod N) and the lost column S, built in chunks of ≤ ``chunk_rows`` rows.
 """
 
 from __future__ import annotations
@@ -47,6 +40,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import torch
+from torch import Tensor
 
 from torchctrl.gpi.grid import Grid
 from torchctrl.io import plain_config
@@ -95,10 +89,9 @@ class MDPConfig:
             ok = isinstance(value, (int, float)) and math.isfinite(value) and value >= 0
             if not ok and not (value is None and name == "collision_margin"):
                 raise ConfigError(f"mdp.{name}: must be finite and ≥ 0, got {value!r}")
-        if self.collision_mode not in ("node", "next"):
-            raise ConfigError(
-                f"mdp.collision_mode: must be 'node' or 'next', got {self.collision_mode!r}"
-            )
+        mode = self.collision_mode
+        if mode not in ("node", "next"):
+            raise ConfigError(f"mdp.collision_mode: must be 'node' or 'next', got {mode!r}")
         require_int(self.chunk_rows, "mdp.chunk_rows", 1)
 
     def to_dict(self) -> dict[str, Any]:
@@ -113,7 +106,7 @@ def mdp_margin(scenario: Scenario, config: MDPConfig) -> float:
 
 
 def _phi_cdf(z: torch.Tensor) -> torch.Tensor:
-    """Standard normal CDF Φ(z), accurate in both tails (erfc)."""
+    """Standard normal CDF Φ(z) (erfc: accurate in both tails)."""
     return 0.5 * torch.erfc(-z / _SQRT2)
 
 
@@ -189,9 +182,7 @@ def axis_weights(
     return idx, w, lost
 
 
-def make_csr(
-    crow: torch.Tensor, col: torch.Tensor, val: torch.Tensor, shape: tuple[int, int]
-) -> torch.Tensor:
+def make_csr(crow: Tensor, col: Tensor, val: Tensor, shape: tuple[int, int]) -> Tensor:
     """A torch CSR tensor without the beta/invariant-check warnings (we build valid CSR)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
@@ -200,11 +191,8 @@ def make_csr(
 
 @dataclass
 class TransitionModel:
-    """The built MDP: per-layer CSR transitions and float32 stage costs.
-
-    ``layers[k]`` is [S·A, S + 1] CSR float32 (int32 indices): row s·A + a, column e′ of
-    layer (k + 1) mod N, column S = lost. ``cost[k]`` is [S·A] float32 L(k, e, u).
-    """
+    """The built MDP: ``layers[k]`` [S·A, S + 1] CSR float32 (int32 indices), row s·A + a, column
+    e′ of layer (k + 1) mod N, column S = lost; ``cost[k]`` [S·A] float32 L(k, e, u)."""
 
     grid: Grid
     scenario: Scenario
@@ -213,7 +201,6 @@ class TransitionModel:
     cost: torch.Tensor
     build_s: float = 0.0
     stats: dict[str, Any] = field(default_factory=dict)
-
     _scratch: torch.Tensor | None = None
 
     @property
@@ -233,11 +220,8 @@ class TransitionModel:
     @property
     def nbytes(self) -> int:
         """Bytes of the stored MDP (CSR arrays + costs)."""
-        total = self.cost.numel() * self.cost.element_size()
-        for p in self.layers:
-            for t in (p.crow_indices(), p.col_indices(), p.values()):
-                total += t.numel() * t.element_size()
-        return int(total)
+        arrays = [t for p in self.layers for t in (p.crow_indices(), p.col_indices(), p.values())]
+        return int(sum(t.numel() * t.element_size() for t in [self.cost, *arrays]))
 
     def lost_value(self, gamma: float) -> float:
         """V of the absorbing lost state: lost_cost / (1 − γ)."""
@@ -301,9 +285,7 @@ def _expected_next_collision(
     return config.collision_cost * total.clamp(max=1.0)
 
 
-def _prune_axis(
-    w: torch.Tensor, lost: torch.Tensor, threshold: float
-) -> tuple[torch.Tensor, torch.Tensor]:
+def _prune_axis(w: Tensor, lost: Tensor, threshold: float) -> tuple[Tensor, Tensor]:
     """Zero weights (and lost mass) below ``threshold``; rescale so w.sum(1) + lost = 1."""
     if threshold > 0.0:
         w = torch.where(w < threshold, 0.0, w)
@@ -312,12 +294,10 @@ def _prune_axis(
     return w / total.unsqueeze(1), lost / total
 
 
-def _interleave(dst: torch.Tensor, src: torch.Tensor, block: int = 8192) -> None:
+def _interleave(dst: Tensor, src: Tensor, block: int = 8192) -> None:
     """dst[r, c] = src[c, r] for dst [R, W], src [W, R], in cache-sized row blocks."""
-    rows = dst.shape[0]
-    for r0 in range(0, rows, block):
-        r1 = min(rows, r0 + block)
-        dst[r0:r1].t().copy_(src[:, r0:r1])
+    for r0 in range(0, dst.shape[0], block):
+        dst[r0 : r0 + block].t().copy_(src[:, r0 : r0 + block])
 
 
 def separable_means(
