@@ -1,23 +1,21 @@
 """The discretisation: error-state axes, the time index and the finite action set.
 
-The state of the tabular MDP is (k, e): k = t mod N the reference phase (N =
-``scenario.period_steps``), e = (p̃x, p̃y, θ̃) a node of ``x_nodes × y_nodes × theta_nodes``, flat
-index s = (ix · Ny + iy) · Nθ + iθ ∈ [0, S), S = Nx · Ny · Nθ; index S is the absorbing "lost"
-state (the robot left the bounded position axes). The heading axis is periodic, nodes in [−π, π)
-(±π not duplicated). Axes are explicit nodes or, with ``grading`` g > 0, x = c + h·sinh(g·u)/sinh(g)
-for uniform u ∈ [−1, 1] (denser near the centre c). Action a = iv · Nω + iω of ``v × w values``.
+MDP state (k, e): k = t mod N (N = ``scenario.period_steps``), e = (p̃x, p̃y, θ̃) a node of
+``x_nodes × y_nodes × theta_nodes`` with flat index s = (ix · Ny + iy) · Nθ + iθ ∈ [0, S),
+S = Nx · Ny · Nθ; index S is the absorbing "lost" state (left the bounded position axes). The
+heading axis is periodic, nodes in [−π, π). Axes are explicit nodes or, with ``grading`` g > 0,
+x = c + h·sinh(g·u)/sinh(g), u ∈ [−1, 1] uniform. Action a = iv · Nω + iω.
 
 **Derived position range** (``xy_range = "auto"``, :func:`auto_xy_range`): both axes span [−R, R],
 
     R₀ = max(‖p₀ − r₀‖, ρ′) + D_turn + D_speed + 3σ_p,     R = max(R₀·(N − 1)/(N − 3), Δ·v_max),
 
-with ‖p₀ − r₀‖ the initial error; ρ′ = max ρ_m + r_robot over the obstacles whose keep-out disc
-the reference enters (0 if none: the robot is held on the rim while the reference crosses it);
-D_turn the lateral drift while the reference turns faster than |ω|_max, max over the period of
-Σ Δ·max(v_min, |ṙ_k|)·sin(min(φ_k, π/2)) with heading lag φ_{k+1} = (φ_k + (|α̇_k| − |ω|_max)·Δ)₊
-(restarted when φ = 0); D_speed the along-track lag, max of the running sum Σ Δ·(|ṙ_k| − v_max)
-restarted at 0; σ_p = max(σx, σy). The factor adds one guard cell on each side (N points per
-axis); the floor Δ·v_max is one step at full speed.
+‖p₀ − r₀‖ the initial error; ρ′ = max ρ_m + r_robot over the obstacles whose keep-out disc the
+reference enters (the robot is held on the rim meanwhile), else 0; D_turn the lateral drift
+while the reference turns faster than |ω|_max, max of Σ Δ·max(v_min, |ṙ_k|)·sin(min(φ_k, π/2)),
+heading lag φ_{k+1} = (φ_k + (|α̇_k| − |ω|_max)·Δ)₊ (restarted when φ = 0); D_speed the max of
+the running sum Σ Δ·(|ṙ_k| − v_max) restarted at 0; σ_p = max(σx, σy). The factor adds a guard
+cell each side (N points per axis); the floor Δ·v_max is one step at full speed.
 """
 
 from __future__ import annotations
@@ -52,15 +50,6 @@ def graded_nodes(lo: float, hi: float, n: int, grading: float) -> np.ndarray:
     return nodes
 
 
-def _restarted_max(increments: np.ndarray) -> float:
-    """max over the (twice repeated, periodic) sequence of the running sum s ← (s + d)₊."""
-    best = total = 0.0
-    for d in np.concatenate([increments, increments]):
-        total = max(0.0, total + float(d))
-        best = max(best, total)
-    return best
-
-
 def auto_xy_range(scenario: Scenario, points: int) -> float:
     """The derived half-width R of the position axes (module doc). The keep-out test samples the
     reference 16 times per step; speeds and turn rates are its per-step finite differences."""
@@ -78,13 +67,14 @@ def auto_xy_range(scenario: Scenario, points: int) -> float:
     turn = np.abs(np.angle(np.exp(1j * (nxt[:, 2] - ref[:, 2])))) / dt
     v_min, v_max = scenario.v_bounds
     w_max = max(abs(w) for w in scenario.w_bounds)
-    lag = phi = best_drift = 0.0
-    for k in list(range(n)) * 2:
+    lag = phi = best_drift = ahead = d_speed = 0.0
+    for k in list(range(n)) * 2:  # twice round the period: runs that wrap around
         phi = max(0.0, phi + (float(turn[k]) - w_max) * dt)
         lag = lag + dt * max(v_min, float(speed[k])) * math.sin(min(phi, math.pi / 2))
         lag = lag if phi > 0 else 0.0
         best_drift = max(best_drift, lag)
-    d_speed = _restarted_max(dt * (speed - v_max))
+        ahead = max(0.0, ahead + float(dt * (speed[k] - v_max)))
+        d_speed = max(d_speed, ahead)
     x0, y0, _ = scenario.initial_state
     e0 = math.hypot(x0 - ref[0, 0], y0 - ref[0, 1])
     sigma = max(scenario.noise_std[0], scenario.noise_std[1])
@@ -177,7 +167,7 @@ class Grid:
     ``theta_nodes`` [Nθ], ``actions`` [A, 2] (v, ω) with a = iv · Nω + iω, and ``period`` N."""
 
     def __init__(self, config: GridConfig, scenario: Scenario) -> None:
-        c = self.config = config
+        c = config
         x_range, y_range = c.x_range, c.y_range
         if c.xy_range == "auto":
             r = auto_xy_range(scenario, min(c.x_points, c.y_points))
@@ -210,8 +200,7 @@ class Grid:
     @property
     def n_states(self) -> int:
         """S = Nx · Ny · Nθ, the grid states of one time layer (the lost state is index S)."""
-        nx, ny, nt = self.shape
-        return nx * ny * nt
+        return math.prod(self.shape)
 
     @property
     def n_actions(self) -> int:
@@ -225,9 +214,8 @@ class Grid:
 
     def to_dict(self) -> dict[str, Any]:
         """Everything that defines the grid, as plain lists (for checkpoints and metadata)."""
-        nodes = {
-            name: getattr(self, name).tolist() for name in ("x_nodes", "y_nodes", "theta_nodes")
-        }
+        axes = ("x_nodes", "y_nodes", "theta_nodes")
+        nodes = {name: getattr(self, name).tolist() for name in axes}
         return {**nodes, "actions": self.actions.tolist(), "period": self.period}
 
     def fingerprint(self) -> str:
