@@ -1,46 +1,40 @@
 """The deployable GPI policy: a TorchScript :class:`TrackingPolicy` of kind ``"gpi-tabular"``.
 
 It maps (state, k) to the error e = (x − rx_k, y − ry_k, wrap(θ − α_k)) and the layer k mod N,
-then acts in one of two modes (``lookahead``, recorded in the file's metadata):
+then acts in one of two modes (``lookahead``, recorded in the file's metadata): **nearest cell**,
+the greedy action of the nearest grid node (per axis, θ periodic, else the boundary node), or
+**one-step lookahead**, u = argmin_u uᵀRu + γ·Ṽ_{k+1}(μ(x, u)) over the candidate controls
+(default: the MDP's actions), μ the mean next error under the MDP's plant, Ṽ the multilinear
+interpolation of V (blending into V_lost over one edge cell outside the grid, plus
+``off_grid_slope`` per metre beyond, so a robot off the grid steers back).
 
-* **nearest cell**: the greedy action of the nearest grid node (per axis, θ periodic; outside the
-  grid the nearest boundary node);
-* **one-step lookahead**: u = argmin_u uᵀRu + γ·Ṽ_{k+1}(μ(x, u)) over the candidate controls
-  (default: the MDP's actions), μ the mean next error of the MDP's plant model, Ṽ the
-  multilinear interpolation of V (blending into V_lost over one edge cell outside the grid, plus
-  ``off_grid_slope`` per metre beyond, so a robot off the grid steers back); the state part of
-  the stage cost drops out of the argmin. With ``next_collision`` the collision charge is added.
-
-On uniform axes the lookahead runs as :meth:`GpiTabularPolicy.act_fused` (~40 tensor ops, one
-``take`` for the 8 corners of all candidates, one matmul for the collision terms) and charges
-collision_cost · [Σ_{plant, obstacle} P(clearance of p⁺ < margin) + min_escape Σ_{plant,
-obstacle} P(clearance of p⁺⁺ < margin)] under both plant models ("exact" and "euler": the
-deployed plant may differ), p⁺ ~ N(mean step, σ²I), p⁺⁺ ~ N(mean of a slow escape move
-(v_min, ω ∈ {ω_min, 0, ω_max}) after p⁺, 2σ²I): a candidate is safe only if the robot can still
-get away at the next step. Non-uniform axes use :meth:`GpiTabularPolicy.act_generic`
-(searchsorted cells, the MDP's plant only). The module holds its own TorchScript copy of the
-mean plant step (it runs without torchctrl; ``tests/test_gpi_policy.py`` checks it).
+On uniform axes (:meth:`GpiTabularPolicy.act_fused`) the collision charge is collision_cost ·
+[Σ_{plant, obstacle} P(clearance of p⁺ < margin) + min_escape Σ_{plant, obstacle} P(clearance of
+p⁺⁺ < margin)] under both plant models (the deployed plant may differ), p⁺ ~ N(mean step, σ²I),
+p⁺⁺ ~ N(mean of a slow escape move (v_min, ω ∈ {ω_min, 0, ω_max}) after p⁺, 2σ²I): a candidate is
+safe only if the robot can still get away. Non-uniform axes (:meth:`GpiTabularPolicy.act_generic`)
+charge Σ_obstacle P(clearance of p⁺ < margin) under the MDP's plant. The module runs without
+torchctrl: :func:`plant_step_mean` is its own copy of the mean plant step.
 """
 
 import math
 
 import torch
+from torch import Tensor
 
 from torchctrl.gpi.grid import Grid
 from torchctrl.policies.base import TrackingPolicy
 from torchctrl.scenario import Scenario
 
 
-def _pad_nodes(nodes: torch.Tensor) -> torch.Tensor:
+def _pad_nodes(nodes: Tensor) -> Tensor:
     """[n] axis nodes → [n + 2]: one more node on each side at the edge cells' spacing."""
     lo = nodes[:1] - (nodes[1:2] - nodes[:1])
     hi = nodes[-1:] + (nodes[-1:] - nodes[-2:-1])
     return torch.cat([lo, nodes, hi])
 
 
-def plant_step_mean(
-    state: torch.Tensor, control: torch.Tensor, dt: float, exact: bool
-) -> torch.Tensor:
+def plant_step_mean(state: Tensor, control: Tensor, dt: float, exact: bool) -> Tensor:
     """Noise-free plant step of :func:`torchctrl.model.dynamics` for [..., 3] states and [..., 2]
     controls: p⁺ = p + Δ·v·sinc(ωΔ/2)·[cos, sin](θ + ωΔ/2) if ``exact``, else p + Δ·v·[cos, sin]θ;
     θ⁺ = θ + Δω."""
@@ -62,22 +56,13 @@ def plant_step_mean(
     )
 
 
-def _check_tables(grid: Grid, policy: torch.Tensor, values: torch.Tensor) -> None:
-    """Refuse a policy [N, S] or values [N, S + 1] (or [N, S]) of the wrong shape."""
-    n, s = grid.period, grid.n_states
-    if tuple(policy.shape) != (n, s):
-        raise ValueError(f"policy: expected shape {(n, s)}, got {tuple(policy.shape)}")
-    if tuple(values.shape) not in ((n, s + 1), (n, s)):
-        raise ValueError(f"values: expected shape {(n, s + 1)}, got {tuple(values.shape)}")
-
-
-def _uniform(nodes: torch.Tensor) -> bool:
+def _uniform(nodes: Tensor) -> bool:
     """Whether the axis nodes are equally spaced (to 1e-9 of the spacing)."""
     d = nodes[1:] - nodes[:-1]
     return bool((d - d.mean()).abs().max() <= 1e-9 * float(d.mean().abs()))
 
 
-def _collision_moves(scenario: Scenario, cand: torch.Tensor) -> torch.Tensor:
+def _collision_moves(scenario: Scenario, cand: Tensor) -> Tensor:
     """[C, P, J, 3] mean moves from the origin pose: P = 2 plant models (0 the scenario's, 1 the
     other), J = 1 + E: 0 the candidate's step, j ≥ 1 the candidate then the slow escape move
     (v_min, ω_j), ω_j ∈ {ω_min, 0, ω_max}."""
@@ -119,62 +104,66 @@ class GpiTabularPolicy(TrackingPolicy):
     fast: bool
     n_cand: int
     collision_scale: float
-    actions: torch.Tensor
-    cand_dtheta: torch.Tensor
-    cand_effort: torch.Tensor
-    cand_effort_row: torch.Tensor
-    cand_gain: torch.Tensor
-    cand_turn: torch.Tensor
-    candidates: torch.Tensor
-    cell_inv: torch.Tensor
-    cell_period: torch.Tensor
-    cell_stride: torch.Tensor
-    cell_top: torch.Tensor
-    corner_base: torch.Tensor
-    corner_bits: torch.Tensor
-    corner_off: torch.Tensor
-    corner_sign: torch.Tensor
-    layer_row: torch.Tensor
-    move_xy: torch.Tensor
-    near_dist2: torch.Tensor
-    obs_centres: torch.Tensor
-    off_grid_scale: torch.Tensor
-    pad_top: torch.Tensor
-    obstacles: torch.Tensor
-    quarter_turn: torch.Tensor
-    risk_mix: torch.Tensor
-    risk_offset: torch.Tensor
-    risk_reach: torch.Tensor
-    risk_scale: torch.Tensor
-    step_const: torch.Tensor
-    step_cos: torch.Tensor
-    step_sin: torch.Tensor
-    swap_sign: torch.Tensor
-    table: torch.Tensor
-    theta_ext: torch.Tensor
-    theta_mid: torch.Tensor
-    values_ext: torch.Tensor
-    values_pad: torch.Tensor
-    x_mid: torch.Tensor
-    x_pad: torch.Tensor
-    y_mid: torch.Tensor
-    y_pad: torch.Tensor
+    actions: Tensor
+    cand_dtheta: Tensor
+    cand_effort: Tensor
+    cand_effort_row: Tensor
+    cand_gain: Tensor
+    cand_turn: Tensor
+    candidates: Tensor
+    cell_inv: Tensor
+    cell_period: Tensor
+    cell_stride: Tensor
+    cell_top: Tensor
+    corner_base: Tensor
+    corner_bits: Tensor
+    corner_off: Tensor
+    corner_sign: Tensor
+    layer_row: Tensor
+    move_xy: Tensor
+    near_dist2: Tensor
+    obs_centres: Tensor
+    off_grid_scale: Tensor
+    pad_top: Tensor
+    obstacles: Tensor
+    quarter_turn: Tensor
+    risk_mix: Tensor
+    risk_offset: Tensor
+    risk_reach: Tensor
+    risk_scale: Tensor
+    step_const: Tensor
+    step_cos: Tensor
+    step_sin: Tensor
+    swap_sign: Tensor
+    table: Tensor
+    theta_ext: Tensor
+    theta_mid: Tensor
+    values_ext: Tensor
+    values_pad: Tensor
+    x_mid: Tensor
+    x_pad: Tensor
+    y_mid: Tensor
+    y_pad: Tensor
 
     def __init__(
         self,
         scenario: Scenario,
         grid: Grid,
-        policy: torch.Tensor,
-        values: torch.Tensor,
+        policy: Tensor,
+        values: Tensor,
         gamma: float,
         lost_value: float,
         lookahead: bool = False,
-        candidates: torch.Tensor | None = None,
+        candidates: Tensor | None = None,
         next_collision: tuple[float, float] | None = None,
         off_grid_slope: float | None = None,
     ) -> None:
         super().__init__(scenario)
-        _check_tables(grid, policy, values)
+        n, s = grid.period, grid.n_states
+        if tuple(policy.shape) != (n, s):
+            raise ValueError(f"policy: expected shape {(n, s)}, got {tuple(policy.shape)}")
+        if tuple(values.shape) not in ((n, s + 1), (n, s)):
+            raise ValueError(f"values: expected shape {(n, s + 1)}, got {tuple(values.shape)}")
         nx, ny, nt = grid.shape
         f32 = torch.float32
         xs, ys, ts = grid.x_nodes, grid.y_nodes, grid.theta_nodes
@@ -194,7 +183,6 @@ class GpiTabularPolicy(TrackingPolicy):
         self.collision_cost = float(next_collision[0]) if next_collision is not None else 0.0
         self.collision_margin = float(next_collision[1]) if next_collision is not None else 0.0
         self.position_sigma = float(max(scenario.noise_std[0], scenario.noise_std[1]))
-        n = grid.period
         self.register_buffer("table", policy.to(torch.int16).reshape(n, nx, ny, nt).cpu())
         table_values = values[:, : grid.n_states].to(f32).reshape(n, nx, ny, nt).cpu()
         # one V_lost node each side of x and y: Ṽ blends into V_lost over one cell outside
@@ -210,11 +198,17 @@ class GpiTabularPolicy(TrackingPolicy):
         slope = (1.0 - gamma) * lost_value if off_grid_slope is None else off_grid_slope
         self.off_grid_slope = float(slope)
         self.n_theta = nt
-        self._init_fused(grid, cand, scenario)
+        # the fused lookahead (act_fused) needs uniform axes and < 2²⁴ table entries
+        uniform_theta = ts[0] + 2 * math.pi / nt * torch.arange(nt, dtype=torch.float64)
+        theta_ok = nt >= 2 and bool((ts - uniform_theta).abs().max() < 1e-9)
+        self.n_cand = cand.shape[0]
+        moves = _collision_moves(scenario, cand)  # [C, P, J, 3]
+        self._init_value_tables(grid, moves[:, 0, 0])
+        self.fast = _uniform(xs) and _uniform(ys) and theta_ok and self.values_ext.numel() < 2**24
+        self._init_collision_tables(moves[..., :2])
+        self.register_buffer("cand_effort_row", self.cand_effort.view(1, -1).clone())
 
-    def _init_candidates(
-        self, scenario: Scenario, grid: Grid, candidates: torch.Tensor | None
-    ) -> torch.Tensor:
+    def _init_candidates(self, scenario: Scenario, grid: Grid, candidates: Tensor | None) -> Tensor:
         """Register ``candidates`` [C, 2], ``actions`` [A, 2] and the candidates' constants of
         the mean plant step, p⁺ = p + gain·[cos, sin](θ + turn), θ⁺ = θ + dtheta, and effort
         uᵀRu; returns the candidates (float64, exactly feasible in float32)."""
@@ -242,27 +236,11 @@ class GpiTabularPolicy(TrackingPolicy):
         self.register_buffer("cand_effort", effort.to(f32))
         return cand
 
-    def _init_fused(self, grid: Grid, cand: torch.Tensor, scenario: Scenario) -> None:
-        """Tables of the fused lookahead (:meth:`act_fused`, uniform axes only). Plant steps are
-        rotation-equivariant: a move from the pose (p, θ) lands at p + R(θ)·d, d its displacement
-        from the origin pose, so the tables hold d and at run time only cos θ, sin θ are computed.
-        """
-        xs, ys, ts = grid.x_nodes.double(), grid.y_nodes.double(), grid.theta_nodes.double()
-        nt = ts.numel()
-        dth = 2 * math.pi / nt
-        theta_ok = nt >= 2 and bool(
-            (ts - (ts[0] + dth * torch.arange(nt, dtype=torch.float64))).abs().max() < 1e-9
-        )
-        self.n_cand = cand.shape[0]
-        moves = _collision_moves(scenario, cand)  # [C, P, J, 3]
-        self._init_value_tables(grid, moves[:, 0, 0])
-        self.fast = _uniform(xs) and _uniform(ys) and theta_ok and self.values_ext.numel() < 2**24
-        self._init_collision_tables(moves[..., :2])
-        self.register_buffer("cand_effort_row", self.cand_effort.view(1, -1).clone())
-
-    def _init_value_tables(self, grid: Grid, own: torch.Tensor) -> None:
+    def _init_value_tables(self, grid: Grid, own: Tensor) -> None:
         """The value part of the fused lookahead (C candidates, the MDP's plant, one step, in cell
-        units); ``own`` [C, 3] each candidate's mean step (d_x, d_y, Δθ) from the origin pose.
+        units). Plant steps are rotation-equivariant: from the pose (p, θ) a move lands at
+        p + R(θ)·d, d its displacement from the origin pose (``own`` [C, 3]: (d_x, d_y, Δθ)), so
+        the tables hold d and at run time only cos θ, sin θ are computed.
 
         * ``layer_row`` [N, 4, 1]: per layer k the bias of u = x·inv + bias, bias =
           −(r_{(k+1) mod N} + origin)·inv + pad (pad = 1 on x, y: the V_lost nodes), and the flat
@@ -318,7 +296,7 @@ class GpiTabularPolicy(TrackingPolicy):
         self.register_buffer("corner_base", 1.0 - bits32)
         self.register_buffer("corner_sign", 2.0 * bits32 - 1.0)
 
-    def _init_collision_tables(self, moves: torch.Tensor) -> None:
+    def _init_collision_tables(self, moves: Tensor) -> None:
         """The collision part of the fused lookahead; ``moves`` [C, P, J, 2] the D = C·P·J
         displacements from the origin pose (:func:`_collision_moves`), O obstacles.
 
@@ -363,9 +341,7 @@ class GpiTabularPolicy(TrackingPolicy):
         self.register_buffer("swap_sign", torch.tensor([1.0, -1.0], dtype=f32).view(1, 2, 1))
 
     # ----------------------------------------------------------------- nearest cell
-    def nearest_indices(
-        self, error: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def nearest_indices(self, error: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Nearest node on each axis for errors [B, 3] (outside the grid: the edge node)."""
         ix = torch.searchsorted(self.x_mid, error[:, 0].contiguous())
         iy = torch.searchsorted(self.y_mid, error[:, 1].contiguous())
@@ -374,9 +350,7 @@ class GpiTabularPolicy(TrackingPolicy):
         return ix, iy, it
 
     # ----------------------------------------------------------------- lookahead
-    def _axis(
-        self, nodes: torch.Tensor, mu: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _axis(self, nodes: Tensor, mu: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Cell index, interpolation fraction and inside-mask of μ on a bounded axis."""
         n = nodes.size(0)
         i = torch.clamp(torch.searchsorted(nodes, mu.contiguous(), right=True) - 1, 0, n - 2)
@@ -385,7 +359,7 @@ class GpiTabularPolicy(TrackingPolicy):
         inside = (mu >= nodes[0]) & (mu <= nodes[n - 1])
         return i, t, inside
 
-    def interpolate(self, layer: torch.Tensor, mu: torch.Tensor) -> torch.Tensor:
+    def interpolate(self, layer: Tensor, mu: Tensor) -> Tensor:
         """Multilinear interpolation of V at errors mu [M, 3] on time layers ``layer`` [M], on the
         padded table: V inside the grid, a blend into V_lost over one edge cell, V_lost beyond.
         Corner (bx, by, bθ) has the flat index ((layer·(Nx + 2) + ix + bx)·(Ny + 2) + iy + by)·Nθ
@@ -415,7 +389,7 @@ class GpiTabularPolicy(TrackingPolicy):
         out = (w * corner).sum(dim=1)
         return torch.where(inx & iny, out, torch.full_like(out, self.lost_value))
 
-    def act(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+    def act(self, state: Tensor, k: Tensor) -> Tensor:
         layer = torch.remainder(k, self.period)
         if not self.lookahead:
             error = self.error_state(state, k)
@@ -425,13 +399,13 @@ class GpiTabularPolicy(TrackingPolicy):
             return self.act_fused(state, layer)
         return self.act_generic(state, layer)
 
-    def forward(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+    def forward(self, state: Tensor, k: Tensor) -> Tensor:
         """Checked inputs → :meth:`act`: a row of ``candidates`` or ``actions``, both inside the
         control bounds (checked at construction), so no clamp."""
         self.check_inputs(state, k)
         return self.act(state, k)
 
-    def act_generic(self, state: torch.Tensor, layer: torch.Tensor) -> torch.Tensor:
+    def act_generic(self, state: Tensor, layer: Tensor) -> Tensor:
         """The lookahead on any axes (searchsorted cells; non-uniform axes), MDP plant only."""
         b, na = state.size(0), self.candidates.size(0)
         # mean next state for every candidate (plant_step_mean with per-candidate constants)
@@ -462,7 +436,7 @@ class GpiTabularPolicy(TrackingPolicy):
             score = score + self.collision_cost * torch.clamp(prob.sum(dim=2), max=1.0)
         return self.candidates[torch.argmin(score, dim=1)]
 
-    def act_fused(self, state: torch.Tensor, layer: torch.Tensor) -> torch.Tensor:
+    def act_fused(self, state: Tensor, layer: Tensor) -> Tensor:
         """The lookahead in a few fused ops (uniform axes): :meth:`act_generic`'s argmin for the
         value part; the collision term under both plant models at p⁺ and at the safest slow
         escape move after it (module doc). Shapes (tables in :meth:`_init_fused`): next errors

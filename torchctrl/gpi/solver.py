@@ -1,28 +1,20 @@
 """Solvers for the tabular MDP: generalized policy iteration, value iteration, policy iteration.
 
-The MDP (:class:`~torchctrl.gpi.transitions.TransitionModel`) has N time layers, layer k going to
-layer k + 1 (mod N) only. With V_k ∈ ℝ^{S+1} (the last entry the lost state, fixed at V_lost =
-lost_cost / (1 − γ)) the Bellman operator of layer k is
+N time layers, layer k going to k + 1 (mod N); with V_k ∈ ℝ^{S+1} (the last entry the lost state,
+fixed at V_lost = lost_cost / (1 − γ)) the Bellman operator of layer k is
 
-    (T V)_k(e) = min_u Q_k(e, u),   Q_k = L_k + γ · P_k · V_{k+1}      (Q_k: [S, A])
+    (T V)_k(e) = min_u Q_k(e, u),   Q_k = L_k + γ · P_k · V_{k+1}      (Q_k: [S, A]),
 
-with P_k · V_{k+1} one CSR sparse matrix–vector product (float32, the hot loop).
-
-**Gauss–Seidel in time.** A sweep updates k = N − 1, …, 0, each from the updated layer k + 1, so
-the error contracts by about γ^N per sweep (0.95¹⁰⁰ ≈ 0.006) instead of γ; afterwards only layer
-N − 1 can violate V = T V, so ‖T V − V‖∞ costs one extra layer backup (``gauss_seidel=False``:
-the synchronous Jacobi sweep).
-
-**Methods.** An *improvement* sweep (Bellman optimality, also the greedy policy) alternates with
-*evaluation* sweeps V_k ← L_k^π + γ P_k^π V_{k+1} on the policy's rows (1/A of the work):
-``"gpi"`` ``eval_sweeps`` of them (the report: 10 × (2 evaluations + 1 improvement)), ``"vi"``
-none, ``"pi"`` until the evaluation residual is ≤ ``pi_eval_tol``. All stop when the Bellman
-residual after an improvement is ≤ max(``tol``, ``rel_tol``·max|V|) **and** the greedy policy is
-unchanged; ``max_sweeps`` is a guard (``converged=False``).
-
-**Precision.** P and L are float32; V is float64 between sweeps and each backup is a float32
-``addmv`` (near V_lost = 6000 it rounds by ~2.4e-4, below the default tol 1e-3);
-:func:`bellman_residual` checks the residual in float64.
+P_k · V_{k+1} one float32 CSR matrix–vector product (the hot loop). **Gauss–Seidel in time**: a
+sweep updates k = N − 1, …, 0 each from the updated k + 1, so the error contracts by ~γ^N per
+sweep instead of γ, and only layer N − 1 can then violate V = T V (``gauss_seidel=False``:
+Jacobi). **Methods**: an improvement sweep (Bellman optimality, also the greedy policy)
+alternates with evaluation sweeps V_k ← L_k^π + γ P_k^π V_{k+1} on the policy's rows (1/A of the
+work): ``"gpi"`` ``eval_sweeps`` of them, ``"vi"`` none, ``"pi"`` until the evaluation residual
+is ≤ ``pi_eval_tol``. All stop when the Bellman residual after an improvement is
+≤ max(``tol``, ``rel_tol``·max|V|) **and** the greedy policy is unchanged (``max_sweeps``: a
+guard). **Precision**: P, L float32; V float64 between sweeps, each backup a float32 ``addmv``
+(~2.4e-4 rounding near V_lost = 6000); :func:`bellman_residual` checks in float64.
 """
 
 from __future__ import annotations
@@ -34,6 +26,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import torch
+from torch import Tensor
 
 from torchctrl.gpi.transitions import TransitionModel, make_csr
 from torchctrl.io import plain_config
@@ -94,19 +87,18 @@ class SolverConfig:
 
 @dataclass(frozen=True)
 class SweepInfo:
-    """What one sweep reports (for the progress bar, TensorBoard and the history)."""
+    """What one sweep reports (progress bar, TensorBoard, history): its running ``index``
+    (improvement and evaluation sweeps together), ``kind`` (``"improve"``: float32 backups,
+    ``"improve64"``, ``"eval"``), ``residual`` (‖TV − V‖∞ after an improvement, else the
+    evaluation residual), ``policy_changes`` (states whose greedy action changed since the
+    previous improvement to one better by more than the tolerance; −1 on the first), wall
+    ``seconds`` and min, max, mean of V."""
 
     index: int
-    """Running sweep number (improvement and evaluation sweeps together)."""
     kind: str
-    """``"improve"`` (float32 backups), ``"improve64"`` (float64) or ``"eval"``."""
     residual: float
-    """Improve: Bellman residual ‖TV − V‖∞ after the sweep; eval: policy-evaluation residual."""
     policy_changes: int
-    """Improve: states whose greedy action changed since the previous improvement sweep to an
-    action better by more than the tolerance (−1 on the first sweep)."""
     seconds: float
-    """Wall time of the sweep."""
     v_min: float
     v_max: float
     v_mean: float
@@ -114,27 +106,24 @@ class SweepInfo:
 
 @dataclass
 class SolveResult:
-    """Values, greedy policy and the convergence record."""
+    """``values`` [N, S + 1] float64 (last column: the lost state), greedy ``policy`` [N, S]
+    int64, the Bellman ``residual`` as solved, ``backups`` (layer backups over all actions, one
+    sweep = N), ``eval_backups`` (over the policy's rows) and the sweep ``history``."""
 
-    values: torch.Tensor
-    """[N, S + 1] float64 (last column: the lost state)."""
-    policy: torch.Tensor
-    """[N, S] int64 greedy action indices."""
+    values: Tensor
+    policy: Tensor
     converged: bool
     residual: float
-    """Bellman residual of ``values`` (float32 backups, as solved)."""
     improvements: int
     backups: int
-    """Layer backups over all actions (one full sweep = N)."""
     eval_backups: int
-    """Layer backups over the policy's rows only."""
     solve_s: float
     history: list[SweepInfo] = field(default_factory=list)
 
 
 def _layer_q(
-    model: TransitionModel, k: int, v_next: torch.Tensor, gamma: float, exact: bool = False
-) -> torch.Tensor:
+    model: TransitionModel, k: int, v_next: Tensor, gamma: float, exact: bool = False
+) -> Tensor:
     """Q_k = L_k + γ P_k V_{k+1} as [S, A]: a float32 ``addmv``, or float64 if ``exact``."""
     p = model.layers[k]
     if exact:
@@ -147,7 +136,7 @@ def _layer_q(
     return q.view(model.grid.n_states, model.grid.n_actions)
 
 
-def bellman_residual(model: TransitionModel, values: torch.Tensor, gamma: float) -> float:
+def bellman_residual(model: TransitionModel, values: Tensor, gamma: float) -> float:
     """‖T V − V‖∞ over all layers, computed in float64 arithmetic (independent check)."""
     n, s = model.grid.period, model.grid.n_states
     worst = 0.0
@@ -157,18 +146,12 @@ def bellman_residual(model: TransitionModel, values: torch.Tensor, gamma: float)
     return worst
 
 
-Backup = Callable[[int, torch.Tensor], torch.Tensor]
-"""backup(k, V_{k+1}) → the new V_k [S] (float64), one layer of a sweep."""
-
-
-def _sweep(values: torch.Tensor, backup: Backup, gauss_seidel: bool) -> tuple[float, int]:
-    """One sweep V_k ← backup(k, V_{k+1}) over all layers (in place); returns (residual, backups).
-
-    Gauss–Seidel: backward in k; the residual is layer N − 1's, from one more backup (which does
-    not change V). Jacobi: every layer from the old values, residual ‖new − old‖∞.
-    """
+def _sweep(values: Tensor, backup: Callable[[int, Tensor], Tensor], gs: bool) -> tuple[float, int]:
+    """One sweep V_k ← backup(k, V_{k+1}) [S] (float64) over all layers, in place; returns
+    (residual, backups). Gauss–Seidel (``gs``): backward in k, the residual layer N − 1's from one
+    more backup (which does not change V); Jacobi: all from the old values, ‖new − old‖∞."""
     n, s = values.shape[0], values.shape[1] - 1
-    if gauss_seidel:
+    if gs:
         for k in range(n - 1, -1, -1):
             values[k, :s] = backup(k, values[(k + 1) % n])
         check = backup(n - 1, values[0])
@@ -181,8 +164,8 @@ def _sweep(values: torch.Tensor, backup: Backup, gauss_seidel: bool) -> tuple[fl
 
 def _evaluate(
     model: TransitionModel,
-    values: torch.Tensor,
-    policy: torch.Tensor,
+    values: Tensor,
+    policy: Tensor,
     cfg: SolverConfig,
     exact: bool,
     record: Callable[[str, float, int, float], None],
@@ -209,7 +192,7 @@ def _evaluate(
         layers.append(make_csr(crow, cols, vals.to(dtype), (s, s + 1)))
         costs.append(model.cost[k].index_select(0, sel).to(dtype))
 
-    def backup(k: int, v_next: torch.Tensor) -> torch.Tensor:
+    def backup(k: int, v_next: Tensor) -> Tensor:
         return torch.addmv(costs[k], layers[k], v_next.to(dtype), alpha=cfg.gamma).double()
 
     total = 0
@@ -223,9 +206,7 @@ def _evaluate(
     return total
 
 
-def _start_values(
-    model: TransitionModel, gamma: float, values: torch.Tensor | None
-) -> torch.Tensor:
+def _start_values(model: TransitionModel, gamma: float, values: Tensor | None) -> Tensor:
     """A float64 copy of ``values`` [N, S + 1] (default 0) with the lost entry at V_lost."""
     n, s = model.grid.period, model.grid.n_states
     if values is None:
@@ -241,8 +222,8 @@ def _start_values(
 def solve(
     model: TransitionModel,
     config: SolverConfig | None = None,
-    values: torch.Tensor | None = None,
-    policy: torch.Tensor | None = None,
+    values: Tensor | None = None,
+    policy: Tensor | None = None,
     on_sweep: Callable[[SweepInfo], None] | None = None,
 ) -> SolveResult:
     """Solve the MDP (module doc), warm-started from ``values`` [N, S + 1] (default 0, the lost
@@ -268,7 +249,7 @@ def solve(
         if on_sweep is not None:
             on_sweep(history[-1])
 
-    def improve(k: int, v_next: torch.Tensor) -> torch.Tensor:
+    def improve(k: int, v_next: Tensor) -> Tensor:
         q = _layer_q(model, k, v_next, cfg.gamma, exact)
         best, arg = q.min(dim=1)
         if prev_policy is not None:
