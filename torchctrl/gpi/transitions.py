@@ -105,12 +105,12 @@ def mdp_margin(scenario: Scenario, config: MDPConfig) -> float:
     return config.margin_sigmas * max(scenario.noise_std[0], scenario.noise_std[1])
 
 
-def _phi_cdf(z: torch.Tensor) -> torch.Tensor:
+def _phi_cdf(z: Tensor) -> Tensor:
     """Standard normal CDF Φ(z) (erfc: accurate in both tails)."""
     return 0.5 * torch.erfc(-z / _SQRT2)
 
 
-def _ramp_mean(mu: torch.Tensor, a: torch.Tensor, sigma: float) -> torch.Tensor:
+def _ramp_mean(mu: Tensor, a: Tensor, sigma: float) -> Tensor:
     """G(a) = E[(X − a)₊] for X ~ N(μ, σ²); (μ − a)₊ for σ = 0."""
     d = mu - a
     if sigma == 0.0:
@@ -119,7 +119,7 @@ def _ramp_mean(mu: torch.Tensor, a: torch.Tensor, sigma: float) -> torch.Tensor:
     return sigma * (z * _phi_cdf(z) + _INV_SQRT_2PI * torch.exp(-0.5 * z * z))
 
 
-def _tail(d: torch.Tensor, sigma: float) -> torch.Tensor:
+def _tail(d: Tensor, sigma: float) -> Tensor:
     """P(X − μ > d) = Φ(−d/σ); the indicator d < 0 for σ = 0."""
     if sigma == 0.0:
         return (d < 0).to(d.dtype)
@@ -127,15 +127,14 @@ def _tail(d: torch.Tensor, sigma: float) -> torch.Tensor:
 
 
 def axis_weights(
-    mu: torch.Tensor, nodes: torch.Tensor, sigma: float, window: int, periodic: bool
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    mu: Tensor, nodes: Tensor, sigma: float, window: int, periodic: bool
+) -> tuple[Tensor, Tensor, Tensor]:
     """Node indices idx [R, m] (int64), weights w [R, m] ≥ 0 and lost mass [R] (w.sum(1) + lost
     = 1) of X ~ N(μ, σ²) on one axis (module doc), for means ``mu`` [R] float64, strictly
     increasing ``nodes`` [n] (``periodic``: inside [−π, π), period 2π, indices wrap, no loss),
     σ ≥ 0 and a window of 2 ≤ m ≤ n nodes per row."""
     mu = mu.contiguous()
-    n = int(nodes.numel())
-    m = int(window)
+    n, m = int(nodes.numel()), int(window)
     if m > n:
         raise ConfigError(f"mdp.window: {m} nodes per axis but the axis has only {n}")
     offsets = torch.arange(m, device=mu.device)
@@ -144,13 +143,13 @@ def axis_weights(
         mu = nodes[0] + torch.remainder(mu - nodes[0], period)
         j = torch.searchsorted(nodes, mu, right=True)  # 1 … n nodes ≤ μ
 
-        def pos(i: torch.Tensor) -> torch.Tensor:
+        def pos(i: Tensor) -> Tensor:
             return nodes[torch.remainder(i, n)] + period * torch.div(i, n, rounding_mode="floor")
 
     else:
         j = torch.searchsorted(nodes, mu, right=True)  # 0 … n
 
-        def pos(i: torch.Tensor) -> torch.Tensor:
+        def pos(i: Tensor) -> Tensor:
             return nodes[i.clamp(0, n - 1)]
 
     if m % 2 == 0:
@@ -197,17 +196,17 @@ class TransitionModel:
     grid: Grid
     scenario: Scenario
     config: MDPConfig
-    layers: list[torch.Tensor]
-    cost: torch.Tensor
+    layers: list[Tensor]
+    cost: Tensor
     build_s: float = 0.0
     stats: dict[str, Any] = field(default_factory=dict)
-    _scratch: torch.Tensor | None = None
+    _scratch: Tensor | None = None
 
     @property
     def device(self) -> torch.device:
         return self.cost.device
 
-    def scratch_f64(self, numel: int) -> torch.Tensor:
+    def scratch_f64(self, numel: int) -> Tensor:
         """A reused float64 buffer of ``numel`` elements (float64 backups widen P into it)."""
         if self._scratch is None or self._scratch.numel() < numel:
             self._scratch = torch.empty(numel, dtype=torch.float64, device=self.device)
@@ -227,11 +226,11 @@ class TransitionModel:
         """V of the absorbing lost state: lost_cost / (1 − γ)."""
         return self.config.lost_cost / (1.0 - gamma)
 
-    def dense_layer(self, k: int) -> torch.Tensor:
+    def dense_layer(self, k: int) -> Tensor:
         """Layer k as a dense float64 [S·A, S + 1] matrix (tests, tiny grids only)."""
         return self.layers[k].to_dense().to(torch.float64)
 
-    def global_csr(self) -> torch.Tensor:
+    def global_csr(self) -> Tensor:
         """The one CSR matrix [N·S·A, N·S + 1], rows (k, e, u), columns k′·S + e′ of layer
         k′ = k + 1 (mod N), the lost state the last column N·S."""
         s, n = self.grid.n_states, self.grid.period
@@ -247,23 +246,16 @@ class TransitionModel:
         return make_csr(torch.cat(crows), torch.cat(cols), torch.cat(vals), shape)
 
 
-def _collision_penalty(
-    scenario: Scenario, config: MDPConfig, pos_x: torch.Tensor, pos_y: torch.Tensor
-) -> torch.Tensor:
+def _collision_penalty(scenario: Scenario, config: MDPConfig, px: Tensor, py: Tensor) -> Tensor:
     """``collision_cost`` where the robot disc's clearance is below the margin, else 0."""
     if not scenario.obstacles or config.collision_cost == 0.0:
-        return torch.zeros_like(pos_x)
-    clearance = torch.stack(obstacle_clearance(pos_x, pos_y, scenario), dim=-1).min(dim=-1).values
-    return torch.where(
-        clearance < mdp_margin(scenario, config),
-        torch.full_like(pos_x, config.collision_cost),
-        torch.zeros_like(pos_x),
-    )
+        return torch.zeros_like(px)
+    clearance = torch.stack(obstacle_clearance(px, py, scenario), dim=-1).min(dim=-1).values
+    cost = torch.full_like(px, config.collision_cost)
+    return torch.where(clearance < mdp_margin(scenario, config), cost, torch.zeros_like(px))
 
 
-def _expected_next_collision(
-    scenario: Scenario, config: MDPConfig, px: torch.Tensor, py: torch.Tensor
-) -> torch.Tensor:
+def _next_collision_cost(scenario: Scenario, config: MDPConfig, px: Tensor, py: Tensor) -> Tensor:
     """collision_cost · P(robot disc within the margin of an obstacle at the next step): for
     p⁺ ~ N((px, py), σ²I), σ = max(σx, σy), Σ_obstacles Φ((margin − d)/σ) capped at 1, d the
     clearance of the mean (exact radially for a disc much larger than σ)."""
@@ -302,7 +294,7 @@ def _interleave(dst: Tensor, src: Tensor, block: int = 8192) -> None:
 
 def separable_means(
     scenario: Scenario, grid: Grid, k: int, device: torch.device
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+) -> tuple[Tensor, Tensor, Tensor]:
     """μx [Nx, Nθ, A], μy [Ny, Nθ, A], μθ [Nθ, A] (float64, θ̃ wrapped): the mean next error per
     axis. The error dynamics separate by axis (μx depends on (p̃x, θ̃, u) only, μy on (p̃y, θ̃, u),
     μθ on (θ̃, u), for both plants), so :func:`torchctrl.model.error_dynamics` runs on these
@@ -313,7 +305,7 @@ def separable_means(
     acts = grid.actions.to(device)
     nt, na = th.numel(), acts.shape[0]
 
-    def means(pos: torch.Tensor, axis: int) -> torch.Tensor:
+    def means(pos: Tensor, axis: int) -> Tensor:
         npos = pos.numel()
         e = torch.zeros(npos, nt, na, 3, dtype=f64, device=device)
         e[..., axis] = pos.view(-1, 1, 1)
@@ -341,14 +333,14 @@ def _check_sizes(grid: Grid, config: MDPConfig) -> None:
 
 
 def _fill_layer(
-    vals: torch.Tensor,
-    cols: torch.Tensor,
+    vals: Tensor,
+    cols: Tensor,
     scenario: Scenario,
     grid: Grid,
     config: MDPConfig,
     k: int,
-    scratch: tuple[torch.Tensor, torch.Tensor],
-) -> tuple[torch.Tensor, torch.Tensor]:
+    scratch: tuple[Tensor, Tensor],
+) -> tuple[Tensor, Tensor]:
     """Write layer k's rows: vals, cols [rows, corners + 1] (the last entry: the lost column);
     returns the mean next errors μx [Nx, Nθ, A], μy [Ny, Nθ, A].
 
@@ -441,7 +433,7 @@ def build_transitions(
     values_all = torch.empty(n, rows, width, dtype=f32, device=device)
     cols_all = torch.empty(n, rows, width, dtype=i32, device=device)
     cost = torch.empty(n, rows, dtype=f32, device=device)
-    layers: list[torch.Tensor] = []
+    layers: list[Tensor] = []
     for k in range(n):
         mux, muy = _fill_layer(values_all[k], cols_all[k], scenario, grid, config, k, scratch)
         if config.collision_mode == "node":
@@ -454,7 +446,7 @@ def build_transitions(
             k1 = (k + 1) % n
             px = (mux + refs[k1, 0]).view(nx, 1, nt, a_count)
             py = (muy + refs[k1, 1]).view(1, ny, nt, a_count)
-            collision = _expected_next_collision(scenario, config, px, py)
+            collision = _next_collision_cost(scenario, config, px, py)
             cost[k] = (base.to(f32) + collision).reshape(-1)
         csr = make_csr(crow, cols_all[k].view(-1), values_all[k].view(-1), (rows, s_count + 1))
         layers.append(csr)
