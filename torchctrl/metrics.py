@@ -15,6 +15,7 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from torchctrl.model import error_state, reference_state, stage_cost, wrap_angle
 from torchctrl.scenario import Scenario
@@ -24,7 +25,7 @@ Metric = Literal["course", "aligned"]
 METRICS: tuple[Metric, ...] = ("course", "aligned")
 
 
-def _references(states: torch.Tensor, scenario: Scenario) -> torch.Tensor:
+def _references(states: Tensor, scenario: Scenario) -> Tensor:
     """r_k [T, 3] for checked states [B, T + 1, 3], in the states' dtype."""
     if states.dim() != 3 or states.shape[-1] != 3 or states.shape[1] < 2:
         raise ValueError(f"states: expected [B, T+1, 3] with T ≥ 1, got {tuple(states.shape)}")
@@ -32,24 +33,19 @@ def _references(states: torch.Tensor, scenario: Scenario) -> torch.Tensor:
 
 
 def tracking_errors(
-    states: torch.Tensor, scenario: Scenario, metric: Metric = "course"
-) -> tuple[torch.Tensor, torch.Tensor]:
+    states: Tensor, scenario: Scenario, metric: Metric = "course"
+) -> tuple[Tensor, Tensor]:
     """(err_trans[B], err_rot[B]) of states ``[B, T + 1, 3]`` (float64) under ``metric``."""
     ref = _references(states, scenario)
-    if metric == "course":
-        compared = states[:, 1:]
-    elif metric == "aligned":
-        compared = states[:, :-1]
-    else:
+    if metric not in METRICS:
         raise ValueError(f"metric: must be one of {METRICS}, got {metric!r}")
+    compared = states[:, 1:] if metric == "course" else states[:, :-1]
     err_trans = torch.linalg.vector_norm(compared[..., :2] - ref[:, :2], dim=-1).sum(dim=1)
     err_rot = wrap_angle(compared[..., 2] - ref[:, 2]).abs().sum(dim=1)
     return err_trans, err_rot
 
 
-def mean_stage_cost_of(
-    states: torch.Tensor, controls: torch.Tensor, scenario: Scenario
-) -> torch.Tensor:
+def mean_stage_cost_of(states: Tensor, controls: Tensor, scenario: Scenario) -> Tensor:
     """[B] per seed (1/T) Σ_{k=0}^{T−1} L(e_k, u_k) (:func:`torchctrl.model.stage_cost`) of
     states ``[B, T + 1, 3]`` and controls ``[B, T, 2]``, e_k the aligned error of x_k against r_k
     (x_T is not charged), undiscounted."""
@@ -64,12 +60,12 @@ def mean_stage_cost_of(
     return stage_cost(error, controls.to(states.dtype), scenario.cost).mean(dim=1)
 
 
-def mean_stage_cost(rollout: Rollout) -> torch.Tensor:
+def mean_stage_cost(rollout: Rollout) -> Tensor:
     """[B] mean stage cost of each seed of a rollout (:func:`mean_stage_cost_of`)."""
     return mean_stage_cost_of(rollout.states, rollout.controls, rollout.scenario)
 
 
-def stats(values: Sequence[float] | np.ndarray | torch.Tensor) -> dict[str, float]:
+def stats(values: Sequence[float] | np.ndarray | Tensor) -> dict[str, float]:
     """mean, std (sample, ddof = 1; 0 for one value), min, max, median of a 1-D sample."""
     arr = np.asarray(values, dtype=float).ravel()
     return {
@@ -133,10 +129,8 @@ def summarize(rollout: Rollout, policy_name: str) -> dict[str, Any]:
     record["min_clearance_m"] = stats(clearance) if math.isfinite(float(clearance.min())) else None
     r = torch.tensor(scenario.cost.R, dtype=torch.float64)
     record["effort"] = stats((rollout.controls.square() * r).sum(dim=(1, 2)))
-    record["controller_ms"] = {
-        **timing_stats(rollout.step_time_s.numpy(), 1e3),
-        "batch": rollout.batch_size,
-    }
+    ms = timing_stats(rollout.step_time_s.numpy(), 1e3)
+    record["controller_ms"] = {**ms, "batch": rollout.batch_size}
     record["clamped_controls"] = rollout.clamped
     return record
 
