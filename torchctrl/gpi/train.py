@@ -56,15 +56,12 @@ class GpiConfig:
     lookahead: bool = True
     """Exported policy mode: one-step lookahead over interpolated V (True) or nearest cell."""
     lookahead_margin: float | None = None
-    """Lookahead's collision back-off (m): a candidate is charged collision_cost ·
-    Σ_{plant, obstacle} P(next clearance < this), p⁺ ~ N(mean step, σ²I), under both plant models
-    (uniform axes; else the MDP's only). None: lookahead_margin_sigmas · max(σx, σy)."""
+    """Lookahead's collision back-off (m): collision_cost · Σ_{plant, obstacle} P(next clearance
+    < this) per candidate. None: lookahead_margin_sigmas · max(σx, σy)."""
     lookahead_margin_sigmas: float = 2.0
-    """z of the derived back-off z·σ_p (one step of noise crosses it radially with probability
-    1 − Φ(z): 2.3 % at 2). Ignored when ``lookahead_margin`` is set."""
+    """z of the derived back-off z·σ_p (crossed by one step of noise with probability 1 − Φ(z))."""
     lookahead_collision_cost: float | None = None
-    """Lookahead's charge per unit collision probability. None: the MDP's collision_cost +
-    γ·V_lost, so that a predicted collision is never cheaper than leaving the grid."""
+    """Lookahead's charge per unit collision probability (None: collision_cost + γ·V_lost)."""
     lookahead_grid: tuple[int, int] = (9, 9)
     """Lookahead candidate controls: n_v × n_ω values on linspace over the control bounds."""
     compare_lookahead: bool = True
@@ -148,34 +145,20 @@ def make_policy(
     lookahead_margin: float | None = None,
     lookahead_collision_cost: float | None = None,
 ) -> GpiTabularPolicy:
-    """The exportable module for a solved MDP (lookahead candidates: the MDP's actions by default).
-
-    The lookahead's collision charge is ``lookahead_collision_cost`` (None: the MDP's
-    collision_cost + γ·V_lost) per unit probability, with back-off ``lookahead_margin`` (None:
-    the MDP's margin if its collision_mode is "next", else no collision term).
-    """
-    candidates = (
-        None if lookahead_grid is None else lookahead_candidates(model.scenario, lookahead_grid)
-    )
-    cfg = model.config
+    """The exportable module for a solved MDP; lookahead candidates: the MDP's actions by default,
+    collision charge ``lookahead_collision_cost`` (None: collision_cost + γ·V_lost) per unit
+    probability at back-off ``lookahead_margin`` (None: the MDP's margin in its "next" mode)."""
+    sc, cfg, lost = model.scenario, model.config, model.lost_value(gamma)
+    candidates = None if lookahead_grid is None else lookahead_candidates(sc, lookahead_grid)
     charge = lookahead_collision_cost
     if charge is None:
-        charge = cfg.collision_cost + gamma * model.lost_value(gamma)
+        charge = cfg.collision_cost + gamma * lost
     margin = lookahead_margin
     if margin is None and cfg.collision_mode == "next":
-        margin = mdp_margin(model.scenario, cfg)
+        margin = mdp_margin(sc, cfg)
     next_collision = None if margin is None else (charge, margin)
-    return GpiTabularPolicy(
-        model.scenario,
-        model.grid,
-        result.policy.cpu(),
-        result.values.cpu(),
-        gamma=gamma,
-        lost_value=model.lost_value(gamma),
-        lookahead=lookahead,
-        candidates=candidates,
-        next_collision=next_collision,
-    )
+    tables = (result.policy.cpu(), result.values.cpu(), gamma, lost, lookahead, candidates)
+    return GpiTabularPolicy(sc, model.grid, *tables, next_collision=next_collision)
 
 
 def plot_convergence(
@@ -248,14 +231,12 @@ def _solve_logged(
         writer.add_scalar(tag, info.residual, step)
         if info.kind != "eval" and info.policy_changes >= 0:
             writer.add_scalar("gpi/policy_changes", info.policy_changes, step)
-        writer.add_scalar("gpi/value_min", info.v_min, step)
-        writer.add_scalar("gpi/value_max", info.v_max, step)
-        writer.add_scalar("gpi/value_mean", info.v_mean, step)
-        writer.add_scalar("gpi/seconds_per_sweep", info.seconds, step)
+        values = {"value_min": info.v_min, "value_max": info.v_max, "value_mean": info.v_mean}
+        for tag, value in {**values, "seconds_per_sweep": info.seconds}.items():
+            writer.add_scalar(f"gpi/{tag}", value, step)
         sweeps.update(1)
-        sweeps.set_postfix(
-            kind=info.kind, residual=f"{info.residual:.2e}", changes=info.policy_changes
-        )
+        residual = f"{info.residual:.2e}"
+        sweeps.set_postfix(kind=info.kind, residual=residual, changes=info.policy_changes)
 
     result = solve(model, config.solver, values=values0, policy=policy0, on_sweep=on_sweep)
     sweeps.close()
@@ -361,9 +342,8 @@ def train(config: GpiConfig) -> dict[str, Any]:
         ckpt = load_checkpoint(config.resume)
         check_compatible(ckpt, grid, scenario, config.resume)
         values0, policy0 = ckpt["values"], ckpt["policy"].long()
-    bar = tqdm(
-        total=grid.period, desc="build MDP (layers)", disable=not config.progress, leave=False
-    )
+    quiet = not config.progress
+    bar = tqdm(total=grid.period, desc="build MDP (layers)", disable=quiet, leave=False)
     model = build_transitions(scenario, grid, config.mdp, device=config.device, progress=bar.update)
     bar.close()
     writer.add_scalar("gpi/build_s", model.build_s, 0)
@@ -379,9 +359,8 @@ def train(config: GpiConfig) -> dict[str, Any]:
         config=config.to_dict(),
         solve=solve_summary,
     )
-    png = plot_convergence(
-        result.history, run_dir / "convergence.png", title=f"GPI convergence, {grid.describe()}"
-    )
+    title = f"GPI convergence, {grid.describe()}"
+    png = plot_convergence(result.history, run_dir / "convergence.png", title=title)
     training = _training_record(config, grid, scenario, solve_summary)
     margin = lookahead_margin(config, scenario)
     settings = (config.lookahead_grid, margin, config.lookahead_collision_cost)
