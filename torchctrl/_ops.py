@@ -30,17 +30,11 @@ class Ops(NamedTuple):
     """Inverse of ``unstack``."""
 
 
-def _numpy_unstack(a: Any, n: int) -> list[Any]:
-    a = np.asarray(a)
-    if a.shape[-1] != n:
-        raise ValueError(f"expected a last axis of size {n}, got shape {a.shape}")
-    return [a[..., i] for i in range(n)]
-
-
-def _torch_unstack(a: Any, n: int) -> list[Any]:
+def _unstack_last(a: Any, n: int) -> list[Any]:
+    a = a if isinstance(a, torch.Tensor) else np.asarray(a)
     if a.shape[-1] != n:
         raise ValueError(f"expected a last axis of size {n}, got shape {tuple(a.shape)}")
-    return list(a.unbind(-1))
+    return [a[..., i] for i in range(n)]
 
 
 def _casadi_unstack(a: Any, n: int) -> list[Any]:
@@ -67,8 +61,8 @@ def _backend(lib: Any, unstack: Callable, stack: Callable, **names: str) -> Ops:
     return Ops(*(getattr(lib, names.get(op, op)) for op in elementwise), unstack, stack)
 
 
-_NUMPY = _backend(np, _numpy_unstack, _numpy_stack, atan2="arctan2")
-_TORCH = _backend(torch, _torch_unstack, _torch_stack)
+_NUMPY = _backend(np, _unstack_last, _numpy_stack, atan2="arctan2")
+_TORCH = _backend(torch, _unstack_last, _torch_stack)
 _CASADI = _backend(casadi, _casadi_unstack, _casadi_stack, abs="fabs", where="if_else")
 
 

@@ -65,8 +65,7 @@ def dynamics(state: Any, control: Any, dt: float, plant: str, noise: Any | None 
         raise ValueError(f"plant: must be 'exact' or 'euler', got {plant!r}")
     nxt = [x + gain * ops.cos(heading), y + gain * ops.sin(heading), th + dt * w]
     if noise is not None:
-        nx, ny, nth = ops.unstack(noise, 3)
-        nxt = [nxt[0] + nx, nxt[1] + ny, nxt[2] + nth]
+        nxt = [part + w_part for part, w_part in zip(nxt, ops.unstack(noise, 3), strict=True)]
     return ops.stack(nxt)
 
 
@@ -125,13 +124,8 @@ def stage_cost(error: Any, control: Any, weights: CostWeights) -> Any:
     ex, ey, eth = ops.unstack(error, 3)
     v, w = ops.unstack(control, 2)
     heading = 1.0 - ops.cos(eth)
-    return (
-        weights.Q[0] * ex * ex
-        + weights.Q[1] * ey * ey
-        + weights.q * heading * heading
-        + weights.R[0] * v * v
-        + weights.R[1] * w * w
-    )
+    tracking = weights.Q[0] * ex * ex + weights.Q[1] * ey * ey + weights.q * heading * heading
+    return tracking + weights.R[0] * v * v + weights.R[1] * w * w
 
 
 def obstacle_clearance(position_x: Any, position_y: Any, scenario: Scenario) -> list[Any]:
