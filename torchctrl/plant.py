@@ -1,10 +1,8 @@
 """The plant protocol of every closed loop, and the batched kinematic plant.
 
-A plant holds B robots (one per noise seed) and advances them one control period at a time,
-x_{k+1} = f(x_k, u_k) + w_k (``docs/problem.md``). All tensors are float64 on the CPU
-(``collision`` is bool); controls arrive already clamped to the scenario's bounds. The closed
-loop (:func:`torchctrl.sim.closed_loop`) draws the noise and calls the policy; the MuJoCo plant
-is :class:`torchctrl.mujoco_sim.plant.MujocoPlant`.
+A plant holds B robots (one per noise seed), x_{k+1} = f(x_k, u_k) + w_k per control period
+(``docs/problem.md``); tensors are float64 on the CPU, controls arrive clamped to the bounds. The
+closed loop (:func:`torchctrl.sim.closed_loop`) draws the noise and calls the policy.
 """
 
 from __future__ import annotations

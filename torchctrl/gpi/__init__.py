@@ -1,9 +1,6 @@
-"""GPI: the discretised stochastic error-state MDP, solved with sparse matmuls in PyTorch.
-
-:mod:`~torchctrl.gpi.grid` (discretisation) → :mod:`~torchctrl.gpi.transitions` (P and L) →
-:mod:`~torchctrl.gpi.solver` (GPI / VI / PI, Gauss–Seidel in time) → :mod:`~torchctrl.gpi.policy`
-(TorchScript export); :mod:`~torchctrl.gpi.train` is the pipeline behind ``torchctrl gpi``.
-"""
+"""GPI: the discretised stochastic error-state MDP, solved with sparse matmuls in PyTorch:
+``grid`` → ``transitions`` (P, L) → ``solver`` (GPI / VI / PI) → ``policy`` (TorchScript);
+``train`` is the pipeline behind ``torchctrl gpi``."""
 
 from torchctrl.gpi.checkpoint import (
     CheckpointMismatch,

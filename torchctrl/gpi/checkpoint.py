@@ -1,8 +1,5 @@
-"""Solver checkpoints: V, the policy, the grid, the configuration, the scenario and provenance.
-
-A ``torch.save`` dict written atomically (:func:`torchctrl.io.atomic_write`). A run resumes from
-one only for the same grid (:meth:`Grid.fingerprint`) and scenario; else it says what differs.
-"""
+"""Solver checkpoints (V, policy, grid, config, scenario, provenance), written atomically; a run
+resumes only for the same grid (:meth:`Grid.fingerprint`) and scenario, else says what differs."""
 
 from __future__ import annotations
 

@@ -58,10 +58,8 @@ class SolverConfig:
     gauss_seidel: bool = True
     """Sweep backward in time from the updated next layer (True) or synchronously (False)."""
     precision: Literal["mixed", "float32", "float64"] = "mixed"
-    """Backup arithmetic. ``"mixed"``: float32 backups until they converge, then float64
-    refinement sweeps (P's float32 values widened per layer) until the float64 residual
-    meets the tolerance; ``"float32"``: float32 only (its residual is self-consistent but
-    has a rounding floor ~1e-7·max|V|); ``"float64"``: every backup in float64."""
+    """Backups: ``"mixed"`` float32 until converged, then float64 until the float64 residual meets
+    the tolerance; ``"float32"`` only (rounding floor ~1e-7·max|V|); ``"float64"`` only."""
 
     def __post_init__(self) -> None:
         if self.method not in ("gpi", "vi", "pi"):

@@ -1,9 +1,7 @@
 """The GPI pipeline behind ``torchctrl gpi``: build the MDP, solve, checkpoint, export, evaluate.
 
-Monitoring: tqdm bars for the build and the sweeps; TensorBoard under ``logdir/run_name``
-(``gpi/bellman_residual``, ``gpi/eval_residual``, ``gpi/policy_changes``,
-``gpi/value_min|max|mean``, ``gpi/seconds_per_sweep``, ``gpi/build_s``, ``gpi/solve_s``, the
-configuration as text); the convergence curve as ``convergence.png`` in the run directory.
+tqdm bars for the build and the sweeps; TensorBoard under ``logdir/run_name`` (``gpi/*``: the
+residuals, policy changes, value range, timings, the configuration); ``convergence.png``.
 """
 
 from __future__ import annotations
@@ -95,12 +93,11 @@ class GpiConfig:
         sigmas = self.lookahead_margin_sigmas
         if not (isinstance(sigmas, (int, float)) and math.isfinite(sigmas) and sigmas >= 0):
             raise ConfigError(f"lookahead_margin_sigmas: must be ≥ 0, got {sigmas!r}")
-        lg = tuple(int(v) for v in self.lookahead_grid)
-        if len(lg) != 2 or min(lg) < 1:
-            raise ConfigError(
-                f"lookahead_grid: needs two integers ≥ 1, got {self.lookahead_grid!r}"
-            )
-        object.__setattr__(self, "lookahead_grid", lg)
+        grid = tuple(int(v) for v in self.lookahead_grid)
+        if len(grid) != 2 or min(grid) < 1:
+            msg = f"lookahead_grid: needs two integers ≥ 1, got {self.lookahead_grid!r}"
+            raise ConfigError(msg)
+        object.__setattr__(self, "lookahead_grid", grid)
 
     @property
     def checkpoint_path(self) -> Path:
@@ -189,14 +186,6 @@ def plot_convergence(
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     return save_figure(fig, path)
-
-
-def _closed_loop(policy_module: Any, name: str, config: GpiConfig) -> list[dict[str, Any]]:
-    from torchctrl.evaluate import evaluate_policy, scenarios_from_arg
-
-    seeds = list(range(config.first_seed, config.first_seed + config.seeds))
-    scenarios = scenarios_from_arg(config.eval_scenarios)
-    return evaluate_policy((name, policy_module), scenarios, seeds)[0]
 
 
 def _metrics_entry(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
@@ -296,22 +285,25 @@ def _evaluate_exported(
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Closed-loop evaluation of the exported file (and of the other mode, if given): the
     metrics written into the file and the records; logs the errors and collision rates."""
+    from torchctrl.evaluate import evaluate_policy, scenarios_from_arg
     from torchctrl.export import load_policy
 
-    records = _closed_loop(load_policy(config.out).module, f"gpi-{mode}", config)
+    seeds = list(range(config.first_seed, config.first_seed + config.seeds))
+    scenarios = scenarios_from_arg(config.eval_scenarios)
+    modules = [(mode, load_policy(config.out).module)]
+    if other_module is not None:
+        other = "nearest" if mode == "lookahead" else "lookahead"
+        modules.append((other, torch.jit.freeze(torch.jit.script(other_module).eval())))
     metrics: dict[str, Any] = {
         "evaluated_with": "torchctrl.evaluate.evaluate_policy (batched kinematic simulator)",
         "seeds": [config.first_seed, config.first_seed + config.seeds - 1],
         "metrics_note": "course: x_{k+1} vs r_k (report Table I); aligned: x_k vs r_k",
-        mode: _metrics_entry(records),
     }
-    all_records = list(records)
-    if other_module is not None:
-        other_name = "nearest" if mode == "lookahead" else "lookahead"
-        scripted = torch.jit.freeze(torch.jit.script(other_module).eval())
-        other_records = _closed_loop(scripted, f"gpi-{other_name}", config)
-        metrics[other_name] = _metrics_entry(other_records)
-        all_records += other_records
+    all_records: list[dict[str, Any]] = []
+    for name, module in modules:
+        records = evaluate_policy((f"gpi-{name}", module), scenarios, seeds)[0]
+        metrics[name] = _metrics_entry(records)
+        all_records += records
     for rec in all_records:
         prefix = f"eval/{rec['policy']}/{rec['scenario']}"
         writer.add_scalar(f"{prefix}/course_err_trans", rec["course"]["err_trans"]["mean"], 0)

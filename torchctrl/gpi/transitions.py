@@ -341,17 +341,12 @@ def _fill_layer(
     k: int,
     scratch: tuple[Tensor, Tensor],
 ) -> tuple[Tensor, Tensor]:
-    """Write layer k's rows: vals, cols [rows, corners + 1] (the last entry: the lost column);
-    returns the mean next errors μx [Nx, Nθ, A], μy [Ny, Nθ, A].
-
-    Separable factors (ta = Nθ·A): the heading factor depends on (θ, a) only and is folded into
-    the x factor on the small arrays, x·θ weights ``wxt`` / column offsets ``cxt``
-    [mx, mθ, Nx, ta], y ones ``wy`` / ``cy`` [my, Ny, ta], lost mass ``lx`` [Nx, 1, ta] and
-    ``ly`` [1, Ny, ta], so each corner of a row costs one multiply and one add over the big
-    array. In chunks of whole x-slabs (≤ ``chunk_rows`` rows) the corners are computed
-    corner-major into the contiguous scratch buffers and interleaved into the rows by a
-    cache-blocked transposing copy.
-    """
+    """Write layer k's rows vals, cols [rows, corners + 1] (last: the lost column); returns μx
+    [Nx, Nθ, A], μy [Ny, Nθ, A]. The heading factor (θ, a only) is folded into the x factor on the
+    small arrays (ta = Nθ·A): x·θ weights ``wxt`` / columns ``cxt`` [mx, mθ, Nx, ta], y ones
+    ``wy`` / ``cy`` [my, Ny, ta], lost mass ``lx`` [Nx, 1, ta], ``ly`` [1, Ny, ta]; per chunk of
+    x-slabs (≤ ``chunk_rows`` rows) the corners go corner-major into the scratch buffers, then
+    into the rows by a cache-blocked transposing copy."""
     f32, i32 = torch.float32, torch.int32
     nx, ny, nt = grid.shape
     mx, my, mt = config.window
@@ -401,13 +396,9 @@ def build_transitions(
     device: str | torch.device = "cpu",
     progress: Callable[[int], None] | None = None,
 ) -> TransitionModel:
-    """Build the per-layer transition matrices and stage costs (module doc) on ``device``;
-    ``progress(1)`` is called after every finished time layer (e.g. a tqdm ``update``).
-
-    Every row stores mx·my·mθ grid corners + the lost column (9 at the default window), so the
-    build is a pure broadcast with no compaction pass (pruned weights and a zero lost mass are
-    explicit zeros); one time layer is in flight at once, at most ``chunk_rows`` rows at a time.
-    """
+    """Build the per-layer transition matrices and stage costs (module doc) on ``device``,
+    calling ``progress(1)`` after each layer. Every row stores mx·my·mθ corners + the lost column
+    (explicit zeros where pruned), so the build is a pure broadcast, one layer at a time."""
     config = config or MDPConfig()
     device = torch.device(device)
     start_time = time.perf_counter()
