@@ -29,7 +29,6 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from torchctrl.io import plain_config
 from torchctrl.scenario import Scenario, require, require_int
 
 
@@ -152,10 +151,6 @@ class GridConfig:
                 values = tuple(float(v) for v in getattr(self, name))
                 _req(len(values) >= 1 and all(map(math.isfinite, values)), name, "must be finite")
                 object.__setattr__(self, name, values)
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict (tuples as lists)."""
-        return plain_config(self)
 
 
 def _given(nodes: tuple[float, ...] | None, default: np.ndarray) -> np.ndarray:

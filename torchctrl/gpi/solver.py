@@ -23,13 +23,12 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Literal
 
 import torch
 from torch import Tensor
 
 from torchctrl.gpi.transitions import TransitionModel, make_csr
-from torchctrl.io import plain_config
 from torchctrl.scenario import ConfigError, require_int
 
 Method = Literal["gpi", "vi", "pi"]
@@ -78,9 +77,6 @@ class SolverConfig:
             raise ConfigError("solver.tol: tol and rel_tol cannot both be 0 (no stopping rule)")
         for name, lo in (("eval_sweeps", 0), ("max_eval_sweeps", 1), ("max_sweeps", 1)):
             require_int(getattr(self, name), f"solver.{name}", lo)
-
-    def to_dict(self) -> dict[str, Any]:
-        return plain_config(self)
 
 
 @dataclass(frozen=True)

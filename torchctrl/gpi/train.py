@@ -21,7 +21,7 @@ from torchctrl.gpi.grid import Grid, GridConfig
 from torchctrl.gpi.policy import GpiTabularPolicy
 from torchctrl.gpi.solver import SolverConfig, SolveResult, SweepInfo, bellman_residual, solve
 from torchctrl.gpi.transitions import MDPConfig, TransitionModel, build_transitions, mdp_margin
-from torchctrl.io import dataclass_from_dict
+from torchctrl.io import dataclass_from_dict, plain_config
 from torchctrl.scenario import ConfigError, Scenario, load_scenario, require_int
 
 
@@ -108,7 +108,7 @@ class GpiConfig:
         nested = ("grid", "mdp", "solver")
         values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         top = {k: v for k, v in values.items() if k not in nested}
-        return {**top, **{k: values[k].to_dict() for k in nested}}
+        return {**top, **{k: plain_config(values[k]) for k in nested}}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> GpiConfig:

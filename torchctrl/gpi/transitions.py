@@ -43,7 +43,6 @@ import torch
 from torch import Tensor
 
 from torchctrl.gpi.grid import Grid
-from torchctrl.io import plain_config
 from torchctrl.model import error_dynamics, obstacle_clearance, reference_state, stage_cost
 from torchctrl.scenario import ConfigError, Scenario, require_int
 
@@ -93,9 +92,6 @@ class MDPConfig:
         if mode not in ("node", "next"):
             raise ConfigError(f"mdp.collision_mode: must be 'node' or 'next', got {mode!r}")
         require_int(self.chunk_rows, "mdp.chunk_rows", 1)
-
-    def to_dict(self) -> dict[str, Any]:
-        return plain_config(self)
 
 
 def mdp_margin(scenario: Scenario, config: MDPConfig) -> float:
