@@ -1,20 +1,13 @@
-"""The pipeline's configuration, the scenario pair it evaluates on, and where its outputs go.
-
-:class:`PipelineConfig` is what ``torchctrl pipeline`` builds (``--config FILE`` loads it from
-a TOML table through :meth:`PipelineConfig.from_dict`). The training scenario is evaluated
-under its own plant and under the other plant model (:func:`other_plant_twin`); the default
-``seed`` scenario's twin is the ``course2025`` preset, the report's Table I setting.
-
-Outputs (:func:`output_dirs`): the default scenario's full run writes ``checkpoints/``,
-``results/`` and ``runs/pipeline``; any other scenario and every quick run write under
-``runs/<scenario>-<digest>[-quick]/`` (``checkpoints``, ``results``, ``tb``), so that they
-never overwrite the shipped files. Directories given explicitly are used as they are.
-"""
+"""The pipeline's configuration (:class:`PipelineConfig`, what ``torchctrl pipeline`` builds),
+the training scenario's other-plant twin (:func:`other_plant_twin`) and where the outputs go
+(:func:`output_dirs`: only the default scenario's full run writes the shipped ``checkpoints/``
+and ``results/``; other runs write under ``runs/<scenario>-<digest>[-quick]/``)."""
 
 from __future__ import annotations
 
 import dataclasses
 import re
+import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,21 +31,11 @@ from torchctrl.scenario import (
     scenario_digest,
 )
 
-__all__ = [
-    "DEFAULT_SCENARIO",
-    "PipelineConfig",
-    "OutputDirs",
-    "output_dirs",
-    "run_directory",
-    "other_plant_twin",
-    "pipeline_gpi_config",
-]
-
 DEFAULT_SCENARIO = "seed"
 """The scenario whose full run writes the shipped ``checkpoints/`` and ``results/``."""
 
 QUICK_GRID = {"x_points": 13, "y_points": 13, "theta_bins": 12}
-"""A quick run's GPI grid (nodes per axis; range and actions as configured)."""
+"""A quick run's GPI grid (nodes per axis)."""
 
 QUICK_DISTILL = {
     "demo_episodes": 24,
@@ -64,7 +47,7 @@ QUICK_DISTILL = {
     "epochs": 200,
     "patience": 20,
 }
-"""A quick run's distillation sizes (the rest of the distillation configuration applies)."""
+"""A quick run's distillation sizes."""
 
 QUICK_FINETUNE = {"iterations": 20, "batch": 32, "val_seeds": 20, "val_every": 10}
 """A quick run's fine-tuning sizes."""
@@ -74,16 +57,10 @@ QUICK_BOUND = {"draws": 2, "restarts": 0}
 
 
 def pipeline_gpi_config() -> GpiConfig:
-    """The pipeline's GPI settings: the report's grid (29 × 29 × 20 nodes per reference phase,
-    5 × 5 actions) over the position-error range derived from the scenario
-    (``xy_range = "auto"``, :func:`torchctrl.gpi.grid.auto_xy_range`: the largest error the
-    reference's excess speed and turn rate and its obstacles force, plus 3σ and a guard cell)
-    instead of the report's ±3 m, with γ = 0.9.
-
-    The derived range spends the same nodes on the errors the closed loop actually visits; a
-    closed loop that leaves it enters the absorbing lost state, which the MDP charges
-    ``mdp.lost_cost`` per step.
-    """
+    """The report's grid (29 × 29 × 20 nodes per phase, 5 × 5 actions) over the error range
+    derived from the scenario (``xy_range = "auto"``, :func:`torchctrl.gpi.grid.auto_xy_range`)
+    instead of ±3 m, with γ = 0.9. A closed loop that leaves the range enters the absorbing
+    lost state (``mdp.lost_cost`` per step)."""
     return GpiConfig(grid=GridConfig(xy_range="auto"), solver=SolverConfig(gamma=0.9))
 
 
@@ -93,17 +70,15 @@ class PipelineConfig:
     kinematic and MuJoCo evaluation → report, all on one scenario."""
 
     scenario: str = DEFAULT_SCENARIO
-    """The scenario every stage trains and evaluates on (a preset name or a .toml/.json
-    file); it is also evaluated under the other plant model (exact ↔ Euler)."""
+    """The scenario to train and evaluate on (preset or .toml/.json file), also evaluated under
+    the other plant model (exact ↔ Euler)."""
     quick: bool = False
-    """A reduced run for CI and smoke tests (a 13 × 13 × 12 GPI grid, fewer demonstrations,
-    DAgger rounds and epochs, 5 kinematic and 2 MuJoCo seeds by default), written to a
-    directory of its own; its report says it is not comparable with a full run."""
+    """A reduced run for CI and smoke tests (13 × 13 × 12 GPI grid, less training, 5 kinematic
+    and 2 MuJoCo seeds by default) in a directory of its own, not comparable with a full run."""
     seeds: int | None = None
-    """Kinematic evaluation: noise seeds first_seed … first_seed + seeds − 1 (None: 100, or 5
-    with quick)."""
+    """Kinematic evaluation noise seeds first_seed … first_seed + seeds − 1 (None: 100, quick 5)."""
     mujoco_seeds: int | None = None
-    """MuJoCo evaluation: the first this many of those seeds (None: 10, or 2 with quick)."""
+    """MuJoCo evaluation: the first this many of those seeds (None: 10, quick 2)."""
     first_seed: int = 0
     """First evaluation noise seed."""
     seed: int = 0
@@ -113,23 +88,19 @@ class PipelineConfig:
     results: str | None = None
     """Where the report, the JSON record and the figures go (None: see :func:`output_dirs`)."""
     logdir: str | None = None
-    """The one TensorBoard directory; each stage writes a run under it (None: see
-    :func:`output_dirs`)."""
+    """The TensorBoard directory, one run per stage (None: see :func:`output_dirs`)."""
     gpi: GpiConfig = field(default_factory=pipeline_gpi_config)
-    """GPI's grid, MDP, solver and exported-policy settings (default
-    :func:`pipeline_gpi_config`). The pipeline sets its scenario, out, checkpoint, logdir,
-    run_name, seed, seeds, first_seed, eval_scenarios and progress."""
+    """GPI (default :func:`pipeline_gpi_config`); the pipeline sets its scenario, files, seeds,
+    eval_scenarios and progress."""
     distill: DistillConfig = field(default_factory=DistillConfig)
-    """Demonstrations (demo_episodes, demo_steps, demo_seed, workers, teacher margin) and the
-    distillation. The pipeline sets its scenarios (the training scenario and its other-plant
-    twin) and seed."""
+    """Demonstrations and distillation; the pipeline sets its scenarios (the training scenario
+    and its twin) and seed."""
     finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
-    """Closed-loop fine-tuning of the distilled MLP (the shipped ``mlp.pt``; the distilled-only
-    network stays as ``mlp_distilled.pt``, the ablation). The pipeline sets its scenario and
-    seed."""
+    """Closed-loop fine-tuning of the distilled MLP into ``mlp.pt`` (``mlp_distilled.pt`` stays,
+    the ablation); the pipeline sets its scenario and seed."""
     bound: BoundConfig = field(default_factory=BoundConfig)
-    """The perfect-information lower bound every policy's mean stage cost is compared with.
-    The pipeline sets its scenario (it is computed for both scenarios)."""
+    """The perfect-information lower bound the mean stage costs are compared with (computed
+    for both scenarios)."""
     force: tuple[str, ...] = ()
     """Stages to redo even if up to date (``"all"`` for every stage)."""
     progress: bool = True
@@ -146,15 +117,9 @@ class PipelineConfig:
             raise ConfigError(
                 f"mujoco_seeds: must be ≤ seeds ({self.seed_count}), got {self.mujoco_seed_count}"
             )
-        if not isinstance(self.gpi, GpiConfig):
-            raise ConfigError(f"gpi: must be a GpiConfig, got {type(self.gpi).__name__}")
-        for name, cls in (("finetune", FinetuneConfig), ("bound", BoundConfig)):
-            if not isinstance(getattr(self, name), cls):
-                raise ConfigError(f"{name}: must be a {cls.__name__}")
-        if not isinstance(self.distill, DistillConfig):
-            raise ConfigError(
-                f"distill: must be a DistillConfig, got {type(self.distill).__name__}"
-            )
+        for name, cls in typing.get_type_hints(PipelineConfig).items():  # the nested configs
+            if dataclasses.is_dataclass(cls) and not isinstance(value := getattr(self, name), cls):
+                raise ConfigError(f"{name}: must be a {cls.__name__}, got {type(value).__name__}")
         force = (self.force,) if isinstance(self.force, str) else tuple(self.force)
         object.__setattr__(self, "force", force)
         load_scenario(self.scenario)  # fails early, with the field named
@@ -200,17 +165,13 @@ class PipelineConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> PipelineConfig:
-        """From a dict like :meth:`to_dict`'s, e.g. a parsed TOML file (keys may be omitted;
-        unknown keys fail, naming the table)."""
+        """From a dict like :meth:`to_dict`'s, e.g. a parsed TOML file (keys may be omitted)."""
         return dataclass_from_dict(cls, data)
 
 
 def other_plant_twin(scenario: Scenario) -> Scenario:
-    """The same task under the other plant model (exact ↔ Euler).
-
-    It is named like the preset it equals apart from the name (the ``seed`` preset's twin is
-    ``course2025``, and vice versa), else ``<name>-<plant>``.
-    """
+    """The same task under the other plant model (exact ↔ Euler): the preset it equals apart
+    from the name (``seed`` ↔ ``course2025``), else named ``<name>-<plant>``."""
     plant = other_plant(scenario.plant)
     twin = dataclasses.replace(scenario, plant=plant)
     for name, shipped in PRESETS.items():
@@ -220,8 +181,7 @@ def other_plant_twin(scenario: Scenario) -> Scenario:
 
 
 def slug(name: str) -> str:
-    """A scenario name as a file-name part: runs of other characters than [A-Za-z0-9_.-]
-    become one '-'."""
+    """A scenario name as a file-name part (runs of characters not in [A-Za-z0-9_.-] → '-')."""
     return re.sub(r"[^A-Za-z0-9_.-]+", "-", name).strip("-.") or "scenario"
 
 
@@ -256,13 +216,9 @@ class OutputDirs:
 
 
 def output_dirs(config: PipelineConfig, scenario: Scenario | None = None) -> OutputDirs:
-    """The directories of a run (relative to the working directory unless given absolute).
-
-    The default scenario's full run: ``checkpoints``, ``results``, ``runs/pipeline``. Any
-    other scenario, and every quick run: ``<run_directory>/checkpoints``, ``…/results``,
-    ``…/tb``. Each of ``config.checkpoints``, ``config.results`` and ``config.logdir`` that is
-    given replaces its default.
-    """
+    """The default scenario's full run: ``checkpoints``, ``results``, ``runs/pipeline``; other
+    runs: ``<run_directory>/checkpoints``, ``…/results``, ``…/tb``. Each of
+    ``config.checkpoints``, ``.results`` and ``.logdir`` that is given replaces its default."""
     scenario = scenario if scenario is not None else load_scenario(config.scenario)
     if scenario == preset(DEFAULT_SCENARIO) and not config.quick:
         defaults = (Path("checkpoints"), Path("results"), Path("runs") / "pipeline")
@@ -270,7 +226,4 @@ def output_dirs(config: PipelineConfig, scenario: Scenario | None = None) -> Out
         run = run_directory(scenario, config.quick)
         defaults = (run / "checkpoints", run / "results", run / "tb")
     given = (config.checkpoints, config.results, config.logdir)
-    checkpoints, results, logdir = (
-        Path(g) if g else d for g, d in zip(given, defaults, strict=True)
-    )
-    return OutputDirs(checkpoints=checkpoints, results=results, logdir=logdir)
+    return OutputDirs(*(Path(g) if g else d for g, d in zip(given, defaults, strict=True)))

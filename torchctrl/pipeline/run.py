@@ -1,41 +1,29 @@
 """The main job: GPI → CEC demonstrations → distillation → evaluation → report, on one scenario.
 
-Every stage trains and evaluates on :attr:`PipelineConfig.scenario` (the *training* scenario)
-and on its twin under the other plant model (:func:`~torchctrl.pipeline.config.other_plant_twin`,
-the robustness column; for ``seed`` that is ``course2025``, the report's Table I setting).
+Every stage trains and evaluates on :attr:`PipelineConfig.scenario` and on its twin under the
+other plant model (:func:`~torchctrl.pipeline.config.other_plant_twin`; ``seed``'s is
+``course2025``, the report's Table I setting). The stages, each skipped when up to date
+(:mod:`torchctrl.pipeline.stages`):
 
-Stages (each skipped when up to date, see :mod:`torchctrl.pipeline.stages`), each a
-module-level function that takes configuration objects and returns a JSON-ready summary:
-
-1. ``gpi`` (:func:`stage_gpi`): solve the MDP of the training scenario and export ``gpi.pt``
-   (:func:`torchctrl.gpi.train.train`).
-2. ``demos`` (:func:`stage_demos`): CEC demonstrations on the training scenario's plant and on
-   its twin's (:func:`torchctrl.cec.demos.generate_demos`).
-3. ``distill`` (:func:`stage_distill`): behaviour cloning + DAgger on both plants, export
-   ``mlp_distilled.pt`` and ``.pt2`` (:func:`torchctrl.distill.run.train_and_export`).
-4. ``finetune`` (:func:`stage_finetune`): closed-loop fine-tuning of that network through the
-   differentiable simulator, kept only where no held-out validation seed collides; export
-   ``mlp.pt`` and ``mlp.pt2`` (:func:`torchctrl.distill.finetune.finetune_and_export`).
-5. ``bound`` (:func:`stage_bound`): the noise-free optimum and the perfect-information lower
-   bound of both scenarios (:func:`torchctrl.bound.compute_bound`).
-6. ``evaluate`` (:func:`stage_evaluate`): baseline, CEC, GPI and both MLPs on both scenarios in the
-   batched kinematic simulator, the same seeds for all (common random numbers); the results
-   go into each policy file's ``meta.json`` (``metrics.pipeline``), and trajectory figures
-   are drawn.
-7. ``mujoco`` (:func:`stage_mujoco`): the same five in MuJoCo on the first seeds of the
-   training scenario (MuJoCo is the plant, so the plant model does not apply), with the gap to
-   the kinematic run on the same seeds.
-8. ``report`` (:func:`stage_report`): ``results.json``, ``report.md``
-   (:mod:`torchctrl.pipeline.report`).
-
-Everything logs under one TensorBoard directory; where the outputs go is
-:func:`~torchctrl.pipeline.config.output_dirs`.
+1. ``gpi``: solve the training scenario's MDP, export ``gpi.pt``.
+2. ``demos``: CEC demonstrations on both plants.
+3. ``distill``: behaviour cloning + DAgger on both plants, export ``mlp_distilled.pt``/``.pt2``.
+4. ``finetune``: closed-loop fine-tuning through the differentiable simulator, kept only where
+   no held-out validation seed collides; export ``mlp.pt``/``.pt2``.
+5. ``bound``: the noise-free optimum and the perfect-information lower bound of both scenarios.
+6. ``evaluate``: every method of :data:`METHODS` on both scenarios in the kinematic simulator,
+   the same seeds for all (common random numbers); the results go into each policy file's
+   ``meta.json`` (``metrics.pipeline``); trajectory figures.
+7. ``mujoco``: the same in MuJoCo (the plant) on the first seeds of the training scenario,
+   with the gap to the kinematic run on the same seeds.
+8. ``report``: ``results.json`` and ``report.md`` (:mod:`torchctrl.pipeline.report`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,40 +45,16 @@ from torchctrl.pipeline.config import (
 from torchctrl.pipeline.stages import Stage, StageResult, run_stages
 from torchctrl.scenario import PRESETS, Scenario, load_scenario
 
-__all__ = [
-    "PipelineConfig",
-    "ScenarioPair",
-    "EvaluationPlan",
-    "ReportPlan",
-    "PipelinePlan",
-    "METHODS",
-    "build_plan",
-    "build_stages",
-    "run_pipeline",
-    "stage_gpi",
-    "stage_demos",
-    "stage_distill",
-    "stage_finetune",
-    "stage_bound",
-    "stage_evaluate",
-    "stage_mujoco",
-    "stage_report",
-]
-
 METHODS = ("baseline", "cec", "gpi", "mlp_distilled", "mlp")
-"""The compared methods, in table order: the course's proportional baseline, the CEC, and
-the trained policy files: GPI, the distilled MLP (the ablation) and the fine-tuned MLP (the
-shipped ``mlp.pt``)."""
+"""The compared methods in table order: the course's baseline, the CEC, the policy files."""
 
 CEC_LATENCY_CALLS = 60
-"""Single-state CEC calls timed per scenario (a solve takes about a millisecond, so fewer
-calls than for the file policies)."""
+"""Single-state CEC calls timed per scenario (fewer than for the file policies)."""
 
 
 @dataclass(frozen=True)
 class ScenarioPair:
-    """The training scenario and its twin under the other plant model, with the spec (preset
-    name or file) each stage loads them by."""
+    """The training scenario and its other-plant twin, with the spec each stage loads them by."""
 
     training: Scenario
     """The scenario the policies are trained for."""
@@ -115,35 +79,29 @@ class ScenarioPair:
 
     def descriptions(self) -> dict[str, str]:
         """Scenario name → what it is, for the report's captions."""
+        training, twin = self.training, self.twin
         return {
-            self.training.name: f"the training scenario, {self.training.plant} plant",
-            self.twin.name: (
-                f"the training scenario `{self.training.name}` under the {self.twin.plant} "
-                "plant, for robustness"
-            ),
+            training.name: f"the training scenario, {training.plant} plant",
+            twin.name: f"the training scenario `{training.name}` under the {twin.plant} plant, "
+            "for robustness",
         }
 
 
 def scenario_pair(spec: str, data_dir: Path) -> ScenarioPair:
-    """The training scenario ``spec`` and its other-plant twin; a twin that is not a preset
-    is loaded from ``data_dir/scenario_<name>.json`` (written by :func:`write_scenario_files`)."""
+    """The training scenario ``spec`` and its twin; a twin that is not a preset is loaded from
+    ``data_dir/scenario_<name>.json`` (written by :func:`write_scenario_files`)."""
     training = load_scenario(spec)
     twin = other_plant_twin(training)
-    if PRESETS.get(twin.name) == twin:
-        twin_spec = twin.name
-    else:
-        twin_spec = str(data_dir / f"scenario_{slug(twin.name)}.json")
+    preset = PRESETS.get(twin.name) == twin
+    twin_spec = twin.name if preset else str(data_dir / f"scenario_{slug(twin.name)}.json")
     return ScenarioPair(training, twin, spec, twin_spec)
 
 
 def write_scenario_files(pair: ScenarioPair) -> None:
     """Write the twin's scenario file when it is not a preset (and differs from what is there)."""
-    if pair.twin_spec in PRESETS:
-        return
     path = Path(pair.twin_spec)
-    if path.is_file() and load_scenario(path) == pair.twin:
-        return
-    pair.twin.to_file(path)
+    if pair.twin_spec not in PRESETS and not (path.is_file() and load_scenario(path) == pair.twin):
+        pair.twin.to_file(path)
 
 
 @dataclass(frozen=True)
@@ -155,7 +113,7 @@ class EvaluationPlan:
     seeds: tuple[int, ...]
     """Noise seeds (common random numbers)."""
     policy_files: Mapping[str, Path]
-    """Method → its exported policy file (``gpi``, ``mlp``)."""
+    """Method → its exported policy file (``gpi``, ``mlp_distilled``, ``mlp``)."""
     out: Path
     """The JSON file of records and figures."""
     figures: Path
@@ -166,6 +124,11 @@ class EvaluationPlan:
     def figure_path(self, method: str, scenario: Scenario, simulator: str) -> Path:
         prefix = "trajectories" if simulator == "kinematic" else simulator
         return self.figures / f"{prefix}_{method}_{slug(scenario.name)}.png"
+
+    def figure_paths(self, simulator: str) -> list[Path]:
+        """The trajectory figures the stage draws (none without seeds)."""
+        methods = METHODS if self.seeds else ()
+        return [self.figure_path(m, sc, simulator) for m in methods for sc in self.scenarios]
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -211,14 +174,8 @@ class ReportPlan:
         return self.results / "report.md"
 
     def to_dict(self) -> dict[str, Any]:
-        return {
-            **{k: str(getattr(self, k)) for k in ("kinematic", "mujoco", "gpi_figure", "results")},
-            "training": self.training,
-            "descriptions": dict(self.descriptions),
-            "table_i_scenario": self.table_i_scenario,
-            "quick": self.quick,
-            "config": dict(self.config),
-        }
+        """Every field, paths as strings."""
+        return json.loads(json.dumps(dataclasses.asdict(self), default=str))
 
 
 @dataclass(frozen=True)
@@ -265,34 +222,10 @@ class PipelinePlan:
         return self.dirs.figures / "gpi_convergence.png"
 
 
-def _demo_configs(
-    distill: DistillConfig, pair: ScenarioPair, data: Path
-) -> tuple[tuple[str, DemoConfig, Path], ...]:
-    """The demonstrations as ``torchctrl distill --collect`` collects them (same teacher CEC,
-    episodes, steps and seeds: scenario i uses demo_seed + i), one file per plant."""
-    return tuple(
-        (
-            sc.name,
-            DemoConfig(
-                scenario=spec,
-                episodes=distill.demo_episodes,
-                steps=distill.demo_steps,
-                seed=distill.demo_seed + i,
-                workers=distill.workers,
-                cec=distill.teacher(),
-            ),
-            data / f"cec_demos_{slug(sc.name)}.pt",
-        )
-        for i, (sc, spec) in enumerate(zip(pair.scenarios, pair.specs, strict=True))
-    )
-
-
 def build_plan(config: PipelineConfig) -> PipelinePlan:
     """Resolve ``config`` into the stages' configurations and paths (nothing is written)."""
-    training = load_scenario(config.scenario)
-    dirs = output_dirs(config, training)
-    pair = scenario_pair(config.scenario, dirs.data)
-    ckpt = dirs.checkpoints
+    dirs = output_dirs(config, load_scenario(config.scenario))
+    pair, ckpt = scenario_pair(config.scenario, dirs.data), dirs.checkpoints
     gpi = dataclasses.replace(
         config.gpi_settings(),
         scenario=pair.training_spec,
@@ -307,33 +240,26 @@ def build_plan(config: PipelineConfig) -> PipelinePlan:
         progress=config.progress,
     )
     distill = dataclasses.replace(config.distill_settings(), scenarios=pair.specs, seed=config.seed)
-    files = {
-        "gpi": ckpt / "gpi.pt",
-        "mlp_distilled": ckpt / "mlp_distilled.pt",
-        "mlp": ckpt / "mlp.pt",
-    }
+    # as `torchctrl distill --collect` collects them: scenario i uses demo_seed + i
+    sizes = dict(episodes=distill.demo_episodes, steps=distill.demo_steps, workers=distill.workers)
+    demos = []
+    for i, (sc, spec) in enumerate(zip(pair.scenarios, pair.specs, strict=True)):
+        seed = distill.demo_seed + i
+        demo = DemoConfig(scenario=spec, seed=seed, cec=distill.teacher(), **sizes)
+        demos.append((sc.name, demo, dirs.data / f"cec_demos_{slug(sc.name)}.pt"))
     finetune = dataclasses.replace(
         config.finetune_settings(), scenario=pair.training_spec, seed=config.seed
     )
-    seeds = tuple(config.eval_seeds)
+    files = {name: ckpt / f"{name}.pt" for name in ("gpi", "mlp_distilled", "mlp")}
+    data, figures, logdir, seeds = dirs.data, dirs.figures, dirs.logdir, tuple(config.eval_seeds)
     kinematic = EvaluationPlan(
-        scenarios=pair.scenarios,
-        seeds=seeds,
-        policy_files=files,
-        out=dirs.data / "kinematic.json",
-        figures=dirs.figures,
-        logdir=dirs.logdir / "evaluate",
+        pair.scenarios, seeds, files, data / "kinematic.json", figures, logdir / "evaluate"
     )
+    mujoco_seeds = seeds[: config.mujoco_seed_count]
     mujoco = EvaluationPlan(
-        scenarios=(pair.training,),
-        seeds=seeds[: config.mujoco_seed_count],
-        policy_files=files,
-        out=dirs.data / "mujoco.json",
-        figures=dirs.figures,
-        logdir=dirs.logdir / "mujoco",
+        (pair.training,), mujoco_seeds, files, data / "mujoco.json", figures, logdir / "mujoco"
     )
     table_i = next((sc.name for sc in pair.scenarios if sc == PRESETS["course2025"]), None)
-    recorded = {k: v for k, v in config.to_dict().items() if k not in ("force", "progress")}
     report = ReportPlan(
         kinematic=kinematic.out,
         mujoco=mujoco.out,
@@ -343,82 +269,76 @@ def build_plan(config: PipelineConfig) -> PipelinePlan:
         descriptions=pair.descriptions(),
         table_i_scenario=None if config.quick else table_i,
         quick=config.quick,
-        config=recorded,
+        config={k: v for k, v in config.to_dict().items() if k not in ("force", "progress")},
     )
-    demos = _demo_configs(distill, pair, dirs.data)
     bound = config.bound_settings()
     return PipelinePlan(
-        config, pair, dirs, gpi, demos, distill, finetune, bound, kinematic, mujoco, report
+        config, pair, dirs, gpi, tuple(demos), distill, finetune, bound, kinematic, mujoco, report
     )
 
 
 # ------------------------------------------------------------------------------- the stages
-def stage_gpi(config: GpiConfig, figure: Path) -> dict[str, Any]:
-    """Solve, export and check GPI (:func:`torchctrl.gpi.train.train`); copy its convergence
-    figure to ``figure``. Returns the solve summary."""
+def stage_gpi(plan: PipelinePlan) -> dict[str, Any]:
+    """Solve, export and check GPI; copy its convergence figure to ``plan.gpi_figure``."""
     from torchctrl.gpi.train import train
 
-    summary = train(config)
-    atomic_write_bytes(figure, Path(summary["convergence_png"]).read_bytes())
+    summary = train(plan.gpi)
+    atomic_write_bytes(plan.gpi_figure, Path(summary["convergence_png"]).read_bytes())
     return {key: summary[key] for key in ("solve", "grid", "mode")}
 
 
-def stage_demos(
-    jobs: Sequence[tuple[str, DemoConfig, Path]], progress: bool = True
-) -> dict[str, Any]:
+def stage_demos(plan: PipelinePlan) -> dict[str, Any]:
     """Generate each demonstration file; returns their summaries by scenario name."""
     from torchctrl.cec.demos import generate_demos
 
+    progress = plan.config.progress
     return {
-        name: generate_demos(demo, out=path, progress=progress).summary for name, demo, path in jobs
+        name: generate_demos(demo, out=path, progress=progress).summary
+        for name, demo, path in plan.demos
     }
 
 
-def stage_distill(
-    config: DistillConfig,
-    demos: Sequence[Path],
-    out: Path,
-    logdir: Path,
-    summary_seeds: int,
-    progress: bool = True,
-) -> dict[str, Any]:
-    """Distil the CEC into an MLP and export it
-    (:func:`torchctrl.distill.run.train_and_export`); returns its description and metrics."""
+def stage_distill(plan: PipelinePlan) -> dict[str, Any]:
+    """Distil the CEC into an MLP and export it; returns its description and metrics."""
     from torchctrl.distill.run import train_and_export
 
+    demos = [path for _, _, path in plan.demos]
+    progress = plan.config.progress  # no summary: the evaluation stage compares MLP and CEC
     outcome = train_and_export(
-        config, demos, out, logdir, summary_seeds=summary_seeds, progress=progress
+        plan.distill,
+        demos,
+        plan.mlp_distilled,
+        plan.dirs.logdir,
+        summary_seeds=0,
+        progress=progress,
     )
-    return {
-        "description": outcome.description,
-        "train_s": outcome.train_s,
-        "total_s": outcome.total_s,
-        "metrics": outcome.metrics,
-    }
+    return {key: getattr(outcome, key) for key in ("description", "train_s", "total_s", "metrics")}
 
 
-def stage_finetune(
-    config: FinetuneConfig, start: Path, out: Path, logdir: Path, progress: bool = True
-) -> dict[str, Any]:
-    """Fine-tune the distilled network (its ``.state.pt``) in closed loop and export the kept
-    one (:func:`torchctrl.distill.finetune.finetune_and_export`)."""
+def stage_finetune(plan: PipelinePlan) -> dict[str, Any]:
+    """Fine-tune the distilled network (its ``.state.pt``) in closed loop, export the kept one."""
     from torchctrl.distill.finetune import finetune_and_export
 
     return finetune_and_export(
-        start, out, config, logdir=logdir, checkpoint=out.with_suffix(".ckpt"), progress=progress
+        _state_file(plan.mlp_distilled),
+        plan.mlp,
+        plan.finetune,
+        logdir=plan.dirs.logdir / "finetune",
+        checkpoint=plan.mlp.with_suffix(".ckpt"),
+        progress=plan.config.progress,
     )
 
 
-def stage_bound(config: BoundConfig, pair: ScenarioPair, out: Path) -> dict[str, Any]:
-    """The noise-free optimum and the perfect-information bound of both scenarios
-    (:func:`torchctrl.bound.compute_bound`), written to ``out`` as {scenario name: result}."""
+def stage_bound(plan: PipelinePlan) -> dict[str, Any]:
+    """The bound of both scenarios, written to ``plan.bound_out`` as {scenario name: result}."""
     from torchctrl.bound import compute_bound
 
+    pair = plan.pair
     results = {
-        sc.name: compute_bound(dataclasses.replace(config, scenario=spec), sc).to_dict()
+        sc.name: compute_bound(dataclasses.replace(plan.bound, scenario=spec), sc).to_dict()
         for sc, spec in zip(pair.scenarios, pair.specs, strict=True)
     }
-    atomic_write_json(out, results)
+    atomic_write_json(plan.bound_out, results)
     return {
         name: {
             "noise_free": r["noise_free"]["mean_stage_cost"],
@@ -429,8 +349,8 @@ def stage_bound(config: BoundConfig, pair: ScenarioPair, out: Path) -> dict[str,
 
 
 def _policy(method: str, files: Mapping[str, Path], scenario: Scenario) -> tuple[str, Any]:
-    """(display name, policy) of a method on a scenario: the baseline and the CEC are built
-    for it, the trained policies are loaded from their files."""
+    """(display name, policy): the baseline and the CEC built for ``scenario``, the others
+    loaded from their files."""
     from torchctrl.cec import CECPolicy
     from torchctrl.evaluate import resolve_policy
 
@@ -449,25 +369,27 @@ def _figure(
     title = f"{method} on scenario {scenario.name} ({simulator})"
     plot_trajectories(scenario, rollout, path, title=title)
     seeds = rollout.seeds
+    plant = f", {scenario.plant} plant" if simulator == "kinematic" else ""
     caption = (
-        f"{method} on scenario `{scenario.name}` ({simulator}, {scenario.plant} plant"
-        if simulator == "kinematic"
-        else f"{method} on scenario `{scenario.name}` ({simulator}"
-    ) + f"; the first {min(5, len(seeds))} of seeds {seeds[0]}–{seeds[-1]})"
+        f"{method} on scenario `{scenario.name}` ({simulator}{plant}; "
+        f"the first {min(5, len(seeds))} of seeds {seeds[0]}–{seeds[-1]})"
+    )
     return {"path": path.relative_to(plan.figures.parent).as_posix(), "caption": caption}
+
+
+def _means(record: Mapping[str, Any]) -> dict[str, Any]:
+    """{course, aligned} × {err_trans, err_rot} of a record."""
+    return {m: {e: record[m][e] for e in ("err_trans", "err_rot")} for m in ("course", "aligned")}
 
 
 def _log_record(writer: Any, record: Mapping[str, Any], method: str) -> None:
     """The record's means and collision rate as TensorBoard scalars under eval/<scenario>/."""
-    prefix = f"eval/{record['scenario']}"
-    for metric in ("course", "aligned"):
-        for err in ("err_trans", "err_rot"):
-            writer.add_scalar(f"{prefix}/{metric}_{err}/{method}", record[metric][err]["mean"], 0)
+    scalars = {f"{m}_{e}": v["mean"] for m, errs in _means(record).items() for e, v in errs.items()}
     if "mean_stage_cost" in record:
-        writer.add_scalar(
-            f"{prefix}/mean_stage_cost/{method}", record["mean_stage_cost"]["mean"], 0
-        )
-    writer.add_scalar(f"{prefix}/collision_rate/{method}", record["collisions"]["seed_rate"], 0)
+        scalars["mean_stage_cost"] = record["mean_stage_cost"]["mean"]
+    scalars["collision_rate"] = record["collisions"]["seed_rate"]
+    for name, value in scalars.items():
+        writer.add_scalar(f"eval/{record['scenario']}/{name}/{method}", value, 0)
 
 
 def _metrics_entry(records: Sequence[Mapping[str, Any]], seeds: Sequence[int]) -> dict[str, Any]:
@@ -477,10 +399,7 @@ def _metrics_entry(records: Sequence[Mapping[str, Any]], seeds: Sequence[int]) -
         "seeds": [seeds[0], seeds[-1]],
     }
     for rec in records:
-        entry: dict[str, Any] = {
-            metric: {err: rec[metric][err] for err in ("err_trans", "err_rot")}
-            for metric in ("course", "aligned")
-        }
+        entry = _means(rec)
         if "mean_stage_cost" in rec:
             entry["mean_stage_cost"] = rec["mean_stage_cost"]
         entry["collision_seeds"] = rec["collisions"]["seeds"]
@@ -490,9 +409,9 @@ def _metrics_entry(records: Sequence[Mapping[str, Any]], seeds: Sequence[int]) -
 
 
 def stage_evaluate(plan: EvaluationPlan) -> dict[str, Any]:
-    """Every method on every scenario of ``plan`` in the kinematic simulator; single-state
-    latencies (the file policies and the baseline timed in interleaved rounds, so a load
-    burst hits all alike); the results go into the policy files' ``metrics.pipeline``."""
+    """Every method on every scenario of ``plan`` in the kinematic simulator, and single-state
+    latencies (the file policies and the baseline timed in interleaved rounds, so a load burst
+    hits all alike); the results go into the policy files' ``metrics.pipeline``."""
     from torch.utils.tensorboard import SummaryWriter
 
     from torchctrl.evaluate import evaluate_policy, measure_latencies
@@ -548,158 +467,120 @@ def stage_mujoco(plan: EvaluationPlan) -> dict[str, Any]:
     return {"records": len(records)}
 
 
-def stage_report(plan: ReportPlan, bound_file: Path | None = None) -> dict[str, Any]:
-    """``results.json`` and ``report.md`` from the evaluations' JSON files.
-
-    ``bound_file``: the bound stage's JSON (scenario name → a ``torchctrl bound`` result);
-    each policy's mean stage cost is then also given as a ratio to its clairvoyant mean.
-    """
-    import json
-
-    bounds = json.loads(bound_file.read_text()) if bound_file is not None else None
+def stage_report(plan: PipelinePlan) -> dict[str, Any]:
+    """``results.json`` and ``report.md`` from the evaluations' JSON files and the bound
+    stage's (each policy's mean stage cost is also given as a ratio to its clairvoyant mean)."""
     from torchctrl.pipeline.report import markdown_report
 
-    kinematic = json.loads(plan.kinematic.read_text())
-    mujoco = json.loads(plan.mujoco.read_text())
-    figures = [
-        {
-            "path": plan.gpi_figure.relative_to(plan.results).as_posix(),
-            "caption": f"GPI convergence on scenario `{plan.training}`",
-        },
-        *kinematic["figures"],
-        *mujoco["figures"],
-    ]
+    report = plan.report
+    bounds = json.loads(plan.bound_out.read_text())
+    kinematic = json.loads(report.kinematic.read_text())
+    mujoco = json.loads(report.mujoco.read_text())
+    gpi_figure = {
+        "path": report.gpi_figure.relative_to(report.results).as_posix(),
+        "caption": f"GPI convergence on scenario `{report.training}`",
+    }
+    figures = [gpi_figure, *kinematic["figures"], *mujoco["figures"]]
     meta = provenance()
     record = {
-        "config": dict(plan.config),
-        "quick": plan.quick,
-        "training_scenario": plan.training,
-        "scenarios": dict(plan.descriptions),
+        "config": dict(report.config),
+        "quick": report.quick,
+        "training_scenario": report.training,
+        "scenarios": dict(report.descriptions),
         "provenance": meta,
         "kinematic": kinematic["records"],
         "mujoco": mujoco["records"],
         "figures": figures,
         "bounds": dict(bounds) if bounds else None,
     }
-    atomic_write_json(plan.json_out, record)
+    atomic_write_json(report.json_out, record)
     text = markdown_report(
         kinematic["records"],
         mujoco["records"],
         meta,
         figures,
-        scenarios=plan.descriptions,
-        quick=plan.quick,
-        table_i_scenario=plan.table_i_scenario,
+        scenarios=report.descriptions,
+        quick=report.quick,
+        table_i_scenario=report.table_i_scenario,
         bounds=bounds,
     )
-    atomic_write_text(plan.md_out, text)
-    return {"report": str(plan.md_out)}
+    atomic_write_text(report.md_out, text)
+    return {"report": str(report.md_out)}
 
 
 # ---------------------------------------------------------------------------- the pipeline
-def _figure_paths(plan: EvaluationPlan, simulator: str) -> list[Path]:
-    """The trajectory figures an evaluation stage draws (none without seeds)."""
-    methods = METHODS if plan.seeds else ()
-    return [plan.figure_path(m, sc, simulator) for m in methods for sc in plan.scenarios]
+def _state_file(policy_file: Path) -> Path:
+    """The ``.state.pt`` beside a policy file (``mlp.pt`` → ``mlp.state.pt``)."""
+    return policy_file.with_name(policy_file.stem + ".state.pt")
 
 
-def _training_stages(plan: PipelinePlan) -> list[Stage]:
-    """gpi, demos, distill: their configurations (stamp keys), outputs and work."""
-    pair, scenarios, progress = plan.pair, plan.pair.to_dict(), plan.config.progress
+def _exports(policy_file: Path) -> list[Path]:
+    """An exported policy's files: the TorchScript ``.pt``, the ``.pt2`` and the ``.state.pt``."""
+    return [policy_file, policy_file.with_suffix(".pt2"), _state_file(policy_file)]
+
+
+def build_stages(plan: PipelinePlan) -> list[Stage]:
+    """The eight stages of ``plan`` in order: their configurations (stamp keys), outputs, work."""
+    pair, scenarios = plan.pair, plan.pair.to_dict()
+    kin, mj, report = plan.kinematic, plan.mujoco, plan.report
+    both = f"{pair.training.name} and {pair.twin.name}"
     gpi_key = {k: v for k, v in plan.gpi.to_dict().items() if k != "progress"}
-    gpi_outputs = [Path(plan.gpi.out), plan.gpi.checkpoint_path, plan.gpi_figure]
-    demo_files = [path for _, _, path in plan.demos]
-    distill_key = {
-        "distill": plan.distill.to_dict(),
-        "summary_seeds": plan.config.seed_count,
-        "out": str(plan.mlp),
-        "scenarios": scenarios,
-    }
-    distilled = plan.mlp_distilled
-    distill_outputs = [distilled, distilled.with_suffix(".pt2"), _state_file(distilled)]
-    # the evaluation stage compares the MLP with the CEC on the evaluation seeds
-    distill = functools.partial(
-        stage_distill, plan.distill, demo_files, distilled, plan.dirs.logdir, 0, progress
-    )
-    finetune_key = {
-        "finetune": plan.finetune.to_dict(),
-        "start": str(_state_file(distilled)),
-        "scenarios": scenarios,
-    }
-    finetune_outputs = [plan.mlp, plan.mlp.with_suffix(".pt2"), _state_file(plan.mlp)]
-    finetune = functools.partial(
-        stage_finetune,
-        plan.finetune,
-        _state_file(distilled),
-        plan.mlp,
-        plan.dirs.logdir / "finetune",
-        progress,
-    )
+    distill_key = {"distill": plan.distill.to_dict(), "summary_seeds": plan.config.seed_count}
+    distill_key.update(out=str(plan.mlp), scenarios=scenarios)
+    start = str(_state_file(plan.mlp_distilled))
+    finetune_key = {"finetune": plan.finetune.to_dict(), "start": start, "scenarios": scenarios}
     return [
         Stage(
             "gpi",
             f"GPI on {pair.training.name}: solve the MDP, export gpi.pt",
             {"gpi": gpi_key, "scenarios": scenarios},
-            gpi_outputs,
-            functools.partial(stage_gpi, plan.gpi, plan.gpi_figure),
+            [Path(plan.gpi.out), plan.gpi.checkpoint_path, plan.gpi_figure],
+            functools.partial(stage_gpi, plan),
         ),
         Stage(
             "demos",
-            f"CEC demonstrations on {pair.training.name} and {pair.twin.name}",
+            f"CEC demonstrations on {both}",
             {"demos": {name: d.to_dict() for name, d, _ in plan.demos}, "scenarios": scenarios},
-            demo_files,
-            functools.partial(stage_demos, plan.demos, progress),
+            [path for _, _, path in plan.demos],
+            functools.partial(stage_demos, plan),
         ),
         Stage(
             "distill",
             "distil the CEC into an MLP (BC + DAgger), export mlp_distilled.pt/.pt2",
             distill_key,
-            distill_outputs,
-            distill,
+            _exports(plan.mlp_distilled),
+            functools.partial(stage_distill, plan),
             depends_on=("demos",),
         ),
         Stage(
             "finetune",
             "fine-tune the MLP in closed loop (validated on held-out seeds), export mlp.pt/.pt2",
             finetune_key,
-            finetune_outputs,
-            finetune,
+            _exports(plan.mlp),
+            functools.partial(stage_finetune, plan),
             depends_on=("distill",),
         ),
         Stage(
             "bound",
-            f"the perfect-information bound on {pair.training.name} and {pair.twin.name}",
+            f"the perfect-information bound on {both}",
             {"bound": dataclasses.asdict(plan.bound), "scenarios": scenarios},
             [plan.bound_out],
-            functools.partial(stage_bound, plan.bound, pair, plan.bound_out),
+            functools.partial(stage_bound, plan),
         ),
-    ]
-
-
-def _state_file(policy_file: Path) -> Path:
-    """The ``.state.pt`` beside a policy file (``mlp.pt`` → ``mlp.state.pt``)."""
-    return policy_file.with_name(policy_file.stem + ".state.pt")
-
-
-def _evaluation_stages(plan: PipelinePlan) -> list[Stage]:
-    """evaluate, mujoco, report: their configurations (stamp keys), outputs and work."""
-    kin, mj, report = plan.kinematic, plan.mujoco, plan.report
-    names = " and ".join(sc.name for sc in kin.scenarios)
-    return [
         Stage(
             "evaluate",
-            f"baseline, CEC, GPI, MLP on {len(kin.seeds)} seeds × {names} (kinematic)",
+            f"baseline, CEC, GPI, MLP on {len(kin.seeds)} seeds × {both} (kinematic)",
             kin.to_dict(),
-            [kin.out, *_figure_paths(kin, "kinematic")],
+            [kin.out, *kin.figure_paths("kinematic")],
             functools.partial(stage_evaluate, kin),
             depends_on=("gpi", "distill", "finetune"),
             amends=list(kin.policy_files.values()),
         ),
         Stage(
             "mujoco",
-            f"the four in MuJoCo on {len(mj.seeds)} seeds × {plan.pair.training.name}",
+            f"the four in MuJoCo on {len(mj.seeds)} seeds × {pair.training.name}",
             mj.to_dict(),
-            [mj.out, *_figure_paths(mj, "mujoco")],
+            [mj.out, *mj.figure_paths("mujoco")],
             functools.partial(stage_mujoco, mj),
             depends_on=("evaluate",),
         ),
@@ -708,15 +589,10 @@ def _evaluation_stages(plan: PipelinePlan) -> list[Stage]:
             f"write {report.md_out} and {report.json_out}",
             report.to_dict(),
             [report.json_out, report.md_out],
-            functools.partial(stage_report, report, plan.bound_out),
+            functools.partial(stage_report, plan),
             depends_on=("gpi", "bound", "evaluate", "mujoco"),
         ),
     ]
-
-
-def build_stages(plan: PipelinePlan) -> list[Stage]:
-    """The eight stages of ``plan``, in order."""
-    return _training_stages(plan) + _evaluation_stages(plan)
 
 
 def run_pipeline(

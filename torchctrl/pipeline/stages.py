@@ -1,16 +1,11 @@
 """A tiny make: stages that are skipped when their outputs are up to date.
 
-A stage's stamp (``<stamp_dir>/<name>.json``) records its *key* (a sha256 of the stage's
-configuration and of the keys of the stages it reads from) and the sha256 of every output
-file it wrote. A stage is up to date when its stamp records the same key and every output
-exists with the recorded hash. A stage that is not up to date runs again, and so does every
-stage downstream of it. So a changed configuration, a deleted output, or an output replaced or
-edited by hand re-runs exactly what depends on it. Stamps are written atomically after the
-stage succeeded, so an interrupted stage runs again next time.
-
-A stage may rewrite outputs of an earlier stage in place (``amends``: the evaluation stage
-records its metrics in the policy files' ``meta.json``). Their new hashes are then recorded
-in the owning stage's stamp, so that this expected edit does not make the owner stale.
+A stage's stamp (``<stamp_dir>/<name>.json``, written atomically after the stage succeeded)
+records its *key* (sha256 of its configuration and of its upstream stages' keys) and the
+sha256 of every output. A stage is up to date when its stamp has the same key and every output
+exists with the recorded hash; otherwise it runs again, and so does everything downstream.
+A stage may rewrite an earlier stage's outputs in place (``amends``: the evaluation stage's
+metrics in the policy files' ``meta.json``); the new hashes go into the owner's stamp.
 """
 
 from __future__ import annotations
@@ -25,8 +20,6 @@ from typing import Any
 
 from torchctrl.io import atomic_write_json, provenance
 
-__all__ = ["Stage", "StageResult", "run_stages", "stage_key", "file_sha256", "stale_reason"]
-
 
 @dataclass(frozen=True)
 class Stage:
@@ -37,10 +30,9 @@ class Stage:
     description: str
     """What the stage does, for the progress display."""
     config: Mapping[str, Any]
-    """Everything the stage's result depends on (JSON-serialisable): its configuration."""
+    """Everything the stage's result depends on (JSON-serialisable)."""
     outputs: Sequence[Path]
-    """Files the stage writes; each must exist with its recorded hash for the stage to be up
-    to date."""
+    """Files the stage writes (each must exist with its recorded hash to be up to date)."""
     run: Callable[[], Mapping[str, Any]]
     """Does the work; returns a JSON-ready summary stored in the stamp."""
     depends_on: Sequence[str] = field(default_factory=tuple)
@@ -74,20 +66,13 @@ def stage_key(config: Mapping[str, Any], upstream_keys: Sequence[str]) -> str:
 
 
 def file_sha256(path: str | Path) -> str:
-    """sha256 of a file's bytes, read in 1 MiB blocks."""
-    digest = hashlib.sha256()
+    """sha256 of a file's bytes."""
     with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-def _hashes(paths: Sequence[Path]) -> dict[str, str]:
-    return {str(p): file_sha256(p) for p in paths}
+        return hashlib.file_digest(handle, "sha256").hexdigest()
 
 
 def _read_stamp(path: Path) -> dict[str, Any] | None:
-    """The stamp at ``path``, or None when it is missing or unreadable (then the stage runs)."""
+    """The stamp at ``path``, or None when it is missing or unreadable."""
     try:
         stamp = json.loads(path.read_text())
     except (OSError, ValueError):
@@ -96,11 +81,8 @@ def _read_stamp(path: Path) -> dict[str, Any] | None:
 
 
 def stale_reason(stage: Stage, key: str, stamp: Mapping[str, Any] | None) -> str:
-    """Why ``stage`` must run given its ``stamp`` (empty string: it is up to date).
-
-    Stale: no stamp, a different key, or an output that is missing or whose sha256 differs
-    from the one recorded.
-    """
+    """Why ``stage`` must run given its ``stamp``: no stamp, another key, or an output missing
+    or with another sha256 than recorded (empty string: it is up to date)."""
     if stamp is None:
         return "no stamp"
     if stamp.get("key") != key:
@@ -125,11 +107,9 @@ def _record_amended(
         if owner is None:
             raise ValueError(f"stage {stage.name}: amends {path}, which no earlier stage writes")
         stamp_path = stamp_dir / f"{owner}.json"
-        stamp = _read_stamp(stamp_path)
-        if stamp is None:
-            continue
-        stamp.setdefault("outputs", {})[str(path)] = file_sha256(path)
-        atomic_write_json(stamp_path, stamp)
+        if (stamp := _read_stamp(stamp_path)) is not None:
+            stamp.setdefault("outputs", {})[str(path)] = file_sha256(path)
+            atomic_write_json(stamp_path, stamp)
     if stage.amends:
         announce(f"  {stage.name} updated {', '.join(str(p) for p in stage.amends)}")
 
@@ -140,11 +120,8 @@ def run_stages(
     force: Sequence[str] = (),
     announce: Callable[[str], None] = print,
 ) -> list[StageResult]:
-    """Run the stages in order, skipping those that are up to date (see the module docstring).
-
-    ``force`` names stages to redo (``"all"`` redoes every one). A stage that runs makes every
-    stage that depends on it, directly or through others, run too.
-    """
+    """Run the stages in order, skipping those that are up to date; ``force`` names stages to
+    redo (``"all"``: every one). A stage that runs makes all stages downstream of it run."""
     names = [s.name for s in stages]
     unknown = sorted(set(force) - set(names) - {"all"})
     if unknown:
@@ -154,22 +131,21 @@ def run_stages(
     redone: set[str] = set()
     results = []
     for index, stage in enumerate(stages, start=1):
-        key = stage_key(stage.config, [keys[d] for d in stage.depends_on])
-        keys[stage.name] = key
+        keys[stage.name] = key = stage_key(stage.config, [keys[d] for d in stage.depends_on])
         stamp_path = stamp_dir / f"{stage.name}.json"
         stamp = _read_stamp(stamp_path)
+        upstream = sorted(redone.intersection(stage.depends_on))
         if "all" in force or stage.name in force:
             reason = "forced"
-        elif redone & set(stage.depends_on):
-            reason = f"upstream {sorted(redone & set(stage.depends_on))} ran"
+        elif upstream:
+            reason = f"upstream {upstream} ran"
         else:
             reason = stale_reason(stage, key, stamp)
         owners.update((str(p), stage.name) for p in stage.outputs)
         prefix = f"[{index}/{len(stages)}] {stage.name}"
         if not reason:
             announce(f"{prefix}: up to date, skipped ({stage.description})")
-            summary = stamp.get("summary", {}) if stamp is not None else {}
-            results.append(StageResult(stage.name, True, 0.0, summary))
+            results.append(StageResult(stage.name, True, 0.0, (stamp or {}).get("summary", {})))
             continue
         announce(f"{prefix}: {stage.description} ({reason}) …")
         start = time.perf_counter()
@@ -178,9 +154,9 @@ def run_stages(
         missing = [str(p) for p in stage.outputs if not Path(p).is_file()]
         if missing:
             raise RuntimeError(f"stage {stage.name} did not write {missing}")
-        record = {"key": key, "config": stage.config, "outputs": _hashes(stage.outputs)}
-        stamp_body = {**record, "seconds": seconds, "summary": summary, **provenance()}
-        atomic_write_json(stamp_path, stamp_body)
+        hashes = {str(p): file_sha256(p) for p in stage.outputs}
+        record = {"key": key, "config": stage.config, "outputs": hashes, "seconds": seconds}
+        atomic_write_json(stamp_path, {**record, "summary": summary, **provenance()})
         _record_amended(stage, owners, stamp_dir, announce)
         announce(f"{prefix}: done in {seconds:.1f} s")
         redone.add(stage.name)
