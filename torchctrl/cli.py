@@ -1,69 +1,34 @@
-"""The ``torchctrl`` command line: one subcommand per job, each made from a frozen dataclass.
+"""The ``torchctrl`` command line, parsed by ``tyro`` from the dataclasses of
+:mod:`torchctrl.commands` (nested configurations as ``--cec.horizon`` and so on).
 
-Each subcommand is a dataclass listed in :data:`COMMANDS` (its fields are the flags, its field
-docstrings the help, nested configurations are reachable as ``--cec.horizon`` and so on) with
-a ``run()`` method that calls the library and prints. The parsing is done by ``tyro``.
-
-Every user error, from the parser, a configuration's validation, a scenario or policy file or
-a missing file, ends the command with one line ``torchctrl: <message>`` on stderr and exit
-code 2, before any work starts; Ctrl-C ends it with one line and exit code 130.
+Every user error (parser, validation, scenario, policy or missing file) ends the command with
+one line ``torchctrl: <message>`` on stderr and exit code 2 before any work starts; Ctrl-C
+with one line and exit code 130.
 """
 
 from __future__ import annotations
 
 import contextlib
-import importlib
 import io
 import re
 import sys
 from collections.abc import Sequence
 from typing import Annotated, Any, Union
 
-__all__ = ["main", "COMMANDS", "UsageError"]
-
-COMMANDS: dict[str, tuple[str, str]] = {
-    "pipeline": (
-        "torchctrl.commands.pipeline_cmd:PipelineCommand",
-        "the main job: train GPI and the MLP, evaluate all methods, write the report",
-    ),
-    "eval": (
-        "torchctrl.commands.eval_cmd:EvalCommand",
-        "evaluate a policy (built-in or exported .pt file) in the kinematic simulator",
-    ),
-    "gpi": (
-        "torchctrl.commands.gpi_cmd:GpiCommand",
-        "solve the discretised stochastic MDP (GPI/VI/PI) and export the tabular policy",
-    ),
-    "cec": (
-        "torchctrl.commands.cec_cmd:CecCommand",
-        "run the receding-horizon CEC (CasADi) closed loop and print the results table",
-    ),
-    "demos": (
-        "torchctrl.commands.demos_cmd:DemosCommand",
-        "generate CEC demonstrations (states labelled with CEC controls) for distillation",
-    ),
-    "distill": (
-        "torchctrl.commands.distill_cmd:DistillCommand",
-        "distil the CEC into a small MLP policy (behaviour cloning + DAgger) and export it",
-    ),
-    "mujoco": (
-        "torchctrl.commands.mujoco_cmd:MujocoCommandConfig",
-        "evaluate an exported policy file on the MuJoCo differential-drive robot",
-    ),
-    "bound": (
-        "torchctrl.commands.bound_cmd:BoundCommand",
-        "the noise-free optimum and the perfect-information lower bound of a scenario",
-    ),
-    "finetune": (
-        "torchctrl.commands.finetune_cmd:FinetuneCommand",
-        "fine-tune a distilled MLP by gradient descent through the closed loop, export it",
-    ),
-    "scenario": (
-        "torchctrl.commands.scenario_cmd:ScenarioCommand",
-        "show a scenario (preset, file or random) as JSON, or save it to a .toml/.json file",
-    ),
-}
-"""Subcommand name → (``module:class`` of its dataclass, one line for the command list)."""
+COMMANDS: dict[str, str] = dict(
+    pipeline="the main job: train GPI and the MLP, evaluate all methods, write the report",
+    eval="evaluate a policy (built-in or exported .pt file) in the kinematic simulator",
+    gpi="solve the discretised stochastic MDP (GPI/VI/PI) and export the tabular policy",
+    cec="run the receding-horizon CEC (CasADi) closed loop and print the results table",
+    demos="generate CEC demonstrations (states labelled with CEC controls) for distillation",
+    distill="distil the CEC into a small MLP policy (behaviour cloning + DAgger) and export it",
+    mujoco="evaluate an exported policy file on the MuJoCo differential-drive robot",
+    bound="the noise-free optimum and the perfect-information lower bound of a scenario",
+    finetune="fine-tune a distilled MLP by gradient descent through the closed loop, export it",
+    scenario="show a scenario (preset, file or random) as JSON, or save it to a .toml/.json file",
+)
+"""Subcommand name → its line in the command list; its dataclass is
+``torchctrl.commands.<Name>Command``."""
 
 DESCRIPTION = (
     "Stochastic optimal control of a differential-drive robot tracking a periodic reference "
@@ -73,11 +38,6 @@ DESCRIPTION = (
 
 class UsageError(Exception):
     """The command line was refused by the parser (the message is one line)."""
-
-
-def _command_class(name: str) -> type:
-    module, cls = COMMANDS[name][0].split(":")
-    return getattr(importlib.import_module(module), cls)  # type: ignore[no-any-return]
 
 
 _RULE = re.compile(r"[─━═\-+ ]+(.*[─━═\-+])?")
@@ -112,33 +72,30 @@ def _parse(argv: Sequence[str]) -> Any:
     """The command dataclass for ``argv``; None if help was printed."""
     import tyro
 
+    from torchctrl import commands
+
     name = argv[0] if argv else None
     options = []
-    for command, (_, summary) in COMMANDS.items():
-        cls = _command_class(command)
+    for command, summary in COMMANDS.items():
+        cls = getattr(commands, f"{command.capitalize()}Command")
         settings: dict[str, Any] = {"description": summary if command != name else None}
         if command == name and hasattr(cls, "cli_default"):
             default = cls.cli_default(argv[1:])  # a --config file's values, or None
             if default is not None:
                 settings["default"] = default
         options.append(Annotated[cls, tyro.conf.subcommand(command, **settings)])
+    union: Any = Union[tuple(options)]  # noqa: UP007
     captured = io.StringIO()
     try:
         with contextlib.redirect_stderr(captured):
-            command_object = tyro.cli(
-                Union[tuple(options)],  # type: ignore[arg-type]  # noqa: UP007
-                args=list(argv),
-                prog="torchctrl",
-                description=DESCRIPTION,
-            )
+            parsed = tyro.cli(union, args=list(argv), prog="torchctrl", description=DESCRIPTION)
     except SystemExit as exc:
         if exc.code in (0, None):
             return None
-        raise UsageError(
-            _one_line(captured.getvalue(), name if name in COMMANDS else None)
-        ) from None
+        command = name if name in COMMANDS else None
+        raise UsageError(_one_line(captured.getvalue(), command)) from None
     sys.stderr.write(captured.getvalue())
-    return command_object
+    return parsed
 
 
 def main(argv: Sequence[str] | None = None) -> int:

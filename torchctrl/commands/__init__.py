@@ -1,1 +1,655 @@
-"""Subcommands of the ``torchctrl`` CLI (one module each, see :mod:`torchctrl.cli`)."""
+"""The subcommands of the ``torchctrl`` CLI (:mod:`torchctrl.cli`), one frozen dataclass each:
+its fields are the flags, its field docstrings their help, its ``run()`` calls the library
+and prints; the options several commands share are defined once, as base classes."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+import typing
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any, ClassVar
+
+import numpy as np
+import tyro
+
+from torchctrl.bound import BoundConfig
+from torchctrl.cec import CECConfig, CECPolicy
+from torchctrl.cec.demos import DemoConfig
+from torchctrl.distill.config import DistillConfig
+from torchctrl.distill.finetune import FinetuneConfig
+from torchctrl.gpi.train import GpiConfig
+from torchctrl.io import atomic_write_json, check_output_path, plain_config, provenance
+from torchctrl.metrics import timing_stats
+from torchctrl.pipeline import PipelineConfig
+from torchctrl.scenario import ConfigError, Scenario, load_scenario, require_int
+from torchctrl.sim import Rollout
+
+RANDOM = "random"
+"""The scenario argument of ``torchctrl scenario`` that asks for a random scenario."""
+
+Flat = tyro.conf.arg(name="")
+"""A nested configuration whose flags are not prefixed (``--seeds``, not ``--demos.seeds``)."""
+
+
+# ------------------------------------------------------------------------- shared options
+@dataclass(frozen=True)
+class ProgressOption:
+    progress: bool = True
+    """Show progress bars (tqdm, on stderr)."""
+
+
+@dataclass(frozen=True)
+class SeedRange:
+    """The evaluation noise seeds first_seed … first_seed + seeds − 1."""
+
+    first_seed: int = 0
+    """First evaluation noise seed."""
+    seeds: int = 20
+    """Number of evaluation noise seeds (first_seed … first_seed + seeds − 1)."""
+
+    def __post_init__(self) -> None:
+        require_int(self.first_seed, "first_seed", 0)
+        require_int(self.seeds, "seeds", 1)
+
+    @property
+    def seed_list(self) -> list[int]:
+        return list(range(self.first_seed, self.first_seed + self.seeds))
+
+
+@dataclass(frozen=True)
+class ConfigFileOption:
+    """A command whose library configuration (:attr:`config_field`) can come from a file."""
+
+    config: Path | None = None
+    """Read this command's configuration from a TOML/JSON file (keys: the field names, nested
+    configurations as tables); flags given on the command line override it."""
+
+    config_field: ClassVar[str]
+    """The field that the file fills."""
+
+    @classmethod
+    def cli_default(cls, argv: Sequence[str]) -> Any:
+        """The defaults the flags in ``argv`` override: the ``--config`` file's if ``argv``
+        names one, else None (the dataclass defaults)."""
+        from torchctrl.io import load_config
+
+        path = option_value(argv, "--config")
+        if path is None:
+            return None
+        library = load_config(typing.get_type_hints(cls)[cls.config_field], path)
+        return cls(**{cls.config_field: library, "config": Path(path)})
+
+
+def option_value(argv: Sequence[str], flag: str) -> str | None:
+    """The value of ``flag`` in ``argv`` (``flag VALUE`` or ``flag=VALUE``; the last wins)."""
+    value = None
+    for i, token in enumerate(argv):
+        if token == flag and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif token.startswith(flag + "="):
+            value = token[len(flag) + 1 :]
+    return value
+
+
+@dataclass(frozen=True)
+class EvaluationOptions(SeedRange):
+    """Where a policy is evaluated and what is written (checked before the evaluation runs)."""
+
+    scenario: tuple[str, ...] = ("seed", "course2025")
+    """Scenarios to evaluate on, each a preset name or a TOML/JSON scenario file."""
+    json: bool = False
+    """Print the records as JSON instead of the table."""
+    out: Path | None = None
+    """Also write the JSON record (with the configuration and provenance) to this file."""
+    plot: Path | None = None
+    """Write trajectory PNGs: PATH with the scenario name added before the suffix."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not self.scenario:
+            raise ConfigError("scenario: give at least one preset name or scenario file")
+        if self.out is not None:
+            check_output_path(self.out, "out")
+        if self.plot is not None:
+            check_output_path(self.plot, "plot", (".png",))
+
+    def scenarios(self) -> list[Scenario]:
+        """The scenarios, loaded (a bad name or file fails here, before any work)."""
+        return [load_scenario(spec) for spec in self.scenario]
+
+    def write_outputs(
+        self,
+        scenarios: Sequence[Scenario],
+        records: Sequence[dict[str, Any]],
+        rollouts: Sequence[Rollout],
+    ) -> None:
+        """``--out``: the records, configuration and provenance; ``--plot``: a PNG per scenario."""
+        if self.out:
+            config = plain_config(self)
+            record = {"config": config, "records": list(records), "provenance": provenance()}
+            atomic_write_json(self.out, record)
+        if self.plot:
+            from torchctrl.plotting import plot_trajectories
+
+            plot = self.plot
+            for scenario, rollout, record in zip(scenarios, rollouts, records, strict=True):
+                target = plot.with_name(f"{plot.stem}_{scenario.name}{plot.suffix}")
+                title = f"{record['policy']} on {scenario.name}"
+                plot_trajectories(scenario, rollout, target, title=title)
+                if not self.json:
+                    print(f"wrote {target}")
+
+
+# ------------------------------------------------------------------------------- commands
+@dataclass(frozen=True)
+class PipelineCommand(ConfigFileOption):
+    """Solve GPI (checkpoints/gpi.pt), distil the CEC into an MLP and fine-tune it (mlp.pt,
+    .pt2), evaluate every method on both scenarios in the kinematic simulator and in MuJoCo,
+    write results/report.md, results.json and figures, log to TensorBoard. Up-to-date stages
+    are skipped (--force STAGE … or --force all to redo)."""
+
+    config_field: ClassVar[str] = "pipeline"
+    pipeline: Annotated[PipelineConfig, Flat] = field(default_factory=PipelineConfig)
+    """What to train, evaluate and report, and where the files go."""
+
+    def run(self) -> int:
+        from torchctrl.pipeline import output_dirs, run_pipeline
+
+        start = time.perf_counter()
+        run_pipeline(self.pipeline)
+        report = output_dirs(self.pipeline).results / "report.md"
+        print(f"pipeline finished in {time.perf_counter() - start:.0f} s; report: {report}")
+        return 0
+
+
+@dataclass(frozen=True)
+class EvalCommand(EvaluationOptions):
+    """Run a policy closed-loop over N noise seeds (common random numbers) and print both
+    tracking metrics, collisions of the robot disc, clearance, effort and controller time."""
+
+    policy: str = "baseline"
+    """The built-in ``baseline`` or an exported policy file (``docs/policy.md``)."""
+    seeds: int = 100
+    """Number of evaluation noise seeds (first_seed … first_seed + seeds − 1)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        policy = self.policy
+        if policy != "baseline" and not (policy.endswith(".pt") or Path(policy).exists()):
+            raise ConfigError(
+                f"policy: {policy!r} is neither the built-in 'baseline' nor a .pt file"
+            )
+
+    def run(self) -> int:
+        from torchctrl.evaluate import evaluate_policy, print_records
+        from torchctrl.export import load_policy
+
+        scenarios = self.scenarios()
+        spec: str | tuple[str, object] = self.policy
+        if self.policy != "baseline":
+            loaded = load_policy(self.policy)
+            spec = (f"{loaded.kind}:{Path(self.policy).stem}", loaded.module)
+        records, rollouts = evaluate_policy(spec, scenarios, self.seed_list)  # type: ignore[arg-type]
+        print_records(records, as_json=self.json)
+        self.write_outputs(scenarios, records, rollouts)
+        return 0
+
+
+@dataclass(frozen=True)
+class GpiCommand(ConfigFileOption):
+    """Build a scenario's error-state MDP on a grid, solve it with sparse matmuls (Gauss–Seidel
+    in time), save a solver checkpoint and the TorchScript policy, print a closed-loop summary.
+    A --config file holds a GpiConfig ([grid], [mdp] and [solver] tables)."""
+
+    config_field: ClassVar[str] = "gpi"
+    gpi: Annotated[GpiConfig, Flat] = field(default_factory=GpiConfig)
+    """What to build, solve, export and evaluate."""
+    threads: int | None = None
+    """torch CPU threads (None: torch's choice)."""
+    json: bool = False
+    """Print the summary as JSON."""
+
+    def __post_init__(self) -> None:
+        if self.threads is not None:
+            require_int(self.threads, "threads", 1)
+        check_output_path(self.gpi.out, "out", (".pt",))
+
+    def run(self) -> int:
+        from torchctrl.gpi.train import train
+
+        load_scenario(self.gpi.scenario)  # a bad name or file fails before the MDP is built
+        if self.threads is not None:
+            import torch
+
+            torch.set_num_threads(self.threads)
+        summary = train(self.gpi)
+        if self.json:
+            print(json.dumps(summary, indent=2, default=str))
+        else:
+            _print_gpi_summary(summary)
+        return 0
+
+
+def _print_gpi_summary(summary: dict[str, Any]) -> None:
+    """The solve, the files written and the closed-loop table of :func:`train`'s summary."""
+    solve, grid = summary["solve"], summary["grid"]
+    check = solve.get("bellman_residual_float64")
+    print(
+        f"grid {grid['shape']}×{grid['period']}, {grid['actions']} actions; "
+        f"nnz {solve['nnz']:,}; build {solve['build_s']:.2f} s, solve {solve['solve_s']:.2f} s, "
+        f"{solve['improvements']} improvements, converged={solve['converged']}, "
+        f"Bellman residual {solve['bellman_residual']:.2e}"
+        + (f" (float64 check {check:.2e})" if check is not None else "")
+    )
+    print(
+        f"policy → {summary['out']} (mode {summary['mode']}); checkpoint → {summary['checkpoint']}"
+    )
+    print(
+        f"TensorBoard run → {summary['run_dir']}; convergence plot → {summary['convergence_png']}"
+    )
+    if "table" not in summary:
+        return
+    print(summary["table"])
+    for mode in ("nearest", "lookahead"):
+        for scen, m in summary["metrics"].get(mode, {}).items():
+            lat = m.get("latency_us") or {}
+            print(
+                f"  {mode:<9} {scen:<11} single-state call: median "
+                f"{lat.get('median', float('nan')):.1f} µs, p95 {lat.get('p95', float('nan')):.1f} µs"
+            )
+
+
+@dataclass(frozen=True)
+class CecCommand(EvaluationOptions, ConfigFileOption):
+    """Run the certainty-equivalent controller (a warm-started NLP solve per step) over N noise
+    seeds on each scenario and print the metrics and solve times; failed solves fall back and
+    are counted by status. A --config file holds the CEC configuration (the --cec.* fields)."""
+
+    config_field: ClassVar[str] = "cec"
+    seeds: int = 20
+    """Number of evaluation noise seeds (first_seed … first_seed + seeds − 1)."""
+    cec: CECConfig = field(default_factory=CECConfig)
+    """The controller."""
+
+    def run(self) -> int:
+        from torchctrl.evaluate import evaluate_policy, print_records
+
+        records, rollouts, scenarios = [], [], self.scenarios()
+        for scenario in scenarios:
+            policy = CECPolicy(scenario, self.cec)
+            start = time.perf_counter()
+            recs, rolls = evaluate_policy(
+                ("cec", policy), [scenario], self.seed_list, latency_calls=0
+            )
+            recs[0]["cec"] = {**_solve_stats(policy), "wall_s": time.perf_counter() - start}
+            records += recs
+            rollouts += rolls
+        print_records(records, as_json=self.json)
+        if not self.json:
+            for rec in records:
+                c, ms = rec["cec"], rec["cec"]["solve_ms"]
+                print(
+                    f"{rec['scenario']}: {c['solves']} solves, per solve median "
+                    f"{ms['median']:.3f} ms, p95 {ms['p95']:.3f} ms, max {ms['max']:.1f} ms; "
+                    f"statuses {c['status_counts']}"
+                )
+        self.write_outputs(scenarios, records, rollouts)
+        return 0
+
+
+def _solve_stats(policy: CECPolicy) -> dict[str, Any]:
+    """Per-solve timing and status counts of a CECPolicy after a run (``failures``: not ok)."""
+    ms = policy.solve_times_ms()
+    iters = np.array([s.iterations for row in policy.solutions for s in row])
+    counts = dict(policy.counts)
+    return {
+        "solves": int(ms.size),
+        "solve_ms": timing_stats(ms, 1.0),
+        "iterations": {"median": float(np.median(iters)), "max": int(iters.max())},
+        "status_counts": counts,
+        "failures": int(sum(v for k, v in counts.items() if k != "ok")),
+    }
+
+
+@dataclass(frozen=True)
+class DemosCommand(ConfigFileOption, ProgressOption):
+    """Run closed-loop CEC episodes from perturbed starts (optionally with DART noise) and save
+    every visited state with its CEC control, plan, status and solve time in one .pt file
+    (torchctrl.cec.demos.load_demos). A --config file holds a DemoConfig ([cec] table)."""
+
+    config_field: ClassVar[str] = "demos"
+    demos: Annotated[DemoConfig, Flat] = field(default_factory=DemoConfig)
+    """What to generate."""
+    out: Path = Path("data/cec_demos.pt")
+    """Output file (.pt)."""
+
+    def __post_init__(self) -> None:
+        check_output_path(self.out, "out", (".pt",))
+
+    def run(self) -> int:
+        from torchctrl.cec.demos import generate_demos
+
+        load_scenario(self.demos.scenario)  # a bad name or file fails before the workers start
+        s = generate_demos(self.demos, out=self.out, progress=self.progress).summary
+        print(
+            f"wrote {self.out}: {s['samples']} labelled states from {s['episodes']} episodes in "
+            f"{s['wall_s']:.1f} s ({s['states_per_s']:.0f} states/s on {s['workers']} workers; "
+            f"{s['projected_states_per_s']:.0f}/s projected on dedicated cores); "
+            f"solve median {s['solve_ms']['median']:.2f} ms, p95 {s['solve_ms']['p95']:.2f} ms; "
+            f"statuses {json.dumps(s['status_counts'])}; DART samples {s['dart_samples']}"
+        )
+        return 0
+
+
+@dataclass(frozen=True)
+class DistillCommand(ConfigFileOption, ProgressOption):
+    """Behaviour cloning on CEC demonstrations (from 'torchctrl demos', or --collect), then
+    DAgger rounds; export the TorchScript policy and a torch.export program (.pt2); print the
+    MLP's closed loop beside the CEC's on the same noise seeds. TensorBoard logs go to
+    LOGDIR/<run name>. A --config file holds a DistillConfig ([network] table)."""
+
+    config_field: ClassVar[str] = "distill"
+    demo_files: Annotated[tuple[Path, ...], tyro.conf.Positional] = ()
+    """CEC demonstration file(s) from 'torchctrl demos' (or --collect)."""
+    collect: bool = False
+    """Generate the demonstrations now (every training scenario's plant), instead of files."""
+    distill: Annotated[DistillConfig, Flat] = field(default_factory=DistillConfig)
+    """How the network is trained."""
+    out: Path = Path("checkpoints/mlp.pt")
+    """The TorchScript policy file (the .pt2 and .state.pt go beside it)."""
+    logdir: Path = Path("runs")
+    """TensorBoard root."""
+    first_seed: int = 0
+    """First noise seed of the final MLP-vs-CEC summary."""
+    seeds: int = 100
+    """Number of noise seeds of the final MLP-vs-CEC summary (0 skips it)."""
+    save_data: Path | None = None
+    """Also save the aggregated training data to this file."""
+
+    def __post_init__(self) -> None:
+        if bool(self.demo_files) == self.collect:
+            raise ConfigError(
+                "demo_files: give demonstration file(s) (from 'torchctrl demos') or --collect, "
+                "not both and not neither"
+            )
+        missing = [str(p) for p in self.demo_files if not p.is_file()]
+        if missing:
+            raise ConfigError(f"demo_files: no such demonstration file(s) {missing}")
+        require_int(self.first_seed, "first_seed", 0)
+        require_int(self.seeds, "seeds", 0)
+        check_output_path(self.out, "out", (".pt",))
+        if self.save_data is not None:
+            check_output_path(self.save_data, "save_data")
+
+    def run(self) -> int:
+        from torchctrl.distill.run import ratio_line, train_and_export
+        from torchctrl.evaluate import print_records
+
+        for spec in self.distill.scenarios:  # a bad name or file fails before any training
+            load_scenario(spec)
+        outcome = train_and_export(
+            self.distill,
+            self.demo_files or None,
+            self.out,
+            self.logdir,
+            summary_seeds=self.seeds,
+            first_seed=self.first_seed,
+            progress=self.progress,
+            save_data=self.save_data,
+        )
+        print(
+            f"distilled in {outcome.train_s:.1f} s: {outcome.description}; wrote {outcome.pt}, "
+            f"{outcome.pt2} and {outcome.state}"
+            + (f" and {self.save_data}" if self.save_data else "")
+        )
+        if not outcome.records:
+            return 0
+        last = self.first_seed + self.seeds - 1
+        print(f"closed loop on noise seeds {self.first_seed}..{last} (same noise for both):")
+        print_records([r for pair in outcome.records for r in pair])
+        for mine, cec in outcome.records:
+            print(ratio_line(mine, cec))
+        print(f"total {outcome.total_s:.1f} s (distillation {outcome.train_s:.1f} s)")
+        return 0
+
+
+@dataclass(frozen=True, kw_only=True)
+class MujocoCommand(SeedRange, ProgressOption):
+    """Drive a MuJoCo differential-drive robot (velocity-servoed wheels, a caster, the chassis
+    disc; obstacle cylinders) with an exported policy over N noise seeds (the kinematic
+    simulator's draws, applied to the base pose once per period) and print the metrics,
+    MuJoCo's chassis-obstacle contacts and the gap to the kinematic simulator."""
+
+    policy: Annotated[Path, tyro.conf.Positional]
+    """The exported TorchScript policy file (``docs/policy.md``)."""
+    scenario: str | None = None
+    """A preset name or a TOML/JSON scenario file (None: the scenario in the policy file)."""
+    json: bool = False
+    """Print the JSON object instead of the table."""
+    out: Path | None = None
+    """Also write the JSON object (with config and provenance) to this file."""
+    plot: Path | None = None
+    """Trajectory PNG (MuJoCo paths of the first seeds and the kinematic path of the first)."""
+    video: Path | None = None
+    """Render the first seed's episode to .gif or .mp4 (sets MUJOCO_GL=egl unless it is set)."""
+    video_steps: int | None = None
+    """Film only this many control steps (None: the whole episode)."""
+    mjcf: Path | None = None
+    """Also write the generated MJCF model (robot and obstacles) to this file."""
+    kinematic: bool = True
+    """Also run the kinematic evaluator on the same seeds and report the gap."""
+    timestep: float = 0.002
+    """MuJoCo integration step in seconds (Δ must be a whole multiple)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        outputs = {"out": None, "plot": (".png",), "video": (".gif", ".mp4"), "mjcf": (".xml",)}
+        for name, suffixes in outputs.items():
+            if (value := getattr(self, name)) is not None:
+                check_output_path(value, name, suffixes)
+        if self.video_steps is not None and self.video_steps < 1:
+            raise ConfigError(f"video_steps: must be ≥ 1, got {self.video_steps!r}")
+        if not (math.isfinite(self.timestep) and self.timestep > 0):
+            raise ConfigError(f"timestep: must be > 0, got {self.timestep!r}")
+
+    def run(self) -> int:
+        if self.video is not None:
+            # MuJoCo picks its OpenGL back-end when it is first imported: headless needs EGL.
+            os.environ.setdefault("MUJOCO_GL", "egl")
+        from torchctrl.evaluate import evaluate_mujoco, format_mujoco_report
+        from torchctrl.io import atomic_write_text
+        from torchctrl.mujoco_sim.mjcf import RobotConfig, build_mjcf
+
+        robot = RobotConfig(timestep=self.timestep)
+        evaluation = evaluate_mujoco(
+            self.policy,
+            self.seed_list,
+            scenario=self.scenario,
+            robot=robot,
+            kinematic=self.kinematic,
+            progress=self.progress,
+        )
+        result = evaluation.to_json()
+        messages: list[str] = []
+        if self.mjcf is not None:
+            atomic_write_text(self.mjcf, build_mjcf(evaluation.scenario, robot))
+            result["mjcf"] = str(self.mjcf)
+            messages.append(f"wrote {self.mjcf}")
+        if self.plot is not None:
+            self._plot(evaluation)
+            result["plot"] = str(self.plot)
+            messages.append(f"wrote {self.plot}")
+        if self.video is not None:
+            video = result["video"] = self._video(evaluation, robot)
+            gl = video["gl_backend"]
+            messages.append(f"wrote {self.video} ({video['frames']} frames, MUJOCO_GL={gl})")
+        if self.json:
+            print(json.dumps(result, indent=2))
+        else:
+            print("\n".join([format_mujoco_report(evaluation), *messages]))
+        if self.out is not None:
+            payload = {**result, "config": plain_config(self), "provenance": provenance()}
+            atomic_write_json(self.out, payload)
+        return 0
+
+    def _plot(self, evaluation: Any) -> None:
+        """MuJoCo paths of the first three seeds and the kinematic path of the first."""
+        import torch
+
+        from torchctrl.plotting import plot_trajectories
+
+        mj_states = evaluation.mujoco_rollout.rollout.states
+        shown = min(3, mj_states.shape[0])
+        parts = [mj_states[:shown]]
+        labels = [f"MuJoCo seed {s}" for s in self.seed_list[:shown]]
+        if evaluation.kinematic_rollout is not None:
+            parts.append(evaluation.kinematic_rollout.states[:1])
+            labels.append(f"kinematic seed {self.seed_list[0]}")
+        title = f"{evaluation.mujoco['policy']} on {evaluation.scenario.name}: MuJoCo"
+        plot_trajectories(
+            evaluation.scenario,
+            torch.cat(parts),
+            self.plot,
+            title=title,
+            max_paths=len(labels),
+            labels=labels,
+        )
+
+    def _video(self, evaluation: Any, robot: Any) -> dict[str, Any]:
+        """Render the first seed's episode to :attr:`video`; what the JSON records of it."""
+        from torchctrl.export import load_policy
+        from torchctrl.mujoco_sim.render import VideoConfig, gl_backend, render_episode, write_video
+
+        assert self.video is not None
+        video, seed = VideoConfig(max_steps=self.video_steps), self.seed_list[0]
+        frames = render_episode(
+            evaluation.scenario,
+            load_policy(self.policy).module,
+            seed,
+            robot=robot,
+            video=video,
+            name=evaluation.mujoco["policy"],
+        )
+        write_video(frames, self.video, fps=video.fps)
+        return {
+            "path": str(self.video),
+            "frames": len(frames),
+            "seed": seed,
+            "gl_backend": gl_backend(),
+        }
+
+
+@dataclass(frozen=True)
+class BoundCommand:
+    """Solve the whole episode as one NLP, the robot disc clear of every obstacle: without noise
+    (the noise-free optimum) and once per noise draw knowing it (the perfect-information lower
+    bound on any non-anticipative policy's mean stage cost; docs/bound.md)."""
+
+    bound: Annotated[BoundConfig, Flat] = field(default_factory=BoundConfig)
+    """The scenario, the draws and the solver."""
+    json: bool = False
+    """Print the result as JSON."""
+    out: Path | None = None
+    """Also write the JSON result to this file."""
+
+    def __post_init__(self) -> None:
+        self.bound.load_scenario()  # a bad scenario fails before any solve
+        if self.out is not None:
+            check_output_path(self.out, "out", (".json",))
+
+    def run(self) -> int:
+        from torchctrl.bound import compute_bound, format_bound_table
+
+        result = compute_bound(self.bound)
+        print(result.to_json() if self.json else format_bound_table(result))
+        if self.out is not None:
+            result.save(self.out)
+        return 0
+
+
+@dataclass(frozen=True)
+class FinetuneCommand(ProgressOption):
+    """Minimise a distilled network's closed-loop mean stage cost plus a collision barrier by
+    backpropagating through the simulator; a policy that collides on the held-out validation
+    seeds is never kept. Exports the kept network as a TorchScript policy (+ .pt2)."""
+
+    start: Path = Path("checkpoints/mlp.state.pt")
+    """The distilled network to start from (a ``.state.pt`` file)."""
+    out: Path = Path("checkpoints/mlp_finetuned.pt")
+    """The exported TorchScript policy (``.pt2`` and ``.state.pt`` are written beside it)."""
+    finetune: Annotated[FinetuneConfig, Flat] = field(default_factory=FinetuneConfig)
+    """The optimisation."""
+    logdir: Path = Path("runs/finetune")
+    """TensorBoard run directory (tags finetune/…)."""
+    checkpoint: Path | None = None
+    """Resumable state (default: ``out`` with the suffix ``.ckpt``)."""
+    resume: bool = False
+    """Continue from ``checkpoint`` (same configuration only)."""
+
+    def __post_init__(self) -> None:
+        if not self.start.is_file():
+            raise ConfigError(f"start: {self.start} does not exist (run 'torchctrl distill')")
+        check_output_path(self.out, "out", (".pt",))
+        load_scenario(self.finetune.scenario)
+
+    def run(self) -> int:
+        from torchctrl.distill.finetune import finetune_and_export
+
+        outcome = finetune_and_export(
+            self.start,
+            self.out,
+            self.finetune,
+            logdir=self.logdir,
+            checkpoint=self.checkpoint,
+            resume=self.resume,
+            progress=self.progress,
+        )
+        print(outcome)
+        return 0
+
+
+@dataclass(frozen=True)
+class ScenarioCommand:
+    """Show a scenario as JSON or write it to a .toml/.json file to edit (a file may start with
+    base = "seed" and override what differs). 'torchctrl scenario random --seed N' draws one
+    (a Lissajous, 0–4 obstacles beside the path, σ 0.5–2× the default)."""
+
+    scenario: Annotated[str, tyro.conf.Positional] = "seed"
+    """A preset name (seed, course2025), a TOML/JSON scenario file, or ``random``."""
+    seed: int = 0
+    """With ``random``: the generator's seed (the same seed gives the same scenario)."""
+    obstacles: int | None = None
+    """With ``random``: the number of obstacles, 0–4 (None: drawn from the seed)."""
+    noise_scale: float | None = None
+    """With ``random``: σ as a multiple of the default (None: drawn in 0.5–2)."""
+    save: Path | None = None
+    """Write the scenario to this file (.toml or .json) instead of printing it."""
+
+    def __post_init__(self) -> None:
+        if self.scenario == RANDOM:
+            from torchctrl.random_scenario import RandomScenarioConfig
+
+            RandomScenarioConfig(
+                seed=self.seed, obstacles=self.obstacles, noise_scale=self.noise_scale
+            )
+        if self.save is not None:
+            check_output_path(self.save, "save", (".toml", ".json"))
+
+    def run(self) -> int:
+        from torchctrl.random_scenario import random_scenario
+
+        if self.scenario == RANDOM:
+            scenario = random_scenario(self.seed, self.obstacles, self.noise_scale)
+        else:
+            scenario = load_scenario(self.scenario)
+        if self.save:
+            scenario.to_file(self.save)
+            print(f"wrote {self.save}")
+        else:
+            print(scenario.to_json())
+        return 0
