@@ -1,16 +1,11 @@
-"""Atomic file writes, configuration files and run provenance (version, git commit, date).
-
-Configuration files (scenarios, training configurations) are TOML or JSON tables read by
-:func:`read_config_file`; :func:`dataclass_from_dict` builds a frozen config dataclass from
-such a table, refusing unknown keys and values of the wrong type with a one-line
-:class:`torchctrl.scenario.ConfigError` that names the key, and :func:`load_config` does both
-for a file, naming the file in every message.
-"""
+"""Atomic file writes, configuration files (TOML/JSON tables → frozen config dataclasses, with
+one-line :class:`torchctrl.scenario.ConfigError` messages naming the key) and provenance."""
 
 from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
+import functools
 import json
 import os
 import subprocess
@@ -21,23 +16,13 @@ from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any, Literal, TypeVar
 
-__all__ = [
-    "atomic_write_text",
-    "atomic_write_bytes",
-    "atomic_write",
-    "atomic_write_json",
-    "check_output_path",
-    "read_config_file",
-    "check_keys",
-    "dataclass_from_dict",
-    "load_config",
-    "config_markdown",
-    "plain_config",
-    "provenance",
-    "git_commit",
-]
-
 T = TypeVar("T")
+
+
+def _config_error(message: str) -> Exception:
+    from torchctrl.scenario import ConfigError  # not at the top: torchctrl.scenario imports io
+
+    return ConfigError(message)
 
 
 def atomic_write(path: str | Path, write: Callable[[Path], object]) -> None:
@@ -76,47 +61,37 @@ def atomic_write_json(path: str | Path, obj: Any) -> None:
 def check_output_path(
     path: str | Path, field_name: str, suffixes: Iterable[str] | None = None
 ) -> None:
-    """Refuse an output path that cannot be written as a file, before any work is done.
-
-    ``ConfigError("field_name: …")`` if ``path`` is an existing directory, if a parent is an
-    existing non-directory, or if its suffix is not one of ``suffixes`` (lower case, with the
-    dot; None: any suffix).
-    """
-    from torchctrl.scenario import ConfigError
-
+    """``ConfigError("field_name: …")`` before any work if ``path`` is an existing directory,
+    its suffix is not one of ``suffixes`` (lower case, with the dot; None: any) or its nearest
+    existing parent is not a directory."""
     path = Path(path)
     if path.is_dir():
-        raise ConfigError(f"{field_name}: {path} is a directory; give a file path")
+        raise _config_error(f"{field_name}: {path} is a directory; give a file path")
     if suffixes is not None and path.suffix.lower() not in tuple(suffixes):
-        raise ConfigError(
+        raise _config_error(
             f"{field_name}: {path.name!r} must end in {' or '.join(sorted(suffixes))}"
         )
     for parent in path.parents:
         if parent.exists():
             if not parent.is_dir():
-                raise ConfigError(f"{field_name}: {parent} is not a directory")
+                raise _config_error(f"{field_name}: {parent} is not a directory")
             break
 
 
 def read_config_file(path: str | Path, what: str = "config file") -> dict[str, Any]:
-    """The top-level table of a ``.toml`` or ``.json`` file.
-
-    Raises ``ConfigError("what: …")`` naming the file for a wrong suffix, a missing file, a
-    syntax error, an empty file or a top level that is not a table/object.
-    """
-    from torchctrl.scenario import ConfigError
-
+    """The top-level table of a ``.toml`` or ``.json`` file; ``ConfigError("what: …")`` naming
+    the file for a wrong suffix, a missing or empty file, a syntax error or a non-table."""
     path = Path(path)
     if path.suffix not in (".toml", ".json"):
-        raise ConfigError(f"{what}: expected a .toml or .json file, got {path.name!r}")
+        raise _config_error(f"{what}: expected a .toml or .json file, got {path.name!r}")
     if not path.is_file():
-        raise ConfigError(f"{what}: {path} does not exist or is not a file")
+        raise _config_error(f"{what}: {path} does not exist or is not a file")
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{what}: {path} cannot be read as UTF-8 text: {exc}") from exc
+        raise _config_error(f"{what}: {path} cannot be read as UTF-8 text: {exc}") from exc
     if not text.strip():
-        raise ConfigError(f"{what}: {path} is empty")
+        raise _config_error(f"{what}: {path} is empty")
     try:
         if path.suffix == ".toml":
             import tomllib
@@ -126,9 +101,9 @@ def read_config_file(path: str | Path, what: str = "config file") -> dict[str, A
             data = json.loads(text)
     except ValueError as exc:  # tomllib.TOMLDecodeError and JSONDecodeError
         reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise ConfigError(f"{what}: {path} is not valid {path.suffix[1:]}: {reason}") from exc
+        raise _config_error(f"{what}: {path} is not valid {path.suffix[1:]}: {reason}") from exc
     if not isinstance(data, dict):
-        raise ConfigError(
+        raise _config_error(
             f"{what}: {path} must hold a table/object at the top level, got a {type(data).__name__}"
         )
     return data
@@ -137,13 +112,11 @@ def read_config_file(path: str | Path, what: str = "config file") -> dict[str, A
 def check_keys(data: Mapping[str, Any], known: Iterable[str], where: str) -> None:
     """``ConfigError("where: unknown key(s) […]; known: […]")`` unless every key is known
     (no ``where:`` prefix when ``where`` is empty)."""
-    from torchctrl.scenario import ConfigError
-
     known = sorted(known)
     unknown = sorted(set(data) - set(known))
     if unknown:
         prefix = f"{where}: " if where else ""
-        raise ConfigError(f"{prefix}unknown key(s) {unknown}; known: {known}")
+        raise _config_error(f"{prefix}unknown key(s) {unknown}; known: {known}")
 
 
 def _at(where: str, name: str) -> str:
@@ -152,8 +125,6 @@ def _at(where: str, name: str) -> str:
 
 def _convert(value: Any, hint: Any, where: str) -> Any:
     """``value`` (parsed TOML/JSON) as the annotated type ``hint``; ConfigError if it is not."""
-    from torchctrl.scenario import ConfigError
-
     origin, args = typing.get_origin(hint), typing.get_args(hint)
     if dataclasses.is_dataclass(hint) and isinstance(hint, type):
         return dataclass_from_dict(hint, value, where)
@@ -164,20 +135,20 @@ def _convert(value: Any, hint: Any, where: str) -> Any:
         return _convert(value, options[0], where) if len(options) == 1 else value
     if origin is Literal:
         if value not in args:
-            raise ConfigError(f"{where}: must be one of {list(args)}, got {value!r}")
+            raise _config_error(f"{where}: must be one of {list(args)}, got {value!r}")
         return value
     if origin is tuple:
         if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{where}: expected a list, got {value!r}")
+            raise _config_error(f"{where}: expected a list, got {value!r}")
         if len(args) == 2 and args[1] is Ellipsis:
             return tuple(_convert(v, args[0], where) for v in value)
         if args and len(value) != len(args):
-            raise ConfigError(f"{where}: expected {len(args)} values, got {value!r}")
+            raise _config_error(f"{where}: expected {len(args)} values, got {value!r}")
         return tuple(_convert(v, a, where) for v, a in zip(value, args, strict=True))
     if hint in _SCALARS:
         description, accepts = _SCALARS[hint]
         if not accepts(value):
-            raise ConfigError(f"{where}: expected {description}, got {value!r}")
+            raise _config_error(f"{where}: expected {description}, got {value!r}")
         return hint(value) if hint in (float, Path) else value
     return value
 
@@ -197,17 +168,12 @@ _SCALARS: dict[Any, tuple[str, Callable[[Any], bool]]] = {
 
 
 def dataclass_from_dict(cls: type[T], data: Any, where: str = "") -> T:
-    """Build the (frozen) dataclass ``cls`` from a parsed TOML/JSON table.
-
-    Nested dataclass fields take tables, tuple fields take lists; every value is checked
-    against the field's annotation (int, float, str, bool, Path, Literal, optional, tuple), and
-    unknown keys are refused. Messages name the key, dotted below ``where`` (e.g.
-    ``grid.x_points: expected an integer, got '29'``). The class's own validation then runs.
-    """
-    from torchctrl.scenario import ConfigError
-
+    """The (frozen) dataclass ``cls`` from a parsed TOML/JSON table: nested dataclasses take
+    tables, tuples lists; each value is checked against its annotation and unknown keys are
+    refused, naming the key dotted below ``where`` (``grid.x_points: expected an integer, got
+    '29'``); then the class's own validation runs."""
     if not isinstance(data, Mapping):
-        raise ConfigError(f"{where or 'config'}: must be a table/object, got {data!r}")
+        raise _config_error(f"{where or 'config'}: must be a table/object, got {data!r}")
     fields = {f.name for f in dataclasses.fields(cls) if f.init}  # type: ignore[arg-type]
     check_keys(data, fields, where)
     hints = typing.get_type_hints(cls)
@@ -215,34 +181,27 @@ def dataclass_from_dict(cls: type[T], data: Any, where: str = "") -> T:
 
 
 def load_config(cls: type[T], path: str | Path) -> T:
-    """:func:`dataclass_from_dict` on the table in a ``.toml``/``.json`` file; every error
-    (unknown key, wrong type, invalid value) is a one-line ConfigError starting with the file."""
+    """:func:`dataclass_from_dict` on the table in a ``.toml``/``.json`` file; every error is a
+    one-line ConfigError starting with the file."""
     from torchctrl.scenario import ConfigError
 
     data = read_config_file(path)
     try:
         return dataclass_from_dict(cls, data)
     except ConfigError as exc:
-        raise ConfigError(f"{path}: {exc}") from None
+        raise _config_error(f"{path}: {exc}") from None
 
 
 def git_commit(cwd: str | Path | None = None) -> str | None:
     """The current git commit (with ``-dirty`` if the tree has changes), or None outside git."""
     where = Path(cwd) if cwd is not None else Path(__file__).resolve().parent
+    git = functools.partial(subprocess.run, cwd=where, capture_output=True, text=True, timeout=10)
     try:
-        commit = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=where, capture_output=True, text=True, timeout=10
-        )
+        commit = git(["git", "rev-parse", "HEAD"])
         if commit.returncode != 0:
             return None
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=where,
-            capture_output=True,
-            text=True,
-            timeout=10,
-        )
-        return commit.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+        dirty = git(["git", "status", "--porcelain", "--untracked-files=no"]).stdout.strip()
+        return commit.stdout.strip() + ("-dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         return None
 
@@ -262,8 +221,7 @@ def provenance() -> dict[str, Any]:
 
 
 def plain_config(obj: Any) -> Any:
-    """A JSON-ready copy of a (nested) config dataclass: nested dicts, tuples as lists, paths
-    as strings (what :func:`dataclass_from_dict` reads back)."""
+    """A JSON-ready copy of a (nested) config dataclass (tuples as lists, paths as strings)."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         return {f.name: plain_config(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
     if isinstance(obj, (tuple, list)):
