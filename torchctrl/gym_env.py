@@ -1,24 +1,15 @@
-"""A Gymnasium ``Env`` over the same plants and noise as :func:`torchctrl.sim.closed_loop`.
+"""A Gymnasium ``Env`` over the plants and noise of :func:`torchctrl.sim.closed_loop`, one robot
+(B = 1) of a scenario on the kinematic plant or MuJoCo (the ``gym`` extra, Gymnasium ≥ 1.0):
 
-Install with the ``gym`` extra (``pip install -e '.[gym]'``, Gymnasium ≥ 1.0). One episode is
-one robot (B = 1) of the scenario, on the kinematic plant (:class:`torchctrl.plant.KinematicPlant`)
-or on MuJoCo (:class:`torchctrl.mujoco_sim.plant.MujocoPlant`):
+* observation: ``{"state": (x, y, θ) float64 Box(3) (θ unwrapped), "k": Discrete(T + 1)}``;
+* action: (v, ω), a float32 Box within the control bounds (outside them it is clipped);
+* reward: −L(e_k, u_k), the stage cost (:func:`torchctrl.model.stage_cost`) on the aligned
+  error e_k = x_k ⊖ r_k of the state the action was taken in;
+* terminated: the step's ``collision`` report; truncated: at T (``scenario.episode_steps``).
 
-* **observation**: a ``Dict`` with ``"state"``, (x, y, θ) float64 ``Box(3)`` (θ unwrapped, as
-  the plant integrates it), and ``"k"``, the step index, ``Discrete(T + 1)``;
-* **action**: (v, ω), a float32 ``Box`` within the scenario's control bounds (an action
-  outside them is clipped, as the closed loop clamps a policy's control);
-* **reward**: −L(e_k, u_k), the stage cost of ``docs/problem.md``
-  (:func:`torchctrl.model.stage_cost`) on the aligned error e_k = x_k ⊖ r_k of the state the
-  action was taken in;
-* **terminated**: the step's ``collision`` report (the robot disc touched an obstacle:
-  geometric on the kinematic plant, MuJoCo's chassis–obstacle contact on MuJoCo);
-* **truncated**: at the episode length T (``scenario.episode_steps``).
-
-``reset(seed=s)`` draws the motion noise :func:`torchctrl.sim.draw_noise` of seed s for the
-whole episode, so a policy driven through the Env on seed s follows exactly the trajectory
-``closed_loop`` gives it on seed s. Without a seed, the noise seed is drawn from the Env's
-``np_random``. ``info`` holds the plant's reports of the step and the ``noise_seed``.
+``reset(seed=s)`` draws the noise :func:`torchctrl.sim.draw_noise` of seed s for the episode,
+so a policy follows exactly the trajectory ``closed_loop`` gives it on seed s (no seed: drawn
+from ``np_random``). ``info`` holds the plant's reports of the step and the ``noise_seed``.
 """
 
 from __future__ import annotations
@@ -35,8 +26,6 @@ from torchctrl.plant import KinematicPlant, Plant
 from torchctrl.scenario import ConfigError, Scenario, load_scenario
 from torchctrl.sim import draw_noise
 
-__all__ = ["TrackingEnv"]
-
 PlantKind = Literal["kinematic", "mujoco"]
 
 
@@ -51,13 +40,9 @@ def _make_plant(scenario: Scenario, plant: str, robot: Any) -> Plant:
 
 
 class TrackingEnv(gymnasium.Env[dict[str, Any], np.ndarray]):
-    """The tracking task as a Gymnasium environment (see the module docstring).
-
-    Args:
-        scenario: a :class:`~torchctrl.scenario.Scenario`, a preset name or a scenario file.
-        plant: ``"kinematic"`` (the scenario's plant model) or ``"mujoco"``.
-        robot: MuJoCo robot parameters (:class:`torchctrl.mujoco_sim.mjcf.RobotConfig`).
-    """
+    """The tracking task on ``scenario`` (a Scenario, preset name or file) and ``plant``
+    (``"kinematic"``: the scenario's plant model, or ``"mujoco"`` with ``robot``, a
+    :class:`torchctrl.mujoco_sim.mjcf.RobotConfig`); see the module docstring."""
 
     metadata: dict[str, Any] = {"render_modes": []}
 
@@ -67,22 +52,14 @@ class TrackingEnv(gymnasium.Env[dict[str, Any], np.ndarray]):
         self.scenario = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
         self.plant_kind = plant
         self.plant = _make_plant(self.scenario, plant, robot)
-        sc = self.scenario
-        self.observation_space = spaces.Dict(
-            {
-                "state": spaces.Box(-np.inf, np.inf, shape=(3,), dtype=np.float64),
-                "k": spaces.Discrete(sc.episode_steps + 1),
-            }
-        )
-        self.action_space = spaces.Box(
-            np.array(sc.control_low, dtype=np.float32),
-            np.array(sc.control_high, dtype=np.float32),
-            dtype=np.float32,
-        )
+        sc, steps = self.scenario, self.scenario.episode_steps
+        state = spaces.Box(-np.inf, np.inf, shape=(3,), dtype=np.float64)
+        self.observation_space = spaces.Dict({"state": state, "k": spaces.Discrete(steps + 1)})
         self._low = np.array(sc.control_low, dtype=np.float64)
         self._high = np.array(sc.control_high, dtype=np.float64)
+        self.action_space = spaces.Box(self._low.astype(np.float32), self._high.astype(np.float32))
         self._state = np.array(sc.initial_state, dtype=np.float64)
-        self._noise = torch.zeros(sc.episode_steps, 3, dtype=torch.float64)
+        self._noise = torch.zeros(steps, 3, dtype=torch.float64)
         self._noise_seed = 0
         self._k = 0
         self._done = True
@@ -96,9 +73,7 @@ class TrackingEnv(gymnasium.Env[dict[str, Any], np.ndarray]):
         """Robot at rest at the scenario's initial state, noise of ``seed`` (see the module)."""
         super().reset(seed=seed)
         sc = self.scenario
-        self._noise_seed = (
-            int(seed) if seed is not None else int(self.np_random.integers(2**63 - 1))
-        )
+        self._noise_seed = int(seed if seed is not None else self.np_random.integers(2**63 - 1))
         self._noise = draw_noise(sc, self._noise_seed, sc.episode_steps)
         x0 = torch.tensor([sc.initial_state], dtype=torch.float64)
         self._state = self.plant.reset(x0)[0].numpy().copy()
@@ -124,10 +99,5 @@ class TrackingEnv(gymnasium.Env[dict[str, Any], np.ndarray]):
         terminated = bool(reports["collision"])
         truncated = not terminated and self._k >= sc.episode_steps
         self._done = terminated or truncated
-        return (
-            self._obs(),
-            reward,
-            terminated,
-            truncated,
-            {**reports, "noise_seed": self._noise_seed},
-        )
+        info = {**reports, "noise_seed": self._noise_seed}
+        return self._obs(), reward, terminated, truncated, info

@@ -1,9 +1,8 @@
 """The base of every exported policy: the reference, the bounds and the input contract.
 
-A :class:`TrackingPolicy` is "the controller for this scenario": it stores one period of the
-reference (rx, ry, α) and the control bounds as buffers, validates its inputs, and clamps
-its output into the bounds. Subclasses implement :meth:`act`. Everything here compiles with
-``torch.jit.script``.
+A :class:`TrackingPolicy` stores one period of the reference (rx, ry, α) and the control bounds
+as buffers, validates its inputs and clamps its output into the bounds; subclasses implement
+:meth:`act`. Everything here compiles with ``torch.jit.script``.
 """
 
 import math
@@ -13,43 +12,18 @@ from torch import nn
 
 from torchctrl.scenario import Scenario
 
-__all__ = ["TrackingPolicy", "dtype_name"]
-
 
 def dtype_name(dtype: torch.dtype) -> str:
     """``"torch.float64"`` for ``torch.float64``, also inside TorchScript (where ``str(dtype)``
     gives the scalar-type code, e.g. ``"7"``)."""
-    dtypes = [
-        torch.float32,
-        torch.float64,
-        torch.float16,
-        torch.bfloat16,
-        torch.int64,
-        torch.int32,
-        torch.int16,
-        torch.int8,
-        torch.uint8,
-        torch.bool,
-        torch.complex64,
-        torch.complex128,
-    ]
-    names = [
-        "torch.float32",
-        "torch.float64",
-        "torch.float16",
-        "torch.bfloat16",
-        "torch.int64",
-        "torch.int32",
-        "torch.int16",
-        "torch.int8",
-        "torch.uint8",
-        "torch.bool",
-        "torch.complex64",
-        "torch.complex128",
-    ]
+    dtypes = [torch.float32, torch.float64, torch.float16, torch.bfloat16, torch.int64, torch.int32]
+    dtypes += [torch.int16, torch.int8, torch.uint8, torch.bool, torch.complex64, torch.complex128]
+    names = (
+        "float32 float64 float16 bfloat16 int64 int32 int16 int8 uint8 bool complex64 complex128"
+    ).split()
     for i in range(len(dtypes)):
         if dtype == dtypes[i]:
-            return names[i]
+            return "torch." + names[i]
     return "scalar type " + str(dtype)
 
 
@@ -83,12 +57,8 @@ class TrackingPolicy(nn.Module):
         if state.dtype != torch.float32:
             raise TypeError("state must be float32, got " + dtype_name(state.dtype))
         if k.dim() != 1 or k.size(0) != state.size(0):
-            raise ValueError(
-                "k must have shape [B] matching state, got "
-                + str(list(k.shape))
-                + " for state "
-                + str(list(state.shape))
-            )
+            got = str(list(k.shape)) + " for state " + str(list(state.shape))
+            raise ValueError("k must have shape [B] matching state, got " + got)
         if k.dtype != torch.int64:
             raise TypeError("k must be int64, got " + dtype_name(k.dtype))
         # x − x is NaN exactly where x is NaN or ±inf (cheaper than isfinite(x).all())
@@ -100,9 +70,8 @@ class TrackingPolicy(nn.Module):
         return self.reference[torch.remainder(k, self.period)]
 
     def error_state(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-        """e = (x − rx, y − ry, wrap(θ − α)), [B, 3]; matches :func:`torchctrl.model.error_state`."""
-        ref = self.reference_at(k)
-        diff = state - ref
+        """e = (x − rx, y − ry, wrap(θ − α)), [B, 3], as :func:`torchctrl.model.error_state`."""
+        diff = state - self.reference_at(k)
         two_pi = 2.0 * math.pi
         heading = diff[:, 2] - two_pi * torch.floor((diff[:, 2] + math.pi) / two_pi)
         return torch.stack([diff[:, 0], diff[:, 1], heading], dim=1)
@@ -113,6 +82,5 @@ class TrackingPolicy(nn.Module):
 
     def forward(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         self.check_inputs(state, k)
-        u = self.act(state, k)
-        u = torch.nan_to_num(u, nan=0.0)
+        u = torch.nan_to_num(self.act(state, k), nan=0.0)
         return torch.maximum(torch.minimum(u, self.u_high), self.u_low)
