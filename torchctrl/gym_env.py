@@ -50,7 +50,6 @@ class TrackingEnv(gymnasium.Env[dict[str, Any], np.ndarray]):
         self, scenario: Scenario | str = "seed", plant: PlantKind = "kinematic", robot: Any = None
     ) -> None:
         self.scenario = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
-        self.plant_kind = plant
         self.plant = _make_plant(self.scenario, plant, robot)
         sc, steps = self.scenario, self.scenario.episode_steps
         state = spaces.Box(-np.inf, np.inf, shape=(3,), dtype=np.float64)

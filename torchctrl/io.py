@@ -59,11 +59,13 @@ def atomic_write_json(path: str | Path, obj: Any) -> None:
 
 
 def check_output_path(
-    path: str | Path, field_name: str, suffixes: Iterable[str] | None = None
+    path: str | Path | None, field_name: str, suffixes: Iterable[str] | None = None
 ) -> None:
-    """``ConfigError("field_name: …")`` before any work if ``path`` is an existing directory,
-    its suffix is not one of ``suffixes`` (lower case, with the dot; None: any) or its nearest
-    existing parent is not a directory."""
+    """``ConfigError("field_name: …")`` before any work if ``path`` (None: no output) is an
+    existing directory, its suffix is not one of ``suffixes`` (lower case, with the dot; None:
+    any) or its nearest existing parent is not a directory."""
+    if path is None:
+        return
     path = Path(path)
     if path.is_dir():
         raise _config_error(f"{field_name}: {path} is a directory; give a file path")

@@ -113,10 +113,8 @@ class EvaluationOptions(SeedRange):
         super().__post_init__()
         if not self.scenario:
             raise ConfigError("scenario: give at least one preset name or scenario file")
-        if self.out is not None:
-            check_output_path(self.out, "out")
-        if self.plot is not None:
-            check_output_path(self.plot, "plot", (".png",))
+        check_output_path(self.out, "out")
+        check_output_path(self.plot, "plot", (".png",))
 
     def scenarios(self) -> list[Scenario]:
         """The scenarios, loaded (a bad name or file fails here, before any work)."""
@@ -271,8 +269,6 @@ class CecCommand(EvaluationOptions, ConfigFileOption):
     are counted by status. A --config file holds the CEC configuration (the --cec.* fields)."""
 
     config_field: ClassVar[str] = "cec"
-    seeds: int = 20
-    """Number of evaluation noise seeds (first_seed … first_seed + seeds − 1)."""
     cec: CECConfig = field(default_factory=CECConfig)
     """The controller."""
 
@@ -383,8 +379,7 @@ class DistillCommand(ConfigFileOption, ProgressOption):
         require_int(self.first_seed, "first_seed", 0)
         require_int(self.seeds, "seeds", 0)
         check_output_path(self.out, "out", (".pt",))
-        if self.save_data is not None:
-            check_output_path(self.save_data, "save_data")
+        check_output_path(self.save_data, "save_data")
 
     def run(self) -> int:
         from torchctrl.distill.run import ratio_line, train_and_export
@@ -450,8 +445,7 @@ class MujocoCommand(SeedRange, ProgressOption):
         super().__post_init__()
         outputs = {"out": None, "plot": (".png",), "video": (".gif", ".mp4"), "mjcf": (".xml",)}
         for name, suffixes in outputs.items():
-            if (value := getattr(self, name)) is not None:
-                check_output_path(value, name, suffixes)
+            check_output_path(getattr(self, name), name, suffixes)
         if self.video_steps is not None and self.video_steps < 1:
             raise ConfigError(f"video_steps: must be ≥ 1, got {self.video_steps!r}")
         if not (math.isfinite(self.timestep) and self.timestep > 0):
@@ -559,8 +553,7 @@ class BoundCommand:
 
     def __post_init__(self) -> None:
         self.bound.load_scenario()  # a bad scenario fails before any solve
-        if self.out is not None:
-            check_output_path(self.out, "out", (".json",))
+        check_output_path(self.out, "out", (".json",))
 
     def run(self) -> int:
         from torchctrl.bound import compute_bound, format_bound_table
@@ -637,8 +630,7 @@ class ScenarioCommand:
             RandomScenarioConfig(
                 seed=self.seed, obstacles=self.obstacles, noise_scale=self.noise_scale
             )
-        if self.save is not None:
-            check_output_path(self.save, "save", (".toml", ".json"))
+        check_output_path(self.save, "save", (".toml", ".json"))
 
     def run(self) -> int:
         from torchctrl.random_scenario import random_scenario

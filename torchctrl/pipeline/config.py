@@ -136,11 +136,6 @@ class PipelineConfig:
             return self.mujoco_seeds
         return min(2 if self.quick else 10, self.seed_count)
 
-    @property
-    def eval_seeds(self) -> list[int]:
-        """The kinematic evaluation's noise seeds."""
-        return list(range(self.first_seed, self.first_seed + self.seed_count))
-
     def gpi_settings(self) -> GpiConfig:
         """``gpi``, with the quick grid when ``quick``."""
         if not self.quick:
@@ -195,12 +190,9 @@ def run_directory(scenario: Scenario, quick: bool) -> Path:
 class OutputDirs:
     """Where one pipeline run writes."""
 
-    checkpoints: Path
-    """gpi.pt, mlp.pt, mlp.pt2 and their state files."""
-    results: Path
-    """report.md, results.json, figures/, data/ and the stage stamps."""
-    logdir: Path
-    """TensorBoard runs, one per stage."""
+    checkpoints: Path  #: gpi.pt, mlp.pt, mlp.pt2 and their state files.
+    results: Path  #: report.md, results.json, figures/, data/ and the stage stamps.
+    logdir: Path  #: TensorBoard runs, one per stage.
 
     @property
     def figures(self) -> Path:

@@ -1,21 +1,15 @@
-"""The main job: GPI → CEC demonstrations → distillation → evaluation → report, on one scenario.
+"""The main job on one scenario and its twin under the other plant model
+(:func:`~torchctrl.pipeline.config.other_plant_twin`; ``seed``'s is ``course2025``, Table I's),
+in stages that are skipped when up to date (:mod:`torchctrl.pipeline.stages`):
 
-Every stage trains and evaluates on :attr:`PipelineConfig.scenario` and on its twin under the
-other plant model (:func:`~torchctrl.pipeline.config.other_plant_twin`; ``seed``'s is
-``course2025``, the report's Table I setting). The stages, each skipped when up to date
-(:mod:`torchctrl.pipeline.stages`):
-
-1. ``gpi``: solve the training scenario's MDP, export ``gpi.pt``.
-2. ``demos``: CEC demonstrations on both plants.
-3. ``distill``: behaviour cloning + DAgger on both plants, export ``mlp_distilled.pt``/``.pt2``.
-4. ``finetune``: closed-loop fine-tuning through the differentiable simulator, kept only where
-   no held-out validation seed collides; export ``mlp.pt``/``.pt2``.
-5. ``bound``: the noise-free optimum and the perfect-information lower bound of both scenarios.
-6. ``evaluate``: every method of :data:`METHODS` on both scenarios in the kinematic simulator,
-   the same seeds for all (common random numbers); the results go into each policy file's
-   ``meta.json`` (``metrics.pipeline``); trajectory figures.
-7. ``mujoco``: the same in MuJoCo (the plant) on the first seeds of the training scenario,
-   with the gap to the kinematic run on the same seeds.
+1. ``gpi``: solve the training scenario's MDP, export ``gpi.pt``;
+2. ``demos``: CEC demonstrations on both plants;
+3. ``distill``: BC + DAgger on both plants, export ``mlp_distilled.pt`` (+ ``.pt2``);
+4. ``finetune``: closed-loop fine-tuning, kept where no held-out seed collides: ``mlp.pt``;
+5. ``bound``: the noise-free optimum and the perfect-information bound of both scenarios;
+6. ``evaluate``: :data:`METHODS` on both scenarios in the kinematic simulator (common random
+   numbers), recorded in each policy file's ``metrics.pipeline``;
+7. ``mujoco``: the same in MuJoCo on the training scenario's first seeds, with the gap;
 8. ``report``: ``results.json`` and ``report.md`` (:mod:`torchctrl.pipeline.report`).
 """
 
@@ -56,14 +50,10 @@ CEC_LATENCY_CALLS = 60
 class ScenarioPair:
     """The training scenario and its other-plant twin, with the spec each stage loads them by."""
 
-    training: Scenario
-    """The scenario the policies are trained for."""
-    twin: Scenario
-    """The same task under the other plant model."""
-    training_spec: str
-    """How stages load ``training``: the pipeline's ``scenario`` option."""
-    twin_spec: str
-    """How stages load ``twin``: a preset name, or a file the pipeline writes."""
+    training: Scenario  #: The scenario the policies are trained for.
+    twin: Scenario  #: The same task under the other plant model.
+    training_spec: str  #: How stages load ``training``: the pipeline's ``scenario`` option.
+    twin_spec: str  #: How stages load ``twin``: a preset name, or a file the pipeline writes.
 
     @property
     def scenarios(self) -> tuple[Scenario, Scenario]:
@@ -108,18 +98,12 @@ def write_scenario_files(pair: ScenarioPair) -> None:
 class EvaluationPlan:
     """One evaluation stage: every method on some scenarios, the same noise seeds for all."""
 
-    scenarios: tuple[Scenario, ...]
-    """The scenarios, each run under its own plant (kinematic) or in MuJoCo."""
-    seeds: tuple[int, ...]
-    """Noise seeds (common random numbers)."""
-    policy_files: Mapping[str, Path]
-    """Method → its exported policy file (``gpi``, ``mlp_distilled``, ``mlp``)."""
-    out: Path
-    """The JSON file of records and figures."""
-    figures: Path
-    """Directory of the trajectory figures."""
-    logdir: Path
-    """TensorBoard run directory (kinematic evaluation only)."""
+    scenarios: tuple[Scenario, ...]  #: Each run under its own plant (kinematic) or in MuJoCo.
+    seeds: tuple[int, ...]  #: Noise seeds (common random numbers).
+    policy_files: Mapping[str, Path]  #: Method → its exported policy file.
+    out: Path  #: The JSON file of records and figures.
+    figures: Path  #: Directory of the trajectory figures.
+    logdir: Path  #: TensorBoard run directory (kinematic evaluation only).
 
     def figure_path(self, method: str, scenario: Scenario, simulator: str) -> Path:
         prefix = "trajectories" if simulator == "kinematic" else simulator
@@ -146,24 +130,15 @@ class EvaluationPlan:
 class ReportPlan:
     """What the report stage reads and writes."""
 
-    kinematic: Path
-    """The kinematic evaluation's JSON."""
-    mujoco: Path
-    """The MuJoCo evaluation's JSON."""
-    gpi_figure: Path
-    """GPI's convergence figure."""
-    results: Path
-    """The results directory (figure paths are relative to it)."""
-    training: str
-    """The training scenario's name."""
-    descriptions: Mapping[str, str]
-    """Scenario name → its description."""
-    table_i_scenario: str | None
-    """The scenario whose table gets the report's Table I column (None: none)."""
-    quick: bool
-    """The run is a quick (reduced) one."""
-    config: Mapping[str, Any]
-    """The pipeline configuration, recorded in ``results.json``."""
+    kinematic: Path  #: The kinematic evaluation's JSON.
+    mujoco: Path  #: The MuJoCo evaluation's JSON.
+    gpi_figure: Path  #: GPI's convergence figure.
+    results: Path  #: The results directory (figure paths are relative to it).
+    training: str  #: The training scenario's name.
+    descriptions: Mapping[str, str]  #: Scenario name → its description.
+    table_i_scenario: str | None  #: The scenario whose table gets Table I's column (or None).
+    quick: bool  #: The run is a quick (reduced) one.
+    config: Mapping[str, Any]  #: The pipeline configuration, recorded in ``results.json``.
 
     @property
     def json_out(self) -> Path:
@@ -182,28 +157,17 @@ class ReportPlan:
 class PipelinePlan:
     """Every stage's configuration object and output paths, resolved from a PipelineConfig."""
 
-    config: PipelineConfig
-    """What was asked for."""
-    pair: ScenarioPair
-    """The training scenario and its twin."""
-    dirs: OutputDirs
-    """Where the outputs go."""
-    gpi: GpiConfig
-    """The GPI stage's configuration."""
-    demos: tuple[tuple[str, DemoConfig, Path], ...]
-    """(scenario name, configuration, output file) of each demonstration file."""
-    distill: DistillConfig
-    """The distillation's configuration."""
-    finetune: FinetuneConfig
-    """The closed-loop fine-tuning of the distilled MLP."""
-    bound: BoundConfig
-    """The perfect-information bound (computed for both scenarios)."""
-    kinematic: EvaluationPlan
-    """The kinematic evaluation (both scenarios)."""
-    mujoco: EvaluationPlan
-    """The MuJoCo evaluation (the training scenario, the first seeds)."""
-    report: ReportPlan
-    """The report."""
+    config: PipelineConfig  #: What was asked for.
+    pair: ScenarioPair  #: The training scenario and its twin.
+    dirs: OutputDirs  #: Where the outputs go.
+    gpi: GpiConfig  #: The GPI stage's configuration.
+    demos: tuple[tuple[str, DemoConfig, Path], ...]  #: (scenario name, configuration, file).
+    distill: DistillConfig  #: The distillation's configuration.
+    finetune: FinetuneConfig  #: The closed-loop fine-tuning of the distilled MLP.
+    bound: BoundConfig  #: The perfect-information bound (computed for both scenarios).
+    kinematic: EvaluationPlan  #: The kinematic evaluation (both scenarios).
+    mujoco: EvaluationPlan  #: The MuJoCo evaluation (the training scenario, the first seeds).
+    report: ReportPlan  #: The report.
 
     @property
     def mlp(self) -> Path:
@@ -216,10 +180,6 @@ class PipelinePlan:
     @property
     def bound_out(self) -> Path:
         return self.dirs.data / "bound.json"
-
-    @property
-    def gpi_figure(self) -> Path:
-        return self.dirs.figures / "gpi_convergence.png"
 
 
 def build_plan(config: PipelineConfig) -> PipelinePlan:
@@ -251,7 +211,8 @@ def build_plan(config: PipelineConfig) -> PipelinePlan:
         config.finetune_settings(), scenario=pair.training_spec, seed=config.seed
     )
     files = {name: ckpt / f"{name}.pt" for name in ("gpi", "mlp_distilled", "mlp")}
-    data, figures, logdir, seeds = dirs.data, dirs.figures, dirs.logdir, tuple(config.eval_seeds)
+    data, figures, logdir = dirs.data, dirs.figures, dirs.logdir
+    seeds = tuple(range(config.first_seed, config.first_seed + config.seed_count))
     kinematic = EvaluationPlan(
         pair.scenarios, seeds, files, data / "kinematic.json", figures, logdir / "evaluate"
     )
@@ -279,11 +240,11 @@ def build_plan(config: PipelineConfig) -> PipelinePlan:
 
 # ------------------------------------------------------------------------------- the stages
 def stage_gpi(plan: PipelinePlan) -> dict[str, Any]:
-    """Solve, export and check GPI; copy its convergence figure to ``plan.gpi_figure``."""
+    """Solve, export and check GPI; copy its convergence figure into the results."""
     from torchctrl.gpi.train import train
 
     summary = train(plan.gpi)
-    atomic_write_bytes(plan.gpi_figure, Path(summary["convergence_png"]).read_bytes())
+    atomic_write_bytes(plan.report.gpi_figure, Path(summary["convergence_png"]).read_bytes())
     return {key: summary[key] for key in ("solve", "grid", "mode")}
 
 
@@ -302,15 +263,10 @@ def stage_distill(plan: PipelinePlan) -> dict[str, Any]:
     """Distil the CEC into an MLP and export it; returns its description and metrics."""
     from torchctrl.distill.run import train_and_export
 
-    demos = [path for _, _, path in plan.demos]
-    progress = plan.config.progress  # no summary: the evaluation stage compares MLP and CEC
+    demos, out, progress = [p for _, _, p in plan.demos], plan.mlp_distilled, plan.config.progress
+    # no closed-loop summary (summary_seeds=0): the evaluation stage compares MLP and CEC
     outcome = train_and_export(
-        plan.distill,
-        demos,
-        plan.mlp_distilled,
-        plan.dirs.logdir,
-        summary_seeds=0,
-        progress=progress,
+        plan.distill, demos, out, plan.dirs.logdir, summary_seeds=0, progress=progress
     )
     return {key: getattr(outcome, key) for key in ("description", "train_s", "total_s", "metrics")}
 
@@ -534,7 +490,7 @@ def build_stages(plan: PipelinePlan) -> list[Stage]:
             "gpi",
             f"GPI on {pair.training.name}: solve the MDP, export gpi.pt",
             {"gpi": gpi_key, "scenarios": scenarios},
-            [Path(plan.gpi.out), plan.gpi.checkpoint_path, plan.gpi_figure],
+            [Path(plan.gpi.out), plan.gpi.checkpoint_path, report.gpi_figure],
             functools.partial(stage_gpi, plan),
         ),
         Stage(

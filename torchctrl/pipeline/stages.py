@@ -14,7 +14,7 @@ import hashlib
 import json
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,36 +25,24 @@ from torchctrl.io import atomic_write_json, provenance
 class Stage:
     """One step of the pipeline."""
 
-    name: str
-    """Short name, also the stamp file's name and what ``force`` names."""
-    description: str
-    """What the stage does, for the progress display."""
-    config: Mapping[str, Any]
-    """Everything the stage's result depends on (JSON-serialisable)."""
-    outputs: Sequence[Path]
-    """Files the stage writes (each must exist with its recorded hash to be up to date)."""
-    run: Callable[[], Mapping[str, Any]]
-    """Does the work; returns a JSON-ready summary stored in the stamp."""
-    depends_on: Sequence[str] = field(default_factory=tuple)
-    """Names of earlier stages whose results this stage reads."""
-    amends: Sequence[Path] = field(default_factory=tuple)
-    """Outputs of earlier stages that this stage rewrites in place."""
+    name: str  #: Short name, also the stamp file's name and what ``force`` names.
+    description: str  #: What the stage does, for the progress display.
+    config: Mapping[str, Any]  #: Everything the stage's result depends on (JSON-serialisable).
+    outputs: Sequence[Path]  #: Files it writes (up to date: each exists with the recorded hash).
+    run: Callable[[], Mapping[str, Any]]  #: Does the work; returns a JSON-ready summary.
+    depends_on: Sequence[str] = ()  #: Names of earlier stages whose results it reads.
+    amends: Sequence[Path] = ()  #: Outputs of earlier stages that it rewrites in place.
 
 
 @dataclass(frozen=True)
 class StageResult:
     """What :func:`run_stages` reports for one stage."""
 
-    name: str
-    """The stage's name."""
-    skipped: bool
-    """True when the stage was up to date and did not run."""
-    seconds: float
-    """Wall time of the run (0 when skipped)."""
-    summary: Mapping[str, Any]
-    """The stage's summary (from its stamp when skipped)."""
-    reason: str = ""
-    """Why the stage ran (empty when skipped)."""
+    name: str  #: The stage's name.
+    skipped: bool  #: True when the stage was up to date and did not run.
+    seconds: float  #: Wall time of the run (0 when skipped).
+    summary: Mapping[str, Any]  #: The stage's summary (from its stamp when skipped).
+    reason: str = ""  #: Why the stage ran (empty when skipped).
 
 
 def stage_key(config: Mapping[str, Any], upstream_keys: Sequence[str]) -> str:
