@@ -10,6 +10,7 @@ import json
 import os
 import subprocess
 import tempfile
+import tomllib
 import types
 import typing
 from collections.abc import Callable, Iterable, Mapping
@@ -73,11 +74,9 @@ def check_output_path(
         raise _config_error(
             f"{field_name}: {path.name!r} must end in {' or '.join(sorted(suffixes))}"
         )
-    for parent in path.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise _config_error(f"{field_name}: {parent} is not a directory")
-            break
+    parent = next((p for p in path.parents if p.exists()), None)
+    if parent is not None and not parent.is_dir():
+        raise _config_error(f"{field_name}: {parent} is not a directory")
 
 
 def read_config_file(path: str | Path, what: str = "config file") -> dict[str, Any]:
@@ -95,12 +94,7 @@ def read_config_file(path: str | Path, what: str = "config file") -> dict[str, A
     if not text.strip():
         raise _config_error(f"{what}: {path} is empty")
     try:
-        if path.suffix == ".toml":
-            import tomllib
-
-            data: Any = tomllib.loads(text)
-        else:
-            data = json.loads(text)
+        data: Any = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
     except ValueError as exc:  # tomllib.TOMLDecodeError and JSONDecodeError
         reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise _config_error(f"{what}: {path} is not valid {path.suffix[1:]}: {reason}") from exc
@@ -119,10 +113,6 @@ def check_keys(data: Mapping[str, Any], known: Iterable[str], where: str) -> Non
     if unknown:
         prefix = f"{where}: " if where else ""
         raise _config_error(f"{prefix}unknown key(s) {unknown}; known: {known}")
-
-
-def _at(where: str, name: str) -> str:
-    return f"{where}.{name}" if where else name
 
 
 def _convert(value: Any, hint: Any, where: str) -> Any:
@@ -179,7 +169,8 @@ def dataclass_from_dict(cls: type[T], data: Any, where: str = "") -> T:
     fields = {f.name for f in dataclasses.fields(cls) if f.init}  # type: ignore[arg-type]
     check_keys(data, fields, where)
     hints = typing.get_type_hints(cls)
-    return cls(**{k: _convert(v, hints[k], _at(where, k)) for k, v in data.items()})
+    values = {k: _convert(v, hints[k], f"{where}.{k}" if where else k) for k, v in data.items()}
+    return cls(**values)
 
 
 def load_config(cls: type[T], path: str | Path) -> T:
@@ -194,9 +185,9 @@ def load_config(cls: type[T], path: str | Path) -> T:
         raise _config_error(f"{path}: {exc}") from None
 
 
-def git_commit(cwd: str | Path | None = None) -> str | None:
+def git_commit() -> str | None:
     """The current git commit (with ``-dirty`` if the tree has changes), or None outside git."""
-    where = Path(cwd) if cwd is not None else Path(__file__).resolve().parent
+    where = Path(__file__).resolve().parent
     git = functools.partial(subprocess.run, cwd=where, capture_output=True, text=True, timeout=10)
     try:
         commit = git(["git", "rev-parse", "HEAD"])

@@ -12,7 +12,7 @@ import typing
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, ClassVar
+from typing import Annotated, Any
 
 import numpy as np
 import tyro
@@ -63,14 +63,12 @@ class SeedRange:
 
 @dataclass(frozen=True)
 class ConfigFileOption:
-    """A command whose library configuration (:attr:`config_field`) can come from a file."""
+    """A command whose library configuration, the field named like the command (``cec`` of
+    ``CecCommand``), can come from a file."""
 
     config: Path | None = None
     """Read this command's configuration from a TOML/JSON file (keys: the field names, nested
     configurations as tables); flags given on the command line override it."""
-
-    config_field: ClassVar[str]
-    """The field that the file fills."""
 
     @classmethod
     def cli_default(cls, argv: Sequence[str]) -> Any:
@@ -81,8 +79,9 @@ class ConfigFileOption:
         path = option_value(argv, "--config")
         if path is None:
             return None
-        library = load_config(typing.get_type_hints(cls)[cls.config_field], path)
-        return cls(**{cls.config_field: library, "config": Path(path)})
+        name = cls.__name__.removesuffix("Command").lower()
+        library = load_config(typing.get_type_hints(cls)[name], path)
+        return cls(**{name: library, "config": Path(path)})
 
 
 def option_value(argv: Sequence[str], flag: str) -> str | None:
@@ -121,10 +120,7 @@ class EvaluationOptions(SeedRange):
         return [load_scenario(spec) for spec in self.scenario]
 
     def write_outputs(
-        self,
-        scenarios: Sequence[Scenario],
-        records: Sequence[dict[str, Any]],
-        rollouts: Sequence[Rollout],
+        self, scenarios: list[Scenario], records: list[dict[str, Any]], rollouts: list[Rollout]
     ) -> None:
         """``--out``: the records, configuration and provenance; ``--plot``: a PNG per scenario."""
         if self.out:
@@ -151,7 +147,6 @@ class PipelineCommand(ConfigFileOption):
     write results/report.md, results.json and figures, log to TensorBoard. Up-to-date stages
     are skipped (--force STAGE … or --force all to redo)."""
 
-    config_field: ClassVar[str] = "pipeline"
     pipeline: Annotated[PipelineConfig, Flat] = field(default_factory=PipelineConfig)
     """What to train, evaluate and report, and where the files go."""
 
@@ -204,7 +199,6 @@ class GpiCommand(ConfigFileOption):
     in time), save a solver checkpoint and the TorchScript policy, print a closed-loop summary.
     A --config file holds a GpiConfig ([grid], [mdp] and [solver] tables)."""
 
-    config_field: ClassVar[str] = "gpi"
     gpi: Annotated[GpiConfig, Flat] = field(default_factory=GpiConfig)
     """What to build, solve, export and evaluate."""
     threads: int | None = None
@@ -233,9 +227,9 @@ class GpiCommand(ConfigFileOption):
         return 0
 
 
-def _print_gpi_summary(summary: dict[str, Any]) -> None:
-    """The solve, the files written and the closed-loop table of :func:`train`'s summary."""
-    solve, grid = summary["solve"], summary["grid"]
+def _print_gpi_summary(s: dict[str, Any]) -> None:
+    """The solve, the files written and the closed-loop table of :func:`train`'s summary ``s``."""
+    solve, grid = s["solve"], s["grid"]
     check = solve.get("bellman_residual_float64")
     print(
         f"grid {grid['shape']}×{grid['period']}, {grid['actions']} actions; "
@@ -244,21 +238,18 @@ def _print_gpi_summary(summary: dict[str, Any]) -> None:
         f"Bellman residual {solve['bellman_residual']:.2e}"
         + (f" (float64 check {check:.2e})" if check is not None else "")
     )
-    print(
-        f"policy → {summary['out']} (mode {summary['mode']}); checkpoint → {summary['checkpoint']}"
-    )
-    print(
-        f"TensorBoard run → {summary['run_dir']}; convergence plot → {summary['convergence_png']}"
-    )
-    if "table" not in summary:
+    print(f"policy → {s['out']} (mode {s['mode']}); checkpoint → {s['checkpoint']}")
+    print(f"TensorBoard run → {s['run_dir']}; convergence plot → {s['convergence_png']}")
+    if "table" not in s:
         return
-    print(summary["table"])
+    print(s["table"])
+    nan = float("nan")
     for mode in ("nearest", "lookahead"):
-        for scen, m in summary["metrics"].get(mode, {}).items():
+        for scen, m in s["metrics"].get(mode, {}).items():
             lat = m.get("latency_us") or {}
+            median, p95 = lat.get("median", nan), lat.get("p95", nan)
             print(
-                f"  {mode:<9} {scen:<11} single-state call: median "
-                f"{lat.get('median', float('nan')):.1f} µs, p95 {lat.get('p95', float('nan')):.1f} µs"
+                f"  {mode:<9} {scen:<11} single-state call: median {median:.1f} µs, p95 {p95:.1f} µs"
             )
 
 
@@ -268,7 +259,6 @@ class CecCommand(EvaluationOptions, ConfigFileOption):
     seeds on each scenario and print the metrics and solve times; failed solves fall back and
     are counted by status. A --config file holds the CEC configuration (the --cec.* fields)."""
 
-    config_field: ClassVar[str] = "cec"
     cec: CECConfig = field(default_factory=CECConfig)
     """The controller."""
 
@@ -318,7 +308,6 @@ class DemosCommand(ConfigFileOption, ProgressOption):
     every visited state with its CEC control, plan, status and solve time in one .pt file
     (torchctrl.cec.demos.load_demos). A --config file holds a DemoConfig ([cec] table)."""
 
-    config_field: ClassVar[str] = "demos"
     demos: Annotated[DemoConfig, Flat] = field(default_factory=DemoConfig)
     """What to generate."""
     out: Path = Path("data/cec_demos.pt")
@@ -349,7 +338,6 @@ class DistillCommand(ConfigFileOption, ProgressOption):
     MLP's closed loop beside the CEC's on the same noise seeds. TensorBoard logs go to
     LOGDIR/<run name>. A --config file holds a DistillConfig ([network] table)."""
 
-    config_field: ClassVar[str] = "distill"
     demo_files: Annotated[tuple[Path, ...], tyro.conf.Positional] = ()
     """CEC demonstration file(s) from 'torchctrl demos' (or --collect)."""
     collect: bool = False
@@ -504,15 +492,9 @@ class MujocoCommand(SeedRange, ProgressOption):
         if evaluation.kinematic_rollout is not None:
             parts.append(evaluation.kinematic_rollout.states[:1])
             labels.append(f"kinematic seed {self.seed_list[0]}")
-        title = f"{evaluation.mujoco['policy']} on {evaluation.scenario.name}: MuJoCo"
-        plot_trajectories(
-            evaluation.scenario,
-            torch.cat(parts),
-            self.plot,
-            title=title,
-            max_paths=len(labels),
-            labels=labels,
-        )
+        sc, paths = evaluation.scenario, torch.cat(parts)
+        title = f"{evaluation.mujoco['policy']} on {sc.name}: MuJoCo"
+        plot_trajectories(sc, paths, self.plot, title=title, max_paths=len(labels), labels=labels)
 
     def _video(self, evaluation: Any, robot: Any) -> dict[str, Any]:
         """Render the first seed's episode to :attr:`video`; what the JSON records of it."""
@@ -521,14 +503,9 @@ class MujocoCommand(SeedRange, ProgressOption):
 
         assert self.video is not None
         video, seed = VideoConfig(max_steps=self.video_steps), self.seed_list[0]
-        frames = render_episode(
-            evaluation.scenario,
-            load_policy(self.policy).module,
-            seed,
-            robot=robot,
-            video=video,
-            name=evaluation.mujoco["policy"],
-        )
+        module, name = load_policy(self.policy).module, evaluation.mujoco["policy"]
+        sc = evaluation.scenario
+        frames = render_episode(sc, module, seed, robot=robot, video=video, name=name)
         write_video(frames, self.video, fps=video.fps)
         return {
             "path": str(self.video),
