@@ -15,6 +15,10 @@ import sys
 from collections.abc import Sequence
 from typing import Annotated, Any, Union
 
+from torchctrl import __version__
+from torchctrl.export import PolicyFileError
+from torchctrl.scenario import ConfigError
+
 COMMANDS: dict[str, str] = dict(
     pipeline="the main job: train GPI and the MLP, evaluate all methods, write the report",
     eval="evaluate a policy (built-in or exported .pt file) in the kinematic simulator",
@@ -100,13 +104,8 @@ def _parse(argv: Sequence[str]) -> Any:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``torchctrl ARGV``; returns the exit code (0, 2 for a user error, 130 for Ctrl-C)."""
-    from torchctrl.export import PolicyFileError
-    from torchctrl.scenario import ConfigError
-
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["--version"]:
-        from torchctrl import __version__
-
         print(f"torchctrl {__version__}")
         return 0
     try:

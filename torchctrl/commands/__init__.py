@@ -15,17 +15,29 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
+import torch
 import tyro
 
-from torchctrl.bound import BoundConfig
+from torchctrl.bound import BoundConfig, compute_bound, format_bound_table
 from torchctrl.cec import CECConfig, CECPolicy
-from torchctrl.cec.demos import DemoConfig
+from torchctrl.cec.demos import DemoConfig, generate_demos
 from torchctrl.distill.config import DistillConfig
-from torchctrl.distill.finetune import FinetuneConfig
-from torchctrl.gpi.train import GpiConfig
-from torchctrl.io import atomic_write_json, check_output_path, plain_config, provenance
+from torchctrl.distill.finetune import FinetuneConfig, finetune_and_export
+from torchctrl.distill.run import ratio_line, train_and_export
+from torchctrl.evaluate import evaluate_mujoco, evaluate_policy, format_mujoco_report, print_records
+from torchctrl.export import load_policy
+from torchctrl.gpi.train import GpiConfig, train
+from torchctrl.io import (
+    atomic_write_json,
+    atomic_write_text,
+    check_output_path,
+    load_config,
+    plain_config,
+    provenance,
+)
 from torchctrl.metrics import timing_stats
-from torchctrl.pipeline import PipelineConfig
+from torchctrl.pipeline import PipelineConfig, output_dirs, run_pipeline
+from torchctrl.random_scenario import RandomScenarioConfig, random_scenario
 from torchctrl.scenario import ConfigError, Scenario, load_scenario, require_int
 from torchctrl.sim import Rollout
 
@@ -74,8 +86,6 @@ class ConfigFileOption:
     def cli_default(cls, argv: Sequence[str]) -> Any:
         """The defaults the flags in ``argv`` override: the ``--config`` file's if ``argv``
         names one, else None (the dataclass defaults)."""
-        from torchctrl.io import load_config
-
         path = option_value(argv, "--config")
         if path is None:
             return None
@@ -151,8 +161,6 @@ class PipelineCommand(ConfigFileOption):
     """What to train, evaluate and report, and where the files go."""
 
     def run(self) -> int:
-        from torchctrl.pipeline import output_dirs, run_pipeline
-
         start = time.perf_counter()
         run_pipeline(self.pipeline)
         report = output_dirs(self.pipeline).results / "report.md"
@@ -179,9 +187,6 @@ class EvalCommand(EvaluationOptions):
             )
 
     def run(self) -> int:
-        from torchctrl.evaluate import evaluate_policy, print_records
-        from torchctrl.export import load_policy
-
         scenarios = self.scenarios()
         spec: str | tuple[str, object] = self.policy
         if self.policy != "baseline":
@@ -212,12 +217,8 @@ class GpiCommand(ConfigFileOption):
         check_output_path(self.gpi.out, "out", (".pt",))
 
     def run(self) -> int:
-        from torchctrl.gpi.train import train
-
         load_scenario(self.gpi.scenario)  # a bad name or file fails before the MDP is built
         if self.threads is not None:
-            import torch
-
             torch.set_num_threads(self.threads)
         summary = train(self.gpi)
         if self.json:
@@ -263,8 +264,6 @@ class CecCommand(EvaluationOptions, ConfigFileOption):
     """The controller."""
 
     def run(self) -> int:
-        from torchctrl.evaluate import evaluate_policy, print_records
-
         records, rollouts, scenarios = [], [], self.scenarios()
         for scenario in scenarios:
             policy = CECPolicy(scenario, self.cec)
@@ -317,8 +316,6 @@ class DemosCommand(ConfigFileOption, ProgressOption):
         check_output_path(self.out, "out", (".pt",))
 
     def run(self) -> int:
-        from torchctrl.cec.demos import generate_demos
-
         load_scenario(self.demos.scenario)  # a bad name or file fails before the workers start
         s = generate_demos(self.demos, out=self.out, progress=self.progress).summary
         print(
@@ -370,9 +367,6 @@ class DistillCommand(ConfigFileOption, ProgressOption):
         check_output_path(self.save_data, "save_data")
 
     def run(self) -> int:
-        from torchctrl.distill.run import ratio_line, train_and_export
-        from torchctrl.evaluate import print_records
-
         for spec in self.distill.scenarios:  # a bad name or file fails before any training
             load_scenario(spec)
         outcome = train_and_export(
@@ -443,8 +437,6 @@ class MujocoCommand(SeedRange, ProgressOption):
         if self.video is not None:
             # MuJoCo picks its OpenGL back-end when it is first imported: headless needs EGL.
             os.environ.setdefault("MUJOCO_GL", "egl")
-        from torchctrl.evaluate import evaluate_mujoco, format_mujoco_report
-        from torchctrl.io import atomic_write_text
         from torchctrl.mujoco_sim.mjcf import RobotConfig, build_mjcf
 
         robot = RobotConfig(timestep=self.timestep)
@@ -481,8 +473,6 @@ class MujocoCommand(SeedRange, ProgressOption):
 
     def _plot(self, evaluation: Any) -> None:
         """MuJoCo paths of the first three seeds and the kinematic path of the first."""
-        import torch
-
         from torchctrl.plotting import plot_trajectories
 
         mj_states = evaluation.mujoco_rollout.rollout.states
@@ -498,7 +488,6 @@ class MujocoCommand(SeedRange, ProgressOption):
 
     def _video(self, evaluation: Any, robot: Any) -> dict[str, Any]:
         """Render the first seed's episode to :attr:`video`; what the JSON records of it."""
-        from torchctrl.export import load_policy
         from torchctrl.mujoco_sim.render import VideoConfig, gl_backend, render_episode, write_video
 
         assert self.video is not None
@@ -533,8 +522,6 @@ class BoundCommand:
         check_output_path(self.out, "out", (".json",))
 
     def run(self) -> int:
-        from torchctrl.bound import compute_bound, format_bound_table
-
         result = compute_bound(self.bound)
         print(result.to_json() if self.json else format_bound_table(result))
         if self.out is not None:
@@ -568,8 +555,6 @@ class FinetuneCommand(ProgressOption):
         load_scenario(self.finetune.scenario)
 
     def run(self) -> int:
-        from torchctrl.distill.finetune import finetune_and_export
-
         outcome = finetune_and_export(
             self.start,
             self.out,
@@ -602,16 +587,12 @@ class ScenarioCommand:
 
     def __post_init__(self) -> None:
         if self.scenario == RANDOM:
-            from torchctrl.random_scenario import RandomScenarioConfig
-
             RandomScenarioConfig(
                 seed=self.seed, obstacles=self.obstacles, noise_scale=self.noise_scale
             )
         check_output_path(self.save, "save", (".toml", ".json"))
 
     def run(self) -> int:
-        from torchctrl.random_scenario import random_scenario
-
         if self.scenario == RANDOM:
             scenario = random_scenario(self.seed, self.obstacles, self.noise_scale)
         else:

@@ -23,11 +23,21 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from torchctrl.bound import BoundConfig
-from torchctrl.cec.demos import DemoConfig
+from torchctrl.bound import BoundConfig, compute_bound
+from torchctrl.cec import CECPolicy
+from torchctrl.cec.demos import DemoConfig, generate_demos
 from torchctrl.distill.config import DistillConfig
-from torchctrl.distill.finetune import FinetuneConfig
-from torchctrl.gpi.train import GpiConfig
+from torchctrl.distill.finetune import FinetuneConfig, finetune_and_export
+from torchctrl.distill.run import train_and_export
+from torchctrl.evaluate import (
+    evaluate_policy,
+    kinematic_gap,
+    measure_latencies,
+    resolve_policy,
+    summarize_mujoco,
+)
+from torchctrl.export import update_policy_metrics
+from torchctrl.gpi.train import GpiConfig, train
 from torchctrl.io import atomic_write_bytes, atomic_write_json, atomic_write_text, provenance
 from torchctrl.pipeline.config import (
     OutputDirs,
@@ -36,6 +46,7 @@ from torchctrl.pipeline.config import (
     output_dirs,
     slug,
 )
+from torchctrl.pipeline.report import markdown_report
 from torchctrl.pipeline.stages import Stage, StageResult, run_stages
 from torchctrl.scenario import PRESETS, Scenario, load_scenario
 
@@ -241,8 +252,6 @@ def build_plan(config: PipelineConfig) -> PipelinePlan:
 # ------------------------------------------------------------------------------- the stages
 def stage_gpi(plan: PipelinePlan) -> dict[str, Any]:
     """Solve, export and check GPI; copy its convergence figure into the results."""
-    from torchctrl.gpi.train import train
-
     summary = train(plan.gpi)
     atomic_write_bytes(plan.report.gpi_figure, Path(summary["convergence_png"]).read_bytes())
     return {key: summary[key] for key in ("solve", "grid", "mode")}
@@ -250,8 +259,6 @@ def stage_gpi(plan: PipelinePlan) -> dict[str, Any]:
 
 def stage_demos(plan: PipelinePlan) -> dict[str, Any]:
     """Generate each demonstration file; returns their summaries by scenario name."""
-    from torchctrl.cec.demos import generate_demos
-
     progress = plan.config.progress
     return {
         name: generate_demos(demo, out=path, progress=progress).summary
@@ -261,8 +268,6 @@ def stage_demos(plan: PipelinePlan) -> dict[str, Any]:
 
 def stage_distill(plan: PipelinePlan) -> dict[str, Any]:
     """Distil the CEC into an MLP and export it; returns its description and metrics."""
-    from torchctrl.distill.run import train_and_export
-
     demos, out, progress = [p for _, _, p in plan.demos], plan.mlp_distilled, plan.config.progress
     # no closed-loop summary (summary_seeds=0): the evaluation stage compares MLP and CEC
     outcome = train_and_export(
@@ -273,8 +278,6 @@ def stage_distill(plan: PipelinePlan) -> dict[str, Any]:
 
 def stage_finetune(plan: PipelinePlan) -> dict[str, Any]:
     """Fine-tune the distilled network (its ``.state.pt``) in closed loop, export the kept one."""
-    from torchctrl.distill.finetune import finetune_and_export
-
     return finetune_and_export(
         _state_file(plan.mlp_distilled),
         plan.mlp,
@@ -287,8 +290,6 @@ def stage_finetune(plan: PipelinePlan) -> dict[str, Any]:
 
 def stage_bound(plan: PipelinePlan) -> dict[str, Any]:
     """The bound of both scenarios, written to ``plan.bound_out`` as {scenario name: result}."""
-    from torchctrl.bound import compute_bound
-
     pair = plan.pair
     results = {
         sc.name: compute_bound(dataclasses.replace(plan.bound, scenario=spec), sc).to_dict()
@@ -307,9 +308,6 @@ def stage_bound(plan: PipelinePlan) -> dict[str, Any]:
 def _policy(method: str, files: Mapping[str, Path], scenario: Scenario) -> tuple[str, Any]:
     """(display name, policy): the baseline and the CEC built for ``scenario``, the others
     loaded from their files."""
-    from torchctrl.cec import CECPolicy
-    from torchctrl.evaluate import resolve_policy
-
     if method == "cec":
         return "cec", CECPolicy(scenario, record=False)
     return resolve_policy("baseline" if method == "baseline" else str(files[method]), scenario)
@@ -370,9 +368,6 @@ def stage_evaluate(plan: EvaluationPlan) -> dict[str, Any]:
     hits all alike); the results go into the policy files' ``metrics.pipeline``."""
     from torch.utils.tensorboard import SummaryWriter
 
-    from torchctrl.evaluate import evaluate_policy, measure_latencies
-    from torchctrl.export import update_policy_metrics
-
     writer = SummaryWriter(str(plan.logdir))
     records: list[dict[str, Any]] = []
     figures: list[dict[str, str]] = []
@@ -403,7 +398,6 @@ def stage_evaluate(plan: EvaluationPlan) -> dict[str, Any]:
 def stage_mujoco(plan: EvaluationPlan) -> dict[str, Any]:
     """Every method in MuJoCo on the scenarios of ``plan`` (MuJoCo is the plant), with the
     gap to the kinematic simulator on the same seeds."""
-    from torchctrl.evaluate import evaluate_policy, kinematic_gap, summarize_mujoco
     from torchctrl.mujoco_sim.evaluate import simulate_mujoco
 
     records: list[dict[str, Any]] = []
@@ -426,8 +420,6 @@ def stage_mujoco(plan: EvaluationPlan) -> dict[str, Any]:
 def stage_report(plan: PipelinePlan) -> dict[str, Any]:
     """``results.json`` and ``report.md`` from the evaluations' JSON files and the bound
     stage's (each policy's mean stage cost is also given as a ratio to its clairvoyant mean)."""
-    from torchctrl.pipeline.report import markdown_report
-
     report = plan.report
     bounds = json.loads(plan.bound_out.read_text())
     kinematic = json.loads(report.kinematic.read_text())
