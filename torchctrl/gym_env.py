@@ -1,15 +1,12 @@
-"""A Gymnasium ``Env`` over the plants and noise of :func:`torchctrl.sim.closed_loop`, one robot
-(B = 1) of a scenario on the kinematic plant or MuJoCo (the ``gym`` extra, Gymnasium ≥ 1.0):
+"""A Gymnasium ``Env`` (the ``gym`` extra) over the plants and noise of
+:func:`torchctrl.sim.closed_loop`: one robot of a scenario on the kinematic plant or MuJoCo.
 
-* observation: ``{"state": (x, y, θ) float64 Box(3) (θ unwrapped), "k": Discrete(T + 1)}``;
-* action: (v, ω), a float32 Box within the control bounds (outside them it is clipped);
-* reward: −L(e_k, u_k), the stage cost (:func:`torchctrl.model.stage_cost`) on the aligned
-  error e_k = x_k ⊖ r_k of the state the action was taken in;
-* terminated: the step's ``collision`` report; truncated: at T (``scenario.episode_steps``).
-
-``reset(seed=s)`` draws the noise :func:`torchctrl.sim.draw_noise` of seed s for the episode,
-so a policy follows exactly the trajectory ``closed_loop`` gives it on seed s (no seed: drawn
-from ``np_random``). ``info`` holds the plant's reports of the step and the ``noise_seed``.
+Observation ``{"state": (x, y, θ) float64 Box(3) (θ unwrapped), "k": Discrete(T + 1)}``;
+action (v, ω), a float32 Box of the control bounds (clipped); reward −L(e_k, u_k), the stage
+cost on the aligned error e_k = x_k ⊖ r_k of the state the action was taken in; terminated on
+the step's ``collision`` report, truncated at T. ``reset(seed=s)`` draws the noise of seed s
+(:func:`torchctrl.sim.draw_noise`), so a policy follows exactly its ``closed_loop`` trajectory
+on seed s; ``info`` holds the plant's reports and the ``noise_seed``.
 """
 
 from __future__ import annotations

@@ -1,6 +1,5 @@
-"""The subcommands of the ``torchctrl`` CLI (:mod:`torchctrl.cli`), one frozen dataclass each:
-its fields are the flags, its field docstrings their help, its ``run()`` calls the library
-and prints; the options several commands share are defined once, as base classes."""
+"""The subcommands of :mod:`torchctrl.cli`, one frozen dataclass each (fields: the flags, field
+docstrings: their help; ``run()`` calls the library), the shared options as base classes."""
 
 from __future__ import annotations
 
@@ -152,10 +151,9 @@ class EvaluationOptions(SeedRange):
 # ------------------------------------------------------------------------------- commands
 @dataclass(frozen=True)
 class PipelineCommand(ConfigFileOption):
-    """Solve GPI (checkpoints/gpi.pt), distil the CEC into an MLP and fine-tune it (mlp.pt,
-    .pt2), evaluate every method on both scenarios in the kinematic simulator and in MuJoCo,
-    write results/report.md, results.json and figures, log to TensorBoard. Up-to-date stages
-    are skipped (--force STAGE … or --force all to redo)."""
+    """Solve GPI, distil the CEC into an MLP and fine-tune it, evaluate every method on both
+    scenarios (kinematic and MuJoCo), write results/report.md; up-to-date stages are skipped
+    (--force STAGE … or --force all to redo)."""
 
     pipeline: Annotated[PipelineConfig, Flat] = field(default_factory=PipelineConfig)
     """What to train, evaluate and report, and where the files go."""
@@ -330,10 +328,9 @@ class DemosCommand(ConfigFileOption, ProgressOption):
 
 @dataclass(frozen=True)
 class DistillCommand(ConfigFileOption, ProgressOption):
-    """Behaviour cloning on CEC demonstrations (from 'torchctrl demos', or --collect), then
-    DAgger rounds; export the TorchScript policy and a torch.export program (.pt2); print the
-    MLP's closed loop beside the CEC's on the same noise seeds. TensorBoard logs go to
-    LOGDIR/<run name>. A --config file holds a DistillConfig ([network] table)."""
+    """Behaviour cloning on CEC demonstrations ('torchctrl demos' files, or --collect), then
+    DAgger; export the TorchScript policy and a .pt2 program; print the MLP's closed loop
+    beside the CEC's. A --config file holds a DistillConfig ([network] table)."""
 
     demo_files: Annotated[tuple[Path, ...], tyro.conf.Positional] = ()
     """CEC demonstration file(s) from 'torchctrl demos' (or --collect)."""
@@ -397,10 +394,9 @@ class DistillCommand(ConfigFileOption, ProgressOption):
 
 @dataclass(frozen=True, kw_only=True)
 class MujocoCommand(SeedRange, ProgressOption):
-    """Drive a MuJoCo differential-drive robot (velocity-servoed wheels, a caster, the chassis
-    disc; obstacle cylinders) with an exported policy over N noise seeds (the kinematic
-    simulator's draws, applied to the base pose once per period) and print the metrics,
-    MuJoCo's chassis-obstacle contacts and the gap to the kinematic simulator."""
+    """Drive a MuJoCo differential-drive robot with an exported policy over N noise seeds (the
+    kinematic simulator's draws, on the base pose once per period); print the metrics, the
+    chassis-obstacle contacts and the gap to the kinematic simulator."""
 
     policy: Annotated[Path, tyro.conf.Positional]
     """The exported TorchScript policy file (``docs/policy.md``)."""

@@ -37,16 +37,8 @@ DEFAULT_SCENARIO = "seed"
 QUICK_GRID = {"x_points": 13, "y_points": 13, "theta_bins": 12}
 """A quick run's GPI grid (nodes per axis)."""
 
-QUICK_DISTILL = {
-    "demo_episodes": 24,
-    "demo_steps": 100,
-    "dagger_rounds": 2,
-    "dagger_seeds": 6,
-    "eval_seeds": 4,
-    "safety_seeds": 8,
-    "epochs": 200,
-    "patience": 20,
-}
+QUICK_DISTILL = dict(demo_episodes=24, demo_steps=100, dagger_rounds=2, dagger_seeds=6)
+QUICK_DISTILL.update(eval_seeds=4, safety_seeds=8, epochs=200, patience=20)
 """A quick run's distillation sizes."""
 
 QUICK_FINETUNE = {"iterations": 20, "batch": 32, "val_seeds": 20, "val_every": 10}
@@ -66,12 +58,10 @@ def pipeline_gpi_config() -> GpiConfig:
 
 @dataclass(frozen=True)
 class PipelineConfig:
-    """Options of ``torchctrl pipeline``: GPI → CEC demonstrations → distillation →
-    kinematic and MuJoCo evaluation → report, all on one scenario."""
+    """Options of ``torchctrl pipeline`` (GPI → demonstrations → distillation → evaluation)."""
 
     scenario: str = DEFAULT_SCENARIO
-    """The scenario to train and evaluate on (preset or .toml/.json file), also evaluated under
-    the other plant model (exact ↔ Euler)."""
+    """The scenario to train and evaluate on (preset or file), and under the other plant model."""
     quick: bool = False
     """A reduced run for CI and smoke tests (13 × 13 × 12 GPI grid, less training, 5 kinematic
     and 2 MuJoCo seeds by default) in a directory of its own, not comparable with a full run."""
@@ -90,17 +80,13 @@ class PipelineConfig:
     logdir: str | None = None
     """The TensorBoard directory, one run per stage (None: see :func:`output_dirs`)."""
     gpi: GpiConfig = field(default_factory=pipeline_gpi_config)
-    """GPI (default :func:`pipeline_gpi_config`); the pipeline sets its scenario, files, seeds,
-    eval_scenarios and progress."""
+    """GPI (default :func:`pipeline_gpi_config`; scenario, files and seeds set by the pipeline)."""
     distill: DistillConfig = field(default_factory=DistillConfig)
-    """Demonstrations and distillation; the pipeline sets its scenarios (the training scenario
-    and its twin) and seed."""
+    """Demonstrations and distillation (scenarios and seed set by the pipeline)."""
     finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
-    """Closed-loop fine-tuning of the distilled MLP into ``mlp.pt`` (``mlp_distilled.pt`` stays,
-    the ablation); the pipeline sets its scenario and seed."""
+    """Closed-loop fine-tuning of the distilled MLP into ``mlp.pt`` (scenario and seed set)."""
     bound: BoundConfig = field(default_factory=BoundConfig)
-    """The perfect-information lower bound the mean stage costs are compared with (computed
-    for both scenarios)."""
+    """The perfect-information lower bound the mean stage costs are compared with."""
     force: tuple[str, ...] = ()
     """Stages to redo even if up to date (``"all"`` for every stage)."""
     progress: bool = True
@@ -108,8 +94,7 @@ class PipelineConfig:
 
     def __post_init__(self) -> None:
         for name, minimum in (("seeds", 1), ("mujoco_seeds", 0)):
-            value = getattr(self, name)
-            if value is not None:
+            if (value := getattr(self, name)) is not None:
                 require_int(value, name, minimum)
         require_int(self.first_seed, "first_seed", 0)
         require_int(self.seed, "seed", 0)
