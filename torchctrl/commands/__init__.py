@@ -38,7 +38,7 @@ from torchctrl.metrics import timing_stats
 from torchctrl.pipeline import PipelineConfig, output_dirs, run_pipeline
 from torchctrl.random_scenario import RandomScenarioConfig, random_scenario
 from torchctrl.scenario import ConfigError, Scenario, load_scenario, require_int
-from torchctrl.sim import Rollout
+from torchctrl.sim import Rollout, as_policy
 
 RANDOM = "random"
 """The scenario argument of ``torchctrl scenario`` that asks for a random scenario."""
@@ -185,12 +185,9 @@ class EvalCommand(EvaluationOptions):
             )
 
     def run(self) -> int:
-        scenarios = self.scenarios()
-        spec: str | tuple[str, object] = self.policy
-        if self.policy != "baseline":
-            loaded = load_policy(self.policy)
-            spec = (f"{loaded.kind}:{Path(self.policy).stem}", loaded.module)
-        records, rollouts = evaluate_policy(spec, scenarios, self.seed_list)  # type: ignore[arg-type]
+        scenarios = self.scenarios()  # a policy file is loaded once, named <kind>:<file stem>
+        spec = self.policy if self.policy == "baseline" else as_policy(self.policy)
+        records, rollouts = evaluate_policy(spec, scenarios, self.seed_list)
         print_records(records, as_json=self.json)
         self.write_outputs(scenarios, records, rollouts)
         return 0
@@ -582,10 +579,8 @@ class ScenarioCommand:
     """Write the scenario to this file (.toml or .json) instead of printing it."""
 
     def __post_init__(self) -> None:
-        if self.scenario == RANDOM:
-            RandomScenarioConfig(
-                seed=self.seed, obstacles=self.obstacles, noise_scale=self.noise_scale
-            )
+        if self.scenario == RANDOM:  # a bad seed, obstacles or noise_scale fails here
+            RandomScenarioConfig(self.seed, self.obstacles, self.noise_scale)
         check_output_path(self.save, "save", (".toml", ".json"))
 
     def run(self) -> int:
