@@ -245,7 +245,8 @@ def _print_gpi_summary(s: dict[str, Any]) -> None:
             lat = m.get("latency_us") or {}
             median, p95 = lat.get("median", nan), lat.get("p95", nan)
             print(
-                f"  {mode:<9} {scen:<11} single-state call: median {median:.1f} µs, p95 {p95:.1f} µs"
+                f"  {mode:<9} {scen:<11} single-state call: "
+                f"median {median:.1f} µs, p95 {p95:.1f} µs"
             )
 
 
