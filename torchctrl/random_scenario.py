@@ -1,29 +1,24 @@
 """Random scenarios: a Lissajous reference, obstacles near it, a safe start, a noise level.
 
-:func:`random_scenario` draws a task deterministically from a seed (a NumPy ``Generator``
-per part, spawned from ``SeedSequence(seed)``):
+:func:`random_scenario` draws a task deterministically from a seed (one NumPy ``Generator`` per
+part, spawned from ``SeedSequence(seed)``):
 
-- **Reference.** r(t) = (A sin(a t + φx), B sin(b t + φy)) with amplitudes A, B uniform in
-  :data:`AMPLITUDE_RANGE`, a coprime cycle pair (nx, ny) from :data:`CYCLE_PAIRS`, phases
-  uniform in [0, 2π) and a period of T steps, so a = 2π nx / (T Δ) and b = 2π ny / (T Δ):
-  both sinusoids close after exactly T steps. The speed |ṙ| ≤ (2π / (T Δ)) √((A nx)² + (B ny)²),
-  so T is drawn uniformly from the integers in [max(T_lo, T_v), max(T_hi, T_v)] with
-  T_v = ⌈2π √((A nx)² + (B ny)²) / (Δ v_max)⌉ and (T_lo, T_hi) = :data:`PERIOD_RANGE`:
-  the reference never asks for more than v_max. Draws that slow it below v_min anywhere (the
-  cusps of a degenerate Lissajous) or turn it faster than :data:`MAX_TURN_RATE_FACTOR` · ω_max
-  are drawn again: its turn rate may exceed ω_max at the lobes, as the default's does
-  (about 2.3 ω_max), but no lobe is much sharper than the default's.
+- **Reference.** r(t) = (A sin(a t + φx), B sin(b t + φy)), A, B uniform in
+  :data:`AMPLITUDE_RANGE`, coprime cycles (nx, ny) from :data:`CYCLE_PAIRS`, phases uniform in
+  [0, 2π), period T steps: a = 2π nx / (T Δ), b = 2π ny / (T Δ). Since
+  |ṙ| ≤ (2π / (T Δ)) √((A nx)² + (B ny)²), T is uniform on the integers in
+  [max(T_lo, T_v), max(T_hi, T_v)], T_v = ⌈2π √((A nx)² + (B ny)²) / (Δ v_max)⌉,
+  (T_lo, T_hi) = :data:`PERIOD_RANGE`, so the reference never asks for more than v_max. Draws
+  slower than v_min anywhere or turning faster than :data:`MAX_TURN_RATE_FACTOR` · ω_max are
+  drawn again.
 - **Obstacles.** K discs (uniform in 0…:data:`MAX_OBSTACLES` unless given), radius uniform in
-  :data:`OBSTACLE_RADIUS_RANGE`, each centred at a distance uniform in :data:`PATH_OFFSET_RANGE`
-  from a random reference point along its normal, so the robot has to leave the reference to
-  pass. A draw is kept only if the centre is at least the lower offset from the whole path,
-  the keep-out discs (obstacle radius + robot radius) do not overlap, the start clears every
-  keep-out disc by ``start_clearance``, and at most :data:`MAX_BLOCKED_FRACTION` of the path
-  lies inside keep-out discs. Since the keep-out discs are disjoint, the free plane is
-  connected: no group of obstacles walls off part of the path. When K obstacles cannot be
-  placed by a reference, a new reference is drawn.
-- **Start.** The reference's first point and heading (x, y, θ) = (r(0), α(0)).
-- **Noise.** σ = s · σ_base for the three components together, s log-uniform in
+  :data:`OBSTACLE_RADIUS_RANGE`, centred at a distance uniform in :data:`PATH_OFFSET_RANGE`
+  from a random reference point along its normal. A draw is kept only if its centre is at least
+  the lower offset from the whole path, the keep-out discs (radius + robot radius) are disjoint
+  (so the free plane is connected), the start clears every keep-out disc by
+  ``start_clearance`` and at most :data:`MAX_BLOCKED_FRACTION` of the path lies inside keep-out
+  discs. When K obstacles cannot be placed, a new reference is drawn.
+- **Start.** (r(0), α(0)). **Noise.** σ = s · σ_base, s log-uniform in
   :data:`NOISE_SCALE_RANGE` unless given.
 
 Everything else (Δ, episode, bounds, robot radius, cost, plant) comes from ``base``.
@@ -46,21 +41,6 @@ from torchctrl.scenario import (
     require,
     require_int,
 )
-
-__all__ = [
-    "AMPLITUDE_RANGE",
-    "CYCLE_PAIRS",
-    "PERIOD_RANGE",
-    "MAX_TURN_RATE_FACTOR",
-    "MAX_OBSTACLES",
-    "OBSTACLE_RADIUS_RANGE",
-    "PATH_OFFSET_RANGE",
-    "MAX_BLOCKED_FRACTION",
-    "NOISE_SCALE_RANGE",
-    "RandomScenarioConfig",
-    "random_scenario",
-    "run_random_scenario",
-]
 
 AMPLITUDE_RANGE: tuple[float, float] = (1.2, 2.5)
 """Range of the Lissajous amplitudes A and B, metres."""
@@ -107,11 +87,8 @@ class RandomScenarioConfig:
         require(isinstance(self.base, str) and self.base != "", "base", "must be non-empty")
         if self.save is not None:
             save = Path(self.save)
-            require(
-                save.suffix in (".toml", ".json"),
-                "save",
-                f"expected a .toml or .json file, got {str(save)!r}",
-            )
+            suffix_ok = save.suffix in (".toml", ".json")
+            require(suffix_ok, "save", f"expected a .toml or .json file, got {str(save)!r}")
             require(not save.is_dir(), "save", f"{save} is a directory")
 
 
@@ -122,30 +99,19 @@ def _check_draw(
     require_int(seed, "seed", 0)
     if obstacles is not None:
         require_int(obstacles, "obstacles", 0)
-        require(
-            obstacles <= MAX_OBSTACLES,
-            "obstacles",
-            f"must be at most {MAX_OBSTACLES}, got {obstacles}",
-        )
+        at_most = f"must be at most {MAX_OBSTACLES}, got {obstacles}"
+        require(obstacles <= MAX_OBSTACLES, "obstacles", at_most)
     for name, value in (("noise_scale", noise_scale), ("start_clearance", start_clearance)):
         if value is not None:
-            require(
-                isinstance(value, (int, float))
-                and not isinstance(value, bool)
-                and 0 <= value < math.inf,
-                name,
-                f"must be a finite number ≥ 0, got {value!r}",
-            )
+            number = isinstance(value, (int, float)) and not isinstance(value, bool)
+            ok = number and 0 <= value < math.inf
+            require(ok, name, f"must be a finite number ≥ 0, got {value!r}")
 
 
 def run_random_scenario(config: RandomScenarioConfig) -> Scenario:
     """Generate the scenario of ``config``; write it to ``config.save`` when set."""
     scenario = random_scenario(
-        config.seed,
-        obstacles=config.obstacles,
-        noise_scale=config.noise_scale,
-        base=config.base,
-        start_clearance=config.start_clearance,
+        config.seed, config.obstacles, config.noise_scale, config.base, config.start_clearance
     )
     if config.save is not None:
         scenario.to_file(config.save)
@@ -159,12 +125,12 @@ def random_scenario(
     base: Scenario | str = "seed",
     start_clearance: float = 0.5,
 ) -> Scenario:
-    """A random, valid scenario drawn from ``seed`` (see the module docstring for the law).
+    """A random, valid scenario drawn from ``seed`` (the law: the module docstring).
 
-    The obstacle count, the noise scale and the shape (reference and obstacles) use separate
-    generators, so giving ``obstacles`` or ``noise_scale`` leaves the other draws as they are
-    (except where the given count cannot be placed by the first reference drawn).
-    The name is ``random-<seed>``, with ``-k<K>`` / ``-s<scale>`` when those are given.
+    The obstacle count, the noise scale and the shape use separate generators, so giving
+    ``obstacles`` or ``noise_scale`` leaves the other draws as they are (unless the given count
+    cannot be placed by the first reference drawn). The name is ``random-<seed>``, with
+    ``-k<K>`` / ``-s<scale>`` when those are given.
     """
     _check_draw(seed, obstacles, noise_scale, start_clearance)
     base_scenario = base if isinstance(base, Scenario) else load_scenario(base)
@@ -201,17 +167,12 @@ def random_scenario(
 
 
 def _draw_reference(rng: np.random.Generator, base: Scenario) -> LissajousReference:
-    """A whole-period Lissajous with speed in [v_min, v_max] and a bounded turn rate.
-
-    Draws that are too slow somewhere or turn faster than ``MAX_TURN_RATE_FACTOR · max|ω|``
-    are drawn again.
-    """
+    """A whole-period Lissajous with speed in [v_min, v_max] and a bounded turn rate."""
     v_min, v_max = base.v_bounds
     for _ in range(_TRIES):
         amp_x, amp_y = rng.uniform(*AMPLITUDE_RANGE, size=2)
         n_x, n_y = CYCLE_PAIRS[int(rng.integers(len(CYCLE_PAIRS)))]
-        speed_steps = 2 * math.pi * math.hypot(amp_x * n_x, amp_y * n_y) / (base.dt * v_max)
-        t_v = math.ceil(speed_steps)
+        t_v = math.ceil(2 * math.pi * math.hypot(amp_x * n_x, amp_y * n_y) / (base.dt * v_max))
         period = int(rng.integers(max(PERIOD_RANGE[0], t_v), max(PERIOD_RANGE[1], t_v) + 1))
         omega = 2 * math.pi / (period * base.dt)
         reference = LissajousReference(
@@ -251,17 +212,12 @@ def _speed_and_turn_rate(reference: LissajousReference, dt: float) -> tuple[np.n
 
 
 def _fine_path(reference: LissajousReference, dt: float) -> np.ndarray:
-    """(x, y, α) of the reference on the sample times, shape [n_samples, 3]."""
-    k = _sample_times(reference, dt) / dt
-    return np.stack(reference.evaluate(k, dt), axis=-1)
+    """(x, y, α) of the reference on the sample times, [n_samples, 3]."""
+    return np.stack(reference.evaluate(_sample_times(reference, dt) / dt, dt), axis=-1)
 
 
 def _place_obstacles(
-    rng: np.random.Generator,
-    path: np.ndarray,
-    count: int,
-    robot_radius: float,
-    start_clearance: float,
+    rng: np.random.Generator, path: np.ndarray, count: int, robot: float, start_clearance: float
 ) -> tuple[Obstacle, ...] | None:
     """``count`` obstacles by the path meeting the module's placement rules, or None."""
     placed: list[Obstacle] = []
@@ -269,13 +225,13 @@ def _place_obstacles(
     for _ in range(count):
         for _ in range(_TRIES):
             candidate = _draw_obstacle(rng, path)
-            keep_out = candidate.radius + robot_radius
+            keep_out = candidate.radius + robot
             dist = np.hypot(path[:, 0] - candidate.x, path[:, 1] - candidate.y)
             clear_start = dist[0] >= keep_out + start_clearance
             off_centre = dist.min() >= PATH_OFFSET_RANGE[0]
             apart = all(
                 math.hypot(o.x - candidate.x, o.y - candidate.y)
-                >= o.radius + candidate.radius + 2 * robot_radius
+                >= o.radius + candidate.radius + 2 * robot
                 for o in placed
             )
             now_blocked = blocked | (dist < keep_out)
@@ -294,7 +250,5 @@ def _draw_obstacle(rng: np.random.Generator, path: np.ndarray) -> Obstacle:
     offset = rng.uniform(*PATH_OFFSET_RANGE) * rng.choice((-1.0, 1.0))
     radius = rng.uniform(*OBSTACLE_RADIUS_RANGE)
     return Obstacle(
-        float(x - offset * math.sin(heading)),
-        float(y + offset * math.cos(heading)),
-        float(radius),
+        float(x - offset * math.sin(heading)), float(y + offset * math.cos(heading)), float(radius)
     )

@@ -1,14 +1,12 @@
 """The task, defined once: a frozen, validated scenario configuration.
 
-A :class:`Scenario` holds every constant of the tracking problem in ``docs/problem.md``:
-the control period, the episode, the initial state, the control bounds, the motion noise,
-the periodic reference, the obstacles, the robot radius, the cost weights and the plant model.
-Two presets ship (:data:`PRESETS`): ``"seed"`` (the default, exact sinc plant) and
-``"course2025"`` (the course simulator's Euler plant, to compare with the report's Table I).
-
-Scenarios load from and save to TOML or JSON (:meth:`Scenario.from_file`,
-:meth:`Scenario.to_file`). A file may start from a preset with ``base = "seed"`` and override
-only what differs. Invalid values fail at construction with a message naming the field.
+A :class:`Scenario` holds every constant of the tracking problem in ``docs/problem.md``: the
+control period, the episode, the initial state, the control bounds, the motion noise, the
+periodic reference, the obstacles, the robot radius, the cost weights and the plant model.
+Presets (:data:`PRESETS`): ``"seed"`` (the default, exact sinc plant) and ``"course2025"`` (the
+course simulator's Euler plant, to compare with the report's Table I). Scenarios load from and
+save to TOML or JSON; a file may start from a preset with ``base = "seed"`` and override only
+what differs. Invalid values fail at construction with a message naming the field.
 """
 
 from __future__ import annotations
@@ -26,26 +24,7 @@ from typing import Any, Literal
 import numpy as np
 
 from torchctrl._ops import ops_for
-from torchctrl.io import check_keys
-
-__all__ = [
-    "ConfigError",
-    "require",
-    "require_int",
-    "require_real",
-    "require_reals",
-    "LissajousReference",
-    "Obstacle",
-    "CostWeights",
-    "Scenario",
-    "PRESETS",
-    "preset",
-    "REFERENCE_KINDS",
-    "load_scenario",
-    "scenario_digest",
-]
-
-PlantModel = Literal["exact", "euler"]
+from torchctrl.io import check_keys, plain_config
 
 
 class ConfigError(ValueError):
@@ -70,10 +49,7 @@ def _is_real(value: Any) -> bool:
 
 
 def require_real(value: Any, field_name: str, minimum: float | None = None) -> float:
-    """``value`` as a float; ``ConfigError`` unless it is a finite real (not a bool or string).
-
-    With ``minimum``, the value must also be ≥ ``minimum``.
-    """
+    """``value`` as a float; ``ConfigError`` unless it is a finite real (≥ ``minimum`` if given)."""
     ok = _is_real(value) and math.isfinite(value)
     require(ok, field_name, f"must be a finite number, got {value!r}")
     if minimum is not None:
@@ -82,25 +58,18 @@ def require_real(value: Any, field_name: str, minimum: float | None = None) -> f
 
 
 def require_reals(value: Any, field_name: str, count: int) -> tuple[float, ...]:
-    """``value`` as a tuple of ``count`` floats; ``ConfigError`` unless it is a sequence of
-    exactly ``count`` finite reals (a list, tuple or 1-D array; not a string or a number)."""
-    is_sequence = isinstance(value, (list, tuple)) or (
-        isinstance(value, np.ndarray) and value.ndim == 1
-    )
-    ok = is_sequence and len(value) == count and all(_is_real(v) for v in value)
-    ok = ok and all(math.isfinite(v) for v in value)
+    """``value`` as ``count`` floats; ``ConfigError`` unless it is a list, tuple or 1-D array of
+    exactly ``count`` finite reals."""
+    ok = isinstance(value, (list, tuple)) or (isinstance(value, np.ndarray) and value.ndim == 1)
+    ok = ok and len(value) == count and all(_is_real(v) and math.isfinite(v) for v in value)
     require(ok, field_name, f"needs {count} finite numbers, got {value!r}")
     return tuple(float(v) for v in value)
 
 
 @dataclass(frozen=True)
 class LissajousReference:
-    """The periodic reference r(t) = c + (A sin(a t + φx), B sin(b t + φy)), t = kΔ.
-
-    The heading α(t) = atan2(ṙy, ṙx) is the direction of the analytic velocity. The reference
-    repeats every :attr:`period_steps` control steps; a scenario checks that both sinusoids
-    complete a whole number of cycles in that many steps of its Δ.
-    """
+    """The periodic reference r(t) = c + (A sin(a t + φx), B sin(b t + φy)), t = kΔ, with heading
+    α(t) = atan2(ṙy, ṙx); it repeats every :attr:`period_steps` control steps."""
 
     kind: Literal["lissajous"] = "lissajous"
     """Discriminator for the reference type in files."""
@@ -137,24 +106,17 @@ class LissajousReference:
             )
 
     def evaluate(self, k: Any, dt: float) -> tuple[Any, Any, Any]:
-        """Reference (rx, ry, α) at step ``k`` (scalar or array, any back-end), k mod period.
-
-        Shapes follow ``k``; for torch, pass a float64 tensor for float64 results.
-        """
+        """(rx, ry, α) at step ``k`` mod period (scalar or array of any back-end; shapes follow
+        ``k``; pass a float64 tensor for float64 results)."""
         ops = ops_for(k)
         n = float(self.period_steps)
-        k_mod = k - n * ops.floor(k / n)
-        t = k_mod * dt
+        t = (k - n * ops.floor(k / n)) * dt
         (ax, ay), (fx, fy), (px, py) = self.amplitude, self.frequency, self.phase
         rx = self.center[0] + ax * ops.sin(fx * t + px)
         ry = self.center[1] + ay * ops.sin(fy * t + py)
         vx = ax * fx * ops.cos(fx * t + px)
         vy = ay * fy * ops.cos(fy * t + py)
         return rx, ry, ops.atan2(vy, vx)
-
-
-REFERENCE_KINDS: dict[str, type[LissajousReference]] = {"lissajous": LissajousReference}
-"""Registered reference types by their ``kind`` string (add new periodic references here)."""
 
 
 @dataclass(frozen=True)
@@ -219,15 +181,12 @@ class Scenario:
     """Radius of the robot disc; a collision is centre distance < obstacle + robot radius."""
     cost: CostWeights = field(default_factory=CostWeights)
     """Stage-cost weights."""
-    plant: PlantModel = "exact"
+    plant: Literal["exact", "euler"] = "exact"
     """Plant discretisation: ``"exact"`` (sinc arc) or ``"euler"`` (the course simulator)."""
 
     def __post_init__(self) -> None:
-        require(
-            isinstance(self.name, str) and self.name != "",
-            "name",
-            f"must be a non-empty string, got {self.name!r}",
-        )
+        name_ok = isinstance(self.name, str) and self.name != ""
+        require(name_ok, "name", f"must be a non-empty string, got {self.name!r}")
         object.__setattr__(self, "dt", require_real(self.dt, "dt"))
         require(self.dt > 0, "dt", f"must be > 0, got {self.dt!r}")
         require_int(self.episode_steps, "episode_steps", 1)
@@ -235,18 +194,15 @@ class Scenario:
         object.__setattr__(self, "initial_state", initial)
         for name in ("v_bounds", "w_bounds"):
             lo_hi = require_reals(getattr(self, name), name, 2)
-            require(
-                lo_hi[0] < lo_hi[1], name, f"lower bound must be below the upper, got {lo_hi!r}"
-            )
+            ok = lo_hi[0] < lo_hi[1]
+            require(ok, name, f"lower bound must be below the upper, got {lo_hi!r}")
             object.__setattr__(self, name, lo_hi)
         noise = require_reals(self.noise_std, "noise_std", 3)
         require(min(noise) >= 0, "noise_std", f"needs 3 finite values ≥ 0, got {noise!r}")
         object.__setattr__(self, "noise_std", noise)
-        require(
-            isinstance(self.reference, tuple(REFERENCE_KINDS.values())),
-            "reference",
-            f"must be one of {sorted(REFERENCE_KINDS)}, got {type(self.reference).__name__}",
-        )
+        got = type(self.reference).__name__
+        ok = isinstance(self.reference, LissajousReference)
+        require(ok, "reference", f"must be a LissajousReference, got {got}")
         self.reference.check_period(self.dt)
         require(
             isinstance(self.obstacles, (list, tuple))
@@ -257,22 +213,12 @@ class Scenario:
         object.__setattr__(self, "obstacles", tuple(self.obstacles))
         radius = require_real(self.robot_radius, "robot_radius", minimum=0.0)
         object.__setattr__(self, "robot_radius", radius)
-        require(
-            isinstance(self.cost, CostWeights),
-            "cost",
-            f"must be CostWeights, got {type(self.cost).__name__}",
-        )
-        require(
-            self.plant in ("exact", "euler"),
-            "plant",
-            f"must be 'exact' or 'euler', got {self.plant!r}",
-        )
-        self._check_start_clear()
-
-    def _check_start_clear(self) -> None:
-        """Refuse a start inside a keep-out disc: ‖(x₀, y₀) − c‖ < obstacle + robot radius."""
+        cost_ok = isinstance(self.cost, CostWeights)
+        require(cost_ok, "cost", f"must be CostWeights, got {type(self.cost).__name__}")
+        plant_ok = self.plant in ("exact", "euler")
+        require(plant_ok, "plant", f"must be 'exact' or 'euler', got {self.plant!r}")
         x0, y0, _ = self.initial_state
-        for i, o in enumerate(self.obstacles):
+        for i, o in enumerate(self.obstacles):  # the start must clear every keep-out disc
             distance = math.hypot(x0 - o.x, y0 - o.y)
             require(
                 distance >= o.radius + self.robot_radius,
@@ -282,7 +228,6 @@ class Scenario:
                 f"{o.radius:g} + {self.robot_radius:g} (obstacle + robot radius)",
             )
 
-    # ----------------------------------------------------------------- derived quantities
     @property
     def period_steps(self) -> int:
         """Reference period in control steps."""
@@ -299,11 +244,11 @@ class Scenario:
         return (self.v_bounds[1], self.w_bounds[1])
 
     def obstacle_array(self) -> np.ndarray:
-        """Obstacles as a float64 array of shape [n_obstacles, 3]: (x, y, radius)."""
+        """Obstacles as float64 [n_obstacles, 3]: (x, y, radius)."""
         return np.array([[o.x, o.y, o.radius] for o in self.obstacles], dtype=float).reshape(-1, 3)
 
     def reference_table(self) -> np.ndarray:
-        """(rx, ry, α) for one period, float64 array of shape [period_steps, 3]."""
+        """(rx, ry, α) for one period, float64 [period_steps, 3]."""
         k = np.arange(self.period_steps, dtype=float)
         return np.stack(self.reference.evaluate(k, self.dt), axis=-1)
 
@@ -311,27 +256,17 @@ class Scenario:
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
 
-    # ----------------------------------------------------------------- (de)serialisation
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-compatible dict (lists for tuples); :meth:`from_dict` inverts it."""
-
-        def plain(value: Any) -> Any:
-            if dataclasses.is_dataclass(value) and not isinstance(value, type):
-                return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
-            if isinstance(value, (tuple, list)):
-                return [plain(v) for v in value]
-            return value
-
-        return plain(self)  # type: ignore[no-any-return]
+        return plain_config(self)  # type: ignore[no-any-return]
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> Scenario:
         """Build from a dict like :meth:`to_dict`'s; ``base`` names a preset to start from.
 
-        Keys given replace the base's values; a table (``reference``, ``cost``) replaces only
-        the keys it gives, while a list (``obstacles``, ``noise_std``, …) replaces the whole
-        list. Unknown keys are an error (they are usually typos), and so is a value of the
-        wrong type: every check names its field.
+        A table given (``reference``, ``cost``) replaces only its keys of the base; a list
+        (``obstacles``, ``noise_std``, …) replaces the whole list. Unknown keys and wrong types
+        are errors naming the field.
         """
         require(
             isinstance(data, Mapping),
@@ -349,25 +284,22 @@ class Scenario:
             )
             merged = preset(base_name).to_dict()
         for key, value in data.items():
-            if isinstance(value, Mapping) and isinstance(merged.get(key), Mapping):
-                merged[key] = {**merged[key], **value}
-            else:
-                merged[key] = value
+            both_tables = isinstance(value, Mapping) and isinstance(merged.get(key), Mapping)
+            merged[key] = {**merged[key], **value} if both_tables else value
         check_keys(merged, (f.name for f in dataclasses.fields(cls)), "scenario")
-        kwargs: dict[str, Any] = dict(merged)
-        if "reference" in kwargs:
-            kwargs["reference"] = _build_reference(kwargs["reference"])
-        if "obstacles" in kwargs:
-            obstacles = kwargs["obstacles"]
+        if "reference" in merged:
+            merged["reference"] = _build(LissajousReference, merged["reference"], "reference")
+        if "obstacles" in merged:
+            obstacles = merged["obstacles"]
             require(
                 isinstance(obstacles, (list, tuple)),
                 "obstacles",
                 f"must be a list of tables with x, y and radius, got {obstacles!r}",
             )
-            kwargs["obstacles"] = tuple(_build(Obstacle, o, "obstacles") for o in obstacles)
-        if "cost" in kwargs:
-            kwargs["cost"] = _build(CostWeights, kwargs["cost"], "cost")
-        return cls(**kwargs)
+            merged["obstacles"] = tuple(_build(Obstacle, o, "obstacles") for o in obstacles)
+        if "cost" in merged:
+            merged["cost"] = _build(CostWeights, merged["cost"], "cost")
+        return cls(**merged)
 
     def to_json(self) -> str:
         """The scenario as indented JSON text."""
@@ -375,16 +307,9 @@ class Scenario:
 
     @classmethod
     def from_file(cls, path: str | Path) -> Scenario:
-        """Load a ``.toml`` or ``.json`` scenario file.
-
-        The file holds the fields of :meth:`to_dict`. With ``base = "<preset>"`` it starts
-        from that preset and overrides only the fields it gives; without ``base`` the fields
-        it leaves out take the :class:`Scenario` defaults. A list in the file replaces the
-        base's list whole: ``[[obstacles]]`` tables are *all* the obstacles of the scenario
-        (list the preset's own to keep them), and ``obstacles = []`` removes them. An empty
-        file, or one that is not a table/object at the top, is refused. Every error names
-        the field and the file.
-        """
+        """Load a ``.toml`` or ``.json`` file of :meth:`to_dict`'s fields (with ``base``, see
+        :meth:`from_dict`; without, omitted fields take the defaults). ``[[obstacles]]`` tables
+        are *all* the obstacles; ``obstacles = []`` removes them. Errors name field and file."""
         from torchctrl.io import read_config_file
 
         data = read_config_file(path, "scenario file")
@@ -403,41 +328,26 @@ class Scenario:
         from torchctrl.io import atomic_write_text
 
         path = Path(path)
-        if path.suffix == ".toml":
-            text = _to_toml(self.to_dict())
-        elif path.suffix == ".json":
-            text = self.to_json() + "\n"
-        else:
+        if path.suffix not in (".toml", ".json"):
             raise ConfigError(f"scenario file: expected a .toml or .json file, got {path.name!r}")
+        text = _to_toml(self.to_dict()) if path.suffix == ".toml" else self.to_json() + "\n"
         atomic_write_text(path, text)
 
 
 def _build(cls: type, data: Any, field_name: str) -> Any:
-    """``cls(**data)`` for a file's table, lists made tuples; unknown keys are refused."""
+    """``cls(**data)`` for a file's table, lists made tuples; unknown or missing keys refused."""
     require(isinstance(data, Mapping), field_name, f"must be a table/object, got {data!r}")
-    check_keys(data, (f.name for f in dataclasses.fields(cls)), field_name)
+    fields = dataclasses.fields(cls)
+    check_keys(data, (f.name for f in fields), field_name)
     missing = [
         f.name
-        for f in dataclasses.fields(cls)
+        for f in fields
         if f.name not in data
         and f.default is dataclasses.MISSING
         and f.default_factory is dataclasses.MISSING
     ]
     require(not missing, field_name, f"missing key(s) {missing} in {dict(data)!r}")
-    kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
-    return cls(**kwargs)
-
-
-def _build_reference(data: Any) -> LissajousReference:
-    """The reference type named by the table's ``kind`` (default ``"lissajous"``), built."""
-    require(isinstance(data, Mapping), "reference", f"must be a table/object, got {data!r}")
-    kind = data.get("kind", "lissajous")
-    require(
-        isinstance(kind, str) and kind in REFERENCE_KINDS,
-        "reference.kind",
-        f"unknown reference kind {kind!r}; known: {sorted(REFERENCE_KINDS)}",
-    )
-    return _build(REFERENCE_KINDS[kind], data, "reference")  # type: ignore[no-any-return]
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
 def _toml_value(value: Any) -> str:
@@ -445,10 +355,8 @@ def _toml_value(value: Any) -> str:
         return "true" if value else "false"
     if isinstance(value, str):
         return json.dumps(value)
-    if isinstance(value, float):
+    if isinstance(value, (int, float)):
         return repr(value)
-    if isinstance(value, int):
-        return str(value)
     if isinstance(value, list):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     raise TypeError(f"cannot write {value!r} to TOML")
@@ -486,24 +394,16 @@ def preset(name: str) -> Scenario:
 
 
 def load_scenario(spec: str | Path) -> Scenario:
-    """A preset name or a path to a ``.toml``/``.json`` scenario file, fully validated.
-
-    Any problem (a missing, empty or malformed file, a wrong type, a start inside an
-    obstacle's keep-out disc) raises :class:`ConfigError` here, before any work starts.
-    """
+    """A preset name or a ``.toml``/``.json`` scenario file, fully validated (any problem is a
+    :class:`ConfigError` here, before any work starts)."""
     spec_str = str(spec)
-    if spec_str in PRESETS:
-        return PRESETS[spec_str]
-    if spec_str.endswith((".toml", ".json")):
+    if spec_str.endswith((".toml", ".json")) and spec_str not in PRESETS:
         return Scenario.from_file(spec_str)
     return preset(spec_str)
 
 
 def scenario_digest(scenario: Scenario) -> str:
-    """SHA-256 (hex, 64 characters) of the scenario's canonical JSON.
-
-    The JSON is :meth:`Scenario.to_dict` with sorted keys and no whitespace, so two equal
-    scenarios give the same digest and any changed value (the name included) changes it.
-    """
+    """SHA-256 (64 hex characters) of :meth:`Scenario.to_dict` as JSON with sorted keys and no
+    whitespace: equal scenarios share it, any changed value (the name too) changes it."""
     canonical = json.dumps(scenario.to_dict(), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(canonical.encode()).hexdigest()
