@@ -7,15 +7,14 @@ IPOPT is not safe, so every backend runs one solver per *process*, never per thr
 
 Backends (:class:`ParallelConfig`):
 
-- ``"local"``: ``workers`` processes of a :mod:`multiprocessing` pool, started with
-  ``spawn`` (a fresh interpreter: a forked child of a process whose torch/OpenMP thread pool
-  has run can deadlock in its first parallel op), each with one torch thread; or the calling
-  process itself when ``workers == 1``. A script that starts them needs the usual
-  ``if __name__ == "__main__":`` guard.
-- ``"ray"``: ``workers`` Ray actors. ``address`` (or the ``RAY_ADDRESS`` environment variable)
-  joins a running cluster (``ray start --head`` on one machine, ``ray start --address …`` on
-  the others); with neither, a local Ray with ``workers`` CPUs is started. Ray is an optional
-  extra: ``pip install -e '.[ray]'``.
+- ``"local"``: ``workers`` processes of a :mod:`multiprocessing` pool started with ``spawn``
+  (a forked child of a process whose torch/OpenMP thread pool has run can deadlock), each with
+  one torch thread, or the calling process itself when ``workers == 1``. A script that starts
+  them needs the usual ``if __name__ == "__main__":`` guard.
+- ``"ray"``: ``workers`` Ray actors. ``address`` (or ``RAY_ADDRESS``) joins a running cluster
+  (``ray start --head`` on one machine, ``ray start --address …`` on the others); with neither,
+  a local Ray with ``workers`` CPUs is started. Ray is an optional extra:
+  ``pip install -e '.[ray]'``.
 
 Determinism: a result depends only on its item (every item carries its own seed), so both
 backends, any number of workers and any scheduling order give the same results, bit for bit.
@@ -27,14 +26,9 @@ import multiprocessing as mp
 import os
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal, TypeVar
+from typing import Any, Literal
 
 from torchctrl.scenario import ConfigError, require, require_int
-
-__all__ = ["BACKENDS", "ParallelConfig", "parallel_map"]
-
-T = TypeVar("T")
-R = TypeVar("R")
 
 BACKENDS = ("local", "ray")
 """Where the parallel work runs."""
@@ -57,22 +51,15 @@ class ParallelConfig:
     ``RAY_ADDRESS`` environment variable, or starts a local Ray when that is unset too."""
 
     def __post_init__(self) -> None:
-        require(
-            self.backend in BACKENDS,
-            "backend",
-            f"must be one of {BACKENDS}, got {self.backend!r}",
-        )
+        backend_ok = self.backend in BACKENDS
+        require(backend_ok, "backend", f"must be one of {BACKENDS}, got {self.backend!r}")
         require_int(self.workers, "workers", 1)
-        require(
-            self.address is None or self.backend == "ray",
-            "address",
-            "is only used with backend = 'ray'",
-        )
+        address_ok = self.address is None or self.backend == "ray"
+        require(address_ok, "address", "is only used with backend = 'ray'")
 
 
 _PROCESS_WORKER: list[Callable[[Any], Any]] = []
-"""The worker of a local pool's child process (set once by its initializer; never used in
-the parent process)."""
+"""The worker of a local pool's child process (set once by its initializer)."""
 
 
 def _init_process(make_worker: WorkerFactory, worker_args: Any) -> None:
@@ -92,24 +79,11 @@ def _local_map(
 ) -> Iterator[tuple[int, Any]]:
     if workers == 1 or len(items) <= 1:
         worker = make_worker(worker_args)
-        for index, item in enumerate(items):
-            yield index, worker(item)
+        yield from ((index, worker(item)) for index, item in enumerate(items))
         return
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(
-        min(workers, len(items)), initializer=_init_process, initargs=(make_worker, worker_args)
-    ) as pool:
+    processes, init = min(workers, len(items)), (make_worker, worker_args)
+    with mp.get_context("spawn").Pool(processes, _init_process, init) as pool:
         yield from pool.imap_unordered(_run_in_process, list(enumerate(items)))
-
-
-def _ray_module() -> Any:
-    try:
-        import ray
-    except ImportError as exc:
-        raise ConfigError(
-            "backend: 'ray' needs Ray, which is an optional extra: pip install -e '.[ray]'"
-        ) from exc
-    return ray
 
 
 def _ray_map(
@@ -119,7 +93,13 @@ def _ray_map(
     workers: int,
     address: str | None,
 ) -> Iterator[tuple[int, Any]]:
-    ray = _ray_module()
+    try:
+        import ray
+        from ray.util import ActorPool
+    except ImportError as exc:
+        raise ConfigError(
+            "backend: 'ray' needs Ray, which is an optional extra: pip install -e '.[ray]'"
+        ) from exc
     address = address or os.environ.get("RAY_ADDRESS") or None
     if not ray.is_initialized():
         if address:
@@ -132,24 +112,13 @@ def _ray_map(
         def __init__(self, factory: WorkerFactory, args: Any) -> None:
             self.worker = factory(args)
 
-        def run(self, index: int, item: Any) -> tuple[int, Any]:
-            return index, self.worker(item)
+        def run(self, indexed: tuple[int, Any]) -> tuple[int, Any]:
+            return indexed[0], self.worker(indexed[1])
 
     args_ref = ray.put(worker_args)
     actors = [_Actor.remote(make_worker, args_ref) for _ in range(min(workers, len(items)))]
-    pending: dict[Any, Any] = {}
-    queue = list(enumerate(items))
-    queue.reverse()
-    idle = list(actors)
-    while queue or pending:
-        while idle and queue:
-            actor = idle.pop()
-            index, item = queue.pop()
-            pending[actor.run.remote(index, item)] = actor
-        done, _ = ray.wait(list(pending), num_returns=1)
-        for ref in done:
-            idle.append(pending.pop(ref))
-            yield ray.get(ref)
+    pool = ActorPool(actors)
+    yield from pool.map_unordered(lambda actor, job: actor.run.remote(job), list(enumerate(items)))
     for actor in actors:
         ray.kill(actor)
 
@@ -157,22 +126,17 @@ def _ray_map(
 def parallel_map(
     make_worker: WorkerFactory,
     worker_args: Any,
-    items: Sequence[T],
+    items: Sequence[Any],
     config: ParallelConfig | None = None,
     on_result: Callable[[Any], None] | None = None,
 ) -> list[Any]:
     """``[make_worker(worker_args)(item) for item in items]``, computed in parallel.
 
-    Args:
-        make_worker: builds one worker per process from ``worker_args`` (picklable,
-            module-level).
-        worker_args: sent once to every worker process.
-        items: the work; each result must depend on its item alone (seed it from the item).
-        config: backend and worker count (default: 2 local processes).
-        on_result: called in the caller's process with each result as it arrives (progress).
-
-    Returns:
-        The results in the order of ``items``, whatever the backend and the scheduling.
+    ``make_worker`` (picklable, module-level) builds one worker per process from
+    ``worker_args`` (sent once to each); each result must depend on its item alone (seed it from
+    the item); ``config`` defaults to 2 local processes; ``on_result`` is called in the caller's
+    process with each result as it arrives (progress). Returns the results in the order of
+    ``items``, whatever the backend and the scheduling.
     """
     config = config or ParallelConfig()
     if config.backend == "ray":
