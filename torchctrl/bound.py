@@ -10,24 +10,21 @@ get"), solved by IPOPT (MUMPS) with multiple shooting::
 
 with x_0 the scenario's initial state, f = :func:`torchctrl.model.dynamics` of the scenario's
 plant on CasADi symbols, L = :func:`torchctrl.model.stage_cost` on the aligned error
-e_k = :func:`torchctrl.model.error_state` (x_k, r_k) (the metric
-:func:`torchctrl.metrics.mean_stage_cost`) and δ = :attr:`BoundConfig.keep_out_margin`, a
-hair that keeps the solver's constraint tolerance from leaving a state inside the disc.
+e_k = error_state(x_k, r_k) (the metric :func:`torchctrl.metrics.mean_stage_cost`) and
+δ = :attr:`BoundConfig.keep_out_margin`.
 
 * **noise-free optimum**: w = 0.
-* **perfect-information (clairvoyant) bound**: w = the noise sequence of seed s exactly as the
-  simulator draws it (:func:`torchctrl.sim.draw_noise`), for N seeds; the estimate is the mean
-  of J(w_s). Because a clairvoyant controller may use the future noise,
-  E_w[min_u J(u; w)] ≤ min_π E_w[J(π)] over every non-anticipative policy π that keeps the
-  disc clear (Brown, Smith & Sun, "Information relaxations and duality in stochastic dynamic
-  programs", Operations Research 58(4), 2010).
+* **perfect-information (clairvoyant) bound**: w = the noise of seed s exactly as the simulator
+  draws it (:func:`torchctrl.sim.draw_noise`), for N seeds; the estimate is the mean of J(w_s).
+  A clairvoyant controller may use the future noise, so E_w[min_u J(u; w)] ≤ min_π E_w[J(π)]
+  over every non-anticipative policy π that keeps the disc clear (Brown, Smith & Sun,
+  "Information relaxations and duality in stochastic dynamic programs", Oper. Res. 58(4), 2010).
 
-The NLP has local minima (which way round a lobe or an obstacle). Each problem is solved from
-several starts (the reference, the noise-free optimum, perturbed copies of the best so far);
-the best successful solve is kept, and a problem none of whose starts succeeds is reported as
-failed, never averaged in. A local minimum overestimates J, so the bound is only as tight as
-the solver. Every reported cost is recomputed by replaying the optimal controls open loop
-through :func:`torchctrl.sim.simulate` on the same seed, i.e. as the evaluator measures it.
+The NLP has local minima, so each problem is solved from several starts (the reference, the
+noise-free optimum, perturbed copies of the best so far) and the best successful solve is kept;
+a problem with no successful start is reported as failed, never averaged in. Every reported
+cost is recomputed by replaying the optimal controls open loop through
+:func:`torchctrl.sim.simulate` on the same seed, i.e. as the evaluator measures it.
 """
 
 from __future__ import annotations
@@ -36,6 +33,7 @@ import dataclasses
 import json
 import math
 import time
+from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,19 +47,7 @@ from torchctrl.metrics import mean_stage_cost, stats, timing_stats, tracking_err
 from torchctrl.model import dynamics, error_state, reference_state, stage_cost
 from torchctrl.parallel import ParallelConfig, parallel_map
 from torchctrl.scenario import ConfigError, Scenario, load_scenario, require, require_int
-from torchctrl.sim import Rollout, draw_noise, simulate
-
-__all__ = [
-    "BoundConfig",
-    "BoundNLP",
-    "BoundResult",
-    "ProblemResult",
-    "StartSolve",
-    "compute_bound",
-    "format_bound_table",
-    "gap_to_bound",
-    "reference_guess",
-]
+from torchctrl.sim import draw_noise, simulate
 
 
 @dataclass(frozen=True)
@@ -79,11 +65,9 @@ class BoundConfig:
     """Perturbed starts per NLP after the deterministic ones (the reference and, for a draw,
     the noise-free optimum); each perturbs the best solution so far."""
     restart_std: float = 0.3
-    """Standard deviation of the Gaussian perturbation of a restart's states x_1 … x_T
-    (x, y in metres, θ in radians); the controls are kept."""
+    """Std of the Gaussian perturbation of a restart's states x_1 … x_T (m, m, rad)."""
     workers: int = 2
-    """Processes (or Ray actors) that solve the draws in parallel, one IPOPT solver each; 1
-    solves them in this process."""
+    """Processes (or Ray actors) solving the draws in parallel, one IPOPT each; 1: in process."""
     backend: Literal["local", "ray"] = "local"
     """Where the draws are solved: local processes or Ray (the same numbers either way)."""
     address: str | None = None
@@ -99,30 +83,22 @@ class BoundConfig:
     constraint tolerance cannot leave an optimal state nanometres inside a keep-out disc."""
 
     def __post_init__(self) -> None:
-        require(
-            isinstance(self.scenario, str) and self.scenario != "",
-            "scenario",
-            "must be a preset name or a scenario file",
-        )
+        scenario_ok = isinstance(self.scenario, str) and self.scenario != ""
+        require(scenario_ok, "scenario", "must be a preset name or a scenario file")
         require_int(self.draws, "draws", 1)
         require_int(self.first_seed, "first_seed", 0)
         require_int(self.restarts, "restarts", 0)
-        require(
-            math.isfinite(self.restart_std) and self.restart_std >= 0,
-            "restart_std",
-            f"must be ≥ 0, got {self.restart_std!r}",
-        )
+        std = self.restart_std
+        require(math.isfinite(std) and std >= 0, "restart_std", f"must be ≥ 0, got {std!r}")
         require_int(self.workers, "workers", 1)
         ParallelConfig(self.backend, self.workers, self.address)  # validates the three
         if self.steps is not None:
             require_int(self.steps, "steps", 1)
         require(math.isfinite(self.tol) and self.tol > 0, "tol", f"must be > 0, got {self.tol!r}")
         require_int(self.max_iter, "max_iter", 1)
-        require(
-            math.isfinite(self.keep_out_margin) and self.keep_out_margin >= 0,
-            "keep_out_margin",
-            f"must be ≥ 0, got {self.keep_out_margin!r}",
-        )
+        margin = self.keep_out_margin
+        ok = math.isfinite(margin) and margin >= 0
+        require(ok, "keep_out_margin", f"must be ≥ 0, got {margin!r}")
 
     def load_scenario(self) -> Scenario:
         """The scenario named by :attr:`scenario` (``ConfigError`` naming the field if not)."""
@@ -160,23 +136,18 @@ class StartSolve:
 
     def record(self) -> dict[str, Any]:
         """JSON-ready summary (no trajectory)."""
-        return {
-            "start": self.start,
-            "success": self.success,
-            "status": self.status,
-            "iterations": self.iterations,
-            "nlp_cost": self.nlp_cost if self.success else None,
-            "seconds": self.seconds,
-        }
+        out = {key: getattr(self, key) for key in ("start", "success", "status", "iterations")}
+        out["nlp_cost"] = self.nlp_cost if self.success else None
+        out["seconds"] = self.seconds
+        return out
 
 
 def reference_guess(scenario: Scenario, steps: int) -> tuple[np.ndarray, np.ndarray]:
     """The reference start: states [T + 1, 3] on the reference, controls [T, 2].
 
-    The reference heading is unwrapped (continuous, on the 2π branch nearest θ_0), because the
-    plant's θ is not wrapped and a 2π jump in the guess would make the solver unwind it. The
-    controls are the reference's speed ‖r_{k+1} − r_k‖/Δ and turn rate (α_{k+1} − α_k)/Δ,
-    clipped to the bounds; x_0 is the initial state.
+    The heading is unwrapped onto the 2π branch nearest θ_0 (the plant's θ is not wrapped; a
+    2π jump would make the solver unwind it); x_0 is the initial state; the controls are
+    ‖r_{k+1} − r_k‖/Δ and (α_{k+1} − α_k)/Δ, clipped to the bounds.
     """
     ref = np.asarray(reference_state(scenario, np.arange(steps + 1)), dtype=float)
     states = ref.copy()
@@ -195,14 +166,13 @@ class BoundNLP:
 
     Decision vector w = [u_0, x_1, u_1, x_2, …, u_{T−1}, x_T] (5 per step); parameters
     p = [x_0 (3), w_0 … w_{T−1} (3 each)]; constraints per step k: the 3 shooting gaps
-    x_{k+1} − f(x_k, u_k) − w_k = 0, then one row ‖p_{k+1} − c_j‖² − (r_j + r_robot + δ)² ≥ 0
-    per obstacle.
+    x_{k+1} − f(x_k, u_k) − w_k = 0, then ‖p_{k+1} − c_j‖² − (r_j + r_robot + δ)² ≥ 0 per
+    obstacle.
     """
 
     def __init__(self, scenario: Scenario, steps: int, config: BoundConfig) -> None:
         self.scenario, self.steps, T = scenario, steps, steps
         obstacles = scenario.obstacle_array()
-        m = obstacles.shape[0]
         ref = np.asarray(reference_state(scenario, np.arange(T)), dtype=float)
         x0, noise = ca.SX.sym("x0", 3), ca.SX.sym("w", 3 * T)
         X = [x0] + [ca.SX.sym(f"x{k}", 3) for k in range(1, T + 1)]
@@ -219,38 +189,29 @@ class BoundNLP:
                 keep_out = radius + scenario.robot_radius + config.keep_out_margin
                 rows.append(dx * dx + dy * dy - keep_out**2)
             objective += stage_cost(error_state(X[k], ca.DM(ref[k])), U[k], scenario.cost)
-        nlp = {
-            "x": ca.vertcat(*parts),
-            "p": ca.vertcat(x0, noise),
-            "f": objective / T,
-            "g": ca.vertcat(*rows),
-        }
-        ipopt = {
-            "print_level": 0,
-            "sb": "yes",
-            "tol": config.tol,
-            "max_iter": config.max_iter,
-            "linear_solver": "mumps",
-        }
+        nlp = {"x": ca.vertcat(*parts), "p": ca.vertcat(x0, noise), "f": objective / T}
+        nlp["g"] = ca.vertcat(*rows)
+        ipopt = {"print_level": 0, "sb": "yes", "tol": config.tol, "max_iter": config.max_iter}
+        ipopt["linear_solver"] = "mumps"
         self._solver = ca.nlpsol("bound", "ipopt", nlp, {"print_time": False, "ipopt": ipopt})
-        lo, hi = list(scenario.control_low), list(scenario.control_high)
-        self._lbx = np.array((lo + [-math.inf] * 3) * T)
-        self._ubx = np.array((hi + [math.inf] * 3) * T)
-        self._lbg = np.zeros(T * (3 + m))
-        self._ubg = np.array(([0.0] * 3 + [math.inf] * m) * T)
+        lo, hi, m = list(scenario.control_low), list(scenario.control_high), len(obstacles)
+        self._bounds = {
+            "lbx": np.array((lo + [-math.inf] * 3) * T),
+            "ubx": np.array((hi + [math.inf] * 3) * T),
+            "lbg": np.zeros(T * (3 + m)),
+            "ubg": np.array(([0.0] * 3 + [math.inf] * m) * T),
+        }
 
     def solve(
         self, start: str, states: np.ndarray, controls: np.ndarray, noise: np.ndarray
     ) -> StartSolve:
         """One IPOPT call from the guess (states [T + 1, 3], controls [T, 2]) for the noise
         sequence ``noise`` [T, 3] (zeros: the noise-free problem)."""
-        T = self.steps
+        T, x0 = self.steps, np.asarray(self.scenario.initial_state)
         guess = np.concatenate([controls.reshape(T, 2), states[1:].reshape(T, 3)], axis=1)
-        p = np.concatenate([np.asarray(self.scenario.initial_state), noise.reshape(-1)])
+        p = np.concatenate([x0, noise.reshape(-1)])
         begin = time.perf_counter()
-        res = self._solver(
-            x0=guess.ravel(), p=p, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg
-        )
+        res = self._solver(x0=guess.ravel(), p=p, **self._bounds)
         seconds = time.perf_counter() - begin
         info = self._solver.stats()
         w = np.asarray(res["x"], dtype=float).reshape(T, 5)
@@ -263,7 +224,7 @@ class BoundNLP:
             iterations=int(info.get("iter_count", -1)),
             nlp_cost=cost,
             seconds=seconds,
-            states=np.vstack([np.asarray(self.scenario.initial_state)[None], w[:, 2:]]),
+            states=np.vstack([x0[None], w[:, 2:]]),
             controls=w[:, :2],
         )
 
@@ -292,23 +253,13 @@ class ProblemResult:
         return None if self.replay is None else float(self.replay["mean_stage_cost"])
 
 
-class _OpenLoop:
-    """A policy that plays the planned controls [T, 2] whatever the state."""
-
-    def __init__(self, controls: np.ndarray) -> None:
-        self.controls = torch.as_tensor(controls, dtype=torch.float64)
-
-    def __call__(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-        return self.controls[k]
-
-
 def _replay(scenario: Scenario, best: StartSolve, seed: int | None) -> dict[str, Any]:
     """The evaluator's view of the open-loop controls: simulate() on the same noise."""
-    lo, hi = scenario.control_low, scenario.control_high
-    controls = np.clip(best.controls, lo, hi)  # IPOPT may relax a bound by ~1e-8
+    controls = np.clip(best.controls, scenario.control_low, scenario.control_high)  # ~1e-8 off
     if seed is None:
         scenario, seed = scenario.replace(noise_std=(0.0, 0.0, 0.0)), 0
-    rollout: Rollout = simulate(scenario, _OpenLoop(controls), [seed], steps=len(controls))
+    table = torch.as_tensor(controls, dtype=torch.float64)
+    rollout = simulate(scenario, lambda state, k: table[k], [seed], steps=len(controls))
     out: dict[str, Any] = {"mean_stage_cost": float(mean_stage_cost(rollout)[0])}
     for metric in ("course", "aligned"):
         trans, rot = tracking_errors(rollout.states, scenario, metric)
@@ -338,10 +289,7 @@ def _best(starts: Sequence[StartSolve]) -> StartSolve | None:
 
 
 def _solve_problem(
-    nlp: BoundNLP,
-    config: BoundConfig,
-    seed: int | None,
-    warm: tuple[np.ndarray, np.ndarray] | None,
+    nlp: BoundNLP, config: BoundConfig, seed: int | None, warm: tuple[np.ndarray, ...] | None
 ) -> ProblemResult:
     """Every start for one noise sequence (seed ``None``: noise-free); keep the best."""
     scenario, T = nlp.scenario, nlp.steps
@@ -362,17 +310,11 @@ def _solve_problem(
     return ProblemResult(seed=seed, starts=tuple(starts), best=best, replay=replay)
 
 
-def _draw_worker(
-    args: tuple[Scenario, BoundConfig, int, tuple[np.ndarray, np.ndarray] | None],
-) -> Callable[[int], ProblemResult]:
+def _draw_worker(args: tuple[Scenario, BoundConfig, int, Any]) -> Callable[[int], ProblemResult]:
     """A worker process's solver: the NLP is built once, then each seed's problem solved."""
     scenario, config, steps, warm = args
     nlp = BoundNLP(scenario, steps, config)
-
-    def solve(seed: int) -> ProblemResult:
-        return _solve_problem(nlp, config, seed, warm)
-
-    return solve
+    return lambda seed: _solve_problem(nlp, config, seed, warm)
 
 
 @dataclass(frozen=True)
@@ -418,21 +360,16 @@ class BoundResult:
 
 
 def _noise_free_record(problem: ProblemResult) -> dict[str, Any]:
-    replay = problem.replay or {}
-    return {
-        "success": problem.success,
-        "mean_stage_cost": problem.mean_stage_cost,
-        "nlp_cost": problem.best.nlp_cost if problem.best else None,
-        "course": replay.get("course"),
-        "aligned": replay.get("aligned"),
-        "collision_steps": replay.get("collision_steps"),
-        "min_clearance_m": replay.get("min_clearance_m"),
-        "replay_gap_m": replay.get("replay_gap_m"),
-        "starts": len(problem.starts),
-        "starts_succeeded": sum(s.success for s in problem.starts),
-        "best_start": problem.best.start if problem.best else None,
-        "solves": [s.record() for s in problem.starts],
-    }
+    replay, best = problem.replay or {}, problem.best
+    out: dict[str, Any] = {"success": problem.success, "mean_stage_cost": problem.mean_stage_cost}
+    out["nlp_cost"] = best.nlp_cost if best else None
+    for key in ("course", "aligned", "collision_steps", "min_clearance_m", "replay_gap_m"):
+        out[key] = replay.get(key)
+    out["starts"] = len(problem.starts)
+    out["starts_succeeded"] = sum(s.success for s in problem.starts)
+    out["best_start"] = best.start if best else None
+    out["solves"] = [s.record() for s in problem.starts]
+    return out
 
 
 def _clairvoyant_record(draws: Sequence[ProblemResult]) -> dict[str, Any]:
@@ -463,9 +400,6 @@ def _clairvoyant_record(draws: Sequence[ProblemResult]) -> dict[str, Any]:
 
 def _solver_record(problems: Sequence[ProblemResult]) -> dict[str, Any]:
     solves = [s for p in problems for s in p.starts]
-    counts: dict[str, int] = {}
-    for s in solves:
-        counts[s.status] = counts.get(s.status, 0) + 1
     return {
         "name": "ipopt",
         "linear_solver": "mumps",
@@ -474,33 +408,23 @@ def _solver_record(problems: Sequence[ProblemResult]) -> dict[str, Any]:
         "failed_problems": sum(not p.success for p in problems),
         "iterations": stats([s.iterations for s in solves]),
         "solve_s": timing_stats([s.seconds for s in solves], 1.0),
-        "status_counts": counts,
+        "status_counts": dict(Counter(s.status for s in solves)),
     }
 
 
 def compute_bound(config: BoundConfig, scenario: Scenario | None = None) -> BoundResult:
     """Solve the noise-free problem, then the N draws (:func:`torchctrl.parallel.parallel_map`
-    on ``config.workers`` local processes or Ray actors, one NLP each).
-
-    Args:
-        config: what to compute; its ``scenario`` is loaded unless ``scenario`` is given.
-        scenario: the scenario object to use instead of ``config.scenario``.
-    """
+    on ``config.workers`` local processes or Ray actors, one NLP each). ``scenario``, if given,
+    replaces ``config.scenario``."""
     scenario = config.load_scenario() if scenario is None else scenario
     steps = scenario.episode_steps if config.steps is None else config.steps
     begin = time.perf_counter()
-    nlp = BoundNLP(scenario, steps, config)
-    noise_free = _solve_problem(nlp, config, None, None)
-    warm = None
-    if noise_free.best is not None:
-        warm = (noise_free.best.states, noise_free.best.controls)
+    noise_free = _solve_problem(BoundNLP(scenario, steps, config), config, None, None)
+    best = noise_free.best
+    warm = None if best is None else (best.states, best.controls)
     middle = time.perf_counter()
-    draws = parallel_map(
-        _draw_worker,
-        (scenario, config, steps, warm),
-        list(config.seeds),
-        ParallelConfig(config.backend, config.workers, config.address),
-    )
+    parallel = ParallelConfig(config.backend, config.workers, config.address)
+    draws = parallel_map(_draw_worker, (scenario, config, steps, warm), config.seeds, parallel)
     end = time.perf_counter()
     return BoundResult(
         scenario=scenario,
@@ -519,8 +443,8 @@ def _as_record(bound: BoundResult | Mapping[str, Any]) -> Mapping[str, Any]:
 def gap_to_bound(mean_stage_cost: float, bound: BoundResult | Mapping[str, Any]) -> float:
     """Optimality gap as a ratio: a policy's mean stage cost / the clairvoyant bound's mean.
 
-    ``bound`` is a :class:`BoundResult` or its :meth:`~BoundResult.to_dict` record (e.g. read
-    back from JSON). Raises ``ValueError`` when no draw of the bound was solved.
+    ``bound`` is a :class:`BoundResult` or its :meth:`~BoundResult.to_dict` record. Raises
+    ``ValueError`` when no draw of the bound was solved.
     """
     mean = _as_record(bound)["clairvoyant"]["mean_stage_cost"]["mean"]
     if mean is None or not mean > 0:
@@ -546,19 +470,16 @@ def format_bound_table(bound: BoundResult | Mapping[str, Any]) -> str:
     rec = _as_record(bound)
     nf, cv, solver = rec["noise_free"], rec["clairvoyant"], rec["solver"]
     cost = cv["mean_stage_cost"]
+    nf_cost = "FAILED" if nf["mean_stage_cost"] is None else f"{nf['mean_stage_cost']:.4f}"
+    cv_cost = "FAILED" if cost["mean"] is None else f"{cost['mean']:.4f} ± {cost['std']:.4f}"
+    label = f"clairvoyant ({cost['draws']}/{len(cv['seeds'])} draws)"
     lines = [
         f"bound on scenario {rec['scenario']} ({rec['plant']} plant, {rec['steps']} steps)",
         f"{'':<26} {'stage cost':>15} {'course tr / rot':>17} {'aligned tr / rot':>17} "
         f"{'starts ok':>10}",
+        _row("noise-free optimum", nf_cost, nf, f"{nf['starts_succeeded']}/{nf['starts']}"),
+        _row(label, cv_cost, cv, f"{sum(cv['starts_succeeded'])}/{sum(cv['starts'])}"),
     ]
-    nf_cost = "FAILED" if nf["mean_stage_cost"] is None else f"{nf['mean_stage_cost']:.4f}"
-    lines.append(
-        _row("noise-free optimum", nf_cost, nf, f"{nf['starts_succeeded']}/{nf['starts']}")
-    )
-    cv_cost = "FAILED" if cost["mean"] is None else f"{cost['mean']:.4f} ± {cost['std']:.4f}"
-    label = f"clairvoyant ({cost['draws']}/{len(cv['seeds'])} draws)"
-    starts = f"{sum(cv['starts_succeeded'])}/{sum(cv['starts'])}"
-    lines.append(_row(label, cv_cost, cv, starts))
     if cv["failed_seeds"]:
         lines.append(f"FAILED draws (no start converged, left out): seeds {cv['failed_seeds']}")
     lines.append(
