@@ -1,34 +1,24 @@
 """The receding-horizon CEC: one warm-started NLP solve per step, with checked fallbacks.
 
-:class:`CECController` is the per-robot controller (one warm-start chain); its
-:meth:`~CECController.solve` is the plain per-state API (also used to label states for
+:class:`CECController` is one robot's controller (one warm-start chain); its
+:meth:`~CECController.solve` is the per-state API (also used to label states for
 distillation). :class:`CECPolicy` wraps one controller per batch row into the simulator's
 policy interface ``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``.
 
-Each step: build the parameters (state, reference window r_k … r_{k+T}); take the warm start
-(the previous solution shifted by one stage, θ moved onto the branch of the current state,
-duals shifted for IPOPT) or, cold, a rollout of the reference feed-forward; solve. Every
-solve's status is checked. On failure the fallback chain is
-
-1. the fallback solver (IPOPT by default) from the same warm start,
-2. the previous plan shifted by one step (``status="shifted_plan"``) while it has steps left,
-3. a safe control (``status="safe_control"``): v_min, turning towards the reference heading,
-
-and every use of a fallback is counted in :attr:`CECController.counts`. The warm start can sit
-in the wrong homotopy class (passing an obstacle on the far side, or pressed against it while
-the reference runs away on the other side), which a single local solve cannot leave. So the
-step is also solved from other guesses (:attr:`CECConfig.multi_start`,
-:attr:`CECController.restarts`): from the cold feed-forward guess and hard left/right turns at
-v_min when a converged plan still reaches the second (contact) tier or nothing converged.
-Another guess's converged plan replaces the first one only when it is cheaper
-by more than :attr:`CECConfig.switch_margin`.
-
-Per-state API (also used to label states for distillation / DAgger)::
+Each step solves from the previous solution shifted by one stage (θ moved onto the branch of
+the current state, duals shifted for IPOPT) or, cold, from a rollout of the reference
+feed-forward. Every solve's status is checked; on failure the chain is (1) the fallback solver
+from the same guess, (2) the previous plan shifted by one step (``"shifted_plan"``) while it has
+steps left, (3) a safe control (``"safe_control"``: v_min, turning towards the reference
+heading); :attr:`CECController.counts` counts every outcome. A local solve keeps the homotopy
+class of its warm start (e.g. the far side of an obstacle), so the step is also solved from the
+cold guess and hard left/right turns at v_min (:attr:`CECConfig.multi_start`,
+:attr:`CECController.restarts`); another guess's converged plan replaces the first one only when
+cheaper by more than :attr:`CECConfig.switch_margin`.
 
     ctrl = CECController(scenario, CECConfig())   # builds the NLP once
     sol = ctrl.solve(state, k)                      # state [3] (x, y, θ), k: step index
     sol.u, sol.plan_u, sol.plan_x, sol.status, sol.solve_ms, sol.cpu_ms, sol.iterations
-    ctrl.reset()                                    # next solve starts cold
 """
 
 from __future__ import annotations
@@ -47,17 +37,27 @@ from torchctrl.cec.nlp import CECNLP, RawSolve
 from torchctrl.model import wrap_angle
 from torchctrl.scenario import Scenario
 
-__all__ = ["CECSolution", "CECController", "CECPolicy", "STATUSES", "SLACK_RESTART"]
-
 SLACK_RESTART = 1e-3
-"""A plan whose largest slack exceeds this (metres) triggers the multi-start (see
-:attr:`CECConfig.multi_start`)."""
+"""A plan whose largest contact slack exceeds this (metres) triggers the multi-start."""
 
 STATUSES = ("ok", "ok_fallback_solver", "shifted_plan", "safe_control")
 """Solve outcomes, best first: primary solver converged; fallback solver converged; previous
 plan reused; safe control. Only the first two are optimal solutions of the NLP."""
 
 Status = Literal["ok", "ok_fallback_solver", "shifted_plan", "safe_control"]
+
+
+def _shift(rows: np.ndarray) -> np.ndarray:
+    """One stage on: rows 1 … n−1, then the last row again."""
+    return np.vstack([rows[1:], rows[-1:]])
+
+
+def _shift_duals(lam: np.ndarray, *blocks: np.ndarray) -> np.ndarray:
+    """A copy of the multipliers ``lam`` with each block [stages, size] moved one stage on."""
+    out = lam.copy()
+    for idx in blocks:
+        out[idx[:-1].ravel()] = lam[idx[1:].ravel()]
+    return out
 
 
 @dataclass(frozen=True)
@@ -79,12 +79,11 @@ class CECSolution:
     return_status: str
     """The last solver's own status string."""
     iterations: int
-    """Solver iterations (summed over the primary and fallback attempts)."""
+    """Solver iterations (summed over all attempts of the step)."""
     solve_ms: float
     """Wall time of the whole step (warm start, solve(s), checks) in milliseconds."""
     cpu_ms: float
-    """CPU time of this thread for the step (ms): the wall time minus time the OS gave to
-    other processes (what the step costs on an idle core)."""
+    """CPU time of this thread for the step (ms): what the step costs on an idle core."""
     cost: float
     """NLP objective at the plan (NaN when no solver succeeded)."""
     max_slack: float
@@ -94,7 +93,7 @@ class CECSolution:
     warm: bool
     """The solve started from a shifted previous solution."""
     restarted: bool = False
-    """The multi-start rescue ran (the first plan broke the keep-out zone)."""
+    """The multi-start ran."""
 
     @property
     def success(self) -> bool:
@@ -109,14 +108,8 @@ class CECSolution:
 
 
 class CECController:
-    """One robot's CEC. Build once (the NLP is compiled here), then call :meth:`solve`.
-
-    Args:
-        scenario: the task (reference, bounds, obstacles, cost weights, Δ).
-        config: NLP and solver settings.
-        nlp: an already compiled :class:`CECNLP` of this scenario and configuration to share
-            (see :meth:`clone`); built when None.
-    """
+    """One robot's CEC: compiles the NLP (or shares ``nlp``, a :class:`CECNLP` of the same
+    scenario and configuration; see :meth:`clone`), then :meth:`solve` once per step."""
 
     def __init__(
         self, scenario: Scenario, config: CECConfig | None = None, nlp: CECNLP | None = None
@@ -128,32 +121,27 @@ class CECController:
         self.nlp = nlp if nlp is not None else CECNLP(scenario, self.config)
         self.horizon = self.config.horizon
         self._ref = scenario.reference_table()
-        self._low = np.array(scenario.control_low)
-        self._high = np.array(scenario.control_high)
+        self._low, self._high = np.array(scenario.control_low), np.array(scenario.control_high)
         self.counts: Counter[str] = Counter()
         """Number of solves per status since construction (see :data:`STATUSES`)."""
         self.restarts: Counter[str] = Counter()
         """Multi-starts: ``triggered`` (steps that ran one) and ``improved`` (another guess's
         converged plan replaced the first one)."""
-        self._last: CECSolution | None = None
-        self._last_raw: RawSolve | None = None
-        self._shift_age = 0
+        self.reset()
 
-    # ----------------------------------------------------------------- public API
     def clone(self) -> CECController:
         """A fresh controller (cold, zero counters) sharing this one's compiled NLP."""
         return CECController(self.scenario, self.config, nlp=self.nlp)
 
     def reset(self) -> None:
         """Forget the warm start (the next solve starts cold). Counters are kept."""
-        self._last = None
-        self._last_raw = None
+        self._last: CECSolution | None = None
+        self._last_raw: RawSolve | None = None
         self._shift_age = 0
 
     def reference_window(self, k: int) -> np.ndarray:
         """r_k … r_{k+T}: [T + 1, 3] (rx, ry, α), indices mod the period."""
-        idx = (int(k) + np.arange(self.horizon + 1)) % self.scenario.period_steps
-        return self._ref[idx]
+        return self._ref[(int(k) + np.arange(self.horizon + 1)) % self.scenario.period_steps]
 
     def solve(
         self,
@@ -161,21 +149,14 @@ class CECController:
         k: int,
         warm_start: Literal["previous", "cold"] | CECSolution = "previous",
     ) -> CECSolution:
-        """Solve the NLP for one state and return the control and the plan.
+        """Solve the NLP for ``state`` [3] (x, y, θ; θ need not be wrapped) at step ``k``.
 
-        Args:
-            state: [3] world (x, y, θ); θ need not be wrapped.
-            k: step index (the reference window starts at r_{k mod period}).
-            warm_start: ``"previous"`` shifts this controller's last solution when it was
-                for step k − 1 (else starts cold); ``"cold"`` ignores it; a
-                :class:`CECSolution` (for step k − 1, or k) is used as the warm start
-                (primal only).
-
-        The result becomes the warm start of the next call. Never raises for a feasible-
-        looking input: solver failures fall back as described in the module docstring.
+        ``warm_start``: ``"previous"`` shifts this controller's last solution when it was for
+        step k − 1 (else starts cold); ``"cold"``; or a :class:`CECSolution` for step k − 1 or
+        k (primal only). The result is the next call's warm start; solver failures fall back as
+        in the module docstring.
         """
-        start = time.perf_counter()
-        cpu_start = time.thread_time()
+        started = (time.perf_counter(), time.thread_time())
         state = np.asarray(state, dtype=float).reshape(-1)
         if state.shape != (3,) or not np.all(np.isfinite(state)):
             raise ValueError(f"state: expected 3 finite values (x, y, θ), got {state!r}")
@@ -187,61 +168,46 @@ class CECController:
         if guesses:
             raw, status, more = self._multi_start(p, guesses, raw, status)
             iterations += more
-        restarted = bool(guesses)
-        solution = self._solution(
-            state, k, raw, status, iterations, warm, restarted, (start, cpu_start)
-        )
+        solution = self._solution(state, k, raw, status, iterations, warm, bool(guesses), started)
         self.counts[solution.status] += 1
         self._last = solution
         return solution
 
-    def __call__(self, state: np.ndarray, k: int) -> np.ndarray:
-        """The control only: ``solve(state, k).u``."""
-        return self.solve(state, k).u
-
-    # ----------------------------------------------------------------- internals
     def _solve_chain(
-        self,
-        p: np.ndarray,
-        w0: np.ndarray,
-        lam_g0: np.ndarray | None,
-        lam_x0: np.ndarray | None,
+        self, p: np.ndarray, w0: np.ndarray, lam_g0: np.ndarray | None, lam_x0: np.ndarray | None
     ) -> tuple[RawSolve | None, Status, int]:
         """The primary solver, then the fallback solver, from the same guess, until one
         converges: (last result, status, iterations used)."""
-        iterations = 0
-        raw: RawSolve | None = None
-        attempts = [self.config.solver]
-        if self.config.fallback_solver not in ("none", self.config.solver):
-            attempts.append(self.config.fallback_solver)
+        cfg, iterations, raw = self.config, 0, None
+        attempts = [cfg.solver]
+        if cfg.fallback_solver not in ("none", cfg.solver):
+            attempts.append(cfg.fallback_solver)
         for i, name in enumerate(attempts):
-            use_duals = name == "ipopt" and self.config.warm_start
-            raw = self.nlp.solve(
-                name, p, w0, lam_g0 if use_duals else None, lam_x0 if use_duals else None
-            )
+            duals = (lam_g0, lam_x0) if name == "ipopt" and cfg.warm_start else (None, None)
+            raw = self.nlp.solve(name, p, w0, *duals)
             iterations += max(raw.iterations, 0)
             if raw.success:
                 return raw, "ok" if i == 0 else "ok_fallback_solver", iterations
         return raw, "safe_control", iterations
 
     def _restart_guesses(self, state: np.ndarray, k: int, raw: RawSolve | None) -> list[np.ndarray]:
-        """The other guesses of the multi-start (:attr:`CECConfig.multi_start`) for this step,
-        given the first guess's result ``raw``; empty if it does not run."""
+        """The multi-start's other guesses for this step given the first result ``raw`` (empty
+        if it does not run): the cold guess, then hard left and right turns at v_min."""
         mode, nlp = self.config.multi_start, self.nlp
         if mode == "off" or not nlp.n_obstacles:
             return []
         if mode == "contact" and raw is not None and raw.success:
             if nlp.max_contact_slack(raw.w) <= SLACK_RESTART:
                 return []
-        return [self._cold_guess(state, k)] + self._turn_guesses(state)
+        turns = [np.tile([self._low[0], w], (self.horizon, 1)) for w in self.scenario.w_bounds]
+        return [self._cold_guess(state, k)] + [self._rolled_out(state, u) for u in turns]
 
     def _multi_start(
         self, p: np.ndarray, guesses: list[np.ndarray], raw: RawSolve | None, status: Status
     ) -> tuple[RawSolve | None, Status, int]:
-        """Solve from each guess and keep the cheapest converged plan (only converged solves
-        count); it replaces the first guess's converged plan ``raw`` only when cheaper by more
-        than :attr:`CECConfig.switch_margin`. Returns (best result, its status, iterations
-        used)."""
+        """Solve from each guess and keep the cheapest converged plan; it replaces the first
+        guess's converged plan ``raw`` only when cheaper by more than the switch margin.
+        Returns (best result, its status, iterations used)."""
         self.restarts["triggered"] += 1
         iterations = 0
         first = raw if raw is not None and raw.success else None
@@ -272,22 +238,20 @@ class CECController:
         started: tuple[float, float],
     ) -> CECSolution:
         """The step's :class:`CECSolution`: the converged plan, or else the shifted previous
-        plan or the safe control. ``started`` = (perf_counter, thread_time) at the step's
-        start, for its wall and CPU times."""
+        plan or the safe control. ``started``: (perf_counter, thread_time) at the start."""
         nlp = self.nlp
         if raw is not None and raw.success:
-            plan_u = np.clip(nlp.plan_controls(raw.w), self._low, self._high)
-            plan_x = nlp.plan_states(raw.w, state)
+            plan_u = np.clip(raw.w[nlp.idx_u], self._low, self._high)
+            plan_x = np.vstack([state[None], raw.w[nlp.idx_x]])
             max_slack, cost, solver = nlp.max_slack(raw.w), raw.cost, raw.solver
-            self._last_raw = raw
-            self._shift_age = 0
+            self._last_raw, self._shift_age = raw, 0
         else:
             status, plan_u = self._fallback_plan(state, k)
             plan_x = np.vstack([state[None], nlp.rollout(state, plan_u)])
-            clear = nlp.clearance(plan_x[1:, :2], stages=True) if nlp.n_obstacles else None
-            max_slack = float(max(0.0, -clear.min())) if clear is not None else 0.0
-            cost, solver = math.nan, "none"
-            self._last_raw = None
+            max_slack = 0.0
+            if nlp.n_obstacles:
+                max_slack = float(max(0.0, -nlp.clearance(plan_x[1:, :2], stages=True).min()))
+            cost, solver, self._last_raw = math.nan, "none", None
         init_clear = float(nlp.clearance(state[None, :2]).min()) if nlp.n_obstacles else math.inf
         return CECSolution(
             u=plan_u[0].copy(),
@@ -308,106 +272,70 @@ class CECController:
         )
 
     def _fallback_plan(self, state: np.ndarray, k: int) -> tuple[Status, np.ndarray]:
-        """No solver converged: the previous plan shifted by one step while it has steps
-        left, else the safe control held over the horizon. (status, controls [T, 2])."""
+        """No solver converged: the previous plan shifted by one step while it has steps left,
+        else the safe control (v_min, ω towards the reference heading) held over the horizon.
+        (status, controls [T, 2])."""
         prev = self._last
         if prev is not None and prev.k == k - 1 and self._shift_age + 1 < self.horizon:
             self._shift_age += 1
-            return "shifted_plan", np.vstack([prev.plan_u[1:], prev.plan_u[-1:]])
+            return "shifted_plan", _shift(prev.plan_u)
         self._shift_age = 0
-        return "safe_control", np.tile(self._safe_control(state, k), (self.horizon, 1))
-
-    def _turn_guesses(self, state: np.ndarray) -> list[np.ndarray]:
-        """Hard left and right turns at the lowest speed, rolled out from the state."""
-        guesses = []
-        for w in (self._low[1], self._high[1]):
-            controls = np.tile([self._low[0], w], (self.horizon, 1))
-            guesses.append(self.nlp.assemble(state, controls, self.nlp.rollout(state, controls)))
-        return guesses
-
-    def _safe_control(self, state: np.ndarray, k: int) -> np.ndarray:
-        """v_min and ω turning towards the reference heading (bounded, never NaN)."""
         alpha = self._ref[k % self.scenario.period_steps, 2]
         w = -float(wrap_angle(np.array(state[2] - alpha)))
-        return np.clip(np.array([self._low[0], w]), self._low, self._high)
+        safe = np.clip(np.array([self._low[0], w]), self._low, self._high)
+        return "safe_control", np.tile(safe, (self.horizon, 1))
 
     def _guess(
-        self,
-        state: np.ndarray,
-        k: int,
-        warm_start: Literal["previous", "cold"] | CECSolution,
+        self, state: np.ndarray, k: int, warm_start: Literal["previous", "cold"] | CECSolution
     ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None, bool]:
         """(w0, lam_g0, lam_x0, warm?) for the solve at (state, k)."""
-        nlp = self.nlp
-        prev_u: np.ndarray | None = None
-        prev_x: np.ndarray | None = None
-        shift = 1
-        raw = None
+        nlp, prev, raw, shift = self.nlp, None, None, 1
         if not self.config.warm_start or warm_start == "cold":
             pass
         elif isinstance(warm_start, CECSolution):
             if warm_start.k in (k - 1, k):
-                prev_u, prev_x = warm_start.plan_u, warm_start.plan_x
-                shift = k - warm_start.k
+                prev, shift = warm_start, k - warm_start.k
         elif warm_start == "previous":
             if self._last is not None and self._last.k == k - 1:
-                prev_u, prev_x = self._last.plan_u, self._last.plan_x
-                raw = self._last_raw
+                prev, raw = self._last, self._last_raw
         else:
             raise ValueError(
                 f"warm_start: expected 'previous', 'cold' or a CECSolution, got {warm_start!r}"
             )
-
-        if prev_u is None or prev_x is None:
+        if prev is None:
             return self._cold_guess(state, k), None, None, False
-
-        if shift == 1:
-            controls = np.vstack([prev_u[1:], prev_u[-1:]])
-            states = prev_x[2:]  # x_2 … x_T of the old plan = x_1 … x_{T−1} of the new
-            last = nlp.rollout(states[-1], controls[-1:])  # extend by one step
-            states = np.vstack([states, last])
-            anchor = prev_x[1, 2]
+        if shift == 1:  # x_2 … x_T of the old plan are x_1 … x_{T−1} of the new; one step more
+            controls = _shift(prev.plan_u)
+            states = np.vstack([prev.plan_x[2:], nlp.rollout(prev.plan_x[-1], controls[-1:])])
+            anchor = prev.plan_x[1, 2]
         else:
-            controls, states, anchor = prev_u.copy(), prev_x[1:].copy(), prev_x[0, 2]
-        # keep θ on the branch of the current state
-        turns = 2 * math.pi * round((state[2] - anchor) / (2 * math.pi))
-        states = states.copy()
-        states[:, 2] += turns
+            controls, states, anchor = prev.plan_u, prev.plan_x[1:].copy(), prev.plan_x[0, 2]
+        states[:, 2] += 2 * math.pi * round((state[2] - anchor) / (2 * math.pi))  # θ's branch
         w0 = nlp.assemble(state, controls, states)
-        if raw is not None and raw.success and shift == 1:
-            # keep the solver's own slacks, shift the duals (used by IPOPT)
-            if nlp.n_obstacles:
-                s = nlp.slacks(raw.w)
-                w0[nlp.idx_s] = np.vstack([s[1:], s[-1:]])
-            lam_g = raw.lam_g.copy()
-            lam_g[nlp.idx_gap[:-1].ravel()] = raw.lam_g[nlp.idx_gap[1:].ravel()]
-            if nlp.n_obstacles:
-                lam_g[nlp.idx_obs[:-1].ravel()] = raw.lam_g[nlp.idx_obs[1:].ravel()]
-            lam_x = raw.lam_x.copy()
-            lam_x[nlp.idx_u[:-1].ravel()] = raw.lam_x[nlp.idx_u[1:].ravel()]
-            if nlp.n_obstacles:
-                lam_x[nlp.idx_s[:-1].ravel()] = raw.lam_x[nlp.idx_s[1:].ravel()]
-            return w0, lam_g, lam_x, True
-        return w0, None, None, True
+        if raw is None:
+            return w0, None, None, True
+        w0[nlp.idx_s] = _shift(raw.w[nlp.idx_s])  # keep the solver's own slacks
+        lam_g = _shift_duals(raw.lam_g, nlp.idx_gap, nlp.idx_obs)
+        return w0, lam_g, _shift_duals(raw.lam_x, nlp.idx_u, nlp.idx_s), True
 
     def _cold_guess(self, state: np.ndarray, k: int) -> np.ndarray:
         """Reference feed-forward controls (clipped) rolled out from the state."""
-        ref = self.reference_window(k)
-        dt = self.scenario.dt
+        ref, dt = self.reference_window(k), self.scenario.dt
         v = np.linalg.norm(np.diff(ref[:, :2], axis=0), axis=1) / dt
         w = np.asarray(wrap_angle(np.diff(ref[:, 2]))) / dt
-        controls = np.clip(np.stack([v, w], axis=1), self._low, self._high)
-        states = self.nlp.rollout(state, controls)
-        return self.nlp.assemble(state, controls, states)
+        return self._rolled_out(state, np.clip(np.stack([v, w], axis=1), self._low, self._high))
+
+    def _rolled_out(self, state: np.ndarray, controls: np.ndarray) -> np.ndarray:
+        """The guess of ``controls`` [T, 2] and their rollout from the state."""
+        return self.nlp.assemble(state, controls, self.nlp.rollout(state, controls))
 
 
 class CECPolicy:
     """The CEC as a batched policy ``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``.
 
-    Each batch row gets its own :class:`CECController` (its own warm-start chain; the rows are
-    independent seeds). All rows share one compiled NLP. A row whose k is not the previous
-    k + 1 starts cold. ``solutions`` keeps every step's :class:`CECSolution` per row when
-    ``record=True``.
+    Each batch row gets its own :class:`CECController` (its own warm-start chain); all rows
+    share one compiled NLP. A row whose k is not the previous k + 1 starts cold.
+    ``solutions[row]`` keeps every step's :class:`CECSolution` when ``record``.
     """
 
     def __init__(
@@ -416,30 +344,23 @@ class CECPolicy:
         self.scenario = scenario
         self.config = config or CECConfig()
         self._template = CECController(scenario, self.config)
-        self.controllers: list[CECController] = []
         self.record = record
-        self.solutions: list[list[CECSolution]] = []
+        self.reset()
 
     def reset(self) -> None:
         """Drop all per-row controllers and records."""
-        self.controllers = []
-        self.solutions = []
+        self.controllers: list[CECController] = []
+        self.solutions: list[list[CECSolution]] = []
 
     @property
     def counts(self) -> Counter[str]:
         """Statuses summed over the rows."""
-        total: Counter[str] = Counter()
-        for ctrl in self.controllers:
-            total.update(ctrl.counts)
-        return total
+        return sum((ctrl.counts for ctrl in self.controllers), Counter())
 
     @property
     def restarts(self) -> Counter[str]:
         """Multi-start rescues summed over the rows."""
-        total: Counter[str] = Counter()
-        for ctrl in self.controllers:
-            total.update(ctrl.restarts)
-        return total
+        return sum((ctrl.restarts for ctrl in self.controllers), Counter())
 
     def solve_times_ms(self, cpu: bool = False) -> np.ndarray:
         """All recorded per-row solve times (ms; wall, or thread CPU time), flattened."""
@@ -456,10 +377,9 @@ class CECPolicy:
             self.controllers = [self._template.clone() for _ in range(batch)]
             self.solutions = [[] for _ in range(batch)]
         states = state.detach().cpu().to(torch.float64).numpy()
-        ks = k.detach().cpu().numpy()
         out = np.empty((batch, 2))
-        for i in range(batch):
-            sol = self.controllers[i].solve(states[i], int(ks[i]))
+        for i, step in enumerate(k.detach().cpu().numpy()):
+            sol = self.controllers[i].solve(states[i], int(step))
             out[i] = sol.u
             if self.record:
                 self.solutions[i].append(sol)

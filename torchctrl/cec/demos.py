@@ -1,15 +1,13 @@
 """Demonstrations from the CEC: closed-loop rollouts labelled with the CEC's controls.
 
 :func:`generate_demos` runs closed-loop CEC episodes (:func:`torchctrl.sim.closed_loop` on the
-scenario's kinematic plant, with its motion noise drawn by :func:`torchctrl.sim.draw_noise`)
-from perturbed initial states and phases (episode e starts at a random step k₀ ∈ [0, period)
-near the reference point r_{k₀}, with position and heading perturbations).
+scenario's kinematic plant, motion noise from :func:`torchctrl.sim.draw_noise`); episode e
+starts at a random step k₀ ∈ [0, period) near r_{k₀}, perturbed in position and heading.
 Optionally (DART-style) Gaussian noise is added to the *executed* control of a fraction of the
-episodes, so the data covers recoveries from off-nominal states; the label is always the
-CEC's own (noise-free) control. Episodes run in worker processes (one CasADi solver per
-worker; ``workers=2`` uses both cores).
+episodes, so the data covers recoveries from off-nominal states; the label is always the CEC's
+own (noise-free) control. Episodes run in worker processes (one CasADi solver each).
 
-File format (``torchctrl-cec-demos/1``), one ``torch.save`` file written atomically, a dict:
+File format (``torchctrl-cec-demos/1``), one ``torch.save`` dict written atomically:
 
 * ``"format"``: ``"torchctrl-cec-demos/1"``
 * ``"tensors"``: per labelled state (S samples, T = horizon):
@@ -32,22 +30,18 @@ File format (``torchctrl-cec-demos/1``), one ``torch.save`` file written atomica
   ``noise_seed`` [S] int64    the episode's motion noise is ``draw_noise(scenario, noise_seed)``
   ============== ============ ===========================================================
 
-* ``"timings"``: ``{"solve_ms": [S] f32}``, the wall time of each CEC step (a measurement,
-  kept apart from the tensors, which depend on the configuration alone)
+* ``"timings"``: ``{"solve_ms": [S] f32}``, each CEC step's wall time (kept apart from the
+  tensors, which depend on the configuration alone)
 * ``"statuses"``: the status names (:data:`torchctrl.cec.controller.STATUSES`)
-* ``"config"``: the :class:`DemoConfig` as a dict (with the nested CEC configuration)
-* ``"scenario"``: :meth:`Scenario.to_dict` of the scenario
-* ``"summary"``: counts, timing and throughput of the run (``states_per_s``: measured wall
-  rate; ``projected_states_per_s``: workers × states per CPU-second of the workers, the rate
-  on dedicated cores)
+* ``"config"``: the :class:`DemoConfig` as a dict; ``"scenario"``: :meth:`Scenario.to_dict`
+* ``"summary"``: counts, timing and throughput (``states_per_s``: measured wall rate;
+  ``projected_states_per_s``: workers × states per CPU-second, the rate on dedicated cores)
 * ``"provenance"``: torchctrl version, git commit, date
-
-Read it with :func:`load_demos` (returns a :class:`CECDemos`).
 """
 
 from __future__ import annotations
 
-import dataclasses
+import functools
 import json
 import math
 import time
@@ -61,15 +55,13 @@ import torch
 
 from torchctrl.cec.config import CECConfig
 from torchctrl.cec.controller import STATUSES, CECController, CECSolution
-from torchctrl.io import atomic_write, provenance
+from torchctrl.io import atomic_write, plain_config, provenance
 from torchctrl.metrics import timing_stats
 from torchctrl.model import error_state, obstacle_clearance
 from torchctrl.parallel import ParallelConfig, parallel_map
 from torchctrl.plant import KinematicPlant
 from torchctrl.scenario import Scenario, load_scenario, require, require_int
 from torchctrl.sim import closed_loop
-
-__all__ = ["DEMOS_FORMAT", "DemoConfig", "CECDemos", "generate_demos", "load_demos"]
 
 DEMOS_FORMAT = "torchctrl-cec-demos/1"
 """The format string written to and required from demonstration files."""
@@ -86,9 +78,8 @@ class DemoConfig:
     steps: int = 100
     """Control steps per episode (each is one labelled state)."""
     seed: int = 0
-    """Seed of the initial states, phases, DART noise and motion noise (episode e uses the
-    NumPy generator seeded with (seed, e), independent of the worker count; it draws the
-    noise seed whose :func:`torchctrl.sim.draw_noise` is the episode's motion noise)."""
+    """Seed of the initial states, phases, DART and motion noise (episode e uses the NumPy
+    generator seeded with (seed, e), whatever the worker count)."""
     random_phase: bool = True
     """Start each episode at a uniformly random k₀ ∈ [0, period) (else k₀ = 0)."""
     init_pos_std: float = 0.3
@@ -115,30 +106,25 @@ class DemoConfig:
         for name in ("init_pos_std", "init_heading_std"):
             value = getattr(self, name)
             require(math.isfinite(value) and value >= 0, name, f"must be ≥ 0, got {value!r}")
-        require(
-            len(self.dart_std) == 2 and all(math.isfinite(v) and v >= 0 for v in self.dart_std),
-            "dart_std",
-            f"needs 2 values ≥ 0 (v, ω), got {self.dart_std!r}",
-        )
-        object.__setattr__(self, "dart_std", tuple(float(v) for v in self.dart_std))
-        require(
-            0.0 <= self.dart_fraction <= 1.0,
-            "dart_fraction",
-            f"must be in [0, 1], got {self.dart_fraction!r}",
-        )
+        std = self.dart_std
+        ok = len(std) == 2 and all(math.isfinite(v) and v >= 0 for v in std)
+        require(ok, "dart_std", f"needs 2 values ≥ 0 (v, ω), got {std!r}")
+        object.__setattr__(self, "dart_std", tuple(float(v) for v in std))
+        fraction = self.dart_fraction
+        ok = 0.0 <= fraction <= 1.0
+        require(ok, "dart_fraction", f"must be in [0, 1], got {fraction!r}")
         require(isinstance(self.cec, CECConfig), "cec", "must be a CECConfig")
         ParallelConfig(self.backend, self.workers, self.address)  # validates the three
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-compatible dict."""
-        out = dataclasses.asdict(self)
-        out["dart_std"] = list(self.dart_std)
-        return out
+        return plain_config(self)  # type: ignore[no-any-return]
 
 
 @dataclass(frozen=True)
 class CECDemos:
-    """A loaded demonstration file (see the module docstring for the tensors)."""
+    """A loaded demonstration file (the module docstring describes the tensors, which are also
+    attributes: ``demos.state``)."""
 
     tensors: dict[str, torch.Tensor]
     """Per-sample tensors: state, k, error, u, u_applied, plan_u, plan_x, status, ..."""
@@ -168,14 +154,12 @@ class CECDemos:
         return torch.isin(self.tensors["status"].to(torch.int64), torch.tensor(good))
 
 
-# --------------------------------------------------------------------------- generation
 def _initial_state(
     scenario: Scenario, ref: np.ndarray, rng: np.random.Generator, cfg: DemoConfig
 ) -> tuple[int, np.ndarray]:
     """(k₀, x₀): a perturbed state near r_{k₀} whose robot disc is clear of the obstacles."""
-    period = scenario.period_steps
     for _ in range(1000):
-        k0 = int(rng.integers(period)) if cfg.random_phase else 0
+        k0 = int(rng.integers(scenario.period_steps)) if cfg.random_phase else 0
         r = ref[k0]
         x0 = np.array(
             [
@@ -191,22 +175,14 @@ def _initial_state(
 
 
 class _Labeller:
-    """The demonstration loop's policy (one row): solves the CEC at every visited state (the
-    label, kept in ``solutions``) and returns the executed control, the label plus the
-    episode's DART noise of that step, clipped to the bounds. The CEC labels the plant's
-    float64 state (the recorded ``state``), not the float32 copy the loop passes."""
+    """The demonstration loop's policy (one row): solves the CEC at the plant's float64 state
+    (the label, kept in ``solutions``; not the float32 copy the loop passes) and returns the
+    executed control, the label plus the episode's DART noise of that step, clipped."""
 
-    def __init__(
-        self,
-        ctrl: CECController,
-        plant: KinematicPlant,
-        dart: np.ndarray | None,
-    ) -> None:
-        self.ctrl = ctrl
-        self.plant = plant
-        self.dart = dart
-        scenario = plant.scenario
-        self.low, self.high = np.array(scenario.control_low), np.array(scenario.control_high)
+    def __init__(self, ctrl: CECController, plant: KinematicPlant, dart: np.ndarray | None):
+        self.ctrl, self.plant, self.dart = ctrl, plant, dart
+        self.low = np.array(plant.scenario.control_low)
+        self.high = np.array(plant.scenario.control_high)
         self.solutions: list[CECSolution] = []
 
     def __call__(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
@@ -219,12 +195,9 @@ class _Labeller:
 def _run_episode(
     ctrl: CECController, scenario: Scenario, ref: np.ndarray, cfg: DemoConfig, episode: int
 ) -> dict[str, np.ndarray]:
-    """One labelled closed-loop episode through :func:`torchctrl.sim.closed_loop`.
-
-    The episode's generator (seeded with (seed, episode)) draws, in this order, the start
-    (k₀, x₀), whether it has DART noise, the DART noise [steps, 2] and the noise seed whose
-    :func:`torchctrl.sim.draw_noise` is the motion noise.
-    """
+    """One labelled closed-loop episode. Its generator (seeded with (seed, episode)) draws, in
+    this order, the start (k₀, x₀), whether it has DART noise, the DART noise [steps, 2] and
+    the noise seed of its motion noise (:func:`torchctrl.sim.draw_noise`)."""
     cpu_start = time.process_time()
     rng = np.random.default_rng([cfg.seed, episode])
     k0, x0 = _initial_state(scenario, ref, rng, cfg)
@@ -235,10 +208,10 @@ def _run_episode(
     plant = KinematicPlant(scenario)
     labeller = _Labeller(ctrl, plant, dart_noise)
     run = closed_loop(plant, labeller, [noise_seed], cfg.steps, torch.from_numpy(x0), first_step=k0)
-    sols = labeller.solutions
+    sols, steps = labeller.solutions, cfg.steps
     out: dict[str, np.ndarray] = {
         "state": run.states[0, :-1].numpy(),
-        "k": np.arange(k0, k0 + cfg.steps, dtype=np.int64),
+        "k": np.arange(k0, k0 + steps, dtype=np.int64),
         "u": np.stack([s.u for s in sols]),
         "u_applied": run.controls[0].numpy(),
         "plan_u": np.stack([s.plan_u for s in sols]).astype(np.float32),
@@ -248,10 +221,10 @@ def _run_episode(
         "max_slack": np.array([s.max_slack for s in sols], dtype=np.float32),
     }
     out["error"] = np.asarray(error_state(out["state"], ref[out["k"] % scenario.period_steps]))
-    out["episode"] = np.full(cfg.steps, episode, dtype=np.int32)
-    out["t"] = np.arange(cfg.steps, dtype=np.int32)
-    out["dart"] = np.full(cfg.steps, dart, dtype=bool)
-    out["noise_seed"] = np.full(cfg.steps, noise_seed, dtype=np.int64)
+    out["episode"] = np.full(steps, episode, dtype=np.int32)
+    out["t"] = np.arange(steps, dtype=np.int32)
+    out["dart"] = np.full(steps, dart, dtype=bool)
+    out["noise_seed"] = np.full(steps, noise_seed, dtype=np.int64)
     out["_cpu_s"] = np.array([time.process_time() - cpu_start])
     return out
 
@@ -261,32 +234,7 @@ def _episode_worker(args: tuple[dict[str, Any], DemoConfig]) -> Callable[[int], 
     scenario_dict, cfg = args
     scenario = Scenario.from_dict(scenario_dict)
     ctrl = CECController(scenario, cfg.cec)
-    ref = scenario.reference_table()
-
-    def run(episode: int) -> dict[str, np.ndarray]:
-        return _run_episode(ctrl, scenario, ref, cfg, episode)
-
-    return run
-
-
-def _run_episodes(
-    cfg: DemoConfig, scenario: Scenario, progress: bool
-) -> list[dict[str, np.ndarray]]:
-    """Every episode's arrays, in episode order (:func:`torchctrl.parallel.parallel_map` on
-    ``cfg.workers`` local processes or Ray actors; each episode depends on its index alone)."""
-    from tqdm import tqdm
-
-    bar = tqdm(total=cfg.episodes * cfg.steps, unit="state", desc="cec demos", disable=not progress)
-    try:
-        return parallel_map(
-            _episode_worker,
-            (scenario.to_dict(), cfg),
-            list(range(cfg.episodes)),
-            ParallelConfig(cfg.backend, cfg.workers, cfg.address),
-            on_result=lambda _episode: bar.update(cfg.steps),
-        )
-    finally:
-        bar.close()
+    return functools.partial(_run_episode, ctrl, scenario, scenario.reference_table(), cfg)
 
 
 def _summary(
@@ -298,7 +246,6 @@ def _summary(
 ) -> dict[str, Any]:
     """Counts, timing and throughput of a run (the file's ``"summary"``)."""
     status = tensors["status"].to(torch.int64)
-    solve_ms = solve_ms.to(torch.float64)
     n = int(status.numel())
     return {
         "samples": n,
@@ -310,7 +257,7 @@ def _summary(
         "states_per_cpu_s": n / cpu_s,
         "projected_states_per_s": cfg.workers * n / cpu_s,
         "status_counts": {s: int((status == i).sum()) for i, s in enumerate(STATUSES)},
-        "solve_ms": timing_stats(solve_ms.numpy(), 1.0),
+        "solve_ms": timing_stats(solve_ms.to(torch.float64).numpy(), 1.0),
         "max_slack": float(tensors["max_slack"].max()),
         "dart_samples": int(tensors["dart"].sum()),
     }
@@ -322,17 +269,27 @@ def generate_demos(
     scenario: Scenario | None = None,
     progress: bool = True,
 ) -> CECDemos:
-    """Generate the demonstrations; write them to ``out`` (atomically) if given.
+    """Generate the demonstrations (``scenario`` overrides ``cfg.scenario``; ``progress``: a
+    tqdm bar of labelled states); write them to ``out`` (``.pt``, atomically) if given.
 
-    Args:
-        cfg: what to generate.
-        out: file path (``.pt``), or None to only return the data.
-        scenario: overrides ``cfg.scenario`` (e.g. a scenario built in code).
-        progress: show a tqdm bar (labelled states).
+    The episodes run through :func:`torchctrl.parallel.parallel_map` on ``cfg.workers`` local
+    processes or Ray actors; each depends on its index alone.
     """
+    from tqdm import tqdm
+
     scenario = scenario or load_scenario(cfg.scenario)
     start = time.perf_counter()
-    results = _run_episodes(cfg, scenario, progress)
+    bar = tqdm(total=cfg.episodes * cfg.steps, unit="state", desc="cec demos", disable=not progress)
+    try:
+        results = parallel_map(
+            _episode_worker,
+            (scenario.to_dict(), cfg),
+            list(range(cfg.episodes)),
+            ParallelConfig(cfg.backend, cfg.workers, cfg.address),
+            on_result=lambda _episode: bar.update(cfg.steps),
+        )
+    finally:
+        bar.close()
     wall = time.perf_counter() - start
     cpu_s = float(sum(float(r.pop("_cpu_s")[0]) for r in results))
     solve_ms = torch.from_numpy(np.concatenate([r.pop("solve_ms") for r in results]))

@@ -7,34 +7,31 @@ Multiple shooting in world coordinates, horizon T, noise replaced by its mean (z
     s.t.  x_{k+1} = f(x_k, u_k)                      (k = 0 … T−1, x_0 = the parameter)
           ‖p_k − c_j‖ + s_kj ≥ r_j + r_robot + δ_k   (k = 1 … T, every obstacle j)
 
-with e_k = error_state(x_k, r_{τ+k}), L the scenario's stage cost
-p̃ᵀQp̃ + q(1 − cos θ̃)² + uᵀRu, L_T the same without the control term, f =
-:func:`torchctrl.model.dynamics` called on CasADi symbols (the simulator's model, never a
-second copy), δ_k the chance-constraint back-off of :meth:`CECConfig.margins` (it grows
-along the horizon with the noise accumulated up to stage k) and s the penalised slacks. The fixed initial stage x_0 is
-not constrained, so a measured state inside the margin (or the obstacle) still has a
-solution, reported through the slacks.
+with e_k = error_state(x_k, r_{τ+k}), L the scenario's stage cost p̃ᵀQp̃ + q(1 − cos θ̃)² + uᵀRu,
+L_T the same without the control term, f = :func:`torchctrl.model.dynamics` on CasADi symbols
+(the simulator's model, never a second copy), δ_k the chance-constraint back-off of
+:meth:`CECConfig.margins` and s the penalised slacks. A second (contact) tier repeats the
+keep-out rows at :meth:`CECConfig.contact_margins` with its own slacks c and weights. x_0 is
+not constrained, so a measured state inside the margin still has a solution (in the slacks).
 
-Parameters p = [x_0 (3), r_τ … r_{τ+T} (3 each: rx, ry, α)]: the current state and the
-reference window, so the function is built once and reused for every step.
+Parameters p = [x_0 (3), r_τ … r_{τ+T} (3 each: rx, ry, α)]. Decision vector (stage-wise, the
+order fatrop's Riccati recursion needs)::
 
-Decision vector (stage-wise, the order fatrop's Riccati recursion needs)::
-
-    [u_0 | x_1, u_1, s_1 | … | x_{T−1}, u_{T−1}, s_{T−1} | x_T, s_T]
+    [u_0, s_0, c_0 | x_1, u_1, s_1, c_1 | … | x_T, s_T, c_T]
 
 Constraint vector: [gap_1, obs_0 | gap_2, obs_1 | … | gap_T, obs_{T−1} | obs_T].
 
 When the prediction model differs from the scenario's plant (the default exact arc on the
-``course2025`` Euler plant), the executed step is additionally constrained as the plant will
-produce it, ‖f_plant(x_0, u_0) − c_j‖ + s_0j ≥ r_j + r_robot + δ_1 (rows obs_0, slacks s_0 in
-stage 0): only u_0 is applied before re-planning, so this removes the one-step model mismatch
+``course2025`` Euler plant), the executed step is also constrained as the plant will produce
+it, ‖f_plant(x_0, u_0) − c_j‖ + s_0j ≥ r_j + r_robot + δ_1 (rows obs_0, slacks s_0, c_0; else
+empty): only u_0 is applied before re-planning, so this removes the one-step model mismatch
 (up to v·Δ·|ω|Δ/2 = 0.125 m) from the safety margin without changing the prediction model.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import casadi as ca
@@ -44,41 +41,29 @@ from torchctrl.cec.config import CECConfig
 from torchctrl.model import dynamics, error_state, stage_cost
 from torchctrl.scenario import Scenario
 
-__all__ = ["CECNLP", "RawSolve", "SQRT_EPS"]
-
 SQRT_EPS = 1e-9
 """Added under the square root of the obstacle distance, so it stays smooth at the centre."""
 
 
 @dataclass
 class RawSolve:
-    """One NLP solver call: the primal/dual vectors and the solver's own verdict."""
+    """One NLP solver call: decision vector ``w``, constraint and bound multipliers, objective
+    value, success (reported by the solver, and a finite result), the solver's status string,
+    iterations used and which solver ran."""
 
     w: np.ndarray
-    """Decision vector (see the module docstring)."""
     lam_g: np.ndarray
-    """Constraint multipliers."""
     lam_x: np.ndarray
-    """Bound multipliers."""
     cost: float
-    """Objective value."""
     success: bool
-    """The solver reported success (and the result is finite)."""
     return_status: str
-    """The solver's status string or code."""
     iterations: int
-    """Iterations used."""
     solver: str
-    """Which solver produced it."""
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 class VectorLayout:
-    """Named blocks of one flat CasADi vector, in the order they are added.
-
-    Each block's indices follow from the sizes of the blocks before it, so no offset is kept
-    by hand. :meth:`index` stacks the occurrences of one name (one per stage): [count, size].
-    """
+    """Named blocks of one flat CasADi column, in the order they are added (no offset is kept
+    by hand); :meth:`index` stacks the indices of one name's blocks: [count, size]."""
 
     def __init__(self) -> None:
         self.parts: list[ca.SX] = []
@@ -98,78 +83,58 @@ class VectorLayout:
         blocks = self._index.get(name)
         return np.stack(blocks) if blocks else np.zeros((0, 0), dtype=np.int64)
 
-    def vector(self) -> ca.SX:
-        """The blocks stacked into one column."""
-        return ca.vertcat(*self.parts) if self.parts else ca.SX(0, 1)
-
 
 class CECNLP:
     """The parametric NLP and its solvers, built once.
 
-    Attributes (index arrays into the decision vector ``w`` / constraints ``g``, derived from
-    :attr:`w_layout` and :attr:`g_layout`): ``idx_u`` [T, 2], ``idx_x`` [T, 3] (x_1 … x_T),
-    ``idx_s`` [T, m] (s_1 … s_T), ``idx_c`` [T, m or 0] (contact slacks), ``idx_s0`` /
-    ``idx_c0`` (the executed step's slacks, possibly empty), ``idx_gap`` [T, 3] and
-    ``idx_obs`` [T, rows] (stages 1 … T).
+    Index arrays into ``w`` / ``g``: ``idx_u`` [T, 2], ``idx_x`` [T, 3] (x_1 … x_T), ``idx_s``
+    [T, m] (s_1 … s_T), ``idx_c`` [T, m or 0] (contact slacks), ``idx_s0`` / ``idx_c0`` (the
+    executed step's slacks, possibly empty), ``idx_gap`` [T, 3], ``idx_obs`` [T, rows].
+    ``margins`` [T]: δ_1 … δ_T; ``keep_out_stages`` / ``contact_stages`` [T, m]: the radii
+    r_j + r_robot + δ_k of both tiers; ``keep_out`` [m]: the first stage's; ``f`` / ``f_plant``:
+    CasADi x⁺ = f(x, u) of the prediction model / the scenario's plant (noise-free).
     """
 
     def __init__(self, scenario: Scenario, config: CECConfig) -> None:
-        self.scenario = scenario
-        self.config = config
+        self.scenario, self.config = scenario, config
         self.horizon = T = config.horizon
         self.plant = config.prediction_plant(scenario.plant)
         self.obstacles = obstacles = scenario.obstacle_array()
         self.n_obstacles = m = obstacles.shape[0]
+        radii = obstacles[None, :, 2] + scenario.robot_radius
         self.margins = np.array(config.margins(scenario))
-        """[T] back-off δ_k of the planned states x_1 … x_T (:meth:`CECConfig.margins`)."""
-        self.keep_out_stages = obstacles[None, :, 2] + scenario.robot_radius + self.margins[:, None]
-        """[T, m] keep-out radii r_j + r_robot + δ_k of x_1 … x_T."""
+        self.keep_out_stages = radii + self.margins[:, None]
         self.keep_out = self.keep_out_stages[0]
-        """[m] keep-out radii of the first planned state (the smallest margin)."""
-        contact = np.array(config.contact_margins(scenario))
-        self.contact_stages = obstacles[None, :, 2] + scenario.robot_radius + contact[:, None]
-        """[T, m] second-tier keep-out radii of x_1 … x_T (:meth:`CECConfig.contact_margins`)."""
+        self.contact_stages = radii + np.array(config.contact_margins(scenario))[:, None]
         self.contact = config.contact_slack_l1 > 0 or config.contact_slack_l2 > 0
-        """The second (contact) tier is on."""
         self.plant_step_constraint = bool(m) and self.plant != scenario.plant
-        """x_1 is also constrained as the scenario's plant will produce it (stage-0 slacks)."""
-        self.f = self._model(self.plant)
-        """CasADi x⁺ = f(x, u) of the prediction model (noise-free)."""
-        self.f_plant = self._model(scenario.plant)
-        """CasADi x⁺ = f(x, u) of the scenario's plant (noise-free)."""
+        self.f, self.f_plant = self._model(self.plant), self._model(scenario.plant)
         self._roll = {n: self.f.mapaccum(n) for n in (1, T)}
 
         x0, ref = ca.SX.sym("x0", 3), ca.SX.sym("ref", 3 * (T + 1))
-        self.w_layout, sym = self._decision_variables(x0)
-        self.g_layout = self._constraints(sym)
+        w_layout, sym = self._decision_variables(x0)
+        g_layout = self._constraints(sym)
         for name in ("u", "x", "s", "c", "s0", "c0"):
-            setattr(self, f"idx_{name}", self.w_layout.index(name))
+            setattr(self, f"idx_{name}", w_layout.index(name))
         self.idx_s0, self.idx_c0 = self.idx_s0.ravel(), self.idx_c0.ravel()
-        self.idx_gap = self.g_layout.index("gap")
-        self.idx_obs = self.g_layout.index("obs")
-        self.n_w, self.n_g = self.w_layout.size, self.g_layout.size
-
-        w, g, p = self.w_layout.vector(), self.g_layout.vector(), ca.vertcat(x0, ref)
-        J = self._objective(sym, ref)
-        self.n_p = p.shape[0]
-        self._nlp = {"x": w, "p": p, "f": J, "g": g}
+        self.idx_gap, self.idx_obs = g_layout.index("gap"), g_layout.index("obs")
+        self.n_w, self.n_g = w_layout.size, g_layout.size
+        w, g, p = ca.vertcat(*w_layout.parts), ca.vertcat(*g_layout.parts), ca.vertcat(x0, ref)
+        self._nlp = {"x": w, "p": p, "f": self._objective(sym, ref), "g": g}
+        self.constraints = ca.Function("g", [w, p], [g], ["w", "p"], ["g"])
+        """CasADi g(w, p)."""
         self._bounds()
-        m0 = self.idx_s0.size
-        mc0, mc = self.idx_c0.size, self.idx_c.shape[1]
-        rows = self.idx_obs.shape[1] if m else 0
+        m0, mc0, mc = self.idx_s0.size, self.idx_c0.size, self.idx_c.shape[1]
         self.stage_structure = {
             "N": T,
             "nx": [0] + [3] * T,
             "nu": [2 + m0 + mc0] + [2 + m + mc] * (T - 1) + [m + mc],
-            "ng": [m0 + mc0] + [rows] * T,
+            "ng": [m0 + mc0] + [self.idx_obs.shape[1] if m else 0] * T,
         }
-        self.objective = ca.Function("J", [w, p], [J], ["w", "p"], ["J"])
-        """CasADi J(w, p)."""
-        self.constraints = ca.Function("g", [w, p], [g], ["w", "p"], ["g"])
-        """CasADi g(w, p)."""
-        self._solvers: dict[str, ca.Function] = {}
-        for name in {config.solver, config.fallback_solver} - {"none"}:
-            self._solvers[name] = self._build_solver(name)
+        self._solvers = {
+            name: self._build_solver(name)
+            for name in {config.solver, config.fallback_solver} - {"none"}
+        }
 
     # ------------------------------------------------------------------ construction
     def _model(self, plant: str) -> ca.Function:
@@ -178,12 +143,9 @@ class CECNLP:
         return ca.Function(f"f_{plant}", [xs, us], [out], ["x", "u"], ["x_next"])
 
     def _decision_variables(self, x0: ca.SX) -> tuple[VectorLayout, dict[str, list[ca.SX]]]:
-        """The decision vector in fatrop's stage order (module docstring) and its symbols.
-
-        ``sym["x"]`` is x_0 … x_T (x_0 the parameter), ``sym["u"]`` u_0 … u_{T−1},
-        ``sym["s"]`` / ``sym["c"]`` the back-off / contact slacks s_0 … s_T (s_0 sized 0
-        unless the executed step is constrained on the plant).
-        """
+        """The decision vector in fatrop's stage order and its symbols: ``sym["x"]`` x_0 … x_T
+        (x_0 the parameter), ``sym["u"]`` u_0 … u_{T−1}, ``sym["s"]`` / ``sym["c"]`` the slacks
+        of both tiers for stages 0 … T (stage 0 sized 0 unless the plant step is constrained)."""
         T, m = self.horizon, self.n_obstacles
         m0 = m if self.plant_step_constraint else 0
         mc0, mc = (m0, m) if self.contact else (0, 0)
@@ -243,8 +205,7 @@ class CECNLP:
 
     def _objective(self, sym: dict[str, list[ca.SX]], ref: ca.SX) -> ca.SX:
         """Σ γ^k L(e_k, u_k) + L_T(e_T) + the slack penalties of both tiers."""
-        cfg, T = self.config, self.horizon
-        cost = self.scenario.cost
+        cfg, T, cost = self.config, self.horizon, self.scenario.cost
         J: ca.SX = ca.SX(0)
         for k in range(T + 1):
             e = error_state(sym["x"][k], ref[3 * k : 3 * k + 3])
@@ -267,62 +228,39 @@ class CECNLP:
         ubw[self.idx_u] = self.scenario.control_high
         for idx in (self.idx_s, self.idx_c, self.idx_s0, self.idx_c0):
             lbw[idx] = 0.0
-        lbg, ubg = np.zeros(self.n_g), np.full(self.n_g, math.inf)
+        ubg = np.full(self.n_g, math.inf)
         ubg[self.idx_gap] = 0.0
-        self._lbw_np, self._ubw_np = lbw, ubw
         self.lbw, self.ubw = ca.DM(lbw), ca.DM(ubw)
-        self.lbg, self.ubg = ca.DM(lbg), ca.DM(ubg)
+        self.lbg, self.ubg = ca.DM(np.zeros(self.n_g)), ca.DM(ubg)
 
-    # ------------------------------------------------------------------ solvers
     def _build_solver(self, name: str) -> ca.Function:
+        """fatrop (with the stage structure) or IPOPT; a fallback runs at tol ≤ 1e-6 with
+        :attr:`CECConfig.fallback_max_iter` (fatrop: μ₀ = 0.1)."""
         cfg = self.config
         primary = name == cfg.solver
+        options: dict[str, Any] = {
+            "print_level": cfg.print_level,
+            "tol": cfg.tol if primary else min(cfg.tol, 1e-6),
+            "max_iter": cfg.max_iter if primary else cfg.fallback_max_iter,
+        }
         if name == "fatrop":
-            opts: dict[str, Any] = {
-                "structure_detection": "manual",
-                **self.stage_structure,
-                "print_time": False,
-                "fatrop": {
-                    "print_level": cfg.print_level,
-                    "tol": cfg.tol if primary else min(cfg.tol, 1e-6),
-                    "max_iter": cfg.max_iter if primary else cfg.fallback_max_iter,
-                    "mu_init": cfg.mu_init if primary else 1e-1,
-                },
-            }
-        elif name == "ipopt":
-            ipopt: dict[str, Any] = {
-                "print_level": cfg.print_level,
-                "sb": "yes",
-                "tol": cfg.tol if primary else min(cfg.tol, 1e-6),
-                "max_iter": cfg.max_iter if primary else cfg.fallback_max_iter,
-            }
+            options["mu_init"] = cfg.mu_init if primary else 1e-1
+            opts = {"structure_detection": "manual", **self.stage_structure, "fatrop": options}
+        else:
+            options["sb"] = "yes"
             if cfg.warm_start:
-                ipopt.update(
-                    {
-                        "warm_start_init_point": "yes",
-                        "mu_init": cfg.mu_init,
-                        "warm_start_bound_push": 1e-6,
-                        "warm_start_mult_bound_push": 1e-6,
-                    }
-                )
-            opts = {"print_time": False, "ipopt": ipopt}
-        else:  # pragma: no cover - guarded by the config
-            raise ValueError(f"solver: unknown {name!r}")
-        return ca.nlpsol(f"cec_{name}", name, self._nlp, opts)
+                options.update(warm_start_init_point="yes", mu_init=cfg.mu_init)
+                options.update(warm_start_bound_push=1e-6, warm_start_mult_bound_push=1e-6)
+            opts = {"ipopt": options}
+        return ca.nlpsol(f"cec_{name}", name, self._nlp, {"print_time": False, **opts})
 
-    @property
-    def solvers(self) -> tuple[str, ...]:
-        """Names of the built solvers."""
-        return tuple(self._solvers)
-
+    # ------------------------------------------------------------------ solving
     def parameters(self, state: np.ndarray, ref_window: np.ndarray) -> np.ndarray:
         """p = [x_0, r_0 … r_T] from a state [3] and a reference window [T + 1, 3]."""
         state = np.asarray(state, dtype=float).reshape(3)
-        ref_window = np.asarray(ref_window, dtype=float)
-        if ref_window.shape != (self.horizon + 1, 3):
-            raise ValueError(
-                f"ref_window: expected shape ({self.horizon + 1}, 3), got {ref_window.shape}"
-            )
+        ref_window, shape = np.asarray(ref_window, dtype=float), (self.horizon + 1, 3)
+        if ref_window.shape != shape:
+            raise ValueError(f"ref_window: expected shape {shape}, got {ref_window.shape}")
         return np.concatenate([state, ref_window.ravel()])
 
     def solve(
@@ -335,14 +273,8 @@ class CECNLP:
     ) -> RawSolve:
         """Call one solver from the guess ``w0`` (and duals where given)."""
         fn = self._solvers[solver]
-        args: dict[str, Any] = {
-            "x0": w0,
-            "p": p,
-            "lbx": self.lbw,
-            "ubx": self.ubw,
-            "lbg": self.lbg,
-            "ubg": self.ubg,
-        }
+        args = {"x0": w0, "p": p, "lbx": self.lbw, "ubx": self.ubw, "lbg": self.lbg}
+        args["ubg"] = self.ubg
         if lam_g0 is not None:
             args["lam_g0"] = lam_g0
         if lam_x0 is not None:
@@ -350,38 +282,21 @@ class CECNLP:
         res = fn.call(args)
         stats = fn.stats()
         w = np.asarray(res["x"]).ravel()
-        finite = bool(np.all(np.isfinite(w)))
         return RawSolve(
             w=w,
             lam_g=np.asarray(res["lam_g"]).ravel(),
             lam_x=np.asarray(res["lam_x"]).ravel(),
             cost=float(res["f"]),
-            success=bool(stats.get("success", False)) and finite,
+            success=bool(stats.get("success", False)) and bool(np.all(np.isfinite(w))),
             return_status=str(stats.get("return_status", "?")),
             iterations=int(stats.get("iter_count", -1)),
             solver=solver,
         )
 
     # ------------------------------------------------------------------ layout helpers
-    def plan_controls(self, w: np.ndarray) -> np.ndarray:
-        """u_0 … u_{T−1} from a decision vector: [T, 2]."""
-        return w[self.idx_u]
-
-    def plan_states(self, w: np.ndarray, x0: np.ndarray) -> np.ndarray:
-        """x_0 … x_T: [T + 1, 3] (x_0 is the parameter)."""
-        return np.vstack([np.asarray(x0, dtype=float).reshape(1, 3), w[self.idx_x]])
-
-    def slacks(self, w: np.ndarray) -> np.ndarray:
-        """s_1 … s_T: [T, m] (metres of keep-out violation in the plan)."""
-        return w[self.idx_s]
-
     def max_contact_slack(self, w: np.ndarray) -> float:
         """Largest second-tier (contact) slack of the plan, metres (0 when the tier is off)."""
-        worst = 0.0
-        for idx in (self.idx_c, self.idx_c0):
-            if idx.size:
-                worst = max(worst, float(w[idx].max()))
-        return worst
+        return max([0.0] + [float(w[idx].max()) for idx in (self.idx_c, self.idx_c0) if idx.size])
 
     def max_slack(self, w: np.ndarray) -> float:
         """Largest slack of the plan, including the executed-step (plant) slacks s_0."""
@@ -393,14 +308,13 @@ class CECNLP:
         return max(0.0, worst)
 
     def clearance(self, xy: np.ndarray, stages: bool = False) -> np.ndarray:
-        """Distance minus keep-out radius, [..., m] for points [..., 2].
+        """Distance minus keep-out radius, [..., m] for points [..., 2]: the first stage's
+        radius, or with ``stages=True`` (``xy`` = the plan's x_1 … x_T, [T, 2]) each row's own."""
+        return self._distance(xy) - (self.keep_out_stages if stages else self.keep_out)
 
-        With ``stages=False`` the radius is the first stage's r_j + r_robot + δ_1; with
-        ``stages=True`` ``xy`` must be the plan's x_1 … x_T ([T, 2]) and each row uses its
-        own tightened δ_k.
-        """
-        d = np.linalg.norm(xy[..., None, :] - self.obstacles[:, :2], axis=-1)
-        return d - (self.keep_out_stages if stages else self.keep_out)
+    def _distance(self, xy: np.ndarray) -> np.ndarray:
+        """‖p − c_j‖: [..., m] for points [..., 2]."""
+        return np.linalg.norm(xy[..., None, :] - self.obstacles[:, :2], axis=-1)
 
     def rollout(self, x0: np.ndarray, controls: np.ndarray) -> np.ndarray:
         """States x_1 … x_n of the prediction model (:attr:`f`) under controls [n, 2]: [n, 3]."""
@@ -412,21 +326,23 @@ class CECNLP:
         return np.asarray(out).T.reshape(n, 3)
 
     def assemble(self, x0: np.ndarray, controls: np.ndarray, states: np.ndarray) -> np.ndarray:
-        """A decision vector from controls [T, 2] and states x_1 … x_T [T, 3]; slacks are set
-        to the keep-out violation of those states (so the guess is feasible)."""
+        """A decision vector from controls [T, 2] and states x_1 … x_T [T, 3]; each slack is its
+        keep-out violation max(0, radius − distance) + 1 mm (so the guess is feasible)."""
         w = np.zeros(self.n_w)
-        w[self.idx_u] = np.clip(controls, self._lbw_np[self.idx_u], self._ubw_np[self.idx_u])
+        w[self.idx_u] = np.clip(controls, self.scenario.control_low, self.scenario.control_high)
         w[self.idx_x] = states
-        if self.n_obstacles:
-            w[self.idx_s] = np.maximum(0.0, -self.clearance(states[:, :2], stages=True)) + 1e-3
-        if self.idx_c.size:
-            d = np.linalg.norm(states[:, None, :2] - self.obstacles[:, :2], axis=-1)
-            w[self.idx_c] = np.maximum(0.0, self.contact_stages - d) + 1e-3
-        if self.idx_s0.size:
-            x1 = np.asarray(self.f_plant(np.asarray(x0, float).reshape(3), w[self.idx_u[0]]))
-            x1 = x1.reshape(1, 3)
-            w[self.idx_s0] = np.maximum(0.0, -self.clearance(x1[:, :2])[0]) + 1e-3
-            if self.idx_c0.size:
-                d0 = np.linalg.norm(x1[:, None, :2] - self.obstacles[:, :2], axis=-1)[0]
-                w[self.idx_c0] = np.maximum(0.0, self.contact_stages[0] - d0) + 1e-3
+        blocks = [
+            (self.idx_s, states[:, :2], self.keep_out_stages),
+            (self.idx_c, states[:, :2], self.contact_stages),
+        ]
+        if self.idx_s0.size:  # the plant's x_1
+            x1 = self.f_plant(np.asarray(x0, float).reshape(3), w[self.idx_u[0]])
+            xy1 = np.asarray(x1)[:2, 0]
+            blocks += [
+                (self.idx_s0, xy1, self.keep_out),
+                (self.idx_c0, xy1, self.contact_stages[0]),
+            ]
+        for idx, xy, radii in blocks:
+            if idx.size:
+                w[idx] = np.maximum(0.0, radii - self._distance(xy)) + 1e-3
         return w

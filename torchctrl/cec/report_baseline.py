@@ -1,12 +1,11 @@
 """The seed report's CEC, as it was run: a new NLP every step, a cold start, IPOPT.
 
 Kept only as the benchmark baseline (``scripts/bench_cec.py``). Every call builds a CasADi
-``Opti`` problem in error coordinates (the report's decision vector U ∈ R^{2T}, E ∈ R^{3T}),
-with the error dynamics of :func:`torchctrl.model.error_dynamics` (exact sinc model), hard
-control bounds and hard obstacle constraints ‖p_k − c_j‖ ≥ r_j + r_robot on the planned
-states, the same discounted stage cost and terminal cost, and solves it with IPOPT from
-Opti's default (zero) initial guess. When IPOPT fails, the report's approach has nothing to
-fall back on; this baseline applies the last iterate's first control (clipped) and counts it.
+``Opti`` problem in error coordinates (U ∈ R^{2T}, E ∈ R^{3T}) with the exact error dynamics
+(:func:`torchctrl.model.error_dynamics`), hard control bounds, hard obstacle constraints
+‖p_k − c_j‖ ≥ r_j + r_robot and the same discounted stage and terminal cost, and solves it with
+IPOPT from Opti's zero guess. On failure it applies the last iterate's first control (clipped)
+and counts it.
 """
 
 from __future__ import annotations
@@ -21,16 +20,12 @@ import torch
 from torchctrl.model import error_dynamics, error_state, stage_cost
 from torchctrl.scenario import Scenario
 
-__all__ = ["ReportCEC"]
-
 
 class ReportCEC:
     """``u[B, 2] = policy(state[B, 3], k[B])``, rebuilding and cold-solving the NLP per call."""
 
     def __init__(self, scenario: Scenario, horizon: int = 15, discount: float = 0.98) -> None:
-        self.scenario = scenario
-        self.horizon = horizon
-        self.discount = discount
+        self.scenario, self.horizon, self.discount = scenario, horizon, discount
         self._ref = scenario.reference_table()
         self.counts: Counter[str] = Counter()
         self.solve_ms: list[float] = []
@@ -41,8 +36,7 @@ class ReportCEC:
         sc, T = self.scenario, self.horizon
         ref = self._ref[(k + np.arange(T + 1)) % sc.period_steps]
         opti = ca.Opti()
-        U = opti.variable(2, T)
-        E = opti.variable(3, T)
+        U, E = opti.variable(2, T), opti.variable(3, T)
         e0 = ca.DM(np.asarray(error_state(np.asarray(state, float), ref[0])))
         errors = [e0] + [E[:, i] for i in range(T)]
         J = 0
