@@ -8,23 +8,17 @@ get"), solved by IPOPT (MUMPS) with multiple shooting::
            s.t. x_{k+1} = f(x_k, u_k) + w_k                         (k = 0 … T−1)
                 ‖p_k − c_j‖² ≥ (r_j + r_robot + δ)²                  (k = 1 … T, obstacle j)
 
-with x_0 the scenario's initial state, f = :func:`torchctrl.model.dynamics` of the scenario's
-plant on CasADi symbols, L = :func:`torchctrl.model.stage_cost` on the aligned error
-e_k = error_state(x_k, r_k) (the metric :func:`torchctrl.metrics.mean_stage_cost`) and
-δ = :attr:`BoundConfig.keep_out_margin`.
-
-* **noise-free optimum**: w = 0.
-* **perfect-information (clairvoyant) bound**: w = the noise of seed s exactly as the simulator
-  draws it (:func:`torchctrl.sim.draw_noise`), for N seeds; the estimate is the mean of J(w_s).
-  A clairvoyant controller may use the future noise, so E_w[min_u J(u; w)] ≤ min_π E_w[J(π)]
-  over every non-anticipative policy π that keeps the disc clear (Brown, Smith & Sun,
-  "Information relaxations and duality in stochastic dynamic programs", Oper. Res. 58(4), 2010).
-
-The NLP has local minima, so each problem is solved from several starts (the reference, the
-noise-free optimum, perturbed copies of the best so far) and the best successful solve is kept;
-a problem with no successful start is reported as failed, never averaged in. Every reported
-cost is recomputed by replaying the optimal controls open loop through
-:func:`torchctrl.sim.simulate` on the same seed, i.e. as the evaluator measures it.
+with x_0 the initial state, f = :func:`torchctrl.model.dynamics` of the plant, L =
+:func:`torchctrl.model.stage_cost` on e_k = error_state(x_k, r_k) (the metric
+:func:`torchctrl.metrics.mean_stage_cost`), δ = :attr:`BoundConfig.keep_out_margin`. The
+**noise-free optimum** has w = 0; the **perfect-information (clairvoyant) bound** is the mean of
+J(w_s) over N seeds s, w_s the noise the simulator draws (:func:`torchctrl.sim.draw_noise`):
+E_w[min_u J(u; w)] ≤ min_π E_w[J(π)] over every non-anticipative policy π that keeps the disc
+clear (Brown, Smith & Sun, Oper. Res. 58(4), 2010). Local minima: each problem is solved from
+several starts (the reference, the noise-free optimum, perturbations of the best so far) and
+the best success kept; a problem without one is reported failed, never averaged in. Every
+reported cost is that of the optimal controls replayed open loop through
+:func:`torchctrl.sim.simulate`, as the evaluator measures it.
 """
 
 from __future__ import annotations
@@ -43,6 +37,7 @@ import casadi as ca
 import numpy as np
 import torch
 
+from torchctrl.io import atomic_write_json
 from torchctrl.metrics import mean_stage_cost, stats, timing_stats, tracking_errors
 from torchctrl.model import dynamics, error_state, reference_state, stage_cost
 from torchctrl.parallel import ParallelConfig, parallel_map
@@ -59,11 +54,9 @@ class BoundConfig:
     draws: int = 10
     """N: noise draws of the perfect-information bound (one full-episode NLP each)."""
     first_seed: int = 0
-    """Noise seed of the first draw; draw i uses first_seed + i, the noise the simulator and the
-    evaluator give that seed (common random numbers with every policy evaluated on it)."""
+    """Noise seed of draw 0; draw i has the simulator's noise of seed first_seed + i."""
     restarts: int = 2
-    """Perturbed starts per NLP after the deterministic ones (the reference and, for a draw,
-    the noise-free optimum); each perturbs the best solution so far."""
+    """Perturbed starts per NLP after the deterministic ones, each of the best solution so far."""
     restart_std: float = 0.3
     """Std of the Gaussian perturbation of a restart's states x_1 … x_T (m, m, rad)."""
     workers: int = 2
@@ -79,15 +72,13 @@ class BoundConfig:
     max_iter: int = 3000
     """IPOPT's iteration limit per solve; a solve that hits it counts as failed."""
     keep_out_margin: float = 1e-6
-    """δ in metres added to r_j + r_robot in the obstacle constraints, so the solver's
-    constraint tolerance cannot leave an optimal state nanometres inside a keep-out disc."""
+    """δ (m) added to r_j + r_robot, so the solver's tolerance keeps optima out of the discs."""
 
     def __post_init__(self) -> None:
         scenario_ok = isinstance(self.scenario, str) and self.scenario != ""
         require(scenario_ok, "scenario", "must be a preset name or a scenario file")
-        require_int(self.draws, "draws", 1)
-        require_int(self.first_seed, "first_seed", 0)
-        require_int(self.restarts, "restarts", 0)
+        for name, minimum in (("draws", 1), ("first_seed", 0), ("restarts", 0)):
+            require_int(getattr(self, name), name, minimum)
         std = self.restart_std
         require(math.isfinite(std) and std >= 0, "restart_std", f"must be ≥ 0, got {std!r}")
         require_int(self.workers, "workers", 1)
@@ -115,24 +106,18 @@ class BoundConfig:
 
 @dataclass(frozen=True)
 class StartSolve:
-    """One IPOPT call from one start."""
+    """One IPOPT call from one start (``reference``, ``noise_free`` or ``perturbed<i>``): its
+    success (and a finite result), return status, iterations, objective J (meaningless unless
+    ``success``), wall time, and the returned point: states [T + 1, 3], controls [T, 2]."""
 
     start: str
-    """Which start: ``reference``, ``noise_free`` or ``perturbed<i>``."""
     success: bool
-    """IPOPT's ``stats()["success"]`` (and a finite result)."""
     status: str
-    """IPOPT's return status."""
     iterations: int
-    """IPOPT iterations."""
     nlp_cost: float
-    """The objective J at the returned point (meaningless unless ``success``)."""
     seconds: float
-    """Wall time of the call."""
     states: np.ndarray = field(repr=False)
-    """[T + 1, 3] x_0 … x_T of the returned point."""
     controls: np.ndarray = field(repr=False)
-    """[T, 2] u_0 … u_{T−1} of the returned point."""
 
     def record(self) -> dict[str, Any]:
         """JSON-ready summary (no trajectory)."""
@@ -162,12 +147,9 @@ def reference_guess(scenario: Scenario, steps: int) -> tuple[np.ndarray, np.ndar
 
 
 class BoundNLP:
-    """The full-episode NLP of the module docstring and its IPOPT solver, built once.
-
-    Decision vector w = [u_0, x_1, u_1, x_2, …, u_{T−1}, x_T] (5 per step); parameters
-    p = [x_0 (3), w_0 … w_{T−1} (3 each)]; constraints per step k: the 3 shooting gaps
-    x_{k+1} − f(x_k, u_k) − w_k = 0, then ‖p_{k+1} − c_j‖² − (r_j + r_robot + δ)² ≥ 0 per
-    obstacle.
+    """The full-episode NLP and its IPOPT solver, built once: w = [u_0, x_1, …, u_{T−1}, x_T]
+    (5 per step); p = [x_0 (3), w_0 … w_{T−1} (3 each)]; per step k the 3 shooting gaps
+    x_{k+1} − f(x_k, u_k) − w_k = 0, then ‖p_{k+1} − c_j‖² − (r_j + r_robot + δ)² ≥ 0 per obstacle.
     """
 
     def __init__(self, scenario: Scenario, steps: int, config: BoundConfig) -> None:
@@ -217,32 +199,23 @@ class BoundNLP:
         w = np.asarray(res["x"], dtype=float).reshape(T, 5)
         cost = float(res["f"])
         finite = bool(np.all(np.isfinite(w))) and math.isfinite(cost)
-        return StartSolve(
-            start=start,
-            success=bool(info.get("success", False)) and finite,
-            status=str(info.get("return_status", "?")),
-            iterations=int(info.get("iter_count", -1)),
-            nlp_cost=cost,
-            seconds=seconds,
-            states=np.vstack([x0[None], w[:, 2:]]),
-            controls=w[:, :2],
-        )
+        success = bool(info.get("success", False)) and finite
+        status, iterations = str(info.get("return_status", "?")), int(info.get("iter_count", -1))
+        states = np.vstack([x0[None], w[:, 2:]])
+        return StartSolve(start, success, status, iterations, cost, seconds, states, w[:, :2])
 
 
 @dataclass(frozen=True)
 class ProblemResult:
-    """The best of the starts for one noise sequence, checked by an open-loop replay."""
+    """The starts for one noise seed (``None``: noise-free), in order; the best (the successful
+    one with the smallest J, ``None`` if all failed); its open-loop replay's metrics
+    (``mean_stage_cost``, ``course``/``aligned`` (err_trans, err_rot), ``collision_steps``,
+    ``min_clearance_m``, ``replay_gap_m`` = largest |x_replay − x_nlp|)."""
 
     seed: int | None
-    """The draw's noise seed; ``None`` for the noise-free problem."""
     starts: tuple[StartSolve, ...]
-    """Every solver call, in order."""
     best: StartSolve | None
-    """The successful start with the smallest J; ``None``: every start failed."""
     replay: dict[str, Any] | None
-    """Metrics of the best controls replayed through the simulator on the same noise:
-    ``mean_stage_cost``, ``course``/``aligned`` (err_trans, err_rot), ``collision_steps``,
-    ``min_clearance_m``, ``replay_gap_m`` (largest |x_replay − x_nlp|)."""
 
     @property
     def success(self) -> bool:
@@ -319,20 +292,16 @@ def _draw_worker(args: tuple[Scenario, BoundConfig, int, Any]) -> Callable[[int]
 
 @dataclass(frozen=True)
 class BoundResult:
-    """The noise-free optimum and the clairvoyant draws of one scenario."""
+    """The noise-free optimum and the clairvoyant draws (one per seed of
+    :attr:`BoundConfig.seeds`, in order) of one scenario, episode length T = ``steps``; wall
+    ``seconds``: ``noise_free``, ``clairvoyant`` (all draws, in parallel), ``total``."""
 
     scenario: Scenario
-    """The scenario solved."""
     config: BoundConfig
-    """How it was solved."""
     steps: int
-    """Episode length T."""
     noise_free: ProblemResult
-    """The w = 0 problem."""
     draws: tuple[ProblemResult, ...]
-    """One problem per seed of :attr:`BoundConfig.seeds`, in that order."""
     seconds: dict[str, float]
-    """Wall time: ``noise_free``, ``clairvoyant`` (all draws, in parallel), ``total``."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready record: ``scenario``, ``plant``, ``steps``, ``config``, ``noise_free``,
@@ -354,8 +323,6 @@ class BoundResult:
 
     def save(self, path: str | Path) -> None:
         """Write :meth:`to_dict` as JSON, atomically."""
-        from torchctrl.io import atomic_write_json
-
         atomic_write_json(path, self.to_dict())
 
 
@@ -426,14 +393,8 @@ def compute_bound(config: BoundConfig, scenario: Scenario | None = None) -> Boun
     parallel = ParallelConfig(config.backend, config.workers, config.address)
     draws = parallel_map(_draw_worker, (scenario, config, steps, warm), config.seeds, parallel)
     end = time.perf_counter()
-    return BoundResult(
-        scenario=scenario,
-        config=config,
-        steps=steps,
-        noise_free=noise_free,
-        draws=tuple(draws),
-        seconds={"noise_free": middle - begin, "clairvoyant": end - middle, "total": end - begin},
-    )
+    seconds = {"noise_free": middle - begin, "clairvoyant": end - middle, "total": end - begin}
+    return BoundResult(scenario, config, steps, noise_free, tuple(draws), seconds)
 
 
 def _as_record(bound: BoundResult | Mapping[str, Any]) -> Mapping[str, Any]:
@@ -441,11 +402,8 @@ def _as_record(bound: BoundResult | Mapping[str, Any]) -> Mapping[str, Any]:
 
 
 def gap_to_bound(mean_stage_cost: float, bound: BoundResult | Mapping[str, Any]) -> float:
-    """Optimality gap as a ratio: a policy's mean stage cost / the clairvoyant bound's mean.
-
-    ``bound`` is a :class:`BoundResult` or its :meth:`~BoundResult.to_dict` record. Raises
-    ``ValueError`` when no draw of the bound was solved.
-    """
+    """A policy's mean stage cost / the clairvoyant bound's mean (``bound``: a
+    :class:`BoundResult` or its :meth:`~BoundResult.to_dict`); ``ValueError`` if no draw solved."""
     mean = _as_record(bound)["clairvoyant"]["mean_stage_cost"]["mean"]
     if mean is None or not mean > 0:
         raise ValueError("bound: no successfully solved draw, so there is no bound to compare")

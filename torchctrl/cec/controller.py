@@ -1,20 +1,17 @@
 """The receding-horizon CEC: one warm-started NLP solve per step, with checked fallbacks.
 
-:class:`CECController` is one robot's controller (one warm-start chain); its
-:meth:`~CECController.solve` is the per-state API (also used to label states for
-distillation). :class:`CECPolicy` wraps one controller per batch row into the simulator's
-policy interface ``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``.
+:class:`CECController` is one robot's controller (one warm-start chain; :meth:`~CECController.solve`
+is the per-state API, also used to label states for distillation); :class:`CECPolicy` wraps one
+per batch row into the simulator's ``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``.
 
 Each step solves from the previous solution shifted by one stage (θ moved onto the branch of
-the current state, duals shifted for IPOPT) or, cold, from a rollout of the reference
-feed-forward. Every solve's status is checked; on failure the chain is (1) the fallback solver
-from the same guess, (2) the previous plan shifted by one step (``"shifted_plan"``) while it has
-steps left, (3) a safe control (``"safe_control"``: v_min, turning towards the reference
-heading); :attr:`CECController.counts` counts every outcome. A local solve keeps the homotopy
-class of its warm start (e.g. the far side of an obstacle), so the step is also solved from the
-cold guess and hard left/right turns at v_min (:attr:`CECConfig.multi_start`,
-:attr:`CECController.restarts`); another guess's converged plan replaces the first one only when
-cheaper by more than :attr:`CECConfig.switch_margin`.
+the state, duals shifted for IPOPT) or, cold, from a rollout of the reference feed-forward. On
+failure the chain is the fallback solver from the same guess, then the previous plan shifted by
+one step (``"shifted_plan"``) while it has steps left, then a safe control (``"safe_control"``:
+v_min, turning towards the reference heading); :attr:`CECController.counts` counts them. A local
+solve keeps the homotopy class of its guess (e.g. the far side of an obstacle), so the step is
+also solved from the cold guess and hard left/right turns at v_min (:attr:`CECConfig.multi_start`);
+another guess's plan replaces the first one only when cheaper by :attr:`CECConfig.switch_margin`.
 
     ctrl = CECController(scenario, CECConfig())   # builds the NLP once
     sol = ctrl.solve(state, k)                      # state [3] (x, y, θ), k: step index
@@ -62,38 +59,30 @@ def _shift_duals(lam: np.ndarray, *blocks: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class CECSolution:
-    """The outcome of one CEC step (NumPy float64 arrays)."""
+    """The outcome of one CEC step (NumPy float64 arrays): the control ``u`` [2] to apply,
+    inside the bounds; the plan ``plan_u`` [T, 2] (u_0 = ``u``) and ``plan_x`` [T + 1, 3] (x_0 =
+    the state, θ on its branch); the step ``k``; ``status`` (:data:`STATUSES`); the ``solver`` of
+    the plan (``"none"`` if none converged) and its ``return_status``; ``iterations`` over all
+    attempts; wall and thread CPU time of the whole step (``solve_ms``, ``cpu_ms``); the NLP
+    ``cost`` (NaN without a converged plan); ``max_slack``, metres of keep-out violation of the
+    plan; ``initial_clearance`` of the state to r_j + r_robot + δ (< 0: inside); ``warm``: from
+    a shifted previous solution; ``restarted``: the multi-start ran."""
 
     u: np.ndarray
-    """[2] the control to apply (v, ω), inside the bounds."""
     plan_u: np.ndarray
-    """[T, 2] planned controls u_0 … u_{T−1} (u_0 = ``u``)."""
     plan_x: np.ndarray
-    """[T + 1, 3] planned states x_0 … x_T (x_0 = the given state; θ on its branch)."""
     k: int
-    """Step index the solve was for (the reference window starts at r_k, k mod period)."""
     status: Status
-    """One of :data:`STATUSES`."""
     solver: str
-    """Solver that produced the plan (``"fatrop"``, ``"ipopt"``, or ``"none"``)."""
     return_status: str
-    """The last solver's own status string."""
     iterations: int
-    """Solver iterations (summed over all attempts of the step)."""
     solve_ms: float
-    """Wall time of the whole step (warm start, solve(s), checks) in milliseconds."""
     cpu_ms: float
-    """CPU time of this thread for the step (ms): what the step costs on an idle core."""
     cost: float
-    """NLP objective at the plan (NaN when no solver succeeded)."""
     max_slack: float
-    """Largest obstacle slack in the plan, metres of keep-out violation (0: plan is clear)."""
     initial_clearance: float
-    """Clearance of the given state to the keep-out radius r_j + r_robot + δ (< 0: inside)."""
     warm: bool
-    """The solve started from a shifted previous solution."""
     restarted: bool = False
-    """The multi-start ran."""
 
     @property
     def success(self) -> bool:
@@ -156,22 +145,47 @@ class CECController:
         k (primal only). The result is the next call's warm start; solver failures fall back as
         in the module docstring.
         """
-        started = (time.perf_counter(), time.thread_time())
+        start, cpu_start = time.perf_counter(), time.thread_time()
         state = np.asarray(state, dtype=float).reshape(-1)
         if state.shape != (3,) or not np.all(np.isfinite(state)):
             raise ValueError(f"state: expected 3 finite values (x, y, θ), got {state!r}")
-        k = int(k)
-        p = self.nlp.parameters(state, self.reference_window(k))
+        k, nlp = int(k), self.nlp
+        p = nlp.parameters(state, self.reference_window(k))
         w0, lam_g0, lam_x0, warm = self._guess(state, k, warm_start)
         raw, status, iterations = self._solve_chain(p, w0, lam_g0, lam_x0)
-        guesses = self._restart_guesses(state, k, raw)
-        if guesses:
-            raw, status, more = self._multi_start(p, guesses, raw, status)
-            iterations += more
-        solution = self._solution(state, k, raw, status, iterations, warm, bool(guesses), started)
-        self.counts[solution.status] += 1
-        self._last = solution
-        return solution
+        raw, status, more, restarted = self._multi_start(state, k, p, raw, status)
+        if raw is not None and raw.success:
+            plan_u = np.clip(raw.w[nlp.idx_u], self._low, self._high)
+            plan_x = np.vstack([state[None], raw.w[nlp.idx_x]])
+            max_slack, cost, solver = nlp.max_slack(raw.w), raw.cost, raw.solver
+            self._last_raw, self._shift_age = raw, 0
+        else:
+            status, plan_u = self._fallback_plan(state, k)
+            plan_x = np.vstack([state[None], nlp.rollout(state, plan_u)])
+            max_slack = 0.0
+            if nlp.n_obstacles:
+                max_slack = float(max(0.0, -nlp.clearance(plan_x[1:, :2], stages=True).min()))
+            cost, solver, self._last_raw = math.nan, "none", None
+        init_clear = float(nlp.clearance(state[None, :2]).min()) if nlp.n_obstacles else math.inf
+        self._last = CECSolution(
+            u=plan_u[0].copy(),
+            plan_u=plan_u,
+            plan_x=plan_x,
+            k=k,
+            status=status,
+            solver=solver,
+            return_status=raw.return_status if raw is not None else "none",
+            iterations=iterations + more,
+            solve_ms=(time.perf_counter() - start) * 1e3,
+            cpu_ms=(time.thread_time() - cpu_start) * 1e3,
+            cost=cost,
+            max_slack=max_slack,
+            restarted=restarted,
+            initial_clearance=init_clear,
+            warm=warm,
+        )
+        self.counts[status] += 1
+        return self._last
 
     def _solve_chain(
         self, p: np.ndarray, w0: np.ndarray, lam_g0: np.ndarray | None, lam_x0: np.ndarray | None
@@ -190,30 +204,24 @@ class CECController:
                 return raw, "ok" if i == 0 else "ok_fallback_solver", iterations
         return raw, "safe_control", iterations
 
-    def _restart_guesses(self, state: np.ndarray, k: int, raw: RawSolve | None) -> list[np.ndarray]:
-        """The multi-start's other guesses for this step given the first result ``raw`` (empty
-        if it does not run): the cold guess, then hard left and right turns at v_min."""
-        mode, nlp = self.config.multi_start, self.nlp
-        if mode == "off" or not nlp.n_obstacles:
-            return []
-        if mode == "contact" and raw is not None and raw.success:
-            if nlp.max_contact_slack(raw.w) <= SLACK_RESTART:
-                return []
-        turns = [np.tile([self._low[0], w], (self.horizon, 1)) for w in self.scenario.w_bounds]
-        return [self._cold_guess(state, k)] + [self._rolled_out(state, u) for u in turns]
-
     def _multi_start(
-        self, p: np.ndarray, guesses: list[np.ndarray], raw: RawSolve | None, status: Status
-    ) -> tuple[RawSolve | None, Status, int]:
-        """Solve from each guess and keep the cheapest converged plan; it replaces the first
-        guess's converged plan ``raw`` only when cheaper by more than the switch margin.
-        Returns (best result, its status, iterations used)."""
-        self.restarts["triggered"] += 1
-        iterations = 0
+        self, state: np.ndarray, k: int, p: np.ndarray, raw: RawSolve | None, status: Status
+    ) -> tuple[RawSolve | None, Status, int, bool]:
+        """The multi-start, if it runs (:attr:`CECConfig.multi_start`): solve from the cold guess
+        and hard left and right turns at v_min and keep the cheapest converged plan, which
+        replaces the first guess's converged ``raw`` only when cheaper by more than the switch
+        margin. Returns (best result, its status, iterations used, whether it ran)."""
+        mode, nlp = self.config.multi_start, self.nlp
         first = raw if raw is not None and raw.success else None
-        best = first
+        contact_free = first is not None and nlp.max_contact_slack(first.w) <= SLACK_RESTART
+        if mode == "off" or not nlp.n_obstacles or (mode == "contact" and contact_free):
+            return raw, status, 0, False
+        turns = [np.tile([self._low[0], w], (self.horizon, 1)) for w in self.scenario.w_bounds]
+        guesses = [self._cold_guess(state, k)] + [self._rolled_out(state, u) for u in turns]
+        self.restarts["triggered"] += 1
+        iterations, best = 0, first
         for guess in guesses:
-            result = self.nlp.solve(self.config.solver, p, guess)
+            result = nlp.solve(self.config.solver, p, guess)
             iterations += max(result.iterations, 0)
             if not result.success or (best is not None and result.cost >= best.cost):
                 continue
@@ -221,55 +229,10 @@ class CECController:
                 continue
             best = result
         if best is None:
-            return raw, status, iterations
+            return raw, status, iterations, True
         if best is not first:
             self.restarts["improved"] += 1
-        return best, status if first is not None else "ok", iterations
-
-    def _solution(
-        self,
-        state: np.ndarray,
-        k: int,
-        raw: RawSolve | None,
-        status: Status,
-        iterations: int,
-        warm: bool,
-        restarted: bool,
-        started: tuple[float, float],
-    ) -> CECSolution:
-        """The step's :class:`CECSolution`: the converged plan, or else the shifted previous
-        plan or the safe control. ``started``: (perf_counter, thread_time) at the start."""
-        nlp = self.nlp
-        if raw is not None and raw.success:
-            plan_u = np.clip(raw.w[nlp.idx_u], self._low, self._high)
-            plan_x = np.vstack([state[None], raw.w[nlp.idx_x]])
-            max_slack, cost, solver = nlp.max_slack(raw.w), raw.cost, raw.solver
-            self._last_raw, self._shift_age = raw, 0
-        else:
-            status, plan_u = self._fallback_plan(state, k)
-            plan_x = np.vstack([state[None], nlp.rollout(state, plan_u)])
-            max_slack = 0.0
-            if nlp.n_obstacles:
-                max_slack = float(max(0.0, -nlp.clearance(plan_x[1:, :2], stages=True).min()))
-            cost, solver, self._last_raw = math.nan, "none", None
-        init_clear = float(nlp.clearance(state[None, :2]).min()) if nlp.n_obstacles else math.inf
-        return CECSolution(
-            u=plan_u[0].copy(),
-            plan_u=plan_u,
-            plan_x=plan_x,
-            k=k,
-            status=status,
-            solver=solver,
-            return_status=raw.return_status if raw is not None else "none",
-            iterations=iterations,
-            solve_ms=(time.perf_counter() - started[0]) * 1e3,
-            cpu_ms=(time.thread_time() - started[1]) * 1e3,
-            cost=cost,
-            max_slack=max_slack,
-            restarted=restarted,
-            initial_clearance=init_clear,
-            warm=warm,
-        )
+        return best, status if first is not None else "ok", iterations, True
 
     def _fallback_plan(self, state: np.ndarray, k: int) -> tuple[Status, np.ndarray]:
         """No solver converged: the previous plan shifted by one step while it has steps left,

@@ -78,8 +78,7 @@ class DemoConfig:
     steps: int = 100
     """Control steps per episode (each is one labelled state)."""
     seed: int = 0
-    """Seed of the initial states, phases, DART and motion noise (episode e uses the NumPy
-    generator seeded with (seed, e), whatever the worker count)."""
+    """Seed of the starts, DART and motion noise (episode e: NumPy generator of (seed, e))."""
     random_phase: bool = True
     """Start each episode at a uniformly random k₀ ∈ [0, period) (else k₀ = 0)."""
     init_pos_std: float = 0.3
@@ -123,21 +122,16 @@ class DemoConfig:
 
 @dataclass(frozen=True)
 class CECDemos:
-    """A loaded demonstration file (the module docstring describes the tensors, which are also
-    attributes: ``demos.state``)."""
+    """A loaded demonstration file: the per-sample ``tensors`` of the module docstring (also
+    attributes: ``demos.state``), the ``statuses`` they index, the generating :class:`DemoConfig`
+    as a dict, the scenario, the run's summary and provenance."""
 
     tensors: dict[str, torch.Tensor]
-    """Per-sample tensors: state, k, error, u, u_applied, plan_u, plan_x, status, ..."""
     statuses: tuple[str, ...]
-    """Status names, indexed by ``tensors["status"]``."""
     config: dict[str, Any]
-    """The generating :class:`DemoConfig` as a dict."""
     scenario: Scenario
-    """The scenario the demonstrations were generated in."""
     summary: dict[str, Any]
-    """Counts, timing and throughput of the generating run."""
     provenance: dict[str, Any]
-    """Version, commit, date."""
 
     def __len__(self) -> int:
         return int(self.tensors["u"].shape[0])
@@ -158,38 +152,14 @@ def _initial_state(
     scenario: Scenario, ref: np.ndarray, rng: np.random.Generator, cfg: DemoConfig
 ) -> tuple[int, np.ndarray]:
     """(k₀, x₀): a perturbed state near r_{k₀} whose robot disc is clear of the obstacles."""
+    std = np.array([cfg.init_pos_std, cfg.init_pos_std, cfg.init_heading_std])
     for _ in range(1000):
         k0 = int(rng.integers(scenario.period_steps)) if cfg.random_phase else 0
-        r = ref[k0]
-        x0 = np.array(
-            [
-                r[0] + cfg.init_pos_std * rng.standard_normal(),
-                r[1] + cfg.init_pos_std * rng.standard_normal(),
-                r[2] + cfg.init_heading_std * rng.standard_normal(),
-            ]
-        )
+        x0 = ref[k0] + std * rng.standard_normal(3)
         clear = obstacle_clearance(np.array(x0[0]), np.array(x0[1]), scenario)
         if not clear or min(float(c) for c in clear) > 0:
             return k0, x0
     raise RuntimeError("could not sample a collision-free initial state in 1000 tries")
-
-
-class _Labeller:
-    """The demonstration loop's policy (one row): solves the CEC at the plant's float64 state
-    (the label, kept in ``solutions``; not the float32 copy the loop passes) and returns the
-    executed control, the label plus the episode's DART noise of that step, clipped."""
-
-    def __init__(self, ctrl: CECController, plant: KinematicPlant, dart: np.ndarray | None):
-        self.ctrl, self.plant, self.dart = ctrl, plant, dart
-        self.low = np.array(plant.scenario.control_low)
-        self.high = np.array(plant.scenario.control_high)
-        self.solutions: list[CECSolution] = []
-
-    def __call__(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-        sol = self.ctrl.solve(self.plant.states[0].numpy(), int(k[0]))
-        u = sol.u if self.dart is None else sol.u + self.dart[len(self.solutions)]
-        self.solutions.append(sol)
-        return torch.from_numpy(np.clip(u, self.low, self.high)[None])
 
 
 def _run_episode(
@@ -205,10 +175,19 @@ def _run_episode(
     dart_noise = np.array(cfg.dart_std) * rng.standard_normal((cfg.steps, 2)) if dart else None
     noise_seed = int(rng.integers(2**63 - 1))
     ctrl.reset()
-    plant = KinematicPlant(scenario)
-    labeller = _Labeller(ctrl, plant, dart_noise)
-    run = closed_loop(plant, labeller, [noise_seed], cfg.steps, torch.from_numpy(x0), first_step=k0)
-    sols, steps = labeller.solutions, cfg.steps
+    plant, steps = KinematicPlant(scenario), cfg.steps
+    sols: list[CECSolution] = []
+    low, high = np.array(scenario.control_low), np.array(scenario.control_high)
+
+    def label(state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        """The CEC at the plant's float64 state (not the loop's float32 copy) is the label; the
+        executed control is the label plus the step's DART noise, clipped."""
+        sol = ctrl.solve(plant.states[0].numpy(), int(k[0]))
+        u = sol.u if dart_noise is None else sol.u + dart_noise[len(sols)]
+        sols.append(sol)
+        return torch.from_numpy(np.clip(u, low, high)[None])
+
+    run = closed_loop(plant, label, [noise_seed], steps, torch.from_numpy(x0), first_step=k0)
     out: dict[str, np.ndarray] = {
         "state": run.states[0, :-1].numpy(),
         "k": np.arange(k0, k0 + steps, dtype=np.int64),

@@ -7,25 +7,19 @@ Multiple shooting in world coordinates, horizon T, noise replaced by its mean (z
     s.t.  x_{k+1} = f(x_k, u_k)                      (k = 0 … T−1, x_0 = the parameter)
           ‖p_k − c_j‖ + s_kj ≥ r_j + r_robot + δ_k   (k = 1 … T, every obstacle j)
 
-with e_k = error_state(x_k, r_{τ+k}), L the scenario's stage cost p̃ᵀQp̃ + q(1 − cos θ̃)² + uᵀRu,
-L_T the same without the control term, f = :func:`torchctrl.model.dynamics` on CasADi symbols
-(the simulator's model, never a second copy), δ_k the chance-constraint back-off of
-:meth:`CECConfig.margins` and s the penalised slacks. A second (contact) tier repeats the
-keep-out rows at :meth:`CECConfig.contact_margins` with its own slacks c and weights. x_0 is
-not constrained, so a measured state inside the margin still has a solution (in the slacks).
+with e_k = error_state(x_k, r_{τ+k}), L the scenario's stage cost, L_T the same without the
+control term, f = :func:`torchctrl.model.dynamics` on CasADi symbols (the simulator's model),
+δ_k the back-off of :meth:`CECConfig.margins` and s the penalised slacks. A second (contact)
+tier repeats the keep-out rows at :meth:`CECConfig.contact_margins` with slacks c. x_0 is not
+constrained, so a state inside the margin still has a solution (in the slacks).
 
-Parameters p = [x_0 (3), r_τ … r_{τ+T} (3 each: rx, ry, α)]. Decision vector (stage-wise, the
-order fatrop's Riccati recursion needs)::
-
-    [u_0, s_0, c_0 | x_1, u_1, s_1, c_1 | … | x_T, s_T, c_T]
-
-Constraint vector: [gap_1, obs_0 | gap_2, obs_1 | … | gap_T, obs_{T−1} | obs_T].
-
-When the prediction model differs from the scenario's plant (the default exact arc on the
-``course2025`` Euler plant), the executed step is also constrained as the plant will produce
-it, ‖f_plant(x_0, u_0) − c_j‖ + s_0j ≥ r_j + r_robot + δ_1 (rows obs_0, slacks s_0, c_0; else
-empty): only u_0 is applied before re-planning, so this removes the one-step model mismatch
-(up to v·Δ·|ω|Δ/2 = 0.125 m) from the safety margin without changing the prediction model.
+p = [x_0 (3), r_τ … r_{τ+T} (3 each)]; w in fatrop's stage order
+[u_0, s_0, c_0 | x_1, u_1, s_1, c_1 | … | x_T, s_T, c_T]; g = [gap_1, obs_0 | gap_2, obs_1 | … |
+gap_T, obs_{T−1} | obs_T]. When the prediction model is not the scenario's plant (the default
+exact arc on the ``course2025`` Euler plant), the executed step is also constrained as the plant
+will produce it, ‖f_plant(x_0, u_0) − c_j‖ + s_0j ≥ r_j + r_robot + δ_1 (rows obs_0, slacks
+s_0, c_0; else empty): only u_0 is applied, so this takes the one-step model mismatch (up to
+v·Δ·|ω|Δ/2 = 0.125 m) out of the safety margin.
 """
 
 from __future__ import annotations
@@ -136,7 +130,6 @@ class CECNLP:
             for name in {config.solver, config.fallback_solver} - {"none"}
         }
 
-    # ------------------------------------------------------------------ construction
     def _model(self, plant: str) -> ca.Function:
         xs, us = ca.SX.sym("x", 3), ca.SX.sym("u", 2)
         out = dynamics(xs, us, self.scenario.dt, plant)
@@ -254,7 +247,6 @@ class CECNLP:
             opts = {"ipopt": options}
         return ca.nlpsol(f"cec_{name}", name, self._nlp, {"print_time": False, **opts})
 
-    # ------------------------------------------------------------------ solving
     def parameters(self, state: np.ndarray, ref_window: np.ndarray) -> np.ndarray:
         """p = [x_0, r_0 … r_T] from a state [3] and a reference window [T + 1, 3]."""
         state = np.asarray(state, dtype=float).reshape(3)
@@ -273,27 +265,15 @@ class CECNLP:
     ) -> RawSolve:
         """Call one solver from the guess ``w0`` (and duals where given)."""
         fn = self._solvers[solver]
-        args = {"x0": w0, "p": p, "lbx": self.lbw, "ubx": self.ubw, "lbg": self.lbg}
-        args["ubg"] = self.ubg
-        if lam_g0 is not None:
-            args["lam_g0"] = lam_g0
-        if lam_x0 is not None:
-            args["lam_x0"] = lam_x0
-        res = fn.call(args)
+        args = dict(x0=w0, p=p, lbx=self.lbw, ubx=self.ubw, lbg=self.lbg, ubg=self.ubg)
+        duals = {"lam_g0": lam_g0, "lam_x0": lam_x0}
+        res = fn.call({**args, **{key: lam for key, lam in duals.items() if lam is not None}})
         stats = fn.stats()
-        w = np.asarray(res["x"]).ravel()
-        return RawSolve(
-            w=w,
-            lam_g=np.asarray(res["lam_g"]).ravel(),
-            lam_x=np.asarray(res["lam_x"]).ravel(),
-            cost=float(res["f"]),
-            success=bool(stats.get("success", False)) and bool(np.all(np.isfinite(w))),
-            return_status=str(stats.get("return_status", "?")),
-            iterations=int(stats.get("iter_count", -1)),
-            solver=solver,
-        )
+        w, lam_g, lam_x = (np.asarray(res[key]).ravel() for key in ("x", "lam_g", "lam_x"))
+        success = bool(stats.get("success", False)) and bool(np.all(np.isfinite(w)))
+        status, iterations = str(stats.get("return_status", "?")), int(stats.get("iter_count", -1))
+        return RawSolve(w, lam_g, lam_x, float(res["f"]), success, status, iterations, solver)
 
-    # ------------------------------------------------------------------ layout helpers
     def max_contact_slack(self, w: np.ndarray) -> float:
         """Largest second-tier (contact) slack of the plan, metres (0 when the tier is off)."""
         return max([0.0] + [float(w[idx].max()) for idx in (self.idx_c, self.idx_c0) if idx.size])
@@ -302,10 +282,7 @@ class CECNLP:
         """Largest slack of the plan, including the executed-step (plant) slacks s_0."""
         if not self.n_obstacles:
             return 0.0
-        worst = float(w[self.idx_s].max())
-        if self.idx_s0.size:
-            worst = max(worst, float(w[self.idx_s0].max()))
-        return max(0.0, worst)
+        return max(0.0, max(float(w[idx].max()) for idx in (self.idx_s, self.idx_s0) if idx.size))
 
     def clearance(self, xy: np.ndarray, stages: bool = False) -> np.ndarray:
         """Distance minus keep-out radius, [..., m] for points [..., 2]: the first stage's
