@@ -1,23 +1,15 @@
 """Embarrassingly parallel work on local processes or on a Ray cluster, with the same results.
 
-:func:`parallel_map` applies a worker to a list of items and returns the results in the order
-of the items. Each worker process builds its expensive state once (a CasADi solver, a loaded
-policy) with ``make_worker(worker_args)``, then serves many items; CasADi's thread map with
-IPOPT is not safe, so every backend runs one solver per *process*, never per thread.
-
-Backends (:class:`ParallelConfig`):
-
-- ``"local"``: ``workers`` processes of a :mod:`multiprocessing` pool started with ``spawn``
-  (a forked child of a process whose torch/OpenMP thread pool has run can deadlock), each with
-  one torch thread, or the calling process itself when ``workers == 1``. A script that starts
-  them needs the usual ``if __name__ == "__main__":`` guard.
-- ``"ray"``: ``workers`` Ray actors. ``address`` (or ``RAY_ADDRESS``) joins a running cluster
-  (``ray start --head`` on one machine, ``ray start --address …`` on the others); with neither,
-  a local Ray with ``workers`` CPUs is started. Ray is an optional extra:
-  ``pip install -e '.[ray]'``.
-
-Determinism: a result depends only on its item (every item carries its own seed), so both
-backends, any number of workers and any scheduling order give the same results, bit for bit.
+:func:`parallel_map` applies a worker to a list of items and returns the results in their
+order. Each worker process builds its expensive state (a CasADi solver, a policy) once with
+``make_worker(worker_args)``, then serves many items; one solver per *process*, never per
+thread (CasADi's thread map with IPOPT is not safe). ``"local"``: a :mod:`multiprocessing` pool
+started with ``spawn`` (a forked child of a process whose torch thread pool has run can
+deadlock), one torch thread each, or the calling process when ``workers == 1`` (scripts need the
+``if __name__ == "__main__":`` guard). ``"ray"``: Ray actors on the cluster of ``address`` or
+``RAY_ADDRESS``, else on a local Ray (``pip install -e '.[ray]'``). A result depends only on its
+item (which carries its own seed), so every backend, worker count and schedule gives the same
+results, bit for bit.
 """
 
 from __future__ import annotations
@@ -34,8 +26,7 @@ BACKENDS = ("local", "ray")
 """Where the parallel work runs."""
 
 WorkerFactory = Callable[[Any], Callable[[Any], Any]]
-"""``make_worker(worker_args) -> worker``; ``worker(item) -> result``. Must be picklable (a
-module-level function), because it is sent to the worker processes."""
+"""``make_worker(worker_args) -> worker``, ``worker(item) -> result``; picklable (module-level)."""
 
 
 @dataclass(frozen=True)
@@ -47,8 +38,7 @@ class ParallelConfig:
     workers: int = 2
     """Worker processes (local) or Ray actors; each holds one copy of the worker's state."""
     address: str | None = None
-    """Ray only: the cluster to join (``ray start --head`` prints it); ``None`` uses the
-    ``RAY_ADDRESS`` environment variable, or starts a local Ray when that is unset too."""
+    """Ray only: the cluster to join (None: ``RAY_ADDRESS``, or a local Ray when that is unset)."""
 
     def __post_init__(self) -> None:
         backend_ok = self.backend in BACKENDS
@@ -70,8 +60,7 @@ def _init_process(make_worker: WorkerFactory, worker_args: Any) -> None:
 
 
 def _run_in_process(indexed: tuple[int, Any]) -> tuple[int, Any]:
-    index, item = indexed
-    return index, _PROCESS_WORKER[0](item)
+    return indexed[0], _PROCESS_WORKER[0](indexed[1])
 
 
 def _local_map(
@@ -87,11 +76,7 @@ def _local_map(
 
 
 def _ray_map(
-    make_worker: WorkerFactory,
-    worker_args: Any,
-    items: Sequence[Any],
-    workers: int,
-    address: str | None,
+    make_worker: WorkerFactory, worker_args: Any, items: Sequence[Any], config: ParallelConfig
 ) -> Iterator[tuple[int, Any]]:
     try:
         import ray
@@ -100,12 +85,11 @@ def _ray_map(
         raise ConfigError(
             "backend: 'ray' needs Ray, which is an optional extra: pip install -e '.[ray]'"
         ) from exc
-    address = address or os.environ.get("RAY_ADDRESS") or None
-    if not ray.is_initialized():
-        if address:
-            ray.init(address=address, log_to_driver=False)
-        else:
-            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+    address = config.address or os.environ.get("RAY_ADDRESS") or None
+    if not ray.is_initialized() and address:
+        ray.init(address=address, log_to_driver=False)
+    elif not ray.is_initialized():
+        ray.init(num_cpus=config.workers, include_dashboard=False, log_to_driver=False)
 
     @ray.remote(num_cpus=1)
     class _Actor:
@@ -116,9 +100,9 @@ def _ray_map(
             return indexed[0], self.worker(indexed[1])
 
     args_ref = ray.put(worker_args)
-    actors = [_Actor.remote(make_worker, args_ref) for _ in range(min(workers, len(items)))]
-    pool = ActorPool(actors)
-    yield from pool.map_unordered(lambda actor, job: actor.run.remote(job), list(enumerate(items)))
+    actors = [_Actor.remote(make_worker, args_ref) for _ in range(min(config.workers, len(items)))]
+    jobs = list(enumerate(items))
+    yield from ActorPool(actors).map_unordered(lambda actor, job: actor.run.remote(job), jobs)
     for actor in actors:
         ray.kill(actor)
 
@@ -132,15 +116,13 @@ def parallel_map(
 ) -> list[Any]:
     """``[make_worker(worker_args)(item) for item in items]``, computed in parallel.
 
-    ``make_worker`` (picklable, module-level) builds one worker per process from
-    ``worker_args`` (sent once to each); each result must depend on its item alone (seed it from
-    the item); ``config`` defaults to 2 local processes; ``on_result`` is called in the caller's
-    process with each result as it arrives (progress). Returns the results in the order of
-    ``items``, whatever the backend and the scheduling.
+    ``worker_args`` is sent once to every worker process; each result must depend on its item
+    alone; ``config`` defaults to 2 local processes; ``on_result`` sees each result as it arrives
+    (in this process). The results come back in the order of ``items``.
     """
     config = config or ParallelConfig()
     if config.backend == "ray":
-        stream = _ray_map(make_worker, worker_args, items, config.workers, config.address)
+        stream = _ray_map(make_worker, worker_args, items, config)
     else:
         stream = _local_map(make_worker, worker_args, items, config.workers)
     results: list[Any] = [None] * len(items)

@@ -1,27 +1,22 @@
 """Random scenarios: a Lissajous reference, obstacles near it, a safe start, a noise level.
 
-:func:`random_scenario` draws a task deterministically from a seed (one NumPy ``Generator`` per
-part, spawned from ``SeedSequence(seed)``):
+:func:`random_scenario` draws a task deterministically from a seed (one NumPy generator per
+part, spawned from ``SeedSequence(seed)``); Δ, episode, bounds, robot radius, cost and plant
+come from ``base``.
 
-- **Reference.** r(t) = (A sin(a t + φx), B sin(b t + φy)), A, B uniform in
-  :data:`AMPLITUDE_RANGE`, coprime cycles (nx, ny) from :data:`CYCLE_PAIRS`, phases uniform in
-  [0, 2π), period T steps: a = 2π nx / (T Δ), b = 2π ny / (T Δ). Since
-  |ṙ| ≤ (2π / (T Δ)) √((A nx)² + (B ny)²), T is uniform on the integers in
-  [max(T_lo, T_v), max(T_hi, T_v)], T_v = ⌈2π √((A nx)² + (B ny)²) / (Δ v_max)⌉,
-  (T_lo, T_hi) = :data:`PERIOD_RANGE`, so the reference never asks for more than v_max. Draws
-  slower than v_min anywhere or turning faster than :data:`MAX_TURN_RATE_FACTOR` · ω_max are
-  drawn again.
-- **Obstacles.** K discs (uniform in 0…:data:`MAX_OBSTACLES` unless given), radius uniform in
-  :data:`OBSTACLE_RADIUS_RANGE`, centred at a distance uniform in :data:`PATH_OFFSET_RANGE`
-  from a random reference point along its normal. A draw is kept only if its centre is at least
-  the lower offset from the whole path, the keep-out discs (radius + robot radius) are disjoint
-  (so the free plane is connected), the start clears every keep-out disc by
-  ``start_clearance`` and at most :data:`MAX_BLOCKED_FRACTION` of the path lies inside keep-out
-  discs. When K obstacles cannot be placed, a new reference is drawn.
-- **Start.** (r(0), α(0)). **Noise.** σ = s · σ_base, s log-uniform in
-  :data:`NOISE_SCALE_RANGE` unless given.
-
-Everything else (Δ, episode, bounds, robot radius, cost, plant) comes from ``base``.
+- **Reference.** r(t) = (A sin(a t + φx), B sin(b t + φy)), A, B ∈ :data:`AMPLITUDE_RANGE`,
+  coprime cycles (nx, ny) ∈ :data:`CYCLE_PAIRS`, phases in [0, 2π), period T steps:
+  a = 2π nx / (T Δ), b = 2π ny / (T Δ). As |ṙ| ≤ (2π / (T Δ)) √((A nx)² + (B ny)²), T is uniform
+  on [max(T_lo, T_v), max(T_hi, T_v)], T_v = ⌈2π √((A nx)² + (B ny)²) / (Δ v_max)⌉, (T_lo, T_hi)
+  = :data:`PERIOD_RANGE`. Draws slower than v_min somewhere or turning faster than
+  :data:`MAX_TURN_RATE_FACTOR` · ω_max are drawn again.
+- **Obstacles.** K discs (uniform in 0…:data:`MAX_OBSTACLES` unless given), radius in
+  :data:`OBSTACLE_RADIUS_RANGE`, centred :data:`PATH_OFFSET_RANGE` from a random reference point
+  along its normal; kept if the centre is at least the lower offset from the whole path, the
+  keep-out discs (radius + robot radius) are disjoint (so the free plane is connected), the
+  start clears each by ``start_clearance`` and at most :data:`MAX_BLOCKED_FRACTION` of the path
+  is inside them. When K cannot be placed, a new reference is drawn.
+- **Start** (r(0), α(0)); **noise** σ = s · σ_base, s log-uniform in :data:`NOISE_SCALE_RANGE`.
 """
 
 from __future__ import annotations

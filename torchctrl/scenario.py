@@ -1,12 +1,10 @@
 """The task, defined once: a frozen, validated scenario configuration.
 
-A :class:`Scenario` holds every constant of the tracking problem in ``docs/problem.md``: the
-control period, the episode, the initial state, the control bounds, the motion noise, the
-periodic reference, the obstacles, the robot radius, the cost weights and the plant model.
-Presets (:data:`PRESETS`): ``"seed"`` (the default, exact sinc plant) and ``"course2025"`` (the
-course simulator's Euler plant, to compare with the report's Table I). Scenarios load from and
-save to TOML or JSON; a file may start from a preset with ``base = "seed"`` and override only
-what differs. Invalid values fail at construction with a message naming the field.
+A :class:`Scenario` holds every constant of the tracking problem in ``docs/problem.md``.
+Presets (:data:`PRESETS`): ``"seed"`` (exact sinc plant) and ``"course2025"`` (the course
+simulator's Euler plant). Scenarios load from and save to TOML or JSON (a file may start from a
+preset with ``base = "seed"``); invalid values fail at construction with a message naming the
+field.
 """
 
 from __future__ import annotations
@@ -262,12 +260,10 @@ class Scenario:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> Scenario:
-        """Build from a dict like :meth:`to_dict`'s; ``base`` names a preset to start from.
-
-        A table given (``reference``, ``cost``) replaces only its keys of the base; a list
-        (``obstacles``, ``noise_std``, …) replaces the whole list. Unknown keys and wrong types
-        are errors naming the field.
-        """
+        """Build from a dict like :meth:`to_dict`'s; ``base`` names a preset to start from: a
+        table given (``reference``, ``cost``) replaces only its keys of the base, a list
+        (``obstacles``, …) the whole list. Unknown keys and wrong types are errors naming the
+        field."""
         require(
             isinstance(data, Mapping),
             "scenario",
@@ -339,13 +335,8 @@ def _build(cls: type, data: Any, field_name: str) -> Any:
     require(isinstance(data, Mapping), field_name, f"must be a table/object, got {data!r}")
     fields = dataclasses.fields(cls)
     check_keys(data, (f.name for f in fields), field_name)
-    missing = [
-        f.name
-        for f in fields
-        if f.name not in data
-        and f.default is dataclasses.MISSING
-        and f.default_factory is dataclasses.MISSING
-    ]
+    required = [f.name for f in fields if f.default is f.default_factory is dataclasses.MISSING]
+    missing = [name for name in required if name not in data]
     require(not missing, field_name, f"missing key(s) {missing} in {dict(data)!r}")
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 

@@ -9,27 +9,18 @@ from typing import Literal
 
 from torchctrl.scenario import Scenario, require, require_int
 
-SOLVERS = ("fatrop", "ipopt")
-"""NLP solvers shipped in the CasADi wheel that the CEC can use."""
-PREDICTION_MODELS = ("exact", "euler", "plant")
-"""Prediction models: the exact sinc arc, the Euler step, or whatever the scenario's plant is."""
+SOLVERS = ("fatrop", "ipopt")  # shipped in the CasADi wheel
+PREDICTION_MODELS = ("exact", "euler", "plant")  # exact sinc arc, Euler step, the plant's
 MULTI_STARTS = ("off", "contact", "always")
-"""When the CEC runs its multi-start (see :attr:`CECConfig.multi_start`)."""
 
 
 def noise_spread(scenario: Scenario, k: int) -> float:
-    """σ_k: standard deviation, along any direction, of the position error that k steps of
-    motion noise give a state planned k steps ahead (metres; 0 for k = 0).
+    """σ_k (m): std, along any direction, of the position error of a state planned k steps ahead.
 
-    Open loop, linearised, Gaussian: the noise w_j ~ N(0, diag(σ_x², σ_y², σ_θ²)) enters x_j
-    (j = 1 … k) independently; its position part adds to p_k, its heading part turns every later
-    displacement of length v·Δ ≤ v_max·Δ by w_θ, moving p_k sideways by ≤ v_max·Δ·(k − j)·w_θ.
-    Along a unit normal the error is Gaussian with variance
+    Open loop, linearised: w_j ~ N(0, diag(σ_x², σ_y², σ_θ²)) enters x_j (j = 1 … k); its heading
+    part turns every later step v·Δ ≤ v_max·Δ, moving p_k sideways by ≤ v_max·Δ·(k − j)·w_θ, so
 
-        σ_k² ≤ k·σ_p² + σ_θ²·(v_max·Δ)²·Σ_{j=1}^{k} (k − j)²
-             = k·σ_p² + σ_θ²·(v_max·Δ)²·(k − 1)·k·(2k − 1)/6,       σ_p = max(σ_x, σ_y),
-
-    whose right-hand side is returned: a bound for every heading, speed and obstacle direction.
+        σ_k² ≤ k·σ_p² + σ_θ²·(v_max·Δ)²·(k − 1)·k·(2k − 1)/6,       σ_p = max(σ_x, σ_y).
     """
     sx, sy, sth = scenario.noise_std
     lever = scenario.v_bounds[1] * scenario.dt
@@ -62,33 +53,25 @@ class CECConfig:
     warm_start: bool = True
     """Start each solve from the shifted previous solution (primal; duals for IPOPT)."""
     collision_risk: float = 1e-5
-    """ε: design probability per step that the robot disc enters a keep-out disc r_j + r_robot
-    (noise model of :func:`noise_spread`); backs off x_k by δ_k = z_{1−ε}·σ_k (:meth:`margins`)."""
+    """ε: design risk per step of entering a keep-out disc; x_k is backed off by :meth:`margins`."""
     risk_horizon: int | None = None
-    """K: the back-off of x_k covers min(k, K) open-loop steps of noise, what arrives before the
-    closed loop rejects it. None: ⌊π / (max|ω|·Δ)⌋, the steps of a half turn (v ≥ v_min, so the
-    robot escapes a push in every direction only once it has turned towards it)."""
+    """K: x_k's back-off covers min(k, K) steps of noise (None: ⌊π / (max|ω|·Δ)⌋, a half turn)."""
     contact_risk: float = 0.02
-    """ε_c ≥ ε: risk level of the second-tier keep-out r_j + r_robot + z_{1−ε_c}·σ_min(k,K), with
-    a much heavier slack penalty: a plan that must break the back-off stays below risk ε_c."""
+    """ε_c ≥ ε: risk of the second keep-out tier, penalised much more (:meth:`contact_margins`)."""
     contact_slack_l1: float = 1e5
     """Linear weight on the contact slacks (0 with ``contact_slack_l2 = 0``: no second tier)."""
     contact_slack_l2: float = 1e5
     """Quadratic weight on the contact slacks."""
     heading_lookahead: float = 0.0
-    """If > 0: the point this many metres ahead of each planned state along its heading must
-    also clear the keep-out zone (same slack), room to turn away; 0 disables."""
+    """If > 0: the point this far (m) ahead of each planned state must clear the zone too."""
     slack_l1: float = 1000.0
     """Linear (exact-penalty) weight on the obstacle slacks s ≥ 0 (per metre)."""
     slack_l2: float = 1000.0
     """Quadratic weight on the obstacle slacks."""
     multi_start: Literal["off", "contact", "always"] = "contact"
-    """When to solve from other guesses too (cold, hard left/right turns at v_min) and keep the
-    cheapest converged plan: ``"off"``; ``"contact"``: when the plan reaches the contact tier
-    (slack > 1 mm) or nothing converged; ``"always"`` (several times the solve time)."""
+    """Also solve from other guesses: never, when the plan reaches the contact tier, or always."""
     switch_margin: float = 0.2
-    """Hysteresis: a multi-start plan replaces the first guess's converged plan only if cheaper
-    by more than this fraction of its cost (0: any cheaper plan)."""
+    """A multi-start plan replaces the first only if cheaper by more than this fraction."""
     print_level: int = 0
     """Solver verbosity (0: silent)."""
 
@@ -131,14 +114,10 @@ class CECConfig:
         return max(1, math.floor(math.pi / (turn_rate * scenario.dt) + 1e-9))
 
     def margins(self, scenario: Scenario) -> list[float]:
-        """δ_1 … δ_T, the back-off of each planned state x_1 … x_T (metres).
-
-        δ_k = z_{1−ε}·σ_{min(k, K)}, z the standard normal quantile, ε = :attr:`collision_risk`,
-        K = :meth:`risk_steps`, σ_k = :func:`noise_spread`. A realised state whose plan keeps its
-        centre r_j + r_robot + δ_k from obstacle j lies outside the disc r_j + r_robot with
-        probability ≥ 1 − ε: the disc lies beyond the tangent line at the planned distance, and
-        the noise along its normal is N(0, ≤ σ_k²).
-        """
+        """δ_k = z_{1−ε}·σ_{min(k, K)} (m) for x_1 … x_T: ε = :attr:`collision_risk`, K =
+        :meth:`risk_steps`, σ_k = :func:`noise_spread`. A state planned r_j + r_robot + δ_k from
+        obstacle j is outside r_j + r_robot with probability ≥ 1 − ε (the disc lies beyond the
+        tangent line, and the noise along its normal is N(0, ≤ σ_k²))."""
         return self._margins_at(scenario, self.collision_risk)
 
     def contact_margins(self, scenario: Scenario) -> list[float]:

@@ -24,7 +24,7 @@ import math
 import time
 from collections import Counter
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 import torch
@@ -37,11 +37,10 @@ from torchctrl.scenario import Scenario
 SLACK_RESTART = 1e-3
 """A plan whose largest contact slack exceeds this (metres) triggers the multi-start."""
 
-STATUSES = ("ok", "ok_fallback_solver", "shifted_plan", "safe_control")
+Status = Literal["ok", "ok_fallback_solver", "shifted_plan", "safe_control"]
+STATUSES: tuple[Status, ...] = get_args(Status)
 """Solve outcomes, best first: primary solver converged; fallback solver converged; previous
 plan reused; safe control. Only the first two are optimal solutions of the NLP."""
-
-Status = Literal["ok", "ok_fallback_solver", "shifted_plan", "safe_control"]
 
 
 def _shift(rows: np.ndarray) -> np.ndarray:
@@ -91,9 +90,11 @@ class CECSolution:
 
     @property
     def constraint_violation(self) -> float:
-        """max(0, max slack, −initial clearance): how far the plan or the state breaks the
-        keep-out zone (metres)."""
+        """max(0, max slack, −initial clearance): metres the plan or the state is inside."""
         return max(0.0, self.max_slack, -self.initial_clearance)
+
+
+WarmStart = Literal["previous", "cold"] | CECSolution
 
 
 class CECController:
@@ -132,12 +133,7 @@ class CECController:
         """r_k … r_{k+T}: [T + 1, 3] (rx, ry, α), indices mod the period."""
         return self._ref[(int(k) + np.arange(self.horizon + 1)) % self.scenario.period_steps]
 
-    def solve(
-        self,
-        state: np.ndarray,
-        k: int,
-        warm_start: Literal["previous", "cold"] | CECSolution = "previous",
-    ) -> CECSolution:
+    def solve(self, state: np.ndarray, k: int, warm_start: WarmStart = "previous") -> CECSolution:
         """Solve the NLP for ``state`` [3] (x, y, θ; θ need not be wrapped) at step ``k``.
 
         ``warm_start``: ``"previous"`` shifts this controller's last solution when it was for
@@ -249,15 +245,14 @@ class CECController:
         return "safe_control", np.tile(safe, (self.horizon, 1))
 
     def _guess(
-        self, state: np.ndarray, k: int, warm_start: Literal["previous", "cold"] | CECSolution
+        self, state: np.ndarray, k: int, warm_start: WarmStart
     ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None, bool]:
         """(w0, lam_g0, lam_x0, warm?) for the solve at (state, k)."""
-        nlp, prev, raw, shift = self.nlp, None, None, 1
+        nlp, prev, raw = self.nlp, None, None
         if not self.config.warm_start or warm_start == "cold":
             pass
         elif isinstance(warm_start, CECSolution):
-            if warm_start.k in (k - 1, k):
-                prev, shift = warm_start, k - warm_start.k
+            prev = warm_start if warm_start.k in (k - 1, k) else None
         elif warm_start == "previous":
             if self._last is not None and self._last.k == k - 1:
                 prev, raw = self._last, self._last_raw
@@ -267,7 +262,7 @@ class CECController:
             )
         if prev is None:
             return self._cold_guess(state, k), None, None, False
-        if shift == 1:  # x_2 … x_T of the old plan are x_1 … x_{T−1} of the new; one step more
+        if prev.k == k - 1:  # x_2 … x_T of the old plan are x_1 … x_{T−1} of the new; one step more
             controls = _shift(prev.plan_u)
             states = np.vstack([prev.plan_x[2:], nlp.rollout(prev.plan_x[-1], controls[-1:])])
             anchor = prev.plan_x[1, 2]
@@ -294,12 +289,9 @@ class CECController:
 
 
 class CECPolicy:
-    """The CEC as a batched policy ``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``.
-
-    Each batch row gets its own :class:`CECController` (its own warm-start chain); all rows
-    share one compiled NLP. A row whose k is not the previous k + 1 starts cold.
-    ``solutions[row]`` keeps every step's :class:`CECSolution` when ``record``.
-    """
+    """The CEC as a batched policy ``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``: one
+    :class:`CECController` (warm-start chain) per batch row, all sharing one compiled NLP; a row
+    whose k is not its previous k + 1 starts cold. ``solutions[row]``: the steps, if ``record``."""
 
     def __init__(
         self, scenario: Scenario, config: CECConfig | None = None, record: bool = True

@@ -1,16 +1,12 @@
 """Demonstrations from the CEC: closed-loop rollouts labelled with the CEC's controls.
 
-:func:`generate_demos` runs closed-loop CEC episodes (:func:`torchctrl.sim.closed_loop` on the
-scenario's kinematic plant, motion noise from :func:`torchctrl.sim.draw_noise`); episode e
-starts at a random step k₀ ∈ [0, period) near r_{k₀}, perturbed in position and heading.
-Optionally (DART-style) Gaussian noise is added to the *executed* control of a fraction of the
-episodes, so the data covers recoveries from off-nominal states; the label is always the CEC's
-own (noise-free) control. Episodes run in worker processes (one CasADi solver each).
+:func:`generate_demos` runs closed-loop CEC episodes (:func:`torchctrl.sim.closed_loop`, the
+scenario's kinematic plant and motion noise) from perturbed states near r_{k₀}, k₀ random, in
+worker processes. In a fraction of the episodes (DART) Gaussian noise is added to the
+*executed* control, so the data covers recoveries; the label is always the CEC's own control.
 
-File format (``torchctrl-cec-demos/1``), one ``torch.save`` dict written atomically:
-
-* ``"format"``: ``"torchctrl-cec-demos/1"``
-* ``"tensors"``: per labelled state (S samples, T = horizon):
+File format (``torchctrl-cec-demos/1``), one ``torch.save`` dict written atomically: ``"format"``,
+``"tensors"`` (per labelled state, S samples, T = horizon):
 
   ============== ============ ===========================================================
   key            shape, dtype meaning
@@ -30,13 +26,11 @@ File format (``torchctrl-cec-demos/1``), one ``torch.save`` dict written atomica
   ``noise_seed`` [S] int64    the episode's motion noise is ``draw_noise(scenario, noise_seed)``
   ============== ============ ===========================================================
 
-* ``"timings"``: ``{"solve_ms": [S] f32}``, each CEC step's wall time (kept apart from the
-  tensors, which depend on the configuration alone)
-* ``"statuses"``: the status names (:data:`torchctrl.cec.controller.STATUSES`)
-* ``"config"``: the :class:`DemoConfig` as a dict; ``"scenario"``: :meth:`Scenario.to_dict`
-* ``"summary"``: counts, timing and throughput (``states_per_s``: measured wall rate;
-  ``projected_states_per_s``: workers × states per CPU-second, the rate on dedicated cores)
-* ``"provenance"``: torchctrl version, git commit, date
+``"statuses"`` (:data:`~torchctrl.cec.controller.STATUSES`), ``"config"`` (the
+:class:`DemoConfig`), ``"scenario"``, ``"timings"`` (``{"solve_ms": [S] f32}``, kept apart from
+the tensors, which depend on the configuration alone), ``"summary"`` (counts, timing,
+``states_per_s`` and ``projected_states_per_s`` = workers × states per CPU-second) and
+``"provenance"``.
 """
 
 from __future__ import annotations
@@ -165,9 +159,8 @@ def _initial_state(
 def _run_episode(
     ctrl: CECController, scenario: Scenario, ref: np.ndarray, cfg: DemoConfig, episode: int
 ) -> dict[str, np.ndarray]:
-    """One labelled closed-loop episode. Its generator (seeded with (seed, episode)) draws, in
-    this order, the start (k₀, x₀), whether it has DART noise, the DART noise [steps, 2] and
-    the noise seed of its motion noise (:func:`torchctrl.sim.draw_noise`)."""
+    """One labelled closed-loop episode; its generator draws, in order, (k₀, x₀), whether it has
+    DART noise, the DART noise [steps, 2] and the seed of its motion noise."""
     cpu_start = time.process_time()
     rng = np.random.default_rng([cfg.seed, episode])
     k0, x0 = _initial_state(scenario, ref, rng, cfg)
@@ -180,8 +173,7 @@ def _run_episode(
     low, high = np.array(scenario.control_low), np.array(scenario.control_high)
 
     def label(state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-        """The CEC at the plant's float64 state (not the loop's float32 copy) is the label; the
-        executed control is the label plus the step's DART noise, clipped."""
+        """Label the plant's float64 state; execute the label plus DART noise, clipped."""
         sol = ctrl.solve(plant.states[0].numpy(), int(k[0]))
         u = sol.u if dart_noise is None else sol.u + dart_noise[len(sols)]
         sols.append(sol)
@@ -216,14 +208,9 @@ def _episode_worker(args: tuple[dict[str, Any], DemoConfig]) -> Callable[[int], 
     return functools.partial(_run_episode, ctrl, scenario, scenario.reference_table(), cfg)
 
 
-def _summary(
-    tensors: Mapping[str, torch.Tensor],
-    solve_ms: torch.Tensor,
-    cfg: DemoConfig,
-    wall: float,
-    cpu_s: float,
-) -> dict[str, Any]:
+def _summary(payload: dict[str, Any], cfg: DemoConfig, wall: float, cpu_s: float) -> dict[str, Any]:
     """Counts, timing and throughput of a run (the file's ``"summary"``)."""
+    tensors, solve_ms = payload["tensors"], payload["timings"]["solve_ms"]
     status = tensors["status"].to(torch.int64)
     n = int(status.numel())
     return {
@@ -248,25 +235,18 @@ def generate_demos(
     scenario: Scenario | None = None,
     progress: bool = True,
 ) -> CECDemos:
-    """Generate the demonstrations (``scenario`` overrides ``cfg.scenario``; ``progress``: a
-    tqdm bar of labelled states); write them to ``out`` (``.pt``, atomically) if given.
-
-    The episodes run through :func:`torchctrl.parallel.parallel_map` on ``cfg.workers`` local
-    processes or Ray actors; each depends on its index alone.
-    """
+    """Generate the demonstrations (:func:`torchctrl.parallel.parallel_map` of the episodes;
+    ``scenario`` overrides ``cfg.scenario``; ``progress``: a tqdm bar of labelled states); write
+    them to ``out`` (``.pt``, atomically) if given."""
     from tqdm import tqdm
 
-    scenario = scenario or load_scenario(cfg.scenario)
+    scenario, steps = scenario or load_scenario(cfg.scenario), cfg.steps
     start = time.perf_counter()
-    bar = tqdm(total=cfg.episodes * cfg.steps, unit="state", desc="cec demos", disable=not progress)
+    bar = tqdm(total=cfg.episodes * steps, unit="state", desc="cec demos", disable=not progress)
+    where = ParallelConfig(cfg.backend, cfg.workers, cfg.address)
+    args, episodes = (scenario.to_dict(), cfg), list(range(cfg.episodes))
     try:
-        results = parallel_map(
-            _episode_worker,
-            (scenario.to_dict(), cfg),
-            list(range(cfg.episodes)),
-            ParallelConfig(cfg.backend, cfg.workers, cfg.address),
-            on_result=lambda _episode: bar.update(cfg.steps),
-        )
+        results = parallel_map(_episode_worker, args, episodes, where, lambda _: bar.update(steps))
     finally:
         bar.close()
     wall = time.perf_counter() - start
@@ -282,9 +262,9 @@ def generate_demos(
         "config": cfg.to_dict(),
         "scenario": scenario.to_dict(),
         "timings": {"solve_ms": solve_ms},
-        "summary": _summary(tensors, solve_ms, cfg, wall, cpu_s),
-        "provenance": json.loads(json.dumps(provenance(), default=str)),
     }
+    payload["summary"] = _summary(payload, cfg, wall, cpu_s)
+    payload["provenance"] = json.loads(json.dumps(provenance(), default=str))
     if out is not None:
         atomic_write(out, lambda tmp: torch.save(payload, tmp))
     return _from_payload(payload, Path(out) if out is not None else None)

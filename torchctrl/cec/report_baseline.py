@@ -1,11 +1,9 @@
-"""The seed report's CEC, as it was run: a new NLP every step, a cold start, IPOPT.
+"""The seed report's CEC as it was run, the benchmark baseline of ``scripts/bench_cec.py``.
 
-Kept only as the benchmark baseline (``scripts/bench_cec.py``). Every call builds a CasADi
-``Opti`` problem in error coordinates (U ∈ R^{2T}, E ∈ R^{3T}) with the exact error dynamics
-(:func:`torchctrl.model.error_dynamics`), hard control bounds, hard obstacle constraints
-‖p_k − c_j‖ ≥ r_j + r_robot and the same discounted stage and terminal cost, and solves it with
-IPOPT from Opti's zero guess. On failure it applies the last iterate's first control (clipped)
-and counts it.
+Every call builds a CasADi ``Opti`` problem in error coordinates (U ∈ R^{2T}, E ∈ R^{3T}; exact
+:func:`torchctrl.model.error_dynamics`, hard bounds, hard ‖p_k − c_j‖ ≥ r_j + r_robot, the same
+discounted cost) and solves it with IPOPT from zero; on failure it applies the last iterate's
+first control (clipped) and counts it.
 """
 
 from __future__ import annotations
@@ -42,17 +40,15 @@ class ReportCEC:
         J = 0
         for i in range(T):
             J += self.discount**i * stage_cost(errors[i], U[:, i], sc.cost)
-            nxt = error_dynamics(
-                errors[i], U[:, i], ca.DM(ref[i]), ca.DM(ref[i + 1]), sc.dt, "exact"
-            )
+            r_now, r_next = ca.DM(ref[i]), ca.DM(ref[i + 1])
+            nxt = error_dynamics(errors[i], U[:, i], r_now, r_next, sc.dt, "exact")
             opti.subject_to(E[:, i] == nxt)
             opti.subject_to(opti.bounded(sc.v_bounds[0], U[0, i], sc.v_bounds[1]))
             opti.subject_to(opti.bounded(sc.w_bounds[0], U[1, i], sc.w_bounds[1]))
             px, py = E[0, i] + ref[i + 1, 0], E[1, i] + ref[i + 1, 1]
             for obs in sc.obstacles:
-                opti.subject_to(
-                    (px - obs.x) ** 2 + (py - obs.y) ** 2 >= (obs.radius + sc.robot_radius) ** 2
-                )
+                keep_out = obs.radius + sc.robot_radius
+                opti.subject_to((px - obs.x) ** 2 + (py - obs.y) ** 2 >= keep_out**2)
         J += stage_cost(errors[T], ca.DM.zeros(2), sc.cost)
         opti.minimize(J)
         opti.solver("ipopt", {"print_time": False, "expand": True}, {"print_level": 0, "sb": "yes"})
