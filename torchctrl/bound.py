@@ -1,24 +1,19 @@
 """How good it can get: the noise-free optimum and the perfect-information lower bound.
 
-Both are one nonlinear program over the whole episode (``docs/problem.md``, "How good it can
-get"), solved by IPOPT (MUMPS) with multiple shooting::
+One NLP over the whole episode (``docs/problem.md``), solved by IPOPT with multiple shooting::
 
     J(w) = min  (1/T) Σ_{k=0}^{T−1} L(e_k, u_k)
            over u_0 … u_{T−1} ∈ [v_min, v_max] × [ω_min, ω_max],  x_1 … x_T
            s.t. x_{k+1} = f(x_k, u_k) + w_k                         (k = 0 … T−1)
                 ‖p_k − c_j‖² ≥ (r_j + r_robot + δ)²                  (k = 1 … T, obstacle j)
 
-with x_0 the initial state, f = :func:`torchctrl.model.dynamics` of the plant, L =
-:func:`torchctrl.model.stage_cost` on e_k = error_state(x_k, r_k) (the metric
-:func:`torchctrl.metrics.mean_stage_cost`), δ = :attr:`BoundConfig.keep_out_margin`. The
-**noise-free optimum** has w = 0; the **perfect-information (clairvoyant) bound** is the mean of
-J(w_s) over N seeds s, w_s the noise the simulator draws (:func:`torchctrl.sim.draw_noise`):
-E_w[min_u J(u; w)] ≤ min_π E_w[J(π)] over every non-anticipative policy π that keeps the disc
-clear (Brown, Smith & Sun, Oper. Res. 58(4), 2010). Local minima: each problem is solved from
-several starts (the reference, the noise-free optimum, perturbations of the best so far) and
-the best success kept; a problem without one is reported failed, never averaged in. Every
-reported cost is that of the optimal controls replayed open loop through
-:func:`torchctrl.sim.simulate`, as the evaluator measures it.
+with f = :func:`torchctrl.model.dynamics` of the plant, L = :func:`torchctrl.model.stage_cost`
+on e_k = error_state(x_k, r_k) and δ = :attr:`BoundConfig.keep_out_margin`. The noise-free
+optimum has w = 0; the clairvoyant bound is the mean of J(w_s) over the noise w_s of N seeds
+(:func:`torchctrl.sim.draw_noise`): E_w[min_u J(u; w)] ≤ min_π E_w[J(π)] over non-anticipative
+policies π (Brown, Smith & Sun, Oper. Res. 58(4), 2010). Each problem is solved from several
+starts (local minima) and the best success kept (none: reported failed); its cost is that of
+its controls replayed through :func:`torchctrl.sim.simulate`.
 """
 
 from __future__ import annotations
@@ -128,12 +123,8 @@ class StartSolve:
 
 
 def reference_guess(scenario: Scenario, steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """The reference start: states [T + 1, 3] on the reference, controls [T, 2].
-
-    The heading is unwrapped onto the 2π branch nearest θ_0 (the plant's θ is not wrapped; a
-    2π jump would make the solver unwind it); x_0 is the initial state; the controls are
-    ‖r_{k+1} − r_k‖/Δ and (α_{k+1} − α_k)/Δ, clipped to the bounds.
-    """
+    """The reference start: states [T + 1, 3] (x_0 the initial state, the heading unwrapped onto
+    θ_0's branch), controls [T, 2] = (‖r_{k+1} − r_k‖, α_{k+1} − α_k)/Δ, clipped."""
     ref = np.asarray(reference_state(scenario, np.arange(steps + 1)), dtype=float)
     states = ref.copy()
     states[:, 2] = np.unwrap(ref[:, 2])
@@ -177,18 +168,14 @@ class BoundNLP:
         ipopt["linear_solver"] = "mumps"
         self._solver = ca.nlpsol("bound", "ipopt", nlp, {"print_time": False, "ipopt": ipopt})
         lo, hi, m = list(scenario.control_low), list(scenario.control_high), len(obstacles)
-        self._bounds = {
-            "lbx": np.array((lo + [-math.inf] * 3) * T),
-            "ubx": np.array((hi + [math.inf] * 3) * T),
-            "lbg": np.zeros(T * (3 + m)),
-            "ubg": np.array(([0.0] * 3 + [math.inf] * m) * T),
-        }
+        lbx, ubx = np.array((lo + [-math.inf] * 3) * T), np.array((hi + [math.inf] * 3) * T)
+        ubg = np.array(([0.0] * 3 + [math.inf] * m) * T)
+        self._bounds = {"lbx": lbx, "ubx": ubx, "lbg": np.zeros(T * (3 + m)), "ubg": ubg}
 
     def solve(
         self, start: str, states: np.ndarray, controls: np.ndarray, noise: np.ndarray
     ) -> StartSolve:
-        """One IPOPT call from the guess (states [T + 1, 3], controls [T, 2]) for the noise
-        sequence ``noise`` [T, 3] (zeros: the noise-free problem)."""
+        """One IPOPT call from states [T + 1, 3], controls [T, 2] for the noise [T, 3]."""
         T, x0 = self.steps, np.asarray(self.scenario.initial_state)
         guess = np.concatenate([controls.reshape(T, 2), states[1:].reshape(T, 3)], axis=1)
         p = np.concatenate([x0, noise.reshape(-1)])
@@ -246,8 +233,7 @@ def _replay(scenario: Scenario, best: StartSolve, seed: int | None) -> dict[str,
 
 
 IMPROVEMENT = 1e-9
-"""A later start replaces the best one only if it lowers J by more than this (relative), so
-solves that converge to the same minimum keep the earliest start's name."""
+"""A later start replaces the best only if it lowers J by more than this (relative)."""
 
 
 def _best(starts: Sequence[StartSolve]) -> StartSolve | None:
@@ -280,7 +266,7 @@ def _solve_problem(
         starts.append(nlp.solve(f"perturbed{i}", states, base.controls, noise))
     best = _best(starts)
     replay = _replay(scenario, best, seed) if best is not None else None
-    return ProblemResult(seed=seed, starts=tuple(starts), best=best, replay=replay)
+    return ProblemResult(seed, tuple(starts), best, replay)
 
 
 def _draw_worker(args: tuple[Scenario, BoundConfig, int, Any]) -> Callable[[int], ProblemResult]:
@@ -304,8 +290,7 @@ class BoundResult:
     seconds: dict[str, float]
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready record: ``scenario``, ``plant``, ``steps``, ``config``, ``noise_free``,
-        ``clairvoyant``, ``solver``, ``seconds`` (see ``docs/bound.md``)."""
+        """The JSON-ready record of ``docs/bound.md``."""
         return {
             "scenario": self.scenario.name,
             "plant": self.scenario.plant,
@@ -367,16 +352,13 @@ def _clairvoyant_record(draws: Sequence[ProblemResult]) -> dict[str, Any]:
 
 def _solver_record(problems: Sequence[ProblemResult]) -> dict[str, Any]:
     solves = [s for p in problems for s in p.starts]
-    return {
-        "name": "ipopt",
-        "linear_solver": "mumps",
-        "solves": len(solves),
-        "failed_solves": sum(not s.success for s in solves),
-        "failed_problems": sum(not p.success for p in problems),
-        "iterations": stats([s.iterations for s in solves]),
-        "solve_s": timing_stats([s.seconds for s in solves], 1.0),
-        "status_counts": dict(Counter(s.status for s in solves)),
-    }
+    out: dict[str, Any] = {"name": "ipopt", "linear_solver": "mumps", "solves": len(solves)}
+    out["failed_solves"] = sum(not s.success for s in solves)
+    out["failed_problems"] = sum(not p.success for p in problems)
+    out["iterations"] = stats([s.iterations for s in solves])
+    out["solve_s"] = timing_stats([s.seconds for s in solves], 1.0)
+    out["status_counts"] = dict(Counter(s.status for s in solves))
+    return out
 
 
 def compute_bound(config: BoundConfig, scenario: Scenario | None = None) -> BoundResult:

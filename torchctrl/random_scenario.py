@@ -120,13 +120,9 @@ def random_scenario(
     base: Scenario | str = "seed",
     start_clearance: float = 0.5,
 ) -> Scenario:
-    """A random, valid scenario drawn from ``seed`` (the law: the module docstring).
-
-    The obstacle count, the noise scale and the shape use separate generators, so giving
-    ``obstacles`` or ``noise_scale`` leaves the other draws as they are (unless the given count
-    cannot be placed by the first reference drawn). The name is ``random-<seed>``, with
-    ``-k<K>`` / ``-s<scale>`` when those are given.
-    """
+    """A random, valid scenario drawn from ``seed``, named ``random-<seed>`` (``-k<K>``,
+    ``-s<scale>`` if given). Count, noise and shape have their own generators, so giving
+    ``obstacles`` or ``noise_scale`` leaves the other draws (if the first reference can hold K)."""
     _check_draw(seed, obstacles, noise_scale, start_clearance)
     base_scenario = base if isinstance(base, Scenario) else load_scenario(base)
     count_rng, noise_rng, ref_rng, obs_rng = (
@@ -145,7 +141,7 @@ def random_scenario(
     for _ in range(_TRIES):
         reference = _draw_reference(ref_rng, base_scenario)
         path = _fine_path(reference, base_scenario.dt)
-        start = (float(path[0, 0]), float(path[0, 1]), float(path[0, 2]))
+        start = tuple(float(v) for v in path[0])
         placed = _place_obstacles(obs_rng, path, count, base_scenario.robot_radius, start_clearance)
         if placed is not None:
             return base_scenario.replace(
@@ -192,14 +188,10 @@ def _sample_times(reference: LissajousReference, dt: float) -> np.ndarray:
     return np.arange(n, dtype=float) * (reference.period_steps * dt / n)
 
 
-def _speed_and_turn_rate(reference: LissajousReference, dt: float) -> tuple[np.ndarray, np.ndarray]:
+def _speed_and_turn_rate(ref: LissajousReference, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """|ṙ(t)| (m/s) and α̇(t) = (ṙx r̈y − ṙy r̈x) / |ṙ|² (rad/s) over one period of samples."""
-    t = _sample_times(reference, dt)
-    (amp_x, amp_y), (f_x, f_y), (p_x, p_y) = (
-        reference.amplitude,
-        reference.frequency,
-        reference.phase,
-    )
+    t = _sample_times(ref, dt)
+    (amp_x, amp_y), (f_x, f_y), (p_x, p_y) = ref.amplitude, ref.frequency, ref.phase
     vx, vy = amp_x * f_x * np.cos(f_x * t + p_x), amp_y * f_y * np.cos(f_y * t + p_y)
     ax, ay = -amp_x * f_x**2 * np.sin(f_x * t + p_x), -amp_y * f_y**2 * np.sin(f_y * t + p_y)
     speed = np.hypot(vx, vy)

@@ -202,12 +202,9 @@ class Scenario:
         ok = isinstance(self.reference, LissajousReference)
         require(ok, "reference", f"must be a LissajousReference, got {got}")
         self.reference.check_period(self.dt)
-        require(
-            isinstance(self.obstacles, (list, tuple))
-            and all(isinstance(o, Obstacle) for o in self.obstacles),
-            "obstacles",
-            f"must be a list of Obstacle, got {self.obstacles!r}",
-        )
+        ok = isinstance(self.obstacles, (list, tuple))
+        ok = ok and all(isinstance(o, Obstacle) for o in self.obstacles)
+        require(ok, "obstacles", f"must be a list of Obstacle, got {self.obstacles!r}")
         object.__setattr__(self, "obstacles", tuple(self.obstacles))
         radius = require_real(self.robot_radius, "robot_radius", minimum=0.0)
         object.__setattr__(self, "robot_radius", radius)
@@ -264,20 +261,15 @@ class Scenario:
         table given (``reference``, ``cost``) replaces only its keys of the base, a list
         (``obstacles``, …) the whole list. Unknown keys and wrong types are errors naming the
         field."""
-        require(
-            isinstance(data, Mapping),
-            "scenario",
-            f"the top level must be a table/object of fields, got {type(data).__name__}",
-        )
+        got = type(data).__name__
+        ok = isinstance(data, Mapping)
+        require(ok, "scenario", f"the top level must be a table/object of fields, got {got}")
         data = dict(data)
         base_name = data.pop("base", None)
         merged: dict[str, Any] = {}
         if base_name is not None:
-            require(
-                isinstance(base_name, str),
-                "base",
-                f"must be a preset name (one of {sorted(PRESETS)}), got {base_name!r}",
-            )
+            ok, known = isinstance(base_name, str), sorted(PRESETS)
+            require(ok, "base", f"must be a preset name (one of {known}), got {base_name!r}")
             merged = preset(base_name).to_dict()
         for key, value in data.items():
             both_tables = isinstance(value, Mapping) and isinstance(merged.get(key), Mapping)
@@ -287,11 +279,8 @@ class Scenario:
             merged["reference"] = _build(LissajousReference, merged["reference"], "reference")
         if "obstacles" in merged:
             obstacles = merged["obstacles"]
-            require(
-                isinstance(obstacles, (list, tuple)),
-                "obstacles",
-                f"must be a list of tables with x, y and radius, got {obstacles!r}",
-            )
+            message = f"must be a list of tables with x, y and radius, got {obstacles!r}"
+            require(isinstance(obstacles, (list, tuple)), "obstacles", message)
             merged["obstacles"] = tuple(_build(Obstacle, o, "obstacles") for o in obstacles)
         if "cost" in merged:
             merged["cost"] = _build(CostWeights, merged["cost"], "cost")
@@ -341,32 +330,21 @@ def _build(cls: type, data: Any, field_name: str) -> Any:
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str):
-        return json.dumps(value)
-    if isinstance(value, (int, float)):
-        return repr(value)
-    if isinstance(value, list):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    raise TypeError(f"cannot write {value!r} to TOML")
-
-
 def _to_toml(data: Mapping[str, Any]) -> str:
-    """Minimal TOML writer for the scenario's shape: scalars, arrays, tables, arrays of tables."""
+    """Minimal TOML writer for the scenario's shape: scalars, arrays, tables, arrays of tables
+    (its values written as JSON, which TOML reads the same)."""
     lines: list[str] = []
     tables: list[str] = []
     for key, value in data.items():
         if isinstance(value, Mapping):
             tables.append(f"\n[{key}]")
-            tables.extend(f"{k} = {_toml_value(v)}" for k, v in value.items())
+            tables.extend(f"{k} = {json.dumps(v)}" for k, v in value.items())
         elif isinstance(value, list) and value and isinstance(value[0], Mapping):
             for item in value:
                 tables.append(f"\n[[{key}]]")
-                tables.extend(f"{k} = {_toml_value(v)}" for k, v in item.items())
+                tables.extend(f"{k} = {json.dumps(v)}" for k, v in item.items())
         else:
-            lines.append(f"{key} = {_toml_value(value)}")
+            lines.append(f"{key} = {json.dumps(value)}")
     return "\n".join(lines + tables) + "\n"
 
 

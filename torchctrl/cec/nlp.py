@@ -41,9 +41,8 @@ SQRT_EPS = 1e-9
 
 @dataclass
 class RawSolve:
-    """One NLP solver call: decision vector ``w``, constraint and bound multipliers, objective
-    value, success (reported by the solver, and a finite result), the solver's status string,
-    iterations used and which solver ran."""
+    """One solver call: decision vector, multipliers of g and of the bounds, objective, success
+    (the solver's, and a finite result), its status string, iterations and the solver."""
 
     w: np.ndarray
     lam_g: np.ndarray
@@ -119,16 +118,11 @@ class CECNLP:
         """CasADi g(w, p)."""
         self._bounds()
         m0, mc0, mc = self.idx_s0.size, self.idx_c0.size, self.idx_c.shape[1]
-        self.stage_structure = {
-            "N": T,
-            "nx": [0] + [3] * T,
-            "nu": [2 + m0 + mc0] + [2 + m + mc] * (T - 1) + [m + mc],
-            "ng": [m0 + mc0] + [self.idx_obs.shape[1] if m else 0] * T,
-        }
-        self._solvers = {
-            name: self._build_solver(name)
-            for name in {config.solver, config.fallback_solver} - {"none"}
-        }
+        nu = [2 + m0 + mc0] + [2 + m + mc] * (T - 1) + [m + mc]
+        ng = [m0 + mc0] + [self.idx_obs.shape[1] if m else 0] * T
+        self.stage_structure = {"N": T, "nx": [0] + [3] * T, "nu": nu, "ng": ng}
+        names = {config.solver, config.fallback_solver} - {"none"}
+        self._solvers = {name: self._build_solver(name) for name in names}
 
     def _model(self, plant: str) -> ca.Function:
         xs, us = ca.SX.sym("x", 3), ca.SX.sym("u", 2)
@@ -136,9 +130,8 @@ class CECNLP:
         return ca.Function(f"f_{plant}", [xs, us], [out], ["x", "u"], ["x_next"])
 
     def _decision_variables(self, x0: ca.SX) -> tuple[VectorLayout, dict[str, list[ca.SX]]]:
-        """The decision vector in fatrop's stage order and its symbols: ``sym["x"]`` x_0 … x_T
-        (x_0 the parameter), ``sym["u"]`` u_0 … u_{T−1}, ``sym["s"]`` / ``sym["c"]`` the slacks
-        of both tiers for stages 0 … T (stage 0 sized 0 unless the plant step is constrained)."""
+        """w in stage order and its symbols x_0 … x_T (x_0 the parameter), u_0 … u_{T−1} and the
+        slacks s, c of stages 0 … T (stage 0's sized 0 unless the plant step is constrained)."""
         T, m = self.horizon, self.n_obstacles
         m0 = m if self.plant_step_constraint else 0
         mc0, mc = (m0, m) if self.contact else (0, 0)
@@ -231,11 +224,9 @@ class CECNLP:
         :attr:`CECConfig.fallback_max_iter` (fatrop: μ₀ = 0.1)."""
         cfg = self.config
         primary = name == cfg.solver
-        options: dict[str, Any] = {
-            "print_level": cfg.print_level,
-            "tol": cfg.tol if primary else min(cfg.tol, 1e-6),
-            "max_iter": cfg.max_iter if primary else cfg.fallback_max_iter,
-        }
+        tol = cfg.tol if primary else min(cfg.tol, 1e-6)
+        max_iter = cfg.max_iter if primary else cfg.fallback_max_iter
+        options: dict[str, Any] = {"print_level": cfg.print_level, "tol": tol, "max_iter": max_iter}
         if name == "fatrop":
             options["mu_init"] = cfg.mu_init if primary else 1e-1
             opts = {"structure_detection": "manual", **self.stage_structure, "fatrop": options}
@@ -308,17 +299,13 @@ class CECNLP:
         w = np.zeros(self.n_w)
         w[self.idx_u] = np.clip(controls, self.scenario.control_low, self.scenario.control_high)
         w[self.idx_x] = states
-        blocks = [
-            (self.idx_s, states[:, :2], self.keep_out_stages),
-            (self.idx_c, states[:, :2], self.contact_stages),
-        ]
+        xy = states[:, :2]
+        blocks = [(self.idx_s, xy, self.keep_out_stages), (self.idx_c, xy, self.contact_stages)]
         if self.idx_s0.size:  # the plant's x_1
             x1 = self.f_plant(np.asarray(x0, float).reshape(3), w[self.idx_u[0]])
             xy1 = np.asarray(x1)[:2, 0]
-            blocks += [
-                (self.idx_s0, xy1, self.keep_out),
-                (self.idx_c0, xy1, self.contact_stages[0]),
-            ]
+            blocks.append((self.idx_s0, xy1, self.keep_out))
+            blocks.append((self.idx_c0, xy1, self.contact_stages[0]))
         for idx, xy, radii in blocks:
             if idx.size:
                 w[idx] = np.maximum(0.0, radii - self._distance(xy)) + 1e-3
