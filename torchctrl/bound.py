@@ -101,9 +101,8 @@ class BoundConfig:
 
 @dataclass(frozen=True)
 class StartSolve:
-    """One IPOPT call from one start (``reference``, ``noise_free`` or ``perturbed<i>``): its
-    success (and a finite result), return status, iterations, objective J (meaningless unless
-    ``success``), wall time, and the returned point: states [T + 1, 3], controls [T, 2]."""
+    """One IPOPT call from a start (``reference``, ``noise_free``, ``perturbed<i>``): success,
+    status, iterations, J, wall time and the point: states [T + 1, 3], controls [T, 2]."""
 
     start: str
     success: bool
@@ -194,10 +193,8 @@ class BoundNLP:
 
 @dataclass(frozen=True)
 class ProblemResult:
-    """The starts for one noise seed (``None``: noise-free), in order; the best (the successful
-    one with the smallest J, ``None`` if all failed); its open-loop replay's metrics
-    (``mean_stage_cost``, ``course``/``aligned`` (err_trans, err_rot), ``collision_steps``,
-    ``min_clearance_m``, ``replay_gap_m`` = largest |x_replay − x_nlp|)."""
+    """The starts for one noise seed (``None``: noise-free), the best (``None``: all failed) and
+    its replay's metrics (:func:`_replay`)."""
 
     seed: int | None
     starts: tuple[StartSolve, ...]
@@ -214,7 +211,8 @@ class ProblemResult:
 
 
 def _replay(scenario: Scenario, best: StartSolve, seed: int | None) -> dict[str, Any]:
-    """The evaluator's view of the open-loop controls: simulate() on the same noise."""
+    """The open-loop controls through simulate() on the same noise: ``mean_stage_cost``,
+    ``course``/``aligned`` errors, ``collision_steps``, ``min_clearance_m``, ``replay_gap_m``."""
     controls = np.clip(best.controls, scenario.control_low, scenario.control_high)  # ~1e-8 off
     if seed is None:
         scenario, seed = scenario.replace(noise_std=(0.0, 0.0, 0.0)), 0
@@ -239,10 +237,8 @@ IMPROVEMENT = 1e-9
 def _best(starts: Sequence[StartSolve]) -> StartSolve | None:
     """The successful start with the smallest J (the earliest among equals), or None."""
     best: StartSolve | None = None
-    for s in starts:
-        if s.success and (
-            best is None or s.nlp_cost < best.nlp_cost - IMPROVEMENT * (1 + abs(best.nlp_cost))
-        ):
+    for s in (s for s in starts if s.success):
+        if best is None or s.nlp_cost < best.nlp_cost - IMPROVEMENT * (1 + abs(best.nlp_cost)):
             best = s
     return best
 
@@ -278,9 +274,8 @@ def _draw_worker(args: tuple[Scenario, BoundConfig, int, Any]) -> Callable[[int]
 
 @dataclass(frozen=True)
 class BoundResult:
-    """The noise-free optimum and the clairvoyant draws (one per seed of
-    :attr:`BoundConfig.seeds`, in order) of one scenario, episode length T = ``steps``; wall
-    ``seconds``: ``noise_free``, ``clairvoyant`` (all draws, in parallel), ``total``."""
+    """The noise-free optimum and the draws (one per :attr:`BoundConfig.seeds`) of a scenario;
+    wall ``seconds`` of ``noise_free``, ``clairvoyant`` (the draws in parallel) and ``total``."""
 
     scenario: Scenario
     config: BoundConfig
@@ -362,9 +357,8 @@ def _solver_record(problems: Sequence[ProblemResult]) -> dict[str, Any]:
 
 
 def compute_bound(config: BoundConfig, scenario: Scenario | None = None) -> BoundResult:
-    """Solve the noise-free problem, then the N draws (:func:`torchctrl.parallel.parallel_map`
-    on ``config.workers`` local processes or Ray actors, one NLP each). ``scenario``, if given,
-    replaces ``config.scenario``."""
+    """The noise-free problem, then the draws (:func:`torchctrl.parallel.parallel_map`, one NLP
+    per worker); ``scenario`` replaces ``config.scenario`` if given."""
     scenario = config.load_scenario() if scenario is None else scenario
     steps = scenario.episode_steps if config.steps is None else config.steps
     begin = time.perf_counter()
@@ -379,14 +373,11 @@ def compute_bound(config: BoundConfig, scenario: Scenario | None = None) -> Boun
     return BoundResult(scenario, config, steps, noise_free, tuple(draws), seconds)
 
 
-def _as_record(bound: BoundResult | Mapping[str, Any]) -> Mapping[str, Any]:
-    return bound.to_dict() if isinstance(bound, BoundResult) else bound
-
-
 def gap_to_bound(mean_stage_cost: float, bound: BoundResult | Mapping[str, Any]) -> float:
     """A policy's mean stage cost / the clairvoyant bound's mean (``bound``: a
     :class:`BoundResult` or its :meth:`~BoundResult.to_dict`); ``ValueError`` if no draw solved."""
-    mean = _as_record(bound)["clairvoyant"]["mean_stage_cost"]["mean"]
+    rec = bound.to_dict() if isinstance(bound, BoundResult) else bound
+    mean = rec["clairvoyant"]["mean_stage_cost"]["mean"]
     if mean is None or not mean > 0:
         raise ValueError("bound: no successfully solved draw, so there is no bound to compare")
     return float(mean_stage_cost) / float(mean)
@@ -407,7 +398,7 @@ def _row(label: str, cost: str, rec: Mapping[str, Any], starts: str) -> str:
 
 def format_bound_table(bound: BoundResult | Mapping[str, Any]) -> str:
     """A plain-text table of the noise-free optimum and the clairvoyant bound."""
-    rec = _as_record(bound)
+    rec = bound.to_dict() if isinstance(bound, BoundResult) else bound
     nf, cv, solver = rec["noise_free"], rec["clairvoyant"], rec["solver"]
     cost = cv["mean_stage_cost"]
     nf_cost = "FAILED" if nf["mean_stage_cost"] is None else f"{nf['mean_stage_cost']:.4f}"

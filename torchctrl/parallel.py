@@ -69,10 +69,10 @@ def _local_map(
     if workers == 1 or len(items) <= 1:
         worker = make_worker(worker_args)
         yield from ((index, worker(item)) for index, item in enumerate(items))
-        return
-    processes, init = min(workers, len(items)), (make_worker, worker_args)
-    with mp.get_context("spawn").Pool(processes, _init_process, init) as pool:
-        yield from pool.imap_unordered(_run_in_process, list(enumerate(items)))
+    else:
+        processes, init = min(workers, len(items)), (make_worker, worker_args)
+        with mp.get_context("spawn").Pool(processes, _init_process, init) as pool:
+            yield from pool.imap_unordered(_run_in_process, list(enumerate(items)))
 
 
 def _ray_map(
@@ -114,12 +114,8 @@ def parallel_map(
     config: ParallelConfig | None = None,
     on_result: Callable[[Any], None] | None = None,
 ) -> list[Any]:
-    """``[make_worker(worker_args)(item) for item in items]``, computed in parallel.
-
-    ``worker_args`` is sent once to every worker process; each result must depend on its item
-    alone; ``config`` defaults to 2 local processes; ``on_result`` sees each result as it arrives
-    (in this process). The results come back in the order of ``items``.
-    """
+    """``[make_worker(worker_args)(item) for item in items]`` in parallel (``config``: 2 local
+    processes by default); ``on_result`` sees each result as it arrives, in this process."""
     config = config or ParallelConfig()
     if config.backend == "ray":
         stream = _ray_map(make_worker, worker_args, items, config)

@@ -125,6 +125,7 @@ def random_scenario(
     ``obstacles`` or ``noise_scale`` leaves the other draws (if the first reference can hold K)."""
     _check_draw(seed, obstacles, noise_scale, start_clearance)
     base_scenario = base if isinstance(base, Scenario) else load_scenario(base)
+    dt = base_scenario.dt
     count_rng, noise_rng, ref_rng, obs_rng = (
         np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4)
     )
@@ -140,7 +141,7 @@ def random_scenario(
         name += f"-s{scale:g}"
     for _ in range(_TRIES):
         reference = _draw_reference(ref_rng, base_scenario)
-        path = _fine_path(reference, base_scenario.dt)
+        path = np.stack(reference.evaluate(_sample_times(reference, dt) / dt, dt), axis=-1)
         start = tuple(float(v) for v in path[0])
         placed = _place_obstacles(obs_rng, path, count, base_scenario.robot_radius, start_clearance)
         if placed is not None:
@@ -198,11 +199,6 @@ def _speed_and_turn_rate(ref: LissajousReference, dt: float) -> tuple[np.ndarray
     return speed, (vx * ay - vy * ax) / np.maximum(speed, 1e-12) ** 2
 
 
-def _fine_path(reference: LissajousReference, dt: float) -> np.ndarray:
-    """(x, y, α) of the reference on the sample times, [n_samples, 3]."""
-    return np.stack(reference.evaluate(_sample_times(reference, dt) / dt, dt), axis=-1)
-
-
 def _place_obstacles(
     rng: np.random.Generator, path: np.ndarray, count: int, robot: float, start_clearance: float
 ) -> tuple[Obstacle, ...] | None:
@@ -211,7 +207,10 @@ def _place_obstacles(
     blocked = np.zeros(len(path), dtype=bool)
     for _ in range(count):
         for _ in range(_TRIES):
-            candidate = _draw_obstacle(rng, path)
+            x, y, heading = path[int(rng.integers(len(path)))]  # offset along the normal
+            offset = rng.uniform(*PATH_OFFSET_RANGE) * rng.choice((-1.0, 1.0))
+            cx, cy = float(x - offset * math.sin(heading)), float(y + offset * math.cos(heading))
+            candidate = Obstacle(cx, cy, float(rng.uniform(*OBSTACLE_RADIUS_RANGE)))
             keep_out = candidate.radius + robot
             dist = np.hypot(path[:, 0] - candidate.x, path[:, 1] - candidate.y)
             clear_start = dist[0] >= keep_out + start_clearance
@@ -229,13 +228,3 @@ def _place_obstacles(
         else:
             return None
     return tuple(placed)
-
-
-def _draw_obstacle(rng: np.random.Generator, path: np.ndarray) -> Obstacle:
-    """A disc beside a random path point, offset along the path's normal to a random side."""
-    x, y, heading = path[int(rng.integers(len(path)))]
-    offset = rng.uniform(*PATH_OFFSET_RANGE) * rng.choice((-1.0, 1.0))
-    radius = rng.uniform(*OBSTACLE_RADIUS_RANGE)
-    return Obstacle(
-        float(x - offset * math.sin(heading)), float(y + offset * math.cos(heading)), float(radius)
-    )

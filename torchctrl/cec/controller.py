@@ -1,21 +1,14 @@
 """The receding-horizon CEC: one warm-started NLP solve per step, with checked fallbacks.
 
-:class:`CECController` is one robot's controller (one warm-start chain; :meth:`~CECController.solve`
-is the per-state API, also used to label states for distillation); :class:`CECPolicy` wraps one
-per batch row into the simulator's ``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``.
-
-Each step solves from the previous solution shifted by one stage (θ moved onto the branch of
-the state, duals shifted for IPOPT) or, cold, from a rollout of the reference feed-forward. On
-failure the chain is the fallback solver from the same guess, then the previous plan shifted by
-one step (``"shifted_plan"``) while it has steps left, then a safe control (``"safe_control"``:
-v_min, turning towards the reference heading); :attr:`CECController.counts` counts them. A local
-solve keeps the homotopy class of its guess (e.g. the far side of an obstacle), so the step is
-also solved from the cold guess and hard left/right turns at v_min (:attr:`CECConfig.multi_start`);
-another guess's plan replaces the first one only when cheaper by :attr:`CECConfig.switch_margin`.
-
-    ctrl = CECController(scenario, CECConfig())   # builds the NLP once
-    sol = ctrl.solve(state, k)                      # state [3] (x, y, θ), k: step index
-    sol.u, sol.plan_u, sol.plan_x, sol.status, sol.solve_ms, sol.cpu_ms, sol.iterations
+:class:`CECController` is one robot's controller (one warm-start chain; ``solve(state, k)`` also
+labels states for distillation); :class:`CECPolicy` runs one per batch row as the simulator's
+``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``. Each step solves from the previous plan
+shifted by one stage (θ on the state's branch, duals shifted for IPOPT), or cold from a rollout
+of the reference feed-forward. On failure: the fallback solver from the same guess, then the
+previous plan shifted (``"shifted_plan"``) while it lasts, then a safe control
+(``"safe_control"``: v_min, turning towards the reference heading). A local solve keeps the
+homotopy class of its guess (the far side of an obstacle), so the multi-start
+(:attr:`CECConfig.multi_start`) also solves from the cold guess and hard turns at v_min.
 """
 
 from __future__ import annotations
@@ -113,10 +106,9 @@ class CECController:
         self._ref = scenario.reference_table()
         self._low, self._high = np.array(scenario.control_low), np.array(scenario.control_high)
         self.counts: Counter[str] = Counter()
-        """Number of solves per status since construction (see :data:`STATUSES`)."""
+        """Solves per status (:data:`STATUSES`) since construction."""
         self.restarts: Counter[str] = Counter()
-        """Multi-starts: ``triggered`` (steps that ran one) and ``improved`` (another guess's
-        converged plan replaced the first one)."""
+        """Multi-starts ``triggered`` and ``improved`` (another guess's plan won)."""
         self.reset()
 
     def clone(self) -> CECController:
@@ -134,13 +126,9 @@ class CECController:
         return self._ref[(int(k) + np.arange(self.horizon + 1)) % self.scenario.period_steps]
 
     def solve(self, state: np.ndarray, k: int, warm_start: WarmStart = "previous") -> CECSolution:
-        """Solve the NLP for ``state`` [3] (x, y, θ; θ need not be wrapped) at step ``k``.
-
-        ``warm_start``: ``"previous"`` shifts this controller's last solution when it was for
-        step k − 1 (else starts cold); ``"cold"``; or a :class:`CECSolution` for step k − 1 or
-        k (primal only). The result is the next call's warm start; solver failures fall back as
-        in the module docstring.
-        """
+        """The step at ``state`` [3] (x, y, θ, θ unwrapped or not) and step ``k``, from
+        ``warm_start``: ``"previous"`` (this controller's last solution if it was for k − 1),
+        ``"cold"``, or a :class:`CECSolution` for k − 1 or k (primal only)."""
         start, cpu_start = time.perf_counter(), time.thread_time()
         state = np.asarray(state, dtype=float).reshape(-1)
         if state.shape != (3,) or not np.all(np.isfinite(state)):
@@ -186,8 +174,7 @@ class CECController:
     def _solve_chain(
         self, p: np.ndarray, w0: np.ndarray, lam_g0: np.ndarray | None, lam_x0: np.ndarray | None
     ) -> tuple[RawSolve | None, Status, int]:
-        """The primary solver, then the fallback solver, from the same guess, until one
-        converges: (last result, status, iterations used)."""
+        """Primary, then fallback solver from the guess: (last result, status, iterations)."""
         cfg, iterations, raw = self.config, 0, None
         attempts = [cfg.solver]
         if cfg.fallback_solver not in ("none", cfg.solver):
@@ -203,10 +190,9 @@ class CECController:
     def _multi_start(
         self, state: np.ndarray, k: int, p: np.ndarray, raw: RawSolve | None, status: Status
     ) -> tuple[RawSolve | None, Status, int, bool]:
-        """The multi-start, if it runs (:attr:`CECConfig.multi_start`): solve from the cold guess
-        and hard left and right turns at v_min and keep the cheapest converged plan, which
-        replaces the first guess's converged ``raw`` only when cheaper by more than the switch
-        margin. Returns (best result, its status, iterations used, whether it ran)."""
+        """The multi-start, if it runs: the cheapest converged plan of the cold guess and hard
+        left/right turns at v_min replaces ``raw`` (if converged) only when cheaper by more than
+        the switch margin. (best result, its status, iterations used, whether it ran)."""
         mode, nlp = self.config.multi_start, self.nlp
         first = raw if raw is not None and raw.success else None
         contact_free = first is not None and nlp.max_contact_slack(first.w) <= SLACK_RESTART
@@ -231,9 +217,7 @@ class CECController:
         return best, status if first is not None else "ok", iterations, True
 
     def _fallback_plan(self, state: np.ndarray, k: int) -> tuple[Status, np.ndarray]:
-        """No solver converged: the previous plan shifted by one step while it has steps left,
-        else the safe control (v_min, ω towards the reference heading) held over the horizon.
-        (status, controls [T, 2])."""
+        """No plan converged: (status, controls [T, 2]) of the shifted plan or the safe control."""
         prev = self._last
         if prev is not None and prev.k == k - 1 and self._shift_age + 1 < self.horizon:
             self._shift_age += 1

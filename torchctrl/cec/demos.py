@@ -142,20 +142,6 @@ class CECDemos:
         return torch.isin(self.tensors["status"].to(torch.int64), torch.tensor(good))
 
 
-def _initial_state(
-    scenario: Scenario, ref: np.ndarray, rng: np.random.Generator, cfg: DemoConfig
-) -> tuple[int, np.ndarray]:
-    """(k₀, x₀): a perturbed state near r_{k₀} whose robot disc is clear of the obstacles."""
-    std = np.array([cfg.init_pos_std, cfg.init_pos_std, cfg.init_heading_std])
-    for _ in range(1000):
-        k0 = int(rng.integers(scenario.period_steps)) if cfg.random_phase else 0
-        x0 = ref[k0] + std * rng.standard_normal(3)
-        clear = obstacle_clearance(np.array(x0[0]), np.array(x0[1]), scenario)
-        if not clear or min(float(c) for c in clear) > 0:
-            return k0, x0
-    raise RuntimeError("could not sample a collision-free initial state in 1000 tries")
-
-
 def _run_episode(
     ctrl: CECController, scenario: Scenario, ref: np.ndarray, cfg: DemoConfig, episode: int
 ) -> dict[str, np.ndarray]:
@@ -163,7 +149,15 @@ def _run_episode(
     DART noise, the DART noise [steps, 2] and the seed of its motion noise."""
     cpu_start = time.process_time()
     rng = np.random.default_rng([cfg.seed, episode])
-    k0, x0 = _initial_state(scenario, ref, rng, cfg)
+    std = np.array([cfg.init_pos_std, cfg.init_pos_std, cfg.init_heading_std])
+    for _ in range(1000):  # a perturbed start near r_{k₀} whose robot disc is clear
+        k0 = int(rng.integers(scenario.period_steps)) if cfg.random_phase else 0
+        x0 = ref[k0] + std * rng.standard_normal(3)
+        clear = obstacle_clearance(np.array(x0[0]), np.array(x0[1]), scenario)
+        if not clear or min(float(c) for c in clear) > 0:
+            break
+    else:
+        raise RuntimeError("could not sample a collision-free initial state in 1000 tries")
     dart = bool(rng.random() < cfg.dart_fraction) and max(cfg.dart_std) > 0
     dart_noise = np.array(cfg.dart_std) * rng.standard_normal((cfg.steps, 2)) if dart else None
     noise_seed = int(rng.integers(2**63 - 1))
