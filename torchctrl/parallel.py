@@ -6,10 +6,10 @@ order. Each worker process builds its expensive state (a CasADi solver, a policy
 thread (CasADi's thread map with IPOPT is not safe). ``"local"``: a :mod:`multiprocessing` pool
 started with ``spawn`` (a forked child of a process whose torch thread pool has run can
 deadlock), one torch thread each, or the calling process when ``workers == 1`` (scripts need the
-``if __name__ == "__main__":`` guard). ``"ray"``: Ray actors on the cluster of ``address`` or
-``RAY_ADDRESS``, else on a local Ray (``pip install -e '.[ray]'``). A result depends only on its
-item (which carries its own seed), so every backend, worker count and schedule gives the same
-results, bit for bit.
+``if __name__ == "__main__":`` guard). ``"ray"``: the actors of a :mod:`ray.util.multiprocessing`
+pool on the cluster of ``address`` or ``RAY_ADDRESS``, else on a local Ray (an optional extra).
+A result depends only on its item (which carries its own seed), so every backend, worker count
+and schedule gives the same results, bit for bit.
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ class ParallelConfig:
 
 
 _PROCESS_WORKER: list[Callable[[Any], Any]] = []
-"""The worker of a local pool's child process (set once by its initializer)."""
+"""The worker of a pool's process (set once by its initializer)."""
 
 
 def _init_process(make_worker: WorkerFactory, worker_args: Any) -> None:
@@ -63,24 +63,13 @@ def _run_in_process(indexed: tuple[int, Any]) -> tuple[int, Any]:
     return indexed[0], _PROCESS_WORKER[0](indexed[1])
 
 
-def _local_map(
-    make_worker: WorkerFactory, worker_args: Any, items: Sequence[Any], workers: int
-) -> Iterator[tuple[int, Any]]:
-    if workers == 1 or len(items) <= 1:
-        worker = make_worker(worker_args)
-        yield from ((index, worker(item)) for index, item in enumerate(items))
-    else:
-        processes, init = min(workers, len(items)), (make_worker, worker_args)
-        with mp.get_context("spawn").Pool(processes, _init_process, init) as pool:
-            yield from pool.imap_unordered(_run_in_process, list(enumerate(items)))
-
-
-def _ray_map(
-    make_worker: WorkerFactory, worker_args: Any, items: Sequence[Any], config: ParallelConfig
-) -> Iterator[tuple[int, Any]]:
+def _pool(config: ParallelConfig, processes: int, init: tuple[WorkerFactory, Any]) -> Any:
+    """A pool of ``processes`` local processes or Ray actors, each running ``_init_process``."""
+    if config.backend == "local":
+        return mp.get_context("spawn").Pool(processes, _init_process, init)
     try:
         import ray
-        from ray.util import ActorPool
+        from ray.util.multiprocessing import Pool
     except ImportError as exc:
         raise ConfigError(
             "backend: 'ray' needs Ray, which is an optional extra: pip install -e '.[ray]'"
@@ -90,21 +79,20 @@ def _ray_map(
         ray.init(address=address, log_to_driver=False)
     elif not ray.is_initialized():
         ray.init(num_cpus=config.workers, include_dashboard=False, log_to_driver=False)
+    return Pool(processes, _init_process, init, ray_remote_args={"num_cpus": 1})
 
-    @ray.remote(num_cpus=1)
-    class _Actor:
-        def __init__(self, factory: WorkerFactory, args: Any) -> None:
-            self.worker = factory(args)
 
-        def run(self, indexed: tuple[int, Any]) -> tuple[int, Any]:
-            return indexed[0], self.worker(indexed[1])
-
-    args_ref = ray.put(worker_args)
-    actors = [_Actor.remote(make_worker, args_ref) for _ in range(min(config.workers, len(items)))]
-    jobs = list(enumerate(items))
-    yield from ActorPool(actors).map_unordered(lambda actor, job: actor.run.remote(job), jobs)
-    for actor in actors:
-        ray.kill(actor)
+def _stream(
+    make_worker: WorkerFactory, worker_args: Any, items: Sequence[Any], config: ParallelConfig
+) -> Iterator[tuple[int, Any]]:
+    """(index, result) pairs as they finish; local work of one process stays in this one."""
+    if config.backend == "local" and (config.workers == 1 or len(items) <= 1):
+        worker = make_worker(worker_args)
+        yield from ((index, worker(item)) for index, item in enumerate(items))
+    elif items:
+        processes, init = min(config.workers, len(items)), (make_worker, worker_args)
+        with _pool(config, processes, init) as pool:
+            yield from pool.imap_unordered(_run_in_process, list(enumerate(items)))
 
 
 def parallel_map(
@@ -116,13 +104,8 @@ def parallel_map(
 ) -> list[Any]:
     """``[make_worker(worker_args)(item) for item in items]`` in parallel (``config``: 2 local
     processes by default); ``on_result`` sees each result as it arrives, in this process."""
-    config = config or ParallelConfig()
-    if config.backend == "ray":
-        stream = _ray_map(make_worker, worker_args, items, config)
-    else:
-        stream = _local_map(make_worker, worker_args, items, config.workers)
     results: list[Any] = [None] * len(items)
-    for index, result in stream:
+    for index, result in _stream(make_worker, worker_args, items, config or ParallelConfig()):
         results[index] = result
         if on_result is not None:
             on_result(result)

@@ -83,9 +83,8 @@ class LissajousReference:
     """Reference period in control steps; the step index is taken modulo this."""
 
     def __post_init__(self) -> None:
-        require(
-            self.kind == "lissajous", "reference.kind", f"must be 'lissajous', got {self.kind!r}"
-        )
+        kind_ok = self.kind == "lissajous"
+        require(kind_ok, "reference.kind", f"must be 'lissajous', got {self.kind!r}")
         for name in ("amplitude", "frequency", "phase", "center"):
             value = require_reals(getattr(self, name), f"reference.{name}", 2)
             object.__setattr__(self, name, value)
@@ -298,11 +297,8 @@ class Scenario:
         from torchctrl.io import read_config_file
 
         data = read_config_file(path, "scenario file")
-        if not data:
-            raise ConfigError(
-                f'scenario file: {path} is empty; give its fields, or base = "seed" to start '
-                "from a preset"
-            )
+        hint = 'give its fields, or base = "seed" to start from a preset'
+        require(bool(data), "scenario file", f"{path} is empty; {hint}")
         try:
             return cls.from_dict(data)
         except ConfigError as exc:

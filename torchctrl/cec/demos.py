@@ -103,9 +103,8 @@ class DemoConfig:
         ok = len(std) == 2 and all(math.isfinite(v) and v >= 0 for v in std)
         require(ok, "dart_std", f"needs 2 values ≥ 0 (v, ω), got {std!r}")
         object.__setattr__(self, "dart_std", tuple(float(v) for v in std))
-        fraction = self.dart_fraction
-        ok = 0.0 <= fraction <= 1.0
-        require(ok, "dart_fraction", f"must be in [0, 1], got {fraction!r}")
+        ok = 0.0 <= self.dart_fraction <= 1.0
+        require(ok, "dart_fraction", f"must be in [0, 1], got {self.dart_fraction!r}")
         require(isinstance(self.cec, CECConfig), "cec", "must be a CECConfig")
         ParallelConfig(self.backend, self.workers, self.address)  # validates the three
 

@@ -7,19 +7,15 @@ Multiple shooting in world coordinates, horizon T, noise replaced by its mean (z
     s.t.  x_{k+1} = f(x_k, u_k)                      (k = 0 … T−1, x_0 = the parameter)
           ‖p_k − c_j‖ + s_kj ≥ r_j + r_robot + δ_k   (k = 1 … T, every obstacle j)
 
-with e_k = error_state(x_k, r_{τ+k}), L the scenario's stage cost, L_T the same without the
-control term, f = :func:`torchctrl.model.dynamics` on CasADi symbols (the simulator's model),
-δ_k the back-off of :meth:`CECConfig.margins` and s the penalised slacks. A second (contact)
-tier repeats the keep-out rows at :meth:`CECConfig.contact_margins` with slacks c. x_0 is not
-constrained, so a state inside the margin still has a solution (in the slacks).
-
-p = [x_0 (3), r_τ … r_{τ+T} (3 each)]; w in fatrop's stage order
-[u_0, s_0, c_0 | x_1, u_1, s_1, c_1 | … | x_T, s_T, c_T]; g = [gap_1, obs_0 | gap_2, obs_1 | … |
-gap_T, obs_{T−1} | obs_T]. When the prediction model is not the scenario's plant (the default
-exact arc on the ``course2025`` Euler plant), the executed step is also constrained as the plant
-will produce it, ‖f_plant(x_0, u_0) − c_j‖ + s_0j ≥ r_j + r_robot + δ_1 (rows obs_0, slacks
-s_0, c_0; else empty): only u_0 is applied, so this takes the one-step model mismatch (up to
-v·Δ·|ω|Δ/2 = 0.125 m) out of the safety margin.
+with e_k = error_state(x_k, r_{τ+k}), L the stage cost (L_T without the control term), f =
+:func:`torchctrl.model.dynamics` on CasADi symbols, δ_k of :meth:`CECConfig.margins` and s the
+slacks; a contact tier repeats the rows at :meth:`CECConfig.contact_margins` with slacks c.
+x_0 has no rows, so a state inside the margin still has a solution (in the slacks).
+p = [x_0, r_τ … r_{τ+T}]; w = [u_0, s_0, c_0 | x_1, u_1, s_1, c_1 | … | x_T, s_T, c_T] (fatrop's
+stage order); g = [gap_1, obs_0 | gap_2, obs_1 | … | gap_T, obs_{T−1} | obs_T]. When the
+prediction model is not the plant (the exact arc on ``course2025``'s Euler plant), obs_0 holds
+‖f_plant(x_0, u_0) − c_j‖ + s_0j ≥ r_j + r_robot + δ_1: the executed step as the plant makes it
+(else s_0, c_0, obs_0 are empty), so the one-step model mismatch leaves the safety margin.
 """
 
 from __future__ import annotations
@@ -55,8 +51,7 @@ class RawSolve:
 
 
 class VectorLayout:
-    """Named blocks of one flat CasADi column, in the order they are added (no offset is kept
-    by hand); :meth:`index` stacks the indices of one name's blocks: [count, size]."""
+    """Named blocks of one CasADi column in the order added; :meth:`index`: [count, size]."""
 
     def __init__(self) -> None:
         self.parts: list[ca.SX] = []
@@ -78,15 +73,11 @@ class VectorLayout:
 
 
 class CECNLP:
-    """The parametric NLP and its solvers, built once.
-
-    Index arrays into ``w`` / ``g``: ``idx_u`` [T, 2], ``idx_x`` [T, 3] (x_1 … x_T), ``idx_s``
-    [T, m] (s_1 … s_T), ``idx_c`` [T, m or 0] (contact slacks), ``idx_s0`` / ``idx_c0`` (the
-    executed step's slacks, possibly empty), ``idx_gap`` [T, 3], ``idx_obs`` [T, rows].
-    ``margins`` [T]: δ_1 … δ_T; ``keep_out_stages`` / ``contact_stages`` [T, m]: the radii
-    r_j + r_robot + δ_k of both tiers; ``keep_out`` [m]: the first stage's; ``f`` / ``f_plant``:
-    CasADi x⁺ = f(x, u) of the prediction model / the scenario's plant (noise-free).
-    """
+    """The parametric NLP and its solvers, built once. Indices into w / g: ``idx_u`` [T, 2],
+    ``idx_x`` [T, 3], ``idx_s`` [T, m], ``idx_c`` [T, m or 0], ``idx_s0`` / ``idx_c0`` (maybe
+    empty), ``idx_gap`` [T, 3], ``idx_obs`` [T, rows]; ``margins`` [T] = δ_k; keep-out radii
+    ``keep_out_stages`` / ``contact_stages`` [T, m] (``keep_out`` [m]: stage 1's); ``f`` /
+    ``f_plant``: CasADi x⁺ = f(x, u) of the prediction model / the plant."""
 
     def __init__(self, scenario: Scenario, config: CECConfig) -> None:
         self.scenario, self.config = scenario, config
@@ -167,8 +158,7 @@ class CECNLP:
             rows += [d + C[k][j] - float(contact[j]) for j, d in enumerate(dist)]
         lookahead = self.config.heading_lookahead
         if k > 0 and lookahead > 0:
-            # the point `lookahead` ahead of x_k along its heading must be clear too: the
-            # robot cannot stop (v ≥ v_min), so facing the zone needs room to turn away
+            # the point `lookahead` ahead of x_k must be clear too (room to turn away)
             ahead = distances(
                 X[k][0] + lookahead * ca.cos(X[k][2]), X[k][1] + lookahead * ca.sin(X[k][2])
             )
