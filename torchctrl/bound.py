@@ -137,10 +137,8 @@ def reference_guess(scenario: Scenario, steps: int) -> tuple[np.ndarray, np.ndar
 
 
 class BoundNLP:
-    """The full-episode NLP and its IPOPT solver, built once: w = [u_0, x_1, …, u_{T−1}, x_T]
-    (5 per step); p = [x_0 (3), w_0 … w_{T−1} (3 each)]; per step k the 3 shooting gaps
-    x_{k+1} − f(x_k, u_k) − w_k = 0, then ‖p_{k+1} − c_j‖² − (r_j + r_robot + δ)² ≥ 0 per obstacle.
-    """
+    """The NLP and its IPOPT solver: w = [u_0, x_1, …, u_{T−1}, x_T], p = [x_0, w_0 … w_{T−1}],
+    per step the gaps x_{k+1} − f(x_k, u_k) − w_k = 0, then one keep-out row per obstacle."""
 
     def __init__(self, scenario: Scenario, steps: int, config: BoundConfig) -> None:
         self.scenario, self.steps, T = scenario, steps, steps
@@ -230,8 +228,7 @@ def _replay(scenario: Scenario, best: StartSolve, seed: int | None) -> dict[str,
     return out
 
 
-IMPROVEMENT = 1e-9
-"""A later start replaces the best only if it lowers J by more than this (relative)."""
+IMPROVEMENT = 1e-9  # relative decrease of J by which a later start replaces the best
 
 
 def _best(starts: Sequence[StartSolve]) -> StartSolve | None:

@@ -23,10 +23,8 @@ from typing import Any, Literal
 from torchctrl.scenario import ConfigError, require, require_int
 
 BACKENDS = ("local", "ray")
-"""Where the parallel work runs."""
-
+# make_worker(worker_args)(item) -> result; picklable (module-level)
 WorkerFactory = Callable[[Any], Callable[[Any], Any]]
-"""``make_worker(worker_args) -> worker``, ``worker(item) -> result``; picklable (module-level)."""
 
 
 @dataclass(frozen=True)
@@ -48,8 +46,7 @@ class ParallelConfig:
         require(address_ok, "address", "is only used with backend = 'ray'")
 
 
-_PROCESS_WORKER: list[Callable[[Any], Any]] = []
-"""The worker of a pool's process (set once by its initializer)."""
+_PROCESS_WORKER: list[Callable[[Any], Any]] = []  # a pool process's worker, set by its initializer
 
 
 def _init_process(make_worker: WorkerFactory, worker_args: Any) -> None:

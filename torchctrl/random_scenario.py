@@ -1,15 +1,14 @@
 """Random scenarios: a Lissajous reference, obstacles near it, a safe start, a noise level.
 
-:func:`random_scenario` draws a task deterministically from a seed (one NumPy generator per
-part, spawned from ``SeedSequence(seed)``); Δ, episode, bounds, robot radius, cost and plant
-come from ``base``.
+:func:`random_scenario` draws them from a seed (one generator per part, from
+``SeedSequence(seed)``); Δ, episode, bounds, robot radius, cost and plant come from ``base``.
 
 - **Reference.** r(t) = (A sin(a t + φx), B sin(b t + φy)), A, B ∈ :data:`AMPLITUDE_RANGE`,
   coprime cycles (nx, ny) ∈ :data:`CYCLE_PAIRS`, phases in [0, 2π), period T steps:
   a = 2π nx / (T Δ), b = 2π ny / (T Δ). As |ṙ| ≤ (2π / (T Δ)) √((A nx)² + (B ny)²), T is uniform
   on [max(T_lo, T_v), max(T_hi, T_v)], T_v = ⌈2π √((A nx)² + (B ny)²) / (Δ v_max)⌉, (T_lo, T_hi)
-  = :data:`PERIOD_RANGE`. Draws slower than v_min somewhere or turning faster than
-  :data:`MAX_TURN_RATE_FACTOR` · ω_max are drawn again.
+  = :data:`PERIOD_RANGE`; drawn again if slower than v_min or turning faster than
+  :data:`MAX_TURN_RATE_FACTOR` · ω_max somewhere.
 - **Obstacles.** K discs (uniform in 0…:data:`MAX_OBSTACLES` unless given), radius in
   :data:`OBSTACLE_RADIUS_RANGE`, centred :data:`PATH_OFFSET_RANGE` from a random reference point
   along its normal; kept if the centre is at least the lower offset from the whole path, the
@@ -37,24 +36,15 @@ from torchctrl.scenario import (
     require_int,
 )
 
-AMPLITUDE_RANGE: tuple[float, float] = (1.2, 2.5)
-"""Range of the Lissajous amplitudes A and B, metres."""
-CYCLE_PAIRS: tuple[tuple[int, int], ...] = ((1, 2), (2, 1), (1, 3), (3, 1), (2, 3), (3, 2))
-"""Whole cycles (nx, ny) of the x and y sinusoids per period: coprime, so the curve is closed."""
-PERIOD_RANGE: tuple[int, int] = (80, 160)
-"""Range of the period in control steps (raised where v_max requires a slower reference)."""
-MAX_TURN_RATE_FACTOR: float = 2.5
-"""Largest reference turn rate |α̇| as a multiple of max(|ω_min|, |ω_max|)."""
-MAX_OBSTACLES: int = 4
-"""Most obstacles a random scenario has."""
-OBSTACLE_RADIUS_RANGE: tuple[float, float] = (0.3, 0.6)
-"""Range of the obstacle radii, metres."""
-PATH_OFFSET_RANGE: tuple[float, float] = (0.2, 0.9)
-"""Range of the distance from an obstacle's centre to the reference point it is placed by."""
-MAX_BLOCKED_FRACTION: float = 1.0 / 3.0
-"""Largest fraction of the reference path (by time) inside keep-out discs."""
-NOISE_SCALE_RANGE: tuple[float, float] = (0.5, 2.0)
-"""Range of the noise scale s (σ = s · σ_base), drawn log-uniformly."""
+AMPLITUDE_RANGE = (1.2, 2.5)  # of the Lissajous amplitudes A and B, metres
+CYCLE_PAIRS = ((1, 2), (2, 1), (1, 3), (3, 1), (2, 3), (3, 2))  # (nx, ny), coprime: closed curves
+PERIOD_RANGE = (80, 160)  # control steps (raised where v_max needs a slower reference)
+MAX_TURN_RATE_FACTOR = 2.5  # largest reference |α̇| / max(|ω_min|, |ω_max|)
+MAX_OBSTACLES = 4
+OBSTACLE_RADIUS_RANGE = (0.3, 0.6)  # metres
+PATH_OFFSET_RANGE = (0.2, 0.9)  # metres from an obstacle's centre to its reference point
+MAX_BLOCKED_FRACTION = 1.0 / 3.0  # of the reference path (by time) inside keep-out discs
+NOISE_SCALE_RANGE = (0.5, 2.0)  # of s in σ = s · σ_base, drawn log-uniformly
 
 _SAMPLES_PER_STEP = 16  # path samples per control step for the distance and speed checks
 _TRIES = 200  # draws per obstacle (and per reference) before starting over
@@ -120,9 +110,8 @@ def random_scenario(
     base: Scenario | str = "seed",
     start_clearance: float = 0.5,
 ) -> Scenario:
-    """A random, valid scenario drawn from ``seed``, named ``random-<seed>`` (``-k<K>``,
-    ``-s<scale>`` if given). Count, noise and shape have their own generators, so giving
-    ``obstacles`` or ``noise_scale`` leaves the other draws (if the first reference can hold K)."""
+    """A valid scenario ``random-<seed>`` (``-k<K>``, ``-s<scale>`` if given; giving them leaves
+    the other draws as they are, unless the first reference cannot hold K obstacles)."""
     _check_draw(seed, obstacles, noise_scale, start_clearance)
     base_scenario = base if isinstance(base, Scenario) else load_scenario(base)
     dt = base_scenario.dt

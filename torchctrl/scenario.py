@@ -1,10 +1,6 @@
-"""The task, defined once: a frozen, validated scenario configuration.
-
-A :class:`Scenario` holds every constant of the tracking problem in ``docs/problem.md``.
-Presets (:data:`PRESETS`): ``"seed"`` (exact sinc plant) and ``"course2025"`` (the course
-simulator's Euler plant). Scenarios load from and save to TOML or JSON (a file may start from a
-preset with ``base = "seed"``); invalid values fail at construction with a message naming the
-field.
+"""The task, defined once: a frozen, validated :class:`Scenario` of ``docs/problem.md``, the
+presets ``"seed"`` (exact sinc plant) and ``"course2025"`` (Euler plant), TOML/JSON files (which
+may start from a preset: ``base = "seed"``). Invalid values fail with a message naming the field.
 """
 
 from __future__ import annotations
@@ -56,8 +52,7 @@ def require_real(value: Any, field_name: str, minimum: float | None = None) -> f
 
 
 def require_reals(value: Any, field_name: str, count: int) -> tuple[float, ...]:
-    """``value`` as ``count`` floats; ``ConfigError`` unless it is a list, tuple or 1-D array of
-    exactly ``count`` finite reals."""
+    """``value`` (a list, tuple or 1-D array of ``count`` finite reals) as a tuple of floats."""
     ok = isinstance(value, (list, tuple)) or (isinstance(value, np.ndarray) and value.ndim == 1)
     ok = ok and len(value) == count and all(_is_real(v) and math.isfinite(v) for v in value)
     require(ok, field_name, f"needs {count} finite numbers, got {value!r}")
@@ -66,8 +61,7 @@ def require_reals(value: Any, field_name: str, count: int) -> tuple[float, ...]:
 
 @dataclass(frozen=True)
 class LissajousReference:
-    """The periodic reference r(t) = c + (A sin(a t + φx), B sin(b t + φy)), t = kΔ, with heading
-    α(t) = atan2(ṙy, ṙx); it repeats every :attr:`period_steps` control steps."""
+    """r(t) = c + (A sin(a t + φx), B sin(b t + φy)), t = kΔ, heading α = atan2(ṙy, ṙx)."""
 
     kind: Literal["lissajous"] = "lissajous"
     """Discriminator for the reference type in files."""
@@ -103,8 +97,7 @@ class LissajousReference:
             )
 
     def evaluate(self, k: Any, dt: float) -> tuple[Any, Any, Any]:
-        """(rx, ry, α) at step ``k`` mod period (scalar or array of any back-end; shapes follow
-        ``k``; pass a float64 tensor for float64 results)."""
+        """(rx, ry, α) at step ``k`` mod period (any back-end; shapes and dtype follow ``k``)."""
         ops = ops_for(k)
         n = float(self.period_steps)
         t = (k - n * ops.floor(k / n)) * dt
@@ -291,9 +284,8 @@ class Scenario:
 
     @classmethod
     def from_file(cls, path: str | Path) -> Scenario:
-        """Load a ``.toml`` or ``.json`` file of :meth:`to_dict`'s fields (with ``base``, see
-        :meth:`from_dict`; without, omitted fields take the defaults). ``[[obstacles]]`` tables
-        are *all* the obstacles; ``obstacles = []`` removes them. Errors name field and file."""
+        """A ``.toml``/``.json`` file of :meth:`from_dict`'s fields; ``[[obstacles]]`` tables are
+        *all* the obstacles (``obstacles = []``: none). Errors name the field and the file."""
         from torchctrl.io import read_config_file
 
         data = read_config_file(path, "scenario file")
@@ -327,8 +319,7 @@ def _build(cls: type, data: Any, field_name: str) -> Any:
 
 
 def _to_toml(data: Mapping[str, Any]) -> str:
-    """Minimal TOML writer for the scenario's shape: scalars, arrays, tables, arrays of tables
-    (its values written as JSON, which TOML reads the same)."""
+    """TOML of the scenario's shape (tables, arrays of tables; values as JSON, valid TOML)."""
     lines: list[str] = []
     tables: list[str] = []
     for key, value in data.items():
@@ -359,8 +350,7 @@ def preset(name: str) -> Scenario:
 
 
 def load_scenario(spec: str | Path) -> Scenario:
-    """A preset name or a ``.toml``/``.json`` scenario file, fully validated (any problem is a
-    :class:`ConfigError` here, before any work starts)."""
+    """A preset name or a ``.toml``/``.json`` file, validated (a :class:`ConfigError` if not)."""
     spec_str = str(spec)
     if spec_str.endswith((".toml", ".json")) and spec_str not in PRESETS:
         return Scenario.from_file(spec_str)
@@ -368,7 +358,6 @@ def load_scenario(spec: str | Path) -> Scenario:
 
 
 def scenario_digest(scenario: Scenario) -> str:
-    """SHA-256 (64 hex characters) of :meth:`Scenario.to_dict` as JSON with sorted keys and no
-    whitespace: equal scenarios share it, any changed value (the name too) changes it."""
+    """SHA-256 (hex) of :meth:`Scenario.to_dict` as JSON, sorted keys and no whitespace."""
     canonical = json.dumps(scenario.to_dict(), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(canonical.encode()).hexdigest()

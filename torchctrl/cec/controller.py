@@ -27,8 +27,7 @@ from torchctrl.cec.nlp import CECNLP, RawSolve
 from torchctrl.model import wrap_angle
 from torchctrl.scenario import Scenario
 
-SLACK_RESTART = 1e-3
-"""A plan whose largest contact slack exceeds this (metres) triggers the multi-start."""
+SLACK_RESTART = 1e-3  # metres of contact slack in a plan that trigger the multi-start
 
 Status = Literal["ok", "ok_fallback_solver", "shifted_plan", "safe_control"]
 STATUSES: tuple[Status, ...] = get_args(Status)
@@ -51,14 +50,11 @@ def _shift_duals(lam: np.ndarray, *blocks: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class CECSolution:
-    """The outcome of one CEC step (NumPy float64 arrays): the control ``u`` [2] to apply,
-    inside the bounds; the plan ``plan_u`` [T, 2] (u_0 = ``u``) and ``plan_x`` [T + 1, 3] (x_0 =
-    the state, θ on its branch); the step ``k``; ``status`` (:data:`STATUSES`); the ``solver`` of
-    the plan (``"none"`` if none converged) and its ``return_status``; ``iterations`` over all
-    attempts; wall and thread CPU time of the whole step (``solve_ms``, ``cpu_ms``); the NLP
-    ``cost`` (NaN without a converged plan); ``max_slack``, metres of keep-out violation of the
-    plan; ``initial_clearance`` of the state to r_j + r_robot + δ (< 0: inside); ``warm``: from
-    a shifted previous solution; ``restarted``: the multi-start ran."""
+    """One CEC step (float64): the control ``u`` [2], the plan ``plan_u`` [T, 2] (u_0 = u) and
+    ``plan_x`` [T + 1, 3] (x_0 = the state); ``status`` (:data:`STATUSES`), the plan's ``solver``
+    (``"none"``) and its ``return_status``; ``iterations``; wall and CPU time of the step (ms);
+    the NLP ``cost`` (NaN: no plan converged); ``max_slack`` (m of keep-out violation);
+    ``initial_clearance`` of the state (< 0: inside); ``warm``; ``restarted`` (multi-start)."""
 
     u: np.ndarray
     plan_u: np.ndarray

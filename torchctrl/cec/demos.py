@@ -57,8 +57,7 @@ from torchctrl.plant import KinematicPlant
 from torchctrl.scenario import Scenario, load_scenario, require, require_int
 from torchctrl.sim import closed_loop
 
-DEMOS_FORMAT = "torchctrl-cec-demos/1"
-"""The format string written to and required from demonstration files."""
+DEMOS_FORMAT = "torchctrl-cec-demos/1"  # written to and required from demonstration files
 
 
 @dataclass(frozen=True)
@@ -115,9 +114,7 @@ class DemoConfig:
 
 @dataclass(frozen=True)
 class CECDemos:
-    """A loaded demonstration file: the per-sample ``tensors`` of the module docstring (also
-    attributes: ``demos.state``), the ``statuses`` they index, the generating :class:`DemoConfig`
-    as a dict, the scenario, the run's summary and provenance."""
+    """A loaded demonstration file (the module docstring's keys; tensors also as attributes)."""
 
     tensors: dict[str, torch.Tensor]
     statuses: tuple[str, ...]
@@ -228,9 +225,8 @@ def generate_demos(
     scenario: Scenario | None = None,
     progress: bool = True,
 ) -> CECDemos:
-    """Generate the demonstrations (:func:`torchctrl.parallel.parallel_map` of the episodes;
-    ``scenario`` overrides ``cfg.scenario``; ``progress``: a tqdm bar of labelled states); write
-    them to ``out`` (``.pt``, atomically) if given."""
+    """Run the episodes in parallel (``scenario`` overrides ``cfg.scenario``; ``progress``: a
+    tqdm bar); write the file to ``out`` (``.pt``, atomically) if given."""
     from tqdm import tqdm
 
     scenario, steps = scenario or load_scenario(cfg.scenario), cfg.steps

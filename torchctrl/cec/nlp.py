@@ -31,8 +31,7 @@ from torchctrl.cec.config import CECConfig
 from torchctrl.model import dynamics, error_state, stage_cost
 from torchctrl.scenario import Scenario
 
-SQRT_EPS = 1e-9
-"""Added under the square root of the obstacle distance, so it stays smooth at the centre."""
+SQRT_EPS = 1e-9  # under the square root of the obstacle distance: smooth at the centre
 
 
 @dataclass

@@ -1,10 +1,7 @@
-"""The seed report's CEC as it was run, the benchmark baseline of ``scripts/bench_cec.py``.
-
-Every call builds a CasADi ``Opti`` problem in error coordinates (U ∈ R^{2T}, E ∈ R^{3T}; exact
-:func:`torchctrl.model.error_dynamics`, hard bounds, hard ‖p_k − c_j‖ ≥ r_j + r_robot, the same
-discounted cost) and solves it with IPOPT from zero; on failure it applies the last iterate's
-first control (clipped) and counts it.
-"""
+"""The seed report's CEC as it was run, the baseline of ``scripts/bench_cec.py``: every call
+builds an ``Opti`` NLP in error coordinates (U ∈ R^{2T}, E ∈ R^{3T}, exact error dynamics, hard
+bounds and ‖p_k − c_j‖ ≥ r_j + r_robot) and solves it cold with IPOPT; a failure applies the last
+iterate's first control (clipped) and is counted."""
 
 from __future__ import annotations
 
