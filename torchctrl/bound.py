@@ -19,6 +19,7 @@ its controls replayed through :func:`torchctrl.sim.simulate`.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
 import time
@@ -76,7 +77,6 @@ class BoundConfig:
             require_int(getattr(self, name), name, minimum)
         std = self.restart_std
         require(math.isfinite(std) and std >= 0, "restart_std", f"must be ≥ 0, got {std!r}")
-        require_int(self.workers, "workers", 1)
         ParallelConfig(self.backend, self.workers, self.address)  # validates the three
         if self.steps is not None:
             require_int(self.steps, "steps", 1)
@@ -127,8 +127,7 @@ def reference_guess(scenario: Scenario, steps: int) -> tuple[np.ndarray, np.ndar
     ref = np.asarray(reference_state(scenario, np.arange(steps + 1)), dtype=float)
     states = ref.copy()
     states[:, 2] = np.unwrap(ref[:, 2])
-    theta0 = scenario.initial_state[2]
-    states[:, 2] += 2 * math.pi * round((theta0 - states[0, 2]) / (2 * math.pi))
+    states[:, 2] += 2 * math.pi * round((scenario.initial_state[2] - states[0, 2]) / (2 * math.pi))
     states[0] = scenario.initial_state
     speed = np.linalg.norm(np.diff(ref[:, :2], axis=0), axis=1) / scenario.dt
     turn = np.diff(np.unwrap(ref[:, 2])) / scenario.dt
@@ -322,24 +321,19 @@ def _clairvoyant_record(draws: Sequence[ProblemResult]) -> dict[str, Any]:
     metrics: dict[str, Any] = {}
     if replays:
         cost.update(stats([r["mean_stage_cost"] for r in replays]))
-        for metric in ("course", "aligned"):
-            metrics[metric] = {
-                name: stats([r[metric][name] for r in replays]) for name in ("err_trans", "err_rot")
-            }
+        for metric, name in itertools.product(("course", "aligned"), ("err_trans", "err_rot")):
+            metrics.setdefault(metric, {})[name] = stats([r[metric][name] for r in replays])
     else:
         cost.update(mean=None, std=None)
     clearances = [r["min_clearance_m"] for r in replays if r["min_clearance_m"] is not None]
-    return {
-        "mean_stage_cost": cost,
-        **metrics,
-        "seeds": [d.seed for d in draws],
-        "failed_seeds": [d.seed for d in draws if not d.success],
-        "collision_steps": sum(r["collision_steps"] for r in replays),
-        "min_clearance_m": min(clearances, default=None),
-        "starts": [len(d.starts) for d in draws],
-        "starts_succeeded": [sum(s.success for s in d.starts) for d in draws],
-        "best_start": [d.best.start if d.best else None for d in draws],
-    }
+    out = {"mean_stage_cost": cost, **metrics, "seeds": [d.seed for d in draws]}
+    out["failed_seeds"] = [d.seed for d in draws if not d.success]
+    out["collision_steps"] = sum(r["collision_steps"] for r in replays)
+    out["min_clearance_m"] = min(clearances, default=None)
+    out["starts"] = [len(d.starts) for d in draws]
+    out["starts_succeeded"] = [sum(s.success for s in d.starts) for d in draws]
+    out["best_start"] = [d.best.start if d.best else None for d in draws]
+    return out
 
 
 def _solver_record(problems: Sequence[ProblemResult]) -> dict[str, Any]:

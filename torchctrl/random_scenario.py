@@ -123,11 +123,8 @@ def random_scenario(
     drawn_scale = float(math.exp(noise_rng.uniform(math.log(low), math.log(high))))
     count = drawn_count if obstacles is None else obstacles
     scale = drawn_scale if noise_scale is None else float(noise_scale)
-    name = f"random-{seed}"
-    if obstacles is not None:
-        name += f"-k{obstacles}"
-    if noise_scale is not None:
-        name += f"-s{scale:g}"
+    name = f"random-{seed}" + ("" if obstacles is None else f"-k{obstacles}")
+    name += "" if noise_scale is None else f"-s{scale:g}"
     for _ in range(_TRIES):
         reference = _draw_reference(ref_rng, base_scenario)
         path = np.stack(reference.evaluate(_sample_times(reference, dt) / dt, dt), axis=-1)

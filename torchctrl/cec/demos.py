@@ -6,31 +6,17 @@ worker processes. In a fraction of the episodes (DART) Gaussian noise is added t
 *executed* control, so the data covers recoveries; the label is always the CEC's own control.
 
 File format (``torchctrl-cec-demos/1``), one ``torch.save`` dict written atomically: ``"format"``,
-``"tensors"`` (per labelled state, S samples, T = horizon):
-
-  ============== ============ ===========================================================
-  key            shape, dtype meaning
-  ============== ============ ===========================================================
-  ``state``      [S, 3] f64   world (x, y, θ) the CEC saw (θ unwrapped, as integrated)
-  ``k``          [S] int64    step index of the reference (absolute; use k mod period)
-  ``error``      [S, 3] f64   e = error_state(state, r_k) = (x − rx, y − ry, wrap(θ − α))
-  ``u``          [S, 2] f64   the CEC control (the label), inside the bounds
-  ``u_applied``  [S, 2] f64   the executed control (u plus DART noise, clipped)
-  ``plan_u``     [S, T, 2]    the CEC's planned controls u_0 … u_{T−1} (float32)
-  ``plan_x``     [S, T+1, 3]  the CEC's planned states x_0 … x_T (float32)
-  ``status``     [S] int8     index into ``"statuses"`` (0 = "ok": primary solver converged)
-  ``max_slack``  [S] f32      largest obstacle slack of the plan (m; 0 = plan clear)
-  ``episode``    [S] int32    episode id
-  ``t``          [S] int32    step within the episode
-  ``dart``       [S] bool     the episode had DART noise on the executed controls
-  ``noise_seed`` [S] int64    the episode's motion noise is ``draw_noise(scenario, noise_seed)``
-  ============== ============ ===========================================================
-
-``"statuses"`` (:data:`~torchctrl.cec.controller.STATUSES`), ``"config"`` (the
-:class:`DemoConfig`), ``"scenario"``, ``"timings"`` (``{"solve_ms": [S] f32}``, kept apart from
-the tensors, which depend on the configuration alone), ``"summary"`` (counts, timing,
-``states_per_s`` and ``projected_states_per_s`` = workers × states per CPU-second) and
-``"provenance"``.
+``"tensors"`` per labelled state (S samples, T = horizon): ``state`` [S, 3] f64 (the (x, y, θ)
+the CEC saw, θ unwrapped), ``k`` [S] int64 (absolute reference step), ``error`` [S, 3] f64
+(error_state(state, r_k)), ``u`` [S, 2] f64 (the CEC's control, the label), ``u_applied`` [S, 2]
+f64 (u plus DART noise, clipped), ``plan_u`` [S, T, 2] and ``plan_x`` [S, T + 1, 3] f32 (the
+plan), ``status`` [S] int8 (index into ``"statuses"``), ``max_slack`` [S] f32 (m), ``episode``
+and ``t`` [S] int32 (step in the episode), ``dart`` [S] bool, ``noise_seed`` [S] int64 (the
+episode's motion noise is ``draw_noise(scenario, noise_seed)``); ``"statuses"``
+(:data:`~torchctrl.cec.controller.STATUSES`), ``"config"`` (the :class:`DemoConfig`),
+``"scenario"``, ``"timings"`` (``{"solve_ms": [S] f32}``, apart from the tensors, which depend
+on the configuration alone), ``"summary"`` (counts, timing, ``states_per_s`` and
+``projected_states_per_s`` = workers × states per CPU-second) and ``"provenance"``.
 """
 
 from __future__ import annotations
@@ -160,14 +146,13 @@ def _run_episode(
     ctrl.reset()
     plant, steps = KinematicPlant(scenario), cfg.steps
     sols: list[CECSolution] = []
-    low, high = np.array(scenario.control_low), np.array(scenario.control_high)
 
     def label(state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """Label the plant's float64 state; execute the label plus DART noise, clipped."""
         sol = ctrl.solve(plant.states[0].numpy(), int(k[0]))
         u = sol.u if dart_noise is None else sol.u + dart_noise[len(sols)]
         sols.append(sol)
-        return torch.from_numpy(np.clip(u, low, high)[None])
+        return torch.from_numpy(np.clip(u, scenario.control_low, scenario.control_high)[None])
 
     run = closed_loop(plant, label, [noise_seed], steps, torch.from_numpy(x0), first_step=k0)
     out: dict[str, np.ndarray] = {
@@ -192,8 +177,7 @@ def _run_episode(
 
 def _episode_worker(args: tuple[dict[str, Any], DemoConfig]) -> Callable[[int], dict[str, Any]]:
     """A worker process's episode runner: one CEC (one compiled CasADi NLP) per process."""
-    scenario_dict, cfg = args
-    scenario = Scenario.from_dict(scenario_dict)
+    scenario, cfg = Scenario.from_dict(args[0]), args[1]
     ctrl = CECController(scenario, cfg.cec)
     return functools.partial(_run_episode, ctrl, scenario, scenario.reference_table(), cfg)
 
