@@ -16,8 +16,6 @@ starts (local minima) and the best success kept (none: reported failed); its cos
 its controls replayed through :func:`torchctrl.sim.simulate`.
 """
 
-from __future__ import annotations
-
 import dataclasses
 import itertools
 import json

@@ -12,8 +12,6 @@ A result depends only on its item (which carries its own seed), so every backend
 and schedule gives the same results, bit for bit.
 """
 
-from __future__ import annotations
-
 import multiprocessing as mp
 import os
 from collections.abc import Callable, Iterator, Sequence

@@ -18,13 +18,12 @@
 - **Start** (r(0), α(0)); **noise** σ = s · σ_base, s log-uniform in :data:`NOISE_SCALE_RANGE`.
 """
 
-from __future__ import annotations
-
 import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numpy.random import SeedSequence
 
 from torchctrl.scenario import (
     ConfigError,
@@ -115,9 +114,7 @@ def random_scenario(
     _check_draw(seed, obstacles, noise_scale, start_clearance)
     base_scenario = base if isinstance(base, Scenario) else load_scenario(base)
     dt = base_scenario.dt
-    count_rng, noise_rng, ref_rng, obs_rng = (
-        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4)
-    )
+    count_rng, noise_rng, ref_rng, obs_rng = map(np.random.default_rng, SeedSequence(seed).spawn(4))
     drawn_count = int(count_rng.integers(0, MAX_OBSTACLES + 1))
     low, high = NOISE_SCALE_RANGE
     drawn_scale = float(math.exp(noise_rng.uniform(math.log(low), math.log(high))))
@@ -153,11 +150,10 @@ def _draw_reference(rng: np.random.Generator, base: Scenario) -> LissajousRefere
         t_v = math.ceil(2 * math.pi * math.hypot(amp_x * n_x, amp_y * n_y) / (base.dt * v_max))
         period = int(rng.integers(max(PERIOD_RANGE[0], t_v), max(PERIOD_RANGE[1], t_v) + 1))
         omega = 2 * math.pi / (period * base.dt)
+        amplitude, frequency = (float(amp_x), float(amp_y)), (n_x * omega, n_y * omega)
+        phase = tuple(float(p) for p in rng.uniform(0.0, 2 * math.pi, size=2))
         reference = LissajousReference(
-            amplitude=(float(amp_x), float(amp_y)),
-            frequency=(n_x * omega, n_y * omega),
-            phase=tuple(float(p) for p in rng.uniform(0.0, 2 * math.pi, size=2)),
-            period_steps=period,
+            amplitude=amplitude, frequency=frequency, phase=phase, period_steps=period
         )
         speed, turn_rate = _speed_and_turn_rate(reference, base.dt)
         turn_cap = MAX_TURN_RATE_FACTOR * max(abs(w) for w in base.w_bounds)

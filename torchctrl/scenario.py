@@ -3,8 +3,6 @@ presets ``"seed"`` (exact sinc plant) and ``"course2025"`` (Euler plant), TOML/J
 may start from a preset: ``base = "seed"``). Invalid values fail with a message naming the field.
 """
 
-from __future__ import annotations
-
 import dataclasses
 import hashlib
 import json
@@ -239,7 +237,7 @@ class Scenario:
         k = np.arange(self.period_steps, dtype=float)
         return np.stack(self.reference.evaluate(k, self.dt), axis=-1)
 
-    def replace(self, **changes: Any) -> Scenario:
+    def replace(self, **changes: Any) -> "Scenario":
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
 
@@ -248,7 +246,7 @@ class Scenario:
         return plain_config(self)  # type: ignore[no-any-return]
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> Scenario:
+    def from_dict(cls, data: Mapping[str, Any]) -> "Scenario":
         """Build from a dict like :meth:`to_dict`'s; ``base`` names a preset to start from: a
         table given (``reference``, ``cost``) replaces only its keys of the base, a list
         (``obstacles``, …) the whole list. Unknown keys and wrong types are errors naming the
@@ -283,7 +281,7 @@ class Scenario:
         return json.dumps(self.to_dict(), indent=2)
 
     @classmethod
-    def from_file(cls, path: str | Path) -> Scenario:
+    def from_file(cls, path: str | Path) -> "Scenario":
         """A ``.toml``/``.json`` file of :meth:`from_dict`'s fields; ``[[obstacles]]`` tables are
         *all* the obstacles (``obstacles = []``: none). Errors name the field and the file."""
         from torchctrl.io import read_config_file

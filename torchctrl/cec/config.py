@@ -1,7 +1,5 @@
 """Configuration of the certainty-equivalent controller (CEC) and of its demonstrations."""
 
-from __future__ import annotations
-
 import math
 from dataclasses import dataclass
 from statistics import NormalDist

@@ -11,13 +11,11 @@ homotopy class of its guess (the far side of an obstacle), so the multi-start
 (:attr:`CECConfig.multi_start`) also solves from the cold guess and hard turns at v_min.
 """
 
-from __future__ import annotations
-
 import math
 import time
 from collections import Counter
 from dataclasses import dataclass
-from typing import Literal, get_args
+from typing import Literal, TypeAlias, get_args
 
 import numpy as np
 import torch
@@ -33,6 +31,7 @@ Status = Literal["ok", "ok_fallback_solver", "shifted_plan", "safe_control"]
 STATUSES: tuple[Status, ...] = get_args(Status)
 """Solve outcomes, best first: primary solver converged; fallback solver converged; previous
 plan reused; safe control. Only the first two are optimal solutions of the NLP."""
+WarmStart: TypeAlias = "Literal['previous', 'cold'] | CECSolution"
 
 
 def _shift(rows: np.ndarray) -> np.ndarray:
@@ -83,9 +82,6 @@ class CECSolution:
         return max(0.0, self.max_slack, -self.initial_clearance)
 
 
-WarmStart = Literal["previous", "cold"] | CECSolution
-
-
 class CECController:
     """One robot's CEC: compiles the NLP (or shares ``nlp``, a :class:`CECNLP` of the same
     scenario and configuration; see :meth:`clone`), then :meth:`solve` once per step."""
@@ -107,7 +103,7 @@ class CECController:
         """Multi-starts ``triggered`` and ``improved`` (another guess's plan won)."""
         self.reset()
 
-    def clone(self) -> CECController:
+    def clone(self) -> "CECController":
         """A fresh controller (cold, zero counters) sharing this one's compiled NLP."""
         return CECController(self.scenario, self.config, nlp=self.nlp)
 

@@ -19,8 +19,6 @@ on the configuration alone), ``"summary"`` (counts, timing, ``states_per_s`` and
 ``projected_states_per_s`` = workers × states per CPU-second) and ``"provenance"``.
 """
 
-from __future__ import annotations
-
 import functools
 import json
 import math

@@ -18,8 +18,6 @@ prediction model is not the plant (the exact arc on ``course2025``'s Euler plant
 (else s_0, c_0, obs_0 are empty), so the one-step model mismatch leaves the safety margin.
 """
 
-from __future__ import annotations
-
 import math
 from dataclasses import dataclass
 from typing import Any

@@ -3,8 +3,6 @@ builds an ``Opti`` NLP in error coordinates (U ∈ R^{2T}, E ∈ R^{3T}, exact e
 bounds and ‖p_k − c_j‖ ≥ r_j + r_robot) and solves it cold with IPOPT; a failure applies the last
 iterate's first control (clipped) and is counted."""
 
-from __future__ import annotations
-
 import time
 from collections import Counter
 
