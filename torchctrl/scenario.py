@@ -16,7 +16,7 @@ from typing import Any, Literal
 import numpy as np
 
 from torchctrl._ops import ops_for
-from torchctrl.io import check_keys, plain_config
+from torchctrl.io import atomic_write_text, check_keys, plain_config, read_config_file
 
 
 class ConfigError(ValueError):
@@ -284,8 +284,6 @@ class Scenario:
     def from_file(cls, path: str | Path) -> "Scenario":
         """A ``.toml``/``.json`` file of :meth:`from_dict`'s fields; ``[[obstacles]]`` tables are
         *all* the obstacles (``obstacles = []``: none). Errors name the field and the file."""
-        from torchctrl.io import read_config_file
-
         data = read_config_file(path, "scenario file")
         hint = 'give its fields, or base = "seed" to start from a preset'
         require(bool(data), "scenario file", f"{path} is empty; {hint}")
@@ -296,8 +294,6 @@ class Scenario:
 
     def to_file(self, path: str | Path) -> None:
         """Write the scenario as ``.toml`` or ``.json`` (by the suffix), atomically."""
-        from torchctrl.io import atomic_write_text
-
         path = Path(path)
         if path.suffix not in (".toml", ".json"):
             raise ConfigError(f"scenario file: expected a .toml or .json file, got {path.name!r}")

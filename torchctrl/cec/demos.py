@@ -30,6 +30,7 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from torchctrl.cec.config import CECConfig
 from torchctrl.cec.controller import STATUSES, CECController, CECSolution
@@ -209,8 +210,6 @@ def generate_demos(
 ) -> CECDemos:
     """Run the episodes in parallel (``scenario`` overrides ``cfg.scenario``; ``progress``: a
     tqdm bar); write the file to ``out`` (``.pt``, atomically) if given."""
-    from tqdm import tqdm
-
     scenario, steps = scenario or load_scenario(cfg.scenario), cfg.steps
     start = time.perf_counter()
     bar = tqdm(total=cfg.episodes * steps, unit="state", desc="cec demos", disable=not progress)

@@ -30,6 +30,7 @@ from torchctrl.model import dynamics, error_state, stage_cost
 from torchctrl.scenario import Scenario
 
 SQRT_EPS = 1e-9  # under the square root of the obstacle distance: smooth at the centre
+Duals = np.ndarray | None  # multipliers to warm-start a solve with (None: the solver's own)
 
 
 @dataclass
@@ -207,8 +208,7 @@ class CECNLP:
         self.lbg, self.ubg = ca.DM(np.zeros(self.n_g)), ca.DM(ubg)
 
     def _build_solver(self, name: str) -> ca.Function:
-        """fatrop (with the stage structure) or IPOPT; a fallback runs at tol ≤ 1e-6 with
-        :attr:`CECConfig.fallback_max_iter` (fatrop: μ₀ = 0.1)."""
+        """fatrop (given the stage structure) or IPOPT; fallbacks: tol ≤ 1e-6, fatrop μ₀ = 0.1."""
         cfg = self.config
         primary = name == cfg.solver
         tol = cfg.tol if primary else min(cfg.tol, 1e-6)
@@ -234,12 +234,7 @@ class CECNLP:
         return np.concatenate([state, ref_window.ravel()])
 
     def solve(
-        self,
-        solver: str,
-        p: np.ndarray,
-        w0: np.ndarray,
-        lam_g0: np.ndarray | None = None,
-        lam_x0: np.ndarray | None = None,
+        self, solver: str, p: np.ndarray, w0: np.ndarray, lam_g0: Duals = None, lam_x0: Duals = None
     ) -> RawSolve:
         """Call one solver from the guess ``w0`` (and duals where given)."""
         fn = self._solvers[solver]
