@@ -188,8 +188,7 @@ class BoundNLP:
 
 @dataclass(frozen=True)
 class ProblemResult:
-    """The starts for one noise seed (``None``: noise-free), the best (``None``: all failed) and
-    its replay's metrics (:func:`_replay`)."""
+    """The starts for one seed (``None``: noise-free), the best (or ``None``) and its replay."""
 
     seed: int | None
     starts: tuple[StartSolve, ...]
@@ -346,8 +345,7 @@ def _solver_record(problems: Sequence[ProblemResult]) -> dict[str, Any]:
 
 
 def compute_bound(config: BoundConfig, scenario: Scenario | None = None) -> BoundResult:
-    """The noise-free problem, then the draws (:func:`torchctrl.parallel.parallel_map`, one NLP
-    per worker); ``scenario`` replaces ``config.scenario`` if given."""
+    """The noise-free problem, then the draws in parallel (``scenario``: not the config's)."""
     scenario = config.load_scenario() if scenario is None else scenario
     steps = scenario.episode_steps if config.steps is None else config.steps
     begin = time.perf_counter()
@@ -363,8 +361,7 @@ def compute_bound(config: BoundConfig, scenario: Scenario | None = None) -> Boun
 
 
 def gap_to_bound(mean_stage_cost: float, bound: BoundResult | Mapping[str, Any]) -> float:
-    """A policy's mean stage cost / the clairvoyant bound's mean (``bound``: a
-    :class:`BoundResult` or its :meth:`~BoundResult.to_dict`); ``ValueError`` if no draw solved."""
+    """A policy's mean stage cost / the bound's (a :class:`BoundResult` or its record's) mean."""
     rec = bound.to_dict() if isinstance(bound, BoundResult) else bound
     mean = rec["clairvoyant"]["mean_stage_cost"]["mean"]
     if mean is None or not mean > 0:

@@ -97,8 +97,7 @@ def parallel_map(
     config: ParallelConfig | None = None,
     on_result: Callable[[Any], None] | None = None,
 ) -> list[Any]:
-    """``[make_worker(worker_args)(item) for item in items]`` in parallel (``config``: 2 local
-    processes by default); ``on_result`` sees each result as it arrives, in this process."""
+    """``[make_worker(worker_args)(item) for item in items]`` in parallel; ``on_result(result)``."""
     results: list[Any] = [None] * len(items)
     for index, result in _stream(make_worker, worker_args, items, config or ParallelConfig()):
         results[index] = result

@@ -247,10 +247,8 @@ class Scenario:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "Scenario":
-        """Build from a dict like :meth:`to_dict`'s; ``base`` names a preset to start from: a
-        table given (``reference``, ``cost``) replaces only its keys of the base, a list
-        (``obstacles``, …) the whole list. Unknown keys and wrong types are errors naming the
-        field."""
+        """From a dict like :meth:`to_dict`'s; ``base`` names a preset whose tables (``reference``,
+        ``cost``) it updates and whose lists (``obstacles``, …) it replaces."""
         got = type(data).__name__
         ok = isinstance(data, Mapping)
         require(ok, "scenario", f"the top level must be a table/object of fields, got {got}")

@@ -106,10 +106,9 @@ class CECConfig:
 
     def risk_steps(self, scenario: Scenario) -> int:
         """K of :attr:`risk_horizon`: the field, or ⌊π / (max(|ω_min|, |ω_max|)·Δ)⌋ when None."""
-        if self.risk_horizon is not None:
-            return self.risk_horizon
         turn_rate = max(abs(w) for w in scenario.w_bounds)
-        return max(1, math.floor(math.pi / (turn_rate * scenario.dt) + 1e-9))
+        derived = max(1, math.floor(math.pi / (turn_rate * scenario.dt) + 1e-9))
+        return derived if self.risk_horizon is None else self.risk_horizon
 
     def margins(self, scenario: Scenario) -> list[float]:
         """δ_k = z_{1−ε}·σ_{min(k, K)} (m) for x_1 … x_T: ε = :attr:`collision_risk`, K =

@@ -83,8 +83,7 @@ class CECSolution:
 
 
 class CECController:
-    """One robot's CEC: compiles the NLP (or shares ``nlp``, a :class:`CECNLP` of the same
-    scenario and configuration; see :meth:`clone`), then :meth:`solve` once per step."""
+    """One robot's CEC: compiles the NLP (or shares ``nlp``: :meth:`clone`), solves each step."""
 
     def __init__(
         self, scenario: Scenario, config: CECConfig | None = None, nlp: CECNLP | None = None
@@ -118,9 +117,8 @@ class CECController:
         return self._ref[(int(k) + np.arange(self.horizon + 1)) % self.scenario.period_steps]
 
     def solve(self, state: np.ndarray, k: int, warm_start: WarmStart = "previous") -> CECSolution:
-        """The step at ``state`` [3] (x, y, θ, θ unwrapped or not) and step ``k``, from
-        ``warm_start``: ``"previous"`` (this controller's last solution if it was for k − 1),
-        ``"cold"``, or a :class:`CECSolution` for k − 1 or k (primal only)."""
+        """The step at ``state`` [3] (x, y, θ) and step ``k`` from ``warm_start``: ``"previous"``
+        (the last solution, if for k − 1), ``"cold"`` or a :class:`CECSolution` for k − 1 or k."""
         start, cpu_start = time.perf_counter(), time.thread_time()
         state = np.asarray(state, dtype=float).reshape(-1)
         if state.shape != (3,) or not np.all(np.isfinite(state)):
@@ -182,9 +180,8 @@ class CECController:
     def _multi_start(
         self, state: np.ndarray, k: int, p: np.ndarray, raw: RawSolve | None, status: Status
     ) -> tuple[RawSolve | None, Status, int, bool]:
-        """The multi-start, if it runs: the cheapest converged plan of the cold guess and hard
-        left/right turns at v_min replaces ``raw`` (if converged) only when cheaper by more than
-        the switch margin. (best result, its status, iterations used, whether it ran)."""
+        """(result, status, iterations, ran?) of the multi-start: the cheapest converged plan of
+        the cold guess and hard turns at v_min, if cheaper than ``raw`` by the switch margin."""
         mode, nlp = self.config.multi_start, self.nlp
         first = raw if raw is not None and raw.success else None
         contact_free = first is not None and nlp.max_contact_slack(first.w) <= SLACK_RESTART
@@ -265,9 +262,8 @@ class CECController:
 
 
 class CECPolicy:
-    """The CEC as a batched policy ``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``: one
-    :class:`CECController` (warm-start chain) per batch row, all sharing one compiled NLP; a row
-    whose k is not its previous k + 1 starts cold. ``solutions[row]``: the steps, if ``record``."""
+    """``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``: one :class:`CECController` per
+    row (sharing one NLP; cold when k is not its previous k + 1); ``solutions[row]`` if recorded."""
 
     def __init__(
         self, scenario: Scenario, config: CECConfig | None = None, record: bool = True

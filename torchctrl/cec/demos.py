@@ -126,8 +126,7 @@ class CECDemos:
 def _run_episode(
     ctrl: CECController, scenario: Scenario, ref: np.ndarray, cfg: DemoConfig, episode: int
 ) -> dict[str, np.ndarray]:
-    """One labelled closed-loop episode; its generator draws, in order, (k₀, x₀), whether it has
-    DART noise, the DART noise [steps, 2] and the seed of its motion noise."""
+    """One labelled episode; its generator draws (k₀, x₀), DART or not, its noise, a noise seed."""
     cpu_start = time.process_time()
     rng = np.random.default_rng([cfg.seed, episode])
     std = np.array([cfg.init_pos_std, cfg.init_pos_std, cfg.init_heading_std])
@@ -208,8 +207,7 @@ def generate_demos(
     scenario: Scenario | None = None,
     progress: bool = True,
 ) -> CECDemos:
-    """Run the episodes in parallel (``scenario`` overrides ``cfg.scenario``; ``progress``: a
-    tqdm bar); write the file to ``out`` (``.pt``, atomically) if given."""
+    """Run the episodes in parallel; write the file to ``out`` (``.pt``, atomically) if given."""
     scenario, steps = scenario or load_scenario(cfg.scenario), cfg.steps
     start = time.perf_counter()
     bar = tqdm(total=cfg.episodes * steps, unit="state", desc="cec demos", disable=not progress)

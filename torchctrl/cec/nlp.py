@@ -35,8 +35,7 @@ Duals = np.ndarray | None  # multipliers to warm-start a solve with (None: the s
 
 @dataclass
 class RawSolve:
-    """One solver call: decision vector, multipliers of g and of the bounds, objective, success
-    (the solver's, and a finite result), its status string, iterations and the solver."""
+    """One solver call: w, multipliers of g and of the bounds, objective, success, status, …"""
 
     w: np.ndarray
     lam_g: np.ndarray
@@ -119,8 +118,7 @@ class CECNLP:
         return ca.Function(f"f_{plant}", [xs, us], [out], ["x", "u"], ["x_next"])
 
     def _decision_variables(self, x0: ca.SX) -> tuple[VectorLayout, dict[str, list[ca.SX]]]:
-        """w in stage order and its symbols x_0 … x_T (x_0 the parameter), u_0 … u_{T−1} and the
-        slacks s, c of stages 0 … T (stage 0's sized 0 unless the plant step is constrained)."""
+        """w in stage order and its symbols x_0 … x_T, u_0 … u_{T−1}, slacks s, c (stages 0 … T)."""
         T, m = self.horizon, self.n_obstacles
         m0 = m if self.plant_step_constraint else 0
         mc0, mc = (m0, m) if self.contact else (0, 0)
@@ -253,9 +251,7 @@ class CECNLP:
 
     def max_slack(self, w: np.ndarray) -> float:
         """Largest slack of the plan, including the executed-step (plant) slacks s_0."""
-        if not self.n_obstacles:
-            return 0.0
-        return max(0.0, max(float(w[idx].max()) for idx in (self.idx_s, self.idx_s0) if idx.size))
+        return max([0.0] + [float(w[idx].max()) for idx in (self.idx_s, self.idx_s0) if idx.size])
 
     def clearance(self, xy: np.ndarray, stages: bool = False) -> np.ndarray:
         """Distance minus keep-out radius, [..., m] for points [..., 2]: the first stage's
@@ -276,8 +272,7 @@ class CECNLP:
         return np.asarray(out).T.reshape(n, 3)
 
     def assemble(self, x0: np.ndarray, controls: np.ndarray, states: np.ndarray) -> np.ndarray:
-        """A decision vector from controls [T, 2] and states x_1 … x_T [T, 3]; each slack is its
-        keep-out violation max(0, radius − distance) + 1 mm (so the guess is feasible)."""
+        """w of controls [T, 2] and states x_1 … x_T [T, 3], slacks max(0, r − distance) + 1 mm."""
         w = np.zeros(self.n_w)
         w[self.idx_u] = np.clip(controls, self.scenario.control_low, self.scenario.control_high)
         w[self.idx_x] = states
