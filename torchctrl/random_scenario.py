@@ -192,19 +192,15 @@ def _place_obstacles(
             x, y, heading = path[int(rng.integers(len(path)))]  # offset along the normal
             offset = rng.uniform(*PATH_OFFSET_RANGE) * rng.choice((-1.0, 1.0))
             cx, cy = float(x - offset * math.sin(heading)), float(y + offset * math.cos(heading))
-            candidate = Obstacle(cx, cy, float(rng.uniform(*OBSTACLE_RADIUS_RANGE)))
-            keep_out = candidate.radius + robot
-            dist = np.hypot(path[:, 0] - candidate.x, path[:, 1] - candidate.y)
+            r = float(rng.uniform(*OBSTACLE_RADIUS_RANGE))
+            keep_out = r + robot
+            dist = np.hypot(path[:, 0] - cx, path[:, 1] - cy)
             clear_start = dist[0] >= keep_out + start_clearance
             off_centre = dist.min() >= PATH_OFFSET_RANGE[0]
-            apart = all(
-                math.hypot(o.x - candidate.x, o.y - candidate.y)
-                >= o.radius + candidate.radius + 2 * robot
-                for o in placed
-            )
+            apart = all(math.hypot(o.x - cx, o.y - cy) >= o.radius + r + 2 * robot for o in placed)
             now_blocked = blocked | (dist < keep_out)
             if clear_start and off_centre and apart and now_blocked.mean() <= MAX_BLOCKED_FRACTION:
-                placed.append(candidate)
+                placed.append(Obstacle(cx, cy, r))
                 blocked = now_blocked
                 break
         else:

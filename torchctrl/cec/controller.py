@@ -88,8 +88,7 @@ class CECController:
     def __init__(
         self, scenario: Scenario, config: CECConfig | None = None, nlp: CECNLP | None = None
     ) -> None:
-        self.scenario = scenario
-        self.config = config or CECConfig()
+        self.scenario, self.config = scenario, config or CECConfig()
         if nlp is not None and (nlp.scenario != scenario or nlp.config != self.config):
             raise ValueError("nlp: built for another scenario or configuration")
         self.nlp = nlp if nlp is not None else CECNLP(scenario, self.config)
@@ -166,9 +165,7 @@ class CECController:
     ) -> tuple[RawSolve | None, Status, int]:
         """Primary, then fallback solver from the guess: (last result, status, iterations)."""
         cfg, iterations, raw = self.config, 0, None
-        attempts = [cfg.solver]
-        if cfg.fallback_solver not in ("none", cfg.solver):
-            attempts.append(cfg.fallback_solver)
+        attempts = [s for s in dict.fromkeys((cfg.solver, cfg.fallback_solver)) if s != "none"]
         for i, name in enumerate(attempts):
             duals = (lam_g0, lam_x0) if name == "ipopt" and cfg.warm_start else (None, None)
             raw = self.nlp.solve(name, p, w0, *duals)
@@ -268,8 +265,7 @@ class CECPolicy:
     def __init__(
         self, scenario: Scenario, config: CECConfig | None = None, record: bool = True
     ) -> None:
-        self.scenario = scenario
-        self.config = config or CECConfig()
+        self.scenario, self.config = scenario, config or CECConfig()
         self._template = CECController(scenario, self.config)
         self.record = record
         self.reset()

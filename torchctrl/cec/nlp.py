@@ -91,7 +91,6 @@ class CECNLP:
         self.plant_step_constraint = bool(m) and self.plant != scenario.plant
         self.f, self.f_plant = self._model(self.plant), self._model(scenario.plant)
         self._roll = {n: self.f.mapaccum(n) for n in (1, T)}
-
         x0, ref = ca.SX.sym("x0", 3), ca.SX.sym("ref", 3 * (T + 1))
         w_layout, sym = self._decision_variables(x0)
         g_layout = self._constraints(sym)
