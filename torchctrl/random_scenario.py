@@ -76,16 +76,14 @@ class RandomScenarioConfig:
             require(not save.is_dir(), "save", f"{save} is a directory")
 
 
-def _check_draw(
-    seed: int, obstacles: int | None, noise_scale: float | None, start_clearance: float
-) -> None:
+def _check_draw(seed: int, obstacles: int | None, noise_scale: float | None, clear: float) -> None:
     """Validate the arguments shared by the config and :func:`random_scenario`."""
     require_int(seed, "seed", 0)
     if obstacles is not None:
         require_int(obstacles, "obstacles", 0)
         at_most = f"must be at most {MAX_OBSTACLES}, got {obstacles}"
         require(obstacles <= MAX_OBSTACLES, "obstacles", at_most)
-    for name, value in (("noise_scale", noise_scale), ("start_clearance", start_clearance)):
+    for name, value in (("noise_scale", noise_scale), ("start_clearance", clear)):
         if value is not None:
             number = isinstance(value, (int, float)) and not isinstance(value, bool)
             ok = number and 0 <= value < math.inf

@@ -125,7 +125,14 @@ class CECController:
         k, nlp = int(k), self.nlp
         p = nlp.parameters(state, self.reference_window(k))
         w0, lam_g0, lam_x0, warm = self._guess(state, k, warm_start)
-        raw, status, iterations = self._solve_chain(p, w0, lam_g0, lam_x0)
+        cfg, iterations, raw, status = self.config, 0, None, "safe_control"
+        for name in (s for s in dict.fromkeys((cfg.solver, cfg.fallback_solver)) if s != "none"):
+            duals = (lam_g0, lam_x0) if name == "ipopt" and cfg.warm_start else (None, None)
+            raw = nlp.solve(name, p, w0, *duals)  # the primary, then the fallback solver
+            iterations += max(raw.iterations, 0)
+            if raw.success:
+                status = "ok" if name == cfg.solver else "ok_fallback_solver"
+                break
         raw, status, more, restarted = self._multi_start(state, k, p, raw, status)
         if raw is not None and raw.success:
             plan_u = np.clip(raw.w[nlp.idx_u], self._low, self._high)
@@ -159,20 +166,6 @@ class CECController:
         )
         self.counts[status] += 1
         return self._last
-
-    def _solve_chain(
-        self, p: np.ndarray, w0: np.ndarray, lam_g0: np.ndarray | None, lam_x0: np.ndarray | None
-    ) -> tuple[RawSolve | None, Status, int]:
-        """Primary, then fallback solver from the guess: (last result, status, iterations)."""
-        cfg, iterations, raw = self.config, 0, None
-        attempts = [s for s in dict.fromkeys((cfg.solver, cfg.fallback_solver)) if s != "none"]
-        for i, name in enumerate(attempts):
-            duals = (lam_g0, lam_x0) if name == "ipopt" and cfg.warm_start else (None, None)
-            raw = self.nlp.solve(name, p, w0, *duals)
-            iterations += max(raw.iterations, 0)
-            if raw.success:
-                return raw, "ok" if i == 0 else "ok_fallback_solver", iterations
-        return raw, "safe_control", iterations
 
     def _multi_start(
         self, state: np.ndarray, k: int, p: np.ndarray, raw: RawSolve | None, status: Status

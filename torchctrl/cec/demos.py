@@ -180,27 +180,6 @@ def _episode_worker(args: tuple[dict[str, Any], DemoConfig]) -> Callable[[int], 
     return functools.partial(_run_episode, ctrl, scenario, scenario.reference_table(), cfg)
 
 
-def _summary(payload: dict[str, Any], cfg: DemoConfig, wall: float, cpu_s: float) -> dict[str, Any]:
-    """Counts, timing and throughput of a run (the file's ``"summary"``)."""
-    tensors, solve_ms = payload["tensors"], payload["timings"]["solve_ms"]
-    status = tensors["status"].to(torch.int64)
-    n = int(status.numel())
-    return {
-        "samples": n,
-        "episodes": cfg.episodes,
-        "wall_s": wall,
-        "states_per_s": n / wall,
-        "workers": cfg.workers,
-        "worker_cpu_s": cpu_s,
-        "states_per_cpu_s": n / cpu_s,
-        "projected_states_per_s": cfg.workers * n / cpu_s,
-        "status_counts": {s: int((status == i).sum()) for i, s in enumerate(STATUSES)},
-        "solve_ms": timing_stats(solve_ms.to(torch.float64).numpy(), 1.0),
-        "max_slack": float(tensors["max_slack"].max()),
-        "dart_samples": int(tensors["dart"].sum()),
-    }
-
-
 def generate_demos(
     cfg: DemoConfig,
     out: str | Path | None = None,
@@ -231,7 +210,22 @@ def generate_demos(
         "scenario": scenario.to_dict(),
         "timings": {"solve_ms": solve_ms},
     }
-    payload["summary"] = _summary(payload, cfg, wall, cpu_s)
+    status = tensors["status"].to(torch.int64)
+    n = int(status.numel())
+    payload["summary"] = {
+        "samples": n,
+        "episodes": cfg.episodes,
+        "wall_s": wall,
+        "states_per_s": n / wall,
+        "workers": cfg.workers,
+        "worker_cpu_s": cpu_s,
+        "states_per_cpu_s": n / cpu_s,
+        "projected_states_per_s": cfg.workers * n / cpu_s,
+        "status_counts": {s: int((status == i).sum()) for i, s in enumerate(STATUSES)},
+        "solve_ms": timing_stats(solve_ms.to(torch.float64).numpy(), 1.0),
+        "max_slack": float(tensors["max_slack"].max()),
+        "dart_samples": int(tensors["dart"].sum()),
+    }
     payload["provenance"] = json.loads(json.dumps(provenance(), default=str))
     if out is not None:
         atomic_write(out, lambda tmp: torch.save(payload, tmp))

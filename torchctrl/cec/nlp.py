@@ -154,10 +154,8 @@ class CECNLP:
         lookahead = self.config.heading_lookahead
         if k > 0 and lookahead > 0:
             # the point `lookahead` ahead of x_k must be clear too (room to turn away)
-            ahead = distances(
-                X[k][0] + lookahead * ca.cos(X[k][2]), X[k][1] + lookahead * ca.sin(X[k][2])
-            )
-            rows += [d + S[k][j] - float(keep_out[j]) for j, d in enumerate(ahead)]
+            px, py = X[k][0] + lookahead * ca.cos(X[k][2]), X[k][1] + lookahead * ca.sin(X[k][2])
+            rows += [d + S[k][j] - float(keep_out[j]) for j, d in enumerate(distances(px, py))]
         return rows
 
     def _constraints(self, sym: dict[str, list[ca.SX]]) -> VectorLayout:
