@@ -9,11 +9,10 @@ One NLP over the whole episode (``docs/problem.md``), solved by IPOPT with multi
 
 with f = :func:`torchctrl.model.dynamics` of the plant, L = :func:`torchctrl.model.stage_cost`
 on e_k = error_state(x_k, r_k) and δ = :attr:`BoundConfig.keep_out_margin`. The noise-free
-optimum has w = 0; the clairvoyant bound is the mean of J(w_s) over the noise w_s of N seeds
-(:func:`torchctrl.sim.draw_noise`): E_w[min_u J(u; w)] ≤ min_π E_w[J(π)] over non-anticipative
-policies π (Brown, Smith & Sun, Oper. Res. 58(4), 2010). Each problem is solved from several
-starts (local minima) and the best success kept (none: reported failed); its cost is that of
-its controls replayed through :func:`torchctrl.sim.simulate`.
+optimum has w = 0; the clairvoyant bound is the mean of J(w_s) over N seeds' noise w_s:
+E_w[min_u J(u; w)] ≤ min_π E_w[J(π)] over non-anticipative π (Brown, Smith & Sun, Oper. Res.
+58(4), 2010). The best of several starts (local minima) is kept and replayed through
+:func:`torchctrl.sim.simulate` for its cost; a problem with no success is reported failed.
 """
 
 import dataclasses
@@ -80,9 +79,8 @@ class BoundConfig:
             require_int(self.steps, "steps", 1)
         require(math.isfinite(self.tol) and self.tol > 0, "tol", f"must be > 0, got {self.tol!r}")
         require_int(self.max_iter, "max_iter", 1)
-        margin = self.keep_out_margin
-        ok = math.isfinite(margin) and margin >= 0
-        require(ok, "keep_out_margin", f"must be ≥ 0, got {margin!r}")
+        ok = math.isfinite(self.keep_out_margin) and self.keep_out_margin >= 0
+        require(ok, "keep_out_margin", f"must be ≥ 0, got {self.keep_out_margin!r}")
 
     def load_scenario(self) -> Scenario:
         """The scenario named by :attr:`scenario` (``ConfigError`` naming the field if not)."""

@@ -1,15 +1,12 @@
 """Embarrassingly parallel work on local processes or on a Ray cluster, with the same results.
 
-:func:`parallel_map` applies a worker to a list of items and returns the results in their
-order. Each worker process builds its expensive state (a CasADi solver, a policy) once with
-``make_worker(worker_args)``, then serves many items; one solver per *process*, never per
-thread (CasADi's thread map with IPOPT is not safe). ``"local"``: a :mod:`multiprocessing` pool
-started with ``spawn`` (a forked child of a process whose torch thread pool has run can
-deadlock), one torch thread each, or the calling process when ``workers == 1`` (scripts need the
-``if __name__ == "__main__":`` guard). ``"ray"``: the actors of a :mod:`ray.util.multiprocessing`
-pool on the cluster of ``address`` or ``RAY_ADDRESS``, else on a local Ray (an optional extra).
-A result depends only on its item (which carries its own seed), so every backend, worker count
-and schedule gives the same results, bit for bit.
+:func:`parallel_map` maps a worker over items, in order. Each process builds its state (a
+CasADi solver, a policy) once, ``make_worker(worker_args)``: one solver per *process* (CasADi's
+thread map with IPOPT is not safe). ``"local"``: a ``spawn`` pool (a forked child of a process
+whose torch threads ran can deadlock; scripts need the ``__main__`` guard), one torch thread
+each, or this process for one worker; ``"ray"``: a :mod:`ray.util.multiprocessing` pool on
+``address``, ``RAY_ADDRESS`` or a local Ray. Each result depends on its item alone (its seed),
+so every backend, worker count and schedule gives the same results, bit for bit.
 """
 
 import multiprocessing as mp

@@ -113,10 +113,9 @@ def random_scenario(
     base_scenario = base if isinstance(base, Scenario) else load_scenario(base)
     dt = base_scenario.dt
     count_rng, noise_rng, ref_rng, obs_rng = map(np.random.default_rng, SeedSequence(seed).spawn(4))
-    drawn_count = int(count_rng.integers(0, MAX_OBSTACLES + 1))
+    count = int(count_rng.integers(0, MAX_OBSTACLES + 1)) if obstacles is None else obstacles
     low, high = NOISE_SCALE_RANGE
     drawn_scale = float(math.exp(noise_rng.uniform(math.log(low), math.log(high))))
-    count = drawn_count if obstacles is None else obstacles
     scale = drawn_scale if noise_scale is None else float(noise_scale)
     name = f"random-{seed}" + ("" if obstacles is None else f"-k{obstacles}")
     name += "" if noise_scale is None else f"-s{scale:g}"

@@ -86,13 +86,12 @@ class LissajousReference:
         """Fail unless both sinusoids close exactly after ``period_steps`` steps of ``dt``."""
         for axis, freq in zip("xy", self.frequency, strict=True):
             cycles = freq * dt * self.period_steps / (2 * math.pi)
-            require(
-                abs(cycles - round(cycles)) < 1e-9,
-                "reference.period_steps",
+            message = (
                 f"{self.period_steps} steps of {dt} s hold {cycles:.6g} cycles of the {axis} "
                 f"sinusoid (frequency {freq:.6g} rad/s), not a whole number: the reference "
-                "would not repeat",
+                "would not repeat"
             )
+            require(abs(cycles - round(cycles)) < 1e-9, "reference.period_steps", message)
 
     def evaluate(self, k: Any, dt: float) -> tuple[Any, Any, Any]:
         """(rx, ry, α) at step ``k`` mod period (any back-end; shapes and dtype follow ``k``)."""
@@ -205,13 +204,12 @@ class Scenario:
         x0, y0, _ = self.initial_state
         for i, o in enumerate(self.obstacles):  # the start must clear every keep-out disc
             distance = math.hypot(x0 - o.x, y0 - o.y)
-            require(
-                distance >= o.radius + self.robot_radius,
-                "initial_state",
+            message = (
                 f"the start ({x0:g}, {y0:g}) is {distance:.3g} m from the centre of obstacle {i} "
                 f"at ({o.x:g}, {o.y:g}), inside its keep-out disc of radius "
-                f"{o.radius:g} + {self.robot_radius:g} (obstacle + robot radius)",
+                f"{o.radius:g} + {self.robot_radius:g} (obstacle + robot radius)"
             )
+            require(distance >= o.radius + self.robot_radius, "initial_state", message)
 
     @property
     def period_steps(self) -> int:

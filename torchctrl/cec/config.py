@@ -14,12 +14,9 @@ MULTI_STARTS = ("off", "contact", "always")
 
 def noise_spread(scenario: Scenario, k: int) -> float:
     """σ_k (m): std, along any direction, of the position error of a state planned k steps ahead.
-
     Open loop, linearised: w_j ~ N(0, diag(σ_x², σ_y², σ_θ²)) enters x_j (j = 1 … k); its heading
     part turns every later step v·Δ ≤ v_max·Δ, moving p_k sideways by ≤ v_max·Δ·(k − j)·w_θ, so
-
-        σ_k² ≤ k·σ_p² + σ_θ²·(v_max·Δ)²·(k − 1)·k·(2k − 1)/6,       σ_p = max(σ_x, σ_y).
-    """
+    σ_k² ≤ k·σ_p² + σ_θ²·(v_max·Δ)²·(k − 1)·k·(2k − 1)/6 with σ_p = max(σ_x, σ_y)."""
     sx, sy, sth = scenario.noise_std
     lever = scenario.v_bounds[1] * scenario.dt
     heading = sth * sth * lever * lever * (k - 1) * k * (2 * k - 1) / 6 if k > 0 else 0.0

@@ -1,13 +1,10 @@
 """The receding-horizon CEC: one warm-started NLP solve per step, with checked fallbacks.
 
-:class:`CECController` is one robot's controller (one warm-start chain; ``solve(state, k)`` also
-labels states for distillation); :class:`CECPolicy` runs one per batch row as the simulator's
-``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``. Each step solves from the previous plan
-shifted by one stage (θ on the state's branch, duals shifted for IPOPT), or cold from a rollout
-of the reference feed-forward. On failure: the fallback solver from the same guess, then the
-previous plan shifted (``"shifted_plan"``) while it lasts, then a safe control
-(``"safe_control"``: v_min, turning towards the reference heading). A local solve keeps the
-homotopy class of its guess (the far side of an obstacle), so the multi-start
+Each step solves from the previous plan shifted by one stage (θ on the state's branch, duals
+shifted for IPOPT), or cold from a rollout of the reference feed-forward. On failure: the
+fallback solver, then the previous plan shifted (``"shifted_plan"``) while it lasts, then a safe
+control (``"safe_control"``: v_min, turning towards the reference heading). A local solve keeps
+its guess's homotopy class (the far side of an obstacle), so the multi-start
 (:attr:`CECConfig.multi_start`) also solves from the cold guess and hard turns at v_min.
 """
 
