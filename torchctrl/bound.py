@@ -97,8 +97,7 @@ class BoundConfig:
 
 @dataclass(frozen=True)
 class StartSolve:
-    """One IPOPT call from a start (``reference``, ``noise_free``, ``perturbed<i>``): success,
-    status, iterations, J, wall time and the point: states [T + 1, 3], controls [T, 2]."""
+    """One IPOPT call from a start: its outcome and point, states [T + 1, 3], controls [T, 2]."""
 
     start: str
     success: bool

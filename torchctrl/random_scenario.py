@@ -3,18 +3,16 @@
 :func:`random_scenario` draws them from a seed (one generator per part, from
 ``SeedSequence(seed)``); Δ, episode, bounds, robot radius, cost and plant come from ``base``.
 
-- **Reference.** r(t) = (A sin(a t + φx), B sin(b t + φy)), A, B ∈ :data:`AMPLITUDE_RANGE`,
-  coprime cycles (nx, ny) ∈ :data:`CYCLE_PAIRS`, phases in [0, 2π), period T steps:
-  a = 2π nx / (T Δ), b = 2π ny / (T Δ). As |ṙ| ≤ (2π / (T Δ)) √((A nx)² + (B ny)²), T is uniform
-  on [max(T_lo, T_v), max(T_hi, T_v)], T_v = ⌈2π √((A nx)² + (B ny)²) / (Δ v_max)⌉, (T_lo, T_hi)
-  = :data:`PERIOD_RANGE`; drawn again if slower than v_min or turning faster than
+- **Reference.** r(t) = (A sin(a t + φx), B sin(b t + φy)), a = 2π nx / (T Δ), b = 2π ny / (T Δ)
+  (A, B, coprime (nx, ny) and phases drawn). As |ṙ| ≤ (2π / (T Δ)) √((A nx)² + (B ny)²), the
+  period T is uniform on [max(T_lo, T_v), max(T_hi, T_v)], T_v = ⌈2π √((A nx)² + (B ny)²) /
+  (Δ v_max)⌉; drawn again if slower than v_min or turning faster than
   :data:`MAX_TURN_RATE_FACTOR` · ω_max somewhere.
-- **Obstacles.** K discs (uniform in 0…:data:`MAX_OBSTACLES` unless given), radius in
-  :data:`OBSTACLE_RADIUS_RANGE`, centred :data:`PATH_OFFSET_RANGE` from a random reference point
-  along its normal; kept if the centre is at least the lower offset from the whole path, the
-  keep-out discs (radius + robot radius) are disjoint (so the free plane is connected), the
-  start clears each by ``start_clearance`` and at most :data:`MAX_BLOCKED_FRACTION` of the path
-  is inside them. When K cannot be placed, a new reference is drawn.
+- **Obstacles.** K discs, each beside a random reference point along its normal; kept if the
+  centre is at least the lower :data:`PATH_OFFSET_RANGE` from the whole path, the keep-out discs
+  (radius + robot radius) are disjoint (so the free plane is connected), the start clears each
+  by ``start_clearance`` and at most :data:`MAX_BLOCKED_FRACTION` of the path is inside them;
+  when K cannot be placed, a new reference is drawn.
 - **Start** (r(0), α(0)); **noise** σ = s · σ_base, s log-uniform in :data:`NOISE_SCALE_RANGE`.
 """
 

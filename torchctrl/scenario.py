@@ -278,8 +278,7 @@ class Scenario:
 
     @classmethod
     def from_file(cls, path: str | Path) -> "Scenario":
-        """A ``.toml``/``.json`` file of :meth:`from_dict`'s fields; ``[[obstacles]]`` tables are
-        *all* the obstacles (``obstacles = []``: none). Errors name the field and the file."""
+        """A ``.toml``/``.json`` file of :meth:`from_dict`'s fields (``[[obstacles]]``: all)."""
         data = read_config_file(path, "scenario file")
         hint = 'give its fields, or base = "seed" to start from a preset'
         require(bool(data), "scenario file", f"{path} is empty; {hint}")

@@ -46,11 +46,10 @@ def _shift_duals(lam: np.ndarray, *blocks: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class CECSolution:
-    """One CEC step (float64): the control ``u`` [2], the plan ``plan_u`` [T, 2] (u_0 = u) and
-    ``plan_x`` [T + 1, 3] (x_0 = the state); ``status`` (:data:`STATUSES`), the plan's ``solver``
-    (``"none"``) and its ``return_status``; ``iterations``; wall and CPU time of the step (ms);
-    the NLP ``cost`` (NaN: no plan converged); ``max_slack`` (m of keep-out violation);
-    ``initial_clearance`` of the state (< 0: inside); ``warm``; ``restarted`` (multi-start)."""
+    """One CEC step (float64): the control ``u`` [2], the plan ``plan_u`` [T, 2] and ``plan_x``
+    [T + 1, 3] (x_0 = the state), ``status`` (:data:`STATUSES`), the plan's ``solver`` (or
+    ``"none"``), wall and CPU time (ms), NLP ``cost`` (NaN: none converged), ``max_slack`` (m of
+    keep-out violation), ``initial_clearance`` (< 0: state inside), ``warm``, ``restarted``."""
 
     u: np.ndarray
     plan_u: np.ndarray
@@ -167,8 +166,7 @@ class CECController:
     def _multi_start(
         self, state: np.ndarray, k: int, p: np.ndarray, raw: RawSolve | None, status: Status
     ) -> tuple[RawSolve | None, Status, int, bool]:
-        """(result, status, iterations, ran?) of the multi-start: the cheapest converged plan of
-        the cold guess and hard turns at v_min, if cheaper than ``raw`` by the switch margin."""
+        """(result, status, iterations, ran?) after the multi-start, if the config runs it."""
         mode, nlp = self.config.multi_start, self.nlp
         first = raw if raw is not None and raw.success else None
         contact_free = first is not None and nlp.max_contact_slack(first.w) <= SLACK_RESTART

@@ -1,9 +1,8 @@
 """Demonstrations from the CEC: closed-loop rollouts labelled with the CEC's controls.
 
-:func:`generate_demos` runs closed-loop CEC episodes (:func:`torchctrl.sim.closed_loop`, the
-scenario's kinematic plant and motion noise) from perturbed states near r_{k₀}, k₀ random, in
-worker processes. In a fraction of the episodes (DART) Gaussian noise is added to the
-*executed* control, so the data covers recoveries; the label is always the CEC's own control.
+:func:`generate_demos` runs closed-loop CEC episodes (:func:`torchctrl.sim.closed_loop`) from
+perturbed states near r_{k₀}, k₀ random; in a fraction of them (DART) Gaussian noise is added
+to the *executed* control, so the data covers recoveries; the label is the CEC's own control.
 
 File format (``torchctrl-cec-demos/1``), one ``torch.save`` dict written atomically: ``"format"``,
 ``"tensors"`` per labelled state (S samples, T = horizon): ``state`` [S, 3] f64 (the (x, y, θ)
@@ -210,8 +209,7 @@ def generate_demos(
         "scenario": scenario.to_dict(),
         "timings": {"solve_ms": solve_ms},
     }
-    status = tensors["status"].to(torch.int64)
-    n = int(status.numel())
+    status, n = tensors["status"].to(torch.int64), len(solve_ms)  # n: labelled states
     payload["summary"] = {
         "samples": n,
         "episodes": cfg.episodes,

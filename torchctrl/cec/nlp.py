@@ -70,10 +70,9 @@ class VectorLayout:
 
 class CECNLP:
     """The parametric NLP and its solvers, built once. Indices into w / g: ``idx_u`` [T, 2],
-    ``idx_x`` [T, 3], ``idx_s`` [T, m], ``idx_c`` [T, m or 0], ``idx_s0`` / ``idx_c0`` (maybe
-    empty), ``idx_gap`` [T, 3], ``idx_obs`` [T, rows]; ``margins`` [T] = δ_k; keep-out radii
-    ``keep_out_stages`` / ``contact_stages`` [T, m] (``keep_out`` [m]: stage 1's); ``f`` /
-    ``f_plant``: CasADi x⁺ = f(x, u) of the prediction model / the plant."""
+    ``idx_x`` [T, 3], ``idx_s`` / ``idx_c`` [T, m or 0], ``idx_s0`` / ``idx_c0``, ``idx_gap``
+    [T, 3], ``idx_obs`` [T, rows]; ``margins`` [T] = δ_k; radii ``keep_out_stages`` /
+    ``contact_stages`` [T, m] (``keep_out``: stage 1's); ``f`` / ``f_plant``: x⁺ = f(x, u)."""
 
     def __init__(self, scenario: Scenario, config: CECConfig) -> None:
         self.scenario, self.config = scenario, config
