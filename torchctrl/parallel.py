@@ -1,47 +1,25 @@
 """Embarrassingly parallel work on local processes or on a Ray cluster, with the same results.
 
-:func:`parallel_map` applies a worker to a list of items and returns the results in the order
-of the items. Each worker process builds its expensive state once (a CasADi solver, a loaded
-policy) with ``make_worker(worker_args)``, then serves many items; CasADi's thread map with
-IPOPT is not safe, so every backend runs one solver per *process*, never per thread.
-
-Backends (:class:`ParallelConfig`):
-
-- ``"local"``: ``workers`` processes of a :mod:`multiprocessing` pool, started with
-  ``spawn`` (a fresh interpreter: a forked child of a process whose torch/OpenMP thread pool
-  has run can deadlock in its first parallel op), each with one torch thread; or the calling
-  process itself when ``workers == 1``. A script that starts them needs the usual
-  ``if __name__ == "__main__":`` guard.
-- ``"ray"``: ``workers`` Ray actors. ``address`` (or the ``RAY_ADDRESS`` environment variable)
-  joins a running cluster (``ray start --head`` on one machine, ``ray start --address …`` on
-  the others); with neither, a local Ray with ``workers`` CPUs is started. Ray is an optional
-  extra: ``pip install -e '.[ray]'``.
-
-Determinism: a result depends only on its item (every item carries its own seed), so both
-backends, any number of workers and any scheduling order give the same results, bit for bit.
+:func:`parallel_map` maps a worker over items, in order. Each process builds its state (a
+CasADi solver, a policy) once, ``make_worker(worker_args)``: one solver per *process* (CasADi's
+thread map with IPOPT is not safe). ``"local"``: a ``spawn`` pool (a forked child of a process
+whose torch threads ran can deadlock; scripts need the ``__main__`` guard), one torch thread
+each, or this process for one worker; ``"ray"``: a :mod:`ray.util.multiprocessing` pool on
+``address``, ``RAY_ADDRESS`` or a local Ray. Each result depends on its item alone (its seed),
+so every backend, worker count and schedule gives the same results, bit for bit.
 """
-
-from __future__ import annotations
 
 import multiprocessing as mp
 import os
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal, TypeVar
+from typing import Any, Literal
 
 from torchctrl.scenario import ConfigError, require, require_int
 
-__all__ = ["BACKENDS", "ParallelConfig", "parallel_map"]
-
-T = TypeVar("T")
-R = TypeVar("R")
-
 BACKENDS = ("local", "ray")
-"""Where the parallel work runs."""
-
+# make_worker(worker_args)(item) -> result; picklable (module-level)
 WorkerFactory = Callable[[Any], Callable[[Any], Any]]
-"""``make_worker(worker_args) -> worker``; ``worker(item) -> result``. Must be picklable (a
-module-level function), because it is sent to the worker processes."""
 
 
 @dataclass(frozen=True)
@@ -53,26 +31,17 @@ class ParallelConfig:
     workers: int = 2
     """Worker processes (local) or Ray actors; each holds one copy of the worker's state."""
     address: str | None = None
-    """Ray only: the cluster to join (``ray start --head`` prints it); ``None`` uses the
-    ``RAY_ADDRESS`` environment variable, or starts a local Ray when that is unset too."""
+    """Ray only: the cluster to join (None: ``RAY_ADDRESS``, or a local Ray when that is unset)."""
 
     def __post_init__(self) -> None:
-        require(
-            self.backend in BACKENDS,
-            "backend",
-            f"must be one of {BACKENDS}, got {self.backend!r}",
-        )
+        backend_ok = self.backend in BACKENDS
+        require(backend_ok, "backend", f"must be one of {BACKENDS}, got {self.backend!r}")
         require_int(self.workers, "workers", 1)
-        require(
-            self.address is None or self.backend == "ray",
-            "address",
-            "is only used with backend = 'ray'",
-        )
+        address_ok = self.address is None or self.backend == "ray"
+        require(address_ok, "address", "is only used with backend = 'ray'")
 
 
-_PROCESS_WORKER: list[Callable[[Any], Any]] = []
-"""The worker of a local pool's child process (set once by its initializer; never used in
-the parent process)."""
+_PROCESS_WORKER: list[Callable[[Any], Any]] = []  # a pool process's worker, set by its initializer
 
 
 def _init_process(make_worker: WorkerFactory, worker_args: Any) -> None:
@@ -83,104 +52,51 @@ def _init_process(make_worker: WorkerFactory, worker_args: Any) -> None:
 
 
 def _run_in_process(indexed: tuple[int, Any]) -> tuple[int, Any]:
-    index, item = indexed
-    return index, _PROCESS_WORKER[0](item)
+    return indexed[0], _PROCESS_WORKER[0](indexed[1])
 
 
-def _local_map(
-    make_worker: WorkerFactory, worker_args: Any, items: Sequence[Any], workers: int
-) -> Iterator[tuple[int, Any]]:
-    if workers == 1 or len(items) <= 1:
-        worker = make_worker(worker_args)
-        for index, item in enumerate(items):
-            yield index, worker(item)
-        return
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(
-        min(workers, len(items)), initializer=_init_process, initargs=(make_worker, worker_args)
-    ) as pool:
-        yield from pool.imap_unordered(_run_in_process, list(enumerate(items)))
-
-
-def _ray_module() -> Any:
+def _pool(config: ParallelConfig, processes: int, init: tuple[WorkerFactory, Any]) -> Any:
+    """A pool of ``processes`` local processes or Ray actors, each running ``_init_process``."""
+    if config.backend == "local":
+        return mp.get_context("spawn").Pool(processes, _init_process, init)
     try:
         import ray
+        from ray.util.multiprocessing import Pool
     except ImportError as exc:
         raise ConfigError(
             "backend: 'ray' needs Ray, which is an optional extra: pip install -e '.[ray]'"
         ) from exc
-    return ray
+    address = config.address or os.environ.get("RAY_ADDRESS") or None
+    if not ray.is_initialized() and address:
+        ray.init(address=address, log_to_driver=False)
+    elif not ray.is_initialized():
+        ray.init(num_cpus=config.workers, include_dashboard=False, log_to_driver=False)
+    return Pool(processes, _init_process, init, ray_remote_args={"num_cpus": 1})
 
 
-def _ray_map(
-    make_worker: WorkerFactory,
-    worker_args: Any,
-    items: Sequence[Any],
-    workers: int,
-    address: str | None,
+def _stream(
+    make_worker: WorkerFactory, worker_args: Any, items: Sequence[Any], config: ParallelConfig
 ) -> Iterator[tuple[int, Any]]:
-    ray = _ray_module()
-    address = address or os.environ.get("RAY_ADDRESS") or None
-    if not ray.is_initialized():
-        if address:
-            ray.init(address=address, log_to_driver=False)
-        else:
-            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
-
-    @ray.remote(num_cpus=1)
-    class _Actor:
-        def __init__(self, factory: WorkerFactory, args: Any) -> None:
-            self.worker = factory(args)
-
-        def run(self, index: int, item: Any) -> tuple[int, Any]:
-            return index, self.worker(item)
-
-    args_ref = ray.put(worker_args)
-    actors = [_Actor.remote(make_worker, args_ref) for _ in range(min(workers, len(items)))]
-    pending: dict[Any, Any] = {}
-    queue = list(enumerate(items))
-    queue.reverse()
-    idle = list(actors)
-    while queue or pending:
-        while idle and queue:
-            actor = idle.pop()
-            index, item = queue.pop()
-            pending[actor.run.remote(index, item)] = actor
-        done, _ = ray.wait(list(pending), num_returns=1)
-        for ref in done:
-            idle.append(pending.pop(ref))
-            yield ray.get(ref)
-    for actor in actors:
-        ray.kill(actor)
+    """(index, result) pairs as they finish; local work of one process stays in this one."""
+    if config.backend == "local" and (config.workers == 1 or len(items) <= 1):
+        worker = make_worker(worker_args)
+        yield from ((index, worker(item)) for index, item in enumerate(items))
+    elif items:
+        processes, init = min(config.workers, len(items)), (make_worker, worker_args)
+        with _pool(config, processes, init) as pool:
+            yield from pool.imap_unordered(_run_in_process, list(enumerate(items)))
 
 
 def parallel_map(
     make_worker: WorkerFactory,
     worker_args: Any,
-    items: Sequence[T],
+    items: Sequence[Any],
     config: ParallelConfig | None = None,
     on_result: Callable[[Any], None] | None = None,
 ) -> list[Any]:
-    """``[make_worker(worker_args)(item) for item in items]``, computed in parallel.
-
-    Args:
-        make_worker: builds one worker per process from ``worker_args`` (picklable,
-            module-level).
-        worker_args: sent once to every worker process.
-        items: the work; each result must depend on its item alone (seed it from the item).
-        config: backend and worker count (default: 2 local processes).
-        on_result: called in the caller's process with each result as it arrives (progress).
-
-    Returns:
-        The results in the order of ``items``, whatever the backend and the scheduling.
-    """
-    config = config or ParallelConfig()
-    if config.backend == "ray":
-        stream = _ray_map(make_worker, worker_args, items, config.workers, config.address)
-    else:
-        stream = _local_map(make_worker, worker_args, items, config.workers)
+    """``[make_worker(worker_args)(item) for item in items]`` in parallel; ``on_result(result)``."""
     results: list[Any] = [None] * len(items)
-    for index, result in stream:
+    for index, result in _stream(make_worker, worker_args, items, config or ParallelConfig()):
         results[index] = result
         if on_result is not None:
             on_result(result)

@@ -1,41 +1,27 @@
 """Random scenarios: a Lissajous reference, obstacles near it, a safe start, a noise level.
 
-:func:`random_scenario` draws a task deterministically from a seed (a NumPy ``Generator``
-per part, spawned from ``SeedSequence(seed)``):
+:func:`random_scenario` draws them from a seed (one generator per part, from
+``SeedSequence(seed)``); Δ, episode, bounds, robot radius, cost and plant come from ``base``.
 
-- **Reference.** r(t) = (A sin(a t + φx), B sin(b t + φy)) with amplitudes A, B uniform in
-  :data:`AMPLITUDE_RANGE`, a coprime cycle pair (nx, ny) from :data:`CYCLE_PAIRS`, phases
-  uniform in [0, 2π) and a period of T steps, so a = 2π nx / (T Δ) and b = 2π ny / (T Δ):
-  both sinusoids close after exactly T steps. The speed |ṙ| ≤ (2π / (T Δ)) √((A nx)² + (B ny)²),
-  so T is drawn uniformly from the integers in [max(T_lo, T_v), max(T_hi, T_v)] with
-  T_v = ⌈2π √((A nx)² + (B ny)²) / (Δ v_max)⌉ and (T_lo, T_hi) = :data:`PERIOD_RANGE`:
-  the reference never asks for more than v_max. Draws that slow it below v_min anywhere (the
-  cusps of a degenerate Lissajous) or turn it faster than :data:`MAX_TURN_RATE_FACTOR` · ω_max
-  are drawn again: its turn rate may exceed ω_max at the lobes, as the default's does
-  (about 2.3 ω_max), but no lobe is much sharper than the default's.
-- **Obstacles.** K discs (uniform in 0…:data:`MAX_OBSTACLES` unless given), radius uniform in
-  :data:`OBSTACLE_RADIUS_RANGE`, each centred at a distance uniform in :data:`PATH_OFFSET_RANGE`
-  from a random reference point along its normal, so the robot has to leave the reference to
-  pass. A draw is kept only if the centre is at least the lower offset from the whole path,
-  the keep-out discs (obstacle radius + robot radius) do not overlap, the start clears every
-  keep-out disc by ``start_clearance``, and at most :data:`MAX_BLOCKED_FRACTION` of the path
-  lies inside keep-out discs. Since the keep-out discs are disjoint, the free plane is
-  connected: no group of obstacles walls off part of the path. When K obstacles cannot be
-  placed by a reference, a new reference is drawn.
-- **Start.** The reference's first point and heading (x, y, θ) = (r(0), α(0)).
-- **Noise.** σ = s · σ_base for the three components together, s log-uniform in
-  :data:`NOISE_SCALE_RANGE` unless given.
-
-Everything else (Δ, episode, bounds, robot radius, cost, plant) comes from ``base``.
+- **Reference.** r(t) = (A sin(a t + φx), B sin(b t + φy)), a = 2π nx / (T Δ), b = 2π ny / (T Δ)
+  (A, B, coprime (nx, ny) and phases drawn). As |ṙ| ≤ (2π / (T Δ)) √((A nx)² + (B ny)²), the
+  period T is uniform on [max(T_lo, T_v), max(T_hi, T_v)], T_v = ⌈2π √((A nx)² + (B ny)²) /
+  (Δ v_max)⌉; drawn again if slower than v_min or turning faster than
+  :data:`MAX_TURN_RATE_FACTOR` · ω_max somewhere.
+- **Obstacles.** K discs, each beside a random reference point along its normal; kept if the
+  centre is at least the lower :data:`PATH_OFFSET_RANGE` from the whole path, the keep-out discs
+  (radius + robot radius) are disjoint (so the free plane is connected), the start clears each
+  by ``start_clearance`` and at most :data:`MAX_BLOCKED_FRACTION` of the path is inside them;
+  when K cannot be placed, a new reference is drawn.
+- **Start** (r(0), α(0)); **noise** σ = s · σ_base, s log-uniform in :data:`NOISE_SCALE_RANGE`.
 """
-
-from __future__ import annotations
 
 import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numpy.random import SeedSequence
 
 from torchctrl.scenario import (
     ConfigError,
@@ -47,39 +33,15 @@ from torchctrl.scenario import (
     require_int,
 )
 
-__all__ = [
-    "AMPLITUDE_RANGE",
-    "CYCLE_PAIRS",
-    "PERIOD_RANGE",
-    "MAX_TURN_RATE_FACTOR",
-    "MAX_OBSTACLES",
-    "OBSTACLE_RADIUS_RANGE",
-    "PATH_OFFSET_RANGE",
-    "MAX_BLOCKED_FRACTION",
-    "NOISE_SCALE_RANGE",
-    "RandomScenarioConfig",
-    "random_scenario",
-    "run_random_scenario",
-]
-
-AMPLITUDE_RANGE: tuple[float, float] = (1.2, 2.5)
-"""Range of the Lissajous amplitudes A and B, metres."""
-CYCLE_PAIRS: tuple[tuple[int, int], ...] = ((1, 2), (2, 1), (1, 3), (3, 1), (2, 3), (3, 2))
-"""Whole cycles (nx, ny) of the x and y sinusoids per period: coprime, so the curve is closed."""
-PERIOD_RANGE: tuple[int, int] = (80, 160)
-"""Range of the period in control steps (raised where v_max requires a slower reference)."""
-MAX_TURN_RATE_FACTOR: float = 2.5
-"""Largest reference turn rate |α̇| as a multiple of max(|ω_min|, |ω_max|)."""
-MAX_OBSTACLES: int = 4
-"""Most obstacles a random scenario has."""
-OBSTACLE_RADIUS_RANGE: tuple[float, float] = (0.3, 0.6)
-"""Range of the obstacle radii, metres."""
-PATH_OFFSET_RANGE: tuple[float, float] = (0.2, 0.9)
-"""Range of the distance from an obstacle's centre to the reference point it is placed by."""
-MAX_BLOCKED_FRACTION: float = 1.0 / 3.0
-"""Largest fraction of the reference path (by time) inside keep-out discs."""
-NOISE_SCALE_RANGE: tuple[float, float] = (0.5, 2.0)
-"""Range of the noise scale s (σ = s · σ_base), drawn log-uniformly."""
+AMPLITUDE_RANGE = (1.2, 2.5)  # of the Lissajous amplitudes A and B, metres
+CYCLE_PAIRS = ((1, 2), (2, 1), (1, 3), (3, 1), (2, 3), (3, 2))  # (nx, ny), coprime: closed curves
+PERIOD_RANGE = (80, 160)  # control steps (raised where v_max needs a slower reference)
+MAX_TURN_RATE_FACTOR = 2.5  # largest reference |α̇| / max(|ω_min|, |ω_max|)
+MAX_OBSTACLES = 4
+OBSTACLE_RADIUS_RANGE = (0.3, 0.6)  # metres
+PATH_OFFSET_RANGE = (0.2, 0.9)  # metres from an obstacle's centre to its reference point
+MAX_BLOCKED_FRACTION = 1.0 / 3.0  # of the reference path (by time) inside keep-out discs
+NOISE_SCALE_RANGE = (0.5, 2.0)  # of s in σ = s · σ_base, drawn log-uniformly
 
 _SAMPLES_PER_STEP = 16  # path samples per control step for the distance and speed checks
 _TRIES = 200  # draws per obstacle (and per reference) before starting over
@@ -107,45 +69,29 @@ class RandomScenarioConfig:
         require(isinstance(self.base, str) and self.base != "", "base", "must be non-empty")
         if self.save is not None:
             save = Path(self.save)
-            require(
-                save.suffix in (".toml", ".json"),
-                "save",
-                f"expected a .toml or .json file, got {str(save)!r}",
-            )
+            suffix_ok = save.suffix in (".toml", ".json")
+            require(suffix_ok, "save", f"expected a .toml or .json file, got {str(save)!r}")
             require(not save.is_dir(), "save", f"{save} is a directory")
 
 
-def _check_draw(
-    seed: int, obstacles: int | None, noise_scale: float | None, start_clearance: float
-) -> None:
+def _check_draw(seed: int, obstacles: int | None, noise_scale: float | None, clear: float) -> None:
     """Validate the arguments shared by the config and :func:`random_scenario`."""
     require_int(seed, "seed", 0)
     if obstacles is not None:
         require_int(obstacles, "obstacles", 0)
-        require(
-            obstacles <= MAX_OBSTACLES,
-            "obstacles",
-            f"must be at most {MAX_OBSTACLES}, got {obstacles}",
-        )
-    for name, value in (("noise_scale", noise_scale), ("start_clearance", start_clearance)):
+        at_most = f"must be at most {MAX_OBSTACLES}, got {obstacles}"
+        require(obstacles <= MAX_OBSTACLES, "obstacles", at_most)
+    for name, value in (("noise_scale", noise_scale), ("start_clearance", clear)):
         if value is not None:
-            require(
-                isinstance(value, (int, float))
-                and not isinstance(value, bool)
-                and 0 <= value < math.inf,
-                name,
-                f"must be a finite number ≥ 0, got {value!r}",
-            )
+            number = isinstance(value, (int, float)) and not isinstance(value, bool)
+            ok = number and 0 <= value < math.inf
+            require(ok, name, f"must be a finite number ≥ 0, got {value!r}")
 
 
 def run_random_scenario(config: RandomScenarioConfig) -> Scenario:
     """Generate the scenario of ``config``; write it to ``config.save`` when set."""
     scenario = random_scenario(
-        config.seed,
-        obstacles=config.obstacles,
-        noise_scale=config.noise_scale,
-        base=config.base,
-        start_clearance=config.start_clearance,
+        config.seed, config.obstacles, config.noise_scale, config.base, config.start_clearance
     )
     if config.save is not None:
         scenario.to_file(config.save)
@@ -159,32 +105,22 @@ def random_scenario(
     base: Scenario | str = "seed",
     start_clearance: float = 0.5,
 ) -> Scenario:
-    """A random, valid scenario drawn from ``seed`` (see the module docstring for the law).
-
-    The obstacle count, the noise scale and the shape (reference and obstacles) use separate
-    generators, so giving ``obstacles`` or ``noise_scale`` leaves the other draws as they are
-    (except where the given count cannot be placed by the first reference drawn).
-    The name is ``random-<seed>``, with ``-k<K>`` / ``-s<scale>`` when those are given.
-    """
+    """A valid scenario ``random-<seed>`` (``-k<K>``, ``-s<scale>`` if given; giving them leaves
+    the other draws as they are, unless the first reference cannot hold K obstacles)."""
     _check_draw(seed, obstacles, noise_scale, start_clearance)
     base_scenario = base if isinstance(base, Scenario) else load_scenario(base)
-    count_rng, noise_rng, ref_rng, obs_rng = (
-        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4)
-    )
-    drawn_count = int(count_rng.integers(0, MAX_OBSTACLES + 1))
+    dt = base_scenario.dt
+    count_rng, noise_rng, ref_rng, obs_rng = map(np.random.default_rng, SeedSequence(seed).spawn(4))
+    count = int(count_rng.integers(0, MAX_OBSTACLES + 1)) if obstacles is None else obstacles
     low, high = NOISE_SCALE_RANGE
     drawn_scale = float(math.exp(noise_rng.uniform(math.log(low), math.log(high))))
-    count = drawn_count if obstacles is None else obstacles
     scale = drawn_scale if noise_scale is None else float(noise_scale)
-    name = f"random-{seed}"
-    if obstacles is not None:
-        name += f"-k{obstacles}"
-    if noise_scale is not None:
-        name += f"-s{scale:g}"
+    name = f"random-{seed}" + ("" if obstacles is None else f"-k{obstacles}")
+    name += "" if noise_scale is None else f"-s{scale:g}"
     for _ in range(_TRIES):
         reference = _draw_reference(ref_rng, base_scenario)
-        path = _fine_path(reference, base_scenario.dt)
-        start = (float(path[0, 0]), float(path[0, 1]), float(path[0, 2]))
+        path = np.stack(reference.evaluate(_sample_times(reference, dt) / dt, dt), axis=-1)
+        start = tuple(float(v) for v in path[0])
         placed = _place_obstacles(obs_rng, path, count, base_scenario.robot_radius, start_clearance)
         if placed is not None:
             return base_scenario.replace(
@@ -201,24 +137,18 @@ def random_scenario(
 
 
 def _draw_reference(rng: np.random.Generator, base: Scenario) -> LissajousReference:
-    """A whole-period Lissajous with speed in [v_min, v_max] and a bounded turn rate.
-
-    Draws that are too slow somewhere or turn faster than ``MAX_TURN_RATE_FACTOR · max|ω|``
-    are drawn again.
-    """
+    """A whole-period Lissajous with speed in [v_min, v_max] and a bounded turn rate."""
     v_min, v_max = base.v_bounds
     for _ in range(_TRIES):
         amp_x, amp_y = rng.uniform(*AMPLITUDE_RANGE, size=2)
         n_x, n_y = CYCLE_PAIRS[int(rng.integers(len(CYCLE_PAIRS)))]
-        speed_steps = 2 * math.pi * math.hypot(amp_x * n_x, amp_y * n_y) / (base.dt * v_max)
-        t_v = math.ceil(speed_steps)
+        t_v = math.ceil(2 * math.pi * math.hypot(amp_x * n_x, amp_y * n_y) / (base.dt * v_max))
         period = int(rng.integers(max(PERIOD_RANGE[0], t_v), max(PERIOD_RANGE[1], t_v) + 1))
         omega = 2 * math.pi / (period * base.dt)
+        amplitude, frequency = (float(amp_x), float(amp_y)), (n_x * omega, n_y * omega)
+        phase = tuple(float(p) for p in rng.uniform(0.0, 2 * math.pi, size=2))
         reference = LissajousReference(
-            amplitude=(float(amp_x), float(amp_y)),
-            frequency=(n_x * omega, n_y * omega),
-            phase=tuple(float(p) for p in rng.uniform(0.0, 2 * math.pi, size=2)),
-            period_steps=period,
+            amplitude=amplitude, frequency=frequency, phase=phase, period_steps=period
         )
         speed, turn_rate = _speed_and_turn_rate(reference, base.dt)
         turn_cap = MAX_TURN_RATE_FACTOR * max(abs(w) for w in base.w_bounds)
@@ -236,65 +166,38 @@ def _sample_times(reference: LissajousReference, dt: float) -> np.ndarray:
     return np.arange(n, dtype=float) * (reference.period_steps * dt / n)
 
 
-def _speed_and_turn_rate(reference: LissajousReference, dt: float) -> tuple[np.ndarray, np.ndarray]:
+def _speed_and_turn_rate(ref: LissajousReference, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """|ṙ(t)| (m/s) and α̇(t) = (ṙx r̈y − ṙy r̈x) / |ṙ|² (rad/s) over one period of samples."""
-    t = _sample_times(reference, dt)
-    (amp_x, amp_y), (f_x, f_y), (p_x, p_y) = (
-        reference.amplitude,
-        reference.frequency,
-        reference.phase,
-    )
+    t = _sample_times(ref, dt)
+    (amp_x, amp_y), (f_x, f_y), (p_x, p_y) = ref.amplitude, ref.frequency, ref.phase
     vx, vy = amp_x * f_x * np.cos(f_x * t + p_x), amp_y * f_y * np.cos(f_y * t + p_y)
     ax, ay = -amp_x * f_x**2 * np.sin(f_x * t + p_x), -amp_y * f_y**2 * np.sin(f_y * t + p_y)
     speed = np.hypot(vx, vy)
     return speed, (vx * ay - vy * ax) / np.maximum(speed, 1e-12) ** 2
 
 
-def _fine_path(reference: LissajousReference, dt: float) -> np.ndarray:
-    """(x, y, α) of the reference on the sample times, shape [n_samples, 3]."""
-    k = _sample_times(reference, dt) / dt
-    return np.stack(reference.evaluate(k, dt), axis=-1)
-
-
 def _place_obstacles(
-    rng: np.random.Generator,
-    path: np.ndarray,
-    count: int,
-    robot_radius: float,
-    start_clearance: float,
+    rng: np.random.Generator, path: np.ndarray, count: int, robot: float, start_clearance: float
 ) -> tuple[Obstacle, ...] | None:
     """``count`` obstacles by the path meeting the module's placement rules, or None."""
     placed: list[Obstacle] = []
     blocked = np.zeros(len(path), dtype=bool)
     for _ in range(count):
         for _ in range(_TRIES):
-            candidate = _draw_obstacle(rng, path)
-            keep_out = candidate.radius + robot_radius
-            dist = np.hypot(path[:, 0] - candidate.x, path[:, 1] - candidate.y)
+            x, y, heading = path[int(rng.integers(len(path)))]  # offset along the normal
+            offset = rng.uniform(*PATH_OFFSET_RANGE) * rng.choice((-1.0, 1.0))
+            cx, cy = float(x - offset * math.sin(heading)), float(y + offset * math.cos(heading))
+            r = float(rng.uniform(*OBSTACLE_RADIUS_RANGE))
+            keep_out = r + robot
+            dist = np.hypot(path[:, 0] - cx, path[:, 1] - cy)
             clear_start = dist[0] >= keep_out + start_clearance
             off_centre = dist.min() >= PATH_OFFSET_RANGE[0]
-            apart = all(
-                math.hypot(o.x - candidate.x, o.y - candidate.y)
-                >= o.radius + candidate.radius + 2 * robot_radius
-                for o in placed
-            )
+            apart = all(math.hypot(o.x - cx, o.y - cy) >= o.radius + r + 2 * robot for o in placed)
             now_blocked = blocked | (dist < keep_out)
             if clear_start and off_centre and apart and now_blocked.mean() <= MAX_BLOCKED_FRACTION:
-                placed.append(candidate)
+                placed.append(Obstacle(cx, cy, r))
                 blocked = now_blocked
                 break
         else:
             return None
     return tuple(placed)
-
-
-def _draw_obstacle(rng: np.random.Generator, path: np.ndarray) -> Obstacle:
-    """A disc beside a random path point, offset along the path's normal to a random side."""
-    x, y, heading = path[int(rng.integers(len(path)))]
-    offset = rng.uniform(*PATH_OFFSET_RANGE) * rng.choice((-1.0, 1.0))
-    radius = rng.uniform(*OBSTACLE_RADIUS_RANGE)
-    return Obstacle(
-        float(x - offset * math.sin(heading)),
-        float(y + offset * math.cos(heading)),
-        float(radius),
-    )

@@ -1,53 +1,24 @@
 """Demonstrations from the CEC: closed-loop rollouts labelled with the CEC's controls.
 
-:func:`generate_demos` runs closed-loop CEC episodes (:func:`torchctrl.sim.closed_loop` on the
-scenario's kinematic plant, with its motion noise drawn by :func:`torchctrl.sim.draw_noise`)
-from perturbed initial states and phases (episode e starts at a random step k₀ ∈ [0, period)
-near the reference point r_{k₀}, with position and heading perturbations).
-Optionally (DART-style) Gaussian noise is added to the *executed* control of a fraction of the
-episodes, so the data covers recoveries from off-nominal states; the label is always the
-CEC's own (noise-free) control. Episodes run in worker processes (one CasADi solver per
-worker; ``workers=2`` uses both cores).
+:func:`generate_demos` runs closed-loop CEC episodes (:func:`torchctrl.sim.closed_loop`) from
+perturbed states near r_{k₀}, k₀ random; in a fraction of them (DART) Gaussian noise is added
+to the *executed* control, so the data covers recoveries; the label is the CEC's own control.
 
-File format (``torchctrl-cec-demos/1``), one ``torch.save`` file written atomically, a dict:
-
-* ``"format"``: ``"torchctrl-cec-demos/1"``
-* ``"tensors"``: per labelled state (S samples, T = horizon):
-
-  ============== ============ ===========================================================
-  key            shape, dtype meaning
-  ============== ============ ===========================================================
-  ``state``      [S, 3] f64   world (x, y, θ) the CEC saw (θ unwrapped, as integrated)
-  ``k``          [S] int64    step index of the reference (absolute; use k mod period)
-  ``error``      [S, 3] f64   e = error_state(state, r_k) = (x − rx, y − ry, wrap(θ − α))
-  ``u``          [S, 2] f64   the CEC control (the label), inside the bounds
-  ``u_applied``  [S, 2] f64   the executed control (u plus DART noise, clipped)
-  ``plan_u``     [S, T, 2]    the CEC's planned controls u_0 … u_{T−1} (float32)
-  ``plan_x``     [S, T+1, 3]  the CEC's planned states x_0 … x_T (float32)
-  ``status``     [S] int8     index into ``"statuses"`` (0 = "ok": primary solver converged)
-  ``max_slack``  [S] f32      largest obstacle slack of the plan (m; 0 = plan clear)
-  ``episode``    [S] int32    episode id
-  ``t``          [S] int32    step within the episode
-  ``dart``       [S] bool     the episode had DART noise on the executed controls
-  ``noise_seed`` [S] int64    the episode's motion noise is ``draw_noise(scenario, noise_seed)``
-  ============== ============ ===========================================================
-
-* ``"timings"``: ``{"solve_ms": [S] f32}``, the wall time of each CEC step (a measurement,
-  kept apart from the tensors, which depend on the configuration alone)
-* ``"statuses"``: the status names (:data:`torchctrl.cec.controller.STATUSES`)
-* ``"config"``: the :class:`DemoConfig` as a dict (with the nested CEC configuration)
-* ``"scenario"``: :meth:`Scenario.to_dict` of the scenario
-* ``"summary"``: counts, timing and throughput of the run (``states_per_s``: measured wall
-  rate; ``projected_states_per_s``: workers × states per CPU-second of the workers, the rate
-  on dedicated cores)
-* ``"provenance"``: torchctrl version, git commit, date
-
-Read it with :func:`load_demos` (returns a :class:`CECDemos`).
+File format (``torchctrl-cec-demos/1``), one ``torch.save`` dict written atomically: ``"format"``,
+``"tensors"`` per labelled state (S samples, T = horizon): ``state`` [S, 3] f64 (the (x, y, θ)
+the CEC saw, θ unwrapped), ``k`` [S] int64 (absolute reference step), ``error`` [S, 3] f64
+(error_state(state, r_k)), ``u`` [S, 2] f64 (the CEC's control, the label), ``u_applied`` [S, 2]
+f64 (u plus DART noise, clipped), ``plan_u`` [S, T, 2] and ``plan_x`` [S, T + 1, 3] f32 (the
+plan), ``status`` [S] int8 (index into ``"statuses"``), ``max_slack`` [S] f32 (m), ``episode``
+and ``t`` [S] int32 (step in the episode), ``dart`` [S] bool, ``noise_seed`` [S] int64 (the
+episode's motion noise is ``draw_noise(scenario, noise_seed)``); ``"statuses"``
+(:data:`~torchctrl.cec.controller.STATUSES`), ``"config"`` (the :class:`DemoConfig`),
+``"scenario"``, ``"timings"`` (``{"solve_ms": [S] f32}``, apart from the tensors, which depend
+on the configuration alone), ``"summary"`` (counts, timing, ``states_per_s`` and
+``projected_states_per_s`` = workers × states per CPU-second) and ``"provenance"``.
 """
 
-from __future__ import annotations
-
-import dataclasses
+import functools
 import json
 import math
 import time
@@ -58,10 +29,11 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from torchctrl.cec.config import CECConfig
 from torchctrl.cec.controller import STATUSES, CECController, CECSolution
-from torchctrl.io import atomic_write, provenance
+from torchctrl.io import atomic_write, plain_config, provenance
 from torchctrl.metrics import timing_stats
 from torchctrl.model import error_state, obstacle_clearance
 from torchctrl.parallel import ParallelConfig, parallel_map
@@ -69,10 +41,7 @@ from torchctrl.plant import KinematicPlant
 from torchctrl.scenario import Scenario, load_scenario, require, require_int
 from torchctrl.sim import closed_loop
 
-__all__ = ["DEMOS_FORMAT", "DemoConfig", "CECDemos", "generate_demos", "load_demos"]
-
-DEMOS_FORMAT = "torchctrl-cec-demos/1"
-"""The format string written to and required from demonstration files."""
+DEMOS_FORMAT = "torchctrl-cec-demos/1"  # written to and required from demonstration files
 
 
 @dataclass(frozen=True)
@@ -86,9 +55,7 @@ class DemoConfig:
     steps: int = 100
     """Control steps per episode (each is one labelled state)."""
     seed: int = 0
-    """Seed of the initial states, phases, DART noise and motion noise (episode e uses the
-    NumPy generator seeded with (seed, e), independent of the worker count; it draws the
-    noise seed whose :func:`torchctrl.sim.draw_noise` is the episode's motion noise)."""
+    """Seed of the starts, DART and motion noise (episode e: NumPy generator of (seed, e))."""
     random_phase: bool = True
     """Start each episode at a uniformly random k₀ ∈ [0, period) (else k₀ = 0)."""
     init_pos_std: float = 0.3
@@ -115,43 +82,30 @@ class DemoConfig:
         for name in ("init_pos_std", "init_heading_std"):
             value = getattr(self, name)
             require(math.isfinite(value) and value >= 0, name, f"must be ≥ 0, got {value!r}")
-        require(
-            len(self.dart_std) == 2 and all(math.isfinite(v) and v >= 0 for v in self.dart_std),
-            "dart_std",
-            f"needs 2 values ≥ 0 (v, ω), got {self.dart_std!r}",
-        )
-        object.__setattr__(self, "dart_std", tuple(float(v) for v in self.dart_std))
-        require(
-            0.0 <= self.dart_fraction <= 1.0,
-            "dart_fraction",
-            f"must be in [0, 1], got {self.dart_fraction!r}",
-        )
+        std = self.dart_std
+        ok = len(std) == 2 and all(math.isfinite(v) and v >= 0 for v in std)
+        require(ok, "dart_std", f"needs 2 values ≥ 0 (v, ω), got {std!r}")
+        object.__setattr__(self, "dart_std", tuple(float(v) for v in std))
+        ok = 0.0 <= self.dart_fraction <= 1.0
+        require(ok, "dart_fraction", f"must be in [0, 1], got {self.dart_fraction!r}")
         require(isinstance(self.cec, CECConfig), "cec", "must be a CECConfig")
         ParallelConfig(self.backend, self.workers, self.address)  # validates the three
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-compatible dict."""
-        out = dataclasses.asdict(self)
-        out["dart_std"] = list(self.dart_std)
-        return out
+        return plain_config(self)  # type: ignore[no-any-return]
 
 
 @dataclass(frozen=True)
 class CECDemos:
-    """A loaded demonstration file (see the module docstring for the tensors)."""
+    """A loaded demonstration file (the module docstring's keys; tensors also as attributes)."""
 
     tensors: dict[str, torch.Tensor]
-    """Per-sample tensors: state, k, error, u, u_applied, plan_u, plan_x, status, ..."""
     statuses: tuple[str, ...]
-    """Status names, indexed by ``tensors["status"]``."""
     config: dict[str, Any]
-    """The generating :class:`DemoConfig` as a dict."""
     scenario: Scenario
-    """The scenario the demonstrations were generated in."""
     summary: dict[str, Any]
-    """Counts, timing and throughput of the generating run."""
     provenance: dict[str, Any]
-    """Version, commit, date."""
 
     def __len__(self) -> int:
         return int(self.tensors["u"].shape[0])
@@ -168,77 +122,39 @@ class CECDemos:
         return torch.isin(self.tensors["status"].to(torch.int64), torch.tensor(good))
 
 
-# --------------------------------------------------------------------------- generation
-def _initial_state(
-    scenario: Scenario, ref: np.ndarray, rng: np.random.Generator, cfg: DemoConfig
-) -> tuple[int, np.ndarray]:
-    """(k₀, x₀): a perturbed state near r_{k₀} whose robot disc is clear of the obstacles."""
-    period = scenario.period_steps
-    for _ in range(1000):
-        k0 = int(rng.integers(period)) if cfg.random_phase else 0
-        r = ref[k0]
-        x0 = np.array(
-            [
-                r[0] + cfg.init_pos_std * rng.standard_normal(),
-                r[1] + cfg.init_pos_std * rng.standard_normal(),
-                r[2] + cfg.init_heading_std * rng.standard_normal(),
-            ]
-        )
-        clear = obstacle_clearance(np.array(x0[0]), np.array(x0[1]), scenario)
-        if not clear or min(float(c) for c in clear) > 0:
-            return k0, x0
-    raise RuntimeError("could not sample a collision-free initial state in 1000 tries")
-
-
-class _Labeller:
-    """The demonstration loop's policy (one row): solves the CEC at every visited state (the
-    label, kept in ``solutions``) and returns the executed control, the label plus the
-    episode's DART noise of that step, clipped to the bounds. The CEC labels the plant's
-    float64 state (the recorded ``state``), not the float32 copy the loop passes."""
-
-    def __init__(
-        self,
-        ctrl: CECController,
-        plant: KinematicPlant,
-        dart: np.ndarray | None,
-    ) -> None:
-        self.ctrl = ctrl
-        self.plant = plant
-        self.dart = dart
-        scenario = plant.scenario
-        self.low, self.high = np.array(scenario.control_low), np.array(scenario.control_high)
-        self.solutions: list[CECSolution] = []
-
-    def __call__(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-        sol = self.ctrl.solve(self.plant.states[0].numpy(), int(k[0]))
-        u = sol.u if self.dart is None else sol.u + self.dart[len(self.solutions)]
-        self.solutions.append(sol)
-        return torch.from_numpy(np.clip(u, self.low, self.high)[None])
-
-
 def _run_episode(
     ctrl: CECController, scenario: Scenario, ref: np.ndarray, cfg: DemoConfig, episode: int
 ) -> dict[str, np.ndarray]:
-    """One labelled closed-loop episode through :func:`torchctrl.sim.closed_loop`.
-
-    The episode's generator (seeded with (seed, episode)) draws, in this order, the start
-    (k₀, x₀), whether it has DART noise, the DART noise [steps, 2] and the noise seed whose
-    :func:`torchctrl.sim.draw_noise` is the motion noise.
-    """
+    """One labelled episode; its generator draws (k₀, x₀), DART or not, its noise, a noise seed."""
     cpu_start = time.process_time()
     rng = np.random.default_rng([cfg.seed, episode])
-    k0, x0 = _initial_state(scenario, ref, rng, cfg)
+    std = np.array([cfg.init_pos_std, cfg.init_pos_std, cfg.init_heading_std])
+    for _ in range(1000):  # a perturbed start near r_{k₀} whose robot disc is clear
+        k0 = int(rng.integers(scenario.period_steps)) if cfg.random_phase else 0
+        x0 = ref[k0] + std * rng.standard_normal(3)
+        clear = obstacle_clearance(np.array(x0[0]), np.array(x0[1]), scenario)
+        if not clear or min(float(c) for c in clear) > 0:
+            break
+    else:
+        raise RuntimeError("could not sample a collision-free initial state in 1000 tries")
     dart = bool(rng.random() < cfg.dart_fraction) and max(cfg.dart_std) > 0
     dart_noise = np.array(cfg.dart_std) * rng.standard_normal((cfg.steps, 2)) if dart else None
     noise_seed = int(rng.integers(2**63 - 1))
     ctrl.reset()
-    plant = KinematicPlant(scenario)
-    labeller = _Labeller(ctrl, plant, dart_noise)
-    run = closed_loop(plant, labeller, [noise_seed], cfg.steps, torch.from_numpy(x0), first_step=k0)
-    sols = labeller.solutions
+    plant, steps = KinematicPlant(scenario), cfg.steps
+    sols: list[CECSolution] = []
+
+    def label(state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        """Label the plant's float64 state; execute the label plus DART noise, clipped."""
+        sol = ctrl.solve(plant.states[0].numpy(), int(k[0]))
+        u = sol.u if dart_noise is None else sol.u + dart_noise[len(sols)]
+        sols.append(sol)
+        return torch.from_numpy(np.clip(u, scenario.control_low, scenario.control_high)[None])
+
+    run = closed_loop(plant, label, [noise_seed], steps, torch.from_numpy(x0), first_step=k0)
     out: dict[str, np.ndarray] = {
         "state": run.states[0, :-1].numpy(),
-        "k": np.arange(k0, k0 + cfg.steps, dtype=np.int64),
+        "k": np.arange(k0, k0 + steps, dtype=np.int64),
         "u": np.stack([s.u for s in sols]),
         "u_applied": run.controls[0].numpy(),
         "plan_u": np.stack([s.plan_u for s in sols]).astype(np.float32),
@@ -248,72 +164,19 @@ def _run_episode(
         "max_slack": np.array([s.max_slack for s in sols], dtype=np.float32),
     }
     out["error"] = np.asarray(error_state(out["state"], ref[out["k"] % scenario.period_steps]))
-    out["episode"] = np.full(cfg.steps, episode, dtype=np.int32)
-    out["t"] = np.arange(cfg.steps, dtype=np.int32)
-    out["dart"] = np.full(cfg.steps, dart, dtype=bool)
-    out["noise_seed"] = np.full(cfg.steps, noise_seed, dtype=np.int64)
+    out["episode"] = np.full(steps, episode, dtype=np.int32)
+    out["t"] = np.arange(steps, dtype=np.int32)
+    out["dart"] = np.full(steps, dart, dtype=bool)
+    out["noise_seed"] = np.full(steps, noise_seed, dtype=np.int64)
     out["_cpu_s"] = np.array([time.process_time() - cpu_start])
     return out
 
 
 def _episode_worker(args: tuple[dict[str, Any], DemoConfig]) -> Callable[[int], dict[str, Any]]:
     """A worker process's episode runner: one CEC (one compiled CasADi NLP) per process."""
-    scenario_dict, cfg = args
-    scenario = Scenario.from_dict(scenario_dict)
+    scenario, cfg = Scenario.from_dict(args[0]), args[1]
     ctrl = CECController(scenario, cfg.cec)
-    ref = scenario.reference_table()
-
-    def run(episode: int) -> dict[str, np.ndarray]:
-        return _run_episode(ctrl, scenario, ref, cfg, episode)
-
-    return run
-
-
-def _run_episodes(
-    cfg: DemoConfig, scenario: Scenario, progress: bool
-) -> list[dict[str, np.ndarray]]:
-    """Every episode's arrays, in episode order (:func:`torchctrl.parallel.parallel_map` on
-    ``cfg.workers`` local processes or Ray actors; each episode depends on its index alone)."""
-    from tqdm import tqdm
-
-    bar = tqdm(total=cfg.episodes * cfg.steps, unit="state", desc="cec demos", disable=not progress)
-    try:
-        return parallel_map(
-            _episode_worker,
-            (scenario.to_dict(), cfg),
-            list(range(cfg.episodes)),
-            ParallelConfig(cfg.backend, cfg.workers, cfg.address),
-            on_result=lambda _episode: bar.update(cfg.steps),
-        )
-    finally:
-        bar.close()
-
-
-def _summary(
-    tensors: Mapping[str, torch.Tensor],
-    solve_ms: torch.Tensor,
-    cfg: DemoConfig,
-    wall: float,
-    cpu_s: float,
-) -> dict[str, Any]:
-    """Counts, timing and throughput of a run (the file's ``"summary"``)."""
-    status = tensors["status"].to(torch.int64)
-    solve_ms = solve_ms.to(torch.float64)
-    n = int(status.numel())
-    return {
-        "samples": n,
-        "episodes": cfg.episodes,
-        "wall_s": wall,
-        "states_per_s": n / wall,
-        "workers": cfg.workers,
-        "worker_cpu_s": cpu_s,
-        "states_per_cpu_s": n / cpu_s,
-        "projected_states_per_s": cfg.workers * n / cpu_s,
-        "status_counts": {s: int((status == i).sum()) for i, s in enumerate(STATUSES)},
-        "solve_ms": timing_stats(solve_ms.numpy(), 1.0),
-        "max_slack": float(tensors["max_slack"].max()),
-        "dart_samples": int(tensors["dart"].sum()),
-    }
+    return functools.partial(_run_episode, ctrl, scenario, scenario.reference_table(), cfg)
 
 
 def generate_demos(
@@ -322,17 +185,16 @@ def generate_demos(
     scenario: Scenario | None = None,
     progress: bool = True,
 ) -> CECDemos:
-    """Generate the demonstrations; write them to ``out`` (atomically) if given.
-
-    Args:
-        cfg: what to generate.
-        out: file path (``.pt``), or None to only return the data.
-        scenario: overrides ``cfg.scenario`` (e.g. a scenario built in code).
-        progress: show a tqdm bar (labelled states).
-    """
-    scenario = scenario or load_scenario(cfg.scenario)
+    """Run the episodes in parallel; write the file to ``out`` (``.pt``, atomically) if given."""
+    scenario, steps = scenario or load_scenario(cfg.scenario), cfg.steps
     start = time.perf_counter()
-    results = _run_episodes(cfg, scenario, progress)
+    bar = tqdm(total=cfg.episodes * steps, unit="state", desc="cec demos", disable=not progress)
+    where = ParallelConfig(cfg.backend, cfg.workers, cfg.address)
+    args, episodes = (scenario.to_dict(), cfg), list(range(cfg.episodes))
+    try:
+        results = parallel_map(_episode_worker, args, episodes, where, lambda _: bar.update(steps))
+    finally:
+        bar.close()
     wall = time.perf_counter() - start
     cpu_s = float(sum(float(r.pop("_cpu_s")[0]) for r in results))
     solve_ms = torch.from_numpy(np.concatenate([r.pop("solve_ms") for r in results]))
@@ -346,9 +208,23 @@ def generate_demos(
         "config": cfg.to_dict(),
         "scenario": scenario.to_dict(),
         "timings": {"solve_ms": solve_ms},
-        "summary": _summary(tensors, solve_ms, cfg, wall, cpu_s),
-        "provenance": json.loads(json.dumps(provenance(), default=str)),
     }
+    status, n = tensors["status"].to(torch.int64), len(solve_ms)  # n: labelled states
+    payload["summary"] = {
+        "samples": n,
+        "episodes": cfg.episodes,
+        "wall_s": wall,
+        "states_per_s": n / wall,
+        "workers": cfg.workers,
+        "worker_cpu_s": cpu_s,
+        "states_per_cpu_s": n / cpu_s,
+        "projected_states_per_s": cfg.workers * n / cpu_s,
+        "status_counts": {s: int((status == i).sum()) for i, s in enumerate(STATUSES)},
+        "solve_ms": timing_stats(solve_ms.to(torch.float64).numpy(), 1.0),
+        "max_slack": float(tensors["max_slack"].max()),
+        "dart_samples": int(tensors["dart"].sum()),
+    }
+    payload["provenance"] = json.loads(json.dumps(provenance(), default=str))
     if out is not None:
         atomic_write(out, lambda tmp: torch.save(payload, tmp))
     return _from_payload(payload, Path(out) if out is not None else None)

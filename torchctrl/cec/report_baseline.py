@@ -1,15 +1,7 @@
-"""The seed report's CEC, as it was run: a new NLP every step, a cold start, IPOPT.
-
-Kept only as the benchmark baseline (``scripts/bench_cec.py``). Every call builds a CasADi
-``Opti`` problem in error coordinates (the report's decision vector U ∈ R^{2T}, E ∈ R^{3T}),
-with the error dynamics of :func:`torchctrl.model.error_dynamics` (exact sinc model), hard
-control bounds and hard obstacle constraints ‖p_k − c_j‖ ≥ r_j + r_robot on the planned
-states, the same discounted stage cost and terminal cost, and solves it with IPOPT from
-Opti's default (zero) initial guess. When IPOPT fails, the report's approach has nothing to
-fall back on; this baseline applies the last iterate's first control (clipped) and counts it.
-"""
-
-from __future__ import annotations
+"""The seed report's CEC as it was run, the baseline of ``scripts/bench_cec.py``: every call
+builds an ``Opti`` NLP in error coordinates (U ∈ R^{2T}, E ∈ R^{3T}, exact error dynamics, hard
+bounds and ‖p_k − c_j‖ ≥ r_j + r_robot) and solves it cold with IPOPT; a failure applies the last
+iterate's first control (clipped) and is counted."""
 
 import time
 from collections import Counter
@@ -21,16 +13,12 @@ import torch
 from torchctrl.model import error_dynamics, error_state, stage_cost
 from torchctrl.scenario import Scenario
 
-__all__ = ["ReportCEC"]
-
 
 class ReportCEC:
     """``u[B, 2] = policy(state[B, 3], k[B])``, rebuilding and cold-solving the NLP per call."""
 
     def __init__(self, scenario: Scenario, horizon: int = 15, discount: float = 0.98) -> None:
-        self.scenario = scenario
-        self.horizon = horizon
-        self.discount = discount
+        self.scenario, self.horizon, self.discount = scenario, horizon, discount
         self._ref = scenario.reference_table()
         self.counts: Counter[str] = Counter()
         self.solve_ms: list[float] = []
@@ -41,24 +29,21 @@ class ReportCEC:
         sc, T = self.scenario, self.horizon
         ref = self._ref[(k + np.arange(T + 1)) % sc.period_steps]
         opti = ca.Opti()
-        U = opti.variable(2, T)
-        E = opti.variable(3, T)
+        U, E = opti.variable(2, T), opti.variable(3, T)
         e0 = ca.DM(np.asarray(error_state(np.asarray(state, float), ref[0])))
         errors = [e0] + [E[:, i] for i in range(T)]
         J = 0
         for i in range(T):
             J += self.discount**i * stage_cost(errors[i], U[:, i], sc.cost)
-            nxt = error_dynamics(
-                errors[i], U[:, i], ca.DM(ref[i]), ca.DM(ref[i + 1]), sc.dt, "exact"
-            )
+            r_now, r_next = ca.DM(ref[i]), ca.DM(ref[i + 1])
+            nxt = error_dynamics(errors[i], U[:, i], r_now, r_next, sc.dt, "exact")
             opti.subject_to(E[:, i] == nxt)
             opti.subject_to(opti.bounded(sc.v_bounds[0], U[0, i], sc.v_bounds[1]))
             opti.subject_to(opti.bounded(sc.w_bounds[0], U[1, i], sc.w_bounds[1]))
             px, py = E[0, i] + ref[i + 1, 0], E[1, i] + ref[i + 1, 1]
             for obs in sc.obstacles:
-                opti.subject_to(
-                    (px - obs.x) ** 2 + (py - obs.y) ** 2 >= (obs.radius + sc.robot_radius) ** 2
-                )
+                keep_out = obs.radius + sc.robot_radius
+                opti.subject_to((px - obs.x) ** 2 + (py - obs.y) ** 2 >= keep_out**2)
         J += stage_cost(errors[T], ca.DM.zeros(2), sc.cost)
         opti.minimize(J)
         opti.solver("ipopt", {"print_time": False, "expand": True}, {"print_level": 0, "sb": "yes"})
