@@ -1,17 +1,11 @@
 """The closed loop: any policy on any plant, with common random numbers, in batches.
 
-:func:`closed_loop` is the one loop of torchctrl. It runs a controller
-``u = policy(state, k)`` (``state`` float32 ``[B, 3]`` world (x, y, θ), ``k`` int64 ``[B]``
-step index; returns ``[B, 2]`` (v, ω)) on a :class:`torchctrl.plant.Plant` for B noise seeds
-at once. The noise of each seed is drawn up front from its own generator
-(:func:`draw_noise`), so two controllers run on the same seed see exactly the same
-disturbances, in every plant, and a batch gives the same trajectories as running the seeds
-one by one. Kinematic evaluation (:func:`simulate`), MuJoCo evaluation, rendering,
-demonstrations and DAgger all run through it.
-
-:func:`as_policy` is the one door for controllers: a built-in name (``"baseline"``,
-``"cec"``), a policy file (``docs/policy.md``), a loaded file, a :class:`torchctrl.cec.CECPolicy`,
-a torch module or any callable with the signature above.
+:func:`closed_loop` (the one loop of torchctrl) runs ``u[B, 2] = policy(state[B, 3] float32,
+k[B] int64)`` on a :class:`torchctrl.plant.Plant` for B noise seeds at once. Each seed's noise
+is drawn up front from its own generator (:func:`draw_noise`), so two controllers on one seed
+meet the same disturbances in every plant, and a batch equals running the seeds one by one.
+:func:`as_policy` is the one door for controllers (a built-in name, a policy file, a module, a
+callable).
 """
 
 from __future__ import annotations
@@ -27,23 +21,6 @@ import torch
 from torchctrl.model import obstacle_clearance
 from torchctrl.plant import KinematicPlant, Plant
 from torchctrl.scenario import Scenario
-
-__all__ = [
-    "BUILTIN_POLICIES",
-    "Policy",
-    "NamedPolicy",
-    "Rollout",
-    "StepEvent",
-    "SimulationError",
-    "as_policy",
-    "call_policy",
-    "check_run",
-    "closed_loop",
-    "min_clearance",
-    "draw_noise",
-    "draw_noise_batch",
-    "simulate",
-]
 
 Policy = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 """``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``."""
@@ -95,18 +72,11 @@ class Rollout:
 
 
 def draw_noise(scenario: Scenario, seed: int, steps: int) -> torch.Tensor:
-    """The motion noise sequence of one seed: float64 ``[steps, 3]``, w_k ~ N(0, diag(σ²)).
-
-    Drawn from a CPU generator seeded with ``seed`` alone, so it depends on nothing else.
-    """
+    """float64 ``[steps, 3]`` motion noise w_k ~ N(0, diag(σ²)) of one seed, drawn from a CPU
+    generator seeded with ``seed`` alone."""
     gen = torch.Generator().manual_seed(int(seed))
     std = torch.tensor(scenario.noise_std, dtype=torch.float64)
     return torch.randn(steps, 3, generator=gen, dtype=torch.float64) * std
-
-
-def draw_noise_batch(scenario: Scenario, seeds: Sequence[int], steps: int) -> torch.Tensor:
-    """[B, steps, 3]: :func:`draw_noise` of each seed, stacked."""
-    return torch.stack([draw_noise(scenario, s, steps) for s in seeds])
 
 
 def min_clearance(states: torch.Tensor, scenario: Scenario) -> torch.Tensor:
@@ -118,19 +88,6 @@ def min_clearance(states: torch.Tensor, scenario: Scenario) -> torch.Tensor:
     return torch.stack(per_obstacle, dim=-1).min(dim=-1).values
 
 
-def check_run(
-    scenario: Scenario, seeds: Sequence[int], steps: int | None
-) -> tuple[tuple[int, ...], int]:
-    """Validated (seeds, steps) of a closed-loop run; ``steps=None`` is the episode length."""
-    seeds = tuple(int(s) for s in seeds)
-    if not seeds:
-        raise ValueError("seeds: need at least one seed")
-    steps = scenario.episode_steps if steps is None else int(steps)
-    if steps < 1:
-        raise ValueError(f"steps: must be ≥ 1, got {steps}")
-    return seeds, steps
-
-
 def call_policy(
     policy: Policy,
     state: torch.Tensor,
@@ -139,13 +96,8 @@ def call_policy(
     low: torch.Tensor,
     high: torch.Tensor,
 ) -> tuple[torch.Tensor, float, int]:
-    """One controller call as every simulator makes it.
-
-    Passes ``state`` [B, 3] as float32 and k as int64 [B], times the call, checks the shape
-    and finiteness of the result, and clamps it into [low, high] ([2] each).
-
-    Returns:
-        (u [B, 2] float64 clamped, seconds of the call, number of clamped components).
+    """One timed controller call on ``state`` [B, 3] (as float32) and k (as int64 [B]); returns
+    (u [B, 2] float64 clamped into [low, high], seconds, number of clamped components).
 
     Raises:
         SimulationError: a wrong shape or a non-finite control (naming the seeds).
@@ -191,38 +143,36 @@ class StepEvent:
     """The plant (e.g. to render it)."""
 
 
-def _initial_states(
-    scenario: Scenario, initial_states: Sequence[float] | torch.Tensor | None, batch: int
-) -> torch.Tensor:
-    x0 = torch.as_tensor(
-        scenario.initial_state if initial_states is None else initial_states, dtype=torch.float64
-    )
+def _run_inputs(
+    scenario: Scenario,
+    seeds: Sequence[int],
+    steps: int | None,
+    initial_states: Sequence[float] | torch.Tensor | None,
+    noise: torch.Tensor | None,
+) -> tuple[tuple[int, ...], int, torch.Tensor, torch.Tensor]:
+    """Checked seeds, T (default the episode length), x_0 [B, 3] (default the scenario's) and
+    noise [B, T, 3] (default :func:`draw_noise` of each seed)."""
+    seeds = tuple(int(s) for s in seeds)
+    if not seeds:
+        raise ValueError("seeds: need at least one seed")
+    steps = scenario.episode_steps if steps is None else int(steps)
+    if steps < 1:
+        raise ValueError(f"steps: must be ≥ 1, got {steps}")
+    batch = len(seeds)
+    if noise is None:
+        noise = torch.stack([draw_noise(scenario, s, steps) for s in seeds])
+    noise = torch.as_tensor(noise, dtype=torch.float64)
+    if noise.shape != (batch, steps, 3):
+        raise ValueError(
+            f"noise: expected [{batch}, {steps}, 3] (seeds × steps), got {tuple(noise.shape)}"
+        )
+    x0 = scenario.initial_state if initial_states is None else initial_states
+    x0 = torch.as_tensor(x0, dtype=torch.float64)
     if x0.shape == (3,):
         x0 = x0.expand(batch, 3)
     if x0.shape != (batch, 3):
         raise ValueError(f"initial_states: expected [3] or [{batch}, 3], got {tuple(x0.shape)}")
-    return x0.clone()
-
-
-def _run_noise(
-    scenario: Scenario, seeds: tuple[int, ...], steps: int, noise: torch.Tensor | None
-) -> torch.Tensor:
-    if noise is None:
-        return draw_noise_batch(scenario, seeds, steps)
-    noise = torch.as_tensor(noise, dtype=torch.float64)
-    if noise.shape != (len(seeds), steps, 3):
-        raise ValueError(
-            f"noise: expected [{len(seeds)}, {steps}, 3] (seeds × steps), got {tuple(noise.shape)}"
-        )
-    return noise
-
-
-def _step_range(steps: int, progress: str | None) -> Any:
-    if progress is None:
-        return range(steps)
-    from tqdm import tqdm
-
-    return tqdm(range(steps), desc=progress, unit="step", leave=False)
+    return seeds, steps, x0.clone(), noise
 
 
 def closed_loop(
@@ -236,35 +186,23 @@ def closed_loop(
     on_step: Callable[[StepEvent], None] | None = None,
     progress: str | None = None,
 ) -> Rollout:
-    """Run ``policy`` on ``plant`` in closed loop, one batch row per seed.
+    """Run ``policy`` on ``plant`` in closed loop, one batch row per seed (B = len(seeds)).
 
-    At step t (k = ``first_step`` + t) the policy sees x_t as float32 [B, 3] and k as int64
-    [B] (:func:`call_policy`: shape and finiteness checked, clamped to the bounds, clamps
-    counted); the plant applies u_t and the noise w_t of each row:
-    x_{t+1} = plant.step(u_t, w_t). A policy with a ``reset()`` method (a
-    :class:`torchctrl.cec.CECPolicy`: its warm starts and records) is reset first, so a run
-    depends on its seeds alone, not on what the policy ran before.
-
-    Args:
-        plant: B robots of the scenario (:class:`torchctrl.plant.Plant`).
-        policy: ``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``.
-        seeds: one noise seed per batch row (B = len(seeds)).
-        steps: run length T (default ``scenario.episode_steps``).
-        initial_states: (x, y, θ) for all rows, or ``[B, 3]`` (default the scenario's).
-        first_step: the step index k of x_0 (the reference phase the run starts at).
-        noise: [B, T, 3] motion noise; default :func:`draw_noise` of each seed for T steps.
-        on_step: called with a :class:`StepEvent` after every step (rendering, logging).
-        progress: a tqdm bar over the steps with this label (None: no bar).
+    At step t (k = ``first_step`` + t) the policy sees x_t and k (:func:`call_policy`), and
+    x_{t+1} = plant.step(u_t, w_t). A policy with a ``reset()`` method (a CEC) is reset first,
+    so a run depends on its seeds alone. ``steps`` defaults to the episode length;
+    ``initial_states`` is (x, y, θ) or [B, 3] (default the scenario's); ``noise`` [B, T, 3]
+    defaults to :func:`draw_noise` of each seed; ``on_step`` gets a :class:`StepEvent` after
+    every step; ``progress`` labels a tqdm bar (None: no bar).
 
     Raises:
         SimulationError: the policy returned a wrong shape or a non-finite control.
     """
     scenario = plant.scenario
-    seeds, steps = check_run(scenario, seeds, steps)
+    seeds, steps, x0, noise = _run_inputs(scenario, seeds, steps, initial_states, noise)
     batch = len(seeds)
-    noise = _run_noise(scenario, seeds, steps, noise)
     states = torch.empty(batch, steps + 1, 3, dtype=torch.float64)
-    states[:, 0] = plant.reset(_initial_states(scenario, initial_states, batch))
+    states[:, 0] = plant.reset(x0)
     controls = torch.empty(batch, steps, 2, dtype=torch.float64)
     step_time = torch.empty(steps, dtype=torch.float64)
     low = torch.tensor(scenario.control_low, dtype=torch.float64)
@@ -274,8 +212,13 @@ def closed_loop(
     reset = getattr(policy, "reset", None)
     if callable(reset):
         reset()
+    step_range: Any = range(steps)
+    if progress is not None:
+        from tqdm import tqdm
+
+        step_range = tqdm(step_range, desc=progress, unit="step", leave=False)
     with torch.no_grad():
-        for t in _step_range(steps, progress):
+        for t in step_range:
             k = first_step + t
             u, step_time[t], n_clamped = call_policy(policy, states[:, t], k, seeds, low, high)
             clamped += n_clamped
@@ -286,17 +229,9 @@ def closed_loop(
             infos.append(plant.info())
             if on_step is not None:
                 on_step(StepEvent(t, k, states[:, t], u, states[:, t + 1], infos[-1], plant))
+    info = {key: torch.stack([i[key] for i in infos], dim=1) for key in infos[0]}
     return Rollout(
-        scenario=scenario,
-        seeds=seeds,
-        states=states,
-        controls=controls,
-        noise=noise,
-        step_time_s=step_time,
-        clamped=clamped,
-        info={key: torch.stack([i[key] for i in infos], dim=1) for key in infos[0]},
-        plant_s=plant_s,
-        first_step=first_step,
+        scenario, seeds, states, controls, noise, step_time, clamped, info, plant_s, first_step
     )
 
 
@@ -307,20 +242,8 @@ def simulate(
     steps: int | None = None,
     initial_state: Sequence[float] | torch.Tensor | None = None,
 ) -> Rollout:
-    """Run ``policy`` in closed loop on the scenario's kinematic plant, every seed at once.
-
-    :func:`closed_loop` on a :class:`torchctrl.plant.KinematicPlant` (float64).
-
-    Args:
-        scenario: the task (plant, Δ, bounds, noise, obstacles).
-        policy: ``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``.
-        seeds: one noise seed per batch row (B = len(seeds)).
-        steps: episode length T (default ``scenario.episode_steps``).
-        initial_state: (x, y, θ) for all rows, or ``[B, 3]`` (default the scenario's).
-
-    Raises:
-        SimulationError: the policy returned a wrong shape or a non-finite control.
-    """
+    """:func:`closed_loop` of ``policy`` on the scenario's (float64)
+    :class:`torchctrl.plant.KinematicPlant`, every seed at once."""
     return closed_loop(KinematicPlant(scenario), policy, seeds, steps, initial_state)
 
 
@@ -344,16 +267,12 @@ class NamedPolicy:
         return self.policy(state, k)
 
 
-def _is_cec(obj: Any) -> bool:
-    # A CECPolicy instance exists only once its module is imported: no CasADi import here.
+def _callable_name(obj: Any) -> str:
     import sys
 
-    module = sys.modules.get("torchctrl.cec.controller")
-    return module is not None and isinstance(obj, module.CECPolicy)
-
-
-def _callable_name(obj: Any) -> str:
-    if _is_cec(obj):
+    # A CECPolicy exists only once its module is imported: no CasADi import here.
+    cec = sys.modules.get("torchctrl.cec.controller")
+    if cec is not None and isinstance(obj, cec.CECPolicy):
         return "cec"
     if isinstance(obj, torch.jit.ScriptModule):
         return str(obj.original_name)
@@ -361,15 +280,14 @@ def _callable_name(obj: Any) -> str:
 
 
 def as_policy(spec: Any, scenario: Scenario | None = None, name: str | None = None) -> NamedPolicy:
-    """The one door for controllers: ``spec`` as a :class:`NamedPolicy`.
+    """The one door for controllers: ``spec`` as a :class:`NamedPolicy` (``name`` overrides the
+    display name).
 
-    ``spec`` is one of: a built-in name of :data:`BUILTIN_POLICIES` (``"baseline"``: the
-    course's proportional controller, ``"cec"``: :class:`torchctrl.cec.CECPolicy`; both built
-    from ``scenario``, which they need); a policy file path (loaded through the contract,
-    :func:`torchctrl.export.load_policy`); a :class:`torchctrl.export.LoadedPolicy`; a
-    (name, policy) pair; a :class:`NamedPolicy`; or any callable
-    ``u[B, 2] = f(state[B, 3] float32, k[B] int64)`` (a CECPolicy, a torch module, a function).
-    ``name`` overrides the display name.
+    ``spec``: a name of :data:`BUILTIN_POLICIES` (``"baseline"``, the course's proportional
+    controller, or ``"cec"``, both built from ``scenario``); a policy file path (loaded through
+    the contract, :func:`torchctrl.export.load_policy`); a :class:`torchctrl.export.LoadedPolicy`;
+    a (name, policy) pair; a :class:`NamedPolicy`; or any callable with the :data:`Policy`
+    signature (a CECPolicy, a torch module, a function).
 
     Raises:
         ValueError: an unknown name, or a built-in without a scenario.
