@@ -1,15 +1,10 @@
 """Scoring on top of the closed loop: kinematic and MuJoCo evaluation of any policy.
 
-The front door of every closed-loop summary. Every policy enters through
-:func:`torchctrl.sim.as_policy` (a built-in name, a policy file, a CEC, a torch module):
-
-* :func:`evaluate_policy` runs it on the same seeds (common random numbers) in each scenario's
-  kinematic plant and returns :func:`torchctrl.metrics.summarize` records, plus a single-state
-  latency measurement (what one robot pays per control step);
-* :func:`evaluate_mujoco` runs it on the MuJoCo plant and in the kinematic one on the same
-  seeds, and returns both records and the gap between them (:func:`kinematic_gap`).
-
-The plants (:mod:`torchctrl.plant`, :mod:`torchctrl.mujoco_sim`) know nothing of this module.
+Every policy enters through :func:`torchctrl.sim.as_policy`. :func:`evaluate_policy` runs it on
+the same seeds (common random numbers) in each scenario's kinematic plant and returns
+:func:`torchctrl.metrics.summarize` records with a single-state latency; :func:`evaluate_mujoco`
+runs it on the MuJoCo plant and the kinematic one and scores the gap (:func:`kinematic_gap`).
+The plants know nothing of this module.
 """
 
 from __future__ import annotations
@@ -33,21 +28,6 @@ if TYPE_CHECKING:
     from torchctrl.mujoco_sim.evaluate import MujocoRollout
     from torchctrl.mujoco_sim.mjcf import RobotConfig
 
-__all__ = [
-    "BUILTIN_POLICIES",
-    "MujocoEvaluation",
-    "resolve_policy",
-    "measure_latency",
-    "measure_latencies",
-    "time_interleaved",
-    "evaluate_policy",
-    "evaluate_mujoco",
-    "format_mujoco_report",
-    "kinematic_gap",
-    "scenarios_from_arg",
-    "summarize_mujoco",
-]
-
 
 def scenarios_from_arg(spec: str) -> list[Scenario]:
     """``"both"`` → [seed, course2025]; else a comma list of presets or scenario files."""
@@ -63,28 +43,15 @@ def resolve_policy(spec: Any, scenario: Scenario) -> tuple[str, Policy]:
     return named.name, named.policy
 
 
-def _latency_inputs(rollout: Rollout) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """Single-state inputs (state [1, 3] float32, k [1]) along the first seed's closed loop."""
-    states = rollout.states[0, :-1].to(torch.float32)
-    return [
-        (states[k : k + 1], torch.tensor([k], dtype=torch.int64)) for k in range(states.shape[0])
-    ]
-
-
-def _summary(seconds: list[float], threads: int) -> dict[str, float]:
-    return {**timing_stats(seconds, 1e6), "threads": float(threads)}
-
-
 def time_interleaved(
     candidates: Mapping[str, tuple[Callable[..., Any], Sequence[tuple[torch.Tensor, ...]]]],
     calls: int,
     rounds: int = 10,
     warmup: int = 100,
 ) -> dict[str, list[float]]:
-    """Wall time in seconds of each call: name → (function, its argument tuples), each
-    function called ``calls`` times on its arguments in turn, in ``rounds`` interleaved
-    blocks (so a load burst on a shared machine hits every candidate alike), after ``warmup``
-    untimed calls each (TorchScript profiling runs, warm caches). Runs under ``no_grad``."""
+    """Seconds of each call of each candidate (name → (function, its argument tuples)): every
+    function called ``calls`` times on its arguments in turn, in ``rounds`` interleaved blocks
+    (a load burst hits every candidate alike), after ``warmup`` untimed calls, under no_grad."""
     samples: dict[str, list[float]] = {name: [] for name in candidates}
     position = dict.fromkeys(candidates, 0)
     per_round = max(1, calls // rounds)
@@ -113,24 +80,26 @@ def measure_latencies(
     warmup: int = 100,
     threads: int = 1,
 ) -> dict[str, dict[str, float]]:
-    """Single-state call latency in µs (median, p95, max) of several policies, interleaved.
+    """Single-state call latency in µs (median, p95, max, ``threads``) of several policies.
 
-    ``items``: name → (policy, a rollout whose first seed's states are replayed in step
-    order), timed by :func:`time_interleaved`. Measured with ``threads`` torch threads
-    (default 1, the setting for a single-state control loop: intra-op threads only add
-    wake-up costs to a call this small, and on a 2-core machine their spinning competes with
-    the caller); the previous setting is restored afterwards. Each record includes ``threads``.
+    ``items``: name → (policy, a rollout whose first seed's states [1, 3] float32 and k [1] are
+    replayed in step order), timed by :func:`time_interleaved` with ``threads`` torch threads
+    (1: intra-op threads only add wake-up costs to a call this small); restored afterwards.
     """
-    candidates = {
-        name: (policy, _latency_inputs(rollout)) for name, (policy, rollout) in items.items()
-    }
+    candidates = {}
+    for name, (policy, rollout) in items.items():
+        states = rollout.states[0, :-1].to(torch.float32)
+        steps = range(states.shape[0])
+        candidates[name] = (policy, [(states[k : k + 1], torch.tensor([k])) for k in steps])
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
         samples = time_interleaved(candidates, calls, rounds=rounds, warmup=warmup)
     finally:
         torch.set_num_threads(previous)
-    return {name: _summary(v, threads) for name, v in samples.items()}
+    return {
+        name: {**timing_stats(v, 1e6), "threads": float(threads)} for name, v in samples.items()
+    }
 
 
 def measure_latency(
@@ -144,18 +113,11 @@ def measure_latency(
 
 
 def evaluate_policy(
-    spec: Any,
-    scenarios: Sequence[Scenario],
-    seeds: Sequence[int],
-    latency_calls: int = 1000,
+    spec: Any, scenarios: Sequence[Scenario], seeds: Sequence[int], latency_calls: int = 1000
 ) -> tuple[list[dict[str, Any]], list[Rollout]]:
-    """Run a policy on each scenario's kinematic plant with the same seeds; records, rollouts.
-
-    ``spec`` is anything :func:`torchctrl.sim.as_policy` takes: ``"baseline"``, ``"cec"``, a
-    policy file path, a (name, policy) pair, a CEC, a module. A built-in name is built anew
-    for each scenario; a file is loaded once per scenario.
-    Each record gets ``latency_us`` (single-state calls) unless ``latency_calls`` is 0.
-    """
+    """(records, rollouts) of ``spec`` (anything :func:`torchctrl.sim.as_policy` takes, resolved
+    anew for each scenario) on each scenario's kinematic plant with the same seeds; each record
+    gets ``latency_us`` (single-state calls) unless ``latency_calls`` is 0."""
     records, rollouts = [], []
     for scenario in scenarios:
         name, policy = resolve_policy(spec, scenario)
@@ -177,21 +139,16 @@ def print_records(records: Sequence[dict[str, Any]], as_json: bool = False) -> N
 
 
 def summarize_mujoco(result: MujocoRollout, policy_name: str) -> dict[str, Any]:
-    """:func:`torchctrl.metrics.summarize` of the MuJoCo states plus a ``mujoco`` section.
-
-    ``plant`` is ``"mujoco"``. ``collisions`` is the geometric check on the MuJoCo states;
-    ``mujoco.contact_collisions`` counts MuJoCo's chassis–obstacle contacts (steps, seeds with
-    ≥ 1, per seed), ``mujoco.max_penetration_m`` the deepest one, and
-    ``mujoco.physics_s_per_episode`` the MuJoCo stepping time of one episode,
-    ``mujoco.max_tilt_deg`` the largest tilt of the base and ``mujoco.tipped_seeds`` the seeds
-    whose base tilted past :data:`TIPPED_DEG` (their states are not a unicycle's any more).
-    """
-    from torchctrl.mujoco_sim.evaluate import TIPPED_DEG as tipped_deg
+    """:func:`torchctrl.metrics.summarize` of the MuJoCo states (``plant`` ``"mujoco"``;
+    ``collisions`` is the geometric check) plus a ``mujoco`` section: chassis–obstacle contact
+    counts (steps, seeds with ≥ 1, per seed), the deepest penetration, the largest tilt, the
+    seeds whose base tilted past ``TIPPED_DEG`` and the stepping time of one episode."""
+    from torchctrl.mujoco_sim.evaluate import TIPPED_DEG
 
     record = summarize(result.rollout, policy_name)
     record["plant"] = "mujoco"
     per_seed = result.contacts.sum(dim=1)
-    batch = result.rollout.batch_size
+    tilts = zip(result.rollout.seeds, result.tilt.max(dim=1).values.tolist(), strict=True)
     record["mujoco"] = {
         "contact_collisions": {
             "steps": int(per_seed.sum()),
@@ -202,14 +159,8 @@ def summarize_mujoco(result: MujocoRollout, policy_name: str) -> dict[str, Any]:
         },
         "max_penetration_m": float(result.penetration.max()),
         "max_tilt_deg": float(torch.rad2deg(result.tilt.max())),
-        "tipped_seeds": [
-            seed
-            for seed, t in zip(
-                result.rollout.seeds, result.tilt.max(dim=1).values.tolist(), strict=True
-            )
-            if math.degrees(t) > tipped_deg
-        ],
-        "physics_s_per_episode": result.physics_s / batch,
+        "tipped_seeds": [seed for seed, t in tilts if math.degrees(t) > TIPPED_DEG],
+        "physics_s_per_episode": result.physics_s / result.rollout.batch_size,
         "substeps_per_control": result.substeps,
         "timestep_s": result.robot.timestep,
         "disturbance": "w_k = draw_noise(scenario, seed, T)[k] added to the base pose "
@@ -222,12 +173,9 @@ def summarize_mujoco(result: MujocoRollout, policy_name: str) -> dict[str, Any]:
 def kinematic_gap(
     mujoco_record: dict[str, Any], kinematic_record: dict[str, Any]
 ) -> dict[str, Any]:
-    """MuJoCo − kinematic for each metric's err_trans and err_rot (means over the same seeds).
-
-    Per metric and error: ``mujoco``, ``kinematic`` (means), ``abs`` (difference),
-    ``rel`` (difference / kinematic mean) and ``per_seed_rel`` stats of the per-seed ratio − 1.
-    Also the collision counts of both.
-    """
+    """MuJoCo − kinematic per metric and error (err_trans, err_rot) on the same seeds: the
+    means ``mujoco``, ``kinematic``, ``abs`` = difference, ``rel`` = difference / kinematic,
+    ``per_seed_rel`` = stats of the per-seed ratio − 1; and the collision counts of both."""
     if mujoco_record["seeds"] != kinematic_record["seeds"]:
         raise ValueError("gap: the two records were run on different seeds")
     gap: dict[str, Any] = {}
@@ -260,15 +208,12 @@ class MujocoEvaluation:
     mujoco: dict[str, Any]
     """:func:`summarize_mujoco` record."""
     kinematic: dict[str, Any] | None
-    """The kinematic evaluator's record for the same policy and seeds (None if skipped)."""
+    """The kinematic record for the same policy and seeds (None: skipped)."""
     gap: dict[str, Any] | None
-    """:func:`kinematic_gap` (None if the kinematic run was skipped)."""
+    """:func:`kinematic_gap` (None: skipped)."""
     mujoco_rollout: MujocoRollout
-    """The MuJoCo run."""
     kinematic_rollout: Rollout | None
-    """The kinematic run."""
     scenario: Scenario
-    """The scenario evaluated."""
     scenario_differs: list[str] = field(default_factory=list)
     """Scenario fields that differ from the one the policy was trained for."""
 
@@ -282,20 +227,6 @@ class MujocoEvaluation:
         }
 
 
-def _mujoco_scenario(scenario: str | Scenario | None, policy: Any) -> tuple[Scenario | None, Any]:
-    """(the scenario given, the policy spec), a policy file loaded once when ``scenario``
-    must come from its meta.json."""
-    from torchctrl.export import load_policy
-
-    if isinstance(scenario, Scenario):
-        return scenario, policy
-    if scenario is not None and scenario != "policy":
-        return load_scenario(scenario), policy
-    if isinstance(policy, (str, Path)) and str(policy) not in BUILTIN_POLICIES:
-        policy = load_policy(policy)
-    return None, policy
-
-
 def evaluate_mujoco(
     policy: Any,
     seeds: Sequence[int],
@@ -304,26 +235,26 @@ def evaluate_mujoco(
     kinematic: bool = True,
     progress: bool = False,
 ) -> MujocoEvaluation:
-    """Run a policy in MuJoCo and (by default) kinematically on the same seeds; score both.
+    """Run ``policy`` (anything :func:`torchctrl.sim.as_policy` takes) in MuJoCo and, with
+    ``kinematic``, in the kinematic plant on the same seeds; score both and their gap.
 
-    Args:
-        policy: anything :func:`torchctrl.sim.as_policy` takes: a policy file
-            (``docs/policy.md``, loaded through the contract alone), ``"baseline"``,
-            ``"cec"``, a CEC, a torch module, a (name, policy) pair.
-        seeds: noise seeds (common random numbers for both simulators).
-        scenario: a Scenario, a preset name or file, or None/"policy" for the policy's own
-            (a file's meta.json, a CEC's scenario).
-        robot: MuJoCo robot parameters.
-        kinematic: also run :func:`evaluate_policy` and compute the gap.
-        progress: tqdm bar over the MuJoCo steps.
+    ``scenario``: a Scenario, a preset name or file, or None/"policy" for the policy's own (a
+    file's meta.json, a CEC's scenario). ``progress``: a tqdm bar over the MuJoCo steps.
 
     Raises:
         ValueError: no scenario given for a policy that does not carry one.
         ConfigError: the scenario's Δ, reference or bounds differ from the policy's own.
     """
+    from torchctrl.export import load_policy
     from torchctrl.mujoco_sim.evaluate import check_scenario_matches, simulate_mujoco
 
-    sc, policy = _mujoco_scenario(scenario, policy)
+    sc = None
+    if isinstance(scenario, Scenario):
+        sc = scenario
+    elif scenario is not None and scenario != "policy":
+        sc = load_scenario(scenario)
+    elif isinstance(policy, (str, Path)) and str(policy) not in BUILTIN_POLICIES:
+        policy = load_policy(policy)  # its meta.json gives the scenario
     named = as_policy(policy, sc)
     if sc is None:
         if named.trained_for is None:
@@ -339,15 +270,7 @@ def evaluate_mujoco(
         records, rollouts = evaluate_policy(named, [sc], list(seeds))
         kin_record, kin_rollout = records[0], rollouts[0]
         gap = kinematic_gap(record, kin_record)
-    return MujocoEvaluation(
-        mujoco=record,
-        kinematic=kin_record,
-        gap=gap,
-        mujoco_rollout=result,
-        kinematic_rollout=kin_rollout,
-        scenario=sc,
-        scenario_differs=differs,
-    )
+    return MujocoEvaluation(record, kin_record, gap, result, kin_rollout, sc, differs)
 
 
 def format_mujoco_report(evaluation: MujocoEvaluation) -> str:
@@ -380,13 +303,11 @@ def format_mujoco_report(evaluation: MujocoEvaluation) -> str:
         )
     if evaluation.gap is not None:
         for metric in METRICS:
-            parts = []
-            for err in ("err_trans", "err_rot"):
-                g = evaluation.gap[metric][err]
-                parts.append(
-                    f"{err} {g['mujoco']:.2f} vs {g['kinematic']:.2f} "
-                    f"({g['abs']:+.2f}, {100 * g['rel']:+.1f} %)"
-                )
+            parts = [
+                f"{err} {g['mujoco']:.2f} vs {g['kinematic']:.2f} "
+                f"({g['abs']:+.2f}, {100 * g['rel']:+.1f} %)"
+                for err, g in evaluation.gap[metric].items()
+            ]
             lines.append(f"gap MuJoCo − kinematic, {metric}: " + "; ".join(parts))
     if evaluation.scenario_differs:
         lines.append(
