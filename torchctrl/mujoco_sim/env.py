@@ -1,28 +1,14 @@
-"""The MuJoCo robot as a controllable plant: (v, ω) held for Δ, pose disturbances, contacts.
+"""One MuJoCo robot as a controllable plant: (v, ω) held for Δ, pose disturbances, contacts.
 
-:class:`MujocoRobot` compiles the MJCF of :func:`torchctrl.mujoco_sim.mjcf.build_mjcf` once
-and resolves every name it uses (the base free joint, the two wheel actuators, the chassis,
-obstacle and floor geoms, the reference marker) to ids and addresses at construction; no
-qpos/qvel index is hard-coded. One :class:`MujocoRobot` holds one ``MjData``; several may share
-a compiled model (:meth:`MujocoRobot.clone`).
-
-One control step (:meth:`MujocoRobot.step`):
-
-1. the command (v, ω) is clamped to the scenario bounds and converted to wheel speeds
-   ω_L,R = (v ∓ ω·b/2)/r, which the wheel velocity servos track;
-2. MuJoCo integrates Δ / timestep substeps (Δ = 0.5 s, timestep 2 ms: 250 substeps);
-   after every substep the contact sensor ``chassis_obstacles`` is read, and a penetrating
-   contact between the chassis and any obstacle geom latches the step's collision flag;
-3. the disturbance w_k = (wx, wy, wθ) is applied to the base pose: the position moves by
-   (wx, wy) and the base rotates by wθ about the world z axis (its world-frame linear
-   velocity is rotated with it, so the robot keeps rolling along its wheels). This is the
-   kinematic simulator's additive motion noise x_{k+1} = f(x_k, u_k) + w_k applied once per
-   control period, and with w_k from :func:`torchctrl.sim.draw_noise` two policies run on the
-   same seed see the same disturbances. A disturbance that moves the chassis into an
-   obstacle is left to MuJoCo's contact forces, which push it back out.
-
-The state is (x, y, θ) of the base origin (the axle midpoint); θ is the yaw, unwrapped over
-time (continuous, like the kinematic plant's θ).
+:class:`MujocoRobot` compiles the MJCF of :func:`torchctrl.mujoco_sim.mjcf.build_mjcf` once and
+resolves every name it uses to ids and addresses (no qpos/qvel index is hard-coded); several
+robots, each with its own ``MjData``, may share a model (:meth:`MujocoRobot.clone`). One control
+step (:meth:`MujocoRobot.step`): (v, ω), clamped to the bounds, becomes wheel speeds
+ω_L,R = (v ∓ ω·b/2)/r for the velocity servos; MuJoCo integrates Δ / timestep substeps, after
+each of which a penetrating chassis–obstacle contact (sensor ``chassis_obstacles``) latches the
+step's collision flag; then w_k = (wx, wy, wθ) shifts the base by (wx, wy) and rotates it by wθ
+about world z (its velocity rotated too): the kinematic x_{k+1} = f(x_k, u_k) + w_k once per
+control period. The state is (x, y, θ) of the axle midpoint, θ the yaw unwrapped over time.
 """
 
 from __future__ import annotations
@@ -36,8 +22,6 @@ import numpy as np
 
 from torchctrl.mujoco_sim.mjcf import RobotConfig, build_mjcf, wheel_speeds
 from torchctrl.scenario import Scenario
-
-__all__ = ["MujocoRobot", "StepInfo", "yaw_of_quat"]
 
 
 def yaw_of_quat(q: np.ndarray) -> float:
@@ -59,14 +43,9 @@ class StepInfo:
 
 
 class MujocoRobot:
-    """One differential-drive robot in MuJoCo for a scenario.
-
-    Args:
-        scenario: the task (robot radius, obstacles, Δ, bounds, initial state).
-        robot: physical parameters (default :class:`RobotConfig`).
-        model: an already compiled model of the same scenario and robot (to share it).
-        markers: include the visual reference markers in the model (only when compiling).
-    """
+    """One differential-drive robot in MuJoCo for a scenario; ``model``: an already compiled
+    model of the same scenario and robot (to share it); ``markers``: compile the visual
+    reference markers in."""
 
     def __init__(
         self,
@@ -83,7 +62,6 @@ class MujocoRobot:
         self.model = model
         self.data = mujoco.MjData(model)
         m = model
-        # ---- names → ids / addresses, once
         base = m.joint("base")
         if int(base.type[0]) != int(mujoco.mjtJoint.mjJNT_FREE):
             raise ValueError("model: joint 'base' must be a free joint")
@@ -93,16 +71,11 @@ class MujocoRobot:
         self._act_right = m.actuator("wheel_right").id
         self._wheel_dof = [int(m.jnt_dofadr[m.joint(n).id]) for n in ("wheel_left", "wheel_right")]
         self._chassis = m.geom("chassis").id
-        self._floor = m.geom("floor").id
-        self._obstacles = np.array(
-            [m.geom(f"obstacle_{i}").id for i in range(len(scenario.obstacles))], dtype=np.int64
-        )
+        obstacles = [m.geom(f"obstacle_{i}").id for i in range(len(scenario.obstacles))]
         self._is_obstacle = np.zeros(m.ngeom, dtype=bool)
-        self._is_obstacle[self._obstacles] = True
+        self._is_obstacle[obstacles] = True
         # Contact sensor (found, deepest dist) of chassis–obstacle contacts; -1: no obstacles.
-        self._hit_adr = (
-            int(m.sensor_adr[m.sensor("chassis_obstacles").id]) if len(self._obstacles) else -1
-        )
+        self._hit_adr = int(m.sensor_adr[m.sensor("chassis_obstacles").id]) if obstacles else -1
         try:
             marker = m.body("reference_marker")
             self._mocap = int(m.body_mocapid[marker.id])
@@ -110,8 +83,6 @@ class MujocoRobot:
             self._mocap = -1
         self._low = np.array(scenario.control_low, dtype=float)
         self._high = np.array(scenario.control_high, dtype=float)
-        self._theta = 0.0
-        self._k = 0
         self.rolling_radius = self.robot.wheel_radius
         """Axle height of the settled robot, m: the radius the wheels roll on."""
         self.reset()
@@ -120,7 +91,6 @@ class MujocoRobot:
         """Another robot with its own MjData sharing this compiled model."""
         return MujocoRobot(self.scenario, self.robot, model=self.model)
 
-    # ------------------------------------------------------------------ state access
     @property
     def state(self) -> np.ndarray:
         """(x, y, θ) of the base origin, float64 [3]; θ unwrapped (continuous)."""
@@ -135,11 +105,8 @@ class MujocoRobot:
         return math.acos(max(-1.0, min(1.0, 1.0 - 2.0 * (x * x + y * y))))
 
     def chassis_obstacle_contacts(self) -> float | None:
-        """Deepest current chassis–obstacle penetration (m ≥ 0), or None without contact.
-
-        Scans ``data.contact``; :meth:`step` reads the same from the contact sensor
-        ``chassis_obstacles`` (cheaper), and a test checks that the two agree.
-        """
+        """Deepest current chassis–obstacle penetration (m ≥ 0) from ``data.contact``, or None
+        (:meth:`step` reads the same from the cheaper contact sensor)."""
         d = self.data
         n = d.ncon
         if n == 0:
@@ -154,31 +121,25 @@ class MujocoRobot:
         inside = dist[dist < 0]
         return float(-inside.min()) if inside.size else None
 
-    # ------------------------------------------------------------------ control
     def reset(self, state: Sequence[float] | None = None, settle_s: float = 0.3) -> np.ndarray:
-        """Put the robot at rest at (x, y, θ) (default the scenario's initial state).
-
-        The base first settles on its wheels and caster for ``settle_s`` seconds with the
-        wheels held, then its horizontal pose is set exactly and all velocities zeroed.
-        Returns the state.
-        """
+        """Put the robot at rest at (x, y, θ) (default the scenario's initial state) and return
+        the state: it settles for ``settle_s`` with the wheels held, then its horizontal pose is
+        set exactly and all velocities zeroed."""
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         x, y, th = (float(v) for v in (self.scenario.initial_state if state is None else state))
         a = self._qpos_base
-        r = self.robot.wheel_radius
-        d.qpos[a : a + 3] = (x, y, r)
-        d.qpos[a + 3 : a + 7] = (math.cos(th / 2), 0.0, 0.0, math.sin(th / 2))
+        quat = (math.cos(th / 2), 0.0, 0.0, math.sin(th / 2))
+        d.qpos[a : a + 3] = (x, y, self.robot.wheel_radius)
+        d.qpos[a + 3 : a + 7] = quat
         d.ctrl[:] = 0.0
         mujoco.mj_forward(m, d)
         for _ in range(int(round(settle_s / m.opt.timestep))):
             mujoco.mj_step(m, d)
-        z = float(d.qpos[a + 2])
-        # The soft contacts let the wheels sink a little: the axle height is the radius the
-        # wheels actually roll on, so it converts (v, ω) into wheel speeds.
-        self.rolling_radius = z
+        # The wheels sink a little into the soft contacts: they roll on the axle height.
+        self.rolling_radius = z = float(d.qpos[a + 2])
         d.qpos[a : a + 3] = (x, y, z)
-        d.qpos[a + 3 : a + 7] = (math.cos(th / 2), 0.0, 0.0, math.sin(th / 2))
+        d.qpos[a + 3 : a + 7] = quat
         d.qvel[:] = 0.0
         d.time = 0.0
         self._theta = th
@@ -203,27 +164,15 @@ class MujocoRobot:
             ref = self.scenario.reference.evaluate(float(k), self.scenario.dt)
             self.data.mocap_pos[self._mocap] = (float(ref[0]), float(ref[1]), 0.05)
 
-    def _yaw_update(self) -> None:
-        yaw = yaw_of_quat(self.data.qpos[self._qpos_base + 3 : self._qpos_base + 7])
-        delta = yaw - self._theta
-        self._theta += delta - 2.0 * math.pi * math.floor((delta + math.pi) / (2.0 * math.pi))
-
     def step(
         self,
         control: Sequence[float],
         noise: Sequence[float] | None = None,
         on_substep: Callable[[int], None] | None = None,
     ) -> tuple[np.ndarray, StepInfo]:
-        """Hold (v, ω) for one control period Δ, then apply the pose disturbance w.
-
-        Args:
-            control: (v, ω), clamped to the scenario's bounds.
-            noise: (wx, wy, wθ) added to the base pose after the period, or None.
-            on_substep: called with the substep index after each MuJoCo step (rendering).
-
-        Returns:
-            The new state (x, y, θ) and a :class:`StepInfo`.
-        """
+        """Hold (v, ω) (clamped to the bounds) for Δ, then apply the pose disturbance
+        (wx, wy, wθ) unless None; ``on_substep(i)`` runs after each MuJoCo step. Returns the new
+        state (x, y, θ) and a :class:`StepInfo`."""
         m, d = self.model, self.data
         u = np.clip(np.asarray(control, dtype=float), self._low, self._high)
         left, right = wheel_speeds(float(u[0]), float(u[1]), self.robot, self.rolling_radius)
@@ -242,7 +191,8 @@ class MujocoRobot:
                 depth = max(depth, -float(sensordata[hit + 1]))
             if on_substep is not None:
                 on_substep(i)
-        self._yaw_update()
+        delta = yaw_of_quat(d.qpos[self._qpos_base + 3 : self._qpos_base + 7]) - self._theta
+        self._theta += delta - 2.0 * math.pi * math.floor((delta + math.pi) / (2.0 * math.pi))
         if noise is not None:
             self.perturb(noise)
         self._k += 1

@@ -1,48 +1,24 @@
 """The MuJoCo robot, generated from the scenario: MJCF text for a differential-drive base.
 
-The model (:func:`build_mjcf`) holds, in world coordinates (metres, z up):
-
-* a floor plane;
-* one free-floating base body ``base`` whose origin is the midpoint of the wheel axle at
-  wheel-centre height. Its pose (x, y, yaw) is the unicycle state (x, y, θ). It carries
-  - ``chassis``: a vertical cylinder of radius ``scenario.robot_radius`` (the robot disc of
-    the geometric collision check), raised ``chassis_clearance`` above the floor, colliding
-    with the obstacles (collision bit 2) and with the floor (bit 1: its rim stops the body
-    from pitching about the axle more than a few degrees, e.g. when it pushes an obstacle);
-  - ``wheel_left`` / ``wheel_right``: two driven wheels of radius ``wheel_radius`` on hinge
-    joints about the body y axis, at y = ±``wheel_separation``/2, each with a velocity
-    actuator (force = kv·(ω_cmd − ω_wheel), torque limited to give at most
-    ``max_acceleration``); they touch only the floor (bit 1) with friction ``wheel_friction``;
-  - ``caster``: a frictionless sphere (condim 1) at x = −``caster_offset`` that carries the
-    rest of the weight; the ballast puts the centre of mass between it and the axle;
-* one vertical cylinder per obstacle (geom ``obstacle_<i>``, all in the static body
-  ``obstacles``) of the obstacle's radius at its position (bit 2);
-* a contact sensor ``chassis_obstacles`` (data ``found dist``, reduced to the deepest
-  contact) between the chassis and the obstacles, read after every substep.
-
-Wheel speeds follow from (v, ω) by the differential-drive kinematics
-ω_R = (v + ω·b/2)/r, ω_L = (v − ω·b/2)/r (b: wheel separation, r: wheel radius), see
-:func:`wheel_speeds`.
+:func:`build_mjcf` gives, in world coordinates (metres, z up): a floor plane; a free-floating
+``base`` (origin: the axle midpoint at wheel-centre height; its (x, y, yaw) is the unicycle
+state) carrying the ``chassis`` cylinder of radius ``scenario.robot_radius`` (colliding with the
+obstacles, bit 2, and with the floor, bit 1, so its rim stops the body pitching), two driven
+wheels ``wheel_left``/``wheel_right`` on hinges about the body y axis at y = ±b/2 with velocity
+servos (torque limited to ``max_acceleration``; floor contact only, friction
+``wheel_friction``) and a frictionless ``caster`` sphere behind the axle; one cylinder
+``obstacle_<i>`` per obstacle in the static body ``obstacles``; and a contact sensor
+``chassis_obstacles`` (``found dist``, the deepest contact). Wheel speeds follow from (v, ω) by
+ω_R = (v + ω·b/2)/r, ω_L = (v − ω·b/2)/r (:func:`wheel_speeds`).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 from torchctrl.scenario import Scenario, require
-
-__all__ = ["RobotConfig", "build_mjcf", "wheel_speeds", "GEOM_NAMES"]
-
-GEOM_NAMES = {
-    "floor": "floor",
-    "chassis": "chassis",
-    "wheel_left": "wheel_left",
-    "wheel_right": "wheel_right",
-    "caster": "caster",
-}
-"""Names of the robot's geoms in the generated model (obstacles are ``obstacle_<i>``)."""
 
 
 @dataclass(frozen=True)
@@ -83,34 +59,16 @@ class RobotConfig:
     """Height of the obstacle cylinders, m."""
 
     def __post_init__(self) -> None:
-        for name in (
-            "timestep",
-            "wheel_radius",
-            "wheel_width",
-            "wheel_separation",
-            "chassis_height",
-            "caster_radius",
-            "caster_offset",
-            "base_mass",
-            "com_height",
-            "wheel_mass",
-            "wheel_friction",
-            "actuator_kv",
-            "max_acceleration",
-            "obstacle_height",
-        ):
+        non_negative = ("chassis_clearance", "com_offset")
+        positive = [f.name for f in fields(self) if f.name not in non_negative]
+        for name in [*positive, *non_negative]:
             value = getattr(self, name)
+            sign = "≥" if name in non_negative else ">"
+            number = isinstance(value, (int, float)) and math.isfinite(value)
             require(
-                isinstance(value, (int, float)) and math.isfinite(value) and value > 0,
+                number and (value >= 0 if sign == "≥" else value > 0),
                 f"robot.{name}",
-                f"must be a finite number > 0, got {value!r}",
-            )
-        for name in ("chassis_clearance", "com_offset"):
-            value = getattr(self, name)
-            require(
-                isinstance(value, (int, float)) and math.isfinite(value) and value >= 0,
-                f"robot.{name}",
-                f"must be a finite number ≥ 0, got {value!r}",
+                f"must be a finite number {sign} 0, got {value!r}",
             )
         require(
             self.com_offset < self.caster_offset,
@@ -128,13 +86,12 @@ class RobotConfig:
         """Fail unless the wheels and the caster fit inside the robot disc and Δ divides."""
         radius = scenario.robot_radius
         require(radius > 0, "robot_radius", "the MuJoCo robot needs a robot_radius > 0")
-        wheel_reach = math.hypot(
-            self.wheel_separation / 2 + self.wheel_width / 2, self.wheel_radius
-        )
+        side = self.wheel_separation / 2 + self.wheel_width / 2
         require(
-            self.wheel_separation / 2 + self.wheel_width / 2 < radius,
+            side < radius,
             "robot.wheel_separation",
-            f"wheels reach {wheel_reach:.3f} m sideways, outside the robot disc of radius {radius}",
+            f"wheels reach {math.hypot(side, self.wheel_radius):.3f} m sideways, outside the robot "
+            f"disc of radius {radius}",
         )
         require(
             self.caster_offset + self.caster_radius < radius,
@@ -168,12 +125,8 @@ class RobotConfig:
 def wheel_speeds(
     v: Any, w: Any, robot: RobotConfig, rolling_radius: float | None = None
 ) -> tuple[Any, Any]:
-    """(ω_L, ω_R) in rad/s of the wheels for a body speed v (m/s) and turn rate ω (rad/s).
-
-    ω_L = (v − ω·b/2)/r, ω_R = (v + ω·b/2)/r; a positive wheel speed rolls forward.
-    ``rolling_radius`` replaces the nominal r (the axle height of the settled robot, which
-    the soft contacts make slightly smaller). Works on floats and NumPy arrays alike.
-    """
+    """(ω_L, ω_R) = ((v − ω·b/2)/r, (v + ω·b/2)/r) in rad/s (positive rolls forward) for floats
+    or arrays; ``rolling_radius`` replaces the nominal r (the settled robot's axle height)."""
     half = robot.wheel_separation / 2
     r = robot.wheel_radius if rolling_radius is None else rolling_radius
     return (v - w * half) / r, (v + w * half) / r
@@ -217,27 +170,15 @@ def _header(scenario: Scenario, robot: RobotConfig) -> list[str]:
 
 
 def _obstacles(scenario: Scenario, robot: RobotConfig) -> list[str]:
-    """One cylinder ``obstacle_<i>`` per obstacle of the scenario (none for none), in one
-    static body, so that one contact sensor sees all of them."""
+    """One cylinder ``obstacle_<i>`` per obstacle, in one static body (for one contact sensor)."""
     half = robot.obstacle_height / 2
-    lines = ['    <body name="obstacles">']
-    for i, obs in enumerate(scenario.obstacles):
-        lines.append(
-            f'      <geom name="obstacle_{i}" type="cylinder" size="{_f(obs.radius)} '
-            f'{_f(half)}" pos="{_vec(obs.x, obs.y, half)}" '
-            'rgba="0.45 0.45 0.5 1" contype="2" conaffinity="2" solref="0.01 1"/>'
-        )
-    lines.append("    </body>")
-    return lines
-
-
-def _reference_dots(scenario: Scenario) -> list[str]:
-    """Visual-only dots along the reference path."""
-    return [
-        f'    <site name="ref_{k}" type="box" size="0.022 0.022 0.002" pos="{_vec(rx, ry, 0.005)}" '
-        'rgba="0.1 0.1 0.1 0.6"/>'
-        for k, (rx, ry, _) in enumerate(scenario.reference_table())
+    geoms = [
+        f'      <geom name="obstacle_{i}" type="cylinder" size="{_f(obs.radius)} {_f(half)}" '
+        f'pos="{_vec(obs.x, obs.y, half)}" rgba="0.45 0.45 0.5 1" contype="2" conaffinity="2" '
+        'solref="0.01 1"/>'
+        for i, obs in enumerate(scenario.obstacles)
     ]
+    return ['    <body name="obstacles">', *geoms, "    </body>"]
 
 
 def _base(scenario: Scenario, robot: RobotConfig) -> list[str]:
@@ -293,16 +234,6 @@ def _wheels(robot: RobotConfig) -> list[str]:
     return lines
 
 
-def _reference_marker(scenario: Scenario) -> list[str]:
-    """The mocap sphere ``reference_marker`` for the current reference point."""
-    rx0, ry0, _ = scenario.reference_table()[0]
-    return [
-        f'    <body name="reference_marker" mocap="true" pos="{_vec(rx0, ry0, 0.05)}">',
-        '      <geom name="reference_marker" type="sphere" size="0.06" rgba="0.9 0.2 0.2 0.8"/>',
-        "    </body>",
-    ]
-
-
 def _sensor_and_actuators(scenario: Scenario, robot: RobotConfig) -> list[str]:
     """The chassis–obstacle contact sensor (with obstacles) and the wheel velocity servos."""
     lines: list[str] = []
@@ -316,42 +247,33 @@ def _sensor_and_actuators(scenario: Scenario, robot: RobotConfig) -> list[str]:
         ]
     half = robot.wheel_separation / 2
     tau = robot.torque_limit
-    w_max = (
-        scenario.v_bounds[1] + max(abs(b) for b in scenario.w_bounds) * half
-    ) / robot.wheel_radius
-    ctrl_max = 2.0 * max(w_max, 1e-6)
-    lines += ["  <actuator>"]
-    for side in ("left", "right"):
-        lines.append(
-            f'    <velocity name="wheel_{side}" joint="wheel_{side}" kv="{_f(robot.actuator_kv)}" '
-            f'ctrlrange="{_vec(-ctrl_max, ctrl_max)}" forcerange="{_vec(-tau, tau)}"/>'
-        )
-    return lines + ["  </actuator>"]
+    w_abs = max(abs(b) for b in scenario.w_bounds)
+    ctrl_max = 2.0 * max((scenario.v_bounds[1] + w_abs * half) / robot.wheel_radius, 1e-6)
+    servos = [
+        f'    <velocity name="wheel_{side}" joint="wheel_{side}" kv="{_f(robot.actuator_kv)}" '
+        f'ctrlrange="{_vec(-ctrl_max, ctrl_max)}" forcerange="{_vec(-tau, tau)}"/>'
+        for side in ("left", "right")
+    ]
+    return [*lines, "  <actuator>", *servos, "  </actuator>"]
 
 
 def build_mjcf(scenario: Scenario, robot: RobotConfig | None = None, markers: bool = True) -> str:
-    """The MJCF XML text of the robot and the scenario's obstacles.
-
-    Args:
-        scenario: supplies the robot radius (the chassis disc), the obstacles (one cylinder
-            each, of their radius at their positions; none for a scenario without
-            obstacles), the initial pose and the reference.
-        robot: the physical parameters (default :class:`RobotConfig`).
-        markers: also add visual-only markers (no collisions, no mass): the reference path as
-            small dots and a mocap sphere ``reference_marker`` for the current reference point.
-
-    Returns:
-        The model as MJCF text (load it with ``mujoco.MjModel.from_xml_string``).
-    """
+    """The MJCF text (for ``mujoco.MjModel.from_xml_string``) of the robot and the scenario's
+    obstacles; ``markers`` adds visual-only markers (no collisions, no mass): the reference path
+    as small dots and a mocap sphere ``reference_marker`` for the current reference point."""
     robot = robot or RobotConfig()
     robot.check_fits(scenario)
-    lines = _header(scenario, robot) + _obstacles(scenario, robot)
-    if markers:
-        lines += _reference_dots(scenario)
-    lines += _base(scenario, robot)
-    if markers:
-        lines += _reference_marker(scenario)
-    lines += ["  </worldbody>"]
-    lines += _sensor_and_actuators(scenario, robot)
-    lines += ["</mujoco>", ""]
-    return "\n".join(lines)
+    ref = scenario.reference_table()
+    dots = [
+        f'    <site name="ref_{k}" type="box" size="0.022 0.022 0.002" pos="{_vec(rx, ry, 0.005)}" '
+        'rgba="0.1 0.1 0.1 0.6"/>'
+        for k, (rx, ry, _) in enumerate(ref)
+    ]
+    marker = [
+        f'    <body name="reference_marker" mocap="true" pos="{_vec(ref[0][0], ref[0][1], 0.05)}">',
+        '      <geom name="reference_marker" type="sphere" size="0.06" rgba="0.9 0.2 0.2 0.8"/>',
+        "    </body>",
+    ]
+    lines = _header(scenario, robot) + _obstacles(scenario, robot) + (dots if markers else [])
+    lines += _base(scenario, robot) + (marker if markers else []) + ["  </worldbody>"]
+    return "\n".join([*lines, *_sensor_and_actuators(scenario, robot), "</mujoco>", ""])

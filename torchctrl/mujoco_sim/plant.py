@@ -1,18 +1,16 @@
 """B MuJoCo robots as one :class:`torchctrl.plant.Plant`.
 
-Row b is a :class:`~torchctrl.mujoco_sim.env.MujocoRobot` with its own ``MjData``; all rows
-share one compiled model. ``step`` holds u_b for Δ on robot b, then applies the motion noise
-w_b as the robot's pose disturbance (:meth:`MujocoRobot.step`), so the kinematic noise of a
-seed is the MuJoCo disturbance of that seed. ``info`` reports, per row:
-
-* ``collision`` (bool): a penetrating chassis–obstacle contact after at least one substep;
-* ``penetration`` (float64, m): the deepest such contact (0 without);
-* ``tilt`` (float64, rad): the base's tilt after the step (0: upright).
+Row b is a :class:`~torchctrl.mujoco_sim.env.MujocoRobot` with its own ``MjData`` (all share one
+compiled model); ``step`` holds u_b for Δ on robot b, then applies w_b as its pose disturbance
+(:meth:`MujocoRobot.step`). ``info`` reports per row ``collision`` (bool: a penetrating
+chassis–obstacle contact after at least one substep), ``penetration`` (float64 m, the deepest)
+and ``tilt`` (float64 rad after the step, 0: upright).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import partial
 
 import numpy as np
 import torch
@@ -21,20 +19,10 @@ from torchctrl.mujoco_sim.env import MujocoRobot
 from torchctrl.mujoco_sim.mjcf import RobotConfig
 from torchctrl.scenario import Scenario
 
-__all__ = ["MujocoPlant"]
-
 
 class MujocoPlant:
-    """MuJoCo robots of one scenario, one per batch row (see the module docstring).
-
-    Args:
-        scenario: the task (robot radius, obstacles, Δ, bounds).
-        robot: physical parameters (default :class:`RobotConfig`).
-        markers: include the visual reference markers in the model.
-
-    The model is compiled at construction, with one robot at rest at the scenario's initial
-    state; :meth:`reset` adds or drops robots to match the batch.
-    """
+    """MuJoCo robots of one scenario, one per batch row; the model is compiled at construction
+    with one robot at rest, and :meth:`reset` adds or drops robots to match the batch."""
 
     def __init__(
         self, scenario: Scenario, robot: RobotConfig | None = None, markers: bool = True
@@ -71,7 +59,7 @@ class MujocoPlant:
         depth = torch.zeros(batch, dtype=torch.float64)
         tilt = torch.zeros(batch, dtype=torch.float64)
         for b, bot in enumerate(self.robots):
-            hook = None if self.on_substep is None else _row_hook(self.on_substep, b)
+            hook = None if self.on_substep is None else partial(self.on_substep, b)
             state, info = bot.step(u[b], w[b], on_substep=hook)
             states[b] = torch.from_numpy(state)
             contact[b] = info.contact
@@ -82,7 +70,3 @@ class MujocoPlant:
 
     def info(self) -> dict[str, torch.Tensor]:
         return self._info
-
-
-def _row_hook(hook: Callable[[int, int], None], row: int) -> Callable[[int], None]:
-    return lambda i: hook(row, i)

@@ -1,13 +1,8 @@
 """Offscreen rendering of a MuJoCo episode to a GIF (Pillow) or an MP4 (imageio-ffmpeg).
 
-Headless machines need an offscreen OpenGL back-end, chosen by the environment variable
-``MUJOCO_GL`` **before** ``mujoco`` is first imported in the process: ``egl`` (Debian packages
-``libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0``; Mesa's software rasteriser works without a
-GPU) or ``osmesa`` (``libosmesa6``). ``torchctrl mujoco --video`` sets ``MUJOCO_GL=egl`` when
-it is unset. :func:`gl_backend` names what the current process uses.
-
-GIFs are written with Pillow (a dependency of matplotlib); MP4 needs the ``imageio-ffmpeg``
-package (it ships an ffmpeg binary) and fails with a clear message without it.
+Headless machines need ``MUJOCO_GL`` set **before** ``mujoco`` is first imported: ``egl``
+(Debian ``libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0``; Mesa renders without a GPU) or
+``osmesa`` (``libosmesa6``); ``torchctrl mujoco --video`` sets ``egl`` when it is unset.
 """
 
 from __future__ import annotations
@@ -27,15 +22,6 @@ from torchctrl.mujoco_sim.mjcf import RobotConfig
 from torchctrl.mujoco_sim.plant import MujocoPlant
 from torchctrl.scenario import ConfigError, Scenario, require_int
 from torchctrl.sim import Policy, StepEvent, closed_loop, draw_noise
-
-__all__ = [
-    "RenderError",
-    "VideoConfig",
-    "gl_backend",
-    "FrameRenderer",
-    "render_episode",
-    "write_video",
-]
 
 
 class RenderError(RuntimeError):
@@ -130,9 +116,8 @@ class FrameRenderer:
 
 
 class _Film:
-    """Frames of one robot's episode: one after each control step, and ``frames_per_step − 1``
-    spread over its substeps. Each frame is labelled with the step, the command (v, ω) and the
-    count of control steps with a chassis–obstacle contact before it."""
+    """Frames of one robot's episode (one after each control step, ``frames_per_step − 1`` over
+    its substeps), labelled with the step, the command (v, ω) and the contact steps so far."""
 
     def __init__(
         self, cam: FrameRenderer, plant: MujocoPlant, video: VideoConfig, name: str, seed: int
@@ -169,15 +154,9 @@ def render_episode(
     video: VideoConfig | None = None,
     name: str = "",
 ) -> list[np.ndarray]:
-    """Run one seed's episode in MuJoCo through :func:`torchctrl.sim.closed_loop` and film it.
-
-    The closed loop is the evaluator's for that seed (same plant, same reset, same held
-    controls, same disturbances: the seed's whole-episode :func:`torchctrl.sim.draw_noise`,
-    of which the first ``video.max_steps`` are filmed), so the film shows the run that was
-    scored.
-
-    Returns the frames, each [H, W, 3] uint8.
-    """
+    """Frames [H, W, 3] uint8 of one seed's MuJoCo episode: the evaluator's closed loop for
+    that seed (same plant, reset and disturbances: the first ``video.max_steps`` of the seed's
+    whole-episode :func:`torchctrl.sim.draw_noise`), so the film shows the run that was scored."""
     video = video or VideoConfig()
     plant = MujocoPlant(scenario, robot)
     steps = scenario.episode_steps
@@ -192,11 +171,8 @@ def render_episode(
 
 
 def write_video(frames: Sequence[np.ndarray], path: str | Path, fps: float = 16.0) -> Path:
-    """Write frames to ``.gif`` (Pillow) or ``.mp4`` (imageio-ffmpeg), atomically.
-
-    Raises:
-        RenderError: unknown suffix, no frames, or ``.mp4`` without imageio-ffmpeg.
-    """
+    """Write frames to ``.gif`` (Pillow) or ``.mp4`` (imageio-ffmpeg), atomically; RenderError
+    for an unknown suffix, no frames, or ``.mp4`` without imageio-ffmpeg."""
     from torchctrl.io import atomic_write
 
     path = Path(path)
@@ -207,16 +183,11 @@ def write_video(frames: Sequence[np.ndarray], path: str | Path, fps: float = 16.
         from PIL import Image
 
         images = [Image.fromarray(np.asarray(f)) for f in frames]
-        duration = int(round(1000.0 / fps))
+        duration = int(round(1000.0 / fps))  # ms per frame
 
         def write_gif(tmp: Path) -> None:
             images[0].save(
-                tmp,
-                format="GIF",
-                save_all=True,
-                append_images=images[1:],
-                duration=duration,
-                loop=0,
+                tmp, "GIF", save_all=True, append_images=images[1:], duration=duration, loop=0
             )
 
         atomic_write(path, write_gif)
@@ -231,14 +202,9 @@ def write_video(frames: Sequence[np.ndarray], path: str | Path, fps: float = 16.
         height, width = np.asarray(frames[0]).shape[:2]
 
         def write_mp4(tmp: Path) -> None:
+            options = {"codec": "libx264", "pix_fmt_out": "yuv420p", "macro_block_size": 16}
             writer = imageio_ffmpeg.write_frames(
-                str(tmp),
-                (width, height),
-                fps=fps,
-                codec="libx264",
-                pix_fmt_out="yuv420p",
-                macro_block_size=16,
-                output_params=["-f", "mp4"],
+                str(tmp), (width, height), fps=fps, output_params=["-f", "mp4"], **options
             )
             writer.send(None)
             for f in frames:
