@@ -1,20 +1,15 @@
-"""Configuration of the distilled MLP policy and of its training (behaviour cloning + DAgger).
-
-Two frozen, validated dataclasses: :class:`NetworkConfig` (what the exported module looks
-like: features and layer sizes) and :class:`DistillConfig` (how it is trained: data
-collection, optimiser, early stopping, DAgger rounds, evaluation seeds). Invalid values raise
-:class:`torchctrl.scenario.ConfigError` with a message that starts with the field name.
-"""
+"""Configuration of the distilled MLP policy (:class:`NetworkConfig`: features and layers) and
+of its training (:class:`DistillConfig`: behaviour cloning + DAgger). Frozen and validated:
+invalid values raise :class:`torchctrl.scenario.ConfigError` naming the field."""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
 from torchctrl.scenario import require, require_int
-
-__all__ = ["ACTIVATIONS", "NetworkConfig", "DistillConfig"]
 
 ACTIVATIONS = ("tanh", "silu", "relu", "elu")
 """Hidden-layer activations the network supports."""
@@ -29,15 +24,14 @@ class NetworkConfig:
     """The MLP's inputs and layers (saved in the checkpoint's ``meta.json``)."""
 
     ref_offsets: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6, 8, 10, 12, 15)
-    """Reference steps j whose points r_{k+j} and headings α_{k+j} are inputs (robot frame).
-    Must start with 0 (the current error state) and increase."""
+    """Reference steps j whose points r_{k+j} and headings α_{k+j} are inputs (robot frame);
+    strictly increasing from 0 (the current error state)."""
     hidden: tuple[int, ...] = (64, 64)
     """Hidden-layer widths."""
     activation: Literal["tanh", "silu", "relu", "elu"] = "silu"
     """Hidden-layer activation."""
     feature_clip: float = 20.0
-    """Normalised inputs are clamped to ±this (far outside the training data; keeps absurd
-    states finite inside the network)."""
+    """Normalised inputs are clamped to ±this (keeps absurd states finite inside the network)."""
 
     def __post_init__(self) -> None:
         offsets = tuple(self.ref_offsets)
@@ -47,11 +41,8 @@ class NetworkConfig:
             f"needs ≥ 1 integer, got {self.ref_offsets!r}",
         )
         require(offsets[0] == 0, "ref_offsets", f"must start with 0, got {offsets!r}")
-        require(
-            all(b > a for a, b in zip(offsets, offsets[1:], strict=False)),
-            "ref_offsets",
-            f"must be strictly increasing, got {offsets!r}",
-        )
+        increasing = all(b > a for a, b in zip(offsets, offsets[1:], strict=False))
+        require(increasing, "ref_offsets", f"must be strictly increasing, got {offsets!r}")
         object.__setattr__(self, "ref_offsets", offsets)
         hidden = tuple(self.hidden)
         require(
@@ -65,11 +56,31 @@ class NetworkConfig:
             "activation",
             f"must be one of {ACTIVATIONS}, got {self.activation!r}",
         )
-        require(
-            math.isfinite(self.feature_clip) and self.feature_clip > 0,
-            "feature_clip",
-            f"must be > 0, got {self.feature_clip!r}",
-        )
+        clip = self.feature_clip
+        require(math.isfinite(clip) and clip > 0, "feature_clip", f"must be > 0, got {clip!r}")
+
+
+_INT_MINIMUMS: tuple[tuple[tuple[str, ...], int], ...] = (
+    (("seed", "demo_seed", "dagger_first_seed", "eval_first_seed"), 0),
+    (("safety_seeds", "safety_first_seed"), 0),
+    (("demo_episodes", "demo_steps", "workers", "eval_seeds", "epochs", "batch_size"), 1),
+    (("threads",), 1),
+    (("dagger_rounds", "dagger_seeds", "patience"), 0),
+)
+"""The integer fields of :class:`DistillConfig` and their minimums, in the order checked."""
+
+_REAL_RANGES: tuple[tuple[str, Callable[[float], bool], str], ...] = (
+    ("teacher_collision_risk", lambda v: 0 < v < 0.5, "in (0, 0.5)"),
+    ("dagger_beta", lambda v: 0.0 <= v <= 1.0, "in [0, 1]"),
+    ("val_fraction", lambda v: 0.0 < v < 0.5, "in (0, 0.5)"),
+    ("lr", lambda v: v > 0, "> 0"),
+    ("omega_weight", lambda v: v > 0, "> 0"),
+    ("obstacle_scale", lambda v: v > 0, "> 0"),
+    ("finetune_lr_factor", lambda v: v > 0, "> 0"),
+    ("obstacle_weight", lambda v: v >= 0, "≥ 0"),
+    ("weight_decay", lambda v: v >= 0, "≥ 0"),
+)
+"""The real fields of :class:`DistillConfig`: (name, the finite value's range, its text)."""
 
 
 @dataclass(frozen=True)
@@ -79,13 +90,13 @@ class DistillConfig:
     network: NetworkConfig = field(default_factory=NetworkConfig)
     """The exported network."""
     scenarios: tuple[str, ...] = ("seed", "course2025")
-    """Scenarios (presets or files) whose plants generate the training states. The exported
-    policy is the controller of the first one (all must share reference, obstacles, bounds)."""
+    """Scenarios (presets or files) whose plants generate the training states; the policy is the
+    first one's controller (all must share reference, obstacles, bounds)."""
     seed: int = 0
     """Seed of the network initialisation, the data split and the minibatch order."""
     demo_episodes: int = 48
-    """CEC demonstration episodes per scenario when collecting (``--collect``), generated by
-    :func:`torchctrl.cec.demos.generate_demos` (random phase, perturbed start, DART noise)."""
+    """CEC demonstration episodes per scenario when collecting (``--collect``; random phase,
+    perturbed start, DART noise: :func:`torchctrl.cec.demos.generate_demos`)."""
     demo_steps: int = 100
     """Control steps per demonstration episode."""
     demo_seed: int = 10_000
@@ -93,10 +104,8 @@ class DistillConfig:
     workers: int = 2
     """Worker processes for collecting the demonstrations (one CasADi solver each)."""
     teacher_collision_risk: float = 1e-7
-    """ε of the labelling CEC (:attr:`torchctrl.cec.CECConfig.collision_risk`): a stricter
-    risk than the CEC's own, so that its back-off z_{1−ε}·σ_k, derived from the scenario's
-    noise in the same way, also leaves room for the network's imitation error near the
-    obstacles."""
+    """ε of the labelling CEC (:attr:`torchctrl.cec.CECConfig.collision_risk`): stricter than the
+    CEC's own, so its back-off z_{1−ε}·σ_k also leaves room for the network's imitation error."""
     dagger_rounds: int = 6
     """DAgger rounds after behaviour cloning (0: behaviour cloning only)."""
     dagger_seeds: int = 12
@@ -104,15 +113,15 @@ class DistillConfig:
     dagger_first_seed: int = 20_000
     """First DAgger rollout seed (a new block of seeds every round)."""
     dagger_beta: float = 0.0
-    """Probability per step that the CEC's (instead of the MLP's) control is applied in DAgger
-    rollouts (the classic mixing β; 0: the MLP drives, the CEC only labels)."""
+    """Probability per step that the CEC's control is applied in DAgger rollouts instead of the
+    MLP's (the classic mixing β; 0: the MLP drives, the CEC only labels)."""
     eval_seeds: int = 16
     """Held-out seeds per scenario for the closed-loop evaluation after each round."""
     eval_first_seed: int = 30_000
     """First held-out evaluation seed."""
     safety_seeds: int = 64
-    """Further held-out seeds per scenario on which only the MLP runs after each phase, for
-    its collision rate (collisions are rare events: 16 seeds cannot tell 0 % from 2 %)."""
+    """Further held-out seeds per scenario on which only the MLP runs after each phase, for its
+    collision rate (16 seeds cannot tell 0 % from 2 %)."""
     safety_first_seed: int = 50_000
     """First of those seeds."""
     val_fraction: float = 0.15
@@ -120,8 +129,8 @@ class DistillConfig:
     epochs: int = 300
     """Maximum epochs per training phase (behaviour cloning and each DAgger retraining)."""
     patience: int = 30
-    """Early stopping: stop after this many epochs without a better validation loss (the best
-    weights are restored)."""
+    """Early stopping after this many epochs without a better validation loss (the best weights
+    are restored)."""
     batch_size: int = 512
     """Minibatch size."""
     lr: float = 3e-3
@@ -131,21 +140,18 @@ class DistillConfig:
     omega_weight: float = 1.0
     """Loss weight of the ω error relative to the v error (both in half-range units)."""
     obstacle_weight: float = 4.0
-    """Extra loss weight of states near an obstacle: sample weight 1 + this·exp(−c/scale),
-    c = the robot disc's clearance (clipped at 0), so the network is most precise where a
-    mistake is a collision."""
+    """Extra loss weight w of states near an obstacle: sample weight 1 + w·exp(−c/scale), c the
+    robot disc's clearance (clipped at 0)."""
     obstacle_scale: float = 0.3
     """Length scale (m) of that extra weight."""
     finetune_lr_factor: float = 0.3
     """DAgger retraining that continues from the previous weights uses lr × this."""
     warm_start_rounds: bool = False
     """Each DAgger retraining continues from the previous round's weights (at
-    lr × finetune_lr_factor); False (the default, which tracked the CEC more closely in our
-    runs): every retraining starts again from the behaviour-cloning weights, at the full lr,
-    on the aggregated data."""
+    lr × finetune_lr_factor); False (default, closer to the CEC in our runs): every retraining
+    starts again from the behaviour-cloning weights, at the full lr, on the aggregated data."""
     threads: int = 1
-    """torch threads for training (1: the minibatches are small, and a second thread mostly
-    waits on a shared 2-core machine)."""
+    """torch threads for training (1: the minibatches are small)."""
 
     def __post_init__(self) -> None:
         require(isinstance(self.network, NetworkConfig), "network", "must be a NetworkConfig")
@@ -156,60 +162,18 @@ class DistillConfig:
             f"needs ≥ 1 scenario name, got {self.scenarios!r}",
         )
         object.__setattr__(self, "scenarios", scenarios)
-        for name in (
-            "seed",
-            "demo_seed",
-            "dagger_first_seed",
-            "eval_first_seed",
-            "safety_seeds",
-            "safety_first_seed",
-        ):
-            require_int(getattr(self, name), name, 0)
-        for name in (
-            "demo_episodes",
-            "demo_steps",
-            "workers",
-            "eval_seeds",
-            "epochs",
-            "batch_size",
-            "threads",
-        ):
-            require_int(getattr(self, name), name, 1)
-        for name in ("dagger_rounds", "dagger_seeds", "patience"):
-            require_int(getattr(self, name), name, 0)
+        for names, minimum in _INT_MINIMUMS:
+            for name in names:
+                require_int(getattr(self, name), name, minimum)
         require(
             self.dagger_rounds == 0 or self.dagger_seeds >= 1,
             "dagger_seeds",
             "must be ≥ 1 when dagger_rounds > 0",
         )
-        require(
-            math.isfinite(self.teacher_collision_risk) and 0 < self.teacher_collision_risk < 0.5,
-            "teacher_collision_risk",
-            f"must be in (0, 0.5), got {self.teacher_collision_risk!r}",
-        )
-        require(
-            math.isfinite(self.dagger_beta) and 0.0 <= self.dagger_beta <= 1.0,
-            "dagger_beta",
-            f"must be in [0, 1], got {self.dagger_beta!r}",
-        )
-        require(
-            math.isfinite(self.val_fraction) and 0.0 < self.val_fraction < 0.5,
-            "val_fraction",
-            f"must be in (0, 0.5), got {self.val_fraction!r}",
-        )
-        for name in ("lr", "omega_weight", "obstacle_scale", "finetune_lr_factor"):
+        for name, in_range, text in _REAL_RANGES:
             value = getattr(self, name)
-            require(math.isfinite(value) and value > 0, name, f"must be > 0, got {value!r}")
-        require(
-            math.isfinite(self.obstacle_weight) and self.obstacle_weight >= 0,
-            "obstacle_weight",
-            f"must be ≥ 0, got {self.obstacle_weight!r}",
-        )
-        require(
-            math.isfinite(self.weight_decay) and self.weight_decay >= 0,
-            "weight_decay",
-            f"must be ≥ 0, got {self.weight_decay!r}",
-        )
+            ok = math.isfinite(value) and in_range(value)
+            require(ok, name, f"must be {text}, got {value!r}")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-compatible dict (for ``meta.json`` and TensorBoard)."""

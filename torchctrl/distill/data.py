@@ -1,18 +1,11 @@
 """Labelled states for distillation: CEC demonstrations and DAgger rollouts.
 
 A :class:`LabelledStates` holds n samples (world state x, step k, the CEC's control u) and the
-episode each came from (so that the validation split is by episode, not by sample: samples of
-one episode are strongly correlated). Two sources:
-
-* CEC demonstration files of :mod:`torchctrl.cec.demos` (``torchctrl demos``; random phase,
-  perturbed initial states, DART noise on the executed controls; the label is the CEC's own
-  control): :func:`load_demonstrations`, or :func:`collect_demonstrations` to generate them.
-* :func:`collect_dagger`: the MLP (or, per step with probability β, the CEC) drives the
-  simulator; a CEC running alongside (one warm-started controller per rollout, solving at every
-  state the MLP visits) labels each state.
-
-Only labels from converged NLP solves (status ``ok``/``ok_fallback_solver``) are kept; the
-counts of dropped ones are returned.
+episode of each (the validation split is by episode: one episode's samples are correlated).
+Sources: the demonstration files of :mod:`torchctrl.cec.demos` (:func:`load_demonstrations`,
+or :func:`collect_demonstrations` to generate them), and :func:`collect_dagger`, where the MLP
+(or, per step with probability β, the CEC) drives and a CEC alongside labels every state. Only
+labels of converged NLP solves (``ok``/``ok_fallback_solver``) are kept.
 """
 
 from __future__ import annotations
@@ -33,19 +26,11 @@ from torchctrl.io import atomic_write
 from torchctrl.scenario import Scenario
 from torchctrl.sim import Policy, Rollout, simulate
 
-__all__ = [
-    "LabelledStates",
-    "from_cec_demos",
-    "load_demonstrations",
-    "collect_demonstrations",
-    "collect_dagger",
-    "DATASET_FORMAT",
-]
-
 DATASET_FORMAT = "torchctrl-distill-states/1"
 """Format tag of :meth:`LabelledStates.save` files."""
 
 _GOOD = ("ok", "ok_fallback_solver")
+_FIELDS = ("states", "k", "controls", "episode", "info")
 
 
 @dataclass
@@ -85,16 +70,11 @@ class LabelledStates:
 
     @staticmethod
     def empty() -> LabelledStates:
-        return LabelledStates(
-            torch.empty(0, 3),
-            torch.empty(0, dtype=torch.int64),
-            torch.empty(0, 2),
-            torch.empty(0, dtype=torch.int64),
-        )
+        no_int = torch.empty(0, dtype=torch.int64)
+        return LabelledStates(torch.empty(0, 3), no_int, torch.empty(0, 2), no_int)
 
     def concat(self, other: LabelledStates) -> LabelledStates:
-        """Aggregate (DAgger's D ← D ∪ D_i); episode ids of ``other`` are offset to stay
-        unique."""
+        """Aggregate (DAgger's D ← D ∪ D_i); episode ids of ``other`` are offset to stay unique."""
         offset = int(self.episode.max()) + 1 if len(self) else 0
         info = {"parts": _parts(self.info) + _parts(other.info)}
         return LabelledStates(
@@ -107,14 +87,7 @@ class LabelledStates:
 
     def save(self, path: str | Path) -> None:
         """Write a ``.pt`` file (``torch.save`` of plain tensors + info), atomically."""
-        payload = {
-            "format": DATASET_FORMAT,
-            "states": self.states,
-            "k": self.k,
-            "controls": self.controls,
-            "episode": self.episode,
-            "info": self.info,
-        }
+        payload = {"format": DATASET_FORMAT, **{key: getattr(self, key) for key in _FIELDS}}
         atomic_write(path, lambda tmp: torch.save(payload, str(tmp)))
 
     @staticmethod
@@ -123,13 +96,7 @@ class LabelledStates:
         payload = torch.load(str(path), map_location="cpu", weights_only=True)
         if not isinstance(payload, dict) or payload.get("format") != DATASET_FORMAT:
             raise ValueError(f"{path}: not a {DATASET_FORMAT} file")
-        return LabelledStates(
-            payload["states"],
-            payload["k"],
-            payload["controls"],
-            payload["episode"],
-            payload.get("info", {}),
-        )
+        return LabelledStates(*(payload[key] for key in _FIELDS[:4]), payload.get("info", {}))
 
 
 def _min_or_zero(values: torch.Tensor) -> int:
@@ -143,10 +110,7 @@ def _parts(info: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def _from_rollout(
-    rollout: Rollout,
-    labels: torch.Tensor,
-    statuses: Sequence[Sequence[str]],
-    first_episode: int,
+    rollout: Rollout, labels: torch.Tensor, statuses: Sequence[Sequence[str]], first_episode: int
 ) -> tuple[LabelledStates, Counter[str]]:
     """Samples (x_k, k, label_k) of every row; drops labels whose status is not converged."""
     batch, steps = labels.shape[:2]
@@ -155,32 +119,24 @@ def _from_rollout(
     counts: Counter[str] = Counter(status.ravel().tolist())
     k = torch.arange(steps).expand(batch, steps)
     episode = (first_episode + torch.arange(batch))[:, None].expand(batch, steps)
-    data = LabelledStates(
-        rollout.states[:, :-1][keep].to(torch.float32),
-        k[keep],
-        labels[keep].to(torch.float32),
-        episode[keep],
-    )
-    return data, counts
+    states = rollout.states[:, :-1][keep].to(torch.float32)
+    return LabelledStates(states, k[keep], labels[keep].to(torch.float32), episode[keep]), counts
 
 
 def from_cec_demos(demos: CECDemos, first_episode: int = 0) -> LabelledStates:
     """Samples of a :class:`torchctrl.cec.demos.CECDemos` (converged labels only; the label
     is the CEC's own control ``u``, not the DART-perturbed executed one)."""
     keep = demos.optimal_mask()
-    episode = demos.tensors["episode"].to(torch.int64)[keep]
+    t = demos.tensors
+    episode = t["episode"].to(torch.int64)[keep]
+    info = {"source": "cec_demos", "scenario": demos.scenario.name, "samples": len(demos)}
+    info.update(dropped_not_converged=int((~keep).sum()), config=demos.config)
     return LabelledStates(
-        demos.tensors["state"][keep].to(torch.float32),
-        demos.tensors["k"][keep].to(torch.int64),
-        demos.tensors["u"][keep].to(torch.float32),
+        t["state"][keep].to(torch.float32),
+        t["k"][keep].to(torch.int64),
+        t["u"][keep].to(torch.float32),
         episode - _min_or_zero(episode) + first_episode,
-        {
-            "source": "cec_demos",
-            "scenario": demos.scenario.name,
-            "samples": len(demos),
-            "dropped_not_converged": int((~keep).sum()),
-            "config": demos.config,
-        },
+        info,
     )
 
 
@@ -211,14 +167,8 @@ def collect_demonstrations(
     :func:`torchctrl.cec.demos.generate_demos` (scenario i with seed ``seed + i``)."""
     out = LabelledStates.empty()
     for i, scenario in enumerate(scenarios):
-        cfg = DemoConfig(
-            scenario=scenario.name,
-            episodes=episodes,
-            steps=steps,
-            seed=seed + i,
-            workers=workers,
-            cec=cec_config or CECConfig(),
-        )
+        sizes = {"episodes": episodes, "steps": steps, "seed": seed + i, "workers": workers}
+        cfg = DemoConfig(scenario=scenario.name, cec=cec_config or CECConfig(), **sizes)
         part = from_cec_demos(generate_demos(cfg, scenario=scenario, progress=progress))
         out = out.concat(part) if len(out) else part
     return out
@@ -256,10 +206,8 @@ def collect_dagger(
     first_episode: int = 0,
     progress: bool = True,
 ) -> tuple[LabelledStates, list[Rollout]]:
-    """One DAgger round: the learner drives each scenario for ``seeds``; the CEC labels.
-
-    ``learner`` is ``u[B, 2] = learner(state[B, 3], k[B])``. Returns (samples, rollouts).
-    """
+    """One DAgger round, (samples, rollouts): ``u[B, 2] = learner(state[B, 3], k[B])`` drives
+    each scenario for ``seeds``; the CEC labels."""
     out = LabelledStates.empty()
     counts: Counter[str] = Counter()
     rollouts = []

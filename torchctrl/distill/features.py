@@ -1,22 +1,19 @@
 """Scene features for the distilled policy: everything relative to the robot (its frame).
 
-For a state (x, y, θ) at step k the features are, with R(−θ) the rotation into the robot frame,
-p = (x, y), and j over the reference offsets o_0 = 0 < o_1 < … < o_{H−1}:
+For a state (x, y, θ) at step k, with R(−θ) the rotation into the robot frame, p = (x, y) and
+j over the reference offsets o_0 = 0 < o_1 < … < o_{H−1}:
 
 * reference points   R(−θ)(r_{k+o_j} − p)                                (2 per offset)
 * reference headings R(−θ)(cos α_{k+o_j}, sin α_{k+o_j}) = (cos(α−θ), sin(α−θ))  (2 per offset)
 * obstacle centres   R(−θ)(c_m − p)                                       (2 per obstacle)
 * clearances         ‖c_m − p‖ − ρ_m − r_robot                            (1 per obstacle)
 
-The first offset (0) gives the error state in the robot frame, −R(−θ)p̃, and (cos θ̃, sin −θ̃)
-of the heading error. The features depend on the scene only through differences rotated into
-the robot frame, so they are invariant to a rigid motion (rotation + translation) applied to
-the robot, the reference and the obstacles together; k is used only to look up the reference.
-
-Implementation, for speed: one table ``points`` [N, 2H + M, 2] holds, for every k mod N, the H
-reference points, the H heading unit vectors and the M obstacle centres. A call is one gather,
-one masked subtraction of p (positions only, not headings), one batched 2×2 rotation and one
-norm. This module is compiled with TorchScript (no ``from __future__ import annotations``).
+Offset 0 gives the error state in the robot frame. Only differences rotated into the robot frame
+enter, so the features are invariant to a rigid motion of robot, reference and obstacles
+together; k only looks up the reference. For speed, one table ``points`` [N, 2H + M, 2] holds,
+for every k mod N, the H reference points, H heading vectors and M obstacle centres: a call is
+one gather, one masked subtraction of p, one batched 2×2 rotation and one norm. Compiled with
+TorchScript (no ``from __future__ import annotations``).
 """
 
 import math
@@ -25,22 +22,12 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["SceneFeatures", "feature_names", "rigid_transform_scene", "rigid_transform_states"]
-
 
 class SceneFeatures(nn.Module):
-    """``features[B, F] = SceneFeatures(state[B, 3], k[B])`` with F = 4H + 3M (see module doc).
-
-    Args:
-        reference_table: [N, 3] (rx, ry, α) for k = 0 … N − 1 (one period).
-        obstacles: [M, 3] (x, y, radius).
-        robot_radius: r_robot in metres.
-        ref_offsets: the offsets o_j (first 0).
-
-    Buffers: ``points`` [N, 2H + M, 2] (the per-k table), ``position_mask`` [2H + M, 1]
-    (1 for rows that are positions, 0 for heading vectors), ``obstacles`` [M, 3],
-    ``keep_out`` [M] (ρ_m + r_robot).
-    """
+    """``features[B, F] = SceneFeatures(state[B, 3], k[B])``, F = 4H + 3M (see module doc), from
+    ``reference_table`` [N, 3] (rx, ry, α) over one period, ``obstacles`` [M, 3] (x, y, radius),
+    r_robot and the offsets o_j. Buffers: ``points`` [N, 2H + M, 2], ``position_mask``
+    [2H + M, 1] (1: a position row, 0: a heading), ``obstacles`` [M, 3], ``keep_out`` [M]."""
 
     period: int
     n_offsets: int
@@ -67,25 +54,22 @@ class SceneFeatures(nn.Module):
         offsets = [int(o) for o in ref_offsets]
         if not offsets or offsets[0] != 0:
             raise ValueError(f"ref_offsets: must start with 0, got {offsets}")
-        n = ref.shape[0]
+        n, h, m = ref.shape[0], len(offsets), obs.shape[0]
         idx = (np.arange(n)[:, None] + np.asarray(offsets)[None, :]) % n  # [N, H]
         window = ref[idx]  # [N, H, 3]
         positions = window[..., :2]
         headings = np.stack([np.cos(window[..., 2]), np.sin(window[..., 2])], axis=-1)
-        centres = np.broadcast_to(obs[None, :, :2], (n, obs.shape[0], 2))
+        centres = np.broadcast_to(obs[None, :, :2], (n, m, 2))
         table = np.concatenate([positions, headings, centres], axis=1)  # [N, 2H + M, 2]
-        mask = np.concatenate(
-            [np.ones(len(offsets)), np.zeros(len(offsets)), np.ones(obs.shape[0])]
-        )[:, None]
+        mask = np.concatenate([np.ones(h), np.zeros(h), np.ones(m)])[:, None]
         self.period = n
-        self.n_offsets = len(offsets)
-        self.n_obstacles = obs.shape[0]
+        self.n_offsets = h
+        self.n_obstacles = m
         self.register_buffer("points", torch.tensor(table, dtype=torch.float32))
         self.register_buffer("position_mask", torch.tensor(mask, dtype=torch.float32))
         self.register_buffer("obstacles", torch.tensor(obs, dtype=torch.float32))
-        self.register_buffer(
-            "keep_out", torch.tensor(obs[:, 2] + float(robot_radius), dtype=torch.float32)
-        )
+        keep_out = obs[:, 2] + float(robot_radius)
+        self.register_buffer("keep_out", torch.tensor(keep_out, dtype=torch.float32))
 
     @property
     def n_features(self) -> int:
@@ -126,8 +110,8 @@ def _rotation(angle: float) -> np.ndarray:
 def rigid_transform_scene(
     reference_table: np.ndarray, obstacles: np.ndarray, angle: float, shift: tuple[float, float]
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Rotate by ``angle`` about the origin, then shift: the reference [N, 3] (headings + angle)
-    and the obstacles [M, 3] (radii unchanged). Returns new arrays."""
+    """New reference [N, 3] (headings + angle) and obstacles [M, 3] (radii kept), rotated by
+    ``angle`` about the origin, then shifted."""
     rot = _rotation(angle)
     ref = np.array(reference_table, dtype=np.float64, copy=True)
     ref[:, :2] = ref[:, :2] @ rot.T + np.asarray(shift)
@@ -140,8 +124,7 @@ def rigid_transform_scene(
 def rigid_transform_states(
     states: torch.Tensor, angle: float, shift: tuple[float, float]
 ) -> torch.Tensor:
-    """The same rigid motion applied to states [..., 3] (x, y, θ): positions rotated + shifted,
-    θ + angle."""
+    """The same rigid motion of states [..., 3]: (x, y) rotated and shifted, θ + angle."""
     rot = torch.tensor(_rotation(angle), dtype=states.dtype)
     xy = states[..., :2] @ rot.T + torch.tensor(shift, dtype=states.dtype)
     return torch.cat([xy, states[..., 2:3] + angle], dim=-1)

@@ -12,7 +12,8 @@ from typing import Any
 from torchctrl.distill.config import DistillConfig
 from torchctrl.scenario import ConfigError
 
-__all__ = ["DistillOutcome", "train_and_export", "summary_metrics"]
+_ERRORS = ("err_trans", "err_rot")
+_STATS = ("mean", "std", "min", "max")
 
 
 @dataclass
@@ -38,8 +39,9 @@ class DistillOutcome:
 
 
 def ratio_line(mine: dict[str, Any], cec: dict[str, Any]) -> str:
+    """One printed line: the MLP's course-metric errors against the CEC's, and its collisions."""
     parts = []
-    for metric in ("err_trans", "err_rot"):
+    for metric in _ERRORS:
         a, b = mine["course"][metric]["mean"], cec["course"][metric]["mean"]
         parts.append(f"{metric} {a:.2f} vs {b:.2f} ({100 * (a / b - 1):+.1f} %)")
     hits = mine["collisions"]["seeds"]
@@ -53,12 +55,10 @@ def summary_metrics(mlp: dict[str, Any], cec: dict[str, Any]) -> dict[str, Any]:
     """What goes into meta.json ``metrics`` for one scenario."""
 
     def brief(rec: dict[str, Any]) -> dict[str, Any]:
-        out: dict[str, Any] = {}
-        for metric in ("course", "aligned"):
-            out[metric] = {
-                key: {s: rec[metric][key][s] for s in ("mean", "std", "min", "max")}
-                for key in ("err_trans", "err_rot")
-            }
+        out: dict[str, Any] = {
+            metric: {key: {s: rec[metric][key][s] for s in _STATS} for key in _ERRORS}
+            for metric in ("course", "aligned")
+        }
         out["collision_seeds"] = rec["collisions"]["seeds"]
         clr = rec["min_clearance_m"]
         out["min_clearance_m"] = clr["min"] if clr else None
@@ -66,10 +66,7 @@ def summary_metrics(mlp: dict[str, Any], cec: dict[str, Any]) -> dict[str, Any]:
             out["latency_us"] = rec["latency_us"]
         return out
 
-    ratio = {
-        key: mlp["course"][key]["mean"] / cec["course"][key]["mean"]
-        for key in ("err_trans", "err_rot")
-    }
+    ratio = {key: mlp["course"][key]["mean"] / cec["course"][key]["mean"] for key in _ERRORS}
     return {
         "seeds": f"{mlp['seeds'][0]}..{mlp['seeds'][-1]}",
         "n_seeds": len(mlp["seeds"]),
@@ -110,9 +107,9 @@ def train_and_export(
     first_seed: int = 0,
 ) -> DistillOutcome:
     """Train (BC on ``demo_paths`` or freshly collected demonstrations, then DAgger), export
-    ``out`` (``.pt``), its ``.pt2`` and ``.state.pt``, then, unless ``summary_seeds`` is 0,
-    evaluate MLP and CEC on noise seeds ``first_seed … first_seed + summary_seeds − 1`` of
-    every training scenario and record that in the files' ``meta.json``."""
+    ``out`` (``.pt``), its ``.pt2`` and ``.state.pt``; unless ``summary_seeds`` is 0, evaluate
+    MLP and CEC on seeds ``first_seed`` … ``first_seed + summary_seeds − 1`` of every training
+    scenario into the files' ``meta.json``."""
     import torch
 
     from torchctrl.cec import CECPolicy
@@ -148,16 +145,11 @@ def train_and_export(
     atomic_write(state, lambda tmp: torch.save(mlp_state_payload(policy), str(tmp)))
     if save_data:
         result.data.save(save_data)
-    outcome = DistillOutcome(
-        pt=pt,
-        pt2=pt2,
-        state=state,
-        train_s=time.perf_counter() - start,
-        description=(
-            f"{len(result.data)} labelled states, {policy.n_parameters} parameters, "
-            f"selected phase {phase.name!r} (TensorBoard: {result.run_dir})"
-        ),
+    description = (
+        f"{len(result.data)} labelled states, {policy.n_parameters} parameters, "
+        f"selected phase {phase.name!r} (TensorBoard: {result.run_dir})"
     )
+    outcome = DistillOutcome(pt, pt2, state, time.perf_counter() - start, description)
     if summary_seeds:
         seeds = list(range(first_seed, first_seed + summary_seeds))
         mlp_records, _ = evaluate_policy(str(pt), scenarios, seeds)

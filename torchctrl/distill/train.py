@@ -2,23 +2,20 @@
 
 The learner is :class:`~torchctrl.distill.network.MLPPolicy`. Each training phase minimises
 
-    L(θ) = mean_i Σ_c w_c (tanh(MLP_θ(z_i))_c − ũ_ic)²,   ũ = (u_CEC − u_mid)/u_half ∈ [−1, 1]
+    L(θ) = Σ_i s_i Σ_c w_c (tanh(MLP_θ(z_i))_c − ũ_ic)² / Σ_i s_i,   ũ = (u_CEC − u_mid)/u_half
 
-(the squashed output against the CEC's control, both in half-range units; w = (1, ω weight))
-with AdamW, a cosine learning-rate decay, a validation split by episode (a fixed hash of the
-episode id, so an episode never changes sides between phases) and early stopping (the best
-validation weights are restored). Samples near an obstacle weigh more (1 + w·exp(−c/ℓ), c the
-robot disc's clearance). The input normalisation μ, σ is fixed from the behaviour-cloning
-data; each DAgger retraining starts from the behaviour-cloning weights on the aggregated data
-(or, with ``warm_start_rounds``, continues from the previous round at a lower learning rate).
+(w = (1, ω weight); sample weights s_i = 1 + w_obs·exp(−c_i/ℓ), c_i the robot disc's
+clearance) with AdamW, a cosine learning-rate decay, a validation split by episode (a fixed
+hash of the episode id) and early stopping (the best validation weights are restored). μ, σ of
+the input normalisation come from the behaviour-cloning data; each DAgger retraining starts
+from the behaviour-cloning weights on the aggregated data (or, with ``warm_start_rounds``,
+continues from the previous round at a lower learning rate).
 
-DAgger (Ross et al., 2011): round r rolls the current MLP out in the simulator on fresh seeds
-of every scenario, a CEC running alongside labels each visited state, the samples are added
-to the aggregated data set and the MLP is retrained. After every phase the MLP is evaluated
-in closed loop on held-out seeds against the labelling CEC on the same seeds, and on further
-"safety" seeds for its collision rate; the phase with the best closed-loop score
-(:func:`score_against`: collisions first, then the worst error ratio to the CEC) is kept.
-None of these seeds overlap the evaluation seeds 0 … 99 of ``torchctrl eval``.
+DAgger (Ross et al., 2011): round r rolls the current MLP out on fresh seeds of every
+scenario, a CEC alongside labels each visited state, the samples join the data set and the MLP
+is retrained. After every phase the MLP runs in closed loop on held-out seeds beside the
+labelling CEC, and on "safety" seeds for its collision rate; the phase with the best score
+(:func:`score_against`) is kept. No seed overlaps the evaluation seeds 0 … 99.
 """
 
 from __future__ import annotations
@@ -28,7 +25,8 @@ import io
 import math
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,17 +43,6 @@ from torchctrl.distill.network import MLPPolicy
 from torchctrl.evaluate import evaluate_policy
 from torchctrl.io import config_markdown
 from torchctrl.scenario import ConfigError, Scenario, load_scenario
-from torchctrl.sim import Rollout
-
-__all__ = [
-    "PhaseResult",
-    "DistillResult",
-    "fit",
-    "closed_loop_summary",
-    "score_against",
-    "distill",
-    "check_compatible",
-]
 
 
 @dataclass
@@ -157,13 +144,11 @@ def fit(
     progress: bool = True,
     lr_factor: float = 1.0,
 ) -> tuple[PhaseResult, int]:
-    """Train ``policy`` on ``data`` (in place); returns (result, next global epoch step).
+    """Train ``policy`` on ``data`` in place; returns (result, next global epoch step).
 
-    ``set_normalisation``: first set μ, σ from the training split (behaviour cloning);
-    otherwise the learning rate is ``config.lr × lr_factor`` (fine-tuning).
-
-    Logs ``distill/train_loss`` and ``distill/val_loss`` per epoch (global step = epochs so
-    far over all phases).
+    ``set_normalisation``: first set μ, σ from the training split (behaviour cloning); otherwise
+    the learning rate is ``config.lr × lr_factor`` (fine-tuning). Logs ``distill/train_loss`` and
+    ``distill/val_loss`` per epoch (global step = epochs so far over all phases).
     """
     start = time.perf_counter()
     z, target, sample_w, train_idx, val_idx = _phase_tensors(
@@ -172,9 +157,8 @@ def fit(
     weights = torch.tensor([1.0, config.omega_weight])
     lr = config.lr * (1.0 if set_normalisation else lr_factor)
     optimiser = torch.optim.AdamW(policy.net.parameters(), lr=lr, weight_decay=config.weight_decay)
-    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(
-        optimiser, T_max=config.epochs, eta_min=lr / 20
-    )
+    cosine = torch.optim.lr_scheduler.CosineAnnealingLR
+    schedule = cosine(optimiser, T_max=config.epochs, eta_min=lr / 20)
 
     def loss_of(idx: torch.Tensor) -> torch.Tensor:
         pred = policy.head(z[idx])
@@ -189,7 +173,15 @@ def fit(
     for epoch in bar:
         policy.train()
         perm = train_idx[torch.randperm(train_idx.numel(), generator=gen)]
-        train_loss = _epoch(loss_of, optimiser, perm.split(config.batch_size))
+        total, count = 0.0, 0
+        for batch in perm.split(config.batch_size):
+            loss = loss_of(batch)
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+            total += float(loss.detach()) * batch.numel()
+            count += batch.numel()
+        train_loss = total / max(count, 1)  # the sample-weighted mean
         schedule.step()
         policy.eval()
         with torch.no_grad():
@@ -206,50 +198,30 @@ def fit(
     policy.eval()
     if writer is not None:
         writer.add_scalar("distill/best_val_loss", best[0], step + epoch)
-    result = PhaseResult(
-        name=name,
-        epochs=epoch + 1,
-        best_epoch=best[1],
-        train_loss=train_loss,
-        val_loss=best[0],
-        n_train=int(train_idx.numel()),
-        n_val=int(val_idx.numel()),
-        seconds=time.perf_counter() - start,
-    )
+    sizes = (int(train_idx.numel()), int(val_idx.numel()))
+    seconds = time.perf_counter() - start
+    result = PhaseResult(name, epoch + 1, best[1], train_loss, best[0], *sizes, seconds)
     return result, step + epoch + 1
 
 
-def _epoch(
-    loss_of: Callable[[torch.Tensor], torch.Tensor],
-    optimiser: torch.optim.Optimizer,
-    batches: Sequence[torch.Tensor],
-) -> float:
-    """One pass of optimiser steps over the mini-batches; the sample-weighted mean loss."""
-    total, count = 0.0, 0
-    for batch in batches:
-        loss = loss_of(batch)
-        optimiser.zero_grad(set_to_none=True)
-        loss.backward()
-        optimiser.step()
-        total += float(loss.detach()) * batch.numel()
-        count += batch.numel()
-    return total / max(count, 1)
-
-
 def closed_loop_summary(
-    name: str, policy: Any, scenarios: Sequence[Scenario], seeds: Sequence[int]
+    name: str, policies: Iterable[tuple[Scenario, Any]], seeds: Sequence[int]
 ) -> dict[str, Any]:
-    """Course-metric means and collision rates per scenario (and their mean), plus the
-    records and rollouts of :func:`torchctrl.evaluate.evaluate_policy`."""
-    records, rollouts = evaluate_policy((name, policy), scenarios, seeds, latency_calls=0)
+    """Course-metric means and collision rates of each (scenario, policy) pair on ``seeds`` (and
+    their means over the scenarios), plus the records and rollouts of
+    :func:`torchctrl.evaluate.evaluate_policy`."""
     per: dict[str, dict[str, float]] = {}
-    for sc, rec in zip(scenarios, records, strict=True):
+    records, rollouts = [], []
+    for sc, policy in policies:
+        (rec,), (rollout,) = evaluate_policy((name, policy), [sc], seeds, latency_calls=0)
         per[sc.name] = {
             "err_trans": rec["course"]["err_trans"]["mean"],
             "err_rot": rec["course"]["err_rot"]["mean"],
             "collision_rate": rec["collisions"]["seed_rate"],
             "min_clearance": rec["min_clearance_m"]["min"] if rec["min_clearance_m"] else math.inf,
         }
+        records.append(rec)
+        rollouts.append(rollout)
     mean = {key: float(np.mean([v[key] for v in per.values()])) for key in next(iter(per.values()))}
     return {"per_scenario": per, "mean": mean, "records": records, "rollouts": rollouts}
 
@@ -273,9 +245,15 @@ def _log_eval(
     summary: dict[str, Any],
     reference: dict[str, Any],
     step: int,
-    scenarios: Sequence[Scenario],
+    scenario: Scenario,
     title: str,
 ) -> None:
+    """Scalars of a phase's summary (and its ratios to the CEC's), and the trajectory figure of
+    :func:`torchctrl.plotting.plot_trajectories` on ``scenario`` as an image."""
+    import matplotlib.image
+
+    from torchctrl.plotting import plot_trajectories
+
     for key, value in summary["mean"].items():
         if "min_clearance" not in key:
             writer.add_scalar(f"eval/{key}", value, step)
@@ -283,23 +261,11 @@ def _log_eval(
         for key, value in values.items():
             writer.add_scalar(f"eval/{name}/{key}", value, step)
         ref = reference["per_scenario"][name]
-        writer.add_scalar(
-            f"eval/{name}/err_trans_ratio", values["err_trans"] / ref["err_trans"], step
-        )
-        writer.add_scalar(f"eval/{name}/err_rot_ratio", values["err_rot"] / ref["err_rot"], step)
+        for err in ("err_trans", "err_rot"):
+            writer.add_scalar(f"eval/{name}/{err}_ratio", values[err] / ref[err], step)
     writer.add_scalar("eval/score", score_against(summary, reference), step)
-    _log_figure(writer, scenarios[0], summary["rollouts"][0], step, title)
-
-
-def _log_figure(
-    writer: SummaryWriter, scenario: Scenario, rollout: Rollout, step: int, title: str
-) -> None:
-    """The trajectory figure of :func:`torchctrl.plotting.plot_trajectories` as an image."""
-    import matplotlib.image
-
-    from torchctrl.plotting import plot_trajectories
-
     with tempfile.TemporaryDirectory() as tmp:
+        rollout = summary["rollouts"][0]
         path = plot_trajectories(
             scenario, rollout, Path(tmp) / "traj.png", title=title, max_paths=4
         )
@@ -307,20 +273,8 @@ def _log_figure(
     writer.add_image("eval/trajectories", np.asarray(image)[..., :3], step, dataformats="HWC")
 
 
-def _cec_reference(
-    scenarios: Sequence[Scenario], cec_config: CECConfig, seeds: Sequence[int], writer: Any
-) -> dict[str, Any]:
-    """The labelling CEC's closed-loop summary on the held-out seeds (logged as text)."""
-    cec_eval = _merge_summaries(
-        [
-            closed_loop_summary("cec", CECPolicy(sc, cec_config, record=False), [sc], seeds)
-            for sc in scenarios
-        ]
-    )
-    for name, values in cec_eval["per_scenario"].items():
-        for key, value in values.items():
-            writer.add_text(f"eval/cec/{name}/{key}", f"{value:.4f}", 0)
-    return cec_eval
+def _seeds(first: int, count: int) -> list[int]:
+    return list(range(first, first + count))
 
 
 def _mlp_summary(
@@ -328,14 +282,11 @@ def _mlp_summary(
 ) -> dict[str, Any]:
     """The MLP's closed-loop summary on the held-out seeds, with the collision rate and the
     minimum clearance on the safety seeds added per scenario (``safety_*``)."""
-    first = config.eval_first_seed
-    seeds = list(range(first, first + config.eval_seeds))
-    summary = closed_loop_summary("mlp", policy, scenarios, seeds)
+    pairs = [(sc, policy) for sc in scenarios]
+    summary = closed_loop_summary("mlp", pairs, _seeds(config.eval_first_seed, config.eval_seeds))
     if config.safety_seeds:
-        first = config.safety_first_seed
-        safety = closed_loop_summary(
-            "mlp", policy, scenarios, list(range(first, first + config.safety_seeds))
-        )
+        seeds = _seeds(config.safety_first_seed, config.safety_seeds)
+        safety = closed_loop_summary("mlp", pairs, seeds)
         for name, values in safety["per_scenario"].items():
             summary["per_scenario"][name]["safety_collision_rate"] = values["collision_rate"]
             summary["per_scenario"][name]["safety_min_clearance"] = values["min_clearance"]
@@ -343,27 +294,12 @@ def _mlp_summary(
     return summary
 
 
-def _add_time(timings: dict[str, float], key: str, start: float) -> None:
+@contextmanager
+def _timed(timings: dict[str, float], key: str) -> Iterator[None]:
+    """Adds the seconds spent in the block to ``timings[key]``."""
+    start = time.perf_counter()
+    yield
     timings[key] = timings.get(key, 0.0) + time.perf_counter() - start
-
-
-def _dagger_data(
-    policy: MLPPolicy,
-    scenarios: Sequence[Scenario],
-    config: DistillConfig,
-    cec_config: CECConfig,
-    rnd: int,
-    progress: bool,
-) -> LabelledStates:
-    """Round ``rnd``'s DAgger samples: the current MLP rolled out, the CEC labelling."""
-    first = config.dagger_first_seed + (rnd - 1) * config.dagger_seeds
-    seeds = list(range(first, first + config.dagger_seeds))
-    with torch.no_grad():
-        learner = torch.jit.script(copy.deepcopy(policy).eval())
-    new, _ = collect_dagger(
-        scenarios, learner, seeds, config.dagger_beta, cec_config, progress=progress
-    )
-    return new
 
 
 def _train_phases(
@@ -378,8 +314,9 @@ def _train_phases(
     timings: dict[str, float],
     progress: bool,
 ) -> tuple[list[PhaseResult], list[dict[str, Any]], list[dict[str, torch.Tensor]], LabelledStates]:
-    """Behaviour cloning (round 0), then the DAgger rounds, each trained and evaluated in
-    closed loop; returns (phases, their summaries, their state dicts, the aggregated data)."""
+    """Behaviour cloning (round 0), then the DAgger rounds (the current MLP rolled out, the CEC
+    labelling), each trained and evaluated in closed loop; returns (phases, their summaries,
+    their state dicts, the aggregated data)."""
     phases: list[PhaseResult] = []
     evals: list[dict[str, Any]] = []
     snapshots: list[dict[str, torch.Tensor]] = []
@@ -387,26 +324,34 @@ def _train_phases(
     base_state: dict[str, torch.Tensor] = {}
     for rnd in range(config.dagger_rounds + 1):
         if rnd > 0:
-            start = time.perf_counter()
-            data = data.concat(_dagger_data(policy, scenarios, config, cec_config, rnd, progress))
-            _add_time(timings, "collect_dagger", start)
+            with _timed(timings, "collect_dagger"):
+                first = config.dagger_first_seed + (rnd - 1) * config.dagger_seeds
+                with torch.no_grad():
+                    learner = torch.jit.script(copy.deepcopy(policy).eval())
+                new, _ = collect_dagger(
+                    scenarios,
+                    learner,
+                    _seeds(first, config.dagger_seeds),
+                    config.dagger_beta,
+                    cec_config,
+                    progress=progress,
+                )
+                data = data.concat(new)
             writer.add_scalar("distill/dataset_size", len(data), rnd)
             if not config.warm_start_rounds:
                 policy.net.load_state_dict(base_state)
-        start = time.perf_counter()
         lr_factor = config.finetune_lr_factor if rnd > 0 and config.warm_start_rounds else 1.0
         name = f"dagger{rnd}" if rnd > 0 else "bc"
-        result, step = fit(
-            policy, data, config, gen, writer, step, name, rnd == 0, progress, lr_factor
-        )
-        _add_time(timings, "train", start)
+        with _timed(timings, "train"):
+            result, step = fit(
+                policy, data, config, gen, writer, step, name, rnd == 0, progress, lr_factor
+            )
         phases.append(result)
-        start = time.perf_counter()
-        evals.append(_mlp_summary(policy, scenarios, config))
-        _add_time(timings, "mlp_eval", start)
+        with _timed(timings, "mlp_eval"):
+            evals.append(_mlp_summary(policy, scenarios, config))
         snapshots.append(copy.deepcopy(policy.state_dict()))
         title = f"MLP after DAgger round {rnd}" if rnd > 0 else "MLP after behaviour cloning"
-        _log_eval(writer, evals[-1], cec_eval, rnd, scenarios, title)
+        _log_eval(writer, evals[-1], cec_eval, rnd, scenarios[0], title)
         if rnd == 0:
             base_state = copy.deepcopy(policy.net.state_dict())
     return phases, evals, snapshots, data
@@ -421,11 +366,9 @@ def distill(
     progress: bool = True,
 ) -> DistillResult:
     """Behaviour cloning (on ``demos``, or on freshly collected demonstrations) then
-    ``config.dagger_rounds`` DAgger rounds. Logs to TensorBoard under ``logdir/run_name``.
-
-    ``cec_config`` (default ``config.teacher()``) is the labelling CEC; it is also the reference
-    of the per-phase closed-loop scores on the held-out seeds.
-    """
+    ``config.dagger_rounds`` DAgger rounds, logged to TensorBoard under ``logdir/run_name``.
+    ``cec_config`` (default ``config.teacher()``) is the labelling CEC, also the reference of
+    the per-phase closed-loop scores on the held-out seeds."""
     t0 = time.perf_counter()
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
@@ -440,24 +383,20 @@ def distill(
     extra = {"cec": cec_config.__dict__, "demos": "given" if demos else "collect"}
     writer.add_text("config", config_markdown({**config.to_dict(), **extra}), 0)
     if demos is None:
-        start = time.perf_counter()
-        demos = collect_demonstrations(
-            scenarios,
-            config.demo_episodes,
-            config.demo_steps,
-            config.demo_seed,
-            config.workers,
-            cec_config,
-            progress=progress,
-        )
-        _add_time(timings, "collect_demonstrations", start)
+        with _timed(timings, "collect_demonstrations"):
+            sizes = (config.demo_episodes, config.demo_steps, config.demo_seed, config.workers)
+            demos = collect_demonstrations(scenarios, *sizes, cec_config, progress=progress)
     data = demos
     writer.add_scalar("distill/dataset_size", len(data), 0)
     policy = MLPPolicy(scenarios[0], config.network)
-    start = time.perf_counter()
-    eval_seeds = list(range(config.eval_first_seed, config.eval_first_seed + config.eval_seeds))
-    cec_eval = _cec_reference(scenarios, cec_config, eval_seeds, writer)
-    _add_time(timings, "cec_reference_eval", start)
+    with _timed(timings, "cec_reference_eval"):
+        cecs = ((sc, CECPolicy(sc, cec_config, record=False)) for sc in scenarios)
+        cec_eval = closed_loop_summary(
+            "cec", cecs, _seeds(config.eval_first_seed, config.eval_seeds)
+        )
+        for name, values in cec_eval["per_scenario"].items():
+            for key, value in values.items():
+                writer.add_text(f"eval/cec/{name}/{key}", f"{value:.4f}", 0)
     phases, evals, snapshots, data = _train_phases(
         policy, data, scenarios, config, cec_config, cec_eval, gen, writer, timings, progress
     )
@@ -465,31 +404,9 @@ def distill(
     selected = int(np.argmin(scores))
     policy.load_state_dict(snapshots[selected])
     policy.eval()
-    writer.add_text(
-        "distill/selected_phase", f"{phases[selected].name} (score {scores[selected]:.4f})", 0
-    )
+    summary = f"{phases[selected].name} (score {scores[selected]:.4f})"
+    writer.add_text("distill/selected_phase", summary, 0)
     writer.flush()
     writer.close()
     timings["total"] = time.perf_counter() - t0
-    return DistillResult(
-        policy=policy,
-        data=data,
-        phases=phases,
-        evals=evals,
-        cec_eval=cec_eval,
-        selected=selected,
-        timings_s=timings,
-        run_dir=run_dir,
-    )
-
-
-def _merge_summaries(parts: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    per: dict[str, dict[str, float]] = {}
-    records: list[Any] = []
-    rollouts: list[Any] = []
-    for part in parts:
-        per.update(part["per_scenario"])
-        records += part["records"]
-        rollouts += part["rollouts"]
-    mean = {key: float(np.mean([v[key] for v in per.values()])) for key in next(iter(per.values()))}
-    return {"per_scenario": per, "mean": mean, "records": records, "rollouts": rollouts}
+    return DistillResult(policy, data, phases, evals, cec_eval, selected, timings, run_dir)
