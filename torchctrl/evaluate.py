@@ -132,10 +132,7 @@ def evaluate_policy(
 
 def print_records(records: Sequence[dict[str, Any]], as_json: bool = False) -> None:
     """Print records as the results table (or as JSON)."""
-    if as_json:
-        print(json.dumps(list(records), indent=2))
-    else:
-        print(format_table(records))
+    print(json.dumps(list(records), indent=2) if as_json else format_table(records))
 
 
 def summarize_mujoco(result: MujocoRollout, policy_name: str) -> dict[str, Any]:
@@ -205,17 +202,13 @@ def kinematic_gap(
 class MujocoEvaluation:
     """The result of :func:`evaluate_mujoco`."""
 
-    mujoco: dict[str, Any]
-    """:func:`summarize_mujoco` record."""
-    kinematic: dict[str, Any] | None
-    """The kinematic record for the same policy and seeds (None: skipped)."""
-    gap: dict[str, Any] | None
-    """:func:`kinematic_gap` (None: skipped)."""
+    mujoco: dict[str, Any]  # the :func:`summarize_mujoco` record
+    kinematic: dict[str, Any] | None  # the kinematic one, same policy and seeds (None: skipped)
+    gap: dict[str, Any] | None  # :func:`kinematic_gap` (None: skipped)
     mujoco_rollout: MujocoRollout
     kinematic_rollout: Rollout | None
     scenario: Scenario
-    scenario_differs: list[str] = field(default_factory=list)
-    """Scenario fields that differ from the one the policy was trained for."""
+    scenario_differs: list[str] = field(default_factory=list)  # fields unlike the policy's own
 
     def to_json(self) -> dict[str, Any]:
         """A JSON-ready dict: ``records`` (MuJoCo, kinematic), ``gap``, ``scenario_differs``."""
@@ -275,34 +268,29 @@ def evaluate_mujoco(
 
 def format_mujoco_report(evaluation: MujocoEvaluation) -> str:
     """The metrics table (rows ``<scenario>/mujoco`` and ``<scenario>/kin``), contacts, gap."""
-    mj = evaluation.mujoco
-    rows = [{**mj, "scenario": f"{mj['scenario']}/mujoco"}]
-    if evaluation.kinematic is not None:
-        kin = evaluation.kinematic
-        rows.append({**kin, "scenario": f"{kin['scenario']}/kin"})
-    lines = [format_table(rows)]
-    contact = mj["mujoco"]["contact_collisions"]
-    n = len(mj["seeds"])
-    lines.append(
-        f"MuJoCo contacts chassis–obstacle: {contact['seeds']}/{n} seeds, {contact['steps']} "
-        f"control steps, deepest {mj['mujoco']['max_penetration_m'] * 100:.1f} cm; geometric "
-        f"check on the MuJoCo states: {mj['collisions']['seeds']}/{n} seeds, "
-        f"{mj['collisions']['steps']} states; largest tilt {mj['mujoco']['max_tilt_deg']:.1f}°"
-    )
-    lines.append(
-        f"MuJoCo stepping: {mj['mujoco']['physics_s_per_episode']:.2f} s per {mj['steps']}-step "
-        f"episode ({mj['mujoco']['substeps_per_control']} substeps of "
-        f"{mj['mujoco']['timestep_s'] * 1e3:g} ms per control period)"
-    )
-    if mj["mujoco"]["tipped_seeds"]:
-        from torchctrl.mujoco_sim.evaluate import TIPPED_DEG
+    from torchctrl.mujoco_sim.evaluate import TIPPED_DEG
 
+    mj, kin = evaluation.mujoco, evaluation.kinematic
+    rows = [{**mj, "scenario": f"{mj['scenario']}/mujoco"}]
+    rows += [] if kin is None else [{**kin, "scenario": f"{kin['scenario']}/kin"}]
+    physics, contact, n = mj["mujoco"], mj["mujoco"]["contact_collisions"], len(mj["seeds"])
+    lines = [
+        format_table(rows),
+        f"MuJoCo contacts chassis–obstacle: {contact['seeds']}/{n} seeds, {contact['steps']} "
+        f"control steps, deepest {physics['max_penetration_m'] * 100:.1f} cm; geometric "
+        f"check on the MuJoCo states: {mj['collisions']['seeds']}/{n} seeds, "
+        f"{mj['collisions']['steps']} states; largest tilt {physics['max_tilt_deg']:.1f}°",
+        f"MuJoCo stepping: {physics['physics_s_per_episode']:.2f} s per {mj['steps']}-step "
+        f"episode ({physics['substeps_per_control']} substeps of "
+        f"{physics['timestep_s'] * 1e3:g} ms per control period)",
+    ]
+    if physics["tipped_seeds"]:
         lines.append(
             f"WARNING: the robot tipped over (tilt > {TIPPED_DEG:g}°) in seeds "
-            f"{mj['mujoco']['tipped_seeds']}"
+            f"{physics['tipped_seeds']}"
         )
-    if evaluation.gap is not None:
-        for metric in METRICS:
+    for metric in METRICS:
+        if evaluation.gap is not None:
             parts = [
                 f"{err} {g['mujoco']:.2f} vs {g['kinematic']:.2f} "
                 f"({g['abs']:+.2f}, {100 * g['rel']:+.1f} %)"

@@ -35,28 +35,16 @@ class Rollout:
     """The record of one batched closed-loop run (B seeds, T steps). Tensors are float64."""
 
     scenario: Scenario
-    """The scenario that was simulated."""
-    seeds: tuple[int, ...]
-    """The noise seed of each batch row."""
-    states: torch.Tensor
-    """[B, T + 1, 3] states x_0 … x_T."""
-    controls: torch.Tensor
-    """[B, T, 2] applied controls u_0 … u_{T−1} (after clamping to the bounds)."""
-    noise: torch.Tensor
-    """[B, T, 3] the motion noise w_0 … w_{T−1} that was added."""
-    step_time_s: torch.Tensor
-    """[T] wall time of each controller call (one call serves the whole batch)."""
-    clamped: int
-    """Number of control components the controller returned outside the bounds (clamped)."""
-    clearance: torch.Tensor = field(init=False)
-    """[B, T + 1] smallest obstacle clearance of the robot disc at each state (< 0: collision),
-    derived from ``states`` and the scenario's obstacles (:func:`min_clearance`)."""
-    info: dict[str, torch.Tensor] = field(default_factory=dict)
-    """The plant's per-step reports, each [B, T] (``collision``, and the plant's own)."""
-    plant_s: float = 0.0
-    """Wall time spent in the plant's steps for the whole batch, seconds."""
-    first_step: int = 0
-    """Step index k of x_0 (the policy saw k = first_step + t at step t)."""
+    seeds: tuple[int, ...]  # the noise seed of each batch row
+    states: torch.Tensor  # [B, T + 1, 3] x_0 … x_T
+    controls: torch.Tensor  # [B, T, 2] u_0 … u_{T−1} as applied (clamped to the bounds)
+    noise: torch.Tensor  # [B, T, 3] the motion noise w_0 … w_{T−1} that was added
+    step_time_s: torch.Tensor  # [T] wall time of each controller call (one serves the batch)
+    clamped: int  # control components the controller returned outside the bounds
+    clearance: torch.Tensor = field(init=False)  # [B, T + 1] :func:`min_clearance` (< 0: hit)
+    info: dict[str, torch.Tensor] = field(default_factory=dict)  # plant reports, each [B, T]
+    plant_s: float = 0.0  # wall time of the plant's steps for the whole batch, seconds
+    first_step: int = 0  # step index k of x_0 (the policy saw k = first_step + t)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "clearance", min_clearance(self.states, self.scenario))
@@ -127,20 +115,13 @@ def call_policy(
 class StepEvent:
     """What :func:`closed_loop` hands its ``on_step`` callback after each control step."""
 
-    t: int
-    """Step within the run (0 … T − 1)."""
-    k: int
-    """Step index the policy saw (``first_step + t``)."""
-    states: torch.Tensor
-    """[B, 3] float64 x_t."""
-    controls: torch.Tensor
-    """[B, 2] float64 u_t as applied (clamped)."""
-    next_states: torch.Tensor
-    """[B, 3] float64 x_{t+1}."""
-    info: dict[str, torch.Tensor]
-    """The plant's [B] reports on the step (``collision``, ...)."""
+    t: int  # step within the run (0 … T − 1)
+    k: int  # step index the policy saw (first_step + t)
+    states: torch.Tensor  # [B, 3] float64 x_t
+    controls: torch.Tensor  # [B, 2] float64 u_t as applied (clamped)
+    next_states: torch.Tensor  # [B, 3] float64 x_{t+1}
+    info: dict[str, torch.Tensor]  # the plant's [B] reports on the step (collision, ...)
     plant: Plant
-    """The plant (e.g. to render it)."""
 
 
 def _run_inputs(
@@ -212,13 +193,11 @@ def closed_loop(
     reset = getattr(policy, "reset", None)
     if callable(reset):
         reset()
-    step_range: Any = range(steps)
-    if progress is not None:
-        from tqdm import tqdm
+    from tqdm import tqdm
 
-        step_range = tqdm(step_range, desc=progress, unit="step", leave=False)
+    bar = tqdm(range(steps), desc=progress, unit="step", leave=False, disable=progress is None)
     with torch.no_grad():
-        for t in step_range:
+        for t in bar:
             k = first_step + t
             u, step_time[t], n_clamped = call_policy(policy, states[:, t], k, seeds, low, high)
             clamped += n_clamped
@@ -256,12 +235,9 @@ BUILTIN_POLICIES = ("baseline", "cec")
 class NamedPolicy:
     """A controller as every loop takes it, with the name its records carry."""
 
-    name: str
-    """Display name (``"baseline"``, ``"cec"``, ``"<kind>:<file stem>"``, a class name)."""
+    name: str  # "baseline", "cec", "<kind>:<file stem>", a class name
     policy: Policy
-    """``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``."""
-    trained_for: Scenario | None = None
-    """The scenario the policy was made for (a file's meta.json, a CEC's), None if unknown."""
+    trained_for: Scenario | None = None  # the scenario it was made for (None: unknown)
 
     def __call__(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         return self.policy(state, k)
@@ -281,13 +257,9 @@ def _callable_name(obj: Any) -> str:
 
 def as_policy(spec: Any, scenario: Scenario | None = None, name: str | None = None) -> NamedPolicy:
     """The one door for controllers: ``spec`` as a :class:`NamedPolicy` (``name`` overrides the
-    display name).
-
-    ``spec``: a name of :data:`BUILTIN_POLICIES` (``"baseline"``, the course's proportional
-    controller, or ``"cec"``, both built from ``scenario``); a policy file path (loaded through
-    the contract, :func:`torchctrl.export.load_policy`); a :class:`torchctrl.export.LoadedPolicy`;
-    a (name, policy) pair; a :class:`NamedPolicy`; or any callable with the :data:`Policy`
-    signature (a CECPolicy, a torch module, a function).
+    display name). ``spec``: ``"baseline"`` (the course's proportional controller) or ``"cec"``,
+    both built from ``scenario``; a policy file (:func:`torchctrl.export.load_policy`) or a
+    loaded one; a (name, policy) pair; a :class:`NamedPolicy`; or any :data:`Policy` callable.
 
     Raises:
         ValueError: an unknown name, or a built-in without a scenario.

@@ -1,21 +1,5 @@
-"""Distillation of the CEC into a small MLP policy (behaviour cloning + DAgger).
-
-* :mod:`~torchctrl.distill.config`: :class:`NetworkConfig`, :class:`DistillConfig`.
-* :mod:`~torchctrl.distill.features`: robot-frame scene features (rigid-motion invariant).
-* :mod:`~torchctrl.distill.network`: :class:`MLPPolicy` (the exported module, kind "mlp"),
-  :func:`export_mlp` (TorchScript ``mlp.pt`` + ``torch.export`` ``mlp.pt2``).
+"""Distillation of the CEC into a small MLP policy (behaviour cloning + DAgger): configuration
+(:mod:`~.config`), robot-frame scene features (:mod:`~.features`), the exported network
+(:mod:`~.network`), demonstrations and DAgger data (:mod:`~.data`), training (:mod:`~.train`),
+the library call behind ``torchctrl distill`` (:mod:`~.run`) and fine-tuning (:mod:`~.finetune`).
 """
-
-from torchctrl.distill.config import DistillConfig, NetworkConfig
-from torchctrl.distill.features import SceneFeatures
-from torchctrl.distill.network import MLPPolicy, UncheckedMLP, export_mlp, load_pt2
-
-__all__ = [
-    "DistillConfig",
-    "NetworkConfig",
-    "SceneFeatures",
-    "MLPPolicy",
-    "UncheckedMLP",
-    "export_mlp",
-    "load_pt2",
-]

@@ -34,12 +34,9 @@ def yaw_of_quat(q: np.ndarray) -> float:
 class StepInfo:
     """What happened during one control step."""
 
-    contact: bool
-    """A chassis–obstacle contact existed after at least one substep (latched)."""
-    max_penetration: float
-    """Deepest chassis–obstacle penetration seen in the step, metres (0 without contact)."""
-    wheel_command: tuple[float, float]
-    """(ω_L, ω_R) commanded, rad/s."""
+    contact: bool  # a chassis–obstacle contact after at least one substep (latched)
+    max_penetration: float  # its deepest penetration in the step, m (0 without contact)
+    wheel_command: tuple[float, float]  # (ω_L, ω_R) commanded, rad/s
 
 
 class MujocoRobot:

@@ -25,20 +25,13 @@ TIPPED_DEG = 30.0
 class MujocoRollout:
     """A batched MuJoCo closed-loop run: the kinematic-style record plus the physics extras."""
 
-    rollout: Rollout
-    """States, controls, noise, controller time and geometric clearance (MuJoCo states)."""
-    contacts: torch.Tensor
-    """[B, T] bool: a chassis–obstacle contact existed during control step k (latched)."""
-    penetration: torch.Tensor
-    """[B, T] deepest chassis–obstacle penetration in step k, metres (0 without contact)."""
-    tilt: torch.Tensor
-    """[B, T] tilt of the base after control step k, radians (0: upright; a sanity check)."""
-    physics_s: float
-    """Wall time spent in MuJoCo stepping for the whole batch, seconds (one core)."""
-    substeps: int
-    """MuJoCo steps per control period."""
+    rollout: Rollout  # the MuJoCo states, controls, noise, controller times, clearances
+    contacts: torch.Tensor  # [B, T] bool: a chassis–obstacle contact during step k (latched)
+    penetration: torch.Tensor  # [B, T] its deepest penetration in step k, m (0: no contact)
+    tilt: torch.Tensor  # [B, T] tilt of the base after step k, rad (0: upright)
+    physics_s: float  # wall time of the MuJoCo stepping for the whole batch, s
+    substeps: int  # MuJoCo steps per control period
     robot: RobotConfig
-    """The robot's physical parameters."""
 
 
 def simulate_mujoco(

@@ -112,14 +112,11 @@ class RobotConfig:
         return int(round(scenario.dt / self.timestep))
 
     @property
-    def total_mass(self) -> float:
-        """Base plus wheels, kg."""
-        return self.base_mass + 2 * self.wheel_mass
-
-    @property
     def torque_limit(self) -> float:
-        """Per-wheel torque bound τ = m·a_max·r/2, N·m (two wheels share the force m·a)."""
-        return self.total_mass * self.max_acceleration * self.wheel_radius / 2
+        """Per-wheel torque bound τ = m·a_max·r/2, N·m, m = base + 2 wheels (the two wheels share
+        the force m·a)."""
+        mass = self.base_mass + 2 * self.wheel_mass
+        return mass * self.max_acceleration * self.wheel_radius / 2
 
 
 def wheel_speeds(
@@ -140,140 +137,101 @@ def _vec(*xs: float) -> str:
     return " ".join(_f(x) for x in xs)
 
 
-def _header(scenario: Scenario, robot: RobotConfig) -> list[str]:
-    """Compiler, options, visual settings, the floor's texture and the floor plane."""
+def _base(scenario: Scenario, robot: RobotConfig) -> str:
+    """The free-floating base (origin: the axle midpoint at wheel-centre height z = r): chassis,
+    heading mark, caster and the two wheels on hinges about the body y axis. The base's inertia
+    is a solid disc's of the chassis size."""
+    r, radius, height = robot.wheel_radius, scenario.robot_radius, robot.chassis_height
+    x0, y0, th0 = scenario.initial_state
+    chassis_z = robot.chassis_clearance + height / 2 - r
+    m, mw = robot.base_mass, robot.wheel_mass
+    ixx = m * (3 * radius**2 + height**2) / 12
+    izz = m * radius**2 / 2
+    iw_axis = mw * r**2 / 2
+    iw_other = mw * (3 * r**2 + robot.wheel_width**2) / 12
+    wheels = "".join(
+        f"""\
+      <body name="wheel_{side}" pos="{_vec(0.0, sign * (robot.wheel_separation / 2), 0.0)}">
+        <joint name="wheel_{side}" type="hinge" axis="0 1 0" />
+        <inertial pos="0 0 0" mass="{_f(mw)}" diaginertia="{_vec(iw_other, iw_axis, iw_other)}"/>
+        <geom name="wheel_{side}" type="cylinder" size="{_f(r)} {_f(robot.wheel_width / 2)}" quat="0.70710678 0.70710678 0 0" rgba="0.1 0.1 0.1 1" contype="1" conaffinity="1" condim="3" friction="{_f(robot.wheel_friction)} 0.005 0.0001" mass="0"/>
+      </body>
+"""
+        for side, sign in (("left", 1.0), ("right", -1.0))
+    )
+    return f"""\
+    <body name="base" pos="{_vec(x0, y0, r)}" quat="{_vec(math.cos(th0 / 2), 0.0, 0.0, math.sin(th0 / 2))}">
+      <freejoint name="base"/>
+      <inertial pos="{_vec(-robot.com_offset, 0.0, robot.com_height - r)}" mass="{_f(m)}" diaginertia="{_vec(ixx, ixx, izz)}"/>
+      <geom name="chassis" type="cylinder" size="{_f(radius)} {_f(height / 2)}" pos="{_vec(0.0, 0.0, chassis_z)}" rgba="0.15 0.35 0.75 0.9" contype="3" conaffinity="3" mass="0"/>
+      <site name="heading" type="box" size="{_vec(radius * 0.45, 0.02, 0.01)}" pos="{_vec(radius * 0.45, 0.0, chassis_z + height / 2)}" rgba="1 0.85 0.1 1"/>
+      <geom name="caster" type="sphere" size="{_f(robot.caster_radius)}" pos="{_vec(-robot.caster_offset, 0.0, robot.caster_radius - r)}" rgba="0.2 0.2 0.2 1" contype="1" conaffinity="1" condim="1" mass="0"/>
+{wheels}    </body>
+"""
+
+
+def build_mjcf(scenario: Scenario, robot: RobotConfig | None = None, markers: bool = True) -> str:
+    """The MJCF text (for ``mujoco.MjModel.from_xml_string``) of the robot and the scenario's
+    obstacles (one cylinder each, in one static body for one contact sensor); ``markers`` adds
+    visual-only markers (no collisions, no mass): the reference path as small dots and a mocap
+    sphere ``reference_marker`` for the current reference point."""
+    robot = robot or RobotConfig()
+    robot.check_fits(scenario)
+    ref = scenario.reference_table()
     x0, y0, _ = scenario.initial_state
     extent = 2.0 + max(
         [abs(x0), abs(y0)]
         + [abs(o.x) + o.radius for o in scenario.obstacles]
         + [abs(o.y) + o.radius for o in scenario.obstacles]
-        + [float(abs(v)) for v in scenario.reference_table()[:, :2].ravel()]
+        + [float(abs(v)) for v in ref[:, :2].ravel()]
     )
-    return [
-        f'<mujoco model="torchctrl_diffdrive_{scenario.name}">',
-        '  <compiler angle="radian" autolimits="true"/>',
-        f'  <option timestep="{_f(robot.timestep)}" integrator="implicitfast" gravity="0 0 -9.81"/>',
-        '  <visual><global offwidth="1280" offheight="1280"/><quality shadowsize="2048" numslices="24" numstacks="8"/></visual>',
-        "  <asset>",
-        '    <texture name="grid" type="2d" builtin="checker" width="512" height="512" '
-        'rgb1="0.82 0.82 0.80" rgb2="0.74 0.74 0.72"/>',
-        '    <material name="grid" texture="grid" texrepeat="1 1" texuniform="true"/>',
-        "  </asset>",
-        "  <default>",
-        '    <geom contype="0" conaffinity="0" condim="1" margin="0"/>',
-        "  </default>",
-        "  <worldbody>",
-        '    <light name="sun" pos="0 0 8" dir="0 0 -1" directional="true" diffuse="0.8 0.8 0.8"/>',
-        f'    <geom name="floor" type="plane" size="{_f(extent)} {_f(extent)} 0.1" '
-        'material="grid" contype="1" conaffinity="1" condim="1"/>',
-    ]
-
-
-def _obstacles(scenario: Scenario, robot: RobotConfig) -> list[str]:
-    """One cylinder ``obstacle_<i>`` per obstacle, in one static body (for one contact sensor)."""
     half = robot.obstacle_height / 2
-    geoms = [
-        f'      <geom name="obstacle_{i}" type="cylinder" size="{_f(obs.radius)} {_f(half)}" '
-        f'pos="{_vec(obs.x, obs.y, half)}" rgba="0.45 0.45 0.5 1" contype="2" conaffinity="2" '
-        'solref="0.01 1"/>'
-        for i, obs in enumerate(scenario.obstacles)
-    ]
-    return ['    <body name="obstacles">', *geoms, "    </body>"]
-
-
-def _base(scenario: Scenario, robot: RobotConfig) -> list[str]:
-    """The free-floating base: chassis, heading mark, caster and the two wheel bodies."""
-    r = robot.wheel_radius
-    radius = scenario.robot_radius
-    x0, y0, th0 = scenario.initial_state
-    # Base origin: axle midpoint at wheel-centre height above the floor (z = r).
-    chassis_z = robot.chassis_clearance + robot.chassis_height / 2 - r
-    caster_z = robot.caster_radius - r
-    com_z = robot.com_height - r
-    m = robot.base_mass
-    # Inertia of the base as a solid disc of the chassis size (a reasonable estimate).
-    ixx = m * (3 * radius**2 + robot.chassis_height**2) / 12
-    izz = m * radius**2 / 2
-    quat = _vec(math.cos(th0 / 2), 0.0, 0.0, math.sin(th0 / 2))
-    lines = [
-        f'    <body name="base" pos="{_vec(x0, y0, r)}" quat="{quat}">',
-        '      <freejoint name="base"/>',
-        f'      <inertial pos="{_vec(-robot.com_offset, 0.0, com_z)}" mass="{_f(m)}" '
-        f'diaginertia="{_vec(ixx, ixx, izz)}"/>',
-        f'      <geom name="chassis" type="cylinder" size="{_f(radius)} {_f(robot.chassis_height / 2)}" '
-        f'pos="{_vec(0.0, 0.0, chassis_z)}" rgba="0.15 0.35 0.75 0.9" contype="3" conaffinity="3" '
-        'mass="0"/>',
-        f'      <site name="heading" type="box" size="{_vec(radius * 0.45, 0.02, 0.01)}" '
-        f'pos="{_vec(radius * 0.45, 0.0, chassis_z + robot.chassis_height / 2)}" rgba="1 0.85 0.1 1"/>',
-        f'      <geom name="caster" type="sphere" size="{_f(robot.caster_radius)}" '
-        f'pos="{_vec(-robot.caster_offset, 0.0, caster_z)}" rgba="0.2 0.2 0.2 1" contype="1" '
-        'conaffinity="1" condim="1" mass="0"/>',
-    ]
-    return lines + _wheels(robot) + ["    </body>"]
-
-
-def _wheels(robot: RobotConfig) -> list[str]:
-    """The two driven wheels on hinge joints about the body y axis."""
-    r = robot.wheel_radius
-    mw = robot.wheel_mass
-    iw_axis = mw * r**2 / 2
-    iw_other = mw * (3 * r**2 + robot.wheel_width**2) / 12
-    half = robot.wheel_separation / 2
-    lines: list[str] = []
-    for side, sign in (("left", 1.0), ("right", -1.0)):
-        lines += [
-            f'      <body name="wheel_{side}" pos="{_vec(0.0, sign * half, 0.0)}">',
-            f'        <joint name="wheel_{side}" type="hinge" axis="0 1 0" />',
-            f'        <inertial pos="0 0 0" mass="{_f(mw)}" '
-            f'diaginertia="{_vec(iw_other, iw_axis, iw_other)}"/>',
-            f'        <geom name="wheel_{side}" type="cylinder" size="{_f(r)} {_f(robot.wheel_width / 2)}" '
-            'quat="0.70710678 0.70710678 0 0" rgba="0.1 0.1 0.1 1" contype="1" conaffinity="1" '
-            f'condim="3" friction="{_f(robot.wheel_friction)} 0.005 0.0001" mass="0"/>',
-            "      </body>",
-        ]
-    return lines
-
-
-def _sensor_and_actuators(scenario: Scenario, robot: RobotConfig) -> list[str]:
-    """The chassis–obstacle contact sensor (with obstacles) and the wheel velocity servos."""
-    lines: list[str] = []
-    if scenario.obstacles:
-        # Chassis–obstacle contacts: how many, and the deepest (most negative distance).
-        lines += [
-            "  <sensor>",
-            '    <contact name="chassis_obstacles" geom1="chassis" body2="obstacles" '
-            'data="found dist" reduce="mindist" num="1"/>',
-            "  </sensor>",
-        ]
-    half = robot.wheel_separation / 2
+    obstacles = "".join(
+        f'      <geom name="obstacle_{i}" type="cylinder" size="{_f(o.radius)} {_f(half)}" pos="{_vec(o.x, o.y, half)}" rgba="0.45 0.45 0.5 1" contype="2" conaffinity="2" solref="0.01 1"/>\n'
+        for i, o in enumerate(scenario.obstacles)
+    )
+    dots = "".join(
+        f'    <site name="ref_{k}" type="box" size="0.022 0.022 0.002" pos="{_vec(rx, ry, 0.005)}" rgba="0.1 0.1 0.1 0.6"/>\n'
+        for k, (rx, ry, _) in enumerate(ref)
+    )
+    marker = f"""\
+    <body name="reference_marker" mocap="true" pos="{_vec(ref[0][0], ref[0][1], 0.05)}">
+      <geom name="reference_marker" type="sphere" size="0.06" rgba="0.9 0.2 0.2 0.8"/>
+    </body>
+"""
+    sensor = """\
+  <sensor>
+    <contact name="chassis_obstacles" geom1="chassis" body2="obstacles" data="found dist" reduce="mindist" num="1"/>
+  </sensor>
+"""
     tau = robot.torque_limit
     w_abs = max(abs(b) for b in scenario.w_bounds)
-    ctrl_max = 2.0 * max((scenario.v_bounds[1] + w_abs * half) / robot.wheel_radius, 1e-6)
-    servos = [
-        f'    <velocity name="wheel_{side}" joint="wheel_{side}" kv="{_f(robot.actuator_kv)}" '
-        f'ctrlrange="{_vec(-ctrl_max, ctrl_max)}" forcerange="{_vec(-tau, tau)}"/>'
+    ctrl_max = 2.0 * max(
+        (scenario.v_bounds[1] + w_abs * (robot.wheel_separation / 2)) / robot.wheel_radius, 1e-6
+    )
+    servos = "".join(
+        f'    <velocity name="wheel_{side}" joint="wheel_{side}" kv="{_f(robot.actuator_kv)}" ctrlrange="{_vec(-ctrl_max, ctrl_max)}" forcerange="{_vec(-tau, tau)}"/>\n'
         for side in ("left", "right")
-    ]
-    return [*lines, "  <actuator>", *servos, "  </actuator>"]
-
-
-def build_mjcf(scenario: Scenario, robot: RobotConfig | None = None, markers: bool = True) -> str:
-    """The MJCF text (for ``mujoco.MjModel.from_xml_string``) of the robot and the scenario's
-    obstacles; ``markers`` adds visual-only markers (no collisions, no mass): the reference path
-    as small dots and a mocap sphere ``reference_marker`` for the current reference point."""
-    robot = robot or RobotConfig()
-    robot.check_fits(scenario)
-    ref = scenario.reference_table()
-    dots = [
-        f'    <site name="ref_{k}" type="box" size="0.022 0.022 0.002" pos="{_vec(rx, ry, 0.005)}" '
-        'rgba="0.1 0.1 0.1 0.6"/>'
-        for k, (rx, ry, _) in enumerate(ref)
-    ]
-    marker = [
-        f'    <body name="reference_marker" mocap="true" pos="{_vec(ref[0][0], ref[0][1], 0.05)}">',
-        '      <geom name="reference_marker" type="sphere" size="0.06" rgba="0.9 0.2 0.2 0.8"/>',
-        "    </body>",
-    ]
-    lines = _header(scenario, robot) + _obstacles(scenario, robot) + (dots if markers else [])
-    lines += _base(scenario, robot) + (marker if markers else []) + ["  </worldbody>"]
-    return "\n".join([*lines, *_sensor_and_actuators(scenario, robot), "</mujoco>", ""])
+    )
+    return f"""\
+<mujoco model="torchctrl_diffdrive_{scenario.name}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{_f(robot.timestep)}" integrator="implicitfast" gravity="0 0 -9.81"/>
+  <visual><global offwidth="1280" offheight="1280"/><quality shadowsize="2048" numslices="24" numstacks="8"/></visual>
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" width="512" height="512" rgb1="0.82 0.82 0.80" rgb2="0.74 0.74 0.72"/>
+    <material name="grid" texture="grid" texrepeat="1 1" texuniform="true"/>
+  </asset>
+  <default>
+    <geom contype="0" conaffinity="0" condim="1" margin="0"/>
+  </default>
+  <worldbody>
+    <light name="sun" pos="0 0 8" dir="0 0 -1" directional="true" diffuse="0.8 0.8 0.8"/>
+    <geom name="floor" type="plane" size="{_f(extent)} {_f(extent)} 0.1" material="grid" contype="1" conaffinity="1" condim="1"/>
+    <body name="obstacles">
+{obstacles}    </body>
+{dots if markers else ""}{_base(scenario, robot)}{marker if markers else ""}  </worldbody>
+{sensor if scenario.obstacles else ""}  <actuator>
+{servos}  </actuator>
+</mujoco>
+"""

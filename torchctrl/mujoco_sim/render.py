@@ -159,9 +159,7 @@ def render_episode(
     whole-episode :func:`torchctrl.sim.draw_noise`), so the film shows the run that was scored."""
     video = video or VideoConfig()
     plant = MujocoPlant(scenario, robot)
-    steps = scenario.episode_steps
-    if video.max_steps is not None:
-        steps = min(steps, video.max_steps)
+    steps = min(scenario.episode_steps, video.max_steps or scenario.episode_steps)
     noise = draw_noise(scenario, seed, scenario.episode_steps)[None, :steps]
     with FrameRenderer(plant.robots[0], video.width, video.height) as cam:
         film = _Film(cam, plant, video, name, seed)
