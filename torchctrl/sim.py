@@ -76,26 +76,9 @@ def min_clearance(states: torch.Tensor, scenario: Scenario) -> torch.Tensor:
     return torch.stack(per_obstacle, dim=-1).min(dim=-1).values
 
 
-def call_policy(
-    policy: Policy,
-    state: torch.Tensor,
-    k: int,
-    seeds: Sequence[int],
-    low: torch.Tensor,
-    high: torch.Tensor,
-) -> tuple[torch.Tensor, float, int]:
-    """One timed controller call on ``state`` [B, 3] (as float32) and k (as int64 [B]); returns
-    (u [B, 2] float64 clamped into [low, high], seconds, number of clamped components).
-
-    Raises:
-        SimulationError: a wrong shape or a non-finite control (naming the seeds).
-    """
-    batch = state.shape[0]
-    k_vec = torch.full((batch,), k, dtype=torch.int64)
-    state32 = state.to(torch.float32)
-    start = time.perf_counter()
-    u = policy(state32, k_vec)
-    seconds = time.perf_counter() - start
+def _checked(u: Any, batch: int, k: int, seeds: Sequence[int]) -> torch.Tensor:
+    """The controller's output as float64 [B, 2]; SimulationError for a wrong shape or a
+    non-finite control (naming the seeds)."""
     u = torch.as_tensor(u)
     if u.shape != (batch, 2):
         raise SimulationError(
@@ -107,8 +90,7 @@ def call_policy(
         raise SimulationError(
             f"policy returned a non-finite control at step {k} for seeds {[seeds[i] for i in bad]}"
         )
-    clamped = int(((u < low) | (u > high)).sum())
-    return torch.clamp(u, low, high), seconds, clamped
+    return u
 
 
 @dataclass(frozen=True)
@@ -169,7 +151,8 @@ def closed_loop(
 ) -> Rollout:
     """Run ``policy`` on ``plant`` in closed loop, one batch row per seed (B = len(seeds)).
 
-    At step t (k = ``first_step`` + t) the policy sees x_t and k (:func:`call_policy`), and
+    At step t (k = ``first_step`` + t) the policy sees x_t as float32 and k as int64 [B] (a
+    timed call; its control is checked and clamped to the bounds, clamps counted), and
     x_{t+1} = plant.step(u_t, w_t). A policy with a ``reset()`` method (a CEC) is reset first,
     so a run depends on its seeds alone. ``steps`` defaults to the episode length;
     ``initial_states`` is (x, y, θ) or [B, 3] (default the scenario's); ``noise`` [B, T, 3]
@@ -199,8 +182,14 @@ def closed_loop(
     with torch.no_grad():
         for t in bar:
             k = first_step + t
-            u, step_time[t], n_clamped = call_policy(policy, states[:, t], k, seeds, low, high)
-            clamped += n_clamped
+            k_vec = torch.full((batch,), k, dtype=torch.int64)
+            state32 = states[:, t].to(torch.float32)
+            start = time.perf_counter()
+            u = policy(state32, k_vec)
+            step_time[t] = time.perf_counter() - start
+            u = _checked(u, batch, k, seeds)
+            clamped += int(((u < low) | (u > high)).sum())
+            u = torch.clamp(u, low, high)
             controls[:, t] = u
             start = time.perf_counter()
             states[:, t + 1] = plant.step(u, noise[:, t])

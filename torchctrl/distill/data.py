@@ -1,11 +1,10 @@
 """Labelled states for distillation: CEC demonstrations and DAgger rollouts.
 
 A :class:`LabelledStates` holds n samples (world state x, step k, the CEC's control u) and the
-episode of each (the validation split is by episode: one episode's samples are correlated).
-Sources: the demonstration files of :mod:`torchctrl.cec.demos` (:func:`load_demonstrations`,
-or :func:`collect_demonstrations` to generate them), and :func:`collect_dagger`, where the MLP
-(or, per step with probability β, the CEC) drives and a CEC alongside labels every state. Only
-labels of converged NLP solves (``ok``/``ok_fallback_solver``) are kept.
+episode of each (the validation split is by episode). Sources: demonstration files of
+:mod:`torchctrl.cec.demos` and :func:`collect_dagger` (the MLP, or per step with probability β
+the CEC, drives; a CEC labels every state). Only converged labels (``ok``/``ok_fallback_solver``)
+are kept.
 """
 
 from __future__ import annotations
@@ -109,21 +108,7 @@ def _parts(info: dict[str, Any]) -> list[dict[str, Any]]:
     return [info] if info else []
 
 
-def _from_rollout(
-    rollout: Rollout, labels: torch.Tensor, statuses: Sequence[Sequence[str]], first_episode: int
-) -> tuple[LabelledStates, Counter[str]]:
-    """Samples (x_k, k, label_k) of every row; drops labels whose status is not converged."""
-    batch, steps = labels.shape[:2]
-    status = np.array([list(row) for row in statuses])  # [B, T]
-    keep = torch.from_numpy(np.isin(status, _GOOD))
-    counts: Counter[str] = Counter(status.ravel().tolist())
-    k = torch.arange(steps).expand(batch, steps)
-    episode = (first_episode + torch.arange(batch))[:, None].expand(batch, steps)
-    states = rollout.states[:, :-1][keep].to(torch.float32)
-    return LabelledStates(states, k[keep], labels[keep].to(torch.float32), episode[keep]), counts
-
-
-def from_cec_demos(demos: CECDemos, first_episode: int = 0) -> LabelledStates:
+def from_cec_demos(demos: CECDemos) -> LabelledStates:
     """Samples of a :class:`torchctrl.cec.demos.CECDemos` (converged labels only; the label
     is the CEC's own control ``u``, not the DART-perturbed executed one)."""
     keep = demos.optimal_mask()
@@ -135,7 +120,7 @@ def from_cec_demos(demos: CECDemos, first_episode: int = 0) -> LabelledStates:
         t["state"][keep].to(torch.float32),
         t["k"][keep].to(torch.int64),
         t["u"][keep].to(torch.float32),
-        episode - _min_or_zero(episode) + first_episode,
+        episode - _min_or_zero(episode),
         info,
     )
 
@@ -203,7 +188,6 @@ def collect_dagger(
     seeds: Sequence[int],
     beta: float = 0.0,
     cec_config: CECConfig | None = None,
-    first_episode: int = 0,
     progress: bool = True,
 ) -> tuple[LabelledStates, list[Rollout]]:
     """One DAgger round, (samples, rollouts): ``u[B, 2] = learner(state[B, 3], k[B])`` drives
@@ -211,23 +195,21 @@ def collect_dagger(
     out = LabelledStates.empty()
     counts: Counter[str] = Counter()
     rollouts = []
-    episode = first_episode
     for i, scenario in enumerate(tqdm(scenarios, desc="DAgger rollouts", disable=not progress)):
         cec = CECPolicy(scenario, cec_config, record=True)
         driver = _DAggerDriver(learner, cec, beta, seed=int(seeds[0]) * 31 + i)
         rollout = simulate(scenario, driver, seeds)
         labels = torch.stack(driver.labels, dim=1)  # [B, T, 2]
-        statuses = [[s.status for s in row] for row in cec.solutions]
-        part, c = _from_rollout(rollout, labels, statuses, episode)
-        episode += len(seeds)
-        counts.update(c)
+        status = np.array([[s.status for s in row] for row in cec.solutions])  # [B, T]
+        counts.update(status.ravel().tolist())
+        keep = torch.from_numpy(np.isin(status, _GOOD))  # converged labels only
+        batch, steps = labels.shape[:2]
+        k = torch.arange(steps).expand(batch, steps)
+        episode = (i * len(seeds) + torch.arange(batch))[:, None].expand(batch, steps)
+        states = rollout.states[:, :-1][keep].to(torch.float32)
+        part = LabelledStates(states, k[keep], labels[keep].to(torch.float32), episode[keep])
         out = out.concat(part) if len(out) else part
         rollouts.append(rollout)
-    out.info = {
-        "source": "dagger",
-        "scenarios": [s.name for s in scenarios],
-        "seeds": list(seeds),
-        "beta": beta,
-        "status_counts": dict(counts),
-    }
+    out.info = {"source": "dagger", "scenarios": [s.name for s in scenarios], "seeds": list(seeds)}
+    out.info.update(beta=beta, status_counts=dict(counts))
     return out, rollouts

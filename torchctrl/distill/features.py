@@ -1,19 +1,15 @@
-"""Scene features for the distilled policy: everything relative to the robot (its frame).
+"""Scene features for the distilled policy: everything in the robot frame.
 
-For a state (x, y, θ) at step k, with R(−θ) the rotation into the robot frame, p = (x, y) and
-j over the reference offsets o_0 = 0 < o_1 < … < o_{H−1}:
+For a state (x, y, θ) at step k, R(−θ) the rotation into the robot frame, p = (x, y) and the
+reference offsets o_0 = 0 < o_1 < … < o_{H−1}:
 
 * reference points   R(−θ)(r_{k+o_j} − p)                                (2 per offset)
 * reference headings R(−θ)(cos α_{k+o_j}, sin α_{k+o_j}) = (cos(α−θ), sin(α−θ))  (2 per offset)
 * obstacle centres   R(−θ)(c_m − p)                                       (2 per obstacle)
 * clearances         ‖c_m − p‖ − ρ_m − r_robot                            (1 per obstacle)
 
-Offset 0 gives the error state in the robot frame. Only differences rotated into the robot frame
-enter, so the features are invariant to a rigid motion of robot, reference and obstacles
-together; k only looks up the reference. For speed, one table ``points`` [N, 2H + M, 2] holds,
-for every k mod N, the H reference points, H heading vectors and M obstacle centres: a call is
-one gather, one masked subtraction of p, one batched 2×2 rotation and one norm. Compiled with
-TorchScript (no ``from __future__ import annotations``).
+so they are invariant to a rigid motion of robot, reference and obstacles together. Compiled
+with TorchScript (no ``from __future__ import annotations``).
 """
 
 import math

@@ -1,21 +1,14 @@
 """Distillation: behaviour cloning on CEC demonstrations, then DAgger rounds.
 
-The learner is :class:`~torchctrl.distill.network.MLPPolicy`. Each training phase minimises
+Each phase fits :class:`~torchctrl.distill.network.MLPPolicy` with AdamW (cosine decay, early
+stopping on a validation split by episode) to the sample-weighted squared error
 
     L(θ) = Σ_i s_i Σ_c w_c (tanh(MLP_θ(z_i))_c − ũ_ic)² / Σ_i s_i,   ũ = (u_CEC − u_mid)/u_half
 
-(w = (1, ω weight); sample weights s_i = 1 + w_obs·exp(−c_i/ℓ), c_i the robot disc's
-clearance) with AdamW, a cosine learning-rate decay, a validation split by episode (a fixed
-hash of the episode id) and early stopping (the best validation weights are restored). μ, σ of
-the input normalisation come from the behaviour-cloning data; each DAgger retraining starts
-from the behaviour-cloning weights on the aggregated data (or, with ``warm_start_rounds``,
-continues from the previous round at a lower learning rate).
-
-DAgger (Ross et al., 2011): round r rolls the current MLP out on fresh seeds of every
-scenario, a CEC alongside labels each visited state, the samples join the data set and the MLP
-is retrained. After every phase the MLP runs in closed loop on held-out seeds beside the
-labelling CEC, and on "safety" seeds for its collision rate; the phase with the best score
-(:func:`score_against`) is kept. No seed overlaps the evaluation seeds 0 … 99.
+(w = (1, ω weight), s_i = 1 + w_obs·exp(−c_i/ℓ), c_i the robot disc's clearance). DAgger (Ross
+et al., 2011): each round rolls the current MLP out on fresh seeds, a CEC labels the visited
+states, and the MLP is retrained on the aggregated data. The phase with the best closed-loop
+score against the CEC on held-out seeds (:func:`score_against`) is kept.
 """
 
 from __future__ import annotations
@@ -63,17 +56,12 @@ class PhaseResult:
 class DistillResult:
     """What :func:`distill` produced."""
 
-    policy: MLPPolicy
-    """The selected network (eager, eval mode)."""
-    data: LabelledStates
-    """The aggregated training data."""
+    policy: MLPPolicy  # the selected network (eager, eval mode)
+    data: LabelledStates  # the aggregated training data
     phases: list[PhaseResult]
-    evals: list[dict[str, Any]]
-    """Per phase: closed-loop summary on the held-out seeds (see :func:`closed_loop_summary`)."""
-    cec_eval: dict[str, Any]
-    """The CEC on the same held-out seeds."""
-    selected: int
-    """Index of the selected phase."""
+    evals: list[dict[str, Any]]  # per phase: :func:`closed_loop_summary` on held-out seeds
+    cec_eval: dict[str, Any]  # the CEC's on the same seeds
+    selected: int  # index of the selected phase
     timings_s: dict[str, float] = field(default_factory=dict)
     run_dir: Path | None = None
 
@@ -92,9 +80,8 @@ def check_compatible(scenarios: Sequence[Scenario]) -> None:
 
 
 def _split(data: LabelledStates, fraction: float, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Sample indices (train, val), split by episode with a fixed hash of (episode id, seed),
-    so an episode stays on its side of the split in every phase (no train→val leakage when
-    DAgger data is added)."""
+    """Sample indices (train, val), split by a fixed hash of (episode id, seed): an episode stays
+    on its side in every phase (no train→val leakage when DAgger data is added)."""
     mixed = (data.episode * 2654435761 + seed * 97 + 12345) % 1_000_003
     is_val = mixed.double() / 1_000_003 < fraction
     if not bool(is_val.any()) or bool(is_val.all()):  # too few episodes: hold out the last one
@@ -104,23 +91,13 @@ def _split(data: LabelledStates, fraction: float, seed: int) -> tuple[torch.Tens
     return torch.nonzero(~is_val).flatten(), torch.nonzero(is_val).flatten()
 
 
-def sample_weights(
-    policy: MLPPolicy, features: torch.Tensor, config: DistillConfig
-) -> torch.Tensor:
-    """[n] loss weights 1 + w_obs·exp(−max(c, 0)/scale), c the smallest obstacle clearance of
-    the robot disc (the last M features)."""
-    m = policy.features.n_obstacles
-    if m == 0 or config.obstacle_weight == 0:
-        return torch.ones(features.shape[0])
-    clearance = features[:, -m:].min(dim=1).values.clamp_min(0.0)
-    return 1.0 + config.obstacle_weight * torch.exp(-clearance / config.obstacle_scale)
-
-
 def _phase_tensors(
     policy: MLPPolicy, data: LabelledStates, config: DistillConfig, set_normalisation: bool
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """(z [n, F] normalised features, target [n, 2] in half-range units, sample weights [n],
-    train indices, val indices); sets μ, σ from the training split first if asked."""
+    train indices, val indices); sets μ, σ from the training split first if asked. The weights
+    are 1 + w_obs·exp(−max(c, 0)/scale), c the robot disc's smallest obstacle clearance (the
+    last M features)."""
     with torch.no_grad():
         features = policy.features(data.states, data.k)
         target = policy.from_control(data.controls).clamp(-1.0, 1.0)
@@ -129,7 +106,12 @@ def _phase_tensors(
         policy.set_normalisation(features[train_idx])
     with torch.no_grad():
         z = policy.normalised(features)
-    return z, target, sample_weights(policy, features, config), train_idx, val_idx
+    m = policy.features.n_obstacles
+    weights = torch.ones(features.shape[0])
+    if m > 0 and config.obstacle_weight != 0:
+        clearance = features[:, -m:].min(dim=1).values.clamp_min(0.0)
+        weights = 1.0 + config.obstacle_weight * torch.exp(-clearance / config.obstacle_scale)
+    return z, target, weights, train_idx, val_idx
 
 
 def fit(
@@ -326,15 +308,11 @@ def _train_phases(
         if rnd > 0:
             with _timed(timings, "collect_dagger"):
                 first = config.dagger_first_seed + (rnd - 1) * config.dagger_seeds
+                seeds, beta = _seeds(first, config.dagger_seeds), config.dagger_beta
                 with torch.no_grad():
                     learner = torch.jit.script(copy.deepcopy(policy).eval())
                 new, _ = collect_dagger(
-                    scenarios,
-                    learner,
-                    _seeds(first, config.dagger_seeds),
-                    config.dagger_beta,
-                    cec_config,
-                    progress=progress,
+                    scenarios, learner, seeds, beta, cec_config, progress=progress
                 )
                 data = data.concat(new)
             writer.add_scalar("distill/dataset_size", len(data), rnd)
@@ -361,24 +339,20 @@ def distill(
     config: DistillConfig,
     demos: LabelledStates | None = None,
     logdir: str | Path = "runs",
-    cec_config: CECConfig | None = None,
-    run_name: str | None = None,
     progress: bool = True,
 ) -> DistillResult:
     """Behaviour cloning (on ``demos``, or on freshly collected demonstrations) then
-    ``config.dagger_rounds`` DAgger rounds, logged to TensorBoard under ``logdir/run_name``.
-    ``cec_config`` (default ``config.teacher()``) is the labelling CEC, also the reference of
-    the per-phase closed-loop scores on the held-out seeds."""
+    ``config.dagger_rounds`` DAgger rounds, logged to TensorBoard under ``logdir``. The labelling
+    CEC (``config.teacher()``) is also the reference of the per-phase closed-loop scores."""
     t0 = time.perf_counter()
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
     gen = torch.Generator().manual_seed(config.seed)
     scenarios = [load_scenario(s) for s in config.scenarios]
     check_compatible(scenarios)
-    cec_config = cec_config or config.teacher()
+    cec_config = config.teacher()
     timings: dict[str, float] = {}
-    run_name = run_name or f"distill_{time.strftime('%Y%m%d-%H%M%S')}_seed{config.seed}"
-    run_dir = Path(logdir) / run_name
+    run_dir = Path(logdir) / f"distill_{time.strftime('%Y%m%d-%H%M%S')}_seed{config.seed}"
     writer = SummaryWriter(str(run_dir))
     extra = {"cec": cec_config.__dict__, "demos": "given" if demos else "collect"}
     writer.add_text("config", config_markdown({**config.to_dict(), **extra}), 0)
@@ -391,9 +365,8 @@ def distill(
     policy = MLPPolicy(scenarios[0], config.network)
     with _timed(timings, "cec_reference_eval"):
         cecs = ((sc, CECPolicy(sc, cec_config, record=False)) for sc in scenarios)
-        cec_eval = closed_loop_summary(
-            "cec", cecs, _seeds(config.eval_first_seed, config.eval_seeds)
-        )
+        eval_seeds = _seeds(config.eval_first_seed, config.eval_seeds)
+        cec_eval = closed_loop_summary("cec", cecs, eval_seeds)
         for name, values in cec_eval["per_scenario"].items():
             for key, value in values.items():
                 writer.add_text(f"eval/cec/{name}/{key}", f"{value:.4f}", 0)

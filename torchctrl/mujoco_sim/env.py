@@ -1,14 +1,10 @@
-"""One MuJoCo robot as a controllable plant: (v, ω) held for Δ, pose disturbances, contacts.
+"""One MuJoCo robot as a plant: (v, ω) held for Δ, pose disturbances, contacts.
 
-:class:`MujocoRobot` compiles the MJCF of :func:`torchctrl.mujoco_sim.mjcf.build_mjcf` once and
-resolves every name it uses to ids and addresses (no qpos/qvel index is hard-coded); several
-robots, each with its own ``MjData``, may share a model (:meth:`MujocoRobot.clone`). One control
-step (:meth:`MujocoRobot.step`): (v, ω), clamped to the bounds, becomes wheel speeds
-ω_L,R = (v ∓ ω·b/2)/r for the velocity servos; MuJoCo integrates Δ / timestep substeps, after
-each of which a penetrating chassis–obstacle contact (sensor ``chassis_obstacles``) latches the
-step's collision flag; then w_k = (wx, wy, wθ) shifts the base by (wx, wy) and rotates it by wθ
-about world z (its velocity rotated too): the kinematic x_{k+1} = f(x_k, u_k) + w_k once per
-control period. The state is (x, y, θ) of the axle midpoint, θ the yaw unwrapped over time.
+A control step clamps (v, ω) to the bounds and servos the wheels at ω_L,R = (v ∓ ω·b/2)/r for
+Δ / timestep substeps, latching a penetrating chassis–obstacle contact after any substep; then
+w_k = (wx, wy, wθ) shifts the base by (wx, wy) and turns it by wθ about world z (velocity too):
+the kinematic x_{k+1} = f(x_k, u_k) + w_k once per period. The state is (x, y, θ) of the axle
+midpoint, θ the yaw unwrapped over time.
 """
 
 from __future__ import annotations
@@ -56,8 +52,7 @@ class MujocoRobot:
         self.substeps = self.robot.substeps(scenario)
         if model is None:
             model = mujoco.MjModel.from_xml_string(build_mjcf(scenario, self.robot, markers))
-        self.model = model
-        self.data = mujoco.MjData(model)
+        self.model, self.data = model, mujoco.MjData(model)
         m = model
         base = m.joint("base")
         if int(base.type[0]) != int(mujoco.mjtJoint.mjJNT_FREE):
@@ -73,11 +68,8 @@ class MujocoRobot:
         self._is_obstacle[obstacles] = True
         # Contact sensor (found, deepest dist) of chassis–obstacle contacts; -1: no obstacles.
         self._hit_adr = int(m.sensor_adr[m.sensor("chassis_obstacles").id]) if obstacles else -1
-        try:
-            marker = m.body("reference_marker")
-            self._mocap = int(m.body_mocapid[marker.id])
-        except KeyError:
-            self._mocap = -1
+        marker = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "reference_marker")
+        self._mocap = int(m.body_mocapid[marker]) if marker >= 0 else -1  # -1: no markers
         self._low = np.array(scenario.control_low, dtype=float)
         self._high = np.array(scenario.control_high, dtype=float)
         self.rolling_radius = self.robot.wheel_radius
@@ -91,8 +83,7 @@ class MujocoRobot:
     @property
     def state(self) -> np.ndarray:
         """(x, y, θ) of the base origin, float64 [3]; θ unwrapped (continuous)."""
-        q = self.data.qpos
-        a = self._qpos_base
+        q, a = self.data.qpos, self._qpos_base
         return np.array([q[a], q[a + 1], self._theta])
 
     @property
@@ -151,9 +142,7 @@ class MujocoRobot:
         th = yaw_of_quat(d.qpos[self._qpos_base + 3 : self._qpos_base + 7])
         d.qvel[a : a + 3] = (v * math.cos(th), v * math.sin(th), 0.0)
         d.qvel[a + 3 : a + 6] = (0.0, 0.0, w)  # free joint angular velocity: body frame
-        left, right = wheel_speeds(v, w, self.robot, self.rolling_radius)
-        d.qvel[self._wheel_dof[0]] = left
-        d.qvel[self._wheel_dof[1]] = right
+        d.qvel[self._wheel_dof] = wheel_speeds(v, w, self.robot, self.rolling_radius)
         mujoco.mj_forward(self.model, d)
 
     def _set_marker(self, k: int) -> None:
@@ -175,11 +164,8 @@ class MujocoRobot:
         left, right = wheel_speeds(float(u[0]), float(u[1]), self.robot, self.rolling_radius)
         d.ctrl[self._act_left] = left
         d.ctrl[self._act_right] = right
-        contact = False
-        depth = 0.0
-        step = mujoco.mj_step
-        hit = self._hit_adr
-        sensordata = d.sensordata
+        contact, depth = False, 0.0
+        step, hit, sensordata = mujoco.mj_step, self._hit_adr, d.sensordata
         for i in range(self.substeps):
             step(m, d)
             # Latch: any substep with a penetrating chassis–obstacle contact marks the step.
@@ -199,21 +185,18 @@ class MujocoRobot:
     def perturb(self, noise: Sequence[float]) -> None:
         """Shift the base by (wx, wy) and rotate it by wθ about world z (velocities rotate too)."""
         wx, wy, wth = (float(v) for v in noise)
-        d = self.data
-        a, b = self._qpos_base, self._qvel_base
+        d, a, b = self.data, self._qpos_base, self._qvel_base
         d.qpos[a] += wx
         d.qpos[a + 1] += wy
         if wth != 0.0:
-            c, s = math.cos(wth / 2), math.sin(wth / 2)
             quat = np.array(d.qpos[a + 3 : a + 7])
-            rot = np.array([c, 0.0, 0.0, s])
+            rot = np.array([math.cos(wth / 2), 0.0, 0.0, math.sin(wth / 2)])
             out = np.empty(4)
             mujoco.mju_mulQuat(out, rot, quat)
             mujoco.mju_normalize4(out)
             d.qpos[a + 3 : a + 7] = out
             vx, vy = float(d.qvel[b]), float(d.qvel[b + 1])
             cw, sw = math.cos(wth), math.sin(wth)
-            d.qvel[b] = cw * vx - sw * vy
-            d.qvel[b + 1] = sw * vx + cw * vy
+            d.qvel[b : b + 2] = (cw * vx - sw * vy, sw * vx + cw * vy)
             self._theta += wth
         mujoco.mj_forward(self.model, d)

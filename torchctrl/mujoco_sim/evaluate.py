@@ -6,16 +6,15 @@ sits on top, in :mod:`torchctrl.evaluate`.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 
-from torchctrl.mujoco_sim.env import MujocoRobot
 from torchctrl.mujoco_sim.mjcf import RobotConfig
 from torchctrl.mujoco_sim.plant import MujocoPlant
 from torchctrl.scenario import ConfigError, Scenario
-from torchctrl.sim import Policy, Rollout, StepEvent, closed_loop
+from torchctrl.sim import Policy, Rollout, closed_loop
 
 TIPPED_DEG = 30.0
 """A base tilted more than this (degrees) has tipped over; the evaluator reports the seed."""
@@ -40,23 +39,16 @@ def simulate_mujoco(
     seeds: Sequence[int],
     robot: RobotConfig | None = None,
     steps: int | None = None,
-    initial_state: Sequence[float] | None = None,
     progress: bool = False,
-    on_step: Callable[[int, list[MujocoRobot]], None] | None = None,
 ) -> MujocoRollout:
-    """Run ``policy`` on one MuJoCo robot per seed in lock step (arguments as for
-    :func:`torchctrl.sim.closed_loop`); ``on_step(k, robots)`` runs after every control step.
+    """Run ``policy`` on one MuJoCo robot per seed in lock step (:func:`torchctrl.sim.closed_loop`
+    from the scenario's initial state, ``progress``: a tqdm bar).
 
     Raises:
         SimulationError: the policy returned a wrong shape or a non-finite control.
     """
     plant = MujocoPlant(scenario, robot)
-    notify: Callable[[StepEvent], None] | None = None
-    if on_step is not None:
-        callback = on_step
-        notify = lambda event: callback(event.t, plant.robots)  # noqa: E731
-    bar = "mujoco" if progress else None
-    rollout = closed_loop(plant, policy, seeds, steps, initial_state, on_step=notify, progress=bar)
+    rollout = closed_loop(plant, policy, seeds, steps, progress="mujoco" if progress else None)
     contacts, depth, tilt = (rollout.info[key] for key in ("collision", "penetration", "tilt"))
     return MujocoRollout(
         rollout, contacts, depth, tilt, rollout.plant_s, plant.substeps, plant.robot

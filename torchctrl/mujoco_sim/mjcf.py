@@ -1,15 +1,10 @@
 """The MuJoCo robot, generated from the scenario: MJCF text for a differential-drive base.
 
-:func:`build_mjcf` gives, in world coordinates (metres, z up): a floor plane; a free-floating
-``base`` (origin: the axle midpoint at wheel-centre height; its (x, y, yaw) is the unicycle
-state) carrying the ``chassis`` cylinder of radius ``scenario.robot_radius`` (colliding with the
-obstacles, bit 2, and with the floor, bit 1, so its rim stops the body pitching), two driven
-wheels ``wheel_left``/``wheel_right`` on hinges about the body y axis at y = ±b/2 with velocity
-servos (torque limited to ``max_acceleration``; floor contact only, friction
-``wheel_friction``) and a frictionless ``caster`` sphere behind the axle; one cylinder
-``obstacle_<i>`` per obstacle in the static body ``obstacles``; and a contact sensor
-``chassis_obstacles`` (``found dist``, the deepest contact). Wheel speeds follow from (v, ω) by
-ω_R = (v + ω·b/2)/r, ω_L = (v − ω·b/2)/r (:func:`wheel_speeds`).
+A floor; a free ``base`` (origin: the axle midpoint; its (x, y, yaw) is the unicycle state) with
+the ``chassis`` cylinder of the scenario's robot radius (colliding with obstacles and floor), two
+velocity-servoed wheels at y = ±b/2 and a frictionless caster; one cylinder ``obstacle_<i>`` per
+obstacle; a contact sensor ``chassis_obstacles`` (the deepest contact). Wheel speeds follow from
+(v, ω) by ω_R = (v + ω·b/2)/r, ω_L = (v − ω·b/2)/r (:func:`wheel_speeds`).
 """
 
 from __future__ import annotations

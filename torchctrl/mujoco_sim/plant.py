@@ -1,11 +1,7 @@
-"""B MuJoCo robots as one :class:`torchctrl.plant.Plant`.
-
-Row b is a :class:`~torchctrl.mujoco_sim.env.MujocoRobot` with its own ``MjData`` (all share one
-compiled model); ``step`` holds u_b for Δ on robot b, then applies w_b as its pose disturbance
-(:meth:`MujocoRobot.step`). ``info`` reports per row ``collision`` (bool: a penetrating
-chassis–obstacle contact after at least one substep), ``penetration`` (float64 m, the deepest)
-and ``tilt`` (float64 rad after the step, 0: upright).
-"""
+"""B MuJoCo robots as one :class:`torchctrl.plant.Plant`: row b holds u_b for Δ on its own
+:class:`~torchctrl.mujoco_sim.env.MujocoRobot` (one shared model), then applies w_b as the pose
+disturbance. ``info`` per row: ``collision`` (bool: a penetrating chassis–obstacle contact after a
+substep), ``penetration`` (float64 m, the deepest), ``tilt`` (float64 rad, 0: upright)."""
 
 from __future__ import annotations
 

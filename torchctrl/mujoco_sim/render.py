@@ -1,9 +1,6 @@
 """Offscreen rendering of a MuJoCo episode to a GIF (Pillow) or an MP4 (imageio-ffmpeg).
-
-Headless machines need ``MUJOCO_GL`` set **before** ``mujoco`` is first imported: ``egl``
-(Debian ``libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0``; Mesa renders without a GPU) or
-``osmesa`` (``libosmesa6``); ``torchctrl mujoco --video`` sets ``egl`` when it is unset.
-"""
+Headless machines need ``MUJOCO_GL=egl`` (Debian ``libegl1 libegl-mesa0 libgl1-mesa-dri
+libopengl0``) or ``osmesa`` (``libosmesa6``) set before ``mujoco`` is first imported."""
 
 from __future__ import annotations
 
@@ -182,34 +179,29 @@ def write_video(frames: Sequence[np.ndarray], path: str | Path, fps: float = 16.
 
         images = [Image.fromarray(np.asarray(f)) for f in frames]
         duration = int(round(1000.0 / fps))  # ms per frame
-
-        def write_gif(tmp: Path) -> None:
-            images[0].save(
-                tmp, "GIF", save_all=True, append_images=images[1:], duration=duration, loop=0
-            )
-
-        atomic_write(path, write_gif)
-    elif suffix == ".mp4":
-        try:
-            import imageio_ffmpeg
-        except ImportError as exc:
-            raise RenderError(
-                "video: writing .mp4 needs the imageio-ffmpeg package (pip install "
-                "imageio-ffmpeg); or ask for a .gif, which needs only Pillow"
-            ) from exc
-        height, width = np.asarray(frames[0]).shape[:2]
-
-        def write_mp4(tmp: Path) -> None:
-            options = {"codec": "libx264", "pix_fmt_out": "yuv420p", "macro_block_size": 16}
-            writer = imageio_ffmpeg.write_frames(
-                str(tmp), (width, height), fps=fps, output_params=["-f", "mp4"], **options
-            )
-            writer.send(None)
-            for f in frames:
-                writer.send(np.ascontiguousarray(f))
-            writer.close()
-
-        atomic_write(path, write_mp4)
-    else:
+        options = {"save_all": True, "append_images": images[1:], "duration": duration, "loop": 0}
+        atomic_write(path, lambda tmp: images[0].save(tmp, "GIF", **options))
+        return path
+    if suffix != ".mp4":
         raise RenderError(f"video: {path.name!r} must end in .gif or .mp4")
+    try:
+        import imageio_ffmpeg
+    except ImportError as exc:
+        raise RenderError(
+            "video: writing .mp4 needs the imageio-ffmpeg package (pip install "
+            "imageio-ffmpeg); or ask for a .gif, which needs only Pillow"
+        ) from exc
+    height, width = np.asarray(frames[0]).shape[:2]
+
+    def write_mp4(tmp: Path) -> None:
+        options = {"codec": "libx264", "pix_fmt_out": "yuv420p", "macro_block_size": 16}
+        writer = imageio_ffmpeg.write_frames(
+            str(tmp), (width, height), fps=fps, output_params=["-f", "mp4"], **options
+        )
+        writer.send(None)
+        for f in frames:
+            writer.send(np.ascontiguousarray(f))
+        writer.close()
+
+    atomic_write(path, write_mp4)
     return path
