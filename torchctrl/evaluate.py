@@ -232,11 +232,8 @@ def evaluate_mujoco(
     ``kinematic``, in the kinematic plant on the same seeds; score both and their gap.
 
     ``scenario``: a Scenario, a preset name or file, or None/"policy" for the policy's own (a
-    file's meta.json, a CEC's scenario). ``progress``: a tqdm bar over the MuJoCo steps.
-
-    Raises:
-        ValueError: no scenario given for a policy that does not carry one.
-        ConfigError: the scenario's Δ, reference or bounds differ from the policy's own.
+    file's meta.json, a CEC's scenario; ValueError if it has none); ConfigError if its Δ,
+    reference or bounds differ from the policy's own. ``progress``: a tqdm bar over MuJoCo steps.
     """
     from torchctrl.export import load_policy
     from torchctrl.mujoco_sim.evaluate import check_scenario_matches, simulate_mujoco

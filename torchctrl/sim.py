@@ -157,10 +157,8 @@ def closed_loop(
     so a run depends on its seeds alone. ``steps`` defaults to the episode length;
     ``initial_states`` is (x, y, θ) or [B, 3] (default the scenario's); ``noise`` [B, T, 3]
     defaults to :func:`draw_noise` of each seed; ``on_step`` gets a :class:`StepEvent` after
-    every step; ``progress`` labels a tqdm bar (None: no bar).
-
-    Raises:
-        SimulationError: the policy returned a wrong shape or a non-finite control.
+    every step; ``progress`` labels a tqdm bar (None: no bar). A wrong shape or a non-finite
+    control raises :class:`SimulationError`.
     """
     scenario = plant.scenario
     seeds, steps, x0, noise = _run_inputs(scenario, seeds, steps, initial_states, noise)
@@ -249,11 +247,8 @@ def as_policy(spec: Any, scenario: Scenario | None = None, name: str | None = No
     display name). ``spec``: ``"baseline"`` (the course's proportional controller) or ``"cec"``,
     both built from ``scenario``; a policy file (:func:`torchctrl.export.load_policy`) or a
     loaded one; a (name, policy) pair; a :class:`NamedPolicy`; or any :data:`Policy` callable.
-
-    Raises:
-        ValueError: an unknown name, or a built-in without a scenario.
-        PolicyFileError: a file that is not a policy.
-        TypeError: anything else that is not callable.
+    Raises ValueError (an unknown name, a built-in without a scenario), PolicyFileError (a file
+    that is not a policy) or TypeError (anything else not callable).
     """
     from torchctrl.export import LoadedPolicy, load_policy
 

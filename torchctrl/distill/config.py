@@ -24,14 +24,13 @@ class NetworkConfig:
     """The MLP's inputs and layers (saved in the checkpoint's ``meta.json``)."""
 
     ref_offsets: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6, 8, 10, 12, 15)
-    """Reference steps j whose points r_{k+j} and headings α_{k+j} are inputs (robot frame);
-    strictly increasing from 0 (the current error state)."""
+    """Reference steps j (strictly increasing from 0) whose r_{k+j}, α_{k+j} are inputs."""
     hidden: tuple[int, ...] = (64, 64)
     """Hidden-layer widths."""
     activation: Literal["tanh", "silu", "relu", "elu"] = "silu"
     """Hidden-layer activation."""
     feature_clip: float = 20.0
-    """Normalised inputs are clamped to ±this (keeps absurd states finite inside the network)."""
+    """Normalised inputs are clamped to ±this (keeps absurd states finite)."""
 
     def __post_init__(self) -> None:
         offsets = tuple(self.ref_offsets)
@@ -90,13 +89,12 @@ class DistillConfig:
     network: NetworkConfig = field(default_factory=NetworkConfig)
     """The exported network."""
     scenarios: tuple[str, ...] = ("seed", "course2025")
-    """Scenarios (presets or files) whose plants generate the training states; the policy is the
-    first one's controller (all must share reference, obstacles, bounds)."""
+    """Training scenarios (presets or files; one reference, obstacles and bounds); the policy is
+    the first one's."""
     seed: int = 0
     """Seed of the network initialisation, the data split and the minibatch order."""
     demo_episodes: int = 48
-    """CEC demonstration episodes per scenario when collecting (``--collect``; random phase,
-    perturbed start, DART noise: :func:`torchctrl.cec.demos.generate_demos`)."""
+    """CEC demonstration episodes per scenario when collecting (``--collect``)."""
     demo_steps: int = 100
     """Control steps per demonstration episode."""
     demo_seed: int = 10_000
@@ -104,8 +102,8 @@ class DistillConfig:
     workers: int = 2
     """Worker processes for collecting the demonstrations (one CasADi solver each)."""
     teacher_collision_risk: float = 1e-7
-    """ε of the labelling CEC (:attr:`torchctrl.cec.CECConfig.collision_risk`): stricter than the
-    CEC's own, so its back-off z_{1−ε}·σ_k also leaves room for the network's imitation error."""
+    """ε of the labelling CEC: stricter than the CEC's own, so that its back-off z_{1−ε}·σ_k also
+    leaves room for the network's imitation error."""
     dagger_rounds: int = 6
     """DAgger rounds after behaviour cloning (0: behaviour cloning only)."""
     dagger_seeds: int = 12
@@ -113,15 +111,14 @@ class DistillConfig:
     dagger_first_seed: int = 20_000
     """First DAgger rollout seed (a new block of seeds every round)."""
     dagger_beta: float = 0.0
-    """Probability per step that the CEC's control is applied in DAgger rollouts instead of the
-    MLP's (the classic mixing β; 0: the MLP drives, the CEC only labels)."""
+    """DAgger mixing β: per-step probability that the CEC drives instead of the MLP (0: it only
+    labels)."""
     eval_seeds: int = 16
     """Held-out seeds per scenario for the closed-loop evaluation after each round."""
     eval_first_seed: int = 30_000
     """First held-out evaluation seed."""
     safety_seeds: int = 64
-    """Further held-out seeds per scenario on which only the MLP runs after each phase, for its
-    collision rate (16 seeds cannot tell 0 % from 2 %)."""
+    """Further held-out seeds per scenario for the MLP's collision rate after each phase."""
     safety_first_seed: int = 50_000
     """First of those seeds."""
     val_fraction: float = 0.15
@@ -129,8 +126,7 @@ class DistillConfig:
     epochs: int = 300
     """Maximum epochs per training phase (behaviour cloning and each DAgger retraining)."""
     patience: int = 30
-    """Early stopping after this many epochs without a better validation loss (the best weights
-    are restored)."""
+    """Early stopping after this many epochs without a better validation loss."""
     batch_size: int = 512
     """Minibatch size."""
     lr: float = 3e-3
@@ -140,16 +136,14 @@ class DistillConfig:
     omega_weight: float = 1.0
     """Loss weight of the ω error relative to the v error (both in half-range units)."""
     obstacle_weight: float = 4.0
-    """Extra loss weight w of states near an obstacle: sample weight 1 + w·exp(−c/scale), c the
-    robot disc's clearance (clipped at 0)."""
+    """Extra loss weight w near obstacles: sample weight 1 + w·exp(−max(c, 0)/scale)."""
     obstacle_scale: float = 0.3
     """Length scale (m) of that extra weight."""
     finetune_lr_factor: float = 0.3
     """DAgger retraining that continues from the previous weights uses lr × this."""
     warm_start_rounds: bool = False
-    """Each DAgger retraining continues from the previous round's weights (at
-    lr × finetune_lr_factor); False (default, closer to the CEC in our runs): every retraining
-    starts again from the behaviour-cloning weights, at the full lr, on the aggregated data."""
+    """DAgger retrainings continue from the previous round (at lr × finetune_lr_factor); False:
+    each starts from the behaviour-cloning weights at the full lr (closer to the CEC)."""
     threads: int = 1
     """torch threads for training (1: the minibatches are small)."""
 

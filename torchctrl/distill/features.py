@@ -41,15 +41,10 @@ class SceneFeatures(nn.Module):
         ref_offsets: tuple[int, ...],
     ) -> None:
         super().__init__()
+        # The scenario and the NetworkConfig validated these (finite, [N, 3], offsets from 0).
         ref = np.asarray(reference_table, dtype=np.float64)
         obs = np.asarray(obstacles, dtype=np.float64).reshape(-1, 3)
-        if ref.ndim != 2 or ref.shape[1] != 3 or ref.shape[0] < 1:
-            raise ValueError(f"reference_table: expected [N, 3], got {ref.shape}")
-        if not (np.all(np.isfinite(ref)) and np.all(np.isfinite(obs))):
-            raise ValueError("reference_table/obstacles: must be finite")
         offsets = [int(o) for o in ref_offsets]
-        if not offsets or offsets[0] != 0:
-            raise ValueError(f"ref_offsets: must start with 0, got {offsets}")
         n, h, m = ref.shape[0], len(offsets), obs.shape[0]
         idx = (np.arange(n)[:, None] + np.asarray(offsets)[None, :]) % n  # [N, H]
         window = ref[idx]  # [N, H, 3]
@@ -58,9 +53,7 @@ class SceneFeatures(nn.Module):
         centres = np.broadcast_to(obs[None, :, :2], (n, m, 2))
         table = np.concatenate([positions, headings, centres], axis=1)  # [N, 2H + M, 2]
         mask = np.concatenate([np.ones(h), np.zeros(h), np.ones(m)])[:, None]
-        self.period = n
-        self.n_offsets = h
-        self.n_obstacles = m
+        self.period, self.n_offsets, self.n_obstacles = n, h, m
         self.register_buffer("points", torch.tensor(table, dtype=torch.float32))
         self.register_buffer("position_mask", torch.tensor(mask, dtype=torch.float32))
         self.register_buffer("obstacles", torch.tensor(obs, dtype=torch.float32))

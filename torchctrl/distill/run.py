@@ -20,22 +20,15 @@ _STATS = ("mean", "std", "min", "max")
 class DistillOutcome:
     """What :func:`train_and_export` wrote and measured."""
 
-    pt: Path
-    """The TorchScript policy file."""
-    pt2: Path
-    """The ``torch.export`` program beside it."""
-    state: Path
-    """The unfused network and its configuration (re-export / fine-tuning)."""
-    train_s: float
-    """Seconds spent on data collection, training and export."""
-    description: str
-    """One line: samples, parameters, selected phase, run directory."""
+    pt: Path  # the TorchScript policy file
+    pt2: Path  # the torch.export program beside it
+    state: Path  # the unfused network and its configuration (re-export, fine-tuning)
+    train_s: float  # seconds of data collection, training and export
+    description: str  # one line: samples, parameters, selected phase, run directory
     records: list[tuple[dict[str, Any], dict[str, Any]]] = field(default_factory=list)
     """(MLP record, CEC record) per training scenario of the closed-loop summary."""
-    metrics: dict[str, Any] = field(default_factory=dict)
-    """What went into ``meta.json`` ``metrics`` (per scenario)."""
-    total_s: float = 0.0
-    """Seconds including the summary evaluation."""
+    metrics: dict[str, Any] = field(default_factory=dict)  # meta.json "metrics" per scenario
+    total_s: float = 0.0  # seconds including the summary evaluation
 
 
 def ratio_line(mine: dict[str, Any], cec: dict[str, Any]) -> str:

@@ -190,10 +190,9 @@ def closed_loop_summary(
     name: str, policies: Iterable[tuple[Scenario, Any]], seeds: Sequence[int]
 ) -> dict[str, Any]:
     """Course-metric means and collision rates of each (scenario, policy) pair on ``seeds`` (and
-    their means over the scenarios), plus the records and rollouts of
-    :func:`torchctrl.evaluate.evaluate_policy`."""
+    their means over the scenarios), plus the rollouts."""
     per: dict[str, dict[str, float]] = {}
-    records, rollouts = [], []
+    rollouts = []
     for sc, policy in policies:
         (rec,), (rollout,) = evaluate_policy((name, policy), [sc], seeds, latency_calls=0)
         per[sc.name] = {
@@ -202,10 +201,9 @@ def closed_loop_summary(
             "collision_rate": rec["collisions"]["seed_rate"],
             "min_clearance": rec["min_clearance_m"]["min"] if rec["min_clearance_m"] else math.inf,
         }
-        records.append(rec)
         rollouts.append(rollout)
     mean = {key: float(np.mean([v[key] for v in per.values()])) for key in next(iter(per.values()))}
-    return {"per_scenario": per, "mean": mean, "records": records, "rollouts": rollouts}
+    return {"per_scenario": per, "mean": mean, "rollouts": rollouts}
 
 
 def score_against(summary: dict[str, Any], reference: dict[str, Any]) -> float:

@@ -32,7 +32,6 @@ class StepInfo:
 
     contact: bool  # a chassis–obstacle contact after at least one substep (latched)
     max_penetration: float  # its deepest penetration in the step, m (0 without contact)
-    wheel_command: tuple[float, float]  # (ω_L, ω_R) commanded, rad/s
 
 
 class MujocoRobot:
@@ -54,9 +53,7 @@ class MujocoRobot:
             model = mujoco.MjModel.from_xml_string(build_mjcf(scenario, self.robot, markers))
         self.model, self.data = model, mujoco.MjData(model)
         m = model
-        base = m.joint("base")
-        if int(base.type[0]) != int(mujoco.mjtJoint.mjJNT_FREE):
-            raise ValueError("model: joint 'base' must be a free joint")
+        base = m.joint("base")  # the free joint of the MJCF
         self._qpos_base = int(m.jnt_qposadr[base.id])
         self._qvel_base = int(m.jnt_dofadr[base.id])
         self._act_left = m.actuator("wheel_left").id
@@ -180,7 +177,7 @@ class MujocoRobot:
             self.perturb(noise)
         self._k += 1
         self._set_marker(self._k)
-        return self.state, StepInfo(contact, depth, (left, right))
+        return self.state, StepInfo(contact, depth)
 
     def perturb(self, noise: Sequence[float]) -> None:
         """Shift the base by (wx, wy) and rotate it by wθ about world z (velocities rotate too)."""

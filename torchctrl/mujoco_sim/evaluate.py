@@ -42,11 +42,8 @@ def simulate_mujoco(
     progress: bool = False,
 ) -> MujocoRollout:
     """Run ``policy`` on one MuJoCo robot per seed in lock step (:func:`torchctrl.sim.closed_loop`
-    from the scenario's initial state, ``progress``: a tqdm bar).
-
-    Raises:
-        SimulationError: the policy returned a wrong shape or a non-finite control.
-    """
+    from the scenario's initial state; ``progress``: a tqdm bar); SimulationError for a wrong
+    shape or a non-finite control."""
     plant = MujocoPlant(scenario, robot)
     rollout = closed_loop(plant, policy, seeds, steps, progress="mujoco" if progress else None)
     contacts, depth, tilt = (rollout.info[key] for key in ("collision", "penetration", "tilt"))
