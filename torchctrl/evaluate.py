@@ -253,13 +253,10 @@ def evaluate_mujoco(
     differs = [] if named.trained_for is None else check_scenario_matches(sc, named.trained_for)
     result = simulate_mujoco(sc, named.policy, seeds, robot=robot, progress=progress)
     record = summarize_mujoco(result, named.name)
-    kin_record: dict[str, Any] | None = None
-    kin_rollout: Rollout | None = None
-    gap = None
-    if kinematic:
-        records, rollouts = evaluate_policy(named, [sc], list(seeds))
-        kin_record, kin_rollout = records[0], rollouts[0]
-        gap = kinematic_gap(record, kin_record)
+    if not kinematic:
+        return MujocoEvaluation(record, None, None, result, None, sc, differs)
+    (kin_record,), (kin_rollout,) = evaluate_policy(named, [sc], list(seeds))
+    gap = kinematic_gap(record, kin_record)
     return MujocoEvaluation(record, kin_record, gap, result, kin_rollout, sc, differs)
 
 

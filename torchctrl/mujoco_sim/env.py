@@ -56,8 +56,7 @@ class MujocoRobot:
         base = m.joint("base")  # the free joint of the MJCF
         self._qpos_base = int(m.jnt_qposadr[base.id])
         self._qvel_base = int(m.jnt_dofadr[base.id])
-        self._act_left = m.actuator("wheel_left").id
-        self._act_right = m.actuator("wheel_right").id
+        self._actuators = [m.actuator("wheel_left").id, m.actuator("wheel_right").id]
         self._wheel_dof = [int(m.jnt_dofadr[m.joint(n).id]) for n in ("wheel_left", "wheel_right")]
         self._chassis = m.geom("chassis").id
         obstacles = [m.geom(f"obstacle_{i}").id for i in range(len(scenario.obstacles))]
@@ -159,8 +158,7 @@ class MujocoRobot:
         m, d = self.model, self.data
         u = np.clip(np.asarray(control, dtype=float), self._low, self._high)
         left, right = wheel_speeds(float(u[0]), float(u[1]), self.robot, self.rolling_radius)
-        d.ctrl[self._act_left] = left
-        d.ctrl[self._act_right] = right
+        d.ctrl[self._actuators] = (left, right)
         contact, depth = False, 0.0
         step, hit, sensordata = mujoco.mj_step, self._hit_adr, d.sensordata
         for i in range(self.substeps):

@@ -49,20 +49,18 @@ class MujocoPlant:
         u = controls.detach().to(torch.float64).numpy()
         w = noise.detach().to(torch.float64).numpy()
         self.commands = u
-        batch = len(self.robots)
-        states = torch.empty(batch, 3, dtype=torch.float64)
-        contact = torch.zeros(batch, dtype=torch.bool)
-        depth = torch.zeros(batch, dtype=torch.float64)
-        tilt = torch.zeros(batch, dtype=torch.float64)
-        for b, bot in enumerate(self.robots):
-            hook = None if self.on_substep is None else partial(self.on_substep, b)
-            state, info = bot.step(u[b], w[b], on_substep=hook)
-            states[b] = torch.from_numpy(state)
-            contact[b] = info.contact
-            depth[b] = info.max_penetration
-            tilt[b] = bot.tilt
-        self._info = {"collision": contact, "penetration": depth, "tilt": tilt}
-        return states
+        hook = self.on_substep
+        steps = [
+            bot.step(u[b], w[b], on_substep=None if hook is None else partial(hook, b))
+            for b, bot in enumerate(self.robots)
+        ]
+        infos = [info for _, info in steps]
+        self._info = {
+            "collision": torch.tensor([i.contact for i in infos], dtype=torch.bool),
+            "penetration": torch.tensor([i.max_penetration for i in infos], dtype=torch.float64),
+            "tilt": torch.tensor([bot.tilt for bot in self.robots], dtype=torch.float64),
+        }
+        return torch.from_numpy(np.stack([state for state, _ in steps]))
 
     def info(self) -> dict[str, torch.Tensor]:
         return self._info

@@ -71,8 +71,8 @@ class FrameRenderer:
                 "Install Debian's libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 (EGL) or "
                 "libosmesa6 (OSMesa) and set MUJOCO_GL=egl or osmesa before Python starts."
             ) from exc
-        self._camera = mujoco.MjvCamera()
-        self._camera.type = mujoco.mjtCamera.mjCAMERA_FREE
+        self._camera = cam = mujoco.MjvCamera()
+        cam.type = mujoco.mjtCamera.mjCAMERA_FREE
         scenario = robot.scenario
         pts = np.vstack(
             [scenario.reference_table()[:, :2], np.array(scenario.initial_state[:2])[None]]
@@ -80,10 +80,8 @@ class FrameRenderer:
         )
         center = (pts.min(axis=0) + pts.max(axis=0)) / 2
         span = float(np.max(pts.max(axis=0) - pts.min(axis=0))) + 1.5
-        self._camera.lookat[:] = (center[0], center[1], 0.0)
-        self._camera.distance = span * 1.55
-        self._camera.elevation = -72.0
-        self._camera.azimuth = 90.0
+        cam.lookat[:] = (center[0], center[1], 0.0)
+        cam.distance, cam.elevation, cam.azimuth = span * 1.55, -72.0, 90.0
         self.robot = robot
         # Shadows and reflections cost most of a software-rendered frame and show little here.
         flags = self._renderer.scene.flags
@@ -122,8 +120,7 @@ class _Film:
         self.cam, self.plant = cam, plant
         self.every = max(1, plant.substeps // video.frames_per_step)
         self.prefix = f"{name} seed {seed}"
-        self.k = 0
-        self.contact_steps = 0
+        self.k = self.contact_steps = 0
         self.frames = [cam.render(f"{self.prefix}  k=0  t=0.0 s")]
 
     def _label(self) -> str:
