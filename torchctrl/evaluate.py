@@ -1,10 +1,7 @@
-"""Scoring on top of the closed loop: kinematic and MuJoCo evaluation of any policy.
-
-Every policy enters through :func:`torchctrl.sim.as_policy`. :func:`evaluate_policy` runs it on
-the same seeds (common random numbers) in each scenario's kinematic plant and returns
-:func:`torchctrl.metrics.summarize` records with a single-state latency; :func:`evaluate_mujoco`
-runs it on the MuJoCo plant and the kinematic one and scores the gap (:func:`kinematic_gap`).
-The plants know nothing of this module.
+"""Scoring on top of the closed loop (the plants know nothing of it): :func:`evaluate_policy`
+runs any policy (:func:`torchctrl.sim.as_policy`) on the same seeds in each scenario's kinematic
+plant into :func:`torchctrl.metrics.summarize` records with a single-state latency;
+:func:`evaluate_mujoco` runs it in MuJoCo too and scores the gap (:func:`kinematic_gap`).
 """
 
 from __future__ import annotations

@@ -1,11 +1,9 @@
 """The closed loop: any policy on any plant, with common random numbers, in batches.
 
-:func:`closed_loop` (the one loop of torchctrl) runs ``u[B, 2] = policy(state[B, 3] float32,
-k[B] int64)`` on a :class:`torchctrl.plant.Plant` for B noise seeds at once. Each seed's noise
-is drawn up front from its own generator (:func:`draw_noise`), so two controllers on one seed
-meet the same disturbances in every plant, and a batch equals running the seeds one by one.
-:func:`as_policy` is the one door for controllers (a built-in name, a policy file, a module, a
-callable).
+:func:`closed_loop` runs ``u[B, 2] = policy(state[B, 3] float32, k[B] int64)`` on a
+:class:`torchctrl.plant.Plant` for B seeds at once, each seed's noise from its own generator
+(:func:`draw_noise`): a batch equals its seeds run one by one, in every plant.
+:func:`as_policy` is the one door for controllers.
 """
 
 from __future__ import annotations

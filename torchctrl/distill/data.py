@@ -1,10 +1,7 @@
-"""Labelled states for distillation: CEC demonstrations and DAgger rollouts.
-
-A :class:`LabelledStates` holds n samples (world state x, step k, the CEC's control u) and the
-episode of each (the validation split is by episode). Sources: demonstration files of
-:mod:`torchctrl.cec.demos` and :func:`collect_dagger` (the MLP, or per step with probability β
-the CEC, drives; a CEC labels every state). Only converged labels (``ok``/``ok_fallback_solver``)
-are kept.
+"""Labelled states for distillation: n samples (world state x, step k, the CEC's control u) with
+the episode of each (the validation split is by episode), from CEC demonstration files or
+DAgger rollouts (the MLP, or per step with probability β the CEC, drives; a CEC labels every
+state). Only converged labels (``ok``/``ok_fallback_solver``) are kept.
 """
 
 from __future__ import annotations

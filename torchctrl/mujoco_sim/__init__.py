@@ -1,11 +1,7 @@
-"""MuJoCo as a physics plant for the kinematic task (it knows nothing of scores).
-
-:mod:`~.mjcf`: the differential-drive robot and the obstacles as MJCF; :mod:`~.env`: one
-:class:`MujocoRobot` ((v, ω) held for Δ, then the seed's noise w_k as a pose disturbance, so two
-policies on one seed meet the same disturbances in both simulators); :mod:`~.plant`:
-:class:`MujocoPlant`, B robots as one :class:`torchctrl.plant.Plant`; :mod:`~.evaluate`: the
-closed loop of any policy on it; :mod:`~.render`: offscreen films. Not called ``mujoco``, so
-that it never shadows the MuJoCo library.
+"""MuJoCo as a physics plant for the kinematic task (it knows nothing of scores): the MJCF
+(:mod:`~.mjcf`), one robot (:mod:`~.env`), B robots as a :class:`torchctrl.plant.Plant`
+(:mod:`~.plant`), the closed loop (:mod:`~.evaluate`) and offscreen films (:mod:`~.render`).
+Not called ``mujoco``, so that it never shadows the MuJoCo library.
 """
 
 from torchctrl.mujoco_sim.env import MujocoRobot, StepInfo

@@ -1,7 +1,5 @@
 """MuJoCo closed loops: :func:`simulate_mujoco` is :func:`torchctrl.sim.closed_loop` on a
-:class:`~torchctrl.mujoco_sim.plant.MujocoPlant` (one policy call per control step serves all
-seeds; the seed's :func:`torchctrl.sim.draw_noise` perturbs the pose once per period). Scoring
-sits on top, in :mod:`torchctrl.evaluate`.
+:class:`~torchctrl.mujoco_sim.plant.MujocoPlant`; scoring sits in :mod:`torchctrl.evaluate`.
 """
 
 from __future__ import annotations
