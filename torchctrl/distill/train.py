@@ -5,10 +5,11 @@ stopping on a validation split by episode) to the sample-weighted squared error
 
     L(θ) = Σ_i s_i Σ_c w_c (tanh(MLP_θ(z_i))_c − ũ_ic)² / Σ_i s_i,   ũ = (u_CEC − u_mid)/u_half
 
-(w = (1, ω weight), s_i = 1 + w_obs·exp(−c_i/ℓ), c_i the robot disc's clearance). DAgger (Ross
-et al., 2011): each round rolls the current MLP out on fresh seeds, a CEC labels the visited
-states, and the MLP is retrained on the aggregated data. The phase with the best closed-loop
-score against the CEC on held-out seeds (:func:`score_against`) is kept.
+(w = (1, ω weight), s_i = 1 + w_obs·exp(−max(c_i, 0)/ℓ), c_i the robot disc's clearance). DAgger
+(Ross et al., 2011): each round rolls the current MLP out on fresh seeds, a CEC labels the
+visited states, and the MLP is retrained on the aggregated data. The phase with the best
+closed-loop score against the CEC on held-out seeds (:func:`score_against`) is kept; no seed
+overlaps the evaluation seeds 0 … 99.
 """
 
 from __future__ import annotations
