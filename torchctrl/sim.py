@@ -1,17 +1,9 @@
 """The closed loop: any policy on any plant, with common random numbers, in batches.
 
-:func:`closed_loop` is the one loop of torchctrl. It runs a controller
-``u = policy(state, k)`` (``state`` float32 ``[B, 3]`` world (x, y, θ), ``k`` int64 ``[B]``
-step index; returns ``[B, 2]`` (v, ω)) on a :class:`torchctrl.plant.Plant` for B noise seeds
-at once. The noise of each seed is drawn up front from its own generator
-(:func:`draw_noise`), so two controllers run on the same seed see exactly the same
-disturbances, in every plant, and a batch gives the same trajectories as running the seeds
-one by one. Kinematic evaluation (:func:`simulate`), MuJoCo evaluation, rendering,
-demonstrations and DAgger all run through it.
-
-:func:`as_policy` is the one door for controllers: a built-in name (``"baseline"``,
-``"cec"``), a policy file (``docs/policy.md``), a loaded file, a :class:`torchctrl.cec.CECPolicy`,
-a torch module or any callable with the signature above.
+:func:`closed_loop` runs ``u[B, 2] = policy(state[B, 3] float32, k[B] int64)`` on a
+:class:`torchctrl.plant.Plant` for B seeds at once, each seed's noise from its own generator
+(:func:`draw_noise`): a batch equals its seeds run one by one, in every plant.
+:func:`as_policy` is the one door for controllers.
 """
 
 from __future__ import annotations
@@ -28,23 +20,6 @@ from torchctrl.model import obstacle_clearance
 from torchctrl.plant import KinematicPlant, Plant
 from torchctrl.scenario import Scenario
 
-__all__ = [
-    "BUILTIN_POLICIES",
-    "Policy",
-    "NamedPolicy",
-    "Rollout",
-    "StepEvent",
-    "SimulationError",
-    "as_policy",
-    "call_policy",
-    "check_run",
-    "closed_loop",
-    "min_clearance",
-    "draw_noise",
-    "draw_noise_batch",
-    "simulate",
-]
-
 Policy = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 """``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``."""
 
@@ -58,28 +33,16 @@ class Rollout:
     """The record of one batched closed-loop run (B seeds, T steps). Tensors are float64."""
 
     scenario: Scenario
-    """The scenario that was simulated."""
-    seeds: tuple[int, ...]
-    """The noise seed of each batch row."""
-    states: torch.Tensor
-    """[B, T + 1, 3] states x_0 … x_T."""
-    controls: torch.Tensor
-    """[B, T, 2] applied controls u_0 … u_{T−1} (after clamping to the bounds)."""
-    noise: torch.Tensor
-    """[B, T, 3] the motion noise w_0 … w_{T−1} that was added."""
-    step_time_s: torch.Tensor
-    """[T] wall time of each controller call (one call serves the whole batch)."""
-    clamped: int
-    """Number of control components the controller returned outside the bounds (clamped)."""
-    clearance: torch.Tensor = field(init=False)
-    """[B, T + 1] smallest obstacle clearance of the robot disc at each state (< 0: collision),
-    derived from ``states`` and the scenario's obstacles (:func:`min_clearance`)."""
-    info: dict[str, torch.Tensor] = field(default_factory=dict)
-    """The plant's per-step reports, each [B, T] (``collision``, and the plant's own)."""
-    plant_s: float = 0.0
-    """Wall time spent in the plant's steps for the whole batch, seconds."""
-    first_step: int = 0
-    """Step index k of x_0 (the policy saw k = first_step + t at step t)."""
+    seeds: tuple[int, ...]  # the noise seed of each batch row
+    states: torch.Tensor  # [B, T + 1, 3] x_0 … x_T
+    controls: torch.Tensor  # [B, T, 2] u_0 … u_{T−1} as applied (clamped to the bounds)
+    noise: torch.Tensor  # [B, T, 3] the motion noise w_0 … w_{T−1} that was added
+    step_time_s: torch.Tensor  # [T] wall time of each controller call (one serves the batch)
+    clamped: int  # control components the controller returned outside the bounds
+    clearance: torch.Tensor = field(init=False)  # [B, T + 1] :func:`min_clearance` (< 0: hit)
+    info: dict[str, torch.Tensor] = field(default_factory=dict)  # plant reports, each [B, T]
+    plant_s: float = 0.0  # wall time of the plant's steps for the whole batch, seconds
+    first_step: int = 0  # step index k of x_0 (the policy saw k = first_step + t)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "clearance", min_clearance(self.states, self.scenario))
@@ -95,18 +58,11 @@ class Rollout:
 
 
 def draw_noise(scenario: Scenario, seed: int, steps: int) -> torch.Tensor:
-    """The motion noise sequence of one seed: float64 ``[steps, 3]``, w_k ~ N(0, diag(σ²)).
-
-    Drawn from a CPU generator seeded with ``seed`` alone, so it depends on nothing else.
-    """
+    """float64 ``[steps, 3]`` motion noise w_k ~ N(0, diag(σ²)) of one seed, drawn from a CPU
+    generator seeded with ``seed`` alone."""
     gen = torch.Generator().manual_seed(int(seed))
     std = torch.tensor(scenario.noise_std, dtype=torch.float64)
     return torch.randn(steps, 3, generator=gen, dtype=torch.float64) * std
-
-
-def draw_noise_batch(scenario: Scenario, seeds: Sequence[int], steps: int) -> torch.Tensor:
-    """[B, steps, 3]: :func:`draw_noise` of each seed, stacked."""
-    return torch.stack([draw_noise(scenario, s, steps) for s in seeds])
 
 
 def min_clearance(states: torch.Tensor, scenario: Scenario) -> torch.Tensor:
@@ -118,44 +74,9 @@ def min_clearance(states: torch.Tensor, scenario: Scenario) -> torch.Tensor:
     return torch.stack(per_obstacle, dim=-1).min(dim=-1).values
 
 
-def check_run(
-    scenario: Scenario, seeds: Sequence[int], steps: int | None
-) -> tuple[tuple[int, ...], int]:
-    """Validated (seeds, steps) of a closed-loop run; ``steps=None`` is the episode length."""
-    seeds = tuple(int(s) for s in seeds)
-    if not seeds:
-        raise ValueError("seeds: need at least one seed")
-    steps = scenario.episode_steps if steps is None else int(steps)
-    if steps < 1:
-        raise ValueError(f"steps: must be ≥ 1, got {steps}")
-    return seeds, steps
-
-
-def call_policy(
-    policy: Policy,
-    state: torch.Tensor,
-    k: int,
-    seeds: Sequence[int],
-    low: torch.Tensor,
-    high: torch.Tensor,
-) -> tuple[torch.Tensor, float, int]:
-    """One controller call as every simulator makes it.
-
-    Passes ``state`` [B, 3] as float32 and k as int64 [B], times the call, checks the shape
-    and finiteness of the result, and clamps it into [low, high] ([2] each).
-
-    Returns:
-        (u [B, 2] float64 clamped, seconds of the call, number of clamped components).
-
-    Raises:
-        SimulationError: a wrong shape or a non-finite control (naming the seeds).
-    """
-    batch = state.shape[0]
-    k_vec = torch.full((batch,), k, dtype=torch.int64)
-    state32 = state.to(torch.float32)
-    start = time.perf_counter()
-    u = policy(state32, k_vec)
-    seconds = time.perf_counter() - start
+def _checked(u: Any, batch: int, k: int, seeds: Sequence[int]) -> torch.Tensor:
+    """The controller's output as float64 [B, 2]; SimulationError for a wrong shape or a
+    non-finite control (naming the seeds)."""
     u = torch.as_tensor(u)
     if u.shape != (batch, 2):
         raise SimulationError(
@@ -167,62 +88,52 @@ def call_policy(
         raise SimulationError(
             f"policy returned a non-finite control at step {k} for seeds {[seeds[i] for i in bad]}"
         )
-    clamped = int(((u < low) | (u > high)).sum())
-    return torch.clamp(u, low, high), seconds, clamped
+    return u
 
 
 @dataclass(frozen=True)
 class StepEvent:
     """What :func:`closed_loop` hands its ``on_step`` callback after each control step."""
 
-    t: int
-    """Step within the run (0 … T − 1)."""
-    k: int
-    """Step index the policy saw (``first_step + t``)."""
-    states: torch.Tensor
-    """[B, 3] float64 x_t."""
-    controls: torch.Tensor
-    """[B, 2] float64 u_t as applied (clamped)."""
-    next_states: torch.Tensor
-    """[B, 3] float64 x_{t+1}."""
-    info: dict[str, torch.Tensor]
-    """The plant's [B] reports on the step (``collision``, ...)."""
+    t: int  # step within the run (0 … T − 1)
+    k: int  # step index the policy saw (first_step + t)
+    states: torch.Tensor  # [B, 3] float64 x_t
+    controls: torch.Tensor  # [B, 2] float64 u_t as applied (clamped)
+    next_states: torch.Tensor  # [B, 3] float64 x_{t+1}
+    info: dict[str, torch.Tensor]  # the plant's [B] reports on the step (collision, ...)
     plant: Plant
-    """The plant (e.g. to render it)."""
 
 
-def _initial_states(
-    scenario: Scenario, initial_states: Sequence[float] | torch.Tensor | None, batch: int
-) -> torch.Tensor:
-    x0 = torch.as_tensor(
-        scenario.initial_state if initial_states is None else initial_states, dtype=torch.float64
-    )
+def _run_inputs(
+    scenario: Scenario,
+    seeds: Sequence[int],
+    steps: int | None,
+    initial_states: Sequence[float] | torch.Tensor | None,
+    noise: torch.Tensor | None,
+) -> tuple[tuple[int, ...], int, torch.Tensor, torch.Tensor]:
+    """Checked seeds, T (default the episode length), x_0 [B, 3] (default the scenario's) and
+    noise [B, T, 3] (default :func:`draw_noise` of each seed)."""
+    seeds = tuple(int(s) for s in seeds)
+    if not seeds:
+        raise ValueError("seeds: need at least one seed")
+    steps = scenario.episode_steps if steps is None else int(steps)
+    if steps < 1:
+        raise ValueError(f"steps: must be ≥ 1, got {steps}")
+    batch = len(seeds)
+    if noise is None:
+        noise = torch.stack([draw_noise(scenario, s, steps) for s in seeds])
+    noise = torch.as_tensor(noise, dtype=torch.float64)
+    if noise.shape != (batch, steps, 3):
+        raise ValueError(
+            f"noise: expected [{batch}, {steps}, 3] (seeds × steps), got {tuple(noise.shape)}"
+        )
+    x0 = scenario.initial_state if initial_states is None else initial_states
+    x0 = torch.as_tensor(x0, dtype=torch.float64)
     if x0.shape == (3,):
         x0 = x0.expand(batch, 3)
     if x0.shape != (batch, 3):
         raise ValueError(f"initial_states: expected [3] or [{batch}, 3], got {tuple(x0.shape)}")
-    return x0.clone()
-
-
-def _run_noise(
-    scenario: Scenario, seeds: tuple[int, ...], steps: int, noise: torch.Tensor | None
-) -> torch.Tensor:
-    if noise is None:
-        return draw_noise_batch(scenario, seeds, steps)
-    noise = torch.as_tensor(noise, dtype=torch.float64)
-    if noise.shape != (len(seeds), steps, 3):
-        raise ValueError(
-            f"noise: expected [{len(seeds)}, {steps}, 3] (seeds × steps), got {tuple(noise.shape)}"
-        )
-    return noise
-
-
-def _step_range(steps: int, progress: str | None) -> Any:
-    if progress is None:
-        return range(steps)
-    from tqdm import tqdm
-
-    return tqdm(range(steps), desc=progress, unit="step", leave=False)
+    return seeds, steps, x0.clone(), noise
 
 
 def closed_loop(
@@ -236,35 +147,22 @@ def closed_loop(
     on_step: Callable[[StepEvent], None] | None = None,
     progress: str | None = None,
 ) -> Rollout:
-    """Run ``policy`` on ``plant`` in closed loop, one batch row per seed.
+    """Run ``policy`` on ``plant`` in closed loop, one batch row per seed (B = len(seeds)).
 
-    At step t (k = ``first_step`` + t) the policy sees x_t as float32 [B, 3] and k as int64
-    [B] (:func:`call_policy`: shape and finiteness checked, clamped to the bounds, clamps
-    counted); the plant applies u_t and the noise w_t of each row:
-    x_{t+1} = plant.step(u_t, w_t). A policy with a ``reset()`` method (a
-    :class:`torchctrl.cec.CECPolicy`: its warm starts and records) is reset first, so a run
-    depends on its seeds alone, not on what the policy ran before.
-
-    Args:
-        plant: B robots of the scenario (:class:`torchctrl.plant.Plant`).
-        policy: ``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``.
-        seeds: one noise seed per batch row (B = len(seeds)).
-        steps: run length T (default ``scenario.episode_steps``).
-        initial_states: (x, y, θ) for all rows, or ``[B, 3]`` (default the scenario's).
-        first_step: the step index k of x_0 (the reference phase the run starts at).
-        noise: [B, T, 3] motion noise; default :func:`draw_noise` of each seed for T steps.
-        on_step: called with a :class:`StepEvent` after every step (rendering, logging).
-        progress: a tqdm bar over the steps with this label (None: no bar).
-
-    Raises:
-        SimulationError: the policy returned a wrong shape or a non-finite control.
+    At step t (k = ``first_step`` + t) the policy sees x_t as float32 and k as int64 [B] (a
+    timed call; its control is checked and clamped to the bounds, clamps counted), and
+    x_{t+1} = plant.step(u_t, w_t). A policy with a ``reset()`` method (a CEC) is reset first,
+    so a run depends on its seeds alone. ``steps`` defaults to the episode length;
+    ``initial_states`` is (x, y, θ) or [B, 3] (default the scenario's); ``noise`` [B, T, 3]
+    defaults to :func:`draw_noise` of each seed; ``on_step`` gets a :class:`StepEvent` after
+    every step; ``progress`` labels a tqdm bar (None: no bar). A wrong shape or a non-finite
+    control raises :class:`SimulationError`.
     """
     scenario = plant.scenario
-    seeds, steps = check_run(scenario, seeds, steps)
+    seeds, steps, x0, noise = _run_inputs(scenario, seeds, steps, initial_states, noise)
     batch = len(seeds)
-    noise = _run_noise(scenario, seeds, steps, noise)
     states = torch.empty(batch, steps + 1, 3, dtype=torch.float64)
-    states[:, 0] = plant.reset(_initial_states(scenario, initial_states, batch))
+    states[:, 0] = plant.reset(x0)
     controls = torch.empty(batch, steps, 2, dtype=torch.float64)
     step_time = torch.empty(steps, dtype=torch.float64)
     low = torch.tensor(scenario.control_low, dtype=torch.float64)
@@ -274,11 +172,20 @@ def closed_loop(
     reset = getattr(policy, "reset", None)
     if callable(reset):
         reset()
+    from tqdm import tqdm
+
+    bar = tqdm(range(steps), desc=progress, unit="step", leave=False, disable=progress is None)
     with torch.no_grad():
-        for t in _step_range(steps, progress):
+        for t in bar:
             k = first_step + t
-            u, step_time[t], n_clamped = call_policy(policy, states[:, t], k, seeds, low, high)
-            clamped += n_clamped
+            k_vec = torch.full((batch,), k, dtype=torch.int64)
+            state32 = states[:, t].to(torch.float32)
+            start = time.perf_counter()
+            u = policy(state32, k_vec)
+            step_time[t] = time.perf_counter() - start
+            u = _checked(u, batch, k, seeds)
+            clamped += int(((u < low) | (u > high)).sum())
+            u = torch.clamp(u, low, high)
             controls[:, t] = u
             start = time.perf_counter()
             states[:, t + 1] = plant.step(u, noise[:, t])
@@ -286,17 +193,9 @@ def closed_loop(
             infos.append(plant.info())
             if on_step is not None:
                 on_step(StepEvent(t, k, states[:, t], u, states[:, t + 1], infos[-1], plant))
+    info = {key: torch.stack([i[key] for i in infos], dim=1) for key in infos[0]}
     return Rollout(
-        scenario=scenario,
-        seeds=seeds,
-        states=states,
-        controls=controls,
-        noise=noise,
-        step_time_s=step_time,
-        clamped=clamped,
-        info={key: torch.stack([i[key] for i in infos], dim=1) for key in infos[0]},
-        plant_s=plant_s,
-        first_step=first_step,
+        scenario, seeds, states, controls, noise, step_time, clamped, info, plant_s, first_step
     )
 
 
@@ -307,20 +206,8 @@ def simulate(
     steps: int | None = None,
     initial_state: Sequence[float] | torch.Tensor | None = None,
 ) -> Rollout:
-    """Run ``policy`` in closed loop on the scenario's kinematic plant, every seed at once.
-
-    :func:`closed_loop` on a :class:`torchctrl.plant.KinematicPlant` (float64).
-
-    Args:
-        scenario: the task (plant, Δ, bounds, noise, obstacles).
-        policy: ``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``.
-        seeds: one noise seed per batch row (B = len(seeds)).
-        steps: episode length T (default ``scenario.episode_steps``).
-        initial_state: (x, y, θ) for all rows, or ``[B, 3]`` (default the scenario's).
-
-    Raises:
-        SimulationError: the policy returned a wrong shape or a non-finite control.
-    """
+    """:func:`closed_loop` of ``policy`` on the scenario's (float64)
+    :class:`torchctrl.plant.KinematicPlant`, every seed at once."""
     return closed_loop(KinematicPlant(scenario), policy, seeds, steps, initial_state)
 
 
@@ -333,27 +220,20 @@ BUILTIN_POLICIES = ("baseline", "cec")
 class NamedPolicy:
     """A controller as every loop takes it, with the name its records carry."""
 
-    name: str
-    """Display name (``"baseline"``, ``"cec"``, ``"<kind>:<file stem>"``, a class name)."""
+    name: str  # "baseline", "cec", "<kind>:<file stem>", a class name
     policy: Policy
-    """``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``."""
-    trained_for: Scenario | None = None
-    """The scenario the policy was made for (a file's meta.json, a CEC's), None if unknown."""
+    trained_for: Scenario | None = None  # the scenario it was made for (None: unknown)
 
     def __call__(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         return self.policy(state, k)
 
 
-def _is_cec(obj: Any) -> bool:
-    # A CECPolicy instance exists only once its module is imported: no CasADi import here.
+def _callable_name(obj: Any) -> str:
     import sys
 
-    module = sys.modules.get("torchctrl.cec.controller")
-    return module is not None and isinstance(obj, module.CECPolicy)
-
-
-def _callable_name(obj: Any) -> str:
-    if _is_cec(obj):
+    # A CECPolicy exists only once its module is imported: no CasADi import here.
+    cec = sys.modules.get("torchctrl.cec.controller")
+    if cec is not None and isinstance(obj, cec.CECPolicy):
         return "cec"
     if isinstance(obj, torch.jit.ScriptModule):
         return str(obj.original_name)
@@ -361,20 +241,12 @@ def _callable_name(obj: Any) -> str:
 
 
 def as_policy(spec: Any, scenario: Scenario | None = None, name: str | None = None) -> NamedPolicy:
-    """The one door for controllers: ``spec`` as a :class:`NamedPolicy`.
-
-    ``spec`` is one of: a built-in name of :data:`BUILTIN_POLICIES` (``"baseline"``: the
-    course's proportional controller, ``"cec"``: :class:`torchctrl.cec.CECPolicy`; both built
-    from ``scenario``, which they need); a policy file path (loaded through the contract,
-    :func:`torchctrl.export.load_policy`); a :class:`torchctrl.export.LoadedPolicy`; a
-    (name, policy) pair; a :class:`NamedPolicy`; or any callable
-    ``u[B, 2] = f(state[B, 3] float32, k[B] int64)`` (a CECPolicy, a torch module, a function).
-    ``name`` overrides the display name.
-
-    Raises:
-        ValueError: an unknown name, or a built-in without a scenario.
-        PolicyFileError: a file that is not a policy.
-        TypeError: anything else that is not callable.
+    """The one door for controllers: ``spec`` as a :class:`NamedPolicy` (``name`` overrides the
+    display name). ``spec``: ``"baseline"`` (the course's proportional controller) or ``"cec"``,
+    both built from ``scenario``; a policy file (:func:`torchctrl.export.load_policy`) or a
+    loaded one; a (name, policy) pair; a :class:`NamedPolicy`; or any :data:`Policy` callable.
+    Raises ValueError (an unknown name, a built-in without a scenario), PolicyFileError (a file
+    that is not a policy) or TypeError (anything else not callable).
     """
     from torchctrl.export import LoadedPolicy, load_policy
 

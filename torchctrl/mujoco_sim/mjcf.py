@@ -1,48 +1,19 @@
 """The MuJoCo robot, generated from the scenario: MJCF text for a differential-drive base.
 
-The model (:func:`build_mjcf`) holds, in world coordinates (metres, z up):
-
-* a floor plane;
-* one free-floating base body ``base`` whose origin is the midpoint of the wheel axle at
-  wheel-centre height. Its pose (x, y, yaw) is the unicycle state (x, y, θ). It carries
-  - ``chassis``: a vertical cylinder of radius ``scenario.robot_radius`` (the robot disc of
-    the geometric collision check), raised ``chassis_clearance`` above the floor, colliding
-    with the obstacles (collision bit 2) and with the floor (bit 1: its rim stops the body
-    from pitching about the axle more than a few degrees, e.g. when it pushes an obstacle);
-  - ``wheel_left`` / ``wheel_right``: two driven wheels of radius ``wheel_radius`` on hinge
-    joints about the body y axis, at y = ±``wheel_separation``/2, each with a velocity
-    actuator (force = kv·(ω_cmd − ω_wheel), torque limited to give at most
-    ``max_acceleration``); they touch only the floor (bit 1) with friction ``wheel_friction``;
-  - ``caster``: a frictionless sphere (condim 1) at x = −``caster_offset`` that carries the
-    rest of the weight; the ballast puts the centre of mass between it and the axle;
-* one vertical cylinder per obstacle (geom ``obstacle_<i>``, all in the static body
-  ``obstacles``) of the obstacle's radius at its position (bit 2);
-* a contact sensor ``chassis_obstacles`` (data ``found dist``, reduced to the deepest
-  contact) between the chassis and the obstacles, read after every substep.
-
-Wheel speeds follow from (v, ω) by the differential-drive kinematics
-ω_R = (v + ω·b/2)/r, ω_L = (v − ω·b/2)/r (b: wheel separation, r: wheel radius), see
-:func:`wheel_speeds`.
+A floor; a free ``base`` (origin: the axle midpoint; its (x, y, yaw) is the unicycle state) with
+the ``chassis`` cylinder of the scenario's robot radius (colliding with obstacles and floor), two
+velocity-servoed wheels at y = ±b/2 and a frictionless caster; one cylinder ``obstacle_<i>`` per
+obstacle; a contact sensor ``chassis_obstacles`` (the deepest contact). Wheel speeds follow from
+(v, ω) by ω_R = (v + ω·b/2)/r, ω_L = (v − ω·b/2)/r (:func:`wheel_speeds`).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 from torchctrl.scenario import Scenario, require
-
-__all__ = ["RobotConfig", "build_mjcf", "wheel_speeds", "GEOM_NAMES"]
-
-GEOM_NAMES = {
-    "floor": "floor",
-    "chassis": "chassis",
-    "wheel_left": "wheel_left",
-    "wheel_right": "wheel_right",
-    "caster": "caster",
-}
-"""Names of the robot's geoms in the generated model (obstacles are ``obstacle_<i>``)."""
 
 
 @dataclass(frozen=True)
@@ -83,34 +54,16 @@ class RobotConfig:
     """Height of the obstacle cylinders, m."""
 
     def __post_init__(self) -> None:
-        for name in (
-            "timestep",
-            "wheel_radius",
-            "wheel_width",
-            "wheel_separation",
-            "chassis_height",
-            "caster_radius",
-            "caster_offset",
-            "base_mass",
-            "com_height",
-            "wheel_mass",
-            "wheel_friction",
-            "actuator_kv",
-            "max_acceleration",
-            "obstacle_height",
-        ):
+        non_negative = ("chassis_clearance", "com_offset")
+        positive = [f.name for f in fields(self) if f.name not in non_negative]
+        for name in [*positive, *non_negative]:
             value = getattr(self, name)
+            sign = "≥" if name in non_negative else ">"
+            number = isinstance(value, (int, float)) and math.isfinite(value)
             require(
-                isinstance(value, (int, float)) and math.isfinite(value) and value > 0,
+                number and (value >= 0 if sign == "≥" else value > 0),
                 f"robot.{name}",
-                f"must be a finite number > 0, got {value!r}",
-            )
-        for name in ("chassis_clearance", "com_offset"):
-            value = getattr(self, name)
-            require(
-                isinstance(value, (int, float)) and math.isfinite(value) and value >= 0,
-                f"robot.{name}",
-                f"must be a finite number ≥ 0, got {value!r}",
+                f"must be a finite number {sign} 0, got {value!r}",
             )
         require(
             self.com_offset < self.caster_offset,
@@ -128,13 +81,12 @@ class RobotConfig:
         """Fail unless the wheels and the caster fit inside the robot disc and Δ divides."""
         radius = scenario.robot_radius
         require(radius > 0, "robot_radius", "the MuJoCo robot needs a robot_radius > 0")
-        wheel_reach = math.hypot(
-            self.wheel_separation / 2 + self.wheel_width / 2, self.wheel_radius
-        )
+        side = self.wheel_separation / 2 + self.wheel_width / 2
         require(
-            self.wheel_separation / 2 + self.wheel_width / 2 < radius,
+            side < radius,
             "robot.wheel_separation",
-            f"wheels reach {wheel_reach:.3f} m sideways, outside the robot disc of radius {radius}",
+            f"wheels reach {math.hypot(side, self.wheel_radius):.3f} m sideways, outside the robot "
+            f"disc of radius {radius}",
         )
         require(
             self.caster_offset + self.caster_radius < radius,
@@ -155,25 +107,18 @@ class RobotConfig:
         return int(round(scenario.dt / self.timestep))
 
     @property
-    def total_mass(self) -> float:
-        """Base plus wheels, kg."""
-        return self.base_mass + 2 * self.wheel_mass
-
-    @property
     def torque_limit(self) -> float:
-        """Per-wheel torque bound τ = m·a_max·r/2, N·m (two wheels share the force m·a)."""
-        return self.total_mass * self.max_acceleration * self.wheel_radius / 2
+        """Per-wheel torque bound τ = m·a_max·r/2, N·m, m = base + 2 wheels (the two wheels share
+        the force m·a)."""
+        mass = self.base_mass + 2 * self.wheel_mass
+        return mass * self.max_acceleration * self.wheel_radius / 2
 
 
 def wheel_speeds(
     v: Any, w: Any, robot: RobotConfig, rolling_radius: float | None = None
 ) -> tuple[Any, Any]:
-    """(ω_L, ω_R) in rad/s of the wheels for a body speed v (m/s) and turn rate ω (rad/s).
-
-    ω_L = (v − ω·b/2)/r, ω_R = (v + ω·b/2)/r; a positive wheel speed rolls forward.
-    ``rolling_radius`` replaces the nominal r (the axle height of the settled robot, which
-    the soft contacts make slightly smaller). Works on floats and NumPy arrays alike.
-    """
+    """(ω_L, ω_R) = ((v − ω·b/2)/r, (v + ω·b/2)/r) in rad/s (positive rolls forward) for floats
+    or arrays; ``rolling_radius`` replaces the nominal r (the settled robot's axle height)."""
     half = robot.wheel_separation / 2
     r = robot.wheel_radius if rolling_radius is None else rolling_radius
     return (v - w * half) / r, (v + w * half) / r
@@ -187,171 +132,101 @@ def _vec(*xs: float) -> str:
     return " ".join(_f(x) for x in xs)
 
 
-def _header(scenario: Scenario, robot: RobotConfig) -> list[str]:
-    """Compiler, options, visual settings, the floor's texture and the floor plane."""
+def _base(scenario: Scenario, robot: RobotConfig) -> str:
+    """The free-floating base (origin: the axle midpoint at wheel-centre height z = r): chassis,
+    heading mark, caster and the two wheels on hinges about the body y axis. The base's inertia
+    is a solid disc's of the chassis size."""
+    r, radius, height = robot.wheel_radius, scenario.robot_radius, robot.chassis_height
+    x0, y0, th0 = scenario.initial_state
+    chassis_z = robot.chassis_clearance + height / 2 - r
+    m, mw = robot.base_mass, robot.wheel_mass
+    ixx = m * (3 * radius**2 + height**2) / 12
+    izz = m * radius**2 / 2
+    iw_axis = mw * r**2 / 2
+    iw_other = mw * (3 * r**2 + robot.wheel_width**2) / 12
+    wheels = "".join(
+        f"""\
+      <body name="wheel_{side}" pos="{_vec(0.0, sign * (robot.wheel_separation / 2), 0.0)}">
+        <joint name="wheel_{side}" type="hinge" axis="0 1 0" />
+        <inertial pos="0 0 0" mass="{_f(mw)}" diaginertia="{_vec(iw_other, iw_axis, iw_other)}"/>
+        <geom name="wheel_{side}" type="cylinder" size="{_f(r)} {_f(robot.wheel_width / 2)}" quat="0.70710678 0.70710678 0 0" rgba="0.1 0.1 0.1 1" contype="1" conaffinity="1" condim="3" friction="{_f(robot.wheel_friction)} 0.005 0.0001" mass="0"/>
+      </body>
+"""
+        for side, sign in (("left", 1.0), ("right", -1.0))
+    )
+    return f"""\
+    <body name="base" pos="{_vec(x0, y0, r)}" quat="{_vec(math.cos(th0 / 2), 0.0, 0.0, math.sin(th0 / 2))}">
+      <freejoint name="base"/>
+      <inertial pos="{_vec(-robot.com_offset, 0.0, robot.com_height - r)}" mass="{_f(m)}" diaginertia="{_vec(ixx, ixx, izz)}"/>
+      <geom name="chassis" type="cylinder" size="{_f(radius)} {_f(height / 2)}" pos="{_vec(0.0, 0.0, chassis_z)}" rgba="0.15 0.35 0.75 0.9" contype="3" conaffinity="3" mass="0"/>
+      <site name="heading" type="box" size="{_vec(radius * 0.45, 0.02, 0.01)}" pos="{_vec(radius * 0.45, 0.0, chassis_z + height / 2)}" rgba="1 0.85 0.1 1"/>
+      <geom name="caster" type="sphere" size="{_f(robot.caster_radius)}" pos="{_vec(-robot.caster_offset, 0.0, robot.caster_radius - r)}" rgba="0.2 0.2 0.2 1" contype="1" conaffinity="1" condim="1" mass="0"/>
+{wheels}    </body>
+"""
+
+
+def build_mjcf(scenario: Scenario, robot: RobotConfig | None = None, markers: bool = True) -> str:
+    """The MJCF text (for ``mujoco.MjModel.from_xml_string``) of the robot and the scenario's
+    obstacles (one cylinder each, in one static body for one contact sensor); ``markers`` adds
+    visual-only markers (no collisions, no mass): the reference path as small dots and a mocap
+    sphere ``reference_marker`` for the current reference point."""
+    robot = robot or RobotConfig()
+    robot.check_fits(scenario)
+    ref = scenario.reference_table()
     x0, y0, _ = scenario.initial_state
     extent = 2.0 + max(
         [abs(x0), abs(y0)]
         + [abs(o.x) + o.radius for o in scenario.obstacles]
         + [abs(o.y) + o.radius for o in scenario.obstacles]
-        + [float(abs(v)) for v in scenario.reference_table()[:, :2].ravel()]
+        + [float(abs(v)) for v in ref[:, :2].ravel()]
     )
-    return [
-        f'<mujoco model="torchctrl_diffdrive_{scenario.name}">',
-        '  <compiler angle="radian" autolimits="true"/>',
-        f'  <option timestep="{_f(robot.timestep)}" integrator="implicitfast" gravity="0 0 -9.81"/>',
-        '  <visual><global offwidth="1280" offheight="1280"/><quality shadowsize="2048" numslices="24" numstacks="8"/></visual>',
-        "  <asset>",
-        '    <texture name="grid" type="2d" builtin="checker" width="512" height="512" '
-        'rgb1="0.82 0.82 0.80" rgb2="0.74 0.74 0.72"/>',
-        '    <material name="grid" texture="grid" texrepeat="1 1" texuniform="true"/>',
-        "  </asset>",
-        "  <default>",
-        '    <geom contype="0" conaffinity="0" condim="1" margin="0"/>',
-        "  </default>",
-        "  <worldbody>",
-        '    <light name="sun" pos="0 0 8" dir="0 0 -1" directional="true" diffuse="0.8 0.8 0.8"/>',
-        f'    <geom name="floor" type="plane" size="{_f(extent)} {_f(extent)} 0.1" '
-        'material="grid" contype="1" conaffinity="1" condim="1"/>',
-    ]
-
-
-def _obstacles(scenario: Scenario, robot: RobotConfig) -> list[str]:
-    """One cylinder ``obstacle_<i>`` per obstacle of the scenario (none for none), in one
-    static body, so that one contact sensor sees all of them."""
     half = robot.obstacle_height / 2
-    lines = ['    <body name="obstacles">']
-    for i, obs in enumerate(scenario.obstacles):
-        lines.append(
-            f'      <geom name="obstacle_{i}" type="cylinder" size="{_f(obs.radius)} '
-            f'{_f(half)}" pos="{_vec(obs.x, obs.y, half)}" '
-            'rgba="0.45 0.45 0.5 1" contype="2" conaffinity="2" solref="0.01 1"/>'
-        )
-    lines.append("    </body>")
-    return lines
-
-
-def _reference_dots(scenario: Scenario) -> list[str]:
-    """Visual-only dots along the reference path."""
-    return [
-        f'    <site name="ref_{k}" type="box" size="0.022 0.022 0.002" pos="{_vec(rx, ry, 0.005)}" '
-        'rgba="0.1 0.1 0.1 0.6"/>'
-        for k, (rx, ry, _) in enumerate(scenario.reference_table())
-    ]
-
-
-def _base(scenario: Scenario, robot: RobotConfig) -> list[str]:
-    """The free-floating base: chassis, heading mark, caster and the two wheel bodies."""
-    r = robot.wheel_radius
-    radius = scenario.robot_radius
-    x0, y0, th0 = scenario.initial_state
-    # Base origin: axle midpoint at wheel-centre height above the floor (z = r).
-    chassis_z = robot.chassis_clearance + robot.chassis_height / 2 - r
-    caster_z = robot.caster_radius - r
-    com_z = robot.com_height - r
-    m = robot.base_mass
-    # Inertia of the base as a solid disc of the chassis size (a reasonable estimate).
-    ixx = m * (3 * radius**2 + robot.chassis_height**2) / 12
-    izz = m * radius**2 / 2
-    quat = _vec(math.cos(th0 / 2), 0.0, 0.0, math.sin(th0 / 2))
-    lines = [
-        f'    <body name="base" pos="{_vec(x0, y0, r)}" quat="{quat}">',
-        '      <freejoint name="base"/>',
-        f'      <inertial pos="{_vec(-robot.com_offset, 0.0, com_z)}" mass="{_f(m)}" '
-        f'diaginertia="{_vec(ixx, ixx, izz)}"/>',
-        f'      <geom name="chassis" type="cylinder" size="{_f(radius)} {_f(robot.chassis_height / 2)}" '
-        f'pos="{_vec(0.0, 0.0, chassis_z)}" rgba="0.15 0.35 0.75 0.9" contype="3" conaffinity="3" '
-        'mass="0"/>',
-        f'      <site name="heading" type="box" size="{_vec(radius * 0.45, 0.02, 0.01)}" '
-        f'pos="{_vec(radius * 0.45, 0.0, chassis_z + robot.chassis_height / 2)}" rgba="1 0.85 0.1 1"/>',
-        f'      <geom name="caster" type="sphere" size="{_f(robot.caster_radius)}" '
-        f'pos="{_vec(-robot.caster_offset, 0.0, caster_z)}" rgba="0.2 0.2 0.2 1" contype="1" '
-        'conaffinity="1" condim="1" mass="0"/>',
-    ]
-    return lines + _wheels(robot) + ["    </body>"]
-
-
-def _wheels(robot: RobotConfig) -> list[str]:
-    """The two driven wheels on hinge joints about the body y axis."""
-    r = robot.wheel_radius
-    mw = robot.wheel_mass
-    iw_axis = mw * r**2 / 2
-    iw_other = mw * (3 * r**2 + robot.wheel_width**2) / 12
-    half = robot.wheel_separation / 2
-    lines: list[str] = []
-    for side, sign in (("left", 1.0), ("right", -1.0)):
-        lines += [
-            f'      <body name="wheel_{side}" pos="{_vec(0.0, sign * half, 0.0)}">',
-            f'        <joint name="wheel_{side}" type="hinge" axis="0 1 0" />',
-            f'        <inertial pos="0 0 0" mass="{_f(mw)}" '
-            f'diaginertia="{_vec(iw_other, iw_axis, iw_other)}"/>',
-            f'        <geom name="wheel_{side}" type="cylinder" size="{_f(r)} {_f(robot.wheel_width / 2)}" '
-            'quat="0.70710678 0.70710678 0 0" rgba="0.1 0.1 0.1 1" contype="1" conaffinity="1" '
-            f'condim="3" friction="{_f(robot.wheel_friction)} 0.005 0.0001" mass="0"/>',
-            "      </body>",
-        ]
-    return lines
-
-
-def _reference_marker(scenario: Scenario) -> list[str]:
-    """The mocap sphere ``reference_marker`` for the current reference point."""
-    rx0, ry0, _ = scenario.reference_table()[0]
-    return [
-        f'    <body name="reference_marker" mocap="true" pos="{_vec(rx0, ry0, 0.05)}">',
-        '      <geom name="reference_marker" type="sphere" size="0.06" rgba="0.9 0.2 0.2 0.8"/>',
-        "    </body>",
-    ]
-
-
-def _sensor_and_actuators(scenario: Scenario, robot: RobotConfig) -> list[str]:
-    """The chassis–obstacle contact sensor (with obstacles) and the wheel velocity servos."""
-    lines: list[str] = []
-    if scenario.obstacles:
-        # Chassis–obstacle contacts: how many, and the deepest (most negative distance).
-        lines += [
-            "  <sensor>",
-            '    <contact name="chassis_obstacles" geom1="chassis" body2="obstacles" '
-            'data="found dist" reduce="mindist" num="1"/>',
-            "  </sensor>",
-        ]
-    half = robot.wheel_separation / 2
+    obstacles = "".join(
+        f'      <geom name="obstacle_{i}" type="cylinder" size="{_f(o.radius)} {_f(half)}" pos="{_vec(o.x, o.y, half)}" rgba="0.45 0.45 0.5 1" contype="2" conaffinity="2" solref="0.01 1"/>\n'
+        for i, o in enumerate(scenario.obstacles)
+    )
+    dots = "".join(
+        f'    <site name="ref_{k}" type="box" size="0.022 0.022 0.002" pos="{_vec(rx, ry, 0.005)}" rgba="0.1 0.1 0.1 0.6"/>\n'
+        for k, (rx, ry, _) in enumerate(ref)
+    )
+    marker = f"""\
+    <body name="reference_marker" mocap="true" pos="{_vec(ref[0][0], ref[0][1], 0.05)}">
+      <geom name="reference_marker" type="sphere" size="0.06" rgba="0.9 0.2 0.2 0.8"/>
+    </body>
+"""
+    sensor = """\
+  <sensor>
+    <contact name="chassis_obstacles" geom1="chassis" body2="obstacles" data="found dist" reduce="mindist" num="1"/>
+  </sensor>
+"""
     tau = robot.torque_limit
-    w_max = (
-        scenario.v_bounds[1] + max(abs(b) for b in scenario.w_bounds) * half
-    ) / robot.wheel_radius
-    ctrl_max = 2.0 * max(w_max, 1e-6)
-    lines += ["  <actuator>"]
-    for side in ("left", "right"):
-        lines.append(
-            f'    <velocity name="wheel_{side}" joint="wheel_{side}" kv="{_f(robot.actuator_kv)}" '
-            f'ctrlrange="{_vec(-ctrl_max, ctrl_max)}" forcerange="{_vec(-tau, tau)}"/>'
-        )
-    return lines + ["  </actuator>"]
-
-
-def build_mjcf(scenario: Scenario, robot: RobotConfig | None = None, markers: bool = True) -> str:
-    """The MJCF XML text of the robot and the scenario's obstacles.
-
-    Args:
-        scenario: supplies the robot radius (the chassis disc), the obstacles (one cylinder
-            each, of their radius at their positions; none for a scenario without
-            obstacles), the initial pose and the reference.
-        robot: the physical parameters (default :class:`RobotConfig`).
-        markers: also add visual-only markers (no collisions, no mass): the reference path as
-            small dots and a mocap sphere ``reference_marker`` for the current reference point.
-
-    Returns:
-        The model as MJCF text (load it with ``mujoco.MjModel.from_xml_string``).
-    """
-    robot = robot or RobotConfig()
-    robot.check_fits(scenario)
-    lines = _header(scenario, robot) + _obstacles(scenario, robot)
-    if markers:
-        lines += _reference_dots(scenario)
-    lines += _base(scenario, robot)
-    if markers:
-        lines += _reference_marker(scenario)
-    lines += ["  </worldbody>"]
-    lines += _sensor_and_actuators(scenario, robot)
-    lines += ["</mujoco>", ""]
-    return "\n".join(lines)
+    w_abs = max(abs(b) for b in scenario.w_bounds)
+    ctrl_max = 2.0 * max(
+        (scenario.v_bounds[1] + w_abs * (robot.wheel_separation / 2)) / robot.wheel_radius, 1e-6
+    )
+    servos = "".join(
+        f'    <velocity name="wheel_{side}" joint="wheel_{side}" kv="{_f(robot.actuator_kv)}" ctrlrange="{_vec(-ctrl_max, ctrl_max)}" forcerange="{_vec(-tau, tau)}"/>\n'
+        for side in ("left", "right")
+    )
+    return f"""\
+<mujoco model="torchctrl_diffdrive_{scenario.name}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{_f(robot.timestep)}" integrator="implicitfast" gravity="0 0 -9.81"/>
+  <visual><global offwidth="1280" offheight="1280"/><quality shadowsize="2048" numslices="24" numstacks="8"/></visual>
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" width="512" height="512" rgb1="0.82 0.82 0.80" rgb2="0.74 0.74 0.72"/>
+    <material name="grid" texture="grid" texrepeat="1 1" texuniform="true"/>
+  </asset>
+  <default>
+    <geom contype="0" conaffinity="0" condim="1" margin="0"/>
+  </default>
+  <worldbody>
+    <light name="sun" pos="0 0 8" dir="0 0 -1" directional="true" diffuse="0.8 0.8 0.8"/>
+    <geom name="floor" type="plane" size="{_f(extent)} {_f(extent)} 0.1" material="grid" contype="1" conaffinity="1" condim="1"/>
+    <body name="obstacles">
+{obstacles}    </body>
+{dots if markers else ""}{_base(scenario, robot)}{marker if markers else ""}  </worldbody>
+{sensor if scenario.obstacles else ""}  <actuator>
+{servos}  </actuator>
+</mujoco>
+"""

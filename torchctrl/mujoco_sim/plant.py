@@ -1,18 +1,12 @@
-"""B MuJoCo robots as one :class:`torchctrl.plant.Plant`.
-
-Row b is a :class:`~torchctrl.mujoco_sim.env.MujocoRobot` with its own ``MjData``; all rows
-share one compiled model. ``step`` holds u_b for Δ on robot b, then applies the motion noise
-w_b as the robot's pose disturbance (:meth:`MujocoRobot.step`), so the kinematic noise of a
-seed is the MuJoCo disturbance of that seed. ``info`` reports, per row:
-
-* ``collision`` (bool): a penetrating chassis–obstacle contact after at least one substep;
-* ``penetration`` (float64, m): the deepest such contact (0 without);
-* ``tilt`` (float64, rad): the base's tilt after the step (0: upright).
-"""
+"""B MuJoCo robots as one :class:`torchctrl.plant.Plant`: row b holds u_b for Δ on its own
+:class:`~torchctrl.mujoco_sim.env.MujocoRobot` (one shared model), then applies w_b as the pose
+disturbance. ``info`` per row: ``collision`` (bool: a penetrating chassis–obstacle contact after a
+substep), ``penetration`` (float64 m, the deepest), ``tilt`` (float64 rad, 0: upright)."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import partial
 
 import numpy as np
 import torch
@@ -21,20 +15,10 @@ from torchctrl.mujoco_sim.env import MujocoRobot
 from torchctrl.mujoco_sim.mjcf import RobotConfig
 from torchctrl.scenario import Scenario
 
-__all__ = ["MujocoPlant"]
-
 
 class MujocoPlant:
-    """MuJoCo robots of one scenario, one per batch row (see the module docstring).
-
-    Args:
-        scenario: the task (robot radius, obstacles, Δ, bounds).
-        robot: physical parameters (default :class:`RobotConfig`).
-        markers: include the visual reference markers in the model.
-
-    The model is compiled at construction, with one robot at rest at the scenario's initial
-    state; :meth:`reset` adds or drops robots to match the batch.
-    """
+    """MuJoCo robots of one scenario, one per batch row; the model is compiled at construction
+    with one robot at rest, and :meth:`reset` adds or drops robots to match the batch."""
 
     def __init__(
         self, scenario: Scenario, robot: RobotConfig | None = None, markers: bool = True
@@ -65,24 +49,18 @@ class MujocoPlant:
         u = controls.detach().to(torch.float64).numpy()
         w = noise.detach().to(torch.float64).numpy()
         self.commands = u
-        batch = len(self.robots)
-        states = torch.empty(batch, 3, dtype=torch.float64)
-        contact = torch.zeros(batch, dtype=torch.bool)
-        depth = torch.zeros(batch, dtype=torch.float64)
-        tilt = torch.zeros(batch, dtype=torch.float64)
-        for b, bot in enumerate(self.robots):
-            hook = None if self.on_substep is None else _row_hook(self.on_substep, b)
-            state, info = bot.step(u[b], w[b], on_substep=hook)
-            states[b] = torch.from_numpy(state)
-            contact[b] = info.contact
-            depth[b] = info.max_penetration
-            tilt[b] = bot.tilt
-        self._info = {"collision": contact, "penetration": depth, "tilt": tilt}
-        return states
+        hook = self.on_substep
+        steps = [
+            bot.step(u[b], w[b], on_substep=None if hook is None else partial(hook, b))
+            for b, bot in enumerate(self.robots)
+        ]
+        infos = [info for _, info in steps]
+        self._info = {
+            "collision": torch.tensor([i.contact for i in infos], dtype=torch.bool),
+            "penetration": torch.tensor([i.max_penetration for i in infos], dtype=torch.float64),
+            "tilt": torch.tensor([bot.tilt for bot in self.robots], dtype=torch.float64),
+        }
+        return torch.from_numpy(np.stack([state for state, _ in steps]))
 
     def info(self) -> dict[str, torch.Tensor]:
         return self._info
-
-
-def _row_hook(hook: Callable[[int, int], None], row: int) -> Callable[[int], None]:
-    return lambda i: hook(row, i)

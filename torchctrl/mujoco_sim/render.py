@@ -1,14 +1,6 @@
 """Offscreen rendering of a MuJoCo episode to a GIF (Pillow) or an MP4 (imageio-ffmpeg).
-
-Headless machines need an offscreen OpenGL back-end, chosen by the environment variable
-``MUJOCO_GL`` **before** ``mujoco`` is first imported in the process: ``egl`` (Debian packages
-``libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0``; Mesa's software rasteriser works without a
-GPU) or ``osmesa`` (``libosmesa6``). ``torchctrl mujoco --video`` sets ``MUJOCO_GL=egl`` when
-it is unset. :func:`gl_backend` names what the current process uses.
-
-GIFs are written with Pillow (a dependency of matplotlib); MP4 needs the ``imageio-ffmpeg``
-package (it ships an ffmpeg binary) and fails with a clear message without it.
-"""
+Headless machines need ``MUJOCO_GL=egl`` (Debian ``libegl1 libegl-mesa0 libgl1-mesa-dri
+libopengl0``) or ``osmesa`` (``libosmesa6``) set before ``mujoco`` is first imported."""
 
 from __future__ import annotations
 
@@ -27,15 +19,6 @@ from torchctrl.mujoco_sim.mjcf import RobotConfig
 from torchctrl.mujoco_sim.plant import MujocoPlant
 from torchctrl.scenario import ConfigError, Scenario, require_int
 from torchctrl.sim import Policy, StepEvent, closed_loop, draw_noise
-
-__all__ = [
-    "RenderError",
-    "VideoConfig",
-    "gl_backend",
-    "FrameRenderer",
-    "render_episode",
-    "write_video",
-]
 
 
 class RenderError(RuntimeError):
@@ -88,8 +71,8 @@ class FrameRenderer:
                 "Install Debian's libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 (EGL) or "
                 "libosmesa6 (OSMesa) and set MUJOCO_GL=egl or osmesa before Python starts."
             ) from exc
-        self._camera = mujoco.MjvCamera()
-        self._camera.type = mujoco.mjtCamera.mjCAMERA_FREE
+        self._camera = cam = mujoco.MjvCamera()
+        cam.type = mujoco.mjtCamera.mjCAMERA_FREE
         scenario = robot.scenario
         pts = np.vstack(
             [scenario.reference_table()[:, :2], np.array(scenario.initial_state[:2])[None]]
@@ -97,10 +80,8 @@ class FrameRenderer:
         )
         center = (pts.min(axis=0) + pts.max(axis=0)) / 2
         span = float(np.max(pts.max(axis=0) - pts.min(axis=0))) + 1.5
-        self._camera.lookat[:] = (center[0], center[1], 0.0)
-        self._camera.distance = span * 1.55
-        self._camera.elevation = -72.0
-        self._camera.azimuth = 90.0
+        cam.lookat[:] = (center[0], center[1], 0.0)
+        cam.distance, cam.elevation, cam.azimuth = span * 1.55, -72.0, 90.0
         self.robot = robot
         # Shadows and reflections cost most of a software-rendered frame and show little here.
         flags = self._renderer.scene.flags
@@ -130,9 +111,8 @@ class FrameRenderer:
 
 
 class _Film:
-    """Frames of one robot's episode: one after each control step, and ``frames_per_step − 1``
-    spread over its substeps. Each frame is labelled with the step, the command (v, ω) and the
-    count of control steps with a chassis–obstacle contact before it."""
+    """Frames of one robot's episode (one after each control step, ``frames_per_step − 1`` over
+    its substeps), labelled with the step, the command (v, ω) and the contact steps so far."""
 
     def __init__(
         self, cam: FrameRenderer, plant: MujocoPlant, video: VideoConfig, name: str, seed: int
@@ -140,8 +120,7 @@ class _Film:
         self.cam, self.plant = cam, plant
         self.every = max(1, plant.substeps // video.frames_per_step)
         self.prefix = f"{name} seed {seed}"
-        self.k = 0
-        self.contact_steps = 0
+        self.k = self.contact_steps = 0
         self.frames = [cam.render(f"{self.prefix}  k=0  t=0.0 s")]
 
     def _label(self) -> str:
@@ -169,20 +148,12 @@ def render_episode(
     video: VideoConfig | None = None,
     name: str = "",
 ) -> list[np.ndarray]:
-    """Run one seed's episode in MuJoCo through :func:`torchctrl.sim.closed_loop` and film it.
-
-    The closed loop is the evaluator's for that seed (same plant, same reset, same held
-    controls, same disturbances: the seed's whole-episode :func:`torchctrl.sim.draw_noise`,
-    of which the first ``video.max_steps`` are filmed), so the film shows the run that was
-    scored.
-
-    Returns the frames, each [H, W, 3] uint8.
-    """
+    """Frames [H, W, 3] uint8 of one seed's MuJoCo episode: the evaluator's closed loop for
+    that seed (same plant, reset and disturbances: the first ``video.max_steps`` of the seed's
+    whole-episode :func:`torchctrl.sim.draw_noise`), so the film shows the run that was scored."""
     video = video or VideoConfig()
     plant = MujocoPlant(scenario, robot)
-    steps = scenario.episode_steps
-    if video.max_steps is not None:
-        steps = min(steps, video.max_steps)
+    steps = min(scenario.episode_steps, video.max_steps or scenario.episode_steps)
     noise = draw_noise(scenario, seed, scenario.episode_steps)[None, :steps]
     with FrameRenderer(plant.robots[0], video.width, video.height) as cam:
         film = _Film(cam, plant, video, name, seed)
@@ -192,11 +163,8 @@ def render_episode(
 
 
 def write_video(frames: Sequence[np.ndarray], path: str | Path, fps: float = 16.0) -> Path:
-    """Write frames to ``.gif`` (Pillow) or ``.mp4`` (imageio-ffmpeg), atomically.
-
-    Raises:
-        RenderError: unknown suffix, no frames, or ``.mp4`` without imageio-ffmpeg.
-    """
+    """Write frames to ``.gif`` (Pillow) or ``.mp4`` (imageio-ffmpeg), atomically; RenderError
+    for an unknown suffix, no frames, or ``.mp4`` without imageio-ffmpeg."""
     from torchctrl.io import atomic_write
 
     path = Path(path)
@@ -207,45 +175,30 @@ def write_video(frames: Sequence[np.ndarray], path: str | Path, fps: float = 16.
         from PIL import Image
 
         images = [Image.fromarray(np.asarray(f)) for f in frames]
-        duration = int(round(1000.0 / fps))
-
-        def write_gif(tmp: Path) -> None:
-            images[0].save(
-                tmp,
-                format="GIF",
-                save_all=True,
-                append_images=images[1:],
-                duration=duration,
-                loop=0,
-            )
-
-        atomic_write(path, write_gif)
-    elif suffix == ".mp4":
-        try:
-            import imageio_ffmpeg
-        except ImportError as exc:
-            raise RenderError(
-                "video: writing .mp4 needs the imageio-ffmpeg package (pip install "
-                "imageio-ffmpeg); or ask for a .gif, which needs only Pillow"
-            ) from exc
-        height, width = np.asarray(frames[0]).shape[:2]
-
-        def write_mp4(tmp: Path) -> None:
-            writer = imageio_ffmpeg.write_frames(
-                str(tmp),
-                (width, height),
-                fps=fps,
-                codec="libx264",
-                pix_fmt_out="yuv420p",
-                macro_block_size=16,
-                output_params=["-f", "mp4"],
-            )
-            writer.send(None)
-            for f in frames:
-                writer.send(np.ascontiguousarray(f))
-            writer.close()
-
-        atomic_write(path, write_mp4)
-    else:
+        duration = int(round(1000.0 / fps))  # ms per frame
+        options = {"save_all": True, "append_images": images[1:], "duration": duration, "loop": 0}
+        atomic_write(path, lambda tmp: images[0].save(tmp, "GIF", **options))
+        return path
+    if suffix != ".mp4":
         raise RenderError(f"video: {path.name!r} must end in .gif or .mp4")
+    try:
+        import imageio_ffmpeg
+    except ImportError as exc:
+        raise RenderError(
+            "video: writing .mp4 needs the imageio-ffmpeg package (pip install "
+            "imageio-ffmpeg); or ask for a .gif, which needs only Pillow"
+        ) from exc
+    height, width = np.asarray(frames[0]).shape[:2]
+
+    def write_mp4(tmp: Path) -> None:
+        options = {"codec": "libx264", "pix_fmt_out": "yuv420p", "macro_block_size": 16}
+        writer = imageio_ffmpeg.write_frames(
+            str(tmp), (width, height), fps=fps, output_params=["-f", "mp4"], **options
+        )
+        writer.send(None)
+        for f in frames:
+            writer.send(np.ascontiguousarray(f))
+        writer.close()
+
+    atomic_write(path, write_mp4)
     return path
