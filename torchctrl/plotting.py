@@ -1,11 +1,11 @@
-"""Figures a person would rather look at than read: trajectories with obstacles.
+"""Figures a person would rather look at than read: trajectories with obstacles, noise sweeps.
 
 Matplotlib is imported lazily with the Agg back-end, only inside the plotting functions.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -14,7 +14,7 @@ import torch
 
 from torchctrl.scenario import Scenario
 
-__all__ = ["plot_trajectories", "pyplot", "save_figure"]
+__all__ = ["plot_noise_sweep", "plot_trajectories", "pyplot", "save_figure"]
 
 
 def pyplot() -> Any:
@@ -123,4 +123,27 @@ def plot_trajectories(
         transform=ax.transAxes,
         fontsize=7,
     )
+    return save_figure(fig, path)
+
+
+def plot_noise_sweep(sweep: Mapping[str, Any], path: str | Path) -> Path:
+    """Two panels against the noise scale, one line per policy: mean stage cost (± std over
+    seeds) and the percentage of seeds with a collision. ``sweep``: a
+    :func:`torchctrl.robustness.noise_sweep` result. Returns the path written."""
+    plt = pyplot()
+    scales, n = sweep["scales"], max(1, len(sweep["seeds"]))
+    fig, (cost_ax, hit_ax) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for name, row in sweep["policies"].items():
+        cost, std = np.asarray(row["mean_stage_cost"]), np.asarray(row["std"])
+        (line,) = cost_ax.plot(scales, cost, "o-", label=name)
+        cost_ax.fill_between(scales, cost - std, cost + std, color=line.get_color(), alpha=0.15)
+        hit_ax.plot(scales, 100.0 * np.asarray(row["colliding_seeds"]) / n, "o-", label=name)
+    cost_ax.set_ylabel("mean stage cost (± std over seeds)")
+    hit_ax.set_ylabel("seeds with a collision [%]")
+    for ax in (cost_ax, hit_ax):
+        ax.set_xlabel("noise scale (× the scenario's σ)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    cost_ax.set_yscale("log")
+    fig.suptitle(f"scenario {sweep['scenario']}: robustness to the noise level ({n} seeds)")
     return save_figure(fig, path)

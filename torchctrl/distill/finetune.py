@@ -48,6 +48,7 @@ from torchctrl.io import atomic_write, config_markdown
 from torchctrl.metrics import mean_stage_cost_of
 from torchctrl.model import dynamics, error_state, other_plant, reference_state, stage_cost
 from torchctrl.scenario import ConfigError, Scenario, load_scenario, require, require_int
+from torchctrl.shield import ShieldConfig, ShieldedPolicy, shield_meta
 
 __all__ = [
     "FinetuneConfig",
@@ -104,6 +105,9 @@ class FinetuneConfig:
     """Seed of the training draws."""
     threads: int | None = None
     """torch threads (None: torch's default)."""
+    shield: ShieldConfig = field(default_factory=ShieldConfig)
+    """The safety filter, applied in the training rollouts (straight-through), the
+    validation and the exported policy."""
 
     def __post_init__(self) -> None:
         require_int(self.iterations, "iterations", 0)
@@ -161,6 +165,7 @@ def closed_loop_loss(
     margin: float,
     barrier_weight: float,
     contact_weight: float = 0.0,
+    shield: ShieldedPolicy | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Differentiable rollout: (mean stage cost, mean barrier, min clearance), each a scalar.
 
@@ -172,6 +177,8 @@ def closed_loop_loss(
         margin: m of the barrier (metres).
         barrier_weight: λ.
         contact_weight: λ_c.
+        shield: applied straight-through: where it overrides u, the override (detached);
+            elsewhere the network's u with its gradient.
     """
     batch, steps, _ = noise.shape
     plant = scenario.plant
@@ -189,6 +196,9 @@ def closed_loop_loss(
     for k in range(steps):
         ks = torch.full((batch,), k, dtype=torch.int64)
         u = policy.act(x, ks)
+        if shield is not None:
+            safe, over = shield.filter(x.detach(), u.detach())
+            u = torch.where(over.unsqueeze(1), safe, u)
         cost = cost + stage_cost(error_state(x, ref[k].expand(batch, 3)), u, scenario.cost).mean()
         nxt = dynamics(x, u, scenario.dt, plant, noise[:, k])
         if bool(other.any()):
@@ -220,11 +230,19 @@ class FinetuneResult:
     """Wall time."""
 
 
+def _shield_of(
+    policy: MLPPolicy, scenario: Scenario, config: FinetuneConfig
+) -> ShieldedPolicy | None:
+    """The training/validation shield around ``policy`` (plant step in Python), or None."""
+    return ShieldedPolicy(policy, scenario, config.shield, False) if config.shield.enabled else None
+
+
 def _validation(policy: MLPPolicy, scenario: Scenario, config: FinetuneConfig) -> dict[str, Any]:
     """Exact-simulator check on both plants at the scenario's noise and the robust level:
     colliding seeds and mean stage cost per run, whether the keep rule passes, the score."""
     from torchctrl.sim import simulate
 
+    shield = _shield_of(policy, scenario, config)
     seeds = list(range(config.val_first_seed, config.val_first_seed + config.val_seeds))
     allowed = math.floor(config.robust_max_collision_rate * config.val_seeds)
     out: dict[str, Any] = {"colliding_seeds": 0, "passed": True, "runs": {}}
@@ -234,7 +252,7 @@ def _validation(policy: MLPPolicy, scenario: Scenario, config: FinetuneConfig) -
                 scenario, plant=plant, noise_std=tuple(s * scale for s in scenario.noise_std)
             )
             with torch.no_grad():
-                rollout = simulate(noisy, policy, seeds)
+                rollout = simulate(noisy, shield or policy, seeds)
             hits = int((rollout.collisions[:, 1:].sum(dim=1) > 0).sum())
             cost = float(mean_stage_cost_of(rollout.states, rollout.controls, noisy).mean())
             out["runs"][f"{plant}@{scale:g}"] = {"colliding_seeds": hits, "mean_stage_cost": cost}
@@ -356,7 +374,15 @@ def _update(
     steps = config.steps or scenario.episode_steps
     noise, other = _draws(scenario, config, run.iteration, steps)
     cost, barrier, closest = closed_loop_loss(
-        run.policy, scenario, x0, noise, other, margin, config.barrier_weight, config.contact_weight
+        run.policy,
+        scenario,
+        x0,
+        noise,
+        other,
+        margin,
+        config.barrier_weight,
+        config.contact_weight,
+        _shield_of(run.policy, scenario, config),
     )
     run.optimiser.zero_grad(set_to_none=True)
     (cost + barrier).backward()
@@ -470,6 +496,7 @@ def training_record(result: FinetuneResult, config: FinetuneConfig) -> dict[str,
     return {
         "config": config.to_dict(),
         "barrier_margin_m": result.margin,
+        "shield": shield_meta(load_scenario(config.scenario), config.shield),
         "selected_iteration": result.selected_iteration,
         "seconds": result.seconds,
         "validation": [
@@ -514,7 +541,7 @@ def finetune_and_export(
         training["distilled"] = load_policy(distilled_file(start)).meta.get("training")
     except PolicyFileError:
         training["distilled"] = None
-    pt, pt2 = export_mlp(result.policy, out, scenario, training)
+    pt, pt2 = export_mlp(result.policy, out, scenario, training, shield=config.shield)
     state = pt.with_name(pt.stem + ".state.pt")
     atomic_write(state, lambda tmp: torch.save(mlp_state_payload(result.policy), str(tmp)))
     kept = next((h for h in result.history if h["iteration"] == result.selected_iteration), None)

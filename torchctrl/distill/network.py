@@ -30,6 +30,7 @@ from torchctrl.export import policy_meta, save_policy
 from torchctrl.io import atomic_write_bytes
 from torchctrl.policies.base import TrackingPolicy
 from torchctrl.scenario import Scenario
+from torchctrl.shield import ShieldConfig, ShieldedPolicy, shield_meta, shielded
 
 __all__ = [
     "MLPPolicy",
@@ -316,7 +317,11 @@ def deployable(policy: MLPPolicy, fused: bool = True) -> TrackingPolicy:
 
 
 def export_pt2(
-    policy: MLPPolicy, path: str | Path, meta: dict[str, Any], fused: bool = True
+    policy: MLPPolicy,
+    path: str | Path,
+    meta: dict[str, Any],
+    fused: bool = True,
+    shield: ShieldConfig | None = None,
 ) -> None:
     """Write ``torch.export`` of :class:`UncheckedMLP` (dynamic batch) with meta.json.
 
@@ -326,7 +331,9 @@ def export_pt2(
     inner = deployable(policy, fused)
     if isinstance(inner, FusedMLPPolicy):
         inner.small_batch = 0
-    module = UncheckedMLP(inner).eval()
+    module = shielded(UncheckedMLP(inner).eval(), policy.scenario, shield, trace=False)
+    if isinstance(module, ShieldedPolicy):
+        module.fast_path = False  # one graph: no data-dependent branch
     example = (
         torch.tensor([[1.3, 0.0, 1.57], [0.0, 1.0, 0.0]], dtype=torch.float32),
         torch.tensor([0, 1], dtype=torch.int64),
@@ -356,10 +363,13 @@ def export_mlp(
     training: dict[str, Any],
     metrics: dict[str, Any] | None = None,
     fused: bool = True,
+    shield: ShieldConfig | None = None,
 ) -> tuple[Path, Path]:
     """Write ``path`` (TorchScript, frozen, kind "mlp") and ``path`` with suffix ``.pt2``.
 
-    Both hold :func:`deployable` (``policy``, ``fused``). Returns (pt_path, pt2_path).
+    Both hold :func:`deployable` (``policy``, ``fused``), inside the safety filter
+    :class:`torchctrl.shield.ShieldedPolicy` when ``shield`` is given and enabled (meta.json
+    ``shield`` says so, with ε and m). Returns (pt_path, pt2_path).
     """
     path = Path(path)
     policy = policy.eval()
@@ -369,9 +379,10 @@ def export_mlp(
         {**training, "network": {**_network_meta(policy), "fused_export": fused}},
         metrics,
     )
-    save_policy(deployable(policy, fused), path, meta, freeze=True)
+    meta["shield"] = shield_meta(scenario, shield)
+    save_policy(shielded(deployable(policy, fused), scenario, shield), path, meta, freeze=True)
     pt2 = path.with_suffix(".pt2")
-    export_pt2(policy, pt2, meta, fused)
+    export_pt2(policy, pt2, meta, fused, shield)
     return path, pt2
 
 

@@ -1,0 +1,70 @@
+"""Robustness to the noise level: every policy's cost and colliding seeds against a noise scale.
+
+For a scale s the scenario's noise standard deviations are multiplied by s; seed b's noise is
+then s·w^(b) (:func:`torchctrl.sim.draw_noise` draws σ·ε from the seed alone), so every policy
+and every scale sees the same underlying draws (common random numbers).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import torch
+
+from torchctrl.metrics import mean_stage_cost
+from torchctrl.scenario import Scenario, load_scenario
+from torchctrl.sim import as_policy, simulate
+
+__all__ = ["DEFAULT_SCALES", "noise_sweep", "scaled"]
+
+DEFAULT_SCALES = (0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
+"""The noise scales of :func:`noise_sweep` by default (multiples of the scenario's σ)."""
+
+
+def scaled(scenario: Scenario, scale: float) -> Scenario:
+    """``scenario`` with its noise standard deviations multiplied by ``scale``."""
+    return dataclasses.replace(scenario, noise_std=tuple(scale * s for s in scenario.noise_std))
+
+
+def noise_sweep(
+    policies: Mapping[str, Any] | Sequence[Any],
+    scenario: Scenario | str,
+    seeds: Sequence[int],
+    scales: Sequence[float] = DEFAULT_SCALES,
+) -> dict[str, Any]:
+    """Run each policy on ``scenario`` (kinematic plant) at each noise scale on ``seeds``.
+
+    Args:
+        policies: name → anything :func:`torchctrl.sim.as_policy` takes (a policy file, a
+            module, ``"cec"``, ...), or a sequence of them (named by ``as_policy``).
+        scenario: the scenario (or its preset name / file).
+        seeds: the noise seeds (the same for every policy and scale).
+        scales: noise multiples.
+
+    Returns:
+        JSON-ready ``{"scenario", "seeds", "scales", "policies": {name: {"mean_stage_cost":
+        [S], "std": [S], "colliding_seeds": [S]}}}``: per scale, the mean (and std over seeds)
+        of the mean stage cost and the number of seeds with a colliding state.
+    """
+    scenario = load_scenario(scenario) if isinstance(scenario, str) else scenario
+    items = policies.items() if isinstance(policies, Mapping) else [(None, p) for p in policies]
+    out: dict[str, Any] = {
+        "scenario": scenario.name,
+        "seeds": [int(s) for s in seeds],
+        "scales": [float(s) for s in scales],
+        "policies": {},
+    }
+    for name, spec in items:
+        named = as_policy(spec, scenario, name)
+        row: dict[str, list[Any]] = {"mean_stage_cost": [], "std": [], "colliding_seeds": []}
+        for scale in scales:
+            with torch.no_grad():
+                rollout = simulate(scaled(scenario, scale), named.policy, seeds)
+            cost = mean_stage_cost(rollout)
+            row["mean_stage_cost"].append(float(cost.mean()))
+            row["std"].append(float(cost.std()) if cost.numel() > 1 else 0.0)
+            row["colliding_seeds"].append(int(rollout.collisions[:, 1:].any(dim=1).sum()))
+        out["policies"][named.name] = row
+    return out
