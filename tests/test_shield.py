@@ -62,7 +62,7 @@ def test_output_is_legal_and_unchanged_far_from_obstacles(both):
     assert torch.isfinite(u).all()
     assert (u[:, 0] >= 0.1).all() and (u[:, 0] <= 1).all() and (u.abs()[:, 1] <= 1).all()
     raw = torch.clamp(torch.nan_to_num(Wild()(x, k)), torch.tensor([0.1, -1.0]), torch.ones(2))
-    gap = torch.cdist(x[:, :2], shield.obstacles[:, :2]) - shield.obstacles[:, 2]
+    gap = torch.cdist(x[:, :2], shield.obstacle_xy) - shield.keep_out
     far = gap.min(dim=1).values > shield.reach
     assert far.sum() > 1000 and torch.equal(u[far], raw[far])
     # the filter with its fast path off gives the same answers

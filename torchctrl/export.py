@@ -19,15 +19,8 @@ import torch
 from torchctrl.io import atomic_write, provenance
 from torchctrl.scenario import Scenario
 
-__all__ = [
-    "POLICY_FORMAT",
-    "PolicyFileError",
-    "LoadedPolicy",
-    "policy_meta",
-    "save_policy",
-    "load_policy",
-    "update_policy_metrics",
-]
+__all__ = ["POLICY_FORMAT", "PolicyFileError", "LoadedPolicy", "policy_meta", "save_policy"]
+__all__ += ["load_policy", "update_policy_metrics"]
 
 POLICY_FORMAT = "torchctrl-policy/1"
 """The contract version written to and required from ``meta.json``."""
@@ -85,10 +78,8 @@ def save_policy(
     meta: Mapping[str, Any],
     freeze: bool = True,
 ) -> torch.jit.ScriptModule:
-    """Script (and by default freeze) ``module`` and write it with ``meta.json``, atomically.
-
-    Returns the scripted module that was saved.
-    """
+    """Script (and by default freeze) ``module``, write it with ``meta.json`` atomically, and
+    return the scripted module."""
     missing = [key for key in _REQUIRED_META if key not in meta]
     if missing:
         raise PolicyFileError(f"meta: missing key(s) {missing}")
@@ -102,12 +93,10 @@ def save_policy(
 
 
 def load_policy(path: str | Path) -> LoadedPolicy:
-    """Load a policy file on the CPU and check its ``meta.json`` against the contract.
-
-    Every file that cannot be used (missing, a directory, truncated, not TorchScript, no or
-    unreadable ``meta.json``, another format, a scenario that does not build) raises
-    :class:`PolicyFileError` with a one-line message that starts with the path.
-    """
+    """Load a policy file on the CPU and check its ``meta.json`` against the contract; a file
+    that cannot be used (missing, a directory, truncated, not TorchScript, no or bad meta.json,
+    another format, a scenario that does not build) raises :class:`PolicyFileError` with a
+    one-line message that starts with the path."""
     path = Path(path)
     if not path.is_file():
         what = "is a directory, not a policy file" if path.is_dir() else "no such policy file"
@@ -127,13 +116,11 @@ def load_policy(path: str | Path) -> LoadedPolicy:
     except ValueError as exc:
         raise PolicyFileError(f"{path}: meta.json is not valid JSON ({exc})") from None
     if not isinstance(meta, dict):
-        raise PolicyFileError(
-            f"{path}: meta.json must hold a JSON object, got a {type(meta).__name__}"
-        )
+        kind = type(meta).__name__
+        raise PolicyFileError(f"{path}: meta.json must hold a JSON object, got a {kind}")
     if meta.get("format") != POLICY_FORMAT:
-        raise PolicyFileError(
-            f"{path}: format {meta.get('format')!r}, this torchctrl reads {POLICY_FORMAT!r}"
-        )
+        found = meta.get("format")
+        raise PolicyFileError(f"{path}: format {found!r}, this torchctrl reads {POLICY_FORMAT!r}")
     missing = [key for key in _REQUIRED_META if key not in meta]
     if missing:
         raise PolicyFileError(f"{path}: meta.json lacks {missing}")

@@ -87,19 +87,10 @@ def plot_trajectories(
     max_paths: int = 5,
     labels: Sequence[str] | None = None,
 ) -> Path:
-    """Reference, realised paths, obstacles with the robot-radius margin, collisions marked.
-
-    Args:
-        scenario: the task (reference, obstacles, robot radius).
-        states: a :class:`torchctrl.sim.Rollout`, or states ``[B, T + 1, 3]`` / ``[T + 1, 3]``
-            (tensor or array), world (x, y, θ).
-        path: the PNG to write.
-        title: figure title (default: the scenario's name).
-        max_paths: draw at most this many batch rows.
-        labels: one legend label per drawn row (default "seed <seed>", or "run <row>").
-
-    Returns the path written.
-    """
+    """Reference, realised paths (the first ``max_paths`` rows of a
+    :class:`torchctrl.sim.Rollout` or of states ``[B, T + 1, 3]`` / ``[T + 1, 3]``), obstacles
+    with the robot-radius margin, collisions marked; ``labels`` per row (default "seed <s>" or
+    "run <row>"). Returns the PNG path written."""
     plt = pyplot()
     arr, seeds = _states_array(states)
     if labels is None:
@@ -109,9 +100,7 @@ def plot_trajectories(
     _draw_scene(ax, plt, scenario)
     _draw_paths(ax, scenario, arr, labels, max_paths)
     ax.plot(*scenario.initial_state[:2], "g^", ms=9, label="start")
-    ax.set_aspect("equal")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
+    ax.set(aspect="equal", xlabel="x [m]", ylabel="y [m]")
     ax.grid(alpha=0.3)
     ax.set_title(title or f"{scenario.name}: closed-loop trajectories")
     ax.legend(loc="upper right", fontsize=8, framealpha=0.85)
@@ -138,12 +127,11 @@ def plot_noise_sweep(sweep: Mapping[str, Any], path: str | Path) -> Path:
         (line,) = cost_ax.plot(scales, cost, "o-", label=name)
         cost_ax.fill_between(scales, cost - std, cost + std, color=line.get_color(), alpha=0.15)
         hit_ax.plot(scales, 100.0 * np.asarray(row["colliding_seeds"]) / n, "o-", label=name)
-    cost_ax.set_ylabel("mean stage cost (± std over seeds)")
-    hit_ax.set_ylabel("seeds with a collision [%]")
+    cost_ax.set(ylabel="mean stage cost (± std over seeds)", yscale="log")
+    hit_ax.set(ylabel="seeds with a collision [%]")
     for ax in (cost_ax, hit_ax):
-        ax.set_xlabel("noise scale (× the scenario's σ)")
+        ax.set(xlabel="noise scale (× the scenario's σ)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    cost_ax.set_yscale("log")
     fig.suptitle(f"scenario {sweep['scenario']}: robustness to the noise level ({n} seeds)")
     return save_figure(fig, path)

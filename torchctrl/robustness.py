@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -17,7 +18,7 @@ from torchctrl.metrics import mean_stage_cost
 from torchctrl.scenario import Scenario, load_scenario
 from torchctrl.sim import as_policy, simulate
 
-__all__ = ["DEFAULT_SCALES", "noise_sweep", "scaled"]
+__all__ = ["DEFAULT_SCALES", "noise_sweep", "noise_sweeps", "scaled"]
 
 DEFAULT_SCALES = (0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
 """The noise scales of :func:`noise_sweep` by default (multiples of the scenario's σ)."""
@@ -67,4 +68,27 @@ def noise_sweep(
             row["std"].append(float(cost.std()) if cost.numel() > 1 else 0.0)
             row["colliding_seeds"].append(int(rollout.collisions[:, 1:].any(dim=1).sum()))
         out["policies"][named.name] = row
+    return out
+
+
+def noise_sweeps(
+    policies: Mapping[str, Any],
+    scenarios: Sequence[Scenario | str],
+    seeds: Sequence[int],
+    figures: str | Path | None = None,
+    scales: Sequence[float] = DEFAULT_SCALES,
+) -> list[dict[str, Any]]:
+    """:func:`noise_sweep` on each scenario; with ``figures`` (a directory) each result's
+    :func:`torchctrl.plotting.plot_noise_sweep` is written there as
+    ``noise_sweep_<scenario>.png`` and named in the result's ``figure``. The list is what
+    :func:`torchctrl.pipeline.report.markdown_report` takes as ``sweeps``."""
+    from torchctrl.plotting import plot_noise_sweep
+
+    out = []
+    for scenario in scenarios:
+        sweep = noise_sweep(policies, scenario, seeds, scales)
+        if figures is not None:
+            path = plot_noise_sweep(sweep, Path(figures) / f"noise_sweep_{sweep['scenario']}.png")
+            sweep["figure"] = str(path)
+        out.append(sweep)
     return out

@@ -1,31 +1,22 @@
 """Closed-loop fine-tuning of the distilled MLP: gradient descent through the simulator.
 
-The distilled network imitates the CEC, and so inherits the CEC's fixed safety back-off. This
-module optimises the network on the task's own objective instead (differentiable predictive
-control, started from the teacher): for a batch of B noise draws w^(b) it rolls the policy
-π_φ out through the differentiable plant and minimises
+For a batch of B noise draws w^(b) the policy π_φ (started from the CEC's imitation) is rolled
+out through the differentiable plant, inside the safety filter (:mod:`torchctrl.shield`,
+straight-through), and the parameters φ minimise
 
     J(φ) = 1/(B·T) Σ_b Σ_{k<T} [ L(e_k^(b), u_k^(b)) + Σ_j β(c_{k,j}^(b)) ],
-    x_{k+1}^(b) = f(x_k^(b), π_φ(x_k^(b), k)) + s_b · w_k^(b),
+    x_{k+1}^(b) = f(x_k^(b), u_k^(b)) + s_b·w_k^(b),   β(c) = λ·relu(m − c)² + λ_c·relu(−c)²,
 
-where L is the stage cost on the aligned error (``docs/problem.md``), c_{k,j} = ‖p_k − o_j‖ −
-ρ_j − r_robot the clearance of the robot disc to obstacle j, and
-β(c) = λ·relu(m − c)² + λ_c·relu(−c)² a smooth barrier that starts m metres before contact and
-steepens at contact (λ_c ≫ λ: a draw that really collides dominates its batch's gradient). The barrier margin m is derived from the noise:
-m = z_{1−ε} · σ_p with σ_p the per-step position noise and ε the per-step collision risk
-(:attr:`FinetuneConfig.collision_risk`), i.e. one step of noise from the barrier's edge reaches
-contact with probability ε. Each draw's noise is scaled by s_b, drawn uniformly from
-:attr:`FinetuneConfig.noise_scale`, so the policy keeps room for more noise than it is trained
-at. The draws alternate between the scenario's own plant and the other plant model
-(:attr:`FinetuneConfig.other_plant_share`).
+with L the stage cost on the aligned error, c_{k,j} = ‖p_k − o_j‖ − ρ_j − r_robot the robot
+disc's clearance to obstacle j, and m = z_{1−ε}·σ_p (σ_p the per-step position noise, ε =
+:attr:`FinetuneConfig.collision_risk`). s_b ~ U(:attr:`FinetuneConfig.noise_scale`); a share
+of the draws uses the other plant model (exact ↔ Euler).
 
-Safety is checked, not assumed: after every ``val_every`` updates the policy is run in the
-exact (float64) simulator on held-out validation seeds, on both plants, at the scenario's noise
-and at ``robust_noise_scale`` times it. A policy is kept only when no validation seed collides
-at the scenario's noise and at most ``robust_max_collision_rate`` of the seeds collide at the
-larger noise; of those, the one with the lowest validation mean stage cost (own plant, the
-scenario's noise) wins.
-When no update passes, the starting network is returned unchanged.
+Safety is checked, not assumed: every ``val_every`` updates the (shielded) policy runs in the
+float64 simulator on held-out seeds, on both plants, at the scenario's noise and at
+``robust_noise_scale`` times it. It is kept only if no seed collides at the first and at most
+``robust_max_collision_rate`` at the second; of those, the lowest validation mean stage cost
+(own plant, own noise) wins. If none passes, the starting network is returned.
 """
 
 from __future__ import annotations
@@ -37,7 +28,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from statistics import NormalDist
 from typing import Any
 
 import torch
@@ -45,20 +35,14 @@ import torch
 from torchctrl.distill.config import NetworkConfig
 from torchctrl.distill.network import MLPPolicy
 from torchctrl.io import atomic_write, config_markdown
-from torchctrl.metrics import mean_stage_cost_of
+from torchctrl.metrics import mean_stage_cost
 from torchctrl.model import dynamics, error_state, other_plant, reference_state, stage_cost
+from torchctrl.robustness import scaled
 from torchctrl.scenario import ConfigError, Scenario, load_scenario, require, require_int
-from torchctrl.shield import ShieldConfig, ShieldedPolicy, shield_meta
+from torchctrl.shield import ShieldConfig, ShieldedPolicy, shield_margin, shield_meta
 
-__all__ = [
-    "FinetuneConfig",
-    "FinetuneResult",
-    "barrier_margin",
-    "closed_loop_loss",
-    "finetune",
-    "load_mlp_state",
-    "mlp_state_payload",
-]
+__all__ = ["FinetuneConfig", "FinetuneResult", "barrier_margin", "closed_loop_loss", "finetune"]
+__all__ += ["load_mlp_state", "mlp_state_payload"]
 
 STATE_FORMAT = "torchctrl-mlp-state/1"
 CHECKPOINT_FORMAT = "torchctrl-finetune/1"
@@ -110,50 +94,30 @@ class FinetuneConfig:
     validation and the exported policy."""
 
     def __post_init__(self) -> None:
-        require_int(self.iterations, "iterations", 0)
-        require_int(self.batch, "batch", 1)
-        if self.steps is not None:
-            require_int(self.steps, "steps", 1)
-        for name in ("lr", "grad_clip", "barrier_weight", "contact_weight"):
+        for name, low in (("iterations", 0), ("batch", 1), ("val_seeds", 1), ("val_every", 1)):
+            require_int(getattr(self, name), name, low)
+        for name, low in (("val_first_seed", 0), ("seed", 0)):
+            require_int(getattr(self, name), name, low)
+        for name in ("steps", "threads"):
+            if getattr(self, name) is not None:
+                require_int(getattr(self, name), name, 1)
+        for name in ("lr", "grad_clip", "barrier_weight", "contact_weight", "robust_noise_scale"):
             value = getattr(self, name)
             require(math.isfinite(value) and value > 0, name, f"must be > 0, got {value!r}")
-        require(
-            0 < self.collision_risk < 0.5,
-            "collision_risk",
-            f"must be in (0, 0.5), got {self.collision_risk!r}",
-        )
+        risk = self.collision_risk
+        require(0 < risk < 0.5, "collision_risk", f"must be in (0, 0.5), got {risk!r}")
         low, high = self.noise_scale
         require(0 <= low <= high, "noise_scale", f"needs 0 ≤ low ≤ high, got {self.noise_scale}")
-        require(
-            0 <= self.other_plant_share <= 1,
-            "other_plant_share",
-            f"must be in [0, 1], got {self.other_plant_share!r}",
-        )
-        require_int(self.val_seeds, "val_seeds", 1)
-        require_int(self.val_first_seed, "val_first_seed", 0)
-        require(
-            math.isfinite(self.robust_noise_scale) and self.robust_noise_scale > 0,
-            "robust_noise_scale",
-            f"must be > 0, got {self.robust_noise_scale!r}",
-        )
-        require(
-            0 <= self.robust_max_collision_rate <= 1,
-            "robust_max_collision_rate",
-            f"must be in [0, 1], got {self.robust_max_collision_rate!r}",
-        )
-        require_int(self.val_every, "val_every", 1)
-        require_int(self.seed, "seed", 0)
-        if self.threads is not None:
-            require_int(self.threads, "threads", 1)
+        for name in ("other_plant_share", "robust_max_collision_rate"):
+            value = getattr(self, name)
+            require(0 <= value <= 1, name, f"must be in [0, 1], got {value!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
 
-def barrier_margin(scenario: Scenario, collision_risk: float) -> float:
-    """m = z_{1−ε} · max(σ_x, σ_y): one step of position noise crosses m with probability ε."""
-    sigma = max(scenario.noise_std[0], scenario.noise_std[1])
-    return NormalDist().inv_cdf(1.0 - collision_risk) * sigma
+barrier_margin = shield_margin
+"""m = z_{1−ε}·max(σ_x, σ_y) (the shield's margin formula): one step of noise crosses it w.p. ε."""
 
 
 def closed_loop_loss(
@@ -167,31 +131,19 @@ def closed_loop_loss(
     contact_weight: float = 0.0,
     shield: ShieldedPolicy | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Differentiable rollout: (mean stage cost, mean barrier, min clearance), each a scalar.
-
-    Args:
-        policy: the network (its ``act`` is differentiable in its parameters).
-        x0: [B, 3] initial states.
-        noise: [B, T, 3] the additive noise of each draw and step.
-        other: [B] bool, True where the draw uses the other plant model.
-        margin: m of the barrier (metres).
-        barrier_weight: λ.
-        contact_weight: λ_c.
-        shield: applied straight-through: where it overrides u, the override (detached);
-            elsewhere the network's u with its gradient.
-    """
+    """Differentiable rollout from x0 [B, 3] with the noise [B, T, 3] (``other`` [B] bool:
+    the draws on the other plant model): (mean stage cost, mean barrier with m = ``margin``,
+    λ = ``barrier_weight``, λ_c = ``contact_weight``, min clearance), each a scalar. A
+    ``shield`` acts straight-through: where it overrides u, the override (detached); elsewhere
+    the network's u with its gradient."""
     batch, steps, _ = noise.shape
     plant = scenario.plant
     alt = other_plant(plant)
-    obstacles = torch.tensor(
-        [[o.x, o.y, o.radius + scenario.robot_radius] for o in scenario.obstacles],
-        dtype=x0.dtype,
-    ).reshape(-1, 3)
+    obstacles = [[o.x, o.y, o.radius + scenario.robot_radius] for o in scenario.obstacles]
+    obstacles = torch.tensor(obstacles, dtype=x0.dtype).reshape(-1, 3)
     ref = reference_state(scenario, torch.arange(steps)).to(x0.dtype)  # [T, 3]
     mask = other.reshape(-1, 1)
-    x = x0
-    cost = x0.new_zeros(())
-    barrier = x0.new_zeros(())
+    x, cost, barrier = x0, x0.new_zeros(()), x0.new_zeros(())
     closest = x0.new_full((), float("inf"))
     for k in range(steps):
         ks = torch.full((batch,), k, dtype=torch.int64)
@@ -248,13 +200,11 @@ def _validation(policy: MLPPolicy, scenario: Scenario, config: FinetuneConfig) -
     out: dict[str, Any] = {"colliding_seeds": 0, "passed": True, "runs": {}}
     for plant in (scenario.plant, other_plant(scenario.plant)):
         for scale in (1.0, config.robust_noise_scale):
-            noisy = dataclasses.replace(
-                scenario, plant=plant, noise_std=tuple(s * scale for s in scenario.noise_std)
-            )
             with torch.no_grad():
+                noisy = scaled(dataclasses.replace(scenario, plant=plant), scale)
                 rollout = simulate(noisy, shield or policy, seeds)
             hits = int((rollout.collisions[:, 1:].sum(dim=1) > 0).sum())
-            cost = float(mean_stage_cost_of(rollout.states, rollout.controls, noisy).mean())
+            cost = float(mean_stage_cost(rollout).mean())
             out["runs"][f"{plant}@{scale:g}"] = {"colliding_seeds": hits, "mean_stage_cost": cost}
             out["colliding_seeds"] += hits
             out["passed"] &= hits <= (allowed if scale != 1.0 else 0)
@@ -277,17 +227,9 @@ def _draws(
 
 def mlp_state_payload(policy: MLPPolicy) -> dict[str, Any]:
     """The unfused network and its configuration (``.state.pt``; see :func:`load_mlp_state`)."""
-    net = policy.config
-    return {
-        "format": STATE_FORMAT,
-        "network": {
-            "ref_offsets": list(net.ref_offsets),
-            "hidden": list(net.hidden),
-            "activation": net.activation,
-            "feature_clip": net.feature_clip,
-        },
-        "state_dict": policy.state_dict(),
-    }
+    net = dataclasses.asdict(policy.config)
+    network = {key: net[key] for key in ("ref_offsets", "hidden", "activation", "feature_clip")}
+    return {"format": STATE_FORMAT, "network": network, "state_dict": policy.state_dict()}
 
 
 def load_mlp_state(path: str | Path, scenario: Scenario) -> MLPPolicy:
@@ -299,19 +241,10 @@ def load_mlp_state(path: str | Path, scenario: Scenario) -> MLPPolicy:
     if not isinstance(payload, dict) or payload.get("format") != STATE_FORMAT:
         raise ConfigError(f"{path}: not a {STATE_FORMAT} file")
     net = payload["network"]
-    config = NetworkConfig(
-        ref_offsets=tuple(net["ref_offsets"]),
-        hidden=tuple(net["hidden"]),
-        activation=net["activation"],
-        feature_clip=float(net["feature_clip"]),
-    )
-    policy = MLPPolicy(scenario, config)
+    tuples = {key: tuple(net[key]) for key in ("ref_offsets", "hidden")}
+    policy = MLPPolicy(scenario, NetworkConfig(**{**net, **tuples}))
     policy.load_state_dict(payload["state_dict"])
     return policy
-
-
-def _save_checkpoint(path: Path, state: dict[str, Any]) -> None:
-    atomic_write(path, lambda tmp: torch.save({"format": CHECKPOINT_FORMAT, **state}, str(tmp)))
 
 
 @dataclass
@@ -343,28 +276,29 @@ class _Run:
             run.history = saved["history"]
         return run
 
-    def keep_if_best(self, record: dict[str, Any]) -> None:
-        """Keep the current network if it passed validation with the lowest score so far."""
-        if record["kept"] and record["val"]["score"] < self.best_score:
+    def validate(self, scenario: Scenario, config: FinetuneConfig, train: dict) -> dict[str, Any]:
+        """Validate the current network, record it, keep it if it passed with the lowest score."""
+        self.policy.eval()
+        val = _validation(self.policy, scenario, config)
+        self.policy.train()
+        record = {"iteration": self.iteration, **train, "val": val, "kept": val["passed"]}
+        if val["passed"] and val["score"] < self.best_score:
             self.best_state = copy.deepcopy(self.policy.state_dict())
-            self.best_score = record["val"]["score"]
-            self.selected = record["iteration"]
+            self.best_score, self.selected = val["score"], self.iteration
         record["selected"] = self.selected
+        self.history.append(record)
+        return record
 
     def save(self, ckpt: Path, config: FinetuneConfig) -> None:
-        _save_checkpoint(
-            ckpt,
-            {
-                "config": config.to_dict(),
-                "policy": self.policy.state_dict(),
-                "optimiser": self.optimiser.state_dict(),
-                "best_state": self.best_state,
-                "best_score": self.best_score,
-                "iteration": self.iteration,
-                "selected": self.selected,
-                "history": self.history,
-            },
-        )
+        names = ("best_state", "best_score", "iteration", "selected", "history")
+        state = {
+            "format": CHECKPOINT_FORMAT,
+            "config": config.to_dict(),
+            "policy": self.policy.state_dict(),
+            "optimiser": self.optimiser.state_dict(),
+            **{name: getattr(self, name) for name in names},
+        }
+        atomic_write(ckpt, lambda tmp: torch.save(state, str(tmp)))
 
 
 def _update(
@@ -373,28 +307,16 @@ def _update(
     """One gradient step on a fresh batch of draws; returns the training figures."""
     steps = config.steps or scenario.episode_steps
     noise, other = _draws(scenario, config, run.iteration, steps)
-    cost, barrier, closest = closed_loop_loss(
-        run.policy,
-        scenario,
-        x0,
-        noise,
-        other,
-        margin,
-        config.barrier_weight,
-        config.contact_weight,
-        _shield_of(run.policy, scenario, config),
-    )
+    weights = (margin, config.barrier_weight, config.contact_weight)
+    shield = _shield_of(run.policy, scenario, config)
+    cost, barrier, closest = closed_loop_loss(run.policy, scenario, x0, noise, other, *weights, shield)
     run.optimiser.zero_grad(set_to_none=True)
     (cost + barrier).backward()
     grad_norm = float(torch.nn.utils.clip_grad_norm_(run.policy.parameters(), config.grad_clip))
     run.optimiser.step()
     run.iteration += 1
-    return {
-        "cost": cost.item(),
-        "barrier": barrier.item(),
-        "grad_norm": grad_norm,
-        "min_clearance": float(closest),
-    }
+    return {"cost": cost.item(), "barrier": barrier.item(), "grad_norm": grad_norm,
+            "min_clearance": float(closest)}  # fmt: skip
 
 
 def finetune(
@@ -407,18 +329,11 @@ def finetune(
     progress: bool = True,
     on_validation: Callable[[dict[str, Any]], None] | None = None,
 ) -> FinetuneResult:
-    """Fine-tune ``start`` (not modified) by closed-loop gradient descent; see the module doc.
-
-    Args:
-        start: the distilled network.
-        config: the optimisation.
-        scenario: overrides ``config.scenario``.
-        logdir: TensorBoard run directory (tags ``finetune/…``), or None.
-        checkpoint: where to write the resumable state after every validation, or None.
-        resume: continue from ``checkpoint`` if it exists (same configuration only).
-        progress: show a tqdm bar.
-        on_validation: called with each validation record (after the checkpoint is saved).
-    """
+    """Fine-tune ``start`` (the distilled network, not modified) on ``scenario`` (default
+    ``config.scenario``); see the module doc. ``logdir``: a TensorBoard run (``finetune/…``);
+    ``checkpoint``: the resumable state, written after every validation (``resume``: continue
+    from it, same configuration only); ``on_validation``: called with each validation record
+    (after the checkpoint is saved)."""
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
@@ -430,19 +345,14 @@ def finetune(
     run = _Run.begin(start, config, ckpt, resume)
     writer = SummaryWriter(str(logdir)) if logdir is not None else None
     if writer is not None:
-        writer.add_text(
-            "config", config_markdown({**config.to_dict(), "barrier_margin_m": margin}), 0
-        )
+        writer.add_text("config", config_markdown({**config.to_dict(), "margin_m": margin}), 0)
     x0 = torch.tensor(scenario.initial_state, dtype=torch.float32).expand(config.batch, 3)
     started = time.perf_counter()
     if run.iteration == 0:
-        record = _validate_and_keep(run.policy, scenario, config, 0, {}, run.history)
-        run.keep_if_best(record)
+        record = run.validate(scenario, config, {})
         if on_validation:
             on_validation(record)
-    bar = tqdm(
-        total=config.iterations, initial=run.iteration, desc="fine-tune", disable=not progress
-    )
+    bar = tqdm(total=config.iterations, initial=run.iteration, disable=not progress)
     while run.iteration < config.iterations:
         train = _update(run, scenario, config, x0, margin)
         bar.update(1)
@@ -451,8 +361,7 @@ def finetune(
             writer.add_scalar(f"finetune/{key}", value, run.iteration)  # type: ignore[union-attr]
         if run.iteration % config.val_every and run.iteration != config.iterations:
             continue
-        record = _validate_and_keep(run.policy, scenario, config, run.iteration, train, run.history)
-        run.keep_if_best(record)
+        record = run.validate(scenario, config, train)
         if writer is not None:
             rate = record["val"]["colliding_seeds"] / (config.val_seeds * 4)
             writer.add_scalar("finetune/val_collision_rate", rate, run.iteration)
@@ -466,29 +375,8 @@ def finetune(
         writer.close()
     kept = copy.deepcopy(start).float()
     kept.load_state_dict(run.best_state)
-    return FinetuneResult(
-        policy=kept.eval(),
-        history=run.history,
-        selected_iteration=run.selected,
-        margin=margin,
-        seconds=time.perf_counter() - started,
-    )
-
-
-def _validate_and_keep(
-    policy: MLPPolicy,
-    scenario: Scenario,
-    config: FinetuneConfig,
-    iteration: int,
-    train: dict[str, float],
-    history: list[dict[str, Any]],
-) -> dict[str, Any]:
-    policy.eval()
-    val = _validation(policy, scenario, config)
-    policy.train()
-    record = {"iteration": iteration, **train, "val": val, "kept": val["passed"]}
-    history.append(record)
-    return record
+    seconds = time.perf_counter() - started
+    return FinetuneResult(kept.eval(), run.history, run.selected, margin, seconds)
 
 
 def training_record(result: FinetuneResult, config: FinetuneConfig) -> dict[str, Any]:
@@ -508,8 +396,7 @@ def training_record(result: FinetuneResult, config: FinetuneConfig) -> dict[str,
 def distilled_file(state_path: str | Path) -> Path:
     """The policy file a ``.state.pt`` sits beside (``mlp.state.pt`` → ``mlp.pt``)."""
     path = Path(state_path)
-    name = path.name.removesuffix(".state.pt")
-    return path.with_name(name + ".pt")
+    return path.with_name(path.name.removesuffix(".state.pt") + ".pt")
 
 
 def finetune_and_export(
@@ -546,12 +433,8 @@ def finetune_and_export(
     atomic_write(state, lambda tmp: torch.save(mlp_state_payload(result.policy), str(tmp)))
     kept = next((h for h in result.history if h["iteration"] == result.selected_iteration), None)
     return {
-        "out": str(pt),
-        "pt2": str(pt2),
-        "state": str(state),
-        "selected_iteration": result.selected_iteration,
-        "barrier_margin_m": result.margin,
-        "seconds": result.seconds,
+        **{"out": str(pt), "pt2": str(pt2), "state": str(state), "seconds": result.seconds},
+        **{"selected_iteration": result.selected_iteration, "barrier_margin_m": result.margin},
         "start_validation": result.history[0]["val"] if result.history else None,
         "kept_validation": kept["val"] if kept else None,
     }

@@ -1,17 +1,11 @@
-"""The distilled policy: a small MLP on robot-frame scene features, squashed into the bounds.
+"""The distilled policy: a small MLP on robot-frame scene features, squashed into the bounds:
+z = clamp((φ(x, k) − μ)/σ, ±c) (φ: :class:`SceneFeatures`), u = u_mid + u_half·tanh(MLP(z)).
 
-    z = (φ(x, k) − μ) / σ, clamped to ±c         (φ: :class:`SceneFeatures`, μ, σ buffers)
-    y = MLP(z)                                    (Linear–act–…–Linear, 2 outputs)
-    u = u_mid + u_half · tanh(y)                  (u_mid, u_half buffers: the bounds' centre
-                                                   and half-width, so u is always legal)
-
-:class:`MLPPolicy` is a :class:`~torchctrl.policies.base.TrackingPolicy` (``kind: "mlp"``):
-``forward(state[B, 3] float32, k[B] int64)`` validates its inputs (NaN rejected with a clear
-error), computes ``act`` and clamps. :class:`UncheckedMLP` is the same computation without the
-validation, for ``torch.export`` (data-dependent checks do not export). Files:
-:func:`export_mlp` writes the TorchScript policy (``mlp.pt``, via
-:func:`torchctrl.export.save_policy`, frozen) and the ``torch.export`` program (``mlp.pt2``).
-No ``from __future__ import annotations`` here: the module is compiled with TorchScript.
+:class:`MLPPolicy` is a :class:`~torchctrl.policies.base.TrackingPolicy` (``kind: "mlp"``,
+inputs validated); :class:`UncheckedMLP` skips the validation, for ``torch.export``.
+:func:`export_mlp` writes ``mlp.pt`` (TorchScript, frozen) and ``mlp.pt2`` (``torch.export``),
+optionally inside the safety filter of :mod:`torchctrl.shield`. No ``from __future__ import
+annotations``: the module is compiled with TorchScript.
 """
 
 import copy
@@ -32,16 +26,8 @@ from torchctrl.policies.base import TrackingPolicy
 from torchctrl.scenario import Scenario
 from torchctrl.shield import ShieldConfig, ShieldedPolicy, shield_meta, shielded
 
-__all__ = [
-    "MLPPolicy",
-    "FusedMLPPolicy",
-    "UncheckedMLP",
-    "deployable",
-    "export_pt2",
-    "export_mlp",
-    "load_pt2",
-    "PT2_SIGNATURE",
-]
+__all__ = ["MLPPolicy", "FusedMLPPolicy", "UncheckedMLP", "deployable", "export_pt2"]
+__all__ += ["export_mlp", "load_pt2", "PT2_SIGNATURE"]
 
 KIND = "mlp"
 
@@ -54,30 +40,17 @@ PT2_SIGNATURE = (
 
 
 def _activation(name: str) -> nn.Module:
-    if name == "tanh":
-        return nn.Tanh()
-    if name == "silu":
-        return nn.SiLU()
-    if name == "relu":
-        return nn.ReLU()
-    if name == "elu":
-        return nn.ELU()
-    raise ValueError(f"activation: unknown {name!r}")
+    kinds = {"tanh": nn.Tanh, "silu": nn.SiLU, "relu": nn.ReLU, "elu": nn.ELU}
+    if name not in kinds:
+        raise ValueError(f"activation: unknown {name!r}")
+    return kinds[name]()
 
 
 class MLPPolicy(TrackingPolicy):
-    """``u[B, 2] = MLPPolicy(state[B, 3] float32, k[B] int64)`` (see the module docstring).
-
-    Args:
-        scenario: the task (reference, obstacles, robot radius, bounds).
-        config: feature offsets, layer sizes, activation, input clip.
-        reference_table: optional [N, 3] override of the scenario's reference (e.g. a
-            rigidly moved scene); ``obstacles``: optional [M, 3] override likewise.
-
-    Buffers: ``reference`` [N, 3], ``u_low``/``u_high`` [2] (base class), the features'
-    tables (``features.points``, ``features.obstacles``, ...), ``feature_mean``/
-    ``feature_std`` [F], ``u_mid``/``u_half`` [2].
-    """
+    """``u[B, 2] = MLPPolicy(state[B, 3] float32, k[B] int64)`` for ``scenario`` (optional
+    overrides: ``reference_table`` [N, 3], ``obstacles`` [M, 3], e.g. a rigidly moved scene).
+    Buffers: the base class's, the features' tables, ``feature_mean``/``feature_std`` [F],
+    ``u_mid``/``u_half`` [2]."""
 
     __jit_unused_properties__ = ["n_parameters"]
 
@@ -171,30 +144,23 @@ class _ActLinear(nn.Module):
 
 
 class FusedMLPPolicy(TrackingPolicy):
-    """The same function as an :class:`MLPPolicy`, with the features, the input
-    normalisation and the first layer folded into one weighted sum of table rows.
+    """The function of an :class:`MLPPolicy` with the features, the input normalisation and
+    the first layer folded into one weighted sum of table rows (the ±clip of the normalised
+    inputs is not applied; it only acts far outside the training data).
 
-    With c = cos θ, s = sin θ, p = (x, y), W' = W₁ diag(1/σ), b' = b₁ − W'μ, and W'_f,j, W'_l,j
-    the columns of the forward/left robot-frame coordinates of table row j (mask m_j = 1 for
+    With c = cos θ, s = sin θ, p = (x, y), W' = W₁ diag(1/σ), b' = b₁ − W'μ, W'_f,j, W'_l,j
+    the columns of the forward/left robot-frame coordinates of table row j (m_j = 1 for
     positions, 0 for heading vectors), the first pre-activation is exactly
 
         a₁ = c·G_c[k] + s·G_s[k] + c·x·M_c,x + c·y·M_c,y + s·x·M_s,x + s·y·M_s,y + Σ_m d_m·W'_d,m + b'',
         G_c[k] = Σ_j W'_f,j T_x,j[k] + W'_l,j T_y,j[k],   G_s[k] = Σ_j W'_f,j T_y,j[k] − W'_l,j T_x,j[k],
         M_c = −(a, b), M_s = (b, −a),  a = Σ_j m_j W'_f,j,  b = Σ_j m_j W'_l,j,
 
-    d_m = ‖c_m − p‖ the obstacle distances and b'' = b' − W'_d·(ρ + r_robot): a sum of
-    6 + M + 1 rows of one table ``rows`` [2N + 4 + M + 1, h] (G_c, G_s, M, W'_d, b''), weighted
-    per state by (c, s, c·x, c·y, s·x, s·y, d, 1). Batches above ``small_batch`` (128) run it
-    as one ``embedding_bag`` (mode sum, per-sample weights), which writes a₁ [B, h] and nothing
-    else: at B = 4096 the call is bound by memory traffic, so fewer [B, h] intermediates is what
-    makes it fast. Smaller batches (a control loop's single state) use fewer ops instead: the
-    per-k table ``table`` [N, 2h] = G_c | G_s, ``pos_weight`` [2, 2h] = M_c | M_s,
-    ``dist_weight`` [M, h] and ``bias1`` [h], in two addmm and two addcmul. The only
-    difference to :class:`MLPPolicy`: the clamp of the normalised inputs to ±clip is not
-    applied (it only acts far outside the training data; the output is squashed into the
-    bounds either way). Buffers: ``rows`` [R, h], ``row_base`` [R_b] and ``row_k_mask`` [R_b]
-    int64 (row index = base + k·mask, R_b = 7 + M), ``obstacle_xy`` [M, 2], ``phase`` [2], ``one``,
-    ``u_mid``, ``u_half`` [2], and the base class's ``reference``, ``u_low``, ``u_high``.
+    d_m = ‖c_m − p‖, b'' = b' − W'_d·(ρ + r_robot). Above ``small_batch`` (128) rows it is one
+    ``embedding_bag`` over ``rows`` [2N + 5 + M, h] (index base + k·mask, per-sample weights
+    (c, s, c·x, c·y, s·x, s·y, d, 1)): one write of a₁ [B, h], what a memory-bound large batch
+    needs. Smaller batches use fewer ops: ``table`` [N, 2h] = G_c | G_s, ``pos_weight``
+    [2, 2h] = M_c | M_s, ``dist_weight`` [M, h], ``bias1`` [h] in two addmm and two addcmul.
     """
 
     period: int
@@ -246,9 +212,7 @@ class FusedMLPPolicy(TrackingPolicy):
             k_mask[:2] = 1
             self.register_buffer("row_base", base)
             self.register_buffer("row_k_mask", k_mask)
-            # the same first layer for small batches (fewer ops): per-k table G_c | G_s
-            # [N, 2h], position weights M_c | M_s [2, 2h], distance weights [M, h], bias b''
-            # (the same numbers as ``rows``, laid out for matmuls)
+            # the same numbers laid out for the small-batch matmuls
             self.register_buffer("table", torch.cat([g_c, g_s], dim=1).float())
             m_c, m_s = fixed[0:2], fixed[2:4]  # rows x, y of M_c and of M_s
             self.register_buffer("pos_weight", torch.cat([m_c, m_s], dim=1).float())
@@ -323,21 +287,15 @@ def export_pt2(
     fused: bool = True,
     shield: ShieldConfig | None = None,
 ) -> None:
-    """Write ``torch.export`` of :class:`UncheckedMLP` (dynamic batch) with meta.json.
-
-    The fused network is exported with its large-batch path only (``small_batch`` = 0, a
-    branch that the batch range B ≥ 1 decides statically), so the program has one graph.
-    """
+    """Write ``torch.export`` of :class:`UncheckedMLP` (dynamic batch; in the ``shield`` if
+    given) with meta.json: one graph (the fused large-batch path, the shield's full path)."""
     inner = deployable(policy, fused)
     if isinstance(inner, FusedMLPPolicy):
         inner.small_batch = 0
     module = shielded(UncheckedMLP(inner).eval(), policy.scenario, shield, trace=False)
     if isinstance(module, ShieldedPolicy):
         module.fast_path = False  # one graph: no data-dependent branch
-    example = (
-        torch.tensor([[1.3, 0.0, 1.57], [0.0, 1.0, 0.0]], dtype=torch.float32),
-        torch.tensor([0, 1], dtype=torch.int64),
-    )
+    example = (torch.tensor([[1.3, 0.0, 1.57], [0.0, 1.0, 0.0]]), torch.tensor([0, 1]))
     batch = torch.export.Dim("batch", min=1, max=1 << 20)
     with torch.no_grad():
         program = torch.export.export(
@@ -365,34 +323,18 @@ def export_mlp(
     fused: bool = True,
     shield: ShieldConfig | None = None,
 ) -> tuple[Path, Path]:
-    """Write ``path`` (TorchScript, frozen, kind "mlp") and ``path`` with suffix ``.pt2``.
-
-    Both hold :func:`deployable` (``policy``, ``fused``), inside the safety filter
-    :class:`torchctrl.shield.ShieldedPolicy` when ``shield`` is given and enabled (meta.json
-    ``shield`` says so, with ε and m). Returns (pt_path, pt2_path).
-    """
-    path = Path(path)
-    policy = policy.eval()
-    meta = policy_meta(
-        KIND,
-        scenario,
-        {**training, "network": {**_network_meta(policy), "fused_export": fused}},
-        metrics,
-    )
-    meta["shield"] = shield_meta(scenario, shield)
+    """Write ``path`` (TorchScript, frozen, kind "mlp") and ``path`` with suffix ``.pt2``, both
+    :func:`deployable` (``policy``, ``fused``), inside :class:`torchctrl.shield.ShieldedPolicy`
+    when ``shield`` is enabled (meta.json ``shield``: ε, m). Returns (pt_path, pt2_path)."""
+    path, policy = Path(path), policy.eval()
+    cfg = policy.config
+    network = {"ref_offsets": list(cfg.ref_offsets), "hidden": list(cfg.hidden)}
+    network |= {"activation": cfg.activation, "feature_clip": cfg.feature_clip}
+    network |= {"n_features": policy.features.n_features, "n_parameters": policy.n_parameters}
+    meta = policy_meta(KIND, scenario, {**training, "network": {**network, "fused_export": fused}})
+    meta["metrics"], meta["shield"] = dict(metrics or {}), shield_meta(scenario, shield)
     save_policy(shielded(deployable(policy, fused), scenario, shield), path, meta, freeze=True)
     pt2 = path.with_suffix(".pt2")
     export_pt2(policy, pt2, meta, fused, shield)
     return path, pt2
 
-
-def _network_meta(policy: MLPPolicy) -> dict[str, Any]:
-    cfg = policy.config
-    return {
-        "ref_offsets": list(cfg.ref_offsets),
-        "hidden": list(cfg.hidden),
-        "activation": cfg.activation,
-        "feature_clip": cfg.feature_clip,
-        "n_features": policy.features.n_features,
-        "n_parameters": policy.n_parameters,
-    }

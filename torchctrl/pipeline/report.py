@@ -7,6 +7,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 __all__ = ["REPORT_TABLE_I", "QUICK_BANNER", "markdown_report", "kinematic_table", "bound_of"]
+__all__ += ["noise_sweep_section"]
 
 REPORT_TABLE_I: dict[str, dict[str, float]] = {
     "cec": {"per_step_ms": 175.14, "err_trans": 109.32, "err_rot": 103.34, "total_cpu_s": 42.09},
@@ -43,8 +44,8 @@ def _latency(record: Mapping[str, Any]) -> str:
     return f"{lat['median']:.0f} µs (p95 {lat['p95']:.0f})"
 
 
-def _seed_range(records: Sequence[Mapping[str, Any]]) -> str:
-    seeds = records[0]["seeds"] if records else []
+def _seed_range(records: Sequence[Mapping[str, Any]] | Sequence[int]) -> str:
+    seeds = (records[0]["seeds"] if isinstance(records[0], Mapping) else records) if records else []
     return f"{len(seeds)} noise seeds ({seeds[0]}–{seeds[-1]})" if seeds else "no seeds"
 
 
@@ -79,19 +80,15 @@ def kinematic_table(
     header += ["report's Table I (trans / rot, per step)"] if table_i else []
     lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     for r in rows:
-        method = _method(r)
-        clearance = r.get("min_clearance_m")
-        cells = [method, _latency(r), *_cost_cells(r, show_cost, bound)]
+        clearance, ref = r.get("min_clearance_m"), REPORT_TABLE_I.get(_method(r))
+        cells = [_method(r), _latency(r), *_cost_cells(r, show_cost, bound)]
         cells += [_pm(r[m][e]) for m in ("course", "aligned") for e in ("err_trans", "err_rot")]
         cells += [f"{r['collisions']['seeds']}/{len(r['seeds'])}"]
         cells += [f"{clearance['min']:.3f}" if clearance else "– (no obstacles)"]
         if table_i:
-            ref = REPORT_TABLE_I.get(method)
-            cells.append(
-                f"{ref['err_trans']:.2f} / {ref['err_rot']:.2f}, {ref['per_step_ms']} ms"
-                if ref
-                else "–"
-            )
+            ref = ref or {}
+            text = f"{ref.get('err_trans', 0):.2f} / {ref.get('err_rot', 0):.2f}"
+            cells += [f"{text}, {ref['per_step_ms']} ms" if ref else "–"]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
@@ -150,6 +147,25 @@ def _bound_line(name: str, bound: Mapping[str, Any]) -> str:
     )
 
 
+def noise_sweep_section(sweep: Mapping[str, Any], figure: str | None = None) -> list[str]:
+    """Markdown lines of one :func:`torchctrl.robustness.noise_sweep` result: a table of mean
+    stage cost and colliding seeds per policy and noise scale, then ``figure`` (a
+    :func:`torchctrl.plotting.plot_noise_sweep` PNG, path relative to the report) if given."""
+    name, seeds, scales = sweep["scenario"], sweep["seeds"], sweep["scales"]
+    lines = [f"## Scenario `{name}`: robustness to the noise level", ""]
+    lines += [
+        f"Mean stage cost / seeds with a collision (of {len(seeds)}) at each multiple of the "
+        f"scenario's noise σ, {_seed_range(seeds)}, the same draws scaled for every policy.",
+        "",
+        "| method | " + " | ".join(f"{s:g}× σ" for s in scales) + " |",
+        "|" + " --- |" * (len(scales) + 1),
+    ]
+    for method, row in sweep["policies"].items():
+        pairs = zip(row["mean_stage_cost"], row["colliding_seeds"], strict=True)
+        lines.append(f"| {method} | " + " | ".join(f"{c:.3f} / {h}" for c, h in pairs) + " |")
+    return lines + ["", *([f"![noise sweep, scenario {name}]({figure})", ""] if figure else [])]
+
+
 def markdown_report(
     kinematic: Sequence[Mapping[str, Any]],
     mujoco: Sequence[Mapping[str, Any]],
@@ -160,20 +176,18 @@ def markdown_report(
     quick: bool = False,
     table_i_scenario: str | None = None,
     bounds: Mapping[str, Mapping[str, Any]] | None = None,
+    sweeps: Sequence[Mapping[str, Any]] = (),
 ) -> str:
-    """The Markdown report: per scenario a Table-I-like kinematic table, the MuJoCo table,
-    the figures; every caption names its scenario.
+    """The Markdown report: per scenario a Table-I-like kinematic table, the MuJoCo table, the
+    noise sweeps, the figures; every caption names its scenario.
 
-    Args:
-        kinematic, mujoco: :func:`torchctrl.metrics.summarize`-style records (``method``,
-            ``scenario``, ``seeds``, the metrics; ``mean_stage_cost`` gives its column).
-        meta: provenance (version, commit, date).
-        figures: ``{"path", "caption"}`` per figure, paths relative to the report.
-        scenarios: scenario name → description for the captions.
-        quick: a reduced run; the report opens with :data:`QUICK_BANNER`.
-        table_i_scenario: the scenario whose table gets the report's Table I column.
-        bounds: scenario name → a ``torchctrl bound`` result; its
-            ``clairvoyant.mean_stage_cost.mean`` gives each policy's cost ratio to the bound.
+    ``kinematic``, ``mujoco``: :func:`torchctrl.metrics.summarize`-style records (``method``,
+    ``scenario``, ``seeds``, the metrics); ``meta``: provenance (version, commit, date);
+    ``figures``: ``{"path", "caption"}`` (paths relative to the report); ``scenarios``: name →
+    caption text; ``quick``: opens with :data:`QUICK_BANNER`; ``table_i_scenario``: the table
+    that gets the report's Table I column; ``bounds``: name → a ``torchctrl bound`` result (cost
+    ÷ bound column); ``sweeps``: :func:`torchctrl.robustness.noise_sweep` results, each with an
+    optional ``figure`` (path relative to the report): :func:`noise_sweep_section` each.
     """
     descriptions = dict(scenarios or {})
     names = list(dict.fromkeys(r["scenario"] for r in kinematic))
@@ -184,11 +198,8 @@ def markdown_report(
         number += 1
         about = f" ({descriptions[name]})" if name in descriptions else ""
         lines += [f"## Scenario `{name}` (kinematic)", ""]
-        lines += [
-            f"**Table {number}.** Scenario `{name}`{about}, kinematic simulator, "
-            f"{_seed_range(rows)}.",
-            "",
-        ]
+        caption = f"Scenario `{name}`{about}, kinematic simulator, {_seed_range(rows)}."
+        lines += [f"**Table {number}.** {caption}", ""]
         lines += kinematic_table(rows, name == table_i_scenario, bound_of(bounds, name))
         lines.append("")
         if bounds and name in bounds:
@@ -196,14 +207,12 @@ def markdown_report(
     for name in dict.fromkeys(r["scenario"] for r in mujoco):
         rows = [r for r in mujoco if r["scenario"] == name]
         number += 1
-        lines += [f"## Scenario `{name}` in MuJoCo", ""]
-        lines += [
-            f"**Table {number}.** Scenario `{name}` in MuJoCo (the physics is the plant), "
-            f"{_seed_range(rows)}; gap = MuJoCo vs the kinematic simulator on the same seeds.",
-            "",
-        ]
-        lines += _mujoco_table(rows)
-        lines.append("")
+        caption = f"Scenario `{name}` in MuJoCo (the physics is the plant), {_seed_range(rows)}"
+        lines += [f"## Scenario `{name}` in MuJoCo", "", f"**Table {number}.** {caption}; "]
+        lines[-1] += "gap = MuJoCo vs the kinematic simulator on the same seeds."
+        lines += ["", *_mujoco_table(rows), ""]
+    for sweep in sweeps:
+        lines += noise_sweep_section(sweep, sweep.get("figure"))
     if figures:
         lines += ["## Figures", ""]
         for index, fig in enumerate(figures, start=1):
