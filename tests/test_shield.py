@@ -78,9 +78,13 @@ def test_heading_into_an_obstacle_it_intervenes_and_the_loop_never_enters_the_ke
     assert not torch.equal(shield(x, torch.zeros(1, dtype=torch.int64)), Straight()(x, None))
     # closed loops from many starts with clearance ≥ the margin, on both plants, no noise
     starts = _states(3000, seed=1).double()
-    clear = torch.stack(
-        [(starts[:, :2] - torch.tensor([o.x, o.y])).norm(dim=1) - 0.8 for o in sc.obstacles]
-    ).min(dim=0).values
+    clear = (
+        torch.stack(
+            [(starts[:, :2] - torch.tensor([o.x, o.y])).norm(dim=1) - 0.8 for o in sc.obstacles]
+        )
+        .min(dim=0)
+        .values
+    )
     starts = starts[(clear > 0.15) & (clear < 1.5)][:400]
     for plant in ("exact", "euler"):
         x = starts.clone()
@@ -108,7 +112,9 @@ def test_a_row_gives_the_same_answer_alone_as_in_a_batch():
 
 def test_torchscript_round_trip_in_a_fresh_process(tmp_path):
     sc = preset("seed")
-    module = torch.jit.freeze(torch.jit.script(ShieldedPolicy(Straight(), sc, ShieldConfig()).eval()))
+    module = torch.jit.freeze(
+        torch.jit.script(ShieldedPolicy(Straight(), sc, ShieldConfig()).eval())
+    )
     path = tmp_path / "shielded.pt"
     torch.jit.save(module, str(path))
     x = torch.tensor([[1.0, 0.85, math.pi / 2], [1.0, 0.85, 0.0], [0.0, 0.0, 1.0]])
@@ -125,7 +131,7 @@ def test_torchscript_round_trip_in_a_fresh_process(tmp_path):
     assert expected[0].tolist() != [1.0, 0.0]  # the first row was overridden
 
 
-def test_noise_sweep_agrees_with_a_direct_evaluation():
+def test_noise_sweep_agrees_with_a_direct_evaluation(tmp_path):
     from torchctrl.evaluate import evaluate_policy
     from torchctrl.robustness import noise_sweep
 
@@ -139,3 +145,10 @@ def test_noise_sweep_agrees_with_a_direct_evaluation():
         assert row["mean_stage_cost"][0] == pytest.approx(record["mean_stage_cost"]["mean"])
     assert sweep["policies"]["straight"]["colliding_seeds"] == [4, 4]
     assert sweep["policies"]["shielded"]["colliding_seeds"][0] < 4
+    # the figure and the report section render it
+    from torchctrl.pipeline.report import noise_sweep_section
+    from torchctrl.plotting import plot_noise_sweep
+
+    assert plot_noise_sweep(sweep, tmp_path / "sweep.png").stat().st_size > 1000
+    text = "\n".join(noise_sweep_section(sweep, "sweep.png"))
+    assert "| straight | " in text and "/ 4 |" in text and "(sweep.png)" in text

@@ -35,28 +35,15 @@ def noise_sweep(
     seeds: Sequence[int],
     scales: Sequence[float] = DEFAULT_SCALES,
 ) -> dict[str, Any]:
-    """Run each policy on ``scenario`` (kinematic plant) at each noise scale on ``seeds``.
-
-    Args:
-        policies: name → anything :func:`torchctrl.sim.as_policy` takes (a policy file, a
-            module, ``"cec"``, ...), or a sequence of them (named by ``as_policy``).
-        scenario: the scenario (or its preset name / file).
-        seeds: the noise seeds (the same for every policy and scale).
-        scales: noise multiples.
-
-    Returns:
-        JSON-ready ``{"scenario", "seeds", "scales", "policies": {name: {"mean_stage_cost":
-        [S], "std": [S], "colliding_seeds": [S]}}}``: per scale, the mean (and std over seeds)
-        of the mean stage cost and the number of seeds with a colliding state.
-    """
+    """Run each policy (name → anything :func:`torchctrl.sim.as_policy` takes: a file, a
+    module, ``"cec"``; or a sequence of them) on ``scenario``'s kinematic plant at each noise
+    scale on the same ``seeds``. Returns JSON-ready ``{"scenario", "seeds", "scales",
+    "policies": {name: {"mean_stage_cost": [S], "std": [S], "colliding_seeds": [S]}}}``: per
+    scale the mean (std over seeds) of the mean stage cost and the seeds with a collision."""
     scenario = load_scenario(scenario) if isinstance(scenario, str) else scenario
     items = policies.items() if isinstance(policies, Mapping) else [(None, p) for p in policies]
-    out: dict[str, Any] = {
-        "scenario": scenario.name,
-        "seeds": [int(s) for s in seeds],
-        "scales": [float(s) for s in scales],
-        "policies": {},
-    }
+    out: dict[str, Any] = {"scenario": scenario.name, "seeds": [int(s) for s in seeds]}
+    out |= {"scales": [float(s) for s in scales], "policies": {}}
     for name, spec in items:
         named = as_policy(spec, scenario, name)
         row: dict[str, list[Any]] = {"mean_stage_cost": [], "std": [], "colliding_seeds": []}

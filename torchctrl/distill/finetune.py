@@ -309,7 +309,9 @@ def _update(
     noise, other = _draws(scenario, config, run.iteration, steps)
     weights = (margin, config.barrier_weight, config.contact_weight)
     shield = _shield_of(run.policy, scenario, config)
-    cost, barrier, closest = closed_loop_loss(run.policy, scenario, x0, noise, other, *weights, shield)
+    cost, barrier, closest = closed_loop_loss(
+        run.policy, scenario, x0, noise, other, *weights, shield
+    )
     run.optimiser.zero_grad(set_to_none=True)
     (cost + barrier).backward()
     grad_norm = float(torch.nn.utils.clip_grad_norm_(run.policy.parameters(), config.grad_clip))
@@ -408,21 +410,17 @@ def finetune_and_export(
     resume: bool = False,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Fine-tune the network of ``start`` (a ``.state.pt``) on ``config.scenario`` and export
-    the kept one to ``out`` (TorchScript, + ``.pt2`` + ``.state.pt``) with its training record
-    (the distilled file's ``training`` under ``distilled``, if that file exists).
-
-    Returns a JSON-ready summary: the files, the selected update, the first and the kept
-    validation records.
-    """
+    """Fine-tune the network of ``start`` (a ``.state.pt``) on ``config.scenario``, export the
+    kept one to ``out`` (+ ``.pt2``, ``.state.pt``; shielded per ``config.shield``) with its
+    training record (and the distilled file's under ``distilled``), and return a JSON-ready
+    summary (files, selected update, first and kept validation records)."""
     from torchctrl.distill.network import export_mlp
     from torchctrl.export import PolicyFileError, load_policy
 
-    scenario = load_scenario(config.scenario)
-    out = Path(out)
-    policy = load_mlp_state(start, scenario)
+    scenario, out = load_scenario(config.scenario), Path(out)
     checkpoint = Path(checkpoint) if checkpoint is not None else out.with_suffix(".ckpt")
-    result = finetune(policy, config, scenario, logdir, checkpoint, resume, progress)
+    start_net = load_mlp_state(start, scenario)
+    result = finetune(start_net, config, scenario, logdir, checkpoint, resume, progress)
     training: dict[str, Any] = {"finetune": training_record(result, config), "start": str(start)}
     try:
         training["distilled"] = load_policy(distilled_file(start)).meta.get("training")

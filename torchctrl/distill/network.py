@@ -337,4 +337,3 @@ def export_mlp(
     pt2 = path.with_suffix(".pt2")
     export_pt2(policy, pt2, meta, fused, shield)
     return path, pt2
-
