@@ -152,3 +152,26 @@ def test_noise_sweep_agrees_with_a_direct_evaluation(tmp_path):
     assert plot_noise_sweep(sweep, tmp_path / "sweep.png").stat().st_size > 1000
     text = "\n".join(noise_sweep_section(sweep, "sweep.png"))
     assert "| straight | " in text and "/ 4 |" in text and "(sweep.png)" in text
+
+
+def test_shielded_export_pt_and_pt2_agree_and_say_so(tmp_path):
+    from torchctrl.distill.config import NetworkConfig
+    from torchctrl.distill.network import MLPPolicy, export_mlp, load_pt2
+    from torchctrl.export import load_policy
+
+    sc = preset("seed")
+    torch.manual_seed(0)
+    policy = MLPPolicy(sc, NetworkConfig(ref_offsets=(0, 2), hidden=(8,)))
+    config = ShieldConfig(collision_risk=1e-3)
+    pt, pt2 = export_mlp(policy, tmp_path / "m.pt", sc, {"test": True}, shield=config)
+    loaded = load_policy(pt)
+    assert loaded.meta["shield"]["enabled"] is True
+    assert loaded.meta["shield"]["margin_m"] == pytest.approx(shield_margin(sc, 1e-3))
+    program, meta = load_pt2(pt2)
+    x = _states(50, seed=4)
+    x[:10, :2] = torch.tensor([1.0, 1.05])
+    k = torch.arange(50)
+    with torch.no_grad():
+        u, raw = loaded(x, k), policy(x, k)
+        torch.testing.assert_close(program(x, k), u, atol=1e-5, rtol=0)
+    assert meta["shield"]["enabled"] and not torch.equal(u, raw)

@@ -8,6 +8,7 @@ and every scale sees the same underlying draws (common random numbers).
 from __future__ import annotations
 
 import dataclasses
+import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -64,10 +65,12 @@ def noise_sweeps(
     seeds: Sequence[int],
     figures: str | Path | None = None,
     scales: Sequence[float] = DEFAULT_SCALES,
+    relative_to: str | Path | None = None,
 ) -> list[dict[str, Any]]:
     """:func:`noise_sweep` on each scenario; with ``figures`` (a directory) each result's
     :func:`torchctrl.plotting.plot_noise_sweep` is written there as
-    ``noise_sweep_<scenario>.png`` and named in the result's ``figure``. The list is what
+    ``noise_sweep_<scenario>.png`` and named in the result's ``figure`` (relative to
+    ``relative_to``, e.g. the report's directory, if given). The list is what
     :func:`torchctrl.pipeline.report.markdown_report` takes as ``sweeps``."""
     from torchctrl.plotting import plot_noise_sweep
 
@@ -76,6 +79,6 @@ def noise_sweeps(
         sweep = noise_sweep(policies, scenario, seeds, scales)
         if figures is not None:
             path = plot_noise_sweep(sweep, Path(figures) / f"noise_sweep_{sweep['scenario']}.png")
-            sweep["figure"] = str(path)
+            sweep["figure"] = os.path.relpath(path, relative_to) if relative_to else str(path)
         out.append(sweep)
     return out

@@ -47,7 +47,7 @@ class ShieldConfig:
 
     enabled: bool = True
     """Wrap the exported policy (and the fine-tuning rollouts) in the shield."""
-    collision_risk: float = 1e-2
+    collision_risk: float = 1e-3
     """ε: the margin is m = z_{1−ε}·max(σ_x, σ_y), one step of noise crosses it w.p. ε."""
     both_plants: bool = True
     """Require recoverability under the scenario's plant model and its exact ↔ Euler twin."""
@@ -174,7 +174,8 @@ class ShieldedPolicy(nn.Module):
         # recoverable: the nearest (≤ 8); else the most recoverable (key ≥ 90)
         key = torch.where(h >= self.margin, dist, 100.0 - torch.clamp(h, -10.0, 10.0))
         best = torch.argmin(key, dim=1)
-        out = torch.take_along_dim(cand, best.view(-1, 1, 1), dim=1).squeeze(1)
+        index = best.view(-1, 1, 1).expand(best.size(0), 1, 2)
+        out = torch.gather(cand, 1, index).squeeze(1)
         return out, best != 0
 
     def forward(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
