@@ -162,7 +162,7 @@ def test_shielded_export_pt_and_pt2_agree_and_say_so(tmp_path):
     sc = preset("seed")
     torch.manual_seed(0)
     policy = MLPPolicy(sc, NetworkConfig(ref_offsets=(0, 2), hidden=(8,)))
-    config = ShieldConfig(collision_risk=1e-3)
+    config = ShieldConfig(enabled=True, collision_risk=1e-3)
     pt, pt2 = export_mlp(policy, tmp_path / "m.pt", sc, {"test": True}, shield=config)
     loaded = load_policy(pt)
     assert loaded.meta["shield"]["enabled"] is True

@@ -45,7 +45,7 @@ __all__ += ["shielded"]
 class ShieldConfig:
     """The safety filter of the exported policy (see :mod:`torchctrl.shield`)."""
 
-    enabled: bool = True
+    enabled: bool = False
     """Wrap the exported policy (and the fine-tuning rollouts) in the shield."""
     collision_risk: float = 1e-3
     """ε: the margin is m = z_{1−ε}·max(σ_x, σ_y), one step of noise crosses it w.p. ε."""

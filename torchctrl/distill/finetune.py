@@ -66,9 +66,9 @@ class FinetuneConfig:
     """Global gradient-norm clip."""
     collision_risk: float = 1e-3
     """ε: the barrier margin is m = z_{1−ε}·σ_p (σ_p = the larger position noise std)."""
-    barrier_weight: float = 1000.0
+    barrier_weight: float = 2000.0
     """λ: weight of the barrier Σ_j relu(m − c_j)² (cost units per m²)."""
-    contact_weight: float = 1e5
+    contact_weight: float = 1e6
     """λ_c: weight of the contact term Σ_j relu(−c_j)² (cost units per m²)."""
     noise_scale: tuple[float, float] = (1.0, 1.5)
     """Each training draw's noise is multiplied by s ~ U(low, high)."""
