@@ -146,24 +146,3 @@ def test_validation_agrees_with_the_simulator():
         by_hand.append(total / rollout.controls.shape[1])
     assert per_seed.tolist() == pytest.approx(by_hand, rel=1e-12)
 
-
-def test_the_shield_in_the_training_rollout_keeps_it_clear_and_passes_gradients():
-    from torchctrl.scenario import Obstacle
-    from torchctrl.shield import ShieldConfig, ShieldedPolicy
-
-    # straight ahead at full speed, an obstacle 0.9 m ahead: the bare rollout collides
-    scenario = dataclasses.replace(preset("seed"), obstacles=(Obstacle(1.3, 1.2, 0.5),))
-    start = _tiny_policy(scenario)
-    with torch.no_grad():
-        start.net[-1].weight.mul_(0.01)
-        start.net[-1].bias.copy_(torch.tensor([5.0, 0.0]))
-    x0 = torch.tensor([scenario.initial_state] * 2)
-    noise, other = torch.zeros(2, 12, 3), torch.tensor([False, True])
-    bare = closed_loop_loss(start, scenario, x0, noise, other, 0.1, 10.0)
-    shield = ShieldedPolicy(start, scenario, ShieldConfig(), trace=False)
-    cost, barrier, closest = closed_loop_loss(
-        start, scenario, x0, noise, other, 0.1, 10.0, 0.0, shield
-    )
-    assert float(bare[2]) < 0 < float(closest)
-    (cost + barrier).backward()  # the steps the shield leaves alone carry the gradient
-    assert start.net[0].weight.grad is not None and start.net[0].weight.grad.abs().sum() > 0

@@ -1,8 +1,7 @@
 """Closed-loop fine-tuning of the distilled MLP: gradient descent through the simulator.
 
 For a batch of B noise draws w^(b) the policy π_φ (started from the CEC's imitation) is rolled
-out through the differentiable plant, inside the safety filter (:mod:`torchctrl.shield`,
-straight-through), and the parameters φ minimise
+out through the differentiable plant, and the parameters φ minimise
 
     J(φ) = 1/(B·T) Σ_b Σ_{k<T} [ L(e_k^(b), u_k^(b)) + Σ_j β(c_{k,j}^(b)) ],
     x_{k+1}^(b) = f(x_k^(b), u_k^(b)) + s_b·w_k^(b),   β(c) = λ·relu(m − c)² + λ_c·relu(−c)²,
@@ -12,7 +11,7 @@ disc's clearance to obstacle j, and m = z_{1−ε}·σ_p (σ_p the per-step posi
 :attr:`FinetuneConfig.collision_risk`). s_b ~ U(:attr:`FinetuneConfig.noise_scale`); a share
 of the draws uses the other plant model (exact ↔ Euler).
 
-Safety is checked, not assumed: every ``val_every`` updates the (shielded) policy runs in the
+Safety is checked, not assumed: every ``val_every`` updates the policy runs in the
 float64 simulator on held-out seeds, on both plants, at the scenario's noise and at
 ``robust_noise_scale`` times it. It is kept only if no seed collides at the first and at most
 ``robust_max_collision_rate`` at the second; of those, the lowest validation mean stage cost
@@ -25,6 +24,7 @@ import copy
 import dataclasses
 import math
 import time
+from statistics import NormalDist
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,7 +39,6 @@ from torchctrl.metrics import mean_stage_cost
 from torchctrl.model import dynamics, error_state, other_plant, reference_state, stage_cost
 from torchctrl.robustness import scaled
 from torchctrl.scenario import ConfigError, Scenario, load_scenario, require, require_int
-from torchctrl.shield import ShieldConfig, ShieldedPolicy, shield_margin, shield_meta
 
 __all__ = ["FinetuneConfig", "FinetuneResult", "barrier_margin", "closed_loop_loss", "finetune"]
 __all__ += ["load_mlp_state", "mlp_state_payload"]
@@ -89,9 +88,6 @@ class FinetuneConfig:
     """Seed of the training draws."""
     threads: int | None = None
     """torch threads (None: torch's default)."""
-    shield: ShieldConfig = field(default_factory=ShieldConfig)
-    """The safety filter, applied in the training rollouts (straight-through), the
-    validation and the exported policy."""
 
     def __post_init__(self) -> None:
         for name, low in (("iterations", 0), ("batch", 1), ("val_seeds", 1), ("val_every", 1)):
@@ -116,8 +112,10 @@ class FinetuneConfig:
         return dataclasses.asdict(self)
 
 
-barrier_margin = shield_margin
-"""m = z_{1−ε}·max(σ_x, σ_y) (the shield's margin formula): one step of noise crosses it w.p. ε."""
+def barrier_margin(scenario: Scenario, collision_risk: float) -> float:
+    """m = z_{1−ε} · max(σ_x, σ_y): one step of position noise crosses m with probability ε."""
+    sigma = max(scenario.noise_std[0], scenario.noise_std[1])
+    return NormalDist().inv_cdf(1.0 - collision_risk) * sigma
 
 
 def closed_loop_loss(
@@ -129,13 +127,10 @@ def closed_loop_loss(
     margin: float,
     barrier_weight: float,
     contact_weight: float = 0.0,
-    shield: ShieldedPolicy | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Differentiable rollout from x0 [B, 3] with the noise [B, T, 3] (``other`` [B] bool:
     the draws on the other plant model): (mean stage cost, mean barrier with m = ``margin``,
-    λ = ``barrier_weight``, λ_c = ``contact_weight``, min clearance), each a scalar. A
-    ``shield`` acts straight-through: where it overrides u, the override (detached); elsewhere
-    the network's u with its gradient."""
+    λ = ``barrier_weight``, λ_c = ``contact_weight``, min clearance), each a scalar."""
     batch, steps, _ = noise.shape
     plant = scenario.plant
     alt = other_plant(plant)
@@ -148,9 +143,6 @@ def closed_loop_loss(
     for k in range(steps):
         ks = torch.full((batch,), k, dtype=torch.int64)
         u = policy.act(x, ks)
-        if shield is not None:
-            safe, over = shield.filter(x.detach(), u.detach())
-            u = torch.where(over.unsqueeze(1), safe, u)
         cost = cost + stage_cost(error_state(x, ref[k].expand(batch, 3)), u, scenario.cost).mean()
         nxt = dynamics(x, u, scenario.dt, plant, noise[:, k])
         if bool(other.any()):
@@ -182,19 +174,11 @@ class FinetuneResult:
     """Wall time."""
 
 
-def _shield_of(
-    policy: MLPPolicy, scenario: Scenario, config: FinetuneConfig
-) -> ShieldedPolicy | None:
-    """The training/validation shield around ``policy`` (plant step in Python), or None."""
-    return ShieldedPolicy(policy, scenario, config.shield, False) if config.shield.enabled else None
-
-
 def _validation(policy: MLPPolicy, scenario: Scenario, config: FinetuneConfig) -> dict[str, Any]:
     """Exact-simulator check on both plants at the scenario's noise and the robust level:
     colliding seeds and mean stage cost per run, whether the keep rule passes, the score."""
     from torchctrl.sim import simulate
 
-    shield = _shield_of(policy, scenario, config)
     seeds = list(range(config.val_first_seed, config.val_first_seed + config.val_seeds))
     allowed = math.floor(config.robust_max_collision_rate * config.val_seeds)
     out: dict[str, Any] = {"colliding_seeds": 0, "passed": True, "runs": {}}
@@ -202,7 +186,7 @@ def _validation(policy: MLPPolicy, scenario: Scenario, config: FinetuneConfig) -
         for scale in (1.0, config.robust_noise_scale):
             with torch.no_grad():
                 noisy = scaled(dataclasses.replace(scenario, plant=plant), scale)
-                rollout = simulate(noisy, shield or policy, seeds)
+                rollout = simulate(noisy, policy, seeds)
             hits = int((rollout.collisions[:, 1:].sum(dim=1) > 0).sum())
             cost = float(mean_stage_cost(rollout).mean())
             out["runs"][f"{plant}@{scale:g}"] = {"colliding_seeds": hits, "mean_stage_cost": cost}
@@ -308,10 +292,7 @@ def _update(
     steps = config.steps or scenario.episode_steps
     noise, other = _draws(scenario, config, run.iteration, steps)
     weights = (margin, config.barrier_weight, config.contact_weight)
-    shield = _shield_of(run.policy, scenario, config)
-    cost, barrier, closest = closed_loop_loss(
-        run.policy, scenario, x0, noise, other, *weights, shield
-    )
+    cost, barrier, closest = closed_loop_loss(run.policy, scenario, x0, noise, other, *weights)
     run.optimiser.zero_grad(set_to_none=True)
     (cost + barrier).backward()
     grad_norm = float(torch.nn.utils.clip_grad_norm_(run.policy.parameters(), config.grad_clip))
@@ -386,7 +367,6 @@ def training_record(result: FinetuneResult, config: FinetuneConfig) -> dict[str,
     return {
         "config": config.to_dict(),
         "barrier_margin_m": result.margin,
-        "shield": shield_meta(load_scenario(config.scenario), config.shield),
         "selected_iteration": result.selected_iteration,
         "seconds": result.seconds,
         "validation": [
@@ -411,7 +391,7 @@ def finetune_and_export(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Fine-tune the network of ``start`` (a ``.state.pt``) on ``config.scenario``, export the
-    kept one to ``out`` (+ ``.pt2``, ``.state.pt``; shielded per ``config.shield``) with its
+    kept one to ``out`` (+ ``.pt2``, ``.state.pt``) with its
     training record (and the distilled file's under ``distilled``), and return a JSON-ready
     summary (files, selected update, first and kept validation records)."""
     from torchctrl.distill.network import export_mlp
@@ -426,7 +406,7 @@ def finetune_and_export(
         training["distilled"] = load_policy(distilled_file(start)).meta.get("training")
     except PolicyFileError:
         training["distilled"] = None
-    pt, pt2 = export_mlp(result.policy, out, scenario, training, shield=config.shield)
+    pt, pt2 = export_mlp(result.policy, out, scenario, training)
     state = pt.with_name(pt.stem + ".state.pt")
     atomic_write(state, lambda tmp: torch.save(mlp_state_payload(result.policy), str(tmp)))
     kept = next((h for h in result.history if h["iteration"] == result.selected_iteration), None)

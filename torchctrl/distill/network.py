@@ -3,8 +3,7 @@ z = clamp((φ(x, k) − μ)/σ, ±c) (φ: :class:`SceneFeatures`), u = u_mid + u
 
 :class:`MLPPolicy` is a :class:`~torchctrl.policies.base.TrackingPolicy` (``kind: "mlp"``,
 inputs validated); :class:`UncheckedMLP` skips the validation, for ``torch.export``.
-:func:`export_mlp` writes ``mlp.pt`` (TorchScript, frozen) and ``mlp.pt2`` (``torch.export``),
-optionally inside the safety filter of :mod:`torchctrl.shield`. No ``from __future__ import
+:func:`export_mlp` writes ``mlp.pt`` (TorchScript, frozen) and ``mlp.pt2`` (``torch.export``). No ``from __future__ import
 annotations``: the module is compiled with TorchScript.
 """
 
@@ -24,7 +23,6 @@ from torchctrl.export import policy_meta, save_policy
 from torchctrl.io import atomic_write_bytes
 from torchctrl.policies.base import TrackingPolicy
 from torchctrl.scenario import Scenario
-from torchctrl.shield import ShieldConfig, ShieldedPolicy, shield_meta, shielded
 
 __all__ = ["MLPPolicy", "FusedMLPPolicy", "UncheckedMLP", "deployable", "export_pt2"]
 __all__ += ["export_mlp", "load_pt2", "PT2_SIGNATURE"]
@@ -281,20 +279,14 @@ def deployable(policy: MLPPolicy, fused: bool = True) -> TrackingPolicy:
 
 
 def export_pt2(
-    policy: MLPPolicy,
-    path: str | Path,
-    meta: dict[str, Any],
-    fused: bool = True,
-    shield: ShieldConfig | None = None,
+    policy: MLPPolicy, path: str | Path, meta: dict[str, Any], fused: bool = True
 ) -> None:
-    """Write ``torch.export`` of :class:`UncheckedMLP` (dynamic batch; in the ``shield`` if
-    given) with meta.json: one graph (the fused large-batch path, the shield's full path)."""
+    """Write ``torch.export`` of :class:`UncheckedMLP` (dynamic batch) with meta.json: one graph
+    (the fused network's large-batch path, ``small_batch`` = 0)."""
     inner = deployable(policy, fused)
     if isinstance(inner, FusedMLPPolicy):
         inner.small_batch = 0
-    module = shielded(UncheckedMLP(inner).eval(), policy.scenario, shield, trace=False)
-    if isinstance(module, ShieldedPolicy):
-        module.fast_path = False  # one graph: no data-dependent branch
+    module = UncheckedMLP(inner).eval()
     example = (torch.tensor([[1.3, 0.0, 1.57], [0.0, 1.0, 0.0]]), torch.tensor([0, 1]))
     batch = torch.export.Dim("batch", min=1, max=1 << 20)
     with torch.no_grad():
@@ -321,19 +313,17 @@ def export_mlp(
     training: dict[str, Any],
     metrics: dict[str, Any] | None = None,
     fused: bool = True,
-    shield: ShieldConfig | None = None,
 ) -> tuple[Path, Path]:
     """Write ``path`` (TorchScript, frozen, kind "mlp") and ``path`` with suffix ``.pt2``, both
-    :func:`deployable` (``policy``, ``fused``), inside :class:`torchctrl.shield.ShieldedPolicy`
-    when ``shield`` is enabled (meta.json ``shield``: ε, m). Returns (pt_path, pt2_path)."""
+    :func:`deployable` (``policy``, ``fused``). Returns (pt_path, pt2_path)."""
     path, policy = Path(path), policy.eval()
     cfg = policy.config
     network = {"ref_offsets": list(cfg.ref_offsets), "hidden": list(cfg.hidden)}
     network |= {"activation": cfg.activation, "feature_clip": cfg.feature_clip}
     network |= {"n_features": policy.features.n_features, "n_parameters": policy.n_parameters}
     meta = policy_meta(KIND, scenario, {**training, "network": {**network, "fused_export": fused}})
-    meta["metrics"], meta["shield"] = dict(metrics or {}), shield_meta(scenario, shield)
-    save_policy(shielded(deployable(policy, fused), scenario, shield), path, meta, freeze=True)
+    meta["metrics"] = dict(metrics or {})
+    save_policy(deployable(policy, fused), path, meta, freeze=True)
     pt2 = path.with_suffix(".pt2")
-    export_pt2(policy, pt2, meta, fused, shield)
+    export_pt2(policy, pt2, meta, fused)
     return path, pt2
