@@ -1,11 +1,11 @@
-"""Figures a person would rather look at than read: trajectories with obstacles.
+"""Figures a person would rather look at than read: trajectories with obstacles, noise sweeps.
 
 Matplotlib is imported lazily with the Agg back-end, only inside the plotting functions.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -14,7 +14,7 @@ import torch
 
 from torchctrl.scenario import Scenario
 
-__all__ = ["plot_trajectories", "pyplot", "save_figure"]
+__all__ = ["plot_noise_sweep", "plot_trajectories", "pyplot", "save_figure"]
 
 
 def pyplot() -> Any:
@@ -87,19 +87,10 @@ def plot_trajectories(
     max_paths: int = 5,
     labels: Sequence[str] | None = None,
 ) -> Path:
-    """Reference, realised paths, obstacles with the robot-radius margin, collisions marked.
-
-    Args:
-        scenario: the task (reference, obstacles, robot radius).
-        states: a :class:`torchctrl.sim.Rollout`, or states ``[B, T + 1, 3]`` / ``[T + 1, 3]``
-            (tensor or array), world (x, y, θ).
-        path: the PNG to write.
-        title: figure title (default: the scenario's name).
-        max_paths: draw at most this many batch rows.
-        labels: one legend label per drawn row (default "seed <seed>", or "run <row>").
-
-    Returns the path written.
-    """
+    """Reference, realised paths (the first ``max_paths`` rows of a
+    :class:`torchctrl.sim.Rollout` or of states ``[B, T + 1, 3]`` / ``[T + 1, 3]``), obstacles
+    with the robot-radius margin, collisions marked; ``labels`` per row (default "seed <s>" or
+    "run <row>"). Returns the PNG path written."""
     plt = pyplot()
     arr, seeds = _states_array(states)
     if labels is None:
@@ -109,9 +100,7 @@ def plot_trajectories(
     _draw_scene(ax, plt, scenario)
     _draw_paths(ax, scenario, arr, labels, max_paths)
     ax.plot(*scenario.initial_state[:2], "g^", ms=9, label="start")
-    ax.set_aspect("equal")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
+    ax.set(aspect="equal", xlabel="x [m]", ylabel="y [m]")
     ax.grid(alpha=0.3)
     ax.set_title(title or f"{scenario.name}: closed-loop trajectories")
     ax.legend(loc="upper right", fontsize=8, framealpha=0.85)
@@ -123,4 +112,26 @@ def plot_trajectories(
         transform=ax.transAxes,
         fontsize=7,
     )
+    return save_figure(fig, path)
+
+
+def plot_noise_sweep(sweep: Mapping[str, Any], path: str | Path) -> Path:
+    """Two panels against the noise scale, one line per policy: mean stage cost (± std over
+    seeds) and the percentage of seeds with a collision. ``sweep``: a
+    :func:`torchctrl.robustness.noise_sweep` result. Returns the path written."""
+    plt = pyplot()
+    scales, n = sweep["scales"], max(1, len(sweep["seeds"]))
+    fig, (cost_ax, hit_ax) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for name, row in sweep["policies"].items():
+        cost, std = np.asarray(row["mean_stage_cost"]), np.asarray(row["std"])
+        (line,) = cost_ax.plot(scales, cost, "o-", label=name)
+        cost_ax.fill_between(scales, cost - std, cost + std, color=line.get_color(), alpha=0.15)
+        hit_ax.plot(scales, 100.0 * np.asarray(row["colliding_seeds"]) / n, "o-", label=name)
+    cost_ax.set(ylabel="mean stage cost (± std over seeds)", yscale="log")
+    hit_ax.set(ylabel="seeds with a collision [%]")
+    for ax in (cost_ax, hit_ax):
+        ax.set(xlabel="noise scale (× the scenario's σ)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"scenario {sweep['scenario']}: robustness to the noise level ({n} seeds)")
     return save_figure(fig, path)

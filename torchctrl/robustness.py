@@ -1,0 +1,84 @@
+"""Robustness to the noise level: every policy's cost and colliding seeds against a noise scale.
+
+For a scale s the scenario's noise standard deviations are multiplied by s; seed b's noise is
+then s·w^(b) (:func:`torchctrl.sim.draw_noise` draws σ·ε from the seed alone), so every policy
+and every scale sees the same underlying draws (common random numbers).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from torchctrl.metrics import mean_stage_cost
+from torchctrl.scenario import Scenario, load_scenario
+from torchctrl.sim import as_policy, simulate
+
+__all__ = ["DEFAULT_SCALES", "noise_sweep", "noise_sweeps", "scaled"]
+
+DEFAULT_SCALES = (0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
+"""The noise scales of :func:`noise_sweep` by default (multiples of the scenario's σ)."""
+
+
+def scaled(scenario: Scenario, scale: float) -> Scenario:
+    """``scenario`` with its noise standard deviations multiplied by ``scale``."""
+    return dataclasses.replace(scenario, noise_std=tuple(scale * s for s in scenario.noise_std))
+
+
+def noise_sweep(
+    policies: Mapping[str, Any] | Sequence[Any],
+    scenario: Scenario | str,
+    seeds: Sequence[int],
+    scales: Sequence[float] = DEFAULT_SCALES,
+) -> dict[str, Any]:
+    """Run each policy (name → anything :func:`torchctrl.sim.as_policy` takes: a file, a
+    module, ``"cec"``; or a sequence of them) on ``scenario``'s kinematic plant at each noise
+    scale on the same ``seeds``. Returns JSON-ready ``{"scenario", "seeds", "scales",
+    "policies": {name: {"mean_stage_cost": [S], "std": [S], "colliding_seeds": [S]}}}``: per
+    scale the mean (std over seeds) of the mean stage cost and the seeds with a collision."""
+    scenario = load_scenario(scenario) if isinstance(scenario, str) else scenario
+    items = policies.items() if isinstance(policies, Mapping) else [(None, p) for p in policies]
+    out: dict[str, Any] = {"scenario": scenario.name, "seeds": [int(s) for s in seeds]}
+    out |= {"scales": [float(s) for s in scales], "policies": {}}
+    for name, spec in items:
+        named = as_policy(spec, scenario, name)
+        row: dict[str, list[Any]] = {"mean_stage_cost": [], "std": [], "colliding_seeds": []}
+        for scale in scales:
+            with torch.no_grad():
+                rollout = simulate(scaled(scenario, scale), named.policy, seeds)
+            cost = mean_stage_cost(rollout)
+            row["mean_stage_cost"].append(float(cost.mean()))
+            row["std"].append(float(cost.std()) if cost.numel() > 1 else 0.0)
+            row["colliding_seeds"].append(int(rollout.collisions[:, 1:].any(dim=1).sum()))
+        out["policies"][named.name] = row
+    return out
+
+
+def noise_sweeps(
+    policies: Mapping[str, Any],
+    scenarios: Sequence[Scenario | str],
+    seeds: Sequence[int],
+    figures: str | Path | None = None,
+    scales: Sequence[float] = DEFAULT_SCALES,
+    relative_to: str | Path | None = None,
+) -> list[dict[str, Any]]:
+    """:func:`noise_sweep` on each scenario; with ``figures`` (a directory) each result's
+    :func:`torchctrl.plotting.plot_noise_sweep` is written there as
+    ``noise_sweep_<scenario>.png`` and named in the result's ``figure`` (relative to
+    ``relative_to``, e.g. the report's directory, if given). The list is what
+    :func:`torchctrl.pipeline.report.markdown_report` takes as ``sweeps``."""
+    from torchctrl.plotting import plot_noise_sweep
+
+    out = []
+    for scenario in scenarios:
+        sweep = noise_sweep(policies, scenario, seeds, scales)
+        if figures is not None:
+            path = plot_noise_sweep(sweep, Path(figures) / f"noise_sweep_{sweep['scenario']}.png")
+            sweep["figure"] = os.path.relpath(path, relative_to) if relative_to else str(path)
+        out.append(sweep)
+    return out
