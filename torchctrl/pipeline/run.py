@@ -48,6 +48,7 @@ from torchctrl.pipeline.config import (
 )
 from torchctrl.pipeline.report import markdown_report
 from torchctrl.pipeline.stages import Stage, StageResult, run_stages
+from torchctrl.robustness import DEFAULT_SCALES, noise_sweeps
 from torchctrl.scenario import PRESETS, Scenario, load_scenario
 
 METHODS = ("baseline", "cec", "gpi", "mlp_distilled", "mlp")
@@ -125,11 +126,16 @@ class EvaluationPlan:
         methods = METHODS if self.seeds else ()
         return [self.figure_path(m, sc, simulator) for m in methods for sc in self.scenarios]
 
+    def sweep_figures(self) -> list[Path]:
+        """The kinematic stage's noise-sweep figures (:func:`torchctrl.robustness.noise_sweeps`)."""
+        return [self.figures / f"noise_sweep_{sc.name}.png" for sc in self.scenarios if self.seeds]
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "scenarios": {sc.name: sc.to_dict() for sc in self.scenarios},
             "seeds": list(self.seeds),
             "methods": list(METHODS),
+            "noise_scales": list(DEFAULT_SCALES),
             "policy_files": {k: str(v) for k, v in self.policy_files.items()},
             "out": str(self.out),
             "figures": str(self.figures),
@@ -365,7 +371,8 @@ def _metrics_entry(records: Sequence[Mapping[str, Any]], seeds: Sequence[int]) -
 def stage_evaluate(plan: EvaluationPlan) -> dict[str, Any]:
     """Every method on every scenario of ``plan`` in the kinematic simulator, and single-state
     latencies (the file policies and the baseline timed in interleaved rounds, so a load burst
-    hits all alike); the results go into the policy files' ``metrics.pipeline``."""
+    hits all alike), into the policy files' ``metrics.pipeline``; and the noise sweep of the
+    baseline and the files (:data:`~torchctrl.robustness.DEFAULT_SCALES` × σ, the same seeds)."""
     from torch.utils.tensorboard import SummaryWriter
 
     writer = SummaryWriter(str(plan.logdir))
@@ -391,7 +398,14 @@ def stage_evaluate(plan: EvaluationPlan) -> dict[str, Any]:
         mine = [r for r in records if r["method"] == method]
         update_policy_metrics(path, {"pipeline": _metrics_entry(mine, plan.seeds)})
     writer.close()
-    atomic_write_json(plan.out, {"records": records, "figures": figures})
+    sweep = {"baseline": "baseline", **{m: str(p) for m, p in plan.policy_files.items()}}
+    root = plan.figures.parent
+    sweeps = (
+        noise_sweeps(sweep, plan.scenarios, plan.seeds, plan.figures, relative_to=root)
+        if plan.seeds
+        else []
+    )
+    atomic_write_json(plan.out, {"records": records, "figures": figures, "sweeps": sweeps})
     return {"records": len(records)}
 
 
@@ -440,6 +454,7 @@ def stage_report(plan: PipelinePlan) -> dict[str, Any]:
         "mujoco": mujoco["records"],
         "figures": figures,
         "bounds": dict(bounds) if bounds else None,
+        "noise_sweeps": kinematic.get("sweeps", []),
     }
     atomic_write_json(report.json_out, record)
     text = markdown_report(
@@ -451,6 +466,7 @@ def stage_report(plan: PipelinePlan) -> dict[str, Any]:
         quick=report.quick,
         table_i_scenario=report.table_i_scenario,
         bounds=bounds,
+        sweeps=kinematic.get("sweeps", ()),
     )
     atomic_write_text(report.md_out, text)
     return {"report": str(report.md_out)}
@@ -519,7 +535,7 @@ def build_stages(plan: PipelinePlan) -> list[Stage]:
             "evaluate",
             f"baseline, CEC, GPI, MLP on {len(kin.seeds)} seeds × {both} (kinematic)",
             kin.to_dict(),
-            [kin.out, *kin.figure_paths("kinematic")],
+            [kin.out, *kin.figure_paths("kinematic"), *kin.sweep_figures()],
             functools.partial(stage_evaluate, kin),
             depends_on=("gpi", "distill", "finetune"),
             amends=list(kin.policy_files.values()),
