@@ -234,7 +234,7 @@ def _best(starts: Sequence[StartSolve]) -> StartSolve | None:
 
 
 def _solve_problem(
-    nlp: BoundNLP, config: BoundConfig, seed: int | None, warm: tuple[np.ndarray, ...] | None
+    nlp: BoundNLP, config: BoundConfig, seed: int | None, warm: tuple[np.ndarray, np.ndarray] | None
 ) -> ProblemResult:
     """Every start for one noise sequence (seed ``None``: noise-free); keep the best."""
     scenario, T = nlp.scenario, nlp.steps

@@ -82,8 +82,7 @@ def _stream(
         worker = make_worker(worker_args)
         yield from ((index, worker(item)) for index, item in enumerate(items))
     elif items:
-        processes, init = min(config.workers, len(items)), (make_worker, worker_args)
-        with _pool(config, processes, init) as pool:
+        with _pool(config, min(config.workers, len(items)), (make_worker, worker_args)) as pool:
             yield from pool.imap_unordered(_run_in_process, list(enumerate(items)))
 
 

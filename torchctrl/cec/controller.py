@@ -121,7 +121,8 @@ class CECController:
         k, nlp = int(k), self.nlp
         p = nlp.parameters(state, self.reference_window(k))
         w0, lam_g0, lam_x0, warm = self._guess(state, k, warm_start)
-        cfg, iterations, raw, status = self.config, 0, None, "safe_control"
+        cfg, iterations, raw = self.config, 0, None
+        status: Status = "safe_control"
         for name in (s for s in dict.fromkeys((cfg.solver, cfg.fallback_solver)) if s != "none"):
             duals = (lam_g0, lam_x0) if name == "ipopt" and cfg.warm_start else (None, None)
             raw = nlp.solve(name, p, w0, *duals)  # the primary, then the fallback solver

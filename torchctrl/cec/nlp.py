@@ -105,9 +105,9 @@ class CECNLP:
         m0, mc0, mc = self.idx_s0.size, self.idx_c0.size, self.idx_c.shape[1]
         nu = [2 + m0 + mc0] + [2 + m + mc] * (T - 1) + [m + mc]
         ng = [m0 + mc0] + [self.idx_obs.shape[1] if m else 0] * T
-        self.stage_structure = {"N": T, "nx": [0] + [3] * T, "nu": nu, "ng": ng}
+        self.stage_structure: dict[str, Any] = {"N": T, "nx": [0] + [3] * T, "nu": nu, "ng": ng}
         names = {config.solver, config.fallback_solver} - {"none"}
-        self._solvers = {name: self._build_solver(name) for name in names}
+        self._solvers: dict[str, ca.Function] = {name: self._build_solver(name) for name in names}
 
     def _model(self, plant: str) -> ca.Function:
         xs, us = ca.SX.sym("x", 3), ca.SX.sym("u", 2)
@@ -197,8 +197,8 @@ class CECNLP:
             lbw[idx] = 0.0
         ubg = np.full(self.n_g, math.inf)
         ubg[self.idx_gap] = 0.0
-        self.lbw, self.ubw = ca.DM(lbw), ca.DM(ubw)
-        self.lbg, self.ubg = ca.DM(np.zeros(self.n_g)), ca.DM(ubg)
+        self._box = {"lbx": ca.DM(lbw), "ubx": ca.DM(ubw)}
+        self._box.update(lbg=ca.DM(np.zeros(self.n_g)), ubg=ca.DM(ubg))
 
     def _build_solver(self, name: str) -> ca.Function:
         """fatrop (given the stage structure) or IPOPT; fallbacks: tol ≤ 1e-6, fatrop μ₀ = 0.1."""
@@ -231,9 +231,9 @@ class CECNLP:
     ) -> RawSolve:
         """Call one solver from the guess ``w0`` (and duals where given)."""
         fn = self._solvers[solver]
-        args = dict(x0=w0, p=p, lbx=self.lbw, ubx=self.ubw, lbg=self.lbg, ubg=self.ubg)
         duals = {"lam_g0": lam_g0, "lam_x0": lam_x0}
-        res = fn.call({**args, **{key: lam for key, lam in duals.items() if lam is not None}})
+        args: dict[str, Any] = {key: lam for key, lam in duals.items() if lam is not None}
+        res = fn.call(dict(args, x0=w0, p=p, **self._box))
         stats = fn.stats()
         w, lam_g, lam_x = (np.asarray(res[key]).ravel() for key in ("x", "lam_g", "lam_x"))
         success = bool(stats.get("success", False)) and bool(np.all(np.isfinite(w)))
