@@ -1,8 +1,5 @@
-"""Scoring on top of the closed loop (the plants know nothing of it): :func:`evaluate_policy`
-runs any policy (:func:`torchctrl.sim.as_policy`) on the same seeds in each scenario's kinematic
-plant into :func:`torchctrl.metrics.summarize` records with a single-state latency;
-:func:`evaluate_mujoco` runs it in MuJoCo too and scores the gap (:func:`kinematic_gap`).
-"""
+"""Scoring on top of the closed loop: :func:`evaluate_policy` (kinematic, with latencies) and
+:func:`evaluate_mujoco` (MuJoCo and the gap to the kinematic plant, :func:`kinematic_gap`)."""
 
 from __future__ import annotations
 
@@ -33,22 +30,14 @@ def scenarios_from_arg(spec: str) -> list[Scenario]:
     return [load_scenario(part.strip()) for part in spec.split(",") if part.strip()]
 
 
-def resolve_policy(spec: Any, scenario: Scenario) -> tuple[str, Policy]:
-    """(display name, policy) of anything :func:`torchctrl.sim.as_policy` takes (a built-in
-    name such as ``"baseline"``, a policy file path, a CEC, a module), for ``scenario``."""
-    named = as_policy(spec, scenario)
-    return named.name, named.policy
-
-
 def time_interleaved(
     candidates: Mapping[str, tuple[Callable[..., Any], Sequence[tuple[torch.Tensor, ...]]]],
     calls: int,
     rounds: int = 10,
     warmup: int = 100,
 ) -> dict[str, list[float]]:
-    """Seconds of each call of each candidate (name → (function, its argument tuples)): every
-    function called ``calls`` times on its arguments in turn, in ``rounds`` interleaved blocks
-    (a load burst hits every candidate alike), after ``warmup`` untimed calls, under no_grad."""
+    """Seconds of each of ``calls`` calls of each name → (function, argument tuples), in ``rounds``
+    interleaved blocks (a load burst hits all alike) after ``warmup`` calls, under no_grad."""
     samples: dict[str, list[float]] = {name: [] for name in candidates}
     position = dict.fromkeys(candidates, 0)
     per_round = max(1, calls // rounds)
@@ -58,7 +47,6 @@ def time_interleaved(
                 fn(*inputs[i % len(inputs)])
         for _ in range(rounds):
             for name, (fn, inputs) in candidates.items():
-                # a tight loop on locals: the bookkeeping between calls stays small
                 out, first, count = samples[name], position[name], len(inputs)
                 clock = time.perf_counter
                 for j in range(per_round):
@@ -77,12 +65,9 @@ def measure_latencies(
     warmup: int = 100,
     threads: int = 1,
 ) -> dict[str, dict[str, float]]:
-    """Single-state call latency in µs (median, p95, max, ``threads``) of several policies.
-
-    ``items``: name → (policy, a rollout whose first seed's states [1, 3] float32 and k [1] are
-    replayed in step order), timed by :func:`time_interleaved` with ``threads`` torch threads
-    (1: intra-op threads only add wake-up costs to a call this small); restored afterwards.
-    """
+    """Single-state call latency in µs (median, p95, max, ``threads``) of each name → (policy,
+    rollout), on the rollout's first-seed states [1, 3] float32 and k [1] in step order, timed by
+    :func:`time_interleaved` with ``threads`` torch threads."""
     candidates = {}
     for name, (policy, rollout) in items.items():
         states = rollout.states[0, :-1].to(torch.float32)
@@ -117,11 +102,11 @@ def evaluate_policy(
     gets ``latency_us`` (single-state calls) unless ``latency_calls`` is 0."""
     records, rollouts = [], []
     for scenario in scenarios:
-        name, policy = resolve_policy(spec, scenario)
-        rollout = simulate(scenario, policy, seeds)
-        record = summarize(rollout, name)
+        named = as_policy(spec, scenario)
+        rollout = simulate(scenario, named.policy, seeds)
+        record = summarize(rollout, named.name)
         if latency_calls > 0:
-            record["latency_us"] = measure_latency(policy, rollout, calls=latency_calls)
+            record["latency_us"] = measure_latency(named.policy, rollout, calls=latency_calls)
         records.append(record)
         rollouts.append(rollout)
     return records, rollouts
@@ -133,10 +118,8 @@ def print_records(records: Sequence[dict[str, Any]], as_json: bool = False) -> N
 
 
 def summarize_mujoco(result: MujocoRollout, policy_name: str) -> dict[str, Any]:
-    """:func:`torchctrl.metrics.summarize` of the MuJoCo states (``plant`` ``"mujoco"``;
-    ``collisions`` is the geometric check) plus a ``mujoco`` section: chassis–obstacle contact
-    counts (steps, seeds with ≥ 1, per seed), the deepest penetration, the largest tilt, the
-    seeds whose base tilted past ``TIPPED_DEG`` and the stepping time of one episode."""
+    """:func:`torchctrl.metrics.summarize` of the MuJoCo states plus a ``mujoco`` section: contact
+    counts, deepest penetration, largest tilt, seeds tipped past ``TIPPED_DEG``, stepping time."""
     from torchctrl.mujoco_sim.evaluate import TIPPED_DEG
 
     record = summarize(result.rollout, policy_name)
@@ -227,11 +210,8 @@ def evaluate_mujoco(
 ) -> MujocoEvaluation:
     """Run ``policy`` (anything :func:`torchctrl.sim.as_policy` takes) in MuJoCo and, with
     ``kinematic``, in the kinematic plant on the same seeds; score both and their gap.
-
-    ``scenario``: a Scenario, a preset name or file, or None/"policy" for the policy's own (a
-    file's meta.json, a CEC's scenario; ValueError if it has none); ConfigError if its Δ,
-    reference or bounds differ from the policy's own. ``progress``: a tqdm bar over MuJoCo steps.
-    """
+    ``scenario``: a Scenario, preset or file, or None/"policy" for the policy's own (ValueError if
+    none; ConfigError if Δ, reference or bounds differ from it)."""
     from torchctrl.export import load_policy
     from torchctrl.mujoco_sim.evaluate import check_scenario_matches, simulate_mujoco
 

@@ -1,10 +1,5 @@
-"""The exported-policy contract of ``docs/policy.md``: write and read policy files.
-
-A policy file is a TorchScript module ``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``
-with a ``meta.json`` extra file holding ``format``, ``kind``, ``scenario`` (the full
-:meth:`Scenario.to_dict`), ``training`` (configuration, torchctrl version, git commit, date)
-and ``metrics``. Files are written atomically.
-"""
+"""Policy files (``docs/policy.md``): a TorchScript ``u[B, 2] = policy(state[B, 3] float32,
+k[B] int64)`` with a ``meta.json`` (``format``, ``kind``, ``scenario``, ``training``, ``metrics``)."""
 
 from __future__ import annotations
 
@@ -18,9 +13,6 @@ import torch
 
 from torchctrl.io import atomic_write, provenance
 from torchctrl.scenario import Scenario
-
-__all__ = ["POLICY_FORMAT", "PolicyFileError", "LoadedPolicy", "policy_meta", "save_policy"]
-__all__ += ["load_policy", "update_policy_metrics"]
 
 POLICY_FORMAT = "torchctrl-policy/1"
 """The contract version written to and required from ``meta.json``."""
@@ -78,8 +70,7 @@ def save_policy(
     meta: Mapping[str, Any],
     freeze: bool = True,
 ) -> torch.jit.ScriptModule:
-    """Script (and by default freeze) ``module``, write it with ``meta.json`` atomically, and
-    return the scripted module."""
+    """Script (and freeze) ``module``, write it with ``meta.json`` atomically; returns it."""
     missing = [key for key in _REQUIRED_META if key not in meta]
     if missing:
         raise PolicyFileError(f"meta: missing key(s) {missing}")
@@ -93,10 +84,8 @@ def save_policy(
 
 
 def load_policy(path: str | Path) -> LoadedPolicy:
-    """Load a policy file on the CPU and check its ``meta.json`` against the contract; a file
-    that cannot be used (missing, a directory, truncated, not TorchScript, no or bad meta.json,
-    another format, a scenario that does not build) raises :class:`PolicyFileError` with a
-    one-line message that starts with the path."""
+    """Load a policy file on the CPU and check its ``meta.json``; an unusable file raises a
+    one-line :class:`PolicyFileError` that starts with the path."""
     path = Path(path)
     if not path.is_file():
         what = "is a directory, not a policy file" if path.is_dir() else "no such policy file"

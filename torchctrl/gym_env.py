@@ -1,13 +1,8 @@
-"""A Gymnasium ``Env`` (the ``gym`` extra) over the plants and noise of
-:func:`torchctrl.sim.closed_loop`: one robot of a scenario on the kinematic plant or MuJoCo.
-
-Observation ``{"state": (x, y, θ) float64 Box(3) (θ unwrapped), "k": Discrete(T + 1)}``;
-action (v, ω), a float32 Box of the control bounds (clipped); reward −L(e_k, u_k), the stage
-cost on the aligned error e_k = x_k ⊖ r_k of the state the action was taken in; terminated on
-the step's ``collision`` report, truncated at T. ``reset(seed=s)`` draws the noise of seed s
-(:func:`torchctrl.sim.draw_noise`), so a policy follows exactly its ``closed_loop`` trajectory
-on seed s; ``info`` holds the plant's reports and the ``noise_seed``.
-"""
+"""A Gymnasium ``Env`` (the ``gym`` extra): one robot on the kinematic plant or MuJoCo, with the
+noise of :func:`torchctrl.sim.closed_loop`. Observation ``{"state": (x, y, θ) float64 Box(3),
+"k": Discrete(T + 1)}``; action (v, ω), a float32 Box of the bounds (clipped); reward −L(e_k, u_k)
+on e_k = x_k ⊖ r_k; terminated on a ``collision``, truncated at T. ``reset(seed=s)`` draws seed
+s's noise (:func:`torchctrl.sim.draw_noise`): a policy follows its ``closed_loop`` trajectory."""
 
 from __future__ import annotations
 
@@ -37,9 +32,8 @@ def _make_plant(scenario: Scenario, plant: str, robot: Any) -> Plant:
 
 
 class TrackingEnv(gymnasium.Env[dict[str, Any], np.ndarray]):
-    """The tracking task on ``scenario`` (a Scenario, preset name or file) and ``plant``
-    (``"kinematic"``: the scenario's plant model, or ``"mujoco"`` with ``robot``, a
-    :class:`torchctrl.mujoco_sim.mjcf.RobotConfig`); see the module docstring."""
+    """The tracking task on ``scenario`` (Scenario, preset or file) and ``plant`` (``"mujoco"``
+    with ``robot``, a RobotConfig)."""
 
     metadata: dict[str, Any] = {"render_modes": []}
 

@@ -62,9 +62,8 @@ def atomic_write_json(path: str | Path, obj: Any) -> None:
 def check_output_path(
     path: str | Path | None, field_name: str, suffixes: Iterable[str] | None = None
 ) -> None:
-    """``ConfigError("field_name: …")`` before any work if ``path`` (None: no output) is an
-    existing directory, its suffix is not one of ``suffixes`` (lower case, with the dot; None:
-    any) or its nearest existing parent is not a directory."""
+    """``ConfigError("field_name: …")`` if ``path`` (None: no output) is a directory, lacks one of
+    ``suffixes`` (None: any) or its nearest existing parent is not a directory."""
     if path is None:
         return
     path = Path(path)
@@ -106,8 +105,7 @@ def read_config_file(path: str | Path, what: str = "config file") -> dict[str, A
 
 
 def check_keys(data: Mapping[str, Any], known: Iterable[str], where: str) -> None:
-    """``ConfigError("where: unknown key(s) […]; known: […]")`` unless every key is known
-    (no ``where:`` prefix when ``where`` is empty)."""
+    """``ConfigError("where: unknown key(s) […]; known: […]")`` unless every key is known."""
     known = sorted(known)
     unknown = sorted(set(data) - set(known))
     if unknown:
@@ -160,10 +158,8 @@ _SCALARS: dict[Any, tuple[str, Callable[[Any], bool]]] = {
 
 
 def dataclass_from_dict(cls: type[T], data: Any, where: str = "") -> T:
-    """The (frozen) dataclass ``cls`` from a parsed TOML/JSON table: nested dataclasses take
-    tables, tuples lists; each value is checked against its annotation and unknown keys are
-    refused, naming the key dotted below ``where`` (``grid.x_points: expected an integer, got
-    '29'``); then the class's own validation runs."""
+    """The dataclass ``cls`` from a parsed TOML/JSON table, each value checked against its
+    annotation, unknown keys refused, errors naming the dotted key (``grid.x_points: …``)."""
     if not isinstance(data, Mapping):
         raise _config_error(f"{where or 'config'}: must be a table/object, got {data!r}")
     fields = {f.name for f in dataclasses.fields(cls) if f.init}  # type: ignore[arg-type]
@@ -225,8 +221,7 @@ def plain_config(obj: Any) -> Any:
 
 
 def config_markdown(config: Any) -> str:
-    """A ``| key | value |`` Markdown table of a config (its ``to_dict()``, or a mapping), for
-    TensorBoard's text tab; nested tables become dotted keys (``grid.x_points``)."""
+    """A ``| key | value |`` Markdown table of a config (``to_dict()`` or a mapping), dotted keys."""
     lines = ["| key | value |", "| --- | --- |"]
 
     def walk(prefix: str, obj: Any) -> None:

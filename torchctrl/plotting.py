@@ -1,7 +1,4 @@
-"""Figures a person would rather look at than read: trajectories with obstacles, noise sweeps.
-
-Matplotlib is imported lazily with the Agg back-end, only inside the plotting functions.
-"""
+"""Trajectory and noise-sweep figures (Matplotlib, imported lazily on the Agg back-end)."""
 
 from __future__ import annotations
 
@@ -13,8 +10,6 @@ import numpy as np
 import torch
 
 from torchctrl.scenario import Scenario
-
-__all__ = ["plot_noise_sweep", "plot_trajectories", "pyplot", "save_figure"]
 
 
 def pyplot() -> Any:
@@ -87,10 +82,8 @@ def plot_trajectories(
     max_paths: int = 5,
     labels: Sequence[str] | None = None,
 ) -> Path:
-    """Reference, realised paths (the first ``max_paths`` rows of a
-    :class:`torchctrl.sim.Rollout` or of states ``[B, T + 1, 3]`` / ``[T + 1, 3]``), obstacles
-    with the robot-radius margin, collisions marked; ``labels`` per row (default "seed <s>" or
-    "run <row>"). Returns the PNG path written."""
+    """Reference, the first ``max_paths`` paths of a Rollout or states [B, T + 1, 3] / [T + 1, 3]
+    (``labels`` per row), obstacles with the robot-radius margin, collisions; returns the PNG."""
     plt = pyplot()
     arr, seeds = _states_array(states)
     if labels is None:
@@ -104,21 +97,14 @@ def plot_trajectories(
     ax.grid(alpha=0.3)
     ax.set_title(title or f"{scenario.name}: closed-loop trajectories")
     ax.legend(loc="upper right", fontsize=8, framealpha=0.85)
-    ax.text(
-        0.01,
-        0.01,
-        f"scenario {scenario.name}; obstacles (grey) with the {scenario.robot_radius} m "
-        "robot-radius margin (dashed)",
-        transform=ax.transAxes,
-        fontsize=7,
-    )
+    note = f"scenario {scenario.name}; obstacles (grey) with the {scenario.robot_radius} m "
+    ax.text(0.01, 0.01, note + "robot-radius margin (dashed)", transform=ax.transAxes, fontsize=7)
     return save_figure(fig, path)
 
 
 def plot_noise_sweep(sweep: Mapping[str, Any], path: str | Path) -> Path:
-    """Two panels against the noise scale, one line per policy: mean stage cost (± std over
-    seeds) and the percentage of seeds with a collision. ``sweep``: a
-    :func:`torchctrl.robustness.noise_sweep` result. Returns the path written."""
+    """Mean stage cost (± std) and % seeds with a collision against the noise scale, one line per
+    policy of a :func:`torchctrl.robustness.noise_sweep` result; returns the path written."""
     plt = pyplot()
     scales, n = sweep["scales"], max(1, len(sweep["seeds"]))
     fig, (cost_ax, hit_ax) = plt.subplots(1, 2, figsize=(11, 4.2))

@@ -1,10 +1,6 @@
-"""The closed loop: any policy on any plant, with common random numbers, in batches.
-
-:func:`closed_loop` runs ``u[B, 2] = policy(state[B, 3] float32, k[B] int64)`` on a
-:class:`torchctrl.plant.Plant` for B seeds at once, each seed's noise from its own generator
-(:func:`draw_noise`): a batch equals its seeds run one by one, in every plant.
-:func:`as_policy` is the one door for controllers.
-"""
+"""The closed loop (:func:`closed_loop`): ``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``
+on a :class:`torchctrl.plant.Plant` for B seeds at once, each seed's noise from its own generator
+(:func:`draw_noise`), so a batch equals its seeds run one by one; :func:`as_policy` makes policies."""
 
 from __future__ import annotations
 
@@ -147,17 +143,12 @@ def closed_loop(
     on_step: Callable[[StepEvent], None] | None = None,
     progress: str | None = None,
 ) -> Rollout:
-    """Run ``policy`` on ``plant`` in closed loop, one batch row per seed (B = len(seeds)).
-
-    At step t (k = ``first_step`` + t) the policy sees x_t as float32 and k as int64 [B] (a
-    timed call; its control is checked and clamped to the bounds, clamps counted), and
-    x_{t+1} = plant.step(u_t, w_t). A policy with a ``reset()`` method (a CEC) is reset first,
-    so a run depends on its seeds alone. ``steps`` defaults to the episode length;
-    ``initial_states`` is (x, y, θ) or [B, 3] (default the scenario's); ``noise`` [B, T, 3]
-    defaults to :func:`draw_noise` of each seed; ``on_step`` gets a :class:`StepEvent` after
-    every step; ``progress`` labels a tqdm bar (None: no bar). A wrong shape or a non-finite
-    control raises :class:`SimulationError`.
-    """
+    """Run ``policy`` on ``plant``, one batch row per seed (B = len(seeds)): at step t (k =
+    ``first_step`` + t) the policy sees x_t float32 and k int64 [B] (timed; its control checked,
+    clamped to the bounds, clamps counted), then x_{t+1} = plant.step(u_t, w_t). A policy's
+    ``reset()`` (a CEC's) runs first. Defaults: ``steps`` the episode, ``initial_states`` (x, y, θ)
+    or [B, 3] the scenario's, ``noise`` [B, T, 3] :func:`draw_noise`; ``on_step`` gets a
+    :class:`StepEvent` per step; ``progress`` labels a tqdm bar. Bad controls: SimulationError."""
     scenario = plant.scenario
     seeds, steps, x0, noise = _run_inputs(scenario, seeds, steps, initial_states, noise)
     batch = len(seeds)
@@ -211,7 +202,6 @@ def simulate(
     return closed_loop(KinematicPlant(scenario), policy, seeds, steps, initial_state)
 
 
-# --------------------------------------------------------------------------- the policy door
 BUILTIN_POLICIES = ("baseline", "cec")
 """Policy names that need no file (built from the scenario they run in)."""
 
@@ -241,13 +231,10 @@ def _callable_name(obj: Any) -> str:
 
 
 def as_policy(spec: Any, scenario: Scenario | None = None, name: str | None = None) -> NamedPolicy:
-    """The one door for controllers: ``spec`` as a :class:`NamedPolicy` (``name`` overrides the
-    display name). ``spec``: ``"baseline"`` (the course's proportional controller) or ``"cec"``,
-    both built from ``scenario``; a policy file (:func:`torchctrl.export.load_policy`) or a
-    loaded one; a (name, policy) pair; a :class:`NamedPolicy`; or any :data:`Policy` callable.
-    Raises ValueError (an unknown name, a built-in without a scenario), PolicyFileError (a file
-    that is not a policy) or TypeError (anything else not callable).
-    """
+    """``spec`` as a :class:`NamedPolicy` (``name`` overrides the display name): ``"baseline"``
+    or ``"cec"`` built from ``scenario``, a policy file or a loaded one, a (name, policy) pair, a
+    NamedPolicy or any :data:`Policy` callable. ValueError (unknown name, built-in without a
+    scenario), PolicyFileError (not a policy file), TypeError (not callable)."""
     from torchctrl.export import LoadedPolicy, load_policy
 
     if isinstance(spec, NamedPolicy):

@@ -47,7 +47,6 @@ Flat = tyro.conf.arg(name="")
 """A nested configuration whose flags are not prefixed (``--seeds``, not ``--demos.seeds``)."""
 
 
-# ------------------------------------------------------------------------- shared options
 @dataclass(frozen=True)
 class ProgressOption:
     progress: bool = True
@@ -148,7 +147,6 @@ class EvaluationOptions(SeedRange):
                     print(f"wrote {target}")
 
 
-# ------------------------------------------------------------------------------- commands
 @dataclass(frozen=True)
 class PipelineCommand(ConfigFileOption):
     """Solve GPI, distil the CEC into an MLP and fine-tune it, evaluate every method on both

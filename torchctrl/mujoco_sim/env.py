@@ -1,11 +1,6 @@
-"""One MuJoCo robot as a plant: (v, ω) held for Δ, pose disturbances, contacts.
-
-A control step clamps (v, ω) to the bounds and servos the wheels at ω_L,R = (v ∓ ω·b/2)/r for
-Δ / timestep substeps, latching a penetrating chassis–obstacle contact after any substep; then
-w_k = (wx, wy, wθ) shifts the base by (wx, wy) and turns it by wθ about world z (velocity too):
-the kinematic x_{k+1} = f(x_k, u_k) + w_k once per period. The state is (x, y, θ) of the axle
-midpoint, θ the yaw unwrapped over time.
-"""
+"""One MuJoCo robot as a plant: a step servos the wheels at ω_L,R = (v ∓ ω·b/2)/r (clamped) for
+Δ / timestep substeps, latching any penetrating chassis–obstacle contact, then w_k = (wx, wy, wθ)
+shifts and turns the base (x_{k+1} = f(x_k, u_k) + w_k); state (x, y, θ) of the axle midpoint."""
 
 from __future__ import annotations
 
@@ -35,9 +30,7 @@ class StepInfo:
 
 
 class MujocoRobot:
-    """One differential-drive robot in MuJoCo for a scenario; ``model``: an already compiled
-    model of the same scenario and robot (to share it); ``markers``: compile the visual
-    reference markers in."""
+    """One differential-drive robot in MuJoCo; ``model``: a compiled model to share."""
 
     def __init__(
         self,
@@ -89,8 +82,7 @@ class MujocoRobot:
         return math.acos(max(-1.0, min(1.0, 1.0 - 2.0 * (x * x + y * y))))
 
     def chassis_obstacle_contacts(self) -> float | None:
-        """Deepest current chassis–obstacle penetration (m ≥ 0) from ``data.contact``, or None
-        (:meth:`step` reads the same from the cheaper contact sensor)."""
+        """Deepest current chassis–obstacle penetration (m ≥ 0) from ``data.contact``, or None."""
         d = self.data
         n = d.ncon
         if n == 0:
@@ -106,9 +98,8 @@ class MujocoRobot:
         return float(-inside.min()) if inside.size else None
 
     def reset(self, state: Sequence[float] | None = None, settle_s: float = 0.3) -> np.ndarray:
-        """Put the robot at rest at (x, y, θ) (default the scenario's initial state) and return
-        the state: it settles for ``settle_s`` with the wheels held, then its horizontal pose is
-        set exactly and all velocities zeroed."""
+        """Settle the robot at (x, y, θ) (default the initial state) for ``settle_s`` with the
+        wheels held, set the pose exactly, zero the velocities; returns the state."""
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         x, y, th = (float(v) for v in (self.scenario.initial_state if state is None else state))
@@ -152,9 +143,8 @@ class MujocoRobot:
         noise: Sequence[float] | None = None,
         on_substep: Callable[[int], None] | None = None,
     ) -> tuple[np.ndarray, StepInfo]:
-        """Hold (v, ω) (clamped to the bounds) for Δ, then apply the pose disturbance
-        (wx, wy, wθ) unless None; ``on_substep(i)`` runs after each MuJoCo step. Returns the new
-        state (x, y, θ) and a :class:`StepInfo`."""
+        """Hold (v, ω) (clamped) for Δ, then apply the disturbance (wx, wy, wθ) unless None;
+        ``on_substep(i)`` runs after each MuJoCo step. Returns (x, y, θ) and a StepInfo."""
         m, d = self.model, self.data
         u = np.clip(np.asarray(control, dtype=float), self._low, self._high)
         left, right = wheel_speeds(float(u[0]), float(u[1]), self.robot, self.rolling_radius)

@@ -1,6 +1,4 @@
-"""MuJoCo closed loops: :func:`simulate_mujoco` is :func:`torchctrl.sim.closed_loop` on a
-:class:`~torchctrl.mujoco_sim.plant.MujocoPlant`; scoring sits in :mod:`torchctrl.evaluate`.
-"""
+"""MuJoCo closed loops (:func:`torchctrl.sim.closed_loop` on a MujocoPlant); scoring: evaluate."""
 
 from __future__ import annotations
 
@@ -39,9 +37,7 @@ def simulate_mujoco(
     steps: int | None = None,
     progress: bool = False,
 ) -> MujocoRollout:
-    """Run ``policy`` on one MuJoCo robot per seed in lock step (:func:`torchctrl.sim.closed_loop`
-    from the scenario's initial state; ``progress``: a tqdm bar); SimulationError for a wrong
-    shape or a non-finite control."""
+    """Run ``policy`` on one MuJoCo robot per seed in lock step (:func:`torchctrl.sim.closed_loop`)."""
     plant = MujocoPlant(scenario, robot)
     rollout = closed_loop(plant, policy, seeds, steps, progress="mujoco" if progress else None)
     contacts, depth, tilt = (rollout.info[key] for key in ("collision", "penetration", "tilt"))

@@ -1,11 +1,6 @@
-"""The MuJoCo robot, generated from the scenario: MJCF text for a differential-drive base.
-
-A floor; a free ``base`` (origin: the axle midpoint; its (x, y, yaw) is the unicycle state) with
-the ``chassis`` cylinder of the scenario's robot radius (colliding with obstacles and floor), two
-velocity-servoed wheels at y = ±b/2 and a frictionless caster; one cylinder ``obstacle_<i>`` per
-obstacle; a contact sensor ``chassis_obstacles`` (the deepest contact). Wheel speeds follow from
-(v, ω) by ω_R = (v + ω·b/2)/r, ω_L = (v − ω·b/2)/r (:func:`wheel_speeds`).
-"""
+"""MJCF of a differential-drive robot for a scenario: a floor, a free ``base`` (origin: the axle
+midpoint) with the ``chassis`` cylinder of the robot radius, velocity-servoed wheels at y = ±b/2
+and a caster; a cylinder ``obstacle_<i>`` per obstacle; a contact sensor ``chassis_obstacles``."""
 
 from __future__ import annotations
 
@@ -55,16 +50,11 @@ class RobotConfig:
 
     def __post_init__(self) -> None:
         non_negative = ("chassis_clearance", "com_offset")
-        positive = [f.name for f in fields(self) if f.name not in non_negative]
-        for name in [*positive, *non_negative]:
-            value = getattr(self, name)
-            sign = "≥" if name in non_negative else ">"
-            number = isinstance(value, (int, float)) and math.isfinite(value)
-            require(
-                number and (value >= 0 if sign == "≥" else value > 0),
-                f"robot.{name}",
-                f"must be a finite number {sign} 0, got {value!r}",
-            )
+        for name in sorted((f.name for f in fields(self)), key=non_negative.__contains__):
+            value, sign = getattr(self, name), "≥" if name in non_negative else ">"
+            ok = isinstance(value, (int, float)) and math.isfinite(value)
+            ok = ok and (value >= 0 if sign == "≥" else value > 0)
+            require(ok, f"robot.{name}", f"must be a finite number {sign} 0, got {value!r}")
         require(
             self.com_offset < self.caster_offset,
             "robot.com_offset",
@@ -166,10 +156,8 @@ def _base(scenario: Scenario, robot: RobotConfig) -> str:
 
 
 def build_mjcf(scenario: Scenario, robot: RobotConfig | None = None, markers: bool = True) -> str:
-    """The MJCF text (for ``mujoco.MjModel.from_xml_string``) of the robot and the scenario's
-    obstacles (one cylinder each, in one static body for one contact sensor); ``markers`` adds
-    visual-only markers (no collisions, no mass): the reference path as small dots and a mocap
-    sphere ``reference_marker`` for the current reference point."""
+    """The MJCF text of the robot and the obstacles (in one static body); ``markers`` adds visual
+    ones: the reference path as dots and a mocap sphere ``reference_marker``."""
     robot = robot or RobotConfig()
     robot.check_fits(scenario)
     ref = scenario.reference_table()

@@ -1,7 +1,5 @@
-"""B MuJoCo robots as one :class:`torchctrl.plant.Plant`: row b holds u_b for Δ on its own
-:class:`~torchctrl.mujoco_sim.env.MujocoRobot` (one shared model), then applies w_b as the pose
-disturbance. ``info`` per row: ``collision`` (bool: a penetrating chassis–obstacle contact after a
-substep), ``penetration`` (float64 m, the deepest), ``tilt`` (float64 rad, 0: upright)."""
+"""B MuJoCo robots (one shared model) as a :class:`torchctrl.plant.Plant`; ``info`` per row:
+``collision`` (bool), ``penetration`` (float64 m, the deepest), ``tilt`` (float64 rad)."""
 
 from __future__ import annotations
 
@@ -17,8 +15,7 @@ from torchctrl.scenario import Scenario
 
 
 class MujocoPlant:
-    """MuJoCo robots of one scenario, one per batch row; the model is compiled at construction
-    with one robot at rest, and :meth:`reset` adds or drops robots to match the batch."""
+    """One MuJoCo robot per batch row; :meth:`reset` adds or drops robots to match the batch."""
 
     def __init__(
         self, scenario: Scenario, robot: RobotConfig | None = None, markers: bool = True

@@ -148,9 +148,8 @@ def render_episode(
     video: VideoConfig | None = None,
     name: str = "",
 ) -> list[np.ndarray]:
-    """Frames [H, W, 3] uint8 of one seed's MuJoCo episode: the evaluator's closed loop for
-    that seed (same plant, reset and disturbances: the first ``video.max_steps`` of the seed's
-    whole-episode :func:`torchctrl.sim.draw_noise`), so the film shows the run that was scored."""
+    """Frames [H, W, 3] uint8 of one seed's MuJoCo episode: the evaluator's closed loop for that
+    seed (the first ``video.max_steps`` of its noise), so the film shows the run that was scored."""
     video = video or VideoConfig()
     plant = MujocoPlant(scenario, robot)
     steps = min(scenario.episode_steps, video.max_steps or scenario.episode_steps)

@@ -1,7 +1,5 @@
-"""The pipeline's configuration (:class:`PipelineConfig`, what ``torchctrl pipeline`` builds),
-the training scenario's other-plant twin (:func:`other_plant_twin`) and where the outputs go
-(:func:`output_dirs`: only the default scenario's full run writes the shipped ``checkpoints/``
-and ``results/``; other runs write under ``runs/<scenario>-<digest>[-quick]/``)."""
+"""The pipeline's configuration, the training scenario's other-plant twin and where the outputs go
+(:func:`output_dirs`)."""
 
 from __future__ import annotations
 
@@ -49,10 +47,8 @@ QUICK_BOUND = {"draws": 2, "restarts": 0}
 
 
 def pipeline_gpi_config() -> GpiConfig:
-    """The report's grid (29 × 29 × 20 nodes per phase, 5 × 5 actions) over the error range
-    derived from the scenario (``xy_range = "auto"``, :func:`torchctrl.gpi.grid.auto_xy_range`)
-    instead of ±3 m, with γ = 0.9. A closed loop that leaves the range enters the absorbing
-    lost state (``mdp.lost_cost`` per step)."""
+    """The report's grid (29 × 29 × 20, 5 × 5 actions) over the scenario's error range
+    (``xy_range = "auto"``) instead of ±3 m, with γ = 0.9."""
     return GpiConfig(grid=GridConfig(xy_range="auto"), solver=SolverConfig(gamma=0.9))
 
 
@@ -193,9 +189,8 @@ class OutputDirs:
 
 
 def output_dirs(config: PipelineConfig, scenario: Scenario | None = None) -> OutputDirs:
-    """The default scenario's full run: ``checkpoints``, ``results``, ``runs/pipeline``; other
-    runs: ``<run_directory>/checkpoints``, ``…/results``, ``…/tb``. Each of
-    ``config.checkpoints``, ``.results`` and ``.logdir`` that is given replaces its default."""
+    """``checkpoints``, ``results``, ``runs/pipeline`` for the default scenario's full run, else
+    ``<run_directory>/checkpoints``, ``…/results``, ``…/tb``; the config's paths override them."""
     scenario = scenario if scenario is not None else load_scenario(config.scenario)
     if scenario == preset(DEFAULT_SCENARIO) and not config.quick:
         defaults = (Path("checkpoints"), Path("results"), Path("runs") / "pipeline")

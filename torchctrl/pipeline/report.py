@@ -6,9 +6,6 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-__all__ = ["REPORT_TABLE_I", "QUICK_BANNER", "markdown_report", "kinematic_table", "bound_of"]
-__all__ += ["noise_sweep_section"]
-
 REPORT_TABLE_I: dict[str, dict[str, float]] = {
     "cec": {"per_step_ms": 175.14, "err_trans": 109.32, "err_rot": 103.34, "total_cpu_s": 42.09},
     "gpi": {"per_step_ms": 0.301, "err_trans": 102.20, "err_rot": 89.93, "total_cpu_s": 0.134},
@@ -47,13 +44,6 @@ def _latency(record: Mapping[str, Any]) -> str:
 def _seed_range(records: Sequence[Mapping[str, Any]] | Sequence[int]) -> str:
     seeds = (records[0]["seeds"] if isinstance(records[0], Mapping) else records) if records else []
     return f"{len(seeds)} noise seeds ({seeds[0]}–{seeds[-1]})" if seeds else "no seeds"
-
-
-def bound_of(bounds: Mapping[str, Mapping[str, Any]] | None, scenario: str) -> float | None:
-    """The clairvoyant lower bound's mean stage cost for ``scenario`` (None if not given)."""
-    if not bounds or scenario not in bounds:
-        return None
-    return float(bounds[scenario]["clairvoyant"]["mean_stage_cost"]["mean"])
 
 
 def _cost_cells(record: Mapping[str, Any], show: bool, bound: float | None) -> list[str]:
@@ -178,17 +168,12 @@ def markdown_report(
     bounds: Mapping[str, Mapping[str, Any]] | None = None,
     sweeps: Sequence[Mapping[str, Any]] = (),
 ) -> str:
-    """The Markdown report: per scenario a Table-I-like kinematic table, the MuJoCo table, the
-    noise sweeps, the figures; every caption names its scenario.
-
-    ``kinematic``, ``mujoco``: :func:`torchctrl.metrics.summarize`-style records (``method``,
-    ``scenario``, ``seeds``, the metrics); ``meta``: provenance (version, commit, date);
-    ``figures``: ``{"path", "caption"}`` (paths relative to the report); ``scenarios``: name →
-    caption text; ``quick``: opens with :data:`QUICK_BANNER`; ``table_i_scenario``: the table
-    that gets the report's Table I column; ``bounds``: name → a ``torchctrl bound`` result (cost
-    ÷ bound column); ``sweeps``: :func:`torchctrl.robustness.noise_sweep` results, each with an
-    optional ``figure`` (path relative to the report): :func:`noise_sweep_section` each.
-    """
+    """The Markdown report of :func:`torchctrl.metrics.summarize`-style ``kinematic`` and
+    ``mujoco`` records (per scenario: a kinematic table, with Table I's column for
+    ``table_i_scenario`` and a cost ÷ bound column from ``bounds``, a ``torchctrl bound`` result per
+    name; the MuJoCo table), the ``sweeps`` (:func:`noise_sweep_section`) and the ``figures``
+    (``{"path", "caption"}``, relative to the report); ``meta``: provenance; ``scenarios``: name →
+    description; ``quick`` opens with :data:`QUICK_BANNER`."""
     descriptions = dict(scenarios or {})
     names = list(dict.fromkeys(r["scenario"] for r in kinematic))
     lines = _preamble(kinematic, meta, quick, table_i_scenario in names)
@@ -196,14 +181,14 @@ def markdown_report(
     for name in names:
         rows = [r for r in kinematic if r["scenario"] == name]
         number += 1
+        bound = bounds[name] if bounds and name in bounds else None
         about = f" ({descriptions[name]})" if name in descriptions else ""
         lines += [f"## Scenario `{name}` (kinematic)", ""]
         caption = f"Scenario `{name}`{about}, kinematic simulator, {_seed_range(rows)}."
         lines += [f"**Table {number}.** {caption}", ""]
-        lines += kinematic_table(rows, name == table_i_scenario, bound_of(bounds, name))
-        lines.append("")
-        if bounds and name in bounds:
-            lines += [_bound_line(name, bounds[name]), ""]
+        clair = None if bound is None else float(bound["clairvoyant"]["mean_stage_cost"]["mean"])
+        lines += [*kinematic_table(rows, name == table_i_scenario, clair), ""]
+        lines += [] if bound is None else [_bound_line(name, bound), ""]
     for name in dict.fromkeys(r["scenario"] for r in mujoco):
         rows = [r for r in mujoco if r["scenario"] == name]
         number += 1

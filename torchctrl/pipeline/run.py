@@ -1,17 +1,6 @@
-"""The main job on one scenario and its twin under the other plant model
-(:func:`~torchctrl.pipeline.config.other_plant_twin`; ``seed``'s is ``course2025``, Table I's),
-in stages that are skipped when up to date (:mod:`torchctrl.pipeline.stages`):
-
-1. ``gpi``: solve the training scenario's MDP, export ``gpi.pt``;
-2. ``demos``: CEC demonstrations on both plants;
-3. ``distill``: BC + DAgger on both plants, export ``mlp_distilled.pt`` (+ ``.pt2``);
-4. ``finetune``: closed-loop fine-tuning, kept where no held-out seed collides: ``mlp.pt``;
-5. ``bound``: the noise-free optimum and the perfect-information bound of both scenarios;
-6. ``evaluate``: :data:`METHODS` on both scenarios in the kinematic simulator (common random
-   numbers), recorded in each policy file's ``metrics.pipeline``;
-7. ``mujoco``: the same in MuJoCo on the training scenario's first seeds, with the gap;
-8. ``report``: ``results.json`` and ``report.md`` (:mod:`torchctrl.pipeline.report`).
-"""
+"""The main job on one scenario and its other-plant twin (``seed``'s is ``course2025``), in the
+stages of :func:`build_stages` (gpi, demos, distill, finetune, bound, evaluate, mujoco, report),
+each skipped when up to date (:mod:`torchctrl.pipeline.stages`)."""
 
 from __future__ import annotations
 
@@ -29,13 +18,7 @@ from torchctrl.cec.demos import DemoConfig, generate_demos
 from torchctrl.distill.config import DistillConfig
 from torchctrl.distill.finetune import FinetuneConfig, finetune_and_export
 from torchctrl.distill.run import train_and_export
-from torchctrl.evaluate import (
-    evaluate_policy,
-    kinematic_gap,
-    measure_latencies,
-    resolve_policy,
-    summarize_mujoco,
-)
+from torchctrl.evaluate import evaluate_policy, kinematic_gap, measure_latencies, summarize_mujoco
 from torchctrl.export import update_policy_metrics
 from torchctrl.gpi.train import GpiConfig, train
 from torchctrl.io import atomic_write_bytes, atomic_write_json, atomic_write_text, provenance
@@ -50,6 +33,7 @@ from torchctrl.pipeline.report import markdown_report
 from torchctrl.pipeline.stages import Stage, StageResult, run_stages
 from torchctrl.robustness import DEFAULT_SCALES, noise_sweeps
 from torchctrl.scenario import PRESETS, Scenario, load_scenario
+from torchctrl.sim import as_policy
 
 METHODS = ("baseline", "cec", "gpi", "mlp_distilled", "mlp")
 """The compared methods in table order: the course's baseline, the CEC, the policy files."""
@@ -255,7 +239,6 @@ def build_plan(config: PipelineConfig) -> PipelinePlan:
     )
 
 
-# ------------------------------------------------------------------------------- the stages
 def stage_gpi(plan: PipelinePlan) -> dict[str, Any]:
     """Solve, export and check GPI; copy its convergence figure into the results."""
     summary = train(plan.gpi)
@@ -302,12 +285,13 @@ def stage_bound(plan: PipelinePlan) -> dict[str, Any]:
         for sc, spec in zip(pair.scenarios, pair.specs, strict=True)
     }
     atomic_write_json(plan.bound_out, results)
+    costs = {name: (r["noise_free"], r["clairvoyant"]) for name, r in results.items()}
     return {
         name: {
-            "noise_free": r["noise_free"]["mean_stage_cost"],
-            "clairvoyant": r["clairvoyant"]["mean_stage_cost"]["mean"],
+            "noise_free": free["mean_stage_cost"],
+            "clairvoyant": clair["mean_stage_cost"]["mean"],
         }
-        for name, r in results.items()
+        for name, (free, clair) in costs.items()
     }
 
 
@@ -316,7 +300,8 @@ def _policy(method: str, files: Mapping[str, Path], scenario: Scenario) -> tuple
     loaded from their files."""
     if method == "cec":
         return "cec", CECPolicy(scenario, record=False)
-    return resolve_policy("baseline" if method == "baseline" else str(files[method]), scenario)
+    named = as_policy("baseline" if method == "baseline" else str(files[method]), scenario)
+    return named.name, named.policy
 
 
 def _figure(
@@ -399,12 +384,10 @@ def stage_evaluate(plan: EvaluationPlan) -> dict[str, Any]:
         update_policy_metrics(path, {"pipeline": _metrics_entry(mine, plan.seeds)})
     writer.close()
     sweep = {"baseline": "baseline", **{m: str(p) for m, p in plan.policy_files.items()}}
-    root = plan.figures.parent
-    sweeps = (
-        noise_sweeps(sweep, plan.scenarios, plan.seeds, plan.figures, relative_to=root)
-        if plan.seeds
-        else []
-    )
+    sweeps = []
+    if plan.seeds:
+        root = plan.figures.parent
+        sweeps = noise_sweeps(sweep, plan.scenarios, plan.seeds, plan.figures, relative_to=root)
     atomic_write_json(plan.out, {"records": records, "figures": figures, "sweeps": sweeps})
     return {"records": len(records)}
 
@@ -457,22 +440,13 @@ def stage_report(plan: PipelinePlan) -> dict[str, Any]:
         "noise_sweeps": kinematic.get("sweeps", []),
     }
     atomic_write_json(report.json_out, record)
-    text = markdown_report(
-        kinematic["records"],
-        mujoco["records"],
-        meta,
-        figures,
-        scenarios=report.descriptions,
-        quick=report.quick,
-        table_i_scenario=report.table_i_scenario,
-        bounds=bounds,
-        sweeps=kinematic.get("sweeps", ()),
-    )
+    options = dict(scenarios=report.descriptions, quick=report.quick, bounds=bounds)
+    options.update(table_i_scenario=report.table_i_scenario, sweeps=kinematic.get("sweeps", ()))
+    text = markdown_report(kinematic["records"], mujoco["records"], meta, figures, **options)
     atomic_write_text(report.md_out, text)
     return {"report": str(report.md_out)}
 
 
-# ---------------------------------------------------------------------------- the pipeline
 def _state_file(policy_file: Path) -> Path:
     """The ``.state.pt`` beside a policy file (``mlp.pt`` → ``mlp.state.pt``)."""
     return policy_file.with_name(policy_file.stem + ".state.pt")

@@ -1,12 +1,7 @@
-"""A tiny make: stages that are skipped when their outputs are up to date.
-
-A stage's stamp (``<stamp_dir>/<name>.json``, written atomically after the stage succeeded)
-records its *key* (sha256 of its configuration and of its upstream stages' keys) and the
-sha256 of every output. A stage is up to date when its stamp has the same key and every output
-exists with the recorded hash; otherwise it runs again, and so does everything downstream.
-A stage may rewrite an earlier stage's outputs in place (``amends``: the evaluation stage's
-metrics in the policy files' ``meta.json``); the new hashes go into the owner's stamp.
-"""
+"""A tiny make: a stage's stamp ``<stamp_dir>/<name>.json`` records its key (sha256 of its
+configuration and its upstream keys) and each output's sha256; a stage with the same key and
+unchanged outputs is skipped, else it and everything downstream runs. Outputs of earlier stages
+rewritten in place (``amends``) get their new hashes in the owner's stamp."""
 
 from __future__ import annotations
 

@@ -1,9 +1,5 @@
-"""The base of every exported policy: the reference, the bounds and the input contract.
-
-A :class:`TrackingPolicy` stores one period of the reference (rx, ry, α) and the control bounds
-as buffers, validates its inputs and clamps its output into the bounds; subclasses implement
-:meth:`act`. Everything here compiles with ``torch.jit.script``.
-"""
+""":class:`TrackingPolicy`, the scriptable base of every exported policy: reference and bounds as
+buffers, input checks, output clamped into the bounds; subclasses implement :meth:`act`."""
 
 import math
 
@@ -28,11 +24,8 @@ def dtype_name(dtype: torch.dtype) -> str:
 
 
 class TrackingPolicy(nn.Module):
-    """``u[B, 2] = policy(state[B, 3] float32, k[B] int64)`` per ``docs/policy.md``.
-
-    Buffers: ``reference`` [N, 3] float32 (rx, ry, α for k = 0 … N − 1), ``u_low`` and
-    ``u_high`` [2] float32 (v, ω bounds).
-    """
+    """``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``; buffers ``reference`` [N, 3] float32
+    (rx, ry, α for k = 0 … N − 1), ``u_low`` and ``u_high`` [2] float32 (v, ω bounds)."""
 
     period: int
     reference: torch.Tensor
