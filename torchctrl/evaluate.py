@@ -87,8 +87,7 @@ def measure_latencies(
 def measure_latency(
     policy: Policy, rollout: Rollout, calls: int = 1000, warmup: int = 100, threads: int = 1
 ) -> dict[str, float]:
-    """Single-state call latency in µs (median, p95, max) on states visited in ``rollout``
-    (:func:`measure_latencies` for one policy, in one block)."""
+    """:func:`measure_latencies` of one policy, in one block."""
     return measure_latencies(
         {"policy": (policy, rollout)}, calls=calls, rounds=1, warmup=warmup, threads=threads
     )["policy"]
@@ -97,9 +96,8 @@ def measure_latency(
 def evaluate_policy(
     spec: Any, scenarios: Sequence[Scenario], seeds: Sequence[int], latency_calls: int = 1000
 ) -> tuple[list[dict[str, Any]], list[Rollout]]:
-    """(records, rollouts) of ``spec`` (anything :func:`torchctrl.sim.as_policy` takes, resolved
-    anew for each scenario) on each scenario's kinematic plant with the same seeds; each record
-    gets ``latency_us`` (single-state calls) unless ``latency_calls`` is 0."""
+    """(records, rollouts) of ``spec`` (:func:`torchctrl.sim.as_policy`, per scenario) on each
+    scenario's kinematic plant, same seeds; ``latency_us`` unless ``latency_calls`` is 0."""
     records, rollouts = [], []
     for scenario in scenarios:
         named = as_policy(spec, scenario)
@@ -260,14 +258,13 @@ def format_mujoco_report(evaluation: MujocoEvaluation) -> str:
             f"WARNING: the robot tipped over (tilt > {TIPPED_DEG:g}°) in seeds "
             f"{physics['tipped_seeds']}"
         )
-    for metric in METRICS:
-        if evaluation.gap is not None:
-            parts = [
-                f"{err} {g['mujoco']:.2f} vs {g['kinematic']:.2f} "
-                f"({g['abs']:+.2f}, {100 * g['rel']:+.1f} %)"
-                for err, g in evaluation.gap[metric].items()
-            ]
-            lines.append(f"gap MuJoCo − kinematic, {metric}: " + "; ".join(parts))
+    for metric in METRICS if evaluation.gap is not None else ():
+        parts = [
+            f"{err} {g['mujoco']:.2f} vs {g['kinematic']:.2f} "
+            f"({g['abs']:+.2f}, {100 * g['rel']:+.1f} %)"
+            for err, g in evaluation.gap[metric].items()
+        ]
+        lines.append(f"gap MuJoCo − kinematic, {metric}: " + "; ".join(parts))
     if evaluation.scenario_differs:
         lines.append(
             "note: the scenario differs from the policy's training scenario in "

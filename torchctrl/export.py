@@ -1,5 +1,5 @@
-"""Policy files (``docs/policy.md``): a TorchScript ``u[B, 2] = policy(state[B, 3] float32,
-k[B] int64)`` with a ``meta.json`` (``format``, ``kind``, ``scenario``, ``training``, ``metrics``)."""
+"""Policy files (``docs/policy.md``): TorchScript ``u[B, 2] = policy(state[B, 3] float32, k[B]
+int64)`` with a ``meta.json`` (``format``, ``kind``, ``scenario``, ``training``, ``metrics``)."""
 
 from __future__ import annotations
 

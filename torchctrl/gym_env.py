@@ -21,16 +21,6 @@ from torchctrl.sim import draw_noise
 PlantKind = Literal["kinematic", "mujoco"]
 
 
-def _make_plant(scenario: Scenario, plant: str, robot: Any) -> Plant:
-    if plant == "kinematic":
-        return KinematicPlant(scenario)
-    if plant == "mujoco":
-        from torchctrl.mujoco_sim.plant import MujocoPlant
-
-        return MujocoPlant(scenario, robot)
-    raise ConfigError(f"plant: must be 'kinematic' or 'mujoco', got {plant!r}")
-
-
 class TrackingEnv(gymnasium.Env[dict[str, Any], np.ndarray]):
     """The tracking task on ``scenario`` (Scenario, preset or file) and ``plant`` (``"mujoco"``
     with ``robot``, a RobotConfig)."""
@@ -41,7 +31,14 @@ class TrackingEnv(gymnasium.Env[dict[str, Any], np.ndarray]):
         self, scenario: Scenario | str = "seed", plant: PlantKind = "kinematic", robot: Any = None
     ) -> None:
         self.scenario = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
-        self.plant = _make_plant(self.scenario, plant, robot)
+        if plant == "mujoco":
+            from torchctrl.mujoco_sim.plant import MujocoPlant
+
+            self.plant: Plant = MujocoPlant(self.scenario, robot)
+        elif plant == "kinematic":
+            self.plant = KinematicPlant(self.scenario)
+        else:
+            raise ConfigError(f"plant: must be 'kinematic' or 'mujoco', got {plant!r}")
         sc, steps = self.scenario, self.scenario.episode_steps
         state = spaces.Box(-np.inf, np.inf, shape=(3,), dtype=np.float64)
         self.observation_space = spaces.Dict({"state": state, "k": spaces.Discrete(steps + 1)})

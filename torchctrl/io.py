@@ -79,8 +79,7 @@ def check_output_path(
 
 
 def read_config_file(path: str | Path, what: str = "config file") -> dict[str, Any]:
-    """The top-level table of a ``.toml`` or ``.json`` file; ``ConfigError("what: …")`` naming
-    the file for a wrong suffix, a missing or empty file, a syntax error or a non-table."""
+    """The top-level table of a ``.toml`` or ``.json`` file; else ``ConfigError("what: …")``."""
     path = Path(path)
     if path.suffix not in (".toml", ".json"):
         raise _config_error(f"{what}: expected a .toml or .json file, got {path.name!r}")
@@ -170,8 +169,7 @@ def dataclass_from_dict(cls: type[T], data: Any, where: str = "") -> T:
 
 
 def load_config(cls: type[T], path: str | Path) -> T:
-    """:func:`dataclass_from_dict` on the table in a ``.toml``/``.json`` file; every error is a
-    one-line ConfigError starting with the file."""
+    """:func:`dataclass_from_dict` on a ``.toml``/``.json`` file; errors start with the file."""
     from torchctrl.scenario import ConfigError
 
     data = read_config_file(path)
@@ -221,7 +219,7 @@ def plain_config(obj: Any) -> Any:
 
 
 def config_markdown(config: Any) -> str:
-    """A ``| key | value |`` Markdown table of a config (``to_dict()`` or a mapping), dotted keys."""
+    """A ``| key | value |`` Markdown table of a config (``to_dict()`` or a mapping)."""
     lines = ["| key | value |", "| --- | --- |"]
 
     def walk(prefix: str, obj: Any) -> None:

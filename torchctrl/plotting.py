@@ -32,48 +32,6 @@ def save_figure(fig: Any, path: str | Path) -> Path:
     return path
 
 
-def _states_array(states: Any) -> tuple[np.ndarray, Sequence[Any] | None]:
-    """States as a float array [B, T + 1, 3] and the rollout's seeds (None for raw states)."""
-    seeds: Sequence[Any] | None = None
-    if hasattr(states, "states"):
-        seeds = states.seeds
-        states = states.states
-    arr = states.detach().cpu().numpy() if isinstance(states, torch.Tensor) else np.asarray(states)
-    if arr.ndim == 2:
-        arr = arr[None]
-    if arr.ndim != 3 or arr.shape[-1] != 3:
-        raise ValueError(f"states: expected [B, T+1, 3] or [T+1, 3], got {arr.shape}")
-    return arr, seeds
-
-
-def _draw_scene(ax: Any, plt: Any, scenario: Scenario) -> None:
-    """The closed reference, the obstacles and their robot-radius keep-out circles."""
-    ref = scenario.reference_table()
-    closed = np.vstack([ref, ref[:1]])
-    ax.plot(closed[:, 0], closed[:, 1], "k-", lw=1.5, label="reference")
-    keep_out = dict(fill=False, ls="--", color="0.35")
-    for obs in scenario.obstacles:
-        ax.add_patch(plt.Circle((obs.x, obs.y), obs.radius, color="0.35", alpha=0.8))
-        ax.add_patch(plt.Circle((obs.x, obs.y), obs.radius + scenario.robot_radius, **keep_out))
-
-
-def _draw_paths(
-    ax: Any, scenario: Scenario, arr: np.ndarray, labels: Sequence[str], max_paths: int
-) -> None:
-    """The first ``max_paths`` rows as lines; states inside a keep-out circle as red crosses."""
-    collided_label = False
-    for row in range(min(max_paths, arr.shape[0])):
-        xy = arr[row, :, :2]
-        ax.plot(xy[:, 0], xy[:, 1], "-", lw=1.0, alpha=0.85, label=labels[row])
-        hit = np.zeros(len(xy), dtype=bool)
-        for obs in scenario.obstacles:
-            hit |= np.hypot(xy[:, 0] - obs.x, xy[:, 1] - obs.y) < obs.radius + scenario.robot_radius
-        if hit.any():
-            label = None if collided_label else "collision"
-            ax.plot(xy[hit, 0], xy[hit, 1], "rx", ms=7, mew=2, label=label)
-            collided_label = True
-
-
 def plot_trajectories(
     scenario: Scenario,
     states: Any,
@@ -85,13 +43,33 @@ def plot_trajectories(
     """Reference, the first ``max_paths`` paths of a Rollout or states [B, T + 1, 3] / [T + 1, 3]
     (``labels`` per row), obstacles with the robot-radius margin, collisions; returns the PNG."""
     plt = pyplot()
-    arr, seeds = _states_array(states)
+    seeds, states = (states.seeds, states.states) if hasattr(states, "states") else (None, states)
+    arr = states.detach().cpu().numpy() if isinstance(states, torch.Tensor) else np.asarray(states)
+    arr = arr[None] if arr.ndim == 2 else arr
+    if arr.ndim != 3 or arr.shape[-1] != 3:
+        raise ValueError(f"states: expected [B, T+1, 3] or [T+1, 3], got {arr.shape}")
     if labels is None:
         labels = [f"seed {s}" for s in seeds] if seeds is not None else None
         labels = labels or [f"run {row}" for row in range(arr.shape[0])]
     fig, ax = plt.subplots(figsize=(7, 7))
-    _draw_scene(ax, plt, scenario)
-    _draw_paths(ax, scenario, arr, labels, max_paths)
+    ref = scenario.reference_table()
+    closed = np.vstack([ref, ref[:1]])
+    ax.plot(closed[:, 0], closed[:, 1], "k-", lw=1.5, label="reference")
+    keep_out = dict(fill=False, ls="--", color="0.35")
+    for obs in scenario.obstacles:
+        ax.add_patch(plt.Circle((obs.x, obs.y), obs.radius, color="0.35", alpha=0.8))
+        ax.add_patch(plt.Circle((obs.x, obs.y), obs.radius + scenario.robot_radius, **keep_out))
+    collided_label = False  # states inside a keep-out circle: red crosses, labelled once
+    for row in range(min(max_paths, arr.shape[0])):
+        xy = arr[row, :, :2]
+        ax.plot(xy[:, 0], xy[:, 1], "-", lw=1.0, alpha=0.85, label=labels[row])
+        hit = np.zeros(len(xy), dtype=bool)
+        for obs in scenario.obstacles:
+            hit |= np.hypot(xy[:, 0] - obs.x, xy[:, 1] - obs.y) < obs.radius + scenario.robot_radius
+        if hit.any():
+            label = None if collided_label else "collision"
+            ax.plot(xy[hit, 0], xy[hit, 1], "rx", ms=7, mew=2, label=label)
+            collided_label = True
     ax.plot(*scenario.initial_state[:2], "g^", ms=9, label="start")
     ax.set(aspect="equal", xlabel="x [m]", ylabel="y [m]")
     ax.grid(alpha=0.3)

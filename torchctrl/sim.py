@@ -1,4 +1,4 @@
-"""The closed loop (:func:`closed_loop`): ``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``
+"""The closed loop: :func:`closed_loop` runs ``u[B, 2] = policy(state[B, 3] float32, k[B])``
 on a :class:`torchctrl.plant.Plant` for B seeds at once, each seed's noise from its own generator
 (:func:`draw_noise`), so a batch equals its seeds run one by one; :func:`as_policy` makes policies."""
 
@@ -54,8 +54,7 @@ class Rollout:
 
 
 def draw_noise(scenario: Scenario, seed: int, steps: int) -> torch.Tensor:
-    """float64 ``[steps, 3]`` motion noise w_k ~ N(0, diag(σ²)) of one seed, drawn from a CPU
-    generator seeded with ``seed`` alone."""
+    """float64 ``[steps, 3]`` noise w_k ~ N(0, diag(σ²)) from a CPU generator seeded ``seed``."""
     gen = torch.Generator().manual_seed(int(seed))
     std = torch.tensor(scenario.noise_std, dtype=torch.float64)
     return torch.randn(steps, 3, generator=gen, dtype=torch.float64) * std
@@ -71,8 +70,7 @@ def min_clearance(states: torch.Tensor, scenario: Scenario) -> torch.Tensor:
 
 
 def _checked(u: Any, batch: int, k: int, seeds: Sequence[int]) -> torch.Tensor:
-    """The controller's output as float64 [B, 2]; SimulationError for a wrong shape or a
-    non-finite control (naming the seeds)."""
+    """The controller's output as float64 [B, 2]; SimulationError if misshapen or non-finite."""
     u = torch.as_tensor(u)
     if u.shape != (batch, 2):
         raise SimulationError(
@@ -197,8 +195,7 @@ def simulate(
     steps: int | None = None,
     initial_state: Sequence[float] | torch.Tensor | None = None,
 ) -> Rollout:
-    """:func:`closed_loop` of ``policy`` on the scenario's (float64)
-    :class:`torchctrl.plant.KinematicPlant`, every seed at once."""
+    """:func:`closed_loop` of ``policy`` on the scenario's KinematicPlant, every seed at once."""
     return closed_loop(KinematicPlant(scenario), policy, seeds, steps, initial_state)
 
 

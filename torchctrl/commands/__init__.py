@@ -55,8 +55,6 @@ class ProgressOption:
 
 @dataclass(frozen=True)
 class SeedRange:
-    """The evaluation noise seeds first_seed … first_seed + seeds − 1."""
-
     first_seed: int = 0
     """First evaluation noise seed."""
     seeds: int = 20
@@ -73,12 +71,11 @@ class SeedRange:
 
 @dataclass(frozen=True)
 class ConfigFileOption:
-    """A command whose library configuration, the field named like the command (``cec`` of
-    ``CecCommand``), can come from a file."""
+    """A command whose configuration (the field named like it: ``cec`` of CecCommand) can come
+    from a file."""
 
     config: Path | None = None
-    """Read this command's configuration from a TOML/JSON file (keys: the field names, nested
-    configurations as tables); flags given on the command line override it."""
+    """Read this command's configuration from a TOML/JSON file; flags given override it."""
 
     @classmethod
     def cli_default(cls, argv: Sequence[str]) -> Any:
@@ -149,9 +146,8 @@ class EvaluationOptions(SeedRange):
 
 @dataclass(frozen=True)
 class PipelineCommand(ConfigFileOption):
-    """Solve GPI, distil the CEC into an MLP and fine-tune it, evaluate every method on both
-    scenarios (kinematic and MuJoCo), write results/report.md; up-to-date stages are skipped
-    (--force STAGE … or --force all to redo)."""
+    """Solve GPI, distil the CEC into an MLP and fine-tune it, evaluate every method (kinematic
+    and MuJoCo), write results/report.md; up-to-date stages are skipped (--force STAGE … / all)."""
 
     pipeline: Annotated[PipelineConfig, Flat] = field(default_factory=PipelineConfig)
     """What to train, evaluate and report, and where the files go."""
@@ -193,9 +189,8 @@ class EvalCommand(EvaluationOptions):
 
 @dataclass(frozen=True)
 class GpiCommand(ConfigFileOption):
-    """Build a scenario's error-state MDP on a grid, solve it with sparse matmuls (Gauss–Seidel
-    in time), save a solver checkpoint and the TorchScript policy, print a closed-loop summary.
-    A --config file holds a GpiConfig ([grid], [mdp] and [solver] tables)."""
+    """Solve a scenario's error-state MDP on a grid (sparse matmuls, Gauss–Seidel in time), save a
+    checkpoint and the TorchScript policy, print a closed-loop summary (--config: a GpiConfig)."""
 
     gpi: Annotated[GpiConfig, Flat] = field(default_factory=GpiConfig)
     """What to build, solve, export and evaluate."""
@@ -250,9 +245,8 @@ def _print_gpi_summary(s: dict[str, Any]) -> None:
 
 @dataclass(frozen=True)
 class CecCommand(EvaluationOptions, ConfigFileOption):
-    """Run the certainty-equivalent controller (a warm-started NLP solve per step) over N noise
-    seeds on each scenario and print the metrics and solve times; failed solves fall back and
-    are counted by status. A --config file holds the CEC configuration (the --cec.* fields)."""
+    """Run the certainty-equivalent controller (a warm-started NLP per step) over N noise seeds per
+    scenario; print the metrics, solve times and statuses (--config: the --cec.* fields)."""
 
     cec: CECConfig = field(default_factory=CECConfig)
     """The controller."""
@@ -262,9 +256,7 @@ class CecCommand(EvaluationOptions, ConfigFileOption):
         for scenario in scenarios:
             policy = CECPolicy(scenario, self.cec)
             start = time.perf_counter()
-            recs, rolls = evaluate_policy(
-                ("cec", policy), [scenario], self.seed_list, latency_calls=0
-            )
+            recs, rolls = evaluate_policy(("cec", policy), [scenario], self.seed_list, 0)
             recs[0]["cec"] = {**_solve_stats(policy), "wall_s": time.perf_counter() - start}
             records += recs
             rollouts += rolls
@@ -297,9 +289,8 @@ def _solve_stats(policy: CECPolicy) -> dict[str, Any]:
 
 @dataclass(frozen=True)
 class DemosCommand(ConfigFileOption, ProgressOption):
-    """Run closed-loop CEC episodes from perturbed starts (optionally with DART noise) and save
-    every visited state with its CEC control, plan, status and solve time in one .pt file
-    (torchctrl.cec.demos.load_demos). A --config file holds a DemoConfig ([cec] table)."""
+    """Run CEC episodes from perturbed starts (optionally DART noise); save every state with its
+    CEC control, plan, status and solve time in one .pt file (--config: a DemoConfig)."""
 
     demos: Annotated[DemoConfig, Flat] = field(default_factory=DemoConfig)
     """What to generate."""
@@ -324,9 +315,8 @@ class DemosCommand(ConfigFileOption, ProgressOption):
 
 @dataclass(frozen=True)
 class DistillCommand(ConfigFileOption, ProgressOption):
-    """Behaviour cloning on CEC demonstrations ('torchctrl demos' files, or --collect), then
-    DAgger; export the TorchScript policy and a .pt2 program; print the MLP's closed loop
-    beside the CEC's. A --config file holds a DistillConfig ([network] table)."""
+    """Behaviour cloning on CEC demonstrations (files or --collect), then DAgger; export the
+    TorchScript policy and a .pt2; print the MLP's closed loop beside the CEC's."""
 
     demo_files: Annotated[tuple[Path, ...], tyro.conf.Positional] = ()
     """CEC demonstration file(s) from 'torchctrl demos' (or --collect)."""
@@ -390,9 +380,8 @@ class DistillCommand(ConfigFileOption, ProgressOption):
 
 @dataclass(frozen=True, kw_only=True)
 class MujocoCommand(SeedRange, ProgressOption):
-    """Drive a MuJoCo differential-drive robot with an exported policy over N noise seeds (the
-    kinematic simulator's draws, on the base pose once per period); print the metrics, the
-    chassis-obstacle contacts and the gap to the kinematic simulator."""
+    """Drive a MuJoCo robot with an exported policy over N noise seeds (the kinematic draws); print
+    the metrics, the chassis-obstacle contacts and the gap to the kinematic simulator."""
 
     policy: Annotated[Path, tyro.conf.Positional]
     """The exported TorchScript policy file (``docs/policy.md``)."""
@@ -488,19 +477,14 @@ class MujocoCommand(SeedRange, ProgressOption):
         sc = evaluation.scenario
         frames = render_episode(sc, module, seed, robot=robot, video=video, name=name)
         write_video(frames, self.video, fps=video.fps)
-        return {
-            "path": str(self.video),
-            "frames": len(frames),
-            "seed": seed,
-            "gl_backend": gl_backend(),
-        }
+        info = dict(path=str(self.video), frames=len(frames), seed=seed)
+        return {**info, "gl_backend": gl_backend()}
 
 
 @dataclass(frozen=True)
 class BoundCommand:
-    """Solve the whole episode as one NLP, the robot disc clear of every obstacle: without noise
-    (the noise-free optimum) and once per noise draw knowing it (the perfect-information lower
-    bound on any non-anticipative policy's mean stage cost; docs/bound.md)."""
+    """Solve the whole episode as one collision-free NLP, without noise (the optimum) and per known
+    noise draw (the perfect-information lower bound on the mean stage cost; docs/bound.md)."""
 
     bound: Annotated[BoundConfig, Flat] = field(default_factory=BoundConfig)
     """The scenario, the draws and the solver."""
@@ -523,9 +507,8 @@ class BoundCommand:
 
 @dataclass(frozen=True)
 class FinetuneCommand(ProgressOption):
-    """Minimise a distilled network's closed-loop mean stage cost plus a collision barrier by
-    backpropagating through the simulator; a policy that collides on the held-out validation
-    seeds is never kept. Exports the kept network as a TorchScript policy (+ .pt2)."""
+    """Minimise a distilled network's closed-loop mean stage cost plus a collision barrier through
+    the simulator (never keeping one that collides on held-out seeds); export it (+ .pt2)."""
 
     start: Path = Path("checkpoints/mlp.state.pt")
     """The distilled network to start from (a ``.state.pt`` file)."""
@@ -562,9 +545,8 @@ class FinetuneCommand(ProgressOption):
 
 @dataclass(frozen=True)
 class ScenarioCommand:
-    """Show a scenario as JSON or write it to a .toml/.json file to edit (a file may start with
-    base = "seed" and override what differs). 'torchctrl scenario random --seed N' draws one
-    (a Lissajous, 0–4 obstacles beside the path, σ 0.5–2× the default)."""
+    """Show a scenario as JSON or write it to .toml/.json (a file may start with base = "seed");
+    'torchctrl scenario random --seed N' draws one (a Lissajous, 0–4 obstacles, σ 0.5–2×)."""
 
     scenario: Annotated[str, tyro.conf.Positional] = "seed"
     """A preset name (seed, course2025), a TOML/JSON scenario file, or ``random``."""

@@ -44,8 +44,7 @@ class MujocoRobot:
         self.substeps = self.robot.substeps(scenario)
         if model is None:
             model = mujoco.MjModel.from_xml_string(build_mjcf(scenario, self.robot, markers))
-        self.model, self.data = model, mujoco.MjData(model)
-        m = model
+        self.model, self.data, m = model, mujoco.MjData(model), model
         base = m.joint("base")  # the free joint of the MJCF
         self._qpos_base = int(m.jnt_qposadr[base.id])
         self._qvel_base = int(m.jnt_dofadr[base.id])

@@ -37,7 +37,7 @@ def simulate_mujoco(
     steps: int | None = None,
     progress: bool = False,
 ) -> MujocoRollout:
-    """Run ``policy`` on one MuJoCo robot per seed in lock step (:func:`torchctrl.sim.closed_loop`)."""
+    """Run ``policy`` on one MuJoCo robot per seed in lock step (``torchctrl.sim.closed_loop``)."""
     plant = MujocoPlant(scenario, robot)
     rollout = closed_loop(plant, policy, seeds, steps, progress="mujoco" if progress else None)
     contacts, depth, tilt = (rollout.info[key] for key in ("collision", "penetration", "tilt"))

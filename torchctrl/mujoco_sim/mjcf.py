@@ -98,8 +98,7 @@ class RobotConfig:
 
     @property
     def torque_limit(self) -> float:
-        """Per-wheel torque bound τ = m·a_max·r/2, N·m, m = base + 2 wheels (the two wheels share
-        the force m·a)."""
+        """Per-wheel torque bound τ = m·a_max·r/2, N·m, m = base + 2 wheels."""
         mass = self.base_mass + 2 * self.wheel_mass
         return mass * self.max_acceleration * self.wheel_radius / 2
 
@@ -107,8 +106,7 @@ class RobotConfig:
 def wheel_speeds(
     v: Any, w: Any, robot: RobotConfig, rolling_radius: float | None = None
 ) -> tuple[Any, Any]:
-    """(ω_L, ω_R) = ((v − ω·b/2)/r, (v + ω·b/2)/r) in rad/s (positive rolls forward) for floats
-    or arrays; ``rolling_radius`` replaces the nominal r (the settled robot's axle height)."""
+    """(ω_L, ω_R) = ((v − ω·b/2)/r, (v + ω·b/2)/r) in rad/s; ``rolling_radius`` replaces r."""
     half = robot.wheel_separation / 2
     r = robot.wheel_radius if rolling_radius is None else rolling_radius
     return (v - w * half) / r, (v + w * half) / r
@@ -123,9 +121,8 @@ def _vec(*xs: float) -> str:
 
 
 def _base(scenario: Scenario, robot: RobotConfig) -> str:
-    """The free-floating base (origin: the axle midpoint at wheel-centre height z = r): chassis,
-    heading mark, caster and the two wheels on hinges about the body y axis. The base's inertia
-    is a solid disc's of the chassis size."""
+    """The free base (origin: the axle midpoint at z = r; a solid disc's inertia): chassis, heading
+    mark, caster and the two wheels on hinges about the body y axis."""
     r, radius, height = robot.wheel_radius, scenario.robot_radius, robot.chassis_height
     x0, y0, th0 = scenario.initial_state
     chassis_z = robot.chassis_clearance + height / 2 - r
@@ -162,12 +159,9 @@ def build_mjcf(scenario: Scenario, robot: RobotConfig | None = None, markers: bo
     robot.check_fits(scenario)
     ref = scenario.reference_table()
     x0, y0, _ = scenario.initial_state
-    extent = 2.0 + max(
-        [abs(x0), abs(y0)]
-        + [abs(o.x) + o.radius for o in scenario.obstacles]
-        + [abs(o.y) + o.radius for o in scenario.obstacles]
-        + [float(abs(v)) for v in ref[:, :2].ravel()]
-    )
+    coords = [abs(x0), abs(y0), *(float(abs(v)) for v in ref[:, :2].ravel())]
+    coords += [max(abs(o.x), abs(o.y)) + o.radius for o in scenario.obstacles]
+    extent = 2.0 + max(coords)
     half = robot.obstacle_height / 2
     obstacles = "".join(
         f'      <geom name="obstacle_{i}" type="cylinder" size="{_f(o.radius)} {_f(half)}" pos="{_vec(o.x, o.y, half)}" rgba="0.45 0.45 0.5 1" contype="2" conaffinity="2" solref="0.01 1"/>\n'

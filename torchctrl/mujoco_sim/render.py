@@ -1,6 +1,5 @@
-"""Offscreen rendering of a MuJoCo episode to a GIF (Pillow) or an MP4 (imageio-ffmpeg).
-Headless machines need ``MUJOCO_GL=egl`` (Debian ``libegl1 libegl-mesa0 libgl1-mesa-dri
-libopengl0``) or ``osmesa`` (``libosmesa6``) set before ``mujoco`` is first imported."""
+"""Offscreen rendering of a MuJoCo episode to a GIF (Pillow) or an MP4 (imageio-ffmpeg); headless
+machines need ``MUJOCO_GL=egl`` or ``osmesa`` set before ``mujoco`` is first imported."""
 
 from __future__ import annotations
 
@@ -111,8 +110,7 @@ class FrameRenderer:
 
 
 class _Film:
-    """Frames of one robot's episode (one after each control step, ``frames_per_step − 1`` over
-    its substeps), labelled with the step, the command (v, ω) and the contact steps so far."""
+    """Frames of one robot's episode, labelled with the step, (v, ω) and the contact steps."""
 
     def __init__(
         self, cam: FrameRenderer, plant: MujocoPlant, video: VideoConfig, name: str, seed: int

@@ -59,8 +59,7 @@ class PipelineConfig:
     scenario: str = DEFAULT_SCENARIO
     """The scenario to train and evaluate on (preset or file), and under the other plant model."""
     quick: bool = False
-    """A reduced run for CI and smoke tests (13 × 13 × 12 GPI grid, less training, 5 kinematic
-    and 2 MuJoCo seeds by default) in a directory of its own, not comparable with a full run."""
+    """A reduced run for CI (13 × 13 × 12 grid, less training, 5 + 2 seeds) in its own directory."""
     seeds: int | None = None
     """Kinematic evaluation noise seeds first_seed … first_seed + seeds − 1 (None: 100, quick 5)."""
     mujoco_seeds: int | None = None
@@ -146,8 +145,8 @@ class PipelineConfig:
 
 
 def other_plant_twin(scenario: Scenario) -> Scenario:
-    """The same task under the other plant model (exact ↔ Euler): the preset it equals apart
-    from the name (``seed`` ↔ ``course2025``), else named ``<name>-<plant>``."""
+    """The task under the other plant model: the preset it equals (``seed`` ↔ ``course2025``), else
+    named ``<name>-<plant>``."""
     plant = other_plant(scenario.plant)
     twin = dataclasses.replace(scenario, plant=plant)
     for name, shipped in PRESETS.items():

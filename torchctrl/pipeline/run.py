@@ -74,8 +74,7 @@ class ScenarioPair:
 
 
 def scenario_pair(spec: str, data_dir: Path) -> ScenarioPair:
-    """The training scenario ``spec`` and its twin; a twin that is not a preset is loaded from
-    ``data_dir/scenario_<name>.json`` (written by :func:`write_scenario_files`)."""
+    """The training scenario ``spec`` and its twin (not a preset: ``data_dir/scenario_*.json``)."""
     training = load_scenario(spec)
     twin = other_plant_twin(training)
     preset = PRESETS.get(twin.name) == twin
@@ -296,8 +295,7 @@ def stage_bound(plan: PipelinePlan) -> dict[str, Any]:
 
 
 def _policy(method: str, files: Mapping[str, Path], scenario: Scenario) -> tuple[str, Any]:
-    """(display name, policy): the baseline and the CEC built for ``scenario``, the others
-    loaded from their files."""
+    """(display name, policy) of ``method`` for ``scenario`` (the files' from their files)."""
     if method == "cec":
         return "cec", CECPolicy(scenario, record=False)
     named = as_policy("baseline" if method == "baseline" else str(files[method]), scenario)
@@ -354,10 +352,8 @@ def _metrics_entry(records: Sequence[Mapping[str, Any]], seeds: Sequence[int]) -
 
 
 def stage_evaluate(plan: EvaluationPlan) -> dict[str, Any]:
-    """Every method on every scenario of ``plan`` in the kinematic simulator, and single-state
-    latencies (the file policies and the baseline timed in interleaved rounds, so a load burst
-    hits all alike), into the policy files' ``metrics.pipeline``; and the noise sweep of the
-    baseline and the files (:data:`~torchctrl.robustness.DEFAULT_SCALES` × σ, the same seeds)."""
+    """Every method on every scenario in the kinematic simulator with interleaved single-state
+    latencies, into the policy files' ``metrics.pipeline``; and the noise sweeps."""
     from torch.utils.tensorboard import SummaryWriter
 
     writer = SummaryWriter(str(plan.logdir))
@@ -393,8 +389,7 @@ def stage_evaluate(plan: EvaluationPlan) -> dict[str, Any]:
 
 
 def stage_mujoco(plan: EvaluationPlan) -> dict[str, Any]:
-    """Every method in MuJoCo on the scenarios of ``plan`` (MuJoCo is the plant), with the
-    gap to the kinematic simulator on the same seeds."""
+    """Every method in MuJoCo on the scenarios, with the gap to the kinematic simulator."""
     from torchctrl.mujoco_sim.evaluate import simulate_mujoco
 
     records: list[dict[str, Any]] = []
@@ -415,8 +410,7 @@ def stage_mujoco(plan: EvaluationPlan) -> dict[str, Any]:
 
 
 def stage_report(plan: PipelinePlan) -> dict[str, Any]:
-    """``results.json`` and ``report.md`` from the evaluations' JSON files and the bound
-    stage's (each policy's mean stage cost is also given as a ratio to its clairvoyant mean)."""
+    """``results.json`` and ``report.md`` from the evaluations' and the bound stage's JSON files."""
     report = plan.report
     bounds = json.loads(plan.bound_out.read_text())
     kinematic = json.loads(report.kinematic.read_text())

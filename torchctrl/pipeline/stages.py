@@ -64,8 +64,7 @@ def _read_stamp(path: Path) -> dict[str, Any] | None:
 
 
 def stale_reason(stage: Stage, key: str, stamp: Mapping[str, Any] | None) -> str:
-    """Why ``stage`` must run given its ``stamp``: no stamp, another key, or an output missing
-    or with another sha256 than recorded (empty string: it is up to date)."""
+    """Why ``stage`` must run given its ``stamp`` (empty string: it is up to date)."""
     if stamp is None:
         return "no stamp"
     if stamp.get("key") != key:

@@ -1,5 +1,4 @@
-"""Deployable policies (TorchScript-compatible modules per ``docs/policy.md``): the base class
-:class:`TrackingPolicy` and the course's proportional baseline."""
+"""Deployable TorchScript policies: the base :class:`TrackingPolicy` and the course's baseline."""
 
 import math
 
