@@ -7,12 +7,10 @@ One NLP over the whole episode (``docs/problem.md``), solved by IPOPT with multi
            s.t. x_{k+1} = f(x_k, u_k) + w_k                         (k = 0 … T−1)
                 ‖p_k − c_j‖² ≥ (r_j + r_robot + δ)²                  (k = 1 … T, obstacle j)
 
-with f = :func:`torchctrl.model.dynamics` of the plant, L = :func:`torchctrl.model.stage_cost`
-on e_k = error_state(x_k, r_k) and δ = :attr:`BoundConfig.keep_out_margin`. The noise-free
-optimum has w = 0; the clairvoyant bound is the mean of J(w_s) over N seeds' noise w_s:
-E_w[min_u J(u; w)] ≤ min_π E_w[J(π)] over non-anticipative π (Brown, Smith & Sun, Oper. Res.
-58(4), 2010). The best of several starts (local minima) is kept and replayed through
-:func:`torchctrl.sim.simulate` for its cost; a problem with no success is reported failed.
+with f the plant's dynamics, L the stage cost on e_k = error_state(x_k, r_k), δ =
+:attr:`BoundConfig.keep_out_margin`. Noise-free: w = 0; the clairvoyant bound is the mean of
+J(w_s) over N seeds: E_w[min_u J(u; w)] ≤ min_π E_w[J(π)] over non-anticipative π (Brown, Smith
+& Sun, Oper. Res. 58(4), 2010). The best start is replayed through the simulator for its cost.
 """
 
 import dataclasses
@@ -111,9 +109,7 @@ class StartSolve:
     def record(self) -> dict[str, Any]:
         """JSON-ready summary (no trajectory)."""
         out = {key: getattr(self, key) for key in ("start", "success", "status", "iterations")}
-        out["nlp_cost"] = self.nlp_cost if self.success else None
-        out["seconds"] = self.seconds
-        return out
+        return out | {"nlp_cost": self.nlp_cost if self.success else None, "seconds": self.seconds}
 
 
 def reference_guess(scenario: Scenario, steps: int) -> tuple[np.ndarray, np.ndarray]:

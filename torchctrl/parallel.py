@@ -1,12 +1,9 @@
 """Embarrassingly parallel work on local processes or on a Ray cluster, with the same results.
 
-:func:`parallel_map` maps a worker over items, in order. Each process builds its state (a
-CasADi solver, a policy) once, ``make_worker(worker_args)``: one solver per *process* (CasADi's
-thread map with IPOPT is not safe). ``"local"``: a ``spawn`` pool (a forked child of a process
-whose torch threads ran can deadlock; scripts need the ``__main__`` guard), one torch thread
-each, or this process for one worker; ``"ray"``: a :mod:`ray.util.multiprocessing` pool on
-``address``, ``RAY_ADDRESS`` or a local Ray. Each result depends on its item alone (its seed),
-so every backend, worker count and schedule gives the same results, bit for bit.
+:func:`parallel_map`: each process builds its state once, ``make_worker(worker_args)`` (one CasADi
+solver per process). ``"local"``: a ``spawn`` pool (scripts need the ``__main__`` guard), one
+torch thread each; ``"ray"``: a :mod:`ray.util.multiprocessing` pool. A result depends on its
+item alone, so every backend and worker count gives the same results, bit for bit.
 """
 
 import multiprocessing as mp
@@ -63,9 +60,8 @@ def _pool(config: ParallelConfig, processes: int, init: tuple[WorkerFactory, Any
         import ray
         from ray.util.multiprocessing import Pool
     except ImportError as exc:
-        raise ConfigError(
-            "backend: 'ray' needs Ray, which is an optional extra: pip install -e '.[ray]'"
-        ) from exc
+        message = "backend: 'ray' needs Ray, which is an optional extra: pip install -e '.[ray]'"
+        raise ConfigError(message) from exc
     address = config.address or os.environ.get("RAY_ADDRESS") or None
     if not ray.is_initialized() and address:
         ray.init(address=address, log_to_driver=False)

@@ -1,18 +1,16 @@
 """Random scenarios: a Lissajous reference, obstacles near it, a safe start, a noise level.
 
-:func:`random_scenario` draws them from a seed (one generator per part, from
-``SeedSequence(seed)``); Δ, episode, bounds, robot radius, cost and plant come from ``base``.
+One generator per part from ``SeedSequence(seed)``; Δ, episode, bounds, robot radius, cost and
+plant come from ``base``.
 
 - **Reference.** r(t) = (A sin(a t + φx), B sin(b t + φy)), a = 2π nx / (T Δ), b = 2π ny / (T Δ)
   (A, B, coprime (nx, ny) and phases drawn). As |ṙ| ≤ (2π / (T Δ)) √((A nx)² + (B ny)²), the
   period T is uniform on [max(T_lo, T_v), max(T_hi, T_v)], T_v = ⌈2π √((A nx)² + (B ny)²) /
   (Δ v_max)⌉; drawn again if slower than v_min or turning faster than
   :data:`MAX_TURN_RATE_FACTOR` · ω_max somewhere.
-- **Obstacles.** K discs, each beside a random reference point along its normal; kept if the
-  centre is at least the lower :data:`PATH_OFFSET_RANGE` from the whole path, the keep-out discs
-  (radius + robot radius) are disjoint (so the free plane is connected), the start clears each
-  by ``start_clearance`` and at most :data:`MAX_BLOCKED_FRACTION` of the path is inside them;
-  when K cannot be placed, a new reference is drawn.
+- **Obstacles.** K discs beside random reference points along the normal, kept if ≥ the lower
+  :data:`PATH_OFFSET_RANGE` from the path, keep-out discs disjoint, the start clear by
+  ``start_clearance``, ≤ :data:`MAX_BLOCKED_FRACTION` of the path blocked (else a new reference).
 - **Start** (r(0), α(0)); **noise** σ = s · σ_base, s log-uniform in :data:`NOISE_SCALE_RANGE`.
 """
 
@@ -123,13 +121,9 @@ def random_scenario(
         start = tuple(float(v) for v in path[0])
         placed = _place_obstacles(obs_rng, path, count, base_scenario.robot_radius, start_clearance)
         if placed is not None:
-            return base_scenario.replace(
-                name=name,
-                reference=reference,
-                obstacles=placed,
-                initial_state=start,
-                noise_std=tuple(scale * s for s in base_scenario.noise_std),
-            )
+            noise = tuple(scale * s for s in base_scenario.noise_std)
+            changes = {"name": name, "reference": reference, "obstacles": placed}
+            return base_scenario.replace(**changes, initial_state=start, noise_std=noise)
     raise ConfigError(
         f"obstacles: could not place {count} obstacle(s) clear of the start and of each other "
         f"after {_TRIES} references (seed {seed})"
@@ -147,17 +141,14 @@ def _draw_reference(rng: np.random.Generator, base: Scenario) -> LissajousRefere
         omega = 2 * math.pi / (period * base.dt)
         amplitude, frequency = (float(amp_x), float(amp_y)), (n_x * omega, n_y * omega)
         phase = tuple(float(p) for p in rng.uniform(0.0, 2 * math.pi, size=2))
-        reference = LissajousReference(
-            amplitude=amplitude, frequency=frequency, phase=phase, period_steps=period
-        )
+        ref_fields = {"amplitude": amplitude, "frequency": frequency, "phase": phase}
+        reference = LissajousReference(**ref_fields, period_steps=period)
         speed, turn_rate = _speed_and_turn_rate(reference, base.dt)
         turn_cap = MAX_TURN_RATE_FACTOR * max(abs(w) for w in base.w_bounds)
         if speed.min() >= v_min and np.abs(turn_rate).max() <= turn_cap:
             return reference
-    raise ConfigError(
-        f"v_bounds: no random reference keeps its speed within {base.v_bounds} m/s "
-        f"at Δ = {base.dt} s"
-    )
+    message = f"no random reference keeps its speed within {base.v_bounds} m/s at Δ = {base.dt} s"
+    raise ConfigError(f"v_bounds: {message}")
 
 
 def _sample_times(reference: LissajousReference, dt: float) -> np.ndarray:

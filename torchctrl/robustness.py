@@ -1,9 +1,7 @@
 """Robustness to the noise level: every policy's cost and colliding seeds against a noise scale.
 
-For a scale s the scenario's noise standard deviations are multiplied by s; seed b's noise is
-then s·w^(b) (:func:`torchctrl.sim.draw_noise` draws σ·ε from the seed alone), so every policy
-and every scale sees the same underlying draws (common random numbers).
-"""
+At scale s seed b's noise is s·w^(b) (:func:`torchctrl.sim.draw_noise` draws σ·ε from the seed
+alone): every policy and scale sees the same draws (common random numbers)."""
 
 from __future__ import annotations
 
@@ -18,8 +16,6 @@ import torch
 from torchctrl.metrics import mean_stage_cost
 from torchctrl.scenario import Scenario, load_scenario
 from torchctrl.sim import as_policy, simulate
-
-__all__ = ["DEFAULT_SCALES", "noise_sweep", "noise_sweeps", "scaled"]
 
 DEFAULT_SCALES = (0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
 """The noise scales of :func:`noise_sweep` by default (multiples of the scenario's σ)."""
@@ -36,11 +32,9 @@ def noise_sweep(
     seeds: Sequence[int],
     scales: Sequence[float] = DEFAULT_SCALES,
 ) -> dict[str, Any]:
-    """Run each policy (name → anything :func:`torchctrl.sim.as_policy` takes: a file, a
-    module, ``"cec"``; or a sequence of them) on ``scenario``'s kinematic plant at each noise
-    scale on the same ``seeds``. Returns JSON-ready ``{"scenario", "seeds", "scales",
-    "policies": {name: {"mean_stage_cost": [S], "std": [S], "colliding_seeds": [S]}}}``: per
-    scale the mean (std over seeds) of the mean stage cost and the seeds with a collision."""
+    """Each policy (name → what :func:`torchctrl.sim.as_policy` takes, or a sequence) on the
+    kinematic plant at each scale, same ``seeds``: ``{"scenario", "seeds", "scales", "policies":
+    {name: {"mean_stage_cost": [S], "std": [S], "colliding_seeds": [S]}}}`` (over the seeds)."""
     scenario = load_scenario(scenario) if isinstance(scenario, str) else scenario
     items = policies.items() if isinstance(policies, Mapping) else [(None, p) for p in policies]
     out: dict[str, Any] = {"scenario": scenario.name, "seeds": [int(s) for s in seeds]}
@@ -67,11 +61,8 @@ def noise_sweeps(
     scales: Sequence[float] = DEFAULT_SCALES,
     relative_to: str | Path | None = None,
 ) -> list[dict[str, Any]]:
-    """:func:`noise_sweep` on each scenario; with ``figures`` (a directory) each result's
-    :func:`torchctrl.plotting.plot_noise_sweep` is written there as
-    ``noise_sweep_<scenario>.png`` and named in the result's ``figure`` (relative to
-    ``relative_to``, e.g. the report's directory, if given). The list is what
-    :func:`torchctrl.pipeline.report.markdown_report` takes as ``sweeps``."""
+    """:func:`noise_sweep` per scenario; with ``figures`` each plot goes to
+    ``figures/noise_sweep_<scenario>.png``, named in ``figure`` (relative to ``relative_to``)."""
     from torchctrl.plotting import plot_noise_sweep
 
     out = []

@@ -108,10 +108,8 @@ class CECConfig:
         return derived if self.risk_horizon is None else self.risk_horizon
 
     def margins(self, scenario: Scenario) -> list[float]:
-        """δ_k = z_{1−ε}·σ_{min(k, K)} (m) for x_1 … x_T: ε = :attr:`collision_risk`, K =
-        :meth:`risk_steps`, σ_k = :func:`noise_spread`. A state planned r_j + r_robot + δ_k from
-        obstacle j is outside r_j + r_robot with probability ≥ 1 − ε (the disc lies beyond the
-        tangent line, and the noise along its normal is N(0, ≤ σ_k²))."""
+        """δ_k = z_{1−ε}·σ_{min(k, K)} (m) for x_1 … x_T (K = :meth:`risk_steps`, σ_k =
+        :func:`noise_spread`): a state planned δ_k outside a keep-out disc stays out w.p. ≥ 1 − ε."""
         return self._margins_at(scenario, self.collision_risk)
 
     def contact_margins(self, scenario: Scenario) -> list[float]:

@@ -1,11 +1,9 @@
 """The receding-horizon CEC: one warm-started NLP solve per step, with checked fallbacks.
 
-Each step solves from the previous plan shifted by one stage (θ on the state's branch, duals
-shifted for IPOPT), or cold from a rollout of the reference feed-forward. On failure: the
-fallback solver, then the previous plan shifted (``"shifted_plan"``) while it lasts, then a safe
-control (``"safe_control"``: v_min, turning towards the reference heading). A local solve keeps
-its guess's homotopy class (the far side of an obstacle), so the multi-start
-(:attr:`CECConfig.multi_start`) also solves from the cold guess and hard turns at v_min.
+Each step solves from the previous plan shifted one stage (duals too for IPOPT), or cold from
+the reference feed-forward; on failure the fallback solver, then the shifted previous plan, then
+a safe control (v_min, turning towards α). The multi-start also solves from the cold guess and
+hard turns at v_min (a local solve keeps its guess's side of an obstacle).
 """
 
 import math
@@ -46,10 +44,8 @@ def _shift_duals(lam: np.ndarray, *blocks: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class CECSolution:
-    """One CEC step (float64): the control ``u`` [2], the plan ``plan_u`` [T, 2] and ``plan_x``
-    [T + 1, 3] (x_0 = the state), ``status`` (:data:`STATUSES`), the plan's ``solver`` (or
-    ``"none"``), wall and CPU time (ms), NLP ``cost`` (NaN: none converged), ``max_slack`` (m of
-    keep-out violation), ``initial_clearance`` (< 0: state inside), ``warm``, ``restarted``."""
+    """One CEC step (float64): ``u`` [2], ``plan_u`` [T, 2], ``plan_x`` [T + 1, 3] (x_0: the state),
+    ``status``, ``solver``, times (ms), ``cost`` (NaN: none converged), ``max_slack`` (m), …"""
 
     u: np.ndarray
     plan_u: np.ndarray
@@ -144,23 +140,10 @@ class CECController:
                 max_slack = float(max(0.0, -nlp.clearance(plan_x[1:, :2], stages=True).min()))
             cost, solver, self._last_raw = math.nan, "none", None
         init_clear = float(nlp.clearance(state[None, :2]).min()) if nlp.n_obstacles else math.inf
-        self._last = CECSolution(
-            u=plan_u[0].copy(),
-            plan_u=plan_u,
-            plan_x=plan_x,
-            k=k,
-            status=status,
-            solver=solver,
-            return_status=raw.return_status if raw is not None else "none",
-            iterations=iterations + more,
-            solve_ms=(time.perf_counter() - start) * 1e3,
-            cpu_ms=(time.thread_time() - cpu_start) * 1e3,
-            cost=cost,
-            max_slack=max_slack,
-            restarted=restarted,
-            initial_clearance=init_clear,
-            warm=warm,
-        )
+        ms = ((time.perf_counter() - start) * 1e3, (time.thread_time() - cpu_start) * 1e3)
+        ret = raw.return_status if raw is not None else "none"
+        head = (plan_u[0].copy(), plan_u, plan_x, k, status, solver, ret, iterations + more)
+        self._last = CECSolution(*head, *ms, cost, max_slack, init_clear, warm, restarted)
         self.counts[status] += 1
         return self._last
 
@@ -216,9 +199,8 @@ class CECController:
             if self._last is not None and self._last.k == k - 1:
                 prev, raw = self._last, self._last_raw
         else:
-            raise ValueError(
-                f"warm_start: expected 'previous', 'cold' or a CECSolution, got {warm_start!r}"
-            )
+            expected = "expected 'previous', 'cold' or a CECSolution"
+            raise ValueError(f"warm_start: {expected}, got {warm_start!r}")
         if prev is None:
             return self._cold_guess(state, k), None, None, False
         if prev.k == k - 1:  # x_2 … x_T of the old plan are x_1 … x_{T−1} of the new; one step more

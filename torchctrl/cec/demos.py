@@ -1,8 +1,7 @@
 """Demonstrations from the CEC: closed-loop rollouts labelled with the CEC's controls.
 
-:func:`generate_demos` runs closed-loop CEC episodes (:func:`torchctrl.sim.closed_loop`) from
-perturbed states near r_{k₀}, k₀ random; in a fraction of them (DART) Gaussian noise is added
-to the *executed* control, so the data covers recoveries; the label is the CEC's own control.
+:func:`generate_demos`: CEC episodes from perturbed states near r_{k₀}; in DART episodes noise
+is added to the *executed* control (recoveries); the label is the CEC's own control.
 
 File format (``torchctrl-cec-demos/1``), one ``torch.save`` dict written atomically: ``"format"``,
 ``"tensors"`` per labelled state (S samples, T = horizon): ``state`` [S, 3] f64 (the (x, y, θ)
@@ -198,32 +197,19 @@ def generate_demos(
     wall = time.perf_counter() - start
     cpu_s = float(sum(float(r.pop("_cpu_s")[0]) for r in results))
     solve_ms = torch.from_numpy(np.concatenate([r.pop("solve_ms") for r in results]))
-    tensors = {
-        key: torch.from_numpy(np.concatenate([r[key] for r in results])) for key in results[0]
-    }
-    payload = {
-        "format": DEMOS_FORMAT,
-        "tensors": tensors,
-        "statuses": list(STATUSES),
-        "config": cfg.to_dict(),
-        "scenario": scenario.to_dict(),
-        "timings": {"solve_ms": solve_ms},
-    }
+    tensors = {k: torch.from_numpy(np.concatenate([r[k] for r in results])) for k in results[0]}
+    payload = {"format": DEMOS_FORMAT, "tensors": tensors, "statuses": list(STATUSES)}
+    payload |= {"config": cfg.to_dict(), "scenario": scenario.to_dict()}
+    payload["timings"] = {"solve_ms": solve_ms}
     status, n = tensors["status"].to(torch.int64), len(solve_ms)  # n: labelled states
-    payload["summary"] = {
-        "samples": n,
-        "episodes": cfg.episodes,
-        "wall_s": wall,
-        "states_per_s": n / wall,
-        "workers": cfg.workers,
-        "worker_cpu_s": cpu_s,
-        "states_per_cpu_s": n / cpu_s,
-        "projected_states_per_s": cfg.workers * n / cpu_s,
-        "status_counts": {s: int((status == i).sum()) for i, s in enumerate(STATUSES)},
-        "solve_ms": timing_stats(solve_ms.to(torch.float64).numpy(), 1.0),
-        "max_slack": float(tensors["max_slack"].max()),
-        "dart_samples": int(tensors["dart"].sum()),
-    }
+    summary = {"samples": n, "episodes": cfg.episodes, "wall_s": wall, "states_per_s": n / wall}
+    summary |= {"workers": cfg.workers, "worker_cpu_s": cpu_s, "states_per_cpu_s": n / cpu_s}
+    summary["projected_states_per_s"] = cfg.workers * n / cpu_s
+    summary["status_counts"] = {s: int((status == i).sum()) for i, s in enumerate(STATUSES)}
+    summary["solve_ms"] = timing_stats(solve_ms.to(torch.float64).numpy(), 1.0)
+    summary["max_slack"] = float(tensors["max_slack"].max())
+    summary["dart_samples"] = int(tensors["dart"].sum())
+    payload["summary"] = summary
     payload["provenance"] = json.loads(json.dumps(provenance(), default=str))
     if out is not None:
         atomic_write(out, lambda tmp: torch.save(payload, tmp))
@@ -234,14 +220,10 @@ def _from_payload(payload: Mapping[str, Any], path: Path | None) -> CECDemos:
     where = f"{path}: " if path is not None else ""
     if payload.get("format") != DEMOS_FORMAT:
         raise ValueError(f"{where}format {payload.get('format')!r}, expected {DEMOS_FORMAT!r}")
-    return CECDemos(
-        tensors=dict(payload["tensors"]),
-        statuses=tuple(payload["statuses"]),
-        config=json.loads(json.dumps(payload["config"])),
-        scenario=Scenario.from_dict(payload["scenario"]),
-        summary=dict(payload["summary"]),
-        provenance=dict(payload["provenance"]),
-    )
+    config, scenario = json.loads(json.dumps(payload["config"])), payload["scenario"]
+    tensors, statuses = dict(payload["tensors"]), tuple(payload["statuses"])
+    summary, prov = dict(payload["summary"]), dict(payload["provenance"])
+    return CECDemos(tensors, statuses, config, Scenario.from_dict(scenario), summary, prov)
 
 
 def load_demos(path: str | Path) -> CECDemos:

@@ -34,27 +34,18 @@ class NetworkConfig:
 
     def __post_init__(self) -> None:
         offsets = tuple(self.ref_offsets)
-        require(
-            len(offsets) >= 1 and all(_is_int(o) for o in offsets),
-            "ref_offsets",
-            f"needs ≥ 1 integer, got {self.ref_offsets!r}",
-        )
+        ok = len(offsets) >= 1 and all(_is_int(o) for o in offsets)
+        require(ok, "ref_offsets", f"needs ≥ 1 integer, got {self.ref_offsets!r}")
         require(offsets[0] == 0, "ref_offsets", f"must start with 0, got {offsets!r}")
         increasing = all(b > a for a, b in zip(offsets, offsets[1:], strict=False))
         require(increasing, "ref_offsets", f"must be strictly increasing, got {offsets!r}")
         object.__setattr__(self, "ref_offsets", offsets)
         hidden = tuple(self.hidden)
-        require(
-            len(hidden) >= 1 and all(_is_int(h) and h >= 1 for h in hidden),
-            "hidden",
-            f"needs ≥ 1 positive integer width, got {self.hidden!r}",
-        )
+        ok = len(hidden) >= 1 and all(_is_int(h) and h >= 1 for h in hidden)
+        require(ok, "hidden", f"needs ≥ 1 positive integer width, got {self.hidden!r}")
         object.__setattr__(self, "hidden", hidden)
-        require(
-            self.activation in ACTIVATIONS,
-            "activation",
-            f"must be one of {ACTIVATIONS}, got {self.activation!r}",
-        )
+        message = f"must be one of {ACTIVATIONS}, got {self.activation!r}"
+        require(self.activation in ACTIVATIONS, "activation", message)
         clip = self.feature_clip
         require(math.isfinite(clip) and clip > 0, "feature_clip", f"must be > 0, got {clip!r}")
 
@@ -89,8 +80,7 @@ class DistillConfig:
     network: NetworkConfig = field(default_factory=NetworkConfig)
     """The exported network."""
     scenarios: tuple[str, ...] = ("seed", "course2025")
-    """Training scenarios (presets or files; one reference, obstacles and bounds); the policy is
-    the first one's."""
+    """Training scenarios (presets or files sharing reference, obstacles, bounds); policy: 1st."""
     seed: int = 0
     """Seed of the network initialisation, the data split and the minibatch order."""
     demo_episodes: int = 48
@@ -102,8 +92,7 @@ class DistillConfig:
     workers: int = 2
     """Worker processes for collecting the demonstrations (one CasADi solver each)."""
     teacher_collision_risk: float = 1e-7
-    """ε of the labelling CEC: stricter than the CEC's own, so that its back-off z_{1−ε}·σ_k also
-    leaves room for the network's imitation error."""
+    """ε of the labelling CEC: stricter than the CEC's, leaving room for the imitation error."""
     dagger_rounds: int = 6
     """DAgger rounds after behaviour cloning (0: behaviour cloning only)."""
     dagger_seeds: int = 12
@@ -111,8 +100,7 @@ class DistillConfig:
     dagger_first_seed: int = 20_000
     """First DAgger rollout seed (a new block of seeds every round)."""
     dagger_beta: float = 0.0
-    """DAgger mixing β: per-step probability that the CEC drives instead of the MLP (0: it only
-    labels)."""
+    """DAgger mixing β: per-step probability that the CEC drives instead of the MLP."""
     eval_seeds: int = 16
     """Held-out seeds per scenario for the closed-loop evaluation after each round."""
     eval_first_seed: int = 30_000
@@ -142,28 +130,21 @@ class DistillConfig:
     finetune_lr_factor: float = 0.3
     """DAgger retraining that continues from the previous weights uses lr × this."""
     warm_start_rounds: bool = False
-    """DAgger retrainings continue from the previous round (at lr × finetune_lr_factor); False:
-    each starts from the behaviour-cloning weights at the full lr (closer to the CEC)."""
+    """DAgger retrainings continue the previous round (lr × factor); False: from the BC weights."""
     threads: int = 1
     """torch threads for training (1: the minibatches are small)."""
 
     def __post_init__(self) -> None:
         require(isinstance(self.network, NetworkConfig), "network", "must be a NetworkConfig")
         scenarios = tuple(self.scenarios)
-        require(
-            len(scenarios) >= 1 and all(isinstance(s, str) and s for s in scenarios),
-            "scenarios",
-            f"needs ≥ 1 scenario name, got {self.scenarios!r}",
-        )
+        ok = len(scenarios) >= 1 and all(isinstance(s, str) and s for s in scenarios)
+        require(ok, "scenarios", f"needs ≥ 1 scenario name, got {self.scenarios!r}")
         object.__setattr__(self, "scenarios", scenarios)
         for names, minimum in _INT_MINIMUMS:
             for name in names:
                 require_int(getattr(self, name), name, minimum)
-        require(
-            self.dagger_rounds == 0 or self.dagger_seeds >= 1,
-            "dagger_seeds",
-            "must be ≥ 1 when dagger_rounds > 0",
-        )
+        ok = self.dagger_rounds == 0 or self.dagger_seeds >= 1
+        require(ok, "dagger_seeds", "must be ≥ 1 when dagger_rounds > 0")
         for name, in_range, text in _REAL_RANGES:
             value = getattr(self, name)
             ok = math.isfinite(value) and in_range(value)
@@ -174,8 +155,7 @@ class DistillConfig:
         return asdict(self)
 
     def teacher(self) -> Any:
-        """The :class:`torchctrl.cec.CECConfig` of the labelling CEC: the default one at
-        :attr:`teacher_collision_risk`."""
+        """The labelling CEC's config: the default at :attr:`teacher_collision_risk`."""
         from torchctrl.cec import CECConfig
 
         return CECConfig(collision_risk=self.teacher_collision_risk)

@@ -1,8 +1,5 @@
-"""Labelled states for distillation: n samples (world state x, step k, the CEC's control u) with
-the episode of each (the validation split is by episode), from CEC demonstration files or
-DAgger rollouts (the MLP, or per step with probability β the CEC, drives; a CEC labels every
-state). Only converged labels (``ok``/``ok_fallback_solver``) are kept.
-"""
+"""Labelled states for distillation: (state x, step k, the CEC's control u, episode) from CEC
+demonstration files or DAgger rollouts; only converged labels (``ok``/``ok_fallback_solver``)."""
 
 from __future__ import annotations
 
@@ -43,17 +40,13 @@ class LabelledStates:
 
     def __post_init__(self) -> None:
         n = self.states.shape[0]
+        shapes = f"{tuple(self.states.shape)}/{tuple(self.controls.shape)}"
         if self.states.shape != (n, 3) or self.controls.shape != (n, 2):
-            raise ValueError(
-                f"states/controls: expected [n, 3]/[n, 2], got {tuple(self.states.shape)}/"
-                f"{tuple(self.controls.shape)}"
-            )
+            raise ValueError(f"states/controls: expected [n, 3]/[n, 2], got {shapes}")
         if self.k.shape != (n,) or self.episode.shape != (n,):
             raise ValueError("k/episode: expected [n] matching states")
-        self.states = self.states.to(torch.float32)
-        self.controls = self.controls.to(torch.float32)
-        self.k = self.k.to(torch.int64)
-        self.episode = self.episode.to(torch.int64)
+        self.states, self.controls = self.states.float(), self.controls.float()
+        self.k, self.episode = self.k.long(), self.episode.long()
         if not (torch.isfinite(self.states).all() and torch.isfinite(self.controls).all()):
             raise ValueError("states/controls: contain NaN or infinite values")
 
@@ -73,13 +66,10 @@ class LabelledStates:
         """Aggregate (DAgger's D ← D ∪ D_i); episode ids of ``other`` are offset to stay unique."""
         offset = int(self.episode.max()) + 1 if len(self) else 0
         info = {"parts": _parts(self.info) + _parts(other.info)}
-        return LabelledStates(
-            torch.cat([self.states, other.states]),
-            torch.cat([self.k, other.k]),
-            torch.cat([self.controls, other.controls]),
-            torch.cat([self.episode, other.episode - _min_or_zero(other.episode) + offset]),
-            info,
-        )
+        episode = other.episode - _min_or_zero(other.episode) + offset
+        pairs = ((self.states, other.states), (self.k, other.k), (self.controls, other.controls))
+        tensors = [torch.cat(pair) for pair in pairs] + [torch.cat([self.episode, episode])]
+        return LabelledStates(*tensors, info)
 
     def save(self, path: str | Path) -> None:
         """Write a ``.pt`` file (``torch.save`` of plain tensors + info), atomically."""
@@ -106,25 +96,18 @@ def _parts(info: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def from_cec_demos(demos: CECDemos) -> LabelledStates:
-    """Samples of a :class:`torchctrl.cec.demos.CECDemos` (converged labels only; the label
-    is the CEC's own control ``u``, not the DART-perturbed executed one)."""
+    """The converged samples of ``demos``, labelled with the CEC's ``u`` (not the DART one)."""
     keep = demos.optimal_mask()
     t = demos.tensors
     episode = t["episode"].to(torch.int64)[keep]
     info = {"source": "cec_demos", "scenario": demos.scenario.name, "samples": len(demos)}
     info.update(dropped_not_converged=int((~keep).sum()), config=demos.config)
-    return LabelledStates(
-        t["state"][keep].to(torch.float32),
-        t["k"][keep].to(torch.int64),
-        t["u"][keep].to(torch.float32),
-        episode - _min_or_zero(episode),
-        info,
-    )
+    tensors = (t["state"][keep], t["k"][keep], t["u"][keep], episode - _min_or_zero(episode))
+    return LabelledStates(*tensors, info)  # (made float32 / int64 there)
 
 
 def load_demonstrations(paths: Sequence[str | Path]) -> tuple[LabelledStates, list[Scenario]]:
-    """Read CEC demonstration files (``torchctrl demos``); returns the aggregated samples and
-    the scenario of each file."""
+    """CEC demonstration files: (the aggregated samples, each file's scenario)."""
     out = LabelledStates.empty()
     scenarios = []
     for path in paths:
@@ -145,8 +128,7 @@ def collect_demonstrations(
     cec_config: CECConfig | None = None,
     progress: bool = True,
 ) -> LabelledStates:
-    """CEC demonstrations in every scenario's plant via
-    :func:`torchctrl.cec.demos.generate_demos` (scenario i with seed ``seed + i``)."""
+    """:func:`~torchctrl.cec.demos.generate_demos` in every scenario (i with seed ``seed + i``)."""
     out = LabelledStates.empty()
     for i, scenario in enumerate(scenarios):
         sizes = {"episodes": episodes, "steps": steps, "seed": seed + i, "workers": workers}
@@ -161,9 +143,7 @@ class _DAggerDriver:
     records the CEC's label at every visited state."""
 
     def __init__(self, learner: Policy, cec: CECPolicy, beta: float, seed: int) -> None:
-        self.learner = learner
-        self.cec = cec
-        self.beta = beta
+        self.learner, self.cec, self.beta = learner, cec, beta
         self.gen = torch.Generator().manual_seed(seed)
         self.labels: list[torch.Tensor] = []
 

@@ -41,7 +41,6 @@ class SceneFeatures(nn.Module):
         ref_offsets: tuple[int, ...],
     ) -> None:
         super().__init__()
-        # The scenario and the NetworkConfig validated these (finite, [N, 3], offsets from 0).
         ref = np.asarray(reference_table, dtype=np.float64)
         obs = np.asarray(obstacles, dtype=np.float64).reshape(-1, 3)
         offsets = [int(o) for o in ref_offsets]
@@ -70,8 +69,7 @@ class SceneFeatures(nn.Module):
         batch = state.size(0)
         pts = self.points[torch.remainder(k, self.period)]  # [B, P, 2]
         rel = pts - state[:, :2].unsqueeze(1) * self.position_mask  # [B, P, 2]
-        c = torch.cos(state[:, 2])
-        s = torch.sin(state[:, 2])
+        c, s = torch.cos(state[:, 2]), torch.sin(state[:, 2])
         # row vector [X, Y] @ [[c, −s], [s, c]] = [cX + sY, −sX + cY] = R(−θ)[X, Y]
         rot = torch.stack([c, -s, s, c], dim=1).view(batch, 2, 2)
         local = torch.bmm(rel, rot).reshape(batch, -1)  # [B, 2P]
@@ -82,11 +80,8 @@ class SceneFeatures(nn.Module):
 
 def feature_names(ref_offsets: tuple[int, ...], n_obstacles: int) -> list[str]:
     """Names of the F features in :class:`SceneFeatures` order (for logs and debugging)."""
-    rows = (
-        [f"ref{o}" for o in ref_offsets]
-        + [f"head{o}" for o in ref_offsets]
-        + [f"obs{m}" for m in range(n_obstacles)]
-    )
+    rows = [f"ref{o}" for o in ref_offsets] + [f"head{o}" for o in ref_offsets]
+    rows += [f"obs{m}" for m in range(n_obstacles)]
     names = [f"{row}_{axis}" for row in rows for axis in ("fwd", "left")]
     return names + [f"clear{m}" for m in range(n_obstacles)]
 
@@ -99,8 +94,7 @@ def _rotation(angle: float) -> np.ndarray:
 def rigid_transform_scene(
     reference_table: np.ndarray, obstacles: np.ndarray, angle: float, shift: tuple[float, float]
 ) -> tuple[np.ndarray, np.ndarray]:
-    """New reference [N, 3] (headings + angle) and obstacles [M, 3] (radii kept), rotated by
-    ``angle`` about the origin, then shifted."""
+    """Reference [N, 3] (α + angle) and obstacles [M, 3] rotated by ``angle``, then shifted."""
     rot = _rotation(angle)
     ref = np.array(reference_table, dtype=np.float64, copy=True)
     ref[:, :2] = ref[:, :2] @ rot.T + np.asarray(shift)

@@ -11,11 +11,10 @@ disc's clearance to obstacle j, and m = z_{1−ε}·σ_p (σ_p the per-step posi
 :attr:`FinetuneConfig.collision_risk`). s_b ~ U(:attr:`FinetuneConfig.noise_scale`); a share
 of the draws uses the other plant model (exact ↔ Euler).
 
-Safety is checked, not assumed: every ``val_every`` updates the policy runs in the
-float64 simulator on held-out seeds, on both plants, at the scenario's noise and at
-``robust_noise_scale`` times it. It is kept only if no seed collides at the first and at most
-``robust_max_collision_rate`` at the second; of those, the lowest validation mean stage cost
-(own plant, own noise) wins. If none passes, the starting network is returned.
+Every ``val_every`` updates the policy runs in the float64 simulator on held-out seeds, both
+plants, at the scenario's noise (no seed may collide) and at ``robust_noise_scale`` times it (at
+most ``robust_max_collision_rate``); the lowest passing validation cost (own plant and noise)
+is kept, else the starting network.
 """
 
 from __future__ import annotations
@@ -24,10 +23,10 @@ import copy
 import dataclasses
 import math
 import time
-from statistics import NormalDist
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from statistics import NormalDist
 from typing import Any
 
 import torch
@@ -40,11 +39,10 @@ from torchctrl.model import dynamics, error_state, other_plant, reference_state,
 from torchctrl.robustness import scaled
 from torchctrl.scenario import ConfigError, Scenario, load_scenario, require, require_int
 
-__all__ = ["FinetuneConfig", "FinetuneResult", "barrier_margin", "closed_loop_loss", "finetune"]
-__all__ += ["load_mlp_state", "mlp_state_payload"]
-
 STATE_FORMAT = "torchctrl-mlp-state/1"
 CHECKPOINT_FORMAT = "torchctrl-finetune/1"
+_INT_MINIMUMS = (("iterations", 0), ("batch", 1), ("val_seeds", 1), ("val_every", 1))
+_INT_MINIMUMS += (("val_first_seed", 0), ("seed", 0))
 
 
 @dataclass(frozen=True)
@@ -80,8 +78,7 @@ class FinetuneConfig:
     robust_noise_scale: float = 1.25
     """The validation's second noise level, as a multiple of the scenario's."""
     robust_max_collision_rate: float = 0.02
-    """The largest fraction of validation seeds (per plant) that may collide at the second
-    noise level for a policy to be kept (none may at the scenario's own noise)."""
+    """Largest fraction of validation seeds (per plant) that may collide at the second level."""
     val_every: int = 10
     """Validate (and checkpoint) after every this many updates."""
     seed: int = 0
@@ -90,9 +87,7 @@ class FinetuneConfig:
     """torch threads (None: torch's default)."""
 
     def __post_init__(self) -> None:
-        for name, low in (("iterations", 0), ("batch", 1), ("val_seeds", 1), ("val_every", 1)):
-            require_int(getattr(self, name), name, low)
-        for name, low in (("val_first_seed", 0), ("seed", 0)):
+        for name, low in _INT_MINIMUMS:
             require_int(getattr(self, name), name, low)
         for name in ("steps", "threads"):
             if getattr(self, name) is not None:
@@ -132,8 +127,7 @@ def closed_loop_loss(
     the draws on the other plant model): (mean stage cost, mean barrier with m = ``margin``,
     λ = ``barrier_weight``, λ_c = ``contact_weight``, min clearance), each a scalar."""
     batch, steps, _ = noise.shape
-    plant = scenario.plant
-    alt = other_plant(plant)
+    plant, alt = scenario.plant, other_plant(scenario.plant)
     obstacles = [[o.x, o.y, o.radius + scenario.robot_radius] for o in scenario.obstacles]
     obstacles = torch.tensor(obstacles, dtype=x0.dtype).reshape(-1, 3)
     ref = reference_state(scenario, torch.arange(steps)).to(x0.dtype)  # [T, 3]
@@ -275,13 +269,9 @@ class _Run:
 
     def save(self, ckpt: Path, config: FinetuneConfig) -> None:
         names = ("best_state", "best_score", "iteration", "selected", "history")
-        state = {
-            "format": CHECKPOINT_FORMAT,
-            "config": config.to_dict(),
-            "policy": self.policy.state_dict(),
-            "optimiser": self.optimiser.state_dict(),
-            **{name: getattr(self, name) for name in names},
-        }
+        state = {"format": CHECKPOINT_FORMAT, "config": config.to_dict()}
+        state |= {"policy": self.policy.state_dict(), "optimiser": self.optimiser.state_dict()}
+        state |= {name: getattr(self, name) for name in names}
         atomic_write(ckpt, lambda tmp: torch.save(state, str(tmp)))
 
 
@@ -312,11 +302,9 @@ def finetune(
     progress: bool = True,
     on_validation: Callable[[dict[str, Any]], None] | None = None,
 ) -> FinetuneResult:
-    """Fine-tune ``start`` (the distilled network, not modified) on ``scenario`` (default
-    ``config.scenario``); see the module doc. ``logdir``: a TensorBoard run (``finetune/…``);
-    ``checkpoint``: the resumable state, written after every validation (``resume``: continue
-    from it, same configuration only); ``on_validation``: called with each validation record
-    (after the checkpoint is saved)."""
+    """Fine-tune a copy of ``start`` on ``scenario`` (default ``config.scenario``); ``logdir``:
+    TensorBoard; ``checkpoint``: resumable state saved at each validation (``resume``: continue
+    it, same config only), then ``on_validation(record)``."""
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
@@ -390,10 +378,8 @@ def finetune_and_export(
     resume: bool = False,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Fine-tune the network of ``start`` (a ``.state.pt``) on ``config.scenario``, export the
-    kept one to ``out`` (+ ``.pt2``, ``.state.pt``) with its
-    training record (and the distilled file's under ``distilled``), and return a JSON-ready
-    summary (files, selected update, first and kept validation records)."""
+    """Fine-tune ``start`` (a ``.state.pt``), export the kept network to ``out`` (+ ``.pt2``,
+    ``.state.pt``; training record with the distilled file's), return a JSON-ready summary."""
     from torchctrl.distill.network import export_mlp
     from torchctrl.export import PolicyFileError, load_policy
 

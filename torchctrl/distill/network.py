@@ -2,9 +2,8 @@
 z = clamp((φ(x, k) − μ)/σ, ±c) (φ: :class:`SceneFeatures`), u = u_mid + u_half·tanh(MLP(z)).
 
 :class:`MLPPolicy` is a :class:`~torchctrl.policies.base.TrackingPolicy` (``kind: "mlp"``,
-inputs validated); :class:`UncheckedMLP` skips the validation, for ``torch.export``.
-:func:`export_mlp` writes ``mlp.pt`` (TorchScript, frozen) and ``mlp.pt2`` (``torch.export``). No ``from __future__ import
-annotations``: the module is compiled with TorchScript.
+inputs validated); :func:`export_mlp` writes ``mlp.pt`` (TorchScript, frozen) and ``mlp.pt2``.
+No ``from __future__ import annotations``: the module is compiled with TorchScript.
 """
 
 import copy
@@ -23,9 +22,6 @@ from torchctrl.export import policy_meta, save_policy
 from torchctrl.io import atomic_write_bytes
 from torchctrl.policies.base import TrackingPolicy
 from torchctrl.scenario import Scenario
-
-__all__ = ["MLPPolicy", "FusedMLPPolicy", "UncheckedMLP", "deployable", "export_pt2"]
-__all__ += ["export_mlp", "load_pt2", "PT2_SIGNATURE"]
 
 KIND = "mlp"
 
@@ -70,11 +66,9 @@ class MLPPolicy(TrackingPolicy):
         self.config = config or NetworkConfig()
         ref = scenario.reference_table() if reference_table is None else reference_table
         obs = scenario.obstacle_array() if obstacles is None else obstacles
-        ref = np.asarray(ref, dtype=np.float64)
-        if ref.shape != (scenario.period_steps, 3):
-            raise ValueError(
-                f"reference_table: expected ({scenario.period_steps}, 3), got {ref.shape}"
-            )
+        ref, expected = np.asarray(ref, dtype=np.float64), (scenario.period_steps, 3)
+        if ref.shape != expected:
+            raise ValueError(f"reference_table: expected {expected}, got {ref.shape}")
         self.reference = torch.tensor(ref, dtype=torch.float32)
         self.features = SceneFeatures(ref, obs, scenario.robot_radius, self.config.ref_offsets)
         n_in = self.features.n_features
@@ -93,7 +87,6 @@ class MLPPolicy(TrackingPolicy):
         layers.append(nn.Linear(width, 2))
         self.net = nn.Sequential(*layers)
 
-    # ------------------------------------------------------------------ training helpers
     def set_normalisation(self, features: torch.Tensor, min_std: float = 1e-3) -> None:
         """μ, σ from training features [n, F] (σ floored at ``min_std``)."""
         with torch.no_grad():
@@ -117,7 +110,6 @@ class MLPPolicy(TrackingPolicy):
         """The inverse of :meth:`to_control` (controls → half-range units)."""
         return (u - self.u_mid) / self.u_half
 
-    # ------------------------------------------------------------------ the policy
     def act(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         return self.to_control(self.head(self.normalised(self.features(state, k))))
 
@@ -136,15 +128,12 @@ class _ActLinear(nn.Module):
         self.linear = linear
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # F.linear, not addmm: TorchScript's executor splits a scripted addmm into mm + add,
-        # one more pass over the [B, h] activations
         return torch.nn.functional.linear(self.act(x), self.linear.weight, self.linear.bias)
 
 
 class FusedMLPPolicy(TrackingPolicy):
-    """The function of an :class:`MLPPolicy` with the features, the input normalisation and
-    the first layer folded into one weighted sum of table rows (the ±clip of the normalised
-    inputs is not applied; it only acts far outside the training data).
+    """An :class:`MLPPolicy` with features, normalisation and first layer folded into one weighted
+    sum of table rows (without the ±clip, which only acts far outside the training data).
 
     With c = cos θ, s = sin θ, p = (x, y), W' = W₁ diag(1/σ), b' = b₁ − W'μ, W'_f,j, W'_l,j
     the columns of the forward/left robot-frame coordinates of table row j (m_j = 1 for
@@ -257,11 +246,8 @@ class FusedMLPPolicy(TrackingPolicy):
 
 
 class UncheckedMLP(nn.Module):
-    """A policy's computation without input validation (for ``torch.export``).
-
-    ``u[B, 2] = UncheckedMLP(state[B, 3] float32, k[B] int64)``: ``act`` then a clamp into
-    the bounds; the caller guarantees shapes, dtypes and finiteness.
-    """
+    """``u[B, 2] = UncheckedMLP(state[B, 3] float32, k[B] int64)``: ``act`` clamped into the
+    bounds, no input validation (for ``torch.export``; the caller guarantees the inputs)."""
 
     def __init__(self, policy: TrackingPolicy) -> None:
         super().__init__()
@@ -273,8 +259,7 @@ class UncheckedMLP(nn.Module):
 
 
 def deployable(policy: MLPPolicy, fused: bool = True) -> TrackingPolicy:
-    """The module that is exported: the :class:`FusedMLPPolicy` of ``policy`` (default) or the
-    policy itself, in eval mode."""
+    """The exported module, in eval mode: :class:`FusedMLPPolicy` of ``policy`` or ``policy``."""
     return (FusedMLPPolicy(policy) if fused else policy).eval()
 
 
@@ -290,9 +275,8 @@ def export_pt2(
     example = (torch.tensor([[1.3, 0.0, 1.57], [0.0, 1.0, 0.0]]), torch.tensor([0, 1]))
     batch = torch.export.Dim("batch", min=1, max=1 << 20)
     with torch.no_grad():
-        program = torch.export.export(
-            module, example, dynamic_shapes=({0: batch}, {0: batch}), strict=False
-        )
+        shapes = ({0: batch}, {0: batch})
+        program = torch.export.export(module, example, dynamic_shapes=shapes, strict=False)
     extra = {"meta.json": json.dumps({**meta, "signature": PT2_SIGNATURE}, indent=2, default=str)}
     buffer = io.BytesIO()  # (torch.export.save warns about a temporary name not ending in .pt2)
     torch.export.save(program, buffer, extra_files=extra)

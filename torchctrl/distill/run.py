@@ -37,11 +37,8 @@ def ratio_line(mine: dict[str, Any], cec: dict[str, Any]) -> str:
     for metric in _ERRORS:
         a, b = mine["course"][metric]["mean"], cec["course"][metric]["mean"]
         parts.append(f"{metric} {a:.2f} vs {b:.2f} ({100 * (a / b - 1):+.1f} %)")
-    hits = mine["collisions"]["seeds"]
-    return (
-        f"  {mine['scenario']:<11} MLP vs CEC, course metric: {', '.join(parts)}; "
-        f"MLP seeds with a collision: {hits}/{len(mine['seeds'])}"
-    )
+    hits = f"MLP seeds with a collision: {mine['collisions']['seeds']}/{len(mine['seeds'])}"
+    return f"  {mine['scenario']:<11} MLP vs CEC, course metric: {', '.join(parts)}; {hits}"
 
 
 def summary_metrics(mlp: dict[str, Any], cec: dict[str, Any]) -> dict[str, Any]:
@@ -60,19 +57,13 @@ def summary_metrics(mlp: dict[str, Any], cec: dict[str, Any]) -> dict[str, Any]:
         return out
 
     ratio = {key: mlp["course"][key]["mean"] / cec["course"][key]["mean"] for key in _ERRORS}
-    return {
-        "seeds": f"{mlp['seeds'][0]}..{mlp['seeds'][-1]}",
-        "n_seeds": len(mlp["seeds"]),
-        "simulator": "torchctrl.sim (kinematic, common random numbers)",
-        "mlp": brief(mlp),
-        "cec": brief(cec),
-        "course_ratio_mlp_over_cec": ratio,
-    }
+    out = {"seeds": f"{mlp['seeds'][0]}..{mlp['seeds'][-1]}", "n_seeds": len(mlp["seeds"])}
+    out["simulator"] = "torchctrl.sim (kinematic, common random numbers)"
+    return out | {"mlp": brief(mlp), "cec": brief(cec), "course_ratio_mlp_over_cec": ratio}
 
 
 def _training_record(config: DistillConfig, result: Any) -> dict[str, Any]:
-    """The ``training`` entry of the exported file's meta: configuration, data, phases and the
-    held-out evaluations of every phase and of the CEC."""
+    """The exported file's ``training`` meta: config, data, phases, held-out evaluations."""
     phase = result.phases[result.selected]
     return {
         "config": config.to_dict(),
@@ -99,10 +90,8 @@ def train_and_export(
     save_data: str | Path | None = None,
     first_seed: int = 0,
 ) -> DistillOutcome:
-    """Train (BC on ``demo_paths`` or freshly collected demonstrations, then DAgger), export
-    ``out`` (``.pt``), its ``.pt2`` and ``.state.pt``; unless ``summary_seeds`` is 0, evaluate
-    MLP and CEC on seeds ``first_seed`` … ``first_seed + summary_seeds − 1`` of every training
-    scenario into the files' ``meta.json``."""
+    """Distil (on ``demo_paths`` or fresh demonstrations), export ``out`` (+ ``.pt2``,
+    ``.state.pt``), then score MLP and CEC on ``summary_seeds`` seeds from ``first_seed``."""
     import torch
 
     from torchctrl.cec import CECPolicy
@@ -123,10 +112,8 @@ def train_and_export(
     if demo_paths:
         missing = [str(p) for p in demo_paths if not Path(p).is_file()]
         if missing:
-            raise ConfigError(
-                f"demos: no such demonstration file(s) {missing}; generate them with "
-                "'torchctrl demos' or collect them"
-            )
+            hint = "generate them with 'torchctrl demos' or collect them"
+            raise ConfigError(f"demos: no such demonstration file(s) {missing}; {hint}")
         demos, demo_scenarios = load_demonstrations(list(demo_paths))
         check_compatible(scenarios + demo_scenarios)
     result = distill(config, demos, logdir, progress=progress)
@@ -147,9 +134,8 @@ def train_and_export(
         seeds = list(range(first_seed, first_seed + summary_seeds))
         mlp_records, _ = evaluate_policy(str(pt), scenarios, seeds)
         for sc, mine in zip(scenarios, mlp_records, strict=True):
-            (cec,), _ = evaluate_policy(
-                ("cec", CECPolicy(sc, record=False)), [sc], seeds, latency_calls=100
-            )
+            teacher = ("cec", CECPolicy(sc, record=False))
+            (cec,), _ = evaluate_policy(teacher, [sc], seeds, latency_calls=100)
             outcome.records.append((mine, cec))
             outcome.metrics[sc.name] = summary_metrics(mine, cec)
         update_policy_metrics(pt, outcome.metrics)

@@ -74,10 +74,9 @@ def check_compatible(scenarios: Sequence[Scenario]) -> None:
     for sc in scenarios[1:]:
         for name in ("reference", "obstacles", "v_bounds", "w_bounds", "robot_radius", "dt"):
             if getattr(sc, name) != getattr(first, name):
-                raise ConfigError(
-                    f"scenarios: {sc.name!r} differs from {first.name!r} in {name}; one MLP "
-                    "policy tracks one reference among one set of obstacles"
-                )
+                why = "one MLP policy tracks one reference among one set of obstacles"
+                differs = f"{sc.name!r} differs from {first.name!r} in {name}"
+                raise ConfigError(f"scenarios: {differs}; {why}")
 
 
 def _split(data: LabelledStates, fraction: float, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -95,10 +94,8 @@ def _split(data: LabelledStates, fraction: float, seed: int) -> tuple[torch.Tens
 def _phase_tensors(
     policy: MLPPolicy, data: LabelledStates, config: DistillConfig, set_normalisation: bool
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(z [n, F] normalised features, target [n, 2] in half-range units, sample weights [n],
-    train indices, val indices); sets μ, σ from the training split first if asked. The weights
-    are 1 + w_obs·exp(−max(c, 0)/scale), c the robot disc's smallest obstacle clearance (the
-    last M features)."""
+    """(z [n, F] normalised features, target [n, 2] in half-range units, weights [n] = 1 +
+    w_obs·exp(−max(c, 0)/scale) (c: the last M features' min), train idx, val idx)."""
     with torch.no_grad():
         features = policy.features(data.states, data.k)
         target = policy.from_control(data.controls).clamp(-1.0, 1.0)
@@ -127,16 +124,11 @@ def fit(
     progress: bool = True,
     lr_factor: float = 1.0,
 ) -> tuple[PhaseResult, int]:
-    """Train ``policy`` on ``data`` in place; returns (result, next global epoch step).
-
-    ``set_normalisation``: first set μ, σ from the training split (behaviour cloning); otherwise
-    the learning rate is ``config.lr × lr_factor`` (fine-tuning). Logs ``distill/train_loss`` and
-    ``distill/val_loss`` per epoch (global step = epochs so far over all phases).
-    """
+    """Train ``policy`` on ``data`` in place: (result, next global epoch step); with
+    ``set_normalisation`` μ, σ come from the training split first (BC), else lr × lr_factor."""
     start = time.perf_counter()
-    z, target, sample_w, train_idx, val_idx = _phase_tensors(
-        policy, data, config, set_normalisation
-    )
+    tensors = _phase_tensors(policy, data, config, set_normalisation)
+    z, target, sample_w, train_idx, val_idx = tensors
     weights = torch.tensor([1.0, config.omega_weight])
     lr = config.lr * (1.0 if set_normalisation else lr_factor)
     optimiser = torch.optim.AdamW(policy.net.parameters(), lr=lr, weight_decay=config.weight_decay)
@@ -150,8 +142,7 @@ def fit(
         return (per_sample * w).sum() / w.sum()
 
     best = (math.inf, 0, copy.deepcopy(policy.net.state_dict()))
-    train_loss = math.inf
-    epoch = 0
+    train_loss, epoch = math.inf, 0
     bar = tqdm(range(config.epochs), desc=f"train {name}", disable=not progress, leave=False)
     for epoch in bar:
         policy.train()
@@ -208,12 +199,9 @@ def closed_loop_summary(
 
 
 def score_against(summary: dict[str, Any], reference: dict[str, Any]) -> float:
-    """Closed-loop score (lower is better): the worst ratio err/err_CEC over scenarios and both
-    errors, plus 10 × the summed collision rates (on the evaluation seeds and, where present,
-    ``safety_collision_rate`` on the safety seeds), so a colliding phase never beats a clean
-    one."""
-    worst = 0.0
-    penalty = 0.0
+    """Lower is better: the worst err/err_CEC over scenarios and both errors + 10 × the summed
+    collision rates (evaluation and, where present, safety seeds)."""
+    worst, penalty = 0.0, 0.0
     for name, mine in summary["per_scenario"].items():
         ref = reference["per_scenario"][name]
         worst = max(worst, mine["err_trans"] / ref["err_trans"], mine["err_rot"] / ref["err_rot"])
@@ -229,8 +217,7 @@ def _log_eval(
     scenario: Scenario,
     title: str,
 ) -> None:
-    """Scalars of a phase's summary (and its ratios to the CEC's), and the trajectory figure of
-    :func:`torchctrl.plotting.plot_trajectories` on ``scenario`` as an image."""
+    """A phase's summary scalars, their ratios to the CEC's, and a trajectory figure."""
     import matplotlib.image
 
     from torchctrl.plotting import plot_trajectories
@@ -247,9 +234,8 @@ def _log_eval(
     writer.add_scalar("eval/score", score_against(summary, reference), step)
     with tempfile.TemporaryDirectory() as tmp:
         rollout = summary["rollouts"][0]
-        path = plot_trajectories(
-            scenario, rollout, Path(tmp) / "traj.png", title=title, max_paths=4
-        )
+        path = Path(tmp) / "traj.png"
+        path = plot_trajectories(scenario, rollout, path, title=title, max_paths=4)
         image = matplotlib.image.imread(io.BytesIO(path.read_bytes()), format="png")
     writer.add_image("eval/trajectories", np.asarray(image)[..., :3], step, dataformats="HWC")
 
@@ -295,9 +281,8 @@ def _train_phases(
     timings: dict[str, float],
     progress: bool,
 ) -> tuple[list[PhaseResult], list[dict[str, Any]], list[dict[str, torch.Tensor]], LabelledStates]:
-    """Behaviour cloning (round 0), then the DAgger rounds (the current MLP rolled out, the CEC
-    labelling), each trained and evaluated in closed loop; returns (phases, their summaries,
-    their state dicts, the aggregated data)."""
+    """BC (round 0), then DAgger rounds (MLP rolled out, CEC labels), each trained and evaluated:
+    (phases, their summaries, their state dicts, the aggregated data)."""
     phases: list[PhaseResult] = []
     evals: list[dict[str, Any]] = []
     snapshots: list[dict[str, torch.Tensor]] = []
@@ -310,9 +295,7 @@ def _train_phases(
                 seeds, beta = _seeds(first, config.dagger_seeds), config.dagger_beta
                 with torch.no_grad():
                     learner = torch.jit.script(copy.deepcopy(policy).eval())
-                new, _ = collect_dagger(
-                    scenarios, learner, seeds, beta, cec_config, progress=progress
-                )
+                new, _ = collect_dagger(scenarios, learner, seeds, beta, cec_config, progress)
                 data = data.concat(new)
             writer.add_scalar("distill/dataset_size", len(data), rnd)
             if not config.warm_start_rounds:
@@ -340,9 +323,8 @@ def distill(
     logdir: str | Path = "runs",
     progress: bool = True,
 ) -> DistillResult:
-    """Behaviour cloning (on ``demos``, or on freshly collected demonstrations) then
-    ``config.dagger_rounds`` DAgger rounds, logged to TensorBoard under ``logdir``. The labelling
-    CEC (``config.teacher()``) is also the reference of the per-phase closed-loop scores."""
+    """BC (on ``demos`` or fresh CEC demonstrations), then DAgger, logged under ``logdir``; the
+    labelling CEC (``config.teacher()``) is the reference of the phase scores."""
     t0 = time.perf_counter()
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
