@@ -10,8 +10,7 @@ One NLP over the whole episode (``docs/problem.md``), solved by IPOPT with multi
 with f the plant's dynamics, L the stage cost on e_k = error_state(x_k, r_k), δ =
 :attr:`BoundConfig.keep_out_margin`. Noise-free: w = 0; the clairvoyant bound is the mean of
 J(w_s) over N seeds: E_w[min_u J(u; w)] ≤ min_π E_w[J(π)] over non-anticipative π (Brown, Smith
-& Sun, Oper. Res. 58(4), 2010). The best start is replayed through the simulator for its cost.
-"""
+& Sun, Oper. Res. 58(4), 2010). The best start is replayed through the simulator."""
 
 import dataclasses
 import itertools
@@ -198,8 +197,7 @@ class ProblemResult:
 
 
 def _replay(scenario: Scenario, best: StartSolve, seed: int | None) -> dict[str, Any]:
-    """The open-loop controls through simulate() on the same noise: ``mean_stage_cost``,
-    ``course``/``aligned`` errors, ``collision_steps``, ``min_clearance_m``, ``replay_gap_m``."""
+    """The open-loop controls through simulate() on the same noise: cost, errors, clearance."""
     controls = np.clip(best.controls, scenario.control_low, scenario.control_high)  # ~1e-8 off
     if seed is None:
         scenario, seed = scenario.replace(noise_std=(0.0, 0.0, 0.0)), 0

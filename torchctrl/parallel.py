@@ -3,8 +3,7 @@
 :func:`parallel_map`: each process builds its state once, ``make_worker(worker_args)`` (one CasADi
 solver per process). ``"local"``: a ``spawn`` pool (scripts need the ``__main__`` guard), one
 torch thread each; ``"ray"``: a :mod:`ray.util.multiprocessing` pool. A result depends on its
-item alone, so every backend and worker count gives the same results, bit for bit.
-"""
+item alone, so every backend and worker count gives the same results, bit for bit."""
 
 import multiprocessing as mp
 import os
@@ -15,8 +14,7 @@ from typing import Any, Literal
 from torchctrl.scenario import ConfigError, require, require_int
 
 BACKENDS = ("local", "ray")
-# make_worker(worker_args)(item) -> result; picklable (module-level)
-WorkerFactory = Callable[[Any], Callable[[Any], Any]]
+WorkerFactory = Callable[[Any], Callable[[Any], Any]]  # make_worker(args)(item) -> result
 
 
 @dataclass(frozen=True)

@@ -88,9 +88,8 @@ def _check_draw(seed: int, obstacles: int | None, noise_scale: float | None, cle
 
 def run_random_scenario(config: RandomScenarioConfig) -> Scenario:
     """Generate the scenario of ``config``; write it to ``config.save`` when set."""
-    scenario = random_scenario(
-        config.seed, config.obstacles, config.noise_scale, config.base, config.start_clearance
-    )
+    args = (config.seed, config.obstacles, config.noise_scale, config.base, config.start_clearance)
+    scenario = random_scenario(*args)
     if config.save is not None:
         scenario.to_file(config.save)
     return scenario
@@ -103,8 +102,7 @@ def random_scenario(
     base: Scenario | str = "seed",
     start_clearance: float = 0.5,
 ) -> Scenario:
-    """A valid scenario ``random-<seed>`` (``-k<K>``, ``-s<scale>`` if given; giving them leaves
-    the other draws as they are, unless the first reference cannot hold K obstacles)."""
+    """A valid scenario ``random-<seed>`` (``-k<K>``, ``-s<scale>`` if given; other draws kept)."""
     _check_draw(seed, obstacles, noise_scale, start_clearance)
     base_scenario = base if isinstance(base, Scenario) else load_scenario(base)
     dt = base_scenario.dt

@@ -17,8 +17,7 @@ from torchctrl.metrics import mean_stage_cost
 from torchctrl.scenario import Scenario, load_scenario
 from torchctrl.sim import as_policy, simulate
 
-DEFAULT_SCALES = (0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
-"""The noise scales of :func:`noise_sweep` by default (multiples of the scenario's σ)."""
+DEFAULT_SCALES = (0.5, 0.75, 1.0, 1.25, 1.5, 2.0)  # multiples of the scenario's σ
 
 
 def scaled(scenario: Scenario, scale: float) -> Scenario:

@@ -1,7 +1,6 @@
 """The task, defined once: a frozen, validated :class:`Scenario` of ``docs/problem.md``, the
 presets ``"seed"`` (exact sinc plant) and ``"course2025"`` (Euler plant), TOML/JSON files (which
-may start from a preset: ``base = "seed"``). Invalid values fail with a message naming the field.
-"""
+may start from a preset: ``base = "seed"``). Invalid values fail naming the field."""
 
 import dataclasses
 import hashlib

@@ -1,6 +1,5 @@
-"""Receding-horizon certainty-equivalent control (CEC) in CasADi, and demonstrations from it:
-:class:`CECConfig`, :class:`CECController` (one robot: ``solve(state[3], k) -> CECSolution``),
-:class:`CECPolicy` (batched), :class:`CECNLP` and :mod:`torchctrl.cec.demos`."""
+"""Receding-horizon certainty-equivalent control (CEC) in CasADi: ``CECController.solve(state[3],
+k) -> CECSolution`` per robot, :class:`CECPolicy` batched, demonstrations in :mod:`.demos`."""
 
 from torchctrl.cec.config import CECConfig, noise_spread
 from torchctrl.cec.controller import STATUSES, CECController, CECPolicy, CECSolution

@@ -13,10 +13,9 @@ MULTI_STARTS = ("off", "contact", "always")
 
 
 def noise_spread(scenario: Scenario, k: int) -> float:
-    """σ_k (m): std, along any direction, of the position error of a state planned k steps ahead.
-    Open loop, linearised: w_j ~ N(0, diag(σ_x², σ_y², σ_θ²)) enters x_j (j = 1 … k); its heading
-    part turns every later step v·Δ ≤ v_max·Δ, moving p_k sideways by ≤ v_max·Δ·(k − j)·w_θ, so
-    σ_k² ≤ k·σ_p² + σ_θ²·(v_max·Δ)²·(k − 1)·k·(2k − 1)/6 with σ_p = max(σ_x, σ_y)."""
+    """σ_k (m): std, in any direction, of the position error of a state planned k steps ahead
+    (open loop, linearised): step j's heading noise moves p_k sideways by ≤ v_max·Δ·(k − j)·w_θ,
+    so σ_k² ≤ k·σ_p² + σ_θ²·(v_max·Δ)²·(k − 1)·k·(2k − 1)/6 with σ_p = max(σ_x, σ_y)."""
     sx, sy, sth = scenario.noise_std
     lever = scenario.v_bounds[1] * scenario.dt
     heading = sth * sth * lever * lever * (k - 1) * k * (2 * k - 1) / 6 if k > 0 else 0.0
@@ -109,7 +108,7 @@ class CECConfig:
 
     def margins(self, scenario: Scenario) -> list[float]:
         """δ_k = z_{1−ε}·σ_{min(k, K)} (m) for x_1 … x_T (K = :meth:`risk_steps`, σ_k =
-        :func:`noise_spread`): a state planned δ_k outside a keep-out disc stays out w.p. ≥ 1 − ε."""
+        :func:`noise_spread`): x_k planned δ_k outside a keep-out disc stays out w.p. ≥ 1 − ε."""
         return self._margins_at(scenario, self.collision_risk)
 
     def contact_margins(self, scenario: Scenario) -> list[float]:

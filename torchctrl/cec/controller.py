@@ -24,8 +24,7 @@ SLACK_RESTART = 1e-3  # metres of contact slack in a plan that trigger the multi
 
 Status = Literal["ok", "ok_fallback_solver", "shifted_plan", "safe_control"]
 STATUSES: tuple[Status, ...] = get_args(Status)
-"""Solve outcomes, best first: primary solver converged; fallback solver converged; previous
-plan reused; safe control. Only the first two are optimal solutions of the NLP."""
+"""Solve outcomes, best first; only the first two (a solver converged) are NLP optima."""
 WarmStart: TypeAlias = "Literal['previous', 'cold'] | CECSolution"
 
 
@@ -87,10 +86,8 @@ class CECController:
         self.horizon = self.config.horizon
         self._ref = scenario.reference_table()
         self._low, self._high = np.array(scenario.control_low), np.array(scenario.control_high)
-        self.counts: Counter[str] = Counter()
-        """Solves per status (:data:`STATUSES`) since construction."""
-        self.restarts: Counter[str] = Counter()
-        """Multi-starts ``triggered`` and ``improved`` (another guess's plan won)."""
+        self.counts: Counter[str] = Counter()  # solves per status since construction
+        self.restarts: Counter[str] = Counter()  # multi-starts "triggered" and "improved"
         self.reset()
 
     def clone(self) -> "CECController":

@@ -3,18 +3,14 @@
 :func:`generate_demos`: CEC episodes from perturbed states near r_{k₀}; in DART episodes noise
 is added to the *executed* control (recoveries); the label is the CEC's own control.
 
-File format (``torchctrl-cec-demos/1``), one ``torch.save`` dict written atomically: ``"format"``,
-``"tensors"`` per labelled state (S samples, T = horizon): ``state`` [S, 3] f64 (the (x, y, θ)
-the CEC saw, θ unwrapped), ``k`` [S] int64 (absolute reference step), ``error`` [S, 3] f64
-(error_state(state, r_k)), ``u`` [S, 2] f64 (the CEC's control, the label), ``u_applied`` [S, 2]
-f64 (u plus DART noise, clipped), ``plan_u`` [S, T, 2] and ``plan_x`` [S, T + 1, 3] f32 (the
-plan), ``status`` [S] int8 (index into ``"statuses"``), ``max_slack`` [S] f32 (m), ``episode``
-and ``t`` [S] int32 (step in the episode), ``dart`` [S] bool, ``noise_seed`` [S] int64 (the
-episode's motion noise is ``draw_noise(scenario, noise_seed)``); ``"statuses"``
-(:data:`~torchctrl.cec.controller.STATUSES`), ``"config"`` (the :class:`DemoConfig`),
-``"scenario"``, ``"timings"`` (``{"solve_ms": [S] f32}``, apart from the tensors, which depend
-on the configuration alone), ``"summary"`` (counts, timing, ``states_per_s`` and
-``projected_states_per_s`` = workers × states per CPU-second) and ``"provenance"``.
+File format (``torchctrl-cec-demos/1``), one ``torch.save`` dict: ``"format"``, ``"tensors"`` per
+labelled state (S samples, T = horizon): ``state`` [S, 3] f64 (θ unwrapped), ``k`` [S] int64
+(absolute step), ``error`` [S, 3] f64, ``u`` [S, 2] f64 (the label), ``u_applied`` [S, 2] f64
+(u + DART noise, clipped), ``plan_u`` [S, T, 2] / ``plan_x`` [S, T + 1, 3] f32, ``status`` [S]
+int8 (into ``"statuses"``), ``max_slack`` [S] f32 (m), ``episode``/``t`` [S] int32, ``dart`` [S]
+bool, ``noise_seed`` [S] int64 (noise = ``draw_noise(scenario, noise_seed)``); ``"statuses"``,
+``"config"``, ``"scenario"``, ``"timings"`` (``{"solve_ms": [S] f32}``, apart: the tensors depend
+on the configuration alone), ``"summary"`` (counts, timing, throughput), ``"provenance"``.
 """
 
 import functools

@@ -8,13 +8,11 @@ Multiple shooting in world coordinates, horizon T, noise replaced by its mean (z
           ‖p_k − c_j‖ + s_kj ≥ r_j + r_robot + δ_k   (k = 1 … T, every obstacle j)
 
 with e_k = error_state(x_k, r_{τ+k}), L the stage cost (L_T without the control term), f =
-:func:`torchctrl.model.dynamics` on CasADi symbols, δ_k of :meth:`CECConfig.margins`; a contact
-tier repeats the rows at :meth:`CECConfig.contact_margins` with slacks c (x_0 has no rows, so a
-state inside the margin still has a solution). p = [x_0, r_τ … r_{τ+T}]; w = [u_0, s_0, c_0 |
-x_1, u_1, s_1, c_1 | … | x_T, s_T, c_T] (fatrop's stage order); g = [gap_1, obs_0 | gap_2, obs_1
-| … | obs_T]. If the prediction model is not the plant (the exact arc on ``course2025``), obs_0
-is ‖f_plant(x_0, u_0) − c_j‖ + s_0j ≥ r_j + r_robot + δ_1 (else s_0, c_0, obs_0 are empty):
-the executed step as the plant makes it, so the model mismatch leaves the safety margin.
+:func:`torchctrl.model.dynamics`, δ_k of :meth:`CECConfig.margins`; a contact tier repeats the
+rows at :meth:`CECConfig.contact_margins` with slacks c. p = [x_0, r_τ … r_{τ+T}]; w = [u_0, s_0,
+c_0 | x_1, u_1, s_1, c_1 | … | x_T, s_T, c_T] (fatrop's stage order); g = [gap_1, obs_0 | gap_2,
+obs_1 | … | obs_T]. If the prediction model is not the plant, obs_0 is ‖f_plant(x_0, u_0) − c_j‖
++ s_0j ≥ r_j + r_robot + δ_1, the executed step (else s_0, c_0, obs_0 are empty).
 """
 
 import math

@@ -1,7 +1,6 @@
-"""The seed report's CEC as it was run, the baseline of ``scripts/bench_cec.py``: every call
-builds an ``Opti`` NLP in error coordinates (U ∈ R^{2T}, E ∈ R^{3T}, exact error dynamics, hard
-bounds and ‖p_k − c_j‖ ≥ r_j + r_robot) and solves it cold with IPOPT; a failure applies the last
-iterate's first control (clipped) and is counted."""
+"""The seed report's CEC (``scripts/bench_cec.py``'s baseline): each call builds an ``Opti`` NLP in
+error coordinates (U ∈ R^{2T}, E ∈ R^{3T}, hard bounds, ‖p_k − c_j‖ ≥ r_j + r_robot) and solves
+it cold with IPOPT; a failure applies the last iterate's first control (clipped)."""
 
 import time
 from collections import Counter

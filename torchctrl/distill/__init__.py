@@ -1,5 +1,2 @@
-"""Distillation of the CEC into a small MLP policy (behaviour cloning + DAgger): configuration
-(:mod:`~.config`), robot-frame scene features (:mod:`~.features`), the exported network
-(:mod:`~.network`), demonstrations and DAgger data (:mod:`~.data`), training (:mod:`~.train`),
-the library call behind ``torchctrl distill`` (:mod:`~.run`) and fine-tuning (:mod:`~.finetune`).
-"""
+"""Distillation of the CEC into a small MLP policy: :mod:`~.config`, :mod:`~.features`,
+:mod:`~.network`, :mod:`~.data`, :mod:`~.train`, :mod:`~.run` and :mod:`~.finetune`."""

@@ -11,8 +11,7 @@ from typing import Any, Literal
 
 from torchctrl.scenario import require, require_int
 
-ACTIVATIONS = ("tanh", "silu", "relu", "elu")
-"""Hidden-layer activations the network supports."""
+ACTIVATIONS = ("tanh", "silu", "relu", "elu")  # hidden-layer activations
 
 
 def _is_int(value: Any) -> bool:
@@ -50,6 +49,7 @@ class NetworkConfig:
         require(math.isfinite(clip) and clip > 0, "feature_clip", f"must be > 0, got {clip!r}")
 
 
+# DistillConfig's integer fields and their minimums, then its real fields and their ranges
 _INT_MINIMUMS: tuple[tuple[tuple[str, ...], int], ...] = (
     (("seed", "demo_seed", "dagger_first_seed", "eval_first_seed"), 0),
     (("safety_seeds", "safety_first_seed"), 0),
@@ -57,7 +57,6 @@ _INT_MINIMUMS: tuple[tuple[tuple[str, ...], int], ...] = (
     (("threads",), 1),
     (("dagger_rounds", "dagger_seeds", "patience"), 0),
 )
-"""The integer fields of :class:`DistillConfig` and their minimums, in the order checked."""
 
 _REAL_RANGES: tuple[tuple[str, Callable[[float], bool], str], ...] = (
     ("teacher_collision_risk", lambda v: 0 < v < 0.5, "in (0, 0.5)"),
@@ -70,7 +69,6 @@ _REAL_RANGES: tuple[tuple[str, Callable[[float], bool], str], ...] = (
     ("obstacle_weight", lambda v: v >= 0, "≥ 0"),
     ("weight_decay", lambda v: v >= 0, "≥ 0"),
 )
-"""The real fields of :class:`DistillConfig`: (name, the finite value's range, its text)."""
 
 
 @dataclass(frozen=True)

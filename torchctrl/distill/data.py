@@ -19,8 +19,7 @@ from torchctrl.io import atomic_write
 from torchctrl.scenario import Scenario
 from torchctrl.sim import Policy, Rollout, simulate
 
-DATASET_FORMAT = "torchctrl-distill-states/1"
-"""Format tag of :meth:`LabelledStates.save` files."""
+DATASET_FORMAT = "torchctrl-distill-states/1"  # format tag of LabelledStates.save files
 
 _GOOD = ("ok", "ok_fallback_solver")
 _FIELDS = ("states", "k", "controls", "episode", "info")
@@ -35,8 +34,7 @@ class LabelledStates:
     k: torch.Tensor
     controls: torch.Tensor
     episode: torch.Tensor
-    info: dict[str, Any] = field(default_factory=dict)
-    """Where the samples came from (sources, seeds, dropped labels)."""
+    info: dict[str, Any] = field(default_factory=dict)  # sources, seeds, dropped labels
 
     def __post_init__(self) -> None:
         n = self.states.shape[0]
@@ -139,8 +137,7 @@ def collect_demonstrations(
 
 
 class _DAggerDriver:
-    """Simulator policy: applies the learner's control (the CEC's with probability β) and
-    records the CEC's label at every visited state."""
+    """Applies the learner's control (the CEC's w.p. β), recording the CEC's label per state."""
 
     def __init__(self, learner: Policy, cec: CECPolicy, beta: float, seed: int) -> None:
         self.learner, self.cec, self.beta = learner, cec, beta
@@ -167,8 +164,7 @@ def collect_dagger(
     cec_config: CECConfig | None = None,
     progress: bool = True,
 ) -> tuple[LabelledStates, list[Rollout]]:
-    """One DAgger round, (samples, rollouts): ``u[B, 2] = learner(state[B, 3], k[B])`` drives
-    each scenario for ``seeds``; the CEC labels."""
+    """One DAgger round: ``u[B, 2] = learner(state[B, 3], k[B])`` drives, the CEC labels."""
     out = LabelledStates.empty()
     counts: Counter[str] = Counter()
     rollouts = []

@@ -8,9 +8,7 @@ reference offsets o_0 = 0 < o_1 < … < o_{H−1}:
 * obstacle centres   R(−θ)(c_m − p)                                       (2 per obstacle)
 * clearances         ‖c_m − p‖ − ρ_m − r_robot                            (1 per obstacle)
 
-so they are invariant to a rigid motion of robot, reference and obstacles together. Compiled
-with TorchScript (no ``from __future__ import annotations``).
-"""
+invariant to a rigid motion of robot, reference and obstacles together (TorchScript-compiled)."""
 
 import math
 
@@ -73,8 +71,7 @@ class SceneFeatures(nn.Module):
         # row vector [X, Y] @ [[c, −s], [s, c]] = [cX + sY, −sX + cY] = R(−θ)[X, Y]
         rot = torch.stack([c, -s, s, c], dim=1).view(batch, 2, 2)
         local = torch.bmm(rel, rot).reshape(batch, -1)  # [B, 2P]
-        first_obstacle = 2 * self.n_offsets
-        dist = torch.linalg.vector_norm(rel[:, first_obstacle:, :], dim=2)  # [B, M]
+        dist = torch.linalg.vector_norm(rel[:, 2 * self.n_offsets :, :], dim=2)  # [B, M]
         return torch.cat([local, dist - self.keep_out], dim=1)
 
 

@@ -1,21 +1,17 @@
 """Closed-loop fine-tuning of the distilled MLP: gradient descent through the simulator.
 
-For a batch of B noise draws w^(b) the policy π_φ (started from the CEC's imitation) is rolled
-out through the differentiable plant, and the parameters φ minimise
+Over B noise draws w^(b) rolled out through the differentiable plant, φ minimises
 
     J(φ) = 1/(B·T) Σ_b Σ_{k<T} [ L(e_k^(b), u_k^(b)) + Σ_j β(c_{k,j}^(b)) ],
     x_{k+1}^(b) = f(x_k^(b), u_k^(b)) + s_b·w_k^(b),   β(c) = λ·relu(m − c)² + λ_c·relu(−c)²,
 
-with L the stage cost on the aligned error, c_{k,j} = ‖p_k − o_j‖ − ρ_j − r_robot the robot
-disc's clearance to obstacle j, and m = z_{1−ε}·σ_p (σ_p the per-step position noise, ε =
-:attr:`FinetuneConfig.collision_risk`). s_b ~ U(:attr:`FinetuneConfig.noise_scale`); a share
-of the draws uses the other plant model (exact ↔ Euler).
+with L the aligned stage cost, c_{k,j} = ‖p_k − o_j‖ − ρ_j − r_robot, m = z_{1−ε}·σ_p (σ_p the
+per-step position noise), s_b ~ U(noise_scale); a share of the draws uses the other plant.
 
 Every ``val_every`` updates the policy runs in the float64 simulator on held-out seeds, both
 plants, at the scenario's noise (no seed may collide) and at ``robust_noise_scale`` times it (at
 most ``robust_max_collision_rate``); the lowest passing validation cost (own plant and noise)
-is kept, else the starting network.
-"""
+is kept, else the starting network."""
 
 from __future__ import annotations
 
@@ -156,21 +152,15 @@ def closed_loop_loss(
 class FinetuneResult:
     """The kept policy and the training record."""
 
-    policy: MLPPolicy
-    """The best network that passed validation (or the starting one)."""
-    history: list[dict[str, Any]] = field(default_factory=list)
-    """One entry per validation: iteration, cost, barrier, grad norm, val metrics, kept."""
-    selected_iteration: int = 0
-    """Update count of the kept policy (0: the starting network)."""
-    margin: float = 0.0
-    """The barrier margin m that was used (metres)."""
-    seconds: float = 0.0
-    """Wall time."""
+    policy: MLPPolicy  # the best network that passed validation (or the starting one)
+    history: list[dict[str, Any]] = field(default_factory=list)  # one record per validation
+    selected_iteration: int = 0  # update count of the kept policy (0: the starting network)
+    margin: float = 0.0  # the barrier margin m (metres)
+    seconds: float = 0.0  # wall time
 
 
 def _validation(policy: MLPPolicy, scenario: Scenario, config: FinetuneConfig) -> dict[str, Any]:
-    """Exact-simulator check on both plants at the scenario's noise and the robust level:
-    colliding seeds and mean stage cost per run, whether the keep rule passes, the score."""
+    """Colliding seeds and cost per (plant, noise level) in the exact simulator, pass, score."""
     from torchctrl.sim import simulate
 
     seeds = list(range(config.val_first_seed, config.val_first_seed + config.val_seeds))

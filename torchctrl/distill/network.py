@@ -41,9 +41,8 @@ def _activation(name: str) -> nn.Module:
 
 
 class MLPPolicy(TrackingPolicy):
-    """``u[B, 2] = MLPPolicy(state[B, 3] float32, k[B] int64)`` for ``scenario`` (optional
-    overrides: ``reference_table`` [N, 3], ``obstacles`` [M, 3], e.g. a rigidly moved scene).
-    Buffers: the base class's, the features' tables, ``feature_mean``/``feature_std`` [F],
+    """``u[B, 2] = MLPPolicy(state[B, 3] float32, k[B] int64)`` for ``scenario`` (or overrides
+    ``reference_table`` [N, 3], ``obstacles`` [M, 3]); buffers ``feature_mean``/``_std`` [F],
     ``u_mid``/``u_half`` [2]."""
 
     __jit_unused_properties__ = ["n_parameters"]
@@ -124,8 +123,7 @@ class _ActLinear(nn.Module):
 
     def __init__(self, act: nn.Module, linear: nn.Linear) -> None:
         super().__init__()
-        self.act = act
-        self.linear = linear
+        self.act, self.linear = act, linear
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.nn.functional.linear(self.act(x), self.linear.weight, self.linear.bias)
@@ -143,11 +141,10 @@ class FusedMLPPolicy(TrackingPolicy):
         G_c[k] = Σ_j W'_f,j T_x,j[k] + W'_l,j T_y,j[k],   G_s[k] = Σ_j W'_f,j T_y,j[k] − W'_l,j T_x,j[k],
         M_c = −(a, b), M_s = (b, −a),  a = Σ_j m_j W'_f,j,  b = Σ_j m_j W'_l,j,
 
-    d_m = ‖c_m − p‖, b'' = b' − W'_d·(ρ + r_robot). Above ``small_batch`` (128) rows it is one
-    ``embedding_bag`` over ``rows`` [2N + 5 + M, h] (index base + k·mask, per-sample weights
-    (c, s, c·x, c·y, s·x, s·y, d, 1)): one write of a₁ [B, h], what a memory-bound large batch
-    needs. Smaller batches use fewer ops: ``table`` [N, 2h] = G_c | G_s, ``pos_weight``
-    [2, 2h] = M_c | M_s, ``dist_weight`` [M, h], ``bias1`` [h] in two addmm and two addcmul.
+    d_m = ‖c_m − p‖, b'' = b' − W'_d·(ρ + r_robot). Above ``small_batch`` (128) rows: one
+    ``embedding_bag`` over ``rows`` [2N + 5 + M, h] (weights (c, s, c·x, c·y, s·x, s·y, d, 1));
+    below: ``table`` [N, 2h] = G_c | G_s, ``pos_weight`` [2, 2h] = M_c | M_s, ``dist_weight``
+    [M, h], ``bias1`` [h] in two addmm and two addcmul.
     """
 
     period: int
@@ -174,22 +171,18 @@ class FusedMLPPolicy(TrackingPolicy):
             raise TypeError("the first layer of the MLP must be nn.Linear")
         with torch.no_grad():
             self.reference = policy.reference.clone()
-            self.u_low = policy.u_low.clone()
-            self.u_high = policy.u_high.clone()
+            self.u_low, self.u_high = policy.u_low.clone(), policy.u_high.clone()
             n_pts = feats.points.shape[1]
             n = int(feats.period)
             w = first.weight.double() / policy.feature_std.double()  # W' [h, F]
             b = first.bias.double() - w @ policy.feature_mean.double()  # b'
-            wf = w[:, 0 : 2 * n_pts : 2]  # [h, P]
-            wl = w[:, 1 : 2 * n_pts : 2]
+            wf, wl = w[:, 0 : 2 * n_pts : 2], w[:, 1 : 2 * n_pts : 2]  # [h, P]
             wd = w[:, 2 * n_pts :]  # [h, M]
-            tx = feats.points[:, :, 0].double()  # [N, P]
-            ty = feats.points[:, :, 1].double()
+            tx, ty = feats.points[:, :, 0].double(), feats.points[:, :, 1].double()  # [N, P]
             mask = feats.position_mask[:, 0].double()  # [P]
             g_c = tx @ wf.T + ty @ wl.T  # [N, h]
             g_s = ty @ wf.T - tx @ wl.T
-            a = wf @ mask
-            bb = wl @ mask
+            a, bb = wf @ mask, wl @ mask
             # rows in the order of the weights (c, s, c·x, c·y, s·x, s·y, d_1 … d_M, 1)
             fixed = torch.stack([-a, -bb, bb, -a, *wd.T, b - wd @ feats.keep_out.double()])
             self.register_buffer("rows", torch.cat([g_c, g_s, fixed]).float().contiguous())
@@ -266,8 +259,7 @@ def deployable(policy: MLPPolicy, fused: bool = True) -> TrackingPolicy:
 def export_pt2(
     policy: MLPPolicy, path: str | Path, meta: dict[str, Any], fused: bool = True
 ) -> None:
-    """Write ``torch.export`` of :class:`UncheckedMLP` (dynamic batch) with meta.json: one graph
-    (the fused network's large-batch path, ``small_batch`` = 0)."""
+    """Write ``torch.export`` of :class:`UncheckedMLP` (dynamic batch, one graph) with meta.json."""
     inner = deployable(policy, fused)
     if isinstance(inner, FusedMLPPolicy):
         inner.small_batch = 0
@@ -298,8 +290,7 @@ def export_mlp(
     metrics: dict[str, Any] | None = None,
     fused: bool = True,
 ) -> tuple[Path, Path]:
-    """Write ``path`` (TorchScript, frozen, kind "mlp") and ``path`` with suffix ``.pt2``, both
-    :func:`deployable` (``policy``, ``fused``). Returns (pt_path, pt2_path)."""
+    """Write ``path`` (TorchScript, frozen, kind "mlp") and its ``.pt2``: (pt_path, pt2_path)."""
     path, policy = Path(path), policy.eval()
     cfg = policy.config
     network = {"ref_offsets": list(cfg.ref_offsets), "hidden": list(cfg.hidden)}

@@ -1,5 +1,4 @@
-"""Distil the CEC into an MLP, export it, and compare it with the CEC: the library call behind
-``torchctrl distill`` and the pipeline's distillation stage."""
+"""Distil the CEC into an MLP, export it, compare it with the CEC (``torchctrl distill``)."""
 
 from __future__ import annotations
 
@@ -25,8 +24,7 @@ class DistillOutcome:
     state: Path  # the unfused network and its configuration (re-export, fine-tuning)
     train_s: float  # seconds of data collection, training and export
     description: str  # one line: samples, parameters, selected phase, run directory
-    records: list[tuple[dict[str, Any], dict[str, Any]]] = field(default_factory=list)
-    """(MLP record, CEC record) per training scenario of the closed-loop summary."""
+    records: list[tuple[dict[str, Any], dict[str, Any]]] = field(default_factory=list)  # MLP, CEC
     metrics: dict[str, Any] = field(default_factory=dict)  # meta.json "metrics" per scenario
     total_s: float = 0.0  # seconds including the summary evaluation
 

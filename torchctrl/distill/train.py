@@ -5,11 +5,9 @@ stopping on a validation split by episode) to the sample-weighted squared error
 
     L(θ) = Σ_i s_i Σ_c w_c (tanh(MLP_θ(z_i))_c − ũ_ic)² / Σ_i s_i,   ũ = (u_CEC − u_mid)/u_half
 
-(w = (1, ω weight), s_i = 1 + w_obs·exp(−max(c_i, 0)/ℓ), c_i the robot disc's clearance). DAgger
-(Ross et al., 2011): each round rolls the current MLP out on fresh seeds, a CEC labels the
-visited states, and the MLP is retrained on the aggregated data. The phase with the best
-closed-loop score against the CEC on held-out seeds (:func:`score_against`) is kept; no seed
-overlaps the evaluation seeds 0 … 99.
+(w = (1, ω weight), s_i = 1 + w_obs·exp(−max(c_i, 0)/ℓ), c_i the clearance). DAgger (Ross et
+al., 2011): each round the CEC labels the current MLP's rollouts and the MLP is retrained on the
+aggregate; the phase with the best held-out :func:`score_against` is kept (seeds ∉ 0 … 99).
 """
 
 from __future__ import annotations
@@ -68,8 +66,7 @@ class DistillResult:
 
 
 def check_compatible(scenarios: Sequence[Scenario]) -> None:
-    """All training scenarios must share the reference, obstacles, bounds and robot radius
-    (the exported policy stores one of each); only plant and noise may differ."""
+    """The training scenarios may differ only in plant and noise (the policy stores one scene)."""
     first = scenarios[0]
     for sc in scenarios[1:]:
         for name in ("reference", "obstacles", "v_bounds", "w_bounds", "robot_radius", "dt"):
@@ -181,8 +178,7 @@ def fit(
 def closed_loop_summary(
     name: str, policies: Iterable[tuple[Scenario, Any]], seeds: Sequence[int]
 ) -> dict[str, Any]:
-    """Course-metric means and collision rates of each (scenario, policy) pair on ``seeds`` (and
-    their means over the scenarios), plus the rollouts."""
+    """Per (scenario, policy) and their mean: course errors, collision rate; plus the rollouts."""
     per: dict[str, dict[str, float]] = {}
     rollouts = []
     for sc, policy in policies:
@@ -247,8 +243,7 @@ def _seeds(first: int, count: int) -> list[int]:
 def _mlp_summary(
     policy: MLPPolicy, scenarios: Sequence[Scenario], config: DistillConfig
 ) -> dict[str, Any]:
-    """The MLP's closed-loop summary on the held-out seeds, with the collision rate and the
-    minimum clearance on the safety seeds added per scenario (``safety_*``)."""
+    """The MLP's held-out summary, with ``safety_*`` collision rate and clearance added."""
     pairs = [(sc, policy) for sc in scenarios]
     summary = closed_loop_summary("mlp", pairs, _seeds(config.eval_first_seed, config.eval_seeds))
     if config.safety_seeds:
@@ -360,7 +355,6 @@ def distill(
     policy.eval()
     summary = f"{phases[selected].name} (score {scores[selected]:.4f})"
     writer.add_text("distill/selected_phase", summary, 0)
-    writer.flush()
     writer.close()
     timings["total"] = time.perf_counter() - t0
     return DistillResult(policy, data, phases, evals, cec_eval, selected, timings, run_dir)
