@@ -13,10 +13,9 @@ MULTI_STARTS = ("off", "contact", "always")
 
 
 def noise_spread(scenario: Scenario, k: int) -> float:
-    """σ_k (m): std, along any direction, of the position error of a state planned k steps ahead.
-    Open loop, linearised: w_j ~ N(0, diag(σ_x², σ_y², σ_θ²)) enters x_j (j = 1 … k); its heading
-    part turns every later step v·Δ ≤ v_max·Δ, moving p_k sideways by ≤ v_max·Δ·(k − j)·w_θ, so
-    σ_k² ≤ k·σ_p² + σ_θ²·(v_max·Δ)²·(k − 1)·k·(2k − 1)/6 with σ_p = max(σ_x, σ_y)."""
+    """σ_k (m): std, in any direction, of the position error of a state planned k steps ahead
+    (open loop, linearised): step j's heading noise moves p_k sideways by ≤ v_max·Δ·(k − j)·w_θ,
+    so σ_k² ≤ k·σ_p² + σ_θ²·(v_max·Δ)²·(k − 1)·k·(2k − 1)/6 with σ_p = max(σ_x, σ_y)."""
     sx, sy, sth = scenario.noise_std
     lever = scenario.v_bounds[1] * scenario.dt
     heading = sth * sth * lever * lever * (k - 1) * k * (2 * k - 1) / 6 if k > 0 else 0.0
@@ -108,10 +107,8 @@ class CECConfig:
         return derived if self.risk_horizon is None else self.risk_horizon
 
     def margins(self, scenario: Scenario) -> list[float]:
-        """δ_k = z_{1−ε}·σ_{min(k, K)} (m) for x_1 … x_T: ε = :attr:`collision_risk`, K =
-        :meth:`risk_steps`, σ_k = :func:`noise_spread`. A state planned r_j + r_robot + δ_k from
-        obstacle j is outside r_j + r_robot with probability ≥ 1 − ε (the disc lies beyond the
-        tangent line, and the noise along its normal is N(0, ≤ σ_k²))."""
+        """δ_k = z_{1−ε}·σ_{min(k, K)} (m) for x_1 … x_T (K = :meth:`risk_steps`, σ_k =
+        :func:`noise_spread`): x_k planned δ_k outside a keep-out disc stays out w.p. ≥ 1 − ε."""
         return self._margins_at(scenario, self.collision_risk)
 
     def contact_margins(self, scenario: Scenario) -> list[float]:

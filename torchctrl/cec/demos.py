@@ -1,21 +1,16 @@
 """Demonstrations from the CEC: closed-loop rollouts labelled with the CEC's controls.
 
-:func:`generate_demos` runs closed-loop CEC episodes (:func:`torchctrl.sim.closed_loop`) from
-perturbed states near r_{k₀}, k₀ random; in a fraction of them (DART) Gaussian noise is added
-to the *executed* control, so the data covers recoveries; the label is the CEC's own control.
+:func:`generate_demos`: CEC episodes from perturbed states near r_{k₀}; in DART episodes noise
+is added to the *executed* control (recoveries); the label is the CEC's own control.
 
-File format (``torchctrl-cec-demos/1``), one ``torch.save`` dict written atomically: ``"format"``,
-``"tensors"`` per labelled state (S samples, T = horizon): ``state`` [S, 3] f64 (the (x, y, θ)
-the CEC saw, θ unwrapped), ``k`` [S] int64 (absolute reference step), ``error`` [S, 3] f64
-(error_state(state, r_k)), ``u`` [S, 2] f64 (the CEC's control, the label), ``u_applied`` [S, 2]
-f64 (u plus DART noise, clipped), ``plan_u`` [S, T, 2] and ``plan_x`` [S, T + 1, 3] f32 (the
-plan), ``status`` [S] int8 (index into ``"statuses"``), ``max_slack`` [S] f32 (m), ``episode``
-and ``t`` [S] int32 (step in the episode), ``dart`` [S] bool, ``noise_seed`` [S] int64 (the
-episode's motion noise is ``draw_noise(scenario, noise_seed)``); ``"statuses"``
-(:data:`~torchctrl.cec.controller.STATUSES`), ``"config"`` (the :class:`DemoConfig`),
-``"scenario"``, ``"timings"`` (``{"solve_ms": [S] f32}``, apart from the tensors, which depend
-on the configuration alone), ``"summary"`` (counts, timing, ``states_per_s`` and
-``projected_states_per_s`` = workers × states per CPU-second) and ``"provenance"``.
+File format (``torchctrl-cec-demos/1``), one ``torch.save`` dict: ``"format"``, ``"tensors"`` per
+labelled state (S samples, T = horizon): ``state`` [S, 3] f64 (θ unwrapped), ``k`` [S] int64
+(absolute step), ``error`` [S, 3] f64, ``u`` [S, 2] f64 (the label), ``u_applied`` [S, 2] f64
+(u + DART noise, clipped), ``plan_u`` [S, T, 2] / ``plan_x`` [S, T + 1, 3] f32, ``status`` [S]
+int8 (into ``"statuses"``), ``max_slack`` [S] f32 (m), ``episode``/``t`` [S] int32, ``dart`` [S]
+bool, ``noise_seed`` [S] int64 (noise = ``draw_noise(scenario, noise_seed)``); ``"statuses"``,
+``"config"``, ``"scenario"``, ``"timings"`` (``{"solve_ms": [S] f32}``, apart: the tensors depend
+on the configuration alone), ``"summary"`` (counts, timing, throughput), ``"provenance"``.
 """
 
 import functools
@@ -198,32 +193,19 @@ def generate_demos(
     wall = time.perf_counter() - start
     cpu_s = float(sum(float(r.pop("_cpu_s")[0]) for r in results))
     solve_ms = torch.from_numpy(np.concatenate([r.pop("solve_ms") for r in results]))
-    tensors = {
-        key: torch.from_numpy(np.concatenate([r[key] for r in results])) for key in results[0]
-    }
-    payload = {
-        "format": DEMOS_FORMAT,
-        "tensors": tensors,
-        "statuses": list(STATUSES),
-        "config": cfg.to_dict(),
-        "scenario": scenario.to_dict(),
-        "timings": {"solve_ms": solve_ms},
-    }
+    tensors = {k: torch.from_numpy(np.concatenate([r[k] for r in results])) for k in results[0]}
+    payload = {"format": DEMOS_FORMAT, "tensors": tensors, "statuses": list(STATUSES)}
+    payload |= {"config": cfg.to_dict(), "scenario": scenario.to_dict()}
+    payload["timings"] = {"solve_ms": solve_ms}
     status, n = tensors["status"].to(torch.int64), len(solve_ms)  # n: labelled states
-    payload["summary"] = {
-        "samples": n,
-        "episodes": cfg.episodes,
-        "wall_s": wall,
-        "states_per_s": n / wall,
-        "workers": cfg.workers,
-        "worker_cpu_s": cpu_s,
-        "states_per_cpu_s": n / cpu_s,
-        "projected_states_per_s": cfg.workers * n / cpu_s,
-        "status_counts": {s: int((status == i).sum()) for i, s in enumerate(STATUSES)},
-        "solve_ms": timing_stats(solve_ms.to(torch.float64).numpy(), 1.0),
-        "max_slack": float(tensors["max_slack"].max()),
-        "dart_samples": int(tensors["dart"].sum()),
-    }
+    summary = {"samples": n, "episodes": cfg.episodes, "wall_s": wall, "states_per_s": n / wall}
+    summary |= {"workers": cfg.workers, "worker_cpu_s": cpu_s, "states_per_cpu_s": n / cpu_s}
+    summary["projected_states_per_s"] = cfg.workers * n / cpu_s
+    summary["status_counts"] = {s: int((status == i).sum()) for i, s in enumerate(STATUSES)}
+    summary["solve_ms"] = timing_stats(solve_ms.to(torch.float64).numpy(), 1.0)
+    summary["max_slack"] = float(tensors["max_slack"].max())
+    summary["dart_samples"] = int(tensors["dart"].sum())
+    payload["summary"] = summary
     payload["provenance"] = json.loads(json.dumps(provenance(), default=str))
     if out is not None:
         atomic_write(out, lambda tmp: torch.save(payload, tmp))
@@ -234,14 +216,10 @@ def _from_payload(payload: Mapping[str, Any], path: Path | None) -> CECDemos:
     where = f"{path}: " if path is not None else ""
     if payload.get("format") != DEMOS_FORMAT:
         raise ValueError(f"{where}format {payload.get('format')!r}, expected {DEMOS_FORMAT!r}")
-    return CECDemos(
-        tensors=dict(payload["tensors"]),
-        statuses=tuple(payload["statuses"]),
-        config=json.loads(json.dumps(payload["config"])),
-        scenario=Scenario.from_dict(payload["scenario"]),
-        summary=dict(payload["summary"]),
-        provenance=dict(payload["provenance"]),
-    )
+    config, scenario = json.loads(json.dumps(payload["config"])), payload["scenario"]
+    tensors, statuses = dict(payload["tensors"]), tuple(payload["statuses"])
+    summary, prov = dict(payload["summary"]), dict(payload["provenance"])
+    return CECDemos(tensors, statuses, config, Scenario.from_dict(scenario), summary, prov)
 
 
 def load_demos(path: str | Path) -> CECDemos:

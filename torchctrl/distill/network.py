@@ -2,9 +2,8 @@
 z = clamp((φ(x, k) − μ)/σ, ±c) (φ: :class:`SceneFeatures`), u = u_mid + u_half·tanh(MLP(z)).
 
 :class:`MLPPolicy` is a :class:`~torchctrl.policies.base.TrackingPolicy` (``kind: "mlp"``,
-inputs validated); :class:`UncheckedMLP` skips the validation, for ``torch.export``.
-:func:`export_mlp` writes ``mlp.pt`` (TorchScript, frozen) and ``mlp.pt2`` (``torch.export``). No ``from __future__ import
-annotations``: the module is compiled with TorchScript.
+inputs validated); :func:`export_mlp` writes ``mlp.pt`` (TorchScript, frozen) and ``mlp.pt2``.
+No ``from __future__ import annotations``: the module is compiled with TorchScript.
 """
 
 import copy
@@ -24,9 +23,6 @@ from torchctrl.io import atomic_write_bytes
 from torchctrl.policies.base import TrackingPolicy
 from torchctrl.scenario import Scenario
 
-__all__ = ["MLPPolicy", "FusedMLPPolicy", "UncheckedMLP", "deployable", "export_pt2"]
-__all__ += ["export_mlp", "load_pt2", "PT2_SIGNATURE"]
-
 KIND = "mlp"
 
 PT2_SIGNATURE = (
@@ -45,9 +41,8 @@ def _activation(name: str) -> nn.Module:
 
 
 class MLPPolicy(TrackingPolicy):
-    """``u[B, 2] = MLPPolicy(state[B, 3] float32, k[B] int64)`` for ``scenario`` (optional
-    overrides: ``reference_table`` [N, 3], ``obstacles`` [M, 3], e.g. a rigidly moved scene).
-    Buffers: the base class's, the features' tables, ``feature_mean``/``feature_std`` [F],
+    """``u[B, 2] = MLPPolicy(state[B, 3] float32, k[B] int64)`` for ``scenario`` (or overrides
+    ``reference_table`` [N, 3], ``obstacles`` [M, 3]); buffers ``feature_mean``/``_std`` [F],
     ``u_mid``/``u_half`` [2]."""
 
     __jit_unused_properties__ = ["n_parameters"]
@@ -70,11 +65,9 @@ class MLPPolicy(TrackingPolicy):
         self.config = config or NetworkConfig()
         ref = scenario.reference_table() if reference_table is None else reference_table
         obs = scenario.obstacle_array() if obstacles is None else obstacles
-        ref = np.asarray(ref, dtype=np.float64)
-        if ref.shape != (scenario.period_steps, 3):
-            raise ValueError(
-                f"reference_table: expected ({scenario.period_steps}, 3), got {ref.shape}"
-            )
+        ref, expected = np.asarray(ref, dtype=np.float64), (scenario.period_steps, 3)
+        if ref.shape != expected:
+            raise ValueError(f"reference_table: expected {expected}, got {ref.shape}")
         self.reference = torch.tensor(ref, dtype=torch.float32)
         self.features = SceneFeatures(ref, obs, scenario.robot_radius, self.config.ref_offsets)
         n_in = self.features.n_features
@@ -93,7 +86,6 @@ class MLPPolicy(TrackingPolicy):
         layers.append(nn.Linear(width, 2))
         self.net = nn.Sequential(*layers)
 
-    # ------------------------------------------------------------------ training helpers
     def set_normalisation(self, features: torch.Tensor, min_std: float = 1e-3) -> None:
         """μ, σ from training features [n, F] (σ floored at ``min_std``)."""
         with torch.no_grad():
@@ -117,7 +109,6 @@ class MLPPolicy(TrackingPolicy):
         """The inverse of :meth:`to_control` (controls → half-range units)."""
         return (u - self.u_mid) / self.u_half
 
-    # ------------------------------------------------------------------ the policy
     def act(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         return self.to_control(self.head(self.normalised(self.features(state, k))))
 
@@ -132,19 +123,15 @@ class _ActLinear(nn.Module):
 
     def __init__(self, act: nn.Module, linear: nn.Linear) -> None:
         super().__init__()
-        self.act = act
-        self.linear = linear
+        self.act, self.linear = act, linear
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # F.linear, not addmm: TorchScript's executor splits a scripted addmm into mm + add,
-        # one more pass over the [B, h] activations
         return torch.nn.functional.linear(self.act(x), self.linear.weight, self.linear.bias)
 
 
 class FusedMLPPolicy(TrackingPolicy):
-    """The function of an :class:`MLPPolicy` with the features, the input normalisation and
-    the first layer folded into one weighted sum of table rows (the ±clip of the normalised
-    inputs is not applied; it only acts far outside the training data).
+    """An :class:`MLPPolicy` with features, normalisation and first layer folded into one weighted
+    sum of table rows (without the ±clip, which only acts far outside the training data).
 
     With c = cos θ, s = sin θ, p = (x, y), W' = W₁ diag(1/σ), b' = b₁ − W'μ, W'_f,j, W'_l,j
     the columns of the forward/left robot-frame coordinates of table row j (m_j = 1 for
@@ -154,11 +141,10 @@ class FusedMLPPolicy(TrackingPolicy):
         G_c[k] = Σ_j W'_f,j T_x,j[k] + W'_l,j T_y,j[k],   G_s[k] = Σ_j W'_f,j T_y,j[k] − W'_l,j T_x,j[k],
         M_c = −(a, b), M_s = (b, −a),  a = Σ_j m_j W'_f,j,  b = Σ_j m_j W'_l,j,
 
-    d_m = ‖c_m − p‖, b'' = b' − W'_d·(ρ + r_robot). Above ``small_batch`` (128) rows it is one
-    ``embedding_bag`` over ``rows`` [2N + 5 + M, h] (index base + k·mask, per-sample weights
-    (c, s, c·x, c·y, s·x, s·y, d, 1)): one write of a₁ [B, h], what a memory-bound large batch
-    needs. Smaller batches use fewer ops: ``table`` [N, 2h] = G_c | G_s, ``pos_weight``
-    [2, 2h] = M_c | M_s, ``dist_weight`` [M, h], ``bias1`` [h] in two addmm and two addcmul.
+    d_m = ‖c_m − p‖, b'' = b' − W'_d·(ρ + r_robot). Above ``small_batch`` (128) rows: one
+    ``embedding_bag`` over ``rows`` [2N + 5 + M, h] (weights (c, s, c·x, c·y, s·x, s·y, d, 1));
+    below: ``table`` [N, 2h] = G_c | G_s, ``pos_weight`` [2, 2h] = M_c | M_s, ``dist_weight``
+    [M, h], ``bias1`` [h] in two addmm and two addcmul.
     """
 
     period: int
@@ -185,22 +171,18 @@ class FusedMLPPolicy(TrackingPolicy):
             raise TypeError("the first layer of the MLP must be nn.Linear")
         with torch.no_grad():
             self.reference = policy.reference.clone()
-            self.u_low = policy.u_low.clone()
-            self.u_high = policy.u_high.clone()
+            self.u_low, self.u_high = policy.u_low.clone(), policy.u_high.clone()
             n_pts = feats.points.shape[1]
             n = int(feats.period)
             w = first.weight.double() / policy.feature_std.double()  # W' [h, F]
             b = first.bias.double() - w @ policy.feature_mean.double()  # b'
-            wf = w[:, 0 : 2 * n_pts : 2]  # [h, P]
-            wl = w[:, 1 : 2 * n_pts : 2]
+            wf, wl = w[:, 0 : 2 * n_pts : 2], w[:, 1 : 2 * n_pts : 2]  # [h, P]
             wd = w[:, 2 * n_pts :]  # [h, M]
-            tx = feats.points[:, :, 0].double()  # [N, P]
-            ty = feats.points[:, :, 1].double()
+            tx, ty = feats.points[:, :, 0].double(), feats.points[:, :, 1].double()  # [N, P]
             mask = feats.position_mask[:, 0].double()  # [P]
             g_c = tx @ wf.T + ty @ wl.T  # [N, h]
             g_s = ty @ wf.T - tx @ wl.T
-            a = wf @ mask
-            bb = wl @ mask
+            a, bb = wf @ mask, wl @ mask
             # rows in the order of the weights (c, s, c·x, c·y, s·x, s·y, d_1 … d_M, 1)
             fixed = torch.stack([-a, -bb, bb, -a, *wd.T, b - wd @ feats.keep_out.double()])
             self.register_buffer("rows", torch.cat([g_c, g_s, fixed]).float().contiguous())
@@ -257,11 +239,8 @@ class FusedMLPPolicy(TrackingPolicy):
 
 
 class UncheckedMLP(nn.Module):
-    """A policy's computation without input validation (for ``torch.export``).
-
-    ``u[B, 2] = UncheckedMLP(state[B, 3] float32, k[B] int64)``: ``act`` then a clamp into
-    the bounds; the caller guarantees shapes, dtypes and finiteness.
-    """
+    """``u[B, 2] = UncheckedMLP(state[B, 3] float32, k[B] int64)``: ``act`` clamped into the
+    bounds, no input validation (for ``torch.export``; the caller guarantees the inputs)."""
 
     def __init__(self, policy: TrackingPolicy) -> None:
         super().__init__()
@@ -273,16 +252,14 @@ class UncheckedMLP(nn.Module):
 
 
 def deployable(policy: MLPPolicy, fused: bool = True) -> TrackingPolicy:
-    """The module that is exported: the :class:`FusedMLPPolicy` of ``policy`` (default) or the
-    policy itself, in eval mode."""
+    """The exported module, in eval mode: :class:`FusedMLPPolicy` of ``policy`` or ``policy``."""
     return (FusedMLPPolicy(policy) if fused else policy).eval()
 
 
 def export_pt2(
     policy: MLPPolicy, path: str | Path, meta: dict[str, Any], fused: bool = True
 ) -> None:
-    """Write ``torch.export`` of :class:`UncheckedMLP` (dynamic batch) with meta.json: one graph
-    (the fused network's large-batch path, ``small_batch`` = 0)."""
+    """Write ``torch.export`` of :class:`UncheckedMLP` (dynamic batch, one graph) with meta.json."""
     inner = deployable(policy, fused)
     if isinstance(inner, FusedMLPPolicy):
         inner.small_batch = 0
@@ -290,9 +267,8 @@ def export_pt2(
     example = (torch.tensor([[1.3, 0.0, 1.57], [0.0, 1.0, 0.0]]), torch.tensor([0, 1]))
     batch = torch.export.Dim("batch", min=1, max=1 << 20)
     with torch.no_grad():
-        program = torch.export.export(
-            module, example, dynamic_shapes=({0: batch}, {0: batch}), strict=False
-        )
+        shapes = ({0: batch}, {0: batch})
+        program = torch.export.export(module, example, dynamic_shapes=shapes, strict=False)
     extra = {"meta.json": json.dumps({**meta, "signature": PT2_SIGNATURE}, indent=2, default=str)}
     buffer = io.BytesIO()  # (torch.export.save warns about a temporary name not ending in .pt2)
     torch.export.save(program, buffer, extra_files=extra)
@@ -314,8 +290,7 @@ def export_mlp(
     metrics: dict[str, Any] | None = None,
     fused: bool = True,
 ) -> tuple[Path, Path]:
-    """Write ``path`` (TorchScript, frozen, kind "mlp") and ``path`` with suffix ``.pt2``, both
-    :func:`deployable` (``policy``, ``fused``). Returns (pt_path, pt2_path)."""
+    """Write ``path`` (TorchScript, frozen, kind "mlp") and its ``.pt2``: (pt_path, pt2_path)."""
     path, policy = Path(path), policy.eval()
     cfg = policy.config
     network = {"ref_offsets": list(cfg.ref_offsets), "hidden": list(cfg.hidden)}
