@@ -52,10 +52,26 @@ def _tables(report: str) -> list[tuple[str, list[str], list[list[str]]]]:
 
 def _check_report_against_record(report: str, record: dict) -> None:
     """Every table has a caption naming its scenario, and its rows are results.json's."""
-    tables = _tables(report)
+    everything = _tables(report)
+    tables = [t for t in everything if "course err_trans" in t[1]]
+    sweeps = [t for t in everything if t not in tables]
     kinematic = {(r["scenario"], r["method"]): r for r in record["kinematic"]}
     mujoco = {(r["scenario"], r["method"]): r for r in record["mujoco"]}
     assert len(tables) == 3
+    # one noise-sweep table per scenario, its cells from results.json's noise_sweeps
+    assert len(sweeps) == len(record["noise_sweeps"]) == len(record["scenarios"])
+    for (_, header, rows), sweep in zip(sweeps, record["noise_sweeps"], strict=True):
+        assert header[1:] == [f"{s:g}× σ" for s in sweep["scales"]]
+        assert [row[0] for row in rows] == list(sweep["policies"])
+        for row in rows:
+            data = sweep["policies"][row[0]]
+            pairs = zip(data["mean_stage_cost"], data["colliding_seeds"], strict=True)
+            assert row[1:] == [f"{c:.3f} / {h}" for c, h in pairs]
+            # at 1× σ the sweep is the evaluation itself (the same seeds and draws)
+            rec = kinematic[(sweep["scenario"], row[0])]
+            one = sweep["scales"].index(1.0)
+            assert data["mean_stage_cost"][one] == pytest.approx(rec["mean_stage_cost"]["mean"])
+            assert data["colliding_seeds"][one] == rec["collisions"]["seeds"]
     for caption, header, rows in tables:
         names = [name for name in record["scenarios"] if f"Scenario `{name}`" in caption]
         assert len(names) == 1, caption
