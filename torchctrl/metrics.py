@@ -90,6 +90,11 @@ def timing_stats(seconds: Sequence[float] | np.ndarray, scale: float) -> dict[st
     }
 
 
+def colliding_seeds(rollout: Rollout) -> torch.Tensor:
+    """[B] bool: the seeds whose robot disc entered a keep-out disc after the start (k ≥ 1)."""
+    return rollout.collisions[:, 1:].any(dim=1)
+
+
 def summarize(rollout: Rollout, policy_name: str) -> dict[str, Any]:
     """A JSON-ready record of a rollout: per-seed values and their statistics.
 
@@ -117,11 +122,11 @@ def summarize(rollout: Rollout, policy_name: str) -> dict[str, Any]:
     cost = mean_stage_cost(rollout)
     record["mean_stage_cost"] = {**stats(cost), "per_seed": cost.tolist()}
     hits = rollout.collisions[:, 1:]
-    per_seed_hits = hits.sum(dim=1)
+    per_seed_hits, colliding = hits.sum(dim=1), colliding_seeds(rollout)
     record["collisions"] = {
         "steps": int(hits.sum()),
-        "seeds": int((per_seed_hits > 0).sum()),
-        "seed_rate": float((per_seed_hits > 0).double().mean()),
+        "seeds": int(colliding.sum()),
+        "seed_rate": float(colliding.double().mean()),
         "step_rate": float(hits.double().mean()),
         "per_seed": per_seed_hits.tolist(),
     }

@@ -13,7 +13,7 @@ from typing import Any
 
 import torch
 
-from torchctrl.metrics import mean_stage_cost
+from torchctrl.metrics import colliding_seeds, mean_stage_cost
 from torchctrl.scenario import Scenario, load_scenario
 from torchctrl.sim import as_policy, simulate
 
@@ -47,7 +47,7 @@ def noise_sweep(
             cost = mean_stage_cost(rollout)
             row["mean_stage_cost"].append(float(cost.mean()))
             row["std"].append(float(cost.std()) if cost.numel() > 1 else 0.0)
-            row["colliding_seeds"].append(int(rollout.collisions[:, 1:].any(dim=1).sum()))
+            row["colliding_seeds"].append(int(colliding_seeds(rollout).sum()))
         out["policies"][named.name] = row
     return out
 

@@ -30,7 +30,7 @@ import torch
 from torchctrl.distill.config import NetworkConfig
 from torchctrl.distill.network import MLPPolicy
 from torchctrl.io import atomic_write, config_markdown
-from torchctrl.metrics import mean_stage_cost
+from torchctrl.metrics import colliding_seeds, mean_stage_cost
 from torchctrl.model import dynamics, error_state, other_plant, reference_state, stage_cost
 from torchctrl.robustness import scaled
 from torchctrl.scenario import ConfigError, Scenario, load_scenario, require, require_int
@@ -171,7 +171,7 @@ def _validation(policy: MLPPolicy, scenario: Scenario, config: FinetuneConfig) -
             with torch.no_grad():
                 noisy = scaled(dataclasses.replace(scenario, plant=plant), scale)
                 rollout = simulate(noisy, policy, seeds)
-            hits = int((rollout.collisions[:, 1:].sum(dim=1) > 0).sum())
+            hits = int(colliding_seeds(rollout).sum())
             cost = float(mean_stage_cost(rollout).mean())
             out["runs"][f"{plant}@{scale:g}"] = {"colliding_seeds": hits, "mean_stage_cost": cost}
             out["colliding_seeds"] += hits
