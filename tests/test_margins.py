@@ -12,11 +12,8 @@ import torch
 from torchctrl.cec import CECNLP, CECConfig, noise_spread
 from torchctrl.distill.config import DistillConfig
 from torchctrl.model import dynamics
+from torchctrl.robustness import scaled
 from torchctrl.scenario import ConfigError, Scenario, preset
-
-
-def scaled(scenario: Scenario, factor: float) -> Scenario:
-    return scenario.replace(noise_std=tuple(factor * s for s in scenario.noise_std))
 
 
 def open_loop_errors(
