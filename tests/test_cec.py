@@ -278,6 +278,51 @@ def test_hundred_seeds_without_collision_or_unhandled_failure(name: str) -> None
     assert sum(policy.counts.values()) == 100 * scenario.episode_steps
 
 
+@pytest.mark.slow
+def test_cold_multi_start_frees_a_warm_start_chain_stuck_on_a_dense_layout() -> None:
+    from torchctrl.metrics import mean_stage_cost
+    from torchctrl.random_scenario import random_scenario
+
+    scenario = random_scenario(0)  # four obstacles, two of them on the reference's crossings
+    cost = {}
+    for mode in ("contact", "cold"):
+        rollout = simulate(scenario, CECPolicy(scenario, CECConfig(multi_start=mode)), [0])
+        assert int(rollout.collisions.sum()) == 0
+        cost[mode] = float(mean_stage_cost(rollout)[0])
+    assert cost["cold"] < 0.5 * cost["contact"]  # measured: 5.2 against 24.8
+
+
+def test_seed_by_seed_closed_loop_equals_the_batched_one_and_counts_every_solve() -> None:
+    from torchctrl.cec.closed_loop import simulate_cec
+    from torchctrl.parallel import ParallelConfig
+
+    scenario, config = preset("seed"), CECConfig(horizon=8)
+    batched = CECPolicy(scenario, config)
+    reference = simulate(scenario, batched, [3, 4, 5], steps=25)
+    for where in (None, ParallelConfig(workers=2)):
+        rollout, stats = simulate_cec(scenario, config, [3, 4, 5], where, steps=25)
+        assert rollout.seeds == (3, 4, 5)
+        assert torch.equal(rollout.states, reference.states)
+        assert torch.equal(rollout.controls, reference.controls)
+        assert stats["solves"] == 75 and sum(stats["status_counts"].values()) == 75
+        assert stats["status_counts"] == dict(batched.counts)
+
+
+@pytest.mark.slow
+def test_seed_tasks_on_ray_give_the_local_trajectories() -> None:
+    ray = pytest.importorskip("ray")
+    from torchctrl.cec.closed_loop import simulate_cec
+    from torchctrl.parallel import ParallelConfig
+
+    scenario = preset("course2025")
+    local, _ = simulate_cec(scenario, None, [0, 1, 2], steps=30)
+    try:
+        on_ray, _ = simulate_cec(scenario, None, [0, 1, 2], ParallelConfig("ray", 2), steps=30)
+    finally:
+        ray.shutdown()
+    assert torch.equal(on_ray.states, local.states)
+
+
 def test_clone_shares_the_compiled_nlp_and_nothing_else() -> None:
     scenario = preset("seed")
     ctrl = CECController(scenario, CECConfig(horizon=6))

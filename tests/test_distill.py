@@ -243,6 +243,33 @@ def test_behaviour_cloning_fits_the_demonstrations(
     assert result.val_loss < 0.5 * before_loss  # also better on the held-out episode
 
 
+@pytest.mark.slow
+def test_dagger_labels_are_the_same_here_in_local_processes_and_on_ray(
+    short_demos: tuple[Scenario, LabelledStates],
+) -> None:
+    ray = pytest.importorskip("ray")
+    from torchctrl.parallel import ParallelConfig
+
+    scenario, _ = short_demos
+    learner = torch.jit.script(random_mlp_policy(scenario))
+    runs = {}
+    for name, where in (
+        ("here", None),
+        ("local", ParallelConfig(workers=2)),
+        ("ray", ParallelConfig(backend="ray", workers=2)),
+    ):
+        try:
+            runs[name], _ = collect_dagger(
+                [scenario, scenario], learner, [5, 6], 0.5, progress=False, parallel=where
+            )
+        finally:
+            ray.shutdown()
+    assert runs["here"].episode.unique().tolist() == [0, 1, 2, 3]
+    for other in ("local", "ray"):
+        for field in ("states", "k", "controls", "episode"):
+            assert torch.equal(getattr(runs[other], field), getattr(runs["here"], field))
+
+
 def test_dagger_rollout_is_driven_by_the_learner_and_labelled_by_the_cec(
     short_demos: tuple[Scenario, LabelledStates],
 ) -> None:

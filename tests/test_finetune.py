@@ -145,4 +145,3 @@ def test_validation_agrees_with_the_simulator():
             total += float(stage_cost(err, rollout.controls[b, k], scenario.cost))
         by_hand.append(total / rollout.controls.shape[1])
     assert per_seed.tolist() == pytest.approx(by_hand, rel=1e-12)
-

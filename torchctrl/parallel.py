@@ -71,8 +71,10 @@ def _pool(config: ParallelConfig, processes: int, init: tuple[WorkerFactory, Any
 def _stream(
     make_worker: WorkerFactory, worker_args: Any, items: Sequence[Any], config: ParallelConfig
 ) -> Iterator[tuple[int, Any]]:
-    """(index, result) pairs as they finish; local work of one process stays in this one."""
-    if config.backend == "local" and (config.workers == 1 or len(items) <= 1):
+    """(index, result) pairs as they finish; local work of one process, or inside a pool's
+    process, stays in this one."""
+    nested = mp.current_process().daemon  # a pool's process cannot start a pool of its own
+    if config.backend == "local" and (config.workers == 1 or len(items) <= 1 or nested):
         worker = make_worker(worker_args)
         yield from ((index, worker(item)) for index, item in enumerate(items))
     elif items:

@@ -199,6 +199,26 @@ def simulate(
     return closed_loop(KinematicPlant(scenario), policy, seeds, steps, initial_state)
 
 
+def concat_rollouts(rollouts: Sequence[Rollout]) -> Rollout:
+    """The rows of ``rollouts`` (one scenario, the same steps and first step) as one Rollout, in
+    order; ``step_time_s`` [T] is summed, as if one call had served the rows one after another."""
+    first = rollouts[0]
+    if any(r.scenario != first.scenario or r.states.shape[1:] != first.states.shape[1:]
+           or r.first_step != first.first_step for r in rollouts):  # fmt: skip
+        raise ValueError("rollouts: need one scenario, the same steps and the same first step")
+    cat = {name: torch.cat([getattr(r, name) for r in rollouts]) for name in _BATCHED}
+    info = {key: torch.cat([r.info[key] for r in rollouts]) for key in first.info}
+    step_time = torch.stack([r.step_time_s for r in rollouts]).sum(dim=0)
+    seeds = tuple(seed for r in rollouts for seed in r.seeds)
+    clamped, plant_s = sum(r.clamped for r in rollouts), sum(r.plant_s for r in rollouts)
+    return Rollout(
+        first.scenario, seeds, cat["states"], cat["controls"], cat["noise"], step_time, clamped,
+        info, plant_s, first.first_step,
+    )  # fmt: skip
+
+
+_BATCHED = ("states", "controls", "noise")
+
 BUILTIN_POLICIES = ("baseline", "cec")
 """Policy names that need no file (built from the scenario they run in)."""
 

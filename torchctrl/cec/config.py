@@ -9,7 +9,7 @@ from torchctrl.scenario import Scenario, require, require_int
 
 SOLVERS = ("fatrop", "ipopt")  # shipped in the CasADi wheel
 PREDICTION_MODELS = ("exact", "euler", "plant")  # exact sinc arc, Euler step, the plant's
-MULTI_STARTS = ("off", "contact", "always")
+MULTI_STARTS = ("off", "contact", "cold", "always")
 
 
 def noise_spread(scenario: Scenario, k: int) -> float:
@@ -62,10 +62,16 @@ class CECConfig:
     """Linear (exact-penalty) weight on the obstacle slacks s ≥ 0 (per metre)."""
     slack_l2: float = 1000.0
     """Quadratic weight on the obstacle slacks."""
-    multi_start: Literal["off", "contact", "always"] = "contact"
-    """Also solve from other guesses: never, when the plan reaches the contact tier, or always."""
+    multi_start: Literal["off", "contact", "cold", "always"] = "contact"
+    """Also solve from other guesses (cold, hard left, hard right): never (``"off"``); all, when
+    the plan reaches the contact tier (``"contact"``); that, and the cold guess whenever the
+    plan's cost rose by more than ``switch_margin`` since the last step, or the last step was
+    not a contact-free warm solve (``"cold"``: for layouts where a warm-start chain gets stuck on
+    the worse side; the horizon's cost can also pick a side that is dearer later); or all, at
+    every step (``"always"``). Only with obstacles."""
     switch_margin: float = 0.2
-    """A multi-start plan replaces the first only if cheaper by more than this fraction."""
+    """A multi-start plan replaces the first only if cheaper by more than this fraction (and
+    ``"cold"`` tries the cold guess when the cost grew by more than it)."""
     print_level: int = 0
     """Solver verbosity (0: silent)."""
 

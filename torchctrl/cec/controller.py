@@ -3,7 +3,10 @@
 Each step solves from the previous plan shifted one stage (duals too for IPOPT), or cold from
 the reference feed-forward; on failure the fallback solver, then the shifted previous plan, then
 a safe control (v_min, turning towards α). The multi-start also solves from the cold guess and
-hard turns at v_min (a local solve keeps its guess's side of an obstacle).
+hard turns at v_min (a local solve keeps its guess's side of an obstacle, and a warm-start chain
+can stay on the worse side; ``multi_start = "cold"`` also solves the cold guess whenever the
+plan's cost rose by more than the switch margin since the previous step, as one falling behind
+an obstacle does).
 """
 
 import math
@@ -99,6 +102,7 @@ class CECController:
         self._last: CECSolution | None = None
         self._last_raw: RawSolve | None = None
         self._shift_age = 0
+        self._first_cost = (-2, math.nan)  # (k, cost) of the last warm-started solve
 
     def reference_window(self, k: int) -> np.ndarray:
         """r_k … r_{k+T}: [T + 1, 3] (rx, ry, α), indices mod the period."""
@@ -148,21 +152,27 @@ class CECController:
         self, state: np.ndarray, k: int, p: np.ndarray, raw: RawSolve | None, status: Status
     ) -> tuple[RawSolve | None, Status, int, bool]:
         """(result, status, iterations, ran?) after the multi-start, if the config runs it."""
-        mode, nlp = self.config.multi_start, self.nlp
-        first = raw if raw is not None and raw.success else None
+        cfg, nlp = self.config, self.nlp
+        mode, first = cfg.multi_start, raw if raw is not None and raw.success else None
         contact_free = first is not None and nlp.max_contact_slack(first.w) <= SLACK_RESTART
         if mode == "off" or not nlp.n_obstacles or (mode == "contact" and contact_free):
             return raw, status, 0, False
-        turns = [np.tile([self._low[0], w], (self.horizon, 1)) for w in self.scenario.w_bounds]
-        guesses = [self._cold_guess(state, k)] + [self._rolled_out(state, u) for u in turns]
-        self.restarts["triggered"] += 1
+        if mode == "cold" and contact_free:  # a plan falling behind gets dearer at every step
+            prev, self._first_cost = self._first_cost, (k, first.cost)  # type: ignore[union-attr]
+            if prev[0] == k - 1 and first.cost <= (1 + cfg.switch_margin) * prev[1]:  # type: ignore[union-attr]
+                return raw, status, 0, False
+        guesses = [self._cold_guess(state, k)]
+        if mode == "always" or not contact_free:
+            turns = [np.tile([self._low[0], w], (self.horizon, 1)) for w in self.scenario.w_bounds]
+            guesses += [self._rolled_out(state, u) for u in turns]
+            self.restarts["triggered"] += 1
         iterations, best = 0, first
         for guess in guesses:
-            result = nlp.solve(self.config.solver, p, guess)
+            result = nlp.solve(cfg.solver, p, guess)
             iterations += max(result.iterations, 0)
             if not result.success or (best is not None and result.cost >= best.cost):
                 continue
-            if first is not None and result.cost > (1 - self.config.switch_margin) * first.cost:
+            if first is not None and result.cost > (1 - cfg.switch_margin) * first.cost:
                 continue
             best = result
         if best is None:

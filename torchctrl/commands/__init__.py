@@ -11,16 +11,17 @@ import typing
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
-import numpy as np
 import torch
 import tyro
 
 from torchctrl.bound import BoundConfig, compute_bound, format_bound_table
-from torchctrl.cec import CECConfig, CECPolicy
+from torchctrl.cec import CECConfig
+from torchctrl.cec.closed_loop import simulate_cec
 from torchctrl.cec.demos import DemoConfig, generate_demos
 from torchctrl.distill.config import DistillConfig
+from torchctrl.distill.family import FamilyConfig, export_family, train_family
 from torchctrl.distill.finetune import FinetuneConfig, finetune_and_export
 from torchctrl.distill.run import ratio_line, train_and_export
 from torchctrl.evaluate import evaluate_mujoco, evaluate_policy, format_mujoco_report, print_records
@@ -34,7 +35,8 @@ from torchctrl.io import (
     plain_config,
     provenance,
 )
-from torchctrl.metrics import timing_stats
+from torchctrl.metrics import summarize
+from torchctrl.parallel import ParallelConfig
 from torchctrl.pipeline import PipelineConfig, output_dirs, run_pipeline
 from torchctrl.random_scenario import RandomScenarioConfig, random_scenario
 from torchctrl.scenario import ConfigError, Scenario, load_scenario, require_int
@@ -250,16 +252,28 @@ class CecCommand(EvaluationOptions, ConfigFileOption):
 
     cec: CECConfig = field(default_factory=CECConfig)
     """The controller."""
+    backend: Literal["local", "ray"] = "local"
+    """Where the seeds run, one task each: local processes or Ray (``pip install -e '.[ray]'``);
+    the results do not depend on it."""
+    workers: int = 1
+    """Local processes or Ray actors, each with one compiled NLP (1 local: this process)."""
+    address: str | None = None
+    """Ray only: the cluster to join (None: ``RAY_ADDRESS``, or a local Ray)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        ParallelConfig(self.backend, self.workers, self.address)  # validates the three
 
     def run(self) -> int:
         records, rollouts, scenarios = [], [], self.scenarios()
+        where = ParallelConfig(self.backend, self.workers, self.address)
         for scenario in scenarios:
-            policy = CECPolicy(scenario, self.cec)
             start = time.perf_counter()
-            recs, rolls = evaluate_policy(("cec", policy), [scenario], self.seed_list, 0)
-            recs[0]["cec"] = {**_solve_stats(policy), "wall_s": time.perf_counter() - start}
-            records += recs
-            rollouts += rolls
+            rollout, stats = simulate_cec(scenario, self.cec, self.seed_list, where)
+            record = summarize(rollout, "cec")
+            record["cec"] = {**stats, "wall_s": time.perf_counter() - start}
+            records.append(record)
+            rollouts.append(rollout)
         print_records(records, as_json=self.json)
         if not self.json:
             for rec in records:
@@ -271,20 +285,6 @@ class CecCommand(EvaluationOptions, ConfigFileOption):
                 )
         self.write_outputs(scenarios, records, rollouts)
         return 0
-
-
-def _solve_stats(policy: CECPolicy) -> dict[str, Any]:
-    """Per-solve timing and status counts of a CECPolicy after a run (``failures``: not ok)."""
-    ms = policy.solve_times_ms()
-    iters = np.array([s.iterations for row in policy.solutions for s in row])
-    counts = dict(policy.counts)
-    return {
-        "solves": int(ms.size),
-        "solve_ms": timing_stats(ms, 1.0),
-        "iterations": {"median": float(np.median(iters)), "max": int(iters.max())},
-        "status_counts": counts,
-        "failures": int(sum(v for k, v in counts.items() if k != "ok")),
-    }
 
 
 @dataclass(frozen=True)
@@ -540,6 +540,45 @@ class FinetuneCommand(ProgressOption):
             progress=self.progress,
         )
         print(outcome)
+        return 0
+
+
+@dataclass(frozen=True)
+class FamilyCommand(ProgressOption):
+    """'torchctrl family train': one network for many random scenarios (CEC rollouts, then
+    DAgger; local processes or Ray); 'torchctrl family export --scenario S --out X.pt': that
+    network as a policy file for any scenario with ≤ 4 obstacles, in seconds (no solve)."""
+
+    action: Annotated[Literal["train", "export"], tyro.conf.Positional] = "export"
+    """``train`` (writes ``--state``) or ``export`` (reads it)."""
+    state: Path = Path("checkpoints/family.state.pt")
+    """The family network file."""
+    scenario: str = "seed"
+    """With ``export``: the scenario (preset or file) to export the network for."""
+    out: Path = Path("checkpoints/family.pt")
+    """With ``export``: the policy file (``.pt2`` is written beside it)."""
+    family: Annotated[FamilyConfig, Flat] = field(default_factory=FamilyConfig)
+    """With ``train``: the scenarios, rollouts, network and where the labelling runs."""
+    logdir: Path = Path("runs/family")
+    """With ``train``: TensorBoard run directory (tags distill/…, family/…)."""
+
+    def __post_init__(self) -> None:
+        if self.action == "train":
+            check_output_path(self.state, "state", (".pt",))
+            return
+        if not self.state.is_file():
+            raise ConfigError(f"state: {self.state} does not exist (run 'torchctrl family train')")
+        check_output_path(self.out, "out", (".pt",))
+        load_scenario(self.scenario)
+
+    def run(self) -> int:
+        if self.action == "train":
+            summary = train_family(self.family, self.state, self.logdir, self.progress)
+            print(json.dumps(summary, indent=1))
+            return 0
+        start = time.perf_counter()
+        pt, pt2 = export_family(self.state, load_scenario(self.scenario), self.out)
+        print(f"wrote {pt} and {pt2} in {time.perf_counter() - start:.1f} s")
         return 0
 
 

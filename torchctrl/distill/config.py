@@ -88,7 +88,13 @@ class DistillConfig:
     demo_seed: int = 10_000
     """Seed of the demonstration episodes (scenario i uses demo_seed + i)."""
     workers: int = 2
-    """Worker processes for collecting the demonstrations (one CasADi solver each)."""
+    """Worker processes for collecting the demonstrations (one CasADi solver each), and Ray
+    actors for the DAgger labelling."""
+    backend: Literal["local", "ray"] = "local"
+    """Where the demonstrations and the DAgger labelling run: local processes (the labelling in
+    this process) or Ray (``pip install -e '.[ray]'``). The results do not depend on it."""
+    address: str | None = None
+    """Ray only: the cluster to join (None: ``RAY_ADDRESS``, or a local Ray)."""
     teacher_collision_risk: float = 1e-7
     """ε of the labelling CEC: stricter than the CEC's, leaving room for the imitation error."""
     dagger_rounds: int = 6
@@ -143,6 +149,9 @@ class DistillConfig:
                 require_int(getattr(self, name), name, minimum)
         ok = self.dagger_rounds == 0 or self.dagger_seeds >= 1
         require(ok, "dagger_seeds", "must be ≥ 1 when dagger_rounds > 0")
+        from torchctrl.parallel import ParallelConfig
+
+        ParallelConfig(self.backend, self.workers, self.address)  # validates the three
         for name, in_range, text in _REAL_RANGES:
             value = getattr(self, name)
             ok = math.isfinite(value) and in_range(value)
@@ -151,6 +160,15 @@ class DistillConfig:
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-compatible dict (for ``meta.json`` and TensorBoard)."""
         return asdict(self)
+
+    def labelling(self) -> Any:
+        """The :class:`~torchctrl.parallel.ParallelConfig` of the DAgger labelling (one process
+        here for ``"local"``: a pool per round would cost more than it saves on a few cores)."""
+        from torchctrl.parallel import ParallelConfig
+
+        if self.backend == "local":
+            return ParallelConfig(workers=1)
+        return ParallelConfig(self.backend, self.workers, self.address)
 
     def teacher(self) -> Any:
         """The labelling CEC's config: the default at :attr:`teacher_collision_risk`."""

@@ -3,6 +3,7 @@ demonstration files or DAgger rollouts; only converged labels (``ok``/``ok_fallb
 
 from __future__ import annotations
 
+import io
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -16,6 +17,7 @@ from tqdm import tqdm
 from torchctrl.cec import CECConfig, CECPolicy
 from torchctrl.cec.demos import CECDemos, DemoConfig, generate_demos, load_demos
 from torchctrl.io import atomic_write
+from torchctrl.parallel import ParallelConfig, parallel_map
 from torchctrl.scenario import Scenario
 from torchctrl.sim import Policy, Rollout, simulate
 
@@ -125,11 +127,15 @@ def collect_demonstrations(
     workers: int = 2,
     cec_config: CECConfig | None = None,
     progress: bool = True,
+    parallel: ParallelConfig | None = None,
 ) -> LabelledStates:
-    """:func:`~torchctrl.cec.demos.generate_demos` in every scenario (i with seed ``seed + i``)."""
+    """:func:`~torchctrl.cec.demos.generate_demos` in every scenario (i with seed ``seed + i``;
+    on ``parallel``'s backend, when given, else ``workers`` local processes)."""
     out = LabelledStates.empty()
+    where = parallel or ParallelConfig(workers=workers)
     for i, scenario in enumerate(scenarios):
-        sizes = {"episodes": episodes, "steps": steps, "seed": seed + i, "workers": workers}
+        sizes = {"episodes": episodes, "steps": steps, "seed": seed + i, "workers": where.workers}
+        sizes |= {"backend": where.backend, "address": where.address}
         cfg = DemoConfig(scenario=scenario.name, cec=cec_config or CECConfig(), **sizes)
         part = from_cec_demos(generate_demos(cfg, scenario=scenario, progress=progress))
         out = out.concat(part) if len(out) else part
@@ -156,33 +162,68 @@ class _DAggerDriver:
         return u
 
 
+def _learner_payload(learner: Policy) -> bytes | Policy:
+    """What a worker process receives: a TorchScript module's bytes, else the object itself."""
+    if isinstance(learner, torch.jit.ScriptModule):
+        buffer = io.BytesIO()
+        torch.jit.save(learner, buffer)
+        return buffer.getvalue()
+    return learner
+
+
+def _dagger_worker(args: tuple[list[dict[str, Any]], Any, float, CECConfig | None]):
+    """A worker process's DAgger rollout of (scenario index, seed): one CEC per scenario."""
+    scenario_dicts, payloads, beta, cec_config = args
+    scenarios = [Scenario.from_dict(d) for d in scenario_dicts]
+    learners = [torch.jit.load(io.BytesIO(p)) if isinstance(p, bytes) else p for p in payloads]
+    cecs = [CECPolicy(scenario, cec_config, record=True) for scenario in scenarios]
+
+    def run(item: tuple[int, int]) -> tuple[Rollout, torch.Tensor, list[str]]:
+        index, seed = item
+        cec = cecs[index]
+        cec.reset()
+        driver = _DAggerDriver(learners[index], cec, beta, seed=seed * 31 + index)
+        rollout = simulate(scenarios[index], driver, [seed])
+        return rollout, torch.stack(driver.labels, dim=1)[0], [s.status for s in cec.solutions[0]]
+
+    return run
+
+
 def collect_dagger(
     scenarios: Sequence[Scenario],
-    learner: Policy,
+    learner: Policy | Sequence[Policy],
     seeds: Sequence[int],
     beta: float = 0.0,
     cec_config: CECConfig | None = None,
     progress: bool = True,
+    parallel: ParallelConfig | None = None,
 ) -> tuple[LabelledStates, list[Rollout]]:
-    """One DAgger round: ``u[B, 2] = learner(state[B, 3], k[B])`` drives, the CEC labels."""
+    """One DAgger round: ``u[B, 2] = learner(state[B, 3], k[B])`` (or one learner per scenario)
+    drives, the CEC labels; one rollout per (scenario, seed), scenario-major, run where
+    ``parallel`` says (default: here). With β > 0, seed s of scenario i draws its mixing from a
+    generator seeded s·31 + i; with β = 1 the CEC drives (demonstrations)."""
     out = LabelledStates.empty()
     counts: Counter[str] = Counter()
-    rollouts = []
-    for i, scenario in enumerate(tqdm(scenarios, desc="DAgger rollouts", disable=not progress)):
-        cec = CECPolicy(scenario, cec_config, record=True)
-        driver = _DAggerDriver(learner, cec, beta, seed=int(seeds[0]) * 31 + i)
-        rollout = simulate(scenario, driver, seeds)
-        labels = torch.stack(driver.labels, dim=1)  # [B, T, 2]
-        status = np.array([[s.status for s in row] for row in cec.solutions])  # [B, T]
-        counts.update(status.ravel().tolist())
-        keep = torch.from_numpy(np.isin(status, _GOOD))  # converged labels only
-        batch, steps = labels.shape[:2]
-        k = torch.arange(steps).expand(batch, steps)
-        episode = (i * len(seeds) + torch.arange(batch))[:, None].expand(batch, steps)
-        states = rollout.states[:, :-1][keep].to(torch.float32)
-        part = LabelledStates(states, k[keep], labels[keep].to(torch.float32), episode[keep])
+    items = [(i, int(seed)) for i in range(len(scenarios)) for seed in seeds]
+    learners = list(learner) if isinstance(learner, Sequence) else [learner] * len(scenarios)
+    if len(learners) != len(scenarios):
+        raise ValueError(f"learner: {len(learners)} learners for {len(scenarios)} scenarios")
+    payloads = [_learner_payload(one) for one in learners]
+    args = ([s.to_dict() for s in scenarios], payloads, beta, cec_config)
+    bar = tqdm(total=len(items), desc="DAgger rollouts", disable=not progress)
+    where = parallel or ParallelConfig(workers=1)
+    try:
+        results = parallel_map(_dagger_worker, args, items, where, lambda _: bar.update(1))
+    finally:
+        bar.close()
+    for number, (rollout, labels, status) in enumerate(results):
+        counts.update(status)
+        keep = torch.from_numpy(np.isin(np.array(status), _GOOD))  # converged labels only
+        k = torch.arange(labels.shape[0])
+        states = rollout.states[0, :-1][keep].to(torch.float32)
+        episode = torch.full((int(keep.sum()),), number, dtype=torch.int64)
+        part = LabelledStates(states, k[keep], labels[keep].to(torch.float32), episode)
         out = out.concat(part) if len(out) else part
-        rollouts.append(rollout)
     out.info = {"source": "dagger", "scenarios": [s.name for s in scenarios], "seeds": list(seeds)}
     out.info.update(beta=beta, status_counts=dict(counts))
-    return out, rollouts
+    return out, [rollout for rollout, _, _ in results]

@@ -34,6 +34,7 @@ from torchctrl.distill.data import LabelledStates, collect_dagger, collect_demon
 from torchctrl.distill.network import MLPPolicy
 from torchctrl.evaluate import evaluate_policy
 from torchctrl.io import config_markdown
+from torchctrl.parallel import ParallelConfig
 from torchctrl.scenario import ConfigError, Scenario, load_scenario
 
 
@@ -290,7 +291,9 @@ def _train_phases(
                 seeds, beta = _seeds(first, config.dagger_seeds), config.dagger_beta
                 with torch.no_grad():
                     learner = torch.jit.script(copy.deepcopy(policy).eval())
-                new, _ = collect_dagger(scenarios, learner, seeds, beta, cec_config, progress)
+                new, _ = collect_dagger(
+                    scenarios, learner, seeds, beta, cec_config, progress, config.labelling()
+                )
                 data = data.concat(new)
             writer.add_scalar("distill/dataset_size", len(data), rnd)
             if not config.warm_start_rounds:
@@ -335,7 +338,8 @@ def distill(
     if demos is None:
         with _timed(timings, "collect_demonstrations"):
             sizes = (config.demo_episodes, config.demo_steps, config.demo_seed, config.workers)
-            demos = collect_demonstrations(scenarios, *sizes, cec_config, progress=progress)
+            where = ParallelConfig(config.backend, config.workers, config.address)
+            demos = collect_demonstrations(scenarios, *sizes, cec_config, progress, where)
     data = demos
     writer.add_scalar("distill/dataset_size", len(data), 0)
     policy = MLPPolicy(scenarios[0], config.network)

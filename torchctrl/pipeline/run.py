@@ -202,6 +202,7 @@ def build_plan(config: PipelineConfig) -> PipelinePlan:
     distill = dataclasses.replace(config.distill_settings(), scenarios=pair.specs, seed=config.seed)
     # as `torchctrl distill --collect` collects them: scenario i uses demo_seed + i
     sizes = dict(episodes=distill.demo_episodes, steps=distill.demo_steps, workers=distill.workers)
+    sizes |= dict(backend=distill.backend, address=distill.address)
     demos = []
     for i, (sc, spec) in enumerate(zip(pair.scenarios, pair.specs, strict=True)):
         seed = distill.demo_seed + i
@@ -457,7 +458,9 @@ def build_stages(plan: PipelinePlan) -> list[Stage]:
     kin, mj, report = plan.kinematic, plan.mujoco, plan.report
     both = f"{pair.training.name} and {pair.twin.name}"
     gpi_key = {k: v for k, v in plan.gpi.to_dict().items() if k != "progress"}
-    distill_key = {"distill": plan.distill.to_dict(), "summary_seeds": plan.config.seed_count}
+    where = ("backend", "address")  # where the work runs does not change its results
+    distilled = {k: v for k, v in plan.distill.to_dict().items() if k not in where}
+    distill_key = {"distill": distilled, "summary_seeds": plan.config.seed_count}
     distill_key.update(out=str(plan.mlp), scenarios=scenarios)
     start = str(_state_file(plan.mlp_distilled))
     finetune_key = {"finetune": plan.finetune.to_dict(), "start": start, "scenarios": scenarios}
