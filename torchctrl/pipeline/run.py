@@ -8,20 +8,29 @@ import dataclasses
 import functools
 import json
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from torchctrl.bound import BoundConfig, compute_bound
 from torchctrl.cec import CECPolicy
+from torchctrl.cec.closed_loop import simulate_cec
 from torchctrl.cec.demos import DemoConfig, generate_demos
 from torchctrl.distill.config import DistillConfig
 from torchctrl.distill.finetune import FinetuneConfig, finetune_and_export
 from torchctrl.distill.run import train_and_export
-from torchctrl.evaluate import evaluate_policy, kinematic_gap, measure_latencies, summarize_mujoco
+from torchctrl.evaluate import (
+    evaluate_policy,
+    kinematic_gap,
+    measure_latencies,
+    measure_latency,
+    summarize_mujoco,
+)
 from torchctrl.export import update_policy_metrics
 from torchctrl.gpi.train import GpiConfig, train
 from torchctrl.io import atomic_write_bytes, atomic_write_json, atomic_write_text, provenance
+from torchctrl.metrics import summarize
+from torchctrl.parallel import ParallelConfig
 from torchctrl.pipeline.config import (
     OutputDirs,
     PipelineConfig,
@@ -99,6 +108,8 @@ class EvaluationPlan:
     out: Path  #: The JSON file of records and figures.
     figures: Path  #: Directory of the trajectory figures.
     logdir: Path  #: TensorBoard run directory (kinematic evaluation only).
+    #: Where the CEC's seeds run (kinematic; not in the stamp: it does not change the results).
+    parallel: ParallelConfig = field(default_factory=lambda: ParallelConfig(workers=1))
 
     def figure_path(self, method: str, scenario: Scenario, simulator: str) -> Path:
         prefix = "trajectories" if simulator == "kinematic" else simulator
@@ -214,8 +225,9 @@ def build_plan(config: PipelineConfig) -> PipelinePlan:
     files = {name: ckpt / f"{name}.pt" for name in ("gpi", "mlp_distilled", "mlp")}
     data, figures, logdir = dirs.data, dirs.figures, dirs.logdir
     seeds = tuple(range(config.first_seed, config.first_seed + config.seed_count))
+    where = ParallelConfig(distill.backend, distill.workers, distill.address)
     kinematic = EvaluationPlan(
-        pair.scenarios, seeds, files, data / "kinematic.json", figures, logdir / "evaluate"
+        pair.scenarios, seeds, files, data / "kinematic.json", figures, logdir / "evaluate", where
     )
     mujoco_seeds = seeds[: config.mujoco_seed_count]
     mujoco = EvaluationPlan(
@@ -365,8 +377,12 @@ def stage_evaluate(plan: EvaluationPlan) -> dict[str, Any]:
     for method in METHODS:
         for sc in plan.scenarios:
             name, policy = _policy(method, plan.policy_files, sc)
-            calls = CEC_LATENCY_CALLS if method == "cec" else 0
-            (rec,), (rollout,) = evaluate_policy((name, policy), [sc], plan.seeds, calls)
+            if method == "cec":  # the slow one: a task per seed
+                rollout, _ = simulate_cec(sc, policy.config, plan.seeds, plan.parallel)
+                rec = summarize(rollout, name)
+                rec["latency_us"] = measure_latency(policy, rollout, calls=CEC_LATENCY_CALLS)
+            else:
+                (rec,), (rollout,) = evaluate_policy((name, policy), [sc], plan.seeds, 0)
             rec["method"] = method
             if method != "cec":
                 timed[f"{method}/{sc.name}"] = (policy, rollout)
