@@ -33,6 +33,7 @@ from torch import nn
 
 from torchctrl.distill.config import DistillConfig, NetworkConfig
 from torchctrl.distill.data import LabelledStates, collect_dagger
+from torchctrl.distill.finetune import load_tagged, network_config
 from torchctrl.distill.network import MLPPolicy, export_mlp
 from torchctrl.io import atomic_write, provenance
 from torchctrl.parallel import ParallelConfig
@@ -239,13 +240,7 @@ def _plain(config: FamilyConfig) -> dict[str, Any]:
 
 def load_family(path: str | Path) -> dict[str, Any]:
     """The payload of a ``family.state.pt`` file (ConfigError if it is not one)."""
-    try:
-        payload = torch.load(str(path), map_location="cpu", weights_only=False)
-    except (OSError, RuntimeError, EOFError) as exc:
-        raise ConfigError(f"{path}: not a readable family state file ({exc})") from exc
-    if not isinstance(payload, dict) or payload.get("format") != FAMILY_FORMAT:
-        raise ConfigError(f"{path}: not a {FAMILY_FORMAT} file")
-    return payload
+    return load_tagged(path, FAMILY_FORMAT, "family state")
 
 
 def export_family(state: str | Path, scenario: Scenario, out: str | Path) -> tuple[Path, Path]:
@@ -258,11 +253,8 @@ def export_family(state: str | Path, scenario: Scenario, out: str | Path) -> tup
         if value != trained:
             raise ConfigError(f"{name}: {scenario.name} has {value!r}, the family was trained "
                               f"with {trained!r}")  # fmt: skip
-    net = payload["network"]
-    network = NetworkConfig(**{**net, "ref_offsets": tuple(net["ref_offsets"]),
-                               "hidden": tuple(net["hidden"])})  # fmt: skip
     risk = payload["config"]["noise_risk"]
-    member = family_member(scenario, network, risk)
+    member = family_member(scenario, network_config(payload["network"]), risk)
     member.load_state_dict({**member.state_dict(), **payload["state_dict"]})
     training = {"family": {"state": str(state), "config": payload["config"],
                            "rounds": payload["rounds"], "noise_risk": risk,

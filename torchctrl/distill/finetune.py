@@ -200,17 +200,26 @@ def mlp_state_payload(policy: MLPPolicy) -> dict[str, Any]:
     return {"format": STATE_FORMAT, "network": network, "state_dict": policy.state_dict()}
 
 
-def load_mlp_state(path: str | Path, scenario: Scenario) -> MLPPolicy:
-    """Rebuild the unfused :class:`MLPPolicy` of ``scenario`` from a ``.state.pt`` file."""
+def load_tagged(path: str | Path, tag: str, what: str) -> dict[str, Any]:
+    """The dict ``torch.save``d at ``path`` whose ``format`` is ``tag`` (else ConfigError)."""
     try:
         payload = torch.load(str(path), map_location="cpu", weights_only=False)
     except (OSError, RuntimeError, EOFError) as exc:
-        raise ConfigError(f"{path}: not a readable MLP state file ({exc})") from exc
-    if not isinstance(payload, dict) or payload.get("format") != STATE_FORMAT:
-        raise ConfigError(f"{path}: not a {STATE_FORMAT} file")
-    net = payload["network"]
-    tuples = {key: tuple(net[key]) for key in ("ref_offsets", "hidden")}
-    policy = MLPPolicy(scenario, NetworkConfig(**{**net, **tuples}))
+        raise ConfigError(f"{path}: not a readable {what} file ({exc})") from exc
+    if not isinstance(payload, dict) or payload.get("format") != tag:
+        raise ConfigError(f"{path}: not a {tag} file")
+    return payload
+
+
+def network_config(net: dict[str, Any]) -> NetworkConfig:
+    """The :class:`NetworkConfig` of a saved ``network`` dict (lists back to tuples)."""
+    return NetworkConfig(**{**net, **{key: tuple(net[key]) for key in ("ref_offsets", "hidden")}})
+
+
+def load_mlp_state(path: str | Path, scenario: Scenario) -> MLPPolicy:
+    """Rebuild the unfused :class:`MLPPolicy` of ``scenario`` from a ``.state.pt`` file."""
+    payload = load_tagged(path, STATE_FORMAT, "MLP state")
+    policy = MLPPolicy(scenario, network_config(payload["network"]))
     policy.load_state_dict(payload["state_dict"])
     return policy
 
