@@ -155,6 +155,20 @@ def test_parallel_draws_are_deterministic(seed_scenario: Scenario) -> None:
     assert one["noise_free"]["mean_stage_cost"] == two["noise_free"]["mean_stage_cost"]
 
 
+@pytest.mark.slow
+def test_draws_on_ray_give_the_local_numbers(seed_scenario: Scenario) -> None:
+    ray = pytest.importorskip("ray")
+    config = BoundConfig(steps=20, draws=2, workers=2, restarts=0)
+    local = compute_bound(config, seed_scenario).to_dict()
+    try:
+        on_ray = compute_bound(BoundConfig(**{**config.__dict__, "backend": "ray"}), seed_scenario)
+    finally:
+        ray.shutdown()
+    remote = on_ray.to_dict()
+    assert remote["clairvoyant"]["mean_stage_cost"] == local["clairvoyant"]["mean_stage_cost"]
+    assert remote["noise_free"]["mean_stage_cost"] == local["noise_free"]["mean_stage_cost"]
+
+
 def test_reference_guess_is_continuous(seed_scenario: Scenario) -> None:
     states, controls = reference_guess(seed_scenario, 240)
     assert states.shape == (241, 3) and controls.shape == (240, 2)
