@@ -137,14 +137,20 @@ def _load_weights(member: MLPPolicy, source: MLPPolicy) -> MLPPolicy:
     return member.eval()
 
 
-def _check_family(scenarios: list[Scenario], reference: Scenario) -> None:
-    for scenario in scenarios:
-        for name in _SHARED:
-            if getattr(scenario, name) != getattr(reference, name):
-                raise ConfigError(
-                    f"{name}: {scenario.name} has {getattr(scenario, name)!r}, the family "
-                    f"was trained with {getattr(reference, name)!r}"
-                )
+def _robot(scenario: Scenario) -> dict[str, Any]:
+    """What every member of a family shares (:data:`_SHARED`), as saved in the family file."""
+    return {name: getattr(scenario, name) for name in _SHARED}
+
+
+def _check_robot(scenario: Scenario, shared: dict[str, Any]) -> None:
+    """ConfigError naming the first :data:`_SHARED` field where ``scenario`` differs."""
+    for name, trained in shared.items():
+        value = getattr(scenario, name)
+        trained = tuple(trained) if isinstance(value, tuple) else trained  # saved lists
+        if value != trained:
+            raise ConfigError(
+                f"{name}: {scenario.name} has {value!r}, the family was trained with {trained!r}"
+            )
 
 
 def _features(members: list[MLPPolicy], data: LabelledStates, per_scenario: int) -> torch.Tensor:
@@ -172,7 +178,8 @@ def train_family(
     torch.manual_seed(config.seed)
     gen = torch.Generator().manual_seed(config.seed)
     scenarios = [random_scenario(config.first_scenario + i) for i in range(config.scenarios)]
-    _check_family(scenarios, scenarios[0])
+    for scenario in scenarios:
+        _check_robot(scenario, _robot(scenarios[0]))
     members = [family_member(sc, cfg.network, config.noise_risk) for sc in scenarios]
     trainer = family_member(scenarios[0], cfg.network, config.noise_risk)
     where = ParallelConfig(config.backend, config.workers, config.address)
@@ -225,7 +232,7 @@ def save_family(
             k: v for k, v in trained.state_dict().items() if k.split(".")[0] in _WEIGHTS
         },
         "config": _plain(config),
-        "shared": {name: getattr(scenario, name) for name in _SHARED},
+        "shared": _robot(scenario),
         "rounds": rounds,
         "provenance": provenance(),
     }
@@ -246,13 +253,7 @@ def load_family(path: str | Path) -> dict[str, Any]:
 def export_family(state: str | Path, scenario: Scenario, out: str | Path) -> tuple[Path, Path]:
     """Write the family network for ``scenario`` as a policy file ``out`` (+ ``.pt2``)."""
     payload = load_family(state)
-    shared = payload["shared"]
-    for name in _SHARED:
-        value = getattr(scenario, name)
-        trained = tuple(shared[name]) if isinstance(value, tuple) else shared[name]
-        if value != trained:
-            raise ConfigError(f"{name}: {scenario.name} has {value!r}, the family was trained "
-                              f"with {trained!r}")  # fmt: skip
+    _check_robot(scenario, payload["shared"])
     risk = payload["config"]["noise_risk"]
     member = family_member(scenario, network_config(payload["network"]), risk)
     member.load_state_dict({**member.state_dict(), **payload["state_dict"]})
