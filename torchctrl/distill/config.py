@@ -149,9 +149,7 @@ class DistillConfig:
                 require_int(getattr(self, name), name, minimum)
         ok = self.dagger_rounds == 0 or self.dagger_seeds >= 1
         require(ok, "dagger_seeds", "must be ≥ 1 when dagger_rounds > 0")
-        from torchctrl.parallel import ParallelConfig
-
-        ParallelConfig(self.backend, self.workers, self.address)  # validates the three
+        self.parallel()  # validates backend, workers and address
         for name, in_range, text in _REAL_RANGES:
             value = getattr(self, name)
             ok = math.isfinite(value) and in_range(value)
@@ -161,14 +159,18 @@ class DistillConfig:
         """Plain JSON-compatible dict (for ``meta.json`` and TensorBoard)."""
         return asdict(self)
 
-    def labelling(self) -> Any:
-        """The :class:`~torchctrl.parallel.ParallelConfig` of the DAgger labelling (one process
-        here for ``"local"``: a pool per round would cost more than it saves on a few cores)."""
+    def parallel(self) -> Any:
+        """The :class:`~torchctrl.parallel.ParallelConfig` of ``backend``, ``workers``, ``address``."""
         from torchctrl.parallel import ParallelConfig
 
-        if self.backend == "local":
-            return ParallelConfig(workers=1)
         return ParallelConfig(self.backend, self.workers, self.address)
+
+    def labelling(self) -> Any:
+        """:meth:`parallel` for the DAgger labelling (one process here for ``"local"``: a pool
+        per round would cost more than it saves on a few cores)."""
+        from torchctrl.parallel import ParallelConfig
+
+        return ParallelConfig(workers=1) if self.backend == "local" else self.parallel()
 
     def teacher(self) -> Any:
         """The labelling CEC's config: the default at :attr:`teacher_collision_risk`."""

@@ -205,10 +205,12 @@ def collect_dagger(
     out = LabelledStates.empty()
     counts: Counter[str] = Counter()
     items = [(i, int(seed)) for i in range(len(scenarios)) for seed in seeds]
-    learners = list(learner) if isinstance(learner, Sequence) else [learner] * len(scenarios)
-    if len(learners) != len(scenarios):
-        raise ValueError(f"learner: {len(learners)} learners for {len(scenarios)} scenarios")
-    payloads = [_learner_payload(one) for one in learners]
+    if isinstance(learner, Sequence):
+        payloads = [_learner_payload(one) for one in learner]
+    else:
+        payloads = [_learner_payload(learner)] * len(scenarios)  # serialised once
+    if len(payloads) != len(scenarios):
+        raise ValueError(f"learner: {len(payloads)} learners for {len(scenarios)} scenarios")
     args = ([s.to_dict() for s in scenarios], payloads, beta, cec_config)
     bar = tqdm(total=len(items), desc="DAgger rollouts", disable=not progress)
     where = parallel or ParallelConfig(workers=1)

@@ -34,7 +34,6 @@ from torchctrl.distill.data import LabelledStates, collect_dagger, collect_demon
 from torchctrl.distill.network import MLPPolicy
 from torchctrl.evaluate import evaluate_policy
 from torchctrl.io import config_markdown
-from torchctrl.parallel import ParallelConfig
 from torchctrl.scenario import ConfigError, Scenario, load_scenario
 
 
@@ -338,7 +337,7 @@ def distill(
     if demos is None:
         with _timed(timings, "collect_demonstrations"):
             sizes = (config.demo_episodes, config.demo_steps, config.demo_seed, config.workers)
-            where = ParallelConfig(config.backend, config.workers, config.address)
+            where = config.parallel()
             demos = collect_demonstrations(scenarios, *sizes, cec_config, progress, where)
     data = demos
     writer.add_scalar("distill/dataset_size", len(data), 0)

@@ -225,7 +225,7 @@ def build_plan(config: PipelineConfig) -> PipelinePlan:
     files = {name: ckpt / f"{name}.pt" for name in ("gpi", "mlp_distilled", "mlp")}
     data, figures, logdir = dirs.data, dirs.figures, dirs.logdir
     seeds = tuple(range(config.first_seed, config.first_seed + config.seed_count))
-    where = ParallelConfig(distill.backend, distill.workers, distill.address)
+    where = distill.parallel()
     kinematic = EvaluationPlan(
         pair.scenarios, seeds, files, data / "kinematic.json", figures, logdir / "evaluate", where
     )
