@@ -286,10 +286,61 @@ def test_cold_multi_start_frees_a_warm_start_chain_stuck_on_a_dense_layout() -> 
     scenario = random_scenario(0)  # four obstacles, two of them on the reference's crossings
     cost = {}
     for mode in ("contact", "cold"):
-        rollout = simulate(scenario, CECPolicy(scenario, CECConfig(multi_start=mode)), [0])
+        config = CECConfig(multi_start=mode, guide="off")
+        rollout = simulate(scenario, CECPolicy(scenario, config), [0])
         assert int(rollout.collisions.sum()) == 0
         cost[mode] = float(mean_stage_cost(rollout)[0])
     assert cost["cold"] < 0.5 * cost["contact"]  # measured: 5.2 against 24.8
+
+
+def test_guide_auto_is_on_exactly_where_the_back_off_closes_a_passage() -> None:
+    seed = preset("seed")  # two obstacles 5 m apart: never closed
+    assert CECConfig().guide_mode(seed) == "off"
+    assert CECConfig(guide="every_step").guide_mode(seed) == "every_step"
+    free = seed.replace(obstacles=())
+    assert CECConfig(guide="every_step").guide_mode(free) == "off"  # nothing to go round
+    # two discs whose keep-out circles (0.5 + 0.3 m) are 0.4 m apart
+    pair = (Obstacle(0.0, 2.0, 0.5), Obstacle(2.0, 2.0, 0.5))
+    scenario = seed.replace(obstacles=pair)
+    delta = max(CECConfig().margins(scenario))
+    assert 2 * delta > 0.4  # the back-off closes the 0.4 m passage at σ = 0.04 m
+    assert CECConfig().guide_mode(scenario) == "every_step"
+    calm = scenario.replace(noise_std=(0.01, 0.01, 0.001))
+    assert 2 * max(CECConfig().margins(calm)) < 0.4 and CECConfig().guide_mode(calm) == "off"
+    with pytest.raises(ConfigError, match="guide"):
+        CECConfig(guide="sometimes")  # type: ignore[arg-type]
+
+
+def test_guide_guess_is_the_noise_free_optimum_from_the_state_and_wraps_by_period() -> None:
+    from torchctrl.bound import noise_free_plan
+
+    scenario = preset("seed").replace(episode_steps=120)  # one period (100) and 20 steps
+    ctrl = CECController(scenario, CECConfig(guide="every_step"))
+    states, controls = noise_free_plan(scenario)  # type: ignore[misc]
+    np.testing.assert_allclose(ctrl.guide, controls, atol=1e-7)  # clipped to the bounds only
+    assert ctrl.clone().guide is ctrl.guide  # solved once, shared by the clones
+    nlp, T = ctrl.nlp, ctrl.horizon
+    guess = ctrl._guide_guess(states[0], 0)
+    np.testing.assert_allclose(guess[nlp.idx_u], controls[:T], atol=1e-7)
+    np.testing.assert_allclose(guess[nlp.idx_x], states[1 : T + 1], atol=1e-5)  # its rollout
+    late = ctrl._guide_guess(states[0], 115)  # steps 115 … 129: 115 … 119, then 20 + 0 … 9
+    expected = np.concatenate([controls[115:120], controls[20:30]])
+    np.testing.assert_allclose(late[nlp.idx_u], expected, atol=1e-7)
+
+
+@pytest.mark.slow
+def test_guide_frees_the_chain_on_a_dense_layout() -> None:
+    from torchctrl.metrics import mean_stage_cost
+    from torchctrl.random_scenario import random_scenario
+
+    scenario = random_scenario(8)  # four obstacles; the back-off closes two passages
+    assert CECConfig().guide_mode(scenario) == "every_step"
+    cost = {}
+    for guide in ("off", "auto"):
+        rollout = simulate(scenario, CECPolicy(scenario, CECConfig(guide=guide)), [0])
+        assert int(rollout.collisions.sum()) == 0
+        cost[guide] = float(mean_stage_cost(rollout)[0])
+    assert cost["auto"] < 0.5 * cost["off"]  # measured: 3.2 against 10.6
 
 
 def test_seed_by_seed_closed_loop_equals_the_batched_one_and_counts_every_solve() -> None:

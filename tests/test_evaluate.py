@@ -40,7 +40,10 @@ def test_latencies_are_interleaved_and_ordered() -> None:
     for rec in lat.values():
         assert rec["threads"] == 1.0
         assert 0 < rec["median"] <= rec["p95"] <= rec["max"]
-    assert lat["slow"]["median"] >= 500.0 > lat["fast"]["median"]
+    # the busy wait bounds the slow policy from below; the order (not a time limit on the fast
+    # one) is what interleaving guarantees, however loaded the machine is
+    assert lat["slow"]["median"] >= 500.0
+    assert lat["slow"]["median"] > lat["fast"]["median"]
     one = measure_latency(fast, rollout, calls=30, warmup=5, threads=2)
     assert one["threads"] == 2.0 and one["median"] > 0
     assert torch.get_num_threads() == threads

@@ -335,6 +335,17 @@ def _solver_record(problems: Sequence[ProblemResult]) -> dict[str, Any]:
     return out
 
 
+def noise_free_plan(
+    scenario: Scenario, config: BoundConfig | None = None
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The noise-free full-episode optimum of ``scenario`` (the bound's NLP with w = 0, from all
+    of its starts): (states [T + 1, 3], controls [T, 2]), or None if no start converged."""
+    config = config or BoundConfig()
+    steps = scenario.episode_steps if config.steps is None else config.steps
+    best = _solve_problem(BoundNLP(scenario, steps, config), config, None, None).best
+    return None if best is None else (best.states, best.controls)
+
+
 def compute_bound(config: BoundConfig, scenario: Scenario | None = None) -> BoundResult:
     """The noise-free problem, then the draws in parallel (``scenario``: not the config's)."""
     scenario = config.load_scenario() if scenario is None else scenario

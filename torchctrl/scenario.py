@@ -216,6 +216,12 @@ class Scenario:
         return self.reference.period_steps
 
     @property
+    def position_sigma(self) -> float:
+        """σ_p = max(σ_x, σ_y): the larger per-step position noise std (m), the scale of every
+        noise-derived margin."""
+        return max(self.noise_std[0], self.noise_std[1])
+
+    @property
     def control_low(self) -> tuple[float, float]:
         """(v_min, ω_min)."""
         return (self.v_bounds[0], self.w_bounds[0])

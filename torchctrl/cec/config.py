@@ -10,16 +10,17 @@ from torchctrl.scenario import Scenario, require, require_int
 SOLVERS = ("fatrop", "ipopt")  # shipped in the CasADi wheel
 PREDICTION_MODELS = ("exact", "euler", "plant")  # exact sinc arc, Euler step, the plant's
 MULTI_STARTS = ("off", "contact", "cold", "always")
+GUIDES = ("auto", "off", "multi_start", "every_step")
 
 
 def noise_spread(scenario: Scenario, k: int) -> float:
     """σ_k (m): std, in any direction, of the position error of a state planned k steps ahead
     (open loop, linearised): step j's heading noise moves p_k sideways by ≤ v_max·Δ·(k − j)·w_θ,
     so σ_k² ≤ k·σ_p² + σ_θ²·(v_max·Δ)²·(k − 1)·k·(2k − 1)/6 with σ_p = max(σ_x, σ_y)."""
-    sx, sy, sth = scenario.noise_std
+    sth = scenario.noise_std[2]
     lever = scenario.v_bounds[1] * scenario.dt
     heading = sth * sth * lever * lever * (k - 1) * k * (2 * k - 1) / 6 if k > 0 else 0.0
-    return math.sqrt(k * max(sx, sy) ** 2 + heading)
+    return math.sqrt(k * scenario.position_sigma**2 + heading)
 
 
 @dataclass(frozen=True)
@@ -69,6 +70,13 @@ class CECConfig:
     not a contact-free warm solve (``"cold"``: for layouts where a warm-start chain gets stuck on
     the worse side; the horizon's cost can also pick a side that is dearer later); or all, at
     every step (``"always"``). Only with obstacles."""
+    guide: Literal["auto", "off", "multi_start", "every_step"] = "auto"
+    """A global guess: the noise-free full-episode optimum (the bound's NLP, solved once per
+    scenario), its controls from step k on rolled out from the state. ``"multi_start"``: one
+    more multi-start guess; ``"every_step"``: also solved at every step (one more NLP solve a
+    step); ``"auto"``: ``"every_step"`` where the back-off closes a passage (two keep-out discs
+    grown by the largest back-off overlap; there a warm-start chain keeps one side of the
+    wall), else ``"off"``."""
     switch_margin: float = 0.2
     """A multi-start plan replaces the first only if cheaper by more than this fraction (and
     ``"cold"`` tries the cold guess when the cost grew by more than it)."""
@@ -104,7 +112,26 @@ class CECConfig:
         require(self.slack_l1 + self.slack_l2 > 0, "slack_l1", both_zero)
         ok = self.multi_start in MULTI_STARTS
         require(ok, "multi_start", f"must be one of {MULTI_STARTS}, got {self.multi_start!r}")
+        ok = self.guide in GUIDES
+        require(ok, "guide", f"must be one of {GUIDES}, got {self.guide!r}")
         require_int(self.print_level, "print_level", 0)
+
+    def guide_mode(self, scenario: Scenario) -> str:
+        """:attr:`guide` for ``scenario``. ``"auto"`` is ``"every_step"`` when the back-off closes
+        a passage: two keep-out discs grown by the largest back-off δ = max_k δ_k overlap,
+        ‖c_i − c_j‖ < ρ_i + ρ_j + 2·(r_robot + δ) (the plan's far stages then see one wall where
+        the noise-free optimum may pass either side, and a local solve keeps its chain's side);
+        else ``"off"``. Without obstacles it is always ``"off"``."""
+        if not scenario.obstacles:
+            return "off"
+        if self.guide != "auto":
+            return self.guide
+        grow = scenario.robot_radius + max(self.margins(scenario))
+        for i, a in enumerate(scenario.obstacles):
+            for b in scenario.obstacles[i + 1 :]:
+                if math.hypot(a.x - b.x, a.y - b.y) < a.radius + b.radius + 2 * grow:
+                    return "every_step"
+        return "off"
 
     def risk_steps(self, scenario: Scenario) -> int:
         """K of :attr:`risk_horizon`: the field, or ⌊π / (max(|ω_min|, |ω_max|)·Δ)⌋ when None."""

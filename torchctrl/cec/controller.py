@@ -11,6 +11,7 @@ an obstacle does).
 
 import math
 import time
+import warnings
 from collections import Counter
 from dataclasses import dataclass
 from typing import Literal, TypeAlias, get_args
@@ -80,12 +81,20 @@ class CECController:
     """One robot's CEC: compiles the NLP (or shares ``nlp``: :meth:`clone`), solves each step."""
 
     def __init__(
-        self, scenario: Scenario, config: CECConfig | None = None, nlp: CECNLP | None = None
+        self,
+        scenario: Scenario,
+        config: CECConfig | None = None,
+        nlp: CECNLP | None = None,
+        guide: np.ndarray | None = None,
     ) -> None:
         self.scenario, self.config = scenario, config or CECConfig()
         if nlp is not None and (nlp.scenario != scenario or nlp.config != self.config):
             raise ValueError("nlp: built for another scenario or configuration")
         self.nlp = nlp if nlp is not None else CECNLP(scenario, self.config)
+        self.guide_mode = self.config.guide_mode(scenario)
+        if guide is None and nlp is None and self.guide_mode != "off":
+            guide = _noise_free_controls(scenario)
+        self.guide = guide  # controls [T_episode, 2] of the noise-free optimum, or None
         self.horizon = self.config.horizon
         self._ref = scenario.reference_table()
         self._low, self._high = np.array(scenario.control_low), np.array(scenario.control_high)
@@ -95,7 +104,7 @@ class CECController:
 
     def clone(self) -> "CECController":
         """A fresh controller (cold, zero counters) sharing this one's compiled NLP."""
-        return CECController(self.scenario, self.config, nlp=self.nlp)
+        return CECController(self.scenario, self.config, nlp=self.nlp, guide=self.guide)
 
     def reset(self) -> None:
         """Forget the warm start (the next solve starts cold). Counters are kept."""
@@ -128,6 +137,9 @@ class CECController:
                 status = "ok" if name == cfg.solver else "ok_fallback_solver"
                 break
         raw, status, more, restarted = self._multi_start(state, k, p, raw, status)
+        if self.guide_mode == "every_step" and self.guide is not None and not restarted:
+            raw, status, extra = self._guided(state, k, p, raw, status)
+            more += extra
         if raw is not None and raw.success:
             plan_u = np.clip(raw.w[nlp.idx_u], self._low, self._high)
             plan_x = np.vstack([state[None], raw.w[nlp.idx_x]])
@@ -162,6 +174,8 @@ class CECController:
             if prev[0] == k - 1 and first.cost <= (1 + cfg.switch_margin) * prev[1]:  # type: ignore[union-attr]
                 return raw, status, 0, False
         guesses = [self._cold_guess(state, k)]
+        if self.guide is not None:
+            guesses.append(self._guide_guess(state, k))
         if mode == "always" or not contact_free:
             turns = [np.tile([self._low[0], w], (self.horizon, 1)) for w in self.scenario.w_bounds]
             guesses += [self._rolled_out(state, u) for u in turns]
@@ -180,6 +194,28 @@ class CECController:
         if best is not first:
             self.restarts["improved"] += 1
         return best, status if first is not None else "ok", iterations, True
+
+    def _guided(
+        self, state: np.ndarray, k: int, p: np.ndarray, raw: RawSolve | None, status: Status
+    ) -> tuple[RawSolve | None, Status, int]:
+        """``guide = "every_step"``: also solve from the guide; keep it if strictly cheaper."""
+        result = self.nlp.solve(self.config.solver, p, self._guide_guess(state, k))
+        first = raw if raw is not None and raw.success else None
+        if not result.success or (first is not None and result.cost >= first.cost):
+            return raw, status, max(result.iterations, 0)
+        self.restarts["guided"] += 1
+        return result, status if first is not None else "ok", max(result.iterations, 0)
+
+    def _guide_guess(self, state: np.ndarray, k: int) -> np.ndarray:
+        """The guide's controls for steps k … k + T − 1, rolled out from the state; past the
+        episode the guide's last period repeats (the reference is periodic)."""
+        assert self.guide is not None
+        steps, period = self.guide.shape[0], self.scenario.period_steps
+        j = int(k) + np.arange(self.horizon)
+        if period <= steps:
+            late = steps - period + (j - steps) % period
+            j = np.where(j < steps, j, late)
+        return self._rolled_out(state, self.guide[np.minimum(j, steps - 1)])
 
     def _fallback_plan(self, state: np.ndarray, k: int) -> tuple[Status, np.ndarray]:
         """No plan converged: (status, controls [T, 2]) of the shifted plan or the safe control."""
@@ -234,6 +270,19 @@ class CECController:
     def _rolled_out(self, state: np.ndarray, controls: np.ndarray) -> np.ndarray:
         """The guess of ``controls`` [T, 2] and their rollout from the state."""
         return self.nlp.assemble(state, controls, self.nlp.rollout(state, controls))
+
+
+def _noise_free_controls(scenario: Scenario) -> np.ndarray | None:
+    """The guide: the controls [T, 2] of the noise-free full-episode optimum (None, with a
+    warning, if its NLP did not converge from any start)."""
+    from torchctrl.bound import noise_free_plan
+
+    plan = noise_free_plan(scenario)
+    if plan is None:
+        message = f"{scenario.name}: the guide's NLP did not converge; the CEC runs without it"
+        warnings.warn(message, RuntimeWarning, stacklevel=3)
+        return None
+    return np.clip(plan[1], scenario.control_low, scenario.control_high)
 
 
 class CECPolicy:

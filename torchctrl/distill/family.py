@@ -98,7 +98,7 @@ def family_obstacles(scenario: Scenario, noise_risk: float) -> np.ndarray:
             f"obstacles: the family network takes at most {MAX_OBSTACLES}, "
             f"{scenario.name} has {obstacles.shape[0]}"
         )
-    sigma = max(scenario.noise_std[0], scenario.noise_std[1])
+    sigma = scenario.position_sigma
     inflated = obstacles.copy()
     inflated[:, 2] += NormalDist().inv_cdf(1.0 - noise_risk) * sigma
     ref = scenario.reference_table()[:, :2]

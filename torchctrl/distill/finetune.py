@@ -53,7 +53,7 @@ class FinetuneConfig:
     """Noise draws B per update."""
     steps: int | None = None
     """Steps T of each differentiable rollout (default: the scenario's episode length)."""
-    lr: float = 1e-4
+    lr: float = 3e-4
     """Adam learning rate."""
     grad_clip: float = 1.0
     """Global gradient-norm clip."""
@@ -105,7 +105,7 @@ class FinetuneConfig:
 
 def barrier_margin(scenario: Scenario, collision_risk: float) -> float:
     """m = z_{1−ε} · max(σ_x, σ_y): one step of position noise crosses m with probability ε."""
-    sigma = max(scenario.noise_std[0], scenario.noise_std[1])
+    sigma = scenario.position_sigma
     return NormalDist().inv_cdf(1.0 - collision_risk) * sigma
 
 

@@ -76,7 +76,7 @@ def auto_xy_range(scenario: Scenario, points: int) -> float:
         d_speed = max(d_speed, ahead)
     x0, y0, _ = scenario.initial_state
     e0 = math.hypot(x0 - ref[0, 0], y0 - ref[0, 1])
-    sigma = max(scenario.noise_std[0], scenario.noise_std[1])
+    sigma = scenario.position_sigma
     r0 = max(e0, keep_out) + best_drift + d_speed + 3.0 * sigma
     guard = (points - 1) / (points - 3) if points > 3 else 2.0
     return max(r0 * guard, dt * v_max)

@@ -182,7 +182,7 @@ class GpiTabularPolicy(TrackingPolicy):
         self.use_next_collision = next_collision is not None and obs.shape[0] > 0
         self.collision_cost = float(next_collision[0]) if next_collision is not None else 0.0
         self.collision_margin = float(next_collision[1]) if next_collision is not None else 0.0
-        self.position_sigma = float(max(scenario.noise_std[0], scenario.noise_std[1]))
+        self.position_sigma = float(scenario.position_sigma)
         self.register_buffer("table", policy.to(torch.int16).reshape(n, nx, ny, nt).cpu())
         table_values = values[:, : grid.n_states].to(f32).reshape(n, nx, ny, nt).cpu()
         # one V_lost node each side of x and y: Ṽ blends into V_lost over one cell outside

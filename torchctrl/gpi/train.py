@@ -123,7 +123,7 @@ def lookahead_margin(config: GpiConfig, scenario: Scenario) -> float:
     """The lookahead's back-off in metres: ``lookahead_margin`` if set, else z·max(σx, σy)."""
     if config.lookahead_margin is not None:
         return float(config.lookahead_margin)
-    return config.lookahead_margin_sigmas * max(scenario.noise_std[0], scenario.noise_std[1])
+    return config.lookahead_margin_sigmas * scenario.position_sigma
 
 
 def lookahead_candidates(scenario: Scenario, grid: tuple[int, int]) -> torch.Tensor:

@@ -98,7 +98,7 @@ def mdp_margin(scenario: Scenario, config: MDPConfig) -> float:
     """The collision margin m in metres: ``collision_margin`` if given, else z·max(σx, σy)."""
     if config.collision_margin is not None:
         return float(config.collision_margin)
-    return config.margin_sigmas * max(scenario.noise_std[0], scenario.noise_std[1])
+    return config.margin_sigmas * scenario.position_sigma
 
 
 def _phi_cdf(z: Tensor) -> Tensor:
@@ -259,7 +259,7 @@ def _next_collision_cost(scenario: Scenario, config: MDPConfig, px: Tensor, py: 
     total = torch.zeros(shape, dtype=torch.float32, device=px.device)
     if not scenario.obstacles or config.collision_cost == 0.0:
         return total
-    sigma = max(scenario.noise_std[0], scenario.noise_std[1])
+    sigma = scenario.position_sigma
     px32, py32 = px.to(torch.float32), py.to(torch.float32)
     margin = mdp_margin(scenario, config)
     for obs in scenario.obstacles:
