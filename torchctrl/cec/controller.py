@@ -6,7 +6,8 @@ a safe control (v_min, turning towards α). The multi-start also solves from the
 hard turns at v_min (a local solve keeps its guess's side of an obstacle, and a warm-start chain
 can stay on the worse side; ``multi_start = "cold"`` also solves the cold guess whenever the
 plan's cost rose by more than the switch margin since the previous step, as one falling behind
-an obstacle does).
+an obstacle does). The guide (``CECConfig.guide``) adds a global guess: the noise-free
+full-episode optimum's controls from step k on, rolled out from the state.
 """
 
 import math
