@@ -16,6 +16,7 @@ from torchctrl.distill.finetune import (
 )
 from torchctrl.distill.network import MLPPolicy
 from torchctrl.metrics import mean_stage_cost_of as mean_stage_cost
+from torchctrl.model import dynamics, error_state, other_plant, reference_state, stage_cost
 from torchctrl.scenario import ConfigError, preset
 from torchctrl.sim import simulate
 
@@ -51,6 +52,63 @@ def test_gradient_matches_finite_differences():
             flat[i] = saved
             numeric = (up - down) / 2e-6
             assert abs(numeric - float(grad[i])) <= 1e-5 * max(1.0, abs(numeric))
+
+
+def test_truncated_windows_keep_the_loss_and_cut_the_gradient_at_their_edges():
+    scenario = preset("seed")
+    policy = _tiny_policy(scenario).double()
+    x0 = torch.tensor([[1.0, 1.05, 1.0], [0.8, 1.2, 0.3]], dtype=torch.float64)
+    noise = 0.04 * torch.randn(2, 6, 3, generator=torch.Generator().manual_seed(2)).double()
+    other = torch.tensor([False, True])
+
+    def value_and_grad(window):
+        policy.zero_grad()
+        cost, barrier, _ = closed_loop_loss(
+            policy, scenario, x0, noise, other, 0.3, 50.0, window=window
+        )
+        (cost + barrier).backward()
+        grad = torch.cat([p.grad.reshape(-1) for p in policy.parameters()]).clone()
+        return (cost + barrier).item(), grad
+
+    full, full_grad = value_and_grad(None)
+    whole, whole_grad = value_and_grad(6)
+    cut, cut_grad = value_and_grad(2)
+    assert full == whole == pytest.approx(cut, abs=0.0)
+    torch.testing.assert_close(whole_grad, full_grad)
+    assert (cut_grad - full_grad).abs().max() > 1e-6 * full_grad.abs().max()
+
+    # window 1: each action's gradient reaches only the next state's cost and barrier, so it
+    # is the sum over k of one-step losses from the (constant) visited state x_k at time k
+    with torch.no_grad():
+        states = [x0]
+        for k in range(5):
+            u = policy.act(states[-1], torch.full((2,), k, dtype=torch.int64))
+            nxt = torch.where(
+                other.reshape(-1, 1),
+                dynamics(states[-1], u, scenario.dt, other_plant(scenario.plant), noise[:, k]),
+                dynamics(states[-1], u, scenario.dt, scenario.plant, noise[:, k]),
+            )
+            states.append(nxt)
+    _, one_grad = value_and_grad(1)
+    obstacles = torch.tensor(
+        [[o.x, o.y, o.radius + scenario.robot_radius] for o in scenario.obstacles]
+    ).double()
+    policy.zero_grad()
+    total = 0.0
+    for k, x in enumerate(states):
+        u = policy.act(x, torch.full((2,), k, dtype=torch.int64))
+        ref = reference_state(scenario, torch.tensor([k]))[0].double().expand(2, 3)
+        total = total + stage_cost(error_state(x, ref), u, scenario.cost).mean()
+        nxt = torch.where(
+            other.reshape(-1, 1),
+            dynamics(x, u, scenario.dt, other_plant(scenario.plant), noise[:, k]),
+            dynamics(x, u, scenario.dt, scenario.plant, noise[:, k]),
+        )
+        gap = torch.cdist(nxt[:, :2], obstacles[:, :2]) - obstacles[:, 2]
+        total = total + (50.0 * torch.relu(0.3 - gap).square()).sum(dim=1).mean()
+    (total / 6).backward()
+    manual = torch.cat([p.grad.reshape(-1) for p in policy.parameters()])
+    torch.testing.assert_close(one_grad, manual)
 
 
 def test_mean_stage_cost_of_the_reference_is_its_control_effort():

@@ -53,6 +53,9 @@ class FinetuneConfig:
     """Noise draws B per update."""
     steps: int | None = None
     """Steps T of each differentiable rollout (default: the scenario's episode length)."""
+    window: int | None = None
+    """Truncated backpropagation: the state is detached every this many steps, so a gradient
+    reaches back at most this far (None: through the whole rollout)."""
     lr: float = 3e-4
     """Adam learning rate."""
     grad_clip: float = 1.0
@@ -85,7 +88,7 @@ class FinetuneConfig:
     def __post_init__(self) -> None:
         for name, low in _INT_MINIMUMS:
             require_int(getattr(self, name), name, low)
-        for name in ("steps", "threads"):
+        for name in ("steps", "window", "threads"):
             if getattr(self, name) is not None:
                 require_int(getattr(self, name), name, 1)
         for name in ("lr", "grad_clip", "barrier_weight", "contact_weight", "robust_noise_scale"):
@@ -118,6 +121,7 @@ def closed_loop_loss(
     margin: float,
     barrier_weight: float,
     contact_weight: float = 0.0,
+    window: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Differentiable rollout from x0 [B, 3] with the noise [B, T, 3] (``other`` [B] bool:
     the draws on the other plant model): (mean stage cost, mean barrier with m = ``margin``,
@@ -131,6 +135,8 @@ def closed_loop_loss(
     x, cost, barrier = x0, x0.new_zeros(()), x0.new_zeros(())
     closest = x0.new_full((), float("inf"))
     for k in range(steps):
+        if window and k and k % window == 0:
+            x = x.detach()
         ks = torch.full((batch,), k, dtype=torch.int64)
         u = policy.act(x, ks)
         cost = cost + stage_cost(error_state(x, ref[k].expand(batch, 3)), u, scenario.cost).mean()
@@ -281,7 +287,9 @@ def _update(
     steps = config.steps or scenario.episode_steps
     noise, other = _draws(scenario, config, run.iteration, steps)
     weights = (margin, config.barrier_weight, config.contact_weight)
-    cost, barrier, closest = closed_loop_loss(run.policy, scenario, x0, noise, other, *weights)
+    cost, barrier, closest = closed_loop_loss(
+        run.policy, scenario, x0, noise, other, *weights, window=config.window
+    )
     run.optimiser.zero_grad(set_to_none=True)
     (cost + barrier).backward()
     grad_norm = float(torch.nn.utils.clip_grad_norm_(run.policy.parameters(), config.grad_clip))
