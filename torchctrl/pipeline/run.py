@@ -479,7 +479,9 @@ def build_stages(plan: PipelinePlan) -> list[Stage]:
     distill_key = {"distill": distilled, "summary_seeds": plan.config.seed_count}
     distill_key.update(out=str(plan.mlp), scenarios=scenarios)
     start = str(_state_file(plan.mlp_distilled))
-    finetune_key = {"finetune": plan.finetune.to_dict(), "start": start, "scenarios": scenarios}
+    # ``window`` came later; at its default (None: full backpropagation) the key stays the old one
+    tuned = {k: v for k, v in plan.finetune.to_dict().items() if (k, v) != ("window", None)}
+    finetune_key = {"finetune": tuned, "start": start, "scenarios": scenarios}
     return [
         Stage(
             "gpi",
