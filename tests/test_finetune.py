@@ -26,13 +26,19 @@ def _tiny_policy(scenario, seed=0):
     return MLPPolicy(scenario, NetworkConfig(ref_offsets=(0, 2), hidden=(6,)))
 
 
-def test_gradient_matches_finite_differences():
+def _near_the_obstacle(noise_seed):
+    """Seed scenario, a float64 tiny policy, two starts next to the obstacle at (1, 2) (so the
+    barrier is active), 6 steps of noise, the second draw on the other plant."""
     scenario = preset("seed")
-    # start next to the obstacle at (1, 2) so the barrier is active
     policy = _tiny_policy(scenario).double()
     x0 = torch.tensor([[1.0, 1.05, 1.0], [0.8, 1.2, 0.3]], dtype=torch.float64)
-    noise = 0.04 * torch.randn(2, 6, 3, generator=torch.Generator().manual_seed(1)).double()
-    other = torch.tensor([False, True])
+    gen = torch.Generator().manual_seed(noise_seed)
+    noise = 0.04 * torch.randn(2, 6, 3, generator=gen).double()
+    return scenario, policy, x0, noise, torch.tensor([False, True])
+
+
+def test_gradient_matches_finite_differences():
+    scenario, policy, x0, noise, other = _near_the_obstacle(1)
 
     def loss() -> torch.Tensor:
         cost, barrier, _ = closed_loop_loss(policy, scenario, x0, noise, other, 0.3, 50.0)
@@ -55,11 +61,7 @@ def test_gradient_matches_finite_differences():
 
 
 def test_truncated_windows_keep_the_loss_and_cut_the_gradient_at_their_edges():
-    scenario = preset("seed")
-    policy = _tiny_policy(scenario).double()
-    x0 = torch.tensor([[1.0, 1.05, 1.0], [0.8, 1.2, 0.3]], dtype=torch.float64)
-    noise = 0.04 * torch.randn(2, 6, 3, generator=torch.Generator().manual_seed(2)).double()
-    other = torch.tensor([False, True])
+    scenario, policy, x0, noise, other = _near_the_obstacle(2)
 
     def value_and_grad(window):
         policy.zero_grad()
