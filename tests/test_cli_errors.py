@@ -129,13 +129,12 @@ def test_ctrl_c_prints_one_line_and_exits_130() -> None:
     code = (
         "import os, signal, sys\n"
         "from torchctrl.cli import main\n"
+        # a run started in the background (``cmd &`` without job control) inherits SIGINT
+        # ignored, and Python then installs no KeyboardInterrupt handler: restore a terminal's
+        "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
         "signal.signal(signal.SIGALRM, lambda *_: os.kill(os.getpid(), signal.SIGINT))\n"
-        # Ctrl-C every second from 1.5 s on, like a user pressing it again: one that lands in a
-        # library's import under a bare ``except`` (seen on a loaded machine) is not the last
-        "signal.setitimer(signal.ITIMER_REAL, 1.5, 1.0)\n"
-        "code = main(['eval', '--seeds', '20000', '--scenario', 'seed'])\n"
-        "signal.setitimer(signal.ITIMER_REAL, 0)\n"
-        "sys.exit(code)\n"
+        "signal.setitimer(signal.ITIMER_REAL, 1.5)\n"
+        "sys.exit(main(['eval', '--seeds', '20000', '--scenario', 'seed']))\n"
     )
     env = {**os.environ, "PYTHONWARNINGS": "ignore::DeprecationWarning"}
     proc = subprocess.run(
