@@ -75,22 +75,24 @@ def test_truncated_windows_keep_the_loss_and_cut_the_gradient_at_their_edges():
     full, full_grad = value_and_grad(None)
     whole, whole_grad = value_and_grad(6)
     cut, cut_grad = value_and_grad(2)
-    assert full == whole == pytest.approx(cut, abs=0.0)
+    assert full == whole == cut
     torch.testing.assert_close(whole_grad, full_grad)
     assert (cut_grad - full_grad).abs().max() > 1e-6 * full_grad.abs().max()
+
+    def step(x, k):
+        """(u_k, x_{k+1}) of each draw on its own plant."""
+        u = policy.act(x, torch.full((2,), k, dtype=torch.int64))
+        alt = dynamics(x, u, scenario.dt, other_plant(scenario.plant), noise[:, k])
+        return u, torch.where(
+            other.reshape(-1, 1), alt, dynamics(x, u, scenario.dt, scenario.plant, noise[:, k])
+        )
 
     # window 1: each action's gradient reaches only the next state's cost and barrier, so it
     # is the sum over k of one-step losses from the (constant) visited state x_k at time k
     with torch.no_grad():
         states = [x0]
         for k in range(5):
-            u = policy.act(states[-1], torch.full((2,), k, dtype=torch.int64))
-            nxt = torch.where(
-                other.reshape(-1, 1),
-                dynamics(states[-1], u, scenario.dt, other_plant(scenario.plant), noise[:, k]),
-                dynamics(states[-1], u, scenario.dt, scenario.plant, noise[:, k]),
-            )
-            states.append(nxt)
+            states.append(step(states[-1], k)[1])
     _, one_grad = value_and_grad(1)
     obstacles = torch.tensor(
         [[o.x, o.y, o.radius + scenario.robot_radius] for o in scenario.obstacles]
@@ -98,14 +100,9 @@ def test_truncated_windows_keep_the_loss_and_cut_the_gradient_at_their_edges():
     policy.zero_grad()
     total = 0.0
     for k, x in enumerate(states):
-        u = policy.act(x, torch.full((2,), k, dtype=torch.int64))
+        u, nxt = step(x, k)
         ref = reference_state(scenario, torch.tensor([k]))[0].double().expand(2, 3)
         total = total + stage_cost(error_state(x, ref), u, scenario.cost).mean()
-        nxt = torch.where(
-            other.reshape(-1, 1),
-            dynamics(x, u, scenario.dt, other_plant(scenario.plant), noise[:, k]),
-            dynamics(x, u, scenario.dt, scenario.plant, noise[:, k]),
-        )
         gap = torch.cdist(nxt[:, :2], obstacles[:, :2]) - obstacles[:, 2]
         total = total + (50.0 * torch.relu(0.3 - gap).square()).sum(dim=1).mean()
     (total / 6).backward()
