@@ -135,7 +135,7 @@ def closed_loop_loss(
     x, cost, barrier = x0, x0.new_zeros(()), x0.new_zeros(())
     closest = x0.new_full((), float("inf"))
     for k in range(steps):
-        if window and k % window == 0:  # (detaching x0 is a no-op)
+        if window and k and k % window == 0:
             x = x.detach()
         ks = torch.full((batch,), k, dtype=torch.int64)
         u = policy.act(x, ks)
