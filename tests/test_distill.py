@@ -292,3 +292,17 @@ def test_dagger_rollout_is_driven_by_the_learner_and_labelled_by_the_cec(
     # β = 1: the CEC drives, so the applied controls are the labels
     data1, rollouts1 = collect_dagger([scenario], learner, [5], beta=1.0, progress=False)
     torch.testing.assert_close(rollouts1[0].controls[0, data1.k].float(), data1.controls)
+
+
+def test_dagger_labelling_runs_in_a_pool_only_where_the_labels_are_costly() -> None:
+    from torchctrl.cec import CECConfig
+    from torchctrl.scenario import Obstacle, preset
+
+    config, teacher = DistillConfig(workers=2), CECConfig()
+    seed = preset("seed")  # the guide is off: labels are cheap, a pool per round is not worth it
+    assert config.labelling([seed], teacher).workers == 1
+    assert config.labelling([seed]).workers == 1
+    narrow = seed.replace(obstacles=(Obstacle(0.0, 2.0, 0.5), Obstacle(2.0, 2.0, 0.5)))
+    assert teacher.guide_mode(narrow) == "every_step"  # two NLP solves or more per label
+    assert config.labelling([seed, narrow], teacher).workers == 2
+    assert DistillConfig(workers=1).labelling([narrow], teacher).workers == 1

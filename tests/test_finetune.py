@@ -37,14 +37,18 @@ def _near_the_obstacle(noise_seed):
     return scenario, policy, x0, noise, torch.tensor([False, True])
 
 
-def test_gradient_matches_finite_differences():
+@pytest.mark.parametrize("chance_z", [None, 3.0])
+def test_gradient_matches_finite_differences(chance_z):
     scenario, policy, x0, noise, other = _near_the_obstacle(1)
 
     def loss() -> torch.Tensor:
-        cost, barrier, _ = closed_loop_loss(policy, scenario, x0, noise, other, 0.3, 50.0)
+        cost, barrier, _ = closed_loop_loss(
+            policy, scenario, x0, noise, other, 0.3, 50.0, chance_z=chance_z
+        )
         return cost + barrier
 
-    assert closed_loop_loss(policy, scenario, x0, noise, other, 0.3, 50.0)[1].item() > 0
+    barrier = closed_loop_loss(policy, scenario, x0, noise, other, 0.3, 50.0, chance_z=chance_z)[1]
+    assert barrier.item() > 0
     policy.zero_grad()
     loss().backward()
     for param in policy.net.parameters():
@@ -108,6 +112,30 @@ def test_truncated_windows_keep_the_loss_and_cut_the_gradient_at_their_edges():
     (total / 6).backward()
     manual = torch.cat([p.grad.reshape(-1) for p in policy.parameters()])
     torch.testing.assert_close(one_grad, manual)
+
+
+def test_chance_barrier_is_the_batch_quantile_shortfall_of_the_clearance():
+    scenario, policy, x0, noise, other = _near_the_obstacle(3)
+    z, weight = 2.0, 50.0
+    _, barrier, _ = closed_loop_loss(
+        policy, scenario, x0, noise, other, 99.0, weight, chance_z=z
+    )  # the margin (99 m) must not matter
+    centres = torch.tensor([[o.x, o.y] for o in scenario.obstacles], dtype=torch.float64)
+    keep_out = [o.radius + scenario.robot_radius for o in scenario.obstacles]
+    expected, x = 0.0, x0
+    with torch.no_grad():
+        for k in range(noise.shape[1]):
+            u = policy.act(x, torch.full((2,), k, dtype=torch.int64))
+            alt = dynamics(x, u, scenario.dt, other_plant(scenario.plant), noise[:, k])
+            own = dynamics(x, u, scenario.dt, scenario.plant, noise[:, k])
+            x = torch.where(other.reshape(-1, 1), alt, own)
+            for centre, rho in zip(centres, keep_out, strict=True):
+                gap = (x[:, :2] - centre).norm(dim=1) - rho  # both draws' clearance
+                expected += weight * max(0.0, z * float(gap.std()) - float(gap.mean())) ** 2
+    assert expected > 0
+    assert barrier.item() == pytest.approx(expected / noise.shape[1], rel=1e-9)
+    far = closed_loop_loss(policy, scenario, x0, noise, other, 0.3, weight, chance_z=-50.0)[1]
+    assert far.item() == 0.0  # z·s − μ < 0 everywhere: the constraint is slack
 
 
 def test_mean_stage_cost_of_the_reference_is_its_control_effort():

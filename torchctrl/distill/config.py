@@ -5,11 +5,11 @@ invalid values raise :class:`torchctrl.scenario.ConfigError` naming the field.""
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
-from torchctrl.scenario import require, require_int
+from torchctrl.scenario import Scenario, require, require_int
 
 ACTIVATIONS = ("tanh", "silu", "relu", "elu")  # hidden-layer activations
 
@@ -165,12 +165,20 @@ class DistillConfig:
 
         return ParallelConfig(self.backend, self.workers, self.address)
 
-    def labelling(self) -> Any:
-        """:meth:`parallel` for the DAgger labelling (one process here for ``"local"``: a pool
-        per round would cost more than it saves on a few cores)."""
+    def labelling(self, scenarios: Sequence[Scenario] = (), teacher: Any = None) -> Any:
+        """:meth:`parallel` for the DAgger labelling. With ``"local"`` it is one process here:
+        a pool per round (spawn, imports and a solver build per process: seconds) costs more
+        than it saves on cheap labels, unless the ``teacher`` (a ``CECConfig``) solves the
+        guide's NLP at every step on one of ``scenarios`` (its ``guide_mode`` is
+        ``"every_step"``: two NLP solves or more per label, seconds per rollout); then the pool
+        of :attr:`workers`."""
         from torchctrl.parallel import ParallelConfig
 
-        return ParallelConfig(workers=1) if self.backend == "local" else self.parallel()
+        costly = teacher is not None and any(
+            teacher.guide_mode(scenario) == "every_step" for scenario in scenarios
+        )
+        local_serial = self.backend == "local" and not costly
+        return ParallelConfig(workers=1) if local_serial else self.parallel()
 
     def teacher(self) -> Any:
         """The labelling CEC's config: the default at :attr:`teacher_collision_risk`."""

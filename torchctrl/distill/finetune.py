@@ -7,6 +7,9 @@ Over B noise draws w^(b) rolled out through the differentiable plant, φ minimis
 
 with L the aligned stage cost, c_{k,j} = ‖p_k − o_j‖ − ρ_j − r_robot, m = z_{1−ε}·σ_p (σ_p the
 per-step position noise), s_b ~ U(noise_scale); a share of the draws uses the other plant.
+With ``safety = "chance"`` the per-draw margin term becomes one chance constraint per step k
+and obstacle j over the batch: λ·relu(z_{1−ε}·s_kj − μ_kj)², μ_kj and s_kj the batch mean and
+std of c_kj (every draw's clearance moves the gradient, not only the few inside the margin).
 
 Every ``val_every`` updates the policy runs in the float64 simulator on held-out seeds, both
 plants, at the scenario's noise (no seed may collide) and at ``robust_noise_scale`` times it (at
@@ -23,7 +26,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from statistics import NormalDist
-from typing import Any
+from typing import Any, Literal
 
 import torch
 
@@ -61,11 +64,16 @@ class FinetuneConfig:
     grad_clip: float = 1.0
     """Global gradient-norm clip."""
     collision_risk: float = 1e-3
-    """ε: the barrier margin is m = z_{1−ε}·σ_p (σ_p = the larger position noise std)."""
+    """ε: the barrier margin is m = z_{1−ε}·σ_p (σ_p = the larger position noise std); with
+    ``safety = "chance"``, z_{1−ε} is the chance constraint's quantile."""
+    safety: Literal["margin", "chance"] = "margin"
+    """The barrier: per draw, relu(m − c)² (``"margin"``); or the batch's chance constraint
+    relu(z_{1−ε}·std_b(c) − mean_b(c))² per step and obstacle (``"chance"``, see
+    :func:`closed_loop_loss`)."""
     barrier_weight: float = 2000.0
     """λ: weight of the barrier Σ_j relu(m − c_j)² (cost units per m²)."""
     contact_weight: float = 1e6
-    """λ_c: weight of the contact term Σ_j relu(−c_j)² (cost units per m²)."""
+    """λ_c: weight of the contact term Σ_j relu(−c_j)² per draw (cost units per m²; 0: none)."""
     noise_scale: tuple[float, float] = (1.0, 1.5)
     """Each training draw's noise is multiplied by s ~ U(low, high)."""
     other_plant_share: float = 0.5
@@ -91,9 +99,13 @@ class FinetuneConfig:
         for name in ("steps", "window", "threads"):
             if getattr(self, name) is not None:
                 require_int(getattr(self, name), name, 1)
-        for name in ("lr", "grad_clip", "barrier_weight", "contact_weight", "robust_noise_scale"):
+        for name in ("lr", "grad_clip", "barrier_weight", "robust_noise_scale"):
             value = getattr(self, name)
             require(math.isfinite(value) and value > 0, name, f"must be > 0, got {value!r}")
+        value = self.contact_weight
+        ok = math.isfinite(value) and value >= 0
+        require(ok, "contact_weight", f"must be ≥ 0 (0: no contact term), got {value!r}")
+        require(self.safety in ("margin", "chance"), "safety", "must be 'margin' or 'chance'")
         risk = self.collision_risk
         require(0 < risk < 0.5, "collision_risk", f"must be in (0, 0.5), got {risk!r}")
         low, high = self.noise_scale
@@ -122,10 +134,16 @@ def closed_loop_loss(
     barrier_weight: float,
     contact_weight: float = 0.0,
     window: int | None = None,
+    chance_z: float | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Differentiable rollout from x0 [B, 3] with the noise [B, T, 3] (``other`` [B] bool:
     the draws on the other plant model): (mean stage cost, mean barrier with m = ``margin``,
-    λ = ``barrier_weight``, λ_c = ``contact_weight``, min clearance), each a scalar."""
+    λ = ``barrier_weight``, λ_c = ``contact_weight``, min clearance), each a scalar.
+
+    With ``chance_z`` = z the barrier is the batch's chance constraint instead: per step k and
+    obstacle j, with μ_kj and s_kj the mean and std of c_kj over the B draws, it adds
+    λ·relu(z·s_kj − μ_kj)² (P(c_kj < 0) ≤ ε for Gaussian c, z = z_{1−ε}) once, not per draw;
+    ``margin`` is then unused."""
     batch, steps, _ = noise.shape
     plant, alt = scenario.plant, other_plant(scenario.plant)
     obstacles = [[o.x, o.y, o.radius + scenario.robot_radius] for o in scenario.obstacles]
@@ -146,7 +164,11 @@ def closed_loop_loss(
         x = nxt
         if obstacles.shape[0]:
             gap = torch.cdist(x[:, :2], obstacles[:, :2]) - obstacles[:, 2]  # [B, M]
-            penalty = barrier_weight * torch.relu(margin - gap).square()
+            if chance_z is None:
+                penalty = barrier_weight * torch.relu(margin - gap).square()
+            else:
+                shortfall = chance_z * gap.std(dim=0) - gap.mean(dim=0)  # [M]
+                penalty = barrier_weight * torch.relu(shortfall).square().expand_as(gap)
             if contact_weight:
                 penalty = penalty + contact_weight * torch.relu(-gap).square()
             barrier = barrier + penalty.sum(dim=1).mean()
@@ -287,8 +309,10 @@ def _update(
     steps = config.steps or scenario.episode_steps
     noise, other = _draws(scenario, config, run.iteration, steps)
     weights = (margin, config.barrier_weight, config.contact_weight)
+    chance_z = NormalDist().inv_cdf(1.0 - config.collision_risk)
+    chance_z = chance_z if config.safety == "chance" else None
     cost, barrier, closest = closed_loop_loss(
-        run.policy, scenario, x0, noise, other, *weights, window=config.window
+        run.policy, scenario, x0, noise, other, *weights, window=config.window, chance_z=chance_z
     )
     run.optimiser.zero_grad(set_to_none=True)
     (cost + barrier).backward()

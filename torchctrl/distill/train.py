@@ -290,8 +290,9 @@ def _train_phases(
                 seeds, beta = _seeds(first, config.dagger_seeds), config.dagger_beta
                 with torch.no_grad():
                     learner = torch.jit.script(copy.deepcopy(policy).eval())
+                where = config.labelling(scenarios, cec_config)
                 new, _ = collect_dagger(
-                    scenarios, learner, seeds, beta, cec_config, progress, config.labelling()
+                    scenarios, learner, seeds, beta, cec_config, progress, where
                 )
                 data = data.concat(new)
             writer.add_scalar("distill/dataset_size", len(data), rnd)

@@ -479,8 +479,9 @@ def build_stages(plan: PipelinePlan) -> list[Stage]:
     distill_key = {"distill": distilled, "summary_seeds": plan.config.seed_count}
     distill_key.update(out=str(plan.mlp), scenarios=scenarios)
     start = str(_state_file(plan.mlp_distilled))
-    # ``window`` came later; at its default (None: full backpropagation) the key stays the old one
-    tuned = {k: v for k, v in plan.finetune.to_dict().items() if (k, v) != ("window", None)}
+    # ``window`` and ``safety`` came later; at their defaults the key stays the old one
+    later = (("window", None), ("safety", "margin"))
+    tuned = {k: v for k, v in plan.finetune.to_dict().items() if (k, v) not in later}
     finetune_key = {"finetune": tuned, "start": start, "scenarios": scenarios}
     return [
         Stage(
