@@ -230,3 +230,11 @@ def test_validation_agrees_with_the_simulator():
             total += float(stage_cost(err, rollout.controls[b, k], scenario.cost))
         by_hand.append(total / rollout.controls.shape[1])
     assert per_seed.tolist() == pytest.approx(by_hand, rel=1e-12)
+
+
+def test_config_refuses_an_unknown_safety_term_and_a_negative_contact_weight():
+    with pytest.raises(ConfigError, match="safety"):
+        FinetuneConfig(safety="cvar")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="contact_weight"):
+        FinetuneConfig(contact_weight=-1.0)
+    assert FinetuneConfig(contact_weight=0.0, safety="chance").contact_weight == 0.0
