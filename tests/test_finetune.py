@@ -37,6 +37,14 @@ def _near_the_obstacle(noise_seed):
     return scenario, policy, x0, noise, torch.tensor([False, True])
 
 
+def _step(policy, scenario, noise, other, x, k):
+    """(u_k, x_{k+1}) of each draw of a :func:`_near_the_obstacle` batch on its own plant."""
+    u = policy.act(x, torch.full((x.shape[0],), k, dtype=torch.int64))
+    alt = dynamics(x, u, scenario.dt, other_plant(scenario.plant), noise[:, k])
+    own = dynamics(x, u, scenario.dt, scenario.plant, noise[:, k])
+    return u, torch.where(other.reshape(-1, 1), alt, own)
+
+
 @pytest.mark.parametrize("chance_z", [None, 3.0])
 def test_gradient_matches_finite_differences(chance_z):
     scenario, policy, x0, noise, other = _near_the_obstacle(1)
@@ -84,12 +92,7 @@ def test_truncated_windows_keep_the_loss_and_cut_the_gradient_at_their_edges():
     assert (cut_grad - full_grad).abs().max() > 1e-6 * full_grad.abs().max()
 
     def step(x, k):
-        """(u_k, x_{k+1}) of each draw on its own plant."""
-        u = policy.act(x, torch.full((2,), k, dtype=torch.int64))
-        alt = dynamics(x, u, scenario.dt, other_plant(scenario.plant), noise[:, k])
-        return u, torch.where(
-            other.reshape(-1, 1), alt, dynamics(x, u, scenario.dt, scenario.plant, noise[:, k])
-        )
+        return _step(policy, scenario, noise, other, x, k)
 
     # window 1: each action's gradient reaches only the next state's cost and barrier, so it
     # is the sum over k of one-step losses from the (constant) visited state x_k at time k
@@ -125,10 +128,7 @@ def test_chance_barrier_is_the_batch_quantile_shortfall_of_the_clearance():
     expected, x = 0.0, x0
     with torch.no_grad():
         for k in range(noise.shape[1]):
-            u = policy.act(x, torch.full((2,), k, dtype=torch.int64))
-            alt = dynamics(x, u, scenario.dt, other_plant(scenario.plant), noise[:, k])
-            own = dynamics(x, u, scenario.dt, scenario.plant, noise[:, k])
-            x = torch.where(other.reshape(-1, 1), alt, own)
+            x = _step(policy, scenario, noise, other, x, k)[1]
             for centre, rho in zip(centres, keep_out, strict=True):
                 gap = (x[:, :2] - centre).norm(dim=1) - rho  # both draws' clearance
                 expected += weight * max(0.0, z * float(gap.std()) - float(gap.mean())) ** 2
