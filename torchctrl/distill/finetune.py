@@ -303,14 +303,17 @@ class _Run:
 
 
 def _update(
-    run: _Run, scenario: Scenario, config: FinetuneConfig, x0: torch.Tensor, margin: float
+    run: _Run,
+    scenario: Scenario,
+    config: FinetuneConfig,
+    x0: torch.Tensor,
+    margin: float,
+    chance_z: float | None,
 ) -> dict[str, float]:
     """One gradient step on a fresh batch of draws; returns the training figures."""
     steps = config.steps or scenario.episode_steps
     noise, other = _draws(scenario, config, run.iteration, steps)
     weights = (margin, config.barrier_weight, config.contact_weight)
-    chance_z = NormalDist().inv_cdf(1.0 - config.collision_risk)
-    chance_z = chance_z if config.safety == "chance" else None
     cost, barrier, closest = closed_loop_loss(
         run.policy, scenario, x0, noise, other, *weights, window=config.window, chance_z=chance_z
     )
@@ -343,6 +346,8 @@ def finetune(
     if config.threads is not None:
         torch.set_num_threads(config.threads)
     margin = barrier_margin(scenario, config.collision_risk)
+    quantile = NormalDist().inv_cdf(1.0 - config.collision_risk)
+    chance_z = quantile if config.safety == "chance" else None  # closed_loop_loss's chance_z
     ckpt = Path(checkpoint) if checkpoint is not None else None
     run = _Run.begin(start, config, ckpt, resume)
     writer = SummaryWriter(str(logdir)) if logdir is not None else None
@@ -356,7 +361,7 @@ def finetune(
             on_validation(record)
     bar = tqdm(total=config.iterations, initial=run.iteration, disable=not progress)
     while run.iteration < config.iterations:
-        train = _update(run, scenario, config, x0, margin)
+        train = _update(run, scenario, config, x0, margin, chance_z)
         bar.update(1)
         bar.set_postfix(cost=f"{train['cost']:.3f}", barrier=f"{train['barrier']:.3f}")
         for key, value in train.items() if writer is not None else ():
