@@ -4,7 +4,8 @@ seeds, mean stage cost and its ratio to each scenario's perfect-information boun
 For each of ``--scenarios`` random scenarios (``random_scenario(first_scenario + i)``; the
 family trains on seeds from 100 000 up) it exports ``--state`` for the scenario (timed, median
 of ``--export-repeats``), runs it over ``--seeds`` noise seeds on the scenario's own plant,
-and solves the bound with ``--bound-draws`` draws (0: skip it). ``--policy NAME=FILE`` adds a
+and solves the bound with ``--bound-draws`` draws (0: skip it). The export puts the network
+behind the safety shield (``--shield.*``); ``--bare`` also evaluates it without. ``--policy NAME=FILE`` adds a
 scenario's own policy file (e.g. the pipeline's ``mlp.pt`` for ``seed``) to compare with on
 that scenario. Prints one JSON object.
 
@@ -18,7 +19,7 @@ import json
 import statistics
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import tyro
@@ -27,6 +28,7 @@ from torchctrl.bound import BoundConfig, compute_bound, gap_to_bound
 from torchctrl.distill.family import export_family
 from torchctrl.export import load_policy
 from torchctrl.metrics import colliding_seeds, mean_stage_cost
+from torchctrl.policies.shield import ShieldConfig
 from torchctrl.random_scenario import random_scenario
 from torchctrl.scenario import Scenario, load_scenario, require_int
 from torchctrl.sim import simulate
@@ -52,6 +54,10 @@ class BenchFamilyConfig:
     """Exports timed per scenario (the median is reported)."""
     policy: tuple[str, ...] = ()
     """``SCENARIO_NAME=FILE.pt``: a scenario's own policy file, evaluated on the same seeds."""
+    shield: ShieldConfig = field(default_factory=ShieldConfig)
+    """The safety shield the export puts around the network."""
+    bare: bool = False
+    """Also evaluate the network exported without the shield (``"bare"`` in each row)."""
 
     def __post_init__(self) -> None:
         for name, low in (("scenarios", 0), ("first_scenario", 0), ("seeds", 1)):
@@ -80,17 +86,20 @@ def main(config: BenchFamilyConfig) -> dict:
             times = []
             for _ in range(config.export_repeats):
                 start = time.perf_counter()
-                export_family(config.state, scenario, out)
+                export_family(config.state, scenario, out, config.shield)
                 times.append(time.perf_counter() - start)
             row = {"scenario": scenario.name, "obstacles": len(scenario.obstacles),
                    "noise_std": scenario.noise_std[0], "export_s": statistics.median(times),
                    "family": _evaluate(scenario, out, seeds)}  # fmt: skip
+            if config.bare:
+                export_family(config.state, scenario, out, None, pt2=False)
+                row["bare"] = _evaluate(scenario, out, seeds)
             if scenario.name in own:
                 row["own"] = _evaluate(scenario, Path(own[scenario.name]), seeds)
             if config.bound_draws:
                 bound = compute_bound(BoundConfig(draws=config.bound_draws), scenario)
                 row["bound"] = bound.to_dict()["clairvoyant"]["mean_stage_cost"]["mean"]
-                for key in ("family", "own"):
+                for key in ("family", "bare", "own"):
                     if key in row:
                         row[key]["cost_over_bound"] = gap_to_bound(
                             row[key]["mean_stage_cost"], bound

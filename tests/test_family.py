@@ -22,7 +22,9 @@ from torchctrl.distill.family import (
     save_family,
     train_family,
 )
+from torchctrl.distill.network import load_pt2
 from torchctrl.export import load_policy
+from torchctrl.policies.shield import ShieldConfig, ShieldedPolicy
 from torchctrl.random_scenario import random_scenario
 from torchctrl.robustness import scaled
 from torchctrl.scenario import ConfigError, Obstacle, preset
@@ -68,10 +70,10 @@ def test_export_is_the_trained_network_on_the_new_scenario(tmp_path) -> None:
         trained.feature_mean.normal_(0, 1)
     save_family(tmp_path / "family.state.pt", trained, config, random_scenario(100_000), [])
     target = random_scenario(7)
-    pt, pt2 = export_family(tmp_path / "family.state.pt", target, tmp_path / "mlp.pt")
+    pt, pt2 = export_family(tmp_path / "family.state.pt", target, tmp_path / "mlp.pt", None)
     assert pt.is_file() and pt2.is_file()
     policy = load_policy(pt)
-    assert policy.meta["scenario"]["name"] == target.name
+    assert policy.meta["scenario"]["name"] == target.name and policy.meta["kind"] == "mlp"
     member = family_member(target, SMALL, config.noise_risk)
     member.net.load_state_dict(trained.net.state_dict())
     member.feature_mean.copy_(trained.feature_mean)
@@ -81,6 +83,21 @@ def test_export_is_the_trained_network_on_the_new_scenario(tmp_path) -> None:
         torch.testing.assert_close(
             policy(states.float(), k), member(states.float(), k), atol=1e-5, rtol=1e-4
         )
+    # the default export: the same network behind the shield, in the .pt and the .pt2 alike
+    pt, pt2 = export_family(tmp_path / "family.state.pt", target, tmp_path / "shielded.pt")
+    assert pt2 is None  # the shield's .pt2 only on request
+    pt, pt2 = export_family(
+        tmp_path / "family.state.pt", target, tmp_path / "shielded.pt", pt2=True
+    )
+    shielded = load_policy(pt)
+    assert shielded.meta["kind"] == "mlp-shielded"
+    assert shielded.meta["training"]["shield"]["margins_m"] == ShieldConfig().margins(target)
+    eager = ShieldedPolicy(member.eval(), target, ShieldConfig())
+    program, _ = load_pt2(pt2)
+    with torch.no_grad():
+        expected = eager(states.float(), k)
+        torch.testing.assert_close(shielded(states.float(), k), expected, atol=1e-5, rtol=1e-4)
+        torch.testing.assert_close(program(states.float(), k), expected, atol=1e-5, rtol=1e-4)
     other_robot = replace(target, robot_radius=0.4)
     with pytest.raises(ConfigError, match="^robot_radius:"):
         export_family(tmp_path / "family.state.pt", other_robot, tmp_path / "x.pt")

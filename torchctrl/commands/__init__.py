@@ -38,6 +38,7 @@ from torchctrl.io import (
 from torchctrl.metrics import summarize
 from torchctrl.parallel import ParallelConfig
 from torchctrl.pipeline import PipelineConfig, output_dirs, run_pipeline
+from torchctrl.policies.shield import ShieldConfig
 from torchctrl.random_scenario import RandomScenarioConfig, random_scenario
 from torchctrl.scenario import ConfigError, Scenario, load_scenario, require_int
 from torchctrl.sim import Rollout, as_policy
@@ -561,6 +562,15 @@ class FamilyCommand(ProgressOption):
     """With ``train``: the scenarios, rollouts, network and where the labelling runs."""
     logdir: Path = Path("runs/family")
     """With ``train``: TensorBoard run directory (tags distill/…, family/…)."""
+    shield: ShieldConfig = field(default_factory=ShieldConfig)
+    """With ``export``: the predictive safety shield on the scenario's obstacles
+    (``torchctrl.policies.shield``: look-ahead, risk, motion primitives)."""
+    bare: bool = False
+    """With ``export``: write the network without the shield (it does not keep clear of
+    obstacles it was not trained on)."""
+    pt2: bool | None = None
+    """With ``export``: also write the ``torch.export`` file beside ``--out`` (None: only with
+    ``--bare``; behind the shield it adds about 10 s to the export)."""
 
     def __post_init__(self) -> None:
         if self.action == "train":
@@ -577,8 +587,12 @@ class FamilyCommand(ProgressOption):
             print(json.dumps(summary, indent=1))
             return 0
         start = time.perf_counter()
-        pt, pt2 = export_family(self.state, load_scenario(self.scenario), self.out)
-        print(f"wrote {pt} and {pt2} in {time.perf_counter() - start:.1f} s")
+        shield = None if self.bare else self.shield
+        pt, pt2 = export_family(
+            self.state, load_scenario(self.scenario), self.out, shield, self.pt2
+        )
+        wrote = f"{pt} and {pt2}" if pt2 is not None else str(pt)
+        print(f"wrote {wrote} in {time.perf_counter() - start:.1f} s")
         return 0
 
 

@@ -37,6 +37,7 @@ from torchctrl.distill.finetune import load_tagged, network_config
 from torchctrl.distill.network import MLPPolicy, export_mlp
 from torchctrl.io import atomic_write, provenance
 from torchctrl.parallel import ParallelConfig
+from torchctrl.policies.shield import ShieldConfig
 from torchctrl.random_scenario import random_scenario
 from torchctrl.scenario import ConfigError, Scenario, require, require_int
 
@@ -45,6 +46,7 @@ MAX_OBSTACLES = 4
 PHANTOM_MARGIN_M = 5.0  # phantoms sit this far beyond the reference's farthest point
 _WEIGHTS = ("net", "feature_mean", "feature_std")  # what the family file holds of a member
 _SHARED = ("dt", "robot_radius", "v_bounds", "w_bounds")  # what every member must share
+DEFAULT_SHIELD = ShieldConfig()
 
 
 @dataclass(frozen=True)
@@ -250,8 +252,18 @@ def load_family(path: str | Path) -> dict[str, Any]:
     return load_tagged(path, FAMILY_FORMAT, "family state")
 
 
-def export_family(state: str | Path, scenario: Scenario, out: str | Path) -> tuple[Path, Path]:
-    """Write the family network for ``scenario`` as a policy file ``out`` (+ ``.pt2``)."""
+def export_family(
+    state: str | Path,
+    scenario: Scenario,
+    out: str | Path,
+    shield: ShieldConfig | None = DEFAULT_SHIELD,
+    pt2: bool | None = None,
+) -> tuple[Path, Path | None]:
+    """Write the family network for ``scenario`` as a policy file ``out``, behind the predictive
+    safety shield ``shield`` on the scenario's obstacles (None: the bare network, which does not
+    keep clear of obstacles it was not trained on), and with ``pt2`` its ``.pt2`` (None: only
+    for the bare network: ``torch.export`` traces the shield's unrolled look-ahead with a
+    symbolic batch size, which takes longer than the rest of the export)."""
     payload = load_family(state)
     _check_robot(scenario, payload["shared"])
     risk = payload["config"]["noise_risk"]
@@ -260,4 +272,5 @@ def export_family(state: str | Path, scenario: Scenario, out: str | Path) -> tup
     training = {"family": {"state": str(state), "config": payload["config"],
                            "rounds": payload["rounds"], "noise_risk": risk,
                            "max_obstacles": MAX_OBSTACLES}}  # fmt: skip
-    return export_mlp(member.eval(), out, scenario, training)
+    pt2 = shield is None if pt2 is None else pt2
+    return export_mlp(member.eval(), out, scenario, training, shield=shield, pt2=pt2)

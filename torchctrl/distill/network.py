@@ -9,6 +9,7 @@ No ``from __future__ import annotations``: the module is compiled with TorchScri
 import copy
 import io
 import json
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -21,9 +22,12 @@ from torchctrl.distill.features import SceneFeatures
 from torchctrl.export import policy_meta, save_policy
 from torchctrl.io import atomic_write_bytes
 from torchctrl.policies.base import TrackingPolicy
+from torchctrl.policies.shield import ShieldConfig, ShieldedPolicy
 from torchctrl.scenario import Scenario
 
 KIND = "mlp"
+SHIELDED_KIND = "mlp-shielded"
+"""The kind of an MLP exported behind a :class:`~torchctrl.policies.shield.ShieldedPolicy`."""
 
 PT2_SIGNATURE = (
     "u[B, 2] float32 = program(state[B, 3] float32, k[B] int64), B ≥ 1 dynamic; the "
@@ -251,19 +255,32 @@ class UncheckedMLP(nn.Module):
         return torch.maximum(torch.minimum(u, self.policy.u_high), self.policy.u_low)
 
 
-def deployable(policy: MLPPolicy, fused: bool = True) -> TrackingPolicy:
-    """The exported module, in eval mode: :class:`FusedMLPPolicy` of ``policy`` or ``policy``."""
-    return (FusedMLPPolicy(policy) if fused else policy).eval()
+def deployable(
+    policy: MLPPolicy,
+    fused: bool = True,
+    shield: ShieldConfig | None = None,
+    small_batch: int | None = None,
+) -> TrackingPolicy:
+    """The exported module, in eval mode: :class:`FusedMLPPolicy` of ``policy`` or ``policy``,
+    behind a :class:`ShieldedPolicy` on ``policy.scenario`` when ``shield`` is given;
+    ``small_batch`` overrides the fused module's small-batch threshold."""
+    inner: TrackingPolicy = FusedMLPPolicy(policy) if fused else policy
+    if isinstance(inner, FusedMLPPolicy) and small_batch is not None:
+        inner.small_batch = small_batch
+    if shield is not None:
+        inner = ShieldedPolicy(inner, policy.scenario, shield)
+    return inner.eval()
 
 
 def export_pt2(
-    policy: MLPPolicy, path: str | Path, meta: dict[str, Any], fused: bool = True
+    policy: MLPPolicy,
+    path: str | Path,
+    meta: dict[str, Any],
+    fused: bool = True,
+    shield: ShieldConfig | None = None,
 ) -> None:
     """Write ``torch.export`` of :class:`UncheckedMLP` (dynamic batch, one graph) with meta.json."""
-    inner = deployable(policy, fused)
-    if isinstance(inner, FusedMLPPolicy):
-        inner.small_batch = 0
-    module = UncheckedMLP(inner).eval()
+    module = UncheckedMLP(deployable(policy, fused, shield, small_batch=0)).eval()
     example = (torch.tensor([[1.3, 0.0, 1.57], [0.0, 1.0, 0.0]]), torch.tensor([0, 1]))
     batch = torch.export.Dim("batch", min=1, max=1 << 20)
     with torch.no_grad():
@@ -289,16 +306,24 @@ def export_mlp(
     training: dict[str, Any],
     metrics: dict[str, Any] | None = None,
     fused: bool = True,
-) -> tuple[Path, Path]:
-    """Write ``path`` (TorchScript, frozen, kind "mlp") and its ``.pt2``: (pt_path, pt2_path)."""
+    shield: ShieldConfig | None = None,
+    pt2: bool = True,
+) -> tuple[Path, Path | None]:
+    """Write ``path`` (TorchScript, frozen, kind "mlp", or "mlp-shielded" behind ``shield``) and,
+    with ``pt2``, its ``.pt2``: (pt_path, pt2_path or None)."""
     path, policy = Path(path), policy.eval()
     cfg = policy.config
     network = {"ref_offsets": list(cfg.ref_offsets), "hidden": list(cfg.hidden)}
     network |= {"activation": cfg.activation, "feature_clip": cfg.feature_clip}
     network |= {"n_features": policy.features.n_features, "n_parameters": policy.n_parameters}
-    meta = policy_meta(KIND, scenario, {**training, "network": {**network, "fused_export": fused}})
+    training = {**training, "network": {**network, "fused_export": fused}}
+    if shield is not None:
+        training["shield"] = {**asdict(shield), "margins_m": shield.margins(scenario)}
+    meta = policy_meta(KIND if shield is None else SHIELDED_KIND, scenario, training)
     meta["metrics"] = dict(metrics or {})
-    save_policy(deployable(policy, fused), path, meta, freeze=True)
-    pt2 = path.with_suffix(".pt2")
-    export_pt2(policy, pt2, meta, fused)
-    return path, pt2
+    save_policy(deployable(policy, fused, shield), path, meta, freeze=True)
+    if not pt2:
+        return path, None
+    pt2_path = path.with_suffix(".pt2")
+    export_pt2(policy, pt2_path, meta, fused, shield)
+    return path, pt2_path
