@@ -101,12 +101,11 @@ class ShieldConfig:
 class ShieldedPolicy(TrackingPolicy):
     """``u[B, 2] = ShieldedPolicy(state[B, 3], k[B])``: ``base`` behind the shield of the module
     docstring. Buffers: ``centres`` [M, 2], ``keep_out`` [M], ``margins`` [H], ``primitives``
-    [P, 2], ``q_diag`` [2], ``r_diag`` [2]; ``base`` any :class:`TrackingPolicy` (its ``act``)."""
+    [S − 1, 2] (the grid once per hold length), ``hold`` [S] (steps each sequence's first control
+    is held; 1 for π's), ``q_diag`` [2], ``r_diag`` [2]; ``base`` any :class:`TrackingPolicy` (its ``act``)."""
 
     horizon: int
     n_obstacles: int
-    n_primitives: int
-    n_holds: int
     dt: float
     exact: bool
     heading_weight: float
@@ -137,13 +136,11 @@ class ShieldedPolicy(TrackingPolicy):
         self.register_buffer("keep_out", torch.tensor(keep, dtype=f32).reshape(-1))
         self.register_buffer("margins", torch.tensor(config.margins(scenario), dtype=f32))
         prims = torch.tensor(config.primitives(scenario), dtype=f32)
-        self.n_primitives = int(prims.shape[0])
-        self.register_buffer("primitives", prims)
+        self.register_buffer("primitives", prims.repeat(len(config.hold_steps), 1))
         holds = [1] + [
             min(int(n), self.horizon) for n in config.hold_steps for _ in range(len(prims))
         ]
         self.register_buffer("hold", torch.tensor(holds, dtype=torch.int64))
-        self.n_holds = len(config.hold_steps)
         self.register_buffer("q_diag", torch.tensor(scenario.cost.Q, dtype=f32))
         self.register_buffer("r_diag", torch.tensor(scenario.cost.R, dtype=f32))
         self.heading_weight = float(scenario.cost.q)
@@ -193,9 +190,8 @@ class ShieldedPolicy(TrackingPolicy):
         proposal = self.clamp(self.base.act(state, k))
         if self.n_obstacles == 0:
             return proposal
-        batch, n_prim = state.size(0), self.n_primitives
-        prims = self.primitives.repeat(self.n_holds, 1).unsqueeze(0)
-        prims = prims.expand(batch, self.n_holds * n_prim, 2)
+        batch = state.size(0)
+        prims = self.primitives.unsqueeze(0).expand(batch, -1, 2)
         first = torch.cat([proposal.unsqueeze(1), prims], dim=1)  # [B, S, 2]
         cost, worst = self.predict(state, k, first, self.hold)
         safe = worst >= 0.0
