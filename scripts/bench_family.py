@@ -5,9 +5,9 @@ For each of ``--scenarios`` random scenarios (``random_scenario(first_scenario +
 family trains on seeds from 100 000 up) it exports ``--state`` for the scenario (timed, median
 of ``--export-repeats``), runs it over ``--seeds`` noise seeds on the scenario's own plant,
 and solves the bound with ``--bound-draws`` draws (0: skip it). The export puts the network
-behind the safety shield (``--shield.*``); ``--bare`` also evaluates it without. ``--policy NAME=FILE`` adds a
-scenario's own policy file (e.g. the pipeline's ``mlp.pt`` for ``seed``) to compare with on
-that scenario. Prints one JSON object.
+behind the safety shield (``--shield.*``); ``--bare`` also evaluates it without.
+``--policy NAME=FILE`` adds a scenario's own policy file (e.g. the pipeline's ``mlp.pt`` for
+``seed``) to compare with on that scenario. Prints one JSON object.
 
     python scripts/bench_family.py --scenarios 10 --seeds 100 --bound-draws 2
     python scripts/bench_family.py --preset seed --policy seed=checkpoints/mlp.pt

@@ -252,7 +252,7 @@ class UncheckedMLP(nn.Module):
 
     def forward(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         u = self.policy.act(state, k)
-        return torch.maximum(torch.minimum(u, self.policy.u_high), self.policy.u_low)
+        return self.policy.clamp(u)
 
 
 def deployable(

@@ -73,7 +73,10 @@ class TrackingPolicy(nn.Module):
         """The control law, [B, 2]; subclasses override it."""
         raise NotImplementedError("TrackingPolicy.act must be overridden")
 
+    def clamp(self, u: torch.Tensor) -> torch.Tensor:
+        """u clipped into the control bounds, [..., 2]."""
+        return torch.maximum(torch.minimum(u, self.u_high), self.u_low)
+
     def forward(self, state: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         self.check_inputs(state, k)
-        u = torch.nan_to_num(self.act(state, k), nan=0.0)
-        return torch.maximum(torch.minimum(u, self.u_high), self.u_low)
+        return self.clamp(torch.nan_to_num(self.act(state, k), nan=0.0))

@@ -149,10 +149,6 @@ class ShieldedPolicy(TrackingPolicy):
         self.circle = room if config.terminal_set else 0.0
         self.keep_safe_proposal = bool(config.keep_safe_proposal)
 
-    def clamp(self, u: Tensor) -> Tensor:
-        """u clipped into the control bounds, [..., 2]."""
-        return torch.maximum(torch.minimum(u, self.u_high), self.u_low)
-
     def predict(
         self, state: Tensor, k: Tensor, first: Tensor, hold: Tensor
     ) -> tuple[Tensor, Tensor]:
