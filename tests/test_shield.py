@@ -51,10 +51,28 @@ def _brute_force(scenario, base, config, state, k):
             cost += float(stage_cost(e, u, scenario.cost))
             clearance = float(min(obstacle_clearance(x[0], x[1], scenario)))
             worst = min(worst, clearance - margins[h])
-        if config.terminal_set:  # room to circle at (v_min, ±ω_max) around the last state
-            worst = min(worst, clearance - margins[-1] - 2 * low[0] / max(abs(low[1]), high[1]))
-        out.append((np.asarray(first, dtype=float), cost, worst))
-    return out
+        out.append([np.asarray(first, dtype=float), cost, worst, x])
+    if config.terminal_set:  # room to circle at (v_min, ±ω_max) for ever from the last state
+        circling = _circling_clearance(scenario, np.stack([row[3] for row in out]))
+        for row, room in zip(out, circling, strict=True):
+            row[2] = min(row[2], room - margins[-1])
+    return [tuple(row[:3]) for row in out]
+
+
+def _circling_clearance(scenario, states, points=720):
+    """[S]: for each state, the better of circling at (v_min, +ω_max) or (v_min, −ω_max): the
+    least clearance over one whole circle, traced by ``points`` small steps of the exact plant."""
+    turn = max(abs(scenario.control_low[1]), scenario.control_high[1])
+    step = 2 * np.pi / turn / points
+    best = np.full(len(states), -np.inf)
+    for w in (turn, -turn):
+        x, least = states.copy(), np.full(len(states), np.inf)
+        u = np.tile([scenario.control_low[0], w], (len(states), 1))
+        for _ in range(points):
+            x = dynamics(x, u, step, "exact")
+            least = np.minimum(least, np.min(obstacle_clearance(x[:, 0], x[:, 1], scenario), 0))
+        best = np.maximum(best, least)
+    return best
 
 
 @pytest.mark.parametrize(("keep", "terminal"), [(False, True), (True, True), (False, False)])

@@ -10,14 +10,16 @@ control sequences H steps ahead on the scenario's noise-free plant (``plant_step
 
 so S = 1 + P·|hold_steps|. A sequence is *safe* when its worst slack is ≥ 0:
 
-    slack = min( min_{h, j} (c_hj − δ_h),  min_j c_Hj − δ_H − 2·v_min/ω_max ),
+    slack = min( min_{h, j} (c_hj − δ_h),  max_± min_j (‖c±(x_H) − o_j‖ − r − R_j) − δ_H ),
 
-c_hj the predicted clearance of x_h to keep-out disc j (obstacle radius + robot radius) and
-δ_h = z_{1−ε}·σ_{min(h, K)} the CEC's chance-constraint back-off
+c_hj the predicted clearance of x_h to keep-out disc j (centre o_j, radius R_j = obstacle
+radius + robot radius) and δ_h = z_{1−ε}·σ_{min(h, K)} the CEC's chance-constraint back-off
 (:meth:`torchctrl.cec.config.CECConfig.margins`, σ_h of :func:`torchctrl.cec.config.noise_spread`).
 The second term (``terminal_set``) asks the last state to leave room for the robot to circle
-at (v_min, ±ω_max) for ever (that circle stays within 2·v_min/ω_max of x_H), so that a safe
-sequence does not lead into a pocket from which no sequence is safe. The shield returns
+at (v_min, +ω_max) or (v_min, −ω_max) for ever: on the noise-free plant that circle has radius
+r = v_min/ω_max and centre c±(x_H) = p_H ± r·(−sin θ_H, cos θ_H), so its least clearance to
+disc j is ‖c± − o_j‖ − r − R_j. A safe sequence then does not lead into a pocket from which no
+sequence is safe. The shield returns
 
 1. with ``keep_safe_proposal``, u_0 when sequence 0 is safe (π left alone where it is safe);
 2. else the first control of the safe sequence with the least predicted cost
@@ -45,10 +47,11 @@ class ShieldConfig:
 
     horizon: int = 8
     """H: predicted steps per sequence."""
-    collision_risk: float = 1e-5
+    collision_risk: float = 1e-6
     """ε: a predicted state is safe when it is δ_h = z_{1−ε}·σ_{min(h,K)} outside every keep-out
-    disc (the CEC's back-off formula at this ε and K; the CEC's default ε). An episode passes
-    an obstacle for tens of steps, so its risk is tens of times ε."""
+    disc (the CEC's back-off formula at this ε and K). An episode passes an obstacle for tens of
+    steps, so its risk is tens of times ε. The default is ten times below the CEC's, chosen
+    from measurements (README, "One network for a family")."""
     risk_horizon: int | None = 2
     """K: steps of noise a back-off covers. The shield re-plans at every step from the measured
     state, so a predicted state's error is the noise of the few steps before the feedback has
@@ -62,7 +65,8 @@ class ShieldConfig:
     filter); False: the cheapest safe sequence's, even where π's is safe (a one-step rollout)."""
     terminal_set: bool = True
     """A sequence is safe only if its last state x_H also leaves room to circle at
-    (v_min, ±ω_max) for ever: clearance(x_H) ≥ δ_H + 2·v_min/ω_max."""
+    (v_min, +ω_max) or (v_min, −ω_max) for ever: the better circle stays δ_H clear of every
+    keep-out disc (module docstring)."""
     hold_steps: tuple[int, ...] = (1, 2, 4, 8)
     """How many steps each primitive is held before π takes over (≥ H: held throughout)."""
 
@@ -109,7 +113,7 @@ class ShieldedPolicy(TrackingPolicy):
     dt: float
     exact: bool
     heading_weight: float
-    circle: float
+    circle_radius: float  # r = v_min/ω_max of the terminal set (0: no terminal set)
     keep_safe_proposal: bool
     centres: Tensor
     keep_out: Tensor
@@ -145,8 +149,8 @@ class ShieldedPolicy(TrackingPolicy):
         self.register_buffer("r_diag", torch.tensor(scenario.cost.R, dtype=f32))
         self.heading_weight = float(scenario.cost.q)
         turn = max(abs(w) for w in scenario.w_bounds)
-        room = 2.0 * scenario.v_bounds[0] / turn if turn > 0 else float("inf")
-        self.circle = room if config.terminal_set else 0.0
+        radius = scenario.v_bounds[0] / turn if turn > 0 else float("inf")
+        self.circle_radius = radius if config.terminal_set else 0.0
         self.keep_safe_proposal = bool(config.keep_safe_proposal)
 
     def predict(
@@ -161,7 +165,6 @@ class ShieldedPolicy(TrackingPolicy):
         hold_rows = hold.unsqueeze(0).expand(batch, n_seq).reshape(batch * n_seq, 1)
         cost = torch.zeros(batch * n_seq, dtype=state.dtype, device=state.device)
         worst = torch.full_like(cost, float("inf"))
-        last = worst  # the last predicted state's clearance to the nearest keep-out disc
         u = u_first
         for h in range(self.horizon):
             if h > 0:
@@ -175,12 +178,22 @@ class ShieldedPolicy(TrackingPolicy):
             cost = cost + track + self.heading_weight * heading * heading
             gap = x[:, :2].unsqueeze(1) - self.centres.unsqueeze(0)  # [BS, M, 2]
             clearance = torch.linalg.vector_norm(gap, dim=2) - self.keep_out  # [BS, M]
-            last = clearance.min(dim=1).values
-            worst = torch.minimum(worst, last - self.margins[h])
-        # the terminal set: room at x_H to circle at (v_min, ±ω_max) for ever (the circle stays
-        # within 2·v_min/ω_max of x_H), so a safe sequence does not end in a pocket
-        worst = torch.minimum(worst, last - self.margins[-1] - self.circle)
+            worst = torch.minimum(worst, clearance.min(dim=1).values - self.margins[h])
+        if self.circle_radius > 0.0:
+            worst = torch.minimum(worst, self.circling_slack(x) - self.margins[-1])
         return cost.view(batch, n_seq), worst.view(batch, n_seq)
+
+    def circling_slack(self, x: Tensor) -> Tensor:
+        """[N]: the clearance of the better of x's two circles at (v_min, ±ω_max) (radius r,
+        centres p ± r·(−sin θ, cos θ)) to the nearest keep-out disc, min_j ‖c − o_j‖ − r − R_j."""
+        r = self.circle_radius
+        normal = torch.stack([-torch.sin(x[:, 2]), torch.cos(x[:, 2])], dim=1) * r  # [N, 2]
+        best = torch.full_like(x[:, 0], -float("inf"))
+        for side in (1.0, -1.0):
+            gap = (x[:, :2] + side * normal).unsqueeze(1) - self.centres.unsqueeze(0)
+            clearance = torch.linalg.vector_norm(gap, dim=2) - self.keep_out - r  # [N, M]
+            best = torch.maximum(best, clearance.min(dim=1).values)
+        return best
 
     def act(self, state: Tensor, k: Tensor) -> Tensor:
         proposal = self.clamp(self.base.act(state, k))
