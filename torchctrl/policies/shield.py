@@ -148,8 +148,8 @@ class ShieldedPolicy(TrackingPolicy):
         self.register_buffer("q_diag", torch.tensor(scenario.cost.Q, dtype=f32))
         self.register_buffer("r_diag", torch.tensor(scenario.cost.R, dtype=f32))
         self.heading_weight = float(scenario.cost.q)
-        turn = max(abs(w) for w in scenario.w_bounds)
-        radius = scenario.v_bounds[0] / turn if turn > 0 else float("inf")
+        turn = max(abs(w) for w in scenario.w_bounds)  # > 0: a Scenario has ω_min < ω_max
+        radius = scenario.v_bounds[0] / turn  # ≤ 0 when the robot may stop: x_H's own check
         self.circle_radius = radius if config.terminal_set else 0.0
         self.keep_safe_proposal = bool(config.keep_safe_proposal)
 
