@@ -176,24 +176,24 @@ class ShieldedPolicy(TrackingPolicy):
             heading = 1.0 - torch.cos(e[:, 2])
             track = (e[:, :2] * e[:, :2] * self.q_diag).sum(dim=1)
             cost = cost + track + self.heading_weight * heading * heading
-            gap = x[:, :2].unsqueeze(1) - self.centres.unsqueeze(0)  # [BS, M, 2]
-            clearance = torch.linalg.vector_norm(gap, dim=2) - self.keep_out  # [BS, M]
-            worst = torch.minimum(worst, clearance.min(dim=1).values - self.margins[h])
+            worst = torch.minimum(worst, self.nearest_clearance(x[:, :2]) - self.margins[h])
         if self.circle_radius > 0.0:
             worst = torch.minimum(worst, self.circling_slack(x) - self.margins[-1])
         return cost.view(batch, n_seq), worst.view(batch, n_seq)
+
+    def nearest_clearance(self, points: Tensor) -> Tensor:
+        """[N]: min_j ‖p − o_j‖ − R_j, each point p of ``points`` [N, 2] to its nearest disc."""
+        gap = points.unsqueeze(1) - self.centres.unsqueeze(0)  # [N, M, 2]
+        return (torch.linalg.vector_norm(gap, dim=2) - self.keep_out).min(dim=1).values
 
     def circling_slack(self, x: Tensor) -> Tensor:
         """[N]: the clearance of the better of x's two circles at (v_min, ±ω_max) (radius r,
         centres p ± r·(−sin θ, cos θ)) to the nearest keep-out disc, min_j ‖c − o_j‖ − r − R_j."""
         r = self.circle_radius
         normal = torch.stack([-torch.sin(x[:, 2]), torch.cos(x[:, 2])], dim=1) * r  # [N, 2]
-        best = torch.full_like(x[:, 0], -float("inf"))
-        for side in (1.0, -1.0):
-            gap = (x[:, :2] + side * normal).unsqueeze(1) - self.centres.unsqueeze(0)
-            clearance = torch.linalg.vector_norm(gap, dim=2) - self.keep_out - r  # [N, M]
-            best = torch.maximum(best, clearance.min(dim=1).values)
-        return best
+        left = self.nearest_clearance(x[:, :2] + normal)
+        right = self.nearest_clearance(x[:, :2] - normal)
+        return torch.maximum(left, right) - r
 
     def act(self, state: Tensor, k: Tensor) -> Tensor:
         proposal = self.clamp(self.base.act(state, k))
