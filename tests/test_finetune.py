@@ -13,6 +13,8 @@ from torchctrl.distill.finetune import (
     barrier_margin,
     closed_loop_loss,
     finetune,
+    training_record,
+    validation_warning,
 )
 from torchctrl.distill.network import MLPPolicy
 from torchctrl.metrics import mean_stage_cost_of as mean_stage_cost
@@ -180,7 +182,13 @@ def test_a_colliding_start_is_never_replaced_by_a_colliding_update():
     result = finetune(start, _quick_config(), scenario, progress=False)
     assert all(not h["kept"] for h in result.history)
     assert all(h["val"]["colliding_seeds"] > 0 for h in result.history)
-    assert result.selected_iteration == 0
+    assert result.selected_iteration == 0 and not result.passed
+    record = training_record(result, _quick_config())
+    assert record["kept_passed_validation"] is False
+    hits = result.history[0]["val"]["runs"]["exact@1"]["colliding_seeds"]
+    warning = validation_warning(record, "mlp.pt")
+    assert warning is not None and "no fine-tuned network passed validation in 4 updates" in warning
+    assert "mlp.pt holds the starting network" in warning and f"exact@1: {hits}" in warning
     for a, b in zip(result.policy.state_dict().values(), start.state_dict().values(), strict=True):
         assert torch.equal(a, b)
 
@@ -191,6 +199,7 @@ def test_without_obstacles_it_lowers_the_validation_cost_and_resumes_exactly(tmp
     config = _quick_config()
     full = finetune(start, config, scenario, progress=False)
     assert full.history[0]["kept"] and full.selected_iteration > 0
+    assert full.passed and validation_warning(training_record(full, config)) is None
     assert min(h["val"]["score"] for h in full.history[1:]) < full.history[0]["val"]["score"]
     # interrupted after the first validation, then resumed from its checkpoint
     ckpt = tmp_path / "ft.ckpt"

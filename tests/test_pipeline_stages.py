@@ -217,3 +217,6 @@ def test_report_names_the_scenario_and_gives_the_cost_and_its_ratio_to_the_bound
     assert "| gpi | – | 2.000 ± 0.010 | 80.0 ± 1.0 |" in text  # no bound for b
     assert "optimum has a mean stage cost of 0.750" in text and "0.800 ± 0.010 over 10" in text
     assert "Quick" not in markdown_report(records, [], {}, [])
+    assert "Warning" not in text
+    warned = markdown_report(records, [], {}, [], warnings=["no network passed"]).splitlines()
+    assert "**Warning:** no network passed." in warned[: warned.index(captions[0])]

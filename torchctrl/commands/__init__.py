@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 import time
 import typing
 from collections.abc import Sequence
@@ -541,6 +542,8 @@ class FinetuneCommand(ProgressOption):
             progress=self.progress,
         )
         print(outcome)
+        if outcome["warning"] is not None:
+            print(f"warning: {outcome['warning']}", file=sys.stderr)
         return 0
 
 

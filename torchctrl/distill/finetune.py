@@ -185,6 +185,7 @@ class FinetuneResult:
     selected_iteration: int = 0  # update count of the kept policy (0: the starting network)
     margin: float = 0.0  # the barrier margin m (metres)
     seconds: float = 0.0  # wall time
+    passed: bool = True  # the kept network passed validation (False: none did, nor the start)
 
 
 def _validation(policy: MLPPolicy, scenario: Scenario, config: FinetuneConfig) -> dict[str, Any]:
@@ -383,7 +384,8 @@ def finetune(
     kept = copy.deepcopy(start).float()
     kept.load_state_dict(run.best_state)
     seconds = time.perf_counter() - started
-    return FinetuneResult(kept.eval(), run.history, run.selected, margin, seconds)
+    passed = not math.isinf(run.best_score)
+    return FinetuneResult(kept.eval(), run.history, run.selected, margin, seconds, passed)
 
 
 def training_record(result: FinetuneResult, config: FinetuneConfig) -> dict[str, Any]:
@@ -392,11 +394,29 @@ def training_record(result: FinetuneResult, config: FinetuneConfig) -> dict[str,
         "config": config.to_dict(),
         "barrier_margin_m": result.margin,
         "selected_iteration": result.selected_iteration,
+        "kept_passed_validation": result.passed,
         "seconds": result.seconds,
         "validation": [
             {"iteration": h["iteration"], "kept": h["kept"], **h["val"]} for h in result.history
         ],
     }
+
+
+def validation_warning(record: dict[str, Any], name: str = "the file") -> str | None:
+    """None if the kept network of a :func:`training_record` passed validation; else one line
+    saying that no network did and that ``name`` holds the starting network, with its figures."""
+    kept = [
+        v for v in record.get("validation", []) if v["iteration"] == record["selected_iteration"]
+    ]
+    if not kept or kept[0]["passed"]:
+        return None
+    runs = ", ".join(f"{k}: {v['colliding_seeds']}" for k, v in kept[0]["runs"].items())
+    updates = max(v["iteration"] for v in record["validation"])
+    return (
+        f"no fine-tuned network passed validation in {updates} updates: {name} holds the "
+        f"starting network, whose validation seeds collided ({runs} of "
+        f"{record['config']['val_seeds']} each)"
+    )
 
 
 def distilled_file(state_path: str | Path) -> Path:
@@ -415,7 +435,8 @@ def finetune_and_export(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Fine-tune ``start`` (a ``.state.pt``), export the kept network to ``out`` (+ ``.pt2``,
-    ``.state.pt``; training record with the distilled file's), return a JSON-ready summary."""
+    ``.state.pt``; training record with the distilled file's), return a JSON-ready summary
+    (its ``warning``: :func:`validation_warning`, None when the kept network passed)."""
     from torchctrl.distill.network import export_mlp
     from torchctrl.export import PolicyFileError, load_policy
 
@@ -435,6 +456,8 @@ def finetune_and_export(
     return {
         **{"out": str(pt), "pt2": str(pt2), "state": str(state), "seconds": result.seconds},
         **{"selected_iteration": result.selected_iteration, "barrier_margin_m": result.margin},
+        "kept_passed_validation": result.passed,
+        "warning": validation_warning(training["finetune"], str(pt)),
         "start_validation": result.history[0]["val"] if result.history else None,
         "kept_validation": kept["val"] if kept else None,
     }

@@ -167,16 +167,20 @@ def markdown_report(
     table_i_scenario: str | None = None,
     bounds: Mapping[str, Mapping[str, Any]] | None = None,
     sweeps: Sequence[Mapping[str, Any]] = (),
+    warnings: Sequence[str] = (),
 ) -> str:
     """The Markdown report of :func:`torchctrl.metrics.summarize`-style ``kinematic`` and
     ``mujoco`` records (per scenario: a kinematic table, with Table I's column for
     ``table_i_scenario`` and a cost ÷ bound column from ``bounds``, a ``torchctrl bound`` result per
     name; the MuJoCo table), the ``sweeps`` (:func:`noise_sweep_section`) and the ``figures``
     (``{"path", "caption"}``, relative to the report); ``meta``: provenance; ``scenarios``: name →
-    description; ``quick`` opens with :data:`QUICK_BANNER`."""
+    description; ``quick`` opens with :data:`QUICK_BANNER`; each of ``warnings`` (e.g. no
+    fine-tuned network passed validation) is a bold line after the preamble."""
     descriptions = dict(scenarios or {})
     names = list(dict.fromkeys(r["scenario"] for r in kinematic))
     lines = _preamble(kinematic, meta, quick, table_i_scenario in names)
+    for warning in warnings:
+        lines += [f"**Warning:** {warning}.", ""]
     number = 0
     for name in names:
         rows = [r for r in kinematic if r["scenario"] == name]

@@ -17,7 +17,7 @@ from torchctrl.cec import CECPolicy
 from torchctrl.cec.closed_loop import simulate_cec
 from torchctrl.cec.demos import DemoConfig, generate_demos
 from torchctrl.distill.config import DistillConfig
-from torchctrl.distill.finetune import FinetuneConfig, finetune_and_export
+from torchctrl.distill.finetune import FinetuneConfig, finetune_and_export, validation_warning
 from torchctrl.distill.run import train_and_export
 from torchctrl.evaluate import (
     evaluate_policy,
@@ -26,7 +26,7 @@ from torchctrl.evaluate import (
     measure_latency,
     summarize_mujoco,
 )
-from torchctrl.export import update_policy_metrics
+from torchctrl.export import load_policy, update_policy_metrics
 from torchctrl.gpi.train import GpiConfig, train
 from torchctrl.io import atomic_write_bytes, atomic_write_json, atomic_write_text, provenance
 from torchctrl.metrics import summarize
@@ -438,6 +438,9 @@ def stage_report(plan: PipelinePlan) -> dict[str, Any]:
     }
     figures = [gpi_figure, *kinematic["figures"], *mujoco["figures"]]
     meta = provenance()
+    tuning = load_policy(plan.mlp).meta.get("training", {}).get("finetune")
+    warning = validation_warning(tuning, f"`{plan.mlp.name}`") if tuning else None
+    warnings = [] if warning is None else [warning]
     record = {
         "config": dict(report.config),
         "quick": report.quick,
@@ -449,9 +452,11 @@ def stage_report(plan: PipelinePlan) -> dict[str, Any]:
         "figures": figures,
         "bounds": dict(bounds) if bounds else None,
         "noise_sweeps": kinematic.get("sweeps", []),
+        "warnings": warnings,
     }
     atomic_write_json(report.json_out, record)
     options = dict(scenarios=report.descriptions, quick=report.quick, bounds=bounds)
+    options.update(warnings=warnings)
     options.update(table_i_scenario=report.table_i_scenario, sweeps=kinematic.get("sweeps", ()))
     text = markdown_report(kinematic["records"], mujoco["records"], meta, figures, **options)
     atomic_write_text(report.md_out, text)
