@@ -212,9 +212,12 @@ def test_report_names_the_scenario_and_gives_the_cost_and_its_ratio_to_the_bound
     assert text.splitlines()[2] == QUICK_BANNER
     captions = [line for line in text.splitlines() if line.startswith("**Table")]
     assert len(captions) == 2 and "`mine`" in captions[0] and "`b`" in captions[1]
-    assert "| cec | – | 1.200 ± 0.010 | 1.50× |" in text
-    assert "| gpi | – | 1.875 | " not in text and "| gpi | – | 1.500 ± 0.010 | 1.88× |" in text
-    assert "| gpi | – | 2.000 ± 0.010 | 80.0 ± 1.0 |" in text  # no bound for b
+    assert "| cec | – | 1.200 ± 0.010 | 1.50× | 1.00× |" in text  # ÷ bound, ÷ the CEC's
+    assert (
+        "| gpi | – | 1.875 | " not in text and "| gpi | – | 1.500 ± 0.010 | 1.88× | 1.25× |" in text
+    )
+    assert "| gpi | – | 2.000 ± 0.010 | 80.0 ± 1.0 |" in text  # no bound and no CEC for b
+    assert text.count("cost ÷ CEC's") == 1
     assert "optimum has a mean stage cost of 0.750" in text and "0.800 ± 0.010 over 10" in text
     assert "Quick" not in markdown_report(records, [], {}, [])
     assert "Warning" not in text

@@ -46,15 +46,27 @@ def _seed_range(records: Sequence[Mapping[str, Any]] | Sequence[int]) -> str:
     return f"{len(seeds)} noise seeds ({seeds[0]}–{seeds[-1]})" if seeds else "no seeds"
 
 
-def _cost_cells(record: Mapping[str, Any], show: bool, bound: float | None) -> list[str]:
-    """Mean stage cost (± std) and its ratio to the bound, when the table has them."""
+def _cost_cells(
+    record: Mapping[str, Any], show: bool, bound: float | None, cec: float | None = None
+) -> list[str]:
+    """Mean stage cost (± std) and its ratios to the bound and to the CEC's (on the same
+    seeds), when the table has them."""
     cells = []
     cost = record.get("mean_stage_cost")
     if show:
         cells.append(_pm(cost, 3) if cost else "–")
-    if bound is not None:
-        cells.append(f"{cost['mean'] / bound:.2f}×" if cost else "–")
+    for reference in (bound, cec):
+        if reference is not None:
+            cells.append(f"{cost['mean'] / reference:.2f}×" if cost else "–")
     return cells
+
+
+def _cec_cost(rows: Sequence[Mapping[str, Any]]) -> float | None:
+    """The CEC row's mean stage cost, if the table has one."""
+    for r in rows:
+        if _method(r) == "cec" and r.get("mean_stage_cost"):
+            return float(r["mean_stage_cost"]["mean"])
+    return None
 
 
 def kinematic_table(
@@ -62,16 +74,18 @@ def kinematic_table(
 ) -> list[str]:
     """Markdown lines of one scenario's kinematic table (one row per record)."""
     show_cost = any("mean_stage_cost" in r for r in rows)
+    cec = _cec_cost(rows)
     header = ["method", "per-step time (1 state, 1 thread)"]
     header += ["mean stage cost"] if show_cost else []
     header += ["cost ÷ bound"] if bound is not None else []
+    header += ["cost ÷ CEC's"] if cec is not None else []
     header += ["course err_trans", "course err_rot", "aligned err_trans", "aligned err_rot"]
     header += ["seeds with a collision", "min clearance [m]"]
     header += ["report's Table I (trans / rot, per step)"] if table_i else []
     lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     for r in rows:
         clearance, ref = r.get("min_clearance_m"), REPORT_TABLE_I.get(_method(r))
-        cells = [_method(r), _latency(r), *_cost_cells(r, show_cost, bound)]
+        cells = [_method(r), _latency(r), *_cost_cells(r, show_cost, bound, cec)]
         cells += [_pm(r[m][e]) for m in ("course", "aligned") for e in ("err_trans", "err_rot")]
         cells += [f"{r['collisions']['seeds']}/{len(r['seeds'])}"]
         cells += [f"{clearance['min']:.3f}" if clearance else "– (no obstacles)"]
