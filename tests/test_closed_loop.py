@@ -20,6 +20,13 @@ existed (``sim.simulate`` and ``mujoco_sim.evaluate.simulate_mujoco`` at commit 
 SHIPPED_MLP = Path(__file__).parent / "data" / "mlp_reference.pt"
 """The mlp.pt the reference states were recorded with (shipped before the loops were merged)."""
 
+RECORDED_ATOL = 1e-5
+"""Metres / radians. The policies run in float32, and torch's float32 kernels differ in the last
+bit between CPU instruction sets (the states were recorded on another CPU than e.g. an AVX2-only
+one), so the recorded states are matched to within 1e-5, not bit for bit: a change of semantics
+(a shifted noise index, a missed clamp, another plant) moves a state by centimetres within a
+step or two. :func:`test_closed_loop_is_the_plain_loop_bit_for_bit` checks the loop exactly."""
+
 
 @pytest.fixture(scope="module")
 def recorded() -> dict[str, list]:
@@ -38,7 +45,28 @@ def test_kinematic_states_match_the_recorded_loop(recorded, name: str, kind: str
     scenario = preset(name)
     states = simulate(scenario, _policy(kind, scenario), [0, 5, 17], steps=40).states
     expected = torch.tensor(recorded[f"kinematic/{name}/{kind}"], dtype=torch.float64)
-    torch.testing.assert_close(states, expected, atol=1e-12, rtol=0)
+    torch.testing.assert_close(states, expected, atol=RECORDED_ATOL, rtol=0)
+
+
+@pytest.mark.parametrize("name", ["seed", "course2025"])
+@pytest.mark.parametrize("kind", ["baseline", "mlp"])
+def test_closed_loop_is_the_plain_loop_bit_for_bit(name: str, kind: str) -> None:
+    from torchctrl.model import dynamics
+    from torchctrl.sim import draw_noise
+
+    scenario = preset(name)
+    policy, seeds, steps = _policy(kind, scenario), [0, 5, 17], 40
+    states = simulate(scenario, policy, seeds, steps=steps).states
+    noise = torch.stack([draw_noise(scenario, s, steps) for s in seeds])
+    low = torch.tensor(scenario.control_low, dtype=torch.float64)
+    high = torch.tensor(scenario.control_high, dtype=torch.float64)
+    x = torch.tensor(scenario.initial_state, dtype=torch.float64).expand(len(seeds), 3)
+    plain = [x]
+    for k in range(steps):  # x_{k+1} = f(x_k, clamp(π(float32 x_k, k))) + w_k
+        u = policy(x.float(), torch.full((len(seeds),), k, dtype=torch.int64)).double()
+        x = dynamics(x, torch.clamp(u, low, high), scenario.dt, scenario.plant, noise[:, k])
+        plain.append(x)
+    torch.testing.assert_close(states, torch.stack(plain, dim=1), atol=1e-12, rtol=0)
 
 
 @pytest.mark.parametrize(("kind", "seeds", "steps"), [("mlp", [3, 4], 12), ("baseline", [1], 14)])
@@ -48,8 +76,14 @@ def test_mujoco_states_match_the_recorded_loop(recorded, kind: str, seeds, steps
     scenario = preset("seed").replace(episode_steps=steps)
     result = simulate_mujoco(scenario, _policy(kind, scenario), seeds)
     expected = torch.tensor(recorded[f"mujoco/seed/{kind}"], dtype=torch.float64)
-    torch.testing.assert_close(result.rollout.states, expected, atol=1e-12, rtol=0)
-    assert result.contacts.tolist() == recorded[f"mujoco/seed/{kind}/contacts"]
+    contacts = recorded[f"mujoco/seed/{kind}/contacts"]
+    assert result.contacts.tolist() == contacts
+    # through the last contact: leaving one amplifies a last-bit difference to millimetres
+    touched = [t for row in contacts for t, hit in enumerate(row) if hit]
+    until = max(touched) + 1 if touched else steps + 1
+    torch.testing.assert_close(
+        result.rollout.states[:, :until], expected[:, :until], atol=RECORDED_ATOL, rtol=0
+    )
 
 
 def test_both_plants_follow_the_protocol_and_report_collisions() -> None:
