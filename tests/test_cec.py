@@ -359,6 +359,22 @@ def test_seed_by_seed_closed_loop_equals_the_batched_one_and_counts_every_solve(
         assert stats["status_counts"] == dict(batched.counts)
 
 
+def test_the_scenarios_seeds_share_one_pool_and_keep_their_own_trajectories() -> None:
+    from torchctrl.cec.closed_loop import simulate_cec_scenarios
+    from torchctrl.parallel import ParallelConfig
+
+    config = CECConfig(horizon=8)
+    scenarios = [preset("seed"), preset("course2025")]
+    runs = simulate_cec_scenarios(scenarios, config, [3, 4], ParallelConfig(workers=2), steps=20)
+    assert len(runs) == 2
+    for scenario, (rollout, stats) in zip(scenarios, runs, strict=True):
+        alone = simulate(scenario, CECPolicy(scenario, config), [3, 4], steps=20)
+        assert rollout.scenario == scenario and rollout.seeds == (3, 4)
+        assert torch.equal(rollout.states, alone.states)
+        assert stats["solves"] == 40
+    assert not torch.equal(runs[0][0].states, runs[1][0].states)  # the two plants differ
+
+
 @pytest.mark.slow
 def test_seed_tasks_on_ray_give_the_local_trajectories() -> None:
     ray = pytest.importorskip("ray")

@@ -306,3 +306,20 @@ def test_dagger_labelling_runs_in_a_pool_only_where_the_labels_are_costly() -> N
     assert teacher.guide_mode(narrow) == "every_step"  # two NLP solves or more per label
     assert config.labelling([seed, narrow], teacher).workers == 2
     assert DistillConfig(workers=1).labelling([narrow], teacher).workers == 1
+
+
+def test_the_cecs_reference_summary_on_workers_is_the_in_process_one() -> None:
+    from torchctrl.cec import CECConfig, CECPolicy
+    from torchctrl.distill.train import cec_summary, closed_loop_summary
+    from torchctrl.parallel import ParallelConfig
+    from torchctrl.scenario import preset
+
+    config = CECConfig(horizon=8)
+    scenarios = [preset(name).replace(episode_steps=30) for name in ("seed", "course2025")]
+    seeds = [5, 6, 7]
+    batched = closed_loop_summary("cec", [(sc, CECPolicy(sc, config)) for sc in scenarios], seeds)
+    pooled = cec_summary(scenarios, config, seeds, ParallelConfig(workers=2))
+    assert pooled["per_scenario"] == batched["per_scenario"] and pooled["mean"] == batched["mean"]
+    assert set(pooled["per_scenario"]) == {"seed", "course2025"}
+    for mine, theirs in zip(pooled["rollouts"], batched["rollouts"], strict=True):
+        assert mine.seeds == (5, 6, 7) and torch.equal(mine.states, theirs.states)

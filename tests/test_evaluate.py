@@ -115,3 +115,20 @@ def test_mujoco_evaluation_takes_a_module_and_the_cec() -> None:
     assert torch.equal(cec.mujoco_rollout.rollout.states, alone)
     again = evaluate_mujoco(CECPolicy(scenario), [2], kinematic=False)  # its own scenario
     assert torch.equal(again.mujoco_rollout.rollout.states, alone)
+
+
+def test_the_cec_in_mujoco_seed_by_seed_on_workers_is_the_batched_run() -> None:
+    from torchctrl.cec import CECConfig, CECPolicy
+    from torchctrl.mujoco_sim.evaluate import simulate_mujoco, simulate_mujoco_cec
+    from torchctrl.parallel import ParallelConfig
+
+    scenario, config = preset("seed"), CECConfig(horizon=8)
+    batched = simulate_mujoco(scenario, CECPolicy(scenario, config), [3, 4, 5], steps=12)
+    for where in (None, ParallelConfig(workers=2)):
+        run = simulate_mujoco_cec(scenario, config, [3, 4, 5], where, steps=12)
+        assert run.rollout.seeds == (3, 4, 5)
+        assert torch.equal(run.rollout.states, batched.rollout.states)
+        assert torch.equal(run.rollout.controls, batched.rollout.controls)
+        for key in ("contacts", "penetration", "tilt"):
+            assert torch.equal(getattr(run, key), getattr(batched, key)), key
+        assert run.substeps == batched.substeps and run.robot == batched.robot

@@ -74,3 +74,36 @@ def test_ray_gives_the_local_results():
         ray.shutdown()
     assert _values(on_ray) == _values(local)
     assert all(pid != os.getpid() for _, _, pid in on_ray)
+
+
+def make_failing_worker(kind: str):
+    """A worker factory that raises while the process builds it."""
+    if kind == "plain":
+        raise ValueError("no solver for this scenario")
+    raise UnpicklableError()
+
+
+class UnpicklableError(Exception):
+    def __init__(self) -> None:
+        super().__init__("holds a lambda")
+        self.callback = lambda: None
+
+
+FAILING_SETUP = """
+from tests.test_parallel import make_failing_worker
+from torchctrl.parallel import ParallelConfig, parallel_map
+for kind in ("plain", "unpicklable"):
+    try:
+        parallel_map(make_failing_worker, kind, [1, 2, 3], ParallelConfig(workers=2))
+    except Exception as exc:
+        print(kind, type(exc).__name__, exc)
+"""
+
+
+def test_a_worker_whose_set_up_fails_fails_the_call_instead_of_hanging():
+    from tests.conftest import run_python
+
+    # without the guard the pool restarts the failing process for ever: the timeout fails it
+    lines = run_python(FAILING_SETUP, timeout=120).splitlines()
+    assert lines[0] == "plain ValueError no solver for this scenario"
+    assert lines[1].startswith("unpicklable RuntimeError a worker's set-up failed: Unpickl")

@@ -3,10 +3,13 @@
 :func:`parallel_map`: each process builds its state once, ``make_worker(worker_args)`` (one CasADi
 solver per process). ``"local"``: a ``spawn`` pool (scripts need the ``__main__`` guard), one
 torch thread each; ``"ray"``: a :mod:`ray.util.multiprocessing` pool. A result depends on its
-item alone, so every backend and worker count gives the same results, bit for bit."""
+item alone, so every backend and worker count gives the same results, bit for bit. An error in
+a worker's set-up or task is raised here, with its type where it pickles."""
 
+import functools
 import multiprocessing as mp
 import os
+import pickle
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -43,7 +46,25 @@ def _init_process(make_worker: WorkerFactory, worker_args: Any) -> None:
     import torch
 
     torch.set_num_threads(1)  # the pool's processes share the cores
-    _PROCESS_WORKER[:] = [make_worker(worker_args)]
+    try:
+        worker = make_worker(worker_args)
+    except Exception as exc:  # a pool restarts a process whose initializer raised, for ever
+        worker = functools.partial(_raise_setup_error, _sendable(exc))
+    _PROCESS_WORKER[:] = [worker]
+
+
+def _sendable(exc: Exception) -> Exception:
+    """``exc`` if it survives pickling (so the caller gets its type), else a RuntimeError."""
+    try:
+        pickle.loads(pickle.dumps(exc))
+    except Exception:
+        return RuntimeError(f"a worker's set-up failed: {exc!r}")
+    return exc
+
+
+def _raise_setup_error(exc: Exception, _item: Any) -> Any:
+    """Every task of a process whose worker could not be built fails with the set-up error."""
+    raise exc
 
 
 def _run_in_process(indexed: tuple[int, Any]) -> tuple[int, Any]:

@@ -22,14 +22,19 @@ Solve = tuple[float, int, str]  # (wall ms, solver iterations, status) of one st
 
 
 def _seed_worker(
-    args: tuple[dict[str, Any], CECConfig, int | None],
-) -> Callable[[int], tuple[Rollout, list[Solve]]]:
-    """A process's runner of one seed: one CECPolicy (one compiled NLP) per process."""
-    scenario, steps = Scenario.from_dict(args[0]), args[2]
-    policy = CECPolicy(scenario, args[1])
+    args: tuple[list[dict[str, Any]], CECConfig, int | None],
+) -> Callable[[tuple[int, int]], tuple[Rollout, list[Solve]]]:
+    """A process's runner of one (scenario index, seed): one CECPolicy (one compiled NLP) per
+    scenario and process, built when the process first meets the scenario."""
+    scenarios, steps = [Scenario.from_dict(sc) for sc in args[0]], args[2]
+    policies: dict[int, CECPolicy] = {}
 
-    def run(seed: int) -> tuple[Rollout, list[Solve]]:
-        rollout = simulate(scenario, policy, [seed], steps)
+    def run(item: tuple[int, int]) -> tuple[Rollout, list[Solve]]:
+        index, seed = item
+        if index not in policies:
+            policies[index] = CECPolicy(scenarios[index], args[1])
+        policy = policies[index]
+        rollout = simulate(scenarios[index], policy, [seed], steps)
         row = policy.solutions[0]
         return rollout, [(s.solve_ms, s.iterations, s.status) for s in row]
 
@@ -62,8 +67,26 @@ def simulate_cec(
     """(rollout of every seed in order, :func:`solve_stats`) of the CEC on the scenario's
     kinematic plant (``steps``: default the episode), a task per seed where ``parallel`` says
     (default: in this process)."""
-    args = (scenario.to_dict(), config or CECConfig(), steps)
+    return simulate_cec_scenarios([scenario], config, seeds, parallel, steps, on_seed)[0]
+
+
+def simulate_cec_scenarios(
+    scenarios: Sequence[Scenario],
+    config: CECConfig | None,
+    seeds: Sequence[int],
+    parallel: ParallelConfig | None = None,
+    steps: int | None = None,
+    on_seed: Callable[[Any], None] | None = None,
+) -> list[tuple[Rollout, dict[str, Any]]]:
+    """:func:`simulate_cec` of each scenario on the same seeds, all (scenario, seed) tasks in one
+    pool (a pool's start, with its solver builds, costs seconds)."""
+    args = ([sc.to_dict() for sc in scenarios], config or CECConfig(), steps)
     where = parallel or ParallelConfig(workers=1)
-    results = parallel_map(_seed_worker, args, [int(s) for s in seeds], where, on_seed)
-    rollout = concat_rollouts([r for r, _ in results])
-    return rollout, solve_stats([solve for _, row in results for solve in row])
+    items = [(i, int(seed)) for i in range(len(scenarios)) for seed in seeds]
+    results = parallel_map(_seed_worker, args, items, where, on_seed)
+    out = []
+    for i in range(len(scenarios)):
+        mine = results[i * len(seeds) : (i + 1) * len(seeds)]
+        rollout = concat_rollouts([r for r, _ in mine])
+        out.append((rollout, solve_stats([solve for _, row in mine for solve in row])))
+    return out

@@ -166,7 +166,8 @@ class DistillConfig:
         return ParallelConfig(self.backend, self.workers, self.address)
 
     def labelling(self, scenarios: Sequence[Scenario] = (), teacher: Any = None) -> Any:
-        """:meth:`parallel` for the DAgger labelling. With ``"local"`` it is one process here:
+        """:meth:`parallel` for the DAgger labelling and the CEC's reference evaluation of the
+        phase scores. With ``"local"`` it is one process here:
         a pool per round (spawn, imports and a solver build per process: seconds) costs more
         than it saves on cheap labels, unless the ``teacher`` (a ``CECConfig``) solves the
         guide's NLP at every step on one of ``scenarios`` (its ``guide_mode`` is

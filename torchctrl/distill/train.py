@@ -28,12 +28,13 @@ import torch
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from torchctrl.cec import CECConfig, CECPolicy
+from torchctrl.cec import CECConfig
 from torchctrl.distill.config import DistillConfig
 from torchctrl.distill.data import LabelledStates, collect_dagger, collect_demonstrations
 from torchctrl.distill.network import MLPPolicy
 from torchctrl.evaluate import evaluate_policy
 from torchctrl.io import config_markdown
+from torchctrl.metrics import summarize
 from torchctrl.scenario import ConfigError, Scenario, load_scenario
 
 
@@ -179,17 +180,33 @@ def closed_loop_summary(
     name: str, policies: Iterable[tuple[Scenario, Any]], seeds: Sequence[int]
 ) -> dict[str, Any]:
     """Per (scenario, policy) and their mean: course errors, collision rate; plus the rollouts."""
+    runs = [
+        evaluate_policy((name, policy), [sc], seeds, latency_calls=0) for sc, policy in policies
+    ]
+    return _summary([rec for (rec,), _ in runs], [rollout for _, (rollout,) in runs])
+
+
+def cec_summary(
+    scenarios: Sequence[Scenario], config: CECConfig, seeds: Sequence[int], where: Any
+) -> dict[str, Any]:
+    """:func:`closed_loop_summary` of the CEC, a task per seed where ``where`` (a
+    :class:`~torchctrl.parallel.ParallelConfig`) says: the same rollouts, bit for bit."""
+    from torchctrl.cec.closed_loop import simulate_cec_scenarios
+
+    rollouts = [run[0] for run in simulate_cec_scenarios(scenarios, config, seeds, where)]
+    return _summary([summarize(rollout, "cec") for rollout in rollouts], rollouts)
+
+
+def _summary(records: Sequence[dict[str, Any]], rollouts: list[Any]) -> dict[str, Any]:
+    """The summary of records (one per scenario, :func:`torchctrl.metrics.summarize`)."""
     per: dict[str, dict[str, float]] = {}
-    rollouts = []
-    for sc, policy in policies:
-        (rec,), (rollout,) = evaluate_policy((name, policy), [sc], seeds, latency_calls=0)
-        per[sc.name] = {
+    for rec in records:
+        per[rec["scenario"]] = {
             "err_trans": rec["course"]["err_trans"]["mean"],
             "err_rot": rec["course"]["err_rot"]["mean"],
             "collision_rate": rec["collisions"]["seed_rate"],
             "min_clearance": rec["min_clearance_m"]["min"] if rec["min_clearance_m"] else math.inf,
         }
-        rollouts.append(rollout)
     mean = {key: float(np.mean([v[key] for v in per.values()])) for key in next(iter(per.values()))}
     return {"per_scenario": per, "mean": mean, "rollouts": rollouts}
 
@@ -344,9 +361,9 @@ def distill(
     writer.add_scalar("distill/dataset_size", len(data), 0)
     policy = MLPPolicy(scenarios[0], config.network)
     with _timed(timings, "cec_reference_eval"):
-        cecs = ((sc, CECPolicy(sc, cec_config, record=False)) for sc in scenarios)
         eval_seeds = _seeds(config.eval_first_seed, config.eval_seeds)
-        cec_eval = closed_loop_summary("cec", cecs, eval_seeds)
+        where = config.labelling(scenarios, cec_config)  # a pool where the labels are costly
+        cec_eval = cec_summary(scenarios, cec_config, eval_seeds, where)
         for name, values in cec_eval["per_scenario"].items():
             for key, value in values.items():
                 writer.add_text(f"eval/cec/{name}/{key}", f"{value:.4f}", 0)

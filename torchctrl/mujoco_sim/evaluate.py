@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
 from torchctrl.mujoco_sim.mjcf import RobotConfig
 from torchctrl.mujoco_sim.plant import MujocoPlant
 from torchctrl.scenario import ConfigError, Scenario
-from torchctrl.sim import Policy, Rollout, closed_loop
+from torchctrl.sim import Policy, Rollout, closed_loop, concat_rollouts
 
 TIPPED_DEG = 30.0
 """A base tilted more than this (degrees) has tipped over; the evaluator reports the seed."""
@@ -43,6 +44,55 @@ def simulate_mujoco(
     contacts, depth, tilt = (rollout.info[key] for key in ("collision", "penetration", "tilt"))
     return MujocoRollout(
         rollout, contacts, depth, tilt, rollout.plant_s, plant.substeps, plant.robot
+    )
+
+
+def concat_mujoco_rollouts(runs: Sequence[MujocoRollout]) -> MujocoRollout:
+    """The rows of ``runs`` (one scenario and robot) as one MujocoRollout, in order; the physics
+    time is summed (:func:`torchctrl.sim.concat_rollouts`)."""
+    first = runs[0]
+    rows = {key: torch.cat([getattr(r, key) for r in runs]) for key in _MUJOCO_BATCHED}
+    physics_s = sum(r.physics_s for r in runs)
+    rollout = concat_rollouts([r.rollout for r in runs])
+    return MujocoRollout(
+        rollout, **rows, physics_s=physics_s, substeps=first.substeps, robot=first.robot
+    )
+
+
+_MUJOCO_BATCHED = ("contacts", "penetration", "tilt")
+
+
+def _cec_seed_worker(
+    args: tuple[dict[str, Any], Any, RobotConfig | None, int | None],
+) -> Callable[[int], MujocoRollout]:
+    """A process's runner of one seed in MuJoCo: one CECPolicy (one compiled NLP) per process."""
+    from torchctrl.cec import CECPolicy
+
+    spec, config, robot, steps = args
+    scenario = Scenario.from_dict(spec)
+    policy = CECPolicy(scenario, config, record=False)
+    return lambda seed: simulate_mujoco(scenario, policy, [seed], robot, steps)
+
+
+def simulate_mujoco_cec(
+    scenario: Scenario,
+    config: Any,
+    seeds: Sequence[int],
+    parallel: Any = None,
+    robot: RobotConfig | None = None,
+    steps: int | None = None,
+) -> MujocoRollout:
+    """:func:`simulate_mujoco` of the CEC (``config``: a ``CECConfig``, None for the default), a
+    task per seed where ``parallel`` (a :class:`~torchctrl.parallel.ParallelConfig`) says. Each
+    row has its own controller and its own MuJoCo robot, so the rows are the batched run's, bit
+    for bit."""
+    from torchctrl.cec import CECConfig
+    from torchctrl.parallel import ParallelConfig, parallel_map
+
+    args = (scenario.to_dict(), config or CECConfig(), robot, steps)
+    where = parallel or ParallelConfig(workers=1)
+    return concat_mujoco_rollouts(
+        parallel_map(_cec_seed_worker, args, [int(s) for s in seeds], where)
     )
 
 

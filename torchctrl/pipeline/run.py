@@ -13,8 +13,8 @@ from pathlib import Path
 from typing import Any
 
 from torchctrl.bound import BoundConfig, compute_bound
-from torchctrl.cec import CECPolicy
-from torchctrl.cec.closed_loop import simulate_cec
+from torchctrl.cec import CECConfig, CECPolicy
+from torchctrl.cec.closed_loop import simulate_cec, simulate_cec_scenarios
 from torchctrl.cec.demos import DemoConfig, generate_demos
 from torchctrl.distill.config import DistillConfig
 from torchctrl.distill.finetune import FinetuneConfig, finetune_and_export, validation_warning
@@ -108,7 +108,7 @@ class EvaluationPlan:
     out: Path  #: The JSON file of records and figures.
     figures: Path  #: Directory of the trajectory figures.
     logdir: Path  #: TensorBoard run directory (kinematic evaluation only).
-    #: Where the CEC's seeds run (kinematic; not in the stamp: it does not change the results).
+    #: Where the CEC's seeds run (not in the stamp: it does not change the results).
     parallel: ParallelConfig = field(default_factory=lambda: ParallelConfig(workers=1))
 
     def figure_path(self, method: str, scenario: Scenario, simulator: str) -> Path:
@@ -231,8 +231,9 @@ def build_plan(config: PipelineConfig) -> PipelinePlan:
     )
     mujoco_seeds = seeds[: config.mujoco_seed_count]
     mujoco = EvaluationPlan(
-        (pair.training,), mujoco_seeds, files, data / "mujoco.json", figures, logdir / "mujoco"
-    )
+        (pair.training,), mujoco_seeds, files, data / "mujoco.json", figures, logdir / "mujoco",
+        where,
+    )  # fmt: skip
     table_i = next((sc.name for sc in pair.scenarios if sc == PRESETS["course2025"]), None)
     report = ReportPlan(
         kinematic=kinematic.out,
@@ -374,11 +375,14 @@ def stage_evaluate(plan: EvaluationPlan) -> dict[str, Any]:
     figures: list[dict[str, str]] = []
     timed: dict[str, tuple[Any, Any]] = {}  # "method/scenario" → (policy, rollout)
     by_key: dict[str, dict[str, Any]] = {}
+    # the slow one: a task per (scenario, seed), in one pool
+    cec_runs = simulate_cec_scenarios(plan.scenarios, CECConfig(), plan.seeds, plan.parallel)
+    cec_rollouts = {sc.name: run[0] for sc, run in zip(plan.scenarios, cec_runs, strict=True)}
     for method in METHODS:
         for sc in plan.scenarios:
             name, policy = _policy(method, plan.policy_files, sc)
-            if method == "cec":  # the slow one: a task per seed
-                rollout, _ = simulate_cec(sc, policy.config, plan.seeds, plan.parallel)
+            if method == "cec":
+                rollout = cec_rollouts[sc.name]
                 rec = summarize(rollout, name)
                 rec["latency_us"] = measure_latency(policy, rollout, calls=CEC_LATENCY_CALLS)
             else:
@@ -407,17 +411,21 @@ def stage_evaluate(plan: EvaluationPlan) -> dict[str, Any]:
 
 def stage_mujoco(plan: EvaluationPlan) -> dict[str, Any]:
     """Every method in MuJoCo on the scenarios, with the gap to the kinematic simulator."""
-    from torchctrl.mujoco_sim.evaluate import simulate_mujoco
+    from torchctrl.mujoco_sim.evaluate import simulate_mujoco, simulate_mujoco_cec
 
     records: list[dict[str, Any]] = []
     figures: list[dict[str, str]] = []
     for method in METHODS if plan.seeds else ():
         for sc in plan.scenarios:
-            name, policy = _policy(method, plan.policy_files, sc)
-            result = simulate_mujoco(sc, policy, plan.seeds)
+            if method == "cec":  # the slow one: a task per seed, in MuJoCo and kinematic
+                name, config = "cec", CECConfig()
+                result = simulate_mujoco_cec(sc, config, plan.seeds, plan.parallel)
+                kin = summarize(simulate_cec(sc, config, plan.seeds, plan.parallel)[0], name)
+            else:
+                name, policy = _policy(method, plan.policy_files, sc)
+                result = simulate_mujoco(sc, policy, plan.seeds)
+                (kin,), _ = evaluate_policy((name, policy), [sc], plan.seeds, 0)
             record = summarize_mujoco(result, name)
-            _, policy = _policy(method, plan.policy_files, sc)  # a fresh CEC: no warm start
-            (kin,), _ = evaluate_policy((name, policy), [sc], plan.seeds, 0)
             record["gap"] = kinematic_gap(record, kin)
             record["method"] = method
             figures.append(_figure(plan, sc, result.rollout, method, "mujoco"))
