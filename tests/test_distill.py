@@ -270,6 +270,31 @@ def test_dagger_labels_are_the_same_here_in_local_processes_and_on_ray(
             assert torch.equal(getattr(runs[other], field), getattr(runs["here"], field))
 
 
+def test_one_pool_over_the_rounds_gives_each_rounds_own_labels(
+    short_demos: tuple[Scenario, LabelledStates],
+) -> None:
+    from torchctrl.distill.data import dagger_pool
+    from torchctrl.parallel import ParallelConfig
+
+    scenario, _ = short_demos
+    learners = [torch.jit.script(random_mlp_policy(scenario, scale=s)) for s in (1.0, 3.0)]
+    scenarios, where = [scenario, scenario], ParallelConfig(workers=2)
+    alone = [collect_dagger(scenarios, one, [5, 6], 0.5, progress=False)[0] for one in learners]
+    with dagger_pool(scenarios, 0.5, None, where) as pool:
+        pooled = [
+            collect_dagger(scenarios, one, [5, 6], 0.5, progress=False, pool=pool)[0]
+            for one in learners
+        ]
+        with pytest.raises(ValueError, match="^pool: not a dagger_pool"):
+            collect_dagger(scenarios, learners[0], [5], 0.0, progress=False, pool=pool)
+    assert not torch.equal(alone[0].states, alone[1].states)  # the rounds' learners differ
+    for mine, theirs in zip(pooled, alone, strict=True):
+        for field in ("states", "k", "controls", "episode"):
+            assert torch.equal(getattr(mine, field), getattr(theirs, field)), field
+    with pytest.raises(RuntimeError, match="inside a with block"):
+        collect_dagger(scenarios, learners[0], [5], 0.5, progress=False, pool=pool)
+
+
 def test_dagger_rollout_is_driven_by_the_learner_and_labelled_by_the_cec(
     short_demos: tuple[Scenario, LabelledStates],
 ) -> None:

@@ -107,3 +107,18 @@ def test_a_worker_whose_set_up_fails_fails_the_call_instead_of_hanging():
     lines = run_python(FAILING_SETUP, timeout=120).splitlines()
     assert lines[0] == "plain ValueError no solver for this scenario"
     assert lines[1].startswith("unpicklable RuntimeError a worker's set-up failed: Unpickl")
+
+
+def test_a_worker_pool_keeps_its_processes_over_several_maps():
+    from torchctrl.parallel import WorkerPool
+
+    serial = parallel_map(make_noisy_square, 2.0, list(range(8)), ParallelConfig(workers=1))
+    with WorkerPool(make_noisy_square, 2.0, ParallelConfig(workers=2)) as pool:
+        first, second = pool.map(list(range(8))), pool.map(list(range(8)))
+    assert _values(first) == _values(second) == _values(serial)
+    pids = {pid for _, _, pid in first + second}
+    assert os.getpid() not in pids and 1 <= len(pids) <= 2  # the same two processes, not four
+    with WorkerPool(make_noisy_square, 2.0, ParallelConfig(workers=1)) as here:
+        assert {pid for _, _, pid in here.map([1, 2]) + here.map([3])} == {os.getpid()}
+    with pytest.raises(RuntimeError, match="inside a with block"):
+        pool.map([1])

@@ -89,18 +89,64 @@ def _pool(config: ParallelConfig, processes: int, init: tuple[WorkerFactory, Any
     return Pool(processes, _init_process, init, ray_remote_args={"num_cpus": 1})
 
 
-def _stream(
-    make_worker: WorkerFactory, worker_args: Any, items: Sequence[Any], config: ParallelConfig
-) -> Iterator[tuple[int, Any]]:
-    """(index, result) pairs as they finish; local work of one process, or inside a pool's
-    process, stays in this one."""
-    nested = mp.current_process().daemon  # a pool's process cannot start a pool of its own
-    if config.backend == "local" and (config.workers == 1 or len(items) <= 1 or nested):
-        worker = make_worker(worker_args)
-        yield from ((index, worker(item)) for index, item in enumerate(items))
-    elif items:
-        with _pool(config, min(config.workers, len(items)), (make_worker, worker_args)) as pool:
-            yield from pool.imap_unordered(_run_in_process, list(enumerate(items)))
+class WorkerPool:
+    """Processes (or Ray actors) that keep their worker, ``make_worker(worker_args)``, over several
+    :meth:`map` calls, so that a pool's start (spawn, imports, a solver build per process) is paid
+    once. A context manager, whose processes start at the first call; with ``workers = 1``
+    (local), or inside a pool's process, the worker is built once in this process (``size``: at
+    most this many processes)."""
+
+    def __init__(
+        self,
+        make_worker: WorkerFactory,
+        worker_args: Any,
+        config: ParallelConfig | None = None,
+        size: int | None = None,
+    ) -> None:
+        self.make_worker, self.worker_args = make_worker, worker_args
+        self.config = config or ParallelConfig()
+        self.processes = min(self.config.workers, size if size is not None else self.config.workers)
+        nested = mp.current_process().daemon  # a pool's process cannot start a pool of its own
+        serial = self.config.backend == "local" and (self.processes <= 1 or nested)
+        self.local = serial or self.processes < 1  # no items: no pool either
+        self._pool: Any = None
+        self._worker: Callable[[Any], Any] | None = None
+        self._open = False
+
+    def __enter__(self) -> "WorkerPool":
+        self._open = True
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self._open = False
+        if self._pool is not None:
+            self._pool.__exit__(*exc)
+            self._pool = None
+
+    def stream(self, items: Sequence[Any]) -> Iterator[tuple[int, Any]]:
+        """(index, result) pairs as they finish; the processes start at the first call."""
+        if not self._open:
+            raise RuntimeError("WorkerPool: use it inside a with block")
+        if self.local:
+            if self._worker is None:
+                self._worker = self.make_worker(self.worker_args)
+            yield from ((index, self._worker(item)) for index, item in enumerate(items))
+        elif items:
+            if self._pool is None:
+                init = (self.make_worker, self.worker_args)
+                self._pool = _pool(self.config, self.processes, init).__enter__()
+            yield from self._pool.imap_unordered(_run_in_process, list(enumerate(items)))
+
+    def map(
+        self, items: Sequence[Any], on_result: Callable[[Any], None] | None = None
+    ) -> list[Any]:
+        """``[worker(item) for item in items]`` in order; ``on_result(result)`` as each finishes."""
+        results: list[Any] = [None] * len(items)
+        for index, result in self.stream(items):
+            results[index] = result
+            if on_result is not None:
+                on_result(result)
+        return results
 
 
 def parallel_map(
@@ -110,10 +156,7 @@ def parallel_map(
     config: ParallelConfig | None = None,
     on_result: Callable[[Any], None] | None = None,
 ) -> list[Any]:
-    """``[make_worker(worker_args)(item) for item in items]`` in parallel; ``on_result(result)``."""
-    results: list[Any] = [None] * len(items)
-    for index, result in _stream(make_worker, worker_args, items, config or ParallelConfig()):
-        results[index] = result
-        if on_result is not None:
-            on_result(result)
-    return results
+    """``[make_worker(worker_args)(item) for item in items]`` in parallel (a
+    :class:`WorkerPool` for this call); ``on_result(result)``."""
+    with WorkerPool(make_worker, worker_args, config, size=len(items)) as pool:
+        return pool.map(items, on_result)

@@ -17,7 +17,7 @@ from tqdm import tqdm
 from torchctrl.cec import CECConfig, CECPolicy
 from torchctrl.cec.demos import CECDemos, DemoConfig, generate_demos, load_demos
 from torchctrl.io import atomic_write
-from torchctrl.parallel import ParallelConfig, parallel_map
+from torchctrl.parallel import ParallelConfig, WorkerPool, parallel_map
 from torchctrl.scenario import Scenario
 from torchctrl.sim import Policy, Rollout, simulate
 
@@ -171,22 +171,49 @@ def _learner_payload(learner: Policy) -> bytes | Policy:
     return learner
 
 
-def _dagger_worker(args: tuple[list[dict[str, Any]], Any, float, CECConfig | None]):
-    """A worker process's DAgger rollout of (scenario index, seed): one CEC per scenario."""
-    scenario_dicts, payloads, beta, cec_config = args
+def _dagger_worker(args: tuple[list[dict[str, Any]], float, CECConfig | None]):
+    """A worker process's DAgger rollout of (scenario index, seed, learner payload): one CEC per
+    scenario, kept over the rounds of a :class:`~torchctrl.parallel.WorkerPool`; the learner of
+    the latest payload per scenario stays loaded."""
+    scenario_dicts, beta, cec_config = args
     scenarios = [Scenario.from_dict(d) for d in scenario_dicts]
-    learners = [torch.jit.load(io.BytesIO(p)) if isinstance(p, bytes) else p for p in payloads]
     cecs = [CECPolicy(scenario, cec_config, record=True) for scenario in scenarios]
+    loaded: dict[int, tuple[bytes, Policy]] = {}
 
-    def run(item: tuple[int, int]) -> tuple[Rollout, torch.Tensor, list[str]]:
-        index, seed = item
+    def learner_of(index: int, payload: bytes | Policy) -> Policy:
+        if not isinstance(payload, bytes):
+            return payload
+        if index not in loaded or loaded[index][0] != payload:
+            loaded[index] = (payload, torch.jit.load(io.BytesIO(payload)))
+        return loaded[index][1]
+
+    def run(item: tuple[int, int, bytes | Policy]) -> tuple[Rollout, torch.Tensor, list[str]]:
+        index, seed, payload = item
         cec = cecs[index]
         cec.reset()
-        driver = _DAggerDriver(learners[index], cec, beta, seed=seed * 31 + index)
+        driver = _DAggerDriver(learner_of(index, payload), cec, beta, seed=seed * 31 + index)
         rollout = simulate(scenarios[index], driver, [seed])
         return rollout, torch.stack(driver.labels, dim=1)[0], [s.status for s in cec.solutions[0]]
 
     return run
+
+
+def _worker_args(
+    scenarios: Sequence[Scenario], beta: float, cec_config: CECConfig | None
+) -> tuple[list[dict[str, Any]], float, CECConfig | None]:
+    return ([s.to_dict() for s in scenarios], beta, cec_config)
+
+
+def dagger_pool(
+    scenarios: Sequence[Scenario],
+    beta: float = 0.0,
+    cec_config: CECConfig | None = None,
+    parallel: ParallelConfig | None = None,
+) -> WorkerPool:
+    """A :class:`~torchctrl.parallel.WorkerPool` for several :func:`collect_dagger` rounds on the
+    same scenarios, β and CEC (``pool=``): its processes and their CECs start once."""
+    args = _worker_args(scenarios, beta, cec_config)
+    return WorkerPool(_dagger_worker, args, parallel or ParallelConfig(workers=1))
 
 
 def collect_dagger(
@@ -197,10 +224,12 @@ def collect_dagger(
     cec_config: CECConfig | None = None,
     progress: bool = True,
     parallel: ParallelConfig | None = None,
+    pool: WorkerPool | None = None,
 ) -> tuple[LabelledStates, list[Rollout]]:
     """One DAgger round: ``u[B, 2] = learner(state[B, 3], k[B])`` (or one learner per scenario)
     drives, the CEC labels; one rollout per (scenario, seed), scenario-major, run where
-    ``parallel`` says (default: here). With β > 0, seed s of scenario i draws its mixing from a
+    ``parallel`` says (default: here), or on ``pool`` (a :func:`dagger_pool` of the same
+    scenarios, β and CEC: the same labels). With β > 0, seed s of scenario i draws its mixing from a
     generator seeded s·31 + i; with β = 1 the CEC drives (demonstrations)."""
     out = LabelledStates.empty()
     counts: Counter[str] = Counter()
@@ -211,11 +240,17 @@ def collect_dagger(
         payloads = [_learner_payload(learner)] * len(scenarios)  # serialised once
     if len(payloads) != len(scenarios):
         raise ValueError(f"learner: {len(payloads)} learners for {len(scenarios)} scenarios")
-    args = ([s.to_dict() for s in scenarios], payloads, beta, cec_config)
+    tasks = [(i, seed, payloads[i]) for i, seed in items]
+    args = _worker_args(scenarios, beta, cec_config)
+    if pool is not None and (pool.make_worker is not _dagger_worker or pool.worker_args != args):
+        raise ValueError("pool: not a dagger_pool of these scenarios, beta and cec_config")
     bar = tqdm(total=len(items), desc="DAgger rollouts", disable=not progress)
-    where = parallel or ParallelConfig(workers=1)
     try:
-        results = parallel_map(_dagger_worker, args, items, where, lambda _: bar.update(1))
+        if pool is None:
+            where = parallel or ParallelConfig(workers=1)
+            results = parallel_map(_dagger_worker, args, tasks, where, lambda _: bar.update(1))
+        else:
+            results = pool.map(tasks, lambda _: bar.update(1))
     finally:
         bar.close()
     for number, (rollout, labels, status) in enumerate(results):

@@ -30,7 +30,12 @@ from tqdm import tqdm
 
 from torchctrl.cec import CECConfig
 from torchctrl.distill.config import DistillConfig
-from torchctrl.distill.data import LabelledStates, collect_dagger, collect_demonstrations
+from torchctrl.distill.data import (
+    LabelledStates,
+    collect_dagger,
+    collect_demonstrations,
+    dagger_pool,
+)
 from torchctrl.distill.network import MLPPolicy
 from torchctrl.evaluate import evaluate_policy
 from torchctrl.io import config_markdown
@@ -300,35 +305,36 @@ def _train_phases(
     snapshots: list[dict[str, torch.Tensor]] = []
     step = 0
     base_state: dict[str, torch.Tensor] = {}
-    for rnd in range(config.dagger_rounds + 1):
-        if rnd > 0:
-            with _timed(timings, "collect_dagger"):
-                first = config.dagger_first_seed + (rnd - 1) * config.dagger_seeds
-                seeds, beta = _seeds(first, config.dagger_seeds), config.dagger_beta
-                with torch.no_grad():
-                    learner = torch.jit.script(copy.deepcopy(policy).eval())
-                where = config.labelling(scenarios, cec_config)
-                new, _ = collect_dagger(
-                    scenarios, learner, seeds, beta, cec_config, progress, where
+    beta, where = config.dagger_beta, config.labelling(scenarios, cec_config)
+    with dagger_pool(scenarios, beta, cec_config, where) as pool:  # its processes serve every round
+        for rnd in range(config.dagger_rounds + 1):
+            if rnd > 0:
+                with _timed(timings, "collect_dagger"):
+                    first = config.dagger_first_seed + (rnd - 1) * config.dagger_seeds
+                    seeds = _seeds(first, config.dagger_seeds)
+                    with torch.no_grad():
+                        learner = torch.jit.script(copy.deepcopy(policy).eval())
+                    new, _ = collect_dagger(
+                        scenarios, learner, seeds, beta, cec_config, progress, pool=pool
+                    )
+                    data = data.concat(new)
+                writer.add_scalar("distill/dataset_size", len(data), rnd)
+                if not config.warm_start_rounds:
+                    policy.net.load_state_dict(base_state)
+            lr_factor = config.finetune_lr_factor if rnd > 0 and config.warm_start_rounds else 1.0
+            name = f"dagger{rnd}" if rnd > 0 else "bc"
+            with _timed(timings, "train"):
+                result, step = fit(
+                    policy, data, config, gen, writer, step, name, rnd == 0, progress, lr_factor
                 )
-                data = data.concat(new)
-            writer.add_scalar("distill/dataset_size", len(data), rnd)
-            if not config.warm_start_rounds:
-                policy.net.load_state_dict(base_state)
-        lr_factor = config.finetune_lr_factor if rnd > 0 and config.warm_start_rounds else 1.0
-        name = f"dagger{rnd}" if rnd > 0 else "bc"
-        with _timed(timings, "train"):
-            result, step = fit(
-                policy, data, config, gen, writer, step, name, rnd == 0, progress, lr_factor
-            )
-        phases.append(result)
-        with _timed(timings, "mlp_eval"):
-            evals.append(_mlp_summary(policy, scenarios, config))
-        snapshots.append(copy.deepcopy(policy.state_dict()))
-        title = f"MLP after DAgger round {rnd}" if rnd > 0 else "MLP after behaviour cloning"
-        _log_eval(writer, evals[-1], cec_eval, rnd, scenarios[0], title)
-        if rnd == 0:
-            base_state = copy.deepcopy(policy.net.state_dict())
+            phases.append(result)
+            with _timed(timings, "mlp_eval"):
+                evals.append(_mlp_summary(policy, scenarios, config))
+            snapshots.append(copy.deepcopy(policy.state_dict()))
+            title = f"MLP after DAgger round {rnd}" if rnd > 0 else "MLP after behaviour cloning"
+            _log_eval(writer, evals[-1], cec_eval, rnd, scenarios[0], title)
+            if rnd == 0:
+                base_state = copy.deepcopy(policy.net.state_dict())
     return phases, evals, snapshots, data
 
 
