@@ -122,3 +122,22 @@ def test_a_worker_pool_keeps_its_processes_over_several_maps():
         assert {pid for _, _, pid in here.map([1, 2]) + here.map([3])} == {os.getpid()}
     with pytest.raises(RuntimeError, match="inside a with block"):
         pool.map([1])
+
+
+@pytest.mark.slow
+def test_the_pool_benchmark_runs_and_finds_the_same_results():
+    import json
+    import subprocess
+    import sys
+
+    from tests.conftest import REPO_ROOT
+
+    script = str(REPO_ROOT / "scripts" / "bench_pools.py")
+    done = subprocess.run(
+        [sys.executable, script, "--quick"], capture_output=True, text=True, timeout=600
+    )
+    assert done.returncode == 0, done.stderr
+    out = json.loads(done.stdout)
+    for part in ("reference_scores", "mujoco_cec", "dagger"):
+        assert out[part]["same_results"] is True, part
+        assert out[part]["baseline"]["median_s"] > 0 and out[part]["pooled"]["median_s"] > 0
