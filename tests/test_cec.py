@@ -318,7 +318,9 @@ def test_guide_guess_is_the_noise_free_optimum_from_the_state_and_wraps_by_perio
     ctrl = CECController(scenario, CECConfig(guide="every_step"))
     states, controls = noise_free_plan(scenario)  # type: ignore[misc]
     np.testing.assert_allclose(ctrl.guide, controls, atol=1e-7)  # clipped to the bounds only
-    assert ctrl.clone().guide is ctrl.guide  # solved once, shared by the clones
+    np.testing.assert_allclose(ctrl.guide_states, states, atol=1e-12)
+    clone = ctrl.clone()  # solved once, shared by the clones
+    assert clone.guide is ctrl.guide and clone.guide_states is ctrl.guide_states
     nlp, T = ctrl.nlp, ctrl.horizon
     guess = ctrl._guide_guess(states[0], 0)
     np.testing.assert_allclose(guess[nlp.idx_u], controls[:T], atol=1e-7)
@@ -326,6 +328,78 @@ def test_guide_guess_is_the_noise_free_optimum_from_the_state_and_wraps_by_perio
     late = ctrl._guide_guess(states[0], 115)  # steps 115 … 129: 115 … 119, then 20 + 0 … 9
     expected = np.concatenate([controls[115:120], controls[20:30]])
     np.testing.assert_allclose(late[nlp.idx_u], expected, atol=1e-7)
+    # on the guide, tracking it needs no correction: the same guess
+    tracked = ctrl._tracked_guide_guess(states[0], 0)
+    np.testing.assert_allclose(tracked, guess, atol=1e-7)
+    late_tracked = ctrl._tracked_guide_guess(states[115], 115)
+    np.testing.assert_allclose(late_tracked[nlp.idx_u][:5], controls[115:120], atol=1e-7)
+    np.testing.assert_allclose(late_tracked[nlp.idx_x][:5], states[116:121], atol=1e-5)
+
+
+def test_tracked_guide_guess_returns_to_the_guide_where_the_rollout_drifts() -> None:
+    from torchctrl.bound import noise_free_plan
+
+    scenario = preset("seed")
+    ctrl = CECController(scenario, CECConfig(guide="every_step"))
+    states, _ = noise_free_plan(scenario)  # type: ignore[misc]
+    nlp, T, k = ctrl.nlp, ctrl.horizon, 40
+    off = states[k] + np.array([0.15, -0.15, 0.2])  # where the noise may have put the robot
+    gap = {}
+    for name, guess in (("rollout", ctrl._guide_guess), ("tracked", ctrl._tracked_guide_guess)):
+        w = guess(off, k)
+        assert np.all(w[nlp.idx_u] >= np.array(scenario.control_low) - 1e-12)
+        assert np.all(w[nlp.idx_u] <= np.array(scenario.control_high) + 1e-12)
+        planned = w[nlp.idx_x]  # a rollout of the guess's own controls from the state
+        np.testing.assert_allclose(planned, nlp.rollout(off, w[nlp.idx_u]), atol=1e-9)
+        gap[name] = np.linalg.norm(planned[:, :2] - states[k + 1 : k + T + 1, :2], axis=1)
+    assert gap["tracked"][-5:].max() < 0.02  # back on the guide within the horizon
+    assert gap["rollout"][-5:].min() > 0.2  # open loop: the offset grows
+    assert gap["tracked"][0] < gap["rollout"][0] + 1e-9
+
+
+def test_guide_starts_auto_keeps_the_rollout_where_the_guide_squeezes_through_a_closed_gap() -> (
+    None
+):
+    seed = preset("seed")
+    pair = (Obstacle(0.0, 2.0, 0.5), Obstacle(2.0, 2.0, 0.5))  # keep-out circles 0.4 m apart
+    scenario = seed.replace(obstacles=pair)
+    config = CECConfig()
+    delta = config.margins(scenario)[0]
+    through = np.array([[1.0, 0.0], [1.0, 2.0], [1.0, 4.0]])  # the gap's middle
+    assert 2 * delta < 0.4 < 2 * max(config.margins(scenario))  # closed only further ahead
+    assert config.guide_starts_mode(scenario, through) == "tracked"
+    wide = seed.replace(obstacles=(Obstacle(0.0, 2.0, 0.5), Obstacle(2.0, 2.0, 0.2)))
+    beside = np.array([[1.0, 0.5], [3.0, 3.0]])  # inside one grown disc at a time
+    assert config.guide_starts_mode(wide, beside) == "tracked"
+    # the robot disc, grown by δ_1, inside both keep-out discs at once: "both"
+    close = seed.replace(obstacles=(Obstacle(0.0, 2.0, 0.5), Obstacle(1.7, 2.0, 0.5)))
+    assert 1.7 - 1.0 < 2 * (scenario.robot_radius + delta)
+    assert config.guide_starts_mode(close, np.array([[0.85, 2.0]])) == "both"
+    assert config.guide_starts_mode(close, np.array([[0.85, 0.0]])) == "tracked"
+    assert CECConfig(guide_starts="rollout").guide_starts_mode(close, through) == "rollout"
+    assert config.guide_starts_mode(seed.replace(obstacles=()), through) == "tracked"
+
+
+def test_both_guide_starts_keep_the_cheaper_plan_of_either() -> None:
+    seed = preset("seed")
+    pair = (Obstacle(0.0, 2.0, 0.5), Obstacle(2.0, 2.0, 0.5))  # a passage the back-off closes
+    scenario = seed.replace(obstacles=pair)
+    costs = {}
+    for starts in ("rollout", "tracked", "both"):
+        config = CECConfig(guide="every_step", guide_starts=starts)  # type: ignore[arg-type]
+        ctrl = CECController(scenario, config)
+        state, total = np.array(scenario.initial_state), 0.0
+        for k in range(12):  # same states for all three: the guide's own rollout, no noise
+            sol = ctrl.solve(state, k)
+            assert sol.success
+            total += sol.cost
+            state = np.asarray(dynamics(state, ctrl.guide[k], scenario.dt, scenario.plant)).ravel()
+        costs[starts] = total
+        if starts == "both":
+            assert ctrl.restarts["guided"] > 0
+    assert costs["both"] <= min(costs["rollout"], costs["tracked"]) + 1e-9
+    with pytest.raises(ConfigError, match="guide_starts"):
+        CECConfig(guide_starts="guide")  # type: ignore[arg-type]
 
 
 @pytest.mark.slow
@@ -341,6 +415,22 @@ def test_guide_frees_the_chain_on_a_dense_layout() -> None:
         assert int(rollout.collisions.sum()) == 0
         cost[guide] = float(mean_stage_cost(rollout)[0])
     assert cost["auto"] < 0.5 * cost["off"]  # measured: 3.2 against 10.6
+
+
+@pytest.mark.slow
+def test_tracked_guide_lowers_the_cost_where_the_rollout_drifts_off_the_guide() -> None:
+    from torchctrl.metrics import mean_stage_cost
+    from torchctrl.random_scenario import random_scenario
+
+    scenario = random_scenario(11)  # three obstacles, σ 1.5× the default
+    assert CECConfig().guide_mode(scenario) == "every_step"
+    cost = {}
+    for starts in ("rollout", "both"):
+        config = CECConfig(guide_starts=starts)  # type: ignore[arg-type]
+        rollout = simulate(scenario, CECPolicy(scenario, config), [0])
+        assert int(rollout.collisions.sum()) == 0
+        cost[starts] = float(mean_stage_cost(rollout)[0])
+    assert cost["both"] < 0.85 * cost["rollout"]  # measured: 2.30 against 3.06
 
 
 def test_seed_by_seed_closed_loop_equals_the_batched_one_and_counts_every_solve() -> None:

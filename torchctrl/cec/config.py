@@ -5,12 +5,15 @@ from dataclasses import dataclass
 from statistics import NormalDist
 from typing import Literal
 
+import numpy as np
+
 from torchctrl.scenario import Scenario, require, require_int
 
 SOLVERS = ("fatrop", "ipopt")  # shipped in the CasADi wheel
 PREDICTION_MODELS = ("exact", "euler", "plant")  # exact sinc arc, Euler step, the plant's
 MULTI_STARTS = ("off", "contact", "cold", "always")
 GUIDES = ("auto", "off", "multi_start", "every_step")
+GUIDE_STARTS = ("auto", "rollout", "tracked", "both")
 
 
 def noise_spread(scenario: Scenario, k: int) -> float:
@@ -77,6 +80,17 @@ class CECConfig:
     step); ``"auto"``: ``"every_step"`` where the back-off closes a passage (two keep-out discs
     grown by the largest back-off overlap; there a warm-start chain keeps one side of the
     wall), else ``"off"``."""
+    guide_starts: Literal["auto", "rollout", "tracked", "both"] = "auto"
+    """The guesses the guide gives a solve at step k: ``"rollout"``, its controls ū_k … ū_{k+T−1}
+    rolled out open loop from the state (the noise has moved the state off the guide, and the
+    rollout drifts further); ``"tracked"``, its states x̄_{k+1} … x̄_{k+T} tracked from the state,
+    u_j = clip(ū_j + (e_x/Δ, (e_θ + e_y/ℓ)/Δ)) with (e_x, e_y, e_θ) = x̄_j − x_j in the robot's
+    frame and ℓ = v_max·Δ (the along-track and heading errors closed in one step, the lateral one
+    turned into heading over one full-speed step); ``"both"``, each, keeping the cheapest plan
+    (with ``guide = "every_step"``, one more NLP solve a step); ``"auto"``
+    (:meth:`guide_starts_mode`): ``"both"`` where the guide passes a passage that even the
+    smallest back-off closes (tracking it there pulls the plan into the wall), else
+    ``"tracked"``."""
     switch_margin: float = 0.2
     """A multi-start plan replaces the first only if cheaper by more than this fraction (and
     ``"cold"`` tries the cold guess when the cost grew by more than it)."""
@@ -114,6 +128,9 @@ class CECConfig:
         require(ok, "multi_start", f"must be one of {MULTI_STARTS}, got {self.multi_start!r}")
         ok = self.guide in GUIDES
         require(ok, "guide", f"must be one of {GUIDES}, got {self.guide!r}")
+        ok = self.guide_starts in GUIDE_STARTS
+        message = f"must be one of {GUIDE_STARTS}, got {self.guide_starts!r}"
+        require(ok, "guide_starts", message)
         require_int(self.print_level, "print_level", 0)
 
     def guide_mode(self, scenario: Scenario) -> str:
@@ -132,6 +149,25 @@ class CECConfig:
                 if math.hypot(a.x - b.x, a.y - b.y) < a.radius + b.radius + 2 * grow:
                     return "every_step"
         return "off"
+
+    def guide_starts_mode(self, scenario: Scenario, guide_positions: np.ndarray) -> str:
+        """:attr:`guide_starts` for ``scenario`` and the guide's positions [T + 1, 2].
+        ``"auto"`` is ``"both"`` when a guide position p is inside two keep-out discs grown by
+        the smallest back-off δ_1 (:meth:`margins`) at once, ‖p − c_i‖ < ρ_i + r_robot + δ_1
+        and ‖p − c_j‖ < ρ_j + r_robot + δ_1 (no planned state can follow it there), else
+        ``"tracked"``."""
+        if self.guide_starts != "auto":
+            return self.guide_starts
+        xy = np.asarray(guide_positions, dtype=float).reshape(-1, 2)
+        grow = scenario.robot_radius + self.margins(scenario)[0]
+        inside = [
+            np.hypot(xy[:, 0] - o.x, xy[:, 1] - o.y) < o.radius + grow for o in scenario.obstacles
+        ]
+        for i, a in enumerate(inside):
+            for b in inside[i + 1 :]:
+                if np.any(a & b):
+                    return "both"
+        return "tracked"
 
     def risk_steps(self, scenario: Scenario) -> int:
         """K of :attr:`risk_horizon`: the field, or ⌊π / (max(|ω_min|, |ω_max|)·Δ)⌋ when None."""

@@ -6,8 +6,9 @@ a safe control (v_min, turning towards α). The multi-start also solves from the
 hard turns at v_min (a local solve keeps its guess's side of an obstacle, and a warm-start chain
 can stay on the worse side; ``multi_start = "cold"`` also solves the cold guess whenever the
 plan's cost rose by more than the switch margin since the previous step, as one falling behind
-an obstacle does). The guide (``CECConfig.guide``) adds a global guess: the noise-free
-full-episode optimum's controls from step k on, rolled out from the state.
+an obstacle does). The guide (``CECConfig.guide``) adds global guesses from the noise-free
+full-episode optimum (``CECConfig.guide_starts``): its controls from step k on rolled out from
+the state, and its states from step k on tracked from the state.
 """
 
 import math
@@ -86,7 +87,7 @@ class CECController:
         scenario: Scenario,
         config: CECConfig | None = None,
         nlp: CECNLP | None = None,
-        guide: np.ndarray | None = None,
+        guide: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
         self.scenario, self.config = scenario, config or CECConfig()
         if nlp is not None and (nlp.scenario != scenario or nlp.config != self.config):
@@ -94,8 +95,13 @@ class CECController:
         self.nlp = nlp if nlp is not None else CECNLP(scenario, self.config)
         self.guide_mode = self.config.guide_mode(scenario)
         if guide is None and nlp is None and self.guide_mode != "off":
-            guide = _noise_free_controls(scenario)
-        self.guide = guide  # controls [T_episode, 2] of the noise-free optimum, or None
+            guide = _noise_free_guide(scenario)
+        self._guide_plan = guide
+        # the noise-free optimum's states [T_episode + 1, 3] and controls [T_episode, 2], or None
+        self.guide_states, self.guide = (None, None) if guide is None else guide
+        self.guide_starts = "off"  # the guesses the guide gives (CECConfig.guide_starts_mode)
+        if self.guide_states is not None:
+            self.guide_starts = self.config.guide_starts_mode(scenario, self.guide_states[:, :2])
         self.horizon = self.config.horizon
         self._ref = scenario.reference_table()
         self._low, self._high = np.array(scenario.control_low), np.array(scenario.control_high)
@@ -105,7 +111,7 @@ class CECController:
 
     def clone(self) -> "CECController":
         """A fresh controller (cold, zero counters) sharing this one's compiled NLP."""
-        return CECController(self.scenario, self.config, nlp=self.nlp, guide=self.guide)
+        return CECController(self.scenario, self.config, nlp=self.nlp, guide=self._guide_plan)
 
     def reset(self) -> None:
         """Forget the warm start (the next solve starts cold). Counters are kept."""
@@ -174,9 +180,7 @@ class CECController:
             prev, self._first_cost = self._first_cost, (k, first.cost)  # type: ignore[union-attr]
             if prev[0] == k - 1 and first.cost <= (1 + cfg.switch_margin) * prev[1]:  # type: ignore[union-attr]
                 return raw, status, 0, False
-        guesses = [self._cold_guess(state, k)]
-        if self.guide is not None:
-            guesses.append(self._guide_guess(state, k))
+        guesses = [self._cold_guess(state, k), *self._guide_guesses(state, k)]
         if mode == "always" or not contact_free:
             turns = [np.tile([self._low[0], w], (self.horizon, 1)) for w in self.scenario.w_bounds]
             guesses += [self._rolled_out(state, u) for u in turns]
@@ -199,24 +203,65 @@ class CECController:
     def _guided(
         self, state: np.ndarray, k: int, p: np.ndarray, raw: RawSolve | None, status: Status
     ) -> tuple[RawSolve | None, Status, int]:
-        """``guide = "every_step"``: also solve from the guide; keep it if strictly cheaper."""
-        result = self.nlp.solve(self.config.solver, p, self._guide_guess(state, k))
-        first = raw if raw is not None and raw.success else None
-        if not result.success or (first is not None and result.cost >= first.cost):
-            return raw, status, max(result.iterations, 0)
-        self.restarts["guided"] += 1
-        return result, status if first is not None else "ok", max(result.iterations, 0)
+        """``guide = "every_step"``: also solve from each guide guess; keep a plan only if
+        strictly cheaper than the best so far."""
+        iterations = 0
+        for guess in self._guide_guesses(state, k):
+            result = self.nlp.solve(self.config.solver, p, guess)
+            iterations += max(result.iterations, 0)
+            best = raw if raw is not None and raw.success else None
+            if not result.success or (best is not None and result.cost >= best.cost):
+                continue
+            self.restarts["guided"] += 1
+            raw, status = result, status if best is not None else "ok"
+        return raw, status, iterations
 
-    def _guide_guess(self, state: np.ndarray, k: int) -> np.ndarray:
-        """The guide's controls for steps k … k + T − 1, rolled out from the state; past the
-        episode the guide's last period repeats (the reference is periodic)."""
+    def _guide_steps(self, k: int) -> np.ndarray:
+        """Episode steps j of the guide for k … k + T − 1; past the episode the guide's last
+        period repeats (the reference is periodic)."""
         assert self.guide is not None
         steps, period = self.guide.shape[0], self.scenario.period_steps
         j = int(k) + np.arange(self.horizon)
         if period <= steps:
             late = steps - period + (j - steps) % period
             j = np.where(j < steps, j, late)
-        return self._rolled_out(state, self.guide[np.minimum(j, steps - 1)])
+        return np.minimum(j, steps - 1)
+
+    def _guide_guesses(self, state: np.ndarray, k: int) -> list[np.ndarray]:
+        """The guesses of :attr:`CECConfig.guide_starts` (none without a guide)."""
+        if self.guide is None:
+            return []
+        starts = self.guide_starts
+        guesses = [self._guide_guess(state, k)] if starts in ("rollout", "both") else []
+        if starts in ("tracked", "both"):
+            guesses.append(self._tracked_guide_guess(state, k))
+        return guesses
+
+    def _guide_guess(self, state: np.ndarray, k: int) -> np.ndarray:
+        """The guide's controls for steps k … k + T − 1 (:meth:`_guide_steps`), rolled out from
+        the state."""
+        assert self.guide is not None
+        return self._rolled_out(state, self.guide[self._guide_steps(k)])
+
+    def _tracked_guide_guess(self, state: np.ndarray, k: int) -> np.ndarray:
+        """The guide's states x̄_j for j = k … k + T − 1 (:meth:`_guide_steps`) tracked from the
+        state x_k by u_j = clip(ū_j + (e_x/Δ, (e_θ + e_y/ℓ)/Δ)), ℓ = v_max·Δ, with (e_x, e_y, e_θ)
+        = x̄_j − x_j in the robot's frame (:attr:`CECConfig.guide_starts`), and its rollout."""
+        assert self.guide is not None and self.guide_states is not None
+        dt, nlp = self.scenario.dt, self.nlp
+        step_length = self.scenario.v_bounds[1] * dt
+        x = np.asarray(state, dtype=float).reshape(3).copy()
+        controls, states = np.empty((self.horizon, 2)), np.empty((self.horizon, 3))
+        for i, j in enumerate(self._guide_steps(k)):
+            dx, dy, dth = self.guide_states[j] - x
+            c, s = math.cos(x[2]), math.sin(x[2])
+            e_x, e_y = c * dx + s * dy, c * dy - s * dx
+            e_th = math.atan2(math.sin(dth), math.cos(dth))
+            turn = (e_th + e_y / step_length) / dt
+            controls[i] = np.clip(self.guide[j] + (e_x / dt, turn), self._low, self._high)
+            x = nlp.rollout(x, controls[i : i + 1])[0]
+            states[i] = x
+        return nlp.assemble(state, controls, states)
 
     def _fallback_plan(self, state: np.ndarray, k: int) -> tuple[Status, np.ndarray]:
         """No plan converged: (status, controls [T, 2]) of the shifted plan or the safe control."""
@@ -273,9 +318,10 @@ class CECController:
         return self.nlp.assemble(state, controls, self.nlp.rollout(state, controls))
 
 
-def _noise_free_controls(scenario: Scenario) -> np.ndarray | None:
-    """The guide: the controls [T, 2] of the noise-free full-episode optimum (None, with a
-    warning, if its NLP did not converge from any start)."""
+def _noise_free_guide(scenario: Scenario) -> tuple[np.ndarray, np.ndarray] | None:
+    """The guide: the noise-free full-episode optimum's states [T + 1, 3] and controls [T, 2]
+    (clipped to the bounds), or None, with a warning, if its NLP did not converge from any
+    start."""
     from torchctrl.bound import noise_free_plan
 
     plan = noise_free_plan(scenario)
@@ -283,7 +329,7 @@ def _noise_free_controls(scenario: Scenario) -> np.ndarray | None:
         message = f"{scenario.name}: the guide's NLP did not converge; the CEC runs without it"
         warnings.warn(message, RuntimeWarning, stacklevel=3)
         return None
-    return np.clip(plan[1], scenario.control_low, scenario.control_high)
+    return plan[0], np.clip(plan[1], scenario.control_low, scenario.control_high)
 
 
 class CECPolicy:
