@@ -75,9 +75,9 @@ class CECConfig:
     every step (``"always"``). Only with obstacles."""
     guide: Literal["auto", "off", "multi_start", "every_step"] = "auto"
     """A global guess: the noise-free full-episode optimum (the bound's NLP, solved once per
-    scenario), its controls from step k on rolled out from the state. ``"multi_start"``: one
-    more multi-start guess; ``"every_step"``: also solved at every step (one more NLP solve a
-    step); ``"auto"``: ``"every_step"`` where the back-off closes a passage (two keep-out discs
+    scenario), from step k on, as the guesses of :attr:`guide_starts`. ``"multi_start"``:
+    more multi-start guesses; ``"every_step"``: also solved at every step (one or two more NLP
+    solves a step); ``"auto"``: ``"every_step"`` where the back-off closes a passage (two keep-out discs
     grown by the largest back-off overlap; there a warm-start chain keeps one side of the
     wall), else ``"off"``."""
     guide_starts: Literal["auto", "rollout", "tracked", "both"] = "auto"
