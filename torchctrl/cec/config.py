@@ -76,10 +76,10 @@ class CECConfig:
     guide: Literal["auto", "off", "multi_start", "every_step"] = "auto"
     """A global guess: the noise-free full-episode optimum (the bound's NLP, solved once per
     scenario), from step k on, as the guesses of :attr:`guide_starts`. ``"multi_start"``:
-    more multi-start guesses; ``"every_step"``: also solved at every step (one or two more NLP
-    solves a step); ``"auto"``: ``"every_step"`` where the back-off closes a passage (two keep-out discs
-    grown by the largest back-off overlap; there a warm-start chain keeps one side of the
-    wall), else ``"off"``."""
+    more multi-start guesses; ``"every_step"``: also solved at every step (one or two more
+    NLP solves a step); ``"auto"``: ``"every_step"`` where the back-off closes a passage (two
+    keep-out discs grown by the largest back-off overlap; there a warm-start chain keeps one
+    side of the wall), else ``"off"``."""
     guide_starts: Literal["auto", "rollout", "tracked", "both"] = "auto"
     """The guesses the guide gives a solve at step k: ``"rollout"``, its controls ū_k … ū_{k+T−1}
     rolled out open loop from the state (the noise has moved the state off the guide, and the

@@ -96,7 +96,6 @@ class CECController:
         self.guide_mode = self.config.guide_mode(scenario)
         if guide is None and nlp is None and self.guide_mode != "off":
             guide = _noise_free_guide(scenario)
-        self._guide_plan = guide
         # the noise-free optimum's states [T_episode + 1, 3] and controls [T_episode, 2], or None
         self.guide_states, self.guide = (None, None) if guide is None else guide
         self.guide_starts = "off"  # the guesses the guide gives (CECConfig.guide_starts_mode)
@@ -111,7 +110,8 @@ class CECController:
 
     def clone(self) -> "CECController":
         """A fresh controller (cold, zero counters) sharing this one's compiled NLP."""
-        return CECController(self.scenario, self.config, nlp=self.nlp, guide=self._guide_plan)
+        guide = None if self.guide is None else (self.guide_states, self.guide)
+        return CECController(self.scenario, self.config, nlp=self.nlp, guide=guide)
 
     def reset(self) -> None:
         """Forget the warm start (the next solve starts cold). Counters are kept."""
