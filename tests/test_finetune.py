@@ -223,6 +223,25 @@ def test_without_obstacles_it_lowers_the_validation_cost_and_resumes_exactly(tmp
         )
 
 
+def test_the_thread_count_changes_no_weight_and_is_restored():
+    from torchctrl.scenario import Obstacle
+
+    # near an obstacle, so that the barrier's gradient is in the sums too
+    scenario = dataclasses.replace(preset("seed"), obstacles=(Obstacle(1.0, 1.2, 0.3),))
+    before = torch.get_num_threads()
+    results = [
+        finetune(_tiny_policy(scenario, seed=1), _quick_config(batch=64, threads=t), scenario,
+                 progress=False)
+        for t in (1, 2)
+    ]  # fmt: skip
+    assert torch.get_num_threads() == before
+    one, two = (r.policy.state_dict() for r in results)
+    assert all(torch.equal(one[key], two[key]) for key in one)
+    assert [h["val"]["score"] for h in results[0].history] == [
+        h["val"]["score"] for h in results[1].history
+    ]
+
+
 def test_validation_agrees_with_the_simulator():
     scenario = preset("seed")
     policy = _tiny_policy(scenario)

@@ -4,7 +4,10 @@ outputs go; all fast, no training."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
+import os
+import time
 from pathlib import Path
 
 import pytest
@@ -17,7 +20,7 @@ from torchctrl.pipeline.config import (
 )
 from torchctrl.pipeline.report import QUICK_BANNER, markdown_report
 from torchctrl.pipeline.run import build_plan, build_stages, scenario_pair
-from torchctrl.pipeline.stages import Stage, file_sha256, run_stages
+from torchctrl.pipeline.stages import BACKGROUND_NICENESS, Stage, file_sha256, run_stages
 from torchctrl.scenario import ConfigError, Obstacle, load_scenario, preset
 
 QUIET = lambda _msg: None  # noqa: E731
@@ -98,6 +101,87 @@ def test_a_failed_stage_leaves_no_stamp(tmp_path: Path) -> None:
         run_stages([lazy], tmp_path / "stamps", announce=QUIET)
 
 
+def _background_work(path: Path, wait_for: Path | None, seconds: float) -> dict[str, int]:
+    """A background stage's work (module level: it is pickled into its process): write the pid
+    and niceness, wait until ``wait_for`` exists (or ``seconds`` pass), then write ``path``."""
+    path.with_suffix(".pid").write_text(f"{os.getpid()} {os.nice(0)}")
+    deadline = time.monotonic() + seconds
+    while wait_for is not None and not wait_for.exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    if wait_for is None:
+        time.sleep(seconds)
+    path.write_text("background")
+    return {"pid": os.getpid()}
+
+
+def _failing_work() -> dict[str, int]:
+    raise ValueError("no solver today")
+
+
+def test_a_background_stage_runs_beside_the_later_ones(tmp_path: Path) -> None:
+    calls: list[str] = []
+    bg, fg = tmp_path / "bg.txt", tmp_path / "fg.txt"
+
+    def foreground() -> dict[str, str]:
+        calls.append("fg")
+        fg.write_text("foreground")
+        return {}
+
+    def after() -> dict[str, str]:
+        calls.append("after")
+        assert bg.read_text() == "background"  # it waited for its upstream
+        (tmp_path / "after.txt").write_text("after")
+        return {}
+
+    # bg finishes only once fg has written its file: so fg ran while bg was running
+    work = functools.partial(_background_work, bg, fg, 60.0)
+    stages = [
+        Stage("bg", "in the background", {}, [bg], work, background=True),
+        Stage("fg", "foreground", {}, [fg], foreground),
+        Stage("after", "needs bg", {}, [tmp_path / "after.txt"], after, depends_on=("bg",)),
+    ]
+    stamps = tmp_path / "stamps"
+    messages: list[str] = []
+    results = run_stages(stages, stamps, announce=messages.append)
+    assert calls == ["fg", "after"] and [r.name for r in results] == ["bg", "fg", "after"]
+    pid, niceness = map(int, bg.with_suffix(".pid").read_text().split())
+    assert pid != os.getpid() and results[0].summary == {"pid": pid}
+    assert niceness == min(19, os.nice(0) + BACKGROUND_NICENESS)
+    assert any("waiting for bg" in m for m in messages)
+    assert json.loads((stamps / "bg.json").read_text())["outputs"][str(bg)] == file_sha256(bg)
+    assert all(r.skipped for r in run_stages(stages, stamps, announce=QUIET))
+    # an edited output of the background stage re-runs it and what depends on it
+    bg.write_text("edited")
+    results = run_stages(stages, stamps, announce=QUIET)
+    assert [r.name for r in results if not r.skipped] == ["bg", "after"]
+
+
+def test_a_background_failure_is_raised_and_a_foreground_one_stops_it(tmp_path: Path) -> None:
+    failing = Stage("bg", "fails", {}, [tmp_path / "x.txt"], _failing_work, background=True)
+    with pytest.raises(RuntimeError, match="bg .in the background. failed: ValueError: no solver"):
+        run_stages([failing], tmp_path / "stamps", announce=QUIET)
+    assert not (tmp_path / "stamps" / "bg.json").exists()
+
+    def boom() -> dict[str, str]:
+        deadline = time.monotonic() + 60
+        while not pid_file.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        raise RuntimeError("boom")
+
+    slow, pid_file = tmp_path / "slow.txt", tmp_path / "slow.pid"
+    work = functools.partial(_background_work, slow, None, 60.0)
+    stages = [
+        Stage("slow", "runs a minute", {}, [slow], work, background=True),
+        Stage("x", "fails", {}, [tmp_path / "y.txt"], boom),
+    ]
+    with pytest.raises(RuntimeError, match="boom"):
+        run_stages(stages, tmp_path / "stamps", announce=QUIET)
+    pid = int(pid_file.read_text().split()[0])
+    with pytest.raises(ProcessLookupError):  # stopped, not left running
+        os.kill(pid, 0)
+    assert not slow.exists() and not (tmp_path / "stamps" / "slow.json").exists()
+
+
 def test_the_twin_of_seed_is_course2025() -> None:
     seed, course = preset("seed"), preset("course2025")
     assert dataclasses.replace(seed, plant="euler", name="course2025") == course
@@ -175,13 +259,20 @@ def test_every_stage_trains_and_evaluates_on_the_given_scenario(tmp_path: Path) 
     assert [sc.name for sc in plan.mujoco.scenarios] == ["mine"]
     assert plan.report.table_i_scenario is None
     stages = build_stages(plan)
-    names = ["gpi", "demos", "distill", "finetune", "bound", "evaluate", "mujoco", "report"]
-    assert [s.name for s in stages] == names
+    names = ["cec", "gpi", "demos", "distill", "finetune", "bound", "evaluate", "mujoco"]
+    assert [s.name for s in stages] == [*names, "report"]
+    assert [s.name for s in stages if s.background] == ["cec"]
+    by_name = {s.name: s for s in stages}
+    assert "cec" in by_name["evaluate"].depends_on and "cec" in by_name["mujoco"].depends_on
+    assert [sc.name for sc in plan.cec.scenarios] == ["mine", "mine-euler"]
+    assert plan.cec.seeds == plan.kinematic.seeds
+    assert plan.cec.mujoco_seeds == plan.mujoco.seeds == plan.kinematic.seeds[:10]
     assert plan.finetune.scenario == str(path) and plan.bound == PipelineConfig().bound
     # each stage's key holds the scenarios in full, so an edited file makes it stale
-    for stage in stages[:5]:
+    for stage in stages[:6]:
         assert stage.config["scenarios"]["mine"]["obstacles"][1]["radius"] == 0.2
-    assert stages[5].config["scenarios"]["mine-euler"]["plant"] == "euler"
+    assert by_name["evaluate"].config["scenarios"]["mine-euler"]["plant"] == "euler"
+    assert by_name["cec"].config["cec"]["guide_stride"] == 2  # a new CEC default re-runs it
 
 
 def _record(method: str, scenario: str, cost: float) -> dict:

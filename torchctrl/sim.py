@@ -217,6 +217,22 @@ def concat_rollouts(rollouts: Sequence[Rollout]) -> Rollout:
     )  # fmt: skip
 
 
+def first_rows(rollout: Rollout, n: int) -> Rollout:
+    """Rows 0 … n − 1 of ``rollout`` (its first n seeds). ``step_time_s``, ``plant_s`` and
+    ``clamped`` are not kept per row: the times are scaled by n/B (right for rows run one after
+    another), and ``clamped`` stays the whole batch's count."""
+    if not 1 <= n <= rollout.batch_size:
+        raise ValueError(f"n: must be in 1 … {rollout.batch_size}, got {n}")
+    share = n / rollout.batch_size
+    cut = {name: getattr(rollout, name)[:n] for name in _BATCHED}
+    info = {key: value[:n] for key, value in rollout.info.items()}
+    return Rollout(
+        rollout.scenario, rollout.seeds[:n], cut["states"], cut["controls"], cut["noise"],
+        rollout.step_time_s * share, rollout.clamped, info, rollout.plant_s * share,
+        rollout.first_step,
+    )  # fmt: skip
+
+
 _BATCHED = ("states", "controls", "noise")
 
 BUILTIN_POLICIES = ("baseline", "cec")

@@ -91,6 +91,12 @@ class CECConfig:
     (:meth:`guide_starts_mode`): ``"both"`` where the guide passes a passage that even the
     smallest back-off closes (tracking it there pulls the plan into the wall), else
     ``"tracked"``."""
+    guide_stride: int = 2
+    """With ``guide = "every_step"``, the guided solves are spread over this many steps: step k
+    solves from the i-th guess of :attr:`guide_starts` (``"both"``: 0 rollout, 1 tracked; else
+    its one guess, i = 0) where i ≡ k (mod stride): with 2, ``"both"`` alternates its guesses,
+    the others solve at even steps. 1: every guess at every step. A guided plan found at step k becomes the warm start of k + 1, so
+    a stride of 2 keeps most of the guide's effect for half its solves."""
     switch_margin: float = 0.2
     """A multi-start plan replaces the first only if cheaper by more than this fraction (and
     ``"cold"`` tries the cold guess when the cost grew by more than it)."""
@@ -131,6 +137,7 @@ class CECConfig:
         ok = self.guide_starts in GUIDE_STARTS
         message = f"must be one of {GUIDE_STARTS}, got {self.guide_starts!r}"
         require(ok, "guide_starts", message)
+        require_int(self.guide_stride, "guide_stride", 1)
         require_int(self.print_level, "print_level", 0)
 
     def guide_mode(self, scenario: Scenario) -> str:

@@ -206,7 +206,7 @@ class CECController:
         """``guide = "every_step"``: also solve from each guide guess; keep a plan only if
         strictly cheaper than the best so far."""
         iterations = 0
-        for guess in self._guide_guesses(state, k):
+        for guess in self._guide_guesses(state, k, stride=self.config.guide_stride):
             result = self.nlp.solve(self.config.solver, p, guess)
             iterations += max(result.iterations, 0)
             best = raw if raw is not None and raw.success else None
@@ -227,15 +227,15 @@ class CECController:
             j = np.where(j < steps, j, late)
         return np.minimum(j, steps - 1)
 
-    def _guide_guesses(self, state: np.ndarray, k: int) -> list[np.ndarray]:
-        """The guesses of :attr:`CECConfig.guide_starts` (none without a guide)."""
+    def _guide_guesses(self, state: np.ndarray, k: int, stride: int = 1) -> list[np.ndarray]:
+        """The guesses of :attr:`CECConfig.guide_starts` (none without a guide), rollout first;
+        with ``stride`` > 1 only the i-th of them with i ≡ k (mod stride)
+        (:attr:`CECConfig.guide_stride`)."""
         if self.guide is None:
             return []
-        starts = self.guide_starts
-        guesses = [self._guide_guess(state, k)] if starts in ("rollout", "both") else []
-        if starts in ("tracked", "both"):
-            guesses.append(self._tracked_guide_guess(state, k))
-        return guesses
+        makers = {"rollout": self._guide_guess, "tracked": self._tracked_guide_guess}
+        names = ("rollout", "tracked") if self.guide_starts == "both" else (self.guide_starts,)
+        return [makers[n](state, k) for i, n in enumerate(names) if (i - k) % stride == 0]
 
     def _guide_guess(self, state: np.ndarray, k: int) -> np.ndarray:
         """The guide's controls for steps k … k + T − 1 (:meth:`_guide_steps`), rolled out from

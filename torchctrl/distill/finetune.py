@@ -339,13 +339,34 @@ def finetune(
 ) -> FinetuneResult:
     """Fine-tune a copy of ``start`` on ``scenario`` (default ``config.scenario``); ``logdir``:
     TensorBoard; ``checkpoint``: resumable state saved at each validation (``resume``: continue
-    it, same config only), then ``on_validation(record)``."""
+    it, same config only), then ``on_validation(record)``. ``config.threads`` holds only for
+    the call (torch's thread count is restored)."""
+    previous = torch.get_num_threads()
+    if config.threads is not None:
+        torch.set_num_threads(config.threads)
+    try:
+        return _finetune(
+            start, config, scenario, logdir, checkpoint, resume, progress, on_validation
+        )
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _finetune(
+    start: MLPPolicy,
+    config: FinetuneConfig,
+    scenario: Scenario | None,
+    logdir: str | Path | None,
+    checkpoint: str | Path | None,
+    resume: bool,
+    progress: bool,
+    on_validation: Callable[[dict[str, Any]], None] | None,
+) -> FinetuneResult:
+    """:func:`finetune`'s work, on the thread count it set."""
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
     scenario = scenario or load_scenario(config.scenario)
-    if config.threads is not None:
-        torch.set_num_threads(config.threads)
     margin = barrier_margin(scenario, config.collision_risk)
     quantile = NormalDist().inv_cdf(1.0 - config.collision_risk)
     chance_z = quantile if config.safety == "chance" else None  # closed_loop_loss's chance_z

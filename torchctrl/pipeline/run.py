@@ -1,6 +1,6 @@
 """The main job on one scenario and its other-plant twin (``seed``'s is ``course2025``), in the
-stages of :func:`build_stages` (gpi, demos, distill, finetune, bound, evaluate, mujoco, report),
-each skipped when up to date (:mod:`torchctrl.pipeline.stages`)."""
+stages of :func:`build_stages` (cec in the background; gpi, demos, distill, finetune, bound,
+evaluate, mujoco, report), each skipped when up to date (:mod:`torchctrl.pipeline.stages`)."""
 
 from __future__ import annotations
 
@@ -12,9 +12,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from torchctrl.bound import BoundConfig, compute_bound
 from torchctrl.cec import CECConfig, CECPolicy
-from torchctrl.cec.closed_loop import simulate_cec, simulate_cec_scenarios
+from torchctrl.cec.closed_loop import simulate_cec_scenarios
 from torchctrl.cec.demos import DemoConfig, generate_demos
 from torchctrl.distill.config import DistillConfig
 from torchctrl.distill.finetune import FinetuneConfig, finetune_and_export, validation_warning
@@ -28,7 +30,14 @@ from torchctrl.evaluate import (
 )
 from torchctrl.export import load_policy, update_policy_metrics
 from torchctrl.gpi.train import GpiConfig, train
-from torchctrl.io import atomic_write_bytes, atomic_write_json, atomic_write_text, provenance
+from torchctrl.io import (
+    atomic_write,
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+    plain_config,
+    provenance,
+)
 from torchctrl.metrics import summarize
 from torchctrl.parallel import ParallelConfig
 from torchctrl.pipeline.config import (
@@ -42,13 +51,16 @@ from torchctrl.pipeline.report import markdown_report
 from torchctrl.pipeline.stages import Stage, StageResult, run_stages
 from torchctrl.robustness import DEFAULT_SCALES, noise_sweeps
 from torchctrl.scenario import PRESETS, Scenario, load_scenario
-from torchctrl.sim import as_policy
+from torchctrl.sim import Rollout, as_policy, first_rows
 
 METHODS = ("baseline", "cec", "gpi", "mlp_distilled", "mlp")
 """The compared methods in table order: the course's baseline, the CEC, the policy files."""
 
 CEC_LATENCY_CALLS = 60
 """Single-state CEC calls timed per scenario (fewer than for the file policies)."""
+
+CEC_RUNS_FORMAT = "torchctrl-cec-runs/1"
+"""The format tag of the cec stage's file of closed loops."""
 
 
 @dataclass(frozen=True)
@@ -138,6 +150,28 @@ class EvaluationPlan:
 
 
 @dataclass(frozen=True)
+class CECRunPlan:
+    """The CEC's closed loops for both evaluation stages, run once (in the background, while the
+    training stages run: the CEC is the evaluations' dearest method and needs no trained file)."""
+
+    scenarios: tuple[Scenario, ...]  #: The kinematic evaluation's scenarios, each on its plant.
+    seeds: tuple[int, ...]  #: The kinematic evaluation's seeds.
+    mujoco_seeds: tuple[int, ...]  #: The MuJoCo evaluation's (a prefix of ``seeds``).
+    out: Path  #: The file of rollouts (``torch.save``; only this pipeline reads it).
+    #: Where the CEC's seeds run (not in the stamp: it does not change the results).
+    parallel: ParallelConfig = field(default_factory=lambda: ParallelConfig(workers=1))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "scenarios": {sc.name: sc.to_dict() for sc in self.scenarios},
+            "seeds": list(self.seeds),
+            "mujoco_seeds": list(self.mujoco_seeds),
+            "cec": plain_config(CECConfig()),
+            "out": str(self.out),
+        }
+
+
+@dataclass(frozen=True)
 class ReportPlan:
     """What the report stage reads and writes."""
 
@@ -179,6 +213,7 @@ class PipelinePlan:
     kinematic: EvaluationPlan  #: The kinematic evaluation (both scenarios).
     mujoco: EvaluationPlan  #: The MuJoCo evaluation (the training scenario, the first seeds).
     report: ReportPlan  #: The report.
+    cec: CECRunPlan  #: The CEC's closed loops, which both evaluations read.
 
     @property
     def mlp(self) -> Path:
@@ -247,9 +282,11 @@ def build_plan(config: PipelineConfig) -> PipelinePlan:
         config={k: v for k, v in config.to_dict().items() if k not in ("force", "progress")},
     )
     bound = config.bound_settings()
+    cec = CECRunPlan(pair.scenarios, seeds, mujoco_seeds, data / "cec_runs.pt", where)
     return PipelinePlan(
-        config, pair, dirs, gpi, tuple(demos), distill, finetune, bound, kinematic, mujoco, report
-    )
+        config, pair, dirs, gpi, tuple(demos), distill, finetune, bound, kinematic, mujoco, report,
+        cec,
+    )  # fmt: skip
 
 
 def stage_gpi(plan: PipelinePlan) -> dict[str, Any]:
@@ -279,11 +316,17 @@ def stage_distill(plan: PipelinePlan) -> dict[str, Any]:
 
 
 def stage_finetune(plan: PipelinePlan) -> dict[str, Any]:
-    """Fine-tune the distilled network (its ``.state.pt``) in closed loop, export the kept one."""
+    """Fine-tune the distilled network (its ``.state.pt``) in closed loop, export the kept one.
+    Without a ``threads`` setting it runs on one torch thread: on its small batches two threads
+    are no faster, and the other core serves the background cec stage (the weights are the same,
+    ``tests/test_finetune.py``)."""
+    config = plan.finetune
+    if config.threads is None:
+        config = dataclasses.replace(config, threads=1)
     return finetune_and_export(
         _state_file(plan.mlp_distilled),
         plan.mlp,
-        plan.finetune,
+        config,
         logdir=plan.dirs.logdir / "finetune",
         checkpoint=plan.mlp.with_suffix(".ckpt"),
         progress=plan.config.progress,
@@ -306,6 +349,33 @@ def stage_bound(plan: PipelinePlan) -> dict[str, Any]:
         }
         for name, (free, clair) in costs.items()
     }
+
+
+def stage_cec(plan: CECRunPlan) -> dict[str, Any]:
+    """The default CEC on every (scenario, seed) of the kinematic evaluation, and in MuJoCo on the
+    training scenario's first seeds, a task per seed (the rows are bit for bit those of separate
+    runs); written to ``plan.out``."""
+    from torchctrl.mujoco_sim.evaluate import simulate_mujoco_cec
+
+    config = CECConfig()
+    runs = simulate_cec_scenarios(plan.scenarios, config, plan.seeds, plan.parallel)
+    kinematic = {sc.name: run[0] for sc, run in zip(plan.scenarios, runs, strict=True)}
+    mujoco = None
+    if plan.mujoco_seeds:
+        mujoco = simulate_mujoco_cec(plan.scenarios[0], config, plan.mujoco_seeds, plan.parallel)
+    payload = {"format": CEC_RUNS_FORMAT, "kinematic": kinematic, "mujoco": mujoco}
+    payload["provenance"] = provenance()
+    atomic_write(plan.out, lambda tmp: torch.save(payload, tmp))
+    return {"kinematic_seeds": len(plan.seeds), "mujoco_seeds": len(plan.mujoco_seeds)}
+
+
+def load_cec_runs(path: Path) -> dict[str, Any]:
+    """The cec stage's file: ``kinematic`` {scenario name: Rollout}, ``mujoco`` (a MujocoRollout
+    or None). It holds pickled objects, so only the pipeline's own file is read."""
+    payload = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(payload, dict) or payload.get("format") != CEC_RUNS_FORMAT:
+        raise ValueError(f"{path}: not a {CEC_RUNS_FORMAT} file")
+    return payload
 
 
 def _policy(method: str, files: Mapping[str, Path], scenario: Scenario) -> tuple[str, Any]:
@@ -365,9 +435,10 @@ def _metrics_entry(records: Sequence[Mapping[str, Any]], seeds: Sequence[int]) -
     return out
 
 
-def stage_evaluate(plan: EvaluationPlan) -> dict[str, Any]:
+def stage_evaluate(plan: EvaluationPlan, cec_runs: Path) -> dict[str, Any]:
     """Every method on every scenario in the kinematic simulator with interleaved single-state
-    latencies, into the policy files' ``metrics.pipeline``; and the noise sweeps."""
+    latencies, into the policy files' ``metrics.pipeline``; and the noise sweeps. The CEC's
+    closed loops are the cec stage's (``cec_runs``)."""
     from torch.utils.tensorboard import SummaryWriter
 
     writer = SummaryWriter(str(plan.logdir))
@@ -375,9 +446,7 @@ def stage_evaluate(plan: EvaluationPlan) -> dict[str, Any]:
     figures: list[dict[str, str]] = []
     timed: dict[str, tuple[Any, Any]] = {}  # "method/scenario" → (policy, rollout)
     by_key: dict[str, dict[str, Any]] = {}
-    # the slow one: a task per (scenario, seed), in one pool
-    cec_runs = simulate_cec_scenarios(plan.scenarios, CECConfig(), plan.seeds, plan.parallel)
-    cec_rollouts = {sc.name: run[0] for sc, run in zip(plan.scenarios, cec_runs, strict=True)}
+    cec_rollouts: dict[str, Rollout] = load_cec_runs(cec_runs)["kinematic"]  # the cec stage's
     for method in METHODS:
         for sc in plan.scenarios:
             name, policy = _policy(method, plan.policy_files, sc)
@@ -409,18 +478,19 @@ def stage_evaluate(plan: EvaluationPlan) -> dict[str, Any]:
     return {"records": len(records)}
 
 
-def stage_mujoco(plan: EvaluationPlan) -> dict[str, Any]:
-    """Every method in MuJoCo on the scenarios, with the gap to the kinematic simulator."""
-    from torchctrl.mujoco_sim.evaluate import simulate_mujoco, simulate_mujoco_cec
+def stage_mujoco(plan: EvaluationPlan, cec_runs: Path) -> dict[str, Any]:
+    """Every method in MuJoCo on the scenarios, with the gap to the kinematic simulator; the
+    CEC's runs (MuJoCo, and the kinematic ones on the same first seeds) are the cec stage's."""
+    from torchctrl.mujoco_sim.evaluate import simulate_mujoco
 
     records: list[dict[str, Any]] = []
     figures: list[dict[str, str]] = []
+    runs = load_cec_runs(cec_runs) if plan.seeds else {}
     for method in METHODS if plan.seeds else ():
         for sc in plan.scenarios:
-            if method == "cec":  # the slow one: a task per seed, in MuJoCo and kinematic
-                name, config = "cec", CECConfig()
-                result = simulate_mujoco_cec(sc, config, plan.seeds, plan.parallel)
-                kin = summarize(simulate_cec(sc, config, plan.seeds, plan.parallel)[0], name)
+            if method == "cec":
+                name, result = "cec", runs["mujoco"]
+                kin = summarize(first_rows(runs["kinematic"][sc.name], len(plan.seeds)), name)
             else:
                 name, policy = _policy(method, plan.policy_files, sc)
                 result = simulate_mujoco(sc, policy, plan.seeds)
@@ -482,7 +552,8 @@ def _exports(policy_file: Path) -> list[Path]:
 
 
 def build_stages(plan: PipelinePlan) -> list[Stage]:
-    """The eight stages of ``plan`` in order: their configurations (stamp keys), outputs, work."""
+    """The nine stages of ``plan`` in order: their configurations (stamp keys), outputs, work.
+    The first, cec, runs in the background while gpi … bound run."""
     pair, scenarios = plan.pair, plan.pair.to_dict()
     kin, mj, report = plan.kinematic, plan.mujoco, plan.report
     both = f"{pair.training.name} and {pair.twin.name}"
@@ -497,6 +568,14 @@ def build_stages(plan: PipelinePlan) -> list[Stage]:
     tuned = {k: v for k, v in plan.finetune.to_dict().items() if (k, v) not in later}
     finetune_key = {"finetune": tuned, "start": start, "scenarios": scenarios}
     return [
+        Stage(
+            "cec",
+            f"the CEC on {len(plan.cec.seeds)} seeds × {both} and in MuJoCo, for the evaluations",
+            plan.cec.to_dict(),
+            [plan.cec.out],
+            functools.partial(stage_cec, plan.cec),
+            background=True,
+        ),
         Stage(
             "gpi",
             f"GPI on {pair.training.name}: solve the MDP, export gpi.pt",
@@ -539,8 +618,8 @@ def build_stages(plan: PipelinePlan) -> list[Stage]:
             f"baseline, CEC, GPI, MLP on {len(kin.seeds)} seeds × {both} (kinematic)",
             kin.to_dict(),
             [kin.out, *kin.figure_paths("kinematic"), *kin.sweep_figures()],
-            functools.partial(stage_evaluate, kin),
-            depends_on=("gpi", "distill", "finetune"),
+            functools.partial(stage_evaluate, kin, plan.cec.out),
+            depends_on=("cec", "gpi", "distill", "finetune"),
             amends=list(kin.policy_files.values()),
         ),
         Stage(
@@ -548,8 +627,8 @@ def build_stages(plan: PipelinePlan) -> list[Stage]:
             f"the four in MuJoCo on {len(mj.seeds)} seeds × {pair.training.name}",
             mj.to_dict(),
             [mj.out, *mj.figure_paths("mujoco")],
-            functools.partial(stage_mujoco, mj),
-            depends_on=("evaluate",),
+            functools.partial(stage_mujoco, mj, plan.cec.out),
+            depends_on=("cec", "evaluate"),
         ),
         Stage(
             "report",

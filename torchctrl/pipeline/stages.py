@@ -1,13 +1,20 @@
 """A tiny make: a stage's stamp ``<stamp_dir>/<name>.json`` records its key (sha256 of its
 configuration and its upstream keys) and each output's sha256; a stage with the same key and
 unchanged outputs is skipped, else it and everything downstream runs. Outputs of earlier stages
-rewritten in place (``amends``) get their new hashes in the owner's stamp."""
+rewritten in place (``amends``) get their new hashes in the owner's stamp. A ``background`` stage
+runs in a process of its own, at a lower CPU priority, while the stages after it run: it uses the
+cores they leave idle, and a stage that depends on it waits for it."""
 
 from __future__ import annotations
 
 import hashlib
 import json
+import multiprocessing as mp
+import os
+import signal
+import sys
 import time
+import traceback
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +34,61 @@ class Stage:
     run: Callable[[], Mapping[str, Any]]  #: Does the work; returns a JSON-ready summary.
     depends_on: Sequence[str] = ()  #: Names of earlier stages whose results it reads.
     amends: Sequence[Path] = ()  #: Outputs of earlier stages that it rewrites in place.
+    #: Run in a process of its own (``run`` must pickle), niced by :data:`BACKGROUND_NICENESS`,
+    #: while the later stages run; those that depend on it wait for it, the others do not.
+    background: bool = False
+
+
+BACKGROUND_NICENESS = 10
+"""How much lower a background stage's CPU priority is (``os.nice``; Linux's scheduler then gives
+it about a tenth of a core that a foreground process also wants, and all of an idle one)."""
+
+
+def _background_main(run: Callable[[], Mapping[str, Any]], conn: Any) -> None:
+    """A background stage's process: niced, and a SIGTERM exits through the stage's cleanup
+    (its worker pools close); sends ``("ok", summary, seconds)`` or ``("error", text, 0)``."""
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    try:
+        os.nice(BACKGROUND_NICENESS)
+    except OSError:  # not permitted here: run at the same priority
+        pass
+    start = time.perf_counter()
+    try:
+        conn.send(("ok", dict(run()), time.perf_counter() - start))
+    except BaseException as exc:  # noqa: BLE001 - reported to the parent, which raises
+        conn.send(("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}", 0.0))
+    finally:
+        conn.close()
+
+
+class _BackgroundRun:
+    """One background stage's process and the pipe its result comes back on."""
+
+    def __init__(self, stage: Stage) -> None:
+        context = mp.get_context("spawn")
+        self.stage, (self._receive, send) = stage, context.Pipe(duplex=False)
+        # not a daemon: the stage may start worker pools of its own
+        self._process = context.Process(target=_background_main, args=(stage.run, send))
+        self._process.start()
+        send.close()
+        self.started = time.perf_counter()
+
+    def result(self) -> tuple[dict[str, Any], float]:
+        """Wait for the stage: (summary, seconds); a failure raises ``RuntimeError``."""
+        try:
+            kind, payload, seconds = self._receive.recv()
+        except EOFError:
+            kind, payload, seconds = "error", "its process ended without a result", 0.0
+        self._process.join()
+        if kind != "ok":
+            raise RuntimeError(f"stage {self.stage.name} (in the background) failed: {payload}")
+        return payload, seconds
+
+    def stop(self) -> None:
+        """Terminate the process (when the pipeline fails or is interrupted)."""
+        if self._process.is_alive():
+            self._process.terminate()
+            self._process.join(timeout=30)
 
 
 @dataclass(frozen=True)
@@ -103,7 +165,9 @@ def run_stages(
     announce: Callable[[str], None] = print,
 ) -> list[StageResult]:
     """Run the stages in order, skipping those that are up to date; ``force`` names stages to
-    redo (``"all"``: every one). A stage that runs makes all stages downstream of it run."""
+    redo (``"all"``: every one). A stage that runs makes all stages downstream of it run. A
+    ``background`` stage that must run starts in its own process; a stage depending on it, or
+    the end of the list, waits for it. If any stage fails, the background ones are stopped."""
     names = [s.name for s in stages]
     unknown = sorted(set(force) - set(names) - {"all"})
     if unknown:
@@ -111,36 +175,64 @@ def run_stages(
     keys: dict[str, str] = {}
     owners: dict[str, str] = {}
     redone: set[str] = set()
-    results = []
-    for index, stage in enumerate(stages, start=1):
-        keys[stage.name] = key = stage_key(stage.config, [keys[d] for d in stage.depends_on])
-        stamp_path = stamp_dir / f"{stage.name}.json"
-        stamp = _read_stamp(stamp_path)
-        upstream = sorted(redone.intersection(stage.depends_on))
-        if "all" in force or stage.name in force:
-            reason = "forced"
-        elif upstream:
-            reason = f"upstream {upstream} ran"
-        else:
-            reason = stale_reason(stage, key, stamp)
-        owners.update((str(p), stage.name) for p in stage.outputs)
-        prefix = f"[{index}/{len(stages)}] {stage.name}"
-        if not reason:
-            announce(f"{prefix}: up to date, skipped ({stage.description})")
-            results.append(StageResult(stage.name, True, 0.0, (stamp or {}).get("summary", {})))
-            continue
-        announce(f"{prefix}: {stage.description} ({reason}) …")
-        start = time.perf_counter()
-        summary = dict(stage.run())
-        seconds = time.perf_counter() - start
+    results: dict[str, StageResult] = {}
+    running: dict[str, tuple[_BackgroundRun, str, str]] = {}
+
+    def finish(
+        stage: Stage, summary: dict[str, Any], seconds: float, reason: str, prefix: str
+    ) -> None:
         missing = [str(p) for p in stage.outputs if not Path(p).is_file()]
         if missing:
             raise RuntimeError(f"stage {stage.name} did not write {missing}")
         hashes = {str(p): file_sha256(p) for p in stage.outputs}
-        record = {"key": key, "config": stage.config, "outputs": hashes, "seconds": seconds}
-        atomic_write_json(stamp_path, {**record, "summary": summary, **provenance()})
+        record = {"key": keys[stage.name], "config": stage.config, "outputs": hashes}
+        record["seconds"] = seconds
+        atomic_write_json(
+            stamp_dir / f"{stage.name}.json", {**record, "summary": summary, **provenance()}
+        )
         _record_amended(stage, owners, stamp_dir, announce)
-        announce(f"{prefix}: done in {seconds:.1f} s")
-        redone.add(stage.name)
-        results.append(StageResult(stage.name, False, seconds, summary, reason))
-    return results
+        where = " (in the background)" if stage.background else ""
+        announce(f"{prefix}: done in {seconds:.1f} s{where}")
+        results[stage.name] = StageResult(stage.name, False, seconds, summary, reason)
+
+    def wait_for(name: str) -> None:
+        job, reason, prefix = running.pop(name)
+        summary, seconds = job.result()
+        finish(job.stage, summary, seconds, reason, prefix)
+
+    try:
+        for index, stage in enumerate(stages, start=1):
+            keys[stage.name] = key = stage_key(stage.config, [keys[d] for d in stage.depends_on])
+            stamp = _read_stamp(stamp_dir / f"{stage.name}.json")
+            upstream = sorted(redone.intersection(stage.depends_on))
+            if "all" in force or stage.name in force:
+                reason = "forced"
+            elif upstream:
+                reason = f"upstream {upstream} ran"
+            else:
+                reason = stale_reason(stage, key, stamp)
+            owners.update((str(p), stage.name) for p in stage.outputs)
+            prefix = f"[{index}/{len(stages)}] {stage.name}"
+            if not reason:
+                announce(f"{prefix}: up to date, skipped ({stage.description})")
+                summary = (stamp or {}).get("summary", {})
+                results[stage.name] = StageResult(stage.name, True, 0.0, summary)
+                continue
+            for name in [d for d in stage.depends_on if d in running]:
+                announce(f"{prefix}: waiting for {name} …")
+                wait_for(name)
+            redone.add(stage.name)
+            if stage.background:
+                announce(f"{prefix}: {stage.description} ({reason}), in the background …")
+                running[stage.name] = (_BackgroundRun(stage), reason, prefix)
+                continue
+            announce(f"{prefix}: {stage.description} ({reason}) …")
+            start = time.perf_counter()
+            summary = dict(stage.run())
+            finish(stage, summary, time.perf_counter() - start, reason, prefix)
+        for name in list(running):
+            wait_for(name)
+    finally:
+        for job, *_ in running.values():
+            job.stop()
+    return [results[name] for name in names]
