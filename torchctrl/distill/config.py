@@ -54,7 +54,7 @@ _INT_MINIMUMS: tuple[tuple[tuple[str, ...], int], ...] = (
     (("seed", "demo_seed", "dagger_first_seed", "eval_first_seed"), 0),
     (("safety_seeds", "safety_first_seed"), 0),
     (("demo_episodes", "demo_steps", "workers", "eval_seeds", "epochs", "batch_size"), 1),
-    (("threads",), 1),
+    (("threads", "teacher_guide_stride"), 1),
     (("dagger_rounds", "dagger_seeds", "patience"), 0),
 )
 
@@ -97,6 +97,10 @@ class DistillConfig:
     """Ray only: the cluster to join (None: ``RAY_ADDRESS``, or a local Ray)."""
     teacher_collision_risk: float = 1e-7
     """ε of the labelling CEC: stricter than the CEC's, leaving room for the imitation error."""
+    teacher_guide_stride: int = 1
+    """The labelling CEC's ``guide_stride``: 1, every guided solve at every step, so that
+    neighbouring labels come from the same local minimum (the closed-loop CEC's default 2 lets
+    a step keep the warm chain's plan)."""
     dagger_rounds: int = 6
     """DAgger rounds after behaviour cloning (0: behaviour cloning only)."""
     dagger_seeds: int = 12
@@ -182,7 +186,9 @@ class DistillConfig:
         return ParallelConfig(workers=1) if local_serial else self.parallel()
 
     def teacher(self) -> Any:
-        """The labelling CEC's config: the default at :attr:`teacher_collision_risk`."""
+        """The labelling CEC's config: the default at :attr:`teacher_collision_risk` and
+        :attr:`teacher_guide_stride`."""
         from torchctrl.cec import CECConfig
 
-        return CECConfig(collision_risk=self.teacher_collision_risk)
+        risk, stride = self.teacher_collision_risk, self.teacher_guide_stride
+        return CECConfig(collision_risk=risk, guide_stride=stride)
