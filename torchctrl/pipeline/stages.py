@@ -39,9 +39,10 @@ class Stage:
     background: bool = False
 
 
-BACKGROUND_NICENESS = 10
-"""How much lower a background stage's CPU priority is (``os.nice``; Linux's scheduler then gives
-it about a tenth of a core that a foreground process also wants, and all of an idle one)."""
+BACKGROUND_NICENESS = 19
+"""How much lower a background stage's CPU priority is (``os.nice``; at 19 Linux's scheduler gives
+it about 1.5 % of a core that a foreground process also wants, and all of an idle one: the
+foreground stages run almost as fast as alone)."""
 
 
 def _background_main(run: Callable[[], Mapping[str, Any]], conn: Any) -> None:
