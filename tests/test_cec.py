@@ -386,7 +386,7 @@ def test_both_guide_starts_keep_the_cheaper_plan_of_either() -> None:
     scenario = seed.replace(obstacles=pair)
     costs = {}
     for starts in ("rollout", "tracked", "both"):
-        config = CECConfig(guide="every_step", guide_starts=starts)  # type: ignore[arg-type]
+        config = CECConfig(guide="every_step", guide_starts=starts, guide_stride=1)  # type: ignore[arg-type]
         ctrl = CECController(scenario, config)
         state, total = np.array(scenario.initial_state), 0.0
         for k in range(12):  # same states for all three: the guide's own rollout, no noise
@@ -400,6 +400,42 @@ def test_both_guide_starts_keep_the_cheaper_plan_of_either() -> None:
     assert costs["both"] <= min(costs["rollout"], costs["tracked"]) + 1e-9
     with pytest.raises(ConfigError, match="guide_starts"):
         CECConfig(guide_starts="guide")  # type: ignore[arg-type]
+
+
+def test_guide_stride_spreads_the_guided_solves_over_the_steps() -> None:
+    scenario = preset("seed").replace(obstacles=(Obstacle(0.0, 2.0, 0.5), Obstacle(2.0, 2.0, 0.5)))
+    state = np.array(scenario.initial_state) + np.array([0.1, -0.1, 0.1])
+    for starts in ("both", "tracked", "rollout"):
+        config = CECConfig(guide="every_step", guide_starts=starts)  # type: ignore[arg-type]
+        ctrl = CECController(scenario, config)
+        assert config.guide_stride == 2 and ctrl.guide_starts == starts
+        makers = {"rollout": ctrl._guide_guess, "tracked": ctrl._tracked_guide_guess}
+        names = ("rollout", "tracked") if starts == "both" else (starts,)
+        for k in range(6):
+            every = ctrl._guide_guesses(state, k)
+            assert len(every) == len(names)  # stride 1: each guess at every step
+            for guess, name in zip(every, names, strict=True):
+                np.testing.assert_array_equal(guess, makers[name](state, k))
+            spread = ctrl._guide_guesses(state, k, stride=2)
+            # both: rollout at even steps, tracked at odd ones; one guess: even steps only
+            expected = [names[k % 2]] if starts == "both" else list(names[: 1 - k % 2])
+            assert len(spread) == len(expected)
+            for guess, name in zip(spread, expected, strict=True):
+                np.testing.assert_array_equal(guess, makers[name](state, k))
+    # the closed loop makes one guided solve every other step with one guess
+    config = CECConfig(guide="every_step", guide_starts="tracked", multi_start="off")
+    ctrl = CECController(scenario, config)  # no multi-start, which also uses the guide's guesses
+    calls: list[int] = []
+    original = ctrl._tracked_guide_guess
+    ctrl._tracked_guide_guess = lambda x, k: calls.append(k) or original(x, k)  # type: ignore[method-assign]
+    x = np.array(scenario.initial_state)
+    for k in range(6):
+        sol = ctrl.solve(x, k)
+        assert sol.success
+        x = np.asarray(dynamics(x, sol.u, scenario.dt, scenario.plant)).ravel()
+    assert calls == [0, 2, 4]
+    with pytest.raises(ConfigError, match="guide_stride"):
+        CECConfig(guide_stride=0)
 
 
 @pytest.mark.slow

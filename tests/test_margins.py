@@ -145,13 +145,14 @@ def test_risk_horizon_is_derived_from_the_turn_rate_unless_given() -> None:
     assert margins[5] > margins[4] and margins[5:] == [margins[5]] * (len(margins) - 5)
 
 
-def test_teacher_is_the_default_cec_at_its_stricter_risk() -> None:
+def test_teacher_is_the_default_cec_at_its_stricter_risk_and_every_guided_solve() -> None:
     sc = preset("seed")
     distill = DistillConfig()
     teacher = distill.teacher()
     assert isinstance(teacher, CECConfig)
     assert teacher.collision_risk == distill.teacher_collision_risk
-    assert teacher == CECConfig(collision_risk=distill.teacher_collision_risk)
+    expected = CECConfig(collision_risk=distill.teacher_collision_risk, guide_stride=1)
+    assert teacher == expected and distill.teacher_guide_stride == 1
     for factor in (0.5, 1.0, 2.0):
         s = scaled(sc, factor)
         assert np.all(np.array(teacher.margins(s)) > np.array(CECConfig().margins(s)))
