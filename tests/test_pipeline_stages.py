@@ -273,6 +273,10 @@ def test_every_stage_trains_and_evaluates_on_the_given_scenario(tmp_path: Path) 
         assert stage.config["scenarios"]["mine"]["obstacles"][1]["radius"] == 0.2
     assert by_name["evaluate"].config["scenarios"]["mine-euler"]["plant"] == "euler"
     assert by_name["cec"].config["cec"]["guide_stride"] == 2  # a new CEC default re-runs it
+    # on Ray the cluster runs the CEC's seeds, from the one driver
+    on_ray = dataclasses.replace(plan.config.distill, backend="ray")
+    ray_plan = build_plan(dataclasses.replace(plan.config, distill=on_ray))
+    assert not any(s.background for s in build_stages(ray_plan))
 
 
 def _record(method: str, scenario: str, cost: float) -> dict:

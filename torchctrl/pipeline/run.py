@@ -574,7 +574,8 @@ def build_stages(plan: PipelinePlan) -> list[Stage]:
             plan.cec.to_dict(),
             [plan.cec.out],
             functools.partial(stage_cec, plan.cec),
-            background=True,
+            # on Ray the cluster runs the seeds; a second driver process would start its own Ray
+            background=plan.cec.parallel.backend == "local",
         ),
         Stage(
             "gpi",
