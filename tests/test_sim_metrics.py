@@ -153,3 +153,23 @@ def test_baseline_on_course2025_matches_the_course(course_scenario: Scenario) ->
     table = format_table([record])
     assert "baseline" in table and "course2025" in table
     json.dumps(record)  # JSON-ready
+
+
+def test_first_rows_is_the_run_of_the_first_seeds() -> None:
+    from torchctrl.scenario import preset
+    from torchctrl.sim import first_rows
+
+    scenario = preset("seed")
+    policy = ProportionalPolicy(scenario)
+    whole, part = (
+        simulate(scenario, policy, [4, 5, 6], steps=30),
+        simulate(scenario, policy, [4, 5], steps=30),
+    )
+    rows = first_rows(whole, 2)
+    assert rows.seeds == (4, 5) and rows.batch_size == 2
+    for name in ("states", "controls", "noise", "clearance"):
+        assert torch.equal(getattr(rows, name), getattr(part, name)), name
+    assert summarize(rows, "p")["course"] == summarize(part, "p")["course"]
+    torch.testing.assert_close(rows.step_time_s, whole.step_time_s * 2 / 3)
+    with pytest.raises(ValueError, match="n: must be in 1 … 3"):
+        first_rows(whole, 4)
