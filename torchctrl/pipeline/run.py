@@ -120,8 +120,6 @@ class EvaluationPlan:
     out: Path  #: The JSON file of records and figures.
     figures: Path  #: Directory of the trajectory figures.
     logdir: Path  #: TensorBoard run directory (kinematic evaluation only).
-    #: Where the CEC's seeds run (not in the stamp: it does not change the results).
-    parallel: ParallelConfig = field(default_factory=lambda: ParallelConfig(workers=1))
 
     def figure_path(self, method: str, scenario: Scenario, simulator: str) -> Path:
         prefix = "trajectories" if simulator == "kinematic" else simulator
@@ -260,15 +258,13 @@ def build_plan(config: PipelineConfig) -> PipelinePlan:
     files = {name: ckpt / f"{name}.pt" for name in ("gpi", "mlp_distilled", "mlp")}
     data, figures, logdir = dirs.data, dirs.figures, dirs.logdir
     seeds = tuple(range(config.first_seed, config.first_seed + config.seed_count))
-    where = distill.parallel()
     kinematic = EvaluationPlan(
-        pair.scenarios, seeds, files, data / "kinematic.json", figures, logdir / "evaluate", where
+        pair.scenarios, seeds, files, data / "kinematic.json", figures, logdir / "evaluate"
     )
     mujoco_seeds = seeds[: config.mujoco_seed_count]
     mujoco = EvaluationPlan(
-        (pair.training,), mujoco_seeds, files, data / "mujoco.json", figures, logdir / "mujoco",
-        where,
-    )  # fmt: skip
+        (pair.training,), mujoco_seeds, files, data / "mujoco.json", figures, logdir / "mujoco"
+    )
     table_i = next((sc.name for sc in pair.scenarios if sc == PRESETS["course2025"]), None)
     report = ReportPlan(
         kinematic=kinematic.out,
@@ -282,7 +278,7 @@ def build_plan(config: PipelineConfig) -> PipelinePlan:
         config={k: v for k, v in config.to_dict().items() if k not in ("force", "progress")},
     )
     bound = config.bound_settings()
-    cec = CECRunPlan(pair.scenarios, seeds, mujoco_seeds, data / "cec_runs.pt", where)
+    cec = CECRunPlan(pair.scenarios, seeds, mujoco_seeds, data / "cec_runs.pt", distill.parallel())
     return PipelinePlan(
         config, pair, dirs, gpi, tuple(demos), distill, finetune, bound, kinematic, mujoco, report,
         cec,
