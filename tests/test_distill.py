@@ -348,3 +348,35 @@ def test_the_cecs_reference_summary_on_workers_is_the_in_process_one() -> None:
     assert set(pooled["per_scenario"]) == {"seed", "course2025"}
     for mine, theirs in zip(pooled["rollouts"], batched["rollouts"], strict=True):
         assert mine.seeds == (5, 6, 7) and torch.equal(mine.states, theirs.states)
+
+
+def test_dagger_patience_rule() -> None:
+    from torchctrl.distill.train import _patience_ran_out
+
+    assert not _patience_ran_out([], 2) and not _patience_ran_out([1.0, 2.0], 2)
+    assert _patience_ran_out([1.0, 2.0, 1.0], 2)  # equal to the best is no improvement
+    assert not _patience_ran_out([1.0, 2.0, 0.9], 2)
+    assert not _patience_ran_out([1.0, 2.0, 3.0, 4.0], 0)  # 0: every round runs
+    with pytest.raises(ConfigError, match="^dagger_patience:"):
+        DistillConfig(dagger_patience=-1)
+
+
+def test_dagger_stops_when_its_patience_runs_out_and_keeps_the_best_phase(
+    tmp_path, short_demos: tuple[Scenario, LabelledStates]
+) -> None:  # type: ignore[no-untyped-def]
+    from torchctrl.distill.train import _patience_ran_out, distill, score_against
+
+    _, demos = short_demos
+    path = tmp_path / "short.toml"
+    path.write_text('base = "seed"\nepisode_steps = 40\n')
+    config = DistillConfig(
+        scenarios=(str(path),), network=SMALL_NETWORK, dagger_rounds=4, dagger_seeds=1,
+        dagger_patience=1, eval_seeds=2, safety_seeds=0, epochs=3, batch_size=64,
+    )  # fmt: skip
+    result = distill(config, demos, logdir=tmp_path / "runs", progress=False)
+    scores = [score_against(e, result.cec_eval) for e in result.evals]
+    ran = len(result.phases)
+    assert ran == len(scores) and [p.name for p in result.phases][:2] == ["bc", "dagger1"]
+    assert not any(_patience_ran_out(scores[:i], 1) for i in range(ran))
+    assert ran == config.dagger_rounds + 1 or _patience_ran_out(scores, 1)
+    assert result.selected == int(np.argmin(scores))

@@ -55,7 +55,7 @@ _INT_MINIMUMS: tuple[tuple[tuple[str, ...], int], ...] = (
     (("safety_seeds", "safety_first_seed"), 0),
     (("demo_episodes", "demo_steps", "workers", "eval_seeds", "epochs", "batch_size"), 1),
     (("threads", "teacher_guide_stride"), 1),
-    (("dagger_rounds", "dagger_seeds", "patience"), 0),
+    (("dagger_rounds", "dagger_seeds", "dagger_patience", "patience"), 0),
 )
 
 _REAL_RANGES: tuple[tuple[str, Callable[[float], bool], str], ...] = (
@@ -105,6 +105,10 @@ class DistillConfig:
     """DAgger rounds after behaviour cloning (0: behaviour cloning only)."""
     dagger_seeds: int = 12
     """MLP rollouts per scenario and DAgger round, each labelled by the CEC."""
+    dagger_patience: int = 3
+    """DAgger stops after this many rounds in a row whose held-out phase score (worst error
+    ratio to the CEC + 10 × collision rates) is no lower than the best so far; the best phase
+    is kept either way (0: every round runs)."""
     dagger_first_seed: int = 20_000
     """First DAgger rollout seed (a new block of seeds every round)."""
     dagger_beta: float = 0.0

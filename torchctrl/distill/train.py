@@ -286,6 +286,13 @@ def _timed(timings: dict[str, float], key: str) -> Iterator[None]:
     timings[key] = timings.get(key, 0.0) + time.perf_counter() - start
 
 
+def _patience_ran_out(scores: Sequence[float], patience: int) -> bool:
+    """True when the last ``patience`` (≥ 1) phase scores are all ≥ the best one before them."""
+    if patience == 0 or len(scores) <= patience:
+        return False
+    return min(scores[-patience:]) >= min(scores[:-patience])
+
+
 def _train_phases(
     policy: MLPPolicy,
     data: LabelledStates,
@@ -306,8 +313,12 @@ def _train_phases(
     step = 0
     base_state: dict[str, torch.Tensor] = {}
     beta, where = config.dagger_beta, config.labelling(scenarios, cec_config)
+    scores: list[float] = []
     with dagger_pool(scenarios, beta, cec_config, where) as pool:  # its processes serve every round
         for rnd in range(config.dagger_rounds + 1):
+            if _patience_ran_out(scores, config.dagger_patience):
+                writer.add_text("distill/dagger_stopped", f"before round {rnd}", 0)
+                break
             if rnd > 0:
                 with _timed(timings, "collect_dagger"):
                     first = config.dagger_first_seed + (rnd - 1) * config.dagger_seeds
@@ -333,6 +344,7 @@ def _train_phases(
             snapshots.append(copy.deepcopy(policy.state_dict()))
             title = f"MLP after DAgger round {rnd}" if rnd > 0 else "MLP after behaviour cloning"
             _log_eval(writer, evals[-1], cec_eval, rnd, scenarios[0], title)
+            scores.append(score_against(evals[-1], cec_eval))
             if rnd == 0:
                 base_state = copy.deepcopy(policy.net.state_dict())
     return phases, evals, snapshots, data
