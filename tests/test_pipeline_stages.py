@@ -267,6 +267,9 @@ def test_every_stage_trains_and_evaluates_on_the_given_scenario(tmp_path: Path) 
     assert [sc.name for sc in plan.cec.scenarios] == ["mine", "mine-euler"]
     assert plan.cec.seeds == plan.kinematic.seeds
     assert plan.cec.mujoco_seeds == plan.mujoco.seeds == plan.kinematic.seeds[:10]
+    assert plan.cec.mujoco_names == ("mine",)  # the MuJoCo stage's scenarios, no more
+    with pytest.raises(ValueError, match="^mujoco_scenarios: not among"):
+        dataclasses.replace(plan.cec, mujoco_scenarios=("elsewhere",))
     assert plan.finetune.scenario == str(path) and plan.bound == PipelineConfig().bound
     # each stage's key holds the scenarios in full, so an edited file makes it stale
     for stage in stages[:6]:
@@ -318,3 +321,17 @@ def test_report_names_the_scenario_and_gives_the_cost_and_its_ratio_to_the_bound
     assert "Warning" not in text
     warned = markdown_report(records, [], {}, [], warnings=["no network passed"]).splitlines()
     assert "**Warning:** no network passed." in warned[: warned.index(captions[0])]
+
+
+def test_the_mujoco_stage_refuses_a_cec_run_of_another_scenario_or_seeds() -> None:
+    from types import SimpleNamespace
+
+    from torchctrl.pipeline.run import _cec_mujoco_run
+
+    run = SimpleNamespace(rollout=SimpleNamespace(seeds=(0, 1, 2)))
+    runs = {"mujoco": {"mine": run}}
+    assert _cec_mujoco_run(runs, "mine", [0, 1, 2], Path("c.pt")) is run
+    with pytest.raises(ValueError, match="no MuJoCo CEC run of scenario other on seeds"):
+        _cec_mujoco_run(runs, "other", [0, 1, 2], Path("c.pt"))
+    with pytest.raises(ValueError, match="no MuJoCo CEC run of scenario mine on seeds"):
+        _cec_mujoco_run(runs, "mine", [0, 1], Path("c.pt"))

@@ -59,7 +59,7 @@ METHODS = ("baseline", "cec", "gpi", "mlp_distilled", "mlp")
 CEC_LATENCY_CALLS = 60
 """Single-state CEC calls timed per scenario (fewer than for the file policies)."""
 
-CEC_RUNS_FORMAT = "torchctrl-cec-runs/1"
+CEC_RUNS_FORMAT = "torchctrl-cec-runs/2"
 """The format tag of the cec stage's file of closed loops."""
 
 
@@ -155,7 +155,9 @@ class CECRunPlan:
     scenarios: tuple[Scenario, ...]  #: The kinematic evaluation's scenarios, each on its plant.
     seeds: tuple[int, ...]  #: The kinematic evaluation's seeds.
     mujoco_seeds: tuple[int, ...]  #: The MuJoCo evaluation's (a prefix of ``seeds``).
-    out: Path  #: The file of rollouts (``torch.save``; only this pipeline reads it).
+    #: The MuJoCo evaluation's scenarios (default: the first of ``scenarios``, the training one).
+    mujoco_scenarios: tuple[str, ...] = ()
+    out: Path = Path("data/cec_runs.pt")  #: The file of rollouts (``torch.save``; only this pipeline reads it).
     #: Where the CEC's seeds run (not in the stamp: it does not change the results).
     parallel: ParallelConfig = field(default_factory=lambda: ParallelConfig(workers=1))
 
@@ -164,9 +166,21 @@ class CECRunPlan:
             "scenarios": {sc.name: sc.to_dict() for sc in self.scenarios},
             "seeds": list(self.seeds),
             "mujoco_seeds": list(self.mujoco_seeds),
+            "mujoco_scenarios": list(self.mujoco_names),
             "cec": plain_config(CECConfig()),
             "out": str(self.out),
+            "format": CEC_RUNS_FORMAT,
         }
+
+    def __post_init__(self) -> None:
+        unknown = set(self.mujoco_names) - {sc.name for sc in self.scenarios}
+        if unknown:
+            raise ValueError(f"mujoco_scenarios: not among the scenarios: {sorted(unknown)}")
+
+    @property
+    def mujoco_names(self) -> tuple[str, ...]:
+        """The names of the scenarios run in MuJoCo."""
+        return self.mujoco_scenarios or (self.scenarios[0].name,)
 
 
 @dataclass(frozen=True)
@@ -278,7 +292,14 @@ def build_plan(config: PipelineConfig) -> PipelinePlan:
         config={k: v for k, v in config.to_dict().items() if k not in ("force", "progress")},
     )
     bound = config.bound_settings()
-    cec = CECRunPlan(pair.scenarios, seeds, mujoco_seeds, data / "cec_runs.pt", distill.parallel())
+    cec = CECRunPlan(
+        pair.scenarios,
+        seeds,
+        mujoco_seeds,
+        mujoco_scenarios=tuple(sc.name for sc in mujoco.scenarios),
+        out=data / "cec_runs.pt",
+        parallel=distill.parallel(),
+    )
     return PipelinePlan(
         config, pair, dirs, gpi, tuple(demos), distill, finetune, bound, kinematic, mujoco, report,
         cec,
@@ -356,9 +377,11 @@ def stage_cec(plan: CECRunPlan) -> dict[str, Any]:
     config = CECConfig()
     runs = simulate_cec_scenarios(plan.scenarios, config, plan.seeds, plan.parallel)
     kinematic = {sc.name: run[0] for sc, run in zip(plan.scenarios, runs, strict=True)}
-    mujoco = None
-    if plan.mujoco_seeds:
-        mujoco = simulate_mujoco_cec(plan.scenarios[0], config, plan.mujoco_seeds, plan.parallel)
+    by_name = {sc.name: sc for sc in plan.scenarios}
+    mujoco = {
+        name: simulate_mujoco_cec(by_name[name], config, plan.mujoco_seeds, plan.parallel)
+        for name in (plan.mujoco_names if plan.mujoco_seeds else ())
+    }
     payload = {"format": CEC_RUNS_FORMAT, "kinematic": kinematic, "mujoco": mujoco}
     payload["provenance"] = provenance()
     atomic_write(plan.out, lambda tmp: torch.save(payload, tmp))
@@ -366,12 +389,20 @@ def stage_cec(plan: CECRunPlan) -> dict[str, Any]:
 
 
 def load_cec_runs(path: Path) -> dict[str, Any]:
-    """The cec stage's file: ``kinematic`` {scenario name: Rollout}, ``mujoco`` (a MujocoRollout
-    or None). It holds pickled objects, so only the pipeline's own file is read."""
+    """The cec stage's file: ``kinematic`` and ``mujoco``, each {scenario name: its Rollout /
+    MujocoRollout}. It holds pickled objects, so only the pipeline's own file is read."""
     payload = torch.load(path, map_location="cpu", weights_only=False)
     if not isinstance(payload, dict) or payload.get("format") != CEC_RUNS_FORMAT:
         raise ValueError(f"{path}: not a {CEC_RUNS_FORMAT} file")
     return payload
+
+
+def _cec_mujoco_run(runs: dict[str, Any], name: str, seeds: Sequence[int], path: Path) -> Any:
+    """The cec stage's MuJoCo run of scenario ``name``, checked to be on ``seeds``."""
+    result = runs["mujoco"].get(name)
+    if result is None or tuple(result.rollout.seeds) != tuple(seeds):
+        raise ValueError(f"{path}: no MuJoCo CEC run of scenario {name} on seeds {list(seeds)}")
+    return result
 
 
 def _policy(method: str, files: Mapping[str, Path], scenario: Scenario) -> tuple[str, Any]:
@@ -485,7 +516,7 @@ def stage_mujoco(plan: EvaluationPlan, cec_runs: Path) -> dict[str, Any]:
     for method in METHODS if plan.seeds else ():
         for sc in plan.scenarios:
             if method == "cec":
-                name, result = "cec", runs["mujoco"]
+                name, result = "cec", _cec_mujoco_run(runs, sc.name, plan.seeds, cec_runs)
                 kin = summarize(first_rows(runs["kinematic"][sc.name], len(plan.seeds)), name)
             else:
                 name, policy = _policy(method, plan.policy_files, sc)
