@@ -157,7 +157,8 @@ class CECRunPlan:
     mujoco_seeds: tuple[int, ...]  #: The MuJoCo evaluation's (a prefix of ``seeds``).
     #: The MuJoCo evaluation's scenarios (default: the first of ``scenarios``, the training one).
     mujoco_scenarios: tuple[str, ...] = ()
-    out: Path = Path("data/cec_runs.pt")  #: The file of rollouts (``torch.save``; only this pipeline reads it).
+    #: The file of rollouts (``torch.save``; only this pipeline reads it).
+    out: Path = Path("data/cec_runs.pt")
     #: Where the CEC's seeds run (not in the stamp: it does not change the results).
     parallel: ParallelConfig = field(default_factory=lambda: ParallelConfig(workers=1))
 
