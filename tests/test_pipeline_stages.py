@@ -182,6 +182,26 @@ def test_a_background_failure_is_raised_and_a_foreground_one_stops_it(tmp_path: 
     assert not slow.exists() and not (tmp_path / "stamps" / "slow.json").exists()
 
 
+def _stages_in_this_process(root: Path) -> tuple[list[str], int, int]:
+    """run_stages with a background stage, in a pool's (daemonic) process: (messages, the
+    process's pid, the pid the background stage's work ran in)."""
+    bg = root / "bg.txt"
+    work = functools.partial(_background_work, bg, None, 0.0)
+    stage = Stage("bg", "sleeps", {}, [bg], work, background=True)
+    messages: list[str] = []
+    results = run_stages([stage], root / "stamps", announce=messages.append)
+    return messages, os.getpid(), results[0].summary["pid"]
+
+
+def test_inside_a_pools_process_background_stages_run_in_turn(tmp_path: Path) -> None:
+    import multiprocessing as mp
+
+    with mp.get_context("spawn").Pool(1) as pool:  # its process is daemonic
+        messages, pid, ran_in = pool.apply(_stages_in_this_process, (tmp_path,))
+    assert ran_in == pid != os.getpid()  # in the pool's process itself, not a child of it
+    assert not any("background" in m for m in messages) and (tmp_path / "bg.txt").exists()
+
+
 def test_the_twin_of_seed_is_course2025() -> None:
     seed, course = preset("seed"), preset("course2025")
     assert dataclasses.replace(seed, plant="euler", name="course2025") == course

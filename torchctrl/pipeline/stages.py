@@ -168,7 +168,9 @@ def run_stages(
     """Run the stages in order, skipping those that are up to date; ``force`` names stages to
     redo (``"all"``: every one). A stage that runs makes all stages downstream of it run. A
     ``background`` stage that must run starts in its own process; a stage depending on it, or
-    the end of the list, waits for it. If any stage fails, the background ones are stopped."""
+    the end of the list, waits for it. If any stage fails, the background ones are stopped.
+    Inside a daemonic process (a pool's worker, which may not start processes) background
+    stages run in turn like the others."""
     names = [s.name for s in stages]
     unknown = sorted(set(force) - set(names) - {"all"})
     if unknown:
@@ -178,6 +180,8 @@ def run_stages(
     redone: set[str] = set()
     results: dict[str, StageResult] = {}
     running: dict[str, tuple[_BackgroundRun, str, str]] = {}
+    backgrounded: set[str] = set()
+    can_start_processes = not mp.current_process().daemon
 
     def finish(
         stage: Stage, summary: dict[str, Any], seconds: float, reason: str, prefix: str
@@ -192,7 +196,7 @@ def run_stages(
             stamp_dir / f"{stage.name}.json", {**record, "summary": summary, **provenance()}
         )
         _record_amended(stage, owners, stamp_dir, announce)
-        where = " (in the background)" if stage.background else ""
+        where = " (in the background)" if stage.name in backgrounded else ""
         announce(f"{prefix}: done in {seconds:.1f} s{where}")
         results[stage.name] = StageResult(stage.name, False, seconds, summary, reason)
 
@@ -223,7 +227,8 @@ def run_stages(
                 announce(f"{prefix}: waiting for {name} …")
                 wait_for(name)
             redone.add(stage.name)
-            if stage.background:
+            if stage.background and can_start_processes:
+                backgrounded.add(stage.name)
                 announce(f"{prefix}: {stage.description} ({reason}), in the background …")
                 running[stage.name] = (_BackgroundRun(stage), reason, prefix)
                 continue
