@@ -124,6 +124,26 @@ def test_a_worker_pool_keeps_its_processes_over_several_maps():
         pool.map([1])
 
 
+def test_a_pool_that_finished_lets_its_processes_exit_and_a_failed_one_terminates_them():
+    from torchctrl.parallel import WorkerPool
+
+    with WorkerPool(make_noisy_square, 2.0, ParallelConfig(workers=2)) as pool:
+        pool.map(list(range(4)))
+        processes = list(pool._pool._pool)
+    # exit code 0: they ran their exit handlers (a terminated one leaks its named semaphores)
+    assert len(processes) == 2 and [p.exitcode for p in processes] == [0, 0]
+    with (
+        pytest.raises(KeyError),
+        WorkerPool(make_noisy_square, 2.0, ParallelConfig(workers=2)) as pool,
+    ):
+        pool.map(list(range(4)))
+        processes = list(pool._pool._pool)
+        raise KeyError("stop")
+    for process in processes:
+        process.join(timeout=10)
+    assert [p.exitcode for p in processes] == [-15, -15]  # SIGTERM: no waiting on a failure
+
+
 @pytest.mark.slow
 def test_the_pool_benchmark_runs_and_finds_the_same_results():
     import json

@@ -120,8 +120,14 @@ class WorkerPool:
     def __exit__(self, *exc: Any) -> None:
         self._open = False
         if self._pool is not None:
-            self._pool.__exit__(*exc)
-            self._pool = None
+            pool, self._pool = self._pool, None
+            if exc[0] is None:
+                # let the processes exit on their own: a terminated process skips its exit
+                # handlers and leaks its named semaphores (tqdm's lock, made in every process)
+                pool.close()
+                pool.join()
+            else:
+                pool.__exit__(*exc)
 
     def stream(self, items: Sequence[Any]) -> Iterator[tuple[int, Any]]:
         """(index, result) pairs as they finish; the processes start at the first call."""
