@@ -304,9 +304,16 @@ def _train_phases(
     writer: SummaryWriter,
     timings: dict[str, float],
     progress: bool,
-) -> tuple[list[PhaseResult], list[dict[str, Any]], list[dict[str, torch.Tensor]], LabelledStates]:
-    """BC (round 0), then DAgger rounds (MLP rolled out, CEC labels), each trained and evaluated:
-    (phases, their summaries, their state dicts, the aggregated data)."""
+) -> tuple[
+    list[PhaseResult],
+    list[dict[str, Any]],
+    list[float],
+    list[dict[str, torch.Tensor]],
+    LabelledStates,
+]:
+    """BC (round 0), then DAgger rounds (MLP rolled out, CEC labels), each trained and evaluated,
+    until ``dagger_rounds`` or ``dagger_patience`` ends them: (phases, their summaries, their
+    scores, their state dicts, the aggregated data)."""
     phases: list[PhaseResult] = []
     evals: list[dict[str, Any]] = []
     snapshots: list[dict[str, torch.Tensor]] = []
@@ -347,7 +354,7 @@ def _train_phases(
             scores.append(score_against(evals[-1], cec_eval))
             if rnd == 0:
                 base_state = copy.deepcopy(policy.net.state_dict())
-    return phases, evals, snapshots, data
+    return phases, evals, scores, snapshots, data
 
 
 def distill(
@@ -385,10 +392,9 @@ def distill(
         for name, values in cec_eval["per_scenario"].items():
             for key, value in values.items():
                 writer.add_text(f"eval/cec/{name}/{key}", f"{value:.4f}", 0)
-    phases, evals, snapshots, data = _train_phases(
+    phases, evals, scores, snapshots, data = _train_phases(
         policy, data, scenarios, config, cec_config, cec_eval, gen, writer, timings, progress
     )
-    scores = [score_against(s, cec_eval) for s in evals]
     selected = int(np.argmin(scores))
     policy.load_state_dict(snapshots[selected])
     policy.eval()

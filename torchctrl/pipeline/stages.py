@@ -180,11 +180,15 @@ def run_stages(
     redone: set[str] = set()
     results: dict[str, StageResult] = {}
     running: dict[str, tuple[_BackgroundRun, str, str]] = {}
-    backgrounded: set[str] = set()
     can_start_processes = not mp.current_process().daemon
 
     def finish(
-        stage: Stage, summary: dict[str, Any], seconds: float, reason: str, prefix: str
+        stage: Stage,
+        summary: dict[str, Any],
+        seconds: float,
+        reason: str,
+        prefix: str,
+        background: bool = False,
     ) -> None:
         missing = [str(p) for p in stage.outputs if not Path(p).is_file()]
         if missing:
@@ -196,14 +200,14 @@ def run_stages(
             stamp_dir / f"{stage.name}.json", {**record, "summary": summary, **provenance()}
         )
         _record_amended(stage, owners, stamp_dir, announce)
-        where = " (in the background)" if stage.name in backgrounded else ""
+        where = " (in the background)" if background else ""
         announce(f"{prefix}: done in {seconds:.1f} s{where}")
         results[stage.name] = StageResult(stage.name, False, seconds, summary, reason)
 
     def wait_for(name: str) -> None:
         job, reason, prefix = running.pop(name)
         summary, seconds = job.result()
-        finish(job.stage, summary, seconds, reason, prefix)
+        finish(job.stage, summary, seconds, reason, prefix, background=True)
 
     try:
         for index, stage in enumerate(stages, start=1):
@@ -228,7 +232,6 @@ def run_stages(
                 wait_for(name)
             redone.add(stage.name)
             if stage.background and can_start_processes:
-                backgrounded.add(stage.name)
                 announce(f"{prefix}: {stage.description} ({reason}), in the background …")
                 running[stage.name] = (_BackgroundRun(stage), reason, prefix)
                 continue
