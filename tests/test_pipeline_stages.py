@@ -287,7 +287,7 @@ def test_every_stage_trains_and_evaluates_on_the_given_scenario(tmp_path: Path) 
     assert [sc.name for sc in plan.cec.scenarios] == ["mine", "mine-euler"]
     assert plan.cec.seeds == plan.kinematic.seeds
     assert plan.cec.mujoco_seeds == plan.mujoco.seeds == plan.kinematic.seeds[:10]
-    assert plan.cec.mujoco_names == ("mine",)  # the MuJoCo stage's scenarios, no more
+    assert plan.cec.mujoco_scenarios == ("mine",)  # the MuJoCo stage's scenarios, no more
     with pytest.raises(ValueError, match="^mujoco_scenarios: not among"):
         dataclasses.replace(plan.cec, mujoco_scenarios=("elsewhere",))
     assert plan.finetune.scenario == str(path) and plan.bound == PipelineConfig().bound

@@ -155,10 +155,8 @@ class CECRunPlan:
     scenarios: tuple[Scenario, ...]  #: The kinematic evaluation's scenarios, each on its plant.
     seeds: tuple[int, ...]  #: The kinematic evaluation's seeds.
     mujoco_seeds: tuple[int, ...]  #: The MuJoCo evaluation's (a prefix of ``seeds``).
-    #: The MuJoCo evaluation's scenarios (default: the first of ``scenarios``, the training one).
-    mujoco_scenarios: tuple[str, ...] = ()
-    #: The file of rollouts (``torch.save``; only this pipeline reads it).
-    out: Path = Path("data/cec_runs.pt")
+    mujoco_scenarios: tuple[str, ...]  #: Names of the MuJoCo evaluation's scenarios.
+    out: Path  #: The file of rollouts (``torch.save``; only this pipeline reads it).
     #: Where the CEC's seeds run (not in the stamp: it does not change the results).
     parallel: ParallelConfig = field(default_factory=lambda: ParallelConfig(workers=1))
 
@@ -167,21 +165,16 @@ class CECRunPlan:
             "scenarios": {sc.name: sc.to_dict() for sc in self.scenarios},
             "seeds": list(self.seeds),
             "mujoco_seeds": list(self.mujoco_seeds),
-            "mujoco_scenarios": list(self.mujoco_names),
+            "mujoco_scenarios": list(self.mujoco_scenarios),
             "cec": plain_config(CECConfig()),
             "out": str(self.out),
             "format": CEC_RUNS_FORMAT,
         }
 
     def __post_init__(self) -> None:
-        unknown = set(self.mujoco_names) - {sc.name for sc in self.scenarios}
+        unknown = set(self.mujoco_scenarios) - {sc.name for sc in self.scenarios}
         if unknown:
             raise ValueError(f"mujoco_scenarios: not among the scenarios: {sorted(unknown)}")
-
-    @property
-    def mujoco_names(self) -> tuple[str, ...]:
-        """The names of the scenarios run in MuJoCo."""
-        return self.mujoco_scenarios or (self.scenarios[0].name,)
 
 
 @dataclass(frozen=True)
@@ -297,9 +290,9 @@ def build_plan(config: PipelineConfig) -> PipelinePlan:
         pair.scenarios,
         seeds,
         mujoco_seeds,
-        mujoco_scenarios=tuple(sc.name for sc in mujoco.scenarios),
-        out=data / "cec_runs.pt",
-        parallel=distill.parallel(),
+        tuple(sc.name for sc in mujoco.scenarios),
+        data / "cec_runs.pt",
+        distill.parallel(),
     )
     return PipelinePlan(
         config, pair, dirs, gpi, tuple(demos), distill, finetune, bound, kinematic, mujoco, report,
@@ -381,7 +374,7 @@ def stage_cec(plan: CECRunPlan) -> dict[str, Any]:
     by_name = {sc.name: sc for sc in plan.scenarios}
     mujoco = {
         name: simulate_mujoco_cec(by_name[name], config, plan.mujoco_seeds, plan.parallel)
-        for name in (plan.mujoco_names if plan.mujoco_seeds else ())
+        for name in (plan.mujoco_scenarios if plan.mujoco_seeds else ())
     }
     payload = {"format": CEC_RUNS_FORMAT, "kinematic": kinematic, "mujoco": mujoco}
     payload["provenance"] = provenance()
