@@ -357,6 +357,33 @@ def test_tracked_guide_guess_returns_to_the_guide_where_the_rollout_drifts() -> 
     assert gap["tracked"][0] < gap["rollout"][0] + 1e-9
 
 
+def test_tracked_rollout_is_the_tracking_law_applied_step_by_step() -> None:
+    """One CasADi map over the horizon equals the law written out in Python, one model step at a
+    time (wrapped heading error, clipped controls), bit for bit."""
+    scenario = preset("seed")
+    nlp = CECNLP(scenario, CECConfig())
+    rng = np.random.default_rng(3)
+    dt, low, high = scenario.dt, np.array(scenario.control_low), np.array(scenario.control_high)
+    step_length = scenario.v_bounds[1] * dt
+    for n in (1, 4, nlp.horizon):
+        x0 = rng.normal(0.0, [1.0, 1.0, 3.0])
+        targets = x0 + np.cumsum(rng.normal(0.0, [0.4, 0.4, 2.0], size=(n, 3)), axis=0)
+        feed = rng.uniform([-0.5, -2.0], [1.5, 2.0], size=(n, 2))  # some outside the bounds
+        controls, states = nlp.tracked_rollout(x0, targets, feed)
+        x, expected_u, expected_x = x0.copy(), np.empty((n, 2)), np.empty((n, 3))
+        for j in range(n):
+            dx, dy, dth = targets[j] - x
+            c, s = math.cos(x[2]), math.sin(x[2])
+            e_x, e_y = c * dx + s * dy, c * dy - s * dx
+            turn = (math.atan2(math.sin(dth), math.cos(dth)) + e_y / step_length) / dt
+            expected_u[j] = np.clip(feed[j] + (e_x / dt, turn), low, high)
+            x = nlp.rollout(x, expected_u[j : j + 1])[0]
+            expected_x[j] = x
+        np.testing.assert_array_equal(controls, expected_u)
+        np.testing.assert_array_equal(states, expected_x)
+        assert np.any(controls == high) or np.any(controls == low)  # the clip was exercised
+
+
 def test_guide_starts_auto_keeps_the_rollout_where_the_guide_squeezes_through_a_closed_gap() -> (
     None
 ):

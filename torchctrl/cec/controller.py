@@ -245,23 +245,12 @@ class CECController:
 
     def _tracked_guide_guess(self, state: np.ndarray, k: int) -> np.ndarray:
         """The guide's states x̄_j for j = k … k + T − 1 (:meth:`_guide_steps`) tracked from the
-        state x_k by u_j = clip(ū_j + (e_x/Δ, (e_θ + e_y/ℓ)/Δ)), ℓ = v_max·Δ, with (e_x, e_y, e_θ)
-        = x̄_j − x_j in the robot's frame (:attr:`CECConfig.guide_starts`), and its rollout."""
+        state x_k with the guide's controls as feed-forward (:meth:`CECNLP.tracked_rollout`,
+        :attr:`CECConfig.guide_starts`), and its rollout."""
         assert self.guide is not None and self.guide_states is not None
-        dt, nlp = self.scenario.dt, self.nlp
-        step_length = self.scenario.v_bounds[1] * dt
-        x = np.asarray(state, dtype=float).reshape(3).copy()
-        controls, states = np.empty((self.horizon, 2)), np.empty((self.horizon, 3))
-        for i, j in enumerate(self._guide_steps(k)):
-            dx, dy, dth = self.guide_states[j] - x
-            c, s = math.cos(x[2]), math.sin(x[2])
-            e_x, e_y = c * dx + s * dy, c * dy - s * dx
-            e_th = math.atan2(math.sin(dth), math.cos(dth))
-            turn = (e_th + e_y / step_length) / dt
-            controls[i] = np.clip(self.guide[j] + (e_x / dt, turn), self._low, self._high)
-            x = nlp.rollout(x, controls[i : i + 1])[0]
-            states[i] = x
-        return nlp.assemble(state, controls, states)
+        steps = self._guide_steps(k)
+        tracked = self.nlp.tracked_rollout(state, self.guide_states[steps], self.guide[steps])
+        return self.nlp.assemble(state, *tracked)
 
     def _fallback_plan(self, state: np.ndarray, k: int) -> tuple[Status, np.ndarray]:
         """No plan converged: (status, controls [T, 2]) of the shifted plan or the safe control."""

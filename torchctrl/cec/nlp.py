@@ -87,6 +87,7 @@ class CECNLP:
         self.plant_step_constraint = bool(m) and self.plant != scenario.plant
         self.f, self.f_plant = self._model(self.plant), self._model(scenario.plant)
         self._roll = {n: self.f.mapaccum(n) for n in (1, T)}
+        self._track: dict[int, ca.Function] = {}  # tracked_rollout's maps, by length
         x0, ref = ca.SX.sym("x0", 3), ca.SX.sym("ref", 3 * (T + 1))
         w_layout, sym = self._decision_variables(x0)
         g_layout = self._constraints(sym)
@@ -263,6 +264,36 @@ class CECNLP:
             self._roll[n] = self.f.mapaccum(n)
         out = self._roll[n](np.asarray(x0, dtype=float).reshape(3), controls.T)
         return np.asarray(out).T.reshape(n, 3)
+
+    def tracked_rollout(
+        self, x0: np.ndarray, targets: np.ndarray, feed_forward: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Track the states ``targets`` [n, 3] with the controls ``feed_forward`` [n, 2] from
+        x0 [3] under the prediction model: (controls u_0 … u_{n−1} [n, 2], states x_1 … x_n
+        [n, 3]), u_j = clip(ū_j + (e_x/Δ, (e_θ + e_y/ℓ)/Δ)) with (e_x, e_y, e_θ) = x̄_j − x_j in
+        the robot's frame (e_θ wrapped) and ℓ = v_max·Δ; one CasADi call for the n steps."""
+        targets = np.asarray(targets, dtype=float).reshape(-1, 3)
+        n = targets.shape[0]
+        if n not in self._track:
+            self._track[n] = self._tracking_step().mapaccum(n)
+        states, controls = self._track[n](
+            np.asarray(x0, dtype=float).reshape(3), targets.T, np.asarray(feed_forward).T
+        )
+        return np.asarray(controls).T.reshape(n, 2), np.asarray(states).T.reshape(n, 3)
+
+    def _tracking_step(self) -> ca.Function:
+        """(x, x̄, ū) ↦ (f(x, u), u), u the tracking law of :meth:`tracked_rollout`."""
+        x, target, feed = ca.SX.sym("x", 3), ca.SX.sym("target", 3), ca.SX.sym("feed", 2)
+        dt, low, high = self.scenario.dt, self.scenario.control_low, self.scenario.control_high
+        step_length = self.scenario.v_bounds[1] * dt
+        dx, dy, dth = target[0] - x[0], target[1] - x[1], target[2] - x[2]
+        c, s = ca.cos(x[2]), ca.sin(x[2])
+        e_x, e_y = c * dx + s * dy, c * dy - s * dx
+        turn = (ca.atan2(ca.sin(dth), ca.cos(dth)) + e_y / step_length) / dt
+        raw = (feed[0] + e_x / dt, feed[1] + turn)
+        clipped = zip(raw, low, high, strict=True)
+        u = ca.vertcat(*(ca.fmin(ca.fmax(r, lo), hi) for r, lo, hi in clipped))
+        return ca.Function("track", [x, target, feed], [self.f(x, u), u])
 
     def assemble(self, x0: np.ndarray, controls: np.ndarray, states: np.ndarray) -> np.ndarray:
         """w of controls [T, 2] and states x_1 … x_T [T, 3], slacks max(0, r − distance) + 1 mm."""
