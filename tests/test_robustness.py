@@ -36,3 +36,27 @@ def test_noise_sweep_agrees_with_a_direct_evaluation(tmp_path):
     assert plot_noise_sweep(sweep, tmp_path / "sweep.png").stat().st_size > 1000
     text = "\n".join(noise_sweep_section(sweep, "sweep.png"))
     assert "| straight | " in text and "/ 4 |" in text and "(sweep.png)" in text
+
+
+def test_noise_sweeps_on_a_pool_give_the_serial_sweeps_on_one_thread(tmp_path):
+    """A scenario a task on two processes (one torch thread each, as the caller's here), the
+    same figures bit for bit, in the scenarios' order; the figures are drawn by the caller."""
+    from pathlib import Path
+
+    from torchctrl.parallel import ParallelConfig, torch_threads
+    from torchctrl.robustness import noise_sweeps
+
+    mlp = Path(__file__).resolve().parents[1] / "checkpoints" / "mlp.pt"
+    policies = {"baseline": "baseline", "mlp": str(mlp)}
+    noisy = preset("seed").replace(name="seed-noisy", noise_std=(0.06, 0.06, 0.006))
+    scenarios = [preset("seed"), noisy]
+    threads = torch.get_num_threads()
+    with torch_threads(1):
+        serial = noise_sweeps(policies, scenarios, range(3), scales=(1.0, 2.0))
+    assert torch.get_num_threads() == threads  # restored
+    pooled = noise_sweeps(
+        policies, scenarios, range(3), tmp_path, (1.0, 2.0), parallel=ParallelConfig(workers=2)
+    )
+    assert [s["policies"] for s in pooled] == [s["policies"] for s in serial]
+    assert serial[0]["policies"] != serial[1]["policies"]  # two different tasks
+    assert all((tmp_path / f"noise_sweep_{s['scenario']}.png").is_file() for s in pooled)

@@ -11,6 +11,7 @@ import multiprocessing as mp
 import os
 import pickle
 from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -37,6 +38,19 @@ class ParallelConfig:
         require_int(self.workers, "workers", 1)
         address_ok = self.address is None or self.backend == "ray"
         require(address_ok, "address", "is only used with backend = 'ray'")
+
+
+@contextmanager
+def torch_threads(count: int) -> Iterator[None]:
+    """torch's intra-op thread count is ``count`` inside the block, and what it was after."""
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 _PROCESS_WORKER: list[Callable[[Any], Any]] = []  # a pool process's worker, set by its initializer

@@ -7,13 +7,14 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from torchctrl.metrics import colliding_seeds, mean_stage_cost
+from torchctrl.parallel import ParallelConfig, parallel_map
 from torchctrl.scenario import Scenario, load_scenario
 from torchctrl.sim import as_policy, simulate
 
@@ -52,6 +53,14 @@ def noise_sweep(
     return out
 
 
+def _sweep_worker(
+    args: tuple[Mapping[str, Any], tuple[int, ...], tuple[float, ...]],
+) -> Callable[[dict[str, Any]], dict[str, Any]]:
+    """A process's runner of :func:`noise_sweep` on one scenario (given as its dict)."""
+    policies, seeds, scales = args
+    return lambda spec: noise_sweep(policies, Scenario.from_dict(spec), seeds, scales)
+
+
 def noise_sweeps(
     policies: Mapping[str, Any],
     scenarios: Sequence[Scenario | str],
@@ -59,16 +68,23 @@ def noise_sweeps(
     figures: str | Path | None = None,
     scales: Sequence[float] = DEFAULT_SCALES,
     relative_to: str | Path | None = None,
+    parallel: ParallelConfig | None = None,
 ) -> list[dict[str, Any]]:
     """:func:`noise_sweep` per scenario; with ``figures`` each plot goes to
-    ``figures/noise_sweep_<scenario>.png``, named in ``figure`` (relative to ``relative_to``)."""
+    ``figures/noise_sweep_<scenario>.png``, named in ``figure`` (relative to ``relative_to``).
+    With ``parallel`` the scenarios run a scenario a task on its processes (``policies`` must
+    then pickle: names and policy files), each on one torch thread: the sweeps of a serial call
+    on one thread, bit for bit (a network's floats depend on the thread count)."""
     from torchctrl.plotting import plot_noise_sweep
 
-    out = []
-    for scenario in scenarios:
-        sweep = noise_sweep(policies, scenario, seeds, scales)
-        if figures is not None:
-            path = plot_noise_sweep(sweep, Path(figures) / f"noise_sweep_{sweep['scenario']}.png")
-            sweep["figure"] = os.path.relpath(path, relative_to) if relative_to else str(path)
-        out.append(sweep)
-    return out
+    loaded = [load_scenario(sc) if isinstance(sc, str) else sc for sc in scenarios]
+    if parallel is None:
+        sweeps = [noise_sweep(policies, scenario, seeds, scales) for scenario in loaded]
+    else:
+        args = (dict(policies), tuple(int(s) for s in seeds), tuple(float(s) for s in scales))
+        specs = [scenario.to_dict() for scenario in loaded]
+        sweeps = parallel_map(_sweep_worker, args, specs, parallel)
+    for sweep in sweeps if figures is not None else ():
+        path = plot_noise_sweep(sweep, Path(figures) / f"noise_sweep_{sweep['scenario']}.png")
+        sweep["figure"] = os.path.relpath(path, relative_to) if relative_to else str(path)
+    return sweeps

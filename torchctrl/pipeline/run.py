@@ -39,7 +39,7 @@ from torchctrl.io import (
     provenance,
 )
 from torchctrl.metrics import summarize
-from torchctrl.parallel import ParallelConfig
+from torchctrl.parallel import ParallelConfig, parallel_map, torch_threads
 from torchctrl.pipeline.config import (
     OutputDirs,
     PipelineConfig,
@@ -108,6 +108,12 @@ def write_scenario_files(pair: ScenarioPair) -> None:
     path = Path(pair.twin_spec)
     if pair.twin_spec not in PRESETS and not (path.is_file() and load_scenario(path) == pair.twin):
         pair.twin.to_file(path)
+
+
+STAGE_THREADS = 1
+"""torch threads of the evaluation stages, the same as each of their pool processes: a network's
+floats depend on the thread count, so the records are the same, bit for bit, however the work is
+split and whichever stages ran before in the process (on small batches one thread is as fast)."""
 
 
 @dataclass(frozen=True)
@@ -456,10 +462,21 @@ def _metrics_entry(records: Sequence[Mapping[str, Any]], seeds: Sequence[int]) -
     return out
 
 
-def stage_evaluate(plan: EvaluationPlan, cec_runs: Path) -> dict[str, Any]:
+def stage_evaluate(
+    plan: EvaluationPlan, cec_runs: Path, parallel: ParallelConfig | None = None
+) -> dict[str, Any]:
     """Every method on every scenario in the kinematic simulator with interleaved single-state
-    latencies, into the policy files' ``metrics.pipeline``; and the noise sweeps. The CEC's
-    closed loops are the cec stage's (``cec_runs``)."""
+    latencies, into the policy files' ``metrics.pipeline``; and the noise sweeps, a scenario a
+    task on ``parallel``'s local processes (default one: here). The CEC's closed loops are the
+    cec stage's (``cec_runs``). On one torch thread, as those processes (:data:`STAGE_THREADS`)."""
+    with torch_threads(STAGE_THREADS):
+        return _evaluate(plan, cec_runs, parallel)
+
+
+def _evaluate(
+    plan: EvaluationPlan, cec_runs: Path, parallel: ParallelConfig | None
+) -> dict[str, Any]:
+    """:func:`stage_evaluate`'s work, on the thread count it set."""
     from torch.utils.tensorboard import SummaryWriter
 
     writer = SummaryWriter(str(plan.logdir))
@@ -494,28 +511,65 @@ def stage_evaluate(plan: EvaluationPlan, cec_runs: Path) -> dict[str, Any]:
     sweeps = []
     if plan.seeds:
         root = plan.figures.parent
-        sweeps = noise_sweeps(sweep, plan.scenarios, plan.seeds, plan.figures, relative_to=root)
+        local = ParallelConfig(workers=parallel.workers if parallel is not None else 1)
+        sweeps = noise_sweeps(
+            sweep, plan.scenarios, plan.seeds, plan.figures, relative_to=root, parallel=local
+        )
     atomic_write_json(plan.out, {"records": records, "figures": figures, "sweeps": sweeps})
     return {"records": len(records)}
 
 
-def stage_mujoco(plan: EvaluationPlan, cec_runs: Path) -> dict[str, Any]:
-    """Every method in MuJoCo on the scenarios, with the gap to the kinematic simulator; the
-    CEC's runs (MuJoCo, and the kinematic ones on the same first seeds) are the cec stage's."""
+def _mujoco_method_worker(
+    args: tuple[dict[str, Any], dict[str, str], tuple[int, ...]],
+) -> Callable[[str], tuple[str, Any, dict[str, Any]]]:
+    """A process's runner of one method (not the CEC) on one scenario: (display name, its MuJoCo
+    run, its kinematic record) on the seeds, each method's whole batch in one task."""
     from torchctrl.mujoco_sim.evaluate import simulate_mujoco
 
+    scenario, files, seeds = Scenario.from_dict(args[0]), args[1], args[2]
+    paths = {method: Path(path) for method, path in files.items()}
+
+    def run(method: str) -> tuple[str, Any, dict[str, Any]]:
+        name, policy = _policy(method, paths, scenario)
+        result = simulate_mujoco(scenario, policy, seeds)
+        (kin,), _ = evaluate_policy((name, policy), [scenario], seeds, 0)
+        return name, result, kin
+
+    return run
+
+
+def stage_mujoco(
+    plan: EvaluationPlan, cec_runs: Path, parallel: ParallelConfig | None = None
+) -> dict[str, Any]:
+    """Every method in MuJoCo on the scenarios, with the gap to the kinematic simulator; the
+    CEC's runs (MuJoCo, and the kinematic ones on the same first seeds) are the cec stage's. The
+    other methods run a method a task on ``parallel``'s local processes (default one: here), and
+    on one torch thread here too (:data:`STAGE_THREADS`)."""
+    with torch_threads(STAGE_THREADS):
+        return _mujoco(plan, cec_runs, parallel)
+
+
+def _mujoco(
+    plan: EvaluationPlan, cec_runs: Path, parallel: ParallelConfig | None
+) -> dict[str, Any]:
+    """:func:`stage_mujoco`'s work, on the thread count it set."""
     records: list[dict[str, Any]] = []
     figures: list[dict[str, str]] = []
     runs = load_cec_runs(cec_runs) if plan.seeds else {}
-    for method in METHODS if plan.seeds else ():
-        for sc in plan.scenarios:
+    local = ParallelConfig(workers=parallel.workers if parallel is not None else 1)
+    files = {method: str(path) for method, path in plan.policy_files.items()}
+    others = [m for m in METHODS if m != "cec"]
+    for sc in plan.scenarios if plan.seeds else ():
+        args = (sc.to_dict(), files, tuple(plan.seeds))
+        done = dict(
+            zip(others, parallel_map(_mujoco_method_worker, args, others, local), strict=True)
+        )
+        for method in METHODS:
             if method == "cec":
                 name, result = "cec", _cec_mujoco_run(runs, sc.name, plan.seeds, cec_runs)
                 kin = summarize(first_rows(runs["kinematic"][sc.name], len(plan.seeds)), name)
             else:
-                name, policy = _policy(method, plan.policy_files, sc)
-                result = simulate_mujoco(sc, policy, plan.seeds)
-                (kin,), _ = evaluate_policy((name, policy), [sc], plan.seeds, 0)
+                name, result, kin = done[method]
             record = summarize_mujoco(result, name)
             record["gap"] = kinematic_gap(record, kin)
             record["method"] = method
@@ -640,7 +694,7 @@ def build_stages(plan: PipelinePlan) -> list[Stage]:
             f"baseline, CEC, GPI, MLP on {len(kin.seeds)} seeds × {both} (kinematic)",
             kin.to_dict(),
             [kin.out, *kin.figure_paths("kinematic"), *kin.sweep_figures()],
-            functools.partial(stage_evaluate, kin, plan.cec.out),
+            functools.partial(stage_evaluate, kin, plan.cec.out, plan.cec.parallel),
             depends_on=("cec", "gpi", "distill", "finetune"),
             amends=list(kin.policy_files.values()),
         ),
@@ -649,7 +703,7 @@ def build_stages(plan: PipelinePlan) -> list[Stage]:
             f"the four in MuJoCo on {len(mj.seeds)} seeds × {pair.training.name}",
             mj.to_dict(),
             [mj.out, *mj.figure_paths("mujoco")],
-            functools.partial(stage_mujoco, mj, plan.cec.out),
+            functools.partial(stage_mujoco, mj, plan.cec.out, plan.cec.parallel),
             depends_on=("cec", "evaluate"),
         ),
         Stage(
