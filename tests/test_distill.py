@@ -373,7 +373,13 @@ def test_dagger_stops_when_its_patience_runs_out_and_keeps_the_best_phase(
         scenarios=(str(path),), network=SMALL_NETWORK, dagger_rounds=4, dagger_seeds=1,
         dagger_patience=1, eval_seeds=2, safety_seeds=0, epochs=3, batch_size=64,
     )  # fmt: skip
-    result = distill(config, demos, logdir=tmp_path / "runs", progress=False)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)  # not config.threads (1)
+    try:
+        result = distill(config, demos, logdir=tmp_path / "runs", progress=False)
+        assert torch.get_num_threads() == 2  # config.threads held only for the call
+    finally:
+        torch.set_num_threads(threads)
     scores = [score_against(e, result.cec_eval) for e in result.evals]
     ran = len(result.phases)
     assert ran == len(scores) and [p.name for p in result.phases][:2] == ["bc", "dagger1"]

@@ -40,6 +40,7 @@ from torchctrl.distill.network import MLPPolicy
 from torchctrl.evaluate import evaluate_policy
 from torchctrl.io import config_markdown
 from torchctrl.metrics import summarize
+from torchctrl.parallel import torch_threads
 from torchctrl.scenario import ConfigError, Scenario, load_scenario
 
 
@@ -364,9 +365,17 @@ def distill(
     progress: bool = True,
 ) -> DistillResult:
     """BC (on ``demos`` or fresh CEC demonstrations), then DAgger, logged under ``logdir``; the
-    labelling CEC (``config.teacher()``) is the reference of the phase scores."""
+    labelling CEC (``config.teacher()``) is the reference of the phase scores.
+    ``config.threads`` holds only for the call (torch's thread count is restored)."""
+    with torch_threads(config.threads):
+        return _distill(config, demos, logdir, progress)
+
+
+def _distill(
+    config: DistillConfig, demos: LabelledStates | None, logdir: str | Path, progress: bool
+) -> DistillResult:
+    """:func:`distill`'s work, on the thread count it set."""
     t0 = time.perf_counter()
-    torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
     gen = torch.Generator().manual_seed(config.seed)
     scenarios = [load_scenario(s) for s in config.scenarios]
