@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from torchctrl.metrics import METRICS, format_table, stats, summarize, timing_stats
+from torchctrl.parallel import torch_threads
 from torchctrl.scenario import Scenario, load_scenario
 from torchctrl.sim import BUILTIN_POLICIES, Policy, Rollout, as_policy, simulate
 
@@ -73,12 +74,8 @@ def measure_latencies(
         states = rollout.states[0, :-1].to(torch.float32)
         steps = range(states.shape[0])
         candidates[name] = (policy, [(states[k : k + 1], torch.tensor([k])) for k in steps])
-    previous = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
+    with torch_threads(threads):
         samples = time_interleaved(candidates, calls, rounds=rounds, warmup=warmup)
-    finally:
-        torch.set_num_threads(previous)
     return {
         name: {**timing_stats(v, 1e6), "threads": float(threads)} for name, v in samples.items()
     }

@@ -35,6 +35,7 @@ from torchctrl.distill.network import MLPPolicy
 from torchctrl.io import atomic_write, config_markdown
 from torchctrl.metrics import colliding_seeds, mean_stage_cost
 from torchctrl.model import dynamics, error_state, other_plant, reference_state, stage_cost
+from torchctrl.parallel import torch_threads
 from torchctrl.robustness import scaled
 from torchctrl.scenario import ConfigError, Scenario, load_scenario, require, require_int
 
@@ -341,15 +342,11 @@ def finetune(
     TensorBoard; ``checkpoint``: resumable state saved at each validation (``resume``: continue
     it, same config only), then ``on_validation(record)``. ``config.threads`` holds only for
     the call (torch's thread count is restored)."""
-    previous = torch.get_num_threads()
-    if config.threads is not None:
-        torch.set_num_threads(config.threads)
-    try:
+    threads = config.threads if config.threads is not None else torch.get_num_threads()
+    with torch_threads(threads):
         return _finetune(
             start, config, scenario, logdir, checkpoint, resume, progress, on_validation
         )
-    finally:
-        torch.set_num_threads(previous)
 
 
 def _finetune(
