@@ -462,20 +462,16 @@ def _metrics_entry(records: Sequence[Mapping[str, Any]], seeds: Sequence[int]) -
     return out
 
 
-def stage_evaluate(
-    plan: EvaluationPlan, cec_runs: Path, parallel: ParallelConfig | None = None
-) -> dict[str, Any]:
+def stage_evaluate(plan: EvaluationPlan, cec_runs: Path, workers: int = 1) -> dict[str, Any]:
     """Every method on every scenario in the kinematic simulator with interleaved single-state
     latencies, into the policy files' ``metrics.pipeline``; and the noise sweeps, a scenario a
-    task on ``parallel``'s local processes (default one: here). The CEC's closed loops are the
+    task on ``workers`` local processes (1: here). The CEC's closed loops are the
     cec stage's (``cec_runs``). On one torch thread, as those processes (:data:`STAGE_THREADS`)."""
     with torch_threads(STAGE_THREADS):
-        return _evaluate(plan, cec_runs, parallel)
+        return _evaluate(plan, cec_runs, workers)
 
 
-def _evaluate(
-    plan: EvaluationPlan, cec_runs: Path, parallel: ParallelConfig | None
-) -> dict[str, Any]:
+def _evaluate(plan: EvaluationPlan, cec_runs: Path, workers: int) -> dict[str, Any]:
     """:func:`stage_evaluate`'s work, on the thread count it set."""
     from torch.utils.tensorboard import SummaryWriter
 
@@ -511,7 +507,7 @@ def _evaluate(
     sweeps = []
     if plan.seeds:
         root = plan.figures.parent
-        local = ParallelConfig(workers=parallel.workers if parallel is not None else 1)
+        local = ParallelConfig(workers=workers)
         sweeps = noise_sweeps(
             sweep, plan.scenarios, plan.seeds, plan.figures, relative_to=root, parallel=local
         )
@@ -538,25 +534,21 @@ def _mujoco_method_worker(
     return run
 
 
-def stage_mujoco(
-    plan: EvaluationPlan, cec_runs: Path, parallel: ParallelConfig | None = None
-) -> dict[str, Any]:
+def stage_mujoco(plan: EvaluationPlan, cec_runs: Path, workers: int = 1) -> dict[str, Any]:
     """Every method in MuJoCo on the scenarios, with the gap to the kinematic simulator; the
     CEC's runs (MuJoCo, and the kinematic ones on the same first seeds) are the cec stage's. The
-    other methods run a method a task on ``parallel``'s local processes (default one: here), and
+    other methods run a method a task on ``workers`` local processes (1: here), and
     on one torch thread here too (:data:`STAGE_THREADS`)."""
     with torch_threads(STAGE_THREADS):
-        return _mujoco(plan, cec_runs, parallel)
+        return _mujoco(plan, cec_runs, workers)
 
 
-def _mujoco(
-    plan: EvaluationPlan, cec_runs: Path, parallel: ParallelConfig | None
-) -> dict[str, Any]:
+def _mujoco(plan: EvaluationPlan, cec_runs: Path, workers: int) -> dict[str, Any]:
     """:func:`stage_mujoco`'s work, on the thread count it set."""
     records: list[dict[str, Any]] = []
     figures: list[dict[str, str]] = []
     runs = load_cec_runs(cec_runs) if plan.seeds else {}
-    local = ParallelConfig(workers=parallel.workers if parallel is not None else 1)
+    local = ParallelConfig(workers=workers)
     files = {method: str(path) for method, path in plan.policy_files.items()}
     others = [m for m in METHODS if m != "cec"]
     for sc in plan.scenarios if plan.seeds else ():
@@ -694,7 +686,7 @@ def build_stages(plan: PipelinePlan) -> list[Stage]:
             f"baseline, CEC, GPI, MLP on {len(kin.seeds)} seeds × {both} (kinematic)",
             kin.to_dict(),
             [kin.out, *kin.figure_paths("kinematic"), *kin.sweep_figures()],
-            functools.partial(stage_evaluate, kin, plan.cec.out, plan.cec.parallel),
+            functools.partial(stage_evaluate, kin, plan.cec.out, plan.distill.workers),
             depends_on=("cec", "gpi", "distill", "finetune"),
             amends=list(kin.policy_files.values()),
         ),
@@ -703,7 +695,7 @@ def build_stages(plan: PipelinePlan) -> list[Stage]:
             f"the four in MuJoCo on {len(mj.seeds)} seeds × {pair.training.name}",
             mj.to_dict(),
             [mj.out, *mj.figure_paths("mujoco")],
-            functools.partial(stage_mujoco, mj, plan.cec.out, plan.cec.parallel),
+            functools.partial(stage_mujoco, mj, plan.cec.out, plan.distill.workers),
             depends_on=("cec", "evaluate"),
         ),
         Stage(
