@@ -462,17 +462,12 @@ def _metrics_entry(records: Sequence[Mapping[str, Any]], seeds: Sequence[int]) -
     return out
 
 
+@torch_threads(STAGE_THREADS)
 def stage_evaluate(plan: EvaluationPlan, cec_runs: Path, workers: int = 1) -> dict[str, Any]:
     """Every method on every scenario in the kinematic simulator with interleaved single-state
     latencies, into the policy files' ``metrics.pipeline``; and the noise sweeps, a scenario a
     task on ``workers`` local processes (1: here). The CEC's closed loops are the
     cec stage's (``cec_runs``). On one torch thread, as those processes (:data:`STAGE_THREADS`)."""
-    with torch_threads(STAGE_THREADS):
-        return _evaluate(plan, cec_runs, workers)
-
-
-def _evaluate(plan: EvaluationPlan, cec_runs: Path, workers: int) -> dict[str, Any]:
-    """:func:`stage_evaluate`'s work, on the thread count it set."""
     from torch.utils.tensorboard import SummaryWriter
 
     writer = SummaryWriter(str(plan.logdir))
@@ -516,17 +511,16 @@ def _evaluate(plan: EvaluationPlan, cec_runs: Path, workers: int) -> dict[str, A
 
 
 def _mujoco_method_worker(
-    args: tuple[dict[str, Any], dict[str, str], tuple[int, ...]],
+    args: tuple[dict[str, Any], dict[str, Path], tuple[int, ...]],
 ) -> Callable[[str], tuple[str, Any, dict[str, Any]]]:
     """A process's runner of one method (not the CEC) on one scenario: (display name, its MuJoCo
     run, its kinematic record) on the seeds, each method's whole batch in one task."""
     from torchctrl.mujoco_sim.evaluate import simulate_mujoco
 
     scenario, files, seeds = Scenario.from_dict(args[0]), args[1], args[2]
-    paths = {method: Path(path) for method, path in files.items()}
 
     def run(method: str) -> tuple[str, Any, dict[str, Any]]:
-        name, policy = _policy(method, paths, scenario)
+        name, policy = _policy(method, files, scenario)
         result = simulate_mujoco(scenario, policy, seeds)
         (kin,), _ = evaluate_policy((name, policy), [scenario], seeds, 0)
         return name, result, kin
@@ -534,25 +528,19 @@ def _mujoco_method_worker(
     return run
 
 
+@torch_threads(STAGE_THREADS)
 def stage_mujoco(plan: EvaluationPlan, cec_runs: Path, workers: int = 1) -> dict[str, Any]:
     """Every method in MuJoCo on the scenarios, with the gap to the kinematic simulator; the
     CEC's runs (MuJoCo, and the kinematic ones on the same first seeds) are the cec stage's. The
     other methods run a method a task on ``workers`` local processes (1: here), and
     on one torch thread here too (:data:`STAGE_THREADS`)."""
-    with torch_threads(STAGE_THREADS):
-        return _mujoco(plan, cec_runs, workers)
-
-
-def _mujoco(plan: EvaluationPlan, cec_runs: Path, workers: int) -> dict[str, Any]:
-    """:func:`stage_mujoco`'s work, on the thread count it set."""
     records: list[dict[str, Any]] = []
     figures: list[dict[str, str]] = []
     runs = load_cec_runs(cec_runs) if plan.seeds else {}
     local = ParallelConfig(workers=workers)
-    files = {method: str(path) for method, path in plan.policy_files.items()}
     others = [m for m in METHODS if m != "cec"]
     for sc in plan.scenarios if plan.seeds else ():
-        args = (sc.to_dict(), files, tuple(plan.seeds))
+        args = (sc.to_dict(), dict(plan.policy_files), tuple(plan.seeds))
         done = dict(
             zip(others, parallel_map(_mujoco_method_worker, args, others, local), strict=True)
         )
