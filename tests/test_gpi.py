@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -24,7 +25,7 @@ from torchctrl.gpi import (
     save_checkpoint,
     solve,
 )
-from torchctrl.gpi.grid import auto_xy_range
+from torchctrl.gpi.grid import auto_xy_range, auto_xy_ranges, planned_error_reach
 from torchctrl.gpi.train import GpiConfig, lookahead_margin, make_policy
 from torchctrl.gpi.transitions import mdp_margin, separable_means
 from torchctrl.model import error_dynamics, reference_state, stage_cost
@@ -373,12 +374,76 @@ def test_derived_margins_and_range_grow_with_the_noise():
     assert float(Grid(GridConfig(xy_range=1.25), seed).x_nodes[0]) == -1.25
     # no obstacle the reference enters: the initial error dominates
     assert auto_xy_range(seed.replace(obstacles=()), 29) < r
+    with pytest.raises(ConfigError, match="grid.planned_range"):
+        GridConfig(planned_range="yes")  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="grid.xy_range"):
         GridConfig(xy_range=-1.0)
     with pytest.raises(ConfigError, match="grid.xy_range"):
         GridConfig(xy_range="wide")  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="mdp.margin_sigmas"):
         MDPConfig(margin_sigmas=-1.0)
+
+
+def test_planned_range_holds_the_noise_free_cec_where_the_way_round_is_long():
+    from torchctrl.cec import CECPolicy
+    from torchctrl.plant import KinematicPlant
+    from torchctrl.random_scenario import random_scenario
+    from torchctrl.sim import closed_loop
+
+    # seed: the CEC's noise-free loop stays well inside the geometric range, which is kept
+    seed = preset("seed")
+    r = auto_xy_range(seed, 29)
+    assert max(planned_error_reach(seed)) + 3 * seed.position_sigma < r
+    assert auto_xy_ranges(seed, 29, planned=True) == (r, r)
+    # random-8: four obstacles; the way round the cluster is further than one keep-out rim
+    cluttered = random_scenario(8)
+    r = auto_xy_range(cluttered, 29)
+    steps = cluttered.episode_steps
+    noise = torch.zeros(1, steps, 3, dtype=torch.float64)
+    policy = CECPolicy(cluttered, record=False)
+    states = closed_loop(KinematicPlant(cluttered), policy, [0], noise=noise).states[0]
+    ref = reference_state(cluttered, torch.arange(steps + 1, dtype=torch.float64))
+    reach = (states[:, :2] - ref[:, :2]).abs().amax(dim=0)
+    assert float(reach[0]) > r  # the CEC's plan leaves the geometric grid
+    assert planned_error_reach(cluttered) == pytest.approx(tuple(reach.tolist()))
+    rx, ry = auto_xy_ranges(cluttered, 29, planned=True)
+    assert rx == pytest.approx((float(reach[0]) + 3 * cluttered.position_sigma) * 28 / 26)
+    assert ry >= r and rx > r
+    grid = Grid(GridConfig(xy_range="auto"), cluttered)
+    assert (float(grid.x_nodes[-1]), float(grid.y_nodes[0])) == pytest.approx((rx, -ry))
+    flat = Grid(GridConfig(xy_range="auto", planned_range=False), cluttered)
+    assert float(flat.x_nodes[-1]) == pytest.approx(r) == float(flat.y_nodes[-1])
+
+
+@pytest.mark.slow
+def test_gpi_on_a_cluster_collides_less_with_the_planned_range(tmp_path):
+    """random-8: with the geometric range the robot leaves the grid going round the cluster
+    and drives into it seeing only V_lost; with the planned range it stays clear."""
+    from torchctrl.evaluate import evaluate_policy
+    from torchctrl.export import load_policy
+    from torchctrl.gpi.train import train
+    from torchctrl.random_scenario import random_scenario
+
+    cluttered = random_scenario(8)
+    path = tmp_path / "r8.json"
+    path.write_text(json.dumps(cluttered.to_dict()))
+    colliding = {}
+    for planned in (False, True):
+        config = GpiConfig(
+            scenario=str(path),
+            grid=GridConfig(xy_range="auto", planned_range=planned),
+            solver=SolverConfig(gamma=0.9),
+            out=str(tmp_path / f"gpi_{planned}.pt"),
+            logdir=str(tmp_path / "runs"),
+            seeds=0,
+            progress=False,
+            compare_lookahead=False,
+        )
+        train(config)
+        policy = load_policy(config.out).module
+        records, _ = evaluate_policy(policy, [cluttered], list(range(30)), latency_calls=0)
+        colliding[planned] = records[0]["collisions"]["seeds"]
+    assert colliding[True] == 0 and colliding[False] >= 10, colliding
 
 
 # --------------------------------------------------------------------------- checkpoints

@@ -16,6 +16,13 @@ while the reference turns faster than |ω|_max, max of Σ Δ·max(v_min, |ṙ_k|
 heading lag φ_{k+1} = (φ_k + (|α̇_k| − |ω|_max)·Δ)₊ (restarted when φ = 0); D_speed the max of
 the running sum Σ Δ·(|ṙ_k| − v_max) restarted at 0; σ_p = max(σx, σy). The factor adds a guard
 cell each side (N points per axis); the floor Δ·v_max is one step at full speed.
+
+**Planned reach** (``planned_range``, :func:`planned_error_reach`). Where obstacles cluster, the
+safe way round them runs further from the reference than the rim of one disc, and a robot beyond
+the grid sees only V_lost. So each axis is widened to hold the default CEC's closed loop on the
+noise-free plant over one episode, E_x = max_k |p̃x,k|, E_y = max_k |p̃y,k|:
+
+    R_x = max(R, (E_x + 3σ_p)·(N − 1)/(N − 3)),     R_y = max(R, (E_y + 3σ_p)·(N − 1)/(N − 3)).
 """
 
 from __future__ import annotations
@@ -78,8 +85,43 @@ def auto_xy_range(scenario: Scenario, points: int) -> float:
     e0 = math.hypot(x0 - ref[0, 0], y0 - ref[0, 1])
     sigma = scenario.position_sigma
     r0 = max(e0, keep_out) + best_drift + d_speed + 3.0 * sigma
-    guard = (points - 1) / (points - 3) if points > 3 else 2.0
-    return max(r0 * guard, dt * v_max)
+    return max(r0 * _guard(points), dt * v_max)
+
+
+def _guard(points: int) -> float:
+    """(N − 1)/(N − 3): widening a half-range by this adds one cell each side (N points)."""
+    return (points - 1) / (points - 3) if points > 3 else 2.0
+
+
+def planned_error_reach(scenario: Scenario) -> tuple[float, float]:
+    """(E_x, E_y) = (max_k |p̃x,k|, max_k |p̃y,k|) over the episode x_0 … x_T of the default
+    :class:`~torchctrl.cec.CECPolicy` in closed loop on the scenario's plant without noise:
+    how far from the reference a certainty-equivalent plan that keeps its back-off goes."""
+    from torchctrl.cec import CECPolicy
+    from torchctrl.model import reference_state
+    from torchctrl.plant import KinematicPlant
+    from torchctrl.sim import closed_loop
+
+    steps = scenario.episode_steps
+    noise = torch.zeros(1, steps, 3, dtype=torch.float64)
+    rollout = closed_loop(
+        KinematicPlant(scenario), CECPolicy(scenario, record=False), [0], noise=noise
+    )
+    ref = reference_state(scenario, torch.arange(steps + 1, dtype=torch.float64))
+    reach = (rollout.states[0, :, :2] - ref[:, :2]).abs().amax(dim=0)
+    return float(reach[0]), float(reach[1])
+
+
+def auto_xy_ranges(scenario: Scenario, points: int, planned: bool) -> tuple[float, float]:
+    """(R_x, R_y): :func:`auto_xy_range` R, with ``planned`` each axis widened to hold the
+    noise-free CEC's reach plus 3σ_p and the guard cell (module doc, "Planned reach")."""
+    r = auto_xy_range(scenario, points)
+    if not planned:
+        return r, r
+    margin = 3.0 * scenario.position_sigma
+    reach_x, reach_y = planned_error_reach(scenario)
+    guard = _guard(points)
+    return max(r, (reach_x + margin) * guard), max(r, (reach_y + margin) * guard)
 
 
 @dataclass(frozen=True)
@@ -99,7 +141,12 @@ class GridConfig:
     xy_range: float | Literal["auto"] | None = None
     """Both position axes over [−R, R] (overrides ``x_range`` and ``y_range``): R in metres,
     or ``"auto"`` = derived from the scenario (:func:`auto_xy_range`: the largest forced
-    tracking error + 3σ + one cell); None: ``x_range`` and ``y_range``."""
+    tracking error + 3σ + one cell, per axis at least the noise-free CEC's reach when
+    ``planned_range``); None: ``x_range`` and ``y_range``."""
+    planned_range: bool = True
+    """With ``xy_range = "auto"``: widen each position axis to hold the default CEC's noise-free
+    closed loop + 3σ_p + one cell (:func:`auto_xy_ranges`; one CEC episode, 1–6 s). False: the
+    geometric rule alone, the same R on both axes, no CasADi."""
     grading: float = 0.0
     """Non-uniform position axes: 0 = uniform, > 0 = denser near the middle (sinh map)."""
     x_nodes: tuple[float, ...] | None = None
@@ -130,6 +177,7 @@ class GridConfig:
             ok = isinstance(r, (int, float)) and not isinstance(r, bool) and math.isfinite(r)
             _req(ok and r > 0, "xy_range", f"must be > 0 m, 'auto' or None, got {r!r}")
             object.__setattr__(self, "xy_range", float(r))
+        _req(isinstance(self.planned_range, bool), "planned_range", "must be true or false")
         ok = math.isfinite(self.grading) and self.grading >= 0
         _req(ok, "grading", f"must be ≥ 0, got {self.grading!r}")
         for name in ("x_nodes", "y_nodes", "theta_nodes"):
@@ -165,8 +213,8 @@ class Grid:
         c = config
         x_range, y_range = c.x_range, c.y_range
         if c.xy_range == "auto":
-            r = auto_xy_range(scenario, min(c.x_points, c.y_points))
-            x_range = y_range = (-r, r)
+            rx, ry = auto_xy_ranges(scenario, min(c.x_points, c.y_points), c.planned_range)
+            x_range, y_range = (-rx, rx), (-ry, ry)
         elif c.xy_range is not None:
             x_range = y_range = (-float(c.xy_range), float(c.xy_range))
         x = _given(c.x_nodes, graded_nodes(*x_range, c.x_points, c.grading))

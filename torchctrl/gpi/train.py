@@ -274,7 +274,8 @@ def _training_record(
         "lookahead_candidates": list(config.lookahead_grid) if config.lookahead else None,
         "lookahead_margin": lookahead_margin(config, scenario) if config.lookahead else None,
         "mdp_margin": mdp_margin(scenario, config.mdp),
-        "xy_range": [float(grid.x_nodes[0]), float(grid.x_nodes[-1])],
+        "x_range": [float(grid.x_nodes[0]), float(grid.x_nodes[-1])],
+        "y_range": [float(grid.y_nodes[0]), float(grid.y_nodes[-1])],
         "lookahead_collision_cost": config.lookahead_collision_cost if config.lookahead else None,
         "solve": {k: v for k, v in solve_summary.items() if k != "history"},
     }
