@@ -145,7 +145,7 @@ class GridConfig:
     ``planned_range``); None: ``x_range`` and ``y_range``."""
     planned_range: bool = True
     """With ``xy_range = "auto"``: widen each position axis to hold the default CEC's noise-free
-    closed loop + 3σ_p + one cell (:func:`auto_xy_ranges`; one CEC episode, 1–6 s). False: the
+    closed loop + 3σ_p + one cell (:func:`auto_xy_ranges`; one CEC episode). False: the
     geometric rule alone, the same R on both axes, no CasADi."""
     grading: float = 0.0
     """Non-uniform position axes: 0 = uniform, > 0 = denser near the middle (sinh map)."""
