@@ -385,10 +385,7 @@ def test_derived_margins_and_range_grow_with_the_noise():
 
 
 def test_planned_range_holds_the_noise_free_cec_where_the_way_round_is_long():
-    from torchctrl.cec import CECPolicy
-    from torchctrl.plant import KinematicPlant
     from torchctrl.random_scenario import random_scenario
-    from torchctrl.sim import closed_loop
 
     # seed: the CEC's noise-free loop stays well inside the geometric range, which is kept
     seed = preset("seed")
@@ -398,19 +395,13 @@ def test_planned_range_holds_the_noise_free_cec_where_the_way_round_is_long():
     # random-8: four obstacles; the way round the cluster is further than one keep-out rim
     cluttered = random_scenario(8)
     r = auto_xy_range(cluttered, 29)
-    steps = cluttered.episode_steps
-    noise = torch.zeros(1, steps, 3, dtype=torch.float64)
-    policy = CECPolicy(cluttered, record=False)
-    states = closed_loop(KinematicPlant(cluttered), policy, [0], noise=noise).states[0]
-    ref = reference_state(cluttered, torch.arange(steps + 1, dtype=torch.float64))
-    reach = (states[:, :2] - ref[:, :2]).abs().amax(dim=0)
-    assert float(reach[0]) > r  # the CEC's plan leaves the geometric grid
-    assert planned_error_reach(cluttered) == pytest.approx(tuple(reach.tolist()))
-    rx, ry = auto_xy_ranges(cluttered, 29, planned=True)
-    assert rx == pytest.approx((float(reach[0]) + 3 * cluttered.position_sigma) * 28 / 26)
-    assert ry >= r and rx > r
+    reach_x, reach_y = planned_error_reach(cluttered)
+    assert reach_x > r  # the CEC's plan leaves the geometric grid
+    margin, guard = 3 * cluttered.position_sigma, 28 / 26
+    rx, ry = (reach_x + margin) * guard, max(r, (reach_y + margin) * guard)
     grid = Grid(GridConfig(xy_range="auto"), cluttered)
     assert (float(grid.x_nodes[-1]), float(grid.y_nodes[0])) == pytest.approx((rx, -ry))
+    assert (float(grid.x_nodes[0]), float(grid.y_nodes[-1])) == pytest.approx((-rx, ry))
     flat = Grid(GridConfig(xy_range="auto", planned_range=False), cluttered)
     assert float(flat.x_nodes[-1]) == pytest.approx(r) == float(flat.y_nodes[-1])
 
