@@ -9,7 +9,8 @@ code as the full run, smaller sizes, and the report of each run says it is a qui
 
 Per method it reports, over all scenarios: colliding seeds, the realised per-step collision
 frequency against the CEC's design risk ε (``CECConfig.collision_risk``) and their margin
-ε − frequency, the mean stage cost and its ratio to the perfect-information bound, the
+ε − frequency, the mean stage cost and its ratios to the perfect-information bound and to
+the safety reference (``torchctrl.bound.safety_reference``: what the margin costs), the
 largest max/median seed-cost ratio (a seed that swings round the far side of an obstacle
 pays several times the median), and the stage times. Prints one JSON object.
 
@@ -62,7 +63,9 @@ class BenchScenariosConfig:
         ParallelConfig(self.backend, self.workers, self.address)  # validates these three
 
 
-def _method_summary(record: dict[str, Any], bound: float | None) -> dict[str, Any]:
+def _method_summary(
+    record: dict[str, Any], bound: float | None, safety: float | None = None
+) -> dict[str, Any]:
     per_seed = record["mean_stage_cost"]["per_seed"]
     cost = statistics.fmean(per_seed)
     return {
@@ -70,6 +73,7 @@ def _method_summary(record: dict[str, Any], bound: float | None) -> dict[str, An
         "collision_step_rate": record["collisions"]["step_rate"],
         "mean_stage_cost": cost,
         "cost_over_bound": cost / bound if bound else None,
+        "cost_over_safety_reference": cost / safety if safety else None,
         "max_over_median_seed_cost": max(per_seed) / statistics.median(per_seed),
         "per_call_ms": record["controller_ms"]["median"],
     }
@@ -107,9 +111,10 @@ def bench_worker(config: BenchScenariosConfig) -> Callable[[int], dict[str, Any]
         bounds = results.get("bounds") or {}
         methods: dict[str, dict[str, Any]] = {}
         for rec in results["kinematic"]:
-            bound = bounds.get(rec["scenario"], {}).get("clairvoyant", {})
-            mean = bound.get("mean_stage_cost", {}).get("mean")
-            methods[f"{rec['method']}/{rec['scenario']}"] = _method_summary(rec, mean)
+            record = bounds.get(rec["scenario"], {})
+            mean = record.get("clairvoyant", {}).get("mean_stage_cost", {}).get("mean")
+            safety = (record.get("safety_reference") or {}).get("mean_stage_cost")
+            methods[f"{rec['method']}/{rec['scenario']}"] = _method_summary(rec, mean, safety)
         return {
             "scenario": scenario.name,
             "obstacles": len(scenario.obstacles),
@@ -134,6 +139,8 @@ def aggregate(runs: list[dict[str, Any]], seeds: int) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for method, rows in by_method.items():
         ratios = [r["cost_over_bound"] for r in rows if r["cost_over_bound"] is not None]
+        beyond = [r["cost_over_safety_reference"] for r in rows]
+        beyond = [r for r in beyond if r is not None]
         step_rate = statistics.fmean(r["collision_step_rate"] for r in rows)
         out[method] = {
             "colliding_seeds": sum(r["colliding_seeds"] for r in rows),
@@ -144,6 +151,8 @@ def aggregate(runs: list[dict[str, Any]], seeds: int) -> dict[str, Any]:
             "mean_stage_cost_median": statistics.median(r["mean_stage_cost"] for r in rows),
             "cost_over_bound_median": statistics.median(ratios) if ratios else None,
             "cost_over_bound_max": max(ratios) if ratios else None,
+            "cost_over_safety_reference_median": statistics.median(beyond) if beyond else None,
+            "cost_over_safety_reference_max": max(beyond) if beyond else None,
             "max_over_median_seed_cost_max": max(r["max_over_median_seed_cost"] for r in rows),
             "per_call_ms_median": statistics.median(r["per_call_ms"] for r in rows),
         }

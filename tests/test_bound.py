@@ -16,6 +16,8 @@ from torchctrl.bound import (
     format_bound_table,
     gap_to_bound,
     reference_guess,
+    safety_margin,
+    safety_reference_cost,
 )
 from torchctrl.cec import CECPolicy
 from torchctrl.metrics import mean_stage_cost, mean_stage_cost_of
@@ -88,6 +90,51 @@ def test_tiny_episode_matches_brute_force(obstacles: tuple[Obstacle, ...]) -> No
         assert 0 <= nf.replay["min_clearance_m"] < 1e-4
         unconstrained = compute_bound(config, scenario.replace(obstacles=()))
         assert unconstrained.noise_free.mean_stage_cost < nf.mean_stage_cost - 1e-3
+    # the safety reference: the same problem with the discs grown by z_(1−ε)·σ_p
+    safety = result.safety
+    assert safety is not None and safety.success and config.safety_risk is not None
+    if not obstacles:
+        assert safety is nf
+        return
+    margin = safety_margin(scenario, config.safety_risk)
+    brute_safe = _brute_force(scenario, steps, 100_000, config.keep_out_margin + margin)
+    assert safety.mean_stage_cost <= brute_safe + 1e-7
+    assert safety.mean_stage_cost == pytest.approx(brute_safe, rel=2e-4)
+    assert margin <= safety.replay["min_clearance_m"] < margin + 1e-4  # active at δ
+    assert safety.mean_stage_cost > nf.mean_stage_cost + 1e-3
+    rec = result.to_dict()["safety_reference"]
+    assert rec["margin_m"] == pytest.approx(margin) and rec["collision_risk"] == 1e-5
+    assert safety_reference_cost(result) == pytest.approx(safety.mean_stage_cost)
+    assert "safety ref." in format_bound_table(result)
+
+
+def test_safety_margin_is_the_one_step_noise_quantile(seed_scenario: Scenario) -> None:
+    """δ_ε = z_(1−ε)·σ_p: twice the noise, twice the margin; a smaller risk, a larger one."""
+    sigma = seed_scenario.position_sigma
+    assert safety_margin(seed_scenario, 1e-5) == pytest.approx(4.2649 * sigma, rel=1e-4)
+    noisier = seed_scenario.replace(noise_std=tuple(2 * s for s in seed_scenario.noise_std))
+    assert safety_margin(noisier, 1e-5) == pytest.approx(2 * safety_margin(seed_scenario, 1e-5))
+    assert safety_margin(seed_scenario, 1e-7) > safety_margin(seed_scenario, 1e-5)
+    off = compute_bound(BoundConfig(steps=5, draws=1, workers=1, safety_risk=None), seed_scenario)
+    assert off.safety is None and off.to_dict()["safety_reference"] is None
+    assert safety_reference_cost(off) is None
+
+
+@pytest.mark.slow
+def test_safety_reference_goes_round_a_passage_the_margin_closes() -> None:
+    """Random scenario 8: the noise-free optimum threads a passage between two keep-out discs
+    that the margin closes, so the safety reference is the CEC's way round the cluster, far
+    dearer, and it keeps the margin everywhere."""
+    from torchctrl.random_scenario import random_scenario
+
+    scenario = random_scenario(8)
+    result = compute_bound(BoundConfig(draws=1, workers=1), scenario)
+    rec = result.to_dict()
+    safety, free = rec["safety_reference"], rec["noise_free"]
+    assert safety["success"] and safety["best_start"] in ("cec", "perturbed0", "perturbed1")
+    assert safety["mean_stage_cost"] > 3 * free["mean_stage_cost"]
+    assert safety["min_clearance_m"] >= safety["margin_m"] - 1e-6
+    assert free["min_clearance_m"] < 1e-4
 
 
 def _replay_cost(scenario: Scenario, controls: np.ndarray, seed: int) -> float:
@@ -189,6 +236,9 @@ def test_reference_guess_is_continuous(seed_scenario: Scenario) -> None:
         ({"restart_std": -1.0}, "restart_std"),
         ({"tol": 0.0}, "tol"),
         ({"first_seed": -1}, "first_seed"),
+        ({"safety_risk": 0.0}, "safety_risk"),
+        ({"safety_risk": 0.5}, "safety_risk"),
+        ({"safety_risk": "high"}, "safety_risk"),
     ],
 )
 def test_config_errors(kwargs: dict, field: str) -> None:

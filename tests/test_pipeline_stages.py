@@ -343,6 +343,24 @@ def test_report_names_the_scenario_and_gives_the_cost_and_its_ratio_to_the_bound
     assert "**Warning:** no network passed." in warned[: warned.index(captions[0])]
 
 
+def test_report_gives_the_ratio_to_the_safety_reference_where_the_bound_has_one() -> None:
+    records = [_record("cec", "mine", 1.2), _record("gpi", "mine", 1.5)]
+    safety = {"collision_risk": 1e-5, "margin_m": 0.171, "mean_stage_cost": 1.0}
+    bound = {
+        "noise_free": {"mean_stage_cost": 0.75},
+        "clairvoyant": {"mean_stage_cost": {"mean": 0.8, "std": 0.01, "draws": 10}},
+        "solver": {"failed_problems": 0},
+        "safety_reference": safety,
+    }
+    text = markdown_report(records, [], {}, [], bounds={"mine": bound})
+    assert "| cost ÷ bound | cost ÷ safety ref. | cost ÷ CEC's |" in text
+    assert "| gpi | – | 1.500 ± 0.010 | 1.88× | 1.50× | 1.25× |" in text
+    assert "δ = 0.171 m" in text and "costs 1.000 (1.25× the bound" in text
+    failed = {**bound, "safety_reference": {**safety, "mean_stage_cost": None}}
+    text = markdown_report(records, [], {}, [], bounds={"mine": failed})
+    assert "cost ÷ safety ref." not in text and "did not converge from any start" in text
+
+
 def test_the_mujoco_stage_refuses_a_cec_run_of_another_scenario_or_seeds() -> None:
     from types import SimpleNamespace
 

@@ -10,7 +10,17 @@ One NLP over the whole episode (``docs/problem.md``), solved by IPOPT with multi
 with f the plant's dynamics, L the stage cost on e_k = error_state(x_k, r_k), δ =
 :attr:`BoundConfig.keep_out_margin`. Noise-free: w = 0; the clairvoyant bound is the mean of
 J(w_s) over N seeds: E_w[min_u J(u; w)] ≤ min_π E_w[J(π)] over non-anticipative π (Brown, Smith
-& Sun, Oper. Res. 58(4), 2010). The best start is replayed through the simulator."""
+& Sun, Oper. Res. 58(4), 2010). The best start is replayed through the simulator.
+
+The **safety reference** (:func:`safety_reference`) is the noise-free problem with every
+keep-out radius grown by δ_ε = z_{1−ε}·σ_p (:func:`safety_margin`, ε =
+:attr:`BoundConfig.safety_risk`): one step of position noise from a state δ_ε outside a disc
+enters it with probability ε, so a policy that keeps its per-step risk at ε cannot plan closer.
+It is not a bound (a policy may take more risk, and noise adds cost): it splits the gap into
+the price of the margin (safety reference ÷ bound) and what the policy loses beyond it (cost ÷
+safety reference). Where the optimum threads a passage that δ_ε closes, the reference is the
+best plan that goes round: its starts are the reference, the noise-free optimum continued over
+δ, and the default CEC's noise-free closed loop."""
 
 import dataclasses
 import itertools
@@ -21,6 +31,7 @@ from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from statistics import NormalDist
 from typing import Any, Literal
 
 import casadi as ca
@@ -63,6 +74,9 @@ class BoundConfig:
     """IPOPT's iteration limit per solve; a solve that hits it counts as failed."""
     keep_out_margin: float = 1e-6
     """δ (m) added to r_j + r_robot, so the solver's tolerance keeps optima out of the discs."""
+    safety_risk: float | None = 1e-5
+    """ε of the safety reference (module docstring): the noise-free optimum with every keep-out
+    radius grown by z_{1−ε}·σ_p; the default is the CEC's ``collision_risk``. None: not computed."""
 
     def __post_init__(self) -> None:
         scenario_ok = isinstance(self.scenario, str) and self.scenario != ""
@@ -78,6 +92,11 @@ class BoundConfig:
         require_int(self.max_iter, "max_iter", 1)
         ok = math.isfinite(self.keep_out_margin) and self.keep_out_margin >= 0
         require(ok, "keep_out_margin", f"must be ≥ 0, got {self.keep_out_margin!r}")
+        risk = self.safety_risk
+        ok = risk is None or (
+            isinstance(risk, float | int) and math.isfinite(risk) and 0 < risk < 0.5
+        )
+        require(ok, "safety_risk", f"must be in (0, 0.5) or None, got {risk!r}")
 
     def load_scenario(self) -> Scenario:
         """The scenario named by :attr:`scenario` (``ConfigError`` naming the field if not)."""
@@ -227,15 +246,24 @@ def _best(starts: Sequence[StartSolve]) -> StartSolve | None:
     return best
 
 
+Guess = tuple[str, np.ndarray, np.ndarray]  # (start's name, states [T + 1, 3], controls [T, 2])
+
+
 def _solve_problem(
-    nlp: BoundNLP, config: BoundConfig, seed: int | None, warm: tuple[np.ndarray, np.ndarray] | None
+    nlp: BoundNLP,
+    config: BoundConfig,
+    seed: int | None,
+    warm: tuple[np.ndarray, np.ndarray] | None,
+    more: Sequence[Guess] = (),
 ) -> ProblemResult:
-    """Every start for one noise sequence (seed ``None``: noise-free); keep the best."""
+    """Every start for one noise sequence (seed ``None``: noise-free): the reference, ``warm``
+    (named ``noise_free``), ``more``, then the restarts; keep the best."""
     scenario, T = nlp.scenario, nlp.steps
     noise = np.zeros((T, 3)) if seed is None else draw_noise(scenario, seed, T).numpy()
     guesses = [("reference", *reference_guess(scenario, T))]
     if warm is not None:
         guesses.append(("noise_free", *warm))
+    guesses += list(more)
     starts = [nlp.solve(name, s, u, noise) for name, s, u in guesses]
     # the perturbations depend only on (problem, restart index): the same in any process
     rng = np.random.default_rng([0 if seed is None else 1, 0 if seed is None else seed])
@@ -267,6 +295,7 @@ class BoundResult:
     noise_free: ProblemResult
     draws: tuple[ProblemResult, ...]
     seconds: dict[str, float]
+    safety: ProblemResult | None = None  # the safety reference (None: not computed)
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON-ready record of ``docs/bound.md``."""
@@ -277,9 +306,17 @@ class BoundResult:
             "config": dataclasses.asdict(self.config),
             "noise_free": _noise_free_record(self.noise_free),
             "clairvoyant": _clairvoyant_record(self.draws),
+            "safety_reference": self._safety_record(),
             "solver": _solver_record((self.noise_free, *self.draws)),
             "seconds": dict(self.seconds),
         }
+
+    def _safety_record(self) -> dict[str, Any] | None:
+        risk = self.config.safety_risk
+        if self.safety is None or risk is None:
+            return None
+        margin = safety_margin(self.scenario, risk)
+        return {"collision_risk": risk, "margin_m": margin, **_noise_free_record(self.safety)}
 
     def to_json(self) -> str:
         """:meth:`to_dict` as indented JSON."""
@@ -346,8 +383,57 @@ def noise_free_plan(
     return None if best is None else (best.states, best.controls)
 
 
+def safety_margin(scenario: Scenario, risk: float) -> float:
+    """δ_ε = z_{1−ε}·σ_p (m), σ_p = max(σ_x, σ_y): one step of position noise crosses δ_ε in a
+    given direction with probability ε (the CEC's first-stage back-off)."""
+    return NormalDist().inv_cdf(1.0 - risk) * scenario.position_sigma
+
+
+CONTINUATION_STEPS = 4  # δ/4, δ/2, 3δ/4: the intermediate problems of the "continued" start
+
+
+def safety_reference(
+    scenario: Scenario,
+    config: BoundConfig,
+    steps: int,
+    optimum: tuple[np.ndarray, np.ndarray] | None,
+) -> ProblemResult:
+    """The noise-free problem with keep-out radii grown by :func:`safety_margin` (module
+    docstring), from the reference, ``optimum`` (states [T + 1, 3], controls [T, 2]: the plain
+    noise-free optimum) continued over δ (``continued``: solved at δ·i/n for i = 1 … n − 1, n =
+    :data:`CONTINUATION_STEPS`, each from the last, while they converge), the default CEC's noise-free closed loop (``cec``),
+    then the restarts. Without obstacles it is the plain noise-free problem."""
+    from torchctrl.cec.closed_loop import noise_free_cec_rollout
+
+    if config.safety_risk is None:
+        raise ValueError("safety_reference: config.safety_risk is None")
+    grow = safety_margin(scenario, config.safety_risk) if scenario.obstacles else 0.0
+    grown = dataclasses.replace(config, keep_out_margin=config.keep_out_margin + grow)
+    more: list[Guess] = []
+    if optimum is not None and grow > 0:
+        states, controls = optimum
+        for i in range(1, CONTINUATION_STEPS):
+            fraction = i / CONTINUATION_STEPS
+            part = dataclasses.replace(
+                config, keep_out_margin=config.keep_out_margin + grow * fraction
+            )
+            zero = np.zeros((steps, 3))
+            step = BoundNLP(scenario, steps, part).solve("continued", states, controls, zero)
+            if not step.success:
+                break
+            states, controls = step.states, step.controls
+        more.append(("continued", states, controls))
+    if grow > 0:
+        rollout = noise_free_cec_rollout(scenario, steps)
+        states = rollout.states[0].numpy().astype(float)
+        states[:, 2] = np.unwrap(states[:, 2])
+        more.append(("cec", states, rollout.controls[0].numpy().astype(float)))
+    return _solve_problem(BoundNLP(scenario, steps, grown), grown, None, None, more)
+
+
 def compute_bound(config: BoundConfig, scenario: Scenario | None = None) -> BoundResult:
-    """The noise-free problem, then the draws in parallel (``scenario``: not the config's)."""
+    """The noise-free problem, the safety reference (unless :attr:`BoundConfig.safety_risk` is
+    None), then the draws in parallel (``scenario``: not the config's)."""
     scenario = config.load_scenario() if scenario is None else scenario
     steps = scenario.episode_steps if config.steps is None else config.steps
     begin = time.perf_counter()
@@ -355,11 +441,18 @@ def compute_bound(config: BoundConfig, scenario: Scenario | None = None) -> Boun
     best = noise_free.best
     warm = None if best is None else (best.states, best.controls)
     middle = time.perf_counter()
+    safety = None
+    if config.safety_risk is not None:
+        safety = (
+            safety_reference(scenario, config, steps, warm) if scenario.obstacles else noise_free
+        )
+    after_safety = time.perf_counter()
     parallel = ParallelConfig(config.backend, config.workers, config.address)
     draws = parallel_map(_draw_worker, (scenario, config, steps, warm), config.seeds, parallel)
     end = time.perf_counter()
-    seconds = {"noise_free": middle - begin, "clairvoyant": end - middle, "total": end - begin}
-    return BoundResult(scenario, config, steps, noise_free, tuple(draws), seconds)
+    seconds = {"noise_free": middle - begin, "safety_reference": after_safety - middle}
+    seconds |= {"clairvoyant": end - after_safety, "total": end - begin}
+    return BoundResult(scenario, config, steps, noise_free, tuple(draws), seconds, safety)
 
 
 def gap_to_bound(mean_stage_cost: float, bound: BoundResult | Mapping[str, Any]) -> float:
@@ -369,6 +462,15 @@ def gap_to_bound(mean_stage_cost: float, bound: BoundResult | Mapping[str, Any])
     if mean is None or not mean > 0:
         raise ValueError("bound: no successfully solved draw, so there is no bound to compare")
     return float(mean_stage_cost) / float(mean)
+
+
+def safety_reference_cost(bound: BoundResult | Mapping[str, Any]) -> float | None:
+    """The safety reference's mean stage cost in a :class:`BoundResult` or its record (None if
+    it was not computed, or no start converged)."""
+    rec = bound.to_dict() if isinstance(bound, BoundResult) else bound
+    safety = rec.get("safety_reference")
+    cost = None if safety is None else safety.get("mean_stage_cost")
+    return None if cost is None else float(cost)
 
 
 def _row(label: str, cost: str, rec: Mapping[str, Any], starts: str) -> str:
@@ -399,6 +501,14 @@ def format_bound_table(bound: BoundResult | Mapping[str, Any]) -> str:
         _row("noise-free optimum", nf_cost, nf, f"{nf['starts_succeeded']}/{nf['starts']}"),
         _row(label, cv_cost, cv, f"{sum(cv['starts_succeeded'])}/{sum(cv['starts'])}"),
     ]
+    safety = rec.get("safety_reference")
+    if safety is not None:
+        sf_cost = (
+            "FAILED" if safety["mean_stage_cost"] is None else f"{safety['mean_stage_cost']:.4f}"
+        )
+        sf_label = f"safety ref. (δ {safety['margin_m']:.3f} m)"
+        sf_starts = f"{safety['starts_succeeded']}/{safety['starts']}"
+        lines.append(_row(sf_label, sf_cost, safety, sf_starts))
     if cv["failed_seeds"]:
         lines.append(f"FAILED draws (no start converged, left out): seeds {cv['failed_seeds']}")
     lines.append(
@@ -406,5 +516,11 @@ def format_bound_table(bound: BoundResult | Mapping[str, Any]) -> str:
         f"{rec['seconds']['total']:.1f} s. Stage cost: mean over the steps on the aligned "
         "error (mean ± std over draws); err: sums over the episode; a local minimum "
         "overestimates the bound."
+        + (
+            f" Safety reference: the noise-free optimum kept δ = z_(1−ε)·σ_p outside every "
+            f"disc, ε = {safety['collision_risk']:g} (not a bound: docs/bound.md)."
+            if safety is not None
+            else ""
+        )
     )
     return "\n".join(lines)

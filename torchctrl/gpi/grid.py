@@ -97,16 +97,11 @@ def planned_error_reach(scenario: Scenario) -> tuple[float, float]:
     """(E_x, E_y) = (max_k |p̃x,k|, max_k |p̃y,k|) over the episode x_0 … x_T of the default
     :class:`~torchctrl.cec.CECPolicy` in closed loop on the scenario's plant without noise:
     how far from the reference a certainty-equivalent plan that keeps its back-off goes."""
-    from torchctrl.cec import CECPolicy
+    from torchctrl.cec.closed_loop import noise_free_cec_rollout
     from torchctrl.model import reference_state
-    from torchctrl.plant import KinematicPlant
-    from torchctrl.sim import closed_loop
 
     steps = scenario.episode_steps
-    noise = torch.zeros(1, steps, 3, dtype=torch.float64)
-    rollout = closed_loop(
-        KinematicPlant(scenario), CECPolicy(scenario, record=False), [0], noise=noise
-    )
+    rollout = noise_free_cec_rollout(scenario, steps)
     ref = reference_state(scenario, torch.arange(steps + 1, dtype=torch.float64))
     reach = (rollout.states[0, :, :2] - ref[:, :2]).abs().amax(dim=0)
     return float(reach[0]), float(reach[1])

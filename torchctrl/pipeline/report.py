@@ -47,15 +47,19 @@ def _seed_range(records: Sequence[Mapping[str, Any]] | Sequence[int]) -> str:
 
 
 def _cost_cells(
-    record: Mapping[str, Any], show: bool, bound: float | None, cec: float | None = None
+    record: Mapping[str, Any],
+    show: bool,
+    bound: float | None,
+    cec: float | None = None,
+    safety: float | None = None,
 ) -> list[str]:
-    """Mean stage cost (± std) and its ratios to the bound and to the CEC's (on the same
-    seeds), when the table has them."""
+    """Mean stage cost (± std) and its ratios to the bound, to the safety reference and to the
+    CEC's (on the same seeds), when the table has them."""
     cells = []
     cost = record.get("mean_stage_cost")
     if show:
         cells.append(_pm(cost, 3) if cost else "–")
-    for reference in (bound, cec):
+    for reference in (bound, safety, cec):
         if reference is not None:
             cells.append(f"{cost['mean'] / reference:.2f}×" if cost else "–")
     return cells
@@ -70,14 +74,19 @@ def _cec_cost(rows: Sequence[Mapping[str, Any]]) -> float | None:
 
 
 def kinematic_table(
-    rows: Sequence[Mapping[str, Any]], table_i: bool = False, bound: float | None = None
+    rows: Sequence[Mapping[str, Any]],
+    table_i: bool = False,
+    bound: float | None = None,
+    safety: float | None = None,
 ) -> list[str]:
-    """Markdown lines of one scenario's kinematic table (one row per record)."""
+    """Markdown lines of one scenario's kinematic table (one row per record); ``bound`` and
+    ``safety``: the perfect-information bound's and the safety reference's mean stage cost."""
     show_cost = any("mean_stage_cost" in r for r in rows)
     cec = _cec_cost(rows)
     header = ["method", "per-step time (1 state, 1 thread)"]
     header += ["mean stage cost"] if show_cost else []
     header += ["cost ÷ bound"] if bound is not None else []
+    header += ["cost ÷ safety ref."] if safety is not None else []
     header += ["cost ÷ CEC's"] if cec is not None else []
     header += ["course err_trans", "course err_rot", "aligned err_trans", "aligned err_rot"]
     header += ["seeds with a collision", "min clearance [m]"]
@@ -85,7 +94,7 @@ def kinematic_table(
     lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     for r in rows:
         clearance, ref = r.get("min_clearance_m"), REPORT_TABLE_I.get(_method(r))
-        cells = [_method(r), _latency(r), *_cost_cells(r, show_cost, bound, cec)]
+        cells = [_method(r), _latency(r), *_cost_cells(r, show_cost, bound, cec, safety)]
         cells += [_pm(r[m][e]) for m in ("course", "aligned") for e in ("err_trans", "err_rot")]
         cells += [f"{r['collisions']['seeds']}/{len(r['seeds'])}"]
         cells += [f"{clearance['min']:.3f}" if clearance else "– (no obstacles)"]
@@ -147,7 +156,28 @@ def _bound_line(name: str, bound: Mapping[str, Any]) -> str:
         f"(clairvoyant) lower bound is {clair['mean']:.3f} ± {clair['std']:.3f} over "
         f"{clair['draws']} noise draws ({bound['solver']['failed_problems']} failed). "
         '"cost / bound" is each policy\'s optimality gap (1 would be optimal; the bound is '
-        "only as tight as the NLP solver: docs/bound.md)."
+        "only as tight as the NLP solver: docs/bound.md)." + _safety_sentence(bound)
+    )
+
+
+def _safety_sentence(bound: Mapping[str, Any]) -> str:
+    """The safety reference's sentence of :func:`_bound_line` ("" if it is absent)."""
+    safety = bound.get("safety_reference")
+    if safety is None:
+        return ""
+    margin, risk = safety["margin_m"], safety["collision_risk"]
+    head = (
+        f" The safety reference, the noise-free optimum kept δ = {margin:.3f} m "
+        f"(z_(1−ε)·σ_p, ε = {risk:g}: one step of noise crosses it with probability ε) outside "
+        "every keep-out disc, "
+    )
+    if safety["mean_stage_cost"] is None:
+        return head + "did not converge from any start."
+    cost, clair = safety["mean_stage_cost"], bound["clairvoyant"]["mean_stage_cost"]["mean"]
+    price = f" ({cost / clair:.2f}× the bound: the price of that margin)" if clair else ""
+    return head + (
+        f'costs {cost:.3f}{price}; it is not a bound, and "cost ÷ safety ref." is what a '
+        "policy loses beyond the margin."
     )
 
 
@@ -205,7 +235,9 @@ def markdown_report(
         caption = f"Scenario `{name}`{about}, kinematic simulator, {_seed_range(rows)}."
         lines += [f"**Table {number}.** {caption}", ""]
         clair = None if bound is None else float(bound["clairvoyant"]["mean_stage_cost"]["mean"])
-        lines += [*kinematic_table(rows, name == table_i_scenario, clair), ""]
+        safety = None if bound is None else (bound.get("safety_reference") or {})
+        safety = safety.get("mean_stage_cost") if safety is not None else None
+        lines += [*kinematic_table(rows, name == table_i_scenario, clair, safety), ""]
         lines += [] if bound is None else [_bound_line(name, bound), ""]
     for name in dict.fromkeys(r["scenario"] for r in mujoco):
         rows = [r for r in mujoco if r["scenario"] == name]
