@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -315,7 +316,7 @@ def test_guide_guess_is_the_noise_free_optimum_from_the_state_and_wraps_by_perio
     from torchctrl.bound import noise_free_plan
 
     scenario = preset("seed").replace(episode_steps=120)  # one period (100) and 20 steps
-    ctrl = CECController(scenario, CECConfig(guide="every_step"))
+    ctrl = CECController(scenario, CECConfig(guide="every_step", guide_plan="optimum"))
     states, controls = noise_free_plan(scenario)  # type: ignore[misc]
     np.testing.assert_allclose(ctrl.guide, controls, atol=1e-7)  # clipped to the bounds only
     np.testing.assert_allclose(ctrl.guide_states, states, atol=1e-12)
@@ -336,11 +337,41 @@ def test_guide_guess_is_the_noise_free_optimum_from_the_state_and_wraps_by_perio
     np.testing.assert_allclose(late_tracked[nlp.idx_x][:5], states[116:121], atol=1e-5)
 
 
+def test_safety_guide_is_the_safety_reference_and_keeps_the_first_back_off() -> None:
+    """guide_plan = "safety": the guide is the bound's safety reference at the CEC's ε, so its
+    states keep δ_1 outside every keep-out disc and "auto" starts only from the tracked guess;
+    the optimum's guide ("optimum") skims the discs."""
+    from torchctrl.bound import BoundConfig, noise_free_plan, safety_reference
+
+    pair = (Obstacle(0.0, 2.0, 0.5), Obstacle(2.0, 2.0, 0.5))  # 0.4 m apart: δ_1 leaves 0.06 m
+    scenario = preset("seed").replace(obstacles=pair, episode_steps=60)
+    config = CECConfig(guide="every_step")
+    assert config.guide_plan == "safety"
+    ctrl = CECController(scenario, config)
+    plan = noise_free_plan(scenario)
+    start = dataclasses.replace(config, guide_plan="optimum")
+    bound = BoundConfig(safety_risk=config.collision_risk)
+    reference = safety_reference(scenario, bound, scenario.episode_steps, plan, start).best
+    assert reference is not None
+    np.testing.assert_allclose(ctrl.guide_states, reference.states, atol=1e-12)
+    keep_out = ctrl.nlp.keep_out  # r_j + r_robot + δ_1
+    distance = np.linalg.norm(ctrl.guide_states[1:, None, :2] - ctrl.nlp.obstacles[:, :2], axis=-1)
+    assert float((distance - keep_out).min()) >= -1e-6
+    assert ctrl.guide_starts == "tracked"
+    optimum = CECController(scenario, start)  # skims the keep-out discs, inside δ_1
+    distance = np.linalg.norm(
+        optimum.guide_states[1:, None, :2] - ctrl.nlp.obstacles[:, :2], axis=-1
+    )
+    assert float((distance - keep_out).min()) < -0.1
+    with pytest.raises(ConfigError, match="guide_plan"):
+        CECConfig(guide_plan="bound")  # type: ignore[arg-type]
+
+
 def test_tracked_guide_guess_returns_to_the_guide_where_the_rollout_drifts() -> None:
     from torchctrl.bound import noise_free_plan
 
     scenario = preset("seed")
-    ctrl = CECController(scenario, CECConfig(guide="every_step"))
+    ctrl = CECController(scenario, CECConfig(guide="every_step", guide_plan="optimum"))
     states, _ = noise_free_plan(scenario)  # type: ignore[misc]
     nlp, T, k = ctrl.nlp, ctrl.horizon, 40
     off = states[k] + np.array([0.15, -0.15, 0.2])  # where the noise may have put the robot
@@ -413,7 +444,10 @@ def test_both_guide_starts_keep_the_cheaper_plan_of_either() -> None:
     scenario = seed.replace(obstacles=pair)
     costs = {}
     for starts in ("rollout", "tracked", "both"):
-        config = CECConfig(guide="every_step", guide_starts=starts, guide_stride=1)  # type: ignore[arg-type]
+        # the optimum's guide threads the passage: the case "both" is for
+        config = CECConfig(
+            guide="every_step", guide_starts=starts, guide_stride=1, guide_plan="optimum"
+        )  # type: ignore[arg-type]
         ctrl = CECController(scenario, config)
         state, total = np.array(scenario.initial_state), 0.0
         for k in range(12):  # same states for all three: the guide's own rollout, no noise
@@ -432,8 +466,8 @@ def test_both_guide_starts_keep_the_cheaper_plan_of_either() -> None:
 def test_guide_stride_spreads_the_guided_solves_over_the_steps() -> None:
     scenario = preset("seed").replace(obstacles=(Obstacle(0.0, 2.0, 0.5), Obstacle(2.0, 2.0, 0.5)))
     state = np.array(scenario.initial_state) + np.array([0.1, -0.1, 0.1])
-    for starts in ("both", "tracked", "rollout"):
-        config = CECConfig(guide="every_step", guide_starts=starts)  # type: ignore[arg-type]
+    for starts in ("both", "tracked", "rollout"):  # the plan does not matter here: the optimum
+        config = CECConfig(guide="every_step", guide_starts=starts, guide_plan="optimum")  # type: ignore[arg-type]
         ctrl = CECController(scenario, config)
         assert config.guide_stride == 2 and ctrl.guide_starts == starts
         makers = {"rollout": ctrl._guide_guess, "tracked": ctrl._tracked_guide_guess}
@@ -450,7 +484,9 @@ def test_guide_stride_spreads_the_guided_solves_over_the_steps() -> None:
             for guess, name in zip(spread, expected, strict=True):
                 np.testing.assert_array_equal(guess, makers[name](state, k))
     # the closed loop makes one guided solve every other step with one guess
-    config = CECConfig(guide="every_step", guide_starts="tracked", multi_start="off")
+    config = CECConfig(
+        guide="every_step", guide_starts="tracked", multi_start="off", guide_plan="optimum"
+    )
     ctrl = CECController(scenario, config)  # no multi-start, which also uses the guide's guesses
     calls: list[int] = []
     original = ctrl._tracked_guide_guess

@@ -397,12 +397,16 @@ def safety_reference(
     config: BoundConfig,
     steps: int,
     optimum: tuple[np.ndarray, np.ndarray] | None,
+    cec_config: Any = None,
 ) -> ProblemResult:
     """The noise-free problem with keep-out radii grown by :func:`safety_margin` (module
     docstring), from the reference, ``optimum`` (states [T + 1, 3], controls [T, 2]: the plain
     noise-free optimum) continued over δ (``continued``: solved at δ·i/n for i = 1 … n − 1, n =
-    :data:`CONTINUATION_STEPS`, each from the last, while they converge), the default CEC's noise-free closed loop (``cec``),
-    then the restarts. Without obstacles it is the plain noise-free problem."""
+    :data:`CONTINUATION_STEPS`, each from the last, while they converge), the noise-free closed
+    loop (``cec``) of ``cec_config`` (a :class:`~torchctrl.cec.CECConfig`, default the default;
+    its guide, where it uses one, is ``optimum``), then the restarts. Without obstacles it is
+    the plain noise-free problem."""
+    from torchctrl.cec import CECConfig
     from torchctrl.cec.closed_loop import noise_free_cec_rollout
 
     if config.safety_risk is None:
@@ -424,7 +428,11 @@ def safety_reference(
             states, controls = step.states, step.controls
         more.append(("continued", states, controls))
     if grow > 0:
-        rollout = noise_free_cec_rollout(scenario, steps)
+        cec = dataclasses.replace(cec_config or CECConfig(), guide_plan="optimum")
+        guide = None
+        if optimum is not None and cec.guide_mode(scenario) != "off":
+            guide = (optimum[0], np.clip(optimum[1], scenario.control_low, scenario.control_high))
+        rollout = noise_free_cec_rollout(scenario, steps, cec, guide)
         states = rollout.states[0].numpy().astype(float)
         states[:, 2] = np.unwrap(states[:, 2])
         more.append(("cec", states, rollout.controls[0].numpy().astype(float)))

@@ -21,9 +21,15 @@ from torchctrl.sim import Rollout, concat_rollouts, simulate
 Solve = tuple[float, int, str]  # (wall ms, solver iterations, status) of one step
 
 
-def noise_free_cec_rollout(scenario: Scenario, steps: int | None = None) -> Rollout:
-    """The default :class:`CECPolicy` in closed loop on the scenario's plant without noise, for
-    ``steps`` (default: the episode's) from the initial state: one row (B = 1)."""
+def noise_free_cec_rollout(
+    scenario: Scenario,
+    steps: int | None = None,
+    config: CECConfig | None = None,
+    guide: tuple[np.ndarray, np.ndarray] | None = None,
+) -> Rollout:
+    """A :class:`CECPolicy` (``config``, default the default; ``guide`` if already solved) in
+    closed loop on the scenario's plant without noise, for ``steps`` (default: the episode's)
+    from the initial state: one row (B = 1)."""
     import torch
 
     from torchctrl.plant import KinematicPlant
@@ -31,9 +37,8 @@ def noise_free_cec_rollout(scenario: Scenario, steps: int | None = None) -> Roll
 
     steps = scenario.episode_steps if steps is None else steps
     noise = torch.zeros(1, steps, 3, dtype=torch.float64)
-    return closed_loop(
-        KinematicPlant(scenario), CECPolicy(scenario, record=False), [0], steps, noise=noise
-    )
+    policy = CECPolicy(scenario, config, record=False, guide=guide)
+    return closed_loop(KinematicPlant(scenario), policy, [0], steps, noise=noise)
 
 
 def _seed_worker(

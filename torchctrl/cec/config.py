@@ -14,6 +14,7 @@ PREDICTION_MODELS = ("exact", "euler", "plant")  # exact sinc arc, Euler step, t
 MULTI_STARTS = ("off", "contact", "cold", "always")
 GUIDES = ("auto", "off", "multi_start", "every_step")
 GUIDE_STARTS = ("auto", "rollout", "tracked", "both")
+GUIDE_PLANS = ("safety", "optimum")
 
 
 def noise_spread(scenario: Scenario, k: int) -> float:
@@ -74,8 +75,8 @@ class CECConfig:
     the worse side; the horizon's cost can also pick a side that is dearer later); or all, at
     every step (``"always"``). Only with obstacles."""
     guide: Literal["auto", "off", "multi_start", "every_step"] = "auto"
-    """A global guess: the noise-free full-episode optimum (the bound's NLP, solved once per
-    scenario), from step k on, as the guesses of :attr:`guide_starts`. ``"multi_start"``:
+    """A global guess: the full-episode plan of :attr:`guide_plan` (solved once per scenario),
+    from step k on, as the guesses of :attr:`guide_starts`. ``"multi_start"``:
     more multi-start guesses; ``"every_step"``: also solved at every step (one or two more
     NLP solves a step); ``"auto"``: ``"every_step"`` where the back-off closes a passage (two
     keep-out discs grown by the largest back-off overlap; there a warm-start chain keeps one
@@ -91,6 +92,13 @@ class CECConfig:
     (:meth:`guide_starts_mode`): ``"both"`` where the guide passes a passage that even the
     smallest back-off closes (tracking it there pulls the plan into the wall), else
     ``"tracked"``."""
+    guide_plan: Literal["safety", "optimum"] = "safety"
+    """The guide's plan: ``"safety"``, the safety reference at this CEC's ε
+    (:func:`torchctrl.bound.safety_reference`: the noise-free full-episode optimum kept δ_1 =
+    z_{1−ε}·σ_p, this CEC's first-stage back-off, outside every keep-out disc, from the
+    reference, the optimum continued over δ_1 and this CEC's noise-free closed loop guided by the
+    optimum), so that the guide never runs where no plan of this CEC may; or ``"optimum"``, the
+    noise-free optimum itself, which may thread passages the back-off closes."""
     guide_stride: int = 2
     """With ``guide = "every_step"``, the guided solves are spread over this many steps: step k
     solves from the i-th guess of :attr:`guide_starts` (``"both"``: 0 rollout, 1 tracked; else
@@ -137,6 +145,8 @@ class CECConfig:
         ok = self.guide_starts in GUIDE_STARTS
         message = f"must be one of {GUIDE_STARTS}, got {self.guide_starts!r}"
         require(ok, "guide_starts", message)
+        ok = self.guide_plan in GUIDE_PLANS
+        require(ok, "guide_plan", f"must be one of {GUIDE_PLANS}, got {self.guide_plan!r}")
         require_int(self.guide_stride, "guide_stride", 1)
         require_int(self.print_level, "print_level", 0)
 

@@ -11,6 +11,7 @@ full-episode optimum (``CECConfig.guide_starts``): its controls from step k on r
 the state, and its states from step k on tracked from the state.
 """
 
+import dataclasses
 import math
 import time
 import warnings
@@ -95,7 +96,7 @@ class CECController:
         self.nlp = nlp if nlp is not None else CECNLP(scenario, self.config)
         self.guide_mode = self.config.guide_mode(scenario)
         if guide is None and nlp is None and self.guide_mode != "off":
-            guide = _noise_free_guide(scenario)
+            guide = _noise_free_guide(scenario, self.config)
         # the noise-free optimum's states [T_episode + 1, 3] and controls [T_episode, 2], or None
         self.guide_states, self.guide = (None, None) if guide is None else guide
         self.guide_starts = "off"  # the guesses the guide gives (CECConfig.guide_starts_mode)
@@ -307,29 +308,50 @@ class CECController:
         return self.nlp.assemble(state, controls, self.nlp.rollout(state, controls))
 
 
-def _noise_free_guide(scenario: Scenario) -> tuple[np.ndarray, np.ndarray] | None:
-    """The guide: the noise-free full-episode optimum's states [T + 1, 3] and controls [T, 2]
-    (clipped to the bounds), or None, with a warning, if its NLP did not converge from any
-    start."""
-    from torchctrl.bound import noise_free_plan
+def _noise_free_guide(
+    scenario: Scenario, config: CECConfig
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The guide (:attr:`CECConfig.guide_plan`): the plan's states [T + 1, 3] and controls
+    [T, 2] (clipped to the bounds). None, with a warning, if the noise-free optimum's NLP did
+    not converge from any start; the optimum, with a warning, if the safety reference did not."""
+    from torchctrl.bound import BoundConfig, noise_free_plan, safety_reference
 
-    plan = noise_free_plan(scenario)
+    bound = BoundConfig()
+    plan = noise_free_plan(scenario, bound)
     if plan is None:
         message = f"{scenario.name}: the guide's NLP did not converge; the CEC runs without it"
         warnings.warn(message, RuntimeWarning, stacklevel=3)
         return None
+    if config.guide_plan == "safety" and scenario.obstacles:
+        steps, start = scenario.episode_steps, dataclasses.replace(config, guide_plan="optimum")
+        at_risk = dataclasses.replace(bound, safety_risk=config.collision_risk)
+        safe = safety_reference(scenario, at_risk, steps, plan, start).best
+        if safe is None:
+            message = (
+                f"{scenario.name}: the safety reference did not converge; the guide is the "
+                "noise-free optimum"
+            )
+            warnings.warn(message, RuntimeWarning, stacklevel=3)
+        else:
+            plan = (safe.states, safe.controls)
     return plan[0], np.clip(plan[1], scenario.control_low, scenario.control_high)
 
 
 class CECPolicy:
     """``u[B, 2] = policy(state[B, 3] float32, k[B] int64)``: one :class:`CECController` per
-    row (sharing one NLP; cold when k is not its previous k + 1); ``solutions[row]`` if recorded."""
+    row (sharing one NLP; cold when k is not its previous k + 1); ``solutions[row]`` if recorded.
+    ``guide``: the guide's (states, controls) if already solved (else solved here when the
+    config's ``guide_mode`` uses one)."""
 
     def __init__(
-        self, scenario: Scenario, config: CECConfig | None = None, record: bool = True
+        self,
+        scenario: Scenario,
+        config: CECConfig | None = None,
+        record: bool = True,
+        guide: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
         self.scenario, self.config = scenario, config or CECConfig()
-        self._template = CECController(scenario, self.config)
+        self._template = CECController(scenario, self.config, guide=guide)
         self.record = record
         self.reset()
 
