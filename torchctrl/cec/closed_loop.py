@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from torchctrl.cec.config import CECConfig
-from torchctrl.cec.controller import CECPolicy
+from torchctrl.cec.controller import CECPolicy, Guide, cec_guide
 from torchctrl.metrics import timing_stats
 from torchctrl.parallel import ParallelConfig, parallel_map
 from torchctrl.scenario import Scenario
@@ -42,17 +42,18 @@ def noise_free_cec_rollout(
 
 
 def _seed_worker(
-    args: tuple[list[dict[str, Any]], CECConfig, int | None],
+    args: tuple[list[dict[str, Any]], CECConfig, int | None, list[Guide]],
 ) -> Callable[[tuple[int, int]], tuple[Rollout, list[Solve]]]:
     """A process's runner of one (scenario index, seed): one CECPolicy (one compiled NLP) per
-    scenario and process, built when the process first meets the scenario."""
-    scenarios, steps = [Scenario.from_dict(sc) for sc in args[0]], args[2]
+    scenario and process, built when the process first meets the scenario, with the guide its
+    parent solved (:func:`~torchctrl.cec.controller.cec_guide`)."""
+    scenarios, steps, guides = [Scenario.from_dict(sc) for sc in args[0]], args[2], args[3]
     policies: dict[int, CECPolicy] = {}
 
     def run(item: tuple[int, int]) -> tuple[Rollout, list[Solve]]:
         index, seed = item
         if index not in policies:
-            policies[index] = CECPolicy(scenarios[index], args[1])
+            policies[index] = CECPolicy(scenarios[index], args[1], guide=guides[index])
         policy = policies[index]
         rollout = simulate(scenarios[index], policy, [seed], steps)
         row = policy.solutions[0]
@@ -100,7 +101,9 @@ def simulate_cec_scenarios(
 ) -> list[tuple[Rollout, dict[str, Any]]]:
     """:func:`simulate_cec` of each scenario on the same seeds, all (scenario, seed) tasks in one
     pool (a pool's start, with its solver builds, costs seconds)."""
-    args = ([sc.to_dict() for sc in scenarios], config or CECConfig(), steps)
+    config = config or CECConfig()
+    guides = [cec_guide(sc, config) for sc in scenarios]
+    args = ([sc.to_dict() for sc in scenarios], config, steps, guides)
     where = parallel or ParallelConfig(workers=1)
     items = [(i, int(seed)) for i in range(len(scenarios)) for seed in seeds]
     results = parallel_map(_seed_worker, args, items, where, on_seed)

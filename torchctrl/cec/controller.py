@@ -12,6 +12,7 @@ the state, and its states from step k on tracked from the state.
 """
 
 import dataclasses
+import functools
 import math
 import time
 import warnings
@@ -96,7 +97,7 @@ class CECController:
         self.nlp = nlp if nlp is not None else CECNLP(scenario, self.config)
         self.guide_mode = self.config.guide_mode(scenario)
         if guide is None and nlp is None and self.guide_mode != "off":
-            guide = _noise_free_guide(scenario, self.config)
+            guide = cec_guide(scenario, self.config)
         # the noise-free optimum's states [T_episode + 1, 3] and controls [T_episode, 2], or None
         self.guide_states, self.guide = (None, None) if guide is None else guide
         self.guide_starts = "off"  # the guesses the guide gives (CECConfig.guide_starts_mode)
@@ -335,6 +336,25 @@ def _noise_free_guide(
         else:
             plan = (safe.states, safe.controls)
     return plan[0], np.clip(plan[1], scenario.control_low, scenario.control_high)
+
+
+Guide: TypeAlias = tuple[np.ndarray, np.ndarray] | None  # a guide's (states, controls), or none
+
+
+@functools.lru_cache(maxsize=16)
+def cec_guide(scenario: Scenario, config: CECConfig) -> Guide:
+    """The guide a :class:`CECController` of (``scenario``, ``config``) solves from (states
+    [T + 1, 3], controls [T, 2], read-only), or None where ``config.guide_mode`` is ``"off"``
+    or its NLP did not converge. A pure function of its arguments, cached per process: a
+    parent solves it once and hands it to its worker processes (seconds per build on a
+    cluttered layout)."""
+    if config.guide_mode(scenario) == "off":
+        return None
+    guide = _noise_free_guide(scenario, config)
+    if guide is not None:
+        for array in guide:
+            array.setflags(write=False)
+    return guide
 
 
 class CECPolicy:

@@ -27,7 +27,7 @@ import torch
 from tqdm import tqdm
 
 from torchctrl.cec.config import CECConfig
-from torchctrl.cec.controller import STATUSES, CECController, CECSolution
+from torchctrl.cec.controller import STATUSES, CECController, CECSolution, Guide, cec_guide
 from torchctrl.io import atomic_write, plain_config, provenance
 from torchctrl.metrics import timing_stats
 from torchctrl.model import error_state, obstacle_clearance
@@ -167,10 +167,13 @@ def _run_episode(
     return out
 
 
-def _episode_worker(args: tuple[dict[str, Any], DemoConfig]) -> Callable[[int], dict[str, Any]]:
-    """A worker process's episode runner: one CEC (one compiled CasADi NLP) per process."""
+def _episode_worker(
+    args: tuple[dict[str, Any], DemoConfig, Guide],
+) -> Callable[[int], dict[str, Any]]:
+    """A worker process's episode runner: one CEC (one compiled CasADi NLP) per process, with
+    the guide its parent solved (:func:`~torchctrl.cec.controller.cec_guide`)."""
     scenario, cfg = Scenario.from_dict(args[0]), args[1]
-    ctrl = CECController(scenario, cfg.cec)
+    ctrl = CECController(scenario, cfg.cec, guide=args[2])
     return functools.partial(_run_episode, ctrl, scenario, scenario.reference_table(), cfg)
 
 
@@ -185,7 +188,8 @@ def generate_demos(
     start = time.perf_counter()
     bar = tqdm(total=cfg.episodes * steps, unit="state", desc="cec demos", disable=not progress)
     where = ParallelConfig(cfg.backend, cfg.workers, cfg.address)
-    args, episodes = (scenario.to_dict(), cfg), list(range(cfg.episodes))
+    args = (scenario.to_dict(), cfg, cec_guide(scenario, cfg.cec))
+    episodes = list(range(cfg.episodes))
     try:
         results = parallel_map(_episode_worker, args, episodes, where, lambda _: bar.update(steps))
     finally:

@@ -15,6 +15,7 @@ import torch
 from tqdm import tqdm
 
 from torchctrl.cec import CECConfig, CECPolicy
+from torchctrl.cec.controller import Guide, cec_guide
 from torchctrl.cec.demos import CECDemos, DemoConfig, generate_demos, load_demos
 from torchctrl.io import atomic_write
 from torchctrl.parallel import ParallelConfig, WorkerPool, parallel_map
@@ -171,13 +172,16 @@ def _learner_payload(learner: Policy) -> bytes | Policy:
     return learner
 
 
-def _dagger_worker(args: tuple[list[dict[str, Any]], float, CECConfig | None]):
+def _dagger_worker(args: tuple[list[dict[str, Any]], float, CECConfig | None, list[Guide]]):
     """A worker process's DAgger rollout of (scenario index, seed, learner payload): one CEC per
     scenario, kept over the rounds of a :class:`~torchctrl.parallel.WorkerPool`; the learner of
     the latest payload per scenario stays loaded."""
-    scenario_dicts, beta, cec_config = args
+    scenario_dicts, beta, cec_config, guides = args
     scenarios = [Scenario.from_dict(d) for d in scenario_dicts]
-    cecs = [CECPolicy(scenario, cec_config, record=True) for scenario in scenarios]
+    cecs = [
+        CECPolicy(scenario, cec_config, record=True, guide=guide)
+        for scenario, guide in zip(scenarios, guides, strict=True)
+    ]
     loaded: dict[int, tuple[bytes, Policy]] = {}
 
     def learner_of(index: int, payload: bytes | Policy) -> Policy:
@@ -200,8 +204,11 @@ def _dagger_worker(args: tuple[list[dict[str, Any]], float, CECConfig | None]):
 
 def _worker_args(
     scenarios: Sequence[Scenario], beta: float, cec_config: CECConfig | None
-) -> tuple[list[dict[str, Any]], float, CECConfig | None]:
-    return ([s.to_dict() for s in scenarios], beta, cec_config)
+) -> tuple[list[dict[str, Any]], float, CECConfig | None, list[Guide]]:
+    """The workers' arguments: the scenarios, β, the CEC and each scenario's guide, solved here
+    once (:func:`~torchctrl.cec.controller.cec_guide`)."""
+    guides = [cec_guide(s, cec_config or CECConfig()) for s in scenarios]
+    return ([s.to_dict() for s in scenarios], beta, cec_config, guides)
 
 
 def dagger_pool(
@@ -242,7 +249,8 @@ def collect_dagger(
         raise ValueError(f"learner: {len(payloads)} learners for {len(scenarios)} scenarios")
     tasks = [(i, seed, payloads[i]) for i, seed in items]
     args = _worker_args(scenarios, beta, cec_config)
-    if pool is not None and (pool.make_worker is not _dagger_worker or pool.worker_args != args):
+    same = pool is not None and pool.worker_args[:3] == args[:3]  # the guides follow from these
+    if pool is not None and (pool.make_worker is not _dagger_worker or not same):
         raise ValueError("pool: not a dagger_pool of these scenarios, beta and cec_config")
     bar = tqdm(total=len(items), desc="DAgger rollouts", disable=not progress)
     try:
