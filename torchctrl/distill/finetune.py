@@ -120,9 +120,11 @@ class FinetuneConfig:
 
 
 def barrier_margin(scenario: Scenario, collision_risk: float) -> float:
-    """m = z_{1−ε} · max(σ_x, σ_y): one step of position noise crosses m with probability ε."""
-    sigma = scenario.position_sigma
-    return NormalDist().inv_cdf(1.0 - collision_risk) * sigma
+    """m = z_{1−ε} · max(σ_x, σ_y): one step of position noise crosses m with probability ε
+    (:func:`torchctrl.bound.safety_margin`)."""
+    from torchctrl.bound import safety_margin
+
+    return safety_margin(scenario, collision_risk)
 
 
 def closed_loop_loss(

@@ -220,6 +220,8 @@ def markdown_report(
     (``{"path", "caption"}``, relative to the report); ``meta``: provenance; ``scenarios``: name →
     description; ``quick`` opens with :data:`QUICK_BANNER`; each of ``warnings`` (e.g. no
     fine-tuned network passed validation) is a bold line after the preamble."""
+    from torchctrl.bound import safety_reference_cost
+
     descriptions = dict(scenarios or {})
     names = list(dict.fromkeys(r["scenario"] for r in kinematic))
     lines = _preamble(kinematic, meta, quick, table_i_scenario in names)
@@ -235,8 +237,7 @@ def markdown_report(
         caption = f"Scenario `{name}`{about}, kinematic simulator, {_seed_range(rows)}."
         lines += [f"**Table {number}.** {caption}", ""]
         clair = None if bound is None else float(bound["clairvoyant"]["mean_stage_cost"]["mean"])
-        safety = None if bound is None else (bound.get("safety_reference") or {})
-        safety = safety.get("mean_stage_cost") if safety is not None else None
+        safety = None if bound is None else safety_reference_cost(bound)
         lines += [*kinematic_table(rows, name == table_i_scenario, clair, safety), ""]
         lines += [] if bound is None else [_bound_line(name, bound), ""]
     for name in dict.fromkeys(r["scenario"] for r in mujoco):
