@@ -25,7 +25,7 @@ def noise_free_cec_rollout(
     scenario: Scenario,
     steps: int | None = None,
     config: CECConfig | None = None,
-    guide: tuple[np.ndarray, np.ndarray] | None = None,
+    guide: Guide = None,
 ) -> Rollout:
     """A :class:`CECPolicy` (``config``, default the default; ``guide`` if already solved) in
     closed loop on the scenario's plant without noise, for ``steps`` (default: the episode's)

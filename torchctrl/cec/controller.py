@@ -28,6 +28,7 @@ from torchctrl.cec.nlp import CECNLP, RawSolve
 from torchctrl.model import wrap_angle
 from torchctrl.scenario import Scenario
 
+Guide: TypeAlias = tuple[np.ndarray, np.ndarray] | None  # a guide's (states, controls), or none
 SLACK_RESTART = 1e-3  # metres of contact slack in a plan that trigger the multi-start
 
 Status = Literal["ok", "ok_fallback_solver", "shifted_plan", "safe_control"]
@@ -89,7 +90,7 @@ class CECController:
         scenario: Scenario,
         config: CECConfig | None = None,
         nlp: CECNLP | None = None,
-        guide: tuple[np.ndarray, np.ndarray] | None = None,
+        guide: Guide = None,
     ) -> None:
         self.scenario, self.config = scenario, config or CECConfig()
         if nlp is not None and (nlp.scenario != scenario or nlp.config != self.config):
@@ -309,9 +310,7 @@ class CECController:
         return self.nlp.assemble(state, controls, self.nlp.rollout(state, controls))
 
 
-def _noise_free_guide(
-    scenario: Scenario, config: CECConfig
-) -> tuple[np.ndarray, np.ndarray] | None:
+def _noise_free_guide(scenario: Scenario, config: CECConfig) -> Guide:
     """The guide (:attr:`CECConfig.guide_plan`): the plan's states [T + 1, 3] and controls
     [T, 2] (clipped to the bounds). None, with a warning, if the noise-free optimum's NLP did
     not converge from any start; the optimum, with a warning, if the safety reference did not."""
@@ -336,9 +335,6 @@ def _noise_free_guide(
         else:
             plan = (safe.states, safe.controls)
     return plan[0], np.clip(plan[1], scenario.control_low, scenario.control_high)
-
-
-Guide: TypeAlias = tuple[np.ndarray, np.ndarray] | None  # a guide's (states, controls), or none
 
 
 @functools.lru_cache(maxsize=16)
@@ -368,7 +364,7 @@ class CECPolicy:
         scenario: Scenario,
         config: CECConfig | None = None,
         record: bool = True,
-        guide: tuple[np.ndarray, np.ndarray] | None = None,
+        guide: Guide = None,
     ) -> None:
         self.scenario, self.config = scenario, config or CECConfig()
         self._template = CECController(scenario, self.config, guide=guide)
