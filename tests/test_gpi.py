@@ -231,6 +231,20 @@ def test_expected_next_step_collision_penalty():
         assert torch.allclose(model.cost[k].double(), expected, rtol=1e-6, atol=1e-3)
 
 
+def test_derived_mdp_margin_adds_half_a_cell_in_the_built_costs():
+    # the tiny MDP built with the derived margin equals the one built with that margin given
+    # explicitly, and the cell term moves the costs (the tiny grid's cells are 1 m)
+    derived = gpi_tiny_model()
+    sc, grid = derived.scenario, derived.grid
+    h = max(float(grid.x_nodes.diff().max()), float(grid.y_nodes.diff().max()))
+    given = gpi_tiny_model(mdp=MDPConfig(collision_margin=1.5 * 0.04 + h / 2))
+    flat = gpi_tiny_model(mdp=MDPConfig(cell_margin=False))
+    assert mdp_margin(sc, MDPConfig(), grid) == pytest.approx(1.5 * 0.04 + h / 2)
+    assert torch.equal(derived.cost, given.cost)
+    assert float((derived.cost - flat.cost).min()) >= 0.0
+    assert float((derived.cost - flat.cost).max()) > 100.0
+
+
 # --------------------------------------------------------------------------- solvers
 def dense_value_iteration(model, gamma, tol=1e-12, max_iter=100000):
     """Independent dense NumPy value iteration on the same P (float32 widened) and L."""
@@ -357,13 +371,20 @@ def test_tiny_mdp_on_any_scenario_matches_dense_value_iteration(obstacles, plant
 def test_derived_margins_and_range_grow_with_the_noise():
     seed = preset("seed")
     noisy = seed.replace(noise_std=(0.08, 0.08, 0.008))
-    # the defaults reproduce the documented values at σ = 0.04 m: 1.5σ and 2σ
-    assert mdp_margin(seed, MDPConfig()) == pytest.approx(0.06)
+    # at σ = 0.04 m: 1.5σ, plus half the largest node spacing h by default, and 2σ
+    fixed = Grid(GridConfig(xy_range=1.25), seed)  # 29 nodes on ±1.25 m: h = 2.5 / 28
+    flat = MDPConfig(cell_margin=False)
+    assert mdp_margin(seed, flat, fixed) == pytest.approx(0.06)
+    assert mdp_margin(seed, MDPConfig(), fixed) == pytest.approx(0.06 + 1.25 / 28)
     assert lookahead_margin(GpiConfig(), seed) == pytest.approx(0.08)
-    assert mdp_margin(noisy, MDPConfig()) == pytest.approx(0.12)
+    assert mdp_margin(noisy, flat, fixed) == pytest.approx(0.12)
+    assert mdp_margin(noisy, MDPConfig(), fixed) == pytest.approx(0.12 + 1.25 / 28)
     assert lookahead_margin(GpiConfig(), noisy) == pytest.approx(0.16)
+    # the coarser axis sets h: 15 y nodes on ±1.25 m
+    coarse_y = Grid(GridConfig(xy_range=1.25, y_points=15), seed)
+    assert mdp_margin(seed, MDPConfig(), coarse_y) == pytest.approx(0.06 + 1.25 / 14)
     # explicit values override the derivation
-    assert mdp_margin(noisy, MDPConfig(collision_margin=0.05)) == 0.05
+    assert mdp_margin(noisy, MDPConfig(collision_margin=0.05), fixed) == 0.05
     assert lookahead_margin(GpiConfig(lookahead_margin=0.1), noisy) == 0.1
     # auto range: keep-out radius 0.8 + turn drift + 3σ, one guard cell; grows with σ by 3Δσ
     r, r2 = auto_xy_range(seed, 29), auto_xy_range(noisy, 29)
@@ -382,6 +403,8 @@ def test_derived_margins_and_range_grow_with_the_noise():
         GridConfig(xy_range="wide")  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="mdp.margin_sigmas"):
         MDPConfig(margin_sigmas=-1.0)
+    with pytest.raises(ConfigError, match="mdp.cell_margin"):
+        MDPConfig(cell_margin="yes")  # type: ignore[arg-type]
 
 
 def test_planned_range_holds_the_noise_free_cec_where_the_way_round_is_long():

@@ -152,7 +152,7 @@ def make_policy(
         charge = cfg.collision_cost + gamma * lost
     margin = lookahead_margin
     if margin is None and cfg.collision_mode == "next":
-        margin = mdp_margin(sc, cfg)
+        margin = mdp_margin(sc, cfg, model.grid)
     next_collision = None if margin is None else (charge, margin)
     tables = (result.policy.cpu(), result.values.cpu(), gamma, lost, lookahead, candidates)
     return GpiTabularPolicy(sc, model.grid, *tables, next_collision=next_collision)
@@ -273,7 +273,7 @@ def _training_record(
         "mode": "lookahead" if config.lookahead else "nearest",
         "lookahead_candidates": list(config.lookahead_grid) if config.lookahead else None,
         "lookahead_margin": lookahead_margin(config, scenario) if config.lookahead else None,
-        "mdp_margin": mdp_margin(scenario, config.mdp),
+        "mdp_margin": mdp_margin(scenario, config.mdp, grid),
         "x_range": [float(grid.x_nodes[0]), float(grid.x_nodes[-1])],
         "y_range": [float(grid.y_nodes[0]), float(grid.y_nodes[-1])],
         "lookahead_collision_cost": config.lookahead_collision_cost if config.lookahead else None,

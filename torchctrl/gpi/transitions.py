@@ -22,8 +22,10 @@ below ``prune_below`` are dropped and the row renormalised.
 **Stage cost.** L = p̃ᵀQp̃ + q(1 − cos θ̃)² + uᵀRu (:func:`torchctrl.model.stage_cost`) plus
 ``collision_cost``, charged (``collision_mode="node"``) where the robot disc at p̃ + r_k is closer
 than the margin m to an obstacle, or (``"next"``) as collision_cost · P(clearance of p⁺ < m),
-p⁺ ~ N(μ_p + r_{k+1}, σ²I). m = z·max(σx, σy) (:func:`mdp_margin`, z = ``margin_sigmas``: one
-step of noise crosses it radially with probability 1 − Φ(z)) unless ``collision_margin`` is set.
+p⁺ ~ N(μ_p + r_{k+1}, σ²I). m = z·max(σx, σy) + h/2 (:func:`mdp_margin`, z = ``margin_sigmas``:
+one step of noise crosses z·σ radially with probability 1 − Φ(z); h the largest p̃x / p̃y node
+spacing, with ``cell_margin``: V is known at the nodes and interpolated between them, so a node's
+penalty also stands for states half a cell nearer the obstacle) unless ``collision_margin`` is set.
 
 **Storage.** One CSR matrix per layer k (float32 values, int32 indices), rows s · A + a, columns
 e′ of layer k + 1 (mod N) and the lost column S, built in chunks of ≤ ``chunk_rows`` rows.
@@ -66,10 +68,15 @@ class MDPConfig:
     the "next" mode); larger than any tracking cost on the grid."""
     collision_margin: float | None = None
     """Clearance (m, robot disc to obstacle edge) below which the penalty applies. None:
-    margin_sigmas · max(σx, σy) (:func:`mdp_margin`)."""
+    margin_sigmas · max(σx, σy), plus half a cell with ``cell_margin`` (:func:`mdp_margin`)."""
     margin_sigmas: float = 1.5
     """z of the derived margin z·σ_p (one step of noise crosses it radially with probability
     1 − Φ(z): 6.7 % at 1.5). Ignored when ``collision_margin`` is given."""
+    cell_margin: bool = True
+    """Widen the derived margin by h/2, h the largest spacing of the p̃x and p̃y nodes. V is
+    known only at the nodes, and the lookahead interpolates it between them, so a node's
+    penalty also stands for states up to half a cell nearer the obstacle. False: z·σ_p alone.
+    Ignored when ``collision_margin`` is given."""
     collision_mode: str = "next"
     """Where the penalty is charged: ``"node"`` at the grid node (clearance of p̃ + r_k < margin),
     ``"next"`` collision_cost · P(next clearance < margin) from the continuous mean and noise."""
@@ -88,17 +95,29 @@ class MDPConfig:
             ok = isinstance(value, (int, float)) and math.isfinite(value) and value >= 0
             if not ok and not (value is None and name == "collision_margin"):
                 raise ConfigError(f"mdp.{name}: must be finite and ≥ 0, got {value!r}")
+        if not isinstance(self.cell_margin, bool):
+            raise ConfigError(f"mdp.cell_margin: must be a bool, got {self.cell_margin!r}")
         mode = self.collision_mode
         if mode not in ("node", "next"):
             raise ConfigError(f"mdp.collision_mode: must be 'node' or 'next', got {mode!r}")
         require_int(self.chunk_rows, "mdp.chunk_rows", 1)
 
 
-def mdp_margin(scenario: Scenario, config: MDPConfig) -> float:
-    """The collision margin m in metres: ``collision_margin`` if given, else z·max(σx, σy)."""
+def mdp_margin(scenario: Scenario, config: MDPConfig, grid: Grid) -> float:
+    """The collision margin m in metres: ``collision_margin`` if given, else
+    m = z·max(σx, σy) + h/2 (``margin_sigmas`` z; h = the largest spacing of ``grid``'s p̃x and
+    p̃y nodes, only with ``cell_margin``)."""
     if config.collision_margin is not None:
         return float(config.collision_margin)
-    return config.margin_sigmas * scenario.position_sigma
+    margin = config.margin_sigmas * scenario.position_sigma
+    if config.cell_margin:
+        margin += 0.5 * max_position_cell(grid)
+    return margin
+
+
+def max_position_cell(grid: Grid) -> float:
+    """h: the largest spacing (m) of the grid's p̃x and p̃y nodes."""
+    return max(float(grid.x_nodes.diff().max()), float(grid.y_nodes.diff().max()))
 
 
 def _phi_cdf(z: Tensor) -> Tensor:
@@ -242,17 +261,21 @@ class TransitionModel:
         return make_csr(torch.cat(crows), torch.cat(cols), torch.cat(vals), shape)
 
 
-def _collision_penalty(scenario: Scenario, config: MDPConfig, px: Tensor, py: Tensor) -> Tensor:
-    """``collision_cost`` where the robot disc's clearance is below the margin, else 0."""
+def _collision_penalty(
+    scenario: Scenario, config: MDPConfig, margin: float, px: Tensor, py: Tensor
+) -> Tensor:
+    """``collision_cost`` where the robot disc's clearance is below ``margin``, else 0."""
     if not scenario.obstacles or config.collision_cost == 0.0:
         return torch.zeros_like(px)
     clearance = torch.stack(obstacle_clearance(px, py, scenario), dim=-1).min(dim=-1).values
     cost = torch.full_like(px, config.collision_cost)
-    return torch.where(clearance < mdp_margin(scenario, config), cost, torch.zeros_like(px))
+    return torch.where(clearance < margin, cost, torch.zeros_like(px))
 
 
-def _next_collision_cost(scenario: Scenario, config: MDPConfig, px: Tensor, py: Tensor) -> Tensor:
-    """collision_cost · P(robot disc within the margin of an obstacle at the next step): for
+def _next_collision_cost(
+    scenario: Scenario, config: MDPConfig, margin: float, px: Tensor, py: Tensor
+) -> Tensor:
+    """collision_cost · P(robot disc within ``margin`` of an obstacle at the next step): for
     p⁺ ~ N((px, py), σ²I), σ = max(σx, σy), Σ_obstacles Φ((margin − d)/σ) capped at 1, d the
     clearance of the mean (exact radially for a disc much larger than σ)."""
     shape = torch.broadcast_shapes(px.shape, py.shape)
@@ -261,7 +284,6 @@ def _next_collision_cost(scenario: Scenario, config: MDPConfig, px: Tensor, py: 
         return total
     sigma = scenario.position_sigma
     px32, py32 = px.to(torch.float32), py.to(torch.float32)
-    margin = mdp_margin(scenario, config)
     for obs in scenario.obstacles:
         # the squares are small broadcast factors; only their sum is full size
         dist = torch.sqrt((px32 - obs.x) ** 2 + (py32 - obs.y) ** 2)
@@ -410,6 +432,7 @@ def build_transitions(
     no_state = torch.zeros(a_count, 3, dtype=f64, device=device)
     control_cost = stage_cost(no_state, grid.actions.to(device), scenario.cost)  # [A]
     no_control = torch.zeros(s_count, 2, dtype=f64, device=device)
+    margin = mdp_margin(scenario, config, grid)
     track_cost = stage_cost(states, no_control, scenario.cost)  # [S]
     slab_rows = ny * nt * a_count
     scratch_size = width * min(rows, max(1, config.chunk_rows // slab_rows) * slab_rows)
@@ -425,7 +448,7 @@ def build_transitions(
         mux, muy = _fill_layer(values_all[k], cols_all[k], scenario, grid, config, k, scratch)
         if config.collision_mode == "node":
             pos_x, pos_y = states[:, 0] + refs[k, 0], states[:, 1] + refs[k, 1]
-            penalty = _collision_penalty(scenario, config, pos_x, pos_y)
+            penalty = _collision_penalty(scenario, config, margin, pos_x, pos_y)
             total = (track_cost + penalty).unsqueeze(1) + control_cost.unsqueeze(0)
             cost[k] = total.reshape(-1).to(f32)
         else:
@@ -433,7 +456,7 @@ def build_transitions(
             k1 = (k + 1) % n
             px = (mux + refs[k1, 0]).view(nx, 1, nt, a_count)
             py = (muy + refs[k1, 1]).view(1, ny, nt, a_count)
-            collision = _next_collision_cost(scenario, config, px, py)
+            collision = _next_collision_cost(scenario, config, margin, px, py)
             cost[k] = (base.to(f32) + collision).reshape(-1)
         csr = make_csr(crow, cols_all[k].view(-1), values_all[k].view(-1), (rows, s_count + 1))
         layers.append(csr)
