@@ -72,10 +72,10 @@ def main(argv: list[str] | None = None) -> int:
     from torchctrl.distill.config import DistillConfig
     from torchctrl.distill.data import collect_dagger, dagger_pool
     from torchctrl.distill.train import cec_summary, closed_loop_summary
+    from torchctrl.evaluate import other_plant_twin
     from torchctrl.io import provenance
     from torchctrl.mujoco_sim.evaluate import simulate_mujoco, simulate_mujoco_cec
     from torchctrl.parallel import ParallelConfig
-    from torchctrl.pipeline.config import other_plant_twin
     from torchctrl.scenario import load_scenario
     from torchctrl.sim import as_policy
 

@@ -460,6 +460,34 @@ def test_gpi_on_a_cluster_collides_less_with_the_planned_range(tmp_path):
     assert colliding[True] == 0 and colliding[False] >= 10, colliding
 
 
+def test_gpi_evaluates_on_its_own_scenario_and_its_twin(tmp_path):
+    from torchctrl.evaluate import other_plant_twin, scenarios_from_arg
+    from torchctrl.gpi.train import train
+
+    tiny = gpi_tiny_scenario()
+    path = tmp_path / "tiny.json"
+    path.write_text(json.dumps(tiny.to_dict()))
+    config = GpiConfig(
+        scenario=str(path),
+        grid=GPI_TINY_GRID,
+        out=str(tmp_path / "gpi.pt"),
+        logdir=str(tmp_path / "runs"),
+        seeds=2,
+        progress=False,
+        compare_lookahead=False,
+    )
+    assert config.eval_scenarios == "auto"
+    summary = train(config)
+    assert set(summary["metrics"]["lookahead"]) == {"tiny", "tiny-euler"}
+    assert "tiny-euler" in summary["table"] and "course2025" not in summary["table"]
+    # the default scenario's pair is unchanged; "both" still names the presets
+    assert [sc.name for sc in scenarios_from_arg("auto", preset("seed"))] == ["seed", "course2025"]
+    assert [sc.name for sc in scenarios_from_arg("both")] == ["seed", "course2025"]
+    assert other_plant_twin(tiny).plant == "euler"
+    with pytest.raises(ValueError, match="auto"):
+        scenarios_from_arg("auto")
+
+
 # --------------------------------------------------------------------------- checkpoints
 def test_checkpoint_round_trip_and_refusals(tmp_path):
     model = gpi_tiny_model()

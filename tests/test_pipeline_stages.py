@@ -12,12 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from torchctrl.pipeline.config import (
-    PipelineConfig,
-    other_plant_twin,
-    output_dirs,
-    run_directory,
-)
+from torchctrl.evaluate import other_plant_twin
+from torchctrl.pipeline.config import PipelineConfig, output_dirs, run_directory
 from torchctrl.pipeline.report import QUICK_BANNER, markdown_report
 from torchctrl.pipeline.run import build_plan, build_stages, scenario_pair
 from torchctrl.pipeline.stages import BACKGROUND_NICENESS, Stage, file_sha256, run_stages

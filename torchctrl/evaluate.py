@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -15,8 +16,9 @@ import numpy as np
 import torch
 
 from torchctrl.metrics import METRICS, format_table, stats, summarize, timing_stats
+from torchctrl.model import other_plant
 from torchctrl.parallel import torch_threads
-from torchctrl.scenario import Scenario, load_scenario
+from torchctrl.scenario import PRESETS, Scenario, load_scenario
 from torchctrl.sim import BUILTIN_POLICIES, Policy, Rollout, as_policy, simulate
 
 if TYPE_CHECKING:
@@ -24,8 +26,24 @@ if TYPE_CHECKING:
     from torchctrl.mujoco_sim.mjcf import RobotConfig
 
 
-def scenarios_from_arg(spec: str) -> list[Scenario]:
-    """``"both"`` → [seed, course2025]; else a comma list of presets or scenario files."""
+def other_plant_twin(scenario: Scenario) -> Scenario:
+    """The task under the other plant model: the preset it equals (``seed`` ↔ ``course2025``), else
+    named ``<name>-<plant>``."""
+    plant = other_plant(scenario.plant)
+    twin = dataclasses.replace(scenario, plant=plant)
+    for name, shipped in PRESETS.items():
+        if dataclasses.replace(twin, name=name) == shipped:
+            return shipped
+    return dataclasses.replace(twin, name=f"{scenario.name}-{plant}")
+
+
+def scenarios_from_arg(spec: str, training: Scenario | None = None) -> list[Scenario]:
+    """``"auto"`` → [``training``, its :func:`other_plant_twin`] (for ``seed``: seed, course2025);
+    ``"both"`` → [seed, course2025]; else a comma list of presets or scenario files."""
+    if spec == "auto":
+        if training is None:
+            raise ValueError("scenarios_from_arg: 'auto' needs the training scenario")
+        return [training, other_plant_twin(training)]
     if spec == "both":
         return [load_scenario("seed"), load_scenario("course2025")]
     return [load_scenario(part.strip()) for part in spec.split(",") if part.strip()]

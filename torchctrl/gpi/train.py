@@ -68,8 +68,10 @@ class GpiConfig:
     """First noise seed of the closed-loop evaluation: seeds first_seed … first_seed + seeds − 1."""
     seeds: int = 100
     """Number of noise seeds of the closed-loop evaluation (0 = skip the evaluation)."""
-    eval_scenarios: str = "both"
-    """Scenarios of the closed-loop evaluation ("both" = seed and course2025)."""
+    eval_scenarios: str = "auto"
+    """Scenarios of the closed-loop evaluation: ``"auto"``, :attr:`scenario` and its other-plant
+    twin (for ``seed``: seed and course2025); ``"both"``, seed and course2025; else a comma list
+    of presets or scenario files."""
     verify: bool = True
     """Recompute the final Bellman residual in float64 over all layers."""
     progress: bool = True
@@ -290,7 +292,7 @@ def _evaluate_exported(
     from torchctrl.export import load_policy
 
     seeds = list(range(config.first_seed, config.first_seed + config.seeds))
-    scenarios = scenarios_from_arg(config.eval_scenarios)
+    scenarios = scenarios_from_arg(config.eval_scenarios, load_scenario(config.scenario))
     modules = [(mode, load_policy(config.out).module)]
     if other_module is not None:
         other = "nearest" if mode == "lookahead" else "lookahead"

@@ -18,9 +18,7 @@ from torchctrl.gpi.grid import GridConfig
 from torchctrl.gpi.solver import SolverConfig
 from torchctrl.gpi.train import GpiConfig
 from torchctrl.io import dataclass_from_dict, plain_config
-from torchctrl.model import other_plant
 from torchctrl.scenario import (
-    PRESETS,
     ConfigError,
     Scenario,
     load_scenario,
@@ -142,17 +140,6 @@ class PipelineConfig:
     def from_dict(cls, data: Mapping[str, Any]) -> PipelineConfig:
         """From a dict like :meth:`to_dict`'s, e.g. a parsed TOML file (keys may be omitted)."""
         return dataclass_from_dict(cls, data)
-
-
-def other_plant_twin(scenario: Scenario) -> Scenario:
-    """The task under the other plant model: the preset it equals (``seed`` ↔ ``course2025``), else
-    named ``<name>-<plant>``."""
-    plant = other_plant(scenario.plant)
-    twin = dataclasses.replace(scenario, plant=plant)
-    for name, shipped in PRESETS.items():
-        if dataclasses.replace(twin, name=name) == shipped:
-            return shipped
-    return dataclasses.replace(twin, name=f"{scenario.name}-{plant}")
 
 
 def slug(name: str) -> str:

@@ -26,6 +26,7 @@ from torchctrl.evaluate import (
     kinematic_gap,
     measure_latencies,
     measure_latency,
+    other_plant_twin,
     summarize_mujoco,
 )
 from torchctrl.export import load_policy, update_policy_metrics
@@ -43,7 +44,6 @@ from torchctrl.parallel import ParallelConfig, parallel_map, torch_threads
 from torchctrl.pipeline.config import (
     OutputDirs,
     PipelineConfig,
-    other_plant_twin,
     output_dirs,
     slug,
 )
