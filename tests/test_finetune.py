@@ -12,7 +12,10 @@ from torchctrl.distill.finetune import (
     FinetuneConfig,
     barrier_margin,
     closed_loop_loss,
+    existing_policy,
     finetune,
+    finetune_and_export,
+    mlp_state_payload,
     training_record,
     validation_warning,
 )
@@ -221,6 +224,40 @@ def test_without_obstacles_it_lowers_the_validation_cost_and_resumes_exactly(tmp
         finetune(
             start, _quick_config(lr=1e-3), scenario, checkpoint=ckpt, resume=True, progress=False
         )
+
+
+def test_a_better_policy_already_at_the_output_is_kept(tmp_path):
+    import json
+
+    scenario = dataclasses.replace(preset("seed"), obstacles=(), name="free")
+    task = tmp_path / "free.json"
+    task.write_text(json.dumps(scenario.to_dict()))
+    start = tmp_path / "start.state.pt"
+    torch.save(mlp_state_payload(_tiny_policy(scenario, seed=3)), str(start))
+    out = tmp_path / "mlp.pt"
+    config = _quick_config(scenario=str(task))
+    first = finetune_and_export(start, out, config, progress=False)
+    assert "kept_existing" not in first and first["warning"] is None
+    trained = out.read_bytes()
+    assert existing_policy(out, scenario) is not None
+    assert existing_policy(out, preset("seed")) is None  # another task: nothing to compare
+    # no updates: the new network is the start, which validates dearer than the file there
+    again = finetune_and_export(start, out, _quick_config(scenario=str(task), iterations=0),
+                                progress=False)  # fmt: skip
+    kept = again["kept_existing"]
+    assert (
+        kept["validation"]["passed"]
+        and kept["validation"]["score"] < kept["new_validation"]["score"]
+    )
+    assert kept["validation"]["score"] == pytest.approx(first["kept_validation"]["score"])
+    assert out.read_bytes() == trained
+    assert "is the policy that was already there" in again["warning"]
+    # keep_better = False exports the new network over it
+    config = _quick_config(scenario=str(task), iterations=0, keep_better=False)
+    replaced = finetune_and_export(start, out, config, progress=False)
+    assert "kept_existing" not in replaced and out.read_bytes() != trained
+    with pytest.raises(ConfigError, match="keep_better"):
+        FinetuneConfig(keep_better="yes")  # type: ignore[arg-type]
 
 
 def test_the_thread_count_changes_no_weight_and_is_restored():

@@ -234,12 +234,12 @@ def test_expected_next_step_collision_penalty():
 def test_derived_mdp_margin_adds_half_a_cell_in_the_built_costs():
     # the tiny MDP built with the derived margin equals the one built with that margin given
     # explicitly, and the cell term moves the costs (the tiny grid's cells are 1 m)
-    derived = gpi_tiny_model()
+    derived = gpi_tiny_model(mdp=MDPConfig(cell_margin=True))
     sc, grid = derived.scenario, derived.grid
     h = max(float(grid.x_nodes.diff().max()), float(grid.y_nodes.diff().max()))
     given = gpi_tiny_model(mdp=MDPConfig(collision_margin=1.5 * 0.04 + h / 2))
-    flat = gpi_tiny_model(mdp=MDPConfig(cell_margin=False))
-    assert mdp_margin(sc, MDPConfig(), grid) == pytest.approx(1.5 * 0.04 + h / 2)
+    flat = gpi_tiny_model()
+    assert mdp_margin(sc, MDPConfig(cell_margin=True), grid) == pytest.approx(1.5 * 0.04 + h / 2)
     assert torch.equal(derived.cost, given.cost)
     assert float((derived.cost - flat.cost).min()) >= 0.0
     assert float((derived.cost - flat.cost).max()) > 100.0
@@ -371,18 +371,22 @@ def test_tiny_mdp_on_any_scenario_matches_dense_value_iteration(obstacles, plant
 def test_derived_margins_and_range_grow_with_the_noise():
     seed = preset("seed")
     noisy = seed.replace(noise_std=(0.08, 0.08, 0.008))
-    # at σ = 0.04 m: 1.5σ, plus half the largest node spacing h by default, and 2σ
+    # at σ = 0.04 m: 1.5σ, plus half the largest node spacing h with cell_margin, and 2σ
     fixed = Grid(GridConfig(xy_range=1.25), seed)  # 29 nodes on ±1.25 m: h = 2.5 / 28
-    flat = MDPConfig(cell_margin=False)
-    assert mdp_margin(seed, flat, fixed) == pytest.approx(0.06)
-    assert mdp_margin(seed, MDPConfig(), fixed) == pytest.approx(0.06 + 1.25 / 28)
+    cell = MDPConfig(cell_margin=True)
+    assert mdp_margin(seed, MDPConfig(), fixed) == pytest.approx(0.06)
+    assert mdp_margin(seed, cell, fixed) == pytest.approx(0.06 + 1.25 / 28)
     assert lookahead_margin(GpiConfig(), seed) == pytest.approx(0.08)
-    assert mdp_margin(noisy, flat, fixed) == pytest.approx(0.12)
-    assert mdp_margin(noisy, MDPConfig(), fixed) == pytest.approx(0.12 + 1.25 / 28)
+    assert mdp_margin(noisy, MDPConfig(), fixed) == pytest.approx(0.12)
+    assert mdp_margin(noisy, cell, fixed) == pytest.approx(0.12 + 1.25 / 28)
     assert lookahead_margin(GpiConfig(), noisy) == pytest.approx(0.16)
     # the coarser axis sets h: 15 y nodes on ±1.25 m
     coarse_y = Grid(GridConfig(xy_range=1.25, y_points=15), seed)
-    assert mdp_margin(seed, MDPConfig(), coarse_y) == pytest.approx(0.06 + 1.25 / 14)
+    assert mdp_margin(seed, cell, coarse_y) == pytest.approx(0.06 + 1.25 / 14)
+    # the pipeline's GPI turns it on
+    from torchctrl.pipeline.config import pipeline_gpi_config
+
+    assert pipeline_gpi_config().mdp.cell_margin and not GpiConfig().mdp.cell_margin
     # explicit values override the derivation
     assert mdp_margin(noisy, MDPConfig(collision_margin=0.05), fixed) == 0.05
     assert lookahead_margin(GpiConfig(lookahead_margin=0.1), noisy) == 0.1

@@ -22,7 +22,7 @@ import copy
 import dataclasses
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from statistics import NormalDist
@@ -31,7 +31,7 @@ from typing import Any, Literal
 import torch
 
 from torchctrl.distill.config import NetworkConfig
-from torchctrl.distill.network import MLPPolicy
+from torchctrl.distill.network import KIND, MLPPolicy
 from torchctrl.io import atomic_write, config_markdown
 from torchctrl.metrics import colliding_seeds, mean_stage_cost
 from torchctrl.model import dynamics, error_state, other_plant, reference_state, stage_cost
@@ -93,8 +93,14 @@ class FinetuneConfig:
     """Seed of the training draws."""
     threads: int | None = None
     """torch threads (None: torch's default)."""
+    keep_better: bool = True
+    """If the output file already holds an MLP policy (with its ``.pt2``) of this scenario that
+    passes this validation at a lower score than the network just fine-tuned (or the new one
+    fails it), keep that file and do not export the new one, so that a rerun never replaces a
+    better policy with a worse one. False: always export the new network."""
 
     def __post_init__(self) -> None:
+        require(isinstance(self.keep_better, bool), "keep_better", "must be a bool")
         for name, low in _INT_MINIMUMS:
             require_int(getattr(self, name), name, low)
         for name in ("steps", "window", "threads"):
@@ -191,7 +197,9 @@ class FinetuneResult:
     passed: bool = True  # the kept network passed validation (False: none did, nor the start)
 
 
-def _validation(policy: MLPPolicy, scenario: Scenario, config: FinetuneConfig) -> dict[str, Any]:
+def _validation(
+    policy: torch.nn.Module, scenario: Scenario, config: FinetuneConfig
+) -> dict[str, Any]:
     """Colliding seeds and cost per (plant, noise level) in the exact simulator, pass, score."""
     from torchctrl.sim import simulate
 
@@ -445,6 +453,35 @@ def distilled_file(state_path: str | Path) -> Path:
     return path.with_name(path.name.removesuffix(".state.pt") + ".pt")
 
 
+def existing_policy(out: Path, scenario: Scenario) -> torch.jit.ScriptModule | None:
+    """The TorchScript MLP policy at ``out`` if it loads, is of ``scenario`` and has its
+    ``.pt2`` beside it; else None (no file, another kind or task: nothing to compare)."""
+    from torchctrl.export import PolicyFileError, load_policy
+
+    if not (out.is_file() and out.with_suffix(".pt2").is_file()):
+        return None
+    try:
+        loaded = load_policy(out)
+        same_task = Scenario.from_dict(loaded.meta["scenario"]) == scenario
+    except (PolicyFileError, ConfigError, KeyError, TypeError, ValueError):
+        return None
+    return loaded.module if loaded.meta.get("kind") == KIND and same_task else None
+
+
+def kept_existing_message(summary: Mapping[str, Any], name: str = "the file") -> str | None:
+    """One line saying that ``name`` kept the policy that was already there (None if not)."""
+    kept = summary.get("kept_existing")
+    if not kept:
+        return None
+    new = kept["new_validation"]
+    new_text = f"{new['score']:.3f}" if new["passed"] else "a network that failed validation"
+    return (
+        f"{name} is the policy that was already there, not the one this run fine-tuned: it "
+        f"passes the same validation at a mean stage cost of {kept['validation']['score']:.3f} "
+        f"on the validation seeds, against {new_text} (FinetuneConfig.keep_better)"
+    )
+
+
 def finetune_and_export(
     start: str | Path,
     out: str | Path,
@@ -456,7 +493,10 @@ def finetune_and_export(
 ) -> dict[str, Any]:
     """Fine-tune ``start`` (a ``.state.pt``), export the kept network to ``out`` (+ ``.pt2``,
     ``.state.pt``; training record with the distilled file's), return a JSON-ready summary
-    (its ``warning``: :func:`validation_warning`, None when the kept network passed)."""
+    (its ``warning``: :func:`validation_warning`, None when the kept network passed). With
+    :attr:`FinetuneConfig.keep_better`, a better policy already at ``out``
+    (:func:`existing_policy`) stays and nothing is written: the summary's ``kept_existing``
+    holds both validations."""
     from torchctrl.distill.network import export_mlp
     from torchctrl.export import PolicyFileError, load_policy
 
@@ -464,6 +504,18 @@ def finetune_and_export(
     checkpoint = Path(checkpoint) if checkpoint is not None else out.with_suffix(".ckpt")
     start_net = load_mlp_state(start, scenario)
     result = finetune(start_net, config, scenario, logdir, checkpoint, resume, progress)
+    kept = next((h for h in result.history if h["iteration"] == result.selected_iteration), None)
+    previous = existing_policy(out, scenario) if config.keep_better else None
+    if previous is not None and kept is not None:
+        with torch_threads(config.threads or torch.get_num_threads()):
+            old = _validation(previous, scenario, config)
+        new = kept["val"]
+        if old["passed"] and (not new["passed"] or old["score"] < new["score"]):
+            summary: dict[str, Any] = {"out": str(out), "pt2": str(out.with_suffix(".pt2"))}
+            summary |= {"seconds": result.seconds, "selected_iteration": result.selected_iteration}
+            summary["kept_existing"] = {"validation": old, "new_validation": new}
+            summary["warning"] = kept_existing_message(summary, str(out))
+            return summary
     training: dict[str, Any] = {"finetune": training_record(result, config), "start": str(start)}
     try:
         training["distilled"] = load_policy(distilled_file(start)).meta.get("training")
@@ -472,7 +524,6 @@ def finetune_and_export(
     pt, pt2 = export_mlp(result.policy, out, scenario, training)
     state = pt.with_name(pt.stem + ".state.pt")
     atomic_write(state, lambda tmp: torch.save(mlp_state_payload(result.policy), str(tmp)))
-    kept = next((h for h in result.history if h["iteration"] == result.selected_iteration), None)
     return {
         **{"out": str(pt), "pt2": str(pt2), "state": str(state), "seconds": result.seconds},
         **{"selected_iteration": result.selected_iteration, "barrier_margin_m": result.margin},

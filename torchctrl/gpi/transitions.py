@@ -72,11 +72,13 @@ class MDPConfig:
     margin_sigmas: float = 1.5
     """z of the derived margin z·σ_p (one step of noise crosses it radially with probability
     1 − Φ(z): 6.7 % at 1.5). Ignored when ``collision_margin`` is given."""
-    cell_margin: bool = True
+    cell_margin: bool = False
     """Widen the derived margin by h/2, h the largest spacing of the p̃x and p̃y nodes. V is
     known only at the nodes, and the lookahead interpolates it between them, so a node's
     penalty also stands for states up to half a cell nearer the obstacle. False: z·σ_p alone.
-    Ignored when ``collision_margin`` is given."""
+    The pipeline's GPI settings (``pipeline_gpi_config``, cells of a few σ_p over the derived
+    range) turn it on; on a coarse fixed grid it costs tracking (README). Ignored when
+    ``collision_margin`` is given."""
     collision_mode: str = "next"
     """Where the penalty is charged: ``"node"`` at the grid node (clearance of p̃ + r_k < margin),
     ``"next"`` collision_cost · P(next clearance < margin) from the continuous mean and noise."""

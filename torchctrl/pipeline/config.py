@@ -17,6 +17,7 @@ from torchctrl.distill.finetune import FinetuneConfig
 from torchctrl.gpi.grid import GridConfig
 from torchctrl.gpi.solver import SolverConfig
 from torchctrl.gpi.train import GpiConfig
+from torchctrl.gpi.transitions import MDPConfig
 from torchctrl.io import dataclass_from_dict, plain_config
 from torchctrl.scenario import (
     ConfigError,
@@ -46,8 +47,13 @@ QUICK_BOUND = {"draws": 2, "restarts": 0}
 
 def pipeline_gpi_config() -> GpiConfig:
     """The report's grid (29 × 29 × 20, 5 × 5 actions) over the scenario's error range
-    (``xy_range = "auto"``) instead of ±3 m, with γ = 0.9."""
-    return GpiConfig(grid=GridConfig(xy_range="auto"), solver=SolverConfig(gamma=0.9))
+    (``xy_range = "auto"``) instead of ±3 m, with γ = 0.9 and the MDP's collision margin
+    widened by half a cell (``MDPConfig.cell_margin``)."""
+    return GpiConfig(
+        grid=GridConfig(xy_range="auto"),
+        solver=SolverConfig(gamma=0.9),
+        mdp=MDPConfig(cell_margin=True),
+    )
 
 
 @dataclass(frozen=True)

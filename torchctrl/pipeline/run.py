@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import sys
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,7 +20,12 @@ from torchctrl.cec import CECConfig, CECPolicy
 from torchctrl.cec.closed_loop import simulate_cec_scenarios
 from torchctrl.cec.demos import DemoConfig, generate_demos
 from torchctrl.distill.config import DistillConfig
-from torchctrl.distill.finetune import FinetuneConfig, finetune_and_export, validation_warning
+from torchctrl.distill.finetune import (
+    FinetuneConfig,
+    finetune_and_export,
+    kept_existing_message,
+    validation_warning,
+)
 from torchctrl.distill.run import train_and_export
 from torchctrl.evaluate import (
     evaluate_policy,
@@ -340,7 +346,7 @@ def stage_finetune(plan: PipelinePlan) -> dict[str, Any]:
     config = plan.finetune
     if config.threads is None:
         config = dataclasses.replace(config, threads=1)
-    return finetune_and_export(
+    summary = finetune_and_export(
         _state_file(plan.mlp_distilled),
         plan.mlp,
         config,
@@ -348,6 +354,9 @@ def stage_finetune(plan: PipelinePlan) -> dict[str, Any]:
         checkpoint=plan.mlp.with_suffix(".ckpt"),
         progress=plan.config.progress,
     )
+    if summary["warning"] is not None:  # no network passed, or a better mlp.pt was kept
+        print(f"  finetune: warning: {summary['warning']}", file=sys.stderr)
+    return summary
 
 
 def stage_bound(plan: PipelinePlan) -> dict[str, Any]:
@@ -573,7 +582,10 @@ def stage_report(plan: PipelinePlan) -> dict[str, Any]:
     meta = provenance()
     tuning = load_policy(plan.mlp).meta.get("training", {}).get("finetune")
     warning = validation_warning(tuning, f"`{plan.mlp.name}`") if tuning else None
-    warnings = [] if warning is None else [warning]
+    stamp = plan.dirs.stamps / "finetune.json"
+    finetuned = json.loads(stamp.read_text()).get("summary", {}) if stamp.is_file() else {}
+    kept = kept_existing_message(finetuned, f"`{plan.mlp.name}`")
+    warnings = [w for w in (warning, kept) if w is not None]
     record = {
         "config": dict(report.config),
         "quick": report.quick,
@@ -619,7 +631,7 @@ def build_stages(plan: PipelinePlan) -> list[Stage]:
     distill_key.update(out=str(plan.mlp), scenarios=scenarios)
     start = str(_state_file(plan.mlp_distilled))
     # ``window`` and ``safety`` came later; at their defaults the key stays the old one
-    later = (("window", None), ("safety", "margin"))
+    later = (("window", None), ("safety", "margin"), ("keep_better", True))
     tuned = {k: v for k, v in plan.finetune.to_dict().items() if (k, v) not in later}
     finetune_key = {"finetune": tuned, "start": start, "scenarios": scenarios}
     return [
@@ -658,7 +670,8 @@ def build_stages(plan: PipelinePlan) -> list[Stage]:
             "finetune",
             "fine-tune the MLP in closed loop (validated on held-out seeds), export mlp.pt/.pt2",
             finetune_key,
-            _exports(plan.mlp),
+            # not the .state.pt: a run that keeps the better mlp.pt already there writes nothing
+            _exports(plan.mlp)[:2],
             functools.partial(stage_finetune, plan),
             depends_on=("distill",),
         ),
