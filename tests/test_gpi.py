@@ -387,6 +387,10 @@ def test_derived_margins_and_range_grow_with_the_noise():
     from torchctrl.pipeline.config import pipeline_gpi_config
 
     assert pipeline_gpi_config().mdp.cell_margin and not GpiConfig().mdp.cell_margin
+    from torchctrl.pipeline.config import PipelineConfig
+
+    assert PipelineConfig().gpi_settings().mdp.cell_margin
+    assert not PipelineConfig(quick=True).gpi_settings().mdp.cell_margin
     # explicit values override the derivation
     assert mdp_margin(noisy, MDPConfig(collision_margin=0.05), fixed) == 0.05
     assert lookahead_margin(GpiConfig(lookahead_margin=0.1), noisy) == 0.1

@@ -121,10 +121,13 @@ class PipelineConfig:
         return min(2 if self.quick else 10, self.seed_count)
 
     def gpi_settings(self) -> GpiConfig:
-        """``gpi``, with the quick grid when ``quick``."""
+        """``gpi``, with the quick grid when ``quick``, and there the MDP's plain margin: its
+        cells are about twice as wide, and the half-cell term only made GPI dearer (README)."""
         if not self.quick:
             return self.gpi
-        return dataclasses.replace(self.gpi, grid=dataclasses.replace(self.gpi.grid, **QUICK_GRID))
+        grid = dataclasses.replace(self.gpi.grid, **QUICK_GRID)
+        mdp = dataclasses.replace(self.gpi.mdp, cell_margin=False)
+        return dataclasses.replace(self.gpi, grid=grid, mdp=mdp)
 
     def distill_settings(self) -> DistillConfig:
         """``distill``, with the quick sizes when ``quick``."""
