@@ -284,15 +284,20 @@ def _training_record(
 
 
 def _evaluate_exported(
-    config: GpiConfig, mode: str, other_module: GpiTabularPolicy | None, writer: Any
+    config: GpiConfig,
+    scenario: Scenario,
+    mode: str,
+    other_module: GpiTabularPolicy | None,
+    writer: Any,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    """Closed-loop evaluation of the exported file (and of the other mode, if given): the
+    """Closed-loop evaluation of the exported file (and of the other mode, if given) on
+    ``config.eval_scenarios`` (``"auto"``: ``scenario``, the training one, and its twin): the
     metrics written into the file and the records; logs the errors and collision rates."""
     from torchctrl.evaluate import evaluate_policy, scenarios_from_arg
     from torchctrl.export import load_policy
 
     seeds = list(range(config.first_seed, config.first_seed + config.seeds))
-    scenarios = scenarios_from_arg(config.eval_scenarios, load_scenario(config.scenario))
+    scenarios = scenarios_from_arg(config.eval_scenarios, scenario)
     modules = [(mode, load_policy(config.out).module)]
     if other_module is not None:
         other = "nearest" if mode == "lookahead" else "lookahead"
@@ -375,7 +380,7 @@ def train(config: GpiConfig) -> dict[str, Any]:
     }
     del model  # free the MDP before the closed-loop evaluation
     if config.seeds > 0:
-        metrics, records = _evaluate_exported(config, training["mode"], other, writer)
+        metrics, records = _evaluate_exported(config, scenario, training["mode"], other, writer)
         update_policy_metrics(config.out, metrics)
         summary["metrics"] = metrics
         summary["table"] = format_table(records)

@@ -54,7 +54,7 @@ from torchctrl.pipeline.config import (
     slug,
 )
 from torchctrl.pipeline.report import markdown_report
-from torchctrl.pipeline.stages import Stage, StageResult, run_stages
+from torchctrl.pipeline.stages import Stage, StageResult, read_stamp, run_stages
 from torchctrl.robustness import DEFAULT_SCALES, noise_sweeps
 from torchctrl.scenario import PRESETS, Scenario, load_scenario
 from torchctrl.sim import Rollout, as_policy, first_rows
@@ -582,8 +582,7 @@ def stage_report(plan: PipelinePlan) -> dict[str, Any]:
     meta = provenance()
     tuning = load_policy(plan.mlp).meta.get("training", {}).get("finetune")
     warning = validation_warning(tuning, f"`{plan.mlp.name}`") if tuning else None
-    stamp = plan.dirs.stamps / "finetune.json"
-    finetuned = json.loads(stamp.read_text()).get("summary", {}) if stamp.is_file() else {}
+    finetuned = (read_stamp(plan.dirs.stamps / "finetune.json") or {}).get("summary", {})
     kept = kept_existing_message(finetuned, f"`{plan.mlp.name}`")
     warnings = [w for w in (warning, kept) if w is not None]
     record = {

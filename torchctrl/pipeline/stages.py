@@ -117,7 +117,7 @@ def file_sha256(path: str | Path) -> str:
         return hashlib.file_digest(handle, "sha256").hexdigest()
 
 
-def _read_stamp(path: Path) -> dict[str, Any] | None:
+def read_stamp(path: Path) -> dict[str, Any] | None:
     """The stamp at ``path``, or None when it is missing or unreadable."""
     try:
         stamp = json.loads(path.read_text())
@@ -152,7 +152,7 @@ def _record_amended(
         if owner is None:
             raise ValueError(f"stage {stage.name}: amends {path}, which no earlier stage writes")
         stamp_path = stamp_dir / f"{owner}.json"
-        if (stamp := _read_stamp(stamp_path)) is not None:
+        if (stamp := read_stamp(stamp_path)) is not None:
             stamp.setdefault("outputs", {})[str(path)] = file_sha256(path)
             atomic_write_json(stamp_path, stamp)
     if stage.amends:
@@ -212,7 +212,7 @@ def run_stages(
     try:
         for index, stage in enumerate(stages, start=1):
             keys[stage.name] = key = stage_key(stage.config, [keys[d] for d in stage.depends_on])
-            stamp = _read_stamp(stamp_dir / f"{stage.name}.json")
+            stamp = read_stamp(stamp_dir / f"{stage.name}.json")
             upstream = sorted(redone.intersection(stage.depends_on))
             if "all" in force or stage.name in force:
                 reason = "forced"
