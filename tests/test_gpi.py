@@ -27,7 +27,7 @@ from torchctrl.gpi import (
 )
 from torchctrl.gpi.grid import auto_xy_range, auto_xy_ranges, planned_error_reach
 from torchctrl.gpi.train import GpiConfig, lookahead_margin, make_policy
-from torchctrl.gpi.transitions import mdp_margin, separable_means
+from torchctrl.gpi.transitions import drift_steps, mdp_margin, separable_means
 from torchctrl.model import error_dynamics, reference_state, stage_cost
 from torchctrl.scenario import ConfigError, LissajousReference, Obstacle, preset
 
@@ -413,6 +413,31 @@ def test_derived_margins_and_range_grow_with_the_noise():
         MDPConfig(margin_sigmas=-1.0)
     with pytest.raises(ConfigError, match="mdp.cell_margin"):
         MDPConfig(cell_margin="yes")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="mdp.drift_margin"):
+        MDPConfig(drift_margin=1)  # type: ignore[arg-type]
+
+
+def test_drift_margin_covers_the_noise_the_slowest_motion_cannot_outrun():
+    seed = preset("seed")  # σ_p = 0.04 ≤ v_min·Δ = 0.05 m: n* = 1, the margin is unchanged
+    fixed = Grid(GridConfig(xy_range=1.25), seed)
+    drift = MDPConfig(drift_margin=True)
+    assert drift_steps(seed) == 1.0
+    assert mdp_margin(seed, drift, fixed) == mdp_margin(seed, MDPConfig(), fixed)
+    # σ_p = 0.08: n* = (0.08 / 0.05)² = 2.56 steps, z·σ_p·√n* = 1.5·0.08·1.6
+    noisy = seed.replace(noise_std=(0.08, 0.08, 0.008))
+    assert drift_steps(noisy) == pytest.approx(2.56)
+    assert mdp_margin(noisy, drift, fixed) == pytest.approx(1.5 * 0.08 * 1.6)
+    both = MDPConfig(drift_margin=True, cell_margin=True)
+    assert mdp_margin(noisy, both, fixed) == pytest.approx(1.5 * 0.08 * 1.6 + 1.25 / 28)
+    # capped at a half turn, ⌊π / (1·0.5)⌋ = 6 steps; v_min = 0 takes the cap
+    assert drift_steps(seed.replace(noise_std=(0.5, 0.5, 0.01))) == 6.0
+    assert drift_steps(seed.replace(v_bounds=(0.0, 1.0))) == 6.0
+    assert mdp_margin(noisy, MDPConfig(drift_margin=True, collision_margin=0.05), fixed) == 0.05
+    # the full pipeline turns it on; the quick grid and GpiConfig() leave it off
+    from torchctrl.pipeline.config import PipelineConfig
+
+    assert PipelineConfig().gpi_settings().mdp.drift_margin and not GpiConfig().mdp.drift_margin
+    assert not PipelineConfig(quick=True).gpi_settings().mdp.drift_margin
 
 
 def test_planned_range_holds_the_noise_free_cec_where_the_way_round_is_long():

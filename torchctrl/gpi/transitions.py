@@ -22,10 +22,12 @@ below ``prune_below`` are dropped and the row renormalised.
 **Stage cost.** L = p̃ᵀQp̃ + q(1 − cos θ̃)² + uᵀRu (:func:`torchctrl.model.stage_cost`) plus
 ``collision_cost``, charged (``collision_mode="node"``) where the robot disc at p̃ + r_k is closer
 than the margin m to an obstacle, or (``"next"``) as collision_cost · P(clearance of p⁺ < m),
-p⁺ ~ N(μ_p + r_{k+1}, σ²I). m = z·max(σx, σy) + h/2 (:func:`mdp_margin`, z = ``margin_sigmas``:
-one step of noise crosses z·σ radially with probability 1 − Φ(z); h the largest p̃x / p̃y node
-spacing, with ``cell_margin``: V is known at the nodes and interpolated between them, so a node's
-penalty also stands for states half a cell nearer the obstacle) unless ``collision_margin`` is set.
+p⁺ ~ N(μ_p + r_{k+1}, σ²I). m = z·max(σx, σy)·√n* + h/2 (:func:`mdp_margin`, z =
+``margin_sigmas``: one step of noise crosses z·σ radially with probability 1 − Φ(z); n* with
+``drift_margin``, the steps before the slowest motion outruns the noise, :func:`drift_steps`;
+h the largest p̃x / p̃y node spacing, with ``cell_margin``: V is known at the nodes and
+interpolated between them, so a node's penalty also stands for states half a cell nearer the
+obstacle) unless ``collision_margin`` is set.
 
 **Storage.** One CSR matrix per layer k (float32 values, int32 indices), rows s · A + a, columns
 e′ of layer k + 1 (mod N) and the lost column S, built in chunks of ≤ ``chunk_rows`` rows.
@@ -79,6 +81,12 @@ class MDPConfig:
     The pipeline's GPI settings (``pipeline_gpi_config``, cells of a few σ_p over the derived
     range) turn it on; on a coarse fixed grid it costs tracking (README). Ignored when
     ``collision_margin`` is given."""
+    drift_margin: bool = False
+    """Scale the derived margin's z·σ_p by √n*, n* = clip((σ_p / (v_min·Δ))², 1, K), K =
+    ⌊π / (max|ω|·Δ)⌋ a half turn (n* = K when v_min = 0): the steps before the slowest forward
+    motion outruns the noise it accumulates (σ_p·√n = v_min·Δ·n), during which a robot turning
+    away at v_min is carried by the noise. 1 wherever σ_p ≤ v_min·Δ (``seed``: 0.04 ≤ 0.05 m).
+    On in the pipeline's GPI settings. Ignored when ``collision_margin`` is given."""
     collision_mode: str = "next"
     """Where the penalty is charged: ``"node"`` at the grid node (clearance of p̃ + r_k < margin),
     ``"next"`` collision_cost · P(next clearance < margin) from the continuous mean and noise."""
@@ -97,8 +105,9 @@ class MDPConfig:
             ok = isinstance(value, (int, float)) and math.isfinite(value) and value >= 0
             if not ok and not (value is None and name == "collision_margin"):
                 raise ConfigError(f"mdp.{name}: must be finite and ≥ 0, got {value!r}")
-        if not isinstance(self.cell_margin, bool):
-            raise ConfigError(f"mdp.cell_margin: must be a bool, got {self.cell_margin!r}")
+        for name in ("cell_margin", "drift_margin"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"mdp.{name}: must be a bool, got {getattr(self, name)!r}")
         mode = self.collision_mode
         if mode not in ("node", "next"):
             raise ConfigError(f"mdp.collision_mode: must be 'node' or 'next', got {mode!r}")
@@ -107,14 +116,29 @@ class MDPConfig:
 
 def mdp_margin(scenario: Scenario, config: MDPConfig, grid: Grid) -> float:
     """The collision margin m in metres: ``collision_margin`` if given, else
-    m = z·max(σx, σy) + h/2 (``margin_sigmas`` z; h = the largest spacing of ``grid``'s p̃x and
-    p̃y nodes, only with ``cell_margin``)."""
+    m = z·max(σx, σy)·√n* + h/2 (``margin_sigmas`` z; n* = :func:`drift_steps` with
+    ``drift_margin``, else 1; h = the largest spacing of ``grid``'s p̃x and p̃y nodes, only with
+    ``cell_margin``)."""
     if config.collision_margin is not None:
         return float(config.collision_margin)
     margin = config.margin_sigmas * scenario.position_sigma
+    if config.drift_margin:
+        margin *= math.sqrt(drift_steps(scenario))
     if config.cell_margin:
         margin += 0.5 * max_position_cell(grid)
     return margin
+
+
+def drift_steps(scenario: Scenario) -> float:
+    """n* = clip((σ_p / (v_min·Δ))², 1, K), K = ⌊π / (max|ω|·Δ)⌋ (a half turn; n* = K when
+    v_min = 0): the steps after which the noise accumulated, σ_p·√n, falls behind the slowest
+    forward motion, v_min·Δ·n."""
+    turn_rate = max(abs(w) for w in scenario.w_bounds)
+    half_turn = max(1, math.floor(math.pi / (turn_rate * scenario.dt) + 1e-9))
+    slowest = scenario.v_bounds[0] * scenario.dt
+    if slowest <= 0:
+        return float(half_turn)
+    return min(max((scenario.position_sigma / slowest) ** 2, 1.0), float(half_turn))
 
 
 def max_position_cell(grid: Grid) -> float:
