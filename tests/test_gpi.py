@@ -27,7 +27,12 @@ from torchctrl.gpi import (
 )
 from torchctrl.gpi.grid import auto_xy_range, auto_xy_ranges, planned_error_reach
 from torchctrl.gpi.train import GpiConfig, lookahead_margin, make_policy
-from torchctrl.gpi.transitions import drift_steps, mdp_margin, separable_means
+from torchctrl.gpi.transitions import (
+    drift_steps,
+    mdp_margin,
+    position_windows,
+    separable_means,
+)
 from torchctrl.model import error_dynamics, reference_state, stage_cost
 from torchctrl.scenario import ConfigError, LissajousReference, Obstacle, preset
 
@@ -438,6 +443,44 @@ def test_drift_margin_covers_the_noise_the_slowest_motion_cannot_outrun():
 
     assert PipelineConfig().gpi_settings().mdp.drift_margin and not GpiConfig().mdp.drift_margin
     assert not PipelineConfig(quick=True).gpi_settings().mdp.drift_margin
+
+
+def test_noise_window_spans_the_noise_where_it_is_wider_than_half_a_cell():
+    seed = preset("seed")
+    grid = Grid(GridConfig(xy_range=1.25), seed)  # h = 2.5 / 28 = 0.089 m
+    widen = MDPConfig(noise_window=True)
+    # 2σ = 0.08 ≤ h: unchanged; 2σ = 0.16 > h: 3 nodes on both position axes, not on θ
+    assert position_windows(seed, widen, grid) == (2, 2, 2)
+    noisy = seed.replace(noise_std=(0.08, 0.05, 0.008))
+    assert position_windows(noisy, widen, grid) == (3, 3, 2)
+    assert position_windows(noisy, MDPConfig(), grid) == (2, 2, 2)
+    # capped at 3 nodes (memory) but never below an explicit window
+    very = seed.replace(noise_std=(0.3, 0.3, 0.01))
+    assert position_windows(very, widen, grid) == (3, 3, 2)
+    assert position_windows(very, MDPConfig(window=(4, 2, 3), noise_window=True), grid) == (4, 3, 3)
+    # the built MDP uses it: 3·3·2 corners + the lost column per row
+    model = gpi_tiny_model(noise=(0.6, 0.6, 0.004), mdp=widen)  # the tiny grid's cells are 1 m
+    assert model.config.window == (3, 3, 2) and model.stats["row_width"] == 19
+    sums = [float(layer.to_dense().sum(1).sub(1).abs().max()) for layer in model.layers]
+    assert max(sums) < 1e-5
+    # why: two nodes clip the noise onto the cell; three keep more of its spread
+    nodes = torch.arange(-5.0, 6.0, dtype=torch.float64)
+    means = torch.linspace(0.0, 1.0, 21, dtype=torch.float64)
+
+    def spread(window: int) -> float:
+        idx, w, _ = axis_weights(means, nodes, 0.8, window, False)
+        y = nodes[idx]
+        centre = (w * y).sum(1, keepdim=True)
+        return float((w * (y - centre) ** 2).sum(1).mean())
+
+    assert spread(2) < 0.3 < spread(3) < spread(10)
+    # the full pipeline turns it on; the quick grid and GpiConfig() leave it off
+    from torchctrl.pipeline.config import PipelineConfig
+
+    assert PipelineConfig().gpi_settings().mdp.noise_window and not GpiConfig().mdp.noise_window
+    assert not PipelineConfig(quick=True).gpi_settings().mdp.noise_window
+    with pytest.raises(ConfigError, match="mdp.noise_window"):
+        MDPConfig(noise_window="on")  # type: ignore[arg-type]
 
 
 def test_planned_range_holds_the_noise_free_cec_where_the_way_round_is_long():

@@ -4,7 +4,8 @@
 scenario's plant, float64), w ~ N(0, diag(σx², σy², σθ²)) (``scenario.noise_std``).
 
 **Per-axis distribution.** On a window of m nodes y_0 < … < y_{m−1} around μ (``window``; 2 =
-the cell containing μ), X ↦ interp(clip(X, y_0, y_{m−1})) has the expected node weights
+the cell containing μ; with ``noise_window`` at least 1 + ⌈2σ/h⌉ on p̃x and p̃y), the map
+X ↦ interp(clip(X, y_0, y_{m−1})) has the expected node weights
 
     E[r_t] = (G(y_t) − G(y_{t+1})) / (y_{t+1} − y_t),   G(a) = E[(X − a)₊] = σ(zΦ(z) + φ(z)),
     z = (μ − a)/σ,   w_0 = 1 − E[r_0],   w_t = E[r_{t−1}] − E[r_t],   w_{m−1} = E[r_{m−2}]
@@ -35,6 +36,7 @@ e′ of layer k + 1 (mod N) and the lost column S, built in chunks of ≤ ``chun
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import time
@@ -51,6 +53,7 @@ from torchctrl.model import error_dynamics, obstacle_clearance, reference_state,
 from torchctrl.scenario import ConfigError, Scenario, require_int
 
 _SQRT2 = math.sqrt(2.0)
+_NOISE_WINDOW_MAX = 3
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
 
 
@@ -60,6 +63,13 @@ class MDPConfig:
 
     window: tuple[int, int, int] = (2, 2, 2)
     """Nodes per axis (p̃x, p̃y, θ̃) that a transition spreads over; 2 = the cell around μ."""
+    noise_window: bool = False
+    """Widen each position axis's window to m = max(window, min(3, 1 + ⌈2σ/h⌉)) nodes (σ that
+    axis's noise std, h its largest node spacing), so that it spans ±σ (:func:`position_windows`).
+    The noise beyond a window is clipped onto its edge nodes: where σ > h/2, two nodes keep
+    the mean but drop the spread that carries a robot into an obstacle over several steps.
+    The same window wherever 2σ ≤ h (``seed``: 0.080 ≤ 0.082 m). On in the pipeline's GPI
+    settings; it about doubles the MDP's memory where it widens both axes."""
     prune_below: float = 1e-12
     """Transition probabilities below this are dropped (the row is renormalised)."""
     lost_cost: float = 300.0
@@ -105,7 +115,7 @@ class MDPConfig:
             ok = isinstance(value, (int, float)) and math.isfinite(value) and value >= 0
             if not ok and not (value is None and name == "collision_margin"):
                 raise ConfigError(f"mdp.{name}: must be finite and ≥ 0, got {value!r}")
-        for name in ("cell_margin", "drift_margin"):
+        for name in ("cell_margin", "drift_margin", "noise_window"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"mdp.{name}: must be a bool, got {getattr(self, name)!r}")
         mode = self.collision_mode
@@ -127,6 +137,21 @@ def mdp_margin(scenario: Scenario, config: MDPConfig, grid: Grid) -> float:
     if config.cell_margin:
         margin += 0.5 * max_position_cell(grid)
     return margin
+
+
+def position_windows(scenario: Scenario, config: MDPConfig, grid: Grid) -> tuple[int, int, int]:
+    """The window per axis: ``window``, with ``noise_window`` each position axis widened to
+    max(window, min(3, 1 + ⌈2σ/h⌉)) nodes (σ its noise std, h its largest node spacing), at
+    most the axis's node count. The 3 bounds the MDP's memory at 9/4 of the 2-node one's."""
+    if not config.noise_window:
+        return config.window
+    widened = []
+    for m, nodes, sigma in zip(config.window[:2], (grid.x_nodes, grid.y_nodes),
+                               scenario.noise_std[:2], strict=True):  # fmt: skip
+        spacing = float(nodes.diff().max())
+        need = min(1 + math.ceil(2.0 * sigma / spacing - 1e-9), _NOISE_WINDOW_MAX)
+        widened.append(min(max(m, need), int(nodes.numel())))
+    return (widened[0], widened[1], config.window[2])
 
 
 def drift_steps(scenario: Scenario) -> float:
@@ -444,6 +469,7 @@ def build_transitions(
     calling ``progress(1)`` after each layer. Every row stores mx·my·mθ corners + the lost column
     (explicit zeros where pruned), so the build is a pure broadcast, one layer at a time."""
     config = config or MDPConfig()
+    config = dataclasses.replace(config, window=position_windows(scenario, config, grid))
     device = torch.device(device)
     start_time = time.perf_counter()
     _check_sizes(grid, config)

@@ -48,12 +48,12 @@ QUICK_BOUND = {"draws": 2, "restarts": 0}
 def pipeline_gpi_config() -> GpiConfig:
     """The report's grid (29 × 29 × 20, 5 × 5 actions) over the scenario's error range
     (``xy_range = "auto"``) instead of ±3 m, with γ = 0.9 and the MDP's collision margin
-    widened by half a cell and by the noise the slowest motion cannot outrun
-    (``MDPConfig.cell_margin``, ``MDPConfig.drift_margin``)."""
+    widened by half a cell and by the noise the slowest motion cannot outrun, and transition
+    windows that span the noise (``MDPConfig.cell_margin``, ``drift_margin``, ``noise_window``)."""
     return GpiConfig(
         grid=GridConfig(xy_range="auto"),
         solver=SolverConfig(gamma=0.9),
-        mdp=MDPConfig(cell_margin=True, drift_margin=True),
+        mdp=MDPConfig(cell_margin=True, drift_margin=True, noise_window=True),
     )
 
 
@@ -124,11 +124,12 @@ class PipelineConfig:
     def gpi_settings(self) -> GpiConfig:
         """``gpi``, with the quick grid when ``quick``, and there the MDP's plain margin: its
         cells are about twice as wide, and the half-cell term only made GPI dearer (README);
-        the drift term was not measured on that grid."""
+        the drift term and the noise window were not measured on that grid."""
         if not self.quick:
             return self.gpi
         grid = dataclasses.replace(self.gpi.grid, **QUICK_GRID)
-        mdp = dataclasses.replace(self.gpi.mdp, cell_margin=False, drift_margin=False)
+        plain = {"cell_margin": False, "drift_margin": False, "noise_window": False}
+        mdp = dataclasses.replace(self.gpi.mdp, **plain)
         return dataclasses.replace(self.gpi, grid=grid, mdp=mdp)
 
     def distill_settings(self) -> DistillConfig:
