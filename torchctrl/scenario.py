@@ -222,6 +222,13 @@ class Scenario:
         return max(self.noise_std[0], self.noise_std[1])
 
     @property
+    def half_turn_steps(self) -> int:
+        """K = ⌊π / (max(|ω_min|, |ω_max|)·Δ)⌋, at least 1: the steps of a half turn at full
+        turn rate, the horizon of the noise-derived back-offs."""
+        turn_rate = max(abs(w) for w in self.w_bounds)
+        return max(1, math.floor(math.pi / (turn_rate * self.dt) + 1e-9))
+
+    @property
     def control_low(self) -> tuple[float, float]:
         """(v_min, ω_min)."""
         return (self.v_bounds[0], self.w_bounds[0])

@@ -188,9 +188,7 @@ class CECConfig:
 
     def risk_steps(self, scenario: Scenario) -> int:
         """K of :attr:`risk_horizon`: the field, or ⌊π / (max(|ω_min|, |ω_max|)·Δ)⌋ when None."""
-        turn_rate = max(abs(w) for w in scenario.w_bounds)
-        derived = max(1, math.floor(math.pi / (turn_rate * scenario.dt) + 1e-9))
-        return derived if self.risk_horizon is None else self.risk_horizon
+        return scenario.half_turn_steps if self.risk_horizon is None else self.risk_horizon
 
     def margins(self, scenario: Scenario) -> list[float]:
         """δ_k = z_{1−ε}·σ_{min(k, K)} (m) for x_1 … x_T (K = :meth:`risk_steps`, σ_k =

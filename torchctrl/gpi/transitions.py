@@ -158,8 +158,7 @@ def drift_steps(scenario: Scenario) -> float:
     """n* = clip((σ_p / (v_min·Δ))², 1, K), K = ⌊π / (max|ω|·Δ)⌋ (a half turn; n* = K when
     v_min = 0): the steps after which the noise accumulated, σ_p·√n, falls behind the slowest
     forward motion, v_min·Δ·n."""
-    turn_rate = max(abs(w) for w in scenario.w_bounds)
-    half_turn = max(1, math.floor(math.pi / (turn_rate * scenario.dt) + 1e-9))
+    half_turn = scenario.half_turn_steps
     slowest = scenario.v_bounds[0] * scenario.dt
     if slowest <= 0:
         return float(half_turn)
