@@ -20,6 +20,7 @@ from torchctrl.distill.finetune import (
     validation_warning,
 )
 from torchctrl.distill.network import MLPPolicy
+from torchctrl.metrics import colliding_seeds
 from torchctrl.metrics import mean_stage_cost_of as mean_stage_cost
 from torchctrl.model import dynamics, error_state, other_plant, reference_state, stage_cost
 from torchctrl.scenario import ConfigError, preset
@@ -303,3 +304,62 @@ def test_config_refuses_an_unknown_safety_term_and_a_negative_contact_weight():
     with pytest.raises(ConfigError, match="contact_weight"):
         FinetuneConfig(contact_weight=-1.0)
     assert FinetuneConfig(contact_weight=0.0, safety="chance").contact_weight == 0.0
+
+
+def _straight_into_an_obstacle(tmp_path, name="ahead"):
+    """A 30-step task with an obstacle 1.6 m ahead of the start, its file, and the state file of
+    a network that drives straight ahead at full speed (it collides in every seed)."""
+    import json
+
+    from torchctrl.scenario import Obstacle
+
+    scenario = dataclasses.replace(
+        preset("seed"), obstacles=(Obstacle(1.3, 1.6, 0.5),), episode_steps=30, name=name
+    )
+    task = tmp_path / f"{name}.json"
+    task.write_text(json.dumps(scenario.to_dict()))
+    start = _tiny_policy(scenario)
+    with torch.no_grad():
+        start.net[-1].weight.zero_()
+        start.net[-1].bias.copy_(torch.tensor([5.0, 0.0]))
+    state = tmp_path / "start.state.pt"
+    torch.save(mlp_state_payload(start), str(state))
+    return scenario, task, state
+
+
+def test_a_start_that_fails_validation_is_exported_behind_the_shield(tmp_path):
+    from torchctrl.distill.network import SHIELDED_KIND
+    from torchctrl.export import load_policy
+
+    scenario, task, state = _straight_into_an_obstacle(tmp_path)
+    config = _quick_config(scenario=str(task), iterations=0)
+    summary = finetune_and_export(state, tmp_path / "mlp.pt", config, progress=False)
+    bare, shielded = summary["kept_validation"], summary["shield_validation"]
+    assert not summary["kept_passed_validation"] and bare["runs"]["exact@1"]["colliding_seeds"] == 4
+    assert shielded["runs"]["exact@1"]["colliding_seeds"] == 0 and summary["shielded"]
+    loaded = load_policy(tmp_path / "mlp.pt")
+    assert loaded.meta["kind"] == SHIELDED_KIND
+    fallback = loaded.meta["training"]["finetune"]["shield_fallback"]
+    assert fallback["chosen"] and fallback["validation"] == shielded
+    warning = summary["warning"]
+    assert "behind the predictive safety shield" in warning and shielded["passed"]
+    assert "which passes validation" in warning
+    assert "without it its validation seeds collided (exact@1: 4, exact@1.25: 4" in warning
+    # the file is the shielded policy: it keeps clear where the bare network collides
+    rollout = simulate(scenario, loaded.module, [0, 1, 2])
+    assert not colliding_seeds(rollout).any()
+    assert existing_policy(tmp_path / "mlp.pt", scenario) is not None  # keep_better compares it
+
+
+def test_without_the_fallback_the_failing_start_is_exported_bare(tmp_path):
+    from torchctrl.distill.network import KIND
+    from torchctrl.export import load_policy
+
+    scenario, task, state = _straight_into_an_obstacle(tmp_path)
+    config = _quick_config(scenario=str(task), iterations=0, shield_fallback=False)
+    summary = finetune_and_export(state, tmp_path / "mlp.pt", config, progress=False)
+    assert not summary["shielded"] and summary["shield_validation"] is None
+    assert load_policy(tmp_path / "mlp.pt").meta["kind"] == KIND
+    assert "holds the starting network, whose validation seeds collided" in summary["warning"]
+    with pytest.raises(ConfigError, match="shield_fallback"):
+        FinetuneConfig(shield_fallback=1)  # type: ignore[arg-type]

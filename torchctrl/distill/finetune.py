@@ -14,7 +14,10 @@ std of c_kj (every draw's clearance moves the gradient, not only the few inside 
 Every ``val_every`` updates the policy runs in the float64 simulator on held-out seeds, both
 plants, at the scenario's noise (no seed may collide) and at ``robust_noise_scale`` times it (at
 most ``robust_max_collision_rate``); the lowest passing validation cost (own plant and noise)
-is kept, else the starting network."""
+is kept, else the starting network. If that start failed validation too, the exported file
+may hold it behind the predictive safety shield instead (``shield_fallback``): of the two, the
+one that is ordered first by (failed validation, colliding seeds on the scenario's own plant at
+its noise, colliding seeds in all four runs, validation cost)."""
 
 from __future__ import annotations
 
@@ -31,11 +34,12 @@ from typing import Any, Literal
 import torch
 
 from torchctrl.distill.config import NetworkConfig
-from torchctrl.distill.network import KIND, MLPPolicy
+from torchctrl.distill.network import KIND, SHIELDED_KIND, MLPPolicy
 from torchctrl.io import atomic_write, config_markdown
 from torchctrl.metrics import colliding_seeds, mean_stage_cost
 from torchctrl.model import dynamics, error_state, other_plant, reference_state, stage_cost
 from torchctrl.parallel import torch_threads
+from torchctrl.policies.shield import ShieldConfig
 from torchctrl.robustness import scaled
 from torchctrl.scenario import ConfigError, Scenario, load_scenario, require, require_int
 
@@ -93,6 +97,13 @@ class FinetuneConfig:
     """Seed of the training draws."""
     threads: int | None = None
     """torch threads (None: torch's default)."""
+    shield_fallback: bool = True
+    """When neither the start nor any update passes validation (and the scenario has
+    obstacles), validate the kept network again behind the predictive safety shield
+    (:class:`~torchctrl.policies.shield.ShieldedPolicy` with the :class:`ShieldConfig`
+    defaults) and export it that way (kind ``"mlp-shielded"``) if it does better there
+    (:func:`shield_fallback`). A shielded call rolls out the network on every candidate
+    sequence, so it is much slower than the bare network. False: always the bare network."""
     keep_better: bool = True
     """If the output file already holds an MLP policy (with its ``.pt2``) of this scenario that
     passes this validation at a lower score than the network just fine-tuned (or the new one
@@ -100,7 +111,8 @@ class FinetuneConfig:
     better policy with a worse one. False: always export the new network."""
 
     def __post_init__(self) -> None:
-        require(isinstance(self.keep_better, bool), "keep_better", "must be a bool")
+        for name in ("keep_better", "shield_fallback"):
+            require(isinstance(getattr(self, name), bool), name, "must be a bool")
         for name, low in _INT_MINIMUMS:
             require_int(getattr(self, name), name, low)
         for name in ("steps", "window", "threads"):
@@ -438,13 +450,52 @@ def validation_warning(record: dict[str, Any], name: str = "the file") -> str | 
     ]
     if not kept or kept[0]["passed"]:
         return None
-    runs = ", ".join(f"{k}: {v['colliding_seeds']}" for k, v in kept[0]["runs"].items())
+
+    def collided(val: Mapping[str, Any]) -> str:
+        runs = ", ".join(f"{k}: {v['colliding_seeds']}" for k, v in val["runs"].items())
+        return f"{runs} of {record['config']['val_seeds']} each"
+
     updates = max(v["iteration"] for v in record["validation"])
-    return (
-        f"no fine-tuned network passed validation in {updates} updates: {name} holds the "
-        f"starting network, whose validation seeds collided ({runs} of "
-        f"{record['config']['val_seeds']} each)"
-    )
+    head = f"no fine-tuned network passed validation in {updates} updates: {name} holds the "
+    fallback = record.get("shield_fallback")
+    if fallback and fallback["chosen"]:
+        shielded = fallback["validation"]
+        if shielded["passed"]:
+            return (
+                f"{head}starting network behind the predictive safety shield (kind "
+                f"mlp-shielded), which passes validation; without it its validation seeds "
+                f"collided ({collided(kept[0])})"
+            )
+        return (
+            f"{head}starting network behind the predictive safety shield (kind mlp-shielded), "
+            f"whose validation seeds still collided ({collided(shielded)}; without the shield "
+            f"{collided(kept[0])})"
+        )
+    return f"{head}starting network, whose validation seeds collided ({collided(kept[0])})"
+
+
+def _validation_order(val: Mapping[str, Any], scenario: Scenario) -> tuple[bool, int, int, float]:
+    """The key :func:`shield_fallback` compares validations by (lower is better)."""
+    own = val["runs"][f"{scenario.plant}@1"]["colliding_seeds"]
+    return (not val["passed"], own, val["colliding_seeds"], val["score"])
+
+
+def shield_fallback(
+    policy: MLPPolicy, scenario: Scenario, config: FinetuneConfig, bare: Mapping[str, Any]
+) -> tuple[ShieldConfig | None, dict[str, Any]]:
+    """Validate ``policy`` behind the safety shield (:class:`ShieldConfig` defaults) and say
+    whether to export it that way: it is chosen when its validation orders before ``bare`` (the
+    bare network's :func:`_validation`) by (failed, colliding seeds on the own plant at 1×,
+    colliding seeds in all runs, score). Returns (the shield if chosen else None, the record
+    {"config", "validation", "chosen"} for the training metadata)."""
+    from torchctrl.distill.network import deployable
+
+    shield = ShieldConfig()
+    with torch_threads(config.threads or torch.get_num_threads()):
+        val = _validation(deployable(policy, True, shield), scenario, config)
+    chosen = _validation_order(val, scenario) < _validation_order(bare, scenario)
+    record = {"config": dataclasses.asdict(shield), "validation": val, "chosen": chosen}
+    return (shield if chosen else None), record
 
 
 def distilled_file(state_path: str | Path) -> Path:
@@ -465,7 +516,8 @@ def existing_policy(out: Path, scenario: Scenario) -> torch.jit.ScriptModule | N
         same_task = Scenario.from_dict(loaded.meta["scenario"]) == scenario
     except (PolicyFileError, ConfigError, KeyError, TypeError, ValueError):
         return None
-    return loaded.module if loaded.meta.get("kind") == KIND and same_task else None
+    kinds = (KIND, SHIELDED_KIND)
+    return loaded.module if loaded.meta.get("kind") in kinds and same_task else None
 
 
 def kept_existing_message(summary: Mapping[str, Any], name: str = "the file") -> str | None:
@@ -505,30 +557,36 @@ def finetune_and_export(
     start_net = load_mlp_state(start, scenario)
     result = finetune(start_net, config, scenario, logdir, checkpoint, resume, progress)
     kept = next((h for h in result.history if h["iteration"] == result.selected_iteration), None)
+    shield, fallback = None, None
+    if config.shield_fallback and not result.passed and kept is not None and scenario.obstacles:
+        shield, fallback = shield_fallback(result.policy, scenario, config, kept["val"])
     previous = existing_policy(out, scenario) if config.keep_better else None
     if previous is not None and kept is not None:
         with torch_threads(config.threads or torch.get_num_threads()):
             old = _validation(previous, scenario, config)
-        new = kept["val"]
+        new = fallback["validation"] if fallback and shield else kept["val"]
         if old["passed"] and (not new["passed"] or old["score"] < new["score"]):
             summary: dict[str, Any] = {"out": str(out), "pt2": str(out.with_suffix(".pt2"))}
             summary |= {"seconds": result.seconds, "selected_iteration": result.selected_iteration}
             summary["kept_existing"] = {"validation": old, "new_validation": new}
             summary["warning"] = kept_existing_message(summary, str(out))
             return summary
-    training: dict[str, Any] = {"finetune": training_record(result, config), "start": str(start)}
+    record = training_record(result, config) | {"shield_fallback": fallback}
+    training: dict[str, Any] = {"finetune": record, "start": str(start)}
     try:
         training["distilled"] = load_policy(distilled_file(start)).meta.get("training")
     except PolicyFileError:
         training["distilled"] = None
-    pt, pt2 = export_mlp(result.policy, out, scenario, training)
+    pt, pt2 = export_mlp(result.policy, out, scenario, training, shield=shield)
     state = pt.with_name(pt.stem + ".state.pt")
     atomic_write(state, lambda tmp: torch.save(mlp_state_payload(result.policy), str(tmp)))
     return {
         **{"out": str(pt), "pt2": str(pt2), "state": str(state), "seconds": result.seconds},
         **{"selected_iteration": result.selected_iteration, "barrier_margin_m": result.margin},
         "kept_passed_validation": result.passed,
+        "shielded": shield is not None,
         "warning": validation_warning(training["finetune"], str(pt)),
         "start_validation": result.history[0]["val"] if result.history else None,
         "kept_validation": kept["val"] if kept else None,
+        "shield_validation": fallback["validation"] if fallback else None,
     }
