@@ -363,3 +363,24 @@ def test_without_the_fallback_the_failing_start_is_exported_bare(tmp_path):
     assert "holds the starting network, whose validation seeds collided" in summary["warning"]
     with pytest.raises(ConfigError, match="shield_fallback"):
         FinetuneConfig(shield_fallback=1)  # type: ignore[arg-type]
+
+
+def test_a_run_where_nothing_passes_gives_up_and_one_that_passes_does_not():
+    from torchctrl.scenario import Obstacle
+
+    scenario = dataclasses.replace(preset("seed"), obstacles=(Obstacle(1.3, 0.9, 0.5),))
+    start = _tiny_policy(scenario)
+    with torch.no_grad():
+        start.net[-1].weight.zero_()
+        start.net[-1].bias.copy_(torch.tensor([5.0, 0.0]))  # straight into the obstacle
+    config = _quick_config(iterations=6, give_up_after=2)
+    result = finetune(start, config, scenario, progress=False)
+    assert [h["iteration"] for h in result.history] == [0, 2] and not result.passed
+    warning = validation_warning(training_record(result, config), "mlp.pt")
+    assert "in 2 of 6 updates (it stopped there: give_up_after)" in warning
+    # without obstacles the start passes at once: every update runs
+    free = dataclasses.replace(scenario, obstacles=(), name="free")
+    full = finetune(_tiny_policy(free, seed=3), config, free, progress=False)
+    assert [h["iteration"] for h in full.history] == [0, 2, 4, 6] and full.passed
+    with pytest.raises(ConfigError, match="give_up_after"):
+        FinetuneConfig(give_up_after=0)

@@ -14,10 +14,11 @@ std of c_kj (every draw's clearance moves the gradient, not only the few inside 
 Every ``val_every`` updates the policy runs in the float64 simulator on held-out seeds, both
 plants, at the scenario's noise (no seed may collide) and at ``robust_noise_scale`` times it (at
 most ``robust_max_collision_rate``); the lowest passing validation cost (own plant and noise)
-is kept, else the starting network. If that start failed validation too, the exported file
-may hold it behind the predictive safety shield instead (``shield_fallback``): of the two, the
-one that is ordered first by (failed validation, colliding seeds on the scenario's own plant at
-its noise, colliding seeds in all four runs, validation cost)."""
+is kept, else the starting network; a run in which nothing, the start included, has passed
+after ``give_up_after`` updates stops there. If that start failed validation too, the exported
+file may hold it behind the predictive safety shield instead (``shield_fallback``): of the two,
+the one that is ordered first by (failed validation, colliding seeds on the scenario's own
+plant at its noise, colliding seeds in all four runs, validation cost)."""
 
 from __future__ import annotations
 
@@ -93,6 +94,11 @@ class FinetuneConfig:
     """Largest fraction of validation seeds (per plant) that may collide at the second level."""
     val_every: int = 10
     """Validate (and checkpoint) after every this many updates."""
+    give_up_after: int | None = 100
+    """Stop at the first validation after this many updates if no network, the start included,
+    has passed validation yet: the file then holds the start (or, with ``shield_fallback``, the
+    start behind the shield) whatever the remaining updates would have done. None: always run
+    all ``iterations``."""
     seed: int = 0
     """Seed of the training draws."""
     threads: int | None = None
@@ -115,7 +121,7 @@ class FinetuneConfig:
             require(isinstance(getattr(self, name), bool), name, "must be a bool")
         for name, low in _INT_MINIMUMS:
             require_int(getattr(self, name), name, low)
-        for name in ("steps", "window", "threads"):
+        for name in ("steps", "window", "threads", "give_up_after"):
             if getattr(self, name) is not None:
                 require_int(getattr(self, name), name, 1)
         for name in ("lr", "grad_clip", "barrier_weight", "robust_noise_scale"):
@@ -418,6 +424,8 @@ def _finetune(
             run.save(ckpt, config)
         if on_validation:
             on_validation(record)
+        if _gave_up(run, config):
+            break
     bar.close()
     if writer is not None:
         writer.close()
@@ -426,6 +434,12 @@ def _finetune(
     seconds = time.perf_counter() - started
     passed = not math.isinf(run.best_score)
     return FinetuneResult(kept.eval(), run.history, run.selected, margin, seconds, passed)
+
+
+def _gave_up(run: _Run, config: FinetuneConfig) -> bool:
+    """No network has passed validation after ``config.give_up_after`` updates."""
+    limit = config.give_up_after
+    return limit is not None and run.iteration >= limit and math.isinf(run.best_score)
 
 
 def training_record(result: FinetuneResult, config: FinetuneConfig) -> dict[str, Any]:
@@ -456,7 +470,10 @@ def validation_warning(record: dict[str, Any], name: str = "the file") -> str | 
         return f"{runs} of {record['config']['val_seeds']} each"
 
     updates = max(v["iteration"] for v in record["validation"])
-    head = f"no fine-tuned network passed validation in {updates} updates: {name} holds the "
+    planned = record["config"]["iterations"]
+    ran = f"{updates} updates" if updates >= planned else f"{updates} of {planned} updates"
+    ran += "" if updates >= planned else " (it stopped there: give_up_after)"
+    head = f"no fine-tuned network passed validation in {ran}: {name} holds the "
     fallback = record.get("shield_fallback")
     if fallback and fallback["chosen"]:
         shielded = fallback["validation"]
