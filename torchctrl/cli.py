@@ -29,6 +29,7 @@ COMMANDS: dict[str, str] = dict(
     mujoco="evaluate an exported policy file on the MuJoCo differential-drive robot",
     bound="the noise-free optimum and the perfect-information lower bound of a scenario",
     finetune="fine-tune a distilled MLP by gradient descent through the closed loop, export it",
+    imitate="distil a policy file (e.g. gpi.pt) into the MLP (behaviour cloning + DAgger)",
     family="train one network on many random scenarios, or export it for a given scenario",
     scenario="show a scenario (preset, file or random) as JSON, or save it to a .toml/.json file",
 )

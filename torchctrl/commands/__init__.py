@@ -24,6 +24,7 @@ from torchctrl.cec.demos import DemoConfig, generate_demos
 from torchctrl.distill.config import DistillConfig
 from torchctrl.distill.family import FamilyConfig, export_family, train_family
 from torchctrl.distill.finetune import FinetuneConfig, finetune_and_export
+from torchctrl.distill.imitate import ImitationConfig, imitate_and_export, load_teacher
 from torchctrl.distill.run import ratio_line, train_and_export
 from torchctrl.evaluate import evaluate_mujoco, evaluate_policy, format_mujoco_report, print_records
 from torchctrl.export import load_policy
@@ -544,6 +545,29 @@ class FinetuneCommand(ProgressOption):
         print(outcome)
         if outcome["warning"] is not None:
             print(f"warning: {outcome['warning']}", file=sys.stderr)
+        return 0
+
+
+@dataclass(frozen=True)
+class ImitateCommand(ProgressOption):
+    """Distil a policy file (e.g. ``gpi.pt``) into the MLP: behaviour cloning on its closed
+    loops, then DAgger labelled by it (``torchctrl.distill.imitate``); export it (+ .pt2 and
+    the .state.pt that ``torchctrl finetune --start`` takes)."""
+
+    out: Path = Path("checkpoints/mlp_imitated.pt")
+    """The exported TorchScript policy (``.pt2`` and ``.state.pt`` are written beside it)."""
+    imitation: Annotated[ImitationConfig, Flat] = field(default_factory=ImitationConfig)
+    """The teacher, the scenario and the sizes."""
+
+    def __post_init__(self) -> None:
+        if not Path(self.imitation.teacher).is_file():
+            raise ConfigError(f"teacher: {self.imitation.teacher} does not exist")
+        check_output_path(self.out, "out", (".pt",))
+        load_teacher(self.imitation.teacher, load_scenario(self.imitation.scenario))
+
+    def run(self) -> int:
+        summary = imitate_and_export(self.imitation, self.out, progress=self.progress)
+        print(json.dumps({k: summary[k] for k in ("out", "pt2", "state", "samples", "seconds")}))
         return 0
 
 
