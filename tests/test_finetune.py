@@ -384,3 +384,22 @@ def test_a_run_where_nothing_passes_gives_up_and_one_that_passes_does_not():
     assert [h["iteration"] for h in full.history] == [0, 2, 4, 6] and full.passed
     with pytest.raises(ConfigError, match="give_up_after"):
         FinetuneConfig(give_up_after=0)
+
+
+def test_the_start_that_validates_better_is_chosen(tmp_path):
+    from torchctrl.distill.finetune import choose_start
+
+    scenario, task, crashing = _straight_into_an_obstacle(tmp_path)
+    config = _quick_config(scenario=str(task))
+    safe = tmp_path / "slow.state.pt"
+    slow = _tiny_policy(scenario)
+    with torch.no_grad():
+        slow.net[-1].weight.zero_()
+        slow.net[-1].bias.copy_(torch.tensor([-5.0, 5.0]))  # v_min, turning away: no contact
+    torch.save(mlp_state_payload(slow), str(safe))
+    for order in ([crashing, safe], [safe, crashing]):
+        chosen, validations = choose_start(order, config)
+        assert chosen == safe and set(validations) == {str(crashing), str(safe)}
+        assert validations[str(crashing)]["runs"]["exact@1"]["colliding_seeds"] == 4
+        assert validations[str(safe)]["colliding_seeds"] == 0
+    assert choose_start([crashing], config) == (crashing, {})  # one start: no validation

@@ -142,7 +142,7 @@ def test_quick_pipeline_end_to_end(tmp_path: Path) -> None:
     assert meta["training"]["finetune"]["validation"][0]["iteration"] == 0
     # a second run finds every stage up to date
     again = json.loads(run_python(QUICK_RUN, cwd=tmp_path, timeout=600).splitlines()[-1])
-    assert all(again["skipped"]) and len(again["skipped"]) == 9
+    assert all(again["skipped"]) and len(again["skipped"]) == 10
 
 
 @pytest.mark.parametrize("name", SHIPPED)

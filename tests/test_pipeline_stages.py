@@ -260,7 +260,8 @@ def test_every_stage_trains_and_evaluates_on_the_given_scenario(tmp_path: Path) 
     )
     path = tmp_path / "mine.toml"
     scenario.to_file(path)
-    plan = build_plan(PipelineConfig(scenario=str(path), results=str(tmp_path / "r")))
+    config = PipelineConfig(scenario=str(path), results=str(tmp_path / "r"))
+    plan = build_plan(config)
     pair = scenario_pair(str(path), plan.dirs.data)
     assert (
         [sc.name for sc in plan.pair.scenarios]
@@ -275,10 +276,18 @@ def test_every_stage_trains_and_evaluates_on_the_given_scenario(tmp_path: Path) 
     assert [sc.name for sc in plan.mujoco.scenarios] == ["mine"]
     assert plan.report.table_i_scenario is None
     stages = build_stages(plan)
-    names = ["cec", "gpi", "demos", "distill", "finetune", "bound", "evaluate", "mujoco"]
-    assert [s.name for s in stages] == [*names, "report"]
+    names = ["cec", "gpi", "demos", "distill", "imitate", "finetune", "bound", "evaluate"]
+    assert [s.name for s in stages] == [*names, "mujoco", "report"]
     assert [s.name for s in stages if s.background] == ["cec"]
     by_name = {s.name: s for s in stages}
+    # GPI's student: taught by this run's gpi.pt, with the distillation's network and training
+    assert by_name["imitate"].depends_on == ("gpi",)
+    assert set(by_name["finetune"].depends_on) == {"distill", "imitate"}
+    assert plan.imitation.teacher == plan.gpi.out and plan.imitation.scenario == str(path)
+    assert plan.imitation.training == plan.distill
+    alone = build_stages(build_plan(dataclasses.replace(config, gpi_student=False)))
+    assert "imitate" not in [s.name for s in alone]
+    assert {s.name: s for s in alone}["finetune"].depends_on == ("distill",)
     assert "cec" in by_name["evaluate"].depends_on and "cec" in by_name["mujoco"].depends_on
     assert [sc.name for sc in plan.cec.scenarios] == ["mine", "mine-euler"]
     assert plan.cec.seeds == plan.kinematic.seeds

@@ -26,7 +26,7 @@ import copy
 import dataclasses
 import math
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from statistics import NormalDist
@@ -513,6 +513,25 @@ def shield_fallback(
     chosen = _validation_order(val, scenario) < _validation_order(bare, scenario)
     record = {"config": dataclasses.asdict(shield), "validation": val, "chosen": chosen}
     return (shield if chosen else None), record
+
+
+def choose_start(
+    candidates: Sequence[str | Path], config: FinetuneConfig, scenario: Scenario | None = None
+) -> tuple[Path, dict[str, Any]]:
+    """The ``.state.pt`` among ``candidates`` whose network's validation (:func:`_validation`,
+    the fine-tuning's own) ranks first by (failed, colliding seeds on the own plant at 1×,
+    colliding seeds in all runs, score); the earlier one on a tie. One candidate is returned
+    without a validation. Returns (it, {path: validation})."""
+    paths = [Path(c) for c in candidates]
+    if len(paths) == 1:
+        return paths[0], {}
+    scenario = scenario or load_scenario(config.scenario)
+    validations: dict[str, Any] = {}
+    with torch_threads(config.threads or torch.get_num_threads()):
+        for path in paths:
+            validations[str(path)] = _validation(load_mlp_state(path, scenario), scenario, config)
+    best = min(paths, key=lambda p: _validation_order(validations[str(p)], scenario))
+    return best, validations
 
 
 def distilled_file(state_path: str | Path) -> Path:

@@ -14,6 +14,7 @@ from typing import Any
 from torchctrl.bound import BoundConfig
 from torchctrl.distill.config import DistillConfig
 from torchctrl.distill.finetune import FinetuneConfig
+from torchctrl.distill.imitate import ImitationConfig
 from torchctrl.gpi.grid import GridConfig
 from torchctrl.gpi.solver import SolverConfig
 from torchctrl.gpi.train import GpiConfig
@@ -40,6 +41,9 @@ QUICK_DISTILL.update(eval_seeds=4, safety_seeds=8, epochs=200, patience=20)
 
 QUICK_FINETUNE = {"iterations": 20, "batch": 32, "val_seeds": 20, "val_every": 10}
 """A quick run's fine-tuning sizes."""
+
+QUICK_IMITATION = {"episodes": 8, "robust_episodes": 4, "dagger_rounds": 1, "dagger_episodes": 8}
+"""A quick run's sizes for GPI's student."""
 
 QUICK_BOUND = {"draws": 2, "restarts": 0}
 """A quick run's bound: two draws, no perturbed restarts."""
@@ -85,6 +89,14 @@ class PipelineConfig:
     """Demonstrations and distillation (scenarios and seed set by the pipeline)."""
     finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
     """Closed-loop fine-tuning of the distilled MLP into ``mlp.pt`` (scenario and seed set)."""
+    gpi_student: bool = True
+    """Also distil ``gpi.pt`` into the MLP (``mlp_gpi.pt``, ``torchctrl imitate``) and start the
+    fine-tuning from whichever of the two students, the CEC's and GPI's, ranks first on the
+    fine-tuning's validation (:func:`torchctrl.distill.finetune.choose_start`). False: the
+    CEC's student only."""
+    imitation: ImitationConfig = field(default_factory=ImitationConfig)
+    """GPI's student (teacher, scenario and training set by the pipeline: the teacher is the
+    run's ``gpi.pt``, the network and its training the distillation's)."""
     bound: BoundConfig = field(default_factory=BoundConfig)
     """The perfect-information lower bound the mean stage costs are compared with."""
     force: tuple[str, ...] = ()
@@ -98,6 +110,8 @@ class PipelineConfig:
                 require_int(value, name, minimum)
         require_int(self.first_seed, "first_seed", 0)
         require_int(self.seed, "seed", 0)
+        if not isinstance(self.gpi_student, bool):
+            raise ConfigError(f"gpi_student: must be a bool, got {self.gpi_student!r}")
         if self.mujoco_seed_count > self.seed_count:
             raise ConfigError(
                 f"mujoco_seeds: must be ≤ seeds ({self.seed_count}), got {self.mujoco_seed_count}"
@@ -139,6 +153,12 @@ class PipelineConfig:
     def finetune_settings(self) -> FinetuneConfig:
         """``finetune``, with the quick sizes when ``quick``."""
         return dataclasses.replace(self.finetune, **QUICK_FINETUNE) if self.quick else self.finetune
+
+    def imitation_settings(self) -> ImitationConfig:
+        """``imitation``, with the quick sizes when ``quick``."""
+        if self.quick:
+            return dataclasses.replace(self.imitation, **QUICK_IMITATION)
+        return self.imitation
 
     def bound_settings(self) -> BoundConfig:
         """``bound``, with the quick sizes when ``quick``."""

@@ -1,6 +1,6 @@
 """The main job on one scenario and its other-plant twin (``seed``'s is ``course2025``), in the
-stages of :func:`build_stages` (cec in the background; gpi, demos, distill, finetune, bound,
-evaluate, mujoco, report), each skipped when up to date (:mod:`torchctrl.pipeline.stages`)."""
+stages of :func:`build_stages` (cec in the background; gpi, demos, distill, imitate (GPI's
+student, unless ``gpi_student`` is off), finetune, bound, evaluate, mujoco, report), each skipped when up to date (:mod:`torchctrl.pipeline.stages`)."""
 
 from __future__ import annotations
 
@@ -22,10 +22,12 @@ from torchctrl.cec.demos import DemoConfig, generate_demos
 from torchctrl.distill.config import DistillConfig
 from torchctrl.distill.finetune import (
     FinetuneConfig,
+    choose_start,
     finetune_and_export,
     kept_existing_message,
     validation_warning,
 )
+from torchctrl.distill.imitate import ImitationConfig, imitate_and_export
 from torchctrl.distill.run import train_and_export
 from torchctrl.evaluate import (
     evaluate_policy,
@@ -227,6 +229,7 @@ class PipelinePlan:
     demos: tuple[tuple[str, DemoConfig, Path], ...]  #: (scenario name, configuration, file).
     distill: DistillConfig  #: The distillation's configuration.
     finetune: FinetuneConfig  #: The closed-loop fine-tuning of the distilled MLP.
+    imitation: ImitationConfig | None  #: GPI's student (None: ``gpi_student`` is off).
     bound: BoundConfig  #: The perfect-information bound (computed for both scenarios).
     kinematic: EvaluationPlan  #: The kinematic evaluation (both scenarios).
     mujoco: EvaluationPlan  #: The MuJoCo evaluation (the training scenario, the first seeds).
@@ -240,6 +243,10 @@ class PipelinePlan:
     @property
     def mlp_distilled(self) -> Path:
         return self.dirs.checkpoints / "mlp_distilled.pt"
+
+    @property
+    def mlp_gpi(self) -> Path:
+        return self.dirs.checkpoints / "mlp_gpi.pt"
 
     @property
     def bound_out(self) -> Path:
@@ -275,6 +282,14 @@ def build_plan(config: PipelineConfig) -> PipelinePlan:
     finetune = dataclasses.replace(
         config.finetune_settings(), scenario=pair.training_spec, seed=config.seed
     )
+    imitation = None
+    if config.gpi_student:
+        imitation = dataclasses.replace(
+            config.imitation_settings(),
+            teacher=str(ckpt / "gpi.pt"),
+            scenario=pair.training_spec,
+            training=distill,
+        )
     files = {name: ckpt / f"{name}.pt" for name in ("gpi", "mlp_distilled", "mlp")}
     data, figures, logdir = dirs.data, dirs.figures, dirs.logdir
     seeds = tuple(range(config.first_seed, config.first_seed + config.seed_count))
@@ -307,8 +322,8 @@ def build_plan(config: PipelineConfig) -> PipelinePlan:
         distill.parallel(),
     )
     return PipelinePlan(
-        config, pair, dirs, gpi, tuple(demos), distill, finetune, bound, kinematic, mujoco, report,
-        cec,
+        config, pair, dirs, gpi, tuple(demos), distill, finetune, imitation, bound, kinematic,
+        mujoco, report, cec,
     )  # fmt: skip
 
 
@@ -338,16 +353,30 @@ def stage_distill(plan: PipelinePlan) -> dict[str, Any]:
     return {key: getattr(outcome, key) for key in ("description", "train_s", "total_s", "metrics")}
 
 
+def stage_imitate(plan: PipelinePlan) -> dict[str, Any]:
+    """GPI's student: ``gpi.pt`` distilled into the MLP (``mlp_gpi.pt``, ``.pt2``, ``.state.pt``)."""
+    assert plan.imitation is not None
+    summary = imitate_and_export(plan.imitation, plan.mlp_gpi, progress=plan.config.progress)
+    return {key: summary[key] for key in ("out", "samples", "seconds")}
+
+
+def _starts(plan: PipelinePlan) -> list[Path]:
+    """The fine-tuning's candidate starts: the CEC's student, then GPI's (if it is trained)."""
+    starts = [_state_file(plan.mlp_distilled)]
+    return starts + ([_state_file(plan.mlp_gpi)] if plan.imitation is not None else [])
+
+
 def stage_finetune(plan: PipelinePlan) -> dict[str, Any]:
-    """Fine-tune the distilled network (its ``.state.pt``) in closed loop, export the kept one.
-    Without a ``threads`` setting it runs on one torch thread: on its small batches two threads
-    are no faster, and the other core serves the background cec stage (the weights are the same,
-    ``tests/test_finetune.py``)."""
+    """Fine-tune the better-validating student (:func:`choose_start` over :func:`_starts`) in
+    closed loop, export the kept network. Without a ``threads`` setting it runs on one torch
+    thread: on its small batches two threads are no faster, and the other core serves the
+    background cec stage (the weights are the same, ``tests/test_finetune.py``)."""
     config = plan.finetune
     if config.threads is None:
         config = dataclasses.replace(config, threads=1)
+    start, start_validations = choose_start(_starts(plan), config)
     summary = finetune_and_export(
-        _state_file(plan.mlp_distilled),
+        start,
         plan.mlp,
         config,
         logdir=plan.dirs.logdir / "finetune",
@@ -356,7 +385,7 @@ def stage_finetune(plan: PipelinePlan) -> dict[str, Any]:
     )
     if summary["warning"] is not None:  # no network passed, or a better mlp.pt was kept
         print(f"  finetune: warning: {summary['warning']}", file=sys.stderr)
-    return summary
+    return {**summary, "start": str(start), "start_validations": start_validations}
 
 
 def stage_bound(plan: PipelinePlan) -> dict[str, Any]:
@@ -618,8 +647,8 @@ def _exports(policy_file: Path) -> list[Path]:
 
 
 def build_stages(plan: PipelinePlan) -> list[Stage]:
-    """The nine stages of ``plan`` in order: their configurations (stamp keys), outputs, work.
-    The first, cec, runs in the background while gpi … bound run."""
+    """The stages of ``plan`` in order (ten; nine without GPI's student): their configurations
+    (stamp keys), outputs, work. The first, cec, runs in the background while gpi … bound run."""
     pair, scenarios = plan.pair, plan.pair.to_dict()
     kin, mj, report = plan.kinematic, plan.mujoco, plan.report
     both = f"{pair.training.name} and {pair.twin.name}"
@@ -628,11 +657,25 @@ def build_stages(plan: PipelinePlan) -> list[Stage]:
     distilled = {k: v for k, v in plan.distill.to_dict().items() if k not in where}
     distill_key = {"distill": distilled, "summary_seeds": plan.config.seed_count}
     distill_key.update(out=str(plan.mlp), scenarios=scenarios)
-    start = str(_state_file(plan.mlp_distilled))
+    starts = [str(path) for path in _starts(plan)]
     # ``window`` and ``safety`` came later; at their defaults the key stays the old one
     later = (("window", None), ("safety", "margin"), ("keep_better", True))
     tuned = {k: v for k, v in plan.finetune.to_dict().items() if (k, v) not in later}
-    finetune_key = {"finetune": tuned, "start": start, "scenarios": scenarios}
+    finetune_key = {"finetune": tuned, "start": starts[0], "scenarios": scenarios}
+    if len(starts) > 1:  # one start: the key of the runs before GPI's student
+        finetune_key["starts"] = starts
+    imitate = []
+    if plan.imitation is not None:
+        imitate = [
+            Stage(
+                "imitate",
+                "distil GPI into the MLP (BC + DAgger labelled by gpi.pt), export mlp_gpi.pt/.pt2",
+                {"imitation": plan.imitation.to_dict(), "scenarios": scenarios},
+                _exports(plan.mlp_gpi),
+                functools.partial(stage_imitate, plan),
+                depends_on=("gpi",),
+            )
+        ]
     return [
         Stage(
             "cec",
@@ -665,6 +708,7 @@ def build_stages(plan: PipelinePlan) -> list[Stage]:
             functools.partial(stage_distill, plan),
             depends_on=("demos",),
         ),
+        *imitate,
         Stage(
             "finetune",
             "fine-tune the MLP in closed loop (validated on held-out seeds), export mlp.pt/.pt2",
@@ -672,7 +716,7 @@ def build_stages(plan: PipelinePlan) -> list[Stage]:
             # not the .state.pt: a run that keeps the better mlp.pt already there writes nothing
             _exports(plan.mlp)[:2],
             functools.partial(stage_finetune, plan),
-            depends_on=("distill",),
+            depends_on=("distill", "imitate") if imitate else ("distill",),
         ),
         Stage(
             "bound",
