@@ -1,6 +1,7 @@
 """The main job on one scenario and its other-plant twin (``seed``'s is ``course2025``), in the
 stages of :func:`build_stages` (cec in the background; gpi, demos, distill, imitate (GPI's
-student, unless ``gpi_student`` is off), finetune, bound, evaluate, mujoco, report), each skipped when up to date (:mod:`torchctrl.pipeline.stages`)."""
+student, unless ``gpi_student`` is off), finetune, bound, evaluate, mujoco, report), each
+skipped when up to date (:mod:`torchctrl.pipeline.stages`)."""
 
 from __future__ import annotations
 
