@@ -118,11 +118,6 @@ def labelled_rollouts(
     return LabelledStates(*(torch.cat([p[i] for p in parts]) for i in range(4)))
 
 
-def _joined(a: LabelledStates, b: LabelledStates) -> LabelledStates:
-    names = ("states", "k", "controls", "episode")
-    return LabelledStates(*(torch.cat([getattr(a, n), getattr(b, n)]) for n in names))
-
-
 def imitate(
     config: ImitationConfig, progress: bool = True
 ) -> tuple[MLPPolicy, dict[str, Any], Scenario]:
@@ -141,7 +136,7 @@ def imitate(
             robust = list(range(first, first + config.robust_episodes))
             more = labelled_rollouts(teacher, teacher, scenario, robust, config.robust_noise_scale,
                                      2 * config.episodes)  # fmt: skip
-            data = _joined(data, more)
+            data = data.concat(more)
         torch.manual_seed(training.seed)
         gen = torch.Generator().manual_seed(training.seed)
         network = MLPPolicy(scenario, training.network)
@@ -152,7 +147,7 @@ def imitate(
             first = config.first_seed + 10_000 * (round_ + 1)
             seeds = list(range(first, first + config.dagger_episodes))
             network.eval()
-            data = _joined(data, labelled_rollouts(teacher, network, scenario, seeds, 1.0, episode))
+            data = data.concat(labelled_rollouts(teacher, network, scenario, seeds, 1.0, episode))
             episode += 2 * config.dagger_episodes
             phase, step = fit(network, data, training, gen, step=step, name=f"dagger{round_ + 1}",
                               progress=progress, lr_factor=training.finetune_lr_factor)  # fmt: skip
