@@ -105,10 +105,11 @@ class DistillConfig:
     """DAgger rounds after behaviour cloning (0: behaviour cloning only)."""
     dagger_seeds: int = 12
     """MLP rollouts per scenario and DAgger round, each labelled by the CEC."""
-    dagger_patience: int = 3
+    dagger_patience: int = 2
     """DAgger stops after this many rounds in a row whose held-out phase score (worst error
     ratio to the CEC + 10 × collision rates) is no lower than the best so far; the best phase
-    is kept either way (0: every round runs)."""
+    is kept either way (0: every round runs). The default is chosen from the score sequences of
+    recorded runs (README, "DAgger stops when it stops helping")."""
     dagger_first_seed: int = 20_000
     """First DAgger rollout seed (a new block of seeds every round)."""
     dagger_beta: float = 0.0
