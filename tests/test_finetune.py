@@ -403,3 +403,21 @@ def test_the_start_that_validates_better_is_chosen(tmp_path):
         assert validations[str(crashing)]["runs"]["exact@1"]["colliding_seeds"] == 4
         assert validations[str(safe)]["colliding_seeds"] == 0
     assert choose_start([crashing], config) == (crashing, {})  # one start: no validation
+
+
+def _fake_validation(passed, own_hits, all_hits, score):
+    runs = {"exact@1": {"colliding_seeds": own_hits, "mean_stage_cost": score}}
+    return {"passed": passed, "colliding_seeds": all_hits, "runs": runs, "score": score}
+
+
+def test_start_order_prefers_the_cheaper_of_two_passing_starts():
+    from torchctrl.distill.finetune import _start_order
+
+    scenario = preset("seed")
+    clean = _fake_validation(True, 0, 0, 2.65)  # random-2's CEC student: no colliding seed
+    cheap = _fake_validation(True, 0, 2, 2.39)  # GPI's: 1 + 1 seeds at 1.25x, inside the rule
+    assert _start_order(cheap, scenario) < _start_order(clean, scenario)
+    failing = _fake_validation(False, 1, 1, 1.0)  # cheapest of all, but it failed
+    assert _start_order(clean, scenario) < _start_order(failing, scenario)
+    worse = _fake_validation(False, 3, 3, 0.5)  # among failing starts: fewer own-plant hits first
+    assert _start_order(failing, scenario) < _start_order(worse, scenario)

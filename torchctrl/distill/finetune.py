@@ -515,13 +515,24 @@ def shield_fallback(
     return (shield if chosen else None), record
 
 
+def _start_order(val: Mapping[str, Any], scenario: Scenario) -> tuple[bool, int, int, float]:
+    """The key :func:`choose_start` ranks starts by (lower is better): a start that passes
+    validation before one that fails; among passing starts the lower score (each has met the
+    same collision allowance, so the cheaper one is as safe by the rule that keeps the
+    fine-tuning's updates); among failing ones :func:`_validation_order`."""
+    if val["passed"]:
+        return (False, 0, 0, val["score"])
+    return _validation_order(val, scenario)
+
+
 def choose_start(
     candidates: Sequence[str | Path], config: FinetuneConfig, scenario: Scenario | None = None
 ) -> tuple[Path, dict[str, Any]]:
     """The ``.state.pt`` among ``candidates`` whose network's validation (:func:`_validation`,
-    the fine-tuning's own) ranks first by (failed, colliding seeds on the own plant at 1×,
-    colliding seeds in all runs, score); the earlier one on a tie. One candidate is returned
-    without a validation. Returns (it, {path: validation})."""
+    the fine-tuning's own) ranks first by :func:`_start_order`: passing before failing, then
+    the cheaper of the passing ones, or for failing ones (colliding seeds on the own plant at
+    1×, colliding seeds in all runs, score); the earlier one on a tie. One candidate is
+    returned without a validation. Returns (it, {path: validation})."""
     paths = [Path(c) for c in candidates]
     if len(paths) == 1:
         return paths[0], {}
@@ -530,7 +541,7 @@ def choose_start(
     with torch_threads(config.threads or torch.get_num_threads()):
         for path in paths:
             validations[str(path)] = _validation(load_mlp_state(path, scenario), scenario, config)
-    best = min(paths, key=lambda p: _validation_order(validations[str(p)], scenario))
+    best = min(paths, key=lambda p: _start_order(validations[str(p)], scenario))
     return best, validations
 
 

@@ -92,8 +92,9 @@ class PipelineConfig:
     gpi_student: bool = True
     """Also distil ``gpi.pt`` into the MLP (``mlp_gpi.pt``, ``torchctrl imitate``) and start the
     fine-tuning from whichever of the two students, the CEC's and GPI's, ranks first on the
-    fine-tuning's validation (:func:`torchctrl.distill.finetune.choose_start`). False: the
-    CEC's student only."""
+    fine-tuning's validation (:func:`torchctrl.distill.finetune.choose_start`: the cheaper of
+    those that pass it, else the one with fewer colliding seeds). False: the CEC's student
+    only."""
     imitation: ImitationConfig = field(default_factory=ImitationConfig)
     """GPI's student (teacher, scenario and training set by the pipeline: the teacher is the
     run's ``gpi.pt``, the network and its training the distillation's)."""

@@ -368,10 +368,10 @@ def _starts(plan: PipelinePlan) -> list[Path]:
 
 
 def stage_finetune(plan: PipelinePlan) -> dict[str, Any]:
-    """Fine-tune the better-validating student (:func:`choose_start` over :func:`_starts`) in
-    closed loop, export the kept network. Without a ``threads`` setting it runs on one torch
-    thread: on its small batches two threads are no faster, and the other core serves the
-    background cec stage (the weights are the same, ``tests/test_finetune.py``)."""
+    """Fine-tune the student that ranks first on validation (:func:`choose_start` over
+    :func:`_starts`) in closed loop, export the kept network. Without a ``threads`` setting it
+    runs on one torch thread: on its small batches two threads are no faster, and the other
+    core serves the background cec stage (the weights are the same, ``tests/test_finetune.py``)."""
     config = plan.finetune
     if config.threads is None:
         config = dataclasses.replace(config, threads=1)
