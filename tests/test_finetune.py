@@ -410,6 +410,23 @@ def _fake_validation(passed, own_hits, all_hits, score):
     return {"passed": passed, "colliding_seeds": all_hits, "runs": runs, "score": score}
 
 
+def test_start_note_names_the_chosen_student_and_why():
+    from torchctrl.distill.finetune import start_note
+
+    cec = {"passed": True, "score": 2.651, "colliding_seeds": 0,
+           "runs": {"exact@1": {"colliding_seeds": 0, "mean_stage_cost": 2.651}}}  # fmt: skip
+    gpi = {"passed": False, "score": 1.353, "colliding_seeds": 3,
+           "runs": {"exact@1": {"colliding_seeds": 1, "mean_stage_cost": 1.353},
+                    "euler@1": {"colliding_seeds": 2, "mean_stage_cost": 1.4}}}  # fmt: skip
+    starts = {"ck/mlp_distilled.state.pt": cec, "ck/mlp_gpi.state.pt": gpi}
+    summary = {"start": "ck/mlp_distilled.state.pt", "start_validations": starts}
+    note = start_note(summary, "`mlp.pt`")
+    assert note.startswith("`mlp.pt` was fine-tuned from `mlp_distilled`, the student that")
+    assert "`mlp_distilled` passes at a mean stage cost of 2.651" in note
+    assert "`mlp_gpi` fails (colliding seeds: exact@1 1, euler@1 2)" in note
+    assert start_note({"start": "ck/mlp_distilled.state.pt", "start_validations": {}}) is None
+
+
 def test_start_order_prefers_the_cheaper_of_two_passing_starts():
     from torchctrl.distill.finetune import _start_order
 

@@ -346,6 +346,9 @@ def test_report_names_the_scenario_and_gives_the_cost_and_its_ratio_to_the_bound
     assert "Warning" not in text
     warned = markdown_report(records, [], {}, [], warnings=["no network passed"]).splitlines()
     assert "**Warning:** no network passed." in warned[: warned.index(captions[0])]
+    noted = markdown_report(records, [], {}, [], notes=["`mlp.pt` was fine-tuned from x"])
+    lines = noted.splitlines()
+    assert "`mlp.pt` was fine-tuned from x." in lines[: lines.index(captions[0])]
 
 
 def test_report_gives_the_ratio_to_the_safety_reference_where_the_bound_has_one() -> None:

@@ -545,6 +545,34 @@ def choose_start(
     return best, validations
 
 
+def start_note(summary: Mapping[str, Any], name: str = "the file") -> str | None:
+    """One line naming the start :func:`choose_start` picked among several (``summary``: the
+    pipeline's finetune stage summary, with ``start`` and ``start_validations``) and each
+    candidate's validation; None with one candidate."""
+    validations = summary.get("start_validations") or {}
+    start = summary.get("start")
+    if start is None or len(validations) < 2:
+        return None
+
+    def described(path: str, val: Mapping[str, Any]) -> str:
+        label = f"`{Path(path).name.removesuffix('.state.pt')}`"
+        if val["passed"]:
+            return f"{label} passes at a mean stage cost of {val['score']:.3f}"
+        runs = ", ".join(
+            f"{run} {result['colliding_seeds']}"
+            for run, result in val["runs"].items()
+            if result["colliding_seeds"]
+        )
+        return f"{label} fails (colliding seeds: {runs})"
+
+    chosen = Path(start).name.removesuffix(".state.pt")
+    parts = "; ".join(described(path, val) for path, val in validations.items())
+    return (
+        f"{name} was fine-tuned from `{chosen}`, the student that ranks first on the "
+        f"fine-tuning's validation seeds (a pass before a failure, then the cheaper): {parts}"
+    )
+
+
 def distilled_file(state_path: str | Path) -> Path:
     """The policy file a ``.state.pt`` sits beside (``mlp.state.pt`` → ``mlp.pt``)."""
     path = Path(state_path)

@@ -212,6 +212,7 @@ def markdown_report(
     bounds: Mapping[str, Mapping[str, Any]] | None = None,
     sweeps: Sequence[Mapping[str, Any]] = (),
     warnings: Sequence[str] = (),
+    notes: Sequence[str] = (),
 ) -> str:
     """The Markdown report of :func:`torchctrl.metrics.summarize`-style ``kinematic`` and
     ``mujoco`` records (per scenario: a kinematic table, with Table I's column for
@@ -219,7 +220,8 @@ def markdown_report(
     name; the MuJoCo table), the ``sweeps`` (:func:`noise_sweep_section`) and the ``figures``
     (``{"path", "caption"}``, relative to the report); ``meta``: provenance; ``scenarios``: name →
     description; ``quick`` opens with :data:`QUICK_BANNER`; each of ``warnings`` (e.g. no
-    fine-tuned network passed validation) is a bold line after the preamble."""
+    fine-tuned network passed validation) is a bold line after the preamble, each of
+    ``notes`` (e.g. which student the MLP was fine-tuned from) a plain one after them."""
     from torchctrl.bound import safety_reference_cost
 
     descriptions = dict(scenarios or {})
@@ -227,6 +229,8 @@ def markdown_report(
     lines = _preamble(kinematic, meta, quick, table_i_scenario in names)
     for warning in warnings:
         lines += [f"**Warning:** {warning}.", ""]
+    for note in notes:
+        lines += [f"{note}.", ""]
     number = 0
     for name in names:
         rows = [r for r in kinematic if r["scenario"] == name]

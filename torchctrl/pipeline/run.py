@@ -26,6 +26,7 @@ from torchctrl.distill.finetune import (
     choose_start,
     finetune_and_export,
     kept_existing_message,
+    start_note,
     validation_warning,
 )
 from torchctrl.distill.imitate import ImitationConfig, imitate_and_export
@@ -615,6 +616,8 @@ def stage_report(plan: PipelinePlan) -> dict[str, Any]:
     finetuned = (read_stamp(plan.dirs.stamps / "finetune.json") or {}).get("summary", {})
     kept = kept_existing_message(finetuned, f"`{plan.mlp.name}`")
     warnings = [w for w in (warning, kept) if w is not None]
+    start = start_note(finetuned, f"`{plan.mlp.name}`") if not kept else None
+    notes = [start] if start is not None else []
     record = {
         "config": dict(report.config),
         "quick": report.quick,
@@ -627,10 +630,11 @@ def stage_report(plan: PipelinePlan) -> dict[str, Any]:
         "bounds": dict(bounds) if bounds else None,
         "noise_sweeps": kinematic.get("sweeps", []),
         "warnings": warnings,
+        "notes": notes,
     }
     atomic_write_json(report.json_out, record)
     options = dict(scenarios=report.descriptions, quick=report.quick, bounds=bounds)
-    options.update(warnings=warnings)
+    options.update(warnings=warnings, notes=notes)
     options.update(table_i_scenario=report.table_i_scenario, sweeps=kinematic.get("sweeps", ()))
     text = markdown_report(kinematic["records"], mujoco["records"], meta, figures, **options)
     atomic_write_text(report.md_out, text)
