@@ -373,17 +373,43 @@ def test_a_run_where_nothing_passes_gives_up_and_one_that_passes_does_not():
     with torch.no_grad():
         start.net[-1].weight.zero_()
         start.net[-1].bias.copy_(torch.tensor([5.0, 0.0]))  # straight into the obstacle
-    config = _quick_config(iterations=6, give_up_after=2)
+    config = _quick_config(iterations=6, give_up_after=2, retry_lr_factor=None)
     result = finetune(start, config, scenario, progress=False)
     assert [h["iteration"] for h in result.history] == [0, 2] and not result.passed
     warning = validation_warning(training_record(result, config), "mlp.pt")
     assert "in 2 of 6 updates (it stopped there: give_up_after)" in warning
+    # by default it first restarts at a smaller step, then gives up two updates after that
+    retried = finetune(start, dataclasses.replace(config, retry_lr_factor=0.5), scenario,
+                       progress=False)  # fmt: skip
+    assert [h["iteration"] for h in retried.history] == [0, 2, 4] and retried.retried_at == 2
+    record = training_record(retried, config)
+    assert record["retried_at"] == 2 and "at a smaller step at update 2" in validation_warning(
+        record, "mlp.pt"
+    )
     # without obstacles the start passes at once: every update runs
     free = dataclasses.replace(scenario, obstacles=(), name="free")
     full = finetune(_tiny_policy(free, seed=3), config, free, progress=False)
     assert [h["iteration"] for h in full.history] == [0, 2, 4, 6] and full.passed
     with pytest.raises(ConfigError, match="give_up_after"):
         FinetuneConfig(give_up_after=0)
+    with pytest.raises(ConfigError, match="retry_lr_factor"):
+        FinetuneConfig(retry_lr_factor=1.0)
+
+
+def test_a_restart_goes_back_to_the_start_with_the_smaller_step():
+    from torchctrl.distill.finetune import _Run, _update, barrier_margin
+
+    scenario = preset("seed")
+    start = _tiny_policy(scenario)
+    config = _quick_config()
+    run = _Run.begin(start, config, None, False)
+    x0 = torch.tensor(scenario.initial_state, dtype=torch.float32).expand(config.batch, 3)
+    _update(run, scenario, config, x0, barrier_margin(scenario, 1e-3), None)
+    moved = run.policy.state_dict()
+    assert any(not torch.equal(moved[k], v) for k, v in start.state_dict().items())
+    run.restart(start, 1e-4)
+    assert all(torch.equal(run.policy.state_dict()[k], v) for k, v in start.state_dict().items())
+    assert run.optimiser.param_groups[0]["lr"] == 1e-4 and run.retried_at == 1
 
 
 def test_the_start_that_validates_better_is_chosen(tmp_path):
@@ -436,5 +462,5 @@ def test_start_order_prefers_the_cheaper_of_two_passing_starts():
     assert _start_order(cheap, scenario) < _start_order(clean, scenario)
     failing = _fake_validation(False, 1, 1, 1.0)  # cheapest of all, but it failed
     assert _start_order(clean, scenario) < _start_order(failing, scenario)
-    worse = _fake_validation(False, 3, 3, 0.5)  # among failing starts: fewer own-plant hits first
+    worse = _fake_validation(False, 0, 3, 0.5)  # among failing starts: fewer hits in all first
     assert _start_order(failing, scenario) < _start_order(worse, scenario)

@@ -99,6 +99,12 @@ class FinetuneConfig:
     has passed validation yet: the file then holds the start (or, with ``shield_fallback``, the
     start behind the shield) whatever the remaining updates would have done. None: always run
     all ``iterations``."""
+    retry_lr_factor: float | None = 1 / 3
+    """When no network, the start included, has passed validation after ``give_up_after``
+    updates, restart once from the start at ``lr`` × this factor for the remaining updates
+    (then ``give_up_after`` counts from the restart). On a layout where the default step is
+    too large, the barrier's gradients throw the network between colliding and not, and a
+    smaller step descends steadily (README, "A slower restart"). None: stop there."""
     seed: int = 0
     """Seed of the training draws."""
     threads: int | None = None
@@ -135,6 +141,9 @@ class FinetuneConfig:
         require(0 < risk < 0.5, "collision_risk", f"must be in (0, 0.5), got {risk!r}")
         low, high = self.noise_scale
         require(0 <= low <= high, "noise_scale", f"needs 0 ≤ low ≤ high, got {self.noise_scale}")
+        factor = self.retry_lr_factor
+        ok = factor is None or (isinstance(factor, (int, float)) and 0 < factor < 1)
+        require(ok, "retry_lr_factor", f"must be in (0, 1) or None, got {factor!r}")
         for name in ("other_plant_share", "robust_max_collision_rate"):
             value = getattr(self, name)
             require(0 <= value <= 1, name, f"must be in [0, 1], got {value!r}")
@@ -213,6 +222,7 @@ class FinetuneResult:
     margin: float = 0.0  # the barrier margin m (metres)
     seconds: float = 0.0  # wall time
     passed: bool = True  # the kept network passed validation (False: none did, nor the start)
+    retried_at: int | None = None  # the update at which it restarted at a smaller step (if it did)
 
 
 def _validation(
@@ -293,6 +303,7 @@ class _Run:
     iteration: int = 0
     selected: int = 0
     history: list[dict[str, Any]] = field(default_factory=list)
+    retried_at: int | None = None  # the update of the restart at lr × retry_lr_factor, if any
 
     @classmethod
     def begin(cls, start: MLPPolicy, config: FinetuneConfig, ckpt: Path | None, resume: bool):
@@ -308,8 +319,14 @@ class _Run:
             optimiser.load_state_dict(saved["optimiser"])
             run.best_state, run.best_score = saved["best_state"], saved["best_score"]
             run.iteration, run.selected = saved["iteration"], saved["selected"]
-            run.history = saved["history"]
+            run.history, run.retried_at = saved["history"], saved.get("retried_at")
         return run
+
+    def restart(self, start: MLPPolicy, lr: float) -> None:
+        """Back to ``start``'s weights with a fresh Adam at ``lr``; the updates count on."""
+        self.policy.load_state_dict(copy.deepcopy(start).float().state_dict())
+        self.optimiser = torch.optim.Adam(self.policy.parameters(), lr=lr)
+        self.retried_at = self.iteration
 
     def validate(self, scenario: Scenario, config: FinetuneConfig, train: dict) -> dict[str, Any]:
         """Validate the current network, record it, keep it if it passed with the lowest score."""
@@ -325,7 +342,7 @@ class _Run:
         return record
 
     def save(self, ckpt: Path, config: FinetuneConfig) -> None:
-        names = ("best_state", "best_score", "iteration", "selected", "history")
+        names = ("best_state", "best_score", "iteration", "selected", "history", "retried_at")
         state = {"format": CHECKPOINT_FORMAT, "config": config.to_dict()}
         state |= {"policy": self.policy.state_dict(), "optimiser": self.optimiser.state_dict()}
         state |= {name: getattr(self, name) for name in names}
@@ -425,7 +442,11 @@ def _finetune(
         if on_validation:
             on_validation(record)
         if _gave_up(run, config):
-            break
+            if config.retry_lr_factor is None or run.retried_at is not None:
+                break
+            run.restart(start, config.lr * config.retry_lr_factor)
+            if writer is not None:
+                writer.add_text("finetune/retried", f"at update {run.iteration}", 0)
     bar.close()
     if writer is not None:
         writer.close()
@@ -433,13 +454,18 @@ def _finetune(
     kept.load_state_dict(run.best_state)
     seconds = time.perf_counter() - started
     passed = not math.isinf(run.best_score)
-    return FinetuneResult(kept.eval(), run.history, run.selected, margin, seconds, passed)
+    return FinetuneResult(
+        kept.eval(), run.history, run.selected, margin, seconds, passed, run.retried_at
+    )
 
 
 def _gave_up(run: _Run, config: FinetuneConfig) -> bool:
-    """No network has passed validation after ``config.give_up_after`` updates."""
+    """No network has passed validation after ``config.give_up_after`` updates (counted from
+    the restart, if there was one)."""
     limit = config.give_up_after
-    return limit is not None and run.iteration >= limit and math.isinf(run.best_score)
+    if limit is None or not math.isinf(run.best_score):
+        return False
+    return run.iteration - (run.retried_at or 0) >= limit
 
 
 def training_record(result: FinetuneResult, config: FinetuneConfig) -> dict[str, Any]:
@@ -449,6 +475,7 @@ def training_record(result: FinetuneResult, config: FinetuneConfig) -> dict[str,
         "barrier_margin_m": result.margin,
         "selected_iteration": result.selected_iteration,
         "kept_passed_validation": result.passed,
+        "retried_at": result.retried_at,
         "seconds": result.seconds,
         "validation": [
             {"iteration": h["iteration"], "kept": h["kept"], **h["val"]} for h in result.history
@@ -473,6 +500,8 @@ def validation_warning(record: dict[str, Any], name: str = "the file") -> str | 
     planned = record["config"]["iterations"]
     ran = f"{updates} updates" if updates >= planned else f"{updates} of {planned} updates"
     ran += "" if updates >= planned else " (it stopped there: give_up_after)"
+    if record.get("retried_at") is not None:
+        ran += f", restarting from the start at a smaller step at update {record['retried_at']}"
     head = f"no fine-tuned network passed validation in {ran}: {name} holds the "
     fallback = record.get("shield_fallback")
     if fallback and fallback["chosen"]:
@@ -519,10 +548,12 @@ def _start_order(val: Mapping[str, Any], scenario: Scenario) -> tuple[bool, int,
     """The key :func:`choose_start` ranks starts by (lower is better): a start that passes
     validation before one that fails; among passing starts the lower score (each has met the
     same collision allowance, so the cheaper one is as safe by the rule that keeps the
-    fine-tuning's updates); among failing ones :func:`_validation_order`."""
+    fine-tuning's updates); among failing ones the one nearer to passing: fewer colliding
+    seeds in all runs, then on the own plant at 1×, then the lower score."""
     if val["passed"]:
         return (False, 0, 0, val["score"])
-    return _validation_order(val, scenario)
+    own = val["runs"][f"{scenario.plant}@1"]["colliding_seeds"]
+    return (True, val["colliding_seeds"], own, val["score"])
 
 
 def choose_start(
@@ -530,9 +561,9 @@ def choose_start(
 ) -> tuple[Path, dict[str, Any]]:
     """The ``.state.pt`` among ``candidates`` whose network's validation (:func:`_validation`,
     the fine-tuning's own) ranks first by :func:`_start_order`: passing before failing, then
-    the cheaper of the passing ones, or for failing ones (colliding seeds on the own plant at
-    1×, colliding seeds in all runs, score); the earlier one on a tie. One candidate is
-    returned without a validation. Returns (it, {path: validation})."""
+    the cheaper of the passing ones, or for failing ones (colliding seeds in all runs, on the
+    own plant at 1×, score); the earlier one on a tie. One candidate is returned without a
+    validation. Returns (it, {path: validation})."""
     paths = [Path(c) for c in candidates]
     if len(paths) == 1:
         return paths[0], {}
@@ -569,7 +600,8 @@ def start_note(summary: Mapping[str, Any], name: str = "the file") -> str | None
     parts = "; ".join(described(path, val) for path, val in validations.items())
     return (
         f"{name} was fine-tuned from `{chosen}`, the student that ranks first on the "
-        f"fine-tuning's validation seeds (a pass before a failure, then the cheaper): {parts}"
+        f"fine-tuning's validation seeds (a pass before a failure; of two passes the cheaper, "
+        f"of two failures the one with fewer colliding seeds): {parts}"
     )
 
 
