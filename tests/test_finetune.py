@@ -386,6 +386,10 @@ def test_a_run_where_nothing_passes_gives_up_and_one_that_passes_does_not():
     assert record["retried_at"] == 2 and "at a smaller step at update 2" in validation_warning(
         record, "mlp.pt"
     )
+    # a give-up at the last update leaves nothing to restart for
+    at_end = dataclasses.replace(config, iterations=2, retry_lr_factor=0.5)
+    last = finetune(start, at_end, scenario, progress=False)
+    assert [h["iteration"] for h in last.history] == [0, 2] and last.retried_at is None
     # without obstacles the start passes at once: every update runs
     free = dataclasses.replace(scenario, obstacles=(), name="free")
     full = finetune(_tiny_policy(free, seed=3), config, free, progress=False)

@@ -442,7 +442,8 @@ def _finetune(
         if on_validation:
             on_validation(record)
         if _gave_up(run, config):
-            if config.retry_lr_factor is None or run.retried_at is not None:
+            done = run.iteration >= config.iterations  # no update left to restart for
+            if config.retry_lr_factor is None or run.retried_at is not None or done:
                 break
             run.restart(start, config.lr * config.retry_lr_factor)
             if writer is not None:
