@@ -132,3 +132,32 @@ def test_the_cec_in_mujoco_seed_by_seed_on_workers_is_the_batched_run() -> None:
         for key in ("contacts", "penetration", "tilt"):
             assert torch.equal(getattr(run, key), getattr(batched, key)), key
         assert run.substeps == batched.substeps and run.robot == batched.robot
+
+
+def test_the_cec_in_mujoco_on_workers_takes_its_guide_from_the_parent(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Where the CEC uses a guide, the workers get the parent's (the rows stay the batched
+    run's), and a worker given a guide does not solve it again."""
+    import torchctrl.cec.controller as controller
+    from torchctrl.cec import CECConfig, CECPolicy
+    from torchctrl.mujoco_sim.evaluate import _cec_seed_worker, simulate_mujoco, simulate_mujoco_cec
+    from torchctrl.parallel import ParallelConfig
+    from torchctrl.scenario import Obstacle
+
+    pair = (Obstacle(0.0, 2.0, 0.5), Obstacle(2.0, 2.0, 0.5))  # a passage the back-off closes
+    scenario = preset("seed").replace(obstacles=pair, episode_steps=40)
+    config = CECConfig(horizon=8, guide="every_step")
+    guide = controller.cec_guide(scenario, config)
+    assert guide is not None
+    batched = simulate_mujoco(scenario, CECPolicy(scenario, config), [3, 4], steps=10)
+    run = simulate_mujoco_cec(scenario, config, [3, 4], ParallelConfig(workers=2), steps=10)
+    assert torch.equal(run.rollout.states, batched.rollout.states)
+    assert torch.equal(run.rollout.controls, batched.rollout.controls)
+
+    def solve_again(*_args: object) -> None:
+        raise AssertionError("the worker solved the guide again")
+
+    monkeypatch.setattr(controller, "cec_guide", solve_again)
+    worker = _cec_seed_worker((scenario.to_dict(), config, None, 10, guide))
+    assert torch.equal(worker(4).rollout.states, batched.rollout.states[1:])

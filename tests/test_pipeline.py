@@ -111,6 +111,11 @@ def test_quick_pipeline_end_to_end(tmp_path: Path) -> None:
     assert {(r["method"], r["scenario"]) for r in record["mujoco"]} == {
         (m, "seed") for m in all_methods
     }
+    # the cec stage hands its guides to the evaluation (which then solves none itself)
+    from torchctrl.pipeline.run import load_cec_runs
+
+    guides = load_cec_runs(results / "data" / "cec_runs.pt")["guides"]
+    assert set(guides) == set(record["scenarios"])
     # the bound of both scenarios is in the record and each table gives cost / bound
     assert set(record["bounds"]) == {"seed", "course2025"}
     assert report.count("perfect-information (clairvoyant) lower bound") == 2
@@ -186,3 +191,28 @@ print(json.dumps({{"meta": meta, "u": u.tolist(), "one": one.tolist()}}))
                     recorded[rec["scenario"]][metric][err]["mean"], rel=1e-3
                 ), (rec["scenario"], metric, err)
         assert rec["collisions"]["seeds"] == recorded[rec["scenario"]]["collision_seeds"]
+
+
+def test_the_evaluation_builds_the_cec_with_the_cec_stage_guide(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The evaluation's CEC (its latencies) takes the guide the cec stage wrote, unsolved."""
+    import torchctrl.cec.controller as controller
+    from torchctrl.cec import CECConfig
+    from torchctrl.pipeline.run import _policy
+    from torchctrl.scenario import Obstacle, preset
+
+    pair = (Obstacle(0.0, 2.0, 0.5), Obstacle(2.0, 2.0, 0.5))  # a passage the back-off closes
+    scenario = preset("seed").replace(obstacles=pair, episode_steps=40)
+    assert CECConfig().guide_mode(scenario) == "every_step"
+    guide = controller.cec_guide(scenario, CECConfig())
+    assert guide is not None
+
+    def solve_again(*_args: object) -> None:
+        raise AssertionError("the evaluation solved the guide again")
+
+    monkeypatch.setattr(controller, "cec_guide", solve_again)
+    name, policy = _policy("cec", {}, scenario, {scenario.name: guide})
+    assert name == "cec" and policy._template.guide is guide[1]
+    with pytest.raises(AssertionError, match="solved the guide again"):
+        _policy("cec", {}, scenario)  # without the stage's guide it would solve it

@@ -63,14 +63,15 @@ _MUJOCO_BATCHED = ("contacts", "penetration", "tilt")
 
 
 def _cec_seed_worker(
-    args: tuple[dict[str, Any], Any, RobotConfig | None, int | None],
+    args: tuple[dict[str, Any], Any, RobotConfig | None, int | None, Any],
 ) -> Callable[[int], MujocoRollout]:
-    """A process's runner of one seed in MuJoCo: one CECPolicy (one compiled NLP) per process."""
+    """A process's runner of one seed in MuJoCo: one CECPolicy (one compiled NLP) per process,
+    with the guide its parent solved (:func:`~torchctrl.cec.controller.cec_guide`)."""
     from torchctrl.cec import CECPolicy
 
-    spec, config, robot, steps = args
+    spec, config, robot, steps, guide = args
     scenario = Scenario.from_dict(spec)
-    policy = CECPolicy(scenario, config, record=False)
+    policy = CECPolicy(scenario, config, record=False, guide=guide)
     return lambda seed: simulate_mujoco(scenario, policy, [seed], robot, steps)
 
 
@@ -85,11 +86,15 @@ def simulate_mujoco_cec(
     """:func:`simulate_mujoco` of the CEC (``config``: a ``CECConfig``, None for the default), a
     task per seed where ``parallel`` (a :class:`~torchctrl.parallel.ParallelConfig`) says. Each
     row has its own controller and its own MuJoCo robot, so the rows are the batched run's, bit
-    for bit."""
+    for bit. The guide, where the config uses one, is solved once here (cached per process:
+    after the kinematic runs of the same scenario and config it costs nothing) and handed to
+    the workers, so that no worker solves it again."""
     from torchctrl.cec import CECConfig
+    from torchctrl.cec.controller import cec_guide
     from torchctrl.parallel import ParallelConfig, parallel_map
 
-    args = (scenario.to_dict(), config or CECConfig(), robot, steps)
+    config = config or CECConfig()
+    args = (scenario.to_dict(), config, robot, steps, cec_guide(scenario, config))
     where = parallel or ParallelConfig(workers=1)
     return concat_mujoco_rollouts(
         parallel_map(_cec_seed_worker, args, [int(s) for s in seeds], where)

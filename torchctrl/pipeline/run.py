@@ -19,6 +19,7 @@ import torch
 from torchctrl.bound import BoundConfig, compute_bound
 from torchctrl.cec import CECConfig, CECPolicy
 from torchctrl.cec.closed_loop import simulate_cec_scenarios
+from torchctrl.cec.controller import cec_guide
 from torchctrl.cec.demos import DemoConfig, generate_demos
 from torchctrl.distill.config import DistillConfig
 from torchctrl.distill.finetune import (
@@ -422,15 +423,17 @@ def stage_cec(plan: CECRunPlan) -> dict[str, Any]:
         name: simulate_mujoco_cec(by_name[name], config, plan.mujoco_seeds, plan.parallel)
         for name in (plan.mujoco_scenarios if plan.mujoco_seeds else ())
     }
+    guides = {sc.name: cec_guide(sc, config) for sc in plan.scenarios}  # solved above (cached)
     payload = {"format": CEC_RUNS_FORMAT, "kinematic": kinematic, "mujoco": mujoco}
-    payload["provenance"] = provenance()
+    payload |= {"guides": guides, "provenance": provenance()}
     atomic_write(plan.out, lambda tmp: torch.save(payload, tmp))
     return {"kinematic_seeds": len(plan.seeds), "mujoco_seeds": len(plan.mujoco_seeds)}
 
 
 def load_cec_runs(path: Path) -> dict[str, Any]:
     """The cec stage's file: ``kinematic`` and ``mujoco``, each {scenario name: its Rollout /
-    MujocoRollout}. It holds pickled objects, so only the pipeline's own file is read."""
+    MujocoRollout}, and ``guides`` {scenario name: the CEC's guide, or None} (absent from files
+    written before it). It holds pickled objects, so only the pipeline's own file is read."""
     payload = torch.load(path, map_location="cpu", weights_only=False)
     if not isinstance(payload, dict) or payload.get("format") != CEC_RUNS_FORMAT:
         raise ValueError(f"{path}: not a {CEC_RUNS_FORMAT} file")
@@ -445,9 +448,17 @@ def _cec_mujoco_run(runs: dict[str, Any], name: str, seeds: Sequence[int], path:
     return result
 
 
-def _policy(method: str, files: Mapping[str, Path], scenario: Scenario) -> tuple[str, Any]:
-    """(display name, policy) of ``method`` for ``scenario`` (the files' from their files)."""
+def _policy(
+    method: str,
+    files: Mapping[str, Path],
+    scenario: Scenario,
+    guides: Mapping[str, Any] | None = None,
+) -> tuple[str, Any]:
+    """(display name, policy) of ``method`` for ``scenario`` (the files' from their files; the
+    CEC with the cec stage's guide of the scenario where ``guides`` has it, else solved here)."""
     if method == "cec":
+        if guides is not None and scenario.name in guides:
+            return "cec", CECPolicy(scenario, record=False, guide=guides[scenario.name])
         return "cec", CECPolicy(scenario, record=False)
     named = as_policy("baseline" if method == "baseline" else str(files[method]), scenario)
     return named.name, named.policy
@@ -515,10 +526,12 @@ def stage_evaluate(plan: EvaluationPlan, cec_runs: Path, workers: int = 1) -> di
     figures: list[dict[str, str]] = []
     timed: dict[str, tuple[Any, Any]] = {}  # "method/scenario" → (policy, rollout)
     by_key: dict[str, dict[str, Any]] = {}
-    cec_rollouts: dict[str, Rollout] = load_cec_runs(cec_runs)["kinematic"]  # the cec stage's
+    runs = load_cec_runs(cec_runs)
+    cec_rollouts: dict[str, Rollout] = runs["kinematic"]  # the cec stage's
+    guides = runs.get("guides", {})
     for method in METHODS:
         for sc in plan.scenarios:
-            name, policy = _policy(method, plan.policy_files, sc)
+            name, policy = _policy(method, plan.policy_files, sc, guides)
             if method == "cec":
                 rollout = cec_rollouts[sc.name]
                 rec = summarize(rollout, name)
