@@ -93,3 +93,23 @@ def _short_scenario(tmp_path: Path) -> Path:
     path = tmp_path / "short.toml"
     path.write_text('base = "seed"\nname = "short"\nepisode_steps = 5\n')
     return path
+
+
+def test_cec_and_bound_show_a_progress_bar_unless_told_not_to() -> None:
+    """Long commands show a tqdm bar on stderr (a seed or a draw a tick), which keeps stdout a
+    clean table or JSON; --no-progress removes it."""
+    cec = ("cec", "--scenario", "seed", "--seeds", "2", "--cec.horizon", "6", "--json")
+    shown = _cli(*cec)
+    assert shown.returncode == 0, shown.stderr
+    assert "cec seed" in shown.stderr and "2/2" in shown.stderr
+    assert json.loads(shown.stdout)[0]["seeds"] == [0, 1]
+    quiet = _cli(*cec, "--no-progress")
+    assert quiet.returncode == 0 and "cec seed" not in quiet.stderr
+    cost = [json.loads(p.stdout)[0]["mean_stage_cost"]["per_seed"] for p in (shown, quiet)]
+    assert cost[0] == cost[1]  # the bar changes nothing else
+    bound = ("bound", "--draws", "2", "--steps", "20", "--json")
+    shown = _cli(*bound)
+    assert shown.returncode == 0, shown.stderr
+    assert "bound draws" in shown.stderr and "2/2" in shown.stderr
+    assert json.loads(shown.stdout)["clairvoyant"]["mean_stage_cost"]["draws"] == 2
+    assert "bound draws" not in _cli(*bound, "--no-progress").stderr

@@ -439,9 +439,14 @@ def safety_reference(
     return _solve_problem(BoundNLP(scenario, steps, grown), grown, None, None, more)
 
 
-def compute_bound(config: BoundConfig, scenario: Scenario | None = None) -> BoundResult:
+def compute_bound(
+    config: BoundConfig,
+    scenario: Scenario | None = None,
+    on_draw: Callable[[Any], None] | None = None,
+) -> BoundResult:
     """The noise-free problem, the safety reference (unless :attr:`BoundConfig.safety_risk` is
-    None), then the draws in parallel (``scenario``: not the config's)."""
+    None), then the draws in parallel (``scenario``: not the config's), ``on_draw(result)`` as
+    each draw's NLP ends (in the order they end; e.g. a progress bar)."""
     scenario = config.load_scenario() if scenario is None else scenario
     steps = scenario.episode_steps if config.steps is None else config.steps
     begin = time.perf_counter()
@@ -456,7 +461,8 @@ def compute_bound(config: BoundConfig, scenario: Scenario | None = None) -> Boun
         )
     after_safety = time.perf_counter()
     parallel = ParallelConfig(config.backend, config.workers, config.address)
-    draws = parallel_map(_draw_worker, (scenario, config, steps, warm), config.seeds, parallel)
+    args = (scenario, config, steps, warm)
+    draws = parallel_map(_draw_worker, args, config.seeds, parallel, on_draw)
     end = time.perf_counter()
     seconds = {"noise_free": middle - begin, "safety_reference": after_safety - middle}
     seconds |= {"clairvoyant": end - after_safety, "total": end - begin}

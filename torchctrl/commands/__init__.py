@@ -16,6 +16,7 @@ from typing import Annotated, Any, Literal
 
 import torch
 import tyro
+from tqdm import tqdm
 
 from torchctrl.bound import BoundConfig, compute_bound, format_bound_table
 from torchctrl.cec import CECConfig
@@ -249,7 +250,7 @@ def _print_gpi_summary(s: dict[str, Any]) -> None:
 
 
 @dataclass(frozen=True)
-class CecCommand(EvaluationOptions, ConfigFileOption):
+class CecCommand(EvaluationOptions, ConfigFileOption, ProgressOption):
     """Run the certainty-equivalent controller (a warm-started NLP per step) over N noise seeds per
     scenario; print the metrics, solve times and statuses (--config: the --cec.* fields)."""
 
@@ -272,7 +273,12 @@ class CecCommand(EvaluationOptions, ConfigFileOption):
         where = ParallelConfig(self.backend, self.workers, self.address)
         for scenario in scenarios:
             start = time.perf_counter()
-            rollout, stats = simulate_cec(scenario, self.cec, self.seed_list, where)
+            seeds = self.seed_list
+            desc = f"cec {scenario.name}"
+            with tqdm(total=len(seeds), desc=desc, unit="seed", disable=not self.progress) as bar:
+                rollout, stats = simulate_cec(
+                    scenario, self.cec, seeds, where, on_seed=lambda _run: bar.update(1)
+                )
             record = summarize(rollout, "cec")
             record["cec"] = {**stats, "wall_s": time.perf_counter() - start}
             records.append(record)
@@ -485,7 +491,7 @@ class MujocoCommand(SeedRange, ProgressOption):
 
 
 @dataclass(frozen=True)
-class BoundCommand:
+class BoundCommand(ProgressOption):
     """Solve the whole episode as one collision-free NLP, without noise (the optimum) and per known
     noise draw (the perfect-information lower bound on the mean stage cost; docs/bound.md)."""
 
@@ -501,7 +507,9 @@ class BoundCommand:
         check_output_path(self.out, "out", (".json",))
 
     def run(self) -> int:
-        result = compute_bound(self.bound)
+        draws = self.bound.draws
+        with tqdm(total=draws, desc="bound draws", unit="draw", disable=not self.progress) as bar:
+            result = compute_bound(self.bound, on_draw=lambda _draw: bar.update(1))
         print(result.to_json() if self.json else format_bound_table(result))
         if self.out is not None:
             result.save(self.out)
