@@ -273,3 +273,38 @@ def test_full_episode_reference_figures(name: str) -> None:
             assert bound < cec
     else:
         assert 0.7 < nf["mean_stage_cost"] < cv["mean"] + 0.05
+
+
+def test_the_guide_and_the_bound_share_their_problems_and_the_cache_changes_no_result() -> None:
+    """The CEC's guide and the bound solve the same noise-free problem and safety reference:
+    solved once per process, with the numbers of a fresh solve; fields that are not the
+    NLP's (draws, workers) do not split the cache, solver fields do."""
+    from torchctrl.bound import (
+        BoundNLP,
+        _solve_problem,
+        noise_free_problem,
+        safety_problem,
+        safety_reference,
+    )
+    from torchctrl.cec import CECConfig
+    from torchctrl.cec.controller import cec_guide
+
+    pair = (Obstacle(0.0, 2.0, 0.5), Obstacle(2.0, 2.0, 0.5))
+    scenario = preset("seed").replace(obstacles=pair, episode_steps=40)
+    guide = cec_guide(scenario, CECConfig())
+    assert guide is not None
+    result = compute_bound(BoundConfig(draws=1, workers=1, first_seed=3), scenario)
+    assert result.noise_free is noise_free_problem(scenario, BoundConfig(), 40)
+    assert result.safety is safety_problem(scenario, BoundConfig(), 40)
+    np.testing.assert_array_equal(guide[0], result.safety.best.states)
+    config = BoundConfig()
+    fresh = _solve_problem(BoundNLP(scenario, 40, config), config, None, None)
+    assert fresh.best is not None and result.noise_free.best is not None
+    np.testing.assert_array_equal(fresh.best.states, result.noise_free.best.states)
+    optimum = (fresh.best.states, fresh.best.controls)
+    again = safety_reference(scenario, config, 40, optimum).best
+    assert again is not None
+    np.testing.assert_array_equal(again.states, result.safety.best.states)
+    with pytest.raises(ValueError, match="read-only"):
+        result.noise_free.best.states[0, 0] = 1.0  # shared: nobody may write into it
+    assert noise_free_problem(scenario, BoundConfig(restarts=0), 40) is not result.noise_free

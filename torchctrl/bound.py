@@ -23,6 +23,7 @@ best plan that goes round: its starts are the reference, the noise-free optimum 
 δ, and the default CEC's noise-free closed loop."""
 
 import dataclasses
+import functools
 import itertools
 import json
 import math
@@ -372,14 +373,69 @@ def _solver_record(problems: Sequence[ProblemResult]) -> dict[str, Any]:
     return out
 
 
+_NOT_THE_NLP = ("scenario", "draws", "first_seed", "workers", "backend", "address", "steps")
+"""BoundConfig fields that do not change a noise-free problem's result (the episode length is
+passed on its own)."""
+
+
+def _problem_key(config: BoundConfig, safety: bool) -> BoundConfig:
+    """``config`` with the fields that cannot change the noise-free problem (``safety``: the
+    safety reference's) at their defaults: the key of the caches below."""
+    default = BoundConfig()
+    names = _NOT_THE_NLP if safety else (*_NOT_THE_NLP, "safety_risk")
+    return dataclasses.replace(config, **{name: getattr(default, name) for name in names})
+
+
+def _read_only(result: ProblemResult) -> ProblemResult:
+    """``result`` with every start's arrays read-only, since the caches below share it."""
+    for start in result.starts:
+        for array in (start.states, start.controls):
+            array.setflags(write=False)
+    return result
+
+
+@functools.lru_cache(maxsize=16)
+def _noise_free_problem(scenario: Scenario, key: BoundConfig, steps: int) -> ProblemResult:
+    return _read_only(_solve_problem(BoundNLP(scenario, steps, key), key, None, None))
+
+
+def noise_free_problem(scenario: Scenario, config: BoundConfig, steps: int) -> ProblemResult:
+    """The noise-free problem over ``steps`` from all of its starts. A pure function of the
+    config's solver fields, cached per process: the CEC's guide, the GPI grid's range and the
+    bound solve the same problem (read-only arrays)."""
+    return _noise_free_problem(scenario, _problem_key(config, safety=False), int(steps))
+
+
+@functools.lru_cache(maxsize=16)
+def _safety_problem(
+    scenario: Scenario, key: BoundConfig, steps: int, cec_config: Any
+) -> ProblemResult:
+    best = noise_free_problem(scenario, key, steps).best
+    optimum = None if best is None else (best.states, best.controls)
+    return _read_only(safety_reference(scenario, key, steps, optimum, cec_config))
+
+
+def safety_problem(
+    scenario: Scenario, config: BoundConfig, steps: int, cec_config: Any = None
+) -> ProblemResult:
+    """:func:`safety_reference` from the noise-free optimum (:func:`noise_free_problem`), cached
+    per process like it (the CEC's guide and the bound's safety reference are the same
+    problem); ``cec_config``: a :class:`~torchctrl.cec.CECConfig` (default the default)."""
+    from torchctrl.cec import CECConfig
+
+    cec = dataclasses.replace(cec_config or CECConfig(), guide_plan="optimum")  # as it is used
+    return _safety_problem(scenario, _problem_key(config, safety=True), int(steps), cec)
+
+
 def noise_free_plan(
     scenario: Scenario, config: BoundConfig | None = None
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """The noise-free full-episode optimum of ``scenario`` (the bound's NLP with w = 0, from all
-    of its starts): (states [T + 1, 3], controls [T, 2]), or None if no start converged."""
+    of its starts): (states [T + 1, 3], controls [T, 2], read-only), or None if no start
+    converged."""
     config = config or BoundConfig()
     steps = scenario.episode_steps if config.steps is None else config.steps
-    best = _solve_problem(BoundNLP(scenario, steps, config), config, None, None).best
+    best = noise_free_problem(scenario, config, steps).best
     return None if best is None else (best.states, best.controls)
 
 
@@ -450,15 +506,13 @@ def compute_bound(
     scenario = config.load_scenario() if scenario is None else scenario
     steps = scenario.episode_steps if config.steps is None else config.steps
     begin = time.perf_counter()
-    noise_free = _solve_problem(BoundNLP(scenario, steps, config), config, None, None)
+    noise_free = noise_free_problem(scenario, config, steps)
     best = noise_free.best
     warm = None if best is None else (best.states, best.controls)
     middle = time.perf_counter()
     safety = None
     if config.safety_risk is not None:
-        safety = (
-            safety_reference(scenario, config, steps, warm) if scenario.obstacles else noise_free
-        )
+        safety = safety_problem(scenario, config, steps) if scenario.obstacles else noise_free
     after_safety = time.perf_counter()
     parallel = ParallelConfig(config.backend, config.workers, config.address)
     args = (scenario, config, steps, warm)

@@ -314,7 +314,7 @@ def _noise_free_guide(scenario: Scenario, config: CECConfig) -> Guide:
     """The guide (:attr:`CECConfig.guide_plan`): the plan's states [T + 1, 3] and controls
     [T, 2] (clipped to the bounds). None, with a warning, if the noise-free optimum's NLP did
     not converge from any start; the optimum, with a warning, if the safety reference did not."""
-    from torchctrl.bound import BoundConfig, noise_free_plan, safety_reference
+    from torchctrl.bound import BoundConfig, noise_free_plan, safety_problem
 
     bound = BoundConfig()
     plan = noise_free_plan(scenario, bound)
@@ -323,9 +323,8 @@ def _noise_free_guide(scenario: Scenario, config: CECConfig) -> Guide:
         warnings.warn(message, RuntimeWarning, stacklevel=3)
         return None
     if config.guide_plan == "safety" and scenario.obstacles:
-        steps, start = scenario.episode_steps, dataclasses.replace(config, guide_plan="optimum")
         at_risk = dataclasses.replace(bound, safety_risk=config.collision_risk)
-        safe = safety_reference(scenario, at_risk, steps, plan, start).best
+        safe = safety_problem(scenario, at_risk, scenario.episode_steps, config).best
         if safe is None:
             message = (
                 f"{scenario.name}: the safety reference did not converge; the guide is the "
