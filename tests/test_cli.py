@@ -95,7 +95,7 @@ def _short_scenario(tmp_path: Path) -> Path:
     return path
 
 
-def test_cec_and_bound_show_a_progress_bar_unless_told_not_to() -> None:
+def test_cec_bound_and_eval_show_a_progress_bar_unless_told_not_to() -> None:
     """Long commands show a tqdm bar on stderr (a seed or a draw a tick), which keeps stdout a
     clean table or JSON; --no-progress removes it."""
     cec = ("cec", "--scenario", "seed", "--seeds", "2", "--cec.horizon", "6", "--json")
@@ -113,3 +113,7 @@ def test_cec_and_bound_show_a_progress_bar_unless_told_not_to() -> None:
     assert "bound draws" in shown.stderr and "2/2" in shown.stderr
     assert json.loads(shown.stdout)["clairvoyant"]["mean_stage_cost"]["draws"] == 2
     assert "bound draws" not in _cli(*bound, "--no-progress").stderr
+    evaluation = ("eval", "--scenario", "seed", "--seeds", "2", "--json")
+    shown = _cli(*evaluation)
+    assert shown.returncode == 0 and "eval seed" in shown.stderr, shown.stderr
+    assert "eval seed" not in _cli(*evaluation, "--no-progress").stderr

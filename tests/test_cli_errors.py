@@ -125,7 +125,10 @@ def test_file_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[
         assert_user_error(subprocess.CompletedProcess(argv, 2, *capsys.readouterr()), *needles)
 
 
-def test_ctrl_c_prints_one_line_and_exits_130() -> None:
+@pytest.mark.parametrize("bar", [False, True])
+def test_ctrl_c_prints_one_line_and_exits_130(bar: bool) -> None:
+    """One line and 130, no traceback; with a progress bar, the line ends what the bar drew."""
+    flag = "--progress" if bar else "--no-progress"
     code = (
         "import os, signal, sys\n"
         "from torchctrl.cli import main\n"
@@ -134,7 +137,7 @@ def test_ctrl_c_prints_one_line_and_exits_130() -> None:
         "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
         "signal.signal(signal.SIGALRM, lambda *_: os.kill(os.getpid(), signal.SIGINT))\n"
         "signal.setitimer(signal.ITIMER_REAL, 1.5)\n"
-        "sys.exit(main(['eval', '--seeds', '20000', '--scenario', 'seed']))\n"
+        f"sys.exit(main(['eval', '--seeds', '20000', '--scenario', 'seed', '{flag}']))\n"
     )
     env = {**os.environ, "PYTHONWARNINGS": "ignore::DeprecationWarning"}
     proc = subprocess.run(
@@ -146,7 +149,11 @@ def test_ctrl_c_prints_one_line_and_exits_130() -> None:
         env=env,
     )
     assert proc.returncode == 130, proc.stderr[-2000:]
-    assert proc.stderr.splitlines() == ["torchctrl: interrupted"]
+    if bar:
+        assert "eval seed" in proc.stderr and "Traceback" not in proc.stderr
+        assert proc.stderr.splitlines()[-1] == "torchctrl: interrupted"
+    else:
+        assert proc.stderr.splitlines() == ["torchctrl: interrupted"]
 
 
 def test_dtype_errors_of_an_exported_policy_name_the_dtype(tmp_path: Path) -> None:

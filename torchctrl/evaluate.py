@@ -109,14 +109,20 @@ def measure_latency(
 
 
 def evaluate_policy(
-    spec: Any, scenarios: Sequence[Scenario], seeds: Sequence[int], latency_calls: int = 1000
+    spec: Any,
+    scenarios: Sequence[Scenario],
+    seeds: Sequence[int],
+    latency_calls: int = 1000,
+    progress: bool = False,
 ) -> tuple[list[dict[str, Any]], list[Rollout]]:
     """(records, rollouts) of ``spec`` (:func:`torchctrl.sim.as_policy`, per scenario) on each
-    scenario's kinematic plant, same seeds; ``latency_us`` unless ``latency_calls`` is 0."""
+    scenario's kinematic plant, same seeds; ``latency_us`` unless ``latency_calls`` is 0;
+    ``progress``: a bar over each scenario's steps."""
     records, rollouts = [], []
     for scenario in scenarios:
         named = as_policy(spec, scenario)
-        rollout = simulate(scenario, named.policy, seeds)
+        label = f"eval {scenario.name}" if progress else None
+        rollout = simulate(scenario, named.policy, seeds, progress=label)
         record = summarize(rollout, named.name)
         if latency_calls > 0:
             record["latency_us"] = measure_latency(named.policy, rollout, calls=latency_calls)

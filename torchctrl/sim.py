@@ -194,9 +194,12 @@ def simulate(
     seeds: Sequence[int],
     steps: int | None = None,
     initial_state: Sequence[float] | torch.Tensor | None = None,
+    progress: str | None = None,
 ) -> Rollout:
-    """:func:`closed_loop` of ``policy`` on the scenario's KinematicPlant, every seed at once."""
-    return closed_loop(KinematicPlant(scenario), policy, seeds, steps, initial_state)
+    """:func:`closed_loop` of ``policy`` on the scenario's KinematicPlant, every seed at once
+    (``progress``: the label of a step bar)."""
+    plant = KinematicPlant(scenario)
+    return closed_loop(plant, policy, seeds, steps, initial_state, progress=progress)
 
 
 def concat_rollouts(rollouts: Sequence[Rollout]) -> Rollout:

@@ -167,7 +167,7 @@ class PipelineCommand(ConfigFileOption):
 
 
 @dataclass(frozen=True)
-class EvalCommand(EvaluationOptions):
+class EvalCommand(EvaluationOptions, ProgressOption):
     """Run a policy closed-loop over N noise seeds (common random numbers) and print both
     tracking metrics, collisions of the robot disc, clearance, effort and controller time."""
 
@@ -187,7 +187,7 @@ class EvalCommand(EvaluationOptions):
     def run(self) -> int:
         scenarios = self.scenarios()  # a policy file is loaded once, named <kind>:<file stem>
         spec = self.policy if self.policy == "baseline" else as_policy(self.policy)
-        records, rollouts = evaluate_policy(spec, scenarios, self.seed_list)
+        records, rollouts = evaluate_policy(spec, scenarios, self.seed_list, progress=self.progress)
         print_records(records, as_json=self.json)
         self.write_outputs(scenarios, records, rollouts)
         return 0
