@@ -457,9 +457,8 @@ def _policy(
     """(display name, policy) of ``method`` for ``scenario`` (the files' from their files; the
     CEC with the cec stage's guide of the scenario where ``guides`` has it, else solved here)."""
     if method == "cec":
-        if guides is not None and scenario.name in guides:
-            return "cec", CECPolicy(scenario, record=False, guide=guides[scenario.name])
-        return "cec", CECPolicy(scenario, record=False)
+        guide = None if guides is None else guides.get(scenario.name)  # None: solved here
+        return "cec", CECPolicy(scenario, record=False, guide=guide)
     named = as_policy("baseline" if method == "baseline" else str(files[method]), scenario)
     return named.name, named.policy
 
